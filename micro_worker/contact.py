@@ -1,0 +1,150 @@
+"""Contact laws for 2D disks as stateless numba kernels (LAMMPS GRANULAR style).
+
+A law is selected by an integer code and parametrized by a float array, so new
+laws (rolling resistance, Hertz) slot in without changing the call sites and
+without globals or dispatch through objects inside ``@njit`` code.
+
+Geometry of a pair (i, j) with branch vector d = x_j − x_i (through the
+periodic image), ρ = |d|, normal n = d/ρ from i to j, tangent t = ẑ × n,
+overlap δ = r_i + r_j − ρ and lever arms l_i = r_i − δ/2, l_j = r_j − δ/2
+(so l_i + l_j = ρ).
+
+``LAW_LINEAR_COULOMB`` (params ``[k_n, k_t, μ]``), per unit thickness:
+
+    f_n = k_n δ                       for δ > 0 (no tension)
+    f_t ← f_t − k_t Δu_t,   |f_t| ≤ μ f_n (reset to the cap when exceeded)
+    Δu_t = ρ Δα − l_i Δθ_i − l_j Δθ_j
+
+Δα is the signed rotation of the normal since the spring was last updated, so
+ρ Δα − (l_i + l_j) Δθ vanishes exactly for a rigid rotation: the law is
+objective, and the scalar spring along t rotates with the contact.  The force
+on j is f_n n + f_t t (its negative acts on i); the couples are
+m_i = −l_i f_t and m_j = −l_j f_t.  Slip is kept once it has happened (the
+spring is reset to the cap step by step, as LAMMPS and YADE do).
+
+Reference: Cundall & Strack, Géotechnique 29 (1979) 47–65; Luding, Granular
+Matter 10 (2008) 235–246 (objective tangential springs).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+LAW_LINEAR_COULOMB = 0
+"""Linear normal spring, incremental tangential spring, Coulomb cap: params [k_n, k_t, μ]."""
+
+LAW_NAMES = {LAW_LINEAR_COULOMB: "linear_coulomb"}
+LAW_PARAM_NAMES = {LAW_LINEAR_COULOMB: ("kn", "kt", "mu")}
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _normal_rotation(nx0, ny0, nx, ny):
+    """Signed angle from unit vector n0 to n (exact; series for small angles)."""
+    c = nx0 * ny - ny0 * nx
+    d = nx0 * nx + ny0 * ny
+    if d > 0.0 and abs(c) < 1e-2:
+        c2 = c * c
+        return c * (1.0 + c2 * (1.0 / 6.0 + 0.075 * c2))  # asin series, error < 1e-15
+    return math.atan2(c, d)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
+                   spring, normal_prev, touching, law, law_params,
+                   force, torque, stress):
+    """Contact forces, couples and the Love–Weber stress sum over a pair list.
+
+    Parameters
+    ----------
+    x : (n, 2) float          current centres (unwrapped; images via ``shift``)
+    theta, theta_prev : (n,)  rotations now and at the previous call
+    radii : (n,) float
+    pair_i, pair_j : (m,) int candidate pairs (i < j)
+    shift : (m, 2) float      image vector added to x_j − x_i
+    spring : (m,) float       tangential spring f_t (updated in place)
+    normal_prev : (m, 2)      normal at the previous update (updated in place)
+    touching : (m,) bool      pair was in contact at the previous update (in place)
+    law : int, law_params : (k,) float
+    force : (n, 2), torque : (n,), stress : (2, 2)   outputs, overwritten;
+        ``stress`` receives Σ_c f_c ⊗ l_c with f_c the force on i by j and
+        l_c = x_j − x_i (divide by |v| for the Cauchy stress, tension positive).
+
+    Returns
+    -------
+    n_contacts : int, sum_force : float (Σ_c |f_c|), max_overlap : float
+        (max δ / min(r_i, r_j))
+    """
+    force[:, :] = 0.0
+    torque[:] = 0.0
+    stress[:, :] = 0.0
+    kn = law_params[0]
+    kt = law_params[1]
+    mu = law_params[2]
+    n_contacts = 0
+    sum_force = 0.0
+    max_overlap = 0.0
+    for k in range(pair_i.shape[0]):
+        i = pair_i[k]
+        j = pair_j[k]
+        dx = x[j, 0] - x[i, 0] + shift[k, 0]
+        dy = x[j, 1] - x[i, 1] + shift[k, 1]
+        d2 = dx * dx + dy * dy
+        rsum = radii[i] + radii[j]
+        rho = math.sqrt(d2)
+        delta = rsum - rho
+        if delta <= 0.0 or rho == 0.0:
+            touching[k] = False
+            spring[k] = 0.0
+            continue
+        nx = dx / rho
+        ny = dy / rho
+        if not touching[k]:
+            touching[k] = True
+            spring[k] = 0.0
+            normal_prev[k, 0] = nx
+            normal_prev[k, 1] = ny
+        li = radii[i] - 0.5 * delta
+        lj = radii[j] - 0.5 * delta
+        if law == LAW_LINEAR_COULOMB:
+            dalpha = _normal_rotation(normal_prev[k, 0], normal_prev[k, 1], nx, ny)
+            du_t = rho * dalpha - li * (theta[i] - theta_prev[i]) - lj * (theta[j] - theta_prev[j])
+            fn = kn * delta
+            ft = spring[k] - kt * du_t
+            cap = mu * fn
+            if ft > cap:
+                ft = cap
+            elif ft < -cap:
+                ft = -cap
+        else:
+            fn = 0.0
+            ft = 0.0
+        spring[k] = ft
+        normal_prev[k, 0] = nx
+        normal_prev[k, 1] = ny
+        # force on j (its negative acts on i); t = (-ny, nx)
+        fx = fn * nx - ft * ny
+        fy = fn * ny + ft * nx
+        force[j, 0] += fx
+        force[j, 1] += fy
+        force[i, 0] -= fx
+        force[i, 1] -= fy
+        torque[i] -= li * ft
+        torque[j] -= lj * ft
+        stress[0, 0] -= fx * dx
+        stress[0, 1] -= fx * dy
+        stress[1, 0] -= fy * dx
+        stress[1, 1] -= fy * dy
+        n_contacts += 1
+        sum_force += math.sqrt(fn * fn + ft * ft)
+        ratio = delta / min(radii[i], radii[j])
+        if ratio > max_overlap:
+            max_overlap = ratio
+    return n_contacts, sum_force, max_overlap
+
+
+def law_array(law: int, params: dict) -> np.ndarray:
+    """Pack a law's named parameters into the float array the kernels read."""
+    names = LAW_PARAM_NAMES[law]
+    return np.array([float(params[name]) for name in names], dtype=np.float64)

@@ -1,0 +1,114 @@
+"""Quasi-static load paths of a single RVE: a sequence of deformation gradients."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .relax import RelaxParams, RelaxResult, describe_status, relax
+from .state import RVEState
+
+
+class PathFormatError(ValueError):
+    """A load-path file cannot be read."""
+
+
+def simple_shear_path(gamma: float, steps: int) -> np.ndarray:
+    """F_k = [[1, γ_k], [0, 1]], γ_k = k γ / steps, k = 0..steps (index 0: unloaded)."""
+    if steps < 1:
+        raise ValueError(f"steps = {steps}: must be >= 1")
+    if not np.isfinite(gamma):
+        raise ValueError(f"gamma = {gamma}: must be finite")
+    path = np.repeat(np.eye(2)[None], steps + 1, axis=0)
+    path[:, 0, 1] = np.linspace(0.0, gamma, steps + 1)
+    return path
+
+
+def load_path_file(path) -> np.ndarray:
+    """Read a path of deformation gradients: one ``F11 F12 F21 F22`` per line
+    (comma or blank separated, ``#`` comments); F = I is prepended when the first
+    line is not the identity."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PathFormatError(f"{path}: cannot read path file ({exc})") from None
+    rows = []
+    for k, line in enumerate(text.splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        cols = line.replace(",", " ").split()
+        if len(cols) != 4:
+            raise PathFormatError(f"{path}: line {k}: expected 4 values F11 F12 F21 F22, got {len(cols)}")
+        try:
+            F = np.array([float(c) for c in cols]).reshape(2, 2)
+        except ValueError:
+            raise PathFormatError(f"{path}: line {k}: values must be numbers") from None
+        if not np.all(np.isfinite(F)) or np.linalg.det(F) <= 0:
+            raise PathFormatError(f"{path}: line {k}: F must be finite with det(F) > 0")
+        rows.append(F)
+    if not rows:
+        raise PathFormatError(f"{path}: no deformation gradients found")
+    if not np.allclose(rows[0], np.eye(2)):
+        rows.insert(0, np.eye(2))
+    return np.array(rows)
+
+
+@dataclass
+class PathResult:
+    """Response along a path; index 0 is the initial (unloaded) state."""
+
+    F: list = field(default_factory=list)
+    sigma: list = field(default_factory=list)
+    P: list = field(default_factory=list)
+    contacts: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    unbalanced: list = field(default_factory=list)
+    status: str = "done"
+    message: str = ""
+    wall_s: float = 0.0
+    final_state: RVEState | None = None
+
+    def to_json(self) -> dict:
+        return {
+            "gamma": [float(F[0][1]) for F in self.F],
+            "F": self.F, "sigma": self.sigma, "P": self.P, "contacts": self.contacts,
+            "iterations": self.iterations, "unbalanced": self.unbalanced,
+            "status": self.status, "message": self.message, "wall_s": self.wall_s,
+        }
+
+
+def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
+             on_step=None) -> PathResult:
+    """Relax ``state`` along ``path`` (path[0] must be ``state.F``).
+
+    The first entry relaxes the initial state at path[0] (it is normally
+    already in equilibrium).  Stops at the first failed increment and reports
+    it in ``status``/``message``; the results up to it are kept.
+    """
+    t0 = time.perf_counter()
+    out = PathResult()
+    current = state
+    for k, F in enumerate(path):
+        res: RelaxResult = relax(current, F, params)
+        if not res.converged:
+            out.status = "failed"
+            out.message = (f"increment {k} (F = {F.tolist()}) did not converge: "
+                           f"{', '.join(describe_status(res.status))} after {res.iterations} "
+                           f"iterations, unbalanced ratio {res.unbalanced:.3g}")
+            break
+        current = res.state
+        out.F.append(F.tolist())
+        out.sigma.append(res.sigma.tolist())
+        out.P.append(res.P.tolist())
+        out.contacts.append(res.n_contacts)
+        out.iterations.append(res.iterations)
+        out.unbalanced.append(res.unbalanced)
+        if on_step is not None:
+            on_step(k, res)
+    out.wall_s = time.perf_counter() - t0
+    out.final_state = current
+    return out

@@ -1,0 +1,519 @@
+"""Quasi-static relaxation of a periodic RVE under a prescribed deformation gradient.
+
+``relax(state, F_new, params)`` applies the increment ΔF = F_new F⁻¹ affinely
+(centres x ← ΔF x, rotations θ ← θ + φ(ΔF) with φ the polar rotation angle)
+and relaxes translations and rotations to static equilibrium by
+
+* ``"fire"``: FIRE 2.0 (Guénolé et al., Comput. Mater. Sci. 175 (2020)
+  109584, Algorithm 2): semi-implicit Euler with velocity mixing, N_delay,
+  half step back and velocity reset on P ≤ 0, per-particle max-step clipping;
+  the power P includes couples·angular velocities;
+* ``"damped"``: explicit dynamics with Cundall's local non-viscous damping
+  f ← f (1 − λ sgn(f v)) per degree of freedom (Cundall, 1987), the field's
+  baseline.
+
+Both use fictitious unit masses for translations and for the scaled rotations
+ψ_i = r_i θ_i (so the generalized force of a couple m_i is m_i / r_i): every
+degree of freedom then has the same contact time, which is what makes the
+relaxation fast.  Physical masses play no role in a quasi-static solve.
+
+The step is chosen from the binary contact time t_c = π √(m_eff / k_eff),
+m_eff = ½, k_eff = max(k_n, 2 k_t): FIRE's Δt_max = t_c / 6 (the textbook
+10·Δt₀ overshoots the stability limit and triples the iteration count),
+damped dynamics Δt = t_c / 6 by default.  Beyond the stability limit 2/ω_max
+the dynamics diverge; this is detected (``UNSTABLE``/``OVERLAP``/``NOT_FINITE``)
+and returned as a failure, never as a stress.
+
+Convergence: unbalanced-force ratio ū = mean_i |(f_i, m_i / r_i)| /
+mean_c |f_c| < ``tol`` and relative change of the stress over the last
+``check_interval`` iterations < ``stress_tol``.
+
+The contact spring history is updated step by step from the actual
+displacements (so FIRE's back-steps are accounted for as displacements,
+slip once reached is kept) and committed only in the returned state of a
+converged increment; the input state is never modified.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from .contact import LAW_LINEAR_COULOMB, contact_forces
+from .neighbors import build_pairs, transfer_history
+from .state import RVEState
+
+# ----------------------------------------------------------------- status flags
+OK = 0
+MAX_ITER = 1          # iteration budget spent before convergence
+NOT_FINITE = 2        # NaN or inf in forces or positions
+OVERLAP = 4           # overlap beyond overlap_limit · min radius
+UNSTABLE = 8          # residual grew by diverge_factor: time step beyond stability
+FIRE_STALLED = 16     # more than n_negative_max FIRE steps with P <= 0
+CELL_TOO_SMALL = 32   # cut-off >= half the cell width: minimum image ambiguous
+HISTORY_LOST = 64     # a touching pair fell out of the pair list (internal error)
+
+STATUS_NAMES = {
+    MAX_ITER: "max_iterations", NOT_FINITE: "not_finite", OVERLAP: "overlap",
+    UNSTABLE: "unstable", FIRE_STALLED: "fire_stalled", CELL_TOO_SMALL: "cell_too_small",
+    HISTORY_LOST: "history_lost",
+}
+
+METHOD_FIRE = 0
+METHOD_DAMPED = 1
+_METHODS = {"fire": METHOD_FIRE, "damped": METHOD_DAMPED}
+
+
+def describe_status(status: int) -> list[str]:
+    """Names of the flags set in ``status`` (empty list: converged)."""
+    return [name for bit, name in STATUS_NAMES.items() if status & bit]
+
+
+# ----------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class LinearCoulomb:
+    """Linear spring contact with Coulomb friction (per unit thickness).
+
+    kn : normal stiffness k_n > 0;  kt : tangential stiffness k_t >= 0;
+    mu : friction coefficient μ >= 0.
+    """
+
+    kn: float = 1.0e5
+    kt: float = 5.0e4
+    mu: float = 0.5
+    code: int = field(default=LAW_LINEAR_COULOMB, init=False)
+
+    def __post_init__(self):
+        _check_range("kn", self.kn, 0.0, math.inf, low_open=True)
+        _check_range("kt", self.kt, 0.0, math.inf)
+        _check_range("mu", self.mu, 0.0, math.inf)
+
+    def array(self) -> np.ndarray:
+        return np.array([self.kn, self.kt, self.mu], dtype=np.float64)
+
+    def contact_time(self) -> float:
+        """t_c = π √(m_eff / k_eff) of a binary contact between unit masses."""
+        return math.pi * math.sqrt(0.5 / max(self.kn, 2.0 * self.kt))
+
+
+@dataclass(frozen=True)
+class FireParams:
+    """FIRE 2.0 constants (Guénolé et al. 2020, Table 1) and step control.
+
+    dt_max_factor : Δt_max as a fraction of the contact time t_c.
+    dt_start_factor : Δt₀ as a fraction of Δt_max.
+    dt_min_factor : Δt_min as a fraction of Δt₀ (0.02).
+    max_step_factor : max displacement per step as a fraction of min radius.
+    """
+
+    dt_max_factor: float = 1.0 / 6.0
+    dt_start_factor: float = 0.5
+    dt_min_factor: float = 0.02
+    n_delay: int = 20
+    f_inc: float = 1.1
+    f_dec: float = 0.5
+    alpha_start: float = 0.25
+    f_alpha: float = 0.99
+    n_negative_max: int = 2000
+    max_step_factor: float = 0.05
+    initial_delay: bool = True
+
+
+@dataclass(frozen=True)
+class DampedParams:
+    """Explicit dynamics with Cundall local damping λ, step Δt = dt_factor · t_c."""
+
+    dt_factor: float = 1.0 / 6.0
+    damping: float = 0.7
+
+
+@dataclass(frozen=True)
+class RelaxParams:
+    """Settings of one relaxation.
+
+    tol : unbalanced-force ratio to reach (default 1e-4).
+    stress_tol : relative stress change allowed over ``check_interval`` iterations.
+    overlap_limit : largest admissible δ / min(r_i, r_j).
+    skin : Verlet skin as a fraction of the smallest radius.
+    diverge_factor : residual growth (over the start of the increment) taken as divergence.
+    affine_rotation : add the polar rotation of ΔF to the particle rotations.
+    force_tol : absolute alternative to ``tol``: mean |net force| below it also
+        converges (0 = off; used for unjammed states whose contact forces vanish).
+    """
+
+    contact: LinearCoulomb = field(default_factory=LinearCoulomb)
+    method: str = "fire"
+    tol: float = 1e-4
+    stress_tol: float = 1e-4
+    max_iter: int = 100_000
+    check_interval: int = 10
+    overlap_limit: float = 0.2
+    skin: float = 0.2
+    diverge_factor: float = 1e4
+    affine_rotation: bool = True
+    force_tol: float = 0.0
+    fire: FireParams = field(default_factory=FireParams)
+    damped: DampedParams = field(default_factory=DampedParams)
+
+    def __post_init__(self):
+        if self.method not in _METHODS:
+            raise ValueError(f"method: {self.method!r} is not one of {sorted(_METHODS)}")
+        _check_range("tol", self.tol, 0.0, 1.0, low_open=True)
+        _check_range("stress_tol", self.stress_tol, 0.0, 1.0, low_open=True)
+        _check_range("max_iter", self.max_iter, 1, 10**9)
+        _check_range("check_interval", self.check_interval, 1, 10**6)
+        _check_range("overlap_limit", self.overlap_limit, 0.0, math.inf, low_open=True)
+        _check_range("skin", self.skin, 0.0, 10.0, low_open=True)
+        _check_range("fire.dt_max_factor", self.fire.dt_max_factor, 0.0, 100.0, low_open=True)
+        _check_range("damped.dt_factor", self.damped.dt_factor, 0.0, 100.0, low_open=True)
+        _check_range("damped.damping", self.damped.damping, 0.0, 1.0)
+
+    def with_(self, **changes) -> "RelaxParams":
+        values = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        values.update(changes)
+        return RelaxParams(**values)
+
+    def time_step(self) -> float:
+        """Δt_max (FIRE) or Δt (damped) in units of the fictitious unit mass."""
+        tc = self.contact.contact_time()
+        if self.method == "fire":
+            return self.fire.dt_max_factor * tc
+        return self.damped.dt_factor * tc
+
+
+def _check_range(name, value, low, high, low_open=False):
+    bad = (value <= low) if low_open else (value < low)
+    if np.isnan(value) or bad or value > high or (math.isinf(value) and math.isfinite(high)):
+        bracket = "(" if low_open else "["
+        raise ValueError(f"{name} = {value!r} is outside the admissible range {bracket}{low}, {high}]")
+
+
+# ----------------------------------------------------------------- results
+@dataclass(frozen=True, eq=False)
+class RelaxResult:
+    """Outcome of :func:`relax`.
+
+    state : the relaxed state (the input state when the relaxation failed).
+    sigma : (2, 2) symmetric Cauchy stress (tension positive), NaN on failure.
+    P : (2, 2) first Piola–Kirchhoff stress J σ F⁻ᵀ, NaN on failure.
+    status : bit flags (0 = converged), see :func:`describe_status`.
+    iterations : relaxation iterations used.
+    unbalanced : final unbalanced-force ratio.
+    n_contacts : touching pairs at the end.
+    max_overlap : largest δ / min(r_i, r_j) at the end.
+    sigma_skew : |skew(σ_LW)| / |σ_LW| of the raw contact sum (→ 0 at equilibrium).
+    wall_s : wall time of the call.
+    """
+
+    state: RVEState
+    sigma: np.ndarray
+    P: np.ndarray
+    status: int
+    iterations: int
+    unbalanced: float
+    n_contacts: int
+    max_overlap: float
+    sigma_skew: float
+    wall_s: float
+
+    @property
+    def converged(self) -> bool:
+        return self.status == OK
+
+    @property
+    def flags(self) -> list[str]:
+        return describe_status(self.status)
+
+
+# ----------------------------------------------------------------- kernel
+@njit(cache=True, nogil=True, error_model="numpy")
+def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hist_normal,
+                  law, law_params, method, ctrl, ictrl):
+    """Relaxation loop; x, theta are modified in place.
+
+    ctrl  = [tol, stress_tol, overlap_limit, skin, diverge_factor, dt_max, dt_start,
+             dt_min, f_inc, f_dec, alpha_start, f_alpha, max_step, damping, force_tol]
+    ictrl = [max_iter, check_interval, n_delay, n_negative_max, initial_delay]
+    theta_ref: rotations at which the history springs were last updated.
+    """
+    tol = ctrl[0]
+    stress_tol = ctrl[1]
+    overlap_limit = ctrl[2]
+    skin = ctrl[3]
+    diverge_factor = ctrl[4]
+    dt_max = ctrl[5]
+    dt = ctrl[6]
+    dt_min = ctrl[7]
+    f_inc = ctrl[8]
+    f_dec = ctrl[9]
+    alpha_start = ctrl[10]
+    f_alpha = ctrl[11]
+    max_step = ctrl[12]
+    damping = ctrl[13]
+    force_tol = ctrl[14]
+    max_iter = ictrl[0]
+    check_interval = ictrl[1]
+    n_delay = ictrl[2]
+    n_negative_max = ictrl[3]
+    initial_delay = ictrl[4] != 0
+
+    n = x.shape[0]
+    status = 0
+    stress = np.zeros((2, 2))
+    stress_ref = np.zeros((2, 2))
+    force = np.zeros((n, 2))
+    torque = np.zeros(n)
+    v = np.zeros((n, 2))
+    w = np.zeros(n)  # scaled angular velocity r ω
+    last_step = np.zeros((n, 3))  # displacement (dx, dy, dψ) actually applied last step
+    theta_prev = theta_ref.copy()
+
+    # pair list with the committed history
+    pi, pj, sh, ok = build_pairs(x, radii, h, skin)
+    if not ok:
+        return CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0), np.zeros((0, 2)), np.zeros(0, np.bool_)
+    m = pi.shape[0]
+    spring = np.zeros(m)
+    normal = np.zeros((m, 2))
+    touching = np.zeros(m, np.bool_)
+    hist_touch = np.ones(hist_i.shape[0], np.bool_)
+    if transfer_history(n, hist_i, hist_j, hist_spring, hist_normal, hist_touch,
+                        pi, pj, spring, normal, touching) > 0:
+        status |= HISTORY_LOST
+    x_build = x.copy()
+    half_skin2 = (0.5 * skin) ** 2
+
+    alpha = alpha_start
+    n_pos = 0
+    n_neg = 0
+    unbalanced = math.inf
+    unbalanced0 = -1.0
+    n_contacts = 0
+    max_overlap = 0.0
+    it = 0
+    while True:
+        n_contacts, sum_force, max_overlap = contact_forces(
+            x, theta, theta_prev, radii, pi, pj, sh, spring, normal, touching,
+            law, law_params, force, torque, stress)
+        theta_prev[:] = theta
+        # residual
+        res = 0.0
+        for i in range(n):
+            gi = torque[i] / radii[i]
+            res += math.sqrt(force[i, 0] ** 2 + force[i, 1] ** 2 + gi * gi)
+        res /= n
+        if n_contacts > 0:
+            unbalanced = res / (sum_force / n_contacts)
+        elif res == 0.0:
+            unbalanced = 0.0
+        else:
+            unbalanced = math.inf
+        if not math.isfinite(unbalanced) or not math.isfinite(sum_force):
+            status |= NOT_FINITE
+            break
+        if max_overlap > overlap_limit:
+            status |= OVERLAP
+            break
+        if unbalanced0 < 0.0:
+            unbalanced0 = max(unbalanced, tol)
+        elif unbalanced > diverge_factor * unbalanced0:
+            status |= UNSTABLE
+            break
+        if unbalanced < tol or res < force_tol:
+            if it == 0:
+                break
+            ds = 0.0
+            sn = 0.0
+            for a in range(2):
+                for b in range(2):
+                    ds += (stress[a, b] - stress_ref[a, b]) ** 2
+                    sn += stress[a, b] ** 2
+            if ds <= (stress_tol * stress_tol) * sn:
+                break
+        if it % check_interval == 0:
+            stress_ref[:, :] = stress
+        if it >= max_iter:
+            status |= MAX_ITER
+            break
+        it += 1
+
+        # ---------------------------------------------------------- integrator
+        if method == METHOD_FIRE:
+            power = 0.0
+            for i in range(n):
+                power += force[i, 0] * v[i, 0] + force[i, 1] * v[i, 1] + (torque[i] / radii[i]) * w[i]
+            if power > 0.0:
+                n_pos += 1
+                n_neg = 0
+                if n_pos > n_delay:
+                    dt = min(dt * f_inc, dt_max)
+                    alpha *= f_alpha
+            else:
+                n_pos = 0
+                n_neg += 1
+                if n_neg > n_negative_max:
+                    status |= FIRE_STALLED
+                    break
+                if not (initial_delay and it < n_delay):
+                    if dt * f_dec >= dt_min:
+                        dt *= f_dec
+                    alpha = alpha_start
+                # half step back along the (clipped) step actually taken
+                for i in range(n):
+                    x[i, 0] -= 0.5 * last_step[i, 0]
+                    x[i, 1] -= 0.5 * last_step[i, 1]
+                    theta[i] -= 0.5 * last_step[i, 2] / radii[i]
+                    v[i, 0] = 0.0
+                    v[i, 1] = 0.0
+                    w[i] = 0.0
+            # semi-implicit Euler with mixing
+            vv = 0.0
+            ff = 0.0
+            for i in range(n):
+                gi = torque[i] / radii[i]
+                v[i, 0] += dt * force[i, 0]
+                v[i, 1] += dt * force[i, 1]
+                w[i] += dt * gi
+                vv += v[i, 0] ** 2 + v[i, 1] ** 2 + w[i] ** 2
+                ff += force[i, 0] ** 2 + force[i, 1] ** 2 + gi * gi
+            scale = alpha * math.sqrt(vv / ff) if ff > 0.0 else 0.0
+            for i in range(n):
+                v[i, 0] = (1.0 - alpha) * v[i, 0] + scale * force[i, 0]
+                v[i, 1] = (1.0 - alpha) * v[i, 1] + scale * force[i, 1]
+                w[i] = (1.0 - alpha) * w[i] + scale * torque[i] / radii[i]
+        else:
+            for i in range(n):
+                for a in range(2):
+                    f = force[i, a]
+                    if f * v[i, a] > 0.0:
+                        f *= 1.0 - damping
+                    elif f * v[i, a] < 0.0:
+                        f *= 1.0 + damping
+                    v[i, a] += dt * f
+                g = torque[i] / radii[i]
+                if g * w[i] > 0.0:
+                    g *= 1.0 - damping
+                elif g * w[i] < 0.0:
+                    g *= 1.0 + damping
+                w[i] += dt * g
+        # position update with max-step clipping, rebuild check
+        disp2 = 0.0
+        max_step2 = max_step * max_step
+        for i in range(n):
+            dx = dt * v[i, 0]
+            dy = dt * v[i, 1]
+            dpsi = dt * w[i]
+            s2 = dx * dx + dy * dy + dpsi * dpsi
+            if s2 > max_step2:
+                c = max_step / math.sqrt(s2)
+                dx *= c
+                dy *= c
+                dpsi *= c
+            x[i, 0] += dx
+            x[i, 1] += dy
+            theta[i] += dpsi / radii[i]
+            last_step[i, 0] = dx
+            last_step[i, 1] = dy
+            last_step[i, 2] = dpsi
+            ex = x[i, 0] - x_build[i, 0]
+            ey = x[i, 1] - x_build[i, 1]
+            if ex * ex + ey * ey > disp2:
+                disp2 = ex * ex + ey * ey
+        if disp2 > half_skin2:
+            npi, npj, nsh, ok = build_pairs(x, radii, h, skin)
+            if not ok:
+                status |= CELL_TOO_SMALL
+                break
+            m = npi.shape[0]
+            nspring = np.zeros(m)
+            nnormal = np.zeros((m, 2))
+            ntouch = np.zeros(m, np.bool_)
+            if transfer_history(n, pi, pj, spring, normal, touching,
+                                npi, npj, nspring, nnormal, ntouch) > 0:
+                status |= HISTORY_LOST
+            pi, pj, sh, spring, normal, touching = npi, npj, nsh, nspring, nnormal, ntouch
+            x_build[:, :] = x
+    return status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal, touching
+
+
+# ----------------------------------------------------------------- driver
+def polar_angle(dF: np.ndarray) -> float:
+    """Rotation angle φ of the polar decomposition ΔF = R(φ) U (exact in 2D)."""
+    return math.atan2(dF[1, 0] - dF[0, 1], dF[0, 0] + dF[1, 1])
+
+
+def wrap_positions(x: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Map centres into the cell: x = h (s − ⌊s⌋) with s = h⁻¹ x."""
+    s = np.linalg.solve(h, x.T).T
+    s -= np.floor(s)
+    return s @ h.T
+
+
+def _control_arrays(params: RelaxParams, r_min: float):
+    dt_max = params.time_step()
+    fire = params.fire
+    if params.method == "fire":
+        dt_start = fire.dt_start_factor * dt_max
+    else:
+        dt_start = dt_max
+    ctrl = np.array([
+        params.tol, params.stress_tol, params.overlap_limit, params.skin * r_min,
+        params.diverge_factor, dt_max, dt_start, fire.dt_min_factor * dt_start,
+        fire.f_inc, fire.f_dec, fire.alpha_start, fire.f_alpha,
+        fire.max_step_factor * r_min, params.damped.damping, params.force_tol], dtype=np.float64)
+    ictrl = np.array([params.max_iter, params.check_interval, fire.n_delay,
+                      fire.n_negative_max, int(fire.initial_delay)], dtype=np.int64)
+    return ctrl, ictrl
+
+
+def relax(state: RVEState, F_new, params: RelaxParams | None = None) -> RelaxResult:
+    """Relax ``state`` to static equilibrium under the deformation gradient ``F_new``.
+
+    A pure function: ``state`` is not modified; the returned state carries the
+    new positions, rotations, F and the committed contact history.  When the
+    relaxation fails (``status != 0``) the returned state is the input state
+    and the stresses are NaN.
+    """
+    t0 = time.perf_counter()
+    params = params or RelaxParams()
+    F_new = np.asarray(F_new, dtype=np.float64)
+    if F_new.shape != (2, 2) or not np.all(np.isfinite(F_new)):
+        raise ValueError(f"F_new: expected a finite (2, 2) array, got shape {F_new.shape}")
+    J = float(np.linalg.det(F_new))
+    if J <= 0.0:
+        raise ValueError(f"F_new: det(F) = {J:g} must be > 0")
+    dF = F_new @ np.linalg.inv(state.F)
+    h = F_new @ state.H
+    x = np.ascontiguousarray(state.positions @ dF.T)
+    theta_ref = np.array(state.rotations)
+    theta = theta_ref + (polar_angle(dF) if params.affine_rotation else 0.0)
+    ctrl, ictrl = _control_arrays(params, float(state.radii.min()))
+    (status, iterations, unbalanced, n_contacts, max_overlap, stress_sum,
+     pi, pj, spring, normal, touching) = _relax_kernel(
+        x, theta, theta_ref, np.asarray(state.radii), h,
+        np.ascontiguousarray(state.contact_pairs[:, 0]), np.ascontiguousarray(state.contact_pairs[:, 1]),
+        np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
+        params.contact.code, params.contact.array(), _METHODS[params.method], ctrl, ictrl)
+    volume = J * state.reference_volume
+    raw = stress_sum / volume
+    sym = 0.5 * (raw + raw.T)
+    norm = float(np.linalg.norm(raw))
+    skew = float(np.linalg.norm(0.5 * (raw - raw.T)) / norm) if norm > 0 else 0.0
+    if status == OK:
+        new_state = state.replace(
+            positions=wrap_positions(x, h), rotations=theta, F=F_new,
+            contact_pairs=np.stack([pi[touching], pj[touching]], axis=1),
+            contact_spring=spring[touching], contact_normal=normal[touching])
+        sigma = sym
+        P = J * sigma @ np.linalg.inv(F_new).T
+    else:
+        new_state = state
+        sigma = np.full((2, 2), np.nan)
+        P = np.full((2, 2), np.nan)
+    return RelaxResult(state=new_state, sigma=sigma, P=P, status=int(status),
+                       iterations=int(iterations), unbalanced=float(unbalanced),
+                       n_contacts=int(n_contacts), max_overlap=float(max_overlap),
+                       sigma_skew=skew, wall_s=time.perf_counter() - t0)

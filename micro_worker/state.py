@@ -1,0 +1,223 @@
+"""Immutable RVE state and its exact HDF5 (de)serialization.
+
+The state is everything a relaxation needs to continue a load path: particle
+geometry and kinematics, the periodic cell, the current deformation gradient
+and the contact history (one tangential spring per touching pair).  It holds
+no solver settings; those live in :class:`micro_worker.relax.RelaxParams`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FORMAT_VERSION = 1
+"""Version of the HDF5 layout written by :func:`save_state`."""
+
+_ARRAY_FIELDS = {
+    # name: (dtype, trailing shape, per-particle or per-contact)
+    "positions": (np.float64, (2,), "particle"),
+    "rotations": (np.float64, (), "particle"),
+    "radii": (np.float64, (), "particle"),
+    "masses": (np.float64, (), "particle"),
+    "inertias": (np.float64, (), "particle"),
+    "contact_pairs": (np.int64, (2,), "contact"),
+    "contact_spring": (np.float64, (), "contact"),
+    "contact_normal": (np.float64, (2,), "contact"),
+}
+
+
+class StateFormatError(ValueError):
+    """An HDF5 group or an array set does not describe a valid :class:`RVEState`."""
+
+
+def _frozen(array, dtype):
+    out = np.array(array, dtype=dtype, copy=True)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class RVEState:
+    """State of a periodic 2D particle aggregate (per unit thickness).
+
+    Attributes
+    ----------
+    positions : (n, 2) float
+        Current particle centres x_i, wrapped into the current cell h = F H.
+    rotations : (n,) float
+        Particle rotations θ_i (rad, counter-clockwise positive).
+    radii : (n,) float
+        Disk radii r_i.
+    masses, inertias : (n,) float
+        Physical mass and polar moment of inertia per unit thickness
+        (ρ π r², ½ m r²).  The relaxation uses fictitious ones instead.
+    H : (2, 2) float
+        Reference cell matrix; its columns are the cell vectors L_1, L_2.
+    F : (2, 2) float
+        Current deformation gradient; the current cell is h = F H.
+    contact_pairs : (m, 2) int
+        Touching pairs (i, j) with i < j, sorted lexicographically.
+    contact_spring : (m,) float
+        Tangential spring force f_t of each touching pair along t = ẑ × n.
+    contact_normal : (m, 2) float
+        Unit normal n (from i to j) at which the spring was last updated;
+        the next increment measures the rotation of the contact from it.
+
+    All arrays are read-only copies, so a state can be shared freely.
+    """
+
+    positions: np.ndarray
+    rotations: np.ndarray
+    radii: np.ndarray
+    masses: np.ndarray
+    inertias: np.ndarray
+    H: np.ndarray
+    F: np.ndarray
+    contact_pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    contact_spring: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    contact_normal: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self):
+        for name, (dtype, _, _) in _ARRAY_FIELDS.items():
+            object.__setattr__(self, name, _frozen(getattr(self, name), dtype))
+        for name in ("H", "F"):
+            object.__setattr__(self, name, _frozen(getattr(self, name), np.float64))
+        _validate(self)
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def n_particles(self) -> int:
+        return self.radii.shape[0]
+
+    @property
+    def cell(self) -> np.ndarray:
+        """Current cell matrix h = F H (columns are the current cell vectors)."""
+        return self.F @ self.H
+
+    @property
+    def reference_volume(self) -> float:
+        """|V| = det H (area per unit thickness)."""
+        return float(np.linalg.det(self.H))
+
+    @property
+    def volume(self) -> float:
+        """|v| = det(F) |V|."""
+        return float(np.linalg.det(self.F) * np.linalg.det(self.H))
+
+    @property
+    def packing_fraction(self) -> float:
+        return float(np.pi * np.sum(self.radii**2) / self.volume)
+
+    def replace(self, **changes) -> "RVEState":
+        """Return a copy with some fields replaced (the original is unchanged)."""
+        values = {name: getattr(self, name) for name in (*_ARRAY_FIELDS, "H", "F")}
+        values.update(changes)
+        return RVEState(**values)
+
+    def equals(self, other: "RVEState") -> bool:
+        """Bitwise equality of every field."""
+        return all(
+            np.array_equal(getattr(self, name), getattr(other, name))
+            and getattr(self, name).dtype == getattr(other, name).dtype
+            for name in (*_ARRAY_FIELDS, "H", "F")
+        )
+
+
+def disk_state(positions, radii, H, density=1.0, F=None, rotations=None) -> RVEState:
+    """Build a contact-free state of disks with physical masses m = ρπr², I = ½mr²."""
+    radii = np.asarray(radii, dtype=np.float64)
+    masses = density * np.pi * radii**2
+    n = radii.shape[0]
+    return RVEState(
+        positions=np.asarray(positions, dtype=np.float64),
+        rotations=np.zeros(n) if rotations is None else rotations,
+        radii=radii,
+        masses=masses,
+        inertias=0.5 * masses * radii**2,
+        H=np.asarray(H, dtype=np.float64),
+        F=np.eye(2) if F is None else F,
+    )
+
+
+def _validate(state: RVEState) -> None:
+    n = state.radii.shape[0]
+    m = state.contact_pairs.shape[0] if state.contact_pairs.ndim == 2 else -1
+    for name, (_, trailing, kind) in _ARRAY_FIELDS.items():
+        arr = getattr(state, name)
+        expected = ((n if kind == "particle" else m),) + trailing
+        if arr.shape != expected:
+            raise StateFormatError(f"{name}: shape {arr.shape}, expected {expected}")
+    for name in ("H", "F"):
+        if getattr(state, name).shape != (2, 2):
+            raise StateFormatError(f"{name}: shape {getattr(state, name).shape}, expected (2, 2)")
+    if n < 1:
+        raise StateFormatError("radii: at least one particle is required")
+    for name in ("positions", "rotations", "radii", "masses", "inertias", "H", "F",
+                 "contact_spring", "contact_normal"):
+        if not np.all(np.isfinite(getattr(state, name))):
+            raise StateFormatError(f"{name}: contains NaN or infinite values")
+    if np.any(state.radii <= 0):
+        raise StateFormatError("radii: must be > 0")
+    if np.any(state.masses <= 0) or np.any(state.inertias <= 0):
+        raise StateFormatError("masses, inertias: must be > 0")
+    if np.linalg.det(state.H) <= 0:
+        raise StateFormatError("H: det(H) must be > 0 (right-handed, non-degenerate cell)")
+    if np.linalg.det(state.F) <= 0:
+        raise StateFormatError("F: det(F) must be > 0")
+    if m:
+        pairs = state.contact_pairs
+        if pairs.min() < 0 or pairs.max() >= n or np.any(pairs[:, 0] >= pairs[:, 1]):
+            raise StateFormatError(f"contact_pairs: need 0 <= i < j < {n}")
+        keys = pairs[:, 0] * n + pairs[:, 1]
+        if np.any(np.diff(keys) <= 0):
+            raise StateFormatError("contact_pairs: must be sorted and unique")
+
+
+# ---------------------------------------------------------------------- HDF5
+def save_state(group, state: RVEState) -> None:
+    """Write ``state`` into an (empty) h5py group; reading it back is bitwise exact.
+
+    Layout: one dataset per field (names as in :class:`RVEState`) and the
+    attributes ``format = "fe2dem.RVEState"`` and ``format_version``.
+    """
+    group.attrs["format"] = "fe2dem.RVEState"
+    group.attrs["format_version"] = FORMAT_VERSION
+    for name in (*_ARRAY_FIELDS, "H", "F"):
+        if name in group:
+            del group[name]
+        group.create_dataset(name, data=getattr(state, name))
+
+
+def load_state(group) -> RVEState:
+    """Read a state written by :func:`save_state`.
+
+    Raises
+    ------
+    StateFormatError
+        If the group is missing a dataset or attribute, has another format
+        version, or holds arrays of the wrong shape, dtype or values.
+    """
+    if group is None:
+        raise StateFormatError("RVE state group is missing")
+    fmt = group.attrs.get("format")
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode()
+    if fmt != "fe2dem.RVEState":
+        raise StateFormatError(f"group {group.name!r}: attribute 'format' is {fmt!r}, "
+                               "expected 'fe2dem.RVEState'")
+    version = group.attrs.get("format_version")
+    if version != FORMAT_VERSION:
+        raise StateFormatError(f"group {group.name!r}: format_version {version!r}, "
+                               f"this code reads version {FORMAT_VERSION}")
+    values = {}
+    for name in (*_ARRAY_FIELDS, "H", "F"):
+        if name not in group:
+            raise StateFormatError(f"group {group.name!r}: dataset {name!r} is missing")
+        data = group[name][()]
+        expected = _ARRAY_FIELDS[name][0] if name in _ARRAY_FIELDS else np.float64
+        if np.asarray(data).dtype != expected:
+            raise StateFormatError(f"dataset {name!r}: dtype {np.asarray(data).dtype}, "
+                                   f"expected {np.dtype(expected)}")
+        values[name] = data
+    return RVEState(**values)
