@@ -401,17 +401,21 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                 w[i] += dt * g
         # position update with max-step clipping, rebuild check
         disp2 = 0.0
+        step2_max = 0.0
         max_step2 = max_step * max_step
         for i in range(n):
             dx = dt * v[i, 0]
             dy = dt * v[i, 1]
             dpsi = dt * w[i]
             s2 = dx * dx + dy * dy + dpsi * dpsi
-            if s2 > max_step2:
+            if method == METHOD_FIRE and s2 > max_step2:
                 c = max_step / math.sqrt(s2)
                 dx *= c
                 dy *= c
                 dpsi *= c
+            s2 = dx * dx + dy * dy
+            if s2 > step2_max:
+                step2_max = s2
             x[i, 0] += dx
             x[i, 1] += dy
             theta[i] += dpsi / radii[i]
@@ -422,6 +426,10 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
             ey = x[i, 1] - x_build[i, 1]
             if ex * ex + ey * ey > disp2:
                 disp2 = ex * ex + ey * ey
+        if step2_max > half_skin2:
+            # no quasi-static relaxation moves a particle half the skin in one step
+            status |= UNSTABLE
+            break
         if disp2 > half_skin2:
             npi, npj, nsh, ok = build_pairs(x, radii, h, skin)
             if not ok:

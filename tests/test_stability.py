@@ -1,0 +1,79 @@
+"""Stability where methods fail: time steps beyond 2/ω_max are detected, never returned as stress."""
+import numpy as np
+import pytest
+
+from micro_worker.relax import DampedParams, FireParams, relax
+from micro_worker.stability import critical_time_step, stiffness_matrix
+from conftest import shear
+
+
+@pytest.fixture(scope="module")
+def sheared(packing64):
+    from micro_worker.relax import LinearCoulomb, RelaxParams
+    params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5))
+    res = relax(packing64, shear(2e-3), params)
+    assert res.converged
+    return res.state, params, critical_time_step(res.state, params)
+
+
+def test_stiffness_is_positive_semidefinite_and_matches_analytic_bound(sheared):
+    state, params, dt_crit = sheared
+    K = stiffness_matrix(state, params)
+    lam = np.linalg.eigvalsh(0.5 * (K + K.T))
+    # 3 zero modes at most are negative by round-off; the largest is bounded by Gershgorin
+    assert lam.min() > -1e-6 * lam.max()
+    assert lam.max() <= np.abs(K).sum(axis=1).max() * (1 + 1e-12)
+    # a single contact's largest eigenvalue 2 k_n bounds ω_max from below
+    assert lam.max() >= 2 * params.contact.kn
+    assert dt_crit == pytest.approx(2 / np.sqrt(lam.max()))
+
+
+def test_default_steps_are_inside_the_limit(sheared):
+    state, params, dt_crit = sheared
+    assert params.time_step() < 0.7 * dt_crit
+    assert params.with_(method="damped").time_step() < 0.7 * dt_crit
+
+
+@pytest.mark.parametrize("factor", [1.05, 1.5, 3.0])
+def test_damped_beyond_limit_is_flagged(sheared, factor):
+    state, params, dt_crit = sheared
+    tc = params.contact.contact_time()
+    res = relax(state, shear(2.5e-3), params.with_(method="damped",
+                                                   damped=DampedParams(dt_factor=factor * dt_crit / tc)))
+    assert not res.converged
+    assert set(res.flags) & {"unstable", "overlap", "not_finite"}
+    assert np.all(np.isnan(res.sigma)) and res.state is state
+
+
+def test_damped_inside_its_limit_converges(sheared):
+    """Cundall damping scales a decelerating force by (1 + λ): stable for Δt < 2/(ω √(1+λ))."""
+    state, params, dt_crit = sheared
+    tc = params.contact.contact_time()
+    lam = 0.7
+    dt = 0.9 * dt_crit / np.sqrt(1 + lam)
+    res = relax(state, shear(2.5e-3), params.with_(method="damped",
+                                                   damped=DampedParams(dt_factor=dt / tc, damping=lam)))
+    assert res.converged, res.flags
+
+
+@pytest.mark.parametrize("factor", [1.2, 2.0, 4.0])
+def test_fire_without_cutback_beyond_limit_is_flagged(sheared, factor):
+    state, params, dt_crit = sheared
+    tc = params.contact.contact_time()
+    fire = FireParams(dt_max_factor=factor * dt_crit / tc, dt_start_factor=1.0, dt_min_factor=1.0)
+    res = relax(state, shear(2.5e-3), params.with_(fire=fire))
+    assert not res.converged
+    assert set(res.flags) & {"unstable", "overlap", "not_finite", "fire_stalled"}
+    assert np.all(np.isnan(res.sigma))
+
+
+@pytest.mark.parametrize("factor", [0.9, 1.5, 3.0])
+def test_fire_cuts_the_step_back(sheared, factor):
+    """FIRE's own cut-back (f_dec, Δt_min) handles a Δt_max beyond the limit: same answer."""
+    state, params, dt_crit = sheared
+    tc = params.contact.contact_time()
+    ref = relax(state, shear(2.5e-3), params.with_(tol=1e-6))
+    fire = FireParams(dt_max_factor=factor * dt_crit / tc, dt_start_factor=0.5)
+    res = relax(state, shear(2.5e-3), params.with_(fire=fire, tol=1e-6))
+    assert res.converged, res.flags
+    np.testing.assert_allclose(res.sigma, ref.sigma, atol=2e-3 * np.abs(ref.sigma).max())
