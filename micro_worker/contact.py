@@ -148,3 +148,42 @@ def law_array(law: int, params: dict) -> np.ndarray:
     """Pack a law's named parameters into the float array the kernels read."""
     names = LAW_PARAM_NAMES[law]
     return np.array([float(params[name]) for name in names], dtype=np.float64)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def stiffness_bound(x, radii, pair_i, pair_j, shift, law, law_params):
+    """Gershgorin bound λ_G >= λ_max(K) of the unit-mass stiffness in q = (x, y, rθ).
+
+    Every listed pair is counted as a sticking contact (the stiffest branch),
+    so the bound also covers contacts that close during the relaxation; the
+    initial-stress terms f_n/ρ are small against k_n and included.  The
+    explicit step 2/√λ_G is then guaranteed stable.
+    """
+    n = x.shape[0]
+    rows = np.zeros((n, 3))
+    kn = law_params[0]
+    kt = law_params[1]
+    for k in range(pair_i.shape[0]):
+        i = pair_i[k]
+        j = pair_j[k]
+        dx = x[j, 0] - x[i, 0] + shift[k, 0]
+        dy = x[j, 1] - x[i, 1] + shift[k, 1]
+        rho = math.sqrt(dx * dx + dy * dy)
+        if rho == 0.0:
+            continue
+        nx = dx / rho
+        ny = dy / rho
+        delta = max(radii[i] + radii[j] - rho, 0.0)
+        geo = kn * delta / rho
+        # translational block D = k_n n nᵀ + k_t t tᵀ + geo·1 appears on i–i, j–j, i–j
+        dxx = abs(kn * nx * nx + kt * ny * ny) + geo
+        dyy = abs(kn * ny * ny + kt * nx * nx) + geo
+        dxy = abs((kn - kt) * nx * ny)
+        ai = (radii[i] - 0.5 * delta) / radii[i]
+        aj = (radii[j] - 0.5 * delta) / radii[j]
+        for p, a_own in ((i, ai), (j, aj)):
+            rows[p, 0] += 2.0 * (dxx + dxy) + kt * abs(ny) * (ai + aj)
+            rows[p, 1] += 2.0 * (dyy + dxy) + kt * abs(nx) * (ai + aj)
+            # ψ row: k_t a_own (2 |t|_1 + a_i + a_j)
+            rows[p, 2] += kt * a_own * (2.0 * (abs(nx) + abs(ny)) + ai + aj)
+    return rows.max()

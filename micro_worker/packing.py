@@ -249,7 +249,7 @@ def save_packing_csv(path, state: RVEState) -> None:
     if abs(H[0, 1]) > 0 or abs(H[1, 0]) > 0:
         raise ValueError("save_packing_csv: only rectangular cells can be written")
     with open(path, "w") as fh:
-        fh.write(f"# cell {H[0, 0]!r} {H[1, 1]!r}\n")
+        fh.write(f"# cell {float(H[0, 0])!r} {float(H[1, 1])!r}\n")
         fh.write("x,y,radius\n")
-        for (x, y), r in zip(state.positions, state.radii):
+        for (x, y), r in zip(state.positions.tolist(), state.radii.tolist()):
             fh.write(f"{x!r},{y!r},{r!r}\n")

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .contact import LAW_LINEAR_COULOMB, contact_forces
+from .contact import LAW_LINEAR_COULOMB, contact_forces, stiffness_bound
 from .neighbors import build_pairs, transfer_history
 from .state import RVEState
 
@@ -107,6 +107,10 @@ class FireParams:
     dt_start_factor : Δt₀ as a fraction of Δt_max.
     dt_min_factor : Δt_min as a fraction of Δt₀ (0.02).
     max_step_factor : max displacement per step as a fraction of min radius.
+    limit_dt : cap Δt_max at the guaranteed-stable step 2/√λ_G (Gershgorin bound
+        of the stiffness, about 0.65 of the true limit 2/ω_max on jammed packings):
+        with friction an unstable transient slides contacts and changes the
+        answer even when FIRE's cut-back later recovers, so it is prevented.
     """
 
     dt_max_factor: float = 1.0 / 6.0
@@ -120,6 +124,7 @@ class FireParams:
     n_negative_max: int = 2000
     max_step_factor: float = 0.05
     initial_delay: bool = True
+    limit_dt: bool = True
 
 
 @dataclass(frozen=True)
@@ -205,6 +210,8 @@ class RelaxResult:
     n_contacts : touching pairs at the end.
     max_overlap : largest δ / min(r_i, r_j) at the end.
     sigma_skew : |skew(σ_LW)| / |σ_LW| of the raw contact sum (→ 0 at equilibrium).
+    dt_limit : guaranteed-stable step 2/√λ_G (Gershgorin bound of the stiffness).
+    time_step : the requested Δt_max (FIRE) or Δt (damped).
     wall_s : wall time of the call.
     """
 
@@ -217,6 +224,8 @@ class RelaxResult:
     n_contacts: int
     max_overlap: float
     sigma_skew: float
+    dt_limit: float
+    time_step: float
     wall_s: float
 
     @property
@@ -236,7 +245,7 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
 
     ctrl  = [tol, stress_tol, overlap_limit, skin, diverge_factor, dt_max, dt_start,
              dt_min, f_inc, f_dec, alpha_start, f_alpha, max_step, damping, force_tol]
-    ictrl = [max_iter, check_interval, n_delay, n_negative_max, initial_delay]
+    ictrl = [max_iter, check_interval, n_delay, n_negative_max, initial_delay, limit_dt]
     theta_ref: rotations at which the history springs were last updated.
     """
     tol = ctrl[0]
@@ -259,6 +268,7 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     n_delay = ictrl[2]
     n_negative_max = ictrl[3]
     initial_delay = ictrl[4] != 0
+    limit_dt = ictrl[5] != 0
 
     n = x.shape[0]
     status = 0
@@ -274,7 +284,8 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     # pair list with the committed history
     pi, pj, sh, ok = build_pairs(x, radii, h, skin)
     if not ok:
-        return CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0), np.zeros((0, 2)), np.zeros(0, np.bool_)
+        return (CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0),
+                np.zeros((0, 2)), np.zeros(0, np.bool_), 0.0)
     m = pi.shape[0]
     spring = np.zeros(m)
     normal = np.zeros((m, 2))
@@ -285,6 +296,12 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
         status |= HISTORY_LOST
     x_build = x.copy()
     half_skin2 = (0.5 * skin) ** 2
+    # guaranteed-stable explicit step from a Gershgorin bound of the stiffness
+    dt_limit = 2.0 / math.sqrt(max(stiffness_bound(x, radii, pi, pj, sh, law, law_params), 1e-300))
+    if method == METHOD_FIRE and limit_dt and dt_max > dt_limit:
+        dt_max = dt_limit
+        dt = min(dt, dt_max)
+        dt_min = min(dt_min, dt)
 
     alpha = alpha_start
     n_pos = 0
@@ -444,7 +461,14 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                 status |= HISTORY_LOST
             pi, pj, sh, spring, normal, touching = npi, npj, nsh, nspring, nnormal, ntouch
             x_build[:, :] = x
-    return status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal, touching
+            dt_limit = min(dt_limit, 2.0 / math.sqrt(max(
+                stiffness_bound(x, radii, pi, pj, sh, law, law_params), 1e-300)))
+            if method == METHOD_FIRE and limit_dt and dt_max > dt_limit:
+                dt_max = dt_limit
+                dt = min(dt, dt_max)
+                dt_min = min(dt_min, dt)
+    return (status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
+            touching, dt_limit)
 
 
 # ----------------------------------------------------------------- driver
@@ -473,7 +497,8 @@ def _control_arrays(params: RelaxParams, r_min: float):
         fire.f_inc, fire.f_dec, fire.alpha_start, fire.f_alpha,
         fire.max_step_factor * r_min, params.damped.damping, params.force_tol], dtype=np.float64)
     ictrl = np.array([params.max_iter, params.check_interval, fire.n_delay,
-                      fire.n_negative_max, int(fire.initial_delay)], dtype=np.int64)
+                      fire.n_negative_max, int(fire.initial_delay), int(fire.limit_dt)],
+                     dtype=np.int64)
     return ctrl, ictrl
 
 
@@ -500,7 +525,7 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None) -> RelaxRes
     theta = theta_ref + (polar_angle(dF) if params.affine_rotation else 0.0)
     ctrl, ictrl = _control_arrays(params, float(state.radii.min()))
     (status, iterations, unbalanced, n_contacts, max_overlap, stress_sum,
-     pi, pj, spring, normal, touching) = _relax_kernel(
+     pi, pj, spring, normal, touching, dt_limit) = _relax_kernel(
         x, theta, theta_ref, np.asarray(state.radii), h,
         np.ascontiguousarray(state.contact_pairs[:, 0]), np.ascontiguousarray(state.contact_pairs[:, 1]),
         np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
@@ -524,4 +549,5 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None) -> RelaxRes
     return RelaxResult(state=new_state, sigma=sigma, P=P, status=int(status),
                        iterations=int(iterations), unbalanced=float(unbalanced),
                        n_contacts=int(n_contacts), max_overlap=float(max_overlap),
-                       sigma_skew=skew, wall_s=time.perf_counter() - t0)
+                       sigma_skew=skew, dt_limit=float(dt_limit), time_step=params.time_step(),
+                       wall_s=time.perf_counter() - t0)

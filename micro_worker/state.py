@@ -141,13 +141,16 @@ def disk_state(positions, radii, H, density=1.0, F=None, rotations=None) -> RVES
 
 
 def _validate(state: RVEState) -> None:
-    n = state.radii.shape[0]
+    n = state.positions.shape[0] if state.positions.ndim == 2 else -1
     m = state.contact_pairs.shape[0] if state.contact_pairs.ndim == 2 else -1
     for name, (_, trailing, kind) in _ARRAY_FIELDS.items():
         arr = getattr(state, name)
-        expected = ((n if kind == "particle" else m),) + trailing
+        count = n if kind == "particle" else m
+        expected = (count,) + trailing
         if arr.shape != expected:
-            raise StateFormatError(f"{name}: shape {arr.shape}, expected {expected}")
+            source = "positions" if kind == "particle" else "contact_pairs"
+            raise StateFormatError(f"{name}: shape {arr.shape}, expected {expected} "
+                                   f"({count} {kind}s from {source!r})")
     for name in ("H", "F"):
         if getattr(state, name).shape != (2, 2):
             raise StateFormatError(f"{name}: shape {getattr(state, name).shape}, expected (2, 2)")

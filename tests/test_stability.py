@@ -60,20 +60,35 @@ def test_damped_inside_its_limit_converges(sheared):
 def test_fire_without_cutback_beyond_limit_is_flagged(sheared, factor):
     state, params, dt_crit = sheared
     tc = params.contact.contact_time()
-    fire = FireParams(dt_max_factor=factor * dt_crit / tc, dt_start_factor=1.0, dt_min_factor=1.0)
+    fire = FireParams(dt_max_factor=factor * dt_crit / tc, dt_start_factor=1.0, dt_min_factor=1.0,
+                      limit_dt=False)
     res = relax(state, shear(2.5e-3), params.with_(fire=fire))
     assert not res.converged
     assert set(res.flags) & {"unstable", "overlap", "not_finite", "fire_stalled"}
     assert np.all(np.isnan(res.sigma))
 
 
-@pytest.mark.parametrize("factor", [0.9, 1.5, 3.0])
-def test_fire_cuts_the_step_back(sheared, factor):
-    """FIRE's own cut-back (f_dec, Δt_min) handles a Δt_max beyond the limit: same answer."""
+def test_fire_inside_limit_converges(sheared):
+    state, params, dt_crit = sheared
+    tc = params.contact.contact_time()
+    fire = FireParams(dt_max_factor=0.9 * dt_crit / tc, limit_dt=False)
+    assert relax(state, shear(2.5e-3), params.with_(fire=fire)).converged
+
+
+@pytest.mark.parametrize("factor", [1.5, 3.0, 10.0])
+def test_fire_step_beyond_limit_is_capped(sheared, factor):
+    """A Δt_max beyond the limit is cut back to the guaranteed-stable step: same answer."""
     state, params, dt_crit = sheared
     tc = params.contact.contact_time()
     ref = relax(state, shear(2.5e-3), params.with_(tol=1e-6))
-    fire = FireParams(dt_max_factor=factor * dt_crit / tc, dt_start_factor=0.5)
+    fire = FireParams(dt_max_factor=factor * dt_crit / tc, dt_start_factor=1.0)
     res = relax(state, shear(2.5e-3), params.with_(fire=fire, tol=1e-6))
     assert res.converged, res.flags
+    assert res.time_step > dt_crit > res.dt_limit
     np.testing.assert_allclose(res.sigma, ref.sigma, atol=2e-3 * np.abs(ref.sigma).max())
+
+
+def test_dt_limit_is_a_lower_bound_of_the_true_limit(sheared):
+    state, params, dt_crit = sheared
+    res = relax(state, shear(2.5e-3), params)
+    assert 0.4 * dt_crit < res.dt_limit <= dt_crit

@@ -1,0 +1,95 @@
+"""`fe2dem rve shear`: the JSON contract, the plot, the state file, and clear errors."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from micro_worker.state import load_state
+
+_SCRIPT = Path(sys.executable).parent / "fe2dem"
+FE2DEM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "services.cli"]
+SMALL = ["--particles", "64", "--seed", "3"]
+
+
+def run(*args, cwd=None):
+    return subprocess.run([*FE2DEM, "rve", "shear", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=600)
+
+
+def test_shear_json_plot_and_state(tmp_path):
+    out = tmp_path / "out.json"
+    png = tmp_path / "out.png"
+    h5 = tmp_path / "final.h5"
+    proc = run(*SMALL, "--gamma", "0.004", "--steps", "8", "--json", str(out), "--plot", str(png),
+               "--save-state", str(h5))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    for key in ("gamma", "sigma", "P", "contacts", "iterations", "wall_s"):
+        assert key in data
+    assert len(data["gamma"]) == len(data["sigma"]) == len(data["P"]) == 9
+    assert data["gamma"][0] == 0.0 and data["gamma"][-1] == pytest.approx(0.004)
+    sigma = np.array(data["sigma"])
+    assert sigma.shape == (9, 2, 2)
+    assert np.all(np.trace(sigma, axis1=1, axis2=2) < 0)  # compressed packing: p > 0
+    assert sigma[-1, 0, 1] > sigma[0, 0, 1]  # positive shear stress builds up
+    # P = J σ F^-T for simple shear (J = 1)
+    F = np.array([[1.0, 0.004], [0.0, 1.0]])
+    np.testing.assert_allclose(np.array(data["P"][-1]), sigma[-1] @ np.linalg.inv(F).T, rtol=1e-12)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with h5py.File(h5, "r") as fh:
+        state = load_state(fh["rve"])
+    np.testing.assert_array_equal(state.F, F)
+
+
+def test_path_file_and_packing_csv(tmp_path, packing64):
+    from micro_worker.packing import save_packing_csv
+    csv = tmp_path / "p.csv"
+    save_packing_csv(csv, packing64)
+    path = tmp_path / "path.txt"
+    path.write_text("# F11 F12 F21 F22\n1.001 0 0 0.999\n1.002 0 0 0.998\n")
+    out = tmp_path / "o.json"
+    proc = run("--packing", str(csv), "--path", str(path), "--json", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert len(data["sigma"]) == 3  # identity prepended
+    sigma = np.array(data["sigma"])
+    # compression along y, extension along x: σ22 more compressive than σ11
+    assert sigma[-1, 1, 1] < sigma[-1, 0, 0]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--particles", "1"], "--particles must be >= 2"),
+    (["--kn", "-5"], "--kn must be > 0"),
+    (["--mu", "abc"], "--mu must be a number"),
+    (["--method", "verlet"], "invalid choice"),
+    (["--bc", "D"], "invalid choice"),
+    (["--radius-min", "0.8", "--radius-max", "0.5"], "--radius-min"),
+    (["--tol", "3"], "--tol"),
+    (["--packing", "/nonexistent/p.csv"], "cannot read"),
+    (["--steps", "0"], "--steps must be >= 1"),
+])
+def test_bad_options(args, message):
+    proc = run(*args)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bad_path_file(tmp_path):
+    path = tmp_path / "bad.txt"
+    path.write_text("1 0 0\n")
+    proc = run(*SMALL, "--path", str(path))
+    assert proc.returncode == 2 and "line 1" in proc.stderr
+
+
+def test_failed_relaxation_exits_nonzero_with_report(tmp_path):
+    out = tmp_path / "f.json"
+    proc = run(*SMALL, "--gamma", "0.004", "--steps", "2", "--max-iter", "3", "--json", str(out))
+    assert proc.returncode == 1
+    assert "max_iterations" in proc.stderr
+    data = json.loads(out.read_text())
+    assert data["status"] == "failed" and "max_iterations" in data["message"]

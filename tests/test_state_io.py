@@ -1,0 +1,107 @@
+"""HDF5 round trip of the RVE state is bitwise; restart equals an uninterrupted run; bad files are named."""
+import h5py
+import numpy as np
+import pytest
+
+from micro_worker.loading import simple_shear_path
+from micro_worker.relax import relax
+from micro_worker.state import FORMAT_VERSION, RVEState, StateFormatError, load_state, save_state
+from conftest import shear
+
+
+@pytest.fixture
+def loaded_state(packing64, frictional):
+    state = packing64
+    for F in simple_shear_path(3e-3, 3)[1:]:
+        res = relax(state, F, frictional)
+        assert res.converged
+        state = res.state
+    assert len(state.contact_pairs) > 50 and np.any(state.contact_spring != 0)
+    return state
+
+
+def test_round_trip_is_bitwise(tmp_path, loaded_state):
+    path = tmp_path / "s.h5"
+    with h5py.File(path, "w") as fh:
+        save_state(fh.create_group("rve/0"), loaded_state)
+    with h5py.File(path, "r") as fh:
+        back = load_state(fh["rve/0"])
+        assert fh["rve/0"].attrs["format_version"] == FORMAT_VERSION
+    assert back.equals(loaded_state)
+    for name in ("positions", "contact_spring", "contact_normal", "contact_pairs", "F", "H"):
+        assert getattr(back, name).tobytes() == getattr(loaded_state, name).tobytes()
+
+
+def test_restart_equals_uninterrupted(tmp_path, loaded_state, frictional):
+    path = simple_shear_path(6e-3, 6)[4:]
+    straight = loaded_state
+    for F in path:
+        straight = relax(straight, F, frictional).state
+    file = tmp_path / "restart.h5"
+    with h5py.File(file, "w") as fh:
+        save_state(fh.create_group("rve"), loaded_state)
+    with h5py.File(file, "r") as fh:
+        restarted = load_state(fh["rve"])
+    for F in path:
+        res = relax(restarted, F, frictional)
+        assert res.converged
+        restarted = res.state
+    assert restarted.equals(straight)
+
+
+def test_state_is_immutable(loaded_state):
+    with pytest.raises(ValueError):
+        loaded_state.positions[0, 0] = 1.0
+    with pytest.raises(AttributeError):
+        loaded_state.F = np.eye(2)
+
+
+def _write(tmp_path, state, mutate):
+    path = tmp_path / "bad.h5"
+    with h5py.File(path, "w") as fh:
+        g = fh.create_group("rve")
+        save_state(g, state)
+        mutate(g)
+    return path
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda g: g.__delitem__("contact_spring"), "contact_spring"),
+    (lambda g: g.attrs.__setitem__("format_version", 99), "format_version"),
+    (lambda g: g.attrs.__delitem__("format"), "format"),
+    (lambda g: (g.__delitem__("radii"), g.create_dataset("radii", data=np.ones(3))), "radii"),
+    (lambda g: (g.__delitem__("positions"), g.create_dataset("positions", data=np.ones((64, 2), np.float32))), "positions"),
+    (lambda g: (g.__delitem__("F"), g.create_dataset("F", data=np.array([[1.0, 0], [0, -1.0]]))), "F"),
+    (lambda g: (g.__delitem__("contact_pairs"),
+                g.create_dataset("contact_pairs", data=np.zeros((g["contact_spring"].shape[0], 2), np.int64))),
+     "contact_pairs"),
+    (lambda g: (g.__delitem__("rotations"), g.create_dataset("rotations", data=np.full(64, np.nan))), "rotations"),
+])
+def test_malformed_group_is_named(tmp_path, loaded_state, mutate, message):
+    path = _write(tmp_path, loaded_state, mutate)
+    with h5py.File(path, "r") as fh, pytest.raises(StateFormatError, match=message):
+        load_state(fh["rve"])
+
+
+def test_missing_group(tmp_path):
+    with h5py.File(tmp_path / "empty.h5", "w") as fh:
+        with pytest.raises(StateFormatError, match="missing"):
+            load_state(fh.get("rve"))
+        with pytest.raises(StateFormatError, match="format"):
+            load_state(fh.create_group("other"))
+
+
+def test_truncated_file(tmp_path, loaded_state):
+    path = tmp_path / "t.h5"
+    with h5py.File(path, "w") as fh:
+        save_state(fh.create_group("rve"), loaded_state)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+    with pytest.raises(OSError):
+        h5py.File(path, "r")
+
+
+def test_constructor_validates():
+    with pytest.raises(StateFormatError, match="radii"):
+        RVEState(positions=np.zeros((2, 2)), rotations=np.zeros(2), radii=[1.0, -1.0],
+                 masses=np.ones(2), inertias=np.ones(2), H=np.eye(2) * 10, F=np.eye(2))
