@@ -168,3 +168,17 @@ def test_rotated_load_path(packing64, frictional):
     P_rot = np.array(rot.P)
     expected = np.einsum("ij,kjl->kil", R, P_ref)
     assert np.max(np.abs(P_rot - expected)) < 2e-3 * np.abs(P_ref).max()
+
+
+def test_backsteps_do_not_corrupt_sticking_springs(packing64):
+    """With sticking contacts the springs are, up to terms of order δ/r (the incremental
+    law with lever arms r − δ/2 is not exactly integrable), a function of the final
+    configuration: FIRE (many back-steps and velocity resets) and damped dynamics, which
+    take very different paths, must agree to that order (δ/r ~ 1e-3 here)."""
+    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-7, stress_tol=1e-7)
+    path = simple_shear_path(2e-3, 4)
+    fire = run_path(packing64, path, params)
+    damped = run_path(packing64, path, params.with_(method="damped"))
+    assert fire.status == damped.status == "done"
+    a, b = np.array(fire.sigma), np.array(damped.sigma)
+    assert np.max(np.abs(a - b)) < 3e-3 * np.abs(a).max()
