@@ -239,6 +239,21 @@ class RelaxResult:
 
 # ----------------------------------------------------------------- kernel
 @njit(cache=True, nogil=True, error_model="numpy")
+def _stable_step(x, radii, pi, pj, sh, law, law_params, previous):
+    """min(previous, 2/√λ_G): the guaranteed-stable step of the current pair list."""
+    bound = stiffness_bound(x, radii, pi, pj, sh, law, law_params)
+    return min(previous, 2.0 / math.sqrt(max(bound, 1e-300)))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cap_steps(dt_limit, dt_max, dt, dt_min):
+    """Cap FIRE's Δt_max (and with it Δt, Δt_min) at the stable step."""
+    dt_max = min(dt_max, dt_limit)
+    dt = min(dt, dt_max)
+    return dt_max, dt, min(dt_min, dt)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hist_normal,
                   law, law_params, method, ctrl, ictrl):
     """Relaxation loop; x, theta are modified in place.
@@ -297,11 +312,9 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     x_build = x.copy()
     half_skin2 = (0.5 * skin) ** 2
     # guaranteed-stable explicit step from a Gershgorin bound of the stiffness
-    dt_limit = 2.0 / math.sqrt(max(stiffness_bound(x, radii, pi, pj, sh, law, law_params), 1e-300))
-    if method == METHOD_FIRE and limit_dt and dt_max > dt_limit:
-        dt_max = dt_limit
-        dt = min(dt, dt_max)
-        dt_min = min(dt_min, dt)
+    dt_limit = _stable_step(x, radii, pi, pj, sh, law, law_params, math.inf)
+    if method == METHOD_FIRE and limit_dt:
+        dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
 
     alpha = alpha_start
     n_pos = 0
@@ -461,12 +474,9 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                 status |= HISTORY_LOST
             pi, pj, sh, spring, normal, touching = npi, npj, nsh, nspring, nnormal, ntouch
             x_build[:, :] = x
-            dt_limit = min(dt_limit, 2.0 / math.sqrt(max(
-                stiffness_bound(x, radii, pi, pj, sh, law, law_params), 1e-300)))
-            if method == METHOD_FIRE and limit_dt and dt_max > dt_limit:
-                dt_max = dt_limit
-                dt = min(dt, dt_max)
-                dt_min = min(dt_min, dt)
+            dt_limit = _stable_step(x, radii, pi, pj, sh, law, law_params, dt_limit)
+            if method == METHOD_FIRE and limit_dt:
+                dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
     return (status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
             touching, dt_limit)
 
