@@ -9,7 +9,9 @@ k_t = k_n/2, mu = 0.5) under simple shear increments dgamma = 2e-4, tol 1e-4:
    dt_crit = critical_time_step(packing) = 2/omega_max, for FIRE
    (FireParams(dt_max_factor = f dt_crit / t_c, dt_start_factor 0.5)) and
    damped (DampedParams(dt_factor = f dt_crit / t_c)); a run stops at its
-   first failed increment, whose status flags are recorded.
+   first failed increment, whose status flags are recorded.  If FireParams
+   has ``limit_dt`` (cap at the Gershgorin-bound step, on by default), FIRE
+   is also swept with the cap off ("fire_unlimited").
 
 Prints one JSON object; writes docs/figures/bench_methods.png (iterations vs
 dt/dt_crit, failed runs marked; per-increment iterations at the default step).
@@ -32,15 +34,20 @@ from micro_worker.relax import DampedParams, FireParams, relax  # noqa: E402
 from micro_worker.stability import critical_time_step  # noqa: E402
 
 FACTORS = [0.1, 0.2, 0.3, 0.5, 0.7, 0.9, 1.1, 1.5]
+# FireParams.limit_dt (when present) caps dt_max at the Gershgorin-bound step;
+# the sweep then also runs FIRE with the cap off ("fire_unlimited").
+HAS_LIMIT = "limit_dt" in FireParams.__dataclass_fields__
 
 
 def shear_run(state, p, increments):
     """Relax increments 1..increments; stop at the first failure."""
-    iters, failed = [], None
+    iters, failed, dt_limit = [], None, None
     current = state
     t0 = time.perf_counter()
     for k in range(1, increments + 1):
         res = relax(current, C.shear_F(k), p)
+        if dt_limit is None:
+            dt_limit = getattr(res, "dt_limit", None)   # Gershgorin-bound step, newer API
         if not res.converged:
             failed = {"increment": k, "flags": res.flags, "status": res.status,
                       "iterations": res.iterations, "unbalanced": res.unbalanced}
@@ -49,19 +56,19 @@ def shear_run(state, p, increments):
         iters.append(res.iterations)
     wall = time.perf_counter() - t0
     its = np.array(iters, float)
-    return {"increments": len(iters), "failed": failed, "wall_s": wall,
+    return {"increments": len(iters), "failed": failed, "wall_s": wall, "dt_limit": dt_limit,
             "mean_iterations": its.mean() if len(its) else None,
             "median_iterations": float(np.median(its)) if len(its) else None,
             "max_iterations": its.max() if len(its) else None,
             "iterations": iters}
 
 
-def plot(compare, sweep, dt_default, out):
+def plot(compare, sweep, dt_default, dt_cap, out):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
-    style = {"fire": ("o-", "C0"), "damped": ("s-", "C1")}
+    style = {"fire": ("o-", "C0"), "damped": ("s-", "C1"), "fire_unlimited": ("^--", "C2")}
     for method, runs in sweep.items():
         mark, color = style[method]
         ok = [r for r in runs if r["failed"] is None]
@@ -77,12 +84,15 @@ def plot(compare, sweep, dt_default, out):
     ax.plot([], [], "kx", ms=9, mew=2, label="failed (first failed increment's flags)")
     ax.axvline(1.0, color="k", lw=0.8, ls=":")
     ax.axvline(dt_default, color="grey", lw=0.8, ls="--", label=r"default $t_c/6$")
+    if dt_cap is not None and np.isfinite(dt_cap):
+        ax.axvline(dt_cap, color="C0", lw=0.8, ls="-.", label=r"FIRE cap $2/\sqrt{\lambda_G}$")
     ax.set_yscale("log")
+    ax.set_ylim(3, 3e6)
     ax.set_xlabel(r"$\Delta t / \Delta t_{crit}$  (FIRE: $\Delta t_{max}$)")
     ax.set_ylabel("mean iterations per increment")
     ax.set_title("stability sweep (N = 256, tol 1e-4)")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper left", ncol=2)
     for method, run in compare.items():
         mark, color = style[method]
         bx.plot(np.arange(1, len(run["iterations"]) + 1), run["iterations"], mark[0] + "-",
@@ -117,11 +127,14 @@ def main():
 
     compare = {m: shear_run(state, base.with_(method=m, damped=DampedParams(damping=0.7)),
                             compare_increments) for m in ("fire", "damped")}
-    sweep = {"fire": [], "damped": []}
+    sweep = {m: [] for m in ("fire", "damped") + (("fire_unlimited",) if HAS_LIMIT else ())}
     for f in factors:
         dt = f * dt_crit
         runs = {"fire": base.with_(method="fire", fire=FireParams(dt_max_factor=dt / tc, dt_start_factor=0.5)),
                 "damped": base.with_(method="damped", damped=DampedParams(dt_factor=dt / tc, damping=0.7))}
+        if HAS_LIMIT:
+            runs["fire_unlimited"] = base.with_(method="fire", fire=FireParams(
+                dt_max_factor=dt / tc, dt_start_factor=0.5, limit_dt=False))
         for method, p in runs.items():
             r = shear_run(state, p, sweep_increments)
             r["factor"] = f
@@ -132,7 +145,8 @@ def main():
            "dgamma": C.DGAMMA, "damping": 0.7, "max_iter": max_iter,
            "packing_fraction": report.packing_fraction,
            "contact_time": tc, "dt_crit": dt_crit, "dt_crit_over_tc": dt_crit / tc,
-           "default_dt_over_dt_crit": dt_default,
+           "default_dt_over_dt_crit": dt_default, "fire_limit_dt_default": HAS_LIMIT and FireParams().limit_dt,
+           "dt_limit_over_dt_crit": (compare["fire"]["dt_limit"] or np.nan) / dt_crit,
            "compare": {m: {k: v for k, v in r.items() if k != "iterations"} for m, r in compare.items()},
            "iteration_ratio_damped_over_fire": (compare["damped"]["mean_iterations"] or np.nan)
            / (compare["fire"]["mean_iterations"] or np.nan),
@@ -143,7 +157,7 @@ def main():
            "machine": C.machine()}
     if not args.no_plot:
         fig = C.figure_path("bench_methods.png", args.quick)
-        plot(compare, sweep, dt_default, fig)
+        plot(compare, sweep, dt_default, out["dt_limit_over_dt_crit"], fig)
         out["figure"] = str(fig)
     C.emit(out)
 

@@ -150,17 +150,24 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
         low = (phi, pressure_of(sigma), state, sigma)
     if high is None:
         raise RuntimeError(f"packing generation: pressure {pressure} not reached by φ = {low[0]:.3f}")
-    # stage 2: secant (bisection while unjammed) between the bracket ends, from below
+    # stage 2: secant (bisection while unjammed) between the bracket ends.  Trials
+    # decompress the lowest state found above the target: compression can jump across
+    # the target at a rearrangement, the decompression branch of a jammed state is
+    # continuous down to its unjamming point.
     best = high
     for _ in range(max_stages):
         if abs(best[1] - pressure) <= pressure_rtol * pressure:
             break
+        width = high[0] - low[0]
+        if width < 1e-12:
+            raise RuntimeError(f"packing generation: pressure jumps across the target {pressure} "
+                               f"at φ = {high[0]:.6f}; try another seed or pressure")
         if low[1] > 0:
-            phi = low[0] + (pressure - low[1]) * (high[0] - low[0]) / (high[1] - low[1])
-            phi = min(max(phi, low[0] + 0.05 * (high[0] - low[0])), high[0] - 0.05 * (high[0] - low[0]))
+            phi = low[0] + (pressure - low[1]) * width / (high[1] - low[1])
+            phi = min(max(phi, low[0] + 0.05 * width), high[0] - 0.05 * width)
         else:
             phi = 0.5 * (low[0] + high[0])
-        state, sigma = relaxed_at(low[2], phi)
+        state, sigma = relaxed_at(high[2], phi)
         trial = (phi, pressure_of(sigma), state, sigma)
         if trial[1] < pressure:
             low = trial

@@ -117,6 +117,9 @@ def _rve_shear(args) -> int:
                       f"Z={report.coordination:.3f} rattlers={report.rattlers} p={report.pressure:.4g}")
     except (PackingFormatError, PathFormatError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    except RuntimeError as exc:  # packing generation could not reach the target
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
     if not args.quiet:
         print(f"packing: {origin}", file=sys.stderr)
     result = run_path(state, path, params)
