@@ -100,53 +100,77 @@ def build_pairs(x, radii, h, skin):
                     sh[c, 1] = buf[1]
                     c += 1
         return pi, pj, sh, True
-    # bin particles by wrapped fractional coordinates
-    head = -np.ones(nb0 * nb1, np.int64)
-    nxt = -np.ones(n, np.int64)
+    # counting sort of the particles by bin of their wrapped fractional coordinates
+    s = np.empty((n, 2))
+    bins = np.empty((n, 2), np.int64)
+    start = np.zeros(nb0 * nb1 + 1, np.int64)
     for i in range(n):
         s0 = hinv[0, 0] * x[i, 0] + hinv[0, 1] * x[i, 1]
         s1 = hinv[1, 0] * x[i, 0] + hinv[1, 1] * x[i, 1]
-        s0 -= math.floor(s0)
-        s1 -= math.floor(s1)
-        b0 = min(int(s0 * nb0), nb0 - 1)
-        b1 = min(int(s1 * nb1), nb1 - 1)
-        b = b0 * nb1 + b1
-        nxt[i] = head[b]
-        head[b] = i
-    cap = 8 * n + 16
+        s[i, 0] = s0
+        s[i, 1] = s1
+        b0 = min(int((s0 - math.floor(s0)) * nb0), nb0 - 1)
+        b1 = min(int((s1 - math.floor(s1)) * nb1), nb1 - 1)
+        bins[i, 0] = b0
+        bins[i, 1] = b1
+        start[b0 * nb1 + b1 + 1] += 1
+    for b in range(nb0 * nb1):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    members = np.empty(n, np.int64)
+    for i in range(n):
+        b = bins[i, 0] * nb1 + bins[i, 1]
+        members[fill[b]] = i
+        fill[b] += 1
+    # pairs in key order: i ascending, and j ascending within i (insertion sort of a few)
+    cap = 4 * n + 16
     pi = np.empty(cap, np.int64)
     pj = np.empty(cap, np.int64)
     sh = np.empty((cap, 2))
     c = 0
-    for b0 in range(nb0):
-        for b1 in range(nb1):
-            i = head[b0 * nb1 + b1]
-            while i >= 0:
-                for o0 in range(-1, 2):
-                    for o1 in range(-1, 2):
-                        q = ((b0 + o0) % nb0) * nb1 + (b1 + o1) % nb1
-                        j = head[q]
-                        while j >= 0:
-                            if j > i and _pair_within(x, radii, h, hinv, skin, i, j, buf):
-                                if c == cap:
-                                    cap *= 2
-                                    pi2 = np.empty(cap, np.int64)
-                                    pj2 = np.empty(cap, np.int64)
-                                    sh2 = np.empty((cap, 2))
-                                    pi2[:c] = pi[:c]
-                                    pj2[:c] = pj[:c]
-                                    sh2[:c] = sh[:c]
-                                    pi, pj, sh = pi2, pj2, sh2
-                                pi[c] = i
-                                pj[c] = j
-                                sh[c, 0] = buf[0]
-                                sh[c, 1] = buf[1]
-                                c += 1
-                            j = nxt[j]
-                i = nxt[i]
-    keys = pi[:c] * n + pj[:c]
-    order = np.argsort(keys)
-    return pi[order], pj[order], sh[order], True
+    for i in range(n):
+        first = c
+        for o0 in range(-1, 2):
+            q0 = (bins[i, 0] + o0) % nb0
+            for o1 in range(-1, 2):
+                q = q0 * nb1 + (bins[i, 1] + o1) % nb1
+                for m in range(start[q], start[q + 1]):
+                    j = members[m]
+                    if j <= i:
+                        continue
+                    d0 = s[j, 0] - s[i, 0]
+                    d1 = s[j, 1] - s[i, 1]
+                    k0 = -math.floor(d0 + 0.5)
+                    k1 = -math.floor(d1 + 0.5)
+                    d0 += k0
+                    d1 += k1
+                    ex = h[0, 0] * d0 + h[0, 1] * d1
+                    ey = h[1, 0] * d0 + h[1, 1] * d1
+                    rc_ij = radii[i] + radii[j] + skin
+                    if ex * ex + ey * ey >= rc_ij * rc_ij:
+                        continue
+                    if c == cap:
+                        cap *= 2
+                        pi2 = np.empty(cap, np.int64)
+                        pj2 = np.empty(cap, np.int64)
+                        sh2 = np.empty((cap, 2))
+                        pi2[:c] = pi[:c]
+                        pj2[:c] = pj[:c]
+                        sh2[:c] = sh[:c]
+                        pi, pj, sh = pi2, pj2, sh2
+                    # insertion into the run of i's pairs, sorted by j
+                    pi[c] = i
+                    a = c
+                    while a > first and pj[a - 1] > j:
+                        pj[a] = pj[a - 1]
+                        sh[a, 0] = sh[a - 1, 0]
+                        sh[a, 1] = sh[a - 1, 1]
+                        a -= 1
+                    pj[a] = j
+                    sh[a, 0] = h[0, 0] * k0 + h[0, 1] * k1
+                    sh[a, 1] = h[1, 0] * k0 + h[1, 1] * k1
+                    c += 1
+    return pi[:c].copy(), pj[:c].copy(), sh[:c].copy(), True
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -294,6 +294,8 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     v = np.zeros((n, 2))
     w = np.zeros(n)  # scaled angular velocity r ω
     last_step = np.zeros((n, 3))  # displacement (dx, dy, dψ) actually applied last step
+    gen = np.zeros(n)             # generalized rotational force m_i / r_i
+    inv_r = 1.0 / radii
     theta_prev = theta_ref.copy()
 
     # pair list with the committed history
@@ -328,12 +330,20 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
         n_contacts, sum_force, max_overlap = contact_forces(
             x, theta, theta_prev, radii, pi, pj, sh, spring, normal, touching,
             law, law_params, force, torque, stress)
-        theta_prev[:] = theta
-        # residual
+        # one pass: residual, and FIRE's power P = f·v, |f|², |v|² (generalized, unit masses)
         res = 0.0
+        power = 0.0
+        ff = 0.0
+        vv = 0.0
         for i in range(n):
-            gi = torque[i] / radii[i]
-            res += math.sqrt(force[i, 0] ** 2 + force[i, 1] ** 2 + gi * gi)
+            theta_prev[i] = theta[i]
+            gi = torque[i] * inv_r[i]
+            gen[i] = gi
+            fi2 = force[i, 0] * force[i, 0] + force[i, 1] * force[i, 1] + gi * gi
+            res += math.sqrt(fi2)
+            ff += fi2
+            power += force[i, 0] * v[i, 0] + force[i, 1] * v[i, 1] + gi * w[i]
+            vv += v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + w[i] * w[i]
         res /= n
         if n_contacts > 0:
             unbalanced = res / (sum_force / n_contacts)
@@ -371,10 +381,10 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
         it += 1
 
         # ---------------------------------------------------------- integrator
+        back_step = False
+        keep = 1.0   # weight of the old velocity
+        push = 0.0   # weight of the force direction (FIRE mixing)
         if method == METHOD_FIRE:
-            power = 0.0
-            for i in range(n):
-                power += force[i, 0] * v[i, 0] + force[i, 1] * v[i, 1] + (torque[i] / radii[i]) * w[i]
             if power > 0.0:
                 n_pos += 1
                 n_neg = 0
@@ -391,31 +401,31 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                     if dt * f_dec >= dt_min:
                         dt *= f_dec
                     alpha = alpha_start
-                # half step back along the (clipped) step actually taken
-                for i in range(n):
-                    x[i, 0] -= 0.5 * last_step[i, 0]
-                    x[i, 1] -= 0.5 * last_step[i, 1]
-                    theta[i] -= 0.5 * last_step[i, 2] / radii[i]
-                    v[i, 0] = 0.0
-                    v[i, 1] = 0.0
-                    w[i] = 0.0
-            # semi-implicit Euler with mixing
-            vv = 0.0
-            ff = 0.0
-            for i in range(n):
-                gi = torque[i] / radii[i]
-                v[i, 0] += dt * force[i, 0]
-                v[i, 1] += dt * force[i, 1]
-                w[i] += dt * gi
-                vv += v[i, 0] ** 2 + v[i, 1] ** 2 + w[i] ** 2
-                ff += force[i, 0] ** 2 + force[i, 1] ** 2 + gi * gi
-            scale = alpha * math.sqrt(vv / ff) if ff > 0.0 else 0.0
-            for i in range(n):
-                v[i, 0] = (1.0 - alpha) * v[i, 0] + scale * force[i, 0]
-                v[i, 1] = (1.0 - alpha) * v[i, 1] + scale * force[i, 1]
-                w[i] = (1.0 - alpha) * w[i] + scale * torque[i] / radii[i]
-        else:
-            for i in range(n):
+                back_step = True  # half step back along the (clipped) step taken, v = 0
+                vv = 0.0
+                power = 0.0
+            # semi-implicit Euler v' = v + Δt f, then mixing v'' = (1−α) v' + α |v'| f/|f|,
+            # with |v'|² = |v|² + 2Δt P + Δt² |f|² (no extra pass over the particles)
+            v_new2 = vv + 2.0 * dt * power + dt * dt * ff
+            keep = 1.0 - alpha
+            push = (1.0 - alpha) * dt + (alpha * math.sqrt(v_new2 / ff) if ff > 0.0 else 0.0)
+        # position update with max-step clipping (FIRE), rebuild check
+        disp2 = 0.0
+        step2_max = 0.0
+        max_step2 = max_step * max_step
+        for i in range(n):
+            if back_step:
+                x[i, 0] -= 0.5 * last_step[i, 0]
+                x[i, 1] -= 0.5 * last_step[i, 1]
+                theta[i] -= 0.5 * last_step[i, 2] * inv_r[i]
+                v[i, 0] = 0.0
+                v[i, 1] = 0.0
+                w[i] = 0.0
+            if method == METHOD_FIRE:
+                v[i, 0] = keep * v[i, 0] + push * force[i, 0]
+                v[i, 1] = keep * v[i, 1] + push * force[i, 1]
+                w[i] = keep * w[i] + push * gen[i]
+            else:
                 for a in range(2):
                     f = force[i, a]
                     if f * v[i, a] > 0.0:
@@ -423,32 +433,28 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                     elif f * v[i, a] < 0.0:
                         f *= 1.0 + damping
                     v[i, a] += dt * f
-                g = torque[i] / radii[i]
+                g = gen[i]
                 if g * w[i] > 0.0:
                     g *= 1.0 - damping
                 elif g * w[i] < 0.0:
                     g *= 1.0 + damping
                 w[i] += dt * g
-        # position update with max-step clipping, rebuild check
-        disp2 = 0.0
-        step2_max = 0.0
-        max_step2 = max_step * max_step
-        for i in range(n):
             dx = dt * v[i, 0]
             dy = dt * v[i, 1]
             dpsi = dt * w[i]
-            s2 = dx * dx + dy * dy + dpsi * dpsi
-            if method == METHOD_FIRE and s2 > max_step2:
-                c = max_step / math.sqrt(s2)
-                dx *= c
-                dy *= c
-                dpsi *= c
+            if method == METHOD_FIRE:
+                s2 = dx * dx + dy * dy + dpsi * dpsi
+                if s2 > max_step2:
+                    c = max_step / math.sqrt(s2)
+                    dx *= c
+                    dy *= c
+                    dpsi *= c
             s2 = dx * dx + dy * dy
             if s2 > step2_max:
                 step2_max = s2
             x[i, 0] += dx
             x[i, 1] += dy
-            theta[i] += dpsi / radii[i]
+            theta[i] += dpsi * inv_r[i]
             last_step[i, 0] = dx
             last_step[i, 1] = dy
             last_step[i, 2] = dpsi
