@@ -5,7 +5,8 @@ k_t = k_n/2, mu = 0.5) under simple shear increments dgamma = 2e-4, tol 1e-4:
 
 1. comparison: both methods at their default step (t_c/6), damping 0.7,
    over 50 increments: mean/median/max iterations per increment, wall time;
-2. stability sweep: mean iterations per converged increment vs dt/dt_crit,
+2. stability sweep: mean iterations per converged increment vs dt/dt_crit, and the
+   deviation of the end point sigma12 from a tol = 1e-6 default-FIRE reference,
    dt_crit = critical_time_step(packing) = 2/omega_max, for FIRE
    (FireParams(dt_max_factor = f dt_crit / t_c, dt_start_factor 0.5)) and
    damped (DampedParams(dt_factor = f dt_crit / t_c)); a run stops at its
@@ -41,7 +42,7 @@ HAS_LIMIT = "limit_dt" in FireParams.__dataclass_fields__
 
 def shear_run(state, p, increments):
     """Relax increments 1..increments; stop at the first failure."""
-    iters, failed, dt_limit = [], None, None
+    iters, failed, dt_limit, sigma12 = [], None, None, None
     current = state
     t0 = time.perf_counter()
     for k in range(1, increments + 1):
@@ -54,13 +55,14 @@ def shear_run(state, p, increments):
             break
         current = res.state
         iters.append(res.iterations)
+        sigma12 = float(res.sigma[0, 1])
     wall = time.perf_counter() - t0
     its = np.array(iters, float)
     return {"increments": len(iters), "failed": failed, "wall_s": wall, "dt_limit": dt_limit,
             "mean_iterations": its.mean() if len(its) else None,
             "median_iterations": float(np.median(its)) if len(its) else None,
             "max_iterations": its.max() if len(its) else None,
-            "iterations": iters}
+            "sigma12_final": sigma12, "iterations": iters}
 
 
 def plot(compare, sweep, dt_default, dt_cap, out):
@@ -127,6 +129,8 @@ def main():
 
     compare = {m: shear_run(state, base.with_(method=m, damped=DampedParams(damping=0.7)),
                             compare_increments) for m in ("fire", "damped")}
+    # reference end point of the sweep's path: default FIRE, tol 1e-6
+    reference = shear_run(state, base.with_(tol=1e-6), sweep_increments)["sigma12_final"]
     sweep = {m: [] for m in ("fire", "damped") + (("fire_unlimited",) if HAS_LIMIT else ())}
     for f in factors:
         dt = f * dt_crit
@@ -139,13 +143,16 @@ def main():
             r = shear_run(state, p, sweep_increments)
             r["factor"] = f
             r["dt"] = dt
+            if r["failed"] is None:
+                # a transient beyond the limit slides contacts: the end point moves
+                r["sigma12_rel_dev_from_reference"] = abs(r["sigma12_final"] - reference) / abs(reference)
             sweep[method].append(r)
     dt_default = base.time_step() / dt_crit
     out = {"benchmark": "methods", "quick": args.quick, "n": n, "tol": base.tol,
            "dgamma": C.DGAMMA, "damping": 0.7, "max_iter": max_iter,
            "packing_fraction": report.packing_fraction,
            "contact_time": tc, "dt_crit": dt_crit, "dt_crit_over_tc": dt_crit / tc,
-           "default_dt_over_dt_crit": dt_default, "fire_limit_dt_default": HAS_LIMIT and FireParams().limit_dt,
+           "default_dt_over_dt_crit": dt_default, "sigma12_reference": reference, "fire_limit_dt_default": HAS_LIMIT and FireParams().limit_dt,
            "dt_limit_over_dt_crit": (compare["fire"]["dt_limit"] or np.nan) / dt_crit,
            "compare": {m: {k: v for k, v in r.items() if k != "iterations"} for m, r in compare.items()},
            "iteration_ratio_damped_over_fire": (compare["damped"]["mean_iterations"] or np.nan)

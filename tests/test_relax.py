@@ -182,3 +182,19 @@ def test_backsteps_do_not_corrupt_sticking_springs(packing64):
     assert fire.status == damped.status == "done"
     a, b = np.array(fire.sigma), np.array(damped.sigma)
     assert np.max(np.abs(a - b)) < 3e-3 * np.abs(a).max()
+
+
+def test_frictionless_relaxation_lowers_the_energy(packing64):
+    """The relaxed configuration has no more elastic energy than the affine start."""
+    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.0), tol=1e-8, stress_tol=1e-8)
+    for gamma in (1e-3, 5e-3, 2e-2):
+        F = shear(gamma)
+        h = F @ packing64.H
+        radii = np.asarray(packing64.radii)
+        x_affine = np.ascontiguousarray(packing64.positions @ F.T)
+        e_affine = _energy_and_gradient(x_affine.ravel(), radii, build_pairs(x_affine, radii, h, 0.5)[:3])[0]
+        res = relax(packing64, F, params)
+        assert res.converged
+        x = np.ascontiguousarray(res.state.positions)
+        e_relaxed = _energy_and_gradient(x.ravel(), radii, build_pairs(x, radii, h, 0.5)[:3])[0]
+        assert e_relaxed < e_affine
