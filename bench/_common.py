@@ -26,25 +26,10 @@ def single_thread():
         os.environ[var] = "1"
 
 
-PACKING_LOG: list = []
-"""Seeds used and generation failures, for the JSON output (see ``packing``)."""
-
-
-def packing(n: int, seed: int = 0, retries: int = 3):
-    """Jammed bidisperse packing (radii 0.5/0.7, p = 100, k_n = 1e5).
-
-    When generation fails for ``seed`` (RuntimeError), the next seeds are
-    tried; every attempt is logged in PACKING_LOG so the output shows it."""
+def packing(n: int, seed: int = 0):
+    """Jammed bidisperse packing (radii 0.5/0.7, p = 100, k_n = 1e5, seed 0)."""
     from micro_worker.packing import generate_packing
-    for s in range(seed, seed + retries + 1):
-        try:
-            result = generate_packing(n, 0.5, 0.7, pressure=100.0, seed=s, kn=KN)
-        except RuntimeError as exc:
-            PACKING_LOG.append({"n": n, "seed": s, "error": str(exc)})
-            continue
-        PACKING_LOG.append({"n": n, "seed": s, "error": None})
-        return result
-    raise RuntimeError(f"packing generation failed for N = {n}, seeds {seed}..{seed + retries}")
+    return generate_packing(n, 0.5, 0.7, pressure=100.0, seed=seed, kn=KN)
 
 
 def params(**kw):
@@ -77,8 +62,7 @@ def _clean(value):
 
 
 def emit(result: dict) -> None:
-    """Print the one JSON object of a benchmark (NaN/inf as null), with the packing log."""
-    result = dict(result, packings=PACKING_LOG)
+    """Print the one JSON object of a benchmark (NaN/inf as null)."""
     json.dump(_clean(result), sys.stdout, indent=1, allow_nan=False)
     sys.stdout.write("\n")
 

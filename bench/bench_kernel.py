@@ -77,8 +77,20 @@ def kernel_rate(state, p, target):
             "python_loop_us_per_call": 1e6 * py_time / py_calls}
 
 
-def relax_rate(state, p, increments):
-    """Particle-iterations/s of relax() along simple shear (first call excluded)."""
+def relax_rate(state, p, increments, repeats=3):
+    """Particle-iterations/s of relax() along simple shear (first call excluded).
+
+    The same path is run ``repeats`` times (results are deterministic, so the
+    iteration counts repeat exactly); the best and the median rate are reported,
+    because this machine's speed varies by up to 1.5x between runs."""
+    runs = [_relax_once(state, p, increments) for _ in range(repeats)]
+    rates = [r["particle_iter_per_s"] for r in runs]
+    best = runs[int(np.argmax(rates))]
+    return {**best, "repeats": repeats, "particle_iter_per_s_median": float(np.median(rates)),
+            "particle_iter_per_s_all": rates}
+
+
+def _relax_once(state, p, increments):
     n = state.n_particles
     iters, times, failed = [], [], None
     current = state

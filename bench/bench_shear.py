@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -48,17 +47,6 @@ def fe2dem_command():
         return [str(exe)]
     found = shutil.which("fe2dem")
     return [found] if found else [sys.executable, "-m", "services.cli"]
-
-
-def write_packing(path, state):
-    """save_packing_csv, repaired if it wrote numpy reprs ('np.float64(1.5)', numpy >= 2)
-    that load_packing_csv cannot read; returns True when a repair was needed."""
-    save_packing_csv(path, state)
-    text = path.read_text()
-    fixed = re.sub(r"np\.float64\(([^()]*)\)", r"\1", text)
-    if fixed != text:
-        path.write_text(fixed)
-    return fixed != text
 
 
 def run_child(cmd):
@@ -141,15 +129,20 @@ def main():
     with tempfile.TemporaryDirectory(prefix="fe2dem-bench-") as tmp:
         tmp = Path(tmp)
         packing = tmp / "packing.csv"
-        csv_repaired = write_packing(packing, state)
+        save_packing_csv(packing, state)
         warm, _ = shear(packing, tmp / "warm.json", 1e-4, 2 * C.DGAMMA, 2, pin)
         runs, curves = {}, {}
         for name, tol in (("tol_1e-4", 1e-4), ("tol_1e-5", 1e-5)):
             runs[name], curves[tol] = shear(packing, tmp / f"{name}.json", tol, gamma, steps, pin)
-        runs["tol_1e-4_unpinned"], _ = shear(packing, tmp / "unpinned.json", 1e-4, gamma, steps, False)
+        # the machine's speed drifts: repeat the headline run, report best and median CPU
+        repeats = [shear(packing, tmp / f"rep{k}.json", 1e-4, gamma, steps, pin)[0]["cpu_s"]
+                   for k in range(3)]
+        runs["tol_1e-4"]["cpu_s_repeats"] = [runs["tol_1e-4"]["cpu_s"], *repeats]
+        runs["tol_1e-4"]["cpu_s_best"] = min(runs["tol_1e-4"]["cpu_s_repeats"])
+        runs["tol_1e-4"]["cpu_s_median"] = float(np.median(runs["tol_1e-4"]["cpu_s_repeats"]))
     out = {"benchmark": "shear", "quick": args.quick, "n": n, "gamma": gamma, "steps": steps,
            "packing_fraction": report.packing_fraction, "packing_contacts": report.n_contacts,
-           "taskset": pin, "save_packing_csv_repaired": csv_repaired, "warmup_wall_s": warm["wall_s"], "warmup_exit_code": warm["exit_code"],
+           "taskset": pin, "warmup_wall_s": warm["wall_s"], "warmup_exit_code": warm["exit_code"],
            "runs": runs, "machine": C.machine()}
     if all(c is not None and c["sigma"] for c in curves.values()):
         out["tolerance_effect"] = curve_difference(curves[1e-4], curves[1e-5])

@@ -92,9 +92,13 @@ def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
         dy = x[j, 1] - x[i, 1] + shift[k, 1]
         d2 = dx * dx + dy * dy
         rsum = radii[i] + radii[j]
+        if d2 >= rsum * rsum or d2 == 0.0:
+            touching[k] = False
+            spring[k] = 0.0
+            continue
         rho = math.sqrt(d2)
         delta = rsum - rho
-        if delta <= 0.0 or rho == 0.0:
+        if delta <= 0.0:  # d2 < rsum² can still round to ρ = rsum
             touching[k] = False
             spring[k] = 0.0
             continue
@@ -138,9 +142,9 @@ def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
         stress[1, 1] -= fy * dy
         n_contacts += 1
         sum_force += math.sqrt(fn * fn + ft * ft)
-        ratio = delta / min(radii[i], radii[j])
-        if ratio > max_overlap:
-            max_overlap = ratio
+        r_small = min(radii[i], radii[j])
+        if delta > max_overlap * r_small:
+            max_overlap = delta / r_small
     return n_contacts, sum_force, max_overlap
 
 
