@@ -37,9 +37,10 @@ from micro_worker.relax import relax  # noqa: E402
 @njit(cache=False)
 def _repeat(calls, x, theta, radii, pi, pj, sh, spring, normal, touching, law, law_params,
             force, torque, stress):
+    weight = np.ones(len(pi))
     for _ in range(calls):
         contact_forces(x, theta, theta, radii, pi, pj, sh, spring, normal, touching,
-                       law, law_params, force, torque, stress)
+                       law, law_params, force, torque, stress, weight)
 
 
 def kernel_rate(state, p, target):
@@ -69,7 +70,7 @@ def kernel_rate(state, p, target):
     t0 = time.perf_counter()
     for _ in range(py_calls):
         contact_forces(x, theta, theta, radii, pi, pj, sh, spring, normal, touching,
-                       LAW_LINEAR_COULOMB, law, force, torque, stress)
+                       LAW_LINEAR_COULOMB, law, force, torque, stress, np.ones(len(pi)))
     py_time = time.perf_counter() - t0
     return {"pairs": len(pi), "contacts": int(touching.sum()), "calls": calls,
             "time_s": best, "particle_iter_per_s": n * calls / best,

@@ -53,7 +53,7 @@ def _normal_rotation(nx0, ny0, nx, ny):
 @njit(cache=True, nogil=True, error_model="numpy")
 def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
                    spring, normal_prev, touching, law, law_params,
-                   force, torque, stress):
+                   force, torque, stress, weight):
     """Contact forces, couples and the Love–Weber stress sum over a pair list.
 
     Parameters
@@ -67,6 +67,8 @@ def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
     normal_prev : (m, 2)      normal at the previous update (updated in place)
     touching : (m,) bool      pair was in contact at the previous update (in place)
     law : int, law_params : (k,) float
+    weight : (m,) float       share of the contact carried by this pair (1 in a periodic
+                              cell; 1/k for a contact realized by k pairs of frame copies)
     force : (n, 2), torque : (n,), stress : (2, 2)   outputs, overwritten;
         ``stress`` receives Σ_c f_c ⊗ l_c with f_c the force on i by j and
         l_c = x_j − x_i (divide by |v| for the Cauchy stress, tension positive).
@@ -128,6 +130,9 @@ def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
         normal_prev[k, 0] = nx
         normal_prev[k, 1] = ny
         # force on j (its negative acts on i); t = (-ny, nx)
+        wk = weight[k]
+        fn *= wk
+        ft *= wk
         fx = fn * nx - ft * ny
         fy = fn * ny + ft * nx
         force[j, 0] += fx
@@ -155,8 +160,8 @@ def law_array(law: int, params: dict) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def stiffness_bound(x, radii, pair_i, pair_j, shift, law, law_params):
-    """Gershgorin bound λ_G >= λ_max(K) of the unit-mass stiffness in q = (x, y, rθ).
+def stiffness_rows(x, radii, pair_i, pair_j, shift, law, law_params):
+    """Gershgorin row sums (n, 3) of the stiffness in q = (x, y, rθ); λ_max(K) <= their max.
 
     Every listed pair is counted as a sticking contact (the stiffest branch),
     so the bound also covers contacts that close during the relaxation; the
@@ -190,4 +195,4 @@ def stiffness_bound(x, radii, pair_i, pair_j, shift, law, law_params):
             rows[p, 1] += 2.0 * (dyy + dxy) + kt * abs(nx) * (ai + aj)
             # ψ row: k_t a_own (2 |t|_1 + a_i + a_j)
             rows[p, 2] += kt * a_own * (2.0 * (abs(nx) + abs(ny)) + ai + aj)
-    return rows.max()
+    return rows

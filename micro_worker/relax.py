@@ -42,7 +42,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .contact import LAW_LINEAR_COULOMB, contact_forces, stiffness_bound
+from .constraints import (BC_PERIODIC, apply_inverse_mass, mass_norm2, mass_setup, pair_weights,
+                          penalty_eigen_lower, penalty_rows, support_forces)
+from .contact import LAW_LINEAR_COULOMB, contact_forces, stiffness_rows
 from .neighbors import build_pairs, transfer_history
 from .state import RVEState
 
@@ -55,11 +57,12 @@ UNSTABLE = 8          # residual grew by diverge_factor: time step beyond stabil
 FIRE_STALLED = 16     # more than n_negative_max FIRE steps with P <= 0
 CELL_TOO_SMALL = 32   # cut-off >= half the cell width: minimum image ambiguous
 HISTORY_LOST = 64     # a touching pair fell out of the pair list (internal error)
+PENALTY_UNSTABLE = 128  # a boundary penalty alone is unstable at the time step
 
 STATUS_NAMES = {
     MAX_ITER: "max_iterations", NOT_FINITE: "not_finite", OVERLAP: "overlap",
     UNSTABLE: "unstable", FIRE_STALLED: "fire_stalled", CELL_TOO_SMALL: "cell_too_small",
-    HISTORY_LOST: "history_lost",
+    HISTORY_LOST: "history_lost", PENALTY_UNSTABLE: "penalty_unstable",
 }
 
 METHOD_FIRE = 0
@@ -135,6 +138,33 @@ class DampedParams:
     damping: float = 0.7
 
 
+BC_NAMES = ["periodic", "D", "P", "S"]
+
+
+@dataclass(frozen=True)
+class BoundaryParams:
+    """Boundary constraint of the RVE and its penalty factors.
+
+    bc : "periodic" (deforming periodic cell h = F H, exact) or "D", "P", "S" on a
+        boundary frame (micro_worker.frame).
+    eps_f_factor : ε_f = eps_f_factor · k_n (constraint error ~ f/ε_f).
+    eps_c_factor : ε_c = eps_c_factor · ε_f · r̄² (couples).
+    mass_scaling : scale the fictitious masses of frame copies so that the stable
+        step does not depend on ε_f.
+    """
+
+    bc: str = "periodic"
+    eps_f_factor: float = 100.0
+    eps_c_factor: float = 1.0
+    mass_scaling: bool = True
+
+    def __post_init__(self):
+        if self.bc not in BC_NAMES:
+            raise ValueError(f"boundary.bc: {self.bc!r} is not one of {BC_NAMES}")
+        _check_range("boundary.eps_f_factor", self.eps_f_factor, 0.0, 1e12, low_open=True)
+        _check_range("boundary.eps_c_factor", self.eps_c_factor, 0.0, 1e12)
+
+
 @dataclass(frozen=True)
 class RelaxParams:
     """Settings of one relaxation.
@@ -162,6 +192,7 @@ class RelaxParams:
     force_tol: float = 0.0
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
+    boundary: BoundaryParams = field(default_factory=BoundaryParams)
 
     def __post_init__(self):
         if self.method not in _METHODS:
@@ -212,6 +243,9 @@ class RelaxResult:
     sigma_skew : |skew(σ_LW)| / |σ_LW| of the raw contact sum (→ 0 at equilibrium).
     dt_limit : guaranteed-stable step 2/√λ_G (Gershgorin bound of the stiffness).
     time_step : the requested Δt_max (FIRE) or Δt (damped).
+    sigma_contacts : symmetric Love–Weber contact stress (= sigma in the periodic cell).
+    constraint_violation : D max |x_q − F X_q|, P max |[[x]] − F[[X]]|,
+        S |Σ x⊗A − |V|F| / |V| (0 in the periodic cell).
     wall_s : wall time of the call.
     """
 
@@ -226,6 +260,8 @@ class RelaxResult:
     sigma_skew: float
     dt_limit: float
     time_step: float
+    sigma_contacts: np.ndarray
+    constraint_violation: float
     wall_s: float
 
     @property
@@ -239,9 +275,11 @@ class RelaxResult:
 
 # ----------------------------------------------------------------- kernel
 @njit(cache=True, nogil=True, error_model="numpy")
-def _stable_step(x, radii, pi, pj, sh, law, law_params, previous):
-    """min(previous, 2/√λ_G): the guaranteed-stable step of the current pair list."""
-    bound = stiffness_bound(x, radii, pi, pj, sh, law, law_params)
+def _stable_step(rows, inv_m, inv_mr, previous):
+    """min(previous, 2/√λ_G) with λ_G = max_d row_d / m_d >= λ_max(M⁻¹ K) (Gershgorin)."""
+    bound = 0.0
+    for i in range(rows.shape[0]):
+        bound = max(bound, rows[i, 0] * inv_m[i], rows[i, 1] * inv_m[i], rows[i, 2] * inv_mr[i])
     return min(previous, 2.0 / math.sqrt(max(bound, 1e-300)))
 
 
@@ -254,14 +292,30 @@ def _cap_steps(dt_limit, dt_max, dt, dt_min):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _build(x, radii, h, skin, bc, copy_of, offset, copy_start, copy_members):
+    """Pair list and contact weights (1, or 1/k for contacts shared by frame copies)."""
+    pi, pj, sh, ok = build_pairs(x, radii, h, skin)
+    weight = np.ones(pi.shape[0])
+    if bc != BC_PERIODIC:
+        pair_weights(pi, pj, copy_of, offset, copy_start, copy_members, weight)
+    return pi, pj, sh, ok, weight
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hist_normal,
-                  law, law_params, method, ctrl, ictrl):
+                  law, law_params, method, ctrl, ictrl,
+                  bc, F, volume, frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump,
+                  pin, pin_X, eps_f, eps_c, free, copy_of, offset, copy_start, copy_members):
     """Relaxation loop; x, theta are modified in place.
 
     ctrl  = [tol, stress_tol, overlap_limit, skin, diverge_factor, dt_max, dt_start,
              dt_min, f_inc, f_dec, alpha_start, f_alpha, max_step, damping, force_tol]
-    ictrl = [max_iter, check_interval, n_delay, n_negative_max, initial_delay, limit_dt]
+    ictrl = [max_iter, check_interval, n_delay, n_negative_max, initial_delay, limit_dt,
+             mass_scaling]
     theta_ref: rotations at which the history springs were last updated.
+    bc and the frame arrays: see :mod:`micro_worker.constraints` (bc = 0: periodic cell).
+    free: False for copies held kinematically (x = F X): no degree of freedom.
+    h: the periodic cell, or for a framed aggregate a cell large enough to have no images.
     """
     tol = ctrl[0]
     stress_tol = ctrl[1]
@@ -284,6 +338,7 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     n_negative_max = ictrl[3]
     initial_delay = ictrl[4] != 0
     limit_dt = ictrl[5] != 0
+    mass_scaling = ictrl[6] != 0
 
     n = x.shape[0]
     status = 0
@@ -291,18 +346,22 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     stress_ref = np.zeros((2, 2))
     force = np.zeros((n, 2))
     torque = np.zeros(n)
+    support = np.zeros((n, 2))
+    reaction = np.zeros((n, 2))   # contact force on held copies (their support is −reaction)
     v = np.zeros((n, 2))
     w = np.zeros(n)  # scaled angular velocity r ω
     last_step = np.zeros((n, 3))  # displacement (dx, dy, dψ) actually applied last step
     gen = np.zeros(n)             # generalized rotational force m_i / r_i
     inv_r = 1.0 / radii
     theta_prev = theta_ref.copy()
+    violation = 0.0
 
     # pair list with the committed history
-    pi, pj, sh, ok = build_pairs(x, radii, h, skin)
+    pi, pj, sh, ok, weight = _build(x, radii, h, skin, bc, copy_of, offset, copy_start,
+                                    copy_members)
     if not ok:
         return (CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0),
-                np.zeros((0, 2)), np.zeros(0, np.bool_), 0.0)
+                np.zeros((0, 2)), np.zeros(0, np.bool_), 0.0, support, reaction, violation)
     m = pi.shape[0]
     spring = np.zeros(m)
     normal = np.zeros((m, 2))
@@ -313,10 +372,39 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
         status |= HISTORY_LOST
     x_build = x.copy()
     half_skin2 = (0.5 * skin) ** 2
-    # guaranteed-stable explicit step from a Gershgorin bound of the stiffness
-    dt_limit = _stable_step(x, radii, pi, pj, sh, law, law_params, math.inf)
+
+    # fictitious masses: unit for the contacts; with penalties the preconditioning mass
+    # M = I + K_pen / c keeps the stable step at that of the contacts (constraints.py)
+    rows = stiffness_rows(x, radii, pi, pj, sh, law, law_params)
+    pen = penalty_rows(bc, n, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c)
+    contact_max = 0.0
+    for i in range(n):
+        for d in range(3):
+            contact_max = max(contact_max, rows[i, d])
+    contact_max = max(contact_max, 1e-300)
+    use_mass = mass_scaling and bc != BC_PERIODIC
+    (m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows,
+     s_inv) = mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c,
+                         contact_max, copy_of, use_mass)
+    ones = np.ones(n)
+    if use_mass:
+        dt_limit = 2.0 / math.sqrt(contact_max)
+    else:
+        dt_limit = _stable_step(rows + pen, ones, ones, math.inf)
     if method == METHOD_FIRE and limit_dt:
         dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
+    step_used = dt_max if method == METHOD_FIRE else dt
+    if not use_mass:
+        lam_pen = penalty_eigen_lower(bc, ones, ones, radii, frame_idx, area_normal, ties,
+                                      eps_f, eps_c)
+        if step_used * step_used * lam_pen > 4.0:
+            # the penalty alone is unstable at this step: refuse instead of diverging
+            return (PENALTY_UNSTABLE, 0, math.inf, 0, 0.0, stress, pi, pj, spring, normal,
+                    touching, dt_limit, support, reaction, violation)
+    acc = force if not use_mass else np.zeros((n, 2))
+    acc_r = gen if not use_mass else np.zeros(n)
+    damped_force = np.zeros((n, 2))
+    damped_gen = np.zeros(n)
 
     alpha = alpha_start
     n_pos = 0
@@ -326,17 +414,32 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     n_contacts = 0
     max_overlap = 0.0
     it = 0
+    n_free = 0
+    for i in range(n):
+        if free[i]:
+            n_free += 1
     while True:
         n_contacts, sum_force, max_overlap = contact_forces(
             x, theta, theta_prev, radii, pi, pj, sh, spring, normal, touching,
-            law, law_params, force, torque, stress)
-        # one pass: residual, and FIRE's power P = f·v, |f|², |v|² (generalized, unit masses)
+            law, law_params, force, torque, stress, weight)
+        if bc != BC_PERIODIC:
+            violation = support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta,
+                                       area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
+                                       force, torque, support)
+        # one pass: residual, FIRE's power P = f·v, |f|², |v|² (generalized coordinates)
         res = 0.0
         power = 0.0
         ff = 0.0
         vv = 0.0
         for i in range(n):
             theta_prev[i] = theta[i]
+            if not free[i]:
+                reaction[i, 0] = force[i, 0]
+                reaction[i, 1] = force[i, 1]
+                force[i, 0] = 0.0
+                force[i, 1] = 0.0
+                gen[i] = 0.0
+                continue
             gi = torque[i] * inv_r[i]
             gen[i] = gi
             fi2 = force[i, 0] * force[i, 0] + force[i, 1] * force[i, 1] + gi * gi
@@ -344,7 +447,7 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
             ff += fi2
             power += force[i, 0] * v[i, 0] + force[i, 1] * v[i, 1] + gi * w[i]
             vv += v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + w[i] * w[i]
-        res /= n
+        res /= max(n_free, 1)
         if n_contacts > 0:
             unbalanced = res / (sum_force / n_contacts)
         elif res == 0.0:
@@ -382,8 +485,9 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
 
         # ---------------------------------------------------------- integrator
         back_step = False
-        keep = 1.0   # weight of the old velocity
-        push = 0.0   # weight of the force direction (FIRE mixing)
+        keep = 1.0       # weight of the old velocity
+        keep_dt = dt     # weight of the acceleration M⁻¹f
+        push = 0.0       # weight of the force direction (FIRE mixing)
         if method == METHOD_FIRE:
             if power > 0.0:
                 n_pos += 1
@@ -402,18 +506,56 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                         dt *= f_dec
                     alpha = alpha_start
                 back_step = True  # half step back along the (clipped) step taken, v = 0
-                vv = 0.0
-                power = 0.0
-            # semi-implicit Euler v' = v + Δt f, then mixing v'' = (1−α) v' + α |v'| f/|f|,
-            # with |v'|² = |v|² + 2Δt P + Δt² |f|² (no extra pass over the particles)
-            v_new2 = vv + 2.0 * dt * power + dt * dt * ff
+            # FIRE in the mass metric (y = M^½ q): a = M⁻¹f, v' = v + Δt a, mixing
+            # v'' = (1−α) v' + α |v'|_M a / |f|_M⁻¹ with |v'|²_M = |v|²_M + 2Δt P + Δt² f·a
+            if use_mass:
+                apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, m_diag,
+                                   m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_inv,
+                                   acc, acc_r)
+                fa = 0.0
+                for i in range(n):
+                    fa += force[i, 0] * acc[i, 0] + force[i, 1] * acc[i, 1] + gen[i] * acc_r[i]
+                vmv = 0.0 if back_step else mass_norm2(
+                    bc, free, v, w, frame_idx, area_normal, ties, m_diag, m_diag_r, eps_f, eps_c,
+                    radii, contact_max, True)
+            else:
+                fa = ff
+                vmv = 0.0 if back_step else vv
+            p_used = 0.0 if back_step else power
+            v_new2 = vmv + 2.0 * dt * p_used + dt * dt * fa
             keep = 1.0 - alpha
-            push = (1.0 - alpha) * dt + (alpha * math.sqrt(v_new2 / ff) if ff > 0.0 else 0.0)
+            keep_dt = (1.0 - alpha) * dt
+            push = alpha * math.sqrt(v_new2 / fa) if fa > 0.0 else 0.0
+        else:
+            # Cundall damping on the forces, then the acceleration M⁻¹ f_damped
+            for i in range(n):
+                for a in range(2):
+                    f = force[i, a]
+                    if f * v[i, a] > 0.0:
+                        f *= 1.0 - damping
+                    elif f * v[i, a] < 0.0:
+                        f *= 1.0 + damping
+                    damped_force[i, a] = f
+                g = gen[i]
+                if g * w[i] > 0.0:
+                    g *= 1.0 - damping
+                elif g * w[i] < 0.0:
+                    g *= 1.0 + damping
+                damped_gen[i] = g
+            if use_mass:
+                apply_inverse_mass(bc, free, damped_force, damped_gen, frame_idx, area_normal,
+                                   m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows,
+                                   s_inv, acc, acc_r)
+            else:
+                acc = damped_force
+                acc_r = damped_gen
         # position update with max-step clipping (FIRE), rebuild check
         disp2 = 0.0
         step2_max = 0.0
         max_step2 = max_step * max_step
         for i in range(n):
+            if not free[i]:
+                continue
             if back_step:
                 x[i, 0] -= 0.5 * last_step[i, 0]
                 x[i, 1] -= 0.5 * last_step[i, 1]
@@ -422,23 +564,14 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                 v[i, 1] = 0.0
                 w[i] = 0.0
             if method == METHOD_FIRE:
-                v[i, 0] = keep * v[i, 0] + push * force[i, 0]
-                v[i, 1] = keep * v[i, 1] + push * force[i, 1]
-                w[i] = keep * w[i] + push * gen[i]
+                cm = keep_dt + push
+                v[i, 0] = keep * v[i, 0] + cm * acc[i, 0]
+                v[i, 1] = keep * v[i, 1] + cm * acc[i, 1]
+                w[i] = keep * w[i] + cm * acc_r[i]
             else:
-                for a in range(2):
-                    f = force[i, a]
-                    if f * v[i, a] > 0.0:
-                        f *= 1.0 - damping
-                    elif f * v[i, a] < 0.0:
-                        f *= 1.0 + damping
-                    v[i, a] += dt * f
-                g = gen[i]
-                if g * w[i] > 0.0:
-                    g *= 1.0 - damping
-                elif g * w[i] < 0.0:
-                    g *= 1.0 + damping
-                w[i] += dt * g
+                v[i, 0] += dt * acc[i, 0]
+                v[i, 1] += dt * acc[i, 1]
+                w[i] += dt * acc_r[i]
             dx = dt * v[i, 0]
             dy = dt * v[i, 1]
             dpsi = dt * w[i]
@@ -467,7 +600,8 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
             status |= UNSTABLE
             break
         if disp2 > half_skin2:
-            npi, npj, nsh, ok = build_pairs(x, radii, h, skin)
+            npi, npj, nsh, ok, nweight = _build(x, radii, h, skin, bc, copy_of, offset,
+                                                copy_start, copy_members)
             if not ok:
                 status |= CELL_TOO_SMALL
                 break
@@ -478,13 +612,17 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
             if transfer_history(n, pi, pj, spring, normal, touching,
                                 npi, npj, nspring, nnormal, ntouch) > 0:
                 status |= HISTORY_LOST
-            pi, pj, sh, spring, normal, touching = npi, npj, nsh, nspring, nnormal, ntouch
+            pi, pj, sh, spring, normal, touching, weight = npi, npj, nsh, nspring, nnormal, ntouch, nweight
             x_build[:, :] = x
-            dt_limit = _stable_step(x, radii, pi, pj, sh, law, law_params, dt_limit)
+            rows = stiffness_rows(x, radii, pi, pj, sh, law, law_params)
+            if use_mass:
+                dt_limit = min(dt_limit, 2.0 / math.sqrt(max(rows.max(), contact_max)))
+            else:
+                dt_limit = _stable_step(rows + pen, ones, ones, dt_limit)
             if method == METHOD_FIRE and limit_dt:
                 dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
     return (status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
-            touching, dt_limit)
+            touching, dt_limit, support, reaction, violation)
 
 
 # ----------------------------------------------------------------- driver
@@ -513,18 +651,55 @@ def _control_arrays(params: RelaxParams, r_min: float):
         fire.f_inc, fire.f_dec, fire.alpha_start, fire.f_alpha,
         fire.max_step_factor * r_min, params.damped.damping, params.force_tol], dtype=np.float64)
     ictrl = np.array([params.max_iter, params.check_interval, fire.n_delay,
-                      fire.n_negative_max, int(fire.initial_delay), int(fire.limit_dt)],
-                     dtype=np.int64)
+                      fire.n_negative_max, int(fire.initial_delay), int(fire.limit_dt),
+                      int(params.boundary.mass_scaling)], dtype=np.int64)
     return ctrl, ictrl
 
 
-def relax(state: RVEState, F_new, params: RelaxParams | None = None) -> RelaxResult:
+_NO_FRAME = None
+
+
+def _frame_arrays(frame, params, state):
+    """Kernel arguments describing the constraint (empty arrays for the periodic cell)."""
+    global _NO_FRAME
+    n = state.n_particles
+    if frame is None:
+        if _NO_FRAME is None or _NO_FRAME[0] != n:
+            ints = np.zeros(0, np.int64)
+            _NO_FRAME = (n, (ints, np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
+                             np.zeros((0, 2), np.int64), np.zeros((0, 2)), 0, np.zeros(2), 0.0, 0.0,
+                             np.ones(n, np.bool_), np.arange(n, dtype=np.int64),
+                             np.zeros((n, 2), np.int64), np.arange(n + 1, dtype=np.int64),
+                             np.arange(n, dtype=np.int64)))
+        return _NO_FRAME[1]
+    if frame.n_copies != n:
+        raise ValueError(f"frame: built for {frame.n_copies} copies, the state has {n} particles")
+    eps_f = params.boundary.eps_f_factor * params.contact.kn
+    eps_c = params.boundary.eps_c_factor * eps_f * float(np.mean(state.radii)) ** 2
+    frame_idx = frame.frame
+    start, members = frame.copy_table()
+    tie_jump = frame.reference[frame.ties[:, 1]] - frame.reference[frame.ties[:, 0]]
+    return (frame_idx, np.ascontiguousarray(frame.reference[frame_idx]),
+            np.ascontiguousarray(frame.reference_rotation[frame_idx]),
+            np.ascontiguousarray(frame.area_normal), np.ascontiguousarray(frame.ties),
+            np.ascontiguousarray(tie_jump), int(frame.pin),
+            np.ascontiguousarray(frame.reference[frame.pin]), float(eps_f), float(eps_c),
+            ~frame.held(BC_NAMES.index(params.boundary.bc)), frame.copy_of, np.ascontiguousarray(frame.offset), start, members)
+
+
+def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None) -> RelaxResult:
     """Relax ``state`` to static equilibrium under the deformation gradient ``F_new``.
 
     A pure function: ``state`` is not modified; the returned state carries the
     new positions, rotations, F and the committed contact history.  When the
     relaxation fails (``status != 0``) the returned state is the input state
     and the stresses are NaN.
+
+    With ``frame`` (see :func:`micro_worker.frame.build_frame`) ``state`` is a
+    framed aggregate and ``params.boundary.bc`` ("D", "P" or "S") selects the
+    penalty constraint on its boundary frame; σ is then the support-force stress
+    σ = 1/(2|v|) Σ_q (f_q ⊗ x_q + x_q ⊗ f_q) and ``sigma_contacts`` the
+    (weighted) Love–Weber sum, equal to it at equilibrium.
     """
     t0 = time.perf_counter()
     params = params or RelaxParams()
@@ -534,18 +709,29 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None) -> RelaxRes
     J = float(np.linalg.det(F_new))
     if J <= 0.0:
         raise ValueError(f"F_new: det(F) = {J:g} must be > 0")
+    bc = BC_NAMES.index(params.boundary.bc)
+    if (frame is None) != (bc == 0):
+        raise ValueError(f"boundary.bc = {params.boundary.bc!r} needs "
+                         + ("no frame" if frame is None else "a frame (micro_worker.frame.build_frame)"))
     dF = F_new @ np.linalg.inv(state.F)
     h = F_new @ state.H
     x = np.ascontiguousarray(state.positions @ dF.T)
     theta_ref = np.array(state.rotations)
     theta = theta_ref + (polar_angle(dF) if params.affine_rotation else 0.0)
+    arrays = _frame_arrays(frame, params, state)
+    if frame is not None:
+        held = frame.held(bc)
+        x[held] = frame.reference[held] @ F_new.T
+        theta[held] = frame.reference_rotation[held]
+        h = 3.0 * h  # no periodic images: a search cell three times the RVE
     ctrl, ictrl = _control_arrays(params, float(state.radii.min()))
     (status, iterations, unbalanced, n_contacts, max_overlap, stress_sum,
-     pi, pj, spring, normal, touching, dt_limit) = _relax_kernel(
+     pi, pj, spring, normal, touching, dt_limit, support, reaction, violation) = _relax_kernel(
         x, theta, theta_ref, np.asarray(state.radii), h,
         np.ascontiguousarray(state.contact_pairs[:, 0]), np.ascontiguousarray(state.contact_pairs[:, 1]),
         np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
-        params.contact.code, params.contact.array(), _METHODS[params.method], ctrl, ictrl)
+        params.contact.code, params.contact.array(), _METHODS[params.method], ctrl, ictrl,
+        bc, F_new, state.reference_volume, *arrays)
     volume = J * state.reference_volume
     raw = stress_sum / volume
     sym = 0.5 * (raw + raw.T)
@@ -553,17 +739,25 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None) -> RelaxRes
     skew = float(np.linalg.norm(0.5 * (raw - raw.T)) / norm) if norm > 0 else 0.0
     if status == OK:
         new_state = state.replace(
-            positions=wrap_positions(x, h), rotations=theta, F=F_new,
+            positions=wrap_positions(x, h) if frame is None else x, rotations=theta, F=F_new,
             contact_pairs=np.stack([pi[touching], pj[touching]], axis=1),
             contact_spring=spring[touching], contact_normal=normal[touching])
-        sigma = sym
+        if frame is None:
+            sigma = sym
+        else:
+            f = support - reaction  # held copies: the support is the reaction to their contacts
+            moment = f.T @ x / volume
+            sigma = 0.5 * (moment + moment.T)
         P = J * sigma @ np.linalg.inv(F_new).T
+        sigma_contacts = sym
     else:
         new_state = state
         sigma = np.full((2, 2), np.nan)
         P = np.full((2, 2), np.nan)
+        sigma_contacts = np.full((2, 2), np.nan)
     return RelaxResult(state=new_state, sigma=sigma, P=P, status=int(status),
                        iterations=int(iterations), unbalanced=float(unbalanced),
                        n_contacts=int(n_contacts), max_overlap=float(max_overlap),
                        sigma_skew=skew, dt_limit=float(dt_limit), time_step=params.time_step(),
+                       sigma_contacts=sigma_contacts, constraint_violation=float(violation),
                        wall_s=time.perf_counter() - t0)

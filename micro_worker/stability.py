@@ -54,7 +54,7 @@ class _Evaluator:
         pi, pj, sh = self.pairs
         contact_forces(x, theta, self.theta0, self.radii, pi, pj, sh, self.spring0.copy(),
                        self.normal0.copy(), self.touch0.copy(), 0, self.law_params,
-                       force, torque, stress)
+                       force, torque, stress, np.ones(len(pi)))
         return np.column_stack([force, torque / self.radii]).ravel()
 
 

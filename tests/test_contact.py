@@ -18,7 +18,8 @@ def evaluate(x, theta, theta_prev, radii, pairs, spring, normal, touching, law_p
     touching = touching.copy()
     pi, pj, sh = pairs
     out = contact_forces(x, theta, theta_prev, radii, pi, pj, sh, spring, normal, touching,
-                         LAW_LINEAR_COULOMB, law_params, force, torque, stress)
+                         LAW_LINEAR_COULOMB, law_params, force, torque, stress,
+                         np.ones(len(pi)))
     return force, torque, stress, spring, touching, out
 
 
