@@ -122,8 +122,14 @@ def _near_lines(s, r_over_w):
     return (0,)
 
 
-def build_frame(state: RVEState) -> tuple[RVEState, Frame]:
+def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEState, Frame]:
     """Cut the framed aggregate out of a periodic packing (at F = I).
+
+    area_normals : "polygon" — lumped normals of the polygon through the frame
+        centres (zig-zag, so A_q tilts from copy to copy); "faces" — the cell face's
+        outward normal times the copy's trapezoid share of the face length, measured
+        along the face.  Both satisfy Σ_q X_q ⊗ A_q = |V| 1 exactly: opposite faces
+        are translates carrying equal weights.
 
     Returns the state of the copies (positions X, same springs on every
     realization of a contact, F = I) and the :class:`Frame`.
@@ -173,16 +179,35 @@ def build_frame(state: RVEState) -> tuple[RVEState, Frame]:
     left = sorted(((s[i, 1] if i != corner else 1.0), index[(i, minus(0, i), 0 if i != corner else 1)])
                   for i in frame_particles if near[i, 0])[::-1]
     polygon = np.array([k for _, k in bottom + right + top + left], np.int64)
-    verts = reference[polygon]
-    edge = np.roll(verts, -1, axis=0) - verts
-    edge_normal = np.column_stack([edge[:, 1], -edge[:, 0]])  # L n, outward for CCW
-    lumped = 0.5 * (edge_normal + np.roll(edge_normal, 1, axis=0))
+    if area_normals == "polygon":
+        verts = reference[polygon]
+        edge = np.roll(verts, -1, axis=0) - verts
+        edge_normal = np.column_stack([edge[:, 1], -edge[:, 0]])  # L n, outward for CCW
+        lumped = [(int(k), 0.5 * (a + b)) for k, a, b in
+                  zip(polygon, edge_normal, np.roll(edge_normal, 1, axis=0))]
+    elif area_normals == "faces":
+        lumped = []
+        L0, L1 = H[:, 0], H[:, 1]
+        chains = [(bottom, L0, index[(corner, 1, 0)]), (right, L1, index[(corner, 1, 1)]),
+                  (top, -L0, index[(corner, 0, 1)]), (left, -L1, index[(corner, 0, 0)])]
+        for chain, direction, end in chains:
+            length = float(np.linalg.norm(direction))
+            outward = np.array([direction[1], -direction[0]]) / length
+            # face coordinate ξ ∈ [0, |L|] from the sorting key (a fraction along the face)
+            xi = np.array([(key if direction @ (L0 + L1) > 0 else 1.0 - key) for key, _ in chain]
+                          + [1.0]) * length
+            copies = [k for _, k in chain] + [end]
+            gaps = np.diff(xi)
+            weights = 0.5 * (np.concatenate([gaps, [0.0]]) + np.concatenate([[0.0], gaps]))
+            lumped += [(int(k), w * outward) for k, w in zip(copies, weights)]
+    else:
+        raise FrameError(f"area_normals: {area_normals!r} is not one of ['polygon', 'faces']")
 
     frame = np.flatnonzero(cut[copy_of])
     position_in_frame = {int(k): m for m, k in enumerate(frame)}
     area_normal = np.zeros((len(frame), 2))
-    for v, k in enumerate(polygon):
-        area_normal[position_in_frame[int(k)]] += lumped[v]
+    for k, a in lumped:
+        area_normal[position_in_frame[k]] += a
     volume = float(np.linalg.det(H))
     moment = reference[frame].T @ area_normal
     if not np.allclose(moment, volume * np.eye(2), rtol=0, atol=1e-9 * volume):

@@ -67,6 +67,8 @@ class PathResult:
     contacts: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
     unbalanced: list = field(default_factory=list)
+    sigma_contacts: list = field(default_factory=list)
+    constraint_violation: list = field(default_factory=list)
     status: str = "done"
     message: str = ""
     wall_s: float = 0.0
@@ -77,13 +79,18 @@ class PathResult:
             "gamma": [float(F[0][1]) for F in self.F],
             "F": self.F, "sigma": self.sigma, "P": self.P, "contacts": self.contacts,
             "iterations": self.iterations, "unbalanced": self.unbalanced,
+            "sigma_contacts": self.sigma_contacts,
+            "constraint_violation": self.constraint_violation,
             "status": self.status, "message": self.message, "wall_s": self.wall_s,
         }
 
 
 def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
-             on_step=None) -> PathResult:
+             on_step=None, frame=None) -> PathResult:
     """Relax ``state`` along ``path`` (path[0] must be ``state.F``).
+
+    ``frame``: the boundary frame of a framed aggregate (``params.boundary.bc``
+    D, P or S); None for the periodic cell.
 
     The first entry relaxes the initial state at path[0] (it is normally
     already in equilibrium).  Stops at the first failed increment and reports
@@ -93,7 +100,7 @@ def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
     out = PathResult()
     current = state
     for k, F in enumerate(path):
-        res: RelaxResult = relax(current, F, params)
+        res: RelaxResult = relax(current, F, params, frame=frame)
         if not res.converged:
             out.status = "failed"
             out.message = (f"increment {k} (F = {F.tolist()}) did not converge: "
@@ -107,6 +114,8 @@ def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
         out.contacts.append(res.n_contacts)
         out.iterations.append(res.iterations)
         out.unbalanced.append(res.unbalanced)
+        out.sigma_contacts.append(res.sigma_contacts.tolist())
+        out.constraint_violation.append(res.constraint_violation)
         if on_step is not None:
             on_step(k, res)
     out.wall_s = time.perf_counter() - t0

@@ -68,8 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pressure", type=_positive("--pressure"), default=100.0,
                    help="confining pressure of the generated packing (force/length)")
     g = shear.add_argument_group("model")
-    g.add_argument("--bc", choices=["periodic"], default="periodic",
-                   help="boundary constraint (periodic: deforming periodic cell h = F H)")
+    g.add_argument("--bc", choices=["periodic", "D", "P", "S"], default="periodic",
+                   help="boundary constraint: periodic = deforming periodic cell h = F H; on the "
+                        "boundary frame D = linear displacements, P = periodic, S = uniform traction")
+    g.add_argument("--eps-f", type=_positive("--eps-f"), default=100.0,
+                   help="frame penalty ε_f in units of k_n (D, P, S)")
     g.add_argument("--kn", type=_positive("--kn"), default=1.0e5)
     g.add_argument("--kt", type=_nonneg("--kt"), default=None, help="default kn/2")
     g.add_argument("--mu", type=_nonneg("--mu"), default=0.5)
@@ -95,7 +98,8 @@ def _rve_shear(args) -> int:
 
     from micro_worker.loading import PathFormatError, load_path_file, run_path, simple_shear_path
     from micro_worker.packing import PackingFormatError, generate_packing, load_packing_csv
-    from micro_worker.relax import LinearCoulomb, RelaxParams
+    from micro_worker.frame import BC_CODES, FrameError, build_frame
+    from micro_worker.relax import BoundaryParams, LinearCoulomb, RelaxParams
 
     if args.radius_min > args.radius_max:
         raise CliError(f"--radius-min ({args.radius_min}) must not exceed --radius-max ({args.radius_max})")
@@ -104,7 +108,8 @@ def _rve_shear(args) -> int:
     kt = args.kn / 2 if args.kt is None else args.kt
     try:
         params = RelaxParams(contact=LinearCoulomb(kn=args.kn, kt=kt, mu=args.mu),
-                             method=args.method, tol=args.tol, max_iter=args.max_iter)
+                             method=args.method, tol=args.tol, max_iter=args.max_iter,
+                             boundary=BoundaryParams(bc=args.bc, eps_f_factor=args.eps_f))
         path = load_path_file(args.path) if args.path else simple_shear_path(args.gamma, args.steps)
         if args.packing:
             state = load_packing_csv(args.packing)
@@ -120,10 +125,20 @@ def _rve_shear(args) -> int:
     except RuntimeError as exc:  # packing generation could not reach the target
         print(f"fe2dem: {exc}", file=sys.stderr)
         return 1
+    frame = None
+    if args.bc != "periodic":
+        try:
+            state, frame = build_frame(state)
+        except FrameError as exc:
+            print(f"fe2dem: {exc}", file=sys.stderr)
+            return 1
+        origin += (f"; frame: {len(frame.frame)} frame copies of {frame.n_copies}, "
+                   f"{int(frame.held(BC_CODES[args.bc]).sum())} held")
     if not args.quiet:
         print(f"packing: {origin}", file=sys.stderr)
-    result = run_path(state, path, params)
+    result = run_path(state, path, params, frame=frame)
     data = result.to_json()
+    data["bc"] = args.bc
     if args.json:
         args.json.write_text(json.dumps(data))
     if args.save_state and result.final_state is not None:
@@ -161,7 +176,7 @@ def _plot_shear(data, out: Path):
     ax.plot(gamma, -sigma[:, 0, 0], label=r"$-\sigma_{11}$", lw=0.8)
     ax.set_xlabel(r"$\gamma = F_{12}$")
     ax.set_ylabel("stress (force/length)")
-    ax.set_title("RVE simple shear (periodic cell)")
+    ax.set_title(f"RVE simple shear ({data.get('bc', 'periodic')})")
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()

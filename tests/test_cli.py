@@ -66,7 +66,8 @@ def test_path_file_and_packing_csv(tmp_path, packing64):
     (["--kn", "-5"], "--kn must be > 0"),
     (["--mu", "abc"], "--mu must be a number"),
     (["--method", "verlet"], "invalid choice"),
-    (["--bc", "D"], "invalid choice"),
+    (["--bc", "X"], "invalid choice"),
+    (["--bc", "D", "--eps-f", "0"], "--eps-f must be > 0"),
     (["--radius-min", "0.8", "--radius-max", "0.5"], "--radius-min"),
     (["--tol", "3"], "--tol"),
     (["--packing", "/nonexistent/p.csv"], "cannot read"),
@@ -93,3 +94,16 @@ def test_failed_relaxation_exits_nonzero_with_report(tmp_path):
     assert "max_iterations" in proc.stderr
     data = json.loads(out.read_text())
     assert data["status"] == "failed" and "max_iterations" in data["message"]
+
+
+@pytest.mark.parametrize("bc", ["D", "P"])
+def test_frame_constraints_from_the_command_line(tmp_path, bc):
+    out = tmp_path / f"{bc}.json"
+    proc = run(*SMALL, "--gamma", "0.002", "--steps", "4", "--bc", bc, "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["bc"] == bc and len(data["constraint_violation"]) == 5
+    assert all(0 < v < 1e-3 for v in data["constraint_violation"])
+    # the support-force stress equals the Love–Weber sum at equilibrium
+    np.testing.assert_allclose(np.array(data["sigma"]), np.array(data["sigma_contacts"]),
+                               atol=2e-3 * np.abs(np.array(data["sigma"])).max())

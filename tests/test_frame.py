@@ -1,0 +1,220 @@
+"""Boundary frame and the D / P / S constraints (Miehe & Dettmar)."""
+import numpy as np
+import pytest
+
+from micro_worker.constraints import (BC_D, BC_P, BC_S, apply_inverse_mass, mass_norm2,
+                                      mass_setup, support_forces)
+from micro_worker.frame import build_frame
+from micro_worker.homogenize import love_weber_stress
+from micro_worker.relax import (PENALTY_UNSTABLE, BoundaryParams, DampedParams, LinearCoulomb,
+                                RelaxParams, _frame_arrays, relax)
+from conftest import KN, KT, shear, triangular_lattice
+
+R = 1.0
+SPACING = 2 * R - 1e-3
+P0 = np.sqrt(3) * KN * 1e-3 / SPACING
+G_AFFINE = np.sqrt(3) / 4 * (KN + KT) - 0.75 * P0  # lattice shear modulus (periodic, exact)
+STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-8, stress_tol=1e-8,
+                    max_iter=300_000)
+
+
+@pytest.fixture(scope="module")
+def lattice():
+    state = relax(triangular_lattice(8, 8, R, SPACING, offset=(0.3, 0.2)), np.eye(2), STICK).state
+    framed, frame = build_frame(state)
+    return state, framed, frame
+
+
+@pytest.fixture(scope="module")
+def jammed(packing256):
+    framed, frame = build_frame(packing256)
+    return packing256, framed, frame
+
+
+def test_frame_geometry(jammed):
+    state, framed, frame = jammed
+    V = np.linalg.det(state.H)
+    X = frame.reference[frame.frame]
+    np.testing.assert_allclose(X.T @ frame.area_normal, V * np.eye(2), atol=1e-10 * V)
+    np.testing.assert_allclose(frame.area_normal.sum(axis=0), 0.0, atol=1e-10 * np.sqrt(V))
+    poly = frame.reference[frame.polygon]
+    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    assert area == pytest.approx(V, rel=1e-12)
+    # copies: one per interior particle, two per edge particle, four per corner particle
+    counts = np.bincount(frame.copy_of)
+    assert set(counts) <= {1, 2, 4} and (counts == 4).sum() >= 1
+    assert np.all(np.isin(frame.polygon, frame.frame))
+    # every copy of a particle sits one lattice vector from the others
+    for k, (i, off) in enumerate(zip(frame.copy_of, frame.offset)):
+        base = frame.reference[(frame.copy_of == i) & np.all(frame.offset == 0, axis=1)][0]
+        np.testing.assert_allclose(frame.reference[k] - base, state.H @ off, atol=1e-12)
+
+
+def test_face_area_normals(jammed):
+    """The alternative 'faces' normals are face-normal, and Σ X⊗A = |V| 1 holds too."""
+    state, _, _ = jammed
+    framed, frame = build_frame(state, area_normals="faces")
+    V = np.linalg.det(state.H)
+    np.testing.assert_allclose(frame.reference[frame.frame].T @ frame.area_normal, V * np.eye(2),
+                               atol=1e-10 * V)
+    # rectangular cell: every A_q is a sum of axis-aligned face normals
+    corner_like = np.all(np.abs(frame.area_normal) > 1e-12, axis=1)
+    assert corner_like.sum() <= 4 * 4  # only copies on two faces have two components
+    with pytest.raises(ValueError, match="area_normals"):
+        build_frame(state, area_normals="sphere")
+
+
+def test_framed_aggregate_carries_the_packings_contacts(jammed):
+    """Weights 1/k over the k realizations: the weighted contact sum is the periodic one."""
+    state, framed, frame = jammed
+    realizations = {}
+    for a, b in framed.contact_pairs:
+        key = tuple(sorted((frame.copy_of[a], frame.copy_of[b])))
+        realizations[key] = realizations.get(key, 0) + 1
+    periodic = {tuple(p) for p in state.contact_pairs.tolist()}
+    assert set(realizations) == periodic
+    assert max(realizations.values()) >= 2  # some contacts are shared by two pairs of copies
+    # weighted Love–Weber sum of the copies (plain branch vectors) = periodic stress
+    law = LinearCoulomb(kn=KN, kt=KT, mu=0.5)
+    pairs = framed.contact_pairs
+    d = framed.positions[pairs[:, 1]] - framed.positions[pairs[:, 0]]
+    rho = np.linalg.norm(d, axis=1)
+    fn = KN * (framed.radii[pairs[:, 0]] + framed.radii[pairs[:, 1]] - rho)
+    weights = np.array([1.0 / realizations[tuple(sorted((frame.copy_of[a], frame.copy_of[b])))]
+                        for a, b in pairs])
+    sigma = -np.einsum("c,ci,cj->ij", weights * fn / rho, d, d) / frame.volume
+    np.testing.assert_allclose(sigma, love_weber_stress(state, law), rtol=1e-12,
+                               atol=1e-12 * np.abs(sigma).max())
+
+
+def _relaxed(framed, frame, bc, eps, F=None, params=STICK):
+    p = params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps))
+    r0 = relax(framed, np.eye(2), p, frame=frame)
+    assert r0.converged, r0.flags
+    if F is None:
+        return r0, None
+    r1 = relax(r0.state, F, p, frame=frame)
+    assert r1.converged, r1.flags
+    return r0, r1
+
+
+@pytest.mark.parametrize("bc", ["D", "P", "S"])
+def test_support_stress_equals_love_weber(lattice, bc):
+    state, framed, frame = lattice
+    r0, r1 = _relaxed(framed, frame, bc, 100.0, shear(2e-4))
+    for r in (r0, r1):
+        np.testing.assert_allclose(r.sigma, r.sigma_contacts, atol=1e-5 * np.abs(r.sigma).max())
+        assert r.constraint_violation > 0
+
+
+def test_bounds_on_the_lattice(lattice):
+    """D >= P >= S; P and D approach the exact (affine) modulus as ε_f grows."""
+    state, framed, frame = lattice
+    gamma = 1e-4
+    moduli = {}
+    for bc in ("D", "P", "S"):
+        for eps in (100.0, 1000.0):
+            r0, r1 = _relaxed(framed, frame, bc, eps, shear(gamma))
+            moduli[bc, eps] = (r1.sigma[0, 1] - r0.sigma[0, 1]) / gamma
+    # penalty error shrinks ~1/ε for D and P
+    for bc in ("D", "P"):
+        assert abs(moduli[bc, 1000.0] / G_AFFINE - 1) < abs(moduli[bc, 100.0] / G_AFFINE - 1)
+        assert moduli[bc, 1000.0] == pytest.approx(G_AFFINE, rel=5e-4)
+    # S: a lower bound, with a boundary-layer deficit of order (frame / cell)
+    assert 0.95 * G_AFFINE < moduli["S", 1000.0] < 0.999 * G_AFFINE
+    assert moduli["D", 1000.0] >= moduli["P", 1000.0] * (1 - 2e-4) >= moduli["S", 1000.0]
+
+
+def test_frame_p_converges_to_the_periodic_cell(jammed):
+    state, framed, frame = jammed
+    gamma = 1e-4
+    params = STICK.with_(tol=1e-6, stress_tol=1e-6)
+    p0 = relax(state, np.eye(2), params)
+    p1 = relax(p0.state, shear(gamma), params)
+    g_periodic = (p1.sigma[0, 1] - p0.sigma[0, 1]) / gamma
+    errors = []
+    for eps in (10.0, 100.0, 1000.0):
+        r0, r1 = _relaxed(framed, frame, "P", eps, shear(gamma), params)
+        errors.append(abs((r1.sigma[0, 1] - r0.sigma[0, 1]) / gamma / g_periodic - 1))
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 2e-3
+    # and the D constraint is stiffer than the periodic cell
+    r0, r1 = _relaxed(framed, frame, "D", 1000.0, shear(gamma), params)
+    assert (r1.sigma[0, 1] - r0.sigma[0, 1]) / gamma > g_periodic
+
+
+@pytest.mark.parametrize("bc", ["D", "P", "S"])
+def test_stable_step_independent_of_penalty(lattice, bc):
+    state, framed, frame = lattice
+    params = STICK.with_(max_iter=10)  # the step is fixed before the first iteration
+    limits = [relax(framed, shear(1e-4), params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps)),
+                    frame=frame).dt_limit for eps in (10.0, 1e3, 1e6)]
+    np.testing.assert_allclose(limits, limits[0], rtol=1e-12)
+    periodic = relax(state, shear(1e-4), params).dt_limit
+    assert limits[0] == pytest.approx(periodic, rel=0.05)
+
+
+def test_penalty_beyond_the_step_is_flagged(lattice):
+    """Without the preconditioning mass, a penalty the explicit step cannot carry is refused."""
+    state, framed, frame = lattice
+    p = STICK.with_(method="damped", boundary=BoundaryParams(bc="D", eps_f_factor=100.0,
+                                                             mass_scaling=False))
+    res = relax(framed, np.eye(2), p, frame=frame)
+    assert res.status & PENALTY_UNSTABLE and np.all(np.isnan(res.sigma))
+    ok = p.with_(boundary=BoundaryParams(bc="D", eps_f_factor=0.1, mass_scaling=False))
+    assert relax(framed, np.eye(2), ok, frame=frame).converged
+
+
+@pytest.mark.parametrize("bc", [BC_D, BC_P, BC_S])
+def test_inverse_mass_against_dense_matrix(lattice, bc):
+    """acc = M⁻¹ f with M = I + K_pen / c, K_pen from central differences of the support forces."""
+    state, framed, frame = lattice
+    name = {BC_D: "D", BC_P: "P", BC_S: "S"}[bc]
+    params = STICK.with_(boundary=BoundaryParams(bc=name, eps_f_factor=50.0))
+    (frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
+     free, copy_of, offset, start, members) = _frame_arrays(frame, params, framed)
+    n = framed.n_particles
+    x0 = np.ascontiguousarray(framed.positions)
+    theta0 = np.array(framed.rotations)
+    radii = np.asarray(framed.radii)
+
+    def generalized_support(q):
+        q = q.reshape(n, 3)
+        force = np.zeros((n, 2))
+        torque = np.zeros(n)
+        support = np.zeros((n, 2))
+        support_forces(bc, x0 + q[:, :2], theta0 + q[:, 2] / radii, np.eye(2), frame.volume,
+                       frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump, pin, pin_X,
+                       eps_f, eps_c, force, torque, support)
+        return np.column_stack([force, torque / radii]).ravel()
+
+    h = 1e-2  # the support forces are linear in q: any step is exact but for round-off
+    K = np.empty((3 * n, 3 * n))
+    e = np.zeros(3 * n)
+    for b in range(3 * n):
+        e[b] = h
+        fp = generalized_support(e)
+        e[b] = -h
+        fm = generalized_support(e)
+        e[b] = 0.0
+        K[:, b] = -(fp - fm) / (2 * h)
+    c = 3.7e5
+    M = np.eye(3 * n) + K / c
+    dofs = np.flatnonzero(np.repeat(free, 3))
+    arrays = mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c,
+                        copy_of, True)
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(n, 3))
+    f[~free] = 0.0
+    acc = np.zeros((n, 2))
+    acc_r = np.zeros(n)
+    apply_inverse_mass(bc, free, np.ascontiguousarray(f[:, :2]), f[:, 2].copy(), frame_idx,
+                       area_normal, *arrays, acc, acc_r)
+    got = np.column_stack([acc, acc_r]).ravel()[dofs]
+    Mf = M[np.ix_(dofs, dofs)]
+    np.testing.assert_allclose(Mf @ got, f.ravel()[dofs], atol=1e-8 * np.abs(f).max())
+    v = rng.normal(size=(n, 3))
+    v[~free] = 0.0
+    vmv = mass_norm2(bc, free, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), frame_idx,
+                     area_normal, ties, arrays[0], arrays[1], eps_f, eps_c, radii, c, True)
+    assert vmv == pytest.approx(v.ravel()[dofs] @ Mf @ v.ravel()[dofs], rel=1e-8)
