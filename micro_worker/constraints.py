@@ -21,8 +21,13 @@ BC_S = 3
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, area_normal,
-                   ties, tie_jump, pin, pin_X, eps_f, eps_c, force, torque, support):
+                   ties, tie_jump, pin, pin_X, eps_f, eps_c, preload_force, preload_couple,
+                   force, torque, support):
     """Add the applied support forces/couples of constraint ``bc`` to ``force``/``torque``.
+
+    ``preload_force``/``preload_couple`` (n, 2)/(n,): S only — the boundary forces of
+    the periodic equilibrium, so that S prescribes uniform *increments* of traction
+    from the packing's state (zero arrays: the total form of the seed).
 
     ``support`` (n, 2) receives the support forces alone (for σ = Σ f_q ⊗ x_q / |v|).
     Returns the constraint violation: D max |x_q − F X_q|, P max |[[x]] − F[[X]]|
@@ -69,6 +74,9 @@ def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, are
                 q = frame_idx[m]
                 support[q, 0] -= eps_f * (g00 * area_normal[m, 0] + g01 * area_normal[m, 1])
                 support[q, 1] -= eps_f * (g10 * area_normal[m, 0] + g11 * area_normal[m, 1])
+                support[q, 0] += preload_force[q, 0]
+                support[q, 1] += preload_force[q, 1]
+                torque[q] += preload_couple[q]
             violation = math.sqrt(g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11) / volume
         # pin against rigid translation (its force vanishes at equilibrium)
         ex = x[pin, 0] - (F[0, 0] * pin_X[0] + F[0, 1] * pin_X[1])

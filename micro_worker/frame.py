@@ -95,10 +95,24 @@ class Frame:
     polygon: np.ndarray
     volume: float
     H: np.ndarray
+    reference_state: RVEState | None = None
 
     @property
     def n_copies(self) -> int:
         return self.copy_of.shape[0]
+
+    def preload(self, contact) -> tuple[np.ndarray, np.ndarray]:
+        """Boundary forces and couples of the periodic equilibrium, per copy.
+
+        The reference state of the copies is the packing's equilibrium; each copy
+        misses the contacts realized by its other copies, and these support forces
+        f_q⁰ = −Σ (weighted contact forces on q) and couples restore its balance.
+        """
+        key = (contact.code, tuple(contact.array()))
+        cache = self.__dict__.setdefault("_preload_cache", {})
+        if key not in cache:
+            cache[key] = _reference_support(self, contact)
+        return cache[key]
 
     def held(self, bc: int) -> np.ndarray:
         """Copies without degrees of freedom under constraint ``bc``."""
@@ -236,7 +250,31 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
                       radii=radii[copy_of], masses=np.asarray(state.masses)[copy_of],
                       inertias=np.asarray(state.inertias)[copy_of], H=H, F=np.eye(2),
                       **history)
+    object.__setattr__(frame_obj, "reference_state", framed)
     return framed, frame_obj
+
+
+def _reference_support(frame: Frame, contact):
+    """−(weighted net contact force, couple) on every copy in the reference state."""
+    from .constraints import pair_weights
+    from .contact import contact_forces
+
+    state = frame.reference_state
+    n = state.n_particles
+    pairs = state.contact_pairs
+    pi = np.ascontiguousarray(pairs[:, 0])
+    pj = np.ascontiguousarray(pairs[:, 1])
+    start, members = frame.copy_table()
+    weight = np.ones(len(pi))
+    pair_weights(pi, pj, frame.copy_of, np.ascontiguousarray(frame.offset), start, members, weight)
+    force = np.zeros((n, 2))
+    torque = np.zeros(n)
+    theta = np.array(state.rotations)
+    contact_forces(np.ascontiguousarray(state.positions), theta, theta, np.asarray(state.radii),
+                   pi, pj, np.zeros((len(pi), 2)), np.array(state.contact_spring),
+                   np.array(state.contact_normal), np.ones(len(pi), np.bool_), contact.code,
+                   contact.array(), force, torque, np.zeros((2, 2)), weight)
+    return -force, -torque
 
 
 def _realized_history(state, copy_of, offset, s):

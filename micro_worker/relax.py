@@ -149,14 +149,19 @@ class BoundaryParams:
         boundary frame (micro_worker.frame).
     eps_f_factor : ε_f = eps_f_factor · k_n (constraint error ~ f/ε_f).
     eps_c_factor : ε_c = eps_c_factor · ε_f · r̄² (couples).
-    mass_scaling : scale the fictitious masses of frame copies so that the stable
+    mass_scaling : precondition with the mass M = I + K_pen / c so that the stable
         step does not depend on ε_f.
+    s_preload : S prescribes uniform *increments* of traction on top of the boundary
+        forces of the packing's periodic equilibrium (D, P and S then start from the
+        same equilibrium state).  False: the total form Σ x⊗A = |V|F alone, under
+        which a jammed frictional packing's boundary layer loses its pre-stress.
     """
 
     bc: str = "periodic"
     eps_f_factor: float = 100.0
     eps_c_factor: float = 1.0
     mass_scaling: bool = True
+    s_preload: bool = True
 
     def __post_init__(self):
         if self.bc not in BC_NAMES:
@@ -305,7 +310,8 @@ def _build(x, radii, h, skin, bc, copy_of, offset, copy_start, copy_members):
 def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hist_normal,
                   law, law_params, method, ctrl, ictrl,
                   bc, F, volume, frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump,
-                  pin, pin_X, eps_f, eps_c, free, copy_of, offset, copy_start, copy_members):
+                  pin, pin_X, eps_f, eps_c, preload_force, preload_couple, free, copy_of, offset,
+                  copy_start, copy_members):
     """Relaxation loop; x, theta are modified in place.
 
     ctrl  = [tol, stress_tol, overlap_limit, skin, diverge_factor, dt_max, dt_start,
@@ -425,7 +431,7 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
         if bc != BC_PERIODIC:
             violation = support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta,
                                        area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
-                                       force, torque, support)
+                                       preload_force, preload_couple, force, torque, support)
         # one pass: residual, FIRE's power P = f·v, |f|², |v|² (generalized coordinates)
         res = 0.0
         power = 0.0
@@ -668,7 +674,7 @@ def _frame_arrays(frame, params, state):
             ints = np.zeros(0, np.int64)
             _NO_FRAME = (n, (ints, np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
                              np.zeros((0, 2), np.int64), np.zeros((0, 2)), 0, np.zeros(2), 0.0, 0.0,
-                             np.ones(n, np.bool_), np.arange(n, dtype=np.int64),
+                             np.zeros((n, 2)), np.zeros(n), np.ones(n, np.bool_), np.arange(n, dtype=np.int64),
                              np.zeros((n, 2), np.int64), np.arange(n + 1, dtype=np.int64),
                              np.arange(n, dtype=np.int64)))
         return _NO_FRAME[1]
@@ -684,7 +690,16 @@ def _frame_arrays(frame, params, state):
             np.ascontiguousarray(frame.area_normal), np.ascontiguousarray(frame.ties),
             np.ascontiguousarray(tie_jump), int(frame.pin),
             np.ascontiguousarray(frame.reference[frame.pin]), float(eps_f), float(eps_c),
+            *_preload(frame, params, n),
             ~frame.held(BC_NAMES.index(params.boundary.bc)), frame.copy_of, np.ascontiguousarray(frame.offset), start, members)
+
+
+def _preload(frame, params, n):
+    """S: the periodic equilibrium's boundary forces (incremental S), or zeros (total S)."""
+    if params.boundary.bc == "S" and params.boundary.s_preload:
+        force, couple = frame.preload(params.contact)
+        return np.ascontiguousarray(force), np.ascontiguousarray(couple)
+    return np.zeros((n, 2)), np.zeros(n)
 
 
 def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None) -> RelaxResult:

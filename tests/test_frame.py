@@ -172,7 +172,7 @@ def test_inverse_mass_against_dense_matrix(lattice, bc):
     name = {BC_D: "D", BC_P: "P", BC_S: "S"}[bc]
     params = STICK.with_(boundary=BoundaryParams(bc=name, eps_f_factor=50.0))
     (frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
-     free, copy_of, offset, start, members) = _frame_arrays(frame, params, framed)
+     _, _, free, copy_of, offset, start, members) = _frame_arrays(frame, params, framed)
     n = framed.n_particles
     x0 = np.ascontiguousarray(framed.positions)
     theta0 = np.array(framed.rotations)
@@ -185,7 +185,7 @@ def test_inverse_mass_against_dense_matrix(lattice, bc):
         support = np.zeros((n, 2))
         support_forces(bc, x0 + q[:, :2], theta0 + q[:, 2] / radii, np.eye(2), frame.volume,
                        frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump, pin, pin_X,
-                       eps_f, eps_c, force, torque, support)
+                       eps_f, eps_c, np.zeros((n, 2)), np.zeros(n), force, torque, support)
         return np.column_stack([force, torque / radii]).ravel()
 
     h = 1e-2  # the support forces are linear in q: any step is exact but for round-off
