@@ -15,10 +15,11 @@ Construction (from a periodic packing at F = I)
   side by side on an edge touch twice, once by their "−" and once by their
   "+" copies): the framed aggregate carries exactly the packing's contacts
   and no copy is left loose.
-* Load-free frame copies are *held*: copies of rattlers and of particles with
-  fewer than two contacts (removed iteratively), and, under S, copies that
-  themselves realize fewer than two contacts (under D and P the penalty and
-  the ties keep them in place).  They follow x = F X, θ = Θ, have no
+* Under S, load-free frame copies are *held*: copies of rattlers and of
+  particles with fewer than two contacts (removed iteratively), and copies that
+  themselves realize fewer than two contacts.  (Under D the penalty holds every
+  frame copy; under P the ties keep a particle's copies together, and holding a
+  one-contact particle would make P stiffer than the periodic cell.)  They follow x = F X, θ = Θ, have no
   degree of freedom and are moved by no penalty; their reaction counts as a
   support force.  Left free they slide without resistance and absorb the S
   constraint at no cost (zero S stiffness in a linear model of a jammed
@@ -35,7 +36,7 @@ Constraints (penalties; applied support forces f_q, couples m_q)
 ----------------------------------------------------------------
 (D) Π_D = Π + ε_f/2 Σ_q |x_q − F X_q|² + ε_c/2 Σ_q (θ_q − Θ_q)²  on all frame copies.
 (P) Π_P = Π + ε_f/2 Σ_ties |[[x]] − F [[X]]|² + ε_c/2 Σ_ties [[θ]]², ties between the
-    free copies of one frame particle; a corner copy is pinned against translation.
+    copies of one frame particle; a corner copy is pinned against translation.
 (S) Π_S = Π + ε_f/2 |Σ_q x_q ⊗ A_q − |V| F|²,  f_q = −ε_f [Σ_p (A_p·A_q) x_p − |V| F A_q],
     rotations free; the corner copy is pinned.
 Macro stress σ = 1/(2|v|) Σ_q (f_q ⊗ x_q + x_q ⊗ f_q) over the support forces
@@ -70,9 +71,8 @@ class Frame:
     offset : (nc, 2) int      lattice offset: X_copy = H (s + offset) with s ∈ [0, 1)²
     reference : (nc, 2)       reference centres X of the copies
     reference_rotation : (nc,) Θ
-    slaved : (nc,) bool       copies held at x = F X, θ = Θ (load-free frame particles)
-    loose : (nc,) bool        further copies that realize fewer than two contacts: held too
-                              under S (ties of P and the D penalty keep them otherwise)
+    slaved : (nc,) bool       copies of load-free frame particles: held at x = F X, θ = Θ under S
+    loose : (nc,) bool        further copies that realize fewer than two contacts: held under S
     frame : (M,) int          constrained copies (all copies of load-bearing frame particles)
     area_normal : (M, 2)      A_q of each frame copy (zero if not a polygon vertex)
     ties : (K, 2) int         (canonical copy, other copy) of one frame particle (P)
@@ -115,8 +115,12 @@ class Frame:
         return cache[key]
 
     def held(self, bc: int) -> np.ndarray:
-        """Copies without degrees of freedom under constraint ``bc``."""
-        return self.slaved | self.loose if bc == BC_S else self.slaved
+        """Copies without degrees of freedom under constraint ``bc`` (only S holds any:
+        under D the penalty holds every frame copy, under P the ties keep a load-free
+        particle's copies together and it behaves as in the periodic cell)."""
+        if bc == BC_S:
+            return self.slaved | self.loose
+        return np.zeros_like(self.slaved)
 
     def copy_table(self):
         """CSR table of the copies of each particle: (start (n+1,), members (nc,))."""
@@ -234,12 +238,14 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
         if history else np.zeros(len(copy_of), np.int64)
     slaved = cut[copy_of] & load_free[copy_of]
     loose = cut[copy_of] & ~slaved & (realized < 2)
-    free_copies = {}
-    for k in np.flatnonzero(cut[copy_of] & ~slaved):
-        free_copies.setdefault(int(copy_of[k]), []).append(int(k))
-    ties = [(members[0], other) for members in free_copies.values() for other in members[1:]]
+    copies_of = {}
+    for k in np.flatnonzero(cut[copy_of]):
+        copies_of.setdefault(int(copy_of[k]), []).append(int(k))
+    ties = [(members[0], other) for members in copies_of.values() for other in members[1:]]
     ties = np.array(ties, np.int64).reshape(-1, 2)
-    pin_candidates = free_copies.get(corner) or [m for ms in free_copies.values() for m in ms]
+    bearing_copies = [k for k in copies_of.get(corner, []) if not (slaved[k] or loose[k])]
+    pin_candidates = bearing_copies or [k for ks in copies_of.values() for k in ks
+                                        if not (slaved[k] or loose[k])]
     if not pin_candidates:
         raise FrameError("build_frame: no load-bearing frame copy to pin")
     frame_obj = Frame(copy_of=copy_of, offset=offsets, reference=reference,

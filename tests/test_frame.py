@@ -218,3 +218,38 @@ def test_inverse_mass_against_dense_matrix(lattice, bc):
     vmv = mass_norm2(bc, free, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), frame_idx,
                      area_normal, ties, arrays[0], arrays[1], eps_f, eps_c, radii, c, True)
     assert vmv == pytest.approx(v.ravel()[dofs] @ Mf @ v.ravel()[dofs], rel=1e-8)
+
+
+@pytest.mark.parametrize("bc", ["D", "P", "S"])
+def test_all_constraints_start_from_the_periodic_equilibrium(jammed, bc):
+    state, framed, frame = jammed
+    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
+    periodic = relax(state, np.eye(2), params)
+    r0 = relax(framed, np.eye(2), params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=1000.0)),
+               frame=frame)
+    assert r0.converged
+    np.testing.assert_allclose(r0.sigma, periodic.sigma, atol=5e-3 * np.abs(periodic.sigma).max())
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_bound_ordering_frictional_disks(seed):
+    """D >= P >= S: small-strain stiffness, and the stress on average over a curve."""
+    from micro_worker.loading import run_path, simple_shear_path
+    from micro_worker.packing import generate_packing
+    state, _ = generate_packing(64, 0.5, 0.7, pressure=100.0, seed=seed, kn=KN)
+    framed, frame = build_frame(state)
+    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), max_iter=300_000)
+    path = simple_shear_path(4e-3, 10)
+    curves = {}
+    for bc in ("D", "P", "S"):
+        res = run_path(framed, path, params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=100.0)),
+                       frame=frame)
+        assert res.status == "done", res.message
+        curves[bc] = np.array(res.sigma)[:, 0, 1]
+    periodic = np.array(run_path(state, path, params).sigma)[:, 0, 1]
+    stiffness = {bc: c[1] - c[0] for bc, c in curves.items()}
+    assert stiffness["D"] >= stiffness["P"] >= stiffness["S"]
+    mean = {bc: np.mean(c[1:] - c[0]) for bc, c in curves.items()}
+    assert mean["D"] > mean["P"] > mean["S"]
+    # P on the frame is the periodic cell within the penalty error (and friction's path sensitivity)
+    assert np.max(np.abs(curves["P"] - periodic)) < 0.05 * np.max(np.abs(periodic))
