@@ -251,6 +251,7 @@ class RelaxResult:
     sigma_contacts : symmetric Love–Weber contact stress (= sigma in the periodic cell).
     constraint_violation : D max |x_q − F X_q|, P max |[[x]] − F[[X]]|,
         S |Σ x⊗A − |V|F| / |V| (0 in the periodic cell).
+    A : (2, 2, 2, 2) tangent ∂P_iJ/∂F_kL when requested, else None.
     wall_s : wall time of the call.
     """
 
@@ -268,6 +269,7 @@ class RelaxResult:
     sigma_contacts: np.ndarray
     constraint_violation: float
     wall_s: float
+    A: np.ndarray | None = None
 
     @property
     def converged(self) -> bool:
@@ -702,7 +704,8 @@ def _preload(frame, params, n):
     return np.zeros((n, 2)), np.zeros(n)
 
 
-def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None) -> RelaxResult:
+def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
+          tangent: str | None = None) -> RelaxResult:
     """Relax ``state`` to static equilibrium under the deformation gradient ``F_new``.
 
     A pure function: ``state`` is not modified; the returned state carries the
@@ -715,6 +718,10 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None)
     penalty constraint on its boundary frame; σ is then the support-force stress
     σ = 1/(2|v|) Σ_q (f_q ⊗ x_q + x_q ⊗ f_q) and ``sigma_contacts`` the
     (weighted) Love–Weber sum, equal to it at equilibrium.
+
+    ``tangent`` = "condensed" (static condensation, periodic cell) or "fd" (central
+    differences of relaxations, any constraint) also returns A = ∂P/∂F in
+    ``RelaxResult.A`` (see :mod:`micro_worker.tangent`).
     """
     t0 = time.perf_counter()
     params = params or RelaxParams()
@@ -724,7 +731,12 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None)
     J = float(np.linalg.det(F_new))
     if J <= 0.0:
         raise ValueError(f"F_new: det(F) = {J:g} must be > 0")
+    if tangent not in (None, "fd", "condensed"):
+        raise ValueError(f"tangent: {tangent!r} is not one of [None, 'fd', 'condensed']")
     bc = BC_NAMES.index(params.boundary.bc)
+    if tangent == "condensed" and frame is not None:
+        raise ValueError("tangent='condensed' is implemented for the periodic cell only; "
+                         "use tangent='fd' with a frame")
     if (frame is None) != (bc == 0):
         raise ValueError(f"boundary.bc = {params.boundary.bc!r} needs "
                          + ("no frame" if frame is None else "a frame (micro_worker.frame.build_frame)"))
@@ -770,9 +782,14 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None)
         sigma = np.full((2, 2), np.nan)
         P = np.full((2, 2), np.nan)
         sigma_contacts = np.full((2, 2), np.nan)
+    A = None
+    if tangent is not None and status == OK:
+        from .tangent import condensed_tangent, fd_tangent
+        A = (condensed_tangent(new_state, params)[0] if tangent == "condensed"
+             else fd_tangent(new_state, params, frame=frame))
     return RelaxResult(state=new_state, sigma=sigma, P=P, status=int(status),
                        iterations=int(iterations), unbalanced=float(unbalanced),
                        n_contacts=int(n_contacts), max_overlap=float(max_overlap),
                        sigma_skew=skew, dt_limit=float(dt_limit), time_step=params.time_step(),
                        sigma_contacts=sigma_contacts, constraint_violation=float(violation),
-                       wall_s=time.perf_counter() - t0)
+                       wall_s=time.perf_counter() - t0, A=A)
