@@ -51,6 +51,58 @@ def _count(name, low):
     return parse
 
 
+def _add_rve_options(cmd, shear: bool):
+    g = cmd.add_argument_group("packing")
+    if shear:
+        g.add_argument("--packing", type=Path, help="CSV packing (x,y,radius); overrides generation")
+    g.add_argument("--particles", type=_count("--particles", 2), default=256)
+    g.add_argument("--shape", choices=["disk"], default="disk",
+                   help="particle shape (ellipses: not yet available)")
+    g.add_argument("--radius-min", type=_positive("--radius-min"), default=0.5)
+    g.add_argument("--radius-max", type=_positive("--radius-max"), default=0.7)
+    g.add_argument("--distribution", choices=["bidisperse", "uniform"], default="bidisperse")
+    g.add_argument("--seed", type=_count("--seed", 0), default=0)
+    g.add_argument("--pressure", type=_positive("--pressure"), default=100.0,
+                   help="confining pressure of the generated packing (force/length)")
+    g = cmd.add_argument_group("model")
+    if shear:
+        g.add_argument("--bc", choices=["periodic", "D", "P", "S"], default="periodic",
+                       help="boundary constraint: periodic = deforming periodic cell h = F H; on "
+                            "the boundary frame D = linear displacements, P = periodic, "
+                            "S = uniform traction")
+        g.add_argument("--eps-f", type=_positive("--eps-f"), default=100.0,
+                       help="frame penalty ε_f in units of k_n (D, P, S)")
+    else:
+        g.add_argument("--eps-f", type=_positive("--eps-f"), default=100.0,
+                       help="frame penalty ε_f in units of k_n for the main curves")
+        g.add_argument("--eps-study", default="10,1000",
+                       help="further ε_f/k_n values (comma-separated, '' for none) whose curves "
+                            "show the penalty's effect")
+    g.add_argument("--kn", type=_positive("--kn"), default=1.0e5)
+    g.add_argument("--kt", type=_nonneg("--kt"), default=None, help="default kn/2")
+    g.add_argument("--mu", type=_nonneg("--mu"), default=0.5)
+    g = cmd.add_argument_group("loading")
+    g.add_argument("--gamma", type=float, default=0.1)
+    g.add_argument("--steps", type=_count("--steps", 1), default=500)
+    if shear:
+        g.add_argument("--path", type=Path,
+                       help="file of F's (F11 F12 F21 F22 per line) instead of shear")
+    g = cmd.add_argument_group("relaxation")
+    g.add_argument("--method", choices=["fire", "damped"], default="fire")
+    g.add_argument("--tol", type=_positive("--tol"), default=1e-4,
+                   help="unbalanced-force ratio to reach")
+    g.add_argument("--max-iter", type=_count("--max-iter", 1), default=100_000)
+    g = cmd.add_argument_group("output")
+    if shear:
+        g.add_argument("--json", type=Path, help="write the response as JSON")
+        g.add_argument("--plot", type=Path, help="write a stress-strain plot (PNG)")
+        g.add_argument("--save-state", type=Path, help="write the final RVE state (HDF5)")
+    else:
+        g.add_argument("--out", type=Path, required=True,
+                       help="folder for bounds.json and bounds.png")
+    g.add_argument("--quiet", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fe2dem", description="Two-scale FE x DEM for granular media")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -58,48 +110,19 @@ def build_parser() -> argparse.ArgumentParser:
     rve_sub = rve.add_subparsers(dest="rve_command", required=True)
     shear = rve_sub.add_parser("shear", help="quasi-static simple shear F = [[1, γ], [0, 1]]",
                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    g = shear.add_argument_group("packing")
-    g.add_argument("--packing", type=Path, help="CSV packing (x,y,radius); overrides generation")
-    g.add_argument("--particles", type=_count("--particles", 2), default=256)
-    g.add_argument("--radius-min", type=_positive("--radius-min"), default=0.5)
-    g.add_argument("--radius-max", type=_positive("--radius-max"), default=0.7)
-    g.add_argument("--distribution", choices=["bidisperse", "uniform"], default="bidisperse")
-    g.add_argument("--seed", type=_count("--seed", 0), default=0)
-    g.add_argument("--pressure", type=_positive("--pressure"), default=100.0,
-                   help="confining pressure of the generated packing (force/length)")
-    g = shear.add_argument_group("model")
-    g.add_argument("--bc", choices=["periodic", "D", "P", "S"], default="periodic",
-                   help="boundary constraint: periodic = deforming periodic cell h = F H; on the "
-                        "boundary frame D = linear displacements, P = periodic, S = uniform traction")
-    g.add_argument("--eps-f", type=_positive("--eps-f"), default=100.0,
-                   help="frame penalty ε_f in units of k_n (D, P, S)")
-    g.add_argument("--kn", type=_positive("--kn"), default=1.0e5)
-    g.add_argument("--kt", type=_nonneg("--kt"), default=None, help="default kn/2")
-    g.add_argument("--mu", type=_nonneg("--mu"), default=0.5)
-    g = shear.add_argument_group("loading")
-    g.add_argument("--gamma", type=float, default=0.1)
-    g.add_argument("--steps", type=_count("--steps", 1), default=500)
-    g.add_argument("--path", type=Path, help="file of F's (F11 F12 F21 F22 per line) instead of shear")
-    g = shear.add_argument_group("relaxation")
-    g.add_argument("--method", choices=["fire", "damped"], default="fire")
-    g.add_argument("--tol", type=_positive("--tol"), default=1e-4,
-                   help="unbalanced-force ratio to reach")
-    g.add_argument("--max-iter", type=_count("--max-iter", 1), default=100_000)
-    g = shear.add_argument_group("output")
-    g.add_argument("--json", type=Path, help="write the response as JSON")
-    g.add_argument("--plot", type=Path, help="write a stress-strain plot (PNG)")
-    g.add_argument("--save-state", type=Path, help="write the final RVE state (HDF5)")
-    g.add_argument("--quiet", action="store_true")
+    _add_rve_options(shear, shear=True)
+    bounds = rve_sub.add_parser(
+        "bounds", help="simple shear of one packing under D, P, S and the periodic cell",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _add_rve_options(bounds, shear=False)
     return parser
 
 
-def _rve_shear(args) -> int:
-    import numpy as np
-
-    from micro_worker.loading import PathFormatError, load_path_file, run_path, simple_shear_path
+def _setup(args):
+    """Contact parameters, load path and the packing of an rve command (CliError on bad input)."""
+    from micro_worker.loading import PathFormatError, load_path_file, simple_shear_path
     from micro_worker.packing import PackingFormatError, generate_packing, load_packing_csv
-    from micro_worker.frame import BC_CODES, FrameError, build_frame
-    from micro_worker.relax import BoundaryParams, LinearCoulomb, RelaxParams
+    from micro_worker.relax import LinearCoulomb, RelaxParams
 
     if args.radius_min > args.radius_max:
         raise CliError(f"--radius-min ({args.radius_min}) must not exceed --radius-max ({args.radius_max})")
@@ -108,10 +131,10 @@ def _rve_shear(args) -> int:
     kt = args.kn / 2 if args.kt is None else args.kt
     try:
         params = RelaxParams(contact=LinearCoulomb(kn=args.kn, kt=kt, mu=args.mu),
-                             method=args.method, tol=args.tol, max_iter=args.max_iter,
-                             boundary=BoundaryParams(bc=args.bc, eps_f_factor=args.eps_f))
-        path = load_path_file(args.path) if args.path else simple_shear_path(args.gamma, args.steps)
-        if args.packing:
+                             method=args.method, tol=args.tol, max_iter=args.max_iter)
+        path_file = getattr(args, "path", None)
+        path = load_path_file(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
+        if getattr(args, "packing", None):
             state = load_packing_csv(args.packing)
             origin = str(args.packing)
         else:
@@ -122,23 +145,54 @@ def _rve_shear(args) -> int:
                       f"Z={report.coordination:.3f} rattlers={report.rattlers} p={report.pressure:.4g}")
     except (PackingFormatError, PathFormatError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    return params, path, state, origin
+
+
+def _run_constraint(state, path, params, bc, eps_f, quiet):
+    """Run ``path`` under constraint ``bc``; returns (rve-shear JSON dict, PathResult)."""
+    from micro_worker.frame import BC_CODES, build_frame
+    from micro_worker.loading import run_path
+    from micro_worker.relax import BoundaryParams
+
+    params = params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps_f))
+    frame = None
+    if bc != "periodic":
+        state, frame = build_frame(state)
+        if not quiet:
+            print(f"{bc}: frame of {len(frame.frame)} copies ({frame.n_copies} in all, "
+                  f"{int(frame.held(BC_CODES[bc]).sum())} held), eps_f = {eps_f:g} k_n",
+                  file=sys.stderr)
+    result = run_path(state, path, params, frame=frame)
+    data = result.to_json()
+    data["bc"] = bc
+    data["eps_f"] = eps_f if bc != "periodic" else None
+    return data, result
+
+
+def _summary(data) -> str:
+    import numpy as np
+    its = np.array(data["iterations"][1:]) if len(data["iterations"]) > 1 else np.zeros(1)
+    last = data["sigma"][-1] if data["sigma"] else [[math.nan] * 2] * 2
+    return (f"{data['status']}: {len(data['sigma']) - 1} increments, final gamma "
+            f"{data['gamma'][-1] if data['gamma'] else 0:.4g}, sigma12 {last[0][1]:.6g}, "
+            f"sigma22 {last[1][1]:.6g}, mean iterations {its.mean():.1f}, wall {data['wall_s']:.2f} s")
+
+
+def _rve_shear(args) -> int:
+    from micro_worker.frame import FrameError
+
+    try:
+        params, path, state, origin = _setup(args)
     except RuntimeError as exc:  # packing generation could not reach the target
         print(f"fe2dem: {exc}", file=sys.stderr)
         return 1
-    frame = None
-    if args.bc != "periodic":
-        try:
-            state, frame = build_frame(state)
-        except FrameError as exc:
-            print(f"fe2dem: {exc}", file=sys.stderr)
-            return 1
-        origin += (f"; frame: {len(frame.frame)} frame copies of {frame.n_copies}, "
-                   f"{int(frame.held(BC_CODES[args.bc]).sum())} held")
     if not args.quiet:
         print(f"packing: {origin}", file=sys.stderr)
-    result = run_path(state, path, params, frame=frame)
-    data = result.to_json()
-    data["bc"] = args.bc
+    try:
+        data, result = _run_constraint(state, path, params, args.bc, args.eps_f, args.quiet)
+    except FrameError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
     if args.json:
         args.json.write_text(json.dumps(data))
     if args.save_state and result.final_state is not None:
@@ -149,16 +203,91 @@ def _rve_shear(args) -> int:
             save_state(fh.create_group("rve"), result.final_state)
     if args.plot and result.sigma:
         _plot_shear(data, args.plot)
-    its = np.array(data["iterations"][1:]) if len(data["iterations"]) > 1 else np.zeros(1)
     if not args.quiet:
-        last = data["sigma"][-1] if data["sigma"] else [[math.nan] * 2] * 2
-        print(f"{data['status']}: {len(data['sigma']) - 1} increments, final gamma "
-              f"{data['gamma'][-1] if data['gamma'] else 0:.4g}, sigma12 {last[0][1]:.6g}, "
-              f"sigma22 {last[1][1]:.6g}, mean iterations {its.mean():.1f}, wall {data['wall_s']:.2f} s")
+        print(_summary(data))
     if result.status != "done":
         print(f"fe2dem: relaxation failed: {result.message}", file=sys.stderr)
         return 1
     return 0
+
+
+def _rve_bounds(args) -> int:
+    from micro_worker.frame import FrameError
+
+    try:
+        study = [float(v) for v in args.eps_study.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"--eps-study must be comma-separated numbers, got {args.eps_study!r}") from None
+    if any(not (v > 0 and math.isfinite(v)) for v in study):
+        raise CliError(f"--eps-study values must be > 0, got {args.eps_study!r}")
+    try:
+        params, path, state, origin = _setup(args)
+    except RuntimeError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"packing: {origin}", file=sys.stderr)
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    failed = []
+    try:
+        for bc in ("periodic", "D", "P", "S"):
+            runs[bc], _ = _run_constraint(state, path, params, bc, args.eps_f, args.quiet)
+            if not args.quiet:
+                print(f"{bc}: {_summary(runs[bc])}", file=sys.stderr)
+        for eps in study:
+            for bc in ("D", "P", "S"):
+                key = f"{bc}@eps_f={eps:g}"
+                runs[key], _ = _run_constraint(state, path, params, bc, eps, True)
+    except FrameError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    failed = [k for k, d in runs.items() if d["status"] != "done"]
+    (args.out / "bounds.json").write_text(json.dumps(runs))
+    _plot_bounds(runs, args.out / "bounds.png", origin)
+    if not args.quiet:
+        print(f"wrote {args.out / 'bounds.json'} and {args.out / 'bounds.png'}")
+    if failed:
+        for k in failed:
+            print(f"fe2dem: {k} failed: {runs[k]['message']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _plot_bounds(runs, out: Path, title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    colors = {"D": "C3", "P": "C0", "S": "C2", "periodic": "k"}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for key, data in runs.items():
+        if not data["sigma"]:
+            continue
+        bc = key.split("@")[0]
+        main = "@" not in key
+        gamma = np.array(data["gamma"])
+        sigma = np.array(data["sigma"])
+        style = dict(color=colors[bc], lw=1.6 if main else 0.8, ls="-" if main else "--",
+                     alpha=1.0 if main else 0.7)
+        if bc == "periodic":
+            style.update(ls=":", lw=1.4)
+        label = key if not main else (f"{bc} (ε_f = {data['eps_f']:g} k_n)" if data["eps_f"] else
+                                      "periodic cell")
+        axes[0].plot(gamma, sigma[:, 0, 1], label=label, **style)
+        axes[1].plot(gamma, -sigma[:, 1, 1], **style)
+    axes[0].set_ylabel(r"$\sigma_{12}$")
+    axes[1].set_ylabel(r"$-\sigma_{22}$")
+    for ax in axes:
+        ax.set_xlabel(r"$F_{12}$")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"Bounds D ≥ P ≥ S: {title}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
 
 
 def _plot_shear(data, out: Path):
@@ -190,6 +319,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "rve" and args.rve_command == "shear":
             return _rve_shear(args)
+        if args.command == "rve" and args.rve_command == "bounds":
+            return _rve_bounds(args)
     except CliError as exc:
         parser.exit(2, f"fe2dem: error: {exc}\n")
     parser.error("unknown command")

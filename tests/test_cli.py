@@ -107,3 +107,27 @@ def test_frame_constraints_from_the_command_line(tmp_path, bc):
     # the support-force stress equals the Love–Weber sum at equilibrium
     np.testing.assert_allclose(np.array(data["sigma"]), np.array(data["sigma_contacts"]),
                                atol=2e-3 * np.abs(np.array(data["sigma"])).max())
+
+
+def test_bounds_command(tmp_path):
+    out = tmp_path / "b"
+    proc = subprocess.run([*FE2DEM, "rve", "bounds", *SMALL, "--gamma", "0.002", "--steps", "4",
+                           "--eps-study", "1000", "--out", str(out), "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    runs = json.loads((out / "bounds.json").read_text())
+    assert {"D", "P", "S", "periodic", "D@eps_f=1000"} <= set(runs)
+    assert (out / "bounds.png").read_bytes()[:4] == b"\x89PNG"
+    s12 = {bc: np.array(runs[bc]["sigma"])[:, 0, 1] for bc in ("D", "P", "S", "periodic")}
+    gain = {bc: s[-1] - s[0] for bc, s in s12.items()}
+    assert gain["D"] >= gain["P"] >= gain["S"]
+    assert runs["periodic"]["bc"] == "periodic" and runs["S"]["eps_f"] == 100.0
+
+
+def test_bounds_bad_options(tmp_path):
+    proc = subprocess.run([*FE2DEM, "rve", "bounds", *SMALL, "--eps-study", "1,x",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2 and "--eps-study" in proc.stderr
+    proc = subprocess.run([*FE2DEM, "rve", "bounds", *SMALL], capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 2 and "--out" in proc.stderr
