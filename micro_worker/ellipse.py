@@ -1,0 +1,142 @@
+"""Contact geometry of two ellipses (or an ellipse and a disk) by the common normal.
+
+An ellipse with centre c, semi-axes a >= b and orientation φ has the shape
+matrix Q = R(φ) diag(a², b²) R(φ)ᵀ, the support function h(n) = √(nᵀQn) (the
+distance from c to its tangent line of outward normal n), the support point
+c + Qn/h(n) and the radius of curvature ρ(n) = a²b²/h(n)³ there.  Along a unit
+direction n(α) = (cos α, sin α) two ellipses overlap by
+
+    g(α) = h₁(n) + h₂(n) − d·n,     d = c₂ − c₁,
+
+and they are separated as soon as some g(α) < 0 (a separating axis).  The
+penetration depth is δ = min_α g(α) and the minimizer is the common normal:
+g'(α) = (p̃₁ + p̃₂ − d)·t = 0 (t = ∂n/∂α, p̃ = Qn/h the support offsets), with
+g''(α) = ρ₁ + ρ₂ − g.  The contact point is the midpoint of the two support
+points c₁ + p̃₁(n) and c₂ − p̃₂(n), which lie on one line along n, δ apart.
+
+The minimization is a safeguarded Newton iteration on α (the plain Newton on
+g' = 0 fails or lands on a wrong stationary point for slender ellipses): a
+Newton step only where g'' > 0, clipped to |Δα| <= 0.5, else a fixed 0.5 step
+downhill, halved while g increases; warm-started from the previous normal.
+For a = b it reproduces the disk law exactly (δ = r₁ + r₂ − |d|, n = d/|d|).
+
+References: the common-normal formulation, e.g. Lin & Ng, Géotechnique 45 (1995);
+support functions: Schneider, Convex Bodies (2014), §1.7.
+"""
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+CONTACT = 0
+SEPARATED = 1
+NOT_CONVERGED = 2
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _support(a, b, phi, nx, ny):
+    """h(n) and the support offset p̃ = Q n / h, for the ellipse (a, b, φ)."""
+    c = math.cos(phi)
+    s = math.sin(phi)
+    # n in the ellipse's body frame
+    u = c * nx + s * ny
+    v = -s * nx + c * ny
+    au = a * a * u
+    bv = b * b * v
+    h = math.sqrt(u * au + v * bv)
+    # Q n = R diag(a², b²) Rᵀ n
+    qx = c * au - s * bv
+    qy = s * au + c * bv
+    return h, qx / h, qy / h
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _gap(a1, b1, phi1, a2, b2, phi2, dx, dy, alpha):
+    """g, g', g'' and the support offsets at the direction α."""
+    nx = math.cos(alpha)
+    ny = math.sin(alpha)
+    h1, p1x, p1y = _support(a1, b1, phi1, nx, ny)
+    h2, p2x, p2y = _support(a2, b2, phi2, nx, ny)
+    g = h1 + h2 - (dx * nx + dy * ny)
+    g1 = (p1x + p2x - dx) * (-ny) + (p1y + p2y - dy) * nx
+    rho = a1 * a1 * b1 * b1 / (h1 * h1 * h1) + a2 * a2 * b2 * b2 / (h2 * h2 * h2)
+    return g, g1, rho - g, p1x, p1y, p2x, p2y
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def ellipse_contact(c1x, c1y, a1, b1, phi1, c2x, c2y, a2, b2, phi2, alpha0, warm,
+                    tol=1e-12, max_iter=60):
+    """Overlap of ellipse 1 and ellipse 2 along their common normal.
+
+    Parameters
+    ----------
+    c1x, c1y, a1, b1, phi1, c2x, c2y, a2, b2, phi2 : centres, semi-axes, orientations
+    alpha0 : float   angle of the previous normal (used when ``warm``)
+    warm : bool      warm start from alpha0; else start on the centre line
+    tol : float      step tolerance on α (rad)
+
+    Returns
+    -------
+    status : int     CONTACT, SEPARATED or NOT_CONVERGED
+    delta : float    penetration depth (> 0 for CONTACT)
+    nx, ny : float   unit normal from 1 to 2
+    px, py : float   contact point (midpoint of the two support points)
+    alpha : float    angle of the normal (for the next warm start)
+    iterations : int
+    """
+    dx = c2x - c1x
+    dy = c2y - c1y
+    dist2 = dx * dx + dy * dy
+    reach = a1 + a2
+    if dist2 >= reach * reach:  # bounding circles apart
+        return SEPARATED, 0.0, 0.0, 0.0, 0.0, 0.0, alpha0, 0
+    if warm:
+        alpha = alpha0
+    elif dist2 > 0.0:
+        alpha = math.atan2(dy, dx)
+    else:
+        alpha = 0.0
+    g, g1, g2, p1x, p1y, p2x, p2y = _gap(a1, b1, phi1, a2, b2, phi2, dx, dy, alpha)
+    status = NOT_CONVERGED
+    it = 0
+    while it < max_iter:
+        it += 1
+        if g < 0.0:
+            status = SEPARATED
+            break
+        if g2 > 0.0:
+            step = -g1 / g2
+            if step > 0.5:
+                step = 0.5
+            elif step < -0.5:
+                step = -0.5
+        else:
+            step = -0.5 if g1 > 0.0 else 0.5
+        # halve the step while g does not decrease (g' = 0 exactly: converged)
+        accepted = False
+        for _ in range(60):
+            gn, g1n, g2n, q1x, q1y, q2x, q2y = _gap(a1, b1, phi1, a2, b2, phi2, dx, dy,
+                                                      alpha + step)
+            if gn <= g:
+                accepted = True
+                break
+            step *= 0.5
+            if abs(step) < 1e-16:
+                break
+        if not accepted:
+            status = CONTACT  # no descent left: α is the minimizer to round-off
+            break
+        alpha += step
+        g, g1, g2, p1x, p1y, p2x, p2y = gn, g1n, g2n, q1x, q1y, q2x, q2y
+        if abs(step) < tol:
+            status = CONTACT if g >= 0.0 else SEPARATED
+            break
+    if status != CONTACT:
+        return status, g, math.cos(alpha), math.sin(alpha), 0.0, 0.0, alpha, it
+    nx = math.cos(alpha)
+    ny = math.sin(alpha)
+    # midpoint of the support points c1 + p̃1 and c2 − p̃2
+    px = 0.5 * (c1x + p1x + c2x - p2x)
+    py = 0.5 * (c1y + p1y + c2y - p2y)
+    return CONTACT, g, nx, ny, px, py, alpha, it
