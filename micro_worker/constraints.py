@@ -20,6 +20,24 @@ BC_S = 3
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _frame_moment(vec, frame_idx, area_normal, free, only_free):
+    """Σ_q vec_q ⊗ A_q over the frame copies (only the free ones if ``only_free``)."""
+    g00 = 0.0
+    g01 = 0.0
+    g10 = 0.0
+    g11 = 0.0
+    for m in range(frame_idx.shape[0]):
+        q = frame_idx[m]
+        if only_free and not free[q]:
+            continue
+        g00 += vec[q, 0] * area_normal[m, 0]
+        g01 += vec[q, 0] * area_normal[m, 1]
+        g10 += vec[q, 1] * area_normal[m, 0]
+        g11 += vec[q, 1] * area_normal[m, 1]
+    return g00, g01, g10, g11
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, area_normal,
                    ties, tie_jump, pin, pin_X, eps_f, eps_c, preload_force, preload_couple,
                    force, torque, support):
@@ -60,16 +78,11 @@ def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, are
                 torque[a] += eps_c * et
                 violation = max(violation, math.sqrt(ex * ex + ey * ey))
         else:
-            g00 = -volume * F[0, 0]
-            g01 = -volume * F[0, 1]
-            g10 = -volume * F[1, 0]
-            g11 = -volume * F[1, 1]
-            for m in range(frame_idx.shape[0]):
-                q = frame_idx[m]
-                g00 += x[q, 0] * area_normal[m, 0]
-                g01 += x[q, 0] * area_normal[m, 1]
-                g10 += x[q, 1] * area_normal[m, 0]
-                g11 += x[q, 1] * area_normal[m, 1]
+            g00, g01, g10, g11 = _frame_moment(x, frame_idx, area_normal, np.zeros(0, np.bool_), False)
+            g00 -= volume * F[0, 0]
+            g01 -= volume * F[0, 1]
+            g10 -= volume * F[1, 0]
+            g11 -= volume * F[1, 1]
             for m in range(frame_idx.shape[0]):
                 q = frame_idx[m]
                 support[q, 0] -= eps_f * (g00 * area_normal[m, 0] + g01 * area_normal[m, 1])
@@ -329,17 +342,7 @@ def apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, diag, diag_
             off += size * size
     elif bc == BC_S:
         # Woodbury: M⁻¹ = D⁻¹ − D⁻¹ B (c/ε + Bᵀ D⁻¹ B)⁻¹ Bᵀ D⁻¹, per component
-        t00 = 0.0
-        t01 = 0.0
-        t10 = 0.0
-        t11 = 0.0
-        for k in range(s_rows.shape[0]):
-            m = s_rows[k]
-            q = frame_idx[m]
-            t00 += acc[q, 0] * area_normal[m, 0]
-            t01 += acc[q, 0] * area_normal[m, 1]
-            t10 += acc[q, 1] * area_normal[m, 0]
-            t11 += acc[q, 1] * area_normal[m, 1]
+        t00, t01, t10, t11 = _frame_moment(acc, frame_idx, area_normal, free, True)
         u00 = t00 * s_inv[0, 0] + t01 * s_inv[1, 0]
         u01 = t00 * s_inv[0, 1] + t01 * s_inv[1, 1]
         u10 = t10 * s_inv[0, 0] + t11 * s_inv[1, 0]
@@ -369,16 +372,6 @@ def mass_norm2(bc, free, v, w, frame_idx, area_normal, ties, diag, diag_r, eps_f
             total += beta * ((v[b, 0] - v[a, 0]) ** 2 + (v[b, 1] - v[a, 1]) ** 2)
             total += eps_c / (radii[a] ** 2 * c) * (w[b] - w[a]) ** 2
     elif bc == BC_S:
-        g00 = 0.0
-        g01 = 0.0
-        g10 = 0.0
-        g11 = 0.0
-        for m in range(frame_idx.shape[0]):
-            q = frame_idx[m]
-            if free[q]:
-                g00 += v[q, 0] * area_normal[m, 0]
-                g01 += v[q, 0] * area_normal[m, 1]
-                g10 += v[q, 1] * area_normal[m, 0]
-                g11 += v[q, 1] * area_normal[m, 1]
+        g00, g01, g10, g11 = _frame_moment(v, frame_idx, area_normal, free, True)
         total += beta * (g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
     return total
