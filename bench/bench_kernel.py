@@ -54,7 +54,8 @@ def kernel_rate(state, p, target):
     spring, normal, touching = np.zeros(len(pi)), np.zeros((len(pi), 2)), np.zeros(len(pi), bool)
     transfer_history(n, state.contact_pairs[:, 0].copy(), state.contact_pairs[:, 1].copy(),
                      np.array(state.contact_spring), np.array(state.contact_normal),
-                     np.ones(len(state.contact_pairs), bool), pi, pj, spring, normal, touching)
+                     np.array(state.contact_offset), np.ones(len(state.contact_pairs), bool),
+                     pi, pj, spring, normal, np.zeros(len(pi)), touching)
     law = p.contact.array()
     force, torque, stress = np.zeros((n, 2)), np.zeros(n), np.zeros((2, 2))
     args = (x, theta, radii, pi, pj, sh, spring, normal, touching, LAW_LINEAR_COULOMB, law,

@@ -32,6 +32,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .ellipse import CONTACT, NOT_CONVERGED, ellipse_contact
+
 LAW_LINEAR_COULOMB = 0
 """Linear normal spring, incremental tangential spring, Coulomb cap: params [k_n, k_t, μ]."""
 
@@ -54,7 +56,28 @@ def _normal_rotation(nx0, ny0, nx, ny):
 def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
                    spring, normal_prev, touching, law, law_params,
                    force, torque, stress, weight):
+    """Disk contacts: :func:`contact_forces_shaped` with b = a (see there)."""
+    offset = np.zeros(pair_i.shape[0])
+    n_contacts, sum_force, max_overlap, _ = contact_forces_shaped(
+        x, theta, theta_prev, radii, radii, pair_i, pair_j, shift, spring, normal_prev, offset,
+        touching, law, law_params, force, torque, stress, weight)
+    return n_contacts, sum_force, max_overlap
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_j, shift,
+                          spring, normal_prev, offset_prev, touching, law, law_params,
+                          force, torque, stress, weight):
     """Contact forces, couples and the Love–Weber stress sum over a pair list.
+
+    Disks (b = a) use the closed form; a pair with an ellipse uses the common
+    normal (:func:`micro_worker.ellipse.ellipse_contact`, warm-started from the
+    previous normal), contact point p and lever vectors r = p − x.  The
+    tangential increment is then Δu_t = (d·n) Δα + Δ(d·t) + Δθ_j (r_j·n) − Δθ_i (r_i·n),
+    which is exactly zero for a rigid rotation (d + r_j − r_i = 0) and reduces to
+    the disk law ρΔα − l_iΔθ_i − l_jΔθ_j for disks (d·t = 0, r·n = ±l).
+    ``offset_prev`` (m,) keeps d·t of each pair at its last update (in place).
+    Returns additionally the number of pairs whose common normal did not converge.
 
     Parameters
     ----------
@@ -85,6 +108,7 @@ def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
     kt = law_params[1]
     mu = law_params[2]
     n_contacts = 0
+    n_failed = 0
     sum_force = 0.0
     max_overlap = 0.0
     for k in range(pair_i.shape[0]):
@@ -94,6 +118,70 @@ def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
         dy = x[j, 1] - x[i, 1] + shift[k, 1]
         d2 = dx * dx + dy * dy
         rsum = radii[i] + radii[j]
+        if semi_minor[i] != radii[i] or semi_minor[j] != radii[j]:
+            if d2 >= rsum * rsum:
+                touching[k] = False
+                spring[k] = 0.0
+                continue
+            alpha0 = math.atan2(normal_prev[k, 1], normal_prev[k, 0])
+            status, delta, nx, ny, px, py, _, _ = ellipse_contact(
+                x[i, 0], x[i, 1], radii[i], semi_minor[i], theta[i],
+                x[i, 0] + dx, x[i, 1] + dy, radii[j], semi_minor[j], theta[j],
+                alpha0, touching[k], 1e-12, 60)
+            if status != CONTACT or delta <= 0.0:
+                if status == NOT_CONVERGED:
+                    n_failed += 1
+                touching[k] = False
+                spring[k] = 0.0
+                continue
+            rix = px - x[i, 0]
+            riy = py - x[i, 1]
+            rjx = rix - dx
+            rjy = riy - dy
+            d_n = dx * nx + dy * ny
+            d_t = -dx * ny + dy * nx
+            if not touching[k]:
+                touching[k] = True
+                spring[k] = 0.0
+                normal_prev[k, 0] = nx
+                normal_prev[k, 1] = ny
+                offset_prev[k] = d_t
+            dalpha = _normal_rotation(normal_prev[k, 0], normal_prev[k, 1], nx, ny)
+            du_t = (d_n * dalpha + (d_t - offset_prev[k])
+                    + (theta[j] - theta_prev[j]) * (rjx * nx + rjy * ny)
+                    - (theta[i] - theta_prev[i]) * (rix * nx + riy * ny))
+            fn = kn * delta
+            ft = spring[k] - kt * du_t
+            cap = mu * fn
+            if ft > cap:
+                ft = cap
+            elif ft < -cap:
+                ft = -cap
+            spring[k] = ft
+            normal_prev[k, 0] = nx
+            normal_prev[k, 1] = ny
+            offset_prev[k] = d_t
+            wk = weight[k]
+            fn *= wk
+            ft *= wk
+            fx = fn * nx - ft * ny
+            fy = fn * ny + ft * nx
+            force[j, 0] += fx
+            force[j, 1] += fy
+            force[i, 0] -= fx
+            force[i, 1] -= fy
+            torque[i] -= rix * fy - riy * fx
+            torque[j] += rjx * fy - rjy * fx
+            stress[0, 0] -= fx * dx
+            stress[0, 1] -= fx * dy
+            stress[1, 0] -= fy * dx
+            stress[1, 1] -= fy * dy
+            n_contacts += 1
+            sum_force += math.sqrt(fn * fn + ft * ft)
+            r_small = min(semi_minor[i], semi_minor[j])
+            if delta > max_overlap * r_small:
+                max_overlap = delta / r_small
+            continue
         if d2 >= rsum * rsum or d2 == 0.0:
             touching[k] = False
             spring[k] = 0.0
@@ -150,7 +238,7 @@ def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
         r_small = min(radii[i], radii[j])
         if delta > max_overlap * r_small:
             max_overlap = delta / r_small
-    return n_contacts, sum_force, max_overlap
+    return n_contacts, sum_force, max_overlap, n_failed
 
 
 def law_array(law: int, params: dict) -> np.ndarray:

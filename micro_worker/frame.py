@@ -253,7 +253,8 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
                       slaved=slaved, loose=loose, frame=frame, area_normal=area_normal, ties=ties,
                       pin=pin_candidates[0], polygon=polygon, volume=volume, H=H.copy())
     framed = RVEState(positions=reference, rotations=frame_obj.reference_rotation,
-                      radii=radii[copy_of], masses=np.asarray(state.masses)[copy_of],
+                      radii=radii[copy_of], semi_minor=np.asarray(state.semi_minor)[copy_of],
+                      masses=np.asarray(state.masses)[copy_of],
                       inertias=np.asarray(state.inertias)[copy_of], H=H, F=np.eye(2),
                       **history)
     object.__setattr__(frame_obj, "reference_state", framed)
@@ -263,7 +264,7 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
 def _reference_support(frame: Frame, contact):
     """−(weighted net contact force, couple) on every copy in the reference state."""
     from .constraints import pair_weights
-    from .contact import contact_forces
+    from .contact import contact_forces_shaped
 
     state = frame.reference_state
     n = state.n_particles
@@ -276,10 +277,12 @@ def _reference_support(frame: Frame, contact):
     force = np.zeros((n, 2))
     torque = np.zeros(n)
     theta = np.array(state.rotations)
-    contact_forces(np.ascontiguousarray(state.positions), theta, theta, np.asarray(state.radii),
-                   pi, pj, np.zeros((len(pi), 2)), np.array(state.contact_spring),
-                   np.array(state.contact_normal), np.ones(len(pi), np.bool_), contact.code,
-                   contact.array(), force, torque, np.zeros((2, 2)), weight)
+    contact_forces_shaped(np.ascontiguousarray(state.positions), theta, theta,
+                          np.asarray(state.radii), np.asarray(state.semi_minor), pi, pj,
+                          np.zeros((len(pi), 2)), np.array(state.contact_spring),
+                          np.array(state.contact_normal), np.array(state.contact_offset),
+                          np.ones(len(pi), np.bool_), contact.code, contact.array(), force,
+                          torque, np.zeros((2, 2)), weight)
     return -force, -torque
 
 
@@ -288,8 +291,9 @@ def _realized_history(state, copy_of, offset, s):
     order = np.argsort(copy_of, kind="stable")
     start = np.searchsorted(copy_of[order], np.arange(state.n_particles + 1))
     members = order
-    out_pairs, out_spring, out_normal = [], [], []
-    for (i, j), spring, normal in zip(state.contact_pairs, state.contact_spring, state.contact_normal):
+    out_pairs, out_spring, out_normal, out_offset = [], [], [], []
+    for (i, j), spring, normal, off in zip(state.contact_pairs, state.contact_spring,
+                                          state.contact_normal, state.contact_offset):
         d = s[j] - s[i]
         image = -np.round(d)  # minimum image of j seen from i, in lattice units
         for a in members[start[i]:start[i + 1]]:
@@ -300,9 +304,11 @@ def _realized_history(state, copy_of, offset, s):
                     out_pairs.append(key)
                     out_spring.append(spring)
                     out_normal.append(sign * normal)
+                    out_offset.append(off)  # d·t is unchanged when i and j swap
     if not out_pairs:
         return {}
     order = np.lexsort((np.array(out_pairs)[:, 1], np.array(out_pairs)[:, 0]))
     return {"contact_pairs": np.array(out_pairs, np.int64)[order],
             "contact_spring": np.array(out_spring)[order] * 1.0,
-            "contact_normal": np.array(out_normal)[order]}
+            "contact_normal": np.array(out_normal)[order],
+            "contact_offset": np.array(out_offset)[order]}

@@ -174,8 +174,8 @@ def build_pairs(x, radii, h, skin):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def transfer_history(n, old_i, old_j, old_spring, old_normal, old_touching,
-                     new_i, new_j, new_spring, new_normal, new_touching):
+def transfer_history(n, old_i, old_j, old_spring, old_normal, old_offset, old_touching,
+                     new_i, new_j, new_spring, new_normal, new_offset, new_touching):
     """Copy contact history from one key-sorted pair list to another (linear merge).
 
     Returns the number of touching old pairs that are missing from the new
@@ -183,6 +183,7 @@ def transfer_history(n, old_i, old_j, old_spring, old_normal, old_touching,
     """
     new_spring[:] = 0.0
     new_normal[:, :] = 0.0
+    new_offset[:] = 0.0
     new_touching[:] = False
     a = 0
     missing = 0
@@ -197,6 +198,7 @@ def transfer_history(n, old_i, old_j, old_spring, old_normal, old_touching,
             new_spring[a] = old_spring[k]
             new_normal[a, 0] = old_normal[k, 0]
             new_normal[a, 1] = old_normal[k, 1]
+            new_offset[a] = old_offset[k]
             new_touching[a] = True
         else:
             missing += 1

@@ -44,7 +44,7 @@ from numba import njit
 
 from .constraints import (BC_PERIODIC, apply_inverse_mass, mass_norm2, mass_setup, pair_weights,
                           penalty_eigen_lower, penalty_rows, support_forces)
-from .contact import LAW_LINEAR_COULOMB, contact_forces, stiffness_rows
+from .contact import LAW_LINEAR_COULOMB, contact_forces_shaped, stiffness_rows
 from .neighbors import build_pairs, transfer_history
 from .state import RVEState
 
@@ -58,11 +58,13 @@ FIRE_STALLED = 16     # more than n_negative_max FIRE steps with P <= 0
 CELL_TOO_SMALL = 32   # cut-off >= half the cell width: minimum image ambiguous
 HISTORY_LOST = 64     # a touching pair fell out of the pair list (internal error)
 PENALTY_UNSTABLE = 128  # a boundary penalty alone is unstable at the time step
+CONTACT_NOT_CONVERGED = 256  # an ellipse pair's common normal failed for 20 iterations running
 
 STATUS_NAMES = {
     MAX_ITER: "max_iterations", NOT_FINITE: "not_finite", OVERLAP: "overlap",
     UNSTABLE: "unstable", FIRE_STALLED: "fire_stalled", CELL_TOO_SMALL: "cell_too_small",
     HISTORY_LOST: "history_lost", PENALTY_UNSTABLE: "penalty_unstable",
+    CONTACT_NOT_CONVERGED: "contact_not_converged",
 }
 
 METHOD_FIRE = 0
@@ -309,8 +311,8 @@ def _build(x, radii, h, skin, bc, copy_of, offset, copy_start, copy_members):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hist_normal,
-                  law, law_params, method, ctrl, ictrl,
+def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, hist_spring,
+                  hist_normal, hist_offset, law, law_params, method, ctrl, ictrl,
                   bc, F, volume, frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump,
                   pin, pin_X, eps_f, eps_c, preload_force, preload_couple, free, copy_of, offset,
                   copy_start, copy_members):
@@ -369,14 +371,16 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
                                     copy_members)
     if not ok:
         return (CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0),
-                np.zeros((0, 2)), np.zeros(0, np.bool_), 0.0, support, reaction, violation)
+                np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.bool_), 0.0, support, reaction,
+                violation)
     m = pi.shape[0]
     spring = np.zeros(m)
     normal = np.zeros((m, 2))
+    tan_offset = np.zeros(m)
     touching = np.zeros(m, np.bool_)
     hist_touch = np.ones(hist_i.shape[0], np.bool_)
-    if transfer_history(n, hist_i, hist_j, hist_spring, hist_normal, hist_touch,
-                        pi, pj, spring, normal, touching) > 0:
+    if transfer_history(n, hist_i, hist_j, hist_spring, hist_normal, hist_offset, hist_touch,
+                        pi, pj, spring, normal, tan_offset, touching) > 0:
         status |= HISTORY_LOST
     x_build = x.copy()
     half_skin2 = (0.5 * skin) ** 2
@@ -408,7 +412,7 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
         if step_used * step_used * lam_pen > 4.0:
             # the penalty alone is unstable at this step: refuse instead of diverging
             return (PENALTY_UNSTABLE, 0, math.inf, 0, 0.0, stress, pi, pj, spring, normal,
-                    touching, dt_limit, support, reaction, violation)
+                    tan_offset, touching, dt_limit, support, reaction, violation)
     acc = force if not use_mass else np.zeros((n, 2))
     acc_r = gen if not use_mass else np.zeros(n)
     damped_force = np.zeros((n, 2))
@@ -423,13 +427,14 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
     max_overlap = 0.0
     it = 0
     n_free = 0
+    failed_streak = 0
     for i in range(n):
         if free[i]:
             n_free += 1
     while True:
-        n_contacts, sum_force, max_overlap = contact_forces(
-            x, theta, theta_prev, radii, pi, pj, sh, spring, normal, touching,
-            law, law_params, force, torque, stress, weight)
+        n_contacts, sum_force, max_overlap, n_failed = contact_forces_shaped(
+            x, theta, theta_prev, radii, semi_minor, pi, pj, sh, spring, normal, tan_offset,
+            touching, law, law_params, force, torque, stress, weight)
         if bc != BC_PERIODIC:
             violation = support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta,
                                        area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
@@ -465,6 +470,13 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
         if not math.isfinite(unbalanced) or not math.isfinite(sum_force):
             status |= NOT_FINITE
             break
+        if n_failed > 0:
+            failed_streak += 1
+            if failed_streak > 20:  # a common normal that keeps failing: report, not ignore
+                status |= CONTACT_NOT_CONVERGED
+                break
+        else:
+            failed_streak = 0
         if max_overlap > overlap_limit:
             status |= OVERLAP
             break
@@ -616,11 +628,13 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
             m = npi.shape[0]
             nspring = np.zeros(m)
             nnormal = np.zeros((m, 2))
+            noffset = np.zeros(m)
             ntouch = np.zeros(m, np.bool_)
-            if transfer_history(n, pi, pj, spring, normal, touching,
-                                npi, npj, nspring, nnormal, ntouch) > 0:
+            if transfer_history(n, pi, pj, spring, normal, tan_offset, touching,
+                                npi, npj, nspring, nnormal, noffset, ntouch) > 0:
                 status |= HISTORY_LOST
-            pi, pj, sh, spring, normal, touching, weight = npi, npj, nsh, nspring, nnormal, ntouch, nweight
+            pi, pj, sh, weight = npi, npj, nsh, nweight
+            spring, normal, tan_offset, touching = nspring, nnormal, noffset, ntouch
             x_build[:, :] = x
             rows = stiffness_rows(x, radii, pi, pj, sh, law, law_params)
             if use_mass:
@@ -630,7 +644,7 @@ def _relax_kernel(x, theta, theta_ref, radii, h, hist_i, hist_j, hist_spring, hi
             if method == METHOD_FIRE and limit_dt:
                 dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
     return (status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
-            touching, dt_limit, support, reaction, violation)
+            tan_offset, touching, dt_limit, support, reaction, violation)
 
 
 # ----------------------------------------------------------------- driver
@@ -753,10 +767,12 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
         h = 3.0 * h  # no periodic images: a search cell three times the RVE
     ctrl, ictrl = _control_arrays(params, float(state.radii.min()))
     (status, iterations, unbalanced, n_contacts, max_overlap, stress_sum,
-     pi, pj, spring, normal, touching, dt_limit, support, reaction, violation) = _relax_kernel(
-        x, theta, theta_ref, np.asarray(state.radii), h,
+     pi, pj, spring, normal, offset, touching, dt_limit, support, reaction,
+     violation) = _relax_kernel(
+        x, theta, theta_ref, np.asarray(state.radii), np.asarray(state.semi_minor), h,
         np.ascontiguousarray(state.contact_pairs[:, 0]), np.ascontiguousarray(state.contact_pairs[:, 1]),
         np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
+        np.asarray(state.contact_offset),
         params.contact.code, params.contact.array(), _METHODS[params.method], ctrl, ictrl,
         bc, F_new, state.reference_volume, *arrays)
     volume = J * state.reference_volume
@@ -768,7 +784,8 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
         new_state = state.replace(
             positions=wrap_positions(x, h) if frame is None else x, rotations=theta, F=F_new,
             contact_pairs=np.stack([pi[touching], pj[touching]], axis=1),
-            contact_spring=spring[touching], contact_normal=normal[touching])
+            contact_spring=spring[touching], contact_normal=normal[touching],
+            contact_offset=offset[touching])
         if frame is None:
             sigma = sym
         else:

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FORMAT_VERSION = 1
-"""Version of the HDF5 layout written by :func:`save_state`."""
+FORMAT_VERSION = 2
+"""Version of the HDF5 layout written by :func:`save_state` (1: disks only; still read)."""
 
 _ARRAY_FIELDS = {
     # name: (dtype, trailing shape, per-particle or per-contact)
@@ -24,7 +24,10 @@ _ARRAY_FIELDS = {
     "contact_pairs": (np.int64, (2,), "contact"),
     "contact_spring": (np.float64, (), "contact"),
     "contact_normal": (np.float64, (2,), "contact"),
+    "semi_minor": (np.float64, (), "particle"),
+    "contact_offset": (np.float64, (), "contact"),
 }
+_ADDED_IN_V2 = ("semi_minor", "contact_offset")
 
 
 class StateFormatError(ValueError):
@@ -48,7 +51,10 @@ class RVEState:
     rotations : (n,) float
         Particle rotations θ_i (rad, counter-clockwise positive).
     radii : (n,) float
-        Disk radii r_i.
+        Disk radii r_i; for ellipses the semi-major axes a_i (bounding radii).
+    semi_minor : (n,) float
+        Semi-minor axes b_i <= a_i (equal to ``radii`` for disks, the default).
+        An ellipse's major axis makes the angle ``rotations[i]`` with x.
     masses, inertias : (n,) float
         Physical mass and polar moment of inertia per unit thickness
         (ρ π r², ½ m r²).  The relaxation uses fictitious ones instead.
@@ -63,6 +69,9 @@ class RVEState:
     contact_normal : (m, 2) float
         Unit normal n (from i to j) at which the spring was last updated;
         the next increment measures the rotation of the contact from it.
+    contact_offset : (m,) float
+        Tangential component d·t of the branch vector at that update (0 for disks,
+        whose branch vector is along n).
 
     All arrays are read-only copies, so a state can be shared freely.
     """
@@ -77,8 +86,14 @@ class RVEState:
     contact_pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
     contact_spring: np.ndarray = field(default_factory=lambda: np.zeros(0))
     contact_normal: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    semi_minor: np.ndarray | None = None
+    contact_offset: np.ndarray | None = None
 
     def __post_init__(self):
+        if self.semi_minor is None:
+            object.__setattr__(self, "semi_minor", np.asarray(self.radii, dtype=np.float64))
+        if self.contact_offset is None:
+            object.__setattr__(self, "contact_offset", np.zeros(np.shape(self.contact_spring)[0]))
         for name, (dtype, _, _) in _ARRAY_FIELDS.items():
             object.__setattr__(self, name, _frozen(getattr(self, name), dtype))
         for name in ("H", "F"):
@@ -106,8 +121,13 @@ class RVEState:
         return float(np.linalg.det(self.F) * np.linalg.det(self.H))
 
     @property
+    def is_disk(self) -> np.ndarray:
+        """(n,) bool: particles that are disks (b = a)."""
+        return self.semi_minor == self.radii
+
+    @property
     def packing_fraction(self) -> float:
-        return float(np.pi * np.sum(self.radii**2) / self.volume)
+        return float(np.pi * np.sum(self.radii * self.semi_minor) / self.volume)
 
     def replace(self, **changes) -> "RVEState":
         """Return a copy with some fields replaced (the original is unchanged)."""
@@ -122,6 +142,17 @@ class RVEState:
             and getattr(self, name).dtype == getattr(other, name).dtype
             for name in (*_ARRAY_FIELDS, "H", "F")
         )
+
+
+def ellipse_state(positions, semi_major, semi_minor, angles, H, density=1.0) -> RVEState:
+    """Contact-free ellipses (a, b, orientation angle): m = ρπab, I = m (a² + b²)/4."""
+    a = np.asarray(semi_major, dtype=np.float64)
+    b = np.asarray(semi_minor, dtype=np.float64)
+    masses = density * np.pi * a * b
+    return RVEState(positions=np.asarray(positions, dtype=np.float64),
+                    rotations=np.asarray(angles, dtype=np.float64), radii=a, masses=masses,
+                    inertias=0.25 * masses * (a * a + b * b), H=np.asarray(H, dtype=np.float64),
+                    F=np.eye(2), semi_minor=b)
 
 
 def disk_state(positions, radii, H, density=1.0, F=None, rotations=None) -> RVEState:
@@ -157,11 +188,13 @@ def _validate(state: RVEState) -> None:
     if n < 1:
         raise StateFormatError("radii: at least one particle is required")
     for name in ("positions", "rotations", "radii", "masses", "inertias", "H", "F",
-                 "contact_spring", "contact_normal"):
+                 "contact_spring", "contact_normal", "semi_minor", "contact_offset"):
         if not np.all(np.isfinite(getattr(state, name))):
             raise StateFormatError(f"{name}: contains NaN or infinite values")
     if np.any(state.radii <= 0):
         raise StateFormatError("radii: must be > 0")
+    if np.any(state.semi_minor <= 0) or np.any(state.semi_minor > state.radii):
+        raise StateFormatError("semi_minor: must satisfy 0 < b <= a (radii)")
     if np.any(state.masses <= 0) or np.any(state.inertias <= 0):
         raise StateFormatError("masses, inertias: must be > 0")
     if np.linalg.det(state.H) <= 0:
@@ -210,11 +243,13 @@ def load_state(group) -> RVEState:
         raise StateFormatError(f"group {group.name!r}: attribute 'format' is {fmt!r}, "
                                "expected 'fe2dem.RVEState'")
     version = group.attrs.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in (1, FORMAT_VERSION):
         raise StateFormatError(f"group {group.name!r}: format_version {version!r}, "
-                               f"this code reads version {FORMAT_VERSION}")
+                               f"this code reads versions 1 and {FORMAT_VERSION}")
     values = {}
     for name in (*_ARRAY_FIELDS, "H", "F"):
+        if version == 1 and name in _ADDED_IN_V2:
+            continue  # disks: the defaults (b = a, zero offsets)
         if name not in group:
             raise StateFormatError(f"group {group.name!r}: dataset {name!r} is missing")
         data = group[name][()]

@@ -22,9 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .contact import contact_forces
-from .neighbors import build_pairs, transfer_history
-from .relax import RelaxParams, relax, wrap_positions  # noqa: F401  (wrap for users)
+from .linearize import Linearization
+from .relax import RelaxParams, relax
 from .state import RVEState
 
 _COMPONENTS = [(0, 0), (0, 1), (1, 0), (1, 1)]
@@ -45,62 +44,6 @@ def fd_tangent(state: RVEState, params: RelaxParams, frame=None, step: float = 1
     return A
 
 
-class _Linearization:
-    """Forces and stress of a relaxed state as functions of (w, F), springs frozen."""
-
-    def __init__(self, state: RVEState, params: RelaxParams):
-        self.state = state
-        self.F0 = np.asarray(state.F)
-        self.x0 = np.ascontiguousarray(state.positions)
-        self.theta0 = np.array(state.rotations)
-        self.radii = np.asarray(state.radii)
-        law = params.contact.array().copy()
-        law[2] = np.inf  # the sticking (elastic) branch of the incremental law
-        self.law = law
-        self.code = params.contact.code
-        n = state.n_particles
-        skin = params.skin * float(self.radii.min())
-        pi, pj, _, ok = build_pairs(self.x0, self.radii, state.cell, skin)
-        if not ok:
-            raise ValueError("cell too small for the minimum image")
-        self.pi, self.pj = pi, pj
-        self.spring = np.zeros(len(pi))
-        self.normal = np.zeros((len(pi), 2))
-        self.touching = np.zeros(len(pi), bool)
-        transfer_history(n, state.contact_pairs[:, 0].copy(), state.contact_pairs[:, 1].copy(),
-                         np.array(state.contact_spring), np.array(state.contact_normal),
-                         np.ones(len(state.contact_pairs), bool), pi, pj, self.spring,
-                         self.normal, self.touching)
-        # integer images of the pairs in the relaxed cell (kept while F changes)
-        h0 = state.cell
-        d = self.x0[pj] - self.x0[pi]
-        s = np.linalg.solve(h0, d.T).T
-        self.images = -np.round(s)
-        self.n = n
-        self.V = state.reference_volume
-
-    def evaluate(self, dq: np.ndarray, F: np.ndarray):
-        """Generalized forces (3n,) and P (2, 2) at w = dq[:, :2], ψ = dq[:, 2], cell F H."""
-        n = self.n
-        dq = dq.reshape(n, 3)
-        map_ = F @ np.linalg.inv(self.F0)
-        x = np.ascontiguousarray(self.x0 @ map_.T + dq[:, :2])
-        theta = self.theta0 + dq[:, 2] / self.radii
-        h = F @ self.state.H
-        shift = np.ascontiguousarray(self.images @ h.T)
-        force = np.zeros((n, 2))
-        torque = np.zeros(n)
-        stress = np.zeros((2, 2))
-        contact_forces(x, theta, self.theta0, self.radii, self.pi, self.pj, shift,
-                       self.spring.copy(), self.normal.copy(), self.touching.copy(), self.code,
-                       self.law, force, torque, stress, np.ones(len(self.pi)))
-        J = np.linalg.det(F)
-        sigma = stress / (J * self.V)
-        sigma = 0.5 * (sigma + sigma.T)
-        P = J * sigma @ np.linalg.inv(F).T
-        return np.column_stack([force, torque / self.radii]).ravel(), P
-
-
 def condensed_tangent(state: RVEState, params: RelaxParams, step: float | None = None,
                       regularization: float = 1e-9):
     """A by static condensation of the contact stiffness (periodic cell, sticking contacts).
@@ -108,7 +51,8 @@ def condensed_tangent(state: RVEState, params: RelaxParams, step: float | None =
     Returns (A, info) with info = {"dofs", "zero_modes"} (eigenvalues of K below
     ``regularization`` · max, regularized by adding that amount to the diagonal).
     """
-    lin = _Linearization(state, params)
+    lin = Linearization(state, params.contact.code, params.contact.array(),
+                        params.skin * float(state.radii.min()))
     n = lin.n
     size = 3 * n
     h = step if step is not None else 1e-7 * float(lin.radii.min())
