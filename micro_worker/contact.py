@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .ellipse import CONTACT, NOT_CONVERGED, ellipse_contact
+from .ellipse import CONTACT, NOT_CONVERGED, ellipse_contact_n
 
 LAW_LINEAR_COULOMB = 0
 """Linear normal spring, incremental tangential spring, Coulomb cap: params [k_n, k_t, μ]."""
@@ -111,6 +111,10 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
     n_failed = 0
     sum_force = 0.0
     max_overlap = 0.0
+    # orientations' cos/sin, computed once per call when the first ellipse pair comes up
+    have_trig = False
+    cos_t = np.empty(x.shape[0])
+    sin_t = np.empty(x.shape[0])
     for k in range(pair_i.shape[0]):
         i = pair_i[k]
         j = pair_j[k]
@@ -123,11 +127,15 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
                 touching[k] = False
                 spring[k] = 0.0
                 continue
-            alpha0 = math.atan2(normal_prev[k, 1], normal_prev[k, 0])
-            status, delta, nx, ny, px, py, _, _ = ellipse_contact(
-                x[i, 0], x[i, 1], radii[i], semi_minor[i], theta[i],
-                x[i, 0] + dx, x[i, 1] + dy, radii[j], semi_minor[j], theta[j],
-                alpha0, touching[k], 1e-12, 60)
+            if not have_trig:
+                for q in range(x.shape[0]):
+                    cos_t[q] = math.cos(theta[q])
+                    sin_t[q] = math.sin(theta[q])
+                have_trig = True
+            status, delta, nx, ny, px, py, _ = ellipse_contact_n(
+                x[i, 0], x[i, 1], radii[i], semi_minor[i], cos_t[i], sin_t[i],
+                x[i, 0] + dx, x[i, 1] + dy, radii[j], semi_minor[j], cos_t[j], sin_t[j],
+                normal_prev[k, 0], normal_prev[k, 1], touching[k], 1e-8, 60)
             if status != CONTACT or delta <= 0.0:
                 if status == NOT_CONVERGED:
                     n_failed += 1

@@ -35,10 +35,8 @@ NOT_CONVERGED = 2
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _support(a, b, phi, nx, ny):
-    """h(n) and the support offset p̃ = Q n / h, for the ellipse (a, b, φ)."""
-    c = math.cos(phi)
-    s = math.sin(phi)
+def _support(a, b, c, s, nx, ny):
+    """h(n) and the support offset p̃ = Q n / h, for the ellipse (a, b) at cos φ = c, sin φ = s."""
     # n in the ellipse's body frame
     u = c * nx + s * ny
     v = -s * nx + c * ny
@@ -46,22 +44,100 @@ def _support(a, b, phi, nx, ny):
     bv = b * b * v
     h = math.sqrt(u * au + v * bv)
     # Q n = R diag(a², b²) Rᵀ n
-    qx = c * au - s * bv
-    qy = s * au + c * bv
-    return h, qx / h, qy / h
+    return h, (c * au - s * bv) / h, (s * au + c * bv) / h
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _gap(a1, b1, phi1, a2, b2, phi2, dx, dy, alpha):
-    """g, g', g'' and the support offsets at the direction α."""
-    nx = math.cos(alpha)
-    ny = math.sin(alpha)
-    h1, p1x, p1y = _support(a1, b1, phi1, nx, ny)
-    h2, p2x, p2y = _support(a2, b2, phi2, nx, ny)
+def _gap(a1, b1, c1, s1, a2, b2, c2, s2, dx, dy, nx, ny):
+    """g, g', g'' and the support offsets along the unit direction n."""
+    h1, p1x, p1y = _support(a1, b1, c1, s1, nx, ny)
+    h2, p2x, p2y = _support(a2, b2, c2, s2, nx, ny)
     g = h1 + h2 - (dx * nx + dy * ny)
     g1 = (p1x + p2x - dx) * (-ny) + (p1y + p2y - dy) * nx
     rho = a1 * a1 * b1 * b1 / (h1 * h1 * h1) + a2 * a2 * b2 * b2 / (h2 * h2 * h2)
     return g, g1, rho - g, p1x, p1y, p2x, p2y
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _turn(nx, ny, step):
+    """Rotate the unit vector n by the angle ``step`` (series for small steps)."""
+    if abs(step) < 1e-3:
+        s2 = step * step
+        c = 1.0 - 0.5 * s2 + s2 * s2 / 24.0
+        s = step * (1.0 - s2 / 6.0 + s2 * s2 / 120.0)
+    else:
+        c = math.cos(step)
+        s = math.sin(step)
+    return c * nx - s * ny, s * nx + c * ny
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def ellipse_contact_n(c1x, c1y, a1, b1, cos1, sin1, c2x, c2y, a2, b2, cos2, sin2,
+                      n0x, n0y, warm, tol, max_iter):
+    """:func:`ellipse_contact` with precomputed cos/sin of the orientations and the
+    previous normal as a vector (the form the contact kernel calls)."""
+    dx = c2x - c1x
+    dy = c2y - c1y
+    dist2 = dx * dx + dy * dy
+    reach = a1 + a2
+    if dist2 >= reach * reach:  # bounding circles apart
+        return SEPARATED, 0.0, n0x, n0y, 0.0, 0.0, 0
+    if warm:
+        nx = n0x
+        ny = n0y
+    elif dist2 > 0.0:
+        dist = math.sqrt(dist2)
+        nx = dx / dist
+        ny = dy / dist
+    else:
+        nx = 1.0
+        ny = 0.0
+    g, g1, g2, p1x, p1y, p2x, p2y = _gap(a1, b1, cos1, sin1, a2, b2, cos2, sin2, dx, dy, nx, ny)
+    status = NOT_CONVERGED
+    it = 0
+    while it < max_iter:
+        it += 1
+        if g < 0.0:
+            status = SEPARATED
+            break
+        if g2 > 0.0:
+            step = -g1 / g2
+            if step > 0.5:
+                step = 0.5
+            elif step < -0.5:
+                step = -0.5
+        else:
+            step = -0.5 if g1 > 0.0 else 0.5
+        # halve the step while g does not decrease (g' = 0 exactly: converged)
+        accepted = False
+        for _ in range(60):
+            mx, my = _turn(nx, ny, step)
+            gn, g1n, g2n, q1x, q1y, q2x, q2y = _gap(a1, b1, cos1, sin1, a2, b2, cos2, sin2,
+                                                      dx, dy, mx, my)
+            if gn <= g:
+                accepted = True
+                break
+            step *= 0.5
+            if abs(step) < 1e-16:
+                break
+        if not accepted:
+            status = CONTACT  # no descent left: n is the minimizer to round-off
+            break
+        nx = mx
+        ny = my
+        g, g1, g2, p1x, p1y, p2x, p2y = gn, g1n, g2n, q1x, q1y, q2x, q2y
+        if abs(step) < tol:
+            status = CONTACT if g >= 0.0 else SEPARATED
+            break
+    if status != CONTACT:
+        return status, g, nx, ny, 0.0, 0.0, it
+    # renormalize (the turns accumulate round-off) and take the support points' midpoint
+    norm = math.sqrt(nx * nx + ny * ny)
+    nx /= norm
+    ny /= norm
+    px = 0.5 * (c1x + p1x + c2x - p2x)
+    py = 0.5 * (c1y + p1y + c2y - p2y)
+    return CONTACT, g, nx, ny, px, py, it
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -85,58 +161,7 @@ def ellipse_contact(c1x, c1y, a1, b1, phi1, c2x, c2y, a2, b2, phi2, alpha0, warm
     alpha : float    angle of the normal (for the next warm start)
     iterations : int
     """
-    dx = c2x - c1x
-    dy = c2y - c1y
-    dist2 = dx * dx + dy * dy
-    reach = a1 + a2
-    if dist2 >= reach * reach:  # bounding circles apart
-        return SEPARATED, 0.0, 0.0, 0.0, 0.0, 0.0, alpha0, 0
-    if warm:
-        alpha = alpha0
-    elif dist2 > 0.0:
-        alpha = math.atan2(dy, dx)
-    else:
-        alpha = 0.0
-    g, g1, g2, p1x, p1y, p2x, p2y = _gap(a1, b1, phi1, a2, b2, phi2, dx, dy, alpha)
-    status = NOT_CONVERGED
-    it = 0
-    while it < max_iter:
-        it += 1
-        if g < 0.0:
-            status = SEPARATED
-            break
-        if g2 > 0.0:
-            step = -g1 / g2
-            if step > 0.5:
-                step = 0.5
-            elif step < -0.5:
-                step = -0.5
-        else:
-            step = -0.5 if g1 > 0.0 else 0.5
-        # halve the step while g does not decrease (g' = 0 exactly: converged)
-        accepted = False
-        for _ in range(60):
-            gn, g1n, g2n, q1x, q1y, q2x, q2y = _gap(a1, b1, phi1, a2, b2, phi2, dx, dy,
-                                                      alpha + step)
-            if gn <= g:
-                accepted = True
-                break
-            step *= 0.5
-            if abs(step) < 1e-16:
-                break
-        if not accepted:
-            status = CONTACT  # no descent left: α is the minimizer to round-off
-            break
-        alpha += step
-        g, g1, g2, p1x, p1y, p2x, p2y = gn, g1n, g2n, q1x, q1y, q2x, q2y
-        if abs(step) < tol:
-            status = CONTACT if g >= 0.0 else SEPARATED
-            break
-    if status != CONTACT:
-        return status, g, math.cos(alpha), math.sin(alpha), 0.0, 0.0, alpha, it
-    nx = math.cos(alpha)
-    ny = math.sin(alpha)
-    # midpoint of the support points c1 + p̃1 and c2 − p̃2
-    px = 0.5 * (c1x + p1x + c2x - p2x)
-    py = 0.5 * (c1y + p1y + c2y - p2y)
-    return CONTACT, g, nx, ny, px, py, alpha, it
+    status, g, nx, ny, px, py, it = ellipse_contact_n(
+        c1x, c1y, a1, b1, math.cos(phi1), math.sin(phi1), c2x, c2y, a2, b2, math.cos(phi2),
+        math.sin(phi2), math.cos(alpha0), math.sin(alpha0), warm, tol, max_iter)
+    return status, g, nx, ny, px, py, math.atan2(ny, nx), it

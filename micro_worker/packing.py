@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .relax import LinearCoulomb, RelaxParams, relax
-from .state import RVEState, disk_state
+from .state import RVEState, disk_state, ellipse_state
 
 
 class PackingFormatError(ValueError):
@@ -95,13 +95,16 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
                      pressure: float = 100.0, seed: int = 0, kn: float = 1.0e5,
                      distribution: str = "bidisperse", radii=None,
                      pressure_rtol: float = 0.02, tol: float = 1e-6,
-                     max_stages: int = 200):
-    """Frictionless isotropic compression of random disks to a target pressure.
+                     max_stages: int = 200, aspect: float = 1.0, aspect_spread: float = 0.0):
+    """Frictionless isotropic compression of random disks or ellipses to a target pressure.
 
     Parameters
     ----------
     n, radius_min, radius_max, distribution : particle count and radius distribution
-        (``radii`` overrides them with an explicit list).
+        (``radii`` overrides them with an explicit list).  For ellipses the radius is
+        the equivalent radius √(ab): a = r √α, b = r / √α for the aspect ratio α.
+    aspect, aspect_spread : aspect ratio α = a/b >= 1 of ellipses (1: disks), drawn
+        uniformly from α (1 ± spread) and clipped at 1; orientations uniform.
     pressure : target p = −tr σ / 2 (force per length), reached within ``pressure_rtol``.
     seed : random seed (the result is a deterministic function of the inputs).
     kn : normal stiffness used during compression (k_t = μ = 0).
@@ -117,11 +120,21 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
     radii = np.asarray(radii, float) if radii is not None else sample_radii(
         n, radius_min, radius_max, rng, distribution)
     n = len(radii)
+    if not (aspect >= 1.0 and math.isfinite(aspect)):
+        raise ValueError(f"aspect = {aspect!r}: must be >= 1")
+    if not (0.0 <= aspect_spread < 1.0):
+        raise ValueError(f"aspect_spread = {aspect_spread!r}: must be in [0, 1)")
     area = np.pi * np.sum(radii**2)
     phi0 = 0.5
     side = math.sqrt(area / phi0)
     positions = rng.uniform(0.0, side, (n, 2))
-    state = disk_state(positions, radii, np.eye(2) * side)
+    if aspect == 1.0 and aspect_spread == 0.0:
+        state = disk_state(positions, radii, np.eye(2) * side)
+    else:
+        ratio = np.maximum(1.0, aspect * rng.uniform(1 - aspect_spread, 1 + aspect_spread, n))
+        angles = rng.uniform(-np.pi, np.pi, n)
+        state = ellipse_state(positions, radii * np.sqrt(ratio), radii / np.sqrt(ratio), angles,
+                              np.eye(2) * side)
     params = RelaxParams(contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0), tol=tol,
                          stress_tol=1e-3, overlap_limit=math.inf, diverge_factor=1e12,
                          max_iter=200_000, force_tol=tol * pressure * float(np.mean(radii)))
@@ -228,17 +241,25 @@ def load_packing_csv(path, density: float = 1.0) -> RVEState:
         raise PackingFormatError(f"{path}: line 1: cell size must be > 0, got {lx}, {ly}")
     body = [(k + 1, ln.strip()) for k, ln in enumerate(lines) if k > 0 and ln.strip()
             and not ln.lstrip().startswith("#")]
-    if not body or [c.strip() for c in body[0][1].split(",")] != ["x", "y", "radius"]:
-        raise PackingFormatError(f"{path}: expected the header 'x,y,radius' after the cell line")
+    headers = {("x", "y", "radius"): "disk", ("x", "y", "a", "b", "angle"): "ellipse"}
+    header = tuple(c.strip() for c in body[0][1].split(",")) if body else ()
+    if header not in headers:
+        raise PackingFormatError(f"{path}: expected the header 'x,y,radius' (disks) or "
+                                 "'x,y,a,b,angle' (ellipses) after the cell line")
     rows = []
     for line, text in body[1:]:
         cols = text.split(",")
-        if len(cols) != 3:
-            raise PackingFormatError(f"{path}: line {line}: expected 3 columns x,y,radius, got {len(cols)}")
-        x, y, r = (_float(c, name, line) for c, name in zip(cols, ("x", "y", "radius")))
-        if r <= 0:
-            raise PackingFormatError(f"{path}: line {line}: radius = {r} must be > 0")
-        rows.append((x, y, r))
+        if len(cols) != len(header):
+            raise PackingFormatError(f"{path}: line {line}: expected {len(header)} columns "
+                                     f"{','.join(header)}, got {len(cols)}")
+        values = [_float(c, name, line) for c, name in zip(cols, header)]
+        for name, value in zip(header, values):
+            if name in ("radius", "a", "b") and value <= 0:
+                raise PackingFormatError(f"{path}: line {line}: {name} = {value} must be > 0")
+        if headers[header] == "ellipse" and values[3] > values[2]:
+            raise PackingFormatError(f"{path}: line {line}: b = {values[3]} must not exceed "
+                                     f"a = {values[2]}")
+        rows.append(values)
     if len(rows) < 2:
         raise PackingFormatError(f"{path}: need at least 2 particles, found {len(rows)}")
     data = np.array(rows)
@@ -247,7 +268,9 @@ def load_packing_csv(path, density: float = 1.0) -> RVEState:
                                  f"{data[:, 2].max()} (need side > 4 r_max)")
     H = np.diag([lx, ly])
     positions = np.mod(data[:, :2], [lx, ly])
-    return disk_state(positions, data[:, 2], H, density=density)
+    if headers[header] == "disk":
+        return disk_state(positions, data[:, 2], H, density=density)
+    return ellipse_state(positions, data[:, 2], data[:, 3], data[:, 4], H, density=density)
 
 
 def save_packing_csv(path, state: RVEState) -> None:
@@ -257,6 +280,12 @@ def save_packing_csv(path, state: RVEState) -> None:
         raise ValueError("save_packing_csv: only rectangular cells can be written")
     with open(path, "w") as fh:
         fh.write(f"# cell {float(H[0, 0])!r} {float(H[1, 1])!r}\n")
-        fh.write("x,y,radius\n")
-        for (x, y), r in zip(state.positions.tolist(), state.radii.tolist()):
-            fh.write(f"{x!r},{y!r},{r!r}\n")
+        if np.all(state.is_disk):
+            fh.write("x,y,radius\n")
+            for (x, y), r in zip(state.positions.tolist(), state.radii.tolist()):
+                fh.write(f"{x!r},{y!r},{r!r}\n")
+        else:
+            fh.write("x,y,a,b,angle\n")
+            for (x, y), a, b, t in zip(state.positions.tolist(), state.radii.tolist(),
+                                       state.semi_minor.tolist(), state.rotations.tolist()):
+                fh.write(f"{x!r},{y!r},{a!r},{b!r},{t!r}\n")
