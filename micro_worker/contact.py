@@ -135,7 +135,7 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
             status, delta, nx, ny, px, py, _ = ellipse_contact_n(
                 x[i, 0], x[i, 1], radii[i], semi_minor[i], cos_t[i], sin_t[i],
                 x[i, 0] + dx, x[i, 1] + dy, radii[j], semi_minor[j], cos_t[j], sin_t[j],
-                normal_prev[k, 0], normal_prev[k, 1], touching[k], 1e-8, 60)
+                normal_prev[k, 0], normal_prev[k, 1], touching[k], 1e-9, 60)
             if status != CONTACT or delta <= 0.0:
                 if status == NOT_CONVERGED:
                     n_failed += 1
