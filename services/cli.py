@@ -56,8 +56,11 @@ def _add_rve_options(cmd, shear: bool):
     if shear:
         g.add_argument("--packing", type=Path, help="CSV packing (x,y,radius); overrides generation")
     g.add_argument("--particles", type=_count("--particles", 2), default=256)
-    g.add_argument("--shape", choices=["disk"], default="disk",
-                   help="particle shape (ellipses: not yet available)")
+    g.add_argument("--shape", choices=["disk", "ellipse"], default="disk")
+    g.add_argument("--aspect", type=_positive("--aspect"), default=1.5,
+                   help="ellipses: aspect ratio a/b (>= 1)")
+    g.add_argument("--aspect-spread", type=_nonneg("--aspect-spread"), default=0.0,
+                   help="ellipses: aspect ratios drawn uniformly in aspect (1 ± spread)")
     g.add_argument("--radius-min", type=_positive("--radius-min"), default=0.5)
     g.add_argument("--radius-max", type=_positive("--radius-max"), default=0.7)
     g.add_argument("--distribution", choices=["bidisperse", "uniform"], default="bidisperse")
@@ -128,6 +131,10 @@ def _setup(args):
         raise CliError(f"--radius-min ({args.radius_min}) must not exceed --radius-max ({args.radius_max})")
     if args.tol >= 1:
         raise CliError(f"--tol must be in (0, 1), got {args.tol}")
+    if args.shape == "ellipse" and args.aspect < 1:
+        raise CliError(f"--aspect must be >= 1, got {args.aspect}")
+    if args.aspect_spread >= 1:
+        raise CliError(f"--aspect-spread must be in [0, 1), got {args.aspect_spread}")
     kt = args.kn / 2 if args.kt is None else args.kt
     try:
         params = RelaxParams(contact=LinearCoulomb(kn=args.kn, kt=kt, mu=args.mu),
@@ -138,10 +145,14 @@ def _setup(args):
             state = load_packing_csv(args.packing)
             origin = str(args.packing)
         else:
+            ellipse = args.shape == "ellipse"
             state, report = generate_packing(args.particles, args.radius_min, args.radius_max,
                                              pressure=args.pressure, seed=args.seed, kn=args.kn,
-                                             distribution=args.distribution)
-            origin = (f"generated N={report.n_particles} phi={report.packing_fraction:.4f} "
+                                             distribution=args.distribution,
+                                             aspect=args.aspect if ellipse else 1.0,
+                                             aspect_spread=args.aspect_spread if ellipse else 0.0)
+            shape = f"ellipses a/b={args.aspect:g}" if ellipse else "disks"
+            origin = (f"generated N={report.n_particles} {shape} phi={report.packing_fraction:.4f} "
                       f"Z={report.coordination:.3f} rattlers={report.rattlers} p={report.pressure:.4g}")
     except (PackingFormatError, PathFormatError, ValueError) as exc:
         raise CliError(str(exc)) from None

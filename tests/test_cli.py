@@ -72,6 +72,8 @@ def test_path_file_and_packing_csv(tmp_path, packing64):
     (["--tol", "3"], "--tol"),
     (["--packing", "/nonexistent/p.csv"], "cannot read"),
     (["--steps", "0"], "--steps must be >= 1"),
+    (["--shape", "ellipse", "--aspect", "0.5"], "--aspect must be >= 1"),
+    (["--shape", "square"], "invalid choice"),
 ])
 def test_bad_options(args, message):
     proc = run(*args)
@@ -131,3 +133,13 @@ def test_bounds_bad_options(tmp_path):
     proc = subprocess.run([*FE2DEM, "rve", "bounds", *SMALL], capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 2 and "--out" in proc.stderr
+
+
+def test_ellipse_shear(tmp_path):
+    out = tmp_path / "e.json"
+    proc = run("--particles", "64", "--seed", "4", "--shape", "ellipse", "--aspect", "1.8",
+               "--gamma", "0.002", "--steps", "4", "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "ellipses a/b=1.8" in proc.stderr
+    data = json.loads(out.read_text())
+    assert len(data["sigma"]) == 5 and data["sigma"][-1][0][1] > data["sigma"][0][0][1]
