@@ -118,6 +118,23 @@ def build_parser() -> argparse.ArgumentParser:
         "bounds", help="simple shear of one packing under D, P, S and the periodic cell",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     _add_rve_options(bounds, shear=False)
+    size = rve_sub.add_parser(
+        "size-study", help="scatter of the homogenized stress over seeds against RVE size",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    size.add_argument("--sizes", default="64,128,256,512", help="particle counts, comma-separated")
+    size.add_argument("--seeds", type=_count("--seeds", 1), default=4, help="packings per size")
+    size.add_argument("--bcs", default="periodic,D,P,S", help="constraints, comma-separated")
+    size.add_argument("--shape", choices=["disk", "ellipse"], default="disk")
+    size.add_argument("--aspect", type=_positive("--aspect"), default=1.5)
+    size.add_argument("--gamma", type=_positive("--gamma"), default=0.002)
+    size.add_argument("--steps", type=_count("--steps", 1), default=10)
+    size.add_argument("--eps-f", type=_positive("--eps-f"), default=100.0)
+    size.add_argument("--kn", type=_positive("--kn"), default=1.0e5)
+    size.add_argument("--mu", type=_nonneg("--mu"), default=0.5)
+    size.add_argument("--pressure", type=_positive("--pressure"), default=100.0)
+    size.add_argument("--tol", type=_positive("--tol"), default=1e-4)
+    size.add_argument("--out", type=Path, required=True, help="folder for size.json and size.png")
+    size.add_argument("--quiet", action="store_true")
     return parser
 
 
@@ -265,6 +282,106 @@ def _rve_bounds(args) -> int:
     return 0
 
 
+def _rve_size_study(args) -> int:
+    import time
+
+    import numpy as np
+
+    from micro_worker.loading import simple_shear_path
+    from micro_worker.packing import generate_packing
+    from micro_worker.relax import LinearCoulomb, RelaxParams
+
+    try:
+        sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
+    if not sizes or min(sizes) < 16:
+        raise CliError(f"--sizes: need particle counts >= 16, got {args.sizes!r}")
+    bcs = [b.strip() for b in args.bcs.split(",") if b.strip()]
+    bad = [b for b in bcs if b not in ("periodic", "D", "P", "S")]
+    if bad or not bcs:
+        raise CliError(f"--bcs: {bad or bcs} not in ['periodic', 'D', 'P', 'S']")
+    params = RelaxParams(contact=LinearCoulomb(kn=args.kn, kt=args.kn / 2, mu=args.mu),
+                         tol=args.tol, max_iter=300_000)
+    path = simple_shear_path(args.gamma, args.steps)
+    rows = []
+    for n in sizes:
+        for seed in range(args.seeds):
+            try:
+                state, report = generate_packing(
+                    n, 0.5, 0.7, pressure=args.pressure, seed=seed, kn=args.kn,
+                    aspect=args.aspect if args.shape == "ellipse" else 1.0)
+            except RuntimeError as exc:
+                rows.append({"n": n, "seed": seed, "error": str(exc)})
+                continue
+            for bc in bcs:
+                t0 = time.process_time()
+                data, result = _run_constraint(state, path, params, bc, args.eps_f, True)
+                row = {"n": n, "seed": seed, "bc": bc, "status": data["status"],
+                       "cpu_s": time.process_time() - t0, "message": data["message"]}
+                if data["status"] == "done":
+                    sigma = np.array(data["sigma"])
+                    row.update({"shear_modulus": float((sigma[-1, 0, 1] - sigma[0, 0, 1]) / args.gamma),
+                                "sigma12": float(sigma[-1, 0, 1]),
+                                "pressure": float(-0.5 * np.trace(sigma[-1]))})
+                rows.append(row)
+                if not args.quiet:
+                    print(f"N={n} seed={seed} {bc}: {data['status']} "
+                          f"G={row.get('shear_modulus', float('nan')):.4g} cpu {row['cpu_s']:.2f} s",
+                          file=sys.stderr)
+    summary = {}
+    for bc in bcs:
+        for n in sizes:
+            g = [r["shear_modulus"] for r in rows if r.get("bc") == bc and r["n"] == n
+                 and r.get("status") == "done"]
+            cost = [r["cpu_s"] for r in rows if r.get("bc") == bc and r["n"] == n]
+            if g:
+                summary[f"{bc}/{n}"] = {"mean": float(np.mean(g)), "std": float(np.std(g)),
+                                        "samples": len(g), "mean_cpu_s": float(np.mean(cost))}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "size.json").write_text(json.dumps({"runs": rows, "summary": summary,
+                                                     "gamma": args.gamma, "shape": args.shape}))
+    _plot_size(rows, summary, bcs, sizes, args.out / "size.png")
+    if not args.quiet:
+        print(f"wrote {args.out / 'size.json'} and {args.out / 'size.png'}")
+    return 1 if any(r.get("status") != "done" for r in rows) else 0
+
+
+def _plot_size(rows, summary, bcs, sizes, out):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"D": "C3", "P": "C0", "S": "C2", "periodic": "k"}
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for k, bc in enumerate(bcs):
+        shift = 1 + 0.04 * (k - len(bcs) / 2)
+        pts = [r for r in rows if r.get("bc") == bc and r.get("status") == "done"]
+        ax.scatter([r["n"] * shift for r in pts], [r["shear_modulus"] for r in pts], s=12,
+                   color=colors[bc], alpha=0.6)
+        ns = [n for n in sizes if f"{bc}/{n}" in summary]
+        ax.errorbar([n * shift for n in ns], [summary[f"{bc}/{n}"]["mean"] for n in ns],
+                    [summary[f"{bc}/{n}"]["std"] for n in ns], color=colors[bc], capsize=3,
+                    label=bc)
+        bx.loglog(ns, [summary[f"{bc}/{n}"]["mean_cpu_s"] for n in ns], "o-", color=colors[bc],
+                  label=bc)
+    ax.set_xscale("log")
+    ax.set_xlabel("particles N")
+    ax.set_ylabel("secant shear modulus Δσ12/γ")
+    ax.set_title("scatter over seeds (mean ± std)")
+    ax.legend(fontsize=8)
+    bx.set_xlabel("particles N")
+    bx.set_ylabel("CPU s per path")
+    bx.set_title("cost")
+    bx.legend(fontsize=8)
+    for a in (ax, bx):
+        a.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
 def _plot_bounds(runs, out: Path, title: str):
     import matplotlib
 
@@ -332,6 +449,8 @@ def main(argv=None) -> int:
             return _rve_shear(args)
         if args.command == "rve" and args.rve_command == "bounds":
             return _rve_bounds(args)
+        if args.command == "rve" and args.rve_command == "size-study":
+            return _rve_size_study(args)
     except CliError as exc:
         parser.exit(2, f"fe2dem: error: {exc}\n")
     parser.error("unknown command")

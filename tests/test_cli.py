@@ -143,3 +143,19 @@ def test_ellipse_shear(tmp_path):
     assert "ellipses a/b=1.8" in proc.stderr
     data = json.loads(out.read_text())
     assert len(data["sigma"]) == 5 and data["sigma"][-1][0][1] > data["sigma"][0][0][1]
+
+
+def test_size_study(tmp_path):
+    proc = subprocess.run([*FE2DEM, "rve", "size-study", "--sizes", "32,64", "--seeds", "2",
+                           "--bcs", "periodic,P", "--gamma", "0.001", "--steps", "2",
+                           "--out", str(tmp_path), "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads((tmp_path / "size.json").read_text())
+    assert len(data["runs"]) == 2 * 2 * 2
+    assert set(data["summary"]) == {"periodic/32", "periodic/64", "P/32", "P/64"}
+    assert all(s["samples"] == 2 and s["mean"] > 0 for s in data["summary"].values())
+    assert (tmp_path / "size.png").exists()
+    bad = subprocess.run([*FE2DEM, "rve", "size-study", "--bcs", "Q", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--bcs" in bad.stderr
