@@ -254,6 +254,7 @@ class RelaxResult:
     constraint_violation : D max |x_q − F X_q|, P max |[[x]] − F[[X]]|,
         S |Σ x⊗A − |V|F| / |V| (0 in the periodic cell).
     A : (2, 2, 2, 2) tangent ∂P_iJ/∂F_kL when requested, else None.
+    rebuilds : pair-list rebuilds during the relaxation (beyond the initial build).
     wall_s : wall time of the call.
     """
 
@@ -272,6 +273,7 @@ class RelaxResult:
     constraint_violation: float
     wall_s: float
     A: np.ndarray | None = None
+    rebuilds: int = 0
 
     @property
     def converged(self) -> bool:
@@ -372,7 +374,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
     if not ok:
         return (CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0),
                 np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.bool_), 0.0, support, reaction,
-                violation)
+                violation, 0)
     m = pi.shape[0]
     spring = np.zeros(m)
     normal = np.zeros((m, 2))
@@ -412,7 +414,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
         if step_used * step_used * lam_pen > 4.0:
             # the penalty alone is unstable at this step: refuse instead of diverging
             return (PENALTY_UNSTABLE, 0, math.inf, 0, 0.0, stress, pi, pj, spring, normal,
-                    tan_offset, touching, dt_limit, support, reaction, violation)
+                    tan_offset, touching, dt_limit, support, reaction, violation, 0)
     acc = force if not use_mass else np.zeros((n, 2))
     acc_r = gen if not use_mass else np.zeros(n)
     damped_force = np.zeros((n, 2))
@@ -428,6 +430,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
     it = 0
     n_free = 0
     failed_streak = 0
+    rebuilds = 0
     for i in range(n):
         if free[i]:
             n_free += 1
@@ -620,6 +623,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             status |= UNSTABLE
             break
         if disp2 > half_skin2:
+            rebuilds += 1
             npi, npj, nsh, ok, nweight = _build(x, radii, h, skin, bc, copy_of, offset,
                                                 copy_start, copy_members)
             if not ok:
@@ -644,7 +648,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             if method == METHOD_FIRE and limit_dt:
                 dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
     return (status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
-            tan_offset, touching, dt_limit, support, reaction, violation)
+            tan_offset, touching, dt_limit, support, reaction, violation, rebuilds)
 
 
 # ----------------------------------------------------------------- driver
@@ -768,7 +772,7 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
     ctrl, ictrl = _control_arrays(params, float(state.radii.min()))
     (status, iterations, unbalanced, n_contacts, max_overlap, stress_sum,
      pi, pj, spring, normal, offset, touching, dt_limit, support, reaction,
-     violation) = _relax_kernel(
+     violation, rebuilds) = _relax_kernel(
         x, theta, theta_ref, np.asarray(state.radii), np.asarray(state.semi_minor), h,
         np.ascontiguousarray(state.contact_pairs[:, 0]), np.ascontiguousarray(state.contact_pairs[:, 1]),
         np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
@@ -809,4 +813,4 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
                        n_contacts=int(n_contacts), max_overlap=float(max_overlap),
                        sigma_skew=skew, dt_limit=float(dt_limit), time_step=params.time_step(),
                        sigma_contacts=sigma_contacts, constraint_violation=float(violation),
-                       wall_s=time.perf_counter() - t0, A=A)
+                       wall_s=time.perf_counter() - t0, A=A, rebuilds=int(rebuilds))
