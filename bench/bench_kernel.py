@@ -1,4 +1,5 @@
-"""Throughput of the contact kernel and of whole relaxations, on one core.
+"""Throughput of the contact kernel and of whole relaxations, on one core (disks; and the
+relaxation of 256 ellipses, a/b = 1.5).
 
 Measures particle-iterations per second (N x iterations / wall time) for
 jammed bidisperse packings (radii 0.5/0.7, p = 100, k_n = 1e5, seed 0;
@@ -152,8 +153,12 @@ def main():
                      "packing_contacts": report.n_contacts, "generation_s": gen,
                      "kernel": kernel_rate(state, p, target),
                      "relax": relax_rate(state, p, increments)})
+    # ellipses (a/b = 1.5): whole relaxations only (the timed kernel loop is the disk law)
+    from micro_worker.packing import generate_packing
+    ellipses, _ = generate_packing(256, 0.5, 0.7, pressure=100.0, seed=0, kn=C.KN, aspect=1.5)
     out = {"benchmark": "kernel", "quick": args.quick, "threads": 1, "method": p.method,
-           "tol": p.tol, "dgamma": C.DGAMMA, "machine": C.machine(), "sizes": rows}
+           "tol": p.tol, "dgamma": C.DGAMMA, "machine": C.machine(), "sizes": rows,
+           "ellipses_256_aspect_1.5": {"relax": relax_rate(ellipses, p, increments)}}
     if not args.no_plot:
         fig = C.figure_path("bench_kernel.png", args.quick)
         plot(rows, fig)
