@@ -123,3 +123,19 @@ def test_frame_constraints_with_ellipses(ellipses64, bc):
     assert res.status == "done", res.message
     np.testing.assert_allclose(np.array(res.sigma), np.array(res.sigma_contacts),
                                atol=2e-3 * np.abs(np.array(res.sigma)).max())
+
+
+def test_bound_ordering_with_ellipses(ellipses64):
+    """D >= P >= S for elliptical particles (small-strain stiffness and mean stress)."""
+    state, _ = ellipses64
+    framed, frame = build_frame(state)
+    path = simple_shear_path(2e-3, 5)
+    curves = {}
+    for bc in ("D", "P", "S"):
+        p = PARAMS.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=100.0), max_iter=400_000)
+        res = run_path(framed, path, p, frame=frame)
+        assert res.status == "done", res.message
+        curves[bc] = np.array(res.sigma)[:, 0, 1]
+    gain = {bc: c[1:] - c[0] for bc, c in curves.items()}
+    assert gain["D"][0] >= gain["P"][0] >= gain["S"][0]
+    assert gain["D"].mean() > gain["P"].mean() > gain["S"].mean()
