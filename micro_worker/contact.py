@@ -122,11 +122,12 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
         dy = x[j, 1] - x[i, 1] + shift[k, 1]
         d2 = dx * dx + dy * dy
         rsum = radii[i] + radii[j]
+        if d2 >= rsum * rsum or d2 == 0.0:  # bounding circles apart
+            touching[k] = False
+            spring[k] = 0.0
+            continue
+        # ---- geometry: overlap δ, normal n, lever vectors r_i, r_j (contact point − centre)
         if semi_minor[i] != radii[i] or semi_minor[j] != radii[j]:
-            if d2 >= rsum * rsum:
-                touching[k] = False
-                spring[k] = 0.0
-                continue
             if not have_trig:
                 for q in range(x.shape[0]):
                     cos_t[q] = math.cos(theta[q])
@@ -148,70 +149,34 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
             rjy = riy - dy
             d_n = dx * nx + dy * ny
             d_t = -dx * ny + dy * nx
-            if not touching[k]:
-                touching[k] = True
+        else:
+            d_n = math.sqrt(d2)
+            delta = rsum - d_n
+            if delta <= 0.0:  # d2 < rsum² can still round to ρ = rsum
+                touching[k] = False
                 spring[k] = 0.0
-                normal_prev[k, 0] = nx
-                normal_prev[k, 1] = ny
-                offset_prev[k] = d_t
-            dalpha = _normal_rotation(normal_prev[k, 0], normal_prev[k, 1], nx, ny)
-            du_t = (d_n * dalpha + (d_t - offset_prev[k])
-                    + (theta[j] - theta_prev[j]) * (rjx * nx + rjy * ny)
-                    - (theta[i] - theta_prev[i]) * (rix * nx + riy * ny))
-            fn = kn * delta
-            ft = spring[k] - kt * du_t
-            cap = mu * fn
-            if ft > cap:
-                ft = cap
-            elif ft < -cap:
-                ft = -cap
-            spring[k] = ft
-            normal_prev[k, 0] = nx
-            normal_prev[k, 1] = ny
-            offset_prev[k] = d_t
-            wk = weight[k]
-            fn *= wk
-            ft *= wk
-            fx = fn * nx - ft * ny
-            fy = fn * ny + ft * nx
-            force[j, 0] += fx
-            force[j, 1] += fy
-            force[i, 0] -= fx
-            force[i, 1] -= fy
-            torque[i] -= rix * fy - riy * fx
-            torque[j] += rjx * fy - rjy * fx
-            stress[0, 0] -= fx * dx
-            stress[0, 1] -= fx * dy
-            stress[1, 0] -= fy * dx
-            stress[1, 1] -= fy * dy
-            n_contacts += 1
-            sum_force += math.sqrt(fn * fn + ft * ft)
-            r_small = min(semi_minor[i], semi_minor[j])
-            if delta > max_overlap * r_small:
-                max_overlap = delta / r_small
-            continue
-        if d2 >= rsum * rsum or d2 == 0.0:
-            touching[k] = False
-            spring[k] = 0.0
-            continue
-        rho = math.sqrt(d2)
-        delta = rsum - rho
-        if delta <= 0.0:  # d2 < rsum² can still round to ρ = rsum
-            touching[k] = False
-            spring[k] = 0.0
-            continue
-        nx = dx / rho
-        ny = dy / rho
+                continue
+            nx = dx / d_n
+            ny = dy / d_n
+            li = radii[i] - 0.5 * delta
+            lj = radii[j] - 0.5 * delta
+            rix = li * nx
+            riy = li * ny
+            rjx = -lj * nx
+            rjy = -lj * ny
+            d_t = 0.0
         if not touching[k]:
             touching[k] = True
             spring[k] = 0.0
             normal_prev[k, 0] = nx
             normal_prev[k, 1] = ny
-        li = radii[i] - 0.5 * delta
-        lj = radii[j] - 0.5 * delta
+            offset_prev[k] = d_t
+        # ---- contact law
         if law == LAW_LINEAR_COULOMB:
             dalpha = _normal_rotation(normal_prev[k, 0], normal_prev[k, 1], nx, ny)
-            du_t = rho * dalpha - li * (theta[i] - theta_prev[i]) - lj * (theta[j] - theta_prev[j])
+            du_t = (d_n * dalpha + (d_t - offset_prev[k])
+                    + (theta[j] - theta_prev[j]) * (rjx * nx + rjy * ny)
+                    - (theta[i] - theta_prev[i]) * (rix * nx + riy * ny))
             fn = kn * delta
             ft = spring[k] - kt * du_t
             cap = mu * fn
@@ -225,7 +190,8 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
         spring[k] = ft
         normal_prev[k, 0] = nx
         normal_prev[k, 1] = ny
-        # force on j (its negative acts on i); t = (-ny, nx)
+        offset_prev[k] = d_t
+        # ---- force on j (its negative acts on i), t = (−n_y, n_x), applied at the contact point
         wk = weight[k]
         fn *= wk
         ft *= wk
@@ -235,15 +201,15 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
         force[j, 1] += fy
         force[i, 0] -= fx
         force[i, 1] -= fy
-        torque[i] -= li * ft
-        torque[j] -= lj * ft
+        torque[i] -= rix * fy - riy * fx
+        torque[j] += rjx * fy - rjy * fx
         stress[0, 0] -= fx * dx
         stress[0, 1] -= fx * dy
         stress[1, 0] -= fy * dx
         stress[1, 1] -= fy * dy
         n_contacts += 1
         sum_force += math.sqrt(fn * fn + ft * ft)
-        r_small = min(radii[i], radii[j])
+        r_small = min(semi_minor[i], semi_minor[j])
         if delta > max_overlap * r_small:
             max_overlap = delta / r_small
     return n_contacts, sum_force, max_overlap, n_failed
