@@ -33,7 +33,13 @@ def branch_vectors(state: RVEState) -> np.ndarray:
 
 
 def contact_force_vectors(state: RVEState, contact: LinearCoulomb) -> np.ndarray:
-    """Force on i by j, f_c = −(k_n δ n + f_t t), of each committed contact (m, 2)."""
+    """Force on i by j, f_c = −(k_n δ n + f_t t), of each committed contact (m, 2).
+
+    An independent closed form for disks (δ = r_i + r_j − ρ); ellipses are refused.
+    """
+    if not np.all(state.is_disk):
+        raise ValueError("contact_force_vectors: the closed form is for disks; for ellipses use "
+                         "RelaxResult.sigma_contacts")
     l = branch_vectors(state)
     rho = np.linalg.norm(l, axis=1)
     n = l / rho[:, None]

@@ -139,3 +139,9 @@ def test_bound_ordering_with_ellipses(ellipses64):
     gain = {bc: c[1:] - c[0] for bc, c in curves.items()}
     assert gain["D"][0] >= gain["P"][0] >= gain["S"][0]
     assert gain["D"].mean() > gain["P"].mean() > gain["S"].mean()
+
+
+def test_disk_closed_form_refuses_ellipses(ellipses64):
+    from micro_worker.homogenize import love_weber_stress
+    with pytest.raises(ValueError, match="for disks"):
+        love_weber_stress(ellipses64[0], PARAMS.contact)
