@@ -48,8 +48,11 @@ def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, are
     from the packing's state (zero arrays: the total form of the seed).
 
     ``support`` (n, 2) receives the support forces alone (for σ = Σ f_q ⊗ x_q / |v|).
-    Returns the constraint violation: D max |x_q − F X_q|, P max |[[x]] − F[[X]]|
-    (also over [[θ]] times a unit length), S |Σ x ⊗ A − |V| F| / |V|.
+    ``ties``: P — every pair of copies of a frame particle; S — the ties of the
+    frame particles kept periodic under S (those that cannot carry a traction).
+
+    Returns the constraint violation: D max |x_q − F X_q|, P max |[[x]] − F[[X]]|,
+    S |Σ x ⊗ A − |V| F| / |V|.
     """
     support[:, :] = 0.0
     violation = 0.0
@@ -63,21 +66,22 @@ def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, are
             torque[q] -= eps_c * (theta[q] - frame_theta[m])
             violation = max(violation, math.sqrt(ex * ex + ey * ey))
     elif bc == BC_P or bc == BC_S:
-        if bc == BC_P:
-            for k in range(ties.shape[0]):
-                a = ties[k, 0]
-                b = ties[k, 1]
-                ex = x[b, 0] - x[a, 0] - (F[0, 0] * tie_jump[k, 0] + F[0, 1] * tie_jump[k, 1])
-                ey = x[b, 1] - x[a, 1] - (F[1, 0] * tie_jump[k, 0] + F[1, 1] * tie_jump[k, 1])
-                support[b, 0] -= eps_f * ex
-                support[b, 1] -= eps_f * ey
-                support[a, 0] += eps_f * ex
-                support[a, 1] += eps_f * ey
-                et = theta[b] - theta[a]
-                torque[b] -= eps_c * et
-                torque[a] += eps_c * et
+        # P: all ties; S: the ties of frame particles kept periodic (Frame.periodic_ties)
+        for k in range(ties.shape[0]):
+            a = ties[k, 0]
+            b = ties[k, 1]
+            ex = x[b, 0] - x[a, 0] - (F[0, 0] * tie_jump[k, 0] + F[0, 1] * tie_jump[k, 1])
+            ey = x[b, 1] - x[a, 1] - (F[1, 0] * tie_jump[k, 0] + F[1, 1] * tie_jump[k, 1])
+            support[b, 0] -= eps_f * ex
+            support[b, 1] -= eps_f * ey
+            support[a, 0] += eps_f * ex
+            support[a, 1] += eps_f * ey
+            et = theta[b] - theta[a]
+            torque[b] -= eps_c * et
+            torque[a] += eps_c * et
+            if bc == BC_P:
                 violation = max(violation, math.sqrt(ex * ex + ey * ey))
-        else:
+        if bc == BC_S:
             g00, g01, g10, g11 = _frame_moment(x, frame_idx, area_normal, np.zeros(0, np.bool_), False)
             g00 -= volume * F[0, 0]
             g01 -= volume * F[0, 1]
@@ -112,13 +116,13 @@ def penalty_rows(bc, n, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c):
             rows[q, 0] += eps_f
             rows[q, 1] += eps_f
             rows[q, 2] += eps_c / radii[q] ** 2
-    elif bc == BC_P:
+    if bc == BC_P or bc == BC_S:
         for k in range(ties.shape[0]):
             for q in (ties[k, 0], ties[k, 1]):
                 rows[q, 0] += 2.0 * eps_f
                 rows[q, 1] += 2.0 * eps_f
                 rows[q, 2] += 2.0 * eps_c / radii[q] ** 2
-    elif bc == BC_S:
+    if bc == BC_S:
         total = 0.0
         for m in range(frame_idx.shape[0]):
             total += math.hypot(area_normal[m, 0], area_normal[m, 1])
@@ -145,13 +149,13 @@ def penalty_eigen_lower(bc, inv_m, inv_mr, radii, frame_idx, area_normal, ties, 
         for m in range(frame_idx.shape[0]):
             q = frame_idx[m]
             lam = max(lam, eps_f * inv_m[q], eps_c * inv_mr[q] / radii[q] ** 2)
-    elif bc == BC_P:
+    if bc == BC_P or bc == BC_S:
         for k in range(ties.shape[0]):
             a = ties[k, 0]
             b = ties[k, 1]
             lam = max(lam, eps_f * (inv_m[a] + inv_m[b]),
                       eps_c * (inv_mr[a] / radii[a] ** 2 + inv_mr[b] / radii[b] ** 2))
-    elif bc == BC_S:
+    if bc == BC_S:
         s00 = 0.0
         s01 = 0.0
         s11 = 0.0
@@ -161,7 +165,7 @@ def penalty_eigen_lower(bc, inv_m, inv_mr, radii, frame_idx, area_normal, ties, 
             s01 += inv_m[q] * area_normal[m, 0] * area_normal[m, 1]
             s11 += inv_m[q] * area_normal[m, 1] ** 2
         mean = 0.5 * (s00 + s11)
-        lam = eps_f * (mean + math.sqrt(0.25 * (s00 - s11) ** 2 + s01 * s01))
+        lam = max(lam, eps_f * (mean + math.sqrt(0.25 * (s00 - s11) ** 2 + s01 * s01)))
     return lam
 
 
@@ -203,10 +207,13 @@ def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps
                copy_of, enabled):
     """Arrays of M = I + K_pen/c (translation) and its rotational analogue.
 
-    Returns (diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_inv):
+    Returns (diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv):
     diag, diag_r (n,): diagonal of M outside groups (D, pin, unit elsewhere);
     groups (P): copies of one particle, with dense inverses of their blocks;
-    s_rows (M,) frame copies with their A (S) and s_inv (2, 2) the Woodbury core.
+    s_rows (M,) frame copies with their A (S), s_z (n, 2) the columns D⁻¹ a_b of the
+    Woodbury update (a_b: the b-th component of A_q placed at the free frame copies;
+    D the diagonal/group part, which under S holds the ties of periodic frame
+    particles) and s_inv (2, 2) the core (c/ε + Āᵀ D⁻¹ Ā)⁻¹.
     With ``enabled`` False, M = I (the step must then respect the penalties).
     """
     diag = np.ones(n)
@@ -216,9 +223,10 @@ def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps
     g_inv = np.zeros(0)
     g_inv_r = np.zeros(0)
     s_rows = np.zeros(0, np.int64)
+    s_z = np.zeros((n, 2))
     s_inv = np.zeros((2, 2))
     if not enabled or bc == BC_PERIODIC:
-        return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_inv
+        return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
     beta = eps_f / c
     if bc == BC_D:
         for m in range(frame_idx.shape[0]):
@@ -228,7 +236,7 @@ def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps
                 diag_r[q] += eps_c / (radii[q] ** 2 * c)
     if bc == BC_P or bc == BC_S:
         diag[pin] += beta
-    if bc == BC_P:
+    if bc == BC_P or bc == BC_S:
         # groups: the copies of each tied particle (ties are (canonical, other))
         owner = -np.ones(n, np.int64)
         count = 0
@@ -291,26 +299,34 @@ def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps
             if free[frame_idx[m]]:
                 cnt += 1
         s_rows = np.empty(cnt, np.int64)
+        abar = np.zeros((n, 2))
         cnt = 0
-        core = np.zeros((2, 2))
         for m in range(frame_idx.shape[0]):
             q = frame_idx[m]
             if free[q]:
                 s_rows[cnt] = m
                 cnt += 1
-                for a in range(2):
-                    for b in range(2):
-                        core[a, b] += area_normal[m, a] * area_normal[m, b] / diag[q]
+                abar[q, 0] += area_normal[m, 0]
+                abar[q, 1] += area_normal[m, 1]
+        # Z = D⁻¹ Ā: the two columns of Ā are treated as the two "components" of a field
+        _apply_groups(free, abar, np.zeros(n), diag, diag_r, g_start, g_members, g_inv,
+                      g_inv_r, s_z, np.zeros(n))
+        core = np.zeros((2, 2))
+        for k in range(cnt):
+            q = frame_idx[s_rows[k]]
+            for a in range(2):
+                for b in range(2):
+                    core[a, b] += abar[q, a] * s_z[q, b]
         core[0, 0] += 1.0 / beta
         core[1, 1] += 1.0 / beta
         s_inv = np.linalg.inv(core)
-    return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_inv
+    return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, diag, diag_r, g_start,
-                       g_members, g_inv, g_inv_r, s_rows, s_inv, acc, acc_r):
-    """acc = M⁻¹ force (translations), acc_r = M_r⁻¹ gen (scaled rotations); 0 if held."""
+def _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r,
+                  acc, acc_r):
+    """acc = D⁻¹ force, acc_r = D_r⁻¹ gen: the diagonal and tie-group part of M; 0 if held."""
     n = force.shape[0]
     for i in range(n):
         if free[i]:
@@ -321,37 +337,42 @@ def apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, diag, diag_
             acc[i, 0] = 0.0
             acc[i, 1] = 0.0
             acc_r[i] = 0.0
-    if bc == BC_P:
-        off = 0
-        for g in range(g_start.shape[0] - 1):
-            a = g_start[g]
-            size = g_start[g + 1] - a
-            for u in range(size):
-                q = g_members[a + u]
-                s0 = 0.0
-                s1 = 0.0
-                sr = 0.0
-                for t in range(size):
-                    p = g_members[a + t]
-                    s0 += g_inv[off + u * size + t] * force[p, 0]
-                    s1 += g_inv[off + u * size + t] * force[p, 1]
-                    sr += g_inv_r[off + u * size + t] * gen[p]
-                acc[q, 0] = s0
-                acc[q, 1] = s1
-                acc_r[q] = sr
-            off += size * size
-    elif bc == BC_S:
-        # Woodbury: M⁻¹ = D⁻¹ − D⁻¹ B (c/ε + Bᵀ D⁻¹ B)⁻¹ Bᵀ D⁻¹, per component
+    off = 0
+    for g in range(g_start.shape[0] - 1):
+        a = g_start[g]
+        size = g_start[g + 1] - a
+        for u in range(size):
+            q = g_members[a + u]
+            s0 = 0.0
+            s1 = 0.0
+            sr = 0.0
+            for t in range(size):
+                p = g_members[a + t]
+                s0 += g_inv[off + u * size + t] * force[p, 0]
+                s1 += g_inv[off + u * size + t] * force[p, 1]
+                sr += g_inv_r[off + u * size + t] * gen[p]
+            acc[q, 0] = s0
+            acc[q, 1] = s1
+            acc_r[q] = sr
+        off += size * size
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, diag, diag_r, g_start,
+                       g_members, g_inv, g_inv_r, s_rows, s_z, s_inv, acc, acc_r):
+    """acc = M⁻¹ force (translations), acc_r = M_r⁻¹ gen (scaled rotations); 0 if held."""
+    _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, acc, acc_r)
+    if bc == BC_S:
+        # Woodbury: M⁻¹ f = D⁻¹f − Z (c/ε + Āᵀ Z)⁻¹ Āᵀ D⁻¹ f per component, Z = D⁻¹ Ā
         t00, t01, t10, t11 = _frame_moment(acc, frame_idx, area_normal, free, True)
         u00 = t00 * s_inv[0, 0] + t01 * s_inv[1, 0]
         u01 = t00 * s_inv[0, 1] + t01 * s_inv[1, 1]
         u10 = t10 * s_inv[0, 0] + t11 * s_inv[1, 0]
         u11 = t10 * s_inv[0, 1] + t11 * s_inv[1, 1]
-        for k in range(s_rows.shape[0]):
-            m = s_rows[k]
-            q = frame_idx[m]
-            acc[q, 0] -= (u00 * area_normal[m, 0] + u01 * area_normal[m, 1]) / diag[q]
-            acc[q, 1] -= (u10 * area_normal[m, 0] + u11 * area_normal[m, 1]) / diag[q]
+        for q in range(acc.shape[0]):
+            if free[q]:
+                acc[q, 0] -= u00 * s_z[q, 0] + u01 * s_z[q, 1]
+                acc[q, 1] -= u10 * s_z[q, 0] + u11 * s_z[q, 1]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -365,13 +386,13 @@ def mass_norm2(bc, free, v, w, frame_idx, area_normal, ties, diag, diag_r, eps_f
     if not enabled:
         return total
     beta = eps_f / c
-    if bc == BC_P:
+    if bc == BC_P or bc == BC_S:
         for k in range(ties.shape[0]):
             a = ties[k, 0]
             b = ties[k, 1]
             total += beta * ((v[b, 0] - v[a, 0]) ** 2 + (v[b, 1] - v[a, 1]) ** 2)
             total += eps_c / (radii[a] ** 2 * c) * (w[b] - w[a]) ** 2
-    elif bc == BC_S:
+    if bc == BC_S:
         g00, g01, g10, g11 = _frame_moment(v, frame_idx, area_normal, free, True)
         total += beta * (g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
     return total

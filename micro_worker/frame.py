@@ -71,8 +71,9 @@ class Frame:
     offset : (nc, 2) int      lattice offset: X_copy = H (s + offset) with s ∈ [0, 1)²
     reference : (nc, 2)       reference centres X of the copies
     reference_rotation : (nc,) Θ
-    slaved : (nc,) bool       copies of load-free frame particles: held at x = F X, θ = Θ under S
-    loose : (nc,) bool        further copies that realize fewer than two contacts: held under S
+    slaved : (nc,) bool       copies of load-free frame particles (rattlers, < 2 contacts)
+    loose : (nc,) bool        further copies that realize fewer than two contacts (diagnostic)
+    realized : (nc,) int      contacts each copy realizes in the reference state
     frame : (M,) int          constrained copies (all copies of load-bearing frame particles)
     area_normal : (M, 2)      A_q of each frame copy (zero if not a polygon vertex)
     ties : (K, 2) int         (canonical copy, other copy) of one frame particle (P)
@@ -95,6 +96,7 @@ class Frame:
     polygon: np.ndarray
     volume: float
     H: np.ndarray
+    realized: np.ndarray | None = None
     reference_state: RVEState | None = None
 
     @property
@@ -115,12 +117,33 @@ class Frame:
         return cache[key]
 
     def held(self, bc: int) -> np.ndarray:
-        """Copies without degrees of freedom under constraint ``bc`` (only S holds any:
-        under D the penalty holds every frame copy, under P the ties keep a load-free
-        particle's copies together and it behaves as in the periodic cell)."""
-        if bc == BC_S:
-            return self.slaved | self.loose
-        return np.zeros_like(self.slaved)
+        """Copies without degrees of freedom under constraint ``bc``: none.
+
+        Kept for the kernel's interface (held copies follow x = F X, θ = Θ).  Under D the
+        penalty holds every frame copy; under P and S the ties keep the copies of a
+        load-free or weakly supported particle together (:meth:`periodic_ties`), and it
+        behaves as in the periodic cell — holding them at F X instead made S stiffer
+        than P on frictional 64-disk packings.
+        """
+        return np.zeros(self.n_copies, bool)
+
+    def periodic_ties(self, min_contacts: int) -> np.ndarray:
+        """Mask over ``ties``: the frame particles kept periodic under S.
+
+        A frame particle takes part in the uniform traction only if it bears load
+        (not ``slaved``) and each of its copies realizes at least ``min_contacts``
+        contacts; otherwise all its ties are kept, as under P.  A copy pressed by a
+        dead traction onto one or two contacts rolls or slides off them and is driven
+        through the aggregate: no equilibrium.  Keeping such particles periodic only
+        shrinks the set of S-admissible motions towards P's, so the response stays
+        between S and P.
+        """
+        weak = np.zeros(int(self.copy_of.max()) + 1, bool)
+        cut = np.zeros(self.n_copies, bool)
+        cut[self.frame] = True
+        np.logical_or.at(weak, self.copy_of[cut],
+                         (self.realized[cut] < min_contacts) | self.slaved[cut])
+        return weak[self.copy_of[self.ties[:, 0]]]
 
     def copy_table(self):
         """CSR table of the copies of each particle: (start (n+1,), members (nc,))."""
@@ -251,7 +274,8 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
     frame_obj = Frame(copy_of=copy_of, offset=offsets, reference=reference,
                       reference_rotation=np.asarray(state.rotations)[copy_of].copy(),
                       slaved=slaved, loose=loose, frame=frame, area_normal=area_normal, ties=ties,
-                      pin=pin_candidates[0], polygon=polygon, volume=volume, H=H.copy())
+                      pin=pin_candidates[0], polygon=polygon, volume=volume, H=H.copy(),
+                      realized=realized)
     framed = RVEState(positions=reference, rotations=frame_obj.reference_rotation,
                       radii=radii[copy_of], semi_minor=np.asarray(state.semi_minor)[copy_of],
                       masses=np.asarray(state.masses)[copy_of],

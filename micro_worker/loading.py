@@ -59,7 +59,13 @@ def load_path_file(path) -> np.ndarray:
 
 @dataclass
 class PathResult:
-    """Response along a path; index 0 is the initial (unloaded) state."""
+    """Response along a path; index 0 is the initial (unloaded) state.
+
+    ``iterations[k]`` sums the iterations of all attempts of increment k (failed
+    attempts included); ``substeps[k]`` is the number of sub-increments it was
+    finally relaxed in (1: no cut-back) and ``cutbacks`` the total count of failed
+    attempts that were halved.
+    """
 
     F: list = field(default_factory=list)
     sigma: list = field(default_factory=list)
@@ -69,6 +75,8 @@ class PathResult:
     unbalanced: list = field(default_factory=list)
     sigma_contacts: list = field(default_factory=list)
     constraint_violation: list = field(default_factory=list)
+    substeps: list = field(default_factory=list)
+    cutbacks: int = 0
     status: str = "done"
     message: str = ""
     wall_s: float = 0.0
@@ -81,41 +89,91 @@ class PathResult:
             "iterations": self.iterations, "unbalanced": self.unbalanced,
             "sigma_contacts": self.sigma_contacts,
             "constraint_violation": self.constraint_violation,
+            "substeps": self.substeps, "cutbacks": self.cutbacks,
             "status": self.status, "message": self.message, "wall_s": self.wall_s,
         }
 
 
+def relax_increment(state: RVEState, F: np.ndarray, params: RelaxParams, frame=None,
+                    max_cutbacks: int = 0):
+    """Relax from ``state`` (at F₀ = state.F) to ``F``, halving the step on failure.
+
+    A failed relaxation (any status flag) of the sub-increment F_a → F_b is retried
+    as F_a → ½(F_a + F_b) → F_b, down to 2^-max_cutbacks of the increment; the
+    sub-increments are interpolated linearly in F (det F > 0 stays true on the
+    segment for the paths used here and is checked by ``relax``).
+
+    Returns (result, iterations, fractions, cutbacks): the last sub-increment's
+    :class:`RelaxResult` (a failure if the floor was reached), the iterations of
+    all attempts, the end points s of the sub-increments relaxed (F₀ + s (F − F₀),
+    the last is 1 on success) and the number of halvings.
+    """
+    F0 = np.asarray(state.F, dtype=np.float64)
+    F = np.asarray(F, dtype=np.float64)
+    # stack of (fraction start, fraction end, depth) still to relax, in order
+    pending = [(0.0, 1.0, 0)]
+    current = state
+    iterations = 0
+    fractions = []
+    cutbacks = 0
+    res = None
+    while pending:
+        a, b, depth = pending.pop()
+        target = F0 + b * (F - F0)
+        res = relax(current, target, params, frame=frame)
+        iterations += res.iterations
+        if res.converged:
+            current = res.state
+            fractions.append(b)
+            continue
+        if depth >= max_cutbacks:
+            break
+        cutbacks += 1
+        mid = 0.5 * (a + b)
+        pending.append((mid, b, depth + 1))
+        pending.append((a, mid, depth + 1))
+    return res, iterations, fractions, cutbacks
+
+
 def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
-             on_step=None, frame=None) -> PathResult:
+             on_step=None, frame=None, max_cutbacks: int = 0) -> PathResult:
     """Relax ``state`` along ``path`` (path[0] must be ``state.F``).
 
     ``frame``: the boundary frame of a framed aggregate (``params.boundary.bc``
-    D, P or S); None for the periodic cell.
+    D, P or S); None for the periodic cell.  ``max_cutbacks``: an increment whose
+    relaxation fails is halved, recursively, up to this many times
+    (:func:`relax_increment`); 0 = no cut-back.
 
     The first entry relaxes the initial state at path[0] (it is normally
-    already in equilibrium).  Stops at the first failed increment and reports
-    it in ``status``/``message``; the results up to it are kept.
+    already in equilibrium).  Stops at the first increment that fails even at the
+    smallest sub-increment and reports it in ``status``/``message``; the results
+    up to it are kept.
     """
     t0 = time.perf_counter()
     out = PathResult()
     current = state
     for k, F in enumerate(path):
-        res: RelaxResult = relax(current, F, params, frame=frame)
+        res, iterations, fractions, cutbacks = relax_increment(current, F, params, frame=frame,
+                                                              max_cutbacks=max_cutbacks)
+        out.cutbacks += cutbacks
         if not res.converged:
             out.status = "failed"
             out.message = (f"increment {k} (F = {F.tolist()}) did not converge: "
                            f"{', '.join(describe_status(res.status))} after {res.iterations} "
-                           f"iterations, unbalanced ratio {res.unbalanced:.3g}")
+                           f"iterations, unbalanced ratio {res.unbalanced:.3g}"
+                           + (f", after {cutbacks} cut-backs (floor 2^-{max_cutbacks} of the "
+                              f"increment)" if max_cutbacks else ""))
             break
         current = res.state
         out.F.append(F.tolist())
         out.sigma.append(res.sigma.tolist())
         out.P.append(res.P.tolist())
         out.contacts.append(res.n_contacts)
-        out.iterations.append(res.iterations)
+        out.iterations.append(iterations)
         out.unbalanced.append(res.unbalanced)
         out.sigma_contacts.append(res.sigma_contacts.tolist())
         out.constraint_violation.append(res.constraint_violation)
+        out.substeps.append(len(fractions))
         if on_step is not None:
             on_step(k, res)
     out.wall_s = time.perf_counter() - t0

@@ -157,6 +157,11 @@ class BoundaryParams:
         forces of the packing's periodic equilibrium (D, P and S then start from the
         same equilibrium state).  False: the total form Σ x⊗A = |V|F alone, under
         which a jammed frictional packing's boundary layer loses its pre-stress.
+    s_support_contacts : under S a frame particle carries the uniform traction only if
+        each of its copies realizes at least this many contacts; otherwise its copies
+        stay periodic (tied as under P).  A copy held on one or two contacts by a dead
+        traction rolls or slides off them and is driven through the aggregate (no
+        equilibrium).  At least 2: a copy on fewer than two contacts is always kept periodic.
     """
 
     bc: str = "periodic"
@@ -164,12 +169,14 @@ class BoundaryParams:
     eps_c_factor: float = 1.0
     mass_scaling: bool = True
     s_preload: bool = True
+    s_support_contacts: int = 3
 
     def __post_init__(self):
         if self.bc not in BC_NAMES:
             raise ValueError(f"boundary.bc: {self.bc!r} is not one of {BC_NAMES}")
         _check_range("boundary.eps_f_factor", self.eps_f_factor, 0.0, 1e12, low_open=True)
         _check_range("boundary.eps_c_factor", self.eps_c_factor, 0.0, 1e12)
+        _check_range("boundary.s_support_contacts", self.s_support_contacts, 2, 100)
 
 
 @dataclass(frozen=True)
@@ -397,7 +404,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             contact_max = max(contact_max, rows[i, d])
     contact_max = max(contact_max, 1e-300)
     use_mass = mass_scaling and bc != BC_PERIODIC
-    (m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows,
+    (m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z,
      s_inv) = mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c,
                          contact_max, copy_of, use_mass)
     ones = np.ones(n)
@@ -533,7 +540,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             # v'' = (1−α) v' + α |v'|_M a / |f|_M⁻¹ with |v'|²_M = |v|²_M + 2Δt P + Δt² f·a
             if use_mass:
                 apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, m_diag,
-                                   m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_inv,
+                                   m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv,
                                    acc, acc_r)
                 fa = 0.0
                 for i in range(n):
@@ -568,7 +575,7 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             if use_mass:
                 apply_inverse_mass(bc, free, damped_force, damped_gen, frame_idx, area_normal,
                                    m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows,
-                                   s_inv, acc, acc_r)
+                                   s_z, s_inv, acc, acc_r)
             else:
                 acc = damped_force
                 acc_r = damped_gen
@@ -704,20 +711,29 @@ def _frame_arrays(frame, params, state):
     eps_c = params.boundary.eps_c_factor * eps_f * float(np.mean(state.radii)) ** 2
     frame_idx = frame.frame
     start, members = frame.copy_table()
-    tie_jump = frame.reference[frame.ties[:, 1]] - frame.reference[frame.ties[:, 0]]
+    ties = frame.ties
+    if params.boundary.bc == "S":
+        ties = ties[frame.periodic_ties(params.boundary.s_support_contacts)]
+    tie_jump = frame.reference[ties[:, 1]] - frame.reference[ties[:, 0]]
     return (frame_idx, np.ascontiguousarray(frame.reference[frame_idx]),
             np.ascontiguousarray(frame.reference_rotation[frame_idx]),
-            np.ascontiguousarray(frame.area_normal), np.ascontiguousarray(frame.ties),
+            np.ascontiguousarray(frame.area_normal), np.ascontiguousarray(ties),
             np.ascontiguousarray(tie_jump), int(frame.pin),
             np.ascontiguousarray(frame.reference[frame.pin]), float(eps_f), float(eps_c),
-            *_preload(frame, params, n),
+            *_preload(frame, params, n, ties),
             ~frame.held(BC_NAMES.index(params.boundary.bc)), frame.copy_of, np.ascontiguousarray(frame.offset), start, members)
 
 
-def _preload(frame, params, n):
-    """S: the periodic equilibrium's boundary forces (incremental S), or zeros (total S)."""
+def _preload(frame, params, n, ties):
+    """S: the periodic equilibrium's boundary forces (incremental S), or zeros (total S).
+
+    Copies kept periodic (``ties``) get none: their ties balance them as under P."""
     if params.boundary.bc == "S" and params.boundary.s_preload:
         force, couple = frame.preload(params.contact)
+        force = np.array(force)
+        couple = np.array(couple)
+        force[ties.ravel()] = 0.0
+        couple[ties.ravel()] = 0.0
         return np.ascontiguousarray(force), np.ascontiguousarray(couple)
     return np.zeros((n, 2)), np.zeros(n)
 

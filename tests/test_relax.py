@@ -198,3 +198,28 @@ def test_frictionless_relaxation_lowers_the_energy(packing64):
         x = np.ascontiguousarray(res.state.positions)
         e_relaxed = _energy_and_gradient(x.ravel(), radii, build_pairs(x, radii, h, 0.5)[:3])[0]
         assert e_relaxed < e_affine
+
+
+def test_cut_back_halves_a_failing_increment_and_equals_the_refined_path(packing64, frictional):
+    """An increment too large for the relaxation (the affine map alone overlaps beyond the
+    limit) fails without cut-back; with cut-back it is relaxed in halves, and the result is
+    exactly that of the path refined at the same points."""
+    from micro_worker.loading import relax_increment
+    big = shear(0.3)
+    res, _, fractions, cutbacks = relax_increment(packing64, big, frictional, max_cutbacks=0)
+    assert not res.converged and "overlap" in res.flags and fractions == [] and cutbacks == 0
+    res, its, fractions, cutbacks = relax_increment(packing64, big, frictional, max_cutbacks=4)
+    assert res.converged and len(fractions) >= 2 and cutbacks >= 1
+    assert fractions[-1] == 1.0 and np.all(np.diff(fractions) > 0)
+    assert min(np.diff([0.0] + fractions)) >= 1.0 / 2 ** 4  # the floor is respected
+    assert np.allclose(res.state.F, big)
+    refined = run_path(packing64, np.array([np.eye(2)] + [shear(0.3 * f) for f in fractions]),
+                       frictional)
+    direct = run_path(packing64, np.array([np.eye(2), big]), frictional, max_cutbacks=4)
+    assert refined.status == "done" and direct.status == "done"
+    assert direct.cutbacks == cutbacks and direct.substeps[1] == len(fractions)
+    assert np.array_equal(refined.final_state.positions, direct.final_state.positions)
+    assert np.array_equal(refined.sigma[-1], direct.sigma[-1])
+    # the floor reached: reported, not silent
+    tiny = run_path(packing64, np.array([np.eye(2), shear(0.6)]), frictional, max_cutbacks=1)
+    assert tiny.status == "failed" and "cut-backs" in tiny.message
