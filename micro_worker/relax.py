@@ -737,9 +737,10 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
     σ = 1/(2|v|) Σ_q (f_q ⊗ x_q + x_q ⊗ f_q) and ``sigma_contacts`` the
     (weighted) Love–Weber sum, equal to it at equilibrium.
 
-    ``tangent`` = "condensed" (static condensation, periodic cell) or "fd" (central
-    differences of relaxations, any constraint) also returns A = ∂P/∂F in
-    ``RelaxResult.A`` (see :mod:`micro_worker.tangent`).
+    ``tangent`` = "condensed" (static condensation; sliding branch for contacts at
+    the Coulomb limit) or "fd" (central differences of relaxations), for any
+    constraint, also returns A = ∂P/∂F in ``RelaxResult.A`` (see
+    :mod:`micro_worker.tangent`).
     """
     t0 = time.perf_counter()
     params = params or RelaxParams()
@@ -752,9 +753,6 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
     if tangent not in (None, "fd", "condensed"):
         raise ValueError(f"tangent: {tangent!r} is not one of [None, 'fd', 'condensed']")
     bc = BC_NAMES.index(params.boundary.bc)
-    if tangent == "condensed" and frame is not None:
-        raise ValueError("tangent='condensed' is implemented for the periodic cell only; "
-                         "use tangent='fd' with a frame")
     if (frame is None) != (bc == 0):
         raise ValueError(f"boundary.bc = {params.boundary.bc!r} needs "
                          + ("no frame" if frame is None else "a frame (micro_worker.frame.build_frame)"))
@@ -806,7 +804,7 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
     A = None
     if tangent is not None and status == OK:
         from .tangent import condensed_tangent, fd_tangent
-        A = (condensed_tangent(new_state, params)[0] if tangent == "condensed"
+        A = (condensed_tangent(new_state, params, frame=frame)[0] if tangent == "condensed"
              else fd_tangent(new_state, params, frame=frame))
     return RelaxResult(state=new_state, sigma=sigma, P=P, status=int(status),
                        iterations=int(iterations), unbalanced=float(unbalanced),
