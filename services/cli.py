@@ -95,6 +95,8 @@ def _add_rve_options(cmd, shear: bool):
     g.add_argument("--tol", type=_positive("--tol"), default=1e-4,
                    help="unbalanced-force ratio to reach")
     g.add_argument("--max-iter", type=_count("--max-iter", 1), default=100_000)
+    g.add_argument("--cutbacks", type=_count("--cutbacks", 0), default=4,
+                   help="halve a failing increment up to this many times (default 4)")
     g = cmd.add_argument_group("output")
     if shear:
         g.add_argument("--json", type=Path, help="write the response as JSON")
@@ -133,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     size.add_argument("--mu", type=_nonneg("--mu"), default=0.5)
     size.add_argument("--pressure", type=_positive("--pressure"), default=100.0)
     size.add_argument("--tol", type=_positive("--tol"), default=1e-4)
+    size.add_argument("--cutbacks", type=_count("--cutbacks", 0), default=4,
+                      help="halve a failing increment up to this many times (default 4)")
     size.add_argument("--out", type=Path, required=True, help="folder for size.json and size.png")
     size.add_argument("--quiet", action="store_true")
     return parser
@@ -176,7 +180,7 @@ def _setup(args):
     return params, path, state, origin
 
 
-def _run_constraint(state, path, params, bc, eps_f, quiet):
+def _run_constraint(state, path, params, bc, eps_f, quiet, cutbacks=0):
     """Run ``path`` under constraint ``bc``; returns (rve-shear JSON dict, PathResult)."""
     from micro_worker.frame import BC_CODES, build_frame
     from micro_worker.loading import run_path
@@ -190,7 +194,7 @@ def _run_constraint(state, path, params, bc, eps_f, quiet):
             print(f"{bc}: frame of {len(frame.frame)} copies ({frame.n_copies} in all, "
                   f"{int(frame.held(BC_CODES[bc]).sum())} held), eps_f = {eps_f:g} k_n",
                   file=sys.stderr)
-    result = run_path(state, path, params, frame=frame)
+    result = run_path(state, path, params, frame=frame, max_cutbacks=cutbacks)
     data = result.to_json()
     data["bc"] = bc
     data["eps_f"] = eps_f if bc != "periodic" else None
@@ -217,7 +221,8 @@ def _rve_shear(args) -> int:
     if not args.quiet:
         print(f"packing: {origin}", file=sys.stderr)
     try:
-        data, result = _run_constraint(state, path, params, args.bc, args.eps_f, args.quiet)
+        data, result = _run_constraint(state, path, params, args.bc, args.eps_f, args.quiet,
+                                       args.cutbacks)
     except FrameError as exc:
         print(f"fe2dem: {exc}", file=sys.stderr)
         return 1
@@ -260,13 +265,14 @@ def _rve_bounds(args) -> int:
     failed = []
     try:
         for bc in ("periodic", "D", "P", "S"):
-            runs[bc], _ = _run_constraint(state, path, params, bc, args.eps_f, args.quiet)
+            runs[bc], _ = _run_constraint(state, path, params, bc, args.eps_f, args.quiet,
+                                          args.cutbacks)
             if not args.quiet:
                 print(f"{bc}: {_summary(runs[bc])}", file=sys.stderr)
         for eps in study:
             for bc in ("D", "P", "S"):
                 key = f"{bc}@eps_f={eps:g}"
-                runs[key], _ = _run_constraint(state, path, params, bc, eps, True)
+                runs[key], _ = _run_constraint(state, path, params, bc, eps, True, args.cutbacks)
     except FrameError as exc:
         print(f"fe2dem: {exc}", file=sys.stderr)
         return 1
@@ -316,7 +322,8 @@ def _rve_size_study(args) -> int:
                 continue
             for bc in bcs:
                 t0 = time.process_time()
-                data, result = _run_constraint(state, path, params, bc, args.eps_f, True)
+                data, result = _run_constraint(state, path, params, bc, args.eps_f, True,
+                                               args.cutbacks)
                 row = {"n": n, "seed": seed, "bc": bc, "status": data["status"],
                        "cpu_s": time.process_time() - t0, "message": data["message"]}
                 if data["status"] == "done":
