@@ -15,15 +15,16 @@ Construction (from a periodic packing at F = I)
   side by side on an edge touch twice, once by their "−" and once by their
   "+" copies): the framed aggregate carries exactly the packing's contacts
   and no copy is left loose.
-* Under S, load-free frame copies are *held*: copies of rattlers and of
-  particles with fewer than two contacts (removed iteratively), and copies that
-  themselves realize fewer than two contacts.  (Under D the penalty holds every
-  frame copy; under P the ties keep a particle's copies together, and holding a
-  one-contact particle would make P stiffer than the periodic cell.)  They follow x = F X, θ = Θ, have no
-  degree of freedom and are moved by no penalty; their reaction counts as a
-  support force.  Left free they slide without resistance and absorb the S
-  constraint at no cost (zero S stiffness in a linear model of a jammed
-  packing).
+* Under S, a frame particle carries the uniform traction only if it bears load
+  and each of its copies realizes at least ``s_support_contacts`` (default 3)
+  contacts; the others — rattlers, particles with fewer than two contacts, and
+  copies resting on one or two contacts — keep their copies periodic (tied as
+  under P).  A copy pressed onto one or two contacts by a dead traction rolls or
+  slides off them and is driven through the aggregate (seen in 256-ellipse runs:
+  a copy travelled three radii, no equilibrium); left free without load it would
+  absorb the S constraint at no cost.  Keeping them periodic narrows the
+  S-admissible motions towards P's, so the response stays between S and P
+  (with every frame particle tied S is P, tested).  No copy is held.
 * The frame polygon runs through the frame copies along the four edges
   (bottom, right, top, left, counter-clockwise).  Opposite edges are exact
   translates, so it tiles the plane and encloses |V| = det H: |V| is the cell
@@ -38,7 +39,8 @@ Constraints (penalties; applied support forces f_q, couples m_q)
 (P) Π_P = Π + ε_f/2 Σ_ties |[[x]] − F [[X]]|² + ε_c/2 Σ_ties [[θ]]², ties between the
     copies of one frame particle; a corner copy is pinned against translation.
 (S) Π_S = Π + ε_f/2 |Σ_q x_q ⊗ A_q − |V| F|²,  f_q = −ε_f [Σ_p (A_p·A_q) x_p − |V| F A_q],
-    rotations free; the corner copy is pinned.
+    rotations free; the corner copy is pinned; ties as under P for the frame particles
+    that cannot carry a traction.
 Macro stress σ = 1/(2|v|) Σ_q (f_q ⊗ x_q + x_q ⊗ f_q) over the support forces
 (the reactions of slaved copies included), |v| = det(F) |V|.
 """

@@ -182,22 +182,31 @@ def _setup(args):
 
 def _run_constraint(state, path, params, bc, eps_f, quiet, cutbacks=0):
     """Run ``path`` under constraint ``bc``; returns (rve-shear JSON dict, PathResult)."""
-    from micro_worker.frame import BC_CODES, build_frame
+    from micro_worker.frame import build_frame
     from micro_worker.loading import run_path
     from micro_worker.relax import BoundaryParams
 
     params = params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps_f))
     frame = None
+    frame_info = None
     if bc != "periodic":
         state, frame = build_frame(state)
+        total = len(set(frame.copy_of[frame.ties[:, 0]].tolist()))
+        frame_info = {"copies": int(frame.n_copies), "frame_particles": total}
+        extra = ""
+        if bc == "S":
+            tied = frame.periodic_ties(params.boundary.s_support_contacts)
+            weak = len(set(frame.copy_of[frame.ties[tied, 0]].tolist()))
+            frame_info["traction_particles"] = total - weak
+            extra = f", {total - weak} of {total} frame particles carry the traction"
         if not quiet:
-            print(f"{bc}: frame of {len(frame.frame)} copies ({frame.n_copies} in all, "
-                  f"{int(frame.held(BC_CODES[bc]).sum())} held), eps_f = {eps_f:g} k_n",
-                  file=sys.stderr)
+            print(f"{bc}: frame of {len(frame.frame)} copies ({frame.n_copies} in all{extra}), "
+                  f"eps_f = {eps_f:g} k_n", file=sys.stderr)
     result = run_path(state, path, params, frame=frame, max_cutbacks=cutbacks)
     data = result.to_json()
     data["bc"] = bc
     data["eps_f"] = eps_f if bc != "periodic" else None
+    data["frame"] = frame_info
     return data, result
 
 

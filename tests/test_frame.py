@@ -165,14 +165,18 @@ def test_penalty_beyond_the_step_is_flagged(lattice):
     assert relax(framed, np.eye(2), ok, frame=frame).converged
 
 
-@pytest.mark.parametrize("bc", [BC_D, BC_P, BC_S])
-def test_inverse_mass_against_dense_matrix(lattice, bc):
-    """acc = M⁻¹ f with M = I + K_pen / c, K_pen from central differences of the support forces."""
+@pytest.mark.parametrize("bc, support_contacts", [(BC_D, 3), (BC_P, 3), (BC_S, 3), (BC_S, 4)])
+def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
+    """acc = M⁻¹ f with M = I + K_pen / c, K_pen from central differences of the support forces
+    (S with 4 support contacts: part of the frame tied, the block + Woodbury inverse)."""
     state, framed, frame = lattice
     name = {BC_D: "D", BC_P: "P", BC_S: "S"}[bc]
-    params = STICK.with_(boundary=BoundaryParams(bc=name, eps_f_factor=50.0))
+    params = STICK.with_(boundary=BoundaryParams(bc=name, eps_f_factor=50.0,
+                                                 s_support_contacts=support_contacts))
     (frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
      _, _, free, copy_of, offset, start, members) = _frame_arrays(frame, params, framed)
+    if support_contacts == 4:
+        assert 0 < len(ties) < len(frame.ties)
     n = framed.n_particles
     x0 = np.ascontiguousarray(framed.positions)
     theta0 = np.array(framed.rotations)
@@ -253,3 +257,46 @@ def test_bound_ordering_frictional_disks(seed):
     assert mean["D"] > mean["P"] > mean["S"]
     # P on the frame is the periodic cell within the penalty error (and friction's path sensitivity)
     assert np.max(np.abs(curves["P"] - periodic)) < 0.05 * np.max(np.abs(periodic))
+
+
+def test_s_keeps_weakly_supported_frame_particles_periodic(jammed):
+    """The S tie rule, recomputed from the framed aggregate's contacts: a frame particle is
+    kept periodic iff it is load-free or one of its copies realizes < 3 contacts; tied copies
+    carry no dead preload, the others carry the periodic equilibrium's boundary force."""
+    state, framed, frame = jammed
+    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5),
+                         boundary=BoundaryParams(bc="S"))
+    realized = np.bincount(framed.contact_pairs.ravel(), minlength=frame.n_copies)
+    mask = frame.periodic_ties(3)
+    for (a, b), tied in zip(frame.ties, mask):
+        copies = frame.frame[frame.copy_of[frame.frame] == frame.copy_of[a]]
+        weak = bool(np.any(realized[copies] < 3) or frame.slaved[a])
+        assert tied == weak
+    assert 0 < mask.sum() < len(mask)
+    arrays = _frame_arrays(frame, params, framed)
+    ties, preload = arrays[4], arrays[10]
+    force, _ = frame.preload(params.contact)
+    tied = np.zeros(frame.n_copies, bool)
+    tied[ties.ravel()] = True
+    assert np.all(preload[tied] == 0.0)
+    np.testing.assert_array_equal(preload[~tied], force[~tied])
+    assert not frame.held(BC_S).any()
+
+
+def test_s_with_every_frame_particle_tied_is_p(jammed):
+    """Periodic jumps satisfy Σ x ⊗ A = |V| F exactly (opposite chains are translates), so S
+    with all frame particles kept periodic is P: the S constraint sits between S and P."""
+    from micro_worker.loading import run_path, simple_shear_path
+    state, framed, frame = jammed
+    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), tol=1e-6, stress_tol=1e-6)
+    path = simple_shear_path(2e-3, 4)
+    curves = {}
+    for bc, support in (("P", 3), ("S", 100), ("S", 3)):
+        res = run_path(framed, path, params.with_(boundary=BoundaryParams(
+            bc=bc, eps_f_factor=100.0, s_support_contacts=support)), frame=frame)
+        assert res.status == "done", res.message
+        curves[bc, support] = np.array(res.sigma)[:, 0, 1]
+    scale = np.abs(curves["P", 3]).max()
+    assert np.max(np.abs(curves["S", 100] - curves["P", 3])) < 1e-3 * scale
+    # the traction-carrying particles make it softer than P
+    assert curves["S", 3][-1] - curves["S", 3][0] < curves["P", 3][-1] - curves["P", 3][0]
