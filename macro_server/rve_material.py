@@ -1,0 +1,208 @@
+"""The RVE material: every Gauss point owns a granular RVE relaxed by :func:`micro_worker.relax`.
+
+First Piola–Kirchhoff stress and tangent of a Gauss point with deformation gradient F,
+
+    P(F) = J σ F⁻ᵀ,   σ = homogenized stress of the RVE relaxed from its committed state
+                          to F (Miehe & Dettmar, CMAME 193 (2004) 225–256),
+    A = ∂P/∂F        by central differences of four pairs of relaxations from the relaxed
+                      state (:func:`micro_worker.tangent.fd_tangent`), with a tighter
+                      tolerance than the stress so that the difference quotient is not
+                      dominated by the relaxation error,
+
+evaluated for all Gauss points in one call, in parallel over local worker processes.
+Every evaluation starts from the *committed* RVE state of the point (the state of the
+last converged macro step): the trial states it returns are committed by the solver only
+when the macro step converges, so a rejected step leaves the committed states untouched
+and an RVE's history never sees a rejected iterate.
+
+Worker processes receive the (immutable) frames once at start-up and, per call, only the
+committed states and the deformation gradients of their share of the Gauss points.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from micro_worker.relax import RelaxParams, relax
+from micro_worker.tangent import fd_tangent
+
+TANGENT_FAILED = 1 << 12   # the stress converged but a tangent relaxation did not
+
+
+@dataclass(frozen=True, eq=False)
+class RVEResponse:
+    """Outcome of :meth:`RVEMaterial.evaluate` for n_gp Gauss points.
+
+    P : (n_gp, 2, 2) first Piola–Kirchhoff stress (NaN where status != 0).
+    A : (n_gp, 2, 2, 2, 2) tangent ∂P_iJ/∂F_kL (None when not requested).
+    trial_states : list of n_gp relaxed RVE states (the committed one where status != 0).
+    status : (n_gp,) int, the relaxation's flags (micro_worker.relax), | TANGENT_FAILED.
+    sigma : (n_gp, 2, 2) Cauchy stress.
+    iterations : (n_gp,) relaxation iterations of the stress (tangent relaxations excluded).
+    contacts : (n_gp,) touching pairs at the end.
+    wall_s : wall time of the call.
+    """
+
+    P: np.ndarray
+    A: np.ndarray | None
+    trial_states: list
+    status: np.ndarray
+    sigma: np.ndarray
+    iterations: np.ndarray
+    contacts: np.ndarray
+    wall_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class TangentSettings:
+    """FD tangent of the RVE: step h on F and the tolerance of its relaxations."""
+
+    step: float = 1e-5
+    tol: float = 1e-8
+    max_iter: int = 200_000
+
+
+# ------------------------------------------------------------------ worker side
+_WORKER_FRAMES: list | None = None
+
+
+def _init_worker(frames):
+    global _WORKER_FRAMES
+    _WORKER_FRAMES = frames
+
+
+def _evaluate_points(indices, states, F, params, frames, tangent, settings):
+    """Relax the RVEs ``indices`` (their committed ``states``) to ``F``; one chunk of work."""
+    if frames is None:
+        frames = _WORKER_FRAMES
+    k = len(indices)
+    P = np.full((k, 2, 2), np.nan)
+    sigma = np.full((k, 2, 2), np.nan)
+    A = np.full((k, 2, 2, 2, 2), np.nan) if tangent else None
+    status = np.zeros(k, np.int64)
+    iterations = np.zeros(k, np.int64)
+    contacts = np.zeros(k, np.int64)
+    trial = []
+    tangent_params = params.with_(tol=settings.tol, stress_tol=settings.tol,
+                                  max_iter=settings.max_iter)
+    for m, (gp, state) in enumerate(zip(indices, states)):
+        frame = frames[gp] if frames is not None else None
+        res = relax(state, F[m], params, frame=frame)
+        status[m] = res.status
+        iterations[m] = res.iterations
+        contacts[m] = res.n_contacts
+        trial.append(res.state)
+        if not res.converged:
+            continue
+        P[m] = res.P
+        sigma[m] = res.sigma
+        if tangent:
+            try:
+                A[m] = fd_tangent(res.state, tangent_params, frame=frame, step=settings.step)
+            except RuntimeError:
+                status[m] |= TANGENT_FAILED
+                P[m] = np.nan
+    return indices, P, A, trial, status, sigma, iterations, contacts
+
+
+# ------------------------------------------------------------------ material
+@dataclass(eq=False)
+class RVEMaterial:
+    """Granular RVE material (one RVE per Gauss point).
+
+    initial : list of n_gp initial RVE states (framed aggregates when the constraint is
+        D, P or S); the same object may appear several times (one shared packing).
+    params : relaxation settings (contact law, tolerance, boundary constraint).
+    frames : list of n_gp frames (None entries / None: periodic cell).
+    workers : local worker processes (0 or 1: evaluate in this process).
+    tangent : settings of the FD tangent.
+    """
+
+    initial: list
+    params: RelaxParams
+    frames: list | None = None
+    workers: int = 1
+    tangent: TangentSettings = field(default_factory=TangentSettings)
+    name: str = "rve"
+    _pool: cf.Executor | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self):
+        if self.workers < 0:
+            raise ValueError(f"workers = {self.workers}: must be >= 0")
+        if self.frames is not None and len(self.frames) != len(self.initial):
+            raise ValueError(f"frames: {len(self.frames)} given for {len(self.initial)} Gauss points")
+        if all(f is None for f in (self.frames or [None])):
+            self.frames = None
+
+    @property
+    def n_points(self) -> int:
+        return len(self.initial)
+
+    def initial_states(self, n_gp: int) -> list:
+        if n_gp != self.n_points:
+            raise ValueError(f"the RVE material has {self.n_points} RVEs, the mesh {n_gp} Gauss points")
+        return list(self.initial)
+
+    # -- pool lifetime: created on first parallel use, closed by close() / with-block
+    def _executor(self):
+        if self._pool is None:
+            ctx = mp.get_context("spawn")  # no fork: safe with threads (numba, zenoh) in the parent
+            self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
+                                                initializer=_init_worker, initargs=(self.frames,))
+        return self._pool
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def evaluate(self, F: np.ndarray, committed: list, tangent: bool = True) -> RVEResponse:
+        """P, A and the trial states of all Gauss points at the deformation gradients F (n_gp, 2, 2)."""
+        t0 = time.perf_counter()
+        F = np.asarray(F, dtype=np.float64)
+        n = F.shape[0]
+        if F.shape != (n, 2, 2) or len(committed) != n:
+            raise ValueError(f"evaluate: F of shape {F.shape} for {len(committed)} committed states")
+        if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
+            bad = np.flatnonzero(~np.isfinite(F).all(axis=(1, 2)) | (np.linalg.det(F) <= 0.0))
+            raise ValueError(f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}")
+        P = np.empty((n, 2, 2))
+        sigma = np.empty((n, 2, 2))
+        A = np.empty((n, 2, 2, 2, 2)) if tangent else None
+        status = np.empty(n, np.int64)
+        iterations = np.empty(n, np.int64)
+        contacts = np.empty(n, np.int64)
+        trial = [None] * n
+        if self.workers <= 1 or n == 1:
+            parts = [_evaluate_points(list(range(n)), committed, F, self.params, self.frames,
+                                      tangent, self.tangent)]
+        else:
+            chunks = [c for c in np.array_split(np.arange(n), min(self.workers, n)) if len(c)]
+            pool = self._executor()
+            futures = [pool.submit(_evaluate_points, c.tolist(), [committed[i] for i in c], F[c],
+                                   self.params, None, tangent, self.tangent) for c in chunks]
+            parts = [f.result() for f in futures]
+        for idx, p, a, tr, st, sg, it, nc in parts:
+            P[idx] = p
+            sigma[idx] = sg
+            if tangent:
+                A[idx] = a
+            status[idx] = st
+            iterations[idx] = it
+            contacts[idx] = nc
+            for i, s in zip(idx, tr):
+                trial[i] = s
+        return RVEResponse(P=P, A=A, trial_states=trial, status=status, sigma=sigma,
+                           iterations=iterations, contacts=contacts,
+                           wall_s=time.perf_counter() - t0)
+

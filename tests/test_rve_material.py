@@ -1,0 +1,58 @@
+"""The RVE material: batched evaluation equals standalone relaxations, in and out of process."""
+import numpy as np
+import pytest
+
+from macro_server.rve_material import RVEMaterial, TangentSettings
+from micro_worker.frame import build_frame
+from micro_worker.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
+from micro_worker.tangent import fd_tangent
+from conftest import KN, KT, shear
+
+PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
+
+
+def _gradients():
+    return np.array([shear(1e-3), np.diag([0.999, 1.0005]), [[1.0, -5e-4], [2e-4, 0.9995]]])
+
+
+def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
+    material = RVEMaterial(initial=[packing64] * 3, params=PARAMS, workers=1)
+    committed = material.initial_states(3)
+    F = _gradients()
+    out = material.evaluate(F, committed, tangent=True)
+    assert np.all(out.status == 0)
+    for g in range(3):
+        ref = relax(packing64, F[g], PARAMS)
+        np.testing.assert_array_equal(out.P[g], ref.P)
+        np.testing.assert_array_equal(out.trial_states[g].positions, ref.state.positions)
+        A = fd_tangent(ref.state, PARAMS.with_(tol=1e-8, stress_tol=1e-8), step=1e-5)
+        np.testing.assert_array_equal(out.A[g], A)
+    assert committed[0] is packing64  # evaluation never touches the committed states
+    # a second evaluation from the same committed states gives the same answer (stateless)
+    again = material.evaluate(F, committed, tangent=False)
+    np.testing.assert_array_equal(again.P, out.P)
+    assert again.A is None
+
+
+def test_worker_processes_give_the_same_numbers(packing64):
+    framed, frame = build_frame(packing64)
+    params = PARAMS.with_(boundary=BoundaryParams(bc="P"))
+    F = _gradients()
+    serial = RVEMaterial(initial=[framed] * 3, params=params, frames=[frame] * 3, workers=1)
+    with RVEMaterial(initial=[framed] * 3, params=params, frames=[frame] * 3, workers=2) as pool:
+        parallel = pool.evaluate(F, pool.initial_states(3), tangent=True)
+    ref = serial.evaluate(F, serial.initial_states(3), tangent=True)
+    np.testing.assert_array_equal(parallel.P, ref.P)
+    np.testing.assert_array_equal(parallel.A, ref.A)
+    np.testing.assert_array_equal(parallel.status, ref.status)
+
+
+def test_failure_is_a_status_not_an_exception(packing64):
+    material = RVEMaterial(initial=[packing64] * 2, params=PARAMS.with_(max_iter=3), workers=1)
+    out = material.evaluate(np.array([shear(2e-3), np.eye(2)]), material.initial_states(2))
+    assert out.status[0] != 0 and np.all(np.isnan(out.P[0]))
+    assert out.trial_states[0] is packing64
+    with pytest.raises(ValueError, match="det F > 0"):
+        material.evaluate(np.array([np.diag([1.0, -1.0]), np.eye(2)]), material.initial_states(2))
+    with pytest.raises(ValueError, match="Gauss points"):
+        material.initial_states(5)
