@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing as mp
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -150,6 +151,10 @@ class RVEMaterial:
     # -- pool lifetime: created on first parallel use, closed by close() / with-block
     def _executor(self):
         if self._pool is None:
+            # one BLAS thread per worker: the workers already fill the cores, and
+            # oversubscribed BLAS threads made the dense tangent algebra 10× slower here
+            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                os.environ.setdefault(var, "1")
             ctx = mp.get_context("spawn")  # no fork: safe with threads (numba, zenoh) in the parent
             self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
                                                 initializer=_init_worker, initargs=(self.frames,))

@@ -1,0 +1,187 @@
+"""The job model: one pydantic schema for the TOML job file and the REST body.
+
+A job describes a two-scale (or single-scale, for checks) plane-strain simulation:
+mesh, boundary conditions as functions of the load factor λ ∈ [0, 1], the material (a
+granular RVE recipe or a neo-Hookean oracle), the macro solver and the output folder.
+Every field is validated; :func:`load_job` turns a validation error into one message
+per wrong field, naming it (dotted path) with the admissible values.
+
+Units are those of the RVE: lengths in particle-radius units, stresses in k_n per unit
+length (plane, unit thickness); tension positive.
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class JobError(ValueError):
+    """A job file or body that cannot be run; the message names every wrong field."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RectangleMesh(_Model):
+    """Structured rectangle [x0, x0 + width] × [y0, y0 + height] with named edge sets
+    bottom, top, left, right and corner node sets bottom_left, … ."""
+
+    type: Literal["rectangle"] = "rectangle"
+    width: Positive = 1.0
+    height: Positive = 1.0
+    nx: Annotated[int, Field(ge=1, le=2000)] = 1
+    ny: Annotated[int, Field(ge=1, le=2000)] = 1
+    element: Literal["quad4", "tri3"] = "quad4"
+    origin: tuple[Finite, Finite] = (0.0, 0.0)
+
+
+class GmshMesh(_Model):
+    """A Gmsh .msh file (read by meshio); physical groups become named sets."""
+
+    type: Literal["gmsh"]
+    file: str
+
+
+class DisplacementBC(_Model):
+    """u_component = value · λ on the nodes of ``set`` (value = 0: fixed)."""
+
+    set: str
+    component: Literal["x", "y"]
+    value: Finite = 0.0
+
+
+class PressureBC(_Model):
+    """Pressure p on the edges of ``set`` (compression positive): p = value (ramp = false,
+    e.g. a confining pressure held over the whole path) or value · λ (ramp = true); dead
+    (reference normal) or follower (current normal)."""
+
+    set: str
+    value: Finite
+    ramp: bool = False
+    follower: bool = False
+
+
+class BoundaryConditions(_Model):
+    displacement: list[DisplacementBC] = Field(default_factory=list)
+    pressure: list[PressureBC] = Field(default_factory=list)
+
+
+class Imperfection(_Model):
+    """A weaker zone: the RVEs of the listed elements get friction ``mu`` (and their own
+    packing seed offset)."""
+
+    elements: list[Annotated[int, Field(ge=0)]]
+    mu: NonNegative
+
+
+class RVEMaterialSpec(_Model):
+    """Granular RVE recipe (micro_worker): packing, contact law, constraint, relaxation."""
+
+    type: Literal["rve"] = "rve"
+    shape: Literal["disk", "ellipse"] = "disk"
+    particles: Annotated[int, Field(ge=16, le=100_000)] = 64
+    aspect: Annotated[float, Field(ge=1.0, le=5.0)] = 1.5
+    aspect_spread: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    radius_min: Positive = 0.5
+    radius_max: Positive = 0.7
+    distribution: Literal["bidisperse", "uniform"] = "bidisperse"
+    kn: Positive = 1.0e5
+    kt: NonNegative | None = None
+    mu: NonNegative = 0.5
+    bc: Literal["periodic", "D", "P", "S"] = "periodic"
+    eps_f: Annotated[float, Field(gt=0, le=1e8)] = 100.0
+    pressure: Positive = 100.0
+    seed: Annotated[int, Field(ge=0)] = 0
+    packing: Literal["shared", "per_point"] = "shared"
+    method: Literal["fire", "damped"] = "fire"
+    tol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
+    max_iter: Annotated[int, Field(ge=1, le=10**9)] = 200_000
+    tangent_step: Annotated[float, Field(gt=0, le=1e-2)] = 1e-5
+    tangent_tol: Annotated[float, Field(gt=0, lt=1)] = 1e-8
+    imperfections: list[Imperfection] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _radii(self):
+        if self.radius_min > self.radius_max:
+            raise ValueError(f"radius_min = {self.radius_min} must not exceed radius_max = {self.radius_max}")
+        return self
+
+
+class NeoHookeSpec(_Model):
+    """Compressible plane-strain neo-Hookean oracle: ψ = μ/2 (tr C − 2 − 2 ln J) + λ/2 (ln J)²."""
+
+    type: Literal["neo_hooke"]
+    mu: Positive
+    lam: NonNegative
+
+
+class SolverSpec(_Model):
+    """Macro solver and load stepping.
+
+    steps : nominal number of equal load steps from λ = 0 to 1.
+    min_step : smallest Δλ a cut-back may reach (as a fraction of the nominal step).
+    rtol : residual ‖R_free‖ <= rtol · force scale;  utol : ‖Δu‖ <= utol · ‖u‖.
+    """
+
+    method: Literal["newton", "modified_newton", "dynamic_relaxation"] = "newton"
+    steps: Annotated[int, Field(ge=1, le=100_000)] = 10
+    min_step: Annotated[float, Field(gt=0, le=1)] = 1.0 / 64
+    rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-6
+    utol: Annotated[float, Field(gt=0, lt=1)] = 1e-8
+    max_iter: Annotated[int, Field(ge=1, le=10**7)] = 30
+
+
+class OutputSpec(_Model):
+    folder: str = "out"
+    snapshot_point: Annotated[int, Field(ge=0)] = 0
+    figures: bool = True
+
+
+class Job(_Model):
+    """A whole job (the TOML file's top-level tables)."""
+
+    name: str = "job"
+    mesh: RectangleMesh | GmshMesh = Field(default_factory=RectangleMesh, discriminator="type")
+    bc: BoundaryConditions = Field(default_factory=BoundaryConditions)
+    material: RVEMaterialSpec | NeoHookeSpec = Field(default_factory=RVEMaterialSpec,
+                                                     discriminator="type")
+    solver: SolverSpec = Field(default_factory=SolverSpec)
+    output: OutputSpec = Field(default_factory=OutputSpec)
+
+
+def _format_errors(exc: ValidationError, source: str) -> str:
+    lines = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        value = err.get("input")
+        shown = "" if isinstance(value, dict) else f" = {value!r}"
+        lines.append(f"{source}: {where}{shown}: {err['msg']}")
+    return "\n".join(lines)
+
+
+def parse_job(data: dict, source: str = "job") -> Job:
+    """Validate a job given as a mapping (a parsed TOML file or a REST body)."""
+    try:
+        return Job.model_validate(data)
+    except ValidationError as exc:
+        raise JobError(_format_errors(exc, source)) from None
+
+
+def load_job(path) -> Job:
+    """Read and validate a TOML job file (JobError names the wrong fields)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise JobError(f"{path}: cannot read the job file ({exc.strerror or exc})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise JobError(f"{path}: not valid TOML ({exc})") from None
+    return parse_job(data, str(path))

@@ -1,0 +1,58 @@
+"""Job file validation: wrong fields are named with their admissible values."""
+import pytest
+
+from macro_server.schema import JobError, load_job, parse_job
+
+
+def test_defaults_and_a_full_job(tmp_path):
+    path = tmp_path / "job.toml"
+    path.write_text('''
+name = "shear"
+[mesh]
+type = "rectangle"
+nx = 2
+ny = 3
+element = "tri3"
+[[bc.displacement]]
+set = "bottom"
+component = "y"
+[[bc.pressure]]
+set = "left"
+value = 100.0
+[material]
+type = "rve"
+particles = 64
+bc = "P"
+[solver]
+method = "modified_newton"
+steps = 4
+''')
+    job = load_job(path)
+    assert job.mesh.nx == 2 and job.mesh.element == "tri3"
+    assert job.bc.displacement[0].value == 0.0 and not job.bc.pressure[0].ramp
+    assert job.material.bc == "P" and job.solver.steps == 4
+    assert parse_job({}).material.type == "rve"
+
+
+@pytest.mark.parametrize("data, field, words", [
+    ({"material": {"type": "rve", "particles": 3}}, "material.rve.particles", "greater than or equal to 16"),
+    ({"solver": {"method": "magic"}}, "solver.method", "'newton'"),
+    ({"mesh": {"type": "rectangle", "nx": 0}}, "mesh.rectangle.nx", "greater than or equal to 1"),
+    ({"material": {"type": "neo_hooke", "mu": -1.0, "lam": 1.0}}, "material.neo_hooke.mu", "greater than 0"),
+    ({"solver": {"stepz": 3}}, "solver.stepz", "Extra inputs"),
+    ({"material": {"type": "rve", "radius_min": 0.9, "radius_max": 0.7}}, "material.rve", "radius_min"),
+    ({"material": {"type": "rve", "mu": float("nan")}}, "material.rve.mu", "finite"),
+])
+def test_wrong_fields_are_named(data, field, words):
+    with pytest.raises(JobError) as err:
+        parse_job(data, "job.toml")
+    assert field in str(err.value) and words in str(err.value)
+
+
+def test_unreadable_and_malformed_files(tmp_path):
+    with pytest.raises(JobError, match="cannot read"):
+        load_job(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mesh\nnx = 1")
+    with pytest.raises(JobError, match="not valid TOML"):
+        load_job(bad)
