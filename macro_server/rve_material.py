@@ -77,7 +77,9 @@ def _init_worker(frames):
 
 
 def _evaluate_points(indices, states, F, params, frames, tangent, settings):
-    """Relax the RVEs ``indices`` (their committed ``states``) to ``F``; one chunk of work."""
+    """Relax the RVEs ``indices`` (their committed ``states``) to ``F``; one chunk of work.
+
+    ``params``: one RelaxParams per point of the chunk."""
     if frames is None:
         frames = _WORKER_FRAMES
     k = len(indices)
@@ -88,11 +90,9 @@ def _evaluate_points(indices, states, F, params, frames, tangent, settings):
     iterations = np.zeros(k, np.int64)
     contacts = np.zeros(k, np.int64)
     trial = []
-    tangent_params = params.with_(tol=settings.tol, stress_tol=settings.tol,
-                                  max_iter=settings.max_iter)
-    for m, (gp, state) in enumerate(zip(indices, states)):
+    for m, (gp, state, point_params) in enumerate(zip(indices, states, params)):
         frame = frames[gp] if frames is not None else None
-        res = relax(state, F[m], params, frame=frame)
+        res = relax(state, F[m], point_params, frame=frame)
         status[m] = res.status
         iterations[m] = res.iterations
         contacts[m] = res.n_contacts
@@ -103,6 +103,8 @@ def _evaluate_points(indices, states, F, params, frames, tangent, settings):
         sigma[m] = res.sigma
         if tangent:
             try:
+                tangent_params = point_params.with_(tol=settings.tol, stress_tol=settings.tol,
+                                                    max_iter=settings.max_iter)
                 A[m] = fd_tangent(res.state, tangent_params, frame=frame, step=settings.step)
             except RuntimeError:
                 status[m] |= TANGENT_FAILED
@@ -117,14 +119,15 @@ class RVEMaterial:
 
     initial : list of n_gp initial RVE states (framed aggregates when the constraint is
         D, P or S); the same object may appear several times (one shared packing).
-    params : relaxation settings (contact law, tolerance, boundary constraint).
+    params : relaxation settings (contact law, tolerance, boundary constraint), one for all
+        points or a list of n_gp (e.g. weaker points of an imperfection).
     frames : list of n_gp frames (None entries / None: periodic cell).
     workers : local worker processes (0 or 1: evaluate in this process).
     tangent : settings of the FD tangent.
     """
 
     initial: list
-    params: RelaxParams
+    params: RelaxParams | list
     frames: list | None = None
     workers: int = 1
     tangent: TangentSettings = field(default_factory=TangentSettings)
@@ -138,6 +141,10 @@ class RVEMaterial:
             raise ValueError(f"frames: {len(self.frames)} given for {len(self.initial)} Gauss points")
         if all(f is None for f in (self.frames or [None])):
             self.frames = None
+        if isinstance(self.params, RelaxParams):
+            self.params = [self.params] * len(self.initial)
+        if len(self.params) != len(self.initial):
+            raise ValueError(f"params: {len(self.params)} given for {len(self.initial)} Gauss points")
 
     @property
     def n_points(self) -> int:
@@ -195,7 +202,8 @@ class RVEMaterial:
             chunks = [c for c in np.array_split(np.arange(n), min(self.workers, n)) if len(c)]
             pool = self._executor()
             futures = [pool.submit(_evaluate_points, c.tolist(), [committed[i] for i in c], F[c],
-                                   self.params, None, tangent, self.tangent) for c in chunks]
+                                   [self.params[i] for i in c], None, tangent, self.tangent)
+                       for c in chunks]
             parts = [f.result() for f in futures]
         for idx, p, a, tr, st, sg, it, nc in parts:
             P[idx] = p
