@@ -31,12 +31,14 @@ import numpy as np
 from micro_worker.relax import RelaxParams, relax
 from micro_worker.tangent import fd_tangent
 
+from .material import MaterialResponse
+
 TANGENT_FAILED = 1 << 12   # the stress converged but a tangent relaxation did not
 
 
 @dataclass(frozen=True, eq=False)
-class RVEResponse:
-    """Outcome of :meth:`RVEMaterial.evaluate` for n_gp Gauss points.
+class RVEResponse(MaterialResponse):
+    """:class:`MaterialResponse` of the RVE material for n_gp Gauss points, plus statistics.
 
     P : (n_gp, 2, 2) first Piola–Kirchhoff stress (NaN where status != 0).
     A : (n_gp, 2, 2, 2, 2) tangent ∂P_iJ/∂F_kL (None when not requested).
@@ -48,13 +50,9 @@ class RVEResponse:
     wall_s : wall time of the call.
     """
 
-    P: np.ndarray
-    A: np.ndarray | None
-    trial_states: list
-    status: np.ndarray
-    sigma: np.ndarray
-    iterations: np.ndarray
-    contacts: np.ndarray
+    sigma: np.ndarray = None
+    iterations: np.ndarray = None
+    contacts: np.ndarray = None
     wall_s: float = 0.0
 
 
@@ -132,6 +130,7 @@ class RVEMaterial:
     workers: int = 1
     tangent: TangentSettings = field(default_factory=TangentSettings)
     name: str = "rve"
+    progress: object = None   # progress(done, total) after each finished chunk of points
     _pool: cf.Executor | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
@@ -178,8 +177,10 @@ class RVEMaterial:
     def __exit__(self, *exc):
         self.close()
 
-    def evaluate(self, F: np.ndarray, committed: list, tangent: bool = True) -> RVEResponse:
+    def evaluate(self, F: np.ndarray, committed_states: list, need_tangent: bool = True) -> RVEResponse:
         """P, A and the trial states of all Gauss points at the deformation gradients F (n_gp, 2, 2)."""
+        committed = committed_states
+        tangent = need_tangent
         t0 = time.perf_counter()
         F = np.asarray(F, dtype=np.float64)
         n = F.shape[0]
@@ -196,15 +197,23 @@ class RVEMaterial:
         contacts = np.empty(n, np.int64)
         trial = [None] * n
         if self.workers <= 1 or n == 1:
-            parts = [_evaluate_points(list(range(n)), committed, F, self.params, self.frames,
-                                      tangent, self.tangent)]
+            parts = []
+            for i in range(n):  # point by point, so that progress can be reported
+                parts.append(_evaluate_points([i], [committed[i]], F[i:i + 1], [self.params[i]],
+                                              self.frames, tangent, self.tangent))
+                if self.progress is not None:
+                    self.progress(i + 1, n)
         else:
             chunks = [c for c in np.array_split(np.arange(n), min(self.workers, n)) if len(c)]
             pool = self._executor()
             futures = [pool.submit(_evaluate_points, c.tolist(), [committed[i] for i in c], F[c],
                                    [self.params[i] for i in c], None, tangent, self.tangent)
                        for c in chunks]
-            parts = [f.result() for f in futures]
+            parts = []
+            for future in cf.as_completed(futures):
+                parts.append(future.result())
+                if self.progress is not None:
+                    self.progress(sum(len(p[0]) for p in parts), n)
         for idx, p, a, tr, st, sg, it, nc in parts:
             P[idx] = p
             sigma[idx] = sg

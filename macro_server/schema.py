@@ -156,6 +156,17 @@ class Job(_Model):
     solver: SolverSpec = Field(default_factory=SolverSpec)
     output: OutputSpec = Field(default_factory=OutputSpec)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _default_types(cls, data):
+        """``type`` may be omitted: a mesh table is a rectangle, a material table an RVE."""
+        if isinstance(data, dict):
+            data = dict(data)
+            for key, default in (("mesh", "rectangle"), ("material", "rve")):
+                if isinstance(data.get(key), dict) and "type" not in data[key]:
+                    data[key] = {**data[key], "type": default}
+        return data
+
 
 def _format_errors(exc: ValidationError, source: str) -> str:
     lines = []

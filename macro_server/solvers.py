@@ -401,6 +401,8 @@ class StepRecord:
     result : StepResult
     reactions : dict[str, ndarray (2,)] or None
         Per Dirichlet node set, for accepted steps.
+    next_step : float
+        The Δλ the stepper tries next (for resuming a path exactly where it stopped).
     """
 
     attempt: int
@@ -409,6 +411,7 @@ class StepRecord:
     accepted: bool
     result: StepResult
     reactions: dict | None
+    next_step: float = math.nan
 
 
 @dataclass(frozen=True, eq=False)
@@ -447,7 +450,8 @@ class PathResult:
 def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
                start: EquilibriumState | None = None, dlam_min: float = 1e-4,
                growth: float = 2.0, on_step: Callable[[StepRecord], None] | None = None,
-               on_iteration: Callable[[IterationInfo], None] | None = None) -> PathResult:
+               on_iteration: Callable[[IterationInfo], None] | None = None,
+               initial_step: float | None = None) -> PathResult:
     """Follow the load factors ``loads`` (targets, in order) with automatic cut-back.
 
     Between consecutive targets the nominal step is their difference. A step whose
@@ -461,6 +465,10 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
     ``solver(problem, start, lam, on_iteration=...)`` is :func:`newton`,
     :func:`modified_newton` or :func:`dynamic_relaxation` with settings bound by
     :func:`functools.partial`.
+
+    ``initial_step``: the first Δλ towards the first target (default: the nominal
+    step); a resumed path passes the ``next_step`` of its last record so that it
+    takes the same steps as an uninterrupted one.
     """
     if dlam_min <= 0.0:
         raise ValueError(f"dlam_min must be positive, got {dlam_min}")
@@ -468,18 +476,22 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
     states = [state]
     records: list[StepRecord] = []
 
-    def record(lam_from: float, lam_to: float, accepted: bool, result: StepResult):
+    def record(lam_from: float, lam_to: float, accepted: bool, result: StepResult,
+               next_step: float):
         entry = StepRecord(len(records), lam_from, lam_to, accepted, result,
-                           problem.reactions(result.residual) if accepted else None)
+                           problem.reactions(result.residual) if accepted else None,
+                           next_step)
         records.append(entry)
         if on_step is not None:
             on_step(entry)
 
-    for target in loads:
+    for index, target in enumerate(loads):
         target = float(target)
         nominal = abs(target - state.lam)
         direction = math.copysign(1.0, target - state.lam)
         step = nominal
+        if index == 0 and initial_step is not None and initial_step > 0.0:
+            step = min(float(initial_step), nominal)
         # the last piece of an interval may be shorter than dlam_min: compare with round-off
         while abs(target - state.lam) > 1e-12 * max(1.0, abs(target)):
             remaining = abs(target - state.lam)
@@ -487,18 +499,19 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
             lam_to = target if size == remaining else state.lam + direction * size
             result = solver(problem, state, lam_to, on_iteration=on_iteration)
             if result.converged:
-                record(state.lam, lam_to, True, result)
-                state = EquilibriumState(lam_to, result.u, result.trial_states)
-                states.append(state)
                 if step < nominal:
                     step = min(growth * step, nominal)
+                record(state.lam, lam_to, True, result, step)
+                state = EquilibriumState(lam_to, result.u, result.trial_states)
+                states.append(state)
                 continue
-            record(state.lam, lam_to, False, result)
-            if size <= dlam_min * (1.0 + 1e-12):
+            floor_reached = size <= dlam_min * (1.0 + 1e-12)
+            step = max(0.5 * size, dlam_min)
+            record(state.lam, lam_to, False, result, step)
+            if floor_reached:
                 message = (f"step from λ={state.lam:.6g} to λ={lam_to:.6g} failed at Δλ = floor "
                            f"= {size:.3g}: {result.message}")
                 return PathResult(False, message, tuple(states), tuple(records))
-            step = max(0.5 * size, dlam_min)
     message = (f"completed: {len(states) - 1} accepted step(s), "
                f"{sum(not r.accepted for r in records)} rejected")
     return PathResult(True, message, tuple(states), tuple(records))

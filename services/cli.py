@@ -120,6 +120,16 @@ def build_parser() -> argparse.ArgumentParser:
         "bounds", help="simple shear of one packing under D, P, S and the periodic cell",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     _add_rve_options(bounds, shear=False)
+    run = sub.add_parser("run", help="run a two-scale job file (TOML) on this machine",
+                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    run.add_argument("job", type=Path, help="job file (TOML, see examples/)")
+    run.add_argument("--out", type=Path, default=None,
+                     help="output folder (default: the job's output.folder)")
+    run.add_argument("--workers", type=_count("--workers", 0), default=1,
+                     help="local RVE worker processes (0 or 1: in this process)")
+    run.add_argument("--resume", action="store_true",
+                     help="continue from the last converged step in the output folder")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
     size = rve_sub.add_parser(
         "size-study", help="scatter of the homogenized stress over seeds against RVE size",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -457,6 +467,46 @@ def _plot_shear(data, out: Path):
     plt.close(fig)
 
 
+def _run_job(args) -> int:
+    from macro_server.job import JobFailed, run_job
+    from macro_server.mesh import MeshError
+    from macro_server.schema import JobError, load_job
+
+    try:
+        job = load_job(args.job)
+    except JobError as exc:
+        raise CliError(str(exc)) from None
+    out = args.out if args.out is not None else args.job.parent / job.output.folder
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=1.0, unit="λ", bar_format="{l_bar}{bar}| λ {n:.3f}/1 "
+                   "[{elapsed}<{remaining}{postfix}]", file=sys.stderr)
+
+    def on_progress(p):
+        if bar is None:
+            return
+        bar.n = p.load
+        bar.set_postfix_str(f"{p.phase} step {p.step} it {p.iteration} "
+                            f"res {p.residual:.2e} gp {p.points_done}/{p.points_total}",
+                            refresh=False)
+        bar.refresh()
+
+    try:
+        result = run_job(job, out, workers=args.workers, resume=args.resume,
+                         base=args.job.parent, on_progress=on_progress)
+    except (JobFailed, MeshError) as exc:
+        if bar is not None:
+            bar.close()
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    if bar is not None:
+        bar.close()
+    print(f"{result['status']}: {result['message']} ({len(result['steps']) - 1} steps, "
+          f"{result['gauss_points']} Gauss points); wrote {out / 'result.json'}")
+    return 0 if result["status"] == "done" else 1
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -467,6 +517,8 @@ def main(argv=None) -> int:
             return _rve_bounds(args)
         if args.command == "rve" and args.rve_command == "size-study":
             return _rve_size_study(args)
+        if args.command == "run":
+            return _run_job(args)
     except CliError as exc:
         parser.exit(2, f"fe2dem: error: {exc}\n")
     parser.error("unknown command")

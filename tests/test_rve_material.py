@@ -19,7 +19,7 @@ def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
     material = RVEMaterial(initial=[packing64] * 3, params=PARAMS, workers=1)
     committed = material.initial_states(3)
     F = _gradients()
-    out = material.evaluate(F, committed, tangent=True)
+    out = material.evaluate(F, committed, need_tangent=True)
     assert np.all(out.status == 0)
     for g in range(3):
         ref = relax(packing64, F[g], PARAMS)
@@ -29,7 +29,7 @@ def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
         np.testing.assert_array_equal(out.A[g], A)
     assert committed[0] is packing64  # evaluation never touches the committed states
     # a second evaluation from the same committed states gives the same answer (stateless)
-    again = material.evaluate(F, committed, tangent=False)
+    again = material.evaluate(F, committed, need_tangent=False)
     np.testing.assert_array_equal(again.P, out.P)
     assert again.A is None
 
@@ -40,8 +40,8 @@ def test_worker_processes_give_the_same_numbers(packing64):
     F = _gradients()
     serial = RVEMaterial(initial=[framed] * 3, params=params, frames=[frame] * 3, workers=1)
     with RVEMaterial(initial=[framed] * 3, params=params, frames=[frame] * 3, workers=2) as pool:
-        parallel = pool.evaluate(F, pool.initial_states(3), tangent=True)
-    ref = serial.evaluate(F, serial.initial_states(3), tangent=True)
+        parallel = pool.evaluate(F, pool.initial_states(3), need_tangent=True)
+    ref = serial.evaluate(F, serial.initial_states(3), need_tangent=True)
     np.testing.assert_array_equal(parallel.P, ref.P)
     np.testing.assert_array_equal(parallel.A, ref.A)
     np.testing.assert_array_equal(parallel.status, ref.status)

@@ -1,0 +1,421 @@
+"""Run a job (:class:`macro_server.schema.Job`) on this machine: build, solve, write, resume.
+
+Data flow of one run::
+
+    job → mesh, boundary conditions, material (NeoHooke or the RVE material)
+        → solve_path (Newton / modified Newton / dynamic relaxation, cut-back)
+        → per converged step: checkpoint.h5 (atomic), fields.h5 + fields.xdmf, load CSV
+        → result.json, figures
+
+Output contract (``DIR/result.json``)::
+
+    {"status": "done" | "failed", "message": str, "criteria": str,
+     "steps": [{"load": λ, "iterations": n, "rve_solves": m, "wall_s": t,
+                "attempts": k, "reactions": {"<node set>": [Rx, Ry]},
+                "displacements": {"<node set>": [ux, uy]}}, ...],
+     "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
+               "dev_strain": [...], "vol_strain": [...]}}
+
+``steps`` lists the converged steps (the unloaded state λ = 0 first); ``iterations`` are
+the solver's corrections of the accepted attempt, ``rve_solves`` the RVE stress
+relaxations of all attempts of the step (rejected ones included; the tangent's extra
+relaxations are not counted), ``wall_s`` their wall time. ``gauss`` is the last converged
+step; ``displacements`` the mean displacement of each Dirichlet node set.
+
+Resume: after every converged step the committed state (λ, u, every RVE's state, the
+stepper's next Δλ and the step list) is written to ``checkpoint.h5`` through a temporary
+file and a rename, so an interruption at any moment leaves the last converged step
+readable; ``resume=True`` continues from it and takes the same steps as an uninterrupted
+run (the RVE relaxations are deterministic and the HDF5 round trip is bitwise).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from micro_worker.state import StateFormatError, load_state, save_state
+
+from .bc import Dirichlet, Pressure
+from .elements import deformation_gradients
+from .material import NeoHooke
+from .mesh import read_gmsh, rectangle
+from .output import (FieldWriter, hencky_strains, plot_deformed_mesh, plot_load_displacement,
+                     plot_rve, write_load_csv)
+from .problem import Problem, evaluate
+from .rve_material import RVEMaterial
+from .rve_setup import build_rve_material
+from .schema import Job
+from .solvers import (EquilibriumState, Tolerances, dynamic_relaxation, modified_newton, newton,
+                      reference_tangent, solve_path)
+
+CHECKPOINT_FORMAT = 1
+
+
+class JobFailed(RuntimeError):
+    """The job could not be set up (mesh, sets, packing); the message says why."""
+
+
+@dataclass
+class Progress:
+    """What a progress display receives (see :func:`run_job`'s ``on_progress``)."""
+
+    load: float = 0.0
+    step: int = 0
+    iteration: int = 0
+    residual: float = math.nan
+    points_done: int = 0
+    points_total: int = 0
+    phase: str = "setup"
+
+
+# ------------------------------------------------------------------ set-up
+def build_mesh(job: Job, base: Path):
+    m = job.mesh
+    if m.type == "rectangle":
+        return rectangle(m.width, m.height, m.nx, m.ny, kind=m.element, origin=m.origin)
+    path = Path(m.file)
+    return read_gmsh(path if path.is_absolute() else base / path)
+
+
+def _constant(value):
+    return lambda lam: value
+
+
+def build_problem(job: Job, mesh, material) -> Problem:
+    """Problem from the job's boundary conditions (KeyError-free: unknown sets → JobFailed)."""
+    dirichlet = []
+    for k, bc in enumerate(job.bc.displacement):
+        if bc.set not in mesh.node_sets:
+            raise JobFailed(f"bc.displacement[{k}].set = {bc.set!r}: no such node set; the mesh "
+                            f"has {sorted(mesh.node_sets)}")
+        dirichlet.append(Dirichlet(bc.set, "xy".index(bc.component), bc.value))
+    pressures = []
+    for k, bc in enumerate(job.bc.pressure):
+        if bc.set not in mesh.edge_sets:
+            raise JobFailed(f"bc.pressure[{k}].set = {bc.set!r}: no such edge set; the mesh has "
+                            f"{sorted(mesh.edge_sets)}")
+        pressures.append(Pressure(bc.set, bc.value if bc.ramp else _constant(bc.value),
+                                  follower=bc.follower))
+    try:
+        return Problem(mesh, material, dirichlet=dirichlet, pressures=pressures)
+    except (KeyError, ValueError) as exc:
+        raise JobFailed(f"boundary conditions: {exc}") from None
+
+
+def build_material(job: Job, n_elements: int, points_per_element: int, workers: int,
+                   on_packing=None):
+    spec = job.material
+    if spec.type == "neo_hooke":
+        return NeoHooke(spec.mu, spec.lam)
+    try:
+        return build_rve_material(spec, n_elements, points_per_element, workers=workers,
+                                  on_packing=on_packing)
+    except RuntimeError as exc:  # packing generation did not reach the target
+        raise JobFailed(f"material: {exc}") from None
+    except ValueError as exc:
+        raise JobFailed(str(exc)) from None
+
+
+def build_solver(job: Job, problem: Problem):
+    s = job.solver
+    tol = Tolerances(rtol=s.rtol, utol=s.utol)
+    if s.method == "newton":
+        return partial(newton, tol=tol, max_iter=s.max_iter), tol
+    if s.method == "modified_newton":
+        return partial(modified_newton, tol=tol, max_iter=s.max_iter,
+                       reference=reference_tangent(problem)), tol
+    return partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter), tol
+
+
+def job_digest(job: Job) -> str:
+    """Hash of everything that determines the numbers (the output folder excluded)."""
+    data = job.model_dump(mode="json")
+    data.pop("output", None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ checkpoint
+def _write_checkpoint(path: Path, digest: str, lam: float, next_step: float, u: np.ndarray,
+                      states, steps: list):
+    tmp = path.with_suffix(".h5.tmp")
+    with h5py.File(tmp, "w") as fh:
+        fh.attrs["format"] = "fe2dem.checkpoint"
+        fh.attrs["format_version"] = CHECKPOINT_FORMAT
+        fh.attrs["job_digest"] = digest
+        fh.attrs["lam"] = lam
+        fh.attrs["next_step"] = next_step
+        fh.attrs["steps"] = json.dumps(steps)
+        fh.create_dataset("u", data=u)
+        if states is not None:
+            g = fh.create_group("rve")
+            for k, state in enumerate(states):
+                save_state(g.create_group(str(k)), state)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _read_checkpoint(path: Path, digest: str, n_points: int, stateful: bool):
+    try:
+        with h5py.File(path, "r") as fh:
+            if fh.attrs.get("format") != "fe2dem.checkpoint":
+                raise JobFailed(f"{path}: not an fe2dem checkpoint")
+            if int(fh.attrs.get("format_version", -1)) != CHECKPOINT_FORMAT:
+                raise JobFailed(f"{path}: checkpoint format_version "
+                                f"{fh.attrs.get('format_version')} is not {CHECKPOINT_FORMAT}")
+            if fh.attrs["job_digest"] != digest:
+                raise JobFailed(f"{path}: the checkpoint belongs to another job (the job file "
+                                f"changed); remove it or run without --resume")
+            lam = float(fh.attrs["lam"])
+            next_step = float(fh.attrs["next_step"])
+            steps = json.loads(fh.attrs["steps"])
+            u = np.array(fh["u"])
+            states = None
+            if stateful:
+                g = fh["rve"]
+                if len(g) != n_points:
+                    raise JobFailed(f"{path}: {len(g)} RVE states for {n_points} Gauss points")
+                states = [load_state(g[str(k)]) for k in range(n_points)]
+    except (OSError, KeyError, StateFormatError) as exc:
+        raise JobFailed(f"{path}: cannot resume from this checkpoint ({exc})") from None
+    return lam, next_step, u, states, steps
+
+
+# ------------------------------------------------------------------ one run
+@dataclass
+class _StepTally:
+    attempts: int = 0
+    rve_solves: int = 0
+    t0: float = field(default_factory=time.perf_counter)
+
+
+def _gauss_block(problem: Problem, u: np.ndarray, response) -> dict:
+    kin = problem.kinematics
+    F = deformation_gradients(kin, u)
+    P = np.asarray(response.P)
+    J = np.linalg.det(F)
+    sigma = getattr(response, "sigma", None)
+    if sigma is None:
+        sigma = np.einsum("nij,nkj->nik", P, F) / J[:, None, None]
+    vol, dev = hencky_strains(F)
+    return {"x": kin.points[:, 0], "y": kin.points[:, 1], "F": F, "P": P, "sigma": np.asarray(sigma),
+            "vol_strain": vol, "dev_strain": dev}
+
+
+def _set_displacements(problem: Problem, u: np.ndarray) -> dict:
+    out = {}
+    U = u.reshape(-1, 2)
+    for bc in problem.dirichlet:
+        nodes = np.asarray(problem.mesh.node_sets[bc.node_set])
+        out[bc.node_set] = U[nodes].mean(axis=0).tolist()
+    return out
+
+
+def run_job(job: Job, out: Path | None = None, workers: int = 1, resume: bool = False,
+            base: Path | None = None, on_progress=None, stop_after: int | None = None) -> dict:
+    """Run ``job``; returns the result.json mapping (also written to ``out``).
+
+    workers : local RVE worker processes (0/1: in this process).
+    resume : continue from ``out/checkpoint.h5`` (JobFailed if it is missing or foreign).
+    base : folder relative paths of the job (a Gmsh file) are resolved against.
+    on_progress(Progress) : called at set-up, after every solver iteration and step.
+    stop_after : stop (status "interrupted") after this many new converged steps — a
+        deterministic stand-in for an interruption, used by the resume test.
+    """
+    out = Path(out if out is not None else job.output.folder)
+    out.mkdir(parents=True, exist_ok=True)
+    base = Path(base) if base is not None else Path.cwd()
+    progress = Progress()
+
+    def tell(**changes):
+        for k, v in changes.items():
+            setattr(progress, k, v)
+        if on_progress is not None:
+            on_progress(progress)
+
+    mesh = build_mesh(job, base)
+    n_el = mesh.n_elements
+    from .elements import Kinematics
+    per_el = Kinematics.from_mesh(mesh).points_per_element
+    n_points = n_el * per_el
+    tell(phase="packing", points_total=n_points)
+    material = build_material(job, n_el, per_el, workers,
+                              on_packing=lambda k, total: tell(points_done=k))
+    if isinstance(material, RVEMaterial):
+        material.progress = lambda done, total: tell(points_done=done, points_total=total)
+    try:
+        return _run(job, out, mesh, material, resume, tell, stop_after)
+    finally:
+        if isinstance(material, RVEMaterial):
+            material.close()
+
+
+class _Recording:
+    """The material, remembering its last response (the fields of a converged step are
+    those of the solver's last material call, made at the accepted iterate)."""
+
+    def __init__(self, material):
+        self.inner = material
+        self.name = material.name
+        self.last = None
+
+    def initial_states(self, n_points):
+        return self.inner.initial_states(n_points)
+
+    def evaluate(self, F, committed_states, need_tangent=True):
+        self.last = self.inner.evaluate(F, committed_states, need_tangent=need_tangent)
+        return self.last
+
+
+def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
+    recorder = _Recording(material)
+    problem = build_problem(job, mesh, recorder)
+    n_points = problem.kinematics.n_points
+    stateful = isinstance(material, RVEMaterial)
+    digest = job_digest(job)
+    checkpoint = out / "checkpoint.h5"
+    fields = FieldWriter(out, mesh)
+    steps_nominal = job.solver.steps
+    targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
+    dlam_min = job.solver.min_step / steps_nominal
+
+    if resume:
+        if not checkpoint.exists():
+            raise JobFailed(f"--resume: no checkpoint in {out}")
+        lam, next_step, u, states, steps = _read_checkpoint(checkpoint, digest, n_points, stateful)
+        if not stateful:
+            states = material.initial_states(n_points)
+        fields.truncate(len(steps))
+        start = EquilibriumState(lam, u, states)
+    else:
+        states = material.initial_states(n_points)
+        start = EquilibriumState(0.0, np.zeros(problem.n_dofs), states)
+        next_step = math.nan
+        steps = []
+    tell(phase="solving")
+    solver, tol = build_solver(job, problem)
+    criteria = tol.describe(job.solver.method != "dynamic_relaxation")
+
+    last = {"states": start.material_states}
+
+    def write_step(lam, u, response, record_info):
+        gauss = _gauss_block(problem, u, response)
+        if stateful:
+            gauss["contacts"] = np.asarray(response.contacts)
+            gauss["iterations"] = np.asarray(response.iterations)
+            gauss["coordination"] = 2.0 * np.asarray(response.contacts) / np.array(
+                [s.n_particles for s in last["states"]])
+        fields.write_step(len(steps), lam, u, gauss, problem.kinematics.points_per_element)
+        steps.append(record_info)
+        write_load_csv(out / "load_displacement.csv", steps)
+        return gauss
+
+    if not steps:  # the unloaded state: λ = 0 evaluated once (the RVEs' initial stress)
+        t0 = time.perf_counter()
+        ev = evaluate(problem, start.u, 0.0, start.material_states, need_tangent=False)
+        if not ev.response.ok:
+            raise JobFailed(f"the unloaded state does not evaluate: {ev.response.failure_summary()}")
+        info = {"load": 0.0, "iterations": 0, "rve_solves": n_points if stateful else 0,
+                "attempts": 1, "wall_s": time.perf_counter() - t0,
+                "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
+                "displacements": _set_displacements(problem, start.u)}
+        write_step(0.0, start.u, ev.response, info)
+        _write_checkpoint(checkpoint, digest, 0.0, math.nan, start.u,
+                          start.material_states if stateful else None, steps)
+
+    tally = _StepTally()
+    new_steps = 0
+
+    class _Stop(Exception):
+        pass
+
+    def on_iteration(info):
+        tell(iteration=info.iteration, residual=info.residual_norm)
+
+    def on_step(record):
+        nonlocal tally, new_steps
+        tally.attempts += 1
+        tally.rve_solves += record.result.material_evaluations * n_points if stateful else 0
+        if not record.accepted:
+            return
+        u = record.result.u
+        ev_states = record.result.trial_states
+        response = recorder.last
+        info = {"load": float(record.lam_to), "iterations": int(record.result.iterations),
+                "rve_solves": int(tally.rve_solves), "attempts": int(tally.attempts),
+                "wall_s": time.perf_counter() - tally.t0,
+                "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
+                "displacements": _set_displacements(problem, u)}
+        last["states"] = ev_states if stateful else last["states"]
+        write_step(record.lam_to, u, response, info)
+        at_target = bool(np.any(np.isclose(record.lam_to, targets, rtol=0, atol=1e-12)))
+        _write_checkpoint(checkpoint, digest, float(record.lam_to),
+                          math.nan if at_target else float(record.next_step), u,
+                          ev_states if stateful else None, steps)
+        tally = _StepTally()
+        new_steps += 1
+        tell(step=len(steps) - 1, load=float(record.lam_to))
+        if stop_after is not None and new_steps >= stop_after:
+            raise _Stop
+
+    remaining = [t for t in targets if t > start.lam + 1e-12]
+    status, message = "done", "completed"
+    try:
+        result = solve_path(problem, solver, remaining, start=start, dlam_min=dlam_min,
+                            on_step=on_step, on_iteration=on_iteration,
+                            initial_step=None if math.isnan(next_step) else next_step)
+        if not result.completed:
+            status, message = "failed", result.message
+        else:
+            message = result.message
+    except _Stop:
+        status, message = "interrupted", f"stopped after {new_steps} new step(s) (stop_after)"
+    except KeyboardInterrupt:
+        status, message = "interrupted", "interrupted; resume with --resume"
+
+    with h5py.File(fields.h5, "r") as fh:
+        last_key = str(len(steps) - 1)
+        g = fh["steps"][last_key]["gauss"]
+        gauss = {k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")}
+        gauss["x"] = np.array(g["x"]).tolist()
+        gauss["y"] = np.array(g["y"]).tolist()
+        u_last = np.array(fh["steps"][last_key]["u"]).ravel()
+        dev_cell = np.array(fh["steps"][last_key]["cell"]["dev_strain"])
+    result_json = {"status": status, "message": message, "criteria": criteria,
+                   "job": job.name, "gauss_points": n_points, "steps": steps, "gauss": gauss}
+    tmp = out / "result.json.tmp"
+    tmp.write_text(json.dumps(result_json))
+    os.replace(tmp, out / "result.json")
+    if job.output.figures and status != "interrupted":
+        _figures(job, out, problem, steps, u_last, dev_cell, material)
+    tell(phase=status)
+    return result_json
+
+
+def _figures(job, out, problem, steps, u, dev_cell, material):
+    loaded = next((bc for bc in problem.dirichlet
+                   if not callable(bc.value) and np.any(np.asarray(bc.value) != 0.0)), None)
+    if loaded is not None:
+        plot_load_displacement(out / "load_displacement.png", steps, loaded.node_set,
+                               loaded.component)
+    extent = np.ptp(np.asarray(problem.mesh.nodes), axis=0).max()
+    umax = np.abs(u).max()
+    scale = 1.0 if umax == 0 or umax > 0.05 * extent else 0.05 * extent / umax
+    plot_deformed_mesh(out / "deformed_dev_strain.png", problem.mesh, u, dev_cell,
+                       "deviatoric strain ε_d", scale=round(scale, 1) if scale > 1 else 1.0)
+    if isinstance(material, RVEMaterial):
+        k = min(job.output.snapshot_point, problem.kinematics.n_points - 1)
+        with h5py.File(out / "checkpoint.h5", "r") as fh:
+            state = load_state(fh["rve"][str(k)])
+        params = material.params[k]
+        plot_rve(out / f"rve_{k}.png", state, params.contact,
+                 title=f"RVE of Gauss point {k} at λ = {steps[-1]['load']:.3g}")

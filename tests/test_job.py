@@ -1,0 +1,154 @@
+"""Jobs end to end: FE² against standalone RVE relaxations, Newton with the RVE tangent,
+cut-back on a failing RVE, resume, outputs and the job command's errors."""
+import json
+import xml.etree.ElementTree as ET
+
+import h5py
+import numpy as np
+import pytest
+
+from macro_server.job import JobFailed, run_job
+from macro_server.mesh import distort, rectangle
+from macro_server.problem import Problem
+from macro_server.bc import Dirichlet, Pressure
+from macro_server.rve_setup import build_rve_material, relax_params
+from macro_server.schema import parse_job
+from macro_server.solvers import Tolerances, newton, solve_path
+from micro_worker.loading import run_path
+from micro_worker.packing import generate_packing
+from services.cli import main
+
+RVE = {"type": "rve", "particles": 64, "pressure": 100.0, "mu": 0.5, "seed": 0}
+
+
+def _shear_job(steps=4, gamma=0.004, **material):
+    return parse_job({
+        "name": "shear",
+        "mesh": {"nx": 1, "ny": 1},
+        "bc": {"displacement": [
+            {"set": "bottom", "component": "x"}, {"set": "bottom", "component": "y"},
+            {"set": "top", "component": "x", "value": gamma}, {"set": "top", "component": "y"}]},
+        "material": {**RVE, **material},
+        "solver": {"steps": steps, "rtol": 1e-3, "utol": 1e-3},
+        "output": {"figures": False}})
+
+
+def test_one_element_equals_standalone_relaxations(tmp_path):
+    """Every node prescribed: F = [[1, γ], [0, 1]] at all four Gauss points, and each gives
+    the stress of a standalone relaxation of the same packing along the same path."""
+    job = _shear_job()
+    result = run_job(job, tmp_path)
+    assert result["status"] == "done" and len(result["steps"]) == 5
+    spec = job.material
+    state, _ = generate_packing(64, spec.radius_min, spec.radius_max, pressure=spec.pressure,
+                                seed=spec.seed, kn=spec.kn)
+    path = np.array([[[1.0, 0.004 * k / 4], [0.0, 1.0]] for k in range(5)])
+    ref = run_path(state, path, relax_params(spec))
+    with h5py.File(tmp_path / "fields.h5") as fh:
+        for k in range(5):
+            P = np.array(fh["steps"][str(k)]["gauss"]["P"])
+            F = np.array(fh["steps"][str(k)]["gauss"]["F"])
+            np.testing.assert_allclose(F, np.broadcast_to(path[k], F.shape), rtol=0, atol=1e-14)
+            for g in range(4):
+                np.testing.assert_allclose(P[g], ref.P[k], rtol=1e-9, atol=1e-9 * np.abs(ref.P[k]).max())
+    # reactions balance and equal the stress resultant on the top edge (width 1): R = P·N
+    top = result["steps"][-1]["reactions"]["top"]
+    np.testing.assert_allclose(top, [ref.P[-1][0][1], ref.P[-1][1][1]], rtol=1e-6)
+
+
+def test_newton_with_the_rve_tangent_converges_in_few_iterations():
+    """A small elastic step (sticking contacts) of a 2×2 block under confinement: Newton with
+    the RVE's FD tangent converges in 4 corrections (measured: residual 10.7, 0.42, 1.3e-2,
+    3.2e-3, 2.1e-5)."""
+    mesh = rectangle(1.0, 1.0, 2, 2)
+    spec = parse_job({"material": {**RVE, "mu": 1e6}}).material
+    material = build_rve_material(spec, mesh.n_elements, 4)
+    confining = spec.pressure
+    problem = Problem(mesh, material,
+                      dirichlet=[Dirichlet("bottom", 1, 0.0), Dirichlet("left", 0, 0.0),
+                                 Dirichlet("top", 1, -2e-4)],
+                      pressures=[Pressure("right", lambda lam: confining)])
+    tol = Tolerances(rtol=1e-4, utol=1e-4)
+    result = solve_path(problem, lambda p, s, lam, on_iteration=None: newton(
+        p, s, lam, on_iteration, tol=tol, max_iter=10), [1.0])
+    assert result.completed, result.message
+    record = result.accepted[0]
+    history = np.array(record.result.residual_history)
+    assert record.result.iterations <= 4
+    # the residual falls by orders of magnitude per iteration (not linearly as a wrong tangent would)
+    assert history[-1] < 1e-3 * history[1]
+
+
+def test_a_failing_rve_triggers_the_cut_back(tmp_path):
+    """A shear step of 0.2 in one go overlaps the RVEs' particles beyond the admissible limit
+    (OVERLAP): the step is halved until they relax, and the job still reaches λ = 1."""
+    job = _shear_job(steps=1, gamma=0.2)
+    result = run_job(job, tmp_path)
+    assert result["status"] == "done", result["message"]
+    attempts = sum(s["attempts"] for s in result["steps"][1:])
+    assert len(result["steps"]) > 2 and attempts > len(result["steps"]) - 1
+    # with a floor at the nominal step the same failure is reported, naming the RVE status
+    job = _shear_job(steps=1, gamma=0.2)
+    job = job.model_copy(update={"solver": job.solver.model_copy(update={"min_step": 1.0})})
+    failed = run_job(job, tmp_path / "floor")
+    assert failed["status"] == "failed" and "material status nonzero" in failed["message"]
+
+
+@pytest.mark.parametrize("material", ["neo_hooke", "rve"])
+def test_resume_gives_the_uninterrupted_result(tmp_path, material):
+    if material == "rve":
+        job = _shear_job(steps=4)
+    else:
+        job = parse_job({"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+                         "bc": {"displacement": [{"set": "bottom", "component": "x"},
+                                                 {"set": "bottom", "component": "y"},
+                                                 {"set": "top", "component": "x", "value": 0.3}]},
+                         "solver": {"steps": 5}, "output": {"figures": False}})
+    whole = run_job(job, tmp_path / "whole")
+    part = run_job(job, tmp_path / "part", stop_after=2)
+    assert part["status"] == "interrupted" and len(part["steps"]) == 3
+    resumed = run_job(job, tmp_path / "part", resume=True)
+    assert resumed["status"] == "done"
+    assert [s["load"] for s in resumed["steps"]] == [s["load"] for s in whole["steps"]]
+    for a, b in zip(resumed["steps"], whole["steps"]):
+        assert a["reactions"] == b["reactions"]
+    assert resumed["gauss"]["P"] == whole["gauss"]["P"]
+    # a changed job refuses the old checkpoint
+    other = job.model_copy(update={"name": "other", "solver": job.solver.model_copy(update={"steps": 7})})
+    with pytest.raises(JobFailed, match="another job"):
+        run_job(other, tmp_path / "part", resume=True)
+
+
+def test_outputs_open(tmp_path):
+    job = _shear_job(steps=2).model_copy(update={"output": parse_job({}).output})
+    result = run_job(job, tmp_path)
+    for name in ("result.json", "fields.h5", "fields.xdmf", "load_displacement.csv",
+                 "load_displacement.png", "deformed_dev_strain.png", "rve_0.png", "checkpoint.h5"):
+        assert (tmp_path / name).exists(), name
+    root = ET.parse(tmp_path / "fields.xdmf").getroot()
+    grids = root.findall(".//Grid[@GridType='Uniform']")
+    assert len(grids) == 3
+    with h5py.File(tmp_path / "fields.h5") as fh:
+        for item in root.iter("DataItem"):
+            file, dataset = item.text.strip().split(":")
+            assert file == "fields.h5" and dataset in fh
+    data = json.loads((tmp_path / "result.json").read_text())
+    assert set(data["gauss"]) >= {"x", "y", "F", "P", "sigma", "dev_strain"}
+    assert data["gauss"]["dev_strain"][0] == pytest.approx(0.004, rel=1e-3)
+    rows = (tmp_path / "load_displacement.csv").read_text().splitlines()
+    assert len(rows) == 4 and rows[0].startswith("step,load")
+    assert result["steps"][-1]["rve_solves"] > 0
+
+
+def test_run_command_errors(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[material]\ntype = "rve"\nparticles = 3\n')
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", str(bad), "--quiet"])
+    assert exit_info.value.code == 2
+    assert "material.rve.particles" in capsys.readouterr().err
+    missing = tmp_path / "missing_set.toml"
+    missing.write_text('[[bc.displacement]]\nset = "rim"\ncomponent = "x"\n'
+                       '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 1.0\n')
+    assert main(["run", str(missing), "--quiet", "--out", str(tmp_path / "o")]) == 1
+    assert "bc.displacement[0].set = 'rim'" in capsys.readouterr().err
