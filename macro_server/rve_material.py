@@ -4,10 +4,11 @@ First Piola–Kirchhoff stress and tangent of a Gauss point with deformation gra
 
     P(F) = J σ F⁻ᵀ,   σ = homogenized stress of the RVE relaxed from its committed state
                           to F (Miehe & Dettmar, CMAME 193 (2004) 225–256),
-    A = ∂P/∂F        by central differences of four pairs of relaxations from the relaxed
-                      state (:func:`micro_worker.tangent.fd_tangent`), with a tighter
-                      tolerance than the stress so that the difference quotient is not
-                      dominated by the relaxation error,
+    A = ∂P/∂F        by central differences of four pairs of relaxations from the committed
+                      state to F ± h e_k ⊗ e_L (the derivative of the very map the macro
+                      residual uses; :class:`TangentSettings`), with a tighter tolerance
+                      than the stress so that the difference quotient is not dominated by
+                      the relaxation error,
 
 evaluated for all Gauss points in one call, in parallel over local worker processes.
 Every evaluation starts from the *committed* RVE state of the point (the state of the
@@ -58,11 +59,40 @@ class RVEResponse(MaterialResponse):
 
 @dataclass(frozen=True)
 class TangentSettings:
-    """FD tangent of the RVE: step h on F and the tolerance of its relaxations."""
+    """FD tangent of the RVE: step h on F and the tolerance of its relaxations.
+
+    origin : "committed" — A = [P(c, F + h e) − P(c, F − h e)] / 2h with P(c, ·) the
+        relaxation from the *committed* state c, i.e. the derivative of exactly the map
+        the macro residual is built from (consistent: Newton converges fast also when
+        contacts slide); "trial" — differences of relaxations from the relaxed trial
+        state (the incremental stiffness there: cheaper, but with friction it averages
+        continued loading and unloading, and Newton then converges only linearly).
+    """
 
     step: float = 1e-5
     tol: float = 1e-8
     max_iter: int = 200_000
+    origin: str = "committed"
+
+    def __post_init__(self):
+        if self.origin not in ("committed", "trial"):
+            raise ValueError(f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']")
+
+
+def _fd_from(state, F, params, frame, step):
+    """A[i, J, k, L] = [P(F + h e_kL) − P(F − h e_kL)] / 2h, relaxations from ``state``."""
+    A = np.empty((2, 2, 2, 2))
+    for k in range(2):
+        for L in range(2):
+            dF = np.zeros((2, 2))
+            dF[k, L] = step
+            plus = relax(state, F + dF, params, frame=frame)
+            minus = relax(state, F - dF, params, frame=frame)
+            if not (plus.converged and minus.converged):
+                raise RuntimeError(f"tangent relaxation at F ± h e_{k}{L} failed "
+                                   f"({plus.flags or minus.flags})")
+            A[:, :, k, L] = (plus.P - minus.P) / (2 * step)
+    return A
 
 
 # ------------------------------------------------------------------ worker side
@@ -103,7 +133,10 @@ def _evaluate_points(indices, states, F, params, frames, tangent, settings):
             try:
                 tangent_params = point_params.with_(tol=settings.tol, stress_tol=settings.tol,
                                                     max_iter=settings.max_iter)
-                A[m] = fd_tangent(res.state, tangent_params, frame=frame, step=settings.step)
+                if settings.origin == "committed":
+                    A[m] = _fd_from(state, F[m], tangent_params, frame, settings.step)
+                else:
+                    A[m] = fd_tangent(res.state, tangent_params, frame=frame, step=settings.step)
             except RuntimeError:
                 status[m] |= TANGENT_FAILED
                 P[m] = np.nan

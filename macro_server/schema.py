@@ -129,13 +129,16 @@ class SolverSpec(_Model):
     steps : nominal number of equal load steps from λ = 0 to 1.
     min_step : smallest Δλ a cut-back may reach (as a fraction of the nominal step).
     rtol : residual ‖R_free‖ <= rtol · force scale;  utol : ‖Δu‖ <= utol · ‖u‖.
+        The defaults (1e-4) match the RVE's relaxation tolerance: an RVE stress is only as
+        accurate as its relaxation, so a tighter macro residual is not reachable with the
+        RVE material (tighten both for the neo-Hookean oracle).
     """
 
     method: Literal["newton", "modified_newton", "dynamic_relaxation"] = "newton"
     steps: Annotated[int, Field(ge=1, le=100_000)] = 10
     min_step: Annotated[float, Field(gt=0, le=1)] = 1.0 / 64
-    rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-6
-    utol: Annotated[float, Field(gt=0, lt=1)] = 1e-8
+    rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
+    utol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
     max_iter: Annotated[int, Field(ge=1, le=10**7)] = 30
 
 

@@ -11,6 +11,7 @@ from macro_server.job import JobFailed, run_job
 from macro_server.mesh import distort, rectangle
 from macro_server.problem import Problem
 from macro_server.bc import Dirichlet, Pressure
+from macro_server.rve_material import TangentSettings
 from macro_server.rve_setup import build_rve_material, relax_params
 from macro_server.schema import parse_job
 from macro_server.solvers import Tolerances, newton, solve_path
@@ -57,26 +58,34 @@ def test_one_element_equals_standalone_relaxations(tmp_path):
 
 
 def test_newton_with_the_rve_tangent_converges_in_few_iterations():
-    """A small elastic step (sticking contacts) of a 2×2 block under confinement: Newton with
-    the RVE's FD tangent converges in 4 corrections (measured: residual 10.7, 0.42, 1.3e-2,
-    3.2e-3, 2.1e-5)."""
-    mesh = rectangle(1.0, 1.0, 2, 2)
-    spec = parse_job({"material": {**RVE, "mu": 1e6}}).material
-    material = build_rve_material(spec, mesh.n_elements, 4)
-    confining = spec.pressure
-    problem = Problem(mesh, material,
-                      dirichlet=[Dirichlet("bottom", 1, 0.0), Dirichlet("left", 0, 0.0),
-                                 Dirichlet("top", 1, -2e-4)],
-                      pressures=[Pressure("right", lambda lam: confining)])
-    tol = Tolerances(rtol=1e-4, utol=1e-4)
-    result = solve_path(problem, lambda p, s, lam, on_iteration=None: newton(
-        p, s, lam, on_iteration, tol=tol, max_iter=10), [1.0])
-    assert result.completed, result.message
-    record = result.accepted[0]
-    history = np.array(record.result.residual_history)
-    assert record.result.iterations <= 4
-    # the residual falls by orders of magnitude per iteration (not linearly as a wrong tangent would)
-    assert history[-1] < 1e-3 * history[1]
+    """A small step (vertical strain 2e-4) of a 2×2 block of frictional RVEs under confinement,
+    RVEs relaxed to 1e-7: Newton with the consistent FD tangent (relaxations from the committed
+    states) reaches ‖R‖ <= 1e-7 · ‖reactions‖ in 5 corrections (measured: 10.7, 0.92, 1.4e-2,
+    6.9e-5, 3.1e-7, 1.6e-9); the tangent from the trial states (friction: loading and unloading
+    averaged) needs more."""
+    counts = {}
+    for origin in ("committed", "trial"):
+        mesh = rectangle(1.0, 1.0, 2, 2)
+        spec = parse_job({"material": {**RVE, "tol": 1e-7}}).material
+        material = build_rve_material(spec, mesh.n_elements, 4)
+        material.tangent = TangentSettings(step=spec.tangent_step, tol=spec.tangent_tol,
+                                           origin=origin)
+        problem = Problem(mesh, material,
+                          dirichlet=[Dirichlet("bottom", 1, 0.0), Dirichlet("left", 0, 0.0),
+                                     Dirichlet("top", 1, -2e-4)],
+                          pressures=[Pressure("right", lambda lam: spec.pressure)])
+        tol = Tolerances(rtol=1e-7, utol=1e-7)
+        result = solve_path(problem, lambda p, s, lam, on_iteration=None: newton(
+            p, s, lam, on_iteration, tol=tol, max_iter=12), [1.0], dlam_min=1.0)
+        assert result.completed, result.message
+        step = result.accepted[0].result
+        counts[origin] = step.iterations
+        if origin == "committed":
+            history = np.array(step.residual_history)
+            assert step.iterations <= 6
+            # beyond the predictor every correction gains at least two orders of magnitude
+            assert np.all(history[3:] < 1e-2 * history[2:-1])
+    assert counts["committed"] < counts["trial"]
 
 
 def test_a_failing_rve_triggers_the_cut_back(tmp_path):
