@@ -25,8 +25,15 @@ def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
         ref = relax(packing64, F[g], PARAMS)
         np.testing.assert_array_equal(out.P[g], ref.P)
         np.testing.assert_array_equal(out.trial_states[g].positions, ref.state.positions)
-        A = fd_tangent(ref.state, PARAMS.with_(tol=1e-8, stress_tol=1e-8), step=1e-5)
-        np.testing.assert_array_equal(out.A[g], A)
+        # the consistent tangent: central differences of relaxations from the committed state
+        tight = PARAMS.with_(tol=1e-8, stress_tol=1e-8)
+        for k in range(2):
+            for L in range(2):
+                dF = np.zeros((2, 2))
+                dF[k, L] = 1e-5
+                column = (relax(packing64, F[g] + dF, tight).P
+                          - relax(packing64, F[g] - dF, tight).P) / 2e-5
+                np.testing.assert_array_equal(out.A[g][:, :, k, L], column)
     assert committed[0] is packing64  # evaluation never touches the committed states
     # a second evaluation from the same committed states gives the same answer (stateless)
     again = material.evaluate(F, committed, need_tangent=False)
@@ -56,3 +63,13 @@ def test_failure_is_a_status_not_an_exception(packing64):
         material.evaluate(np.array([np.diag([1.0, -1.0]), np.eye(2)]), material.initial_states(2))
     with pytest.raises(ValueError, match="Gauss points"):
         material.initial_states(5)
+
+
+def test_trial_origin_tangent_is_the_incremental_stiffness_of_the_relaxed_state(packing64):
+    material = RVEMaterial(initial=[packing64], params=PARAMS, workers=1,
+                           tangent=TangentSettings(origin="trial"))
+    out = material.evaluate(_gradients()[:1], material.initial_states(1))
+    A = fd_tangent(out.trial_states[0], PARAMS.with_(tol=1e-8, stress_tol=1e-8), step=1e-5)
+    np.testing.assert_array_equal(out.A[0], A)
+    with pytest.raises(ValueError, match="origin"):
+        TangentSettings(origin="elsewhere")
