@@ -1,0 +1,110 @@
+"""Macro solvers on the biaxial example: Newton vs modified Newton vs dynamic relaxation.
+
+The job is examples/biaxial_small.toml (plane-strain biaxial compression under confining
+pressure, RVEs of 64 disks, one weak element), shortened to the first ``--strain`` of
+axial strain in ``--steps`` steps so that all three solvers finish in minutes. For each
+solver and macro tolerance rtol (= utol): iterations, RVE solves and wall time per step,
+and the error of the final top reaction against a reference (Newton, rtol 1e-6, RVEs
+relaxed to 1e-7).
+
+Prints one JSON object; writes docs/figures/bench_macro.png (error against wall time).
+
+    python bench/bench_macro.py                 # a few minutes per solver
+    python bench/bench_macro.py --quick         # 2 × 2 mesh, 2 steps
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import _common as C
+
+C.single_thread()
+
+import numpy as np  # noqa: E402
+
+from macro_server.job import run_job  # noqa: E402
+from macro_server.schema import load_job  # noqa: E402
+
+
+def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
+    height = base.mesh.height
+    bcs = base.bc.model_copy(update={"displacement": [
+        d.model_copy(update={"value": -strain * height}) if d.set == "top" else d
+        for d in base.bc.displacement]})
+    return base.model_copy(update={
+        "mesh": base.mesh.model_copy(update={"nx": nx, "ny": ny}),
+        "bc": bcs,
+        "material": base.material.model_copy(update={
+            "tol": rve_tol, "imperfections": [i.model_copy(update={"elements": [
+                min(e, nx * ny - 1) for e in i.elements]}) for i in base.material.imperfections]}),
+        "solver": base.solver.model_copy(update={"method": method, "steps": steps, "rtol": rtol,
+                                                 "utol": rtol, "max_iter": max_iter,
+                                                 "min_step": 1.0 / 16}),
+        "output": base.output.model_copy(update={"figures": False})})
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--strain", type=float, default=0.01)
+    ap.add_argument("--steps", type=int, default=4)
+    args = ap.parse_args()
+    base = load_job(C.ROOT / "examples" / "biaxial_small.toml")
+    nx, ny = (2, 2) if args.quick else (base.mesh.nx, base.mesh.ny)
+    steps = 2 if args.quick else args.steps
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        def run(method, rtol, rve_tol, max_iter, tag):
+            job = _job(base, nx, ny, steps, args.strain, method, rtol, rve_tol, max_iter)
+            t0 = time.perf_counter()
+            result = run_job(job, Path(tmp) / tag)
+            wall = time.perf_counter() - t0
+            steps_out = result["steps"][1:]
+            top = [s["reactions"]["top"][1] for s in result["steps"]]
+            return {"method": method, "rtol": rtol, "rve_tol": rve_tol, "status": result["status"],
+                    "message": result["message"], "wall_s": wall,
+                    "iterations": [s["iterations"] for s in steps_out],
+                    "rve_solves": [s["rve_solves"] for s in steps_out],
+                    "step_wall_s": [s["wall_s"] for s in steps_out],
+                    "attempts": [s["attempts"] for s in steps_out],
+                    "loads": [s["load"] for s in result["steps"]], "top_reaction": top}
+
+        reference = run("newton", 1e-6, 1e-7, 30, "reference")
+        for method, tolerances, max_iter in (("newton", (1e-2, 1e-3, 1e-4), 30),
+                                             ("modified_newton", (1e-2, 1e-3, 1e-4), 300),
+                                             ("dynamic_relaxation", (1e-2, 1e-3), 20_000)):
+            for rtol in tolerances:
+                row = run(method, rtol, 1e-4, max_iter, f"{method}-{rtol:g}")
+                if row["status"] == "done" and reference["status"] == "done":
+                    row["error"] = abs(row["top_reaction"][-1] - reference["top_reaction"][-1]) / abs(
+                        reference["top_reaction"][-1] - reference["top_reaction"][0])
+                runs.append(row)
+    fig = C.figure_path("bench_macro.png", args.quick)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    f, ax = plt.subplots(figsize=(5.5, 4))
+    for method, marker in (("newton", "o"), ("modified_newton", "s"), ("dynamic_relaxation", "^")):
+        pts = [(r["wall_s"], r["error"], r["rtol"]) for r in runs if r["method"] == method and "error" in r]
+        if pts:
+            w, e, t = zip(*pts)
+            ax.loglog(w, np.maximum(e, 1e-12), marker + "-", label=method)
+            for wi, ei, ti in pts:
+                ax.annotate(f"{ti:g}", (wi, max(ei, 1e-12)), fontsize=7)
+    ax.set_xlabel("wall time of the path [s]")
+    ax.set_ylabel("error of the final top reaction (rel. to its change)")
+    ax.set_title(f"biaxial, {nx}×{ny} Q4, {steps} steps to {args.strain:g} axial strain", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    f.tight_layout()
+    f.savefig(fig, dpi=130)
+    C.emit({"benchmark": "macro", "quick": args.quick, "machine": C.machine(), "mesh": [nx, ny],
+            "steps": steps, "strain": args.strain, "reference": reference, "runs": runs,
+            "figure": str(fig)})
+
+
+if __name__ == "__main__":
+    main()
