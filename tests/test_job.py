@@ -161,3 +161,38 @@ def test_run_command_errors(tmp_path, capsys):
                        '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 1.0\n')
     assert main(["run", str(missing), "--quiet", "--out", str(tmp_path / "o")]) == 1
     assert "bc.displacement[0].set = 'rim'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["quad4", "tri3"])
+def test_patch_test_with_the_rve_material(kind):
+    """u = (F − 1) X on the boundary of a distorted mesh of RVEs (one shared packing): the
+    homogeneous field is an exact equilibrium (interior residual zero to round-off, every Gauss
+    point the standalone RVE stress), and Newton from the unloaded state converges to it."""
+    from macro_server.mesh import boundary_nodes
+    from macro_server.problem import evaluate
+    from macro_server.solvers import initial_state
+    from micro_worker.relax import relax
+    F_patch = np.array([[1.002, 0.0015], [-0.0005, 0.999]])
+    mesh = distort(rectangle(1.0, 1.0, 2, 2, kind), 0.25, seed=3)
+    boundary = boundary_nodes(mesh)
+    mesh = mesh.with_sets(node_sets={"boundary": boundary})
+    exact = mesh.nodes @ (F_patch - np.eye(2)).T
+    spec = parse_job({"material": RVE}).material
+    points = 4 if kind == "quad4" else 1
+    material = build_rve_material(spec, mesh.n_elements, points)
+    problem = Problem(mesh, material, (Dirichlet("boundary", 0, exact[boundary, 0]),
+                                       Dirichlet("boundary", 1, exact[boundary, 1])))
+    start = initial_state(problem)
+    ev = evaluate(problem, exact.ravel(), 1.0, start.material_states, need_tangent=False)
+    assert ev.response.ok
+    standalone = relax(material.initial[0], F_patch, material.params[0]).P
+    np.testing.assert_allclose(ev.response.P, np.broadcast_to(standalone, ev.response.P.shape),
+                               rtol=0, atol=1e-9 * np.abs(standalone).max())
+    interior = np.setdiff1d(np.arange(mesh.n_nodes), boundary)
+    residual = ev.residual.reshape(-1, 2)[interior]
+    reaction_scale = np.abs(ev.residual.reshape(-1, 2)[boundary]).max()
+    assert np.abs(residual).max() < 1e-9 * reaction_scale
+    result = newton(problem, start, 1.0, tol=Tolerances(rtol=1e-4, utol=1e-4))
+    assert result.converged, result.message
+    u = result.u.reshape(-1, 2)
+    assert np.abs(u[interior] - exact[interior]).max() < 1e-3 * np.abs(exact).max()
