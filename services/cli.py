@@ -147,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     size.add_argument("--tol", type=_positive("--tol"), default=1e-4)
     size.add_argument("--cutbacks", type=_count("--cutbacks", 0), default=4,
                       help="halve a failing increment up to this many times (default 4)")
+    size.add_argument("--max-iter", type=_count("--max-iter", 1), default=300_000,
+                      help="relaxation iterations allowed per increment")
     size.add_argument("--out", type=Path, required=True, help="folder for size.json and size.png")
     size.add_argument("--quiet", action="store_true")
     return parser
@@ -327,7 +329,7 @@ def _rve_size_study(args) -> int:
     if bad or not bcs:
         raise CliError(f"--bcs: {bad or bcs} not in ['periodic', 'D', 'P', 'S']")
     params = RelaxParams(contact=LinearCoulomb(kn=args.kn, kt=args.kn / 2, mu=args.mu),
-                         tol=args.tol, max_iter=300_000)
+                         tol=args.tol, max_iter=args.max_iter)
     path = simple_shear_path(args.gamma, args.steps)
     rows = []
     for n in sizes:
