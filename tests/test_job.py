@@ -196,3 +196,22 @@ def test_patch_test_with_the_rve_material(kind):
     assert result.converged, result.message
     u = result.u.reshape(-1, 2)
     assert np.abs(u[interior] - exact[interior]).max() < 1e-3 * np.abs(exact).max()
+
+
+def test_run_command_with_progress_and_resume(tmp_path, capsys):
+    job = tmp_path / "nh.toml"
+    job.write_text('[mesh]\nnx = 2\nny = 2\n'
+                   '[[bc.displacement]]\nset = "bottom"\ncomponent = "x"\n'
+                   '[[bc.displacement]]\nset = "bottom"\ncomponent = "y"\n'
+                   '[[bc.displacement]]\nset = "top"\ncomponent = "y"\nvalue = -0.1\n'
+                   '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 2.0\n'
+                   '[solver]\nsteps = 3\nrtol = 1e-10\nutol = 1e-10\n[output]\nfolder = "o"\n')
+    assert main(["run", str(job)]) == 0
+    captured = capsys.readouterr()
+    assert "done: completed" in captured.out and "λ" in captured.err  # the progress bar
+    first = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert first["status"] == "done" and len(first["steps"]) == 4
+    # resuming a finished job re-writes the same result
+    assert main(["run", str(job), "--resume", "--quiet"]) == 0
+    again = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert again["steps"] == first["steps"] and again["gauss"] == first["gauss"]
