@@ -4,8 +4,8 @@ The job is examples/biaxial_small.toml (plane-strain biaxial compression under c
 pressure, RVEs of 64 disks, one weak element), shortened to the first ``--strain`` of
 axial strain in ``--steps`` steps so that all three solvers finish in minutes. For each
 solver and macro tolerance rtol (= utol): iterations, RVE solves and wall time per step,
-and the error of the final top reaction against a reference (Newton, rtol 1e-6, RVEs
-relaxed to 1e-7).
+and the error of the final top reaction against a reference (modified Newton — the most
+robust of the three here — at rtol 1e-5 with RVEs relaxed to 1e-6).
 
 Prints one JSON object; writes docs/figures/bench_macro.png (error against wall time).
 
@@ -72,7 +72,7 @@ def main():
                     "attempts": [s["attempts"] for s in steps_out],
                     "loads": [s["load"] for s in result["steps"]], "top_reaction": top}
 
-        reference = run("newton", 1e-6, 1e-7, 30, "reference")
+        reference = run("modified_newton", 1e-5, 1e-6, 3000, "reference")
         for method, tolerances, max_iter in (("newton", (1e-2, 1e-3, 1e-4), 30),
                                              ("modified_newton", (1e-2, 1e-3, 1e-4), 300),
                                              ("dynamic_relaxation", (1e-2, 1e-3), 20_000)):
