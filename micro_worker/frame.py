@@ -31,7 +31,7 @@ Construction (from a periodic packing at F = I)
   area, for every constraint.  Lumped outward area normals
   A_q = ½ (L₋ n₋ + L₊ n₊) of the adjacent polygon edges give
   Σ_q X_q ⊗ A_q = |V| 1 exactly (checked at set-up); copies that are no
-  polygon vertex have A_q = 0.  Held copies keep their A_q (they sit at F X_q).
+  polygon vertex have A_q = 0.
 
 Constraints (penalties; applied support forces f_q, couples m_q)
 ----------------------------------------------------------------
@@ -257,8 +257,8 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
         raise FrameError(f"frame polygon check failed: Σ X⊗A = {moment.tolist()}, |V| = {volume}")
 
     history = _realized_history(state, copy_of, offsets, s)
-    # load-free frame copies are held at x = F X: copies of rattlers and of particles with
-    # fewer than two contacts, and copies that realize fewer than two contacts themselves
+    # load-free frame particles (rattlers, < 2 contacts) and the contacts each copy realizes:
+    # they decide which frame particles stay periodic under S (Frame.periodic_ties)
     realized = np.bincount(history["contact_pairs"].ravel(), minlength=len(copy_of)) \
         if history else np.zeros(len(copy_of), np.int64)
     slaved = cut[copy_of] & load_free[copy_of]
