@@ -215,3 +215,25 @@ def test_run_command_with_progress_and_resume(tmp_path, capsys):
     assert main(["run", str(job), "--resume", "--quiet"]) == 0
     again = json.loads((tmp_path / "o" / "result.json").read_text())
     assert again["steps"] == first["steps"] and again["gauss"] == first["gauss"]
+
+
+def test_an_interruption_leaves_a_resumable_checkpoint(tmp_path):
+    """Ctrl-C in the middle of a job (here raised from the progress callback after the second
+    converged step): status "interrupted", and --resume finishes with the uninterrupted result."""
+    job = parse_job({"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+                     "bc": {"displacement": [{"set": "bottom", "component": "x"},
+                                             {"set": "bottom", "component": "y"},
+                                             {"set": "top", "component": "y", "value": -0.3}]},
+                     "solver": {"steps": 5, "rtol": 1e-10, "utol": 1e-10},
+                     "output": {"figures": False}})
+
+    def interrupt(progress):
+        if progress.step == 2 and progress.phase == "solving":
+            raise KeyboardInterrupt
+
+    part = run_job(job, tmp_path / "part", on_progress=interrupt)
+    assert part["status"] == "interrupted" and len(part["steps"]) == 3
+    resumed = run_job(job, tmp_path / "part", resume=True)
+    whole = run_job(job, tmp_path / "whole")
+    assert resumed["gauss"]["P"] == whole["gauss"]["P"]
+    assert [s["reactions"] for s in resumed["steps"]] == [s["reactions"] for s in whole["steps"]]
