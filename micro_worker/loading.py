@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .relax import RelaxParams, RelaxResult, describe_status, relax
+from .relax import RelaxParams, describe_status, relax
 from .state import RVEState
 
 

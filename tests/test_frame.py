@@ -6,7 +6,7 @@ from micro_worker.constraints import (BC_D, BC_P, BC_S, apply_inverse_mass, mass
                                       mass_setup, support_forces)
 from micro_worker.frame import build_frame
 from micro_worker.homogenize import love_weber_stress
-from micro_worker.relax import (PENALTY_UNSTABLE, BoundaryParams, DampedParams, LinearCoulomb,
+from micro_worker.relax import (PENALTY_UNSTABLE, BoundaryParams, LinearCoulomb,
                                 RelaxParams, _frame_arrays, relax)
 from conftest import KN, KT, shear, triangular_lattice
 
