@@ -1,11 +1,13 @@
 """Macro solvers on the biaxial example: Newton vs modified Newton vs dynamic relaxation.
 
 The job is examples/biaxial_small.toml (plane-strain biaxial compression under confining
-pressure, RVEs of 64 disks, one weak element), shortened to the first ``--strain`` of
-axial strain in ``--steps`` steps so that all three solvers finish in minutes. For each
+pressure, RVEs of 64 disks, one weak element) on a coarser ``--nx`` × ``--ny`` mesh (default
+2 × 4, 32 RVEs), shortened to the first ``--strain`` of axial strain (default 0.5 %, before the
+peak) in ``--steps`` steps so that all three solvers finish in minutes. For each
 solver and macro tolerance rtol (= utol): iterations, RVE solves and wall time per step,
 and the error of the final top reaction against a reference (modified Newton — the most
-robust of the three here — at rtol 1e-5 with RVEs relaxed to 1e-6).
+robust of the three here — at rtol 1e-4 with RVEs relaxed to 1e-6; a reference at rtol 1e-5 on
+the 4 × 8 mesh spent 400 s and 394 112 RVE relaxations on its second step and was stopped).
 
 Prints one JSON object; writes docs/figures/bench_macro.png (error against wall time).
 
@@ -49,11 +51,13 @@ def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--strain", type=float, default=0.01)
+    ap.add_argument("--strain", type=float, default=0.005)
     ap.add_argument("--steps", type=int, default=4)
+    ap.add_argument("--nx", type=int, default=2)
+    ap.add_argument("--ny", type=int, default=4)
     args = ap.parse_args()
     base = load_job(C.ROOT / "examples" / "biaxial_small.toml")
-    nx, ny = (2, 2) if args.quick else (base.mesh.nx, base.mesh.ny)
+    nx, ny = (2, 2) if args.quick else (args.nx, args.ny)
     steps = 2 if args.quick else args.steps
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -72,10 +76,10 @@ def main():
                     "attempts": [s["attempts"] for s in steps_out],
                     "loads": [s["load"] for s in result["steps"]], "top_reaction": top}
 
-        reference = run("modified_newton", 1e-5, 1e-6, 3000, "reference")
-        for method, tolerances, max_iter in (("newton", (1e-2, 1e-3, 1e-4), 30),
-                                             ("modified_newton", (1e-2, 1e-3, 1e-4), 300),
-                                             ("dynamic_relaxation", (1e-2, 1e-3), 20_000)):
+        reference = run("modified_newton", 1e-4, 1e-6, 3000, "reference")
+        for method, tolerances, max_iter in (("newton", (1e-2, 1e-3), 30),
+                                             ("modified_newton", (1e-2, 1e-3), 300),
+                                             ("dynamic_relaxation", (1e-2, 1e-3), 5_000)):
             for rtol in tolerances:
                 row = run(method, rtol, 1e-4, max_iter, f"{method}-{rtol:g}")
                 if row["status"] == "done" and reference["status"] == "done":
