@@ -237,3 +237,29 @@ def test_an_interruption_leaves_a_resumable_checkpoint(tmp_path):
     whole = run_job(job, tmp_path / "whole")
     assert resumed["gauss"]["P"] == whole["gauss"]["P"]
     assert [s["reactions"] for s in resumed["steps"]] == [s["reactions"] for s in whole["steps"]]
+
+
+def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
+    """A job whose mesh is a Gmsh file given relative to the job file; uniaxial stretch of the
+    two quads (bottom fixed vertically, anchor pinned, top pulled): the top reaction is the
+    neo-Hookean P22 times the width 2."""
+    import meshio
+
+    from macro_server.material import NeoHooke
+    from test_fe_mesh import two_quads_meshio
+    (tmp_path / "meshes").mkdir()
+    meshio.write(tmp_path / "meshes" / "two.msh", two_quads_meshio(), file_format="gmsh22",
+                 binary=False)
+    job_file = tmp_path / "job.toml"
+    job_file.write_text('[mesh]\ntype = "gmsh"\nfile = "meshes/two.msh"\n'
+                        '[[bc.displacement]]\nset = "bottom"\ncomponent = "y"\n'
+                        '[[bc.displacement]]\nset = "anchor"\ncomponent = "x"\n'
+                        '[[bc.displacement]]\nset = "top"\ncomponent = "y"\nvalue = 0.1\n'
+                        '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 0.0\n'
+                        '[solver]\nsteps = 2\nrtol = 1e-12\nutol = 1e-12\n'
+                        '[output]\nfolder = "out"\nfigures = false\n')
+    assert main(["run", str(job_file), "--quiet"]) == 0
+    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    # Lamé λ = 0: P11 = μ (F11 − 1/F11) = 0 gives F11 = 1, so F = diag(1, 1.1), P22 = μ (1.1 − 1/1.1)
+    expected = 1.0 * (1.1 - 1 / 1.1) * 2.0
+    assert result["steps"][-1]["reactions"]["top"][1] == pytest.approx(expected, rel=1e-9)
