@@ -9,9 +9,10 @@ and the error of the final top reaction against a reference (modified Newton —
 robust of the three here — at rtol 1e-4 with RVEs relaxed to 1e-6; a reference at rtol 1e-5 on
 the 4 × 8 mesh spent 400 s and 394 112 RVE relaxations on its second step and was stopped).
 
-Prints one JSON object; writes docs/figures/bench_macro.png (error against wall time).
+Prints one JSON object; writes docs/figures/bench_macro_<nx>x<ny>.png (error against wall time).
 
-    python bench/bench_macro.py                 # a few minutes per solver
+    python bench/bench_macro.py                 # 2 × 4 mesh, about a minute
+    python bench/bench_macro.py --nx 4 --ny 8   # the example's mesh, about 6 minutes
     python bench/bench_macro.py --quick         # 2 × 2 mesh, 2 steps
 """
 from __future__ import annotations
@@ -86,7 +87,7 @@ def main():
                     row["error"] = abs(row["top_reaction"][-1] - reference["top_reaction"][-1]) / abs(
                         reference["top_reaction"][-1] - reference["top_reaction"][0])
                 runs.append(row)
-    fig = C.figure_path("bench_macro.png", args.quick)
+    fig = C.figure_path(f"bench_macro_{nx}x{ny}.png", args.quick)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
