@@ -8,7 +8,7 @@ engineering shear strain γ for a small simple shear.
 Field file layout (``fields.h5``)::
 
     /mesh/nodes (n_nodes, 2), /mesh/elements (n_el, k), attrs kind
-    /steps/<k>/  attrs load, step;  u (n_nodes, 2);  gauss/{x (n_gp, 2), F, P, sigma (n_gp, 2, 2),
+    /steps/<k>/  attrs load, step;  u (n_nodes, 2), u3 (n_nodes, 3) (zero z, for XDMF);  gauss/{x (n_gp, 2), F, P, sigma (n_gp, 2, 2),
                  vol_strain, dev_strain (n_gp,), contacts, iterations (n_gp,)};
                  cell/{dev_strain, vol_strain, pressure, q (n_el,)} element averages
 
@@ -81,7 +81,10 @@ class FieldWriter:
             g = steps.create_group(str(step))
             g.attrs["load"] = float(load)
             g.attrs["step"] = int(step)
-            g.create_dataset("u", data=np.asarray(u).reshape(-1, 2))
+            u2 = np.asarray(u).reshape(-1, 2)
+            g.create_dataset("u", data=u2)
+            # XDMF vectors have three components (ParaView reads "Vector" as 3-vectors)
+            g.create_dataset("u3", data=np.column_stack([u2, np.zeros(len(u2))]))
             gg = g.create_group("gauss")
             for key, value in gauss.items():
                 gg.create_dataset(key, data=np.asarray(value))
@@ -121,8 +124,8 @@ class FieldWriter:
                 f'<Geometry GeometryType="XY"><DataItem Dimensions="{n_nodes} 2" Format="HDF" '
                 f'NumberType="Float" Precision="8">{name}:/mesh/nodes</DataItem></Geometry>'
                 f'<Attribute Name="displacement" AttributeType="Vector" Center="Node">'
-                f'<DataItem Dimensions="{n_nodes} 2" Format="HDF" NumberType="Float" Precision="8">'
-                f'{name}:/steps/{step}/u</DataItem></Attribute>{cells}</Grid>')
+                f'<DataItem Dimensions="{n_nodes} 3" Format="HDF" NumberType="Float" Precision="8">'
+                f'{name}:/steps/{step}/u3</DataItem></Attribute>{cells}</Grid>')
         text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
                 '<Grid Name="fe2dem" GridType="Collection" CollectionType="Temporal">'
                 + "\n".join(grids) + "</Grid></Domain></Xdmf>\n")

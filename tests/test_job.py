@@ -141,6 +141,15 @@ def test_outputs_open(tmp_path):
         for item in root.iter("DataItem"):
             file, dataset = item.text.strip().split(":")
             assert file == "fields.h5" and dataset in fh
+    # an independent reader (meshio's XDMF time series) opens it: mesh, times, fields
+    import meshio
+    reader = meshio.xdmf.TimeSeriesReader(tmp_path / "fields.xdmf")
+    points, cells = reader.read_points_cells()
+    assert points.shape == (4, 2) and cells[0].type == "quad" and reader.num_steps == 3
+    t, point_data, cell_data = reader.read_data(2)
+    assert t == pytest.approx(1.0) and point_data["displacement"].shape == (4, 3)
+    assert point_data["displacement"][:, 0].max() == pytest.approx(0.004)
+    assert cell_data["dev_strain"][0].shape == (1,)
     data = json.loads((tmp_path / "result.json").read_text())
     assert set(data["gauss"]) >= {"x", "y", "F", "P", "sigma", "dev_strain"}
     assert data["gauss"]["dev_strain"][0] == pytest.approx(0.004, rel=1e-3)
