@@ -4,7 +4,7 @@ Data flow of one run::
 
     job → mesh, boundary conditions, material (NeoHooke or the RVE material)
         → solve_path (Newton / modified Newton / dynamic relaxation, cut-back)
-        → per converged step: checkpoint.h5 (atomic), fields.h5 + fields.xdmf, load CSV
+        → per converged step: checkpoint.h5 (atomic), fields/step_<k>.h5 + fields.xdmf, load CSV
         → result.json, figures
 
 Output contract (``DIR/result.json``)::
@@ -382,14 +382,13 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
     except KeyboardInterrupt:
         status, message = "interrupted", "interrupted; resume with --resume"
 
-    with h5py.File(fields.h5, "r") as fh:
-        last_key = str(len(steps) - 1)
-        g = fh["steps"][last_key]["gauss"]
+    with h5py.File(fields.step_file(len(steps) - 1), "r") as fh:
+        g = fh["gauss"]
         gauss = {k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")}
         gauss["x"] = np.array(g["x"]).tolist()
         gauss["y"] = np.array(g["y"]).tolist()
-        u_last = np.array(fh["steps"][last_key]["u"]).ravel()
-        dev_cell = np.array(fh["steps"][last_key]["cell"]["dev_strain"])
+        u_last = np.array(fh["u"]).ravel()
+        dev_cell = np.array(fh["cell"]["dev_strain"])
     result_json = {"status": status, "message": message, "criteria": criteria,
                    "job": job.name, "gauss_points": n_points, "steps": steps, "gauss": gauss}
     tmp = out / "result.json.tmp"

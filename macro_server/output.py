@@ -5,15 +5,18 @@ Strain measures at a Gauss point (from the Hencky strain H = ½ ln C, C = FᵀF)
 volumetric ε_v = tr H = ln J; deviatoric ε_d = √2 |dev H| (2D deviator), which is the
 engineering shear strain γ for a small simple shear.
 
-Field file layout (``fields.h5``)::
+Field files (folder ``fields/``)::
 
-    /mesh/nodes (n_nodes, 2), /mesh/elements (n_el, k), attrs kind
-    /steps/<k>/  attrs load, step;  u (n_nodes, 2), u3 (n_nodes, 3) (zero z, for XDMF);  gauss/{x (n_gp, 2), F, P, sigma (n_gp, 2, 2),
-                 vol_strain, dev_strain (n_gp,), contacts, iterations (n_gp,)};
-                 cell/{dev_strain, vol_strain, pressure, q (n_el,)} element averages
+    fields/mesh.h5            /nodes (n_nodes, 2), /elements (n_el, k), attrs kind
+    fields/step_<k>.h5        attrs load, step;  u (n_nodes, 2), u3 (n_nodes, 3) (zero z, for
+                              XDMF);  gauss/{x (n_gp, 2), F, P, sigma (n_gp, 2, 2), vol_strain,
+                              dev_strain (n_gp,), contacts, iterations, coordination (n_gp,)};
+                              cell/{dev_strain, vol_strain, pressure, q (n_el,)} element averages
+    fields.xdmf               the temporal collection of all steps (ParaView, meshio)
 
-Every step is written to a temporary file first and renamed over the old one (the file is
-small), so an interruption never leaves a half-written step.
+One file per converged step, written to a temporary name and renamed: an interruption never
+leaves a half-written step, and the cost of a step does not grow with the number of steps
+(HDF5 files are not safe to append to across a crash).
 """
 from __future__ import annotations
 
@@ -45,40 +48,40 @@ def _atomic_replace(tmp: Path, final: Path):
 
 
 class FieldWriter:
-    """Appends converged steps to ``fields.h5`` and rewrites ``fields.xdmf``."""
+    """Writes each converged step to ``fields/step_<k>.h5`` and rewrites ``fields.xdmf``."""
 
     def __init__(self, folder: Path, mesh):
         self.folder = Path(folder)
-        self.h5 = self.folder / "fields.h5"
+        self.dir = self.folder / "fields"
+        self.dir.mkdir(parents=True, exist_ok=True)
         self.xdmf = self.folder / "fields.xdmf"
         self.mesh = mesh
-        if not self.h5.exists():
-            tmp = self.h5.with_suffix(".h5.tmp")
+        mesh_file = self.dir / "mesh.h5"
+        if not mesh_file.exists():
+            tmp = mesh_file.with_suffix(".h5.tmp")
             with h5py.File(tmp, "w") as fh:
-                g = fh.create_group("mesh")
-                g.create_dataset("nodes", data=np.asarray(mesh.nodes))
-                g.create_dataset("elements", data=np.asarray(mesh.elements))
-                g.attrs["kind"] = mesh.kind
-                fh.create_group("steps")
-            _atomic_replace(tmp, self.h5)
+                fh.create_dataset("nodes", data=np.asarray(mesh.nodes))
+                fh.create_dataset("elements", data=np.asarray(mesh.elements))
+                fh.attrs["kind"] = mesh.kind
+            _atomic_replace(tmp, mesh_file)
+
+    def step_file(self, step: int) -> Path:
+        return self.dir / f"step_{step:05d}.h5"
+
+    def steps(self) -> list[int]:
+        return sorted(int(p.stem.split("_")[1]) for p in self.dir.glob("step_*.h5"))
 
     def truncate(self, n_steps: int):
         """Drop steps numbered >= n_steps (resume from an earlier checkpoint)."""
-        with h5py.File(self.h5, "a") as fh:
-            for key in list(fh["steps"].keys()):
-                if int(key) >= n_steps:
-                    del fh["steps"][key]
+        for step in self.steps():
+            if step >= n_steps:
+                self.step_file(step).unlink()
         self._write_xdmf()
 
     def write_step(self, step: int, load: float, u: np.ndarray, gauss: dict, points_per_element: int):
-        tmp = self.h5.with_suffix(".h5.tmp")
-        with open(self.h5, "rb") as src, open(tmp, "wb") as dst:
-            dst.write(src.read())
-        with h5py.File(tmp, "a") as fh:
-            steps = fh["steps"]
-            if str(step) in steps:
-                del steps[str(step)]
-            g = steps.create_group(str(step))
+        final = self.step_file(step)
+        tmp = final.with_suffix(".h5.tmp")
+        with h5py.File(tmp, "w") as g:
             g.attrs["load"] = float(load)
             g.attrs["step"] = int(step)
             u2 = np.asarray(u).reshape(-1, 2)
@@ -98,7 +101,7 @@ class FieldWriter:
             q = np.sqrt(1.5) * np.linalg.norm(dev, axis=(1, 2))
             cell.create_dataset("pressure", data=p.reshape(-1, k).mean(1))
             cell.create_dataset("q", data=q.reshape(-1, k).mean(1))
-        _atomic_replace(tmp, self.h5)
+        _atomic_replace(tmp, final)
         self._write_xdmf()
 
     def _write_xdmf(self):
@@ -106,26 +109,27 @@ class FieldWriter:
         topo, k = XDMF_TOPOLOGY[kind]
         n_nodes = len(self.mesh.nodes)
         n_el = len(self.mesh.elements)
-        name = self.h5.name
-        with h5py.File(self.h5, "r") as fh:
-            steps = sorted(((int(s), float(fh["steps"][s].attrs["load"])) for s in fh["steps"]))
+        mesh_ref = f"{self.dir.name}/mesh.h5"
         grids = []
-        for step, load in steps:
+        for step in self.steps():
+            with h5py.File(self.step_file(step), "r") as fh:
+                load = float(fh.attrs["load"])
+            ref = f"{self.dir.name}/{self.step_file(step).name}"
             cells = "".join(
                 f'<Attribute Name="{a}" AttributeType="Scalar" Center="Cell">'
                 f'<DataItem Dimensions="{n_el}" Format="HDF" NumberType="Float" Precision="8">'
-                f'{name}:/steps/{step}/cell/{a}</DataItem></Attribute>'
+                f'{ref}:/cell/{a}</DataItem></Attribute>'
                 for a in ("dev_strain", "vol_strain", "pressure", "q"))
             grids.append(
                 f'<Grid Name="step {step}" GridType="Uniform"><Time Value="{load:.12g}"/>'
                 f'<Topology TopologyType="{topo}" NumberOfElements="{n_el}">'
                 f'<DataItem Dimensions="{n_el} {k}" Format="HDF" NumberType="Int" Precision="8">'
-                f'{name}:/mesh/elements</DataItem></Topology>'
+                f'{mesh_ref}:/elements</DataItem></Topology>'
                 f'<Geometry GeometryType="XY"><DataItem Dimensions="{n_nodes} 2" Format="HDF" '
-                f'NumberType="Float" Precision="8">{name}:/mesh/nodes</DataItem></Geometry>'
+                f'NumberType="Float" Precision="8">{mesh_ref}:/nodes</DataItem></Geometry>'
                 f'<Attribute Name="displacement" AttributeType="Vector" Center="Node">'
                 f'<DataItem Dimensions="{n_nodes} 3" Format="HDF" NumberType="Float" Precision="8">'
-                f'{name}:/steps/{step}/u3</DataItem></Attribute>{cells}</Grid>')
+                f'{ref}:/u3</DataItem></Attribute>{cells}</Grid>')
         text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
                 '<Grid Name="fe2dem" GridType="Collection" CollectionType="Temporal">'
                 + "\n".join(grids) + "</Grid></Domain></Xdmf>\n")

@@ -45,10 +45,10 @@ def test_one_element_equals_standalone_relaxations(tmp_path):
                                 seed=spec.seed, kn=spec.kn)
     path = np.array([[[1.0, 0.004 * k / 4], [0.0, 1.0]] for k in range(5)])
     ref = run_path(state, path, relax_params(spec))
-    with h5py.File(tmp_path / "fields.h5") as fh:
-        for k in range(5):
-            P = np.array(fh["steps"][str(k)]["gauss"]["P"])
-            F = np.array(fh["steps"][str(k)]["gauss"]["F"])
+    for k in range(5):
+        with h5py.File(tmp_path / "fields" / f"step_{k:05d}.h5") as fh:
+            P = np.array(fh["gauss"]["P"])
+            F = np.array(fh["gauss"]["F"])
             np.testing.assert_allclose(F, np.broadcast_to(path[k], F.shape), rtol=0, atol=1e-14)
             for g in range(4):
                 np.testing.assert_allclose(P[g], ref.P[k], rtol=1e-9, atol=1e-9 * np.abs(ref.P[k]).max())
@@ -116,7 +116,14 @@ def test_resume_gives_the_uninterrupted_result(tmp_path, material):
     whole = run_job(job, tmp_path / "whole")
     part = run_job(job, tmp_path / "part", stop_after=2)
     assert part["status"] == "interrupted" and len(part["steps"]) == 3
+    # a step file written after the last checkpoint (a crash between the two) is dropped
+    import shutil
+    stray = tmp_path / "part" / "fields" / "step_00009.h5"
+    shutil.copy(tmp_path / "part" / "fields" / "step_00002.h5", stray)
     resumed = run_job(job, tmp_path / "part", resume=True)
+    assert not stray.exists()
+    grids = ET.parse(tmp_path / "part" / "fields.xdmf").getroot().findall(".//Grid[@GridType='Uniform']")
+    assert len(grids) == len(resumed["steps"])
     assert resumed["status"] == "done"
     assert [s["load"] for s in resumed["steps"]] == [s["load"] for s in whole["steps"]]
     for a, b in zip(resumed["steps"], whole["steps"]):
@@ -131,16 +138,17 @@ def test_resume_gives_the_uninterrupted_result(tmp_path, material):
 def test_outputs_open(tmp_path):
     job = _shear_job(steps=2).model_copy(update={"output": parse_job({}).output})
     result = run_job(job, tmp_path)
-    for name in ("result.json", "fields.h5", "fields.xdmf", "load_displacement.csv",
+    for name in ("result.json", "fields/mesh.h5", "fields/step_00002.h5", "fields.xdmf",
+                 "load_displacement.csv",
                  "load_displacement.png", "deformed_dev_strain.png", "rve_0.png", "checkpoint.h5"):
         assert (tmp_path / name).exists(), name
     root = ET.parse(tmp_path / "fields.xdmf").getroot()
     grids = root.findall(".//Grid[@GridType='Uniform']")
     assert len(grids) == 3
-    with h5py.File(tmp_path / "fields.h5") as fh:
-        for item in root.iter("DataItem"):
-            file, dataset = item.text.strip().split(":")
-            assert file == "fields.h5" and dataset in fh
+    for item in root.iter("DataItem"):
+        file, dataset = item.text.strip().split(":")
+        with h5py.File(tmp_path / file) as fh:
+            assert file.startswith("fields/") and dataset in fh
     # an independent reader (meshio's XDMF time series) opens it: mesh, times, fields
     import meshio
     reader = meshio.xdmf.TimeSeriesReader(tmp_path / "fields.xdmf")
