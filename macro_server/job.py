@@ -35,7 +35,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -125,15 +125,40 @@ def build_material(job: Job, n_elements: int, points_per_element: int, workers: 
         raise JobFailed(str(exc)) from None
 
 
+def with_fallback(primary, fallback):
+    """A step solver that retries a step by ``fallback`` (from the same committed state) when
+    ``primary`` did not converge for a reason other than a material failure — a material
+    failure is the cut-back's business. Iterations and material calls of both attempts are
+    counted in the result; its message says which solver converged."""
+
+    def solver(problem, start, lam, on_iteration=None):
+        first = primary(problem, start, lam, on_iteration=on_iteration)
+        if first.converged or first.message.startswith("material status nonzero"):
+            return first
+        second = fallback(problem, start, lam, on_iteration=on_iteration)
+        return replace(second, iterations=first.iterations + second.iterations,
+                       material_evaluations=first.material_evaluations
+                       + second.material_evaluations,
+                       residual_history=first.residual_history + second.residual_history,
+                       message=f"{second.message} (by the fallback, after: {first.message})")
+
+    return solver
+
+
 def build_solver(job: Job, problem: Problem):
     s = job.solver
     tol = Tolerances(rtol=s.rtol, utol=s.utol)
     if s.method == "newton":
-        return partial(newton, tol=tol, max_iter=s.max_iter), tol
-    if s.method == "modified_newton":
-        return partial(modified_newton, tol=tol, max_iter=s.max_iter,
-                       reference=reference_tangent(problem)), tol
-    return partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter), tol
+        solver = partial(newton, tol=tol, max_iter=s.max_iter)
+    elif s.method == "modified_newton":
+        solver = partial(modified_newton, tol=tol, max_iter=s.max_iter,
+                         reference=reference_tangent(problem))
+    else:
+        solver = partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter)
+    if s.fallback == "dynamic_relaxation" and s.method != "dynamic_relaxation":
+        solver = with_fallback(solver, partial(dynamic_relaxation, tol=tol,
+                                               max_iter=s.fallback_max_iter))
+    return solver, tol
 
 
 def job_digest(job: Job) -> str:

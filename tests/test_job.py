@@ -280,3 +280,26 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     # Lamé λ = 0: P11 = μ (F11 − 1/F11) = 0 gives F11 = 1, so F = diag(1, 1.1), P22 = μ (1.1 − 1/1.1)
     expected = 1.0 * (1.1 - 1 / 1.1) * 2.0
     assert result["steps"][-1]["reactions"]["top"][1] == pytest.approx(expected, rel=1e-9)
+
+
+def test_a_step_the_primary_solver_cannot_finish_is_retried_by_dynamic_relaxation(tmp_path):
+    """Modified Newton allowed 2 iterations cannot converge a neo-Hookean block to 1e-8, not
+    even with cut-backs: without a fallback the job fails at the floor; with the DR fallback
+    each step converges at its nominal size, to the solution of a tight Newton run."""
+    base = {"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+            "bc": {"displacement": [{"set": "bottom", "component": "x"},
+                                    {"set": "bottom", "component": "y"},
+                                    {"set": "top", "component": "y", "value": -0.2}]},
+            "output": {"figures": False}}
+    solver = {"method": "modified_newton", "max_iter": 2, "steps": 2, "rtol": 1e-8, "utol": 1e-8,
+              "min_step": 1.0 / 64}
+    plain = run_job(parse_job({**base, "solver": solver}), tmp_path / "plain")
+    assert plain["status"] == "failed" and "floor" in plain["message"]
+    fallback = run_job(parse_job({**base, "solver": {**solver, "fallback": "dynamic_relaxation"}}),
+                       tmp_path / "fallback")
+    assert fallback["status"] == "done"
+    assert [s["attempts"] for s in fallback["steps"][1:]] == [1, 1]
+    tight = run_job(parse_job({**base, "solver": {"steps": 2, "rtol": 1e-10, "utol": 1e-10}}),
+                    tmp_path / "tight")
+    np.testing.assert_allclose(fallback["steps"][-1]["reactions"]["top"],
+                               tight["steps"][-1]["reactions"]["top"], rtol=1e-6)
