@@ -45,7 +45,7 @@ import numpy as np
 from micro_worker.state import StateFormatError, load_state, save_state
 
 from .bc import Dirichlet, Pressure
-from .elements import deformation_gradients
+from .elements import deformation_gradients, gauss_rule
 from .material import NeoHooke
 from .mesh import read_gmsh, rectangle
 from .output import (FieldWriter, hencky_strains, plot_deformed_mesh, plot_load_displacement,
@@ -269,8 +269,7 @@ def run_job(job: Job, out: Path | None = None, workers: int = 1, resume: bool = 
 
     mesh = build_mesh(job, base)
     n_el = mesh.n_elements
-    from .elements import Kinematics
-    per_el = Kinematics.from_mesh(mesh).points_per_element
+    per_el = len(gauss_rule(mesh.kind)[1])  # the Problem builds the kinematics once, later
     n_points = n_el * per_el
     tell(phase="packing", points_total=n_points)
     material = build_material(job, n_el, per_el, workers,

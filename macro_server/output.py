@@ -56,6 +56,10 @@ class FieldWriter:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.xdmf = self.folder / "fields.xdmf"
         self.mesh = mesh
+        self._loads = {}  # step -> load factor, so the XDMF index is rebuilt without re-reading
+        for step in sorted(int(p.stem.split("_")[1]) for p in self.dir.glob("step_*.h5")):
+            with h5py.File(self.step_file(step), "r") as fh:
+                self._loads[step] = float(fh.attrs["load"])
         mesh_file = self.dir / "mesh.h5"
         if not mesh_file.exists():
             tmp = mesh_file.with_suffix(".h5.tmp")
@@ -69,13 +73,14 @@ class FieldWriter:
         return self.dir / f"step_{step:05d}.h5"
 
     def steps(self) -> list[int]:
-        return sorted(int(p.stem.split("_")[1]) for p in self.dir.glob("step_*.h5"))
+        return sorted(self._loads)
 
     def truncate(self, n_steps: int):
         """Drop steps numbered >= n_steps (resume from an earlier checkpoint)."""
         for step in self.steps():
             if step >= n_steps:
                 self.step_file(step).unlink()
+                del self._loads[step]
         self._write_xdmf()
 
     def write_step(self, step: int, load: float, u: np.ndarray, gauss: dict, points_per_element: int):
@@ -102,6 +107,7 @@ class FieldWriter:
             cell.create_dataset("pressure", data=p.reshape(-1, k).mean(1))
             cell.create_dataset("q", data=q.reshape(-1, k).mean(1))
         _atomic_replace(tmp, final)
+        self._loads[step] = float(load)
         self._write_xdmf()
 
     def _write_xdmf(self):
@@ -111,9 +117,7 @@ class FieldWriter:
         n_el = len(self.mesh.elements)
         mesh_ref = f"{self.dir.name}/mesh.h5"
         grids = []
-        for step in self.steps():
-            with h5py.File(self.step_file(step), "r") as fh:
-                load = float(fh.attrs["load"])
+        for step, load in sorted(self._loads.items()):
             ref = f"{self.dir.name}/{self.step_file(step).name}"
             cells = "".join(
                 f'<Attribute Name="{a}" AttributeType="Scalar" Center="Cell">'

@@ -79,22 +79,6 @@ class TangentSettings:
             raise ValueError(f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']")
 
 
-def _fd_from(state, F, params, frame, step):
-    """A[i, J, k, L] = [P(F + h e_kL) − P(F − h e_kL)] / 2h, relaxations from ``state``."""
-    A = np.empty((2, 2, 2, 2))
-    for k in range(2):
-        for L in range(2):
-            dF = np.zeros((2, 2))
-            dF[k, L] = step
-            plus = relax(state, F + dF, params, frame=frame)
-            minus = relax(state, F - dF, params, frame=frame)
-            if not (plus.converged and minus.converged):
-                raise RuntimeError(f"tangent relaxation at F ± h e_{k}{L} failed "
-                                   f"({plus.flags or minus.flags})")
-            A[:, :, k, L] = (plus.P - minus.P) / (2 * step)
-    return A
-
-
 # ------------------------------------------------------------------ worker side
 _WORKER_FRAMES: list | None = None
 
@@ -134,7 +118,8 @@ def _evaluate_points(indices, states, F, params, frames, tangent, settings):
                 tangent_params = point_params.with_(tol=settings.tol, stress_tol=settings.tol,
                                                     max_iter=settings.max_iter)
                 if settings.origin == "committed":
-                    A[m] = _fd_from(state, F[m], tangent_params, frame, settings.step)
+                    A[m] = fd_tangent(state, tangent_params, frame=frame, step=settings.step,
+                                      F=F[m])
                 else:
                     A[m] = fd_tangent(res.state, tangent_params, frame=frame, step=settings.step)
             except RuntimeError:

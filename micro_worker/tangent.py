@@ -32,14 +32,20 @@ from .state import RVEState
 _COMPONENTS = [(0, 0), (0, 1), (1, 0), (1, 1)]
 
 
-def fd_tangent(state: RVEState, params: RelaxParams, frame=None, step: float = 1e-6):
-    """A by central differences of relaxations from ``state`` at F ± step e_k ⊗ e_L."""
+def fd_tangent(state: RVEState, params: RelaxParams, frame=None, step: float = 1e-6,
+               F=None):
+    """A by central differences of relaxations from ``state`` to F ± step e_k ⊗ e_L.
+
+    F defaults to ``state.F`` (the incremental stiffness of a relaxed state); another F gives
+    the derivative of the map F → P(relax(state, F)), e.g. from a committed state.
+    """
+    F = np.asarray(state.F if F is None else F, dtype=np.float64)
     A = np.empty((2, 2, 2, 2))
     for k, L in _COMPONENTS:
         dF = np.zeros((2, 2))
         dF[k, L] = step
-        plus = relax(state, state.F + dF, params, frame=frame)
-        minus = relax(state, state.F - dF, params, frame=frame)
+        plus = relax(state, F + dF, params, frame=frame)
+        minus = relax(state, F - dF, params, frame=frame)
         if not (plus.converged and minus.converged):
             raise RuntimeError(f"fd_tangent: relaxation at F ± h e_{k}{L} failed "
                                f"({plus.flags or minus.flags})")
