@@ -11,7 +11,7 @@ Output contract (``DIR/result.json``)::
 
     {"status": "done" | "failed", "message": str, "criteria": str,
      "steps": [{"load": λ, "iterations": n, "rve_solves": m, "wall_s": t,
-                "attempts": k, "reactions": {"<node set>": [Rx, Ry]},
+                "attempts": k, "rve_fallbacks": f, "reactions": {"<node set>": [Rx, Ry]},
                 "displacements": {"<node set>": [ux, uy]}}, ...],
      "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
                "dev_strain": [...], "vol_strain": [...]}}
@@ -19,7 +19,9 @@ Output contract (``DIR/result.json``)::
 ``steps`` lists the converged steps (the unloaded state λ = 0 first); ``iterations`` are
 the solver's corrections of the accepted attempt, ``rve_solves`` the RVE stress
 relaxations of all attempts of the step (rejected ones included; the tangent's extra
-relaxations are not counted), ``wall_s`` their wall time. ``gauss`` is the last converged
+relaxations are not counted), ``rve_fallbacks`` those of them whose stress came from the
+relaxation's fallback method (``material.fallback_method``), ``wall_s`` the wall time.
+``gauss`` is the last converged
 step; ``displacements`` the mean displacement of each Dirichlet node set.
 
 Resume: after every converged step the committed state (λ, u, every RVE's state, the
@@ -220,6 +222,7 @@ def _read_checkpoint(path: Path, digest: str, n_points: int, stateful: bool):
 class _StepTally:
     attempts: int = 0
     rve_solves: int = 0
+    fallbacks_before: int = 0
     t0: float = field(default_factory=time.perf_counter)
 
 
@@ -291,12 +294,15 @@ class _Recording:
         self.inner = material
         self.name = material.name
         self.last = None
+        self.fallbacks = 0   # RVE relaxations whose fallback method gave the stress
 
     def initial_states(self, n_points):
         return self.inner.initial_states(n_points)
 
     def evaluate(self, F, committed_states, need_tangent=True):
         self.last = self.inner.evaluate(F, committed_states, need_tangent=need_tangent)
+        used = getattr(self.last, "fallbacks", None)
+        self.fallbacks += int(np.sum(used)) if used is not None else 0
         return self.last
 
 
@@ -329,15 +335,13 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
     solver, tol = build_solver(job, problem)
     criteria = tol.describe(job.solver.method != "dynamic_relaxation")
 
-    last = {"states": start.material_states}
 
     def write_step(lam, u, response, record_info):
         gauss = _gauss_block(problem, u, response)
         if stateful:
             gauss["contacts"] = np.asarray(response.contacts)
             gauss["iterations"] = np.asarray(response.iterations)
-            gauss["coordination"] = 2.0 * np.asarray(response.contacts) / np.array(
-                [s.n_particles for s in last["states"]])
+            gauss["coordination"] = 2.0 * np.asarray(response.contacts) / response.n_particles
         fields.write_step(len(steps), lam, u, gauss, problem.kinematics.points_per_element)
         steps.append(record_info)
         write_load_csv(out / "load_displacement.csv", steps)
@@ -349,7 +353,7 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
         if not ev.response.ok:
             raise JobFailed(f"the unloaded state does not evaluate: {ev.response.failure_summary()}")
         info = {"load": 0.0, "iterations": 0, "rve_solves": n_points if stateful else 0,
-                "attempts": 1, "wall_s": time.perf_counter() - t0,
+                "attempts": 1, "rve_fallbacks": recorder.fallbacks, "wall_s": time.perf_counter() - t0,
                 "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
                 "displacements": _set_displacements(problem, start.u)}
         write_step(0.0, start.u, ev.response, info)
@@ -376,16 +380,16 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
         response = recorder.last
         info = {"load": float(record.lam_to), "iterations": int(record.result.iterations),
                 "rve_solves": int(tally.rve_solves), "attempts": int(tally.attempts),
+                "rve_fallbacks": recorder.fallbacks - tally.fallbacks_before,
                 "wall_s": time.perf_counter() - tally.t0,
                 "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
                 "displacements": _set_displacements(problem, u)}
-        last["states"] = ev_states if stateful else last["states"]
         write_step(record.lam_to, u, response, info)
         at_target = bool(np.any(np.isclose(record.lam_to, targets, rtol=0, atol=1e-12)))
         _write_checkpoint(checkpoint, digest, float(record.lam_to),
                           math.nan if at_target else float(record.next_step), u,
                           ev_states if stateful else None, steps)
-        tally = _StepTally()
+        tally = _StepTally(fallbacks_before=recorder.fallbacks)
         new_steps += 1
         tell(step=len(steps) - 1, load=float(record.lam_to))
         if stop_after is not None and new_steps >= stop_after:

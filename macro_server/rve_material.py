@@ -29,12 +29,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from micro_worker.relax import RelaxParams, relax
-from micro_worker.tangent import fd_tangent
+from micro_worker.batch import TANGENT_FAILED, TangentSettings, evaluate_points
+from micro_worker.relax import RelaxParams
 
 from .material import MaterialResponse
 
-TANGENT_FAILED = 1 << 12   # the stress converged but a tangent relaxation did not
+__all__ = ["RVEMaterial", "RVEResponse", "TangentSettings", "TANGENT_FAILED"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,35 +48,17 @@ class RVEResponse(MaterialResponse):
     sigma : (n_gp, 2, 2) Cauchy stress.
     iterations : (n_gp,) relaxation iterations of the stress (tangent relaxations excluded).
     contacts : (n_gp,) touching pairs at the end.
+    fallbacks : (n_gp,) bool, the relaxation's fallback method gave the stress.
+    n_particles : (n_gp,) particles of each RVE.
     wall_s : wall time of the call.
     """
 
     sigma: np.ndarray = None
     iterations: np.ndarray = None
     contacts: np.ndarray = None
+    fallbacks: np.ndarray = None
+    n_particles: np.ndarray = None
     wall_s: float = 0.0
-
-
-@dataclass(frozen=True)
-class TangentSettings:
-    """FD tangent of the RVE: step h on F and the tolerance of its relaxations.
-
-    origin : "committed" — A = [P(c, F + h e) − P(c, F − h e)] / 2h with P(c, ·) the
-        relaxation from the *committed* state c, i.e. the derivative of exactly the map
-        the macro residual is built from (consistent: Newton converges fast also when
-        contacts slide); "trial" — differences of relaxations from the relaxed trial
-        state (the incremental stiffness there: cheaper, but with friction it averages
-        continued loading and unloading, and Newton then converges only linearly).
-    """
-
-    step: float = 1e-5
-    tol: float = 1e-8
-    max_iter: int = 200_000
-    origin: str = "committed"
-
-    def __post_init__(self):
-        if self.origin not in ("committed", "trial"):
-            raise ValueError(f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']")
 
 
 # ------------------------------------------------------------------ worker side
@@ -89,43 +71,11 @@ def _init_worker(frames):
 
 
 def _evaluate_points(indices, states, F, params, frames, tangent, settings):
-    """Relax the RVEs ``indices`` (their committed ``states``) to ``F``; one chunk of work.
-
-    ``params``: one RelaxParams per point of the chunk."""
+    """Relax the RVEs ``indices`` (their committed ``states``) to ``F``; one chunk of work."""
     if frames is None:
         frames = _WORKER_FRAMES
-    k = len(indices)
-    P = np.full((k, 2, 2), np.nan)
-    sigma = np.full((k, 2, 2), np.nan)
-    A = np.full((k, 2, 2, 2, 2), np.nan) if tangent else None
-    status = np.zeros(k, np.int64)
-    iterations = np.zeros(k, np.int64)
-    contacts = np.zeros(k, np.int64)
-    trial = []
-    for m, (gp, state, point_params) in enumerate(zip(indices, states, params)):
-        frame = frames[gp] if frames is not None else None
-        res = relax(state, F[m], point_params, frame=frame)
-        status[m] = res.status
-        iterations[m] = res.iterations
-        contacts[m] = res.n_contacts
-        trial.append(res.state)
-        if not res.converged:
-            continue
-        P[m] = res.P
-        sigma[m] = res.sigma
-        if tangent:
-            try:
-                tangent_params = point_params.with_(tol=settings.tol, stress_tol=settings.tol,
-                                                    max_iter=settings.max_iter)
-                if settings.origin == "committed":
-                    A[m] = fd_tangent(state, tangent_params, frame=frame, step=settings.step,
-                                      F=F[m])
-                else:
-                    A[m] = fd_tangent(res.state, tangent_params, frame=frame, step=settings.step)
-            except RuntimeError:
-                status[m] |= TANGENT_FAILED
-                P[m] = np.nan
-    return indices, P, A, trial, status, sigma, iterations, contacts
+    chunk_frames = [frames[gp] for gp in indices] if frames is not None else None
+    return indices, evaluate_points(states, F, params, chunk_frames, tangent, settings)
 
 
 # ------------------------------------------------------------------ material
@@ -213,6 +163,7 @@ class RVEMaterial:
         status = np.empty(n, np.int64)
         iterations = np.empty(n, np.int64)
         contacts = np.empty(n, np.int64)
+        fallbacks = np.empty(n, bool)
         trial = [None] * n
         if self.workers <= 1 or n == 1:
             parts = []
@@ -232,17 +183,19 @@ class RVEMaterial:
                 parts.append(future.result())
                 if self.progress is not None:
                     self.progress(sum(len(p[0]) for p in parts), n)
-        for idx, p, a, tr, st, sg, it, nc in parts:
-            P[idx] = p
-            sigma[idx] = sg
+        for idx, batch in parts:
+            P[idx] = batch.P
+            sigma[idx] = batch.sigma
             if tangent:
-                A[idx] = a
-            status[idx] = st
-            iterations[idx] = it
-            contacts[idx] = nc
-            for i, s in zip(idx, tr):
+                A[idx] = batch.A
+            status[idx] = batch.status
+            iterations[idx] = batch.iterations
+            contacts[idx] = batch.contacts
+            fallbacks[idx] = batch.fallbacks
+            for i, s in zip(idx, batch.trial_states):
                 trial[i] = s
+        n_particles = np.array([s.n_particles for s in trial])
         return RVEResponse(P=P, A=A, trial_states=trial, status=status, sigma=sigma,
-                           iterations=iterations, contacts=contacts,
-                           wall_s=time.perf_counter() - t0)
+                           iterations=iterations, contacts=contacts, fallbacks=fallbacks,
+                           n_particles=n_particles, wall_s=time.perf_counter() - t0)
 

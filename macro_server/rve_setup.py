@@ -22,7 +22,10 @@ def relax_params(spec: RVEMaterialSpec, mu: float | None = None) -> RelaxParams:
     """Relaxation settings of the recipe (friction ``mu`` overrides the recipe's)."""
     kt = spec.kn / 2 if spec.kt is None else spec.kt
     contact = LinearCoulomb(kn=spec.kn, kt=kt, mu=spec.mu if mu is None else mu)
+    fallback = {"auto": "damped" if spec.method == "fire" else "fire", "none": None}.get(
+        spec.fallback_method, spec.fallback_method)
     return RelaxParams(contact=contact, method=spec.method, tol=spec.tol, max_iter=spec.max_iter,
+                       fallback=fallback,
                        boundary=BoundaryParams(bc=spec.bc, eps_f_factor=spec.eps_f))
 
 

@@ -102,6 +102,9 @@ class RVEMaterialSpec(_Model):
     seed: Annotated[int, Field(ge=0)] = 0
     packing: Literal["shared", "per_point"] = "shared"
     method: Literal["fire", "damped"] = "fire"
+    # a relaxation that fails for a solver reason (budget, stall, instability) is retried from
+    # the committed state by this method; "auto": the other one; "none": no retry
+    fallback_method: Literal["auto", "none", "fire", "damped"] = "auto"
     tol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
     max_iter: Annotated[int, Field(ge=1, le=10**9)] = 200_000
     tangent_step: Annotated[float, Field(gt=0, le=1e-2)] = 1e-5
@@ -112,6 +115,9 @@ class RVEMaterialSpec(_Model):
     def _radii(self):
         if self.radius_min > self.radius_max:
             raise ValueError(f"radius_min = {self.radius_min} must not exceed radius_max = {self.radius_max}")
+        if self.fallback_method == self.method:
+            raise ValueError(f"fallback_method = {self.fallback_method!r} must differ from method "
+                             f"(one of 'auto', 'none', or the other method)")
         return self
 
 

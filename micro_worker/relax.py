@@ -35,6 +35,7 @@ converged increment; the input state is never modified.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -66,6 +67,8 @@ STATUS_NAMES = {
     HISTORY_LOST: "history_lost", PENALTY_UNSTABLE: "penalty_unstable",
     CONTACT_NOT_CONVERGED: "contact_not_converged",
 }
+RETRYABLE = MAX_ITER | FIRE_STALLED | UNSTABLE
+"""Failures of the solver rather than of the model: another method may converge."""
 
 METHOD_FIRE = 0
 METHOD_DAMPED = 1
@@ -191,6 +194,12 @@ class RelaxParams:
     affine_rotation : add the polar rotation of ΔF to the particle rotations.
     force_tol : absolute alternative to ``tol``: mean |net force| below it also
         converges (0 = off; used for unjammed states whose contact forces vanish).
+    fallback : method that retries, from the same input state, a relaxation whose
+        ``method`` failed for a solver reason (:data:`RETRYABLE`: iteration budget,
+        FIRE stall, instability) — None: no retry.  With Coulomb friction FIRE is not a
+        descent on an energy and can settle into a stick–slip cycle near unjamming (a
+        64-disk RVE of the biaxial example cycled at an unbalanced ratio of 0.007–0.02
+        for 4·10⁶ iterations; damped dynamics converged in 2 289).
     """
 
     contact: LinearCoulomb = field(default_factory=LinearCoulomb)
@@ -204,6 +213,7 @@ class RelaxParams:
     diverge_factor: float = 1e4
     affine_rotation: bool = True
     force_tol: float = 0.0
+    fallback: str | None = None
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
     boundary: BoundaryParams = field(default_factory=BoundaryParams)
@@ -211,6 +221,10 @@ class RelaxParams:
     def __post_init__(self):
         if self.method not in _METHODS:
             raise ValueError(f"method: {self.method!r} is not one of {sorted(_METHODS)}")
+        if self.fallback is not None and (self.fallback not in _METHODS
+                                          or self.fallback == self.method):
+            others = [m for m in sorted(_METHODS) if m != self.method]
+            raise ValueError(f"fallback: {self.fallback!r} is not one of {[None] + others}")
         _check_range("tol", self.tol, 0.0, 1.0, low_open=True)
         _check_range("stress_tol", self.stress_tol, 0.0, 1.0, low_open=True)
         _check_range("max_iter", self.max_iter, 1, 10**9)
@@ -263,6 +277,8 @@ class RelaxResult:
     A : (2, 2, 2, 2) tangent ∂P_iJ/∂F_kL when requested, else None.
     rebuilds : pair-list rebuilds during the relaxation (beyond the initial build).
     wall_s : wall time of the call.
+    method : the method whose result this is (``params.fallback`` when it was used;
+        ``iterations`` then counts both attempts).
     """
 
     state: RVEState
@@ -281,6 +297,7 @@ class RelaxResult:
     wall_s: float
     A: np.ndarray | None = None
     rebuilds: int = 0
+    method: str = "fire"
 
     @property
     def converged(self) -> bool:
@@ -757,9 +774,21 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
     the Coulomb limit) or "fd" (central differences of relaxations), for any
     constraint, also returns A = ∂P/∂F in ``RelaxResult.A`` (see
     :mod:`micro_worker.tangent`).
+
+    A failure in :data:`RETRYABLE` is retried by ``params.fallback`` (when set) from the
+    same input state; ``RelaxResult.method`` says which method's result is returned.
     """
     t0 = time.perf_counter()
     params = params or RelaxParams()
+    result = _relax_once(state, F_new, params, frame, tangent, t0)
+    if result.status & RETRYABLE and params.fallback is not None:
+        retry = _relax_once(state, F_new, params.with_(method=params.fallback, fallback=None),
+                            frame, tangent, t0)
+        result = dataclasses.replace(retry, iterations=result.iterations + retry.iterations)
+    return result
+
+
+def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
     F_new = np.asarray(F_new, dtype=np.float64)
     if F_new.shape != (2, 2) or not np.all(np.isfinite(F_new)):
         raise ValueError(f"F_new: expected a finite (2, 2) array, got shape {F_new.shape}")
@@ -827,4 +856,5 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
                        n_contacts=int(n_contacts), max_overlap=float(max_overlap),
                        sigma_skew=skew, dt_limit=float(dt_limit), time_step=params.time_step(),
                        sigma_contacts=sigma_contacts, constraint_violation=float(violation),
-                       wall_s=time.perf_counter() - t0, A=A, rebuilds=int(rebuilds))
+                       wall_s=time.perf_counter() - t0, A=A, rebuilds=int(rebuilds),
+                       method=params.method)

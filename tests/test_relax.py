@@ -223,3 +223,46 @@ def test_cut_back_halves_a_failing_increment_and_equals_the_refined_path(packing
     # the floor reached: reported, not silent
     tiny = run_path(packing64, np.array([np.eye(2), shear(0.6)]), frictional, max_cutbacks=1)
     assert tiny.status == "failed" and "cut-backs" in tiny.message
+
+
+# --------------------------------------------------------------- fallback method
+def _fire_cycle_case():
+    """A committed 64-disk state and an F at which FIRE cycles (tests/data/fire_cycle.h5)."""
+    import h5py
+    from pathlib import Path
+    from micro_worker.state import load_state
+    with h5py.File(Path(__file__).parent / "data" / "fire_cycle.h5", "r") as fh:
+        return load_state(fh["state"]), np.array(fh.attrs["F"])
+
+
+def test_fire_cycle_is_retried_by_damped_dynamics():
+    state, F = _fire_cycle_case()
+    params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5), max_iter=20_000)
+    fire = relax(state, F, params)
+    assert fire.status == MAX_ITER and fire.method == "fire"
+    assert fire.unbalanced > 10 * params.tol  # a cycle, not a slow approach
+    damped = relax(state, F, params.with_(method="damped"))
+    assert damped.converged
+    retried = relax(state, F, params.with_(fallback="damped"))
+    assert retried.converged and retried.method == "damped"
+    assert retried.iterations == params.max_iter + damped.iterations
+    np.testing.assert_array_equal(retried.sigma, damped.sigma)
+    np.testing.assert_array_equal(retried.state.positions, damped.state.positions)
+    # the retry starts from the same committed state: equilibrium in a state near the input
+    assert retried.n_contacts >= 0.9 * state.contact_pairs.shape[0]
+
+
+def test_fallback_is_unused_when_the_method_converges(packing64, frictional):
+    params = frictional
+    F = shear(0.002)
+    plain = relax(packing64, F, params)
+    with_fallback = relax(packing64, F, params.with_(fallback="damped"))
+    assert plain.converged and with_fallback.method == "fire"
+    assert with_fallback.iterations == plain.iterations
+    np.testing.assert_array_equal(with_fallback.sigma, plain.sigma)
+
+
+@pytest.mark.parametrize("bad", ["fire", "newton"])
+def test_fallback_must_be_another_method(bad):
+    with pytest.raises(ValueError, match="fallback"):
+        RelaxParams(method="fire", fallback=bad)
