@@ -1,0 +1,183 @@
+"""Wire schema (msgpack, versioned), key expressions, and the HDF5 RVE store."""
+import json
+import uuid
+
+import msgpack
+import numpy as np
+import pytest
+
+from micro_worker import wire
+from micro_worker.batch import TangentSettings
+from micro_worker.frame import build_frame
+from micro_worker.keys import Keys
+from micro_worker.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
+from micro_worker.store import RVEStore, StoreError, params_from_dict, params_to_dict
+from conftest import shear
+
+
+def _solve(**changes):
+    fields = dict(job="jobs/a1", request=uuid.uuid4().hex, step=3,
+                  points=np.array([4, 0, 7], np.int64),
+                  F=np.stack([np.eye(2), shear(0.01), np.diag([1.01, 0.99])]), tangent=True)
+    fields.update(changes)
+    return fields
+
+
+# ------------------------------------------------------------------ wire
+def test_arrays_round_trip_bitwise():
+    fields = _solve()
+    message = wire.decode(wire.encode("solve", **fields))
+    assert message["kind"] == "solve" and message["v"] == wire.WIRE_VERSION
+    np.testing.assert_array_equal(message["F"], fields["F"])
+    assert message["F"].dtype == np.float64 and message["points"].dtype == np.int64
+    assert message["F"].flags.writeable  # a copy, not a view into the message buffer
+
+
+@pytest.mark.parametrize("changes, field", [
+    ({"job": "../etc"}, "job"), ({"job": "/abs"}, "job"), ({"job": "a//b"}, "job"),
+    ({"request": "XYZ"}, "request"), ({"step": -1}, "step"), ({"step": True}, "step"),
+    ({"points": np.array([1, 1, 2])}, "points"), ({"points": np.array([0.5, 1, 2])}, "points"),
+    ({"F": np.zeros((3, 2, 2))}, "F"), ({"F": np.ones((2, 2, 2))}, "F"),
+    ({"F": np.full((3, 2, 2), np.nan)}, "F"), ({"tangent": 1}, "tangent"),
+])
+def test_bad_solve_fields_are_named(changes, field):
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(wire.encode("solve", **_solve(**changes)))
+    assert info.value.field == field
+
+
+def test_missing_field_version_kind_and_garbage():
+    fields = _solve()
+    del fields["F"]
+    with pytest.raises(wire.WireError, match="F: missing"):
+        wire.decode(wire.encode("solve", **fields))
+    with pytest.raises(wire.WireError, match="wire version 99"):
+        wire.decode(msgpack.packb({"v": 99, "kind": "solve"}))
+    with pytest.raises(wire.WireError, match="kind"):
+        wire.decode(msgpack.packb({"v": wire.WIRE_VERSION, "kind": "launch"}))
+    for garbage in (b"", b"\xc1\xc1", b"\x93\x01\x02\x03", "text"):
+        with pytest.raises(wire.WireError, match="payload"):
+            wire.decode(garbage)
+    bad_array = {"__nd__": 1, "dtype": "<f8", "shape": [3], "data": b"\0" * 7}
+    with pytest.raises(wire.WireError, match="array.data"):
+        wire.decode(msgpack.packb({"v": 1, "kind": "solve", "F": bad_array}))
+    with pytest.raises(wire.WireError, match="array.dtype"):
+        wire.decode(msgpack.packb({"v": 1, "kind": "solve",
+                                   "F": {**bad_array, "dtype": "|O"}}))
+
+
+def test_keys_are_validated():
+    keys = Keys("test-ns")
+    assert keys.worker_solve("w1") == "test-ns/worker/w1/solve"
+    assert keys.worker_of(keys.worker_alive("w_2")) == "w_2"
+    for bad in ("a/b", "*", "", "x" * 65):
+        with pytest.raises(ValueError, match="worker id"):
+            keys.worker_solve(bad)
+    with pytest.raises(ValueError):
+        Keys("a/b")
+
+
+# ------------------------------------------------------------------ store
+@pytest.fixture
+def relaxed_pair(packing64, frictional):
+    """Two distinct relaxed states of the 64-disk packing (sheared to 0.2 % and 0.4 %)."""
+    a = relax(packing64, shear(0.002), frictional)
+    b = relax(a.state, shear(0.004), frictional)
+    assert a.converged and b.converged
+    return a.state, b.state
+
+
+def test_params_serialize_exactly(frictional):
+    p = frictional.with_(fallback="damped", boundary=BoundaryParams(bc="S", s_support_contacts=4),
+                         contact=LinearCoulomb(kn=2e5, kt=7e4, mu=0.3))
+    assert params_from_dict(json.loads(json.dumps(params_to_dict(p)))) == p
+
+
+def test_store_commit_cycle(tmp_path, packing64, frictional, relaxed_pair):
+    store = RVEStore(tmp_path / "job" / "rve")
+    params = [frictional] * 3
+    store.create(params, None, TangentSettings(), [packing64] * 3)
+    assert store.committed_steps() == [0]
+    read_params, frames, tangent = store.read_setup()
+    assert read_params == params and frames is None and tangent == TangentSettings()
+    s0 = store.read_committed(0, [2, 0])
+    np.testing.assert_array_equal(s0[0].positions, packing64.positions)
+    # two batches of trial states; one of them is re-sent and answered twice
+    a, b = relaxed_pair
+    req1, req2 = uuid.uuid4().hex, uuid.uuid4().hex
+    f1 = store.write_trial(req1, "w1", [0, 1], [a, b])
+    f2 = store.write_trial(req2, "w2", [2], [b])
+    store.write_trial(req2, "w1", [2], [a])    # a late answer of another worker: another file
+    store.commit(1, {0: f1, 1: f1, 2: f2})
+    assert store.committed_steps() == [0, 1]
+    got = store.read_committed(1, [0, 1, 2])
+    for state, want in zip(got, (a, b, b)):
+        np.testing.assert_array_equal(state.positions, want.positions)
+        np.testing.assert_array_equal(state.contact_spring, want.contact_spring)
+    assert not list(store.trial_folder.glob("*.h5"))   # obsolete trials removed
+    with pytest.raises(StoreError, match="does not follow"):
+        store.commit(3, {0: f1, 1: f1, 2: f2})
+
+
+def test_store_detects_corruption_and_never_leaves_a_torn_step(tmp_path, packing64, frictional,
+                                                                 relaxed_pair):
+    store = RVEStore(tmp_path / "rve")
+    store.create([frictional] * 2, None, TangentSettings(), [packing64] * 2)
+    a, b = relaxed_pair
+    f = store.write_trial(uuid.uuid4().hex, "w1", [0, 1], [a, b])
+    store.commit(1, {0: f, 1: f})
+    # a crash after the files of step 2 were linked but before its commit record:
+    g = store.write_trial(uuid.uuid4().hex, "w1", [0, 1], [b, a])
+    store.step_folder(2).mkdir(parents=True)
+    (store.step_folder(2) / "junk.h5").write_bytes(b"partial")
+    assert store.latest_step() == 1
+    np.testing.assert_array_equal(store.read_committed(1, [1])[0].positions, b.positions)
+    with pytest.raises(StoreError, match="step 2 is not committed"):
+        store.read_committed(2, [0])
+    store.commit(2, {0: g, 1: g})   # redone cleanly over the leftover
+    assert not (store.step_folder(2) / "junk.h5").exists()
+    # flip one byte in a committed file: detected, named
+    name, _ = store.manifest(2)[0]
+    path = store.step_folder(2) / name
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(StoreError, match=f"{name}: checksum mismatch"):
+        store.read_committed(2, [0])
+    path.write_bytes(bytes(data[: len(data) // 3]))   # truncated
+    with pytest.raises(StoreError, match="checksum mismatch"):
+        store.read_committed(2, [1])
+    (store.folder / "steps.json").write_text("{not json")
+    with pytest.raises(StoreError, match="steps.json"):
+        store.committed_steps()
+
+
+def test_store_resume_discards_later_steps_and_prunes(tmp_path, packing64, frictional,
+                                                      relaxed_pair):
+    store = RVEStore(tmp_path / "rve")
+    store.create([frictional], None, TangentSettings(), [packing64])
+    a, b = relaxed_pair
+    for step, state in enumerate((a, b, a, b), start=1):
+        store.commit(step, {0: store.write_trial(uuid.uuid4().hex, "w", [0], [state])})
+    store.discard_after(2)
+    assert store.committed_steps() == [0, 1, 2]
+    assert not store.step_folder(3).exists()
+    np.testing.assert_array_equal(store.read_committed(2, [0])[0].positions, b.positions)
+    store.commit(3, {0: store.write_trial(uuid.uuid4().hex, "w", [0], [a])}, keep=2)
+    assert store.committed_steps() == [0, 2, 3]
+    assert not store.step_folder(1).exists()
+    with pytest.raises(StoreError, match="cannot resume from step 1"):
+        store.discard_after(1)
+
+
+def test_frames_round_trip(tmp_path, packing64, frictional):
+    state, frame = build_frame(packing64)
+    params = frictional.with_(boundary=BoundaryParams(bc="P"))
+    store = RVEStore(tmp_path / "rve")
+    store.create([params] * 2, [frame, frame], TangentSettings(), [state, state])
+    _, frames, _ = store.read_setup()
+    assert frames[0] is frames[1]   # one shared frame stays one
+    direct = relax(state, shear(0.002), params, frame=frame)
+    restored = relax(store.read_committed(0, [1])[0], shear(0.002), params, frame=frames[1])
+    assert direct.converged
+    np.testing.assert_array_equal(restored.sigma, direct.sigma)
