@@ -36,6 +36,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -45,14 +46,17 @@ import h5py
 import numpy as np
 
 from micro_worker.state import StateFormatError, load_state, save_state
+from micro_worker.store import RVEStore, StoreError
 
 from .bc import Dirichlet, Pressure
+from .dispatch import DispatchError
 from .elements import deformation_gradients, gauss_rule
 from .material import NeoHooke
 from .mesh import read_gmsh, rectangle
 from .output import (FieldWriter, hencky_strains, plot_deformed_mesh, plot_load_displacement,
                      plot_rve, write_load_csv)
 from .problem import Problem, evaluate
+from .remote_material import RemoteRVEMaterial, StoredState
 from .rve_material import RVEMaterial
 from .rve_setup import build_rve_material
 from .schema import Job
@@ -64,6 +68,22 @@ CHECKPOINT_FORMAT = 1
 
 class JobFailed(RuntimeError):
     """The job could not be set up (mesh, sets, packing); the message says why."""
+
+
+@dataclass
+class RemoteContext:
+    """Run the RVE material on zenoh micro workers instead of in this process.
+
+    dispatcher : a :class:`macro_server.dispatch.Dispatcher` on an open session;
+    root : the workers' store root (their ``--store``); the job's output folder must lie
+    inside it, and its RVE store is ``<out>/rve``;  keep_steps : committed RVE steps kept
+    (None: all);  batch_points : Gauss points per batch (None: automatic).
+    """
+
+    dispatcher: object
+    root: Path
+    keep_steps: int | None = None
+    batch_points: int | None = None
 
 
 @dataclass
@@ -182,7 +202,9 @@ def _write_checkpoint(path: Path, digest: str, lam: float, next_step: float, u: 
         fh.attrs["next_step"] = next_step
         fh.attrs["steps"] = json.dumps(steps)
         fh.create_dataset("u", data=u)
-        if states is not None:
+        if states is not None and isinstance(states[0], StoredState):
+            fh.attrs["store_step"] = states[0].step   # the states are in the job's RVE store
+        elif states is not None:
             g = fh.create_group("rve")
             for k, state in enumerate(states):
                 save_state(g.create_group(str(k)), state)
@@ -207,7 +229,9 @@ def _read_checkpoint(path: Path, digest: str, n_points: int, stateful: bool):
             steps = json.loads(fh.attrs["steps"])
             u = np.array(fh["u"])
             states = None
-            if stateful:
+            if stateful and "store_step" in fh.attrs:
+                states = int(fh.attrs["store_step"])
+            elif stateful:
                 g = fh["rve"]
                 if len(g) != n_points:
                     raise JobFailed(f"{path}: {len(g)} RVE states for {n_points} Gauss points")
@@ -249,10 +273,14 @@ def _set_displacements(problem: Problem, u: np.ndarray) -> dict:
 
 
 def run_job(job: Job, out: Path | None = None, workers: int = 1, resume: bool = False,
-            base: Path | None = None, on_progress=None, stop_after: int | None = None) -> dict:
+            base: Path | None = None, on_progress=None, stop_after: int | None = None,
+            remote: RemoteContext | None = None, cancel=None) -> dict:
     """Run ``job``; returns the result.json mapping (also written to ``out``).
 
-    workers : local RVE worker processes (0/1: in this process).
+    workers : local RVE worker processes (0/1: in this process); ignored with ``remote``.
+    remote : evaluate the RVEs on zenoh micro workers (:class:`RemoteContext`).
+    cancel : a ``threading.Event``; when set the run stops after the current solver
+        iteration with status "cancelled" (committed steps are kept, resumable).
     resume : continue from ``out/checkpoint.h5`` (JobFailed if it is missing or foreign).
     base : folder relative paths of the job (a Gmsh file) are resolved against.
     on_progress(Progress) : called at set-up, after every solver iteration and step.
@@ -275,15 +303,34 @@ def run_job(job: Job, out: Path | None = None, workers: int = 1, resume: bool = 
     per_el = len(gauss_rule(mesh.kind)[1])  # the Problem builds the kinematics once, later
     n_points = n_el * per_el
     tell(phase="packing", points_total=n_points)
-    material = build_material(job, n_el, per_el, workers,
+    material = build_material(job, n_el, per_el, 0 if remote is not None else workers,
                               on_packing=lambda k, total: tell(points_done=k))
-    if isinstance(material, RVEMaterial):
+    if remote is not None and isinstance(material, RVEMaterial):
+        material = _remote_material(material, out, remote, resume)
+    if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
         material.progress = lambda done, total: tell(points_done=done, points_total=total)
     try:
-        return _run(job, out, mesh, material, resume, tell, stop_after)
+        return _run(job, out, mesh, material, resume, tell, stop_after, cancel)
     finally:
-        if isinstance(material, RVEMaterial):
+        if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
             material.close()
+
+
+def _remote_material(local: RVEMaterial, out: Path, remote: RemoteContext, resume: bool):
+    """The remote twin of ``local``; a fresh run (re)creates the job's RVE store."""
+    try:
+        job_path = out.resolve().relative_to(Path(remote.root).resolve()).as_posix()
+    except ValueError:
+        raise JobFailed(f"output folder {out} is not inside the workers' store root "
+                        f"{remote.root}") from None
+    store = RVEStore(out / "rve")
+    if not resume:
+        if store.folder.exists():
+            shutil.rmtree(store.folder)
+        frames = local.frames if local.frames is not None else None
+        store.create(local.params, frames, local.tangent, local.initial)
+    return RemoteRVEMaterial(store, job_path, remote.dispatcher, local.n_points, local.params,
+                             batch_points=remote.batch_points, keep_steps=remote.keep_steps)
 
 
 class _Recording:
@@ -299,6 +346,9 @@ class _Recording:
     def initial_states(self, n_points):
         return self.inner.initial_states(n_points)
 
+    def __getattr__(self, name):   # commit (states kept elsewhere), load_state, ...
+        return getattr(self.inner, name)
+
     def evaluate(self, F, committed_states, need_tangent=True):
         self.last = self.inner.evaluate(F, committed_states, need_tangent=need_tangent)
         used = getattr(self.last, "fallbacks", None)
@@ -306,11 +356,11 @@ class _Recording:
         return self.last
 
 
-def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
+def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
     recorder = _Recording(material)
     problem = build_problem(job, mesh, recorder)
     n_points = problem.kinematics.n_points
-    stateful = isinstance(material, RVEMaterial)
+    stateful = isinstance(material, (RVEMaterial, RemoteRVEMaterial))
     digest = job_digest(job)
     checkpoint = out / "checkpoint.h5"
     fields = FieldWriter(out, mesh)
@@ -324,6 +374,15 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
         lam, next_step, u, states, steps = _read_checkpoint(checkpoint, digest, n_points, stateful)
         if not stateful:
             states = material.initial_states(n_points)
+        elif isinstance(states, int) != isinstance(material, RemoteRVEMaterial):
+            raise JobFailed(f"{checkpoint}: written by a run with{'' if isinstance(states, int) else 'out'}"
+                            f" remote workers; resume it the same way")
+        elif isinstance(states, int):   # the RVE states are in the store at that step
+            try:
+                material.store.discard_after(states)
+            except StoreError as exc:
+                raise JobFailed(f"cannot resume: {exc}") from None
+            states = material.states_at(states)
         fields.truncate(len(steps))
         start = EquilibriumState(lam, u, states)
     else:
@@ -366,8 +425,13 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
     class _Stop(Exception):
         pass
 
+    class _Cancelled(Exception):
+        pass
+
     def on_iteration(info):
         tell(iteration=info.iteration, residual=info.residual_norm)
+        if cancel is not None and cancel.is_set():
+            raise _Cancelled
 
     def on_step(record):
         nonlocal tally, new_steps
@@ -376,7 +440,7 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
         if not record.accepted:
             return
         u = record.result.u
-        ev_states = record.result.trial_states
+        ev_states = record.committed_states
         response = recorder.last
         info = {"load": float(record.lam_to), "iterations": int(record.result.iterations),
                 "rve_solves": int(tally.rve_solves), "attempts": int(tally.attempts),
@@ -407,6 +471,10 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
             message = result.message
     except _Stop:
         status, message = "interrupted", f"stopped after {new_steps} new step(s) (stop_after)"
+    except (DispatchError, StoreError) as exc:   # the workers or the store failed for good
+        status, message = "failed", f"RVE evaluation failed: {exc}"
+    except _Cancelled:
+        status, message = "cancelled", f"cancelled after {new_steps} new step(s); resumable"
     except KeyboardInterrupt:
         status, message = "interrupted", "interrupted; resume with --resume"
 
@@ -422,7 +490,7 @@ def _run(job, out, mesh, material, resume, tell, stop_after) -> dict:
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result_json))
     os.replace(tmp, out / "result.json")
-    if job.output.figures and status != "interrupted":
+    if job.output.figures and status not in ("interrupted", "cancelled"):
         _figures(job, out, problem, steps, u_last, dev_cell, material)
     tell(phase=status)
     return result_json
@@ -439,10 +507,13 @@ def _figures(job, out, problem, steps, u, dev_cell, material):
     scale = 1.0 if umax == 0 or umax > 0.05 * extent else 0.05 * extent / umax
     plot_deformed_mesh(out / "deformed_dev_strain.png", problem.mesh, u, dev_cell,
                        "deviatoric strain ε_d", scale=round(scale, 1) if scale > 1 else 1.0)
-    if isinstance(material, RVEMaterial):
+    if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
         k = min(job.output.snapshot_point, problem.kinematics.n_points - 1)
         with h5py.File(out / "checkpoint.h5", "r") as fh:
-            state = load_state(fh["rve"][str(k)])
+            if "store_step" in fh.attrs:
+                state = material.load_state(StoredState(int(fh.attrs["store_step"]), k))
+            else:
+                state = load_state(fh["rve"][str(k)])
         params = material.params[k]
         plot_rve(out / f"rve_{k}.png", state, params.contact,
                  title=f"RVE of Gauss point {k} at λ = {steps[-1]['load']:.3g}")

@@ -403,6 +403,9 @@ class StepRecord:
         Per Dirichlet node set, for accepted steps.
     next_step : float
         The Δλ the stepper tries next (for resuming a path exactly where it stopped).
+    committed_states : sequence or None
+        For accepted steps, the material states committed (``result.trial_states``, or
+        what the material's ``commit`` made of them).
     """
 
     attempt: int
@@ -412,6 +415,7 @@ class StepRecord:
     result: StepResult
     reactions: dict | None
     next_step: float = math.nan
+    committed_states: Sequence | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -460,7 +464,8 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
     state; after an accepted cut step the step grows by ``growth`` up to the nominal
     one. The attempt at Δλ = ``dlam_min`` is the last: if it fails the path stops with
     ``"step from λ=… to λ=… failed at Δλ = floor = …: <reason>"``. Only accepted steps
-    commit the solver's trial states.
+    commit the solver's trial states (through ``problem.material.commit(trial_states)``
+    when the material has one).
 
     ``solver(problem, start, lam, on_iteration=...)`` is :func:`newton`,
     :func:`modified_newton` or :func:`dynamic_relaxation` with settings bound by
@@ -474,13 +479,15 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
         raise ValueError(f"dlam_min must be positive, got {dlam_min}")
     state = start if start is not None else initial_state(problem)
     states = [state]
+    # a material whose states live elsewhere (the job store) promotes accepted trial states
+    commit = getattr(problem.material, "commit", None)
     records: list[StepRecord] = []
 
     def record(lam_from: float, lam_to: float, accepted: bool, result: StepResult,
-               next_step: float):
+               next_step: float, committed=None):
         entry = StepRecord(len(records), lam_from, lam_to, accepted, result,
                            problem.reactions(result.residual) if accepted else None,
-                           next_step)
+                           next_step, committed)
         records.append(entry)
         if on_step is not None:
             on_step(entry)
@@ -501,8 +508,11 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
             if result.converged:
                 if step < nominal:
                     step = min(growth * step, nominal)
-                record(state.lam, lam_to, True, result, step)
-                state = EquilibriumState(lam_to, result.u, result.trial_states)
+                committed = result.trial_states
+                if committed is not None and commit is not None:
+                    committed = commit(committed)
+                record(state.lam, lam_to, True, result, step, committed)
+                state = EquilibriumState(lam_to, result.u, committed)
                 states.append(state)
                 continue
             floor_reached = size <= dlam_min * (1.0 + 1e-12)

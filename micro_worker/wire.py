@@ -26,7 +26,8 @@ Kinds
     timing : {"restore_s", "relax_s", "write_s", "wall_s"} floats; cache_hits, cache_misses : int
 ``error`` (worker → server, also sent as a zenoh error reply)
     request : str or None (None when the request could not be read), worker : str,
-    error : str, the reason, naming the field
+    error : str, the reason, naming the field;  field : str or None;
+    retry : bool, another worker may succeed (the worker was leaving, an I/O error)
 ``progress`` (server → anyone, published on ``keys.job_progress(job)``)
     job : str, and the fields of :class:`macro_server.job.Progress`
 """
@@ -201,6 +202,7 @@ def _validate_error(m):
         _field(m, "request", str, "the request id or None")
     _field(m, "worker", str, "the worker id")
     _field(m, "error", str, "the reason")
+    _field(m, "retry", bool, "a bool")
 
 
 def _validate_progress(m):

@@ -1,6 +1,9 @@
 """The ``fe2dem`` command line.
 
-    fe2dem rve shear [options]     quasi-static simple shear (or a path of F's) of one RVE
+    fe2dem rve shear|bounds|size-study   single-RVE runs
+    fe2dem run JOB.toml [--workers N]     a two-scale job (router + N workers on loopback)
+    fe2dem router --listen tcp/127.0.0.1:7447
+    fe2dem worker --connect tcp/127.0.0.1:7447 --store DIR
 """
 from __future__ import annotations
 
@@ -126,10 +129,20 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=None,
                      help="output folder (default: the job's output.folder)")
     run.add_argument("--workers", type=_count("--workers", 0), default=1,
-                     help="local RVE worker processes (0 or 1: in this process)")
+                     help="RVE worker processes: a zenoh router in this process and N workers "
+                          "on loopback (0: the RVEs are relaxed in this process)")
+    run.add_argument("--local", action="store_true",
+                     help="a plain process pool of --workers instead of zenoh workers")
+    run.add_argument("--connect", action="append", default=[],
+                     help="use the workers of a running deployment through this zenoh "
+                          "endpoint (with --store: their store root, containing --out)")
+    run.add_argument("--store", type=Path, default=None,
+                     help="the workers' store root (with --connect)")
+    run.add_argument("--namespace", default="fe2dem", help="key namespace (with --connect)")
     run.add_argument("--resume", action="store_true",
                      help="continue from the last converged step in the output folder")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_service_parsers(sub)
     size = rve_sub.add_parser(
         "size-study", help="scatter of the homogenized stress over seeds against RVE size",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -152,6 +165,82 @@ def build_parser() -> argparse.ArgumentParser:
     size.add_argument("--out", type=Path, required=True, help="folder for size.json and size.png")
     size.add_argument("--quiet", action="store_true")
     return parser
+
+
+def _zenoh_args(cmd, connect: bool, listen: bool):
+    if connect:
+        cmd.add_argument("--connect", action="append", default=[],
+                         help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
+    if listen:
+        cmd.add_argument("--listen", action="append", default=[],
+                         help="zenoh endpoint to listen on (repeatable)")
+    cmd.add_argument("--zenoh-config", default=None, help="a zenoh JSON5 configuration file")
+    cmd.add_argument("--namespace", default="fe2dem", help="key namespace of the deployment")
+    cmd.add_argument("--log-level", default="INFO",
+                     choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def _add_service_parsers(sub):
+    router = sub.add_parser("router", help="a zenoh router for workers, servers and the API",
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _zenoh_args(router, connect=False, listen=True)
+    worker = sub.add_parser("worker", help="a micro worker serving RVE relaxations over zenoh",
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _zenoh_args(worker, connect=True, listen=True)
+    worker.add_argument("--store", type=Path, required=True,
+                        help="store root (shared filesystem) holding the jobs' RVE states")
+    worker.add_argument("--id", default=None, help="worker id (default: <host>-<pid>)")
+    worker.add_argument("--cache-states", type=_count("--cache-states", 0), default=4096,
+                        help="RVE states kept in memory")
+
+
+def _zenoh_settings(args, mode):
+    from micro_worker.transport import ZenohSettings
+    try:
+        return ZenohSettings(mode=mode, connect=tuple(getattr(args, "connect", []) or ()),
+                             listen=tuple(getattr(args, "listen", []) or ()),
+                             config_file=args.zenoh_config)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _logging(args):
+    import logging
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def _router(args) -> int:
+    from micro_worker.keys import Keys
+    from .cluster import run_router, stop_on_signals
+    _logging(args)
+    Keys(args.namespace)
+    if not args.listen and not args.zenoh_config:
+        raise CliError("--listen: give at least one endpoint, e.g. tcp/127.0.0.1:7447")
+    run_router(_zenoh_settings(args, "router"), stop_on_signals(),
+               on_ready=lambda: print(f"router listening on {', '.join(args.listen)}", flush=True))
+    return 0
+
+
+def _worker(args) -> int:
+    from micro_worker.keys import Keys
+    from micro_worker.worker import serve
+    from .cluster import stop_on_signals
+    _logging(args)
+    try:
+        keys = Keys(args.namespace)
+        if args.id is not None:
+            keys.worker_solve(args.id)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if not args.store.is_dir():
+        raise CliError(f"--store: {args.store} is not a folder")
+    if not args.connect and not args.listen and not args.zenoh_config:
+        raise CliError("--connect: give the router's endpoint, e.g. tcp/127.0.0.1:7447")
+    served = serve(_zenoh_settings(args, "peer"), args.store, keys, worker_id=args.id,
+                   stop=stop_on_signals(), cache_states=args.cache_states,
+                   on_ready=lambda wid: print(f"worker {wid} ready", flush=True))
+    print(f"worker served {served} batches", flush=True)
+    return 0
 
 
 def _setup(args):
@@ -495,8 +584,7 @@ def _run_job(args) -> int:
         bar.refresh()
 
     try:
-        result = run_job(job, out, workers=args.workers, resume=args.resume,
-                         base=args.job.parent, on_progress=on_progress)
+        result = _run_with_services(args, job, out, on_progress, run_job)
     except (JobFailed, MeshError) as exc:
         if bar is not None:
             bar.close()
@@ -507,6 +595,37 @@ def _run_job(args) -> int:
     print(f"{result['status']}: {result['message']} ({len(result['steps']) - 1} steps, "
           f"{result['gauss_points']} Gauss points); wrote {out / 'result.json'}")
     return 0 if result["status"] == "done" else 1
+
+
+def _run_with_services(args, job, out, on_progress, run_job):
+    """In this process (--workers 0), a process pool (--local), the workers of a running
+    deployment (--connect), or an embedded router + N workers (the default)."""
+    from macro_server.job import RemoteContext
+
+    common = dict(resume=args.resume, base=args.job.parent, on_progress=on_progress)
+    if job.material.type != "rve" or (args.workers == 0 and not args.connect) or args.local:
+        return run_job(job, out, workers=args.workers, **common)
+    if args.connect:
+        from macro_server.dispatch import Dispatcher
+        from micro_worker.keys import Keys
+        from micro_worker.transport import ZenohSettings, open_session
+        if args.store is None:
+            raise CliError("--store: the workers' store root is needed with --connect")
+        try:
+            settings, keys = ZenohSettings(mode="client", connect=tuple(args.connect)), Keys(args.namespace)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        with open_session(settings) as session:
+            dispatcher = Dispatcher(session, keys)
+            try:
+                return run_job(job, out, remote=RemoteContext(dispatcher, args.store), **common)
+            finally:
+                dispatcher.close()
+    from .cluster import LocalDeployment
+    out.mkdir(parents=True, exist_ok=True)
+    with LocalDeployment(args.workers, out.resolve().parent) as deployment:
+        return run_job(job, out, remote=RemoteContext(deployment.dispatcher, deployment.root),
+                       **common)
 
 
 def main(argv=None) -> int:
@@ -521,6 +640,10 @@ def main(argv=None) -> int:
             return _rve_size_study(args)
         if args.command == "run":
             return _run_job(args)
+        if args.command == "router":
+            return _router(args)
+        if args.command == "worker":
+            return _worker(args)
     except CliError as exc:
         parser.exit(2, f"fe2dem: error: {exc}\n")
     parser.error("unknown command")

@@ -1,0 +1,157 @@
+"""The RVE material evaluated by micro workers over zenoh, with its states in the job store.
+
+Same constitutive map as :class:`macro_server.rve_material.RVEMaterial` (every evaluation
+relaxes each RVE from its committed state with :func:`micro_worker.batch.evaluate_points`),
+but the states never travel: the solver holds *references* —
+
+* :class:`StoredState` (step k, Gauss point g): the committed state of g at step k in the
+  store, restored by whichever worker gets the point;
+* :class:`TrialState` (g, file, sha256): the trial state a worker wrote for g.
+
+:meth:`RemoteRVEMaterial.commit` (called by the solver when a load step converges) promotes
+the accepted trial files to the next committed step of the store and returns the new
+references; a rejected step's trial files are never promoted.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from micro_worker import wire
+from micro_worker.store import RVEStore
+
+from .dispatch import Dispatcher
+from .rve_material import RVEResponse
+
+
+@dataclass(frozen=True)
+class StoredState:
+    """The committed state of Gauss point ``gp`` at store step ``step``."""
+
+    step: int
+    gp: int
+
+
+@dataclass(frozen=True)
+class TrialState:
+    """A trial state written by a worker: Gauss point ``gp`` in ``file`` (relative to the store)."""
+
+    gp: int
+    file: str
+    sha256: str
+
+
+class RemoteRVEMaterial:
+    """RVE material on remote workers.
+
+    store : the job's :class:`RVEStore` (created, with the set-up and step 0, by the caller);
+    job : the job's folder relative to the workers' store root (their ``--store``);
+    dispatcher : a :class:`Dispatcher`;  batch_points : Gauss points per batch (None: about
+    four batches per live worker, at most 64 points);  keep_steps : committed steps the store
+    keeps (None: all).
+    """
+
+    name = "rve"
+
+    def __init__(self, store: RVEStore, job: str, dispatcher: Dispatcher, n_points: int,
+                 params: list, batch_points: int | None = None, keep_steps: int | None = None,
+                 progress=None):
+        self.store = store
+        self.job = wire.job_name(job)
+        self.dispatcher = dispatcher
+        self.n = n_points
+        self.params = params            # per point, for figures (the workers read the store)
+        self.batch_points = batch_points
+        self.keep_steps = keep_steps
+        self.progress = progress        # progress(done, total) after each batch
+
+    # -- states
+    def initial_states(self, n_gp: int) -> list:
+        if n_gp != self.n:
+            raise ValueError(f"the RVE material has {self.n} RVEs, the mesh {n_gp} Gauss points")
+        return self.states_at(0)
+
+    def states_at(self, step: int) -> list:
+        return [StoredState(step, g) for g in range(self.n)]
+
+    def commit(self, trial_states) -> list:
+        """Promote the accepted trial states to the next committed step; new references."""
+        step = self.store.latest_step() + 1
+        self.store.commit(step, {t.gp: (t.file, t.sha256) for t in trial_states},
+                          keep=self.keep_steps)
+        return self.states_at(step)
+
+    def load_state(self, state: StoredState):
+        """The RVEState a reference stands for (figures)."""
+        return self.store.read_committed(state.step, [state.gp])[0]
+
+    def close(self):
+        pass
+
+    # -- evaluation
+    def _batches(self, n: int) -> list[np.ndarray]:
+        size = self.batch_points
+        if size is None:
+            workers = max(1, len(self.dispatcher.alive()))
+            size = int(min(64, max(1, np.ceil(n / (4 * workers)))))
+        return [np.arange(a, min(a + size, n)) for a in range(0, n, size)]
+
+    def evaluate(self, F: np.ndarray, committed_states: list, need_tangent: bool = True) -> RVEResponse:
+        t0 = time.perf_counter()
+        F = np.asarray(F, dtype=np.float64)
+        n = F.shape[0]
+        if F.shape != (n, 2, 2) or len(committed_states) != n:
+            raise ValueError(f"evaluate: F of shape {F.shape} for {len(committed_states)} committed states")
+        steps = {s.step for s in committed_states}
+        if len(steps) != 1 or any(s.gp != g for g, s in enumerate(committed_states)):
+            raise ValueError("evaluate: the committed states must be one store step, in point order")
+        if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
+            bad = np.flatnonzero(~np.isfinite(F).all(axis=(1, 2)) | (np.linalg.det(F) <= 0.0))
+            raise ValueError(f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}")
+        step = steps.pop()
+        batches = self._batches(n)
+
+        def builder(points):
+            def build(request):
+                return wire.encode("solve", job=self.job, request=request, step=step,
+                                   points=points.astype(np.int64), F=F[points],
+                                   tangent=bool(need_tangent))
+            return build
+
+        done = [0]
+
+        def on_done(i, reply):
+            done[0] += len(batches[i])
+            if self.progress is not None:
+                self.progress(done[0], n)
+
+        replies = self.dispatcher.run([builder(b) for b in batches], on_done=on_done)
+        P = np.empty((n, 2, 2))
+        sigma = np.empty((n, 2, 2))
+        A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None
+        status = np.empty(n, np.int64)
+        iterations = np.empty(n, np.int64)
+        contacts = np.empty(n, np.int64)
+        fallbacks = np.empty(n, bool)
+        n_particles = np.empty(n, np.int64)
+        trial = [None] * n
+        for points, reply in zip(batches, replies):
+            if not np.array_equal(reply["points"], points):
+                raise RuntimeError(f"worker {reply['worker']} answered points "
+                                   f"{reply['points'][:5]}... for {points[:5]}...")
+            P[points] = reply["P"]
+            sigma[points] = reply["sigma"]
+            if need_tangent:
+                A[points] = reply["A"]
+            status[points] = reply["status"]
+            iterations[points] = reply["iterations"]
+            contacts[points] = reply["contacts"]
+            fallbacks[points] = reply["fallbacks"]
+            n_particles[points] = reply["n_particles"]
+            for g in points:
+                trial[g] = TrialState(int(g), reply["trial"], reply["trial_sha256"])
+        return RVEResponse(P=P, A=A, trial_states=trial, status=status, sigma=sigma,
+                           iterations=iterations, contacts=contacts, fallbacks=fallbacks,
+                           n_particles=n_particles, wall_s=time.perf_counter() - t0)
