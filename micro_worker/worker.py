@@ -102,9 +102,9 @@ class Worker:
         return self._setups[key]
 
     def _restore(self, store: RVEStore, step: int, points) -> list:
-        manifest = store.manifest(step)
         if step not in store.committed_steps():
             raise StoreError(f"{store.folder}: step {step} is not committed")
+        manifest = store.manifest(step)
         states, missing = [None] * len(points), []
         for m, gp in enumerate(points):
             entry = manifest.get(int(gp))

@@ -1,0 +1,305 @@
+"""The distributed architecture over real zenoh on loopback: workers in their own processes,
+the macro server in this one (or its own), the RVE store on disk.
+
+The distributed result must equal the in-process one to the last bit, whatever the number of
+workers, the batch size, the order of the answers, or a worker killed mid-iteration."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+import uuid
+
+import numpy as np
+import pytest
+
+from macro_server.dispatch import DispatchError, DispatchSettings, Dispatcher
+from macro_server.job import RemoteContext, run_job
+from macro_server.schema import parse_job
+from micro_worker import wire
+from micro_worker.batch import TangentSettings, evaluate_points
+from micro_worker.keys import Keys
+from micro_worker.store import RVEStore
+from micro_worker.transport import ZenohSettings, open_session
+from micro_worker.worker import Worker
+from services.cluster import free_port
+from conftest import shear
+
+
+def _job_toml(steps=3, name="fe2", method="newton"):
+    """2×1 elements, 8 Gauss points of 64-disk RVEs; element 1 weaker: the points differ."""
+    return f"""
+name = "{name}"
+[mesh]
+width = 2.0
+height = 1.0
+nx = 2
+ny = 1
+[[bc.displacement]]
+set = "bottom"
+component = "y"
+[[bc.displacement]]
+set = "bottom_left"
+component = "x"
+[[bc.displacement]]
+set = "top"
+component = "y"
+value = -0.004
+[[bc.pressure]]
+set = "left"
+value = 100.0
+[[bc.pressure]]
+set = "right"
+value = 100.0
+[material]
+type = "rve"
+particles = 64
+pressure = 100.0
+mu = 0.5
+seed = 0
+imperfections = [{{ elements = [1], mu = 0.3 }}]
+[solver]
+method = "{method}"
+steps = {steps}
+rtol = 1e-3
+utol = 1e-3
+[output]
+figures = false
+"""
+
+
+def _job(**kw):
+    return parse_job(tomllib.loads(_job_toml(**kw)))
+
+
+def _numbers(result):
+    return ([s["reactions"] for s in result["steps"]], result["gauss"]["P"],
+            [s["load"] for s in result["steps"]])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The in-process run of the test job (the numbers every distributed run must give)."""
+    return run_job(_job(), tmp_path_factory.mktemp("local"), workers=0)
+
+
+@pytest.fixture
+def deployment(tmp_path):
+    """A router in this process, a client session for the server, and worker spawning."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys(f"t{uuid.uuid4().hex[:10]}")
+    root = tmp_path / "store"
+    root.mkdir()
+    router = open_session(ZenohSettings(mode="router", listen=(endpoint,)))
+    session = open_session(ZenohSettings(mode="client", connect=(endpoint,)))
+    procs = []
+
+    class D:
+        pass
+
+    d = D()
+    d.endpoint, d.keys, d.root, d.session, d.procs = endpoint, keys, root, session, procs
+
+    def spawn(worker_id):
+        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "worker", "--connect",
+                                 endpoint, "--store", str(root), "--namespace", keys.ns,
+                                 "--id", worker_id, "--log-level", "WARNING"],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True)
+        procs.append(proc)
+        return proc
+
+    d.spawn = spawn
+    dispatchers = []
+
+    def dispatcher(**settings):
+        disp = Dispatcher(session, keys, DispatchSettings(**settings))
+        dispatchers.append(disp)
+        return disp
+
+    d.dispatcher = dispatcher
+    try:
+        yield d
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        for disp in dispatchers:
+            disp.close()
+        session.close()
+        router.close()
+
+
+def _wait_alive(dispatcher, n, timeout=120):
+    alive = dispatcher.wait_for_workers(n, timeout)
+    assert len(alive) >= n, f"only {alive} workers up"
+    return alive
+
+
+# ------------------------------------------------------------------ worker without transport
+def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(tmp_path, packing64,
+                                                                      frictional):
+    store = RVEStore(tmp_path / "jobs" / "j1" / "rve")
+    store.create([frictional, frictional.with_(contact=frictional.contact.__class__(mu=0.2))],
+                 None, TangentSettings(), [packing64, packing64])
+    worker = Worker(tmp_path, "w0")
+    F = np.stack([shear(0.002), np.diag([1.001, 0.998])])
+
+    def request(**changes):
+        fields = dict(job="jobs/j1", request=uuid.uuid4().hex, step=0,
+                      points=np.array([1, 0], np.int64), F=F[::-1], tangent=False)
+        fields.update(changes)
+        return wire.encode("solve", **fields)
+
+    ok, raw = worker.handle(request())
+    reply = wire.decode(raw)
+    assert ok and reply["kind"] == "solve_reply" and reply["cache_misses"] == 2
+    params, _, tangent = store.read_setup()
+    direct = evaluate_points([packing64] * 2, F[::-1], [params[1], params[0]], None, False, tangent)
+    np.testing.assert_array_equal(reply["P"], direct.P)
+    np.testing.assert_array_equal(reply["status"], direct.status)
+    trial = store.read_trial(reply["trial"], reply["trial_sha256"], [1, 0])
+    np.testing.assert_array_equal(trial[0].positions, direct.trial_states[0].positions)
+    ok, raw = worker.handle(request())              # from the cache: the same answer
+    again = wire.decode(raw)
+    assert ok and again["cache_hits"] == 2
+    np.testing.assert_array_equal(again["P"], reply["P"])
+    for bad, words in ((b"\x00garbage", "payload"), (request(job="../outside"), "job"),
+                       (request(step=4), "step 4 is not committed"),
+                       (request(points=np.array([5], np.int64), F=F[:1]), "outside the job"),
+                       (wire.encode("progress", job="x"), "kind")):
+        ok, raw = worker.handle(bad)
+        err = wire.decode(raw)
+        assert not ok and err["kind"] == "error" and words in err["error"] and not err["retry"]
+    # a corrupt committed file: reported with its name (a fresh worker, no cache)
+    name, _ = store.manifest(0)[0]
+    path = store.step_folder(0) / name
+    path.write_bytes(path.read_bytes()[:-100])
+    ok, raw = Worker(tmp_path, "w1").handle(request())
+    assert not ok and f"{name}: checksum mismatch" in wire.decode(raw)["error"]
+
+
+# ------------------------------------------------------------------ over zenoh
+def test_two_process_job_equals_the_in_process_run(deployment, reference):
+    """The local two-process integration test: one worker process, the server here."""
+    deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    out = deployment.root / "jobs" / "a"
+    result = run_job(_job(), out, remote=RemoteContext(disp, deployment.root))
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    assert RVEStore(out / "rve").committed_steps() == list(range(len(result["steps"])))
+
+
+def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference):
+    """Two workers, batches of one point (answers arrive in any order); worker w0 is
+    killed with SIGKILL in the middle of the second step: its batches are re-sent."""
+    victim = deployment.spawn("w0")
+    deployment.spawn("w1")
+    disp = deployment.dispatcher(timeout_s=60)
+    _wait_alive(disp, 2)
+    killed = {}
+
+    def on_progress(p):
+        if p.step >= 1 and p.points_done >= 2 and not killed:
+            victim.send_signal(signal.SIGKILL)
+            killed["at"] = (p.step, p.iteration, p.points_done)
+
+    out = deployment.root / "b"
+    result = run_job(_job(), out, remote=RemoteContext(disp, deployment.root, batch_points=1),
+                     on_progress=on_progress)
+    assert killed, "the worker was not killed during the run"
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    assert disp.workers["w0"].failures >= 1   # its in-flight batch came back empty: re-sent
+    assert not disp.workers["w0"].alive and disp.workers["w1"].served > disp.workers["w0"].served
+
+
+def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(deployment,
+                                                                             reference):
+    proc = deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    key = deployment.keys.worker_solve("w0")
+    for garbage in (b"", b"\xff\xfe", wire.encode("solve", job="x"),
+                    json.dumps({"v": 1}).encode()):
+        replies = list(deployment.session.get(key, payload=garbage, timeout=30))
+        assert len(replies) == 1 and replies[0].ok is None
+        err = wire.decode(replies[0].err.payload)
+        assert err["kind"] == "error" and err["worker"] == "w0"
+    out = deployment.root / "c"
+    result = run_job(_job(steps=1), out, remote=RemoteContext(disp, deployment.root))
+    assert result["status"] == "done"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0
+    assert "served" in proc.stdout.read()
+    deadline = time.monotonic() + 10
+    while disp.alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert disp.alive() == []
+
+
+def test_no_worker_waits_then_fails_clearly(deployment):
+    disp = deployment.dispatcher(wait_for_workers_s=1.0)
+    seen = []
+    disp.status = seen.append
+    t0 = time.monotonic()
+    with pytest.raises(DispatchError, match="no micro worker alive"):
+        disp.run([lambda request: b""])
+    assert 1.0 <= time.monotonic() - t0 < 10 and seen and "waiting for workers" in seen[0]
+
+
+def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
+    """The macro server in its own process (fe2dem run --connect), killed with SIGKILL after
+    its second converged step, then resumed: the same numbers as an undisturbed run."""
+    job_file = tmp_path / "job.toml"
+    job_file.write_text(_job_toml(steps=8, name="resumable"))
+    job = _job(steps=8, name="resumable")
+    deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    out = deployment.root / "server"
+    cmd = [sys.executable, "-m", "services.cli", "run", str(job_file), "--out", str(out),
+           "--connect", deployment.endpoint, "--store", str(deployment.root),
+           "--namespace", deployment.keys.ns, "--quiet"]
+    server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and server.poll() is None:
+        csv = out / "load_displacement.csv"
+        if csv.exists() and len(csv.read_text().splitlines()) >= 4:   # header + λ=0 + 2 steps
+            break
+        time.sleep(0.02)
+    assert server.poll() is None, f"the server ended before it was killed: {server.stdout.read()}"
+    server.kill()
+    server.wait()
+    assert not (out / "result.json").exists()
+    resumed = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=240)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    result = json.loads((out / "result.json").read_text())
+    undisturbed = run_job(job, tmp_path / "undisturbed", workers=0)
+    assert _numbers(result) == _numbers(undisturbed)
+
+
+def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
+    deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    out = deployment.root / "corrupt"
+    first = run_job(_job(), out, remote=RemoteContext(disp, deployment.root), stop_after=1)
+    assert first["status"] == "interrupted"
+    store = RVEStore(out / "rve")
+    step = store.latest_step()
+    name, _ = store.manifest(step)[3]
+    path = store.step_folder(step) / name
+    data = bytearray(path.read_bytes())
+    data[100] ^= 0x55
+    path.write_bytes(bytes(data))
+    result = run_job(_job(), out, remote=RemoteContext(disp, deployment.root), resume=True)
+    assert result["status"] == "failed"
+    assert "checksum mismatch" in result["message"] and name in result["message"]
+    assert store.committed_steps()[-1] == step   # nothing committed over it
