@@ -172,8 +172,11 @@ class Worker:
 
 def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | None = None,
           stop: threading.Event | None = None, cache_states: int = 4096,
-          on_ready=None) -> int:
-    """Serve ``solve`` queries until ``stop`` is set; returns the number of batches served."""
+          on_ready=None, heartbeat=None) -> int:
+    """Serve ``solve`` queries until ``stop`` is set; returns the number of batches served.
+
+    heartbeat : a file touched by the loop between batches (a health check's evidence that
+    the loop is not hung)."""
     worker = Worker(root, worker_id or default_worker_id(), cache_states)
     stop = stop or threading.Event()
     inbox: queue.Queue = queue.Queue()
@@ -185,6 +188,8 @@ def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | N
             on_ready(worker.worker_id)
         try:
             while not stop.is_set():
+                if heartbeat is not None:
+                    Path(heartbeat).touch()
                 try:
                     query = inbox.get(timeout=0.2)
                 except queue.Empty:

@@ -192,6 +192,8 @@ def _add_service_parsers(sub):
     worker.add_argument("--id", default=None, help="worker id (default: <host>-<pid>)")
     worker.add_argument("--cache-states", type=_count("--cache-states", 0), default=4096,
                         help="RVE states kept in memory")
+    worker.add_argument("--heartbeat-file", type=Path, default=None,
+                        help="touched by the serving loop between batches (container health checks)")
 
 
 def _zenoh_settings(args, mode):
@@ -238,6 +240,7 @@ def _worker(args) -> int:
         raise CliError("--connect: give the router's endpoint, e.g. tcp/127.0.0.1:7447")
     served = serve(_zenoh_settings(args, "peer"), args.store, keys, worker_id=args.id,
                    stop=stop_on_signals(), cache_states=args.cache_states,
+                   heartbeat=args.heartbeat_file,
                    on_ready=lambda wid: print(f"worker {wid} ready", flush=True))
     print(f"worker served {served} batches", flush=True)
     return 0
@@ -600,8 +603,6 @@ def _run_job(args) -> int:
 def _run_with_services(args, job, out, on_progress, run_job):
     """In this process (--workers 0), a process pool (--local), the workers of a running
     deployment (--connect), or an embedded router + N workers (the default)."""
-    from macro_server.job import RemoteContext
-
     common = dict(resume=args.resume, base=args.job.parent, on_progress=on_progress)
     if job.material.type != "rve" or (args.workers == 0 and not args.connect) or args.local:
         return run_job(job, out, workers=args.workers, **common)
@@ -618,14 +619,39 @@ def _run_with_services(args, job, out, on_progress, run_job):
         with open_session(settings) as session:
             dispatcher = Dispatcher(session, keys)
             try:
-                return run_job(job, out, remote=RemoteContext(dispatcher, args.store), **common)
+                return _run_published(run_job, job, out, session, keys, dispatcher, args.store,
+                                      common)
             finally:
                 dispatcher.close()
     from .cluster import LocalDeployment
     out.mkdir(parents=True, exist_ok=True)
-    with LocalDeployment(args.workers, out.resolve().parent) as deployment:
-        return run_job(job, out, remote=RemoteContext(deployment.dispatcher, deployment.root),
-                       **common)
+    with LocalDeployment(args.workers, out.resolve().parent) as d:
+        return _run_published(run_job, job, out, d.session, d.keys, d.dispatcher, d.root, common)
+
+
+def _run_published(run_job, job, out, session, keys, dispatcher, root, common):
+    """run_job on remote workers, its progress also published on zenoh."""
+    from macro_server.job import JobFailed, RemoteContext
+    from macro_server.progress import ProgressPublisher
+    from micro_worker.wire import WireError
+
+    try:
+        job_path = out.resolve().relative_to(Path(root).resolve()).as_posix()
+        publisher = ProgressPublisher(session, keys, job_path, dispatcher)
+    except (ValueError, WireError) as exc:
+        raise JobFailed(f"--out {out}: must be a folder inside the store root {root} "
+                        f"with a plain name ({exc})") from None
+    show = common["on_progress"]
+
+    def on_progress(p):
+        publisher(p)
+        show(p)
+
+    try:
+        return run_job(job, out, remote=RemoteContext(dispatcher, root),
+                       **{**common, "on_progress": on_progress})
+    finally:
+        publisher.close()
 
 
 def main(argv=None) -> int:

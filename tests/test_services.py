@@ -267,6 +267,9 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     cmd = [sys.executable, "-m", "services.cli", "run", str(job_file), "--out", str(out),
            "--connect", deployment.endpoint, "--store", str(deployment.root),
            "--namespace", deployment.keys.ns, "--quiet"]
+    progress = []
+    listener = deployment.session.declare_subscriber(
+        deployment.keys.all_progress, lambda sample: progress.append(wire.decode(sample.payload)))
     server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and server.poll() is None:
@@ -283,6 +286,12 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     result = json.loads((out / "result.json").read_text())
     undisturbed = run_job(job, tmp_path / "undisturbed", workers=0)
     assert _numbers(result) == _numbers(undisturbed)
+    # the server published its progress on zenoh: the job's key, steps, the live worker
+    listener.undeclare()
+    solving = [m for m in progress if m["phase"] == "solving"]
+    assert solving and all(m["job"] == "server" for m in progress)
+    assert max(m["step"] for m in solving) >= 2 and solving[-1]["workers_alive"] == 1
+    assert any(m["eta_s"] is not None for m in solving)
 
 
 def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
