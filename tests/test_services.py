@@ -220,6 +220,25 @@ def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference
     assert not disp.workers["w0"].alive and disp.workers["w1"].served > disp.workers["w0"].served
 
 
+def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
+    deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    joined = {}
+
+    def on_progress(p):
+        if p.step >= 1 and not joined:
+            deployment.spawn("late")
+            joined["alive"] = _wait_alive(disp, 2)   # the job pauses here until it is up
+
+    result = run_job(_job(), deployment.root / "join",
+                     remote=RemoteContext(disp, deployment.root, batch_points=1),
+                     on_progress=on_progress)
+    assert joined["alive"] == ["late", "w0"]
+    assert result["status"] == "done" and _numbers(result) == _numbers(reference)
+    assert disp.workers["late"].served >= 1
+
+
 def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(deployment,
                                                                              reference):
     proc = deployment.spawn("w0")
