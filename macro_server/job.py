@@ -52,7 +52,7 @@ from .bc import Dirichlet, Pressure
 from .dispatch import DispatchError
 from .elements import deformation_gradients, gauss_rule
 from .material import NeoHooke
-from .mesh import read_gmsh, rectangle
+from .mesh import MeshError, read_gmsh, rectangle
 from .output import (FieldWriter, hencky_strains, plot_deformed_mesh, plot_load_displacement,
                      plot_rve, write_load_csv)
 from .problem import Problem, evaluate
@@ -103,7 +103,11 @@ class Progress:
 def build_mesh(job: Job, base: Path):
     m = job.mesh
     if m.type == "rectangle":
-        return rectangle(m.width, m.height, m.nx, m.ny, kind=m.element, origin=m.origin)
+        try:
+            return rectangle(m.width, m.height, m.nx, m.ny, kind=m.element, origin=m.origin,
+                             pattern=m.pattern)
+        except MeshError as exc:
+            raise JobFailed(f"mesh: {exc}") from None
     path = Path(m.file)
     return read_gmsh(path if path.is_absolute() else base / path)
 

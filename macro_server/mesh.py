@@ -197,12 +197,16 @@ def boundary_nodes(mesh: Mesh) -> np.ndarray:
 
 
 def rectangle(width: float, height: float, nx: int, ny: int, kind: str = "quad4",
-              origin: tuple[float, float] = (0.0, 0.0)) -> Mesh:
+              origin: tuple[float, float] = (0.0, 0.0), pattern: str = "diagonal") -> Mesh:
     """Structured mesh of the rectangle [x0, x0 + width] × [y0, y0 + height].
 
     Node (i, j), i = 0..nx, j = 0..ny, has index j·(nx + 1) + i and coordinates
     (x0 + i·width/nx, y0 + j·height/ny). ``"tri3"`` splits each cell along the
-    diagonal from its lower-left to its upper-right corner.
+    diagonal from its lower-left to its upper-right corner (``pattern="diagonal"``:
+    elements 2c, 2c+1 in cell c = j·nx + i), or, with ``pattern="crossed"``, into four
+    triangles about a node at its centre (index (nx+1)(ny+1) + c; elements 4c..4c+3) —
+    the crossed pattern has no preferred diagonal, so a shear band is free to take either
+    direction.
 
     Named sets: node and edge sets ``"bottom"``, ``"top"``, ``"left"``, ``"right"``
     (edges counter-clockwise around the rectangle, so the body is on the left) and the
@@ -214,6 +218,8 @@ def rectangle(width: float, height: float, nx: int, ny: int, kind: str = "quad4"
         raise MeshError(f"rectangle needs positive width and height, got {width}, {height}")
     if kind not in NODES_PER_ELEMENT:
         raise MeshError(f"unknown element kind {kind!r}")
+    if pattern not in ("diagonal", "crossed") or (pattern == "crossed" and kind != "tri3"):
+        raise MeshError(f"pattern {pattern!r}: 'diagonal', or 'crossed' for tri3")
     i, j = np.meshgrid(np.arange(nx + 1), np.arange(ny + 1))
     nodes = np.column_stack([origin[0] + i.ravel() * (width / nx),
                              origin[1] + j.ravel() * (height / ny)])
@@ -224,6 +230,15 @@ def rectangle(width: float, height: float, nx: int, ny: int, kind: str = "quad4"
     upper_left = index[1:, :-1].ravel()
     if kind == "quad4":
         elements = np.column_stack([lower_left, lower_right, upper_right, upper_left])
+    elif pattern == "crossed":
+        centre = (nx + 1) * (ny + 1) + np.arange(nx * ny)
+        nodes = np.vstack([nodes, 0.25 * (nodes[lower_left] + nodes[lower_right]
+                                          + nodes[upper_right] + nodes[upper_left])])
+        elements = np.stack([np.column_stack([lower_left, lower_right, centre]),
+                             np.column_stack([lower_right, upper_right, centre]),
+                             np.column_stack([upper_right, upper_left, centre]),
+                             np.column_stack([upper_left, lower_left, centre])],
+                            axis=1).reshape(-1, 3)
     else:
         # each cell's two triangles, kept together so element 2c, 2c+1 belong to cell c
         lower = np.column_stack([lower_left, lower_right, upper_right])

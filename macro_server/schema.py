@@ -40,6 +40,8 @@ class RectangleMesh(_Model):
     nx: Annotated[int, Field(ge=1, le=2000)] = 1
     ny: Annotated[int, Field(ge=1, le=2000)] = 1
     element: Literal["quad4", "tri3"] = "quad4"
+    # tri3 only: "diagonal" (two triangles per cell) or "crossed" (four, about the centre)
+    pattern: Literal["diagonal", "crossed"] = "diagonal"
     origin: tuple[Finite, Finite] = (0.0, 0.0)
 
 

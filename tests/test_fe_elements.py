@@ -187,12 +187,13 @@ def test_tangent_matches_central_differences_of_residual(kind, follower):
 
 
 # ------------------------------------------------------------------ patch test
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", KINDS + ["tri3-crossed"])
 @pytest.mark.parametrize("material", [NeoHooke(1.0, 3.0), StVenantKirchhoff(1.0, 3.0)],
                          ids=lambda m: m.name)
 def test_patch_test_reproduces_homogeneous_deformation(kind, material):
     """u = (F − 1) X on the boundary of a distorted mesh gives F and P exactly everywhere."""
-    mesh = distort(rectangle(1.0, 1.0, 5, 4, kind), 0.3, seed=11)
+    base, _, pattern = kind.partition("-")
+    mesh = distort(rectangle(1.0, 1.0, 5, 4, base, pattern=pattern or "diagonal"), 0.3, seed=11)
     boundary = boundary_nodes(mesh)
     mesh = mesh.with_sets(node_sets={"boundary": boundary})
     exact = mesh.nodes @ (F_PATCH - np.eye(2)).T                      # (n_nodes, 2)

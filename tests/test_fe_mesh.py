@@ -15,10 +15,18 @@ def outward_normals(mesh, edges):
     return normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
 
-@pytest.mark.parametrize("kind, per_cell", [("quad4", 1), ("tri3", 2)])
-def test_rectangle_geometry_and_sets(kind, per_cell):
-    mesh = rectangle(3.0, 2.0, 6, 4, kind=kind, origin=(1.0, -1.0))
-    assert mesh.n_nodes == 7 * 5 and mesh.n_elements == 6 * 4 * per_cell
+@pytest.mark.parametrize("kind, pattern, per_cell", [("quad4", "diagonal", 1),
+                                                     ("tri3", "diagonal", 2),
+                                                     ("tri3", "crossed", 4)])
+def test_rectangle_geometry_and_sets(kind, pattern, per_cell):
+    mesh = rectangle(3.0, 2.0, 6, 4, kind=kind, origin=(1.0, -1.0), pattern=pattern)
+    centres = 6 * 4 if pattern == "crossed" else 0
+    assert mesh.n_nodes == 7 * 5 + centres and mesh.n_elements == 6 * 4 * per_cell
+    # the elements of cell c = j·nx + i lie in that cell (imperfections name cells this way)
+    centroid = mesh.nodes[mesh.elements].mean(axis=1)
+    cell = np.repeat(np.arange(24), per_cell)
+    np.testing.assert_array_equal(np.floor((centroid[:, 0] - 1.0) / 0.5), cell % 6)
+    np.testing.assert_array_equal(np.floor((centroid[:, 1] + 1.0) / 0.5), cell // 6)
     areas = signed_areas(mesh.nodes, mesh.elements)
     assert np.all(areas > 0) and areas.sum() == pytest.approx(6.0)
     x, y = mesh.nodes[:, 0], mesh.nodes[:, 1]
