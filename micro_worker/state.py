@@ -259,3 +259,69 @@ def load_state(group) -> RVEState:
                                    f"expected {np.dtype(expected)}")
         values[name] = data
     return RVEState(**values)
+
+
+PACKED_FORMAT_VERSION = 1
+
+
+def save_states(group, states) -> None:
+    """Write several states into an (empty) h5py group as one dataset per field.
+
+    The per-particle and per-contact arrays of the k states are concatenated, with
+    ``particle_offsets`` and ``contact_offsets`` of length k + 1 (state i owns rows
+    ``offsets[i]:offsets[i+1]``); ``H`` and ``F`` are (k, 2, 2).  Twelve datasets whatever
+    k is: a batch of states costs HDF5 about what one state costs (one group per state,
+    as :func:`save_state` writes, costs ten datasets each).  Reading back is bitwise exact.
+    """
+    states = list(states)
+    group.attrs["format"] = "fe2dem.RVEStates"
+    group.attrs["format_version"] = PACKED_FORMAT_VERSION
+    group.attrs["count"] = len(states)
+    for kind, rows in (("particle", [s.n_particles for s in states]),
+                       ("contact", [s.contact_pairs.shape[0] for s in states])):
+        group.create_dataset(f"{kind}_offsets", data=np.concatenate([[0], np.cumsum(rows)]).astype(np.int64))
+    for name, (dtype, trailing, _) in _ARRAY_FIELDS.items():
+        parts = [getattr(s, name) for s in states]
+        data = np.concatenate(parts) if parts else np.zeros((0, *trailing), dtype)
+        group.create_dataset(name, data=data)
+    for name in ("H", "F"):
+        group.create_dataset(name, data=np.array([getattr(s, name) for s in states]).reshape(-1, 2, 2))
+
+
+def load_states(group, indices=None) -> list[RVEState]:
+    """Read the states ``indices`` (default: all) written by :func:`save_states`.
+
+    Raises StateFormatError for another format, a missing dataset, inconsistent offsets or
+    an index out of range.
+    """
+    fmt = group.attrs.get("format")
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode()
+    if fmt != "fe2dem.RVEStates" or group.attrs.get("format_version") != PACKED_FORMAT_VERSION:
+        raise StateFormatError(f"group {group.name!r}: not an fe2dem.RVEStates group of "
+                               f"version {PACKED_FORMAT_VERSION} (format {fmt!r})")
+    try:
+        count = int(group.attrs["count"])
+        offsets = {k: np.array(group[f"{k}_offsets"]) for k in ("particle", "contact")}
+        arrays = {name: np.array(group[name]) for name in (*_ARRAY_FIELDS, "H", "F")}
+    except KeyError as exc:
+        raise StateFormatError(f"group {group.name!r}: {exc}") from None
+    for kind, off in offsets.items():
+        if off.shape != (count + 1,) or off[0] != 0 or np.any(np.diff(off) < 0):
+            raise StateFormatError(f"group {group.name!r}: malformed {kind}_offsets")
+    for name, (dtype, _, per) in _ARRAY_FIELDS.items():
+        if arrays[name].dtype != dtype or arrays[name].shape[0] != offsets[per][-1]:
+            raise StateFormatError(f"group {group.name!r}: dataset {name!r} does not match "
+                                   f"the offsets or has dtype {arrays[name].dtype}")
+    if arrays["H"].shape != (count, 2, 2) or arrays["F"].shape != (count, 2, 2):
+        raise StateFormatError(f"group {group.name!r}: H and F must be ({count}, 2, 2)")
+    out = []
+    for i in (range(count) if indices is None else indices):
+        if not 0 <= i < count:
+            raise StateFormatError(f"group {group.name!r}: state {i} of {count} requested")
+        values = {}
+        for name, (_, _, per) in _ARRAY_FIELDS.items():
+            a, b = offsets[per][i], offsets[per][i + 1]
+            values[name] = arrays[name][a:b]
+        out.append(RVEState(H=arrays["H"][i], F=arrays["F"][i], **values))
+    return out

@@ -35,9 +35,11 @@ import numpy as np
 from .batch import TangentSettings
 from .frame import Frame
 from .relax import BoundaryParams, DampedParams, FireParams, LinearCoulomb, RelaxParams
-from .state import RVEState, StateFormatError, load_state, save_state
+from .state import (RVEState, StateFormatError, load_state, load_states, save_state,
+                    save_states)
 
 STORE_FORMAT = 1
+_VERIFIED: dict = {}   # (path, inode, mtime, size, sha256) of files whose checksum matched
 
 
 class StoreError(RuntimeError):
@@ -206,34 +208,48 @@ class RVEStore:
 
     # ---------------------------------------------------------------- states
     @staticmethod
-    def _write_states(path: Path, points, states) -> str:
+    def _write_states(path: Path, points, states, durable: bool = True) -> str:
+        """Write atomically; ``durable=False`` skips the fsync (trial files: most are never
+        committed, and :meth:`commit` syncs the ones it promotes)."""
         tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
         with h5py.File(tmp, "w") as fh:
             fh.attrs["format"] = "fe2dem.rve_states"
-            for gp, state in zip(points, states):
-                save_state(fh.create_group(str(int(gp))), state)
+            fh.create_dataset("points", data=np.asarray(list(points), np.int64))
+            save_states(fh.create_group("states"), states)
         sha = sha256_of(tmp)
-        _fsync_replace(tmp, path)
+        if durable:
+            _fsync_replace(tmp, path)
+        else:
+            os.replace(tmp, path)
         return sha
 
     @staticmethod
     def _read_states(path: Path, sha: str, points) -> list[RVEState]:
         try:
-            actual = sha256_of(path)
+            stat = path.stat()
+            key = (str(path), stat.st_ino, stat.st_mtime_ns, stat.st_size, sha)
+            if key not in _VERIFIED:   # hash a file once per process while it is unchanged
+                if sha256_of(path) != sha:
+                    raise StoreError(f"{path}: checksum mismatch (corrupt or truncated file)")
+                _VERIFIED[key] = True
+                while len(_VERIFIED) > 4096:
+                    _VERIFIED.pop(next(iter(_VERIFIED)))
         except FileNotFoundError:
             raise StoreError(f"{path}: missing") from None
-        if actual != sha:
-            raise StoreError(f"{path}: checksum mismatch (corrupt or truncated file)")
         try:
             with h5py.File(path, "r") as fh:
-                return [load_state(fh[str(int(gp))]) for gp in points]
+                row = {int(gp): k for k, gp in enumerate(np.array(fh["points"]))}
+                missing = [int(gp) for gp in points if int(gp) not in row]
+                if missing:
+                    raise StoreError(f"{path}: holds no state of Gauss points {missing[:5]}")
+                return load_states(fh["states"], [row[int(gp)] for gp in points])
         except (OSError, KeyError, StateFormatError) as exc:
             raise StoreError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
     def write_trial(self, request: str, worker: str, points, states) -> tuple[str, str]:
         """Write a batch's trial states; returns (file name relative to the store, sha256)."""
         name = f"trial/{request}-{worker}.h5"
-        sha = self._write_states(self.folder / name, points, states)
+        sha = self._write_states(self.folder / name, points, states, durable=False)
         return name, sha
 
     def read_trial(self, name: str, sha: str, points) -> list[RVEState]:
@@ -302,6 +318,8 @@ class RVEStore:
             source = self._inside(name)
             target = folder / source.name
             if not target.exists():
+                with open(source, "rb") as f:   # the worker did not sync it: do it now
+                    os.fsync(f.fileno())
                 try:
                     os.link(source, target)
                 except OSError:  # a filesystem without hard links

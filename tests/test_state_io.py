@@ -105,3 +105,27 @@ def test_constructor_validates():
     with pytest.raises(StateFormatError, match="radii"):
         RVEState(positions=np.zeros((2, 2)), rotations=np.zeros(2), radii=[1.0, -1.0],
                  masses=np.ones(2), inertias=np.ones(2), H=np.eye(2) * 10, F=np.eye(2))
+
+
+def test_packed_states_round_trip_bitwise(tmp_path, packing64):
+    """save_states/load_states: several states (with and without contacts, disks and an
+    ellipse state) in one group, read back in any order, bitwise."""
+    import h5py
+    from micro_worker.relax import LinearCoulomb, RelaxParams, relax
+    from micro_worker.state import ellipse_state, load_states, save_states
+    sheared = relax(packing64, np.array([[1.0, 0.002], [0.0, 1.0]]),
+                    RelaxParams(contact=LinearCoulomb(mu=0.5))).state
+    lone = ellipse_state([[0.5, 0.5], [2.0, 2.0]], [0.6, 0.5], [0.3, 0.4], [0.1, 1.2], np.eye(2) * 4)
+    states = [packing64, sheared, lone]
+    with h5py.File(tmp_path / "s.h5", "w") as fh:
+        save_states(fh.create_group("g"), states)
+    with h5py.File(tmp_path / "s.h5", "r") as fh:
+        back = load_states(fh["g"], [2, 0, 1])
+        assert all(b.equals(s) for b, s in zip(back, [lone, packing64, sheared]))
+        with pytest.raises(StateFormatError, match="state 3 of 3"):
+            load_states(fh["g"], [3])
+    with h5py.File(tmp_path / "s.h5", "a") as fh:
+        del fh["g"]["contact_offsets"]
+        fh["g"].create_dataset("contact_offsets", data=np.array([0, 5, 1, 2]))
+        with pytest.raises(StateFormatError, match="contact_offsets"):
+            load_states(fh["g"])
