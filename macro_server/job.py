@@ -178,7 +178,7 @@ def build_solver(job: Job, problem: Problem):
         solver = partial(newton, tol=tol, max_iter=s.max_iter)
     elif s.method == "modified_newton":
         solver = partial(modified_newton, tol=tol, max_iter=s.max_iter,
-                         reference=reference_tangent(problem))
+                         reference=reference_tangent(problem), anderson=s.anderson)
     else:
         solver = partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter)
     if s.fallback == "dynamic_relaxation" and s.method != "dynamic_relaxation":

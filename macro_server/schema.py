@@ -153,6 +153,8 @@ class SolverSpec(_Model):
     max_iter: Annotated[int, Field(ge=1, le=10**7)] = 30
     fallback: Literal["none", "dynamic_relaxation"] = "none"
     fallback_max_iter: Annotated[int, Field(ge=1, le=10**7)] = 5000
+    # modified Newton only: Anderson mixing depth of its iterates (0: plain modified Newton)
+    anderson: Annotated[int, Field(ge=0, le=50)] = 0
 
 
 class OutputSpec(_Model):

@@ -204,7 +204,7 @@ def newton(problem: Problem, start: EquilibriumState, lam: float,
 def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
                     on_iteration: Callable[[IterationInfo], None] | None = None, *,
                     reference: ReferenceTangent | None = None, tol: Tolerances = Tolerances(),
-                    max_iter: int = 300) -> StepResult:
+                    max_iter: int = 300, anderson: int = 0) -> StepResult:
     """Modified Newton: every iteration solves with the fixed initial elastic tangent.
 
     The tangent is that of the undeformed reference state (u = 0, λ = 0, initial
@@ -212,17 +212,29 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
     (e.g. through :func:`functools.partial`) so that it is computed and factorized once
     for the whole path; without it each call computes it again (one more material call).
     Material calls then never ask for a tangent. Convergence is linear.
+
+    ``anderson`` = m > 0 accelerates the fixed-point iteration x ← x + K₀⁻¹(−R(x)) over the
+    free displacements by Anderson mixing of depth m (Walker & Ni, SIAM J. Numer. Anal. 49
+    (2011) 1715–1735, type II): with f_k = K₀⁻¹(−R(x_k)) and the differences ΔX, ΔF of the
+    last m iterates and corrections, x_{k+1} = x_k + f_k − (ΔX + ΔF) γ, γ = argmin
+    ‖f_k − ΔF γ‖. No extra material call; the history restarts when the residual grows
+    beyond twice its smallest value in the step (softening RVEs make R rough). When the
+    initial tangent is much stiffer than the current one (post-peak), plain modified
+    Newton creeps; the mixing recovers the soft directions from the secant information.
     """
     if reference is None:
         reference = reference_tangent(problem)
+    if not 0 <= anderson <= 50:
+        raise ValueError(f"anderson = {anderson} is outside the admissible range [0, 50]")
     return _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
-                        "modified_newton")
+                        "modified_newton", anderson=anderson)
 
 
 def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
                  on_iteration, tol: Tolerances, max_iter: int,
-                 reference: ReferenceTangent | None, name: str) -> StepResult:
+                 reference: ReferenceTangent | None, name: str, anderson: int = 0) -> StepResult:
     free, fixed = problem.free_dofs, problem.fixed_dofs
+    mixing = _AndersonMixing(anderson) if anderson > 0 else None
     criteria = tol.describe(increment=True)
     u = np.array(start.u, dtype=float, copy=True)
     du_fixed = problem.fixed_values(lam) - u[fixed]
@@ -265,11 +277,40 @@ def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
         du_free = lu.solve(rhs)
         if not np.all(np.isfinite(du_free)):
             return finish(False, "linear solve gave non-finite corrections", ev, iteration)
+        if mixing is not None and not np.any(du_fixed):   # the prescribed part is applied first
+            du_free = mixing.step(u[free], du_free, residual_norm)
         u[free] += du_free
         u[fixed] += du_fixed
         increment_norm = float(np.sqrt(du_free @ du_free + du_fixed @ du_fixed))
         du_fixed = np.zeros_like(du_fixed)
     raise AssertionError("unreachable")
+
+
+class _AndersonMixing:
+    """Anderson mixing of depth m for x ← x + f(x) (see :func:`modified_newton`)."""
+
+    def __init__(self, depth: int):
+        self.depth = depth
+        self.x: list[np.ndarray] = []
+        self.f: list[np.ndarray] = []
+        self.best = math.inf
+
+    def step(self, x: np.ndarray, f: np.ndarray, residual_norm: float) -> np.ndarray:
+        """The mixed correction to add to x."""
+        if residual_norm > 2.0 * self.best:   # diverging: forget the secant history
+            self.x, self.f = [], []
+        self.best = min(self.best, residual_norm)
+        self.x.append(x.copy())
+        self.f.append(f.copy())
+        if len(self.x) > self.depth + 1:
+            self.x.pop(0)
+            self.f.pop(0)
+        if len(self.x) < 2:
+            return f
+        dX = np.column_stack([b - a for a, b in zip(self.x[:-1], self.x[1:])])
+        dF = np.column_stack([b - a for a, b in zip(self.f[:-1], self.f[1:])])
+        gamma, *_ = np.linalg.lstsq(dF, f, rcond=1e-10)
+        return f - (dX + dF) @ gamma
 
 
 # ----------------------------------------------------------------- dynamic relaxation

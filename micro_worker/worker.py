@@ -42,6 +42,16 @@ from .transport import ZenohSettings, open_session
 log = logging.getLogger("fe2dem.worker")
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return os.getppid() == pid or os.getppid() != 1
+
+
 def default_worker_id() -> str:
     host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40]
     return f"{host}-{os.getpid()}"
@@ -172,11 +182,12 @@ class Worker:
 
 def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | None = None,
           stop: threading.Event | None = None, cache_states: int = 4096,
-          on_ready=None, heartbeat=None) -> int:
+          on_ready=None, heartbeat=None, parent_pid: int | None = None) -> int:
     """Serve ``solve`` queries until ``stop`` is set; returns the number of batches served.
 
     heartbeat : a file touched by the loop between batches (a health check's evidence that
-    the loop is not hung)."""
+    the loop is not hung);  parent_pid : leave when that process is gone (a worker started
+    by ``fe2dem run`` must not outlive it)."""
     worker = Worker(root, worker_id or default_worker_id(), cache_states)
     stop = stop or threading.Event()
     inbox: queue.Queue = queue.Queue()
@@ -190,6 +201,9 @@ def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | N
             while not stop.is_set():
                 if heartbeat is not None:
                     Path(heartbeat).touch()
+                if parent_pid is not None and not _alive(parent_pid):
+                    log.warning("worker %s: parent %d is gone; leaving", worker.worker_id, parent_pid)
+                    break
                 try:
                     query = inbox.get(timeout=0.2)
                 except queue.Empty:

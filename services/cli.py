@@ -194,6 +194,10 @@ def _add_service_parsers(sub):
                         help="RVE states kept in memory")
     worker.add_argument("--heartbeat-file", type=Path, default=None,
                         help="touched by the serving loop between batches (container health checks)")
+    worker.add_argument("--parent-pid", type=int, default=None,
+                        help="leave when this process is gone (workers started by fe2dem run)")
+    from .api.cli_entry import _add_api_parser
+    _add_api_parser(sub)
 
 
 def _zenoh_settings(args, mode):
@@ -240,7 +244,7 @@ def _worker(args) -> int:
         raise CliError("--connect: give the router's endpoint, e.g. tcp/127.0.0.1:7447")
     served = serve(_zenoh_settings(args, "peer"), args.store, keys, worker_id=args.id,
                    stop=stop_on_signals(), cache_states=args.cache_states,
-                   heartbeat=args.heartbeat_file,
+                   heartbeat=args.heartbeat_file, parent_pid=args.parent_pid,
                    on_ready=lambda wid: print(f"worker {wid} ready", flush=True))
     print(f"worker served {served} batches", flush=True)
     return 0
@@ -561,6 +565,17 @@ def _plot_shear(data, out: Path):
     plt.close(fig)
 
 
+def _sigterm_as_interrupt():
+    """SIGTERM stops a run like Ctrl-C: the step in hand is abandoned, the committed ones
+    stay resumable, and the worker processes and zenoh sessions are closed."""
+    import signal
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def _run_job(args) -> int:
     from macro_server.job import JobFailed, run_job
     from macro_server.mesh import MeshError
@@ -571,6 +586,7 @@ def _run_job(args) -> int:
     except JobError as exc:
         raise CliError(str(exc)) from None
     out = args.out if args.out is not None else args.job.parent / job.output.folder
+    _sigterm_as_interrupt()
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -670,6 +686,9 @@ def main(argv=None) -> int:
             return _router(args)
         if args.command == "worker":
             return _worker(args)
+        if args.command == "api":
+            from .api.cli_entry import run_api
+            return run_api(args)
     except CliError as exc:
         parser.exit(2, f"fe2dem: error: {exc}\n")
     parser.error("unknown command")

@@ -93,7 +93,7 @@ class LocalDeployment:
     def worker_command(self, index: int) -> list[str]:
         return [sys.executable, "-m", "services.cli", "worker", "--connect", self.endpoint,
                 "--store", str(self.root), "--namespace", self.keys.ns,
-                "--id", f"local-{index}-{os.getpid()}"]
+                "--id", f"local-{index}-{os.getpid()}", "--parent-pid", str(os.getpid())]
 
     def start_worker(self, index: int) -> subprocess.Popen:
         env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1",

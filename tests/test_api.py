@@ -308,8 +308,13 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
         big["material"] = {**big["material"], "particles": 128, "imperfections": []}
         status, _, content = c.request("POST", "/jobs", big)
         assert status == 422, content
-        assert "job size 51200" in content.decode() and "limit 10000 (--max-job-size)" \
-            in content.decode()
+        assert "job size 51200 (elements 100 × Gauss points per element 4 × particles per " \
+            "RVE 128) exceeds the limit 10000 (--max-job-size)" in content.decode()
+        # triangles: 2 per cell (diagonal) or 4 (crossed), one Gauss point each
+        for pattern, total in (("diagonal", 25600), ("crossed", 51200)):
+            mesh = {"nx": 10, "ny": 10, "element": "tri3", "pattern": pattern}
+            status, _, content = c.request("POST", "/jobs", {**big, "mesh": mesh})
+            assert status == 422 and f"job size {total} " in content.decode(), content
         # bodies above 1 MB: refused on Content-Length, and on the bytes of a chunked body
         huge = {**_neo_hooke(), "name": "x" * 1_100_000}
         status, _, content = c.request("POST", "/jobs", huge)
@@ -414,7 +419,7 @@ def test_records_survive_a_killed_and_a_stopped_service(router, tmp_path):
     job is recorded queued and resumes at the next start; the interrupted job ends with
     the numbers of an uninterrupted run."""
     store, ns, port = tmp_path / "store", _ns(), free_port()
-    long_job = _neo_hooke(steps=300, nx=4, name="long")
+    long_job = _neo_hooke(steps=120, nx=4, name="long")
     proc = _api_process(store, router.endpoint, ns, port)
     try:
         _wait_health(proc, port)
@@ -478,6 +483,12 @@ def test_no_url_reaches_outside_the_job_folder(router, tmp_path):
             status, _, content = c.request("GET", path)
             assert status in (404, 422), (path, status)
             assert b"TOP-SECRET" not in content
+        for path in ("/jobs/20990101T000000-00000000/events", "/jobs/..%2F..%2Fetc/events",
+                     "/jobs/20990101T000000-00000000/result"):
+            assert c.request("GET", path)[0] == 404, path
+        # the events of a finished job: its state, and the stream ends
+        assert [(k, d["state"]) for k, d in c.events(f"/jobs/{job_id}/events")] == \
+            [("state", "done")]
         status, _, content = c.request("GET", f"/jobs/{job_id}/files/result.json")
         assert status == 200 and json.loads(content)["status"] == "done"
         status, _, content = c.request("GET", f"/jobs/{job_id}/files/fields/../result.json")

@@ -325,3 +325,27 @@ def test_boundary_condition_mistakes_are_refused_with_a_reason():
         Problem(mesh, MATERIAL, (), (Pressure("front", 1.0),))
     with pytest.raises(ValueError, match="component"):
         Dirichlet("left", 2)
+
+
+def test_anderson_mixing_recovers_a_soft_response_that_modified_newton_creeps_through():
+    """Modified Newton with a tangent ten times too stiff (as after the peak, when the RVEs
+    have softened): its iteration contracts only by ~0.9 per step. Anderson mixing of depth
+    5 reaches the same Newton solution in a fraction of the iterations, with no extra
+    material call per iteration. Measured: 224 iterations plain, 72 / 24 / 15 with depth
+    3 / 5 / 10."""
+    problem = sheared_block(shear=0.1, compression=0.08)
+    stiff = Problem(problem.mesh, NeoHooke(mu=10.0, lam=20.0), problem.dirichlet)
+    reference = reference_tangent(stiff)
+    tol = Tolerances(rtol=1e-9)
+    exact = newton(problem, initial_state(problem), 1.0, tol=Tolerances(rtol=1e-11))
+    results = {m: modified_newton(problem, initial_state(problem), 1.0, reference=reference,
+                                  tol=tol, max_iter=600, anderson=m) for m in (0, 5)}
+    for m, result in results.items():
+        assert result.converged, (m, result.message)
+        error = np.abs(result.u - exact.u).max() / np.abs(exact.u).max()
+        assert error < 1e-7, m
+        assert result.material_evaluations == result.iterations + 1
+    plain, mixed = results[0].iterations, results[5].iterations
+    assert plain > 100 and mixed * 4 < plain, (plain, mixed)
+    with pytest.raises(ValueError, match="anderson"):
+        modified_newton(problem, initial_state(problem), 1.0, reference=reference, anderson=-1)

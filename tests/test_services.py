@@ -331,3 +331,54 @@ def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
     assert result["status"] == "failed"
     assert "checksum mismatch" in result["message"] and name in result["message"]
     assert store.committed_steps()[-1] == step   # nothing committed over it
+
+
+def _children_of(pid):
+    """Worker processes started with --parent-pid pid (from /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            cmd = open(f"/proc/{entry}/cmdline", "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if b"--parent-pid" in cmd and cmd[cmd.index(b"--parent-pid") + 1] == str(pid).encode():
+            found.append(int(entry))
+    return found
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
+    """fe2dem run --workers 2 (router in-process, two worker processes): SIGTERM stops it
+    like Ctrl-C (status "interrupted", resumable); after SIGKILL its workers notice the
+    parent is gone and leave."""
+    job_file = tmp_path / "job.toml"
+    job_file.write_text(_job_toml(steps=40, name="long"))
+    out = tmp_path / "long"
+    run = subprocess.Popen([sys.executable, "-m", "services.cli", "run", str(job_file),
+                            "--out", str(out), "--workers", "2", "--quiet"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and run.poll() is None:
+        csv = out / "load_displacement.csv"
+        if csv.exists() and len(csv.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    workers = _children_of(run.pid)
+    assert run.poll() is None and len(workers) == 2
+    run.send_signal(signum)
+    run.wait(timeout=60)
+    if signum == signal.SIGTERM:
+        result = json.loads((out / "result.json").read_text())
+        assert result["status"] == "interrupted" and (out / "checkpoint.h5").exists()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and any(os.path.exists(f"/proc/{p}") and
+                                              b"zombie" not in open(f"/proc/{p}/status", "rb").read().lower()
+                                              for p in workers):
+        time.sleep(0.1)
+    left = [p for p in workers if os.path.exists(f"/proc/{p}")
+            and b"zombie" not in open(f"/proc/{p}/status", "rb").read().lower()]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers {left} outlived fe2dem run"

@@ -1,0 +1,143 @@
+"""Settings of the REST job service (``fe2dem api``).
+
+One frozen pydantic model, built from the command line and the environment by
+:meth:`ApiSettings.from_args`; every check that can be made before anything starts is made
+here, so that ``fe2dem api`` refuses a bad configuration with one clear message:
+
+* the bearer token comes from ``--token-file`` (its content, stripped) or else from the
+  environment variable :data:`TOKEN_ENV`; when set it is required on every route but
+  ``/health`` and the OpenAPI docs;
+* a host beyond loopback (``0.0.0.0``, a LAN address, a host name) requires a token;
+* the namespace must be a valid zenoh key segment.
+"""
+from __future__ import annotations
+
+import ipaddress
+import os
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
+
+TOKEN_ENV = "FE2DEM_API_TOKEN"
+DEFAULT_MAX_BODY_BYTES = 1_000_000
+DEFAULT_MAX_JOB_SIZE = 10_000_000
+
+
+class SettingsError(ValueError):
+    """A configuration ``fe2dem api`` cannot start with; the message says what to change."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` binds to the loopback interface only (``localhost``, 127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:          # a host name other than localhost: may be any interface
+        return False
+
+
+class ApiSettings(BaseModel):
+    """Configuration of one ``fe2dem api`` process.
+
+    Parameters
+    ----------
+    store : Path
+        The store root: job folders are ``<store>/jobs/<id>/``; the micro workers must serve
+        the same folder (their ``--store``).
+    host, port : str, int
+        Address uvicorn binds to (loopback by default).
+    token : SecretStr or None
+        Bearer token required on every route but ``/health`` and the docs (None: open).
+    max_body_bytes : int
+        Largest request body accepted (larger: 413).
+    max_job_size : int
+        Largest job accepted, as elements × Gauss points per element × particles per RVE
+        (1 for the neo-Hookean material); larger: 422.
+    connect, listen, zenoh_config, namespace
+        The zenoh session of the service (endpoints, a JSON5 file, the key namespace).
+    workers : int
+        0: use the workers of the deployment; N > 0: start a local deployment (router in this
+        process + N worker processes) for a one-command service.
+    log_level : str
+        Python logging level.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    store: Path
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8000
+    token: SecretStr | None = None
+    max_body_bytes: Annotated[int, Field(ge=1024, le=1 << 31)] = DEFAULT_MAX_BODY_BYTES
+    max_job_size: Annotated[int, Field(ge=1)] = DEFAULT_MAX_JOB_SIZE
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    zenoh_config: str | None = None
+    namespace: str = "fe2dem"
+    workers: Annotated[int, Field(ge=0, le=256)] = 0
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+    @model_validator(mode="after")
+    def _check(self):
+        from micro_worker.keys import Keys
+        Keys(self.namespace)          # ValueError naming the namespace
+        if self.token is not None and not self.token.get_secret_value():
+            raise ValueError("the token is empty")
+        if self.token is None and not is_loopback(self.host):
+            raise ValueError(f"--host {self.host} binds beyond loopback: a bearer token is then "
+                             f"mandatory (set {TOKEN_ENV} or give --token-file)")
+        if self.workers > 0 and (self.connect or self.listen):
+            raise ValueError(f"--workers {self.workers} starts its own router: do not give "
+                             "--connect/--listen with it")
+        if self.workers == 0 and not (self.connect or self.listen or self.zenoh_config):
+            raise ValueError("give the deployment's router with --connect (e.g. "
+                             "tcp/127.0.0.1:7447), or --workers N for a local deployment")
+        return self
+
+    @property
+    def jobs_dir(self) -> Path:
+        """The folder holding one sub-folder per job."""
+        return self.store / "jobs"
+
+    @classmethod
+    def build(cls, **values) -> "ApiSettings":
+        """Validate ``values``; a :class:`SettingsError` names every wrong setting."""
+        try:
+            return cls(**values)
+        except ValidationError as exc:
+            lines = []
+            for err in exc.errors():
+                where = ".".join(str(p) for p in err["loc"])
+                msg = err["msg"].removeprefix("Value error, ")
+                lines.append(f"{where}: {msg}" if where else msg)
+            raise SettingsError("; ".join(lines)) from None
+
+    @classmethod
+    def from_args(cls, args, environ=None) -> "ApiSettings":
+        """Settings from the parsed ``fe2dem api`` arguments and the environment.
+
+        The token is the content of ``--token-file`` when given, else ``$FE2DEM_API_TOKEN``.
+        """
+        environ = os.environ if environ is None else environ
+        token = None
+        if args.token_file is not None:
+            try:
+                token = Path(args.token_file).read_text().strip()
+            except OSError as exc:
+                raise SettingsError(f"--token-file: cannot read {args.token_file} "
+                                    f"({exc.strerror or exc})") from None
+            if not token:
+                raise SettingsError(f"--token-file: {args.token_file} is empty")
+        elif environ.get(TOKEN_ENV):
+            token = environ[TOKEN_ENV].strip()
+        values = dict(store=args.store, host=args.host, port=args.port, token=token,
+                      connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
+                      zenoh_config=args.zenoh_config, namespace=args.namespace,
+                      workers=args.workers, log_level=args.log_level)
+        if args.max_body_bytes is not None:
+            values["max_body_bytes"] = args.max_body_bytes
+        if args.max_job_size is not None:
+            values["max_job_size"] = args.max_job_size
+        return cls.build(**values)

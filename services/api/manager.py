@@ -1,0 +1,550 @@
+"""The job manager of the REST service: records, FIFO queue, runner thread, progress fan-out.
+
+``fe2dem api`` hosts the macro server in its own process: one runner thread takes the
+queued jobs one at a time, first in first out, and runs each with
+:func:`macro_server.job.run_job` in its folder ``<store>/jobs/<id>/`` — an RVE job through
+the micro workers (``remote=RemoteContext(dispatcher, store)``), a neo-Hookean job (or an
+RVE job when the manager has no dispatcher) in this process.
+
+States::
+
+    queued ──► running ──► done | failed | cancelled
+       └──────────────────────────────► cancelled      (DELETE before it started)
+
+Records survive a restart: ``<store>/jobs/<id>/record.json`` (written through a temporary
+file and ``os.replace``) holds the state, the submitted/started/finished times, the message
+and the validated job.  :meth:`JobManager.start` reloads every record: a job found
+``queued`` is queued again; a job found ``running`` (the service died mid-run) is queued
+again too, and resumes from its checkpoint when it has one (``run_job(resume=True)`` takes
+exactly the steps of an uninterrupted run).  A graceful stop interrupts the running job
+after its current solver iteration and records it ``queued``: it resumes at the next start.
+
+Progress: the latest :class:`macro_server.job.Progress` of each job is kept in memory (for
+``GET /jobs/{id}`` and the event streams), handed to the SSE subscribers (asyncio queues,
+fed through ``loop.call_soon_threadsafe``) and published on zenoh at
+``keys.job_progress(id)`` as a wire ``progress`` message — both at most every
+``publish_interval_s`` (a phase change is always sent).
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import json
+import logging
+import math
+import os
+import queue
+import re
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from macro_server.schema import Job, JobError, parse_job
+
+log = logging.getLogger("fe2dem.api")
+
+RECORD_FORMAT = "fe2dem.api.record"
+RECORD_VERSION = 1
+STATES = ("queued", "running", "done", "failed", "cancelled")
+TERMINAL = frozenset({"done", "failed", "cancelled"})
+JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_RUN_STATUS = {"done": "done", "failed": "failed", "cancelled": "cancelled"}
+
+
+class UnknownJob(KeyError):
+    """No job with this id (or the id is not a valid job id)."""
+
+    def __str__(self):
+        return self.args[0] if self.args else "unknown job"
+
+
+class JobConflict(RuntimeError):
+    """The request does not fit the job's state (e.g. cancelling a finished job)."""
+
+
+def valid_job_id(job_id: str) -> bool:
+    """Whether ``job_id`` has the form of a job id (1–64 of ``A-Z a-z 0-9 _ -``)."""
+    return isinstance(job_id, str) and JOB_ID.fullmatch(job_id) is not None
+
+
+def new_job_id() -> str:
+    """A fresh id: UTC timestamp and 8 hex digits, e.g. ``20250101T120000-1a2b3c4d``."""
+    return f"{datetime.now(timezone.utc):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def json_safe(value):
+    """JSON-safe copy: non-finite floats become None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write ``data`` as JSON to ``path`` through a temporary file, fsync and ``os.replace``."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(data, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class JobSize(NamedTuple):
+    """The size of a job: ``total`` = elements × points_per_element × particles."""
+
+    elements: int
+    points_per_element: int
+    particles: int
+
+    @property
+    def total(self) -> int:
+        return self.elements * self.points_per_element * self.particles
+
+
+def job_size(job: Job) -> JobSize:
+    """Elements, Gauss points per element and particles per RVE (1 for neo-Hooke) of a job,
+    without building its mesh (a rectangle: quad4 one element per cell with 4 points; tri3
+    two ("diagonal") or four ("crossed") per cell with 1 point).
+
+    Only a rectangle mesh can be sized (the REST service refuses Gmsh meshes)."""
+    mesh = job.mesh
+    if mesh.type != "rectangle":
+        raise ValueError("only a rectangle mesh can be sized before it is read")
+    cells = mesh.nx * mesh.ny
+    if mesh.element == "quad4":
+        elements, points = cells, 4
+    else:
+        elements, points = cells * (4 if mesh.pattern == "crossed" else 2), 1
+    particles = job.material.particles if job.material.type == "rve" else 1
+    return JobSize(elements, points, particles)
+
+
+@dataclass
+class JobRecord:
+    """What the service knows of one job (persisted as ``record.json``, less the progress)."""
+
+    id: str
+    job: dict
+    state: str = "queued"
+    submitted: str = field(default_factory=_now)
+    started: str | None = None
+    finished: str | None = None
+    message: str = ""
+    runs: int = 0                       # runs started (a resumed run counts again)
+    progress: dict = field(default_factory=lambda: dataclasses.asdict(_progress_type()()))
+    cancel_requested: bool = False
+
+    def to_json(self) -> dict:
+        return {"format": RECORD_FORMAT, "format_version": RECORD_VERSION, "id": self.id,
+                "state": self.state, "submitted": self.submitted, "started": self.started,
+                "finished": self.finished, "message": self.message, "runs": self.runs,
+                "progress": json_safe(self.progress), "job": self.job}
+
+    @classmethod
+    def from_json(cls, data: dict, folder_name: str) -> "JobRecord":
+        if not isinstance(data, dict) or data.get("format") != RECORD_FORMAT:
+            raise ValueError("not an fe2dem job record")
+        if data.get("format_version") != RECORD_VERSION:
+            raise ValueError(f"record format_version {data.get('format_version')!r} is not "
+                             f"{RECORD_VERSION}")
+        if data.get("id") != folder_name or not valid_job_id(folder_name):
+            raise ValueError(f"record id {data.get('id')!r} does not match its folder "
+                             f"{folder_name!r}")
+        if data.get("state") not in STATES:
+            raise ValueError(f"state {data.get('state')!r} is not one of {list(STATES)}")
+        if not isinstance(data.get("job"), dict):
+            raise ValueError("the record has no job")
+        progress = dataclasses.asdict(_progress_type()())
+        progress.update({k: v for k, v in (data.get("progress") or {}).items() if k in progress})
+        if progress["residual"] is None:
+            progress["residual"] = math.nan
+        return cls(id=data["id"], job=data["job"], state=data["state"],
+                   submitted=str(data.get("submitted") or _now()), started=data.get("started"),
+                   finished=data.get("finished"), message=str(data.get("message") or ""),
+                   runs=int(data.get("runs") or 0), progress=progress)
+
+    def view(self) -> dict:
+        """A JSON-safe snapshot (the API's job status)."""
+        return {"id": self.id, "name": self.job.get("name", "job"), "state": self.state,
+                "submitted": self.submitted, "started": self.started, "finished": self.finished,
+                "message": self.message, "cancel_requested": self.cancel_requested,
+                "material": (self.job.get("material") or {}).get("type"),
+                "progress": json_safe(dict(self.progress))}
+
+
+def _progress_type():
+    from macro_server.job import Progress
+    return Progress
+
+
+@dataclass
+class _Subscriber:
+    loop: asyncio.AbstractEventLoop
+    queue: asyncio.Queue
+
+
+@dataclass
+class Subscription:
+    """An event stream of one job: ``snapshot`` (its status when subscribed) and ``queue``
+    of later events ``(kind, data)``; ``kind`` is "progress", "state" or "shutdown"."""
+
+    job_id: str
+    snapshot: dict
+    queue: asyncio.Queue
+    _sub: _Subscriber
+
+
+def _offer(q: asyncio.Queue, item) -> None:
+    """Put ``item`` on a bounded queue, dropping the oldest event when it is full (a slow
+    client loses intermediate progress, never the newest event)."""
+    while True:
+        try:
+            q.put_nowait(item)
+            return
+        except asyncio.QueueFull:
+            q.get_nowait()
+
+
+class JobManager:
+    """Job records, the FIFO queue and the runner thread of ``fe2dem api``.
+
+    Parameters
+    ----------
+    store : Path
+        The store root; jobs live in ``<store>/jobs/<id>/``.
+    dispatcher : macro_server.dispatch.Dispatcher or None
+        Runs the RVEs of RVE jobs on the micro workers serving ``store``; None: RVE jobs
+        run in this process (``workers=0``).
+    session : zenoh.Session or None
+        Where progress is published (None: not published).
+    keys : micro_worker.keys.Keys or None
+        The key namespace for the progress messages.
+    publish_interval_s : float
+        Smallest interval between two progress events of a job (SSE and zenoh).
+    stop_timeout_s : float
+        How long :meth:`stop` waits for the running job to reach the end of its iteration.
+    """
+
+    def __init__(self, store, dispatcher=None, session=None, keys=None,
+                 publish_interval_s: float = 0.2, stop_timeout_s: float = 60.0,
+                 queue_size: int = 256):
+        self.store = Path(store)
+        self.jobs_dir = self.store / "jobs"
+        self.dispatcher = dispatcher
+        self.session = session
+        self.keys = keys
+        self.publish_interval_s = publish_interval_s
+        self.stop_timeout_s = stop_timeout_s
+        self.queue_size = queue_size
+        self._lock = threading.Lock()
+        self._records: dict[str, JobRecord] = {}
+        self._queue: queue.Queue = queue.Queue()
+        self._cancel: dict[str, threading.Event] = {}
+        self._subscribers: dict[str, list[_Subscriber]] = collections.defaultdict(list)
+        self._last_emit: dict[str, float] = {}
+        self._runner: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._started = False
+
+    # ------------------------------------------------------------ life cycle
+    def start(self) -> None:
+        """Reload the records of ``<store>/jobs``, queue the unfinished jobs again (in the
+        order they were submitted) and start the runner thread."""
+        if self._runner is not None:
+            raise RuntimeError("a JobManager starts once; make a new one on the same store")
+        self.jobs_dir.mkdir(parents=True, exist_ok=True)
+        loaded = []
+        for folder in sorted(p for p in self.jobs_dir.iterdir() if p.is_dir()):
+            path = folder / "record.json"
+            if not path.is_file():
+                log.warning("%s: no record.json, not a job of this service; ignored", folder)
+                continue
+            try:
+                record = JobRecord.from_json(json.loads(path.read_text()), folder.name)
+            except (OSError, ValueError) as exc:   # json.JSONDecodeError is a ValueError
+                log.error("%s: unreadable job record, ignored: %s", path, exc)
+                continue
+            loaded.append(record)
+        loaded.sort(key=lambda r: (r.submitted, r.id))
+        with self._lock:
+            for record in loaded:
+                self._records[record.id] = record
+                if record.state in ("queued", "running"):
+                    if record.state == "running":
+                        resumable = (self.jobs_dir / record.id / "checkpoint.h5").is_file()
+                        record.message = ("the service stopped during the run; queued again"
+                                          + (" (resumes from its checkpoint)" if resumable
+                                             else " (no step had converged: starts afresh)"))
+                        record.state = "queued"
+                        self._save(record)
+                    self._queue.put(record.id)
+        log.info("loaded %d job record(s), %d queued", len(loaded), self._queue.qsize())
+        self._stopping.clear()
+        self._runner = threading.Thread(target=self._run_loop, name="fe2dem-api-runner",
+                                        daemon=True)
+        self._runner.start()
+        self._started = True
+        if self.dispatcher is not None and getattr(self.dispatcher, "status", None) is None:
+            self.dispatcher.status = self._on_dispatch_status
+
+    def stop(self, timeout: float | None = None) -> bool:
+        """Stop the runner: the running job stops after its current solver iteration and is
+        recorded ``queued`` (it resumes at the next start); the event streams end.
+
+        Returns whether the runner thread ended within ``timeout`` (default
+        ``stop_timeout_s``); if not, its job stays ``running`` on disk and resumes at the
+        next start.
+        """
+        if not self._started:
+            return True
+        self._stopping.set()
+        with self._lock:
+            for event in self._cancel.values():
+                event.set()
+        self._queue.put(None)
+        self._runner.join(self.stop_timeout_s if timeout is None else timeout)
+        ended = not self._runner.is_alive()
+        if not ended:
+            log.warning("the running job did not stop within %.0f s; it resumes at the next "
+                        "start", self.stop_timeout_s if timeout is None else timeout)
+        self.end_streams()
+        self._started = False
+        return ended
+
+    @property
+    def runner_alive(self) -> bool:
+        return self._runner is not None and self._runner.is_alive()
+
+    # ------------------------------------------------------------ requests
+    def submit(self, job: Job) -> dict:
+        """Queue ``job`` (validated); returns its status. Its ``output.folder`` is not used:
+        the output is the job folder."""
+        job_id = new_job_id()
+        folder = self.jobs_dir / job_id
+        folder.mkdir(parents=True, exist_ok=False)
+        record = JobRecord(id=job_id, job=job.model_dump(mode="json"))
+        with self._lock:
+            self._records[job_id] = record
+            self._save(record)
+            self._queue.put(job_id)
+            view = record.view()
+        log.info("job %s queued (%s)", job_id, job.name)
+        return view
+
+    def get(self, job_id: str) -> dict:
+        with self._lock:
+            return self._record(job_id).view()
+
+    def list(self) -> list[dict]:
+        """Every job, in submission order."""
+        with self._lock:
+            records = sorted(self._records.values(), key=lambda r: (r.submitted, r.id))
+            return [r.view() for r in records]
+
+    def cancel(self, job_id: str) -> dict:
+        """Cancel a queued job (it never runs) or a running one (it stops after its current
+        solver iteration; its committed steps are kept). JobConflict for a finished job."""
+        with self._lock:
+            record = self._record(job_id)
+            if record.state in TERMINAL:
+                raise JobConflict(f"job {job_id} is already {record.state}")
+            record.cancel_requested = True
+            if record.state == "queued":
+                record.state, record.finished = "cancelled", _now()
+                record.message = "cancelled before it started"
+                self._save(record)
+                self._fan_out(record, "state", record.view())
+            elif job_id in self._cancel:     # else the run is ending right now
+                self._cancel[job_id].set()
+            return record.view()
+
+    def folder(self, job_id: str) -> Path:
+        """The job's folder (UnknownJob if there is no such job)."""
+        with self._lock:
+            self._record(job_id)
+        return self.jobs_dir / job_id
+
+    def workers(self) -> list:
+        """The dispatcher's :class:`~macro_server.dispatch.WorkerInfo` list (empty without one)."""
+        if self.dispatcher is None:
+            return []
+        return sorted(list(self.dispatcher.workers.values()), key=lambda w: w.worker)
+
+    def workers_alive(self) -> int:
+        return len(self.dispatcher.alive()) if self.dispatcher is not None else 0
+
+    # ------------------------------------------------------------ event streams
+    def subscribe(self, job_id: str, loop: asyncio.AbstractEventLoop) -> Subscription:
+        """A stream of the job's events from now on, with its status as ``snapshot``
+        (taken atomically with the registration: no event falls between them)."""
+        q: asyncio.Queue = asyncio.Queue(maxsize=self.queue_size)
+        sub = _Subscriber(loop, q)
+        with self._lock:
+            record = self._record(job_id)
+            self._subscribers[job_id].append(sub)
+            return Subscription(job_id, record.view(), q, sub)
+
+    def unsubscribe(self, subscription: Subscription) -> None:
+        with self._lock:
+            subs = self._subscribers.get(subscription.job_id, [])
+            if subscription._sub in subs:
+                subs.remove(subscription._sub)
+            if not subs:
+                self._subscribers.pop(subscription.job_id, None)
+
+    def end_streams(self) -> None:
+        """End every open event stream (the service is stopping)."""
+        with self._lock:
+            for subs in self._subscribers.values():
+                for sub in subs:
+                    self._deliver(sub, ("shutdown", {}))
+
+    def _deliver(self, sub: _Subscriber, item) -> None:
+        try:
+            sub.loop.call_soon_threadsafe(_offer, sub.queue, item)
+        except RuntimeError:    # that event loop is closed: the client is gone
+            log.debug("event loop of a subscriber is closed")
+
+    def _fan_out(self, record: JobRecord, kind: str, data: dict) -> None:
+        """Hand an event to the job's subscribers (caller holds the lock)."""
+        for sub in self._subscribers.get(record.id, ()):
+            self._deliver(sub, (kind, data))
+
+    # ------------------------------------------------------------ the runner
+    def _record(self, job_id: str) -> JobRecord:
+        if not valid_job_id(job_id) or job_id not in self._records:
+            raise UnknownJob(f"no job {job_id!r}")
+        return self._records[job_id]
+
+    def _save(self, record: JobRecord) -> None:
+        write_json_atomic(self.jobs_dir / record.id / "record.json", record.to_json())
+
+    def _run_loop(self) -> None:
+        while True:
+            job_id = self._queue.get()
+            if job_id is None or self._stopping.is_set():
+                return
+            with self._lock:
+                record = self._records.get(job_id)
+                if record is None or record.state != "queued":
+                    continue        # cancelled while it waited
+            try:
+                self._run_one(record)
+            except Exception:   # a failure of the manager itself (disk full, ...): keep serving
+                log.exception("job %s: the manager failed around the run", job_id)
+                self._finish(record, "failed", "internal error of the job service; see its log")
+
+    def _run_one(self, record: JobRecord) -> None:
+        from macro_server.job import JobFailed, RemoteContext, run_job
+        from macro_server.mesh import MeshError
+
+        folder = self.jobs_dir / record.id
+        try:
+            job = parse_job(record.job, f"jobs/{record.id}/record.json")
+        except JobError as exc:
+            self._finish(record, "failed", str(exc))
+            return
+        resume = (folder / "checkpoint.h5").is_file()
+        cancel = threading.Event()
+        with self._lock:
+            if self._stopping.is_set() or record.state != "queued":
+                return      # stop() (it stays queued, on disk too) or DELETE came meanwhile
+            self._cancel[record.id] = cancel
+            record.state, record.started, record.finished = "running", _now(), None
+            record.runs += 1
+            record.message = "resuming from the checkpoint" if resume else "running"
+            self._save(record)
+            self._fan_out(record, "state", record.view())
+        log.info("job %s started%s", record.id, " (resume)" if resume else "")
+        self._publish(record, force=True)
+        remote = None
+        if job.material.type == "rve" and self.dispatcher is not None:
+            remote = RemoteContext(self.dispatcher, self.store)
+        try:
+            result = run_job(job, folder, workers=0, resume=resume, base=folder,
+                             on_progress=lambda p: self._on_progress(record, p),
+                             remote=remote, cancel=cancel)
+        except (JobFailed, MeshError) as exc:
+            state, message = "failed", str(exc)
+        except Exception as exc:     # a bug or an unexpected failure: the job fails, we go on
+            log.exception("job %s raised", record.id)
+            state, message = "failed", f"{type(exc).__name__}: {exc}"
+        else:
+            state = _RUN_STATUS.get(result["status"], "failed")
+            message = result["message"]
+        finally:
+            with self._lock:
+                self._cancel.pop(record.id, None)
+        if state == "cancelled" and self._stopping.is_set() and not record.cancel_requested:
+            state = "queued"
+            message = f"interrupted by the service's shutdown ({message}); resumes at the next start"
+        self._finish(record, state, message)
+
+    def _finish(self, record: JobRecord, state: str, message: str) -> None:
+        with self._lock:
+            record.state, record.message = state, message
+            record.finished = _now() if state in TERMINAL else None
+            self._save(record)
+            self._fan_out(record, "state", record.view())
+        log.info("job %s %s: %s", record.id, state, message)
+        self._publish(record, force=True)
+
+    def _on_progress(self, record: JobRecord, progress) -> None:
+        data = dataclasses.asdict(progress)
+        with self._lock:
+            phase_changed = data["phase"] != record.progress.get("phase")
+            record.progress = data
+        self._publish(record, force=phase_changed)
+
+    def _on_dispatch_status(self, text: str) -> None:
+        """The dispatcher is waiting for workers: shown as the running job's phase."""
+        with self._lock:
+            running = [r for r in self._records.values() if r.state == "running"]
+            for record in running:
+                record.progress = {**record.progress, "phase": text}
+        for record in running:
+            self._publish(record)
+
+    def _publish(self, record: JobRecord, force: bool = False) -> None:
+        """A progress event to the SSE subscribers and on zenoh (rate-limited)."""
+        now = time.monotonic()
+        with self._lock:
+            last = self._last_emit.get(record.id, -math.inf)
+            if not force and now - last < self.publish_interval_s:
+                return
+            self._last_emit[record.id] = now
+            view = record.view()
+            progress = json_safe(dict(record.progress))     # no NaN on the wire either
+            state = record.state
+        alive = self.workers_alive()
+        with self._lock:
+            self._fan_out(record, "progress", {**view, "workers_alive": alive})
+        if self.session is None or self.keys is None:
+            return
+        from micro_worker import wire
+        try:
+            self.session.put(self.keys.job_progress(record.id),
+                             wire.encode("progress", job=record.id, state=state, **progress,
+                                         workers_alive=alive))
+        except Exception as exc:     # a closed session must not fail the job
+            log.warning("job %s: progress not published on zenoh: %s", record.id, exc)
+
+    # ------------------------------------------------------------ misc
+    def snapshot(self) -> dict[str, Any]:
+        """Counts of jobs by state (for logs and /health)."""
+        with self._lock:
+            counts = collections.Counter(r.state for r in self._records.values())
+        return {s: counts.get(s, 0) for s in STATES}

@@ -1,0 +1,105 @@
+"""Response models of the REST job service (the request body is :class:`macro_server.schema.Job`)."""
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+JobState = Literal["queued", "running", "done", "failed", "cancelled"]
+
+
+class ProgressModel(BaseModel):
+    """The latest progress of a run (:class:`macro_server.job.Progress`).
+
+    ``residual`` is None before the first solver iteration; ``phase`` is "setup",
+    "packing", "solving", a dispatcher status such as "waiting for workers (3 s)", or the
+    run's final status."""
+
+    load: float = 0.0
+    step: int = 0
+    iteration: int = 0
+    residual: float | None = None
+    points_done: int = 0
+    points_total: int = 0
+    phase: str = "setup"
+
+
+class JobSubmitted(BaseModel):
+    """Answer to ``POST /jobs``."""
+
+    id: str = Field(description="the job id (letters, digits, '_', '-')")
+    state: JobState
+
+
+class JobStatus(BaseModel):
+    """A job's state and latest progress."""
+
+    id: str
+    name: str
+    state: JobState
+    material: str | None = Field(None, description='"rve" or "neo_hooke"')
+    submitted: str = Field(description="ISO 8601 UTC")
+    started: str | None = Field(None, description="start of its latest run")
+    finished: str | None = None
+    message: str = ""
+    cancel_requested: bool = False
+    progress: ProgressModel
+
+
+class JobList(BaseModel):
+    jobs: list[JobStatus] = Field(description="every job, in submission order")
+
+
+class ResultFile(BaseModel):
+    """A file of the job's output, downloadable at ``url``."""
+
+    path: str = Field(description="relative to the job folder")
+    bytes: int
+    url: str
+
+
+class JobResult(BaseModel):
+    """The run's ``result.json`` (as written by :func:`macro_server.job.run_job`) and links."""
+
+    id: str
+    state: JobState
+    result: dict[str, Any]
+    files: list[ResultFile]
+
+
+class WorkerModel(BaseModel):
+    """A micro worker seen by the dispatcher (liveliness), with its counters."""
+
+    worker: str
+    alive: bool
+    in_flight: int
+    served: int
+    busy_s: float
+    failures: int
+
+
+class WorkersReport(BaseModel):
+    alive: int = Field(description="workers alive now")
+    workers: list[WorkerModel]
+
+
+class Health(BaseModel):
+    status: Literal["ok", "degraded"]
+    runner: bool = Field(description="the runner thread is alive")
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationProblem(BaseModel):
+    """A rejected job: one item per wrong field, and the same as text."""
+
+    detail: list[ErrorItem]
+    message: str
+
+
+class Problem(BaseModel):
+    detail: str

@@ -1,0 +1,205 @@
+"""Path operations of the REST job service.
+
+=========================================  =================================================
+``POST /jobs``                             queue a job (the job file's schema as JSON)
+``GET /jobs``                              every job with its state
+``GET /jobs/{id}``                         state and latest progress
+``GET /jobs/{id}/events``                  server-sent events: progress, state; ends with the job
+``GET /jobs/{id}/result``                  the run's ``result.json`` and links to its files
+``GET /jobs/{id}/files/{path}``            one file of the job folder
+``DELETE /jobs/{id}``                      cancel (committed steps are kept)
+``GET /workers``                           the micro workers seen by the dispatcher
+``GET /health``                            liveness (no token needed)
+=========================================  =================================================
+
+Jobs submitted over REST must use a rectangle mesh: a Gmsh mesh names a file on the
+server's disk, which a client has no business choosing, so it is refused (422).  The job's
+``output.folder`` is ignored: the output is the job folder ``<store>/jobs/<id>/``.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+from collections.abc import AsyncIterable
+from pathlib import Path, PurePosixPath
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Response, status
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+
+from macro_server.schema import Job
+
+from .deps import JobId, ManagerDep, SettingsDep, require_token
+from .manager import TERMINAL, JobConflict, Subscription, job_size, json_safe
+from .models import (Health, JobList, JobResult, JobStatus, JobSubmitted, Problem,
+                     ValidationProblem, WorkerModel, WorkersReport)
+
+# routes needing the token (when one is set); /health and the docs are open
+router = APIRouter(dependencies=[Depends(require_token)],
+                   responses={401: {"model": Problem, "description": "missing or wrong token"}})
+open_router = APIRouter()
+
+
+def rejection(loc: list, msg: str, kind: str) -> JSONResponse:
+    """A 422 answer in the shape of the validation errors."""
+    where = ".".join(str(p) for p in loc) or "(top level)"
+    return JSONResponse(status_code=422, content={
+        "detail": [{"loc": loc, "msg": msg, "type": kind}], "message": f"{where}: {msg}"})
+
+
+@router.post("/jobs", status_code=status.HTTP_201_CREATED, response_model=JobSubmitted,
+             responses={422: {"model": ValidationProblem,
+                              "description": "a wrong field, a Gmsh mesh, or a job above "
+                                             "--max-job-size"},
+                        413: {"model": Problem, "description": "body above --max-body-bytes"}})
+def submit_job(job: Job, manager: ManagerDep, settings: SettingsDep, response: Response):
+    """Queue a job. The body is the TOML job file's content as JSON (``tomllib`` output).
+
+    The job runs in the folder ``<store>/jobs/<id>/`` (its ``output.folder`` is ignored);
+    jobs run one at a time, in submission order."""
+    if job.mesh.type != "rectangle":
+        return rejection(["mesh", "type"], "a Gmsh mesh is not accepted over REST (the file "
+                         "would be on the server); use a rectangle mesh or `fe2dem run`",
+                         "gmsh_refused")
+    size = job_size(job)
+    if size.total > settings.max_job_size:
+        return rejection(["mesh"], f"job size {size.total} (elements {size.elements} × Gauss "
+                         f"points per element {size.points_per_element} × particles per RVE "
+                         f"{size.particles}) exceeds the limit {settings.max_job_size} "
+                         f"(--max-job-size)", "job_too_large")
+    view = manager.submit(job)
+    response.headers["Location"] = f"/jobs/{view['id']}"
+    return {"id": view["id"], "state": view["state"]}
+
+
+@router.get("/jobs", response_model=JobList)
+def list_jobs(manager: ManagerDep):
+    """Every job (queued, running and finished), in submission order."""
+    return {"jobs": manager.list()}
+
+
+@router.get("/jobs/{job_id}", response_model=JobStatus, responses={404: {"model": Problem}})
+def get_job(job_id: JobId, manager: ManagerDep):
+    """A job's state and its latest progress."""
+    return manager.get(job_id)
+
+
+@router.delete("/jobs/{job_id}", response_model=JobStatus,
+               responses={404: {"model": Problem},
+                          409: {"model": Problem, "description": "the job has finished"}})
+def cancel_job(job_id: JobId, manager: ManagerDep):
+    """Cancel a job: a queued one never runs; a running one stops after its current solver
+    iteration with state "cancelled" (its converged steps, checkpoint and fields are kept).
+    The answer is the state right after the request (a running job shows
+    ``cancel_requested``)."""
+    try:
+        return manager.cancel(job_id)
+    except JobConflict as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+
+
+async def job_subscription(job_id: JobId, manager: ManagerDep) -> AsyncIterable[Subscription]:
+    """The job's event stream, released when the response ends (or the client leaves)."""
+    subscription = manager.subscribe(job_id, asyncio.get_running_loop())
+    try:
+        yield subscription
+    finally:
+        manager.unsubscribe(subscription)
+
+
+@router.get("/jobs/{job_id}/events", response_class=EventSourceResponse,
+            responses={404: {"model": Problem}})
+async def job_events(subscription: Annotated[Subscription, Depends(job_subscription)]
+                     ) -> AsyncIterable[ServerSentEvent]:
+    """Server-sent events of a job: first ``state`` (its status now), then ``progress``
+    events (at most 5 per second) and a ``state`` event at every change of state; the
+    stream ends after the ``state`` event of a finished job (done, failed, cancelled).
+    ``data`` is the job status as in ``GET /jobs/{id}`` (progress events add
+    ``workers_alive``)."""
+    snapshot = subscription.snapshot
+    yield ServerSentEvent(event="state", data=snapshot)
+    if snapshot["state"] in TERMINAL:
+        return
+    while True:
+        kind, data = await subscription.queue.get()
+        if kind == "shutdown":
+            yield ServerSentEvent(event="shutdown", data={"id": subscription.job_id,
+                                                          "message": "the service is stopping"})
+            return
+        yield ServerSentEvent(event=kind, data=data)
+        if kind == "state" and data["state"] in TERMINAL:
+            return
+
+
+def _result_files(folder: Path, job_id: str) -> list[dict]:
+    """The job's output files (the RVE store ``rve/`` and temporary files left out)."""
+    files = []
+    for root, dirs, names in os.walk(folder):
+        rel_root = Path(root).relative_to(folder)
+        if rel_root == Path("."):
+            dirs[:] = [d for d in dirs if d != "rve"]
+        dirs.sort()
+        for name in sorted(names):
+            if name.endswith(".tmp"):
+                continue
+            rel = (rel_root / name).as_posix()
+            files.append({"path": rel, "bytes": (Path(root) / name).stat().st_size,
+                          "url": f"/jobs/{job_id}/files/{rel}"})
+    return files
+
+
+@router.get("/jobs/{job_id}/result", response_model=JobResult,
+            responses={404: {"model": Problem, "description": "no such job, or it ended "
+                                                              "without a result"},
+                       409: {"model": Problem, "description": "the job has not finished"}})
+def job_result(job_id: JobId, manager: ManagerDep):
+    """The run's ``result.json`` (status, message, steps with reactions and displacements,
+    the Gauss-point fields of the last converged step) and links to the files of the job
+    folder (fields, XDMF, load–displacement CSV, checkpoint, figures)."""
+    view = manager.get(job_id)
+    if view["state"] not in TERMINAL:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"job {job_id} is {view['state']}: no result yet")
+    folder = manager.folder(job_id)
+    path = folder / "result.json"
+    if not path.is_file():
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"job {job_id} is {view['state']} without a result: {view['message']}")
+    result = json_safe(json.loads(path.read_text()))
+    return {"id": job_id, "state": view["state"], "result": result,
+            "files": _result_files(folder, job_id)}
+
+
+@router.get("/jobs/{job_id}/files/{path:path}", response_class=FileResponse,
+            responses={404: {"model": Problem}})
+def job_file(job_id: JobId, path: str, manager: ManagerDep):
+    """One file of the job folder (as linked by ``/result``). The path is relative to the
+    job folder and can never leave it (no ``..``, no absolute path, symbolic links
+    resolved)."""
+    folder = manager.folder(job_id).resolve()
+    missing = HTTPException(status.HTTP_404_NOT_FOUND, f"no file {path!r} in job {job_id}")
+    parts = PurePosixPath(path).parts
+    if not path or "\x00" in path or "\\" in path or path.startswith("/") or ".." in parts:
+        raise missing
+    target = (folder / path).resolve()
+    if not target.is_relative_to(folder) or target == folder or not target.is_file() \
+            or target.name.endswith(".tmp"):
+        raise missing
+    return FileResponse(target, filename=target.name)
+
+
+@router.get("/workers", response_model=WorkersReport)
+def workers(manager: ManagerDep):
+    """The micro workers the dispatcher knows (found by their liveliness tokens)."""
+    infos = [WorkerModel(worker=w.worker, alive=w.alive, in_flight=w.in_flight, served=w.served,
+                         busy_s=w.busy_s, failures=w.failures) for w in manager.workers()]
+    return {"alive": sum(w.alive for w in infos), "workers": infos}
+
+
+@open_router.get("/health", response_model=Health)
+def health(manager: ManagerDep):
+    """Liveness: the service answers and its runner thread is alive (no token needed)."""
+    alive = manager.runner_alive
+    return {"status": "ok" if alive else "degraded", "runner": alive}
