@@ -41,6 +41,10 @@ class DispatchError(RuntimeError):
     """A batch could not be computed (the message says why and by which worker)."""
 
 
+class DispatchCancelled(DispatchError):
+    """The call was cancelled (its ``cancel`` event was set) before every batch came back."""
+
+
 @dataclass
 class WorkerInfo:
     """What the server knows of one worker."""
@@ -165,9 +169,11 @@ class Dispatcher:
             return "error", {"error": text, "retry": True}
 
     # -- a call
-    def run(self, builders: list, on_done=None) -> list[dict]:
+    def run(self, builders: list, on_done=None, cancel=None) -> list[dict]:
         """Send every batch (``builders[i](request_id) -> payload bytes``); return the
-        ``solve_reply`` messages in the order of ``builders``.  ``on_done(i, reply)`` after each."""
+        ``solve_reply`` messages in the order of ``builders``.  ``on_done(i, reply)`` after each.
+        ``cancel`` (a threading.Event) ends the call with :class:`DispatchCancelled` within
+        half a second, also while it waits for workers (answers still in flight are dropped)."""
         tasks = [Task(i, b) for i, b in enumerate(builders)]
         pending = list(reversed(tasks))
         results: list = [None] * len(tasks)
@@ -175,6 +181,9 @@ class Dispatcher:
         in_flight = 0
         waiting_since = None
         while pending or in_flight:
+            if cancel is not None and cancel.is_set():
+                raise DispatchCancelled(f"cancelled with {len(pending)} batches unsent and "
+                                        f"{in_flight} in flight")
             with self._changed:
                 free = sorted((info for info in self.workers.values()
                                if info.usable and info.in_flight < self.settings.max_in_flight),

@@ -49,7 +49,7 @@ from micro_worker.state import StateFormatError, load_state, save_state
 from micro_worker.store import RVEStore, StoreError
 
 from .bc import Dirichlet, Pressure
-from .dispatch import DispatchError
+from .dispatch import DispatchCancelled, DispatchError
 from .elements import deformation_gradients, gauss_rule
 from .material import NeoHooke
 from .mesh import MeshError, read_gmsh, rectangle
@@ -310,17 +310,31 @@ def run_job(job: Job, out: Path | None = None, workers: int = 1, resume: bool = 
     material = build_material(job, n_el, per_el, 0 if remote is not None else workers,
                               on_packing=lambda k, total: tell(points_done=k))
     if remote is not None and isinstance(material, RVEMaterial):
-        material = _remote_material(material, out, remote, resume)
+        material = _remote_material(material, out, remote, resume, cancel)
     if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
         material.progress = lambda done, total: tell(points_done=done, points_total=total)
     try:
         return _run(job, out, mesh, material, resume, tell, stop_after, cancel)
+    except (DispatchError, StoreError) as exc:   # before the first step (set-up evaluations)
+        status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
+        return _early_result(out, job, status, f"{status} before a step was solved: {exc}")
     finally:
         if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
             material.close()
 
 
-def _remote_material(local: RVEMaterial, out: Path, remote: RemoteContext, resume: bool):
+def _early_result(out: Path, job: Job, status: str, message: str) -> dict:
+    """result.json of a run that ended before solving a step (committed steps of an earlier
+    run, if any, stay in the checkpoint; a resumed run rewrites this file)."""
+    result = {"status": status, "message": message, "job": job.name, "steps": [], "gauss": None}
+    tmp = out / "result.json.tmp"
+    tmp.write_text(json.dumps(result))
+    os.replace(tmp, out / "result.json")
+    return result
+
+
+def _remote_material(local: RVEMaterial, out: Path, remote: RemoteContext, resume: bool,
+                     cancel=None):
     """The remote twin of ``local``; a fresh run (re)creates the job's RVE store."""
     try:
         job_path = out.resolve().relative_to(Path(remote.root).resolve()).as_posix()
@@ -334,7 +348,8 @@ def _remote_material(local: RVEMaterial, out: Path, remote: RemoteContext, resum
         frames = local.frames if local.frames is not None else None
         store.create(local.params, frames, local.tangent, local.initial)
     return RemoteRVEMaterial(store, job_path, remote.dispatcher, local.n_points, local.params,
-                             batch_points=remote.batch_points, keep_steps=remote.keep_steps)
+                             batch_points=remote.batch_points, keep_steps=remote.keep_steps,
+                             cancel=cancel)
 
 
 class _Recording:
@@ -475,6 +490,8 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
             message = result.message
     except _Stop:
         status, message = "interrupted", f"stopped after {new_steps} new step(s) (stop_after)"
+    except DispatchCancelled:
+        status, message = "cancelled", f"cancelled after {new_steps} new step(s); resumable"
     except (DispatchError, StoreError) as exc:   # the workers or the store failed for good
         status, message = "failed", f"RVE evaluation failed: {exc}"
     except _Cancelled:

@@ -57,7 +57,7 @@ class RemoteRVEMaterial:
 
     def __init__(self, store: RVEStore, job: str, dispatcher: Dispatcher, n_points: int,
                  params: list, batch_points: int | None = None, keep_steps: int | None = None,
-                 progress=None):
+                 progress=None, cancel=None):
         self.store = store
         self.job = wire.job_name(job)
         self.dispatcher = dispatcher
@@ -66,6 +66,7 @@ class RemoteRVEMaterial:
         self.batch_points = batch_points
         self.keep_steps = keep_steps
         self.progress = progress        # progress(done, total) after each batch
+        self.cancel = cancel            # threading.Event: abandon a call (DispatchCancelled)
 
     # -- states
     def initial_states(self, n_gp: int) -> list:
@@ -127,7 +128,8 @@ class RemoteRVEMaterial:
             if self.progress is not None:
                 self.progress(done[0], n)
 
-        replies = self.dispatcher.run([builder(b) for b in batches], on_done=on_done)
+        replies = self.dispatcher.run([builder(b) for b in batches], on_done=on_done,
+                                      cancel=self.cancel)
         P = np.empty((n, 2, 2))
         sigma = np.empty((n, 2, 2))
         A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None

@@ -273,6 +273,26 @@ def test_no_worker_waits_then_fails_clearly(deployment):
     assert 1.0 <= time.monotonic() - t0 < 10 and seen and "waiting for workers" in seen[0]
 
 
+def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
+    """No worker alive: the job waits (up to wait_for_workers_s = 600 s) — cancel ends it
+    within a second as "cancelled" (before any step: nothing to resume), and runs once a
+    worker is there."""
+    import threading
+    disp = deployment.dispatcher(wait_for_workers_s=600.0)
+    cancel = threading.Event()
+    threading.Timer(1.0, cancel.set).start()
+    out = deployment.root / "waiting"
+    t0 = time.monotonic()
+    result = run_job(_job(steps=1), out, remote=RemoteContext(disp, deployment.root),
+                     cancel=cancel)
+    assert result["status"] == "cancelled" and time.monotonic() - t0 < 30
+    assert json.loads((out / "result.json").read_text())["status"] == "cancelled"
+    deployment.spawn("w0")
+    _wait_alive(disp, 1)
+    again = run_job(_job(steps=1), out, remote=RemoteContext(disp, deployment.root))
+    assert again["status"] == "done"
+
+
 def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     """The macro server in its own process (fe2dem run --connect), killed with SIGKILL after
     its second converged step, then resumed: the same numbers as an undisturbed run."""
