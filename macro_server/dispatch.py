@@ -29,6 +29,7 @@ import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import numpy as np
 import zenoh
 
 from micro_worker import wire
@@ -139,8 +140,9 @@ class Dispatcher:
         return self.alive()
 
     def close(self):
+        """Stop discovery; queries still out (a hung worker) end with the session."""
         self._liveliness.undeclare()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
     # -- one query
     def _query(self, worker: str, payload: bytes):
@@ -197,7 +199,9 @@ class Dispatcher:
                         info.in_flight += 1
                         in_flight += 1
                         self._pool.submit(self._send, info, task, request, done)
-            if pending and not in_flight and not any(i.usable for i in self.workers.values()):
+            with self._lock:
+                none_usable = not any(i.usable for i in self.workers.values())
+            if pending and not in_flight and none_usable:
                 waiting_since = waiting_since or time.monotonic()
                 waited = time.monotonic() - waiting_since
                 if waited > self.settings.wait_for_workers_s:
@@ -214,8 +218,7 @@ class Dispatcher:
             except queue.Empty:
                 continue
             in_flight -= 1
-            with self._changed:
-                info.in_flight -= 1
+            with self._changed:   # (info.in_flight was given back by _send)
                 if outcome == "ok":
                     info.served += 1
                     info.busy_s += elapsed
@@ -245,9 +248,32 @@ class Dispatcher:
     def _send(self, info: WorkerInfo, task: Task, request: str, done: queue.Queue):
         t0 = time.perf_counter()
         try:
-            outcome, message = self._query(info.worker, task.build(request))
-            if outcome == "ok" and message.get("request") != request:
-                outcome, message = "error", {"error": "reply to another request", "retry": True}
+            payload = task.build(request)
+            outcome, message = self._query(info.worker, payload)
+            if outcome == "ok":
+                problem = _reply_problem(payload, request, message)
+                if problem:
+                    outcome, message = "error", {"error": f"bad reply: {problem}", "retry": True}
         except Exception as exc:  # never lose a task: report it as lost
             outcome, message = "lost", f"{type(exc).__name__}: {exc}"
+        finally:
+            # the slot is given back here, not in run(): a call that ended early (cancel,
+            # error) must not leave the worker looking busy for the next call
+            with self._changed:
+                info.in_flight -= 1
+                self._changed.notify_all()
         done.put((task, outcome, message, info, time.perf_counter() - t0))
+
+
+def _reply_problem(payload: bytes, request: str, reply: dict) -> str:
+    """What is wrong with a solve_reply for this request ("" if nothing)."""
+    if reply.get("kind") != "solve_reply":
+        return f"a {reply.get('kind')!r} message"
+    if reply.get("request") != request:
+        return "reply to another request"
+    sent = wire.decode(payload)
+    if not np.array_equal(reply["points"], sent["points"]):
+        return "points differ from the request's"
+    if sent["tangent"] and reply.get("A") is None:
+        return "no tangent although one was asked for"
+    return ""

@@ -67,6 +67,7 @@ class RemoteRVEMaterial:
         self.keep_steps = keep_steps
         self.progress = progress        # progress(done, total) after each batch
         self.cancel = cancel            # threading.Event: abandon a call (DispatchCancelled)
+        self._last_trials: set = set()  # trial files of the last call (the solver may commit them)
 
     # -- states
     def initial_states(self, n_gp: int) -> list:
@@ -130,6 +131,10 @@ class RemoteRVEMaterial:
 
         replies = self.dispatcher.run([builder(b) for b in batches], on_done=on_done,
                                       cancel=self.cancel)
+        # the solver commits the trial states of its last call only: older trial files
+        # (earlier iterations, re-sent batches, failed attempts) can go
+        self._last_trials = {r["trial"] for r in replies}
+        self.store.clear_trials(keep=self._last_trials)
         P = np.empty((n, 2, 2))
         sigma = np.empty((n, 2, 2))
         A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None

@@ -25,6 +25,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import shutil
 import uuid
 from pathlib import Path
@@ -39,6 +40,7 @@ from .state import (RVEState, StateFormatError, load_state, load_states, save_st
                     save_states)
 
 STORE_FORMAT = 1
+_TRIAL_NAME = re.compile(r"^trial/[0-9a-f]{8,64}-[A-Za-z0-9_-]{1,64}\.h5$")
 _VERIFIED: dict = {}   # (path, inode, mtime, size, sha256) of files whose checksum matched
 
 
@@ -315,9 +317,14 @@ class RVEStore:
         folder.mkdir(parents=True)
         points = {}
         for gp, (name, sha) in trial.items():
+            if not _TRIAL_NAME.match(name):   # only workers' trial files can be promoted
+                raise StoreError(f"commit: {name!r} is not a trial file name "
+                                 "(trial/<request>-<worker>.h5)")
             source = self._inside(name)
             target = folder / source.name
             if not target.exists():
+                if sha256_of(source) != sha:   # a torn or forged file never becomes committed
+                    raise StoreError(f"commit: {source} does not match its checksum")
                 with open(source, "rb") as f:   # the worker did not sync it: do it now
                     os.fsync(f.fileno())
                 try:
@@ -327,28 +334,33 @@ class RVEStore:
             points[str(gp)] = [source.name, sha]
         _write_json(folder / "manifest.json", {"step": step, "points": points})
         _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": steps + [step]})
-        for f in self.trial_folder.glob("*.h5"):   # every trial of the step is now obsolete
-            f.unlink(missing_ok=True)
+        self.clear_trials()
         if keep is not None:
             self.prune(max(2, keep))
 
+    def clear_trials(self, keep: set | None = None) -> None:
+        """Delete the trial files (and workers' leftover temporaries) except ``keep`` names."""
+        for f in self.trial_folder.glob("*"):
+            if keep is None or f"trial/{f.name}" not in keep:
+                f.unlink(missing_ok=True)
+
     def prune(self, keep: int) -> None:
         steps = self.committed_steps()
-        for k in steps[:-keep]:
-            if k != 0:  # the initial states are kept: a job can always restart
-                shutil.rmtree(self.step_folder(k), ignore_errors=True)
         kept = [k for k in steps if k == 0 or k in steps[-keep:]]
+        # the record first: a crash in between leaves folders nobody lists, never the reverse
         _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": kept})
+        for k in steps:
+            if k not in kept:
+                shutil.rmtree(self.step_folder(k), ignore_errors=True)
 
     def discard_after(self, step: int) -> None:
         """Forget every step after ``step`` (a resume from an older checkpoint) and the trials."""
         steps = self.committed_steps()
         if step not in steps:
             raise StoreError(f"{self.folder}: cannot resume from step {step}; committed: {steps}")
+        _write_json(self.steps_file, {"format": STORE_FORMAT,
+                                      "committed": [k for k in steps if k <= step]})
         for folder in (self.folder / "committed").glob("step_*"):
             if int(folder.name.split("_")[1]) > step:
                 shutil.rmtree(folder, ignore_errors=True)
-        _write_json(self.steps_file, {"format": STORE_FORMAT,
-                                      "committed": [k for k in steps if k <= step]})
-        for f in self.trial_folder.glob("*"):
-            f.unlink(missing_ok=True)
+        self.clear_trials()

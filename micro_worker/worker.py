@@ -22,6 +22,7 @@ re-sends them at once, then withdraws the token and closes the session.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import queue
@@ -42,14 +43,10 @@ from .transport import ZenohSettings, open_session
 log = logging.getLogger("fe2dem.worker")
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return os.getppid() == pid or os.getppid() != 1
+def _alive(parent: int) -> bool:
+    """The worker's parent is still ``parent`` (an orphan is re-parented to init or a
+    subreaper, so its parent id changes even if the old id is reused)."""
+    return os.getppid() == parent
 
 
 def default_worker_id() -> str:
@@ -168,13 +165,27 @@ class Worker:
         except (wire.WireError, StoreError, ValueError, OSError) as exc:
             log.warning("worker %s: request %s rejected: %s", self.worker_id, request, exc)
             return False, self.error(request, exc)
+        except Exception as exc:   # a bug or MemoryError: answer, and keep serving
+            log.exception("worker %s: request %s failed", self.worker_id, request)
+            return False, self.error(request, RuntimeError(f"{type(exc).__name__}: {exc}"),
+                                     retry=False)
 
     def error(self, request, exc, retry: bool | None = None) -> bytes:
-        """An ``error`` message; ``retry``: another worker may succeed (default: only for
-        operating-system errors — a bad request or a corrupt store file fails anywhere)."""
+        """An ``error`` message; ``retry``: another worker may succeed.  Default: a store
+        file not there (yet: a shared filesystem may show it later to another worker) or a
+        transient operating-system error is retried; a bad request, a checksum or format
+        error, a missing set-up file, a full disk or a permission error fails anywhere."""
         kind = "store" if isinstance(exc, (StoreError, OSError)) else "request"
         if retry is None:
-            retry = isinstance(exc, OSError)
+            text = str(exc)
+            if isinstance(exc, StoreError):
+                retry = ("is not committed" in text or text.endswith(": missing")) \
+                    and "setup.h5" not in text
+            elif isinstance(exc, OSError):
+                retry = exc.errno not in (errno.ENOSPC, errno.EACCES, errno.EPERM, errno.ENOENT,
+                                          errno.EROFS, errno.EDQUOT)
+            else:
+                retry = False
         return wire.encode("error", request=request, worker=self.worker_id,
                            error=f"{kind}: {exc}", field=getattr(exc, "field", None),
                            retry=bool(retry))
@@ -210,10 +221,13 @@ def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | N
                     continue
                 with query:
                     ok, reply = worker.handle(query.payload)
-                    if ok:
-                        query.reply(query.key_expr, reply)
-                    else:
-                        query.reply_err(reply)
+                    try:
+                        if ok:
+                            query.reply(query.key_expr, reply)
+                        else:
+                            query.reply_err(reply)
+                    except Exception:   # the querier is gone (timed out): it re-sends
+                        log.exception("worker %s: could not reply", worker.worker_id)
         finally:
             token.undeclare()
             queryable.undeclare()

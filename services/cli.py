@@ -571,6 +571,7 @@ def _sigterm_as_interrupt():
     import signal
 
     def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # a second one must not cut the teardown
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, handler)

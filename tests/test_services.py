@@ -168,13 +168,16 @@ def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(tmp_path, 
     again = wire.decode(raw)
     assert ok and again["cache_hits"] == 2
     np.testing.assert_array_equal(again["P"], reply["P"])
-    for bad, words in ((b"\x00garbage", "payload"), (request(job="../outside"), "job"),
-                       (request(step=4), "step 4 is not committed"),
-                       (request(points=np.array([5], np.int64), F=F[:1]), "outside the job"),
-                       (wire.encode("progress", job="x"), "kind")):
+    # a step not (yet) visible may appear to another worker on a shared filesystem: retried
+    for bad, words, retry in ((b"\x00garbage", "payload", False),
+                              (request(job="../outside"), "job", False),
+                              (request(step=4), "step 4 is not committed", True),
+                              (request(points=np.array([5], np.int64), F=F[:1]), "outside the job", False),
+                              (wire.encode("progress", job="x"), "kind", False)):
         ok, raw = worker.handle(bad)
         err = wire.decode(raw)
-        assert not ok and err["kind"] == "error" and words in err["error"] and not err["retry"]
+        assert not ok and err["kind"] == "error" and words in err["error"]
+        assert err["retry"] is retry
     # a corrupt committed file: reported with its name (a fresh worker, no cache)
     name, _ = store.manifest(0)[0]
     path = store.step_folder(0) / name
@@ -273,6 +276,29 @@ def test_no_worker_waits_then_fails_clearly(deployment):
     assert 1.0 <= time.monotonic() - t0 < 10 and seen and "waiting for workers" in seen[0]
 
 
+def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deployment,
+                                                                           reference):
+    """Cancel while batches are in flight; the same dispatcher then runs another job to the
+    in-process result (no worker left looking busy)."""
+    import threading
+    deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    cancel = threading.Event()
+
+    def on_progress(p):
+        if p.step >= 1 and p.points_done >= 1:
+            cancel.set()
+
+    first = run_job(_job(), deployment.root / "first",
+                    remote=RemoteContext(disp, deployment.root, batch_points=1),
+                    on_progress=on_progress, cancel=cancel)
+    assert first["status"] == "cancelled"
+    second = run_job(_job(), deployment.root / "second", remote=RemoteContext(disp, deployment.root))
+    assert second["status"] == "done" and _numbers(second) == _numbers(reference)
+    assert all(info.in_flight == 0 for info in disp.workers.values())
+
+
 def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
     """No worker alive: the job waits (up to wait_for_workers_s = 600 s) — cancel ends it
     within a second as "cancelled" (before any step: nothing to resume), and runs once a
@@ -280,12 +306,18 @@ def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
     import threading
     disp = deployment.dispatcher(wait_for_workers_s=600.0)
     cancel = threading.Event()
-    threading.Timer(1.0, cancel.set).start()
+    waits = []
+
+    def status(text):   # cancel once the dispatcher is seen waiting
+        waits.append(text)
+        cancel.set()
+
+    disp.status = status
     out = deployment.root / "waiting"
     t0 = time.monotonic()
     result = run_job(_job(steps=1), out, remote=RemoteContext(disp, deployment.root),
                      cancel=cancel)
-    assert result["status"] == "cancelled" and time.monotonic() - t0 < 30
+    assert result["status"] == "cancelled" and time.monotonic() - t0 < 30 and waits
     assert json.loads((out / "result.json").read_text())["status"] == "cancelled"
     deployment.spawn("w0")
     _wait_alive(disp, 1)

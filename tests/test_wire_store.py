@@ -117,6 +117,14 @@ def test_store_commit_cycle(tmp_path, packing64, frictional, relaxed_pair):
     assert not list(store.trial_folder.glob("*.h5"))   # obsolete trials removed
     with pytest.raises(StoreError, match="does not follow"):
         store.commit(3, {0: f1, 1: f1, 2: f2})
+    # only trial files can be promoted, and only when they match their checksum
+    name, sha = store.manifest(1)[0]
+    with pytest.raises(StoreError, match="not a trial file name"):
+        store.commit(2, {0: (f"committed/step_000001/{name}", sha), 1: f1, 2: f2})
+    forged = store.write_trial(uuid.uuid4().hex, "w3", [0, 1, 2], [a, b, b])
+    with pytest.raises(StoreError, match="does not match its checksum"):
+        store.commit(2, {0: (forged[0], "0" * 64), 1: forged, 2: forged})
+    assert store.committed_steps() == [0, 1]
 
 
 def test_store_detects_corruption_and_never_leaves_a_torn_step(tmp_path, packing64, frictional,

@@ -445,7 +445,10 @@ class JobManager:
                 self._run_one(record)
             except Exception:   # a failure of the manager itself (disk full, ...): keep serving
                 log.exception("job %s: the manager failed around the run", job_id)
-                self._finish(record, "failed", "internal error of the job service; see its log")
+                try:
+                    self._finish(record, "failed", "internal error of the job service; see its log")
+                except Exception:   # even the record cannot be written: keep the thread alive
+                    log.exception("job %s: could not record the failure", job_id)
 
     def _run_one(self, record: JobRecord) -> None:
         from macro_server.job import JobFailed, RemoteContext, run_job
