@@ -43,16 +43,20 @@ from services.cluster import LocalDeployment  # noqa: E402
 
 
 def _store(root: Path, n_particles: int, tasks: int) -> tuple[RVEStore, list]:
+    """The job "bench" and an identical job "warm" (for warming workers up without filling
+    their state caches with the measured job's states)."""
     state, _ = C.packing(n_particles)
     params = C.params()
     start = relax(state, C.shear_F(1), params)
     assert start.converged, start.flags
-    store = RVEStore(root / "bench" / "rve")
-    store.create([params] * tasks, None, TangentSettings(), [start.state] * tasks)
+    other = relax(state, C.shear_F(3), params)   # different content: the cache is by checksum
+    for job, initial in (("warm", other.state), ("bench", start.state)):
+        store = RVEStore(root / job / "rve")
+        store.create([params] * tasks, None, TangentSettings(), [initial] * tasks)
     return store, [params] * tasks
 
 
-def _call(deployment, points: int, batch: int, F) -> tuple[float, list, float]:
+def _call(deployment, points: int, batch: int, F, job: str = "bench") -> tuple[float, list, float]:
     """One dispatcher call over ``points`` RVEs in batches of ``batch``; (wall, replies,
     mean server round trip per batch)."""
     disp = deployment.dispatcher
@@ -61,7 +65,7 @@ def _call(deployment, points: int, batch: int, F) -> tuple[float, list, float]:
         gps = np.arange(a, min(a + batch, points), dtype=np.int64)
 
         def build(request, gps=gps):
-            return wire.encode("solve", job="bench", request=request, step=0, points=gps,
+            return wire.encode("solve", job=job, request=request, step=0, points=gps,
                                F=np.broadcast_to(F, (gps.size, 2, 2)).copy(), tangent=False)
         builders.append(build)
     before = {w: i.busy_s for w, i in disp.workers.items()}
@@ -78,6 +82,7 @@ def _measure(root: Path, workers: int, points: int, batch: int, F, repeats: int)
     caches, as the iterations after the first of a macro step do."""
     settings = DispatchSettings(timeout_s=600, max_in_flight=2)
     with LocalDeployment(workers, root, dispatch_settings=settings) as deployment:
+        _call(deployment, points, batch, F, job="warm")   # imports, kernels from numba's cache
         rows = []
         for _ in range(repeats + 1):
             wall, replies, round_trip = _call(deployment, points, batch, F)
@@ -89,7 +94,8 @@ def _measure(root: Path, workers: int, points: int, batch: int, F, repeats: int)
             rows.append({"wall_s": wall, "throughput": points / wall, **per,
                          "round_trip_per_point_s": round_trip * len(n) / points,
                          "cache_misses": sum(r["cache_misses"] for r in replies)})
-        cold, warm = rows[1], rows[2:]   # rows[0]: warm-up (worker imports, kernel cache)
+        cold, warm = rows[0], rows[1:]   # cold: every state read from HDF5 (cache misses)
+        assert cold["cache_misses"] == points   # (later calls: hits, unless another worker gets the point)
         best = max(warm, key=lambda r: r["throughput"])
         for row in (cold, best):
             # end to end: wall time per RVE of the whole call against the relaxation alone

@@ -303,22 +303,27 @@ def load_states(group, indices=None) -> list[RVEState]:
     try:
         count = int(group.attrs["count"])
         offsets = {k: np.array(group[f"{k}_offsets"]) for k in ("particle", "contact")}
-        arrays = {name: np.array(group[name]) for name in (*_ARRAY_FIELDS, "H", "F")}
+        datasets = {name: group[name] for name in (*_ARRAY_FIELDS, "H", "F")}
     except KeyError as exc:
         raise StateFormatError(f"group {group.name!r}: {exc}") from None
     for kind, off in offsets.items():
         if off.shape != (count + 1,) or off[0] != 0 or np.any(np.diff(off) < 0):
             raise StateFormatError(f"group {group.name!r}: malformed {kind}_offsets")
     for name, (dtype, _, per) in _ARRAY_FIELDS.items():
-        if arrays[name].dtype != dtype or arrays[name].shape[0] != offsets[per][-1]:
+        if datasets[name].dtype != dtype or datasets[name].shape[0] != offsets[per][-1]:
             raise StateFormatError(f"group {group.name!r}: dataset {name!r} does not match "
-                                   f"the offsets or has dtype {arrays[name].dtype}")
-    if arrays["H"].shape != (count, 2, 2) or arrays["F"].shape != (count, 2, 2):
+                                   f"the offsets or has dtype {datasets[name].dtype}")
+    if datasets["H"].shape != (count, 2, 2) or datasets["F"].shape != (count, 2, 2):
         raise StateFormatError(f"group {group.name!r}: H and F must be ({count}, 2, 2)")
-    out = []
-    for i in (range(count) if indices is None else indices):
+    indices = list(range(count) if indices is None else indices)
+    for i in indices:
         if not 0 <= i < count:
             raise StateFormatError(f"group {group.name!r}: state {i} of {count} requested")
+    # a few states out of many: read only their rows; otherwise everything at once
+    whole = len(indices) * 4 >= count
+    arrays = {name: d[()] for name, d in datasets.items()} if whole else datasets
+    out = []
+    for i in indices:
         values = {}
         for name, (_, _, per) in _ARRAY_FIELDS.items():
             a, b = offsets[per][i], offsets[per][i + 1]
