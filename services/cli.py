@@ -139,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--store", type=Path, default=None,
                      help="the workers' store root (with --connect)")
     run.add_argument("--namespace", default="fe2dem", help="key namespace (with --connect)")
+    run.add_argument("--keep-steps", type=_count("--keep-steps", 2), default=None,
+                     help="committed RVE steps the store keeps (default: all; step 0 always)")
     run.add_argument("--resume", action="store_true",
                      help="continue from the last converged step in the output folder")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -637,16 +639,17 @@ def _run_with_services(args, job, out, on_progress, run_job):
             dispatcher = Dispatcher(session, keys)
             try:
                 return _run_published(run_job, job, out, session, keys, dispatcher, args.store,
-                                      common)
+                                      common, args.keep_steps)
             finally:
                 dispatcher.close()
     from .cluster import LocalDeployment
     out.mkdir(parents=True, exist_ok=True)
     with LocalDeployment(args.workers, out.resolve().parent) as d:
-        return _run_published(run_job, job, out, d.session, d.keys, d.dispatcher, d.root, common)
+        return _run_published(run_job, job, out, d.session, d.keys, d.dispatcher, d.root, common,
+                              args.keep_steps)
 
 
-def _run_published(run_job, job, out, session, keys, dispatcher, root, common):
+def _run_published(run_job, job, out, session, keys, dispatcher, root, common, keep_steps=None):
     """run_job on remote workers, its progress also published on zenoh."""
     from macro_server.job import JobFailed, RemoteContext
     from macro_server.progress import ProgressPublisher
@@ -665,7 +668,7 @@ def _run_published(run_job, job, out, session, keys, dispatcher, root, common):
         show(p)
 
     try:
-        return run_job(job, out, remote=RemoteContext(dispatcher, root),
+        return run_job(job, out, remote=RemoteContext(dispatcher, root, keep_steps=keep_steps),
                        **{**common, "on_progress": on_progress})
     finally:
         publisher.close()

@@ -242,6 +242,31 @@ def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
     assert disp.workers["late"].served >= 1
 
 
+def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, reference):
+    """SIGSTOP one of two workers in the middle of a step: its queries time out (timeout_s = 3)
+    or end when its link lease expires; the batches are re-sent, the result is unchanged."""
+    victim = deployment.spawn("w0")
+    deployment.spawn("w1")
+    disp = deployment.dispatcher(timeout_s=3.0, quarantine_s=60.0)
+    _wait_alive(disp, 2)
+    stopped = {}
+
+    def on_progress(p):
+        if p.step >= 1 and p.points_done >= 2 and not stopped:
+            victim.send_signal(signal.SIGSTOP)
+            stopped["at"] = p.step
+
+    try:
+        result = run_job(_job(), deployment.root / "hung",
+                         remote=RemoteContext(disp, deployment.root, batch_points=1),
+                         on_progress=on_progress)
+    finally:
+        victim.send_signal(signal.SIGCONT)
+    assert stopped and result["status"] == "done"
+    assert _numbers(result) == _numbers(reference)
+    assert disp.workers["w0"].failures >= 1
+
+
 def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(deployment,
                                                                              reference):
     proc = deployment.spawn("w0")
