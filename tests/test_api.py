@@ -274,6 +274,8 @@ def test_rest_flow_rve_job_on_a_worker_equals_the_in_process_run(router, tmp_pat
         mine = [m for m in published if m["job"] == job_id]
         assert mine and {m["state"] for m in mine} >= {"running", "done"}
         assert mine[-1]["state"] == "done" and any(m["workers_alive"] == 1 for m in mine)
+        etas = [m["eta_s"] for m in mine if m.get("phase") == "solving" and m.get("load", 0) > 0]
+        assert etas and all(e is not None and e >= 0 for e in etas)   # ETA once λ moves
     finally:
         sub.undeclare()
         _stop(worker)

@@ -247,6 +247,7 @@ class JobManager:
         self.session = session
         self.keys = keys
         self.publish_interval_s = publish_interval_s
+        self._solve_start: dict[str, tuple[float, float]] = {}   # job id → (time, λ)
         self.stop_timeout_s = stop_timeout_s
         self.queue_size = queue_size
         self._lock = threading.Lock()
@@ -506,8 +507,13 @@ class JobManager:
         self._publish(record, force=True)
 
     def _on_progress(self, record: JobRecord, progress) -> None:
+        from macro_server.progress import eta_seconds
         data = dataclasses.asdict(progress)
+        now = time.monotonic()
         with self._lock:
+            if data["phase"] == "solving":   # ETA from λ's rate since solving (re)started
+                t0, lam0 = self._solve_start.setdefault(record.id, (now, data["load"]))
+                data["eta_s"] = eta_seconds(data["load"], now - t0, lam0)
             phase_changed = data["phase"] != record.progress.get("phase")
             record.progress = data
         self._publish(record, force=phase_changed)
