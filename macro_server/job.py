@@ -159,7 +159,7 @@ def with_fallback(primary, fallback):
 
     def solver(problem, start, lam, on_iteration=None):
         first = primary(problem, start, lam, on_iteration=on_iteration)
-        if first.converged or first.message.startswith("material status nonzero"):
+        if first.converged or first.material_failed:
             return first
         second = fallback(problem, start, lam, on_iteration=on_iteration)
         return replace(second, iterations=first.iterations + second.iterations,

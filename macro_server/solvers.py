@@ -135,6 +135,9 @@ class StepResult:
         ``"converged"`` or the reason of the failure.
     criteria : str
         The convergence criteria that were applied.
+    material_failed : bool
+        The step failed because the material reported a nonzero status (a cut-back may
+        help; another solver from the same state would meet the same point).
     """
 
     converged: bool
@@ -147,6 +150,7 @@ class StepResult:
     residual: np.ndarray
     message: str
     criteria: str
+    material_failed: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -243,7 +247,8 @@ def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
 
     def finish(converged: bool, message: str, ev: Evaluation, iterations: int) -> StepResult:
         return StepResult(converged, iterations, len(history), tuple(history), increment_norm,
-                          u.copy(), ev.response.trial_states, ev.residual, message, criteria)
+                          u.copy(), ev.response.trial_states, ev.residual, message, criteria,
+                          not ev.response.ok)
 
     for iteration in range(max_iter + 1):
         ev = evaluate(problem, u, lam, start.material_states, need_tangent=reference is None)
@@ -363,7 +368,8 @@ def dynamic_relaxation(problem: Problem, start: EquilibriumState, lam: float,
 
     def finish(converged: bool, message: str, ev: Evaluation) -> StepResult:
         return StepResult(converged, iteration, len(history), tuple(history), increment_norm,
-                          u.copy(), ev.response.trial_states, ev.residual, message, criteria)
+                          u.copy(), ev.response.trial_states, ev.residual, message, criteria,
+                          not ev.response.ok)
 
     def failed_material(ev: Evaluation) -> StepResult:
         history.append(math.nan)

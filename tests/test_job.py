@@ -101,6 +101,12 @@ def test_a_failing_rve_triggers_the_cut_back(tmp_path):
     job = job.model_copy(update={"solver": job.solver.model_copy(update={"min_step": 1.0})})
     failed = run_job(job, tmp_path / "floor")
     assert failed["status"] == "failed" and "material status nonzero" in failed["message"]
+    # a material failure is the cut-back's business: the solver fallback is not tried on it
+    job = job.model_copy(update={"solver": job.solver.model_copy(
+        update={"fallback": "dynamic_relaxation"})})
+    again = run_job(job, tmp_path / "floor_fallback")
+    assert again["status"] == "failed" and "material status nonzero" in again["message"]
+    assert "by the fallback" not in again["message"] and "after:" not in again["message"]
 
 
 @pytest.mark.parametrize("material", ["neo_hooke", "rve"])
