@@ -459,3 +459,35 @@ def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left, f"workers {left} outlived fe2dem run"
+
+
+def test_fe2dem_router_process_serves_a_job_and_stops_on_sigterm(tmp_path, reference):
+    """The router as its own process (fe2dem router), a worker and this server as clients."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys(f"r{uuid.uuid4().hex[:10]}")
+    root = tmp_path / "store"
+    root.mkdir()
+    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint,
+                               "--log-level", "WARNING"], stdout=subprocess.PIPE, text=True)
+    worker = None
+    try:
+        assert "router listening" in router.stdout.readline()
+        worker = subprocess.Popen([sys.executable, "-m", "services.cli", "worker", "--connect",
+                                   endpoint, "--store", str(root), "--namespace", keys.ns,
+                                   "--id", "w0", "--log-level", "WARNING"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with open_session(ZenohSettings(mode="client", connect=(endpoint,))) as session:
+            disp = Dispatcher(session, keys)
+            try:
+                _wait_alive(disp, 1)
+                result = run_job(_job(), root / "j", remote=RemoteContext(disp, root))
+            finally:
+                disp.close()
+        assert result["status"] == "done" and _numbers(result) == _numbers(reference)
+    finally:
+        for proc in (worker, router):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        assert router.wait(timeout=20) == 0
+        if worker is not None:
+            assert worker.wait(timeout=20) == 0
