@@ -57,10 +57,20 @@ def sha256_of(path: Path) -> str:
     return h.hexdigest()
 
 
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename or link in ``folder`` durable (the entry, not only the file's data)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _fsync_replace(tmp: Path, path: Path) -> None:
     with open(tmp, "rb") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    _fsync_dir(path.parent)
 
 
 def _write_json(path: Path, data) -> None:
@@ -332,6 +342,7 @@ class RVEStore:
                 except OSError:  # a filesystem without hard links
                     shutil.copy2(source, target)
             points[str(gp)] = [source.name, sha]
+        _fsync_dir(folder)   # the links, before the manifest that names them
         _write_json(folder / "manifest.json", {"step": step, "points": points})
         _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": steps + [step]})
         self.clear_trials()
