@@ -491,3 +491,64 @@ def test_fe2dem_router_process_serves_a_job_and_stops_on_sigterm(tmp_path, refer
         assert router.wait(timeout=20) == 0
         if worker is not None:
             assert worker.wait(timeout=20) == 0
+
+
+class _FakeSession:
+    """Just enough of a zenoh session for the dispatcher: two workers that answer every
+    query after their own delay (the scheduling policy, without the transport)."""
+
+    class _Sample:
+        def __init__(self, key):
+            import zenoh
+            self.key_expr, self.kind = key, zenoh.SampleKind.PUT
+
+    class _Reply:
+        def __init__(self, payload):
+            self.ok = type("Ok", (), {"payload": payload})()
+            self.err = None
+
+    def __init__(self, keys, delays):
+        self.keys, self.delays = keys, delays
+
+    def liveliness(self):
+        session = self
+
+        class _Liveliness:
+            def declare_subscriber(self, key, callback, history=True):
+                for worker in session.delays:
+                    callback(_FakeSession._Sample(session.keys.worker_alive(worker)))
+                return type("Sub", (), {"undeclare": lambda self: None})()
+        return _Liveliness()
+
+    def get(self, key, payload=None, timeout=None):
+        worker = key.split("/")[-2]
+        time.sleep(self.delays[worker])
+        msg = wire.decode(payload)
+        k = len(msg["points"])
+        zeros = np.zeros((k, 2, 2))
+        reply = wire.encode("solve_reply", request=msg["request"], worker=worker,
+                            points=msg["points"], P=zeros, sigma=zeros, A=None,
+                            status=np.zeros(k, np.int64), iterations=np.zeros(k, np.int64),
+                            contacts=np.zeros(k, np.int64), n_particles=np.zeros(k, np.int64),
+                            fallbacks=np.zeros(k, bool), trial="trial/x.h5", trial_sha256="0",
+                            timing={})
+        return [self._Reply(reply)]
+
+
+def test_faster_workers_get_more_batches():
+    """Worker "fast" answers in 10 ms, "slow" in 40 ms; 60 batches: the pull scheduling gives
+    the fast one about four times as many (measured 47 : 13; with equal delays 30 : 30), and
+    every batch comes back once, in order."""
+    keys = Keys("fake")
+    disp = Dispatcher(_FakeSession(keys, {"fast": 0.01, "slow": 0.04}), keys,
+                      DispatchSettings(max_in_flight=1))
+    try:
+        builders = [(lambda request, g=g: wire.encode(
+            "solve", job="j", request=request, step=0, points=np.array([g], np.int64),
+            F=np.eye(2)[None], tangent=False)) for g in range(60)]
+        replies = disp.run(builders)
+    finally:
+        disp.close()
+    assert [int(r["points"][0]) for r in replies] == list(range(60))
+    fast, slow = disp.workers["fast"].served, disp.workers["slow"].served
+    assert fast + slow == 60 and fast >= 2.5 * slow, (fast, slow)
