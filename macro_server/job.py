@@ -327,10 +327,15 @@ def _early_result(out: Path, job: Job, status: str, message: str) -> dict:
     """result.json of a run that ended before solving a step (committed steps of an earlier
     run, if any, stay in the checkpoint; a resumed run rewrites this file)."""
     result = {"status": status, "message": message, "job": job.name, "steps": [], "gauss": None}
+    _write_result(out, result)
+    return result
+
+
+def _write_result(out: Path, result: dict) -> None:
+    """result.json, written through a temporary file and a rename."""
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result))
     os.replace(tmp, out / "result.json")
-    return result
 
 
 def _remote_material(local: RVEMaterial, out: Path, remote: RemoteContext, resume: bool,
@@ -508,9 +513,7 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
         dev_cell = np.array(fh["cell"]["dev_strain"])
     result_json = {"status": status, "message": message, "criteria": criteria,
                    "job": job.name, "gauss_points": n_points, "steps": steps, "gauss": gauss}
-    tmp = out / "result.json.tmp"
-    tmp.write_text(json.dumps(result_json))
-    os.replace(tmp, out / "result.json")
+    _write_result(out, result_json)
     if job.output.figures and status not in ("interrupted", "cancelled"):
         _figures(job, out, problem, steps, u_last, dev_cell, material)
     tell(phase=status)

@@ -23,7 +23,7 @@ from micro_worker import wire
 from micro_worker.store import RVEStore
 
 from .dispatch import Dispatcher
-from .rve_material import RVEResponse
+from .rve_material import RVEResponse, check_deformation_gradients, gather_response
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,6 @@ class RemoteRVEMaterial:
         self.keep_steps = keep_steps
         self.progress = progress        # progress(done, total) after each batch
         self.cancel = cancel            # threading.Event: abandon a call (DispatchCancelled)
-        self._last_trials: set = set()  # trial files of the last call (the solver may commit them)
 
     # -- states
     def initial_states(self, n_gp: int) -> list:
@@ -102,16 +101,11 @@ class RemoteRVEMaterial:
 
     def evaluate(self, F: np.ndarray, committed_states: list, need_tangent: bool = True) -> RVEResponse:
         t0 = time.perf_counter()
-        F = np.asarray(F, dtype=np.float64)
+        F = check_deformation_gradients(F, len(committed_states))
         n = F.shape[0]
-        if F.shape != (n, 2, 2) or len(committed_states) != n:
-            raise ValueError(f"evaluate: F of shape {F.shape} for {len(committed_states)} committed states")
         steps = {s.step for s in committed_states}
         if len(steps) != 1 or any(s.gp != g for g, s in enumerate(committed_states)):
             raise ValueError("evaluate: the committed states must be one store step, in point order")
-        if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
-            bad = np.flatnonzero(~np.isfinite(F).all(axis=(1, 2)) | (np.linalg.det(F) <= 0.0))
-            raise ValueError(f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}")
         step = steps.pop()
         batches = self._batches(n)
 
@@ -133,32 +127,10 @@ class RemoteRVEMaterial:
                                       cancel=self.cancel)
         # the solver commits the trial states of its last call only: older trial files
         # (earlier iterations, re-sent batches, failed attempts) can go
-        self._last_trials = {r["trial"] for r in replies}
-        self.store.clear_trials(keep=self._last_trials)
-        P = np.empty((n, 2, 2))
-        sigma = np.empty((n, 2, 2))
-        A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None
-        status = np.empty(n, np.int64)
-        iterations = np.empty(n, np.int64)
-        contacts = np.empty(n, np.int64)
-        fallbacks = np.empty(n, bool)
-        n_particles = np.empty(n, np.int64)
-        trial = [None] * n
-        for points, reply in zip(batches, replies):
-            if not np.array_equal(reply["points"], points):
-                raise RuntimeError(f"worker {reply['worker']} answered points "
-                                   f"{reply['points'][:5]}... for {points[:5]}...")
-            P[points] = reply["P"]
-            sigma[points] = reply["sigma"]
-            if need_tangent:
-                A[points] = reply["A"]
-            status[points] = reply["status"]
-            iterations[points] = reply["iterations"]
-            contacts[points] = reply["contacts"]
-            fallbacks[points] = reply["fallbacks"]
-            n_particles[points] = reply["n_particles"]
-            for g in points:
-                trial[g] = TrialState(int(g), reply["trial"], reply["trial_sha256"])
-        return RVEResponse(P=P, A=A, trial_states=trial, status=status, sigma=sigma,
-                           iterations=iterations, contacts=contacts, fallbacks=fallbacks,
-                           n_particles=n_particles, wall_s=time.perf_counter() - t0)
+        self.store.clear_trials(keep={r["trial"] for r in replies})
+        # (the dispatcher has checked that each reply answers its batch's points)
+        return gather_response(
+            n, need_tangent,
+            [(points, reply, [TrialState(int(g), reply["trial"], reply["trial_sha256"])
+                              for g in points])
+             for points, reply in zip(batches, replies)], t0)

@@ -61,6 +61,42 @@ class RVEResponse(MaterialResponse):
     wall_s: float = 0.0
 
 
+_PER_POINT = ("P", "sigma", "status", "iterations", "contacts", "fallbacks", "n_particles")
+
+
+def check_deformation_gradients(F, n_states: int) -> np.ndarray:
+    """F as a float (n, 2, 2) array; ValueError unless it matches ``n_states`` points and
+    every F is finite with det F > 0."""
+    F = np.asarray(F, dtype=np.float64)
+    n = F.shape[0]
+    if F.shape != (n, 2, 2) or n_states != n:
+        raise ValueError(f"evaluate: F of shape {F.shape} for {n_states} committed states")
+    if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
+        bad = np.flatnonzero(~np.isfinite(F).all(axis=(1, 2)) | (np.linalg.det(F) <= 0.0))
+        raise ValueError(f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}")
+    return F
+
+
+def gather_response(n: int, need_tangent: bool, parts, t0: float) -> RVEResponse:
+    """The RVEResponse of n points from ``parts``: (point indices, fields, trial states), the
+    fields a mapping with the per-point arrays P, sigma, A, status, iterations, contacts,
+    fallbacks and n_particles of those points (a BatchResult's or a worker reply's)."""
+    shapes = {"P": ((2, 2), float), "sigma": ((2, 2), float), "status": ((), np.int64),
+              "iterations": ((), np.int64), "contacts": ((), np.int64),
+              "fallbacks": ((), bool), "n_particles": ((), np.int64)}
+    out = {name: np.empty((n, *shape), dtype) for name, (shape, dtype) in shapes.items()}
+    A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None
+    trial = [None] * n
+    for idx, fields, states in parts:
+        for name in _PER_POINT:
+            out[name][idx] = fields[name]
+        if need_tangent:
+            A[idx] = fields["A"]
+        for i, s in zip(idx, states):
+            trial[i] = s
+    return RVEResponse(A=A, trial_states=trial, wall_s=time.perf_counter() - t0, **out)
+
+
 # ------------------------------------------------------------------ worker side
 _WORKER_FRAMES: list | None = None
 
@@ -150,21 +186,8 @@ class RVEMaterial:
         committed = committed_states
         tangent = need_tangent
         t0 = time.perf_counter()
-        F = np.asarray(F, dtype=np.float64)
+        F = check_deformation_gradients(F, len(committed))
         n = F.shape[0]
-        if F.shape != (n, 2, 2) or len(committed) != n:
-            raise ValueError(f"evaluate: F of shape {F.shape} for {len(committed)} committed states")
-        if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
-            bad = np.flatnonzero(~np.isfinite(F).all(axis=(1, 2)) | (np.linalg.det(F) <= 0.0))
-            raise ValueError(f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}")
-        P = np.empty((n, 2, 2))
-        sigma = np.empty((n, 2, 2))
-        A = np.empty((n, 2, 2, 2, 2)) if tangent else None
-        status = np.empty(n, np.int64)
-        iterations = np.empty(n, np.int64)
-        contacts = np.empty(n, np.int64)
-        fallbacks = np.empty(n, bool)
-        trial = [None] * n
         if self.workers <= 1 or n == 1:
             parts = []
             for i in range(n):  # point by point, so that progress can be reported
@@ -183,19 +206,6 @@ class RVEMaterial:
                 parts.append(future.result())
                 if self.progress is not None:
                     self.progress(sum(len(p[0]) for p in parts), n)
-        for idx, batch in parts:
-            P[idx] = batch.P
-            sigma[idx] = batch.sigma
-            if tangent:
-                A[idx] = batch.A
-            status[idx] = batch.status
-            iterations[idx] = batch.iterations
-            contacts[idx] = batch.contacts
-            fallbacks[idx] = batch.fallbacks
-            for i, s in zip(idx, batch.trial_states):
-                trial[i] = s
-        n_particles = np.array([s.n_particles for s in trial])
-        return RVEResponse(P=P, A=A, trial_states=trial, status=status, sigma=sigma,
-                           iterations=iterations, contacts=contacts, fallbacks=fallbacks,
-                           n_particles=n_particles, wall_s=time.perf_counter() - t0)
+        return gather_response(n, tangent, [(idx, vars(batch), batch.trial_states)
+                                            for idx, batch in parts], t0)
 

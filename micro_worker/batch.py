@@ -62,6 +62,7 @@ class BatchResult:
     iterations : (k,) iterations of the stress relaxation (fallback attempts included).
     contacts : (k,) touching pairs at the end.
     fallbacks : (k,) bool, the fallback method gave the result.
+    n_particles : (k,) particles of each RVE.
     """
 
     P: np.ndarray
@@ -72,6 +73,7 @@ class BatchResult:
     iterations: np.ndarray
     contacts: np.ndarray
     fallbacks: np.ndarray
+    n_particles: np.ndarray
 
 
 def evaluate_points(states, F, params, frames, need_tangent: bool,
@@ -115,4 +117,5 @@ def evaluate_points(states, F, params, frames, need_tangent: bool,
                 status[m] |= TANGENT_FAILED
                 P[m] = np.nan
     return BatchResult(P=P, sigma=sigma, A=A, trial_states=trial, status=status,
-                       iterations=iterations, contacts=contacts, fallbacks=fallbacks)
+                       iterations=iterations, contacts=contacts, fallbacks=fallbacks,
+                       n_particles=np.array([s.n_particles for s in trial], np.int64))

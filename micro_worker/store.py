@@ -281,12 +281,18 @@ class RVEStore:
         except (KeyError, TypeError, ValueError) as exc:
             raise StoreError(f"{self.step_folder(step)}/manifest.json: malformed ({exc})") from None
 
-    def read_committed(self, step: int, points, manifest: dict | None = None) -> list[RVEState]:
-        """The committed states of ``points`` at ``step`` (checksums verified)."""
-        if step not in self.committed_steps():
+    def committed_manifest(self, step: int) -> dict:
+        """The manifest of ``step``; StoreError unless the step is committed."""
+        steps = self.committed_steps()
+        if step not in steps:
             raise StoreError(f"{self.folder}: step {step} is not committed "
-                             f"(committed: {self.committed_steps()[-3:]}...)")
-        manifest = self.manifest(step) if manifest is None else manifest
+                             f"(committed: {steps[-3:]}...)")
+        return self.manifest(step)
+
+    def read_committed(self, step: int, points, manifest: dict | None = None) -> list[RVEState]:
+        """The committed states of ``points`` at ``step`` (checksums verified); ``manifest``:
+        that of :meth:`committed_manifest`, when the caller already has it."""
+        manifest = self.committed_manifest(step) if manifest is None else manifest
         by_file: dict[tuple, list] = {}
         for gp in points:
             if int(gp) not in manifest:

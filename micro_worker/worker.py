@@ -32,7 +32,6 @@ import time
 from collections import OrderedDict
 from pathlib import Path
 
-import numpy as np
 
 from . import wire
 from .batch import evaluate_points
@@ -109,9 +108,7 @@ class Worker:
         return self._setups[key]
 
     def _restore(self, store: RVEStore, step: int, points) -> list:
-        if step not in store.committed_steps():
-            raise StoreError(f"{store.folder}: step {step} is not committed")
-        manifest = store.manifest(step)
+        manifest = store.committed_manifest(step)
         states, missing = [None] * len(points), []
         for m, gp in enumerate(points):
             entry = manifest.get(int(gp))
@@ -156,7 +153,7 @@ class Worker:
                 "solve_reply", request=request, worker=self.worker_id, points=points,
                 P=batch.P, sigma=batch.sigma, A=batch.A, status=batch.status,
                 iterations=batch.iterations, contacts=batch.contacts,
-                n_particles=np.array([s.n_particles for s in batch.trial_states], np.int64),
+                n_particles=batch.n_particles,
                 fallbacks=batch.fallbacks, trial=trial, trial_sha256=sha,
                 timing={"restore_s": t1 - t0, "relax_s": t2 - t1, "write_s": t3 - t2,
                         "wall_s": t3 - t0},

@@ -10,7 +10,7 @@ from micro_worker import wire
 from micro_worker.batch import TangentSettings
 from micro_worker.frame import build_frame
 from micro_worker.keys import Keys
-from micro_worker.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
+from micro_worker.relax import BoundaryParams, LinearCoulomb, relax
 from micro_worker.store import RVEStore, StoreError, params_from_dict, params_to_dict
 from conftest import shear
 

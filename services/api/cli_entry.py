@@ -18,20 +18,9 @@ from pathlib import Path
 log = logging.getLogger("fe2dem.api")
 
 
-def _int_at_least(name, low):
-    def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{name} must be >= {low}, got {value}")
-        return value
-    return parse
-
-
 def _add_api_parser(sub) -> None:
     """Add the ``api`` sub-command to the ``fe2dem`` sub-parsers ``sub``."""
+    from ..cli import _count as _int_at_least   # the CLI's integer option type
     from .config import DEFAULT_MAX_BODY_BYTES, DEFAULT_MAX_JOB_SIZE, TOKEN_ENV
     api = sub.add_parser("api", help="the REST job service (and macro server) on a deployment",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
