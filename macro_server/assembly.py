@@ -1,16 +1,18 @@
 """Total-Lagrangian assembly of internal forces and the consistent tangent (plane, unit thickness).
 
-The virtual work of the stresses, with δF = Σ_a δu_a ⊗ ∇_X N_a, gives the internal
-force of node a, component i,
+With B the map from element DOFs to the variation of the material's deformation
+gradient (dF = B du_e; B = G, δ_ik ∂N_a/∂X_J, for the compatible element), the virtual
+work of the stresses gives the internal force
 
-    f_int[a, i] = ∫_Ω0 P_iJ ∂N_a/∂X_J dV,
+    f_int = Σ_e Σ_g B_egᵀ P_eg dV_eg      (f_int[a, i] = ∫_Ω0 P_iJ ∂N_a/∂X_J dV for B = G),
 
-and its derivative with respect to u_b,k the material tangent
+and its derivative with respect to u the tangent
 
-    K[(a, i), (b, k)] = ∫_Ω0 ∂N_a/∂X_J A_iJkL ∂N_b/∂X_L dV,     A_iJkL = ∂P_iJ/∂F_kL,
+    K = Σ_e Σ_g (B_egᵀ A_eg B_eg + H_eg) dV_eg,     A_iJkL = ∂P_iJ/∂F_kL,
 
-which contains the geometric stiffness because A is the derivative of P (not of S).
-Both are Gauss sums with the weights of :class:`macro_server.elements.Kinematics`.
+which contains the geometric stiffness because A is the derivative of P (not of S);
+H = ∂B/∂u · P is zero for B = G and the F-bar curvature term otherwise
+(:mod:`macro_server.fbar`). Weights from :class:`macro_server.elements.Kinematics`.
 DOF numbering: 2·node + component. K is built as one vectorized COO array over all
 elements (no Python loop) and converted to CSR, which sums the duplicate entries.
 """
@@ -19,12 +21,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .elements import Kinematics
+from .elements import Kinematics, compatible_gradients, element_dofs, strain_operator
+from .fbar import fbar_geometric_stiffness
 
-
-def element_dofs(elements: np.ndarray) -> np.ndarray:
-    """DOFs of each element, node-major (2·a, 2·a + 1, ...): shape (n_el, 2k)."""
-    return (2 * elements[:, :, None] + np.arange(2)).reshape(len(elements), -1)
+__all__ = ["element_dofs", "internal_force", "tangent_stiffness"]
 
 
 def _per_element(kin: Kinematics, values: np.ndarray, trailing: tuple[int, ...]) -> np.ndarray:
@@ -35,30 +35,37 @@ def _per_element(kin: Kinematics, values: np.ndarray, trailing: tuple[int, ...])
     return values.reshape(kin.n_elements, kin.points_per_element, *trailing)
 
 
-def internal_force(kin: Kinematics, P: np.ndarray) -> np.ndarray:
-    """f_int = ∫ Bᵀ P dV for first Piola–Kirchhoff stresses P (n_gp_total, 2, 2): shape (n_dofs,)."""
-    P = _per_element(kin, P, (2, 2))
-    f_el = np.einsum("egiJ,egaJ,eg->eai", P, kin.grad_N, kin.dV)
+def internal_force(kin: Kinematics, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """f_int = Σ Bᵀ P dV for first Piola–Kirchhoff stresses P (n_gp_total, 2, 2) at the
+    displacements u (B depends on u only for F-bar): shape (n_dofs,)."""
+    P = _per_element(kin, P, (2, 2)).reshape(kin.n_elements, kin.points_per_element, 4)
+    B = strain_operator(kin, u)
+    f_el = np.einsum("egj,egjm,eg->em", P, B, kin.dV)
     return np.bincount(element_dofs(kin.elements).ravel(), weights=f_el.ravel(),
                        minlength=kin.n_dofs)
 
 
-def tangent_stiffness(kin: Kinematics, A: np.ndarray) -> sp.csr_matrix:
-    """K = ∫ Bᵀ A B dV for tangents A[i, J, k, L] = ∂P_iJ/∂F_kL (n_gp_total, 2, 2, 2, 2).
+def tangent_stiffness(kin: Kinematics, A: np.ndarray, u: np.ndarray,
+                      P: np.ndarray | None = None) -> sp.csr_matrix:
+    """K = Σ (Bᵀ A B + H) dV for tangents A[i, J, k, L] = ∂P_iJ/∂F_kL (n_gp_total, 2, 2, 2, 2).
 
-    Returns a CSR matrix (n_dofs, n_dofs); symmetric when A has major symmetry.
+    ``P`` (n_gp_total, 2, 2) is needed for the F-bar curvature term H. Returns a CSR
+    matrix (n_dofs, n_dofs); symmetric when A has major symmetry.
     """
     A = _per_element(kin, A, (2, 2, 2, 2))
-    n_el, n_gp, k = kin.grad_N.shape[:3]
-    n_local = 2 * k
-    # G[(i, J), (a, k)] = δ_ik ∂N_a/∂X_J maps element DOFs to δF, so K_e = Σ_g Gᵀ A G dV;
-    # batched small matmuls are an order of magnitude faster here than one big einsum
-    G = np.zeros((n_el, n_gp, 2, 2, k, 2))
-    for i in range(2):
-        G[:, :, i, :, :, i] = np.swapaxes(kin.grad_N, 2, 3)
-    G = G.reshape(n_el, n_gp, 4, n_local)
+    n_el, n_gp = kin.n_elements, kin.points_per_element
+    B = strain_operator(kin, u)
     weighted = A.reshape(n_el, n_gp, 4, 4) * kin.dV[:, :, None, None]
-    k_el = (np.swapaxes(G, 2, 3) @ weighted @ G).sum(axis=1)
+    # batched small matmuls are an order of magnitude faster here than one big einsum
+    k_el = (np.swapaxes(B, 2, 3) @ weighted @ B).sum(axis=1)
+    if kin.fbar:
+        if P is None:
+            raise ValueError("the F-bar tangent needs the stresses P")
+        P = _per_element(kin, P, (2, 2))
+        H = fbar_geometric_stiffness(P, *compatible_gradients(kin, u), kin.gradient_operator,
+                                     kin.centre_operator)
+        k_el = k_el + np.einsum("egmn,eg->emn", H, kin.dV)
+    n_local = B.shape[-1]
     dofs = element_dofs(kin.elements)
     rows = np.repeat(dofs, n_local, axis=1).ravel()
     cols = np.tile(dofs, (1, n_local)).ravel()

@@ -11,6 +11,8 @@ and for nodal displacements u_a the deformation gradient at a point is
 Rules: quad4 uses 2×2 Gauss–Legendre (exact for the bilinear stiffness of an
 undistorted element), tri3 its single centroid point (F is constant per triangle).
 Gauss points are numbered element-major: point g of element e is e·n_gp + g.
+With ``fbar`` (quad4 only) the material sees F̄ = (det F₀ / det F)^{1/2} F instead of F
+(:mod:`macro_server.fbar`).
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .fbar import fbar_gradients, fbar_operator
 from .mesh import Mesh
 
 _QUAD_NODES_XI = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
@@ -86,6 +89,13 @@ class Kinematics:
         Gauss weight × det J (reference volume per unit thickness).
     points : ndarray, shape (n_el·n_gp, 2)
         Reference coordinates X of the Gauss points, element-major.
+    gradient_operator : ndarray, shape (n_el, n_gp, 4, 2k)
+        G with dF = G du_e (dF row-major, du_e the element DOFs node-major):
+        G[(i, J), (a, k)] = δ_ik ∂N_a/∂X_J.
+    centre_operator : ndarray, shape (n_el, 4, 2k)
+        The same map at the element centre ξ = 0 (quad4) or the centroid (tri3).
+    fbar : bool
+        The material sees F̄ (quad4 only; a tri3's F is one value per element already).
     """
 
     kind: str
@@ -95,26 +105,28 @@ class Kinematics:
     grad_N: np.ndarray
     dV: np.ndarray
     points: np.ndarray
+    gradient_operator: np.ndarray
+    centre_operator: np.ndarray
+    fbar: bool = False
 
     @classmethod
-    def from_mesh(cls, mesh: Mesh) -> "Kinematics":
+    def from_mesh(cls, mesh: Mesh, fbar: bool = False) -> "Kinematics":
+        if fbar and mesh.kind != "quad4":
+            raise ValueError(f"F-bar applies to quad4 elements, not {mesh.kind!r}")
         xi, weights = gauss_rule(mesh.kind)
         N = shape_functions(mesh.kind, xi)
-        dN_dxi = shape_derivatives(mesh.kind, xi)            # (n_gp, k, 2)
+        grad_N, det_J = _reference_gradients(mesh, xi)
+        centre = np.zeros((1, 2)) if mesh.kind == "quad4" else np.full((1, 2), 1.0 / 3.0)
+        grad_N_centre = _reference_gradients(mesh, centre)[0][:, 0]
         X = mesh.nodes[mesh.elements]                        # (n_el, k, 2)
-        J = np.einsum("eai,gaj->egij", X, dN_dxi)            # ∂X_i/∂ξ_j
-        det_J = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        if np.any(det_J <= 0.0):
-            e = int(np.argwhere(det_J <= 0.0)[0, 0])
-            raise ValueError(f"element {e} has det J <= 0 at a Gauss point")
-        J_inv = np.linalg.inv(J)
-        grad_N = np.einsum("gaj,egjJ->egaJ", dN_dxi, J_inv)  # ∂N_a/∂X_J = ∂N_a/∂ξ_j ∂ξ_j/∂X_J
         points = np.einsum("ga,eai->egi", N, X).reshape(-1, 2)
-        arrays = [mesh.elements, N, grad_N, det_J * weights[None, :], points]
+        G = _gradient_operator(grad_N)
+        G0 = _gradient_operator(grad_N_centre[:, None])[:, 0]
+        arrays = [mesh.elements, N, grad_N, det_J * weights[None, :], points, G, G0]
         for array in arrays:
             array.setflags(write=False)
         return cls(mesh.kind, mesh.elements, mesh.n_nodes, N, grad_N, det_J * weights[None, :],
-                   points)
+                   points, G, G0, bool(fbar))
 
     @property
     def n_elements(self) -> int:
@@ -134,6 +146,33 @@ class Kinematics:
         return 2 * self.n_nodes
 
 
+def _reference_gradients(mesh: Mesh, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """∇_X N_a (n_el, n_pts, k, 2) and det J (n_el, n_pts) at reference points ``xi``."""
+    dN_dxi = shape_derivatives(mesh.kind, xi)                # (n_pts, k, 2)
+    X = mesh.nodes[mesh.elements]                            # (n_el, k, 2)
+    J = np.einsum("eai,gaj->egij", X, dN_dxi)                # ∂X_i/∂ξ_j
+    det_J = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    if np.any(det_J <= 0.0):
+        e = int(np.argwhere(det_J <= 0.0)[0, 0])
+        raise ValueError(f"element {e} has det J <= 0 at a Gauss point")
+    J_inv = np.linalg.inv(J)
+    return np.einsum("gaj,egjJ->egaJ", dN_dxi, J_inv), det_J  # ∂N_a/∂ξ_j ∂ξ_j/∂X_J
+
+
+def _gradient_operator(grad_N: np.ndarray) -> np.ndarray:
+    """G[(i, J), (a, k)] = δ_ik ∂N_a/∂X_J from ∇N (n_el, n_pts, k, 2): (n_el, n_pts, 4, 2k)."""
+    n_el, n_pts, k = grad_N.shape[:3]
+    G = np.zeros((n_el, n_pts, 2, 2, k, 2))
+    for i in range(2):
+        G[:, :, i, :, :, i] = np.swapaxes(grad_N, 2, 3)
+    return G.reshape(n_el, n_pts, 4, 2 * k)
+
+
+def element_dofs(elements: np.ndarray) -> np.ndarray:
+    """DOFs of each element, node-major (2·a, 2·a + 1, ...): shape (n_el, 2k)."""
+    return (2 * elements[:, :, None] + np.arange(2)).reshape(len(elements), -1)
+
+
 def nodal_array(kin: Kinematics, u: np.ndarray) -> np.ndarray:
     """Displacements as (n_nodes, 2) from a DOF vector (2·node + component) or (n_nodes, 2)."""
     u = np.asarray(u, dtype=float)
@@ -145,11 +184,36 @@ def nodal_array(kin: Kinematics, u: np.ndarray) -> np.ndarray:
                      f"({kin.n_nodes}, 2)")
 
 
+def compatible_gradients(kin: Kinematics, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """F = 1 + Σ_a u_a ⊗ ∇_X N_a at the Gauss points (n_el, n_gp, 2, 2) and at the
+    element centres (n_el, 2, 2)."""
+    u_el = nodal_array(kin, u)[kin.elements].reshape(kin.n_elements, -1)   # (n_el, 2k)
+    F = np.einsum("egjm,em->egj", kin.gradient_operator, u_el).reshape(
+        kin.n_elements, kin.points_per_element, 2, 2) + np.eye(2)
+    F0 = np.einsum("ejm,em->ej", kin.centre_operator, u_el).reshape(-1, 2, 2) + np.eye(2)
+    return F, F0
+
+
 def deformation_gradients(kin: Kinematics, u: np.ndarray) -> np.ndarray:
-    """F = 1 + Σ_a u_a ⊗ ∇_X N_a at every Gauss point: shape (n_el·n_gp, 2, 2)."""
-    u_el = nodal_array(kin, u)[kin.elements]                 # (n_el, k, 2)
-    grad_u = np.einsum("eai,egaJ->egiJ", u_el, kin.grad_N).reshape(-1, 2, 2)
-    return grad_u + np.eye(2)
+    """The deformation gradient the material sees at every Gauss point: shape (n_el·n_gp, 2, 2).
+
+    F = 1 + Σ_a u_a ⊗ ∇_X N_a, or F̄ = (det F₀ / det F)^{1/2} F with ``kin.fbar``.
+    """
+    F, F0 = compatible_gradients(kin, u)
+    if kin.fbar:
+        F = fbar_gradients(F, F0)
+    return F.reshape(-1, 2, 2)
+
+
+def strain_operator(kin: Kinematics, u: np.ndarray) -> np.ndarray:
+    """B with d(deformation_gradients) = B du_e per Gauss point: shape (n_el, n_gp, 4, 2k).
+
+    The constant G of the compatible element, or B̄(u) of the F-bar element.
+    """
+    if not kin.fbar:
+        return kin.gradient_operator
+    return fbar_operator(*compatible_gradients(kin, u), kin.gradient_operator,
+                         kin.centre_operator)
 
 
 def interpolate(kin: Kinematics, nodal_values: np.ndarray) -> np.ndarray:

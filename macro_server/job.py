@@ -131,8 +131,12 @@ def build_problem(job: Job, mesh, material) -> Problem:
                             f"{sorted(mesh.edge_sets)}")
         pressures.append(Pressure(bc.set, bc.value if bc.ramp else _constant(bc.value),
                                   follower=bc.follower))
+    if job.mesh.fbar and mesh.kind != "quad4":
+        raise JobFailed(f"mesh.fbar = true applies to quad4 meshes; this mesh has {mesh.kind} "
+                        f"elements")
     try:
-        return Problem(mesh, material, dirichlet=dirichlet, pressures=pressures)
+        return Problem(mesh, material, dirichlet=dirichlet, pressures=pressures,
+                       fbar=job.mesh.fbar)
     except (KeyError, ValueError) as exc:
         raise JobFailed(f"boundary conditions: {exc}") from None
 

@@ -35,6 +35,8 @@ class Problem:
     dirichlet : tuple of Dirichlet
     pressures : tuple of Pressure
     body_forces : tuple of BodyForce
+    fbar : bool
+        F-bar quadrilaterals (:mod:`macro_server.fbar`).
     kinematics : Kinematics
         Built from the mesh.
     fixed_dofs : ndarray of int, shape (n_fixed,)
@@ -48,6 +50,7 @@ class Problem:
     dirichlet: tuple[Dirichlet, ...] = ()
     pressures: tuple[Pressure, ...] = ()
     body_forces: tuple[BodyForce, ...] = ()
+    fbar: bool = False
     kinematics: Kinematics = field(init=False)
     fixed_dofs: np.ndarray = field(init=False)
     free_dofs: np.ndarray = field(init=False)
@@ -63,7 +66,7 @@ class Problem:
         fixed = prescribed_dofs(self.mesh, self.dirichlet)
         # check the values' shapes and consistency now rather than in the first step
         prescribed_values(self.mesh, self.dirichlet, 1.0)
-        object.__setattr__(self, "kinematics", Kinematics.from_mesh(self.mesh))
+        object.__setattr__(self, "kinematics", Kinematics.from_mesh(self.mesh, self.fbar))
         object.__setattr__(self, "fixed_dofs", fixed)
         object.__setattr__(self, "free_dofs", np.setdiff1d(np.arange(self.mesh.n_dofs), fixed))
 
@@ -113,13 +116,13 @@ def evaluate(problem: Problem, u: np.ndarray, lam: float, committed_states: Sequ
     f_ext, K_load = pressure_forces(problem.mesh, problem.pressures, u, lam, need_tangent)
     if problem.body_forces:
         f_ext = f_ext + body_force_vector(kin, problem.body_forces, lam)
-    residual = internal_force(kin, response.P) - f_ext
+    residual = internal_force(kin, response.P, u) - f_ext
     tangent = None
     if need_tangent and response.ok:
         if response.A is None:
             raise ValueError(f"material {problem.material.name!r} returned no tangent although "
                              f"it was requested")
-        tangent = tangent_stiffness(kin, response.A)
+        tangent = tangent_stiffness(kin, response.A, u, response.P)
         if K_load is not None:
             tangent = (tangent - K_load).tocsr()
     return Evaluation(residual, f_ext, tangent, response)

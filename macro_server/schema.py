@@ -43,6 +43,15 @@ class RectangleMesh(_Model):
     # tri3 only: "diagonal" (two triangles per cell) or "crossed" (four, about the centre)
     pattern: Literal["diagonal", "crossed"] = "diagonal"
     origin: tuple[Finite, Finite] = (0.0, 0.0)
+    # quad4 only: F-bar elements (the volume change of the element centre at every Gauss
+    # point), which do not lock when the granular flow constrains the volume (shear bands)
+    fbar: bool = False
+
+    @model_validator(mode="after")
+    def _fbar_needs_quadrilaterals(self):
+        if self.fbar and self.element != "quad4":
+            raise ValueError(f"fbar = true applies to element = 'quad4', not {self.element!r}")
+        return self
 
 
 class GmshMesh(_Model):
@@ -50,6 +59,7 @@ class GmshMesh(_Model):
 
     type: Literal["gmsh"]
     file: str
+    fbar: bool = False      # quad4 meshes only (see RectangleMesh)
 
 
 class DisplacementBC(_Model):

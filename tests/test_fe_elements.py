@@ -89,7 +89,8 @@ def test_constant_stress_gives_boundary_tractions_only(kind):
     mesh = distort(rectangle(2.0, 1.0, 4, 3, kind), 0.25, seed=2)
     kin = Kinematics.from_mesh(mesh)
     P = np.array([[2.0, 0.5], [-0.3, 1.0]])
-    f = internal_force(kin, np.broadcast_to(P, (kin.n_points, 2, 2))).reshape(-1, 2)
+    f = internal_force(kin, np.broadcast_to(P, (kin.n_points, 2, 2)),
+                       np.zeros(kin.n_dofs)).reshape(-1, 2)
     interior = np.setdiff1d(np.arange(mesh.n_nodes), boundary_nodes(mesh))
     assert np.allclose(f[interior], 0.0, atol=1e-13)
     assert np.allclose(f.sum(axis=0), 0.0, atol=1e-13)
@@ -145,15 +146,16 @@ def test_neo_hooke_flags_inverted_points_without_raising():
 
 
 # ------------------------------------------------------------------ consistent tangent
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", KINDS + ["quad4-fbar"])
 def test_initial_stiffness_has_only_the_three_rigid_body_modes(kind):
     """At F = 1 the stiffness is symmetric, positive semi-definite, annihilates the two
     translations and the infinitesimal rotation, and has no other zero-energy (hourglass)
-    mode: 2×2 Gauss integration of quad4 is full."""
-    mesh = distort(rectangle(1.0, 1.0, 3, 3, kind), 0.2, seed=4)
-    kin = Kinematics.from_mesh(mesh)
+    mode: 2×2 Gauss integration of quad4 is full, and F-bar keeps it so."""
+    base, _, variant = kind.partition("-")
+    mesh = distort(rectangle(1.0, 1.0, 3, 3, base), 0.2, seed=4)
+    kin = Kinematics.from_mesh(mesh, fbar=variant == "fbar")
     A = NeoHooke(1.0, 2.0).evaluate(np.tile(np.eye(2), (kin.n_points, 1, 1)), None).A
-    K = tangent_stiffness(kin, A).toarray()
+    K = tangent_stiffness(kin, A, np.zeros(kin.n_dofs), np.zeros((kin.n_points, 2, 2))).toarray()
     assert K.shape == (mesh.n_dofs, mesh.n_dofs) and np.allclose(K, K.T)
     X = mesh.nodes
     rigid = [np.tile([1.0, 0.0], mesh.n_nodes), np.tile([0.0, 1.0], mesh.n_nodes),
@@ -164,13 +166,17 @@ def test_initial_stiffness_has_only_the_three_rigid_body_modes(kind):
     assert eigenvalues[0] > -1e-12 and np.count_nonzero(eigenvalues < 1e-10 * eigenvalues[-1]) == 3
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", KINDS + ["quad4-fbar"])
 @pytest.mark.parametrize("follower", [False, True])
 def test_tangent_matches_central_differences_of_residual(kind, follower):
-    """K = ∂(f_int − f_ext)/∂u, including the non-symmetric follower-load stiffness."""
-    mesh = distort(rectangle(1.5, 1.0, 3, 2, kind), 0.2, seed=7)
+    """K = ∂(f_int − f_ext)/∂u, including the non-symmetric follower-load stiffness and
+    the F-bar curvature term (which keeps K symmetric: F-bar's equations derive from
+    the potential Σ W(F̄) dV)."""
+    base, _, variant = kind.partition("-")
+    mesh = distort(rectangle(1.5, 1.0, 3, 2, base), 0.2, seed=7)
     problem = Problem(mesh, NeoHooke(1.0, 2.5), (Dirichlet("left", 0), Dirichlet("left", 1)),
-                      (Pressure("right", 0.4, follower=follower), Pressure("top", -0.2, follower)))
+                      (Pressure("right", 0.4, follower=follower), Pressure("top", -0.2, follower)),
+                      fbar=variant == "fbar")
     rng = np.random.default_rng(8)
     u = 0.08 * rng.uniform(-1, 1, problem.n_dofs)
     lam = 1.0
@@ -187,18 +193,20 @@ def test_tangent_matches_central_differences_of_residual(kind, follower):
 
 
 # ------------------------------------------------------------------ patch test
-@pytest.mark.parametrize("kind", KINDS + ["tri3-crossed"])
+@pytest.mark.parametrize("kind", KINDS + ["tri3-crossed", "quad4-fbar"])
 @pytest.mark.parametrize("material", [NeoHooke(1.0, 3.0), StVenantKirchhoff(1.0, 3.0)],
                          ids=lambda m: m.name)
 def test_patch_test_reproduces_homogeneous_deformation(kind, material):
     """u = (F − 1) X on the boundary of a distorted mesh gives F and P exactly everywhere."""
-    base, _, pattern = kind.partition("-")
-    mesh = distort(rectangle(1.0, 1.0, 5, 4, base, pattern=pattern or "diagonal"), 0.3, seed=11)
+    base, _, variant = kind.partition("-")
+    pattern = "crossed" if variant == "crossed" else "diagonal"
+    mesh = distort(rectangle(1.0, 1.0, 5, 4, base, pattern=pattern), 0.3, seed=11)
     boundary = boundary_nodes(mesh)
     mesh = mesh.with_sets(node_sets={"boundary": boundary})
     exact = mesh.nodes @ (F_PATCH - np.eye(2)).T                      # (n_nodes, 2)
     problem = Problem(mesh, material, (Dirichlet("boundary", 0, exact[boundary, 0]),
-                                       Dirichlet("boundary", 1, exact[boundary, 1])))
+                                       Dirichlet("boundary", 1, exact[boundary, 1])),
+                      fbar=variant == "fbar")
     result = newton(problem, initial_state(problem), 1.0,
                     tol=Tolerances(rtol=1e-13, atol=1e-14, utol=1e-13))
     assert result.converged, result.message
@@ -211,3 +219,53 @@ def test_patch_test_reproduces_homogeneous_deformation(kind, material):
     P_exact = material.evaluate(F_PATCH[None], None).P[0]
     P = material.evaluate(F, None).P
     assert np.abs(P - P_exact).max() < 1e-10
+
+
+# ------------------------------------------------------------------ F-bar
+def test_fbar_gradient_has_the_centre_volume_change_and_is_objective():
+    """det F̄ = det F₀ at every point of an element, F̄ keeps F's isochoric part
+    (F̄ ∝ F), F̄ = F for a homogeneous field, and F̄(Q F) = Q F̄(F) for a rotation Q."""
+    mesh = distort(rectangle(1.0, 1.0, 3, 2, "quad4"), 0.25, seed=3)
+    kin = Kinematics.from_mesh(mesh, fbar=True)
+    plain = Kinematics.from_mesh(mesh)
+    u = 0.1 * np.random.default_rng(12).uniform(-1, 1, kin.n_dofs)
+    F_bar = deformation_gradients(kin, u).reshape(kin.n_elements, 4, 2, 2)
+    F = deformation_gradients(plain, u).reshape(kin.n_elements, 4, 2, 2)
+    # F₀ = ∂x/∂ξ (∂X/∂ξ)⁻¹ at ξ = 0, from the nodal positions directly
+    dN0 = shape_derivatives("quad4", np.zeros((1, 2)))[0]              # (4, 2)
+    X_el = mesh.nodes[mesh.elements]
+    x_el = X_el + u.reshape(-1, 2)[mesh.elements]
+    J0 = (np.linalg.det(np.einsum("eai,aj->eij", x_el, dN0))
+          / np.linalg.det(np.einsum("eai,aj->eij", X_el, dN0)))
+    assert np.allclose(np.linalg.det(F_bar), J0[:, None], rtol=1e-12)
+    ratio = F_bar / F
+    assert np.allclose(ratio, ratio[..., :1, :1], rtol=1e-12)
+    assert not np.allclose(F_bar, F)
+    homogeneous = (mesh.nodes @ (F_PATCH - np.eye(2)).T).ravel()
+    assert np.allclose(deformation_gradients(kin, homogeneous), F_PATCH, atol=1e-13)
+    angle = 0.7
+    Q = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    x = mesh.nodes + u.reshape(-1, 2)
+    u_rotated = (x @ Q.T - mesh.nodes).ravel()
+    assert np.allclose(deformation_gradients(kin, u_rotated).reshape(F_bar.shape),
+                       Q @ F_bar, atol=1e-12)
+
+
+def test_fbar_removes_volumetric_locking_of_a_nearly_incompressible_cantilever():
+    """Cantilever (length 10, depth 1, clamped left) under a small uniform load q on top,
+    neo-Hookean with λ/μ = 10⁴ (ν → ½). Euler–Bernoulli, plane strain:
+    δ = q L⁴ / (8 E' I), E' = E / (1 − ν²) = 4 μ, I = 1/12 → δ = 0.0375. On 10 × 2
+    elements the fully integrated quad4 locks (δ < 2 % of it); F-bar does not."""
+    mu, q, length = 1.0, 1e-5, 10.0
+    expected = q * length ** 4 / (8 * 4 * mu / 12)
+    tip = {}
+    for fbar in (False, True):
+        mesh = rectangle(length, 1.0, 10, 2, "quad4")
+        problem = Problem(mesh, NeoHooke(mu, 1e4 * mu), (Dirichlet("left", 0), Dirichlet("left", 1)),
+                          (Pressure("top", q),), fbar=fbar)
+        result = newton(problem, initial_state(problem), 1.0,
+                        tol=Tolerances(rtol=1e-8, atol=1e-12, utol=1e-8))
+        assert result.converged, result.message
+        tip[fbar] = -result.u.reshape(-1, 2)[mesh.node_sets["right"], 1].mean()
+    assert tip[False] < 0.02 * expected
+    assert abs(tip[True] - expected) < 0.12 * expected

@@ -42,6 +42,8 @@ steps = 4
     ({"solver": {"stepz": 3}}, "solver.stepz", "Extra inputs"),
     ({"material": {"type": "rve", "radius_min": 0.9, "radius_max": 0.7}}, "material.rve", "radius_min"),
     ({"material": {"type": "rve", "mu": float("nan")}}, "material.rve.mu", "finite"),
+    ({"mesh": {"type": "rectangle", "element": "tri3", "fbar": True}}, "mesh.rectangle",
+     "fbar = true applies to element = 'quad4'"),
 ])
 def test_wrong_fields_are_named(data, field, words):
     with pytest.raises(JobError) as err:
