@@ -261,72 +261,124 @@ def load_state(group) -> RVEState:
     return RVEState(**values)
 
 
-PACKED_FORMAT_VERSION = 1
+PACKED_FORMAT_VERSION = 2
+_PER_STATE_DTYPE = np.dtype([("n_particles", np.int64), ("n_contacts", np.int64),
+                             ("H", np.float64, (2, 2)), ("F", np.float64, (2, 2))])
+
+
+def _table_dtype(per: str) -> np.dtype:
+    return np.dtype([(name, dtype, trailing) for name, (dtype, trailing, kind)
+                     in _ARRAY_FIELDS.items() if kind == per])
+
+
+_TABLE_DTYPES = {"particle": _table_dtype("particle"), "contact": _table_dtype("contact")}
 
 
 def save_states(group, states) -> None:
-    """Write several states into an (empty) h5py group as one dataset per field.
+    """Write several states into an (empty) h5py group as three compound tables.
 
-    The per-particle and per-contact arrays of the k states are concatenated, with
-    ``particle_offsets`` and ``contact_offsets`` of length k + 1 (state i owns rows
-    ``offsets[i]:offsets[i+1]``); ``H`` and ``F`` are (k, 2, 2).  Twelve datasets whatever
-    k is: a batch of states costs HDF5 about what one state costs (one group per state,
-    as :func:`save_state` writes, costs ten datasets each).  Reading back is bitwise exact.
+    ``particles`` and ``contacts`` hold the per-particle and per-contact fields of the k
+    states one after another (one column per field); ``rves`` holds per state its particle
+    and contact counts (state i owns the rows after those of states 0 … i − 1) and its H
+    and F (2 × 2). Three datasets whatever k is: HDF5's cost is per dataset (about 0.2 ms
+    each here), so a batch of states costs about what one state costs, and a dozen
+    separate arrays would cost four times as much. Reading back is bitwise exact.
     """
     states = list(states)
     group.attrs["format"] = "fe2dem.RVEStates"
     group.attrs["format_version"] = PACKED_FORMAT_VERSION
     group.attrs["count"] = len(states)
-    for kind, rows in (("particle", [s.n_particles for s in states]),
-                       ("contact", [s.contact_pairs.shape[0] for s in states])):
-        group.create_dataset(f"{kind}_offsets", data=np.concatenate([[0], np.cumsum(rows)]).astype(np.int64))
-    for name, (dtype, trailing, _) in _ARRAY_FIELDS.items():
-        parts = [getattr(s, name) for s in states]
-        data = np.concatenate(parts) if parts else np.zeros((0, *trailing), dtype)
-        group.create_dataset(name, data=data)
+    per_state = np.zeros(len(states), _PER_STATE_DTYPE)
+    per_state["n_particles"] = [s.n_particles for s in states]
+    per_state["n_contacts"] = [s.contact_pairs.shape[0] for s in states]
     for name in ("H", "F"):
-        group.create_dataset(name, data=np.array([getattr(s, name) for s in states]).reshape(-1, 2, 2))
+        per_state[name] = np.array([getattr(s, name) for s in states]).reshape(-1, 2, 2)
+    group.create_dataset("rves", data=per_state)
+    for per, counts in (("particle", per_state["n_particles"]), ("contact", per_state["n_contacts"])):
+        table = np.zeros(int(counts.sum()), _TABLE_DTYPES[per])
+        for name in table.dtype.names:
+            if states:
+                table[name] = np.concatenate([getattr(s, name) for s in states])
+        group.create_dataset(f"{per}s", data=table)
+
+
+def _packed_v1_columns(group):
+    """Version 1 (one dataset per field, offsets stored): (count, offsets, columns, H, F)."""
+    count = int(group.attrs["count"])
+    offsets = {k: np.array(group[f"{k}_offsets"]) for k in ("particle", "contact")}
+    columns = {name: group[name] for name in _ARRAY_FIELDS}
+    for name, (dtype, _, per) in _ARRAY_FIELDS.items():
+        if columns[name].dtype != dtype or columns[name].shape[0] != offsets[per][-1]:
+            raise StateFormatError(f"group {group.name!r}: dataset {name!r} does not match "
+                                   f"the offsets or has dtype {columns[name].dtype}")
+    return count, offsets, columns, group["H"], group["F"]
+
+
+def _packed_v2_columns(group):
+    """Version 2 (three compound tables): (count, offsets, columns, H, F)."""
+    count = int(group.attrs["count"])
+    per_state = group["rves"][()]
+    tables = {per: group[f"{per}s"][()] for per in _TABLE_DTYPES}
+    for name, data in (("rves", per_state), *((f"{p}s", t) for p, t in tables.items())):
+        expected = _PER_STATE_DTYPE if name == "rves" else _TABLE_DTYPES[name[:-1]]
+        if data.dtype.names != expected.names or any(
+                data.dtype[field] != expected[field] for field in expected.names):
+            raise StateFormatError(f"group {group.name!r}: table {name!r} has columns "
+                                   f"{data.dtype}, expected {expected}")
+    if per_state.shape != (count,):
+        raise StateFormatError(f"group {group.name!r}: table 'rves' has {per_state.shape[0]} "
+                               f"rows for {count} states")
+    offsets = {}
+    for per, key in (("particle", "n_particles"), ("contact", "n_contacts")):
+        offsets[per] = np.concatenate([[0], np.cumsum(per_state[key])])
+        if np.any(per_state[key] < 0) or offsets[per][-1] != tables[per].shape[0]:
+            raise StateFormatError(f"group {group.name!r}: the {per} counts of 'rves' do not "
+                                   f"match the {tables[per].shape[0]} rows of '{per}s'")
+    columns = {name: tables[per][name] for name, (_, _, per) in _ARRAY_FIELDS.items()}
+    return count, offsets, columns, per_state["H"], per_state["F"]
 
 
 def load_states(group, indices=None) -> list[RVEState]:
-    """Read the states ``indices`` (default: all) written by :func:`save_states`.
+    """Read the states ``indices`` (default: all) written by :func:`save_states`
+    (format version 2, or version 1: one dataset per field).
 
-    Raises StateFormatError for another format, a missing dataset, inconsistent offsets or
-    an index out of range.
+    Raises StateFormatError for another format, a missing dataset or column, inconsistent
+    counts or an index out of range.
     """
     fmt = group.attrs.get("format")
     if isinstance(fmt, bytes):
         fmt = fmt.decode()
-    if fmt != "fe2dem.RVEStates" or group.attrs.get("format_version") != PACKED_FORMAT_VERSION:
+    version = group.attrs.get("format_version")
+    if isinstance(version, np.integer):
+        version = int(version)
+    if fmt != "fe2dem.RVEStates" or version not in (1, PACKED_FORMAT_VERSION):
         raise StateFormatError(f"group {group.name!r}: not an fe2dem.RVEStates group of "
-                               f"version {PACKED_FORMAT_VERSION} (format {fmt!r})")
+                               f"version 1 or {PACKED_FORMAT_VERSION} (format {fmt!r}, "
+                               f"version {version!r})")
     try:
-        count = int(group.attrs["count"])
-        offsets = {k: np.array(group[f"{k}_offsets"]) for k in ("particle", "contact")}
-        datasets = {name: group[name] for name in (*_ARRAY_FIELDS, "H", "F")}
+        reader = _packed_v1_columns if version == 1 else _packed_v2_columns
+        count, offsets, columns, H, F = reader(group)
     except KeyError as exc:
         raise StateFormatError(f"group {group.name!r}: {exc}") from None
     for kind, off in offsets.items():
         if off.shape != (count + 1,) or off[0] != 0 or np.any(np.diff(off) < 0):
             raise StateFormatError(f"group {group.name!r}: malformed {kind}_offsets")
-    for name, (dtype, _, per) in _ARRAY_FIELDS.items():
-        if datasets[name].dtype != dtype or datasets[name].shape[0] != offsets[per][-1]:
-            raise StateFormatError(f"group {group.name!r}: dataset {name!r} does not match "
-                                   f"the offsets or has dtype {datasets[name].dtype}")
-    if datasets["H"].shape != (count, 2, 2) or datasets["F"].shape != (count, 2, 2):
+    if H.shape != (count, 2, 2) or F.shape != (count, 2, 2):
         raise StateFormatError(f"group {group.name!r}: H and F must be ({count}, 2, 2)")
     indices = list(range(count) if indices is None else indices)
     for i in indices:
         if not 0 <= i < count:
             raise StateFormatError(f"group {group.name!r}: state {i} of {count} requested")
-    # a few states out of many: read only their rows; otherwise everything at once
-    whole = len(indices) * 4 >= count
-    arrays = {name: d[()] for name, d in datasets.items()} if whole else datasets
+    if version == 1:
+        # a few states out of many: read only their rows; otherwise everything at once
+        if len(indices) * 4 >= count:
+            columns = {name: d[()] for name, d in columns.items()}
+            H, F = H[()], F[()]
     out = []
     for i in indices:
         values = {}
         for name, (_, _, per) in _ARRAY_FIELDS.items():
             a, b = offsets[per][i], offsets[per][i + 1]
-            values[name] = arrays[name][a:b]
-        out.append(RVEState(H=arrays["H"][i], F=arrays["F"][i], **values))
+            values[name] = columns[name][a:b]
+        out.append(RVEState(H=H[i], F=F[i], **values))
     return out

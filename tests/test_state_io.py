@@ -125,7 +125,36 @@ def test_packed_states_round_trip_bitwise(tmp_path, packing64):
         with pytest.raises(StateFormatError, match="state 3 of 3"):
             load_states(fh["g"], [3])
     with h5py.File(tmp_path / "s.h5", "a") as fh:
-        del fh["g"]["contact_offsets"]
-        fh["g"].create_dataset("contact_offsets", data=np.array([0, 5, 1, 2]))
-        with pytest.raises(StateFormatError, match="contact_offsets"):
+        rves = fh["g"]["rves"][()]
+        rves["n_contacts"][1] += 1           # the counts no longer match the contacts table
+        del fh["g"]["rves"]
+        fh["g"].create_dataset("rves", data=rves)
+        with pytest.raises(StateFormatError, match="contact counts"):
+            load_states(fh["g"])
+        del fh["g"]["particles"]
+        with pytest.raises(StateFormatError, match="particles"):
+            load_states(fh["g"])
+
+
+def test_packed_states_of_format_version_1_are_still_read(tmp_path, packing64):
+    """Stores written before the compound tables (one dataset per field with offsets)."""
+    import h5py
+    from micro_worker.state import _ARRAY_FIELDS, load_states
+    states = [packing64, packing64.replace(F=np.array([[1.0, 0.01], [0.0, 1.0]]))]
+    with h5py.File(tmp_path / "v1.h5", "w") as fh:
+        g = fh.create_group("g")
+        g.attrs.update({"format": "fe2dem.RVEStates", "format_version": 1, "count": 2})
+        for kind, rows in (("particle", [s.n_particles for s in states]),
+                           ("contact", [s.contact_pairs.shape[0] for s in states])):
+            g.create_dataset(f"{kind}_offsets", data=np.concatenate([[0], np.cumsum(rows)]))
+        for name in _ARRAY_FIELDS:
+            g.create_dataset(name, data=np.concatenate([getattr(s, name) for s in states]))
+        for name in ("H", "F"):
+            g.create_dataset(name, data=np.array([getattr(s, name) for s in states]))
+    with h5py.File(tmp_path / "v1.h5", "r") as fh:
+        back = load_states(fh["g"], [1, 0])
+    assert back[0].equals(states[1]) and back[1].equals(states[0])
+    with h5py.File(tmp_path / "v1.h5", "a") as fh:
+        fh["g"].attrs["format_version"] = 7
+        with pytest.raises(StateFormatError, match="version 7"):
             load_states(fh["g"])
