@@ -9,7 +9,11 @@ the store in a temporary folder.
 
 Measured per task:
 * compute — ``relax_s`` reported by the worker (the relaxation alone);
-* worker I/O — restore (HDF5 read, checksum; cache off so every task reads) + trial write;
+* worker I/O — restore (HDF5 read, checksum; the first call reads every state, later ones
+  hit the cache) + trial write; the workers hold trial states in memory (the normal path),
+  so the write is measured by one more call with ``persist`` set (what every iteration
+  cost before) and, as the server's commit does it once per accepted step, by a
+  ``persist`` of the last call's held states;
 * the rest — wall time per RVE of a whole call with one worker (two batches in flight, so
   the worker never idles) minus compute and worker I/O: encode/decode, zenoh, scheduling;
 * in-process baseline — the same tasks by ``evaluate_points`` in this process.
@@ -56,7 +60,8 @@ def _store(root: Path, n_particles: int, tasks: int) -> tuple[RVEStore, list]:
     return store, [params] * tasks
 
 
-def _call(deployment, points: int, batch: int, F, job: str = "bench") -> tuple[float, list, float]:
+def _call(deployment, points: int, batch: int, F, job: str = "bench",
+          persist: bool = False) -> tuple[float, list, float]:
     """One dispatcher call over ``points`` RVEs in batches of ``batch``; (wall, replies,
     mean server round trip per batch)."""
     disp = deployment.dispatcher
@@ -66,7 +71,8 @@ def _call(deployment, points: int, batch: int, F, job: str = "bench") -> tuple[f
 
         def build(request, gps=gps):
             return wire.encode("solve", job=job, request=request, step=0, points=gps,
-                               F=np.broadcast_to(F, (gps.size, 2, 2)).copy(), tangent=False)
+                               F=np.broadcast_to(F, (gps.size, 2, 2)).copy(), tangent=False,
+                               persist=persist)
         builders.append(build)
     before = {w: i.busy_s for w, i in disp.workers.items()}
     t0 = time.perf_counter()
@@ -94,6 +100,20 @@ def _measure(root: Path, workers: int, points: int, batch: int, F, repeats: int)
             rows.append({"wall_s": wall, "throughput": points / wall, **per,
                          "round_trip_per_point_s": round_trip * len(n) / points,
                          "cache_misses": sum(r["cache_misses"] for r in replies)})
+        # the commit's write: the held trial states of the last call, one persist per worker
+        held = {}
+        for r in replies:
+            held.setdefault(r["worker"], []).append(r["request"])
+        t0 = time.perf_counter()
+        answers = deployment.dispatcher.ask(
+            [(w, wire.encode("persist", job="bench", requests=reqs)) for w, reqs in held.items()])
+        persist_s = time.perf_counter() - t0
+        assert all(o == "ok" and not m["missing"] for o, m in answers), answers
+        wall, replies, _ = _call(deployment, points, batch, F, persist=True)
+        write_each = {"throughput": points / wall,
+                      "write_s": sum(r["timing"]["write_s"] for r in replies) / points,
+                      "relax_s": sum(r["timing"]["relax_s"] for r in replies) / points}
+        write_each["overhead_fraction"] = workers * wall / points / write_each["relax_s"] - 1.0
         cold, warm = rows[0], rows[1:]   # cold: every state read from HDF5 (cache misses)
         assert cold["cache_misses"] == points   # (later calls: hits, unless another worker gets the point)
         best = max(warm, key=lambda r: r["throughput"])
@@ -104,7 +124,8 @@ def _measure(root: Path, workers: int, points: int, batch: int, F, repeats: int)
             row["per_point_s"] = 1.0 / row["throughput"]
             row["overhead_fraction"] = workers * row["per_point_s"] / row["relax_s"] - 1.0
         return {"workers": workers, "points": points, "batch": batch, "cold": cold,
-                "best": best, "runs": rows}
+                "best": best, "runs": rows, "write_each_iteration": write_each,
+                "commit_persist_per_point_s": persist_s / points}
 
 
 def main():
@@ -144,6 +165,10 @@ def main():
             "compute_per_point_s": one["relax_s"],
             "overhead_fraction_warm": one["overhead_fraction"],
             "overhead_fraction_cold": by_workers[1]["cold"]["overhead_fraction"],
+            "overhead_fraction_writing_each_iteration":
+                by_workers[1]["write_each_iteration"]["overhead_fraction"],
+            "write_per_point_s": by_workers[1]["write_each_iteration"]["write_s"],
+            "commit_persist_per_point_s": by_workers[1]["commit_persist_per_point_s"],
             "speedup_two_workers": two["throughput"] / one["throughput"],
             "model_throughput": {n: min(n / t_worker, batch / t_server)
                                  for n in (1, 2, 10, 100, 1000)},

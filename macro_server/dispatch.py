@@ -170,6 +170,19 @@ class Dispatcher:
                 return "timeout", text
             return "error", {"error": text, "retry": True}
 
+    def ask(self, requests: list[tuple[str, bytes]]) -> list[tuple[str, object]]:
+        """One query to each named worker, concurrently, outside a call (``persist``):
+        ``[(worker, payload), …] -> [(outcome, message), …]`` with outcome "ok", "error",
+        "timeout" or "lost" as for a batch; never raises."""
+        futures = [self._pool.submit(self._query, worker, payload) for worker, payload in requests]
+        out = []
+        for future in futures:
+            try:
+                out.append(future.result())
+            except Exception as exc:   # (the pool was shut down)
+                out.append(("lost", f"{type(exc).__name__}: {exc}"))
+        return out
+
     # -- a call
     def run(self, builders: list, on_done=None, cancel=None) -> list[dict]:
         """Send every batch (``builders[i](request_id) -> payload bytes``); return the

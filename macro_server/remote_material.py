@@ -6,15 +6,20 @@ but the states never travel: the solver holds *references* —
 
 * :class:`StoredState` (step k, Gauss point g): the committed state of g at step k in the
   store, restored by whichever worker gets the point;
-* :class:`TrialState` (g, file, sha256): the trial state a worker wrote for g.
+* :class:`TrialState`: the trial state of g — held in the memory of the worker that
+  computed it (under its request id), or written by it to a trial file.
 
-:meth:`RemoteRVEMaterial.commit` (called by the solver when a load step converges) promotes
-the accepted trial files to the next committed step of the store and returns the new
-references; a rejected step's trial files are never promoted.
+:meth:`RemoteRVEMaterial.commit` (called by the solver when a load step converges) has the
+workers write the accepted trial states (``persist``), recomputes — deterministically, from
+the committed state and the trial's F — any a worker no longer holds (evicted, killed), and
+promotes the files to the next committed step of the store; a rejected step's trial states
+are never written.
 """
 from __future__ import annotations
 
+import logging
 import time
+from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +30,8 @@ from micro_worker.store import RVEStore
 from .dispatch import Dispatcher
 from .rve_material import RVEResponse, check_deformation_gradients, gather_response
 
+log = logging.getLogger("fe2dem.remote")
+
 
 @dataclass(frozen=True)
 class StoredState:
@@ -34,13 +41,19 @@ class StoredState:
     gp: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TrialState:
-    """A trial state written by a worker: Gauss point ``gp`` in ``file`` (relative to the store)."""
+    """The trial state of Gauss point ``gp``: relaxed from committed step ``step`` to ``F``
+    (2, 2) by ``worker`` for ``request``; ``file`` (relative to the store) and ``sha256``
+    once written, None while the worker holds it in memory."""
 
     gp: int
-    file: str
-    sha256: str
+    step: int
+    F: np.ndarray
+    worker: str
+    request: str
+    file: str | None = None
+    sha256: str | None = None
 
 
 class RemoteRVEMaterial:
@@ -80,9 +93,68 @@ class RemoteRVEMaterial:
     def commit(self, trial_states) -> list:
         """Promote the accepted trial states to the next committed step; new references."""
         step = self.store.latest_step() + 1
-        self.store.commit(step, {t.gp: (t.file, t.sha256) for t in trial_states},
-                          keep=self.keep_steps)
+        self.store.commit(step, self._written(list(trial_states)), keep=self.keep_steps)
         return self.states_at(step)
+
+    def _written(self, trials: list[TrialState]) -> dict[int, tuple[str, str]]:
+        """{gp: (trial file, sha256)} for every trial state: held ones are written by their
+        workers (one ``persist`` each, concurrently); those no worker holds any more are
+        recomputed with ``persist`` set."""
+        files = {t.gp: (t.file, t.sha256) for t in trials if t.file is not None}
+        held = defaultdict(set)
+        for t in trials:
+            if t.file is None:
+                held[t.worker].add(t.request)
+        workers = sorted(held)
+        answers = self.dispatcher.ask(
+            [(w, wire.encode("persist", job=self.job, requests=sorted(held[w]))) for w in workers])
+        written = {}
+        for worker, (outcome, message) in zip(workers, answers):
+            if outcome == "ok" and message.get("kind") == "persist_reply":
+                written.update({r: tuple(f) for r, f in message["files"].items()
+                                if r in held[worker]})
+            else:
+                reason = message if isinstance(message, str) else message.get("error", message)
+                log.warning("persist on worker %s: %s (%s); recomputing its trial states",
+                            worker, outcome, reason)
+        lost = []
+        for t in trials:
+            if t.file is None:
+                if t.request in written:
+                    files[t.gp] = written[t.request]
+                else:
+                    lost.append(t)
+        if lost:
+            log.info("recomputing %d trial states no worker holds", len(lost))
+            files.update(self._recompute(lost))
+        return files
+
+    def _recompute(self, trials: list[TrialState]) -> dict[int, tuple[str, str]]:
+        """Relax the lost trial states again (same committed state, same F: same numbers)
+        and have them written at once."""
+        steps = {t.step for t in trials}
+        if len(steps) != 1:
+            raise ValueError("commit: the trial states come from more than one committed step")
+        step = steps.pop()
+        by_gp = {t.gp: t for t in trials}
+        gps = np.array(sorted(by_gp), np.int64)
+
+        def builder(points):
+            def build(request):
+                return wire.encode("solve", job=self.job, request=request, step=step,
+                                   points=points, F=np.array([by_gp[g].F for g in points]),
+                                   tangent=False, persist=True)
+            return build
+
+        batches = [gps[b] for b in self._batches(len(gps))]
+        replies = self.dispatcher.run([builder(b) for b in batches], cancel=self.cancel)
+        files = {}
+        for points, reply in zip(batches, replies):
+            if reply["trial"] is None:
+                raise ValueError(f"worker {reply['worker']} did not write the trial states it "
+                                 f"was asked to persist")
+            files.update({int(g): (reply["trial"], reply["trial_sha256"]) for g in points})
+        return files
 
     def load_state(self, state: StoredState):
         """The RVEState a reference stands for (figures)."""
@@ -113,7 +185,7 @@ class RemoteRVEMaterial:
             def build(request):
                 return wire.encode("solve", job=self.job, request=request, step=step,
                                    points=points.astype(np.int64), F=F[points],
-                                   tangent=bool(need_tangent))
+                                   tangent=bool(need_tangent), persist=False)
             return build
 
         done = [0]
@@ -127,10 +199,11 @@ class RemoteRVEMaterial:
                                       cancel=self.cancel)
         # the solver commits the trial states of its last call only: older trial files
         # (earlier iterations, re-sent batches, failed attempts) can go
-        self.store.clear_trials(keep={r["trial"] for r in replies})
+        self.store.clear_trials(keep={r["trial"] for r in replies if r["trial"] is not None})
         # (the dispatcher has checked that each reply answers its batch's points)
         return gather_response(
             n, need_tangent,
-            [(points, reply, [TrialState(int(g), reply["trial"], reply["trial_sha256"])
+            [(points, reply, [TrialState(int(g), step, F[g].copy(), reply["worker"], reply["request"],
+                                         reply["trial"], reply["trial_sha256"])
                               for g in points])
              for points, reply in zip(batches, replies)], t0)

@@ -16,14 +16,24 @@ Kinds
     points : (k,) int64 Gauss-point indices, distinct, ≥ 0, 1 ≤ k ≤ MAX_POINTS
     F : (k, 2, 2) float64, finite, det F > 0
     tangent : bool, also return A = ∂P/∂F
+    persist : bool, write the trial states to the store now (else the worker holds them in
+    memory until a ``persist`` asks for them: most iterations' trial states are never
+    committed, and the write would cost more than the transport)
 ``solve_reply`` (worker → server)
     request, worker : str
     points : (k,) int64, as requested
     P, sigma : (k, 2, 2) float64;  A : (k, 2, 2, 2, 2) float64 or None
     status, iterations, contacts, n_particles : (k,) int64;  fallbacks : (k,) bool
-    trial : str, the file holding the trial states (relative to the job's RVE store)
-    trial_sha256 : str, its checksum
+    trial, trial_sha256 : str, the file holding the trial states (relative to the job's RVE
+    store) and its checksum — or both None: the worker holds them under ``request``
     timing : {"restore_s", "relax_s", "write_s", "wall_s"} floats; cache_hits, cache_misses : int
+``persist`` (server → worker, a query on the same key, when a load step is accepted)
+    job : str;  requests : list of 1 ≤ n ≤ MAX_POINTS request ids of ``solve`` messages this
+    worker answered with held trial states
+``persist_reply`` (worker → server)
+    worker : str;  files : {request: [file, sha256]} for the requests it held (now written);
+    missing : [request, …] those it no longer holds (evicted, restarted) — the server
+    recomputes them.  The worker then forgets every trial state it held for the job.
 ``error`` (worker → server, also sent as a zenoh error reply)
     request : str or None (None when the request could not be read), worker : str,
     error : str, the reason, naming the field;  field : str or None;
@@ -40,11 +50,11 @@ from typing import Any
 import msgpack
 import numpy as np
 
-WIRE_VERSION = 1
+WIRE_VERSION = 2
 MAX_POINTS = 100_000          # Gauss points in one batch
 MAX_MESSAGE_BYTES = 256 << 20  # what a worker accepts (a batch of 100 000 points is ~40 MB)
 DTYPES = {"<f8": np.float64, "<i8": np.int64, "|b1": np.bool_}
-KINDS = ("solve", "solve_reply", "error", "progress")
+KINDS = ("solve", "solve_reply", "persist", "persist_reply", "error", "progress")
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _REQUEST = re.compile(r"^[0-9a-f]{8,64}$")
 
@@ -162,9 +172,7 @@ def job_name(value: str, field: str = "job") -> str:
 
 def _validate_solve(m):
     job_name(_field(m, "job", str, "the job's store folder"))
-    request = _field(m, "request", str, "a hex request id")
-    if not _REQUEST.match(request):
-        raise WireError("request", f"{request!r} is not 8–64 lowercase hex digits")
+    _request_id(_field(m, "request", str, "a hex request id"), "request")
     step = _field(m, "step", int, "a committed step index >= 0")
     if step < 0:
         raise WireError("step", f"{step} is not >= 0")
@@ -178,6 +186,13 @@ def _validate_solve(m):
     if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
         raise WireError("F", "every F must be finite with det F > 0")
     _field(m, "tangent", bool, "a bool")
+    _field(m, "persist", bool, "a bool")
+
+
+def _request_id(value, field: str) -> str:
+    if not isinstance(value, str) or not _REQUEST.match(value):
+        raise WireError(field, f"{value!r} is not 8–64 lowercase hex digits")
+    return value
 
 
 def _validate_solve_reply(m):
@@ -192,9 +207,34 @@ def _validate_solve_reply(m):
     for name in ("status", "iterations", "contacts", "n_particles"):
         _array(m, name, np.int64, (k,))
     _array(m, "fallbacks", np.bool_, (k,))
-    _field(m, "trial", str, "the trial-state file")
-    _field(m, "trial_sha256", str, "its checksum")
+    held = m.get("trial") is None
+    if held != (m.get("trial_sha256") is None):
+        raise WireError("trial", "trial and trial_sha256 must both be strings or both None")
+    if not held:
+        _field(m, "trial", str, "the trial-state file or None")
+        _field(m, "trial_sha256", str, "its checksum or None")
     _field(m, "timing", dict, "a map of timings")
+
+
+def _validate_persist(m):
+    job_name(_field(m, "job", str, "the job's store folder"))
+    requests = _field(m, "requests", list, "a list of request ids")
+    if not 1 <= len(requests) <= MAX_POINTS:
+        raise WireError("requests", f"{len(requests)} request ids; admissible 1..{MAX_POINTS}")
+    for k, request in enumerate(requests):
+        _request_id(request, f"requests[{k}]")
+
+
+def _validate_persist_reply(m):
+    _field(m, "worker", str, "the worker id")
+    files = _field(m, "files", dict, "a map request -> [file, sha256]")
+    for request, entry in files.items():
+        _request_id(request, "files")
+        if not (isinstance(entry, list) and len(entry) == 2
+                and all(isinstance(x, str) for x in entry)):
+            raise WireError(f"files[{request}]", "expected [file, sha256]")
+    for k, request in enumerate(_field(m, "missing", list, "a list of request ids")):
+        _request_id(request, f"missing[{k}]")
 
 
 def _validate_error(m):
@@ -210,4 +250,5 @@ def _validate_progress(m):
 
 
 _VALIDATORS = {"solve": _validate_solve, "solve_reply": _validate_solve_reply,
+               "persist": _validate_persist, "persist_reply": _validate_persist_reply,
                "error": _validate_error, "progress": _validate_progress}

@@ -10,8 +10,18 @@ points and their F; the worker
    file checksum and point, so a hit and a miss give the same state),
 2. relaxes it (:func:`micro_worker.batch.evaluate_points`, the same function the in-process
    material calls: same numbers),
-3. writes the trial states of the batch to ``trial/<request>-<worker>.h5``, and
-4. replies ``solve_reply`` (P, σ, A, status flags, iterations, timings, the trial file).
+3. holds the trial states of the batch in memory under the request id (or, if the
+   request says ``persist``, writes them to ``trial/<request>-<worker>.h5`` at once), and
+4. replies ``solve_reply`` (P, σ, A, status flags, iterations, timings, the trial file or
+   none).
+
+A ``persist`` query (the server accepted a load step) writes the held trial states of
+the named requests to trial files and names them, and the ones it no longer holds; the
+worker then forgets the job's held states. Held states are a cache, not the record: the
+server recomputes what a worker lost (evicted, killed) from the committed state — the
+relaxation is deterministic — so the worker stays stateless in what matters. Most
+iterations' trial states are never committed, and writing each would cost more than
+the transport (docs/benchmarks.md).
 
 A malformed or unknown-version message, a job folder outside the root or a corrupt store
 file gets an ``error`` reply naming the field or file; the worker goes on serving.
@@ -78,17 +88,48 @@ class _StateCache:
             self.items.popitem(last=False)
 
 
+class _HeldTrials:
+    """Trial states of answered requests, oldest dropped first beyond ``capacity`` states."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.batches: OrderedDict = OrderedDict()   # (job, request) -> (store, points, states)
+        self.count = 0
+
+    def put(self, job: str, request: str, store: RVEStore, points, states) -> bool:
+        if len(states) > self.capacity:
+            return False
+        self.batches[(job, request)] = (store, points, states)
+        self.count += len(states)
+        while self.count > self.capacity:
+            _, (_, _, dropped) = self.batches.popitem(last=False)
+            self.count -= len(dropped)
+        return True
+
+    def pop(self, job: str, request: str):
+        entry = self.batches.pop((job, request), None)
+        if entry is not None:
+            self.count -= len(entry[2])
+        return entry
+
+    def forget(self, job: str) -> None:
+        for key in [k for k in self.batches if k[0] == job]:
+            self.pop(*key)
+
+
 class Worker:
     """The work of a worker without the transport (tested directly).
 
     root : the store root every job folder lies under; worker_id : this worker's name;
-    cache_states : RVE states kept in memory (0: none).
+    cache_states : committed RVE states kept in memory (0: none);  hold_states : trial
+    states held in memory until a ``persist`` (0: every batch is written at once).
     """
 
-    def __init__(self, root, worker_id: str, cache_states: int = 4096):
+    def __init__(self, root, worker_id: str, cache_states: int = 4096, hold_states: int = 4096):
         self.root = Path(root).resolve()
         self.worker_id = worker_id
         self.cache = _StateCache(cache_states)
+        self.held = _HeldTrials(hold_states)
         self._setups: dict = {}
         self.served = 0
 
@@ -130,35 +171,13 @@ class Worker:
         try:
             t0 = time.perf_counter()
             msg = wire.decode(payload)
+            if msg["kind"] == "persist":
+                return True, self._persist(msg)
             if msg["kind"] != "solve":
-                raise wire.WireError("kind", f"a worker serves 'solve', not {msg['kind']!r}")
+                raise wire.WireError("kind", f"a worker serves 'solve' and 'persist', not "
+                                     f"{msg['kind']!r}")
             request = msg["request"]
-            store = self._store(msg["job"])
-            params, frames, tangent = self._setup(store)
-            points = msg["points"]
-            if points.max() >= len(params):
-                raise wire.WireError("points", f"index {int(points.max())} outside the job's "
-                                     f"{len(params)} Gauss points")
-            hits, misses = self.cache.hits, self.cache.misses
-            states = self._restore(store, msg["step"], points)
-            t1 = time.perf_counter()
-            batch = evaluate_points(states, msg["F"], [params[gp] for gp in points],
-                                    [frames[gp] for gp in points] if frames is not None else None,
-                                    msg["tangent"], tangent)
-            t2 = time.perf_counter()
-            trial, sha = store.write_trial(request, self.worker_id, points, batch.trial_states)
-            t3 = time.perf_counter()
-            self.served += 1
-            reply = wire.encode(
-                "solve_reply", request=request, worker=self.worker_id, points=points,
-                P=batch.P, sigma=batch.sigma, A=batch.A, status=batch.status,
-                iterations=batch.iterations, contacts=batch.contacts,
-                n_particles=batch.n_particles,
-                fallbacks=batch.fallbacks, trial=trial, trial_sha256=sha,
-                timing={"restore_s": t1 - t0, "relax_s": t2 - t1, "write_s": t3 - t2,
-                        "wall_s": t3 - t0},
-                cache_hits=self.cache.hits - hits, cache_misses=self.cache.misses - misses)
-            return True, reply
+            return True, self._solve(msg, t0)
         except (wire.WireError, StoreError, ValueError, OSError) as exc:
             log.warning("worker %s: request %s rejected: %s", self.worker_id, request, exc)
             return False, self.error(request, exc)
@@ -166,6 +185,53 @@ class Worker:
             log.exception("worker %s: request %s failed", self.worker_id, request)
             return False, self.error(request, RuntimeError(f"{type(exc).__name__}: {exc}"),
                                      retry=False)
+
+    def _solve(self, msg: dict, t0: float) -> bytes:
+        request = msg["request"]
+        store = self._store(msg["job"])
+        params, frames, tangent = self._setup(store)
+        points = msg["points"]
+        if points.max() >= len(params):
+            raise wire.WireError("points", f"index {int(points.max())} outside the job's "
+                                 f"{len(params)} Gauss points")
+        hits, misses = self.cache.hits, self.cache.misses
+        states = self._restore(store, msg["step"], points)
+        t1 = time.perf_counter()
+        batch = evaluate_points(states, msg["F"], [params[gp] for gp in points],
+                                [frames[gp] for gp in points] if frames is not None else None,
+                                msg["tangent"], tangent)
+        t2 = time.perf_counter()
+        trial = sha = None
+        if msg["persist"] or not self.held.put(msg["job"], request, store, points,
+                                               batch.trial_states):
+            trial, sha = store.write_trial(request, self.worker_id, points, batch.trial_states)
+        t3 = time.perf_counter()
+        self.served += 1
+        return wire.encode(
+            "solve_reply", request=request, worker=self.worker_id, points=points,
+            P=batch.P, sigma=batch.sigma, A=batch.A, status=batch.status,
+            iterations=batch.iterations, contacts=batch.contacts,
+            n_particles=batch.n_particles,
+            fallbacks=batch.fallbacks, trial=trial, trial_sha256=sha,
+            timing={"restore_s": t1 - t0, "relax_s": t2 - t1, "write_s": t3 - t2,
+                    "wall_s": t3 - t0},
+            cache_hits=self.cache.hits - hits, cache_misses=self.cache.misses - misses)
+
+    def _persist(self, msg: dict) -> bytes:
+        """Write the held trial states of the named requests; forget the job's others."""
+        job = msg["job"]
+        files, missing = {}, []
+        try:
+            for request in msg["requests"]:
+                entry = self.held.pop(job, request)
+                if entry is None:
+                    missing.append(request)
+                    continue
+                store, points, states = entry
+                files[request] = list(store.write_trial(request, self.worker_id, points, states))
+        finally:
+            self.held.forget(job)
+        return wire.encode("persist_reply", worker=self.worker_id, files=files, missing=missing)
 
     def error(self, request, exc, retry: bool | None = None) -> bytes:
         """An ``error`` message; ``retry``: another worker may succeed.  Default: a store
@@ -190,13 +256,15 @@ class Worker:
 
 def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | None = None,
           stop: threading.Event | None = None, cache_states: int = 4096,
-          on_ready=None, heartbeat=None, parent_pid: int | None = None) -> int:
-    """Serve ``solve`` queries until ``stop`` is set; returns the number of batches served.
+          on_ready=None, heartbeat=None, parent_pid: int | None = None,
+          hold_states: int = 4096) -> int:
+    """Serve ``solve`` and ``persist`` queries until ``stop`` is set; returns the number of
+    batches served.
 
     heartbeat : a file touched by the loop between batches (a health check's evidence that
     the loop is not hung);  parent_pid : leave when that process is gone (a worker started
-    by ``fe2dem run`` must not outlive it)."""
-    worker = Worker(root, worker_id or default_worker_id(), cache_states)
+    by ``fe2dem run`` must not outlive it);  hold_states : trial states held in memory."""
+    worker = Worker(root, worker_id or default_worker_id(), cache_states, hold_states)
     stop = stop or threading.Event()
     inbox: queue.Queue = queue.Queue()
     with open_session(settings) as session:

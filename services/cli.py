@@ -193,7 +193,10 @@ def _add_service_parsers(sub):
                         help="store root (shared filesystem) holding the jobs' RVE states")
     worker.add_argument("--id", default=None, help="worker id (default: <host>-<pid>)")
     worker.add_argument("--cache-states", type=_count("--cache-states", 0), default=4096,
-                        help="RVE states kept in memory")
+                        help="committed RVE states kept in memory")
+    worker.add_argument("--hold-states", type=_count("--hold-states", 0), default=4096,
+                        help="trial RVE states held in memory until the server accepts a step "
+                             "(0: write every batch's at once)")
     worker.add_argument("--heartbeat-file", type=Path, default=None,
                         help="touched by the serving loop between batches (container health checks)")
     worker.add_argument("--parent-pid", type=int, default=None,
@@ -246,6 +249,7 @@ def _worker(args) -> int:
         raise CliError("--connect: give the router's endpoint, e.g. tcp/127.0.0.1:7447")
     served = serve(_zenoh_settings(args, "peer"), args.store, keys, worker_id=args.id,
                    stop=stop_on_signals(), cache_states=args.cache_states,
+                   hold_states=args.hold_states,
                    heartbeat=args.heartbeat_file, parent_pid=args.parent_pid,
                    on_ready=lambda wid: print(f"worker {wid} ready", flush=True))
     print(f"worker served {served} batches", flush=True)

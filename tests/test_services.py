@@ -102,11 +102,11 @@ def deployment(tmp_path):
     d = D()
     d.endpoint, d.keys, d.root, d.session, d.procs = endpoint, keys, root, session, procs
 
-    def spawn(worker_id):
+    def spawn(worker_id, *options):
         env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "worker", "--connect",
                                  endpoint, "--store", str(root), "--namespace", keys.ns,
-                                 "--id", worker_id, "--log-level", "WARNING"],
+                                 "--id", worker_id, "--log-level", "WARNING", *options],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 text=True)
         procs.append(proc)
@@ -151,23 +151,45 @@ def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(tmp_path, 
 
     def request(**changes):
         fields = dict(job="jobs/j1", request=uuid.uuid4().hex, step=0,
-                      points=np.array([1, 0], np.int64), F=F[::-1], tangent=False)
+                      points=np.array([1, 0], np.int64), F=F[::-1], tangent=False, persist=False)
         fields.update(changes)
         return wire.encode("solve", **fields)
 
     ok, raw = worker.handle(request())
     reply = wire.decode(raw)
     assert ok and reply["kind"] == "solve_reply" and reply["cache_misses"] == 2
+    assert reply["trial"] is None and not list(store.trial_folder.glob("*.h5"))  # held
     params, _, tangent = store.read_setup()
     direct = evaluate_points([packing64] * 2, F[::-1], [params[1], params[0]], None, False, tangent)
     np.testing.assert_array_equal(reply["P"], direct.P)
     np.testing.assert_array_equal(reply["status"], direct.status)
-    trial = store.read_trial(reply["trial"], reply["trial_sha256"], [1, 0])
-    np.testing.assert_array_equal(trial[0].positions, direct.trial_states[0].positions)
     ok, raw = worker.handle(request())              # from the cache: the same answer
     again = wire.decode(raw)
     assert ok and again["cache_hits"] == 2
     np.testing.assert_array_equal(again["P"], reply["P"])
+    # persist: the held states of the named requests are written (bitwise those of the
+    # direct call), an unknown request is reported missing, and the job's others forgotten
+    unknown = uuid.uuid4().hex
+    ok, raw = worker.handle(wire.encode("persist", job="jobs/j1",
+                                        requests=[reply["request"], unknown]))
+    persisted = wire.decode(raw)
+    assert ok and persisted["missing"] == [unknown] and list(persisted["files"]) == [reply["request"]]
+    trial = store.read_trial(*persisted["files"][reply["request"]], [1, 0])
+    for got, expected in zip(trial, direct.trial_states):
+        assert got.equals(expected)
+    assert worker.held.count == 0
+    ok, raw = worker.handle(wire.encode("persist", job="jobs/j1", requests=[again["request"]]))
+    assert ok and wire.decode(raw)["missing"] == [again["request"]]
+    # persist = true (the server recomputing a lost state) writes at once, the same states
+    ok, raw = worker.handle(request(persist=True))
+    written = wire.decode(raw)
+    assert ok and written["trial"] is not None
+    for got, expected in zip(store.read_trial(written["trial"], written["trial_sha256"], [1, 0]),
+                             direct.trial_states):
+        assert got.equals(expected)
+    # a worker holding nothing (hold_states = 0) writes every batch at once
+    ok, raw = Worker(tmp_path, "w9", hold_states=0).handle(request())
+    assert ok and wire.decode(raw)["trial"] is not None
     # a step not (yet) visible may appear to another worker on a shared filesystem: retried
     for bad, words, retry in ((b"\x00garbage", "payload", False),
                               (request(job="../outside"), "job", False),
@@ -221,6 +243,34 @@ def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference
     assert _numbers(result) == _numbers(reference)
     assert disp.workers["w0"].failures >= 1   # its in-flight batch came back empty: re-sent
     assert not disp.workers["w0"].alive and disp.workers["w1"].served > disp.workers["w0"].served
+
+
+def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, reference, caplog):
+    """w0 holds only its last two 1-point batches (the others are evicted before the
+    step is accepted), w1 holds none (it writes every batch at once): at each commit the
+    server recomputes what w0 lost — and the result is the in-process one, bit for bit.
+    A trial state credited to a worker that does not exist is recomputed too."""
+    from macro_server.remote_material import RemoteRVEMaterial, TrialState
+    deployment.spawn("w0", "--hold-states", "2")
+    deployment.spawn("w1", "--hold-states", "0")
+    disp = deployment.dispatcher(timeout_s=60)
+    _wait_alive(disp, 2)
+    out = deployment.root / "c"
+    with caplog.at_level("INFO", logger="fe2dem.remote"):
+        result = run_job(_job(), out, remote=RemoteContext(disp, deployment.root, batch_points=1))
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    assert any("recomputing" in r.getMessage() for r in caplog.records)
+    store = RVEStore(out / "rve")
+    material = RemoteRVEMaterial(store, "c", disp, 8, [None] * 8)
+    ghost = [TrialState(g, 0, np.eye(2), "ghost", uuid.uuid4().hex) for g in range(8)]
+    files = material._written(ghost)
+    assert sorted(files) == list(range(8))
+    params, frames, tangent = store.read_setup()
+    direct = evaluate_points(store.read_committed(0, range(8)), np.tile(np.eye(2), (8, 1, 1)),
+                             params, frames, False, tangent)
+    for g, (name, sha) in files.items():
+        assert store.read_trial(name, sha, [g])[0].equals(direct.trial_states[g])
 
 
 def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
@@ -545,7 +595,7 @@ def test_faster_workers_get_more_batches():
     try:
         builders = [(lambda request, g=g: wire.encode(
             "solve", job="j", request=request, step=0, points=np.array([g], np.int64),
-            F=np.eye(2)[None], tangent=False)) for g in range(60)]
+            F=np.eye(2)[None], tangent=False, persist=False)) for g in range(60)]
         replies = disp.run(builders)
     finally:
         disp.close()

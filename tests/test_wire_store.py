@@ -18,7 +18,8 @@ from conftest import shear
 def _solve(**changes):
     fields = dict(job="jobs/a1", request=uuid.uuid4().hex, step=3,
                   points=np.array([4, 0, 7], np.int64),
-                  F=np.stack([np.eye(2), shear(0.01), np.diag([1.01, 0.99])]), tangent=True)
+                  F=np.stack([np.eye(2), shear(0.01), np.diag([1.01, 0.99])]), tangent=True,
+                  persist=False)
     fields.update(changes)
     return fields
 
@@ -39,6 +40,7 @@ def test_arrays_round_trip_bitwise():
     ({"points": np.array([1, 1, 2])}, "points"), ({"points": np.array([0.5, 1, 2])}, "points"),
     ({"F": np.zeros((3, 2, 2))}, "F"), ({"F": np.ones((2, 2, 2))}, "F"),
     ({"F": np.full((3, 2, 2), np.nan)}, "F"), ({"tangent": 1}, "tangent"),
+    ({"persist": None}, "persist"),
 ])
 def test_bad_solve_fields_are_named(changes, field):
     with pytest.raises(wire.WireError) as info:
@@ -60,10 +62,34 @@ def test_missing_field_version_kind_and_garbage():
             wire.decode(garbage)
     bad_array = {"__nd__": 1, "dtype": "<f8", "shape": [3], "data": b"\0" * 7}
     with pytest.raises(wire.WireError, match="array.data"):
-        wire.decode(msgpack.packb({"v": 1, "kind": "solve", "F": bad_array}))
+        wire.decode(msgpack.packb({"v": wire.WIRE_VERSION, "kind": "solve", "F": bad_array}))
     with pytest.raises(wire.WireError, match="array.dtype"):
-        wire.decode(msgpack.packb({"v": 1, "kind": "solve",
+        wire.decode(msgpack.packb({"v": wire.WIRE_VERSION, "kind": "solve",
                                    "F": {**bad_array, "dtype": "|O"}}))
+
+
+def test_persist_messages_are_validated():
+    ids = [uuid.uuid4().hex, uuid.uuid4().hex]
+    assert wire.decode(wire.encode("persist", job="a", requests=ids))["requests"] == ids
+    for fields, field in (({"job": "a", "requests": []}, "requests"),
+                          ({"job": "a", "requests": ["nothex!"]}, "requests[0]"),
+                          ({"job": "../a", "requests": ids}, "job")):
+        with pytest.raises(wire.WireError) as info:
+            wire.decode(wire.encode("persist", **fields))
+        assert info.value.field == field
+    reply = wire.decode(wire.encode("persist_reply", worker="w", files={ids[0]: ["trial/x.h5", "ab"]},
+                                    missing=[ids[1]]))
+    assert reply["files"][ids[0]] == ["trial/x.h5", "ab"] and reply["missing"] == [ids[1]]
+    with pytest.raises(wire.WireError, match="files"):
+        wire.decode(wire.encode("persist_reply", worker="w", files={ids[0]: "x"}, missing=[]))
+    with pytest.raises(wire.WireError, match="trial"):   # a file without its checksum
+        wire.decode(wire.encode("solve_reply", request=ids[0], worker="w",
+                                points=np.array([0], np.int64), P=np.zeros((1, 2, 2)),
+                                sigma=np.zeros((1, 2, 2)), A=None,
+                                **{k: np.zeros(1, np.int64) for k in
+                                   ("status", "iterations", "contacts", "n_particles")},
+                                fallbacks=np.zeros(1, bool), trial="trial/x.h5", trial_sha256=None,
+                                timing={}))
 
 
 def test_keys_are_validated():
