@@ -495,3 +495,43 @@ def test_no_url_reaches_outside_the_job_folder(router, tmp_path):
         assert status == 200 and json.loads(content)["status"] == "done"
         status, _, content = c.request("GET", f"/jobs/{job_id}/files/fields/../result.json")
         assert status == 404          # no '..' at all, even one that stays inside
+
+
+# ------------------------------------------------------------------ 7. one-command local service
+def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
+    """``fe2dem api --workers 1`` alone (its own router and worker process, nothing else
+    running): the RVE job posted to it gives the in-process numbers, and SIGTERM stops the
+    service and its worker."""
+    store, port = tmp_path / "store", free_port()
+    env = {k: v for k, v in os.environ.items() if k != "FE2DEM_API_TOKEN"}
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "api", "--workers", "1",
+                             "--store", str(store), "--namespace", _ns(), "--port", str(port),
+                             "--log-level", "WARNING"], cwd=REPO,
+                            env=dict(env, NUMBA_NUM_THREADS="1"), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    body = tomllib.loads(_job_toml(steps=2))
+    try:
+        _wait_health(proc, port, timeout=120)
+        c = Client(port)
+        deadline = time.monotonic() + 120
+        while (w := c.json("GET", "/workers"))["alive"] < 1:
+            assert proc.poll() is None and time.monotonic() < deadline, "no worker came up"
+            time.sleep(0.1)
+        job_id = c.json("POST", "/jobs", body, expect=201)["id"]
+        assert c.wait(job_id, timeout=300)["state"] == "done"
+        got = c.json("GET", f"/jobs/{job_id}/result")["result"]
+        served = c.json("GET", "/workers")["workers"][0]["served"]
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
+                                  text=True).stdout.split()
+        assert children, "the service started no worker process"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0
+    finally:
+        _stop(proc)
+    deadline = time.monotonic() + 30
+    while any(Path(f"/proc/{pid}").exists() for pid in children):
+        assert time.monotonic() < deadline, "a worker outlived the service"
+        time.sleep(0.1)
+    reference = run_job(parse_job(body), tmp_path / "local", workers=0)
+    assert _numbers(got) == _numbers(reference)
+    assert served >= 2 and w["workers"][0]["alive"]
