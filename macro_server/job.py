@@ -182,7 +182,8 @@ def build_solver(job: Job, problem: Problem):
         solver = partial(newton, tol=tol, max_iter=s.max_iter)
     elif s.method == "modified_newton":
         solver = partial(modified_newton, tol=tol, max_iter=s.max_iter,
-                         reference=reference_tangent(problem), anderson=s.anderson)
+                         reference=reference_tangent(problem), anderson=s.anderson,
+                         tangent=s.tangent)
     else:
         solver = partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter)
     if s.fallback == "dynamic_relaxation" and s.method != "dynamic_relaxation":
@@ -192,8 +193,11 @@ def build_solver(job: Job, problem: Problem):
 
 
 def job_digest(job: Job) -> str:
-    """Hash of everything that determines the numbers (the output folder excluded)."""
-    data = job.model_dump(mode="json")
+    """Hash of everything that determines the numbers (the output folder excluded).
+
+    Fields at their defaults are left out, so that a field added later with a default
+    that keeps the old behaviour does not invalidate existing checkpoints."""
+    data = job.model_dump(mode="json", exclude_defaults=True)
     data.pop("output", None)
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -165,6 +165,9 @@ class SolverSpec(_Model):
     fallback_max_iter: Annotated[int, Field(ge=1, le=10**7)] = 5000
     # modified Newton only: Anderson mixing depth of its iterates (0: plain modified Newton)
     anderson: Annotated[int, Field(ge=0, le=50)] = 0
+    # modified Newton only: its fixed tangent is the initial elastic one ("initial") or that
+    # of each step's converged start ("step": one material call with tangent per step)
+    tangent: Literal["initial", "step"] = "initial"
 
 
 class OutputSpec(_Model):

@@ -27,7 +27,10 @@ once their settings are bound with :func:`functools.partial`):
 * :func:`modified_newton`: the tangent is fixed to the initial elastic one, i.e. the
   tangent of the undeformed reference state (u = 0, initial states, λ = 0) computed
   once by :func:`reference_tangent` and reused by every iteration of every step; linear
-  convergence, no tangent from the material after the first.
+  convergence, no tangent from the material after the first. With ``tangent="step"`` it
+  is the tangent of the step's converged start instead (:func:`step_tangent`, one
+  material call with tangent per step): the classic modified Newton–Raphson, which
+  follows the material's softening from step to step.
 * :func:`dynamic_relaxation`: explicit pseudo-dynamics M v̇ = −R with lumped fictitious
   masses from the tangent's absolute row sums, m_i = s·(Δt²/4) Σ_j |K_ij| with Δt = 1,
   which by Gershgorin's theorem bounds the highest frequency by ω_max Δt <= 2/√s, the
@@ -43,6 +46,8 @@ the linear solve (K_ff Δu_f = −R_f − K_fp Δū), so the interior follows th
 instead of the boundary elements absorbing the whole jump.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import math
 from dataclasses import dataclass
@@ -179,6 +184,20 @@ def reference_tangent(problem: Problem) -> ReferenceTangent:
     return ReferenceTangent(spla.splu(K_ff.tocsc()), K_fp)
 
 
+def step_tangent(problem: Problem, start: EquilibriumState) -> ReferenceTangent:
+    """Tangent of a converged state (u, λ and committed states of ``start``), restricted
+    and factorized: one material call with tangent. Raises ValueError if the material
+    fails there or K_ff is singular."""
+    ev = evaluate(problem, start.u, start.lam, start.material_states, need_tangent=True)
+    if not ev.response.ok:
+        raise ValueError(f"step tangent: {ev.response.failure_summary()}")
+    K_ff, K_fp = _blocks(problem, ev.tangent)
+    try:
+        return ReferenceTangent(spla.splu(K_ff.tocsc()), K_fp)
+    except RuntimeError as exc:   # SuperLU: "Factor is exactly singular"
+        raise ValueError(f"step tangent singular: {exc}") from None
+
+
 def _blocks(problem: Problem, K: sp.csr_matrix) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     free, fixed = problem.free_dofs, problem.fixed_dofs
     K_free_rows = K[free]
@@ -208,8 +227,8 @@ def newton(problem: Problem, start: EquilibriumState, lam: float,
 def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
                     on_iteration: Callable[[IterationInfo], None] | None = None, *,
                     reference: ReferenceTangent | None = None, tol: Tolerances = Tolerances(),
-                    max_iter: int = 300, anderson: int = 0) -> StepResult:
-    """Modified Newton: every iteration solves with the fixed initial elastic tangent.
+                    max_iter: int = 300, anderson: int = 0, tangent: str = "initial") -> StepResult:
+    """Modified Newton: every iteration solves with one fixed tangent.
 
     The tangent is that of the undeformed reference state (u = 0, λ = 0, initial
     states) — from the first step, reused. Pass ``reference=reference_tangent(problem)``
@@ -225,13 +244,29 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
     beyond twice its smallest value in the step (softening RVEs make R rough). When the
     initial tangent is much stiffer than the current one (post-peak), plain modified
     Newton creeps; the mixing recovers the soft directions from the secant information.
+
+    ``tangent="step"``: the fixed tangent is that of ``start`` (:func:`step_tangent`), a
+    material call with tangent at the start of each step (for the RVE material 2·4 + 1
+    relaxations per Gauss point, about as many as nine iterations), in exchange for a
+    contraction rate that follows the softening. Should that tangent be unusable
+    (singular K_ff, a material failure at the start) the step falls back to
+    ``reference`` (the initial one) and says so in its message.
     """
-    if reference is None:
-        reference = reference_tangent(problem)
+    if tangent not in ("initial", "step"):
+        raise ValueError(f"tangent = {tangent!r}; admissible 'initial' or 'step'")
     if not 0 <= anderson <= 50:
         raise ValueError(f"anderson = {anderson} is outside the admissible range [0, 50]")
-    return _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
-                        "modified_newton", anderson=anderson)
+    note = ""
+    if tangent == "step":
+        try:
+            reference = step_tangent(problem, start)
+        except ValueError as exc:
+            note = f" (initial tangent: {exc})"
+    if reference is None:
+        reference = reference_tangent(problem)
+    result = _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
+                          "modified_newton", anderson=anderson)
+    return dataclasses.replace(result, message=result.message + note) if note else result
 
 
 def _newton_like(problem: Problem, start: EquilibriumState, lam: float,

@@ -1,4 +1,5 @@
 """Nonlinear solvers, load stepping and boundary conditions: physics that each test can fail."""
+import dataclasses
 import re
 from functools import partial
 
@@ -349,3 +350,40 @@ def test_anderson_mixing_recovers_a_soft_response_that_modified_newton_creeps_th
     assert plain > 100 and mixed * 4 < plain, (plain, mixed)
     with pytest.raises(ValueError, match="anderson"):
         modified_newton(problem, initial_state(problem), 1.0, reference=reference, anderson=-1)
+
+
+def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_back():
+    """tangent = "step": the fixed tangent is the one of each step's converged start. On
+    the block path of the test above (which stiffens: the initial tangent needs 7, 9, 12,
+    16 iterations) it needs fewer in the later steps (measured 7, 7, 7, 7) and reaches the
+    Newton solution. A start whose tangent is singular falls back to the initial tangent, and
+    the step's message says so."""
+    problem = sheared_block(shear=0.1, compression=0.08)
+    loads = [0.25, 0.5, 0.75, 1.0]
+    tol = Tolerances(rtol=1e-9)
+    exact = solve_path(problem, partial(newton, tol=Tolerances(rtol=1e-10)), loads).final.u
+    per_step = {}
+    for tangent in ("initial", "step"):
+        path = solve_path(problem, partial(modified_newton, reference=reference_tangent(problem),
+                                           tol=tol, tangent=tangent), loads)
+        assert path.completed and not path.rejected, path.message
+        assert np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
+        per_step[tangent] = [r.result.iterations for r in path.records]
+    assert per_step["step"][0] == per_step["initial"][0]       # the same tangent in step 1
+    assert sum(per_step["step"][1:]) < 0.8 * sum(per_step["initial"][1:]), per_step
+
+    class ZeroTangentAwayFromReference(NeoHooke):
+        def evaluate(self, F, committed_states=None, need_tangent=True):
+            response = super().evaluate(F, committed_states, need_tangent)
+            if need_tangent and not np.allclose(F, np.eye(2)):
+                return dataclasses.replace(response, A=np.zeros_like(response.A))
+            return response
+
+    odd = Problem(problem.mesh, ZeroTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam),
+                  problem.dirichlet)
+    path = solve_path(odd, partial(modified_newton, reference=reference_tangent(odd), tol=tol,
+                                   tangent="step"), loads)
+    assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
+    assert "initial tangent: step tangent singular" in path.records[-1].result.message
+    with pytest.raises(ValueError, match="tangent"):
+        modified_newton(problem, initial_state(problem), 1.0, tangent="secant")
