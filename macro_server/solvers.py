@@ -256,8 +256,9 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
         raise ValueError(f"tangent = {tangent!r}; admissible 'initial' or 'step'")
     if not 0 <= anderson <= 50:
         raise ValueError(f"anderson = {anderson} is outside the admissible range [0, 50]")
-    note = ""
+    note, tangent_calls = "", 0
     if tangent == "step":
+        tangent_calls = 1     # (its stresses are relaxations too: counted with the step's)
         try:
             reference = step_tangent(problem, start)
         except ValueError as exc:
@@ -266,7 +267,11 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
         reference = reference_tangent(problem)
     result = _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
                           "modified_newton", anderson=anderson)
-    return dataclasses.replace(result, message=result.message + note) if note else result
+    if tangent_calls or note:
+        result = dataclasses.replace(
+            result, message=result.message + note,
+            material_evaluations=result.material_evaluations + tangent_calls)
+    return result
 
 
 def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
