@@ -61,6 +61,19 @@ def fbar_gradients(F: np.ndarray, F0: np.ndarray) -> np.ndarray:
     return np.sqrt(ratio)[..., None, None] * F
 
 
+def _volume_terms(F, F0, G, G0):
+    """α = (J₀/J)^½, the rows c = F⁻ᵀ : G and c₀ = F₀⁻ᵀ : G₀ (broadcast to every point),
+    F⁻ᵀ and F₀⁻ᵀ: what B̄ and H share."""
+    n_el, n_gp = F.shape[:2]
+    J, F_inv_T = _inverse_transpose(F)
+    J0, F0_inv_T = _inverse_transpose(F0)
+    alpha = np.sqrt(J0[:, None] / J)
+    c = np.einsum("egj,egjm->egm", F_inv_T.reshape(n_el, n_gp, 4), G)
+    c0 = np.broadcast_to(np.einsum("ej,ejm->em", F0_inv_T.reshape(-1, 4), G0)[:, None, :],
+                         c.shape)
+    return alpha, c, c0, F_inv_T, F0_inv_T
+
+
 def fbar_operator(F: np.ndarray, F0: np.ndarray, G: np.ndarray, G0: np.ndarray) -> np.ndarray:
     """B̄ with dF̄ = B̄ du per Gauss point: shape (n_el, n_gp, 4, n_local).
 
@@ -68,13 +81,9 @@ def fbar_operator(F: np.ndarray, F0: np.ndarray, G: np.ndarray, G0: np.ndarray) 
     G₀ (n_el, 4, n_local) map element DOFs to dF (row-major 2 × 2) at the point and at
     the centre.
     """
-    J, F_inv_T = _inverse_transpose(F)
-    J0, F0_inv_T = _inverse_transpose(F0)
-    alpha = np.sqrt(J0[:, None] / J)
+    alpha, c, c0, _, _ = _volume_terms(F, F0, G, G0)
     vec_F = F.reshape(*F.shape[:2], 4)
-    c = np.einsum("egj,egjm->egm", F_inv_T.reshape(*F.shape[:2], 4), G)
-    c0 = np.einsum("ej,ejm->em", F0_inv_T.reshape(-1, 4), G0)
-    B = G + 0.5 * vec_F[..., :, None] * (c0[:, None, None, :] - c[:, :, None, :])
+    B = G + 0.5 * vec_F[..., :, None] * (c0 - c)[..., None, :]
     return alpha[..., None, None] * B
 
 
@@ -87,13 +96,8 @@ def fbar_geometric_stiffness(P: np.ndarray, F: np.ndarray, F0: np.ndarray, G: np
     """
     n_el, n_gp = F.shape[:2]
     m = G.shape[-1]
-    J, F_inv_T = _inverse_transpose(F)
-    J0, F0_inv_T = _inverse_transpose(F0)
-    alpha = np.sqrt(J0[:, None] / J)
+    alpha, c, c0, F_inv_T, F0_inv_T = _volume_terms(F, F0, G, G0)
     s = np.einsum("egij,egij->eg", P, F)
-    c = np.einsum("egj,egjm->egm", F_inv_T.reshape(n_el, n_gp, 4), G)
-    c0 = np.broadcast_to(np.einsum("ej,ejm->em", F0_inv_T.reshape(-1, 4), G0)[:, None, :],
-                         (n_el, n_gp, m))
     p = np.einsum("egj,egjm->egm", P.reshape(n_el, n_gp, 4), G)
     # T_mn = tr(F⁻¹ G_m F⁻¹ G_n): with X_m = F⁻¹ G_m, T_mn = Σ_ij X_m,ij X_n,ji
     F_inv = np.swapaxes(F_inv_T, -1, -2)
