@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import shutil
@@ -62,6 +63,8 @@ from .rve_setup import build_rve_material
 from .schema import Job
 from .solvers import (EquilibriumState, Tolerances, dynamic_relaxation, modified_newton, newton,
                       reference_tangent, solve_path)
+
+log = logging.getLogger("fe2dem.job")
 
 CHECKPOINT_FORMAT = 1
 
@@ -511,6 +514,10 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
         status, message = "cancelled", f"cancelled after {new_steps} new step(s); resumable"
     except KeyboardInterrupt:
         status, message = "interrupted", "interrupted; resume with --resume"
+    except Exception as exc:   # a defect: reported in result.json (resumable), traceback logged
+        log.exception("job %s: unexpected error", job.name)
+        status, message = "failed", (f"internal error ({type(exc).__name__}: {exc}); the "
+                                     f"converged steps are kept, --resume continues from them")
 
     with h5py.File(fields.step_file(len(steps) - 1), "r") as fh:
         g = fh["gauss"]

@@ -25,7 +25,9 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 STATUS_OK = 0
-STATUS_NONPOSITIVE_JACOBIAN = 1   # det F <= 0: the point is inverted
+# det F <= 0 or F not finite: the point is inverted and was not evaluated. A bit above the
+# RVE relaxation's flags (micro_worker.relax: 1 … 256), so that a code names one cause.
+STATUS_NONPOSITIVE_JACOBIAN = 1 << 20
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,8 +60,30 @@ class MaterialResponse:
         bad = np.flatnonzero(self.status != STATUS_OK)
         if bad.size == 0:
             return ""
+        inverted = np.flatnonzero(self.status & STATUS_NONPOSITIVE_JACOBIAN)
+        if inverted.size:
+            return (f"inverted deformation (det F <= 0 or not finite) at {inverted.size} of "
+                    f"{self.status.size} Gauss points (first point {inverted[0]})")
         return (f"material status nonzero at {bad.size} of {self.status.size} Gauss points "
                 f"(codes {sorted(set(int(s) for s in self.status[bad]))}, first point {bad[0]})")
+
+
+def inverted_points(F: np.ndarray) -> np.ndarray:
+    """Mask (n,) of the deformation gradients (n, 2, 2) that are not finite or have det F <= 0."""
+    F = np.asarray(F, dtype=float)
+    with np.errstate(invalid="ignore"):
+        det = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+        return ~(np.isfinite(F).all(axis=(1, 2)) & (det > 0.0))
+
+
+def inverted_response(inverted: np.ndarray, need_tangent: bool) -> MaterialResponse:
+    """The answer for a call with inverted points, given without calling the material
+    (an RVE cannot be deformed by det F <= 0): NaN everywhere, the inverted points flagged."""
+    n = inverted.shape[0]
+    status = np.where(inverted, STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
+    return MaterialResponse(np.full((n, 2, 2), np.nan),
+                            np.full((n, 2, 2, 2, 2), np.nan) if need_tangent else None, None,
+                            status)
 
 
 @runtime_checkable

@@ -20,7 +20,7 @@ from .assembly import internal_force, tangent_stiffness
 from .bc import (BodyForce, Dirichlet, Pressure, body_force_vector, prescribed_dofs,
                  prescribed_values, pressure_forces, reactions)
 from .elements import Kinematics, deformation_gradients
-from .material import Material, MaterialResponse
+from .material import Material, MaterialResponse, inverted_points, inverted_response
 from .mesh import Mesh
 
 
@@ -108,11 +108,18 @@ def evaluate(problem: Problem, u: np.ndarray, lam: float, committed_states: Sequ
     """One material call for all Gauss points, then f_int, f_ext and (optionally) the tangent.
 
     If the material reports a failure (any nonzero status) the residual is NaN where
-    the stress is; callers check ``evaluation.response.ok`` first.
+    the stress is; callers check ``evaluation.response.ok`` first. An iterate that
+    inverts a Gauss point (det F <= 0, or F not finite) is such a failure, reported
+    without calling the material (status ``STATUS_NONPOSITIVE_JACOBIAN``): the solvers
+    then cut the step back.
     """
     kin = problem.kinematics
     F = deformation_gradients(kin, u)
-    response = problem.material.evaluate(F, committed_states, need_tangent=need_tangent)
+    inverted = inverted_points(F)
+    if inverted.any():
+        response = inverted_response(inverted, need_tangent)
+    else:
+        response = problem.material.evaluate(F, committed_states, need_tangent=need_tangent)
     f_ext, K_load = pressure_forces(problem.mesh, problem.pressures, u, lam, need_tangent)
     if problem.body_forces:
         f_ext = f_ext + body_force_vector(kin, problem.body_forces, lam)

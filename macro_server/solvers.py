@@ -249,29 +249,40 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
     material call with tangent at the start of each step (for the RVE material 2·4 + 1
     relaxations per Gauss point, about as many as nine iterations), in exchange for a
     contraction rate that follows the softening. Should that tangent be unusable
-    (singular K_ff, a material failure at the start) the step falls back to
-    ``reference`` (the initial one) and says so in its message.
+    (singular K_ff, a material failure at the start) or its iteration fail (not converged,
+    or an iterate the material rejects), the step is done again from ``start`` with
+    ``reference`` (the initial tangent); the message says so, and the counts add up.
     """
     if tangent not in ("initial", "step"):
         raise ValueError(f"tangent = {tangent!r}; admissible 'initial' or 'step'")
     if not 0 <= anderson <= 50:
         raise ValueError(f"anderson = {anderson} is outside the admissible range [0, 50]")
-    note, tangent_calls = "", 0
-    if tangent == "step":
-        tangent_calls = 1     # (its stresses are relaxations too: counted with the step's)
-        try:
-            reference = step_tangent(problem, start)
-        except ValueError as exc:
-            note = f" (initial tangent: {exc})"
     if reference is None:
         reference = reference_tangent(problem)
-    result = _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
+    if tangent == "initial":
+        return _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
+                            "modified_newton", anderson=anderson)
+    try:
+        own = step_tangent(problem, start)
+    except ValueError as exc:
+        first, reason = None, str(exc)
+    else:
+        first = _newton_like(problem, start, lam, on_iteration, tol, max_iter, own,
+                             "modified_newton", anderson=anderson)
+        if first.converged:
+            return dataclasses.replace(first, material_evaluations=first.material_evaluations + 1)
+        reason = first.message
+    # the step's own tangent is singular, or its iterates failed (a softened tangent can
+    # throw an iterate far enough to invert elements): the initial tangent, stiffer, is safe
+    second = _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
                           "modified_newton", anderson=anderson)
-    if tangent_calls or note:
-        result = dataclasses.replace(
-            result, message=result.message + note,
-            material_evaluations=result.material_evaluations + tangent_calls)
-    return result
+    spent = (0, 1, ()) if first is None else (first.iterations, first.material_evaluations + 1,
+                                              first.residual_history)
+    return dataclasses.replace(
+        second, iterations=second.iterations + spent[0],
+        material_evaluations=second.material_evaluations + spent[1],
+        residual_history=spent[2] + second.residual_history,
+        message=f"{second.message} (initial tangent, after the step tangent: {reason})")
 
 
 def _newton_like(problem: Problem, start: EquilibriumState, lam: float,

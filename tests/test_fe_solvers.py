@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import brentq
 
 from macro_server.bc import BodyForce, Dirichlet, Pressure, pressure_forces
-from macro_server.elements import shape_derivatives, shape_functions
+from macro_server.elements import deformation_gradients, shape_derivatives, shape_functions
 from macro_server.material import MaterialResponse, NeoHooke
 from macro_server.mesh import boundary_nodes, distort, rectangle
 from macro_server.problem import Problem, evaluate
@@ -384,6 +384,51 @@ def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_
     path = solve_path(odd, partial(modified_newton, reference=reference_tangent(odd), tol=tol,
                                    tangent="step"), loads)
     assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
-    assert "initial tangent: step tangent singular" in path.records[-1].result.message
+    assert "(initial tangent, after the step tangent: step tangent singular" in path.records[-1].result.message
+    # a tangent far too soft (1/1000): its first iterate overshoots and inverts elements;
+    # the step is done again with the initial tangent
+    class SoftTangentAwayFromReference(NeoHooke):
+        def evaluate(self, F, committed_states=None, need_tangent=True):
+            response = super().evaluate(F, committed_states, need_tangent)
+            if need_tangent and not np.allclose(F, np.eye(2)):
+                return dataclasses.replace(response, A=1e-3 * response.A)
+            return response
+
+    soft = Problem(problem.mesh, SoftTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam),
+                   problem.dirichlet)
+    path = solve_path(soft, partial(modified_newton, reference=reference_tangent(soft), tol=tol,
+                                    tangent="step", max_iter=50), loads)
+    assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
+    retried = [r.result.message for r in path.records[1:]]
+    assert all("(initial tangent, after the step tangent:" in m for m in retried), retried
     with pytest.raises(ValueError, match="tangent"):
         modified_newton(problem, initial_state(problem), 1.0, tangent="secant")
+
+
+def test_an_iterate_that_inverts_elements_is_cut_back_without_calling_the_material():
+    """Shear 2 and compression 0.5 of a unit block in one step: Newton's first iterate
+    inverts Gauss points. The evaluation flags them (status, message) without calling the
+    material — an RVE cannot be deformed by det F <= 0 and would raise — and the step is
+    cut back and completes."""
+    from macro_server.material import STATUS_NONPOSITIVE_JACOBIAN, inverted_points
+
+    class RefusesInverted(NeoHooke):
+        def evaluate(self, F, committed_states=None, need_tangent=True):
+            if inverted_points(F).any():
+                raise ValueError("called with an inverted F")
+            return super().evaluate(F, committed_states, need_tangent)
+
+    mesh = rectangle(1.0, 1.0, 4, 4, "quad4")
+    problem = Problem(mesh, RefusesInverted(1.0, 2.0),
+                      (Dirichlet("bottom", 0), Dirichlet("bottom", 1), Dirichlet("top", 0, 2.0),
+                       Dirichlet("top", 1, -0.5)))
+    path = solve_path(problem, partial(newton, tol=Tolerances(rtol=1e-8)), [1.0])
+    assert path.completed, path.message
+    assert path.rejected and "inverted deformation" in path.rejected[0].result.message
+    assert path.rejected[0].result.material_failed
+    u = np.zeros(problem.n_dofs)
+    u[problem.fixed_dofs] = problem.fixed_values(1.0)       # the boundary jump alone
+    ev = evaluate(problem, u, 1.0, None)
+    assert not ev.response.ok and np.all(np.isnan(ev.residual[problem.free_dofs]))
+    assert np.all(ev.response.status[inverted_points(
+        deformation_gradients(problem.kinematics, u))] == STATUS_NONPOSITIVE_JACOBIAN)

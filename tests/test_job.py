@@ -309,3 +309,28 @@ def test_a_step_the_primary_solver_cannot_finish_is_retried_by_dynamic_relaxatio
                     tmp_path / "tight")
     np.testing.assert_allclose(fallback["steps"][-1]["reactions"]["top"],
                                tight["steps"][-1]["reactions"]["top"], rtol=1e-6)
+
+
+def test_an_unexpected_error_is_reported_in_the_result_and_the_run_resumes(tmp_path, caplog):
+    """A defect raising mid-run (here from the progress callback at step 2) does not lose
+    the converged steps: result.json says "failed" with the error, the traceback is
+    logged, and --resume finishes with the uninterrupted result."""
+    job = parse_job({"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+                     "bc": {"displacement": [{"set": "bottom", "component": "x"},
+                                             {"set": "bottom", "component": "y"},
+                                             {"set": "top", "component": "y", "value": -0.3}]},
+                     "solver": {"steps": 5, "rtol": 1e-10, "utol": 1e-10},
+                     "output": {"figures": False}})
+
+    def defect(progress):
+        if progress.step == 2 and progress.phase == "solving":
+            raise ZeroDivisionError("a bug")
+
+    with caplog.at_level("ERROR", logger="fe2dem.job"):
+        part = run_job(job, tmp_path / "part", on_progress=defect)
+    assert part["status"] == "failed" and "ZeroDivisionError: a bug" in part["message"]
+    assert json.loads((tmp_path / "part" / "result.json").read_text())["status"] == "failed"
+    assert any(r.exc_info for r in caplog.records)
+    resumed = run_job(job, tmp_path / "part", resume=True)
+    whole = run_job(job, tmp_path / "whole")
+    assert resumed["status"] == "done" and resumed["gauss"]["P"] == whole["gauss"]["P"]
