@@ -184,6 +184,13 @@ def reference_tangent(problem: Problem) -> ReferenceTangent:
     return ReferenceTangent(spla.splu(K_ff.tocsc()), K_fp)
 
 
+STEP_TANGENT_GIVE_UP_GROWTH = 10.0
+"""The step-tangent attempt of :func:`modified_newton` is abandoned (for the initial
+tangent) once ‖R_free‖ exceeds this multiple of its smallest value after the first
+correction: a tangent softer than the secant makes the iteration diverge, and hundreds of
+iterations would be spent before ``max_iter`` says so."""
+
+
 def step_tangent(problem: Problem, start: EquilibriumState) -> ReferenceTangent:
     """Tangent of a converged state (u, λ and committed states of ``start``), restricted
     and factorized: one material call with tangent. Raises ValueError if the material
@@ -250,8 +257,9 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
     relaxations per Gauss point, about as many as nine iterations), in exchange for a
     contraction rate that follows the softening. Should that tangent be unusable
     (singular K_ff, a material failure at the start) or its iteration fail (not converged,
-    or an iterate the material rejects), the step is done again from ``start`` with
-    ``reference`` (the initial tangent); the message says so, and the counts add up.
+    an iterate the material rejects, or a residual growing past
+    :data:`STEP_TANGENT_GIVE_UP_GROWTH` × its best), the step is done again from ``start``
+    with ``reference`` (the initial tangent); the message says so, and the counts add up.
     """
     if tangent not in ("initial", "step"):
         raise ValueError(f"tangent = {tangent!r}; admissible 'initial' or 'step'")
@@ -268,7 +276,8 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
         first, reason = None, str(exc)
     else:
         first = _newton_like(problem, start, lam, on_iteration, tol, max_iter, own,
-                             "modified_newton", anderson=anderson)
+                             "modified_newton", anderson=anderson,
+                             give_up_growth=STEP_TANGENT_GIVE_UP_GROWTH)
         if first.converged:
             return dataclasses.replace(first, material_evaluations=first.material_evaluations + 1)
         reason = first.message
@@ -287,7 +296,8 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
 
 def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
                  on_iteration, tol: Tolerances, max_iter: int,
-                 reference: ReferenceTangent | None, name: str, anderson: int = 0) -> StepResult:
+                 reference: ReferenceTangent | None, name: str, anderson: int = 0,
+                 give_up_growth: float | None = None) -> StepResult:
     free, fixed = problem.free_dofs, problem.fixed_dofs
     mixing = _AndersonMixing(anderson) if anderson > 0 else None
     criteria = tol.describe(increment=True)
@@ -312,6 +322,11 @@ def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
             on_iteration(IterationInfo(name, iteration, residual_norm, limit, increment_norm))
         if not math.isfinite(residual_norm):
             return finish(False, "residual not finite", ev, iteration)
+        if (give_up_growth is not None and iteration > 1
+                and residual_norm > give_up_growth * min(history[1:])):
+            return finish(False, f"diverging: ‖R_free‖ = {residual_norm:.3e} is more than "
+                                 f"{give_up_growth:g} × its smallest value in the step", ev,
+                          iteration)
         if (iteration > 0 and residual_norm <= limit
                 and increment_norm <= tol.utol * float(np.linalg.norm(u))):
             return finish(True, "converged", ev, iteration)

@@ -386,21 +386,25 @@ def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_
     assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
     assert "(initial tangent, after the step tangent: step tangent singular" in path.records[-1].result.message
     # a tangent far too soft (1/1000): its first iterate overshoots and inverts elements;
-    # the step is done again with the initial tangent
-    class SoftTangentAwayFromReference(NeoHooke):
-        def evaluate(self, F, committed_states=None, need_tangent=True):
-            response = super().evaluate(F, committed_states, need_tangent)
-            if need_tangent and not np.allclose(F, np.eye(2)):
-                return dataclasses.replace(response, A=1e-3 * response.A)
-            return response
+    # a tangent 0.3 × the true one: the iteration diverges (×2.3 per correction) and is
+    # abandoned at 10 × its best residual, long before max_iter; either way the step is
+    # done again with the initial tangent
+    for factor, reason, most in ((1e-3, "inverted deformation", 60), (0.3, "diverging", 40)):
+        class SoftTangentAwayFromReference(NeoHooke):
+            def evaluate(self, F, committed_states=None, need_tangent=True):
+                response = super().evaluate(F, committed_states, need_tangent)
+                if need_tangent and not np.allclose(F, np.eye(2)):
+                    return dataclasses.replace(response, A=factor * response.A)
+                return response
 
-    soft = Problem(problem.mesh, SoftTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam),
-                   problem.dirichlet)
-    path = solve_path(soft, partial(modified_newton, reference=reference_tangent(soft), tol=tol,
-                                    tangent="step", max_iter=50), loads)
-    assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
-    retried = [r.result.message for r in path.records[1:]]
-    assert all("(initial tangent, after the step tangent:" in m for m in retried), retried
+        soft = Problem(problem.mesh, SoftTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam),
+                       problem.dirichlet)
+        path = solve_path(soft, partial(modified_newton, reference=reference_tangent(soft),
+                                        tol=tol, tangent="step", max_iter=200), loads)
+        assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
+        retried = [r.result for r in path.records[1:]]
+        assert all(f"(initial tangent, after the step tangent: {reason}" in r.message
+                   and r.iterations < most for r in retried), [r.message for r in retried]
     with pytest.raises(ValueError, match="tangent"):
         modified_newton(problem, initial_state(problem), 1.0, tangent="secant")
 
