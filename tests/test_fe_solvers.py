@@ -385,11 +385,10 @@ def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_
                                    tangent="step"), loads)
     assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
     assert "(initial tangent, after the step tangent: step tangent singular" in path.records[-1].result.message
-    # a tangent far too soft (1/1000): its first iterate overshoots and inverts elements;
-    # a tangent 0.3 × the true one: the iteration diverges (×2.3 per correction) and is
-    # abandoned at 10 × its best residual, long before max_iter; either way the step is
-    # done again with the initial tangent
-    for factor, reason, most in ((1e-3, "inverted deformation", 60), (0.3, "diverging", 40)):
+    # tangents 1/1000 and 0.3 × the true one: the iteration diverges (×2.3 per correction
+    # for 0.3) and is abandoned at 10 × its best residual, long before max_iter, and the
+    # step is done again with the initial tangent
+    for factor, reason, most in ((1e-3, "diverging", 60), (0.3, "diverging", 40)):
         class SoftTangentAwayFromReference(NeoHooke):
             def evaluate(self, F, committed_states=None, need_tangent=True):
                 response = super().evaluate(F, committed_states, need_tangent)
