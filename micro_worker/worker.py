@@ -228,7 +228,12 @@ class Worker:
                     missing.append(request)
                     continue
                 store, points, states = entry
-                files[request] = list(store.write_trial(request, self.worker_id, points, states))
+                name, sha = store.write_trial(request, self.worker_id, points, states)
+                files[request] = [name, sha]
+                # the commit links this very file (same checksum): the next step's first
+                # iteration, on this worker, then restores these states without a read
+                for gp, state in zip(points, states):
+                    self.cache.put((sha, int(gp)), state)
         finally:
             self.held.forget(job)
         return wire.encode("persist_reply", worker=self.worker_id, files=files, missing=missing)

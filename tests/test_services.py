@@ -178,6 +178,16 @@ def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(tmp_path, 
     for got, expected in zip(trial, direct.trial_states):
         assert got.equals(expected)
     assert worker.held.count == 0
+    # the written states are cached under the file's checksum: once the server has
+    # committed that file, a request for the new step is answered without reading it
+    store.commit(1, {1: tuple(persisted["files"][reply["request"]]),
+                     0: tuple(persisted["files"][reply["request"]])})
+    ok, raw = worker.handle(request(step=1))
+    assert ok and wire.decode(raw)["cache_misses"] == 0
+    hot = wire.decode(raw)
+    cold = wire.decode(Worker(tmp_path, "w8").handle(request(step=1))[1])
+    assert cold["cache_misses"] == 2
+    np.testing.assert_array_equal(hot["P"], cold["P"])
     ok, raw = worker.handle(wire.encode("persist", job="jobs/j1", requests=[again["request"]]))
     assert ok and wire.decode(raw)["missing"] == [again["request"]]
     # persist = true (the server recomputing a lost state) writes at once, the same states
