@@ -138,16 +138,10 @@ class RemoteRVEMaterial:
         step = steps.pop()
         by_gp = {t.gp: t for t in trials}
         gps = np.array(sorted(by_gp), np.int64)
-
-        def builder(points):
-            def build(request):
-                return wire.encode("solve", job=self.job, request=request, step=step,
-                                   points=points, F=np.array([by_gp[g].F for g in points]),
-                                   tangent=False, persist=True)
-            return build
-
         batches = [gps[b] for b in self._batches(len(gps))]
-        replies = self.dispatcher.run([builder(b) for b in batches], cancel=self.cancel)
+        replies = self.dispatcher.run(
+            [self._solve_builder(step, b, np.array([by_gp[g].F for g in b]), tangent=False,
+                                 persist=True) for b in batches], cancel=self.cancel)
         files = {}
         for points, reply in zip(batches, replies):
             if reply["trial"] is None:
@@ -155,6 +149,16 @@ class RemoteRVEMaterial:
                                  f"was asked to persist")
             files.update({int(g): (reply["trial"], reply["trial_sha256"]) for g in points})
         return files
+
+    def _solve_builder(self, step: int, points: np.ndarray, F: np.ndarray, tangent: bool,
+                       persist: bool):
+        """``build(request_id) -> payload`` of a ``solve`` for one batch (the dispatcher
+        calls it once per send, with a fresh request id)."""
+        def build(request):
+            return wire.encode("solve", job=self.job, request=request, step=step,
+                               points=points.astype(np.int64), F=F, tangent=bool(tangent),
+                               persist=persist)
+        return build
 
     def load_state(self, state: StoredState):
         """The RVEState a reference stands for (figures)."""
@@ -181,13 +185,6 @@ class RemoteRVEMaterial:
         step = steps.pop()
         batches = self._batches(n)
 
-        def builder(points):
-            def build(request):
-                return wire.encode("solve", job=self.job, request=request, step=step,
-                                   points=points.astype(np.int64), F=F[points],
-                                   tangent=bool(need_tangent), persist=False)
-            return build
-
         done = [0]
 
         def on_done(i, reply):
@@ -195,8 +192,9 @@ class RemoteRVEMaterial:
             if self.progress is not None:
                 self.progress(done[0], n)
 
-        replies = self.dispatcher.run([builder(b) for b in batches], on_done=on_done,
-                                      cancel=self.cancel)
+        replies = self.dispatcher.run(
+            [self._solve_builder(step, b, F[b], need_tangent, persist=False) for b in batches],
+            on_done=on_done, cancel=self.cancel)
         # the solver commits the trial states of its last call only: older trial files
         # (earlier iterations, re-sent batches, failed attempts) can go
         self.store.clear_trials(keep={r["trial"] for r in replies if r["trial"] is not None})
