@@ -176,12 +176,7 @@ class ReferenceTangent:
 
 def reference_tangent(problem: Problem) -> ReferenceTangent:
     """Tangent of the undeformed state (one material call) restricted and factorized."""
-    states = problem.material.initial_states(problem.kinematics.n_points)
-    ev = evaluate(problem, np.zeros(problem.n_dofs), 0.0, states, need_tangent=True)
-    if not ev.response.ok:
-        raise ValueError(f"reference tangent: {ev.response.failure_summary()}")
-    K_ff, K_fp = _blocks(problem, ev.tangent)
-    return ReferenceTangent(spla.splu(K_ff.tocsc()), K_fp)
+    return step_tangent(problem, initial_state(problem), "reference tangent")
 
 
 STEP_TANGENT_GIVE_UP_GROWTH = 10.0
@@ -191,18 +186,19 @@ correction: a tangent softer than the secant makes the iteration diverge, and hu
 iterations would be spent before ``max_iter`` says so."""
 
 
-def step_tangent(problem: Problem, start: EquilibriumState) -> ReferenceTangent:
+def step_tangent(problem: Problem, start: EquilibriumState,
+                 what: str = "step tangent") -> ReferenceTangent:
     """Tangent of a converged state (u, λ and committed states of ``start``), restricted
-    and factorized: one material call with tangent. Raises ValueError if the material
-    fails there or K_ff is singular."""
+    and factorized: one material call with tangent. Raises ValueError (starting with
+    ``what``) if the material fails there or K_ff is singular."""
     ev = evaluate(problem, start.u, start.lam, start.material_states, need_tangent=True)
     if not ev.response.ok:
-        raise ValueError(f"step tangent: {ev.response.failure_summary()}")
+        raise ValueError(f"{what}: {ev.response.failure_summary()}")
     K_ff, K_fp = _blocks(problem, ev.tangent)
     try:
         return ReferenceTangent(spla.splu(K_ff.tocsc()), K_fp)
     except RuntimeError as exc:   # SuperLU: "Factor is exactly singular"
-        raise ValueError(f"step tangent singular: {exc}") from None
+        raise ValueError(f"{what} singular: {exc}") from None
 
 
 def _blocks(problem: Problem, K: sp.csr_matrix) -> tuple[sp.csr_matrix, sp.csr_matrix]:
