@@ -1,4 +1,6 @@
 """Job file validation: wrong fields are named with their admissible values."""
+from pathlib import Path
+
 import pytest
 
 from macro_server.schema import JobError, load_job, parse_job
@@ -58,3 +60,17 @@ def test_unreadable_and_malformed_files(tmp_path):
     bad.write_text("[mesh\nnx = 1")
     with pytest.raises(JobError, match="not valid TOML"):
         load_job(bad)
+
+
+@pytest.mark.parametrize("example", sorted((Path(__file__).resolve().parents[1] / "examples")
+                                           .glob("*.toml")), ids=lambda p: p.name)
+def test_every_example_job_file_is_valid_and_builds_its_mesh(example):
+    """The job files the README runs parse, and their meshes, boundary sets and
+    imperfection elements exist (a stale example fails here, not after minutes of a run)."""
+    from macro_server.job import build_mesh, build_problem
+    from macro_server.material import NeoHooke
+    job = load_job(example)
+    mesh = build_mesh(job, example.parent)
+    build_problem(job, mesh, NeoHooke(1.0, 1.0))
+    for weak in getattr(job.material, "imperfections", []):
+        assert max(weak.elements) < mesh.n_elements, (example.name, weak.elements)
