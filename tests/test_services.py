@@ -451,12 +451,23 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
 
 
 def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
-    deployment.spawn("w0")
+    """A committed file corrupted on disk is named when a worker reads it. (A worker that
+    wrote the file keeps its states in memory under its checksum and would answer from
+    there — with the right numbers — so the resumed run uses a new worker, as a resume
+    after a crash of the whole deployment does.)"""
+    first_worker = deployment.spawn("w0")
     disp = deployment.dispatcher()
     _wait_alive(disp, 1)
     out = deployment.root / "corrupt"
     first = run_job(_job(), out, remote=RemoteContext(disp, deployment.root), stop_after=1)
     assert first["status"] == "interrupted"
+    first_worker.send_signal(signal.SIGTERM)
+    assert first_worker.wait(30) == 0
+    deployment.spawn("w1")
+    deadline = time.monotonic() + 60
+    while disp.alive() != ["w1"]:
+        assert time.monotonic() < deadline, disp.alive()
+        time.sleep(0.05)
     store = RVEStore(out / "rve")
     step = store.latest_step()
     name, _ = store.manifest(step)[3]
