@@ -240,15 +240,21 @@ def test_run_command_with_progress_and_resume(tmp_path, capsys):
     assert again["steps"] == first["steps"] and again["gauss"] == first["gauss"]
 
 
+def _compression_job():
+    """A neo-Hookean 2 × 2 block compressed by 30 % in 5 steps (tight tolerances)."""
+    return parse_job({"mesh": {"nx": 2, "ny": 2},
+                      "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+                      "bc": {"displacement": [{"set": "bottom", "component": "x"},
+                                              {"set": "bottom", "component": "y"},
+                                              {"set": "top", "component": "y", "value": -0.3}]},
+                      "solver": {"steps": 5, "rtol": 1e-10, "utol": 1e-10},
+                      "output": {"figures": False}})
+
+
 def test_an_interruption_leaves_a_resumable_checkpoint(tmp_path):
     """Ctrl-C in the middle of a job (here raised from the progress callback after the second
     converged step): status "interrupted", and --resume finishes with the uninterrupted result."""
-    job = parse_job({"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-                     "bc": {"displacement": [{"set": "bottom", "component": "x"},
-                                             {"set": "bottom", "component": "y"},
-                                             {"set": "top", "component": "y", "value": -0.3}]},
-                     "solver": {"steps": 5, "rtol": 1e-10, "utol": 1e-10},
-                     "output": {"figures": False}})
+    job = _compression_job()
 
     def interrupt(progress):
         if progress.step == 2 and progress.phase == "solving":
@@ -315,12 +321,7 @@ def test_an_unexpected_error_is_reported_in_the_result_and_the_run_resumes(tmp_p
     """A defect raising mid-run (here from the progress callback at step 2) does not lose
     the converged steps: result.json says "failed" with the error, the traceback is
     logged, and --resume finishes with the uninterrupted result."""
-    job = parse_job({"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-                     "bc": {"displacement": [{"set": "bottom", "component": "x"},
-                                             {"set": "bottom", "component": "y"},
-                                             {"set": "top", "component": "y", "value": -0.3}]},
-                     "solver": {"steps": 5, "rtol": 1e-10, "utol": 1e-10},
-                     "output": {"figures": False}})
+    job = _compression_job()
 
     def defect(progress):
         if progress.step == 2 and progress.phase == "solving":
