@@ -1,10 +1,11 @@
 """Macro solvers on the biaxial example: Newton vs modified Newton vs dynamic relaxation.
 
 The job is examples/biaxial_small.toml (plane-strain biaxial compression under confining
-pressure, RVEs of 64 disks, one weak element) on a coarser ``--nx`` × ``--ny`` mesh (default
-2 × 4, 32 RVEs), shortened to the first ``--strain`` of axial strain (default 0.5 %, before the
+pressure, RVEs of 64 disks, crossed triangles, the weak cell at the left edge just below
+mid-height) on a coarser ``--nx`` × ``--ny`` mesh (default 2 × 4 cells, 32 RVEs), shortened to the first ``--strain`` of axial strain (default 0.5 %, before the
 peak) in ``--steps`` steps so that all three solvers finish in minutes. For each
-solver and macro tolerance rtol (= utol): iterations, RVE solves and wall time per step,
+solver (modified Newton with the initial and with the step tangent, both with the example's
+Anderson mixing) and macro tolerance rtol (= utol): iterations, RVE solves and wall time per step,
 and the error of the final top reaction against a reference (modified Newton — the most
 robust of the three here — at rtol 1e-4 with RVEs relaxed to 1e-6; a reference at rtol 1e-5 on
 the 4 × 8 mesh spent 400 s and 394 112 RVE relaxations on its second step and was stopped).
@@ -32,7 +33,15 @@ from macro_server.job import run_job  # noqa: E402
 from macro_server.schema import load_job  # noqa: E402
 
 
+def _weak_cell_elements(mesh, nx, ny):
+    """The elements of the cell at the left edge just below mid-height (the example's weak cell)."""
+    cell = (ny // 2 - 1) * nx
+    per_cell = {"quad4": 1, "tri3": 4 if mesh.pattern == "crossed" else 2}[mesh.element]
+    return [per_cell * cell + k for k in range(per_cell)]
+
+
 def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
+    method, _, tangent = method.partition(":")
     height = base.mesh.height
     bcs = base.bc.model_copy(update={"displacement": [
         d.model_copy(update={"value": -strain * height}) if d.set == "top" else d
@@ -41,10 +50,12 @@ def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
         "mesh": base.mesh.model_copy(update={"nx": nx, "ny": ny}),
         "bc": bcs,
         "material": base.material.model_copy(update={
-            "tol": rve_tol, "imperfections": [i.model_copy(update={"elements": [
-                min(e, nx * ny - 1) for e in i.elements]}) for i in base.material.imperfections]}),
+            "tol": rve_tol, "imperfections": [i.model_copy(update={
+                "elements": _weak_cell_elements(base.mesh, nx, ny)})
+                for i in base.material.imperfections]}),
         "solver": base.solver.model_copy(update={"method": method, "steps": steps, "rtol": rtol,
                                                  "utol": rtol, "max_iter": max_iter,
+                                                 "tangent": tangent or "initial",
                                                  "min_step": 1.0 / 16}),
         "output": base.output.model_copy(update={"figures": False})})
 
@@ -80,9 +91,10 @@ def main():
         reference = run("modified_newton", 1e-4, 1e-6, 3000, "reference")
         for method, tolerances, max_iter in (("newton", (1e-2, 1e-3), 30),
                                              ("modified_newton", (1e-2, 1e-3), 300),
+                                             ("modified_newton:step", (1e-2, 1e-3), 300),
                                              ("dynamic_relaxation", (1e-2, 1e-3), 5_000)):
             for rtol in tolerances:
-                row = run(method, rtol, 1e-4, max_iter, f"{method}-{rtol:g}")
+                row = run(method, rtol, 1e-4, max_iter, f"{method.replace(':', '-')}-{rtol:g}")
                 if row["status"] == "done" and reference["status"] == "done":
                     row["error"] = abs(row["top_reaction"][-1] - reference["top_reaction"][-1]) / abs(
                         reference["top_reaction"][-1] - reference["top_reaction"][0])
@@ -92,7 +104,8 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     f, ax = plt.subplots(figsize=(5.5, 4))
-    for method, marker in (("newton", "o"), ("modified_newton", "s"), ("dynamic_relaxation", "^")):
+    for method, marker in (("newton", "o"), ("modified_newton", "s"), ("modified_newton:step", "D"),
+                           ("dynamic_relaxation", "^")):
         pts = [(r["wall_s"], r["error"], r["rtol"]) for r in runs if r["method"] == method and "error" in r]
         if pts:
             w, e, t = zip(*pts)
@@ -101,7 +114,8 @@ def main():
                 ax.annotate(f"{ti:g}", (wi, max(ei, 1e-12)), fontsize=7)
     ax.set_xlabel("wall time of the path [s]")
     ax.set_ylabel("error of the final top reaction (rel. to its change)")
-    ax.set_title(f"biaxial, {nx}×{ny} Q4, {steps} steps to {args.strain:g} axial strain", fontsize=9)
+    ax.set_title(f"biaxial, {nx}×{ny} cells ({base.mesh.element}), {steps} steps to "
+                 f"{args.strain:g} axial strain", fontsize=9)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     f.tight_layout()
