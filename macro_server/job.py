@@ -39,7 +39,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -62,7 +62,7 @@ from .rve_material import RVEMaterial
 from .rve_setup import build_rve_material
 from .schema import Job
 from .solvers import (EquilibriumState, Tolerances, dynamic_relaxation, modified_newton, newton,
-                      reference_tangent, solve_path)
+                      reference_tangent, retried, solve_path)
 
 log = logging.getLogger("fe2dem.job")
 
@@ -169,11 +169,8 @@ def with_fallback(primary, fallback):
         if first.converged or first.material_failed:
             return first
         second = fallback(problem, start, lam, on_iteration=on_iteration)
-        return replace(second, iterations=first.iterations + second.iterations,
-                       material_evaluations=first.material_evaluations
-                       + second.material_evaluations,
-                       residual_history=first.residual_history + second.residual_history,
-                       message=f"{second.message} (by the fallback, after: {first.message})")
+        return retried(first, second, f"{second.message} (by the fallback, after: "
+                                      f"{first.message})")
 
     return solver
 

@@ -32,7 +32,7 @@ import numpy as np
 from micro_worker.batch import TANGENT_FAILED, TangentSettings, evaluate_points
 from micro_worker.relax import RelaxParams
 
-from .material import MaterialResponse
+from .material import MaterialResponse, inverted_points
 
 __all__ = ["RVEMaterial", "RVEResponse", "TangentSettings", "TANGENT_FAILED"]
 
@@ -71,8 +71,8 @@ def check_deformation_gradients(F, n_states: int) -> np.ndarray:
     n = F.shape[0]
     if F.shape != (n, 2, 2) or n_states != n:
         raise ValueError(f"evaluate: F of shape {F.shape} for {n_states} committed states")
-    if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
-        bad = np.flatnonzero(~np.isfinite(F).all(axis=(1, 2)) | (np.linalg.det(F) <= 0.0))
+    bad = np.flatnonzero(inverted_points(F))
+    if bad.size:
         raise ValueError(f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}")
     return F
 

@@ -47,10 +47,8 @@ instead of the boundary elements absorbing the whole jump.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -275,19 +273,28 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
                              "modified_newton", anderson=anderson,
                              give_up_growth=STEP_TANGENT_GIVE_UP_GROWTH)
         if first.converged:
-            return dataclasses.replace(first, material_evaluations=first.material_evaluations + 1)
+            return replace(first, material_evaluations=first.material_evaluations + 1)
         reason = first.message
     # the step's own tangent is singular, or its iterates failed (a softened tangent can
     # throw an iterate far enough to invert elements): the initial tangent, stiffer, is safe
     second = _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
                           "modified_newton", anderson=anderson)
-    spent = (0, 1, ()) if first is None else (first.iterations, first.material_evaluations + 1,
-                                              first.residual_history)
-    return dataclasses.replace(
-        second, iterations=second.iterations + spent[0],
-        material_evaluations=second.material_evaluations + spent[1],
-        residual_history=spent[2] + second.residual_history,
-        message=f"{second.message} (initial tangent, after the step tangent: {reason})")
+    return retried(first, second, f"{second.message} (initial tangent, after the step tangent: "
+                                  f"{reason})", extra_evaluations=1)
+
+
+def retried(first: StepResult | None, second: StepResult, message: str,
+            extra_evaluations: int = 0) -> StepResult:
+    """``second``, a step redone from the same start after ``first`` failed (None: an
+    attempt that never iterated), with the iterations, material calls and residuals of
+    both attempts, ``extra_evaluations`` material calls made outside them, and ``message``."""
+    iterations, evaluations, history = ((0, 0, ()) if first is None else
+                                        (first.iterations, first.material_evaluations,
+                                         first.residual_history))
+    return replace(second, iterations=iterations + second.iterations,
+                   material_evaluations=evaluations + second.material_evaluations
+                   + extra_evaluations,
+                   residual_history=history + second.residual_history, message=message)
 
 
 def _newton_like(problem: Problem, start: EquilibriumState, lam: float,

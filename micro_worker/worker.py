@@ -42,7 +42,6 @@ import time
 from collections import OrderedDict
 from pathlib import Path
 
-
 from . import wire
 from .batch import evaluate_points
 from .keys import Keys
