@@ -45,7 +45,15 @@ _VERIFIED: dict = {}   # (path, inode, mtime, size, sha256) of files whose check
 
 
 class StoreError(RuntimeError):
-    """A store file is missing, corrupt, truncated or of another format (the message names it)."""
+    """A store file is missing, corrupt, truncated or of another format (the message names it).
+
+    ``retry``: the file may yet appear (a step or state not visible here — on a shared
+    filesystem another worker may see it); a corrupt or foreign file fails anywhere.
+    """
+
+    def __init__(self, message: str, retry: bool = False):
+        super().__init__(message)
+        self.retry = retry
 
 
 # ------------------------------------------------------------------ small helpers
@@ -83,7 +91,7 @@ def _read_json(path: Path):
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise StoreError(f"{path}: missing") from None
+        raise StoreError(f"{path}: missing", retry=True) from None
     except (OSError, ValueError) as exc:
         raise StoreError(f"{path}: unreadable ({exc})") from None
 
@@ -247,7 +255,7 @@ class RVEStore:
                 while len(_VERIFIED) > 4096:
                     _VERIFIED.pop(next(iter(_VERIFIED)))
         except FileNotFoundError:
-            raise StoreError(f"{path}: missing") from None
+            raise StoreError(f"{path}: missing", retry=True) from None
         try:
             with h5py.File(path, "r") as fh:
                 row = {int(gp): k for k, gp in enumerate(np.array(fh["points"]))}
@@ -286,7 +294,7 @@ class RVEStore:
         steps = self.committed_steps()
         if step not in steps:
             raise StoreError(f"{self.folder}: step {step} is not committed "
-                             f"(committed: {steps[-3:]}...)")
+                             f"(committed: {steps[-3:]}...)", retry=True)
         return self.manifest(step)
 
     def read_committed(self, step: int, points, manifest: dict | None = None) -> list[RVEState]:

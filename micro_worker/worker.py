@@ -244,10 +244,8 @@ class Worker:
         error, a missing set-up file, a full disk or a permission error fails anywhere."""
         kind = "store" if isinstance(exc, (StoreError, OSError)) else "request"
         if retry is None:
-            text = str(exc)
             if isinstance(exc, StoreError):
-                retry = ("is not committed" in text or text.endswith(": missing")) \
-                    and "setup.h5" not in text
+                retry = exc.retry
             elif isinstance(exc, OSError):
                 retry = exc.errno not in (errno.ENOSPC, errno.EACCES, errno.EPERM, errno.ENOENT,
                                           errno.EROFS, errno.EDQUOT)
