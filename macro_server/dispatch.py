@@ -65,10 +65,13 @@ class WorkerInfo:
 
 @dataclass
 class Task:
-    """One batch: ``payload(request_id)`` builds the query; ``attempts`` counts its sends."""
+    """One batch: ``build(request_id)`` makes the query; ``expect`` (points, tangent) what
+    a reply must answer (None: any ``solve_reply`` to the request); ``attempts`` counts its
+    sends."""
 
     index: int
     build: object
+    expect: tuple | None = None
     attempts: int = 0
     tried: list = field(default_factory=list)
 
@@ -184,12 +187,15 @@ class Dispatcher:
         return out
 
     # -- a call
-    def run(self, builders: list, on_done=None, cancel=None) -> list[dict]:
+    def run(self, builders: list, on_done=None, cancel=None, expect: list | None = None) -> list[dict]:
         """Send every batch (``builders[i](request_id) -> payload bytes``); return the
-        ``solve_reply`` messages in the order of ``builders``.  ``on_done(i, reply)`` after each.
+        ``solve_reply`` messages in the order of ``builders``.  ``expect[i]`` = (points,
+        tangent) of batch i: a reply with other points, or without A when a tangent was
+        asked for, is re-sent like a lost one.  ``on_done(i, reply)`` after each.
         ``cancel`` (a threading.Event) ends the call with :class:`DispatchCancelled` within
         half a second, also while it waits for workers (answers still in flight are dropped)."""
-        tasks = [Task(i, b) for i, b in enumerate(builders)]
+        tasks = [Task(i, b, None if expect is None else expect[i])
+                 for i, b in enumerate(builders)]
         pending = list(reversed(tasks))
         results: list = [None] * len(tasks)
         done: queue.Queue = queue.Queue()
@@ -264,7 +270,7 @@ class Dispatcher:
             payload = task.build(request)
             outcome, message = self._query(info.worker, payload)
             if outcome == "ok":
-                problem = _reply_problem(payload, request, message)
+                problem = _reply_problem(task.expect, request, message)
                 if problem:
                     outcome, message = "error", {"error": f"bad reply: {problem}", "retry": True}
         except Exception as exc:  # never lose a task: report it as lost
@@ -278,15 +284,18 @@ class Dispatcher:
         done.put((task, outcome, message, info, time.perf_counter() - t0))
 
 
-def _reply_problem(payload: bytes, request: str, reply: dict) -> str:
-    """What is wrong with a solve_reply for this request ("" if nothing)."""
+def _reply_problem(expect: tuple | None, request: str, reply: dict) -> str:
+    """What is wrong with a solve_reply for this request ("" if nothing); ``expect``:
+    the batch's (points, tangent), as sent."""
     if reply.get("kind") != "solve_reply":
         return f"a {reply.get('kind')!r} message"
     if reply.get("request") != request:
         return "reply to another request"
-    sent = wire.decode(payload)
-    if not np.array_equal(reply["points"], sent["points"]):
+    if expect is None:
+        return ""
+    points, tangent = expect
+    if not np.array_equal(reply["points"], points):
         return "points differ from the request's"
-    if sent["tangent"] and reply.get("A") is None:
+    if tangent and reply.get("A") is None:
         return "no tangent although one was asked for"
     return ""

@@ -141,7 +141,8 @@ class RemoteRVEMaterial:
         batches = [gps[b] for b in self._batches(len(gps))]
         replies = self.dispatcher.run(
             [self._solve_builder(step, b, np.array([by_gp[g].F for g in b]), tangent=False,
-                                 persist=True) for b in batches], cancel=self.cancel)
+                                 persist=True) for b in batches], cancel=self.cancel,
+            expect=[(b, False) for b in batches])
         files = {}
         for points, reply in zip(batches, replies):
             if reply["trial"] is None:
@@ -194,7 +195,7 @@ class RemoteRVEMaterial:
 
         replies = self.dispatcher.run(
             [self._solve_builder(step, b, F[b], need_tangent, persist=False) for b in batches],
-            on_done=on_done, cancel=self.cancel)
+            on_done=on_done, cancel=self.cancel, expect=[(b, need_tangent) for b in batches])
         # the solver commits the trial states of its last call only: older trial files
         # (earlier iterations, re-sent batches, failed attempts) can go
         self.store.clear_trials(keep={r["trial"] for r in replies if r["trial"] is not None})

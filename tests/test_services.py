@@ -578,8 +578,8 @@ class _FakeSession:
             self.ok = type("Ok", (), {"payload": payload})()
             self.err = None
 
-    def __init__(self, keys, delays):
-        self.keys, self.delays = keys, delays
+    def __init__(self, keys, delays, liars=()):
+        self.keys, self.delays, self.liars = keys, delays, set(liars)
 
     def liveliness(self):
         session = self
@@ -597,8 +597,9 @@ class _FakeSession:
         msg = wire.decode(payload)
         k = len(msg["points"])
         zeros = np.zeros((k, 2, 2))
+        points = msg["points"] + (1000 if worker in self.liars else 0)
         reply = wire.encode("solve_reply", request=msg["request"], worker=worker,
-                            points=msg["points"], P=zeros, sigma=zeros, A=None,
+                            points=points, P=zeros, sigma=zeros, A=None,
                             status=np.zeros(k, np.int64), iterations=np.zeros(k, np.int64),
                             contacts=np.zeros(k, np.int64), n_particles=np.zeros(k, np.int64),
                             fallbacks=np.zeros(k, bool), trial="trial/x.h5", trial_sha256="0",
@@ -623,3 +624,33 @@ def test_faster_workers_get_more_batches():
     assert [int(r["points"][0]) for r in replies] == list(range(60))
     fast, slow = disp.workers["fast"].served, disp.workers["slow"].served
     assert fast + slow == 60 and fast >= 2.5 * slow, (fast, slow)
+
+
+def test_a_reply_for_other_points_or_without_the_tangent_is_sent_again():
+    """Worker "liar" answers every batch with other points: with the batches' expectations
+    given, each of its replies is refused and its batch re-sent, so every batch comes back
+    from "honest" with its own points; a tangent asked for and missing (both workers answer
+    without A) fails the call after max_attempts."""
+    keys = Keys("fake")
+
+    def builders(tangent):
+        return [(lambda request, g=g: wire.encode(
+            "solve", job="j", request=request, step=0, points=np.array([g], np.int64),
+            F=np.eye(2)[None], tangent=tangent, persist=False)) for g in range(12)]
+
+    expect = [(np.array([g], np.int64), False) for g in range(12)]
+    disp = Dispatcher(_FakeSession(keys, {"liar": 0.001, "honest": 0.001}, liars={"liar"}), keys,
+                      DispatchSettings(max_in_flight=1, quarantine_s=0.0, max_attempts=100))
+    try:
+        replies = disp.run(builders(False), expect=expect)
+        assert [int(r["points"][0]) for r in replies] == list(range(12))
+        assert all(r["worker"] == "honest" for r in replies)
+        assert disp.workers["liar"].failures >= 1 and disp.workers["liar"].served == 0
+    finally:
+        disp.close()
+    disp = Dispatcher(_FakeSession(keys, {"w": 0.001}), keys, DispatchSettings(max_attempts=2))
+    try:
+        with pytest.raises(DispatchError, match="no tangent although one was asked for"):
+            disp.run(builders(True), expect=[(e[0], True) for e in expect])
+    finally:
+        disp.close()
