@@ -28,13 +28,13 @@ def single_thread():
 
 def packing(n: int, seed: int = 0):
     """Jammed bidisperse packing (radii 0.5/0.7, p = 100, k_n = 1e5, seed 0)."""
-    from micro_worker.packing import generate_packing
+    from micro_worker.dem.packing import generate_packing
     return generate_packing(n, 0.5, 0.7, pressure=100.0, seed=seed, kn=KN)
 
 
 def params(**kw):
     """RelaxParams with the benchmark contact law (k_t = k_n/2, mu = 0.5)."""
-    from micro_worker.relax import LinearCoulomb, RelaxParams
+    from micro_worker.dem.relax import LinearCoulomb, RelaxParams
     return RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=MU), **kw)
 
 

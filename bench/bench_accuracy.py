@@ -23,10 +23,10 @@ C.single_thread()
 
 import numpy as np  # noqa: E402
 
-from micro_worker.frame import build_frame  # noqa: E402
-from micro_worker.loading import run_path, simple_shear_path  # noqa: E402
-from micro_worker.packing import generate_packing  # noqa: E402
-from micro_worker.relax import BoundaryParams  # noqa: E402
+from micro_worker.dem.frame import build_frame  # noqa: E402
+from micro_worker.dem.loading import run_path, simple_shear_path  # noqa: E402
+from micro_worker.dem.packing import generate_packing  # noqa: E402
+from micro_worker.dem.relax import BoundaryParams  # noqa: E402
 
 
 def timed(state, path, params, frame=None):

@@ -30,9 +30,9 @@ C.single_thread()
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
-from micro_worker.contact import LAW_LINEAR_COULOMB, contact_forces  # noqa: E402
-from micro_worker.neighbors import build_pairs, transfer_history  # noqa: E402
-from micro_worker.relax import relax  # noqa: E402
+from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces  # noqa: E402
+from micro_worker.dem.neighbors import build_pairs, transfer_history  # noqa: E402
+from micro_worker.dem.relax import relax  # noqa: E402
 
 
 @njit(cache=False)
@@ -154,7 +154,7 @@ def main():
                      "kernel": kernel_rate(state, p, target),
                      "relax": relax_rate(state, p, increments)})
     # ellipses (a/b = 1.5): whole relaxations only (the timed kernel loop is the disk law)
-    from micro_worker.packing import generate_packing
+    from micro_worker.dem.packing import generate_packing
     ellipses, _ = generate_packing(256, 0.5, 0.7, pressure=100.0, seed=0, kn=C.KN, aspect=1.5)
     out = {"benchmark": "kernel", "quick": args.quick, "threads": 1, "method": p.method,
            "tol": p.tol, "dgamma": C.DGAMMA, "machine": C.machine(), "sizes": rows,

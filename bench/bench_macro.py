@@ -30,7 +30,7 @@ C.single_thread()
 import numpy as np  # noqa: E402
 
 from macro_server.job import run_job  # noqa: E402
-from macro_server.schema import load_job  # noqa: E402
+from macro_server.job.schema import load_job  # noqa: E402
 
 
 def _weak_cell_elements(mesh, nx, ny):

@@ -31,8 +31,8 @@ C.single_thread()
 
 import numpy as np  # noqa: E402
 
-from micro_worker.relax import DampedParams, FireParams, relax  # noqa: E402
-from micro_worker.stability import critical_time_step  # noqa: E402
+from micro_worker.dem.relax import DampedParams, FireParams, relax  # noqa: E402
+from micro_worker.dem.stability import critical_time_step  # noqa: E402
 
 FACTORS = [0.1, 0.2, 0.3, 0.5, 0.7, 0.9, 1.1, 1.5]
 # FireParams.limit_dt (when present) caps dt_max at the Gershgorin-bound step;

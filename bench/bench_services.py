@@ -38,11 +38,11 @@ C.single_thread()
 
 import numpy as np  # noqa: E402
 
-from macro_server.dispatch import DispatchSettings  # noqa: E402
-from micro_worker import wire  # noqa: E402
-from micro_worker.batch import TangentSettings, evaluate_points  # noqa: E402
-from micro_worker.relax import relax  # noqa: E402
-from micro_worker.store import RVEStore  # noqa: E402
+from macro_server.distributed.dispatch import DispatchSettings  # noqa: E402
+from micro_worker.service import wire  # noqa: E402
+from micro_worker.service.batch import TangentSettings, evaluate_points  # noqa: E402
+from micro_worker.dem.relax import relax  # noqa: E402
+from micro_worker.service.store import RVEStore  # noqa: E402
 from services.cluster import LocalDeployment  # noqa: E402
 
 

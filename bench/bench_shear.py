@@ -36,7 +36,7 @@ C.single_thread()
 
 import numpy as np  # noqa: E402
 
-from micro_worker.packing import save_packing_csv  # noqa: E402
+from micro_worker.dem.packing import save_packing_csv  # noqa: E402
 
 EARLY_GAMMA = 0.004
 

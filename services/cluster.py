@@ -2,10 +2,10 @@
 
 ``fe2dem router``  — a zenoh session in router mode (no ``zenohd`` binary is installable from
 the package registries; a Python router serves), listening on the given endpoints.
-``fe2dem worker``  — :func:`micro_worker.worker.serve` until SIGTERM/SIGINT.
+``fe2dem worker``  — :func:`micro_worker.service.worker.serve` until SIGTERM/SIGINT.
 :class:`LocalDeployment` — what ``fe2dem run JOB --workers N`` starts: a router in this
 process on a free loopback port, N worker processes connected to it, and a
-:class:`macro_server.dispatch.Dispatcher` on the router's session — the real architecture,
+:class:`macro_server.distributed.dispatch.Dispatcher` on the router's session — the real architecture,
 on one machine.
 """
 from __future__ import annotations
@@ -21,8 +21,8 @@ import time
 import uuid
 from pathlib import Path
 
-from micro_worker.keys import Keys
-from micro_worker.transport import ZenohSettings, open_session
+from micro_worker.service.keys import Keys
+from micro_worker.service.transport import ZenohSettings, open_session
 
 log = logging.getLogger("fe2dem.cluster")
 
@@ -59,8 +59,8 @@ def warm_numba_cache() -> None:
     that N workers do not each compile them at the same time."""
     import numpy as np
 
-    from micro_worker.packing import generate_packing
-    from micro_worker.relax import LinearCoulomb, RelaxParams, relax
+    from micro_worker.dem.packing import generate_packing
+    from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
 
     state, _ = generate_packing(16, 0.5, 0.7, pressure=100.0, seed=0)
     relax(state, np.array([[1.0, 1e-4], [0.0, 1.0]]),
@@ -104,7 +104,7 @@ class LocalDeployment:
         return proc
 
     def __enter__(self):
-        from macro_server.dispatch import DispatchSettings, Dispatcher
+        from macro_server.distributed.dispatch import DispatchSettings, Dispatcher
 
         self.root.mkdir(parents=True, exist_ok=True)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"

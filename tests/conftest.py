@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from micro_worker.packing import generate_packing
-from micro_worker.relax import LinearCoulomb, RelaxParams
-from micro_worker.state import disk_state
+from micro_worker.dem.packing import generate_packing
+from micro_worker.dem.relax import LinearCoulomb, RelaxParams
+from micro_worker.dem.state import disk_state
 
 KN = 1.0e5
 KT = 5.0e4

@@ -25,12 +25,12 @@ from pathlib import Path
 import pytest
 import uvicorn
 
-from macro_server.dispatch import Dispatcher
+from macro_server.distributed.dispatch import Dispatcher
 from macro_server.job import run_job
-from macro_server.schema import parse_job
-from micro_worker import wire
-from micro_worker.keys import Keys
-from micro_worker.transport import ZenohSettings, open_session
+from macro_server.job.schema import parse_job
+from micro_worker.service import wire
+from micro_worker.service.keys import Keys
+from micro_worker.service.transport import ZenohSettings, open_session
 from services.api.app import create_app
 from services.api.config import ApiSettings, SettingsError
 from services.api.manager import JobManager

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from micro_worker.state import load_state
+from micro_worker.dem.state import load_state
 
 _SCRIPT = Path(sys.executable).parent / "fe2dem"
 FE2DEM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "services.cli"]
@@ -46,7 +46,7 @@ def test_shear_json_plot_and_state(tmp_path):
 
 
 def test_path_file_and_packing_csv(tmp_path, packing64):
-    from micro_worker.packing import save_packing_csv
+    from micro_worker.dem.packing import save_packing_csv
     csv = tmp_path / "p.csv"
     save_packing_csv(csv, packing64)
     path = tmp_path / "path.txt"

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from micro_worker.contact import LAW_LINEAR_COULOMB, contact_forces
-from micro_worker.neighbors import build_pairs
+from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces
+from micro_worker.dem.neighbors import build_pairs
 from conftest import KN, KT
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from micro_worker.ellipse import CONTACT, NOT_CONVERGED, SEPARATED, ellipse_contact
+from micro_worker.dem.contact.geometry import CONTACT, NOT_CONVERGED, SEPARATED, ellipse_contact
 
 
 def shape_matrix(a, b, phi):

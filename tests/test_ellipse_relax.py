@@ -3,14 +3,14 @@ import h5py
 import numpy as np
 import pytest
 
-from micro_worker.contact import contact_forces_shaped
-from micro_worker.ellipse import CONTACT, ellipse_contact
-from micro_worker.frame import build_frame
-from micro_worker.loading import run_path, simple_shear_path
-from micro_worker.neighbors import build_pairs, transfer_history
-from micro_worker.packing import generate_packing, load_packing_csv, save_packing_csv
-from micro_worker.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
-from micro_worker.state import load_state, save_state
+from micro_worker.dem.contact.kernel import contact_forces_shaped
+from micro_worker.dem.contact.geometry import CONTACT, ellipse_contact
+from micro_worker.dem.frame import build_frame
+from micro_worker.dem.loading import run_path, simple_shear_path
+from micro_worker.dem.neighbors import build_pairs, transfer_history
+from micro_worker.dem.packing import generate_packing, load_packing_csv, save_packing_csv
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
+from micro_worker.dem.state import load_state, save_state
 from conftest import KN, KT, shear
 
 PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
@@ -142,6 +142,6 @@ def test_bound_ordering_with_ellipses(ellipses64):
 
 
 def test_disk_closed_form_refuses_ellipses(ellipses64):
-    from micro_worker.homogenize import love_weber_stress
+    from micro_worker.dem.homogenize import love_weber_stress
     with pytest.raises(ValueError, match="for disks"):
         love_weber_stress(ellipses64[0], PARAMS.contact)

@@ -4,15 +4,15 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from macro_server.assembly import internal_force, tangent_stiffness
-from macro_server.bc import Dirichlet, Pressure
-from macro_server.elements import (Kinematics, deformation_gradients, gauss_rule, interpolate,
+from macro_server.fe.assembly import internal_force, tangent_stiffness
+from macro_server.fe.bc import Dirichlet, Pressure
+from macro_server.fe.elements import (Kinematics, deformation_gradients, gauss_rule, interpolate,
                                    shape_derivatives, shape_functions)
-from macro_server.material import (STATUS_NONPOSITIVE_JACOBIAN, Material, MaterialResponse,
+from macro_server.fe.material import (STATUS_NONPOSITIVE_JACOBIAN, Material, MaterialResponse,
                                    NeoHooke)
-from macro_server.mesh import boundary_nodes, distort, rectangle
-from macro_server.problem import Problem, evaluate
-from macro_server.solvers import Tolerances, initial_state, newton
+from macro_server.fe.mesh import boundary_nodes, distort, rectangle
+from macro_server.fe.problem import Problem, evaluate
+from macro_server.fe.solvers import Tolerances, initial_state, newton
 
 KINDS = ["quad4", "tri3"]
 NODE_XI = {"quad4": np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float),

@@ -3,7 +3,7 @@ import meshio
 import numpy as np
 import pytest
 
-from macro_server.mesh import (Mesh, MeshError, boundary_edges, boundary_nodes, distort,
+from macro_server.fe.mesh import (Mesh, MeshError, boundary_edges, boundary_nodes, distort,
                                read_gmsh, rectangle, signed_areas)
 
 SIDES = {"bottom": (0.0, -1.0), "right": (1.0, 0.0), "top": (0.0, 1.0), "left": (-1.0, 0.0)}

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from macro_server.bc import BodyForce, Dirichlet, Pressure, pressure_forces
-from macro_server.elements import deformation_gradients, shape_derivatives, shape_functions
-from macro_server.material import MaterialResponse, NeoHooke
-from macro_server.mesh import boundary_nodes, distort, rectangle
-from macro_server.problem import Problem, evaluate
-from macro_server.solvers import (Tolerances, dynamic_relaxation, initial_state, modified_newton,
+from macro_server.fe.bc import BodyForce, Dirichlet, Pressure, pressure_forces
+from macro_server.fe.elements import deformation_gradients, shape_derivatives, shape_functions
+from macro_server.fe.material import MaterialResponse, NeoHooke
+from macro_server.fe.mesh import boundary_nodes, distort, rectangle
+from macro_server.fe.problem import Problem, evaluate
+from macro_server.fe.solvers import (Tolerances, dynamic_relaxation, initial_state, modified_newton,
                                   newton, reference_tangent, solve_path)
 
 MATERIAL = NeoHooke(mu=1.0, lam=2.0)
@@ -413,7 +413,7 @@ def test_an_iterate_that_inverts_elements_is_cut_back_without_calling_the_materi
     inverts Gauss points. The evaluation flags them (status, message) without calling the
     material — an RVE cannot be deformed by det F <= 0 and would raise — and the step is
     cut back and completes."""
-    from macro_server.material import STATUS_NONPOSITIVE_JACOBIAN, inverted_points
+    from macro_server.fe.material import STATUS_NONPOSITIVE_JACOBIAN, inverted_points
 
     class RefusesInverted(NeoHooke):
         def evaluate(self, F, committed_states=None, need_tangent=True):

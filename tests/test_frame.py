@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from micro_worker.constraints import (BC_D, BC_P, BC_S, apply_inverse_mass, mass_norm2,
+from micro_worker.dem.constraints import (BC_D, BC_P, BC_S, apply_inverse_mass, mass_norm2,
                                       mass_setup, support_forces)
-from micro_worker.frame import build_frame
-from micro_worker.homogenize import love_weber_stress
-from micro_worker.relax import (PENALTY_UNSTABLE, BoundaryParams, LinearCoulomb,
+from micro_worker.dem.frame import build_frame
+from micro_worker.dem.homogenize import love_weber_stress
+from micro_worker.dem.relax import (PENALTY_UNSTABLE, BoundaryParams, LinearCoulomb,
                                 RelaxParams, _frame_arrays, relax)
 from conftest import KN, KT, shear, triangular_lattice
 
@@ -238,8 +238,8 @@ def test_all_constraints_start_from_the_periodic_equilibrium(jammed, bc):
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_bound_ordering_frictional_disks(seed):
     """D >= P >= S: small-strain stiffness, and the stress on average over a curve."""
-    from micro_worker.loading import run_path, simple_shear_path
-    from micro_worker.packing import generate_packing
+    from micro_worker.dem.loading import run_path, simple_shear_path
+    from micro_worker.dem.packing import generate_packing
     state, _ = generate_packing(64, 0.5, 0.7, pressure=100.0, seed=seed, kn=KN)
     framed, frame = build_frame(state)
     params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), max_iter=300_000)
@@ -286,7 +286,7 @@ def test_s_keeps_weakly_supported_frame_particles_periodic(jammed):
 def test_s_with_every_frame_particle_tied_is_p(jammed):
     """Periodic jumps satisfy Σ x ⊗ A = |V| F exactly (opposite chains are translates), so S
     with all frame particles kept periodic is P: the S constraint sits between S and P."""
-    from micro_worker.loading import run_path, simple_shear_path
+    from micro_worker.dem.loading import run_path, simple_shear_path
     state, framed, frame = jammed
     params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), tol=1e-6, stress_tol=1e-6)
     path = simple_shear_path(2e-3, 4)

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from macro_server.job import JobFailed, run_job
-from macro_server.mesh import distort, rectangle
-from macro_server.problem import Problem
-from macro_server.bc import Dirichlet, Pressure
-from macro_server.rve_material import TangentSettings
-from macro_server.rve_setup import build_rve_material, relax_params
-from macro_server.schema import parse_job
-from macro_server.solvers import Tolerances, newton, solve_path
-from micro_worker.loading import run_path
-from micro_worker.packing import generate_packing
+from macro_server.fe.mesh import distort, rectangle
+from macro_server.fe.problem import Problem
+from macro_server.fe.bc import Dirichlet, Pressure
+from macro_server.rve.material import TangentSettings
+from macro_server.rve.setup import build_rve_material, relax_params
+from macro_server.job.schema import parse_job
+from macro_server.fe.solvers import Tolerances, newton, solve_path
+from micro_worker.dem.loading import run_path
+from micro_worker.dem.packing import generate_packing
 from services.cli import main
 
 RVE = {"type": "rve", "particles": 64, "pressure": 100.0, "mu": 0.5, "seed": 0}
@@ -191,10 +191,10 @@ def test_patch_test_with_the_rve_material(kind):
     """u = (F − 1) X on the boundary of a distorted mesh of RVEs (one shared packing): the
     homogeneous field is an exact equilibrium (interior residual zero to round-off, every Gauss
     point the standalone RVE stress), and Newton from the unloaded state converges to it."""
-    from macro_server.mesh import boundary_nodes
-    from macro_server.problem import evaluate
-    from macro_server.solvers import initial_state
-    from micro_worker.relax import relax
+    from macro_server.fe.mesh import boundary_nodes
+    from macro_server.fe.problem import evaluate
+    from macro_server.fe.solvers import initial_state
+    from micro_worker.dem.relax import relax
     F_patch = np.array([[1.002, 0.0015], [-0.0005, 0.999]])
     mesh = distort(rectangle(1.0, 1.0, 2, 2, kind), 0.25, seed=3)
     boundary = boundary_nodes(mesh)
@@ -274,7 +274,7 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     neo-Hookean P22 times the width 2."""
     import meshio
 
-    from macro_server.material import NeoHooke
+    from macro_server.fe.material import NeoHooke
     from test_fe_mesh import two_quads_meshio
     (tmp_path / "meshes").mkdir()
     meshio.write(tmp_path / "meshes" / "two.msh", two_quads_meshio(), file_format="gmsh22",

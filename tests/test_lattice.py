@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from micro_worker.relax import LinearCoulomb, RelaxParams, relax
+from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
 from conftest import KN, KT, shear, triangular_lattice
 
 R = 1.0

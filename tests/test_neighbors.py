@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from micro_worker.neighbors import build_pairs
-from micro_worker.relax import CELL_TOO_SMALL, relax
-from micro_worker.state import disk_state
+from micro_worker.dem.neighbors import build_pairs
+from micro_worker.dem.relax import CELL_TOO_SMALL, relax
+from micro_worker.dem.state import disk_state
 
 
 def brute_force_pairs(x, radii, h, skin):

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from micro_worker.homogenize import love_weber_stress, pressure
-from micro_worker.packing import (PackingFormatError, generate_packing, load_packing_csv,
+from micro_worker.dem.homogenize import love_weber_stress, pressure
+from micro_worker.dem.packing import (PackingFormatError, generate_packing, load_packing_csv,
                                   rattler_mask, save_packing_csv)
-from micro_worker.relax import LinearCoulomb
+from micro_worker.dem.relax import LinearCoulomb
 
 
 def test_generation_reaches_target_and_is_reproducible():
@@ -27,7 +27,7 @@ def test_generation_reaches_target_and_is_reproducible():
 
 
 def test_rattler_mask_iterates():
-    from micro_worker.state import RVEState
+    from micro_worker.dem.state import RVEState
     # a chain 0-1-2 and a triangle 3-4-5 closed by 3-6, 4-6, 5-6: 0,1,2 are rattlers
     pairs = np.array([[0, 1], [1, 2], [3, 4], [3, 5], [3, 6], [4, 5], [4, 6], [5, 6]])
     n = 7

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from micro_worker.homogenize import branch_vectors, contact_force_vectors, love_weber_stress
-from micro_worker.neighbors import build_pairs
-from micro_worker.loading import run_path, simple_shear_path
-from micro_worker.relax import MAX_ITER, LinearCoulomb, RelaxParams, relax
+from micro_worker.dem.homogenize import branch_vectors, contact_force_vectors, love_weber_stress
+from micro_worker.dem.neighbors import build_pairs
+from micro_worker.dem.loading import run_path, simple_shear_path
+from micro_worker.dem.relax import MAX_ITER, LinearCoulomb, RelaxParams, relax
 from conftest import KN, KT, shear
 
 
@@ -204,7 +204,7 @@ def test_cut_back_halves_a_failing_increment_and_equals_the_refined_path(packing
     """An increment too large for the relaxation (the affine map alone overlaps beyond the
     limit) fails without cut-back; with cut-back it is relaxed in halves, and the result is
     exactly that of the path refined at the same points."""
-    from micro_worker.loading import relax_increment
+    from micro_worker.dem.loading import relax_increment
     big = shear(0.3)
     res, _, fractions, cutbacks = relax_increment(packing64, big, frictional, max_cutbacks=0)
     assert not res.converged and "overlap" in res.flags and fractions == [] and cutbacks == 0
@@ -230,7 +230,7 @@ def _fire_cycle_case():
     """A committed 64-disk state and an F at which FIRE cycles (tests/data/fire_cycle.h5)."""
     import h5py
     from pathlib import Path
-    from micro_worker.state import load_state
+    from micro_worker.dem.state import load_state
     with h5py.File(Path(__file__).parent / "data" / "fire_cycle.h5", "r") as fh:
         return load_state(fh["state"]), np.array(fh.attrs["F"])
 

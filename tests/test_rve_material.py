@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from macro_server.rve_material import RVEMaterial, TangentSettings
-from micro_worker.frame import build_frame
-from micro_worker.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
-from micro_worker.tangent import fd_tangent
+from macro_server.rve.material import RVEMaterial, TangentSettings
+from micro_worker.dem.frame import build_frame
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
+from micro_worker.dem.tangent import fd_tangent
 from conftest import KN, KT, shear
 
 PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))

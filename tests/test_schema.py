@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from macro_server.schema import JobError, load_job, parse_job
+from macro_server.job.schema import JobError, load_job, parse_job
 
 
 def test_defaults_and_a_full_job(tmp_path):
@@ -68,7 +68,7 @@ def test_every_example_job_file_is_valid_and_builds_its_mesh(example):
     """The job files the README runs parse, and their meshes, boundary sets and
     imperfection elements exist (a stale example fails here, not after minutes of a run)."""
     from macro_server.job import build_mesh, build_problem
-    from macro_server.material import NeoHooke
+    from macro_server.fe.material import NeoHooke
     job = load_job(example)
     mesh = build_mesh(job, example.parent)
     build_problem(job, mesh, NeoHooke(1.0, 1.0))

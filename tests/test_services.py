@@ -15,15 +15,15 @@ import uuid
 import numpy as np
 import pytest
 
-from macro_server.dispatch import DispatchError, DispatchSettings, Dispatcher
+from macro_server.distributed.dispatch import DispatchError, DispatchSettings, Dispatcher
 from macro_server.job import RemoteContext, run_job
-from macro_server.schema import parse_job
-from micro_worker import wire
-from micro_worker.batch import TangentSettings, evaluate_points
-from micro_worker.keys import Keys
-from micro_worker.store import RVEStore
-from micro_worker.transport import ZenohSettings, open_session
-from micro_worker.worker import Worker
+from macro_server.job.schema import parse_job
+from micro_worker.service import wire
+from micro_worker.service.batch import TangentSettings, evaluate_points
+from micro_worker.service.keys import Keys
+from micro_worker.service.store import RVEStore
+from micro_worker.service.transport import ZenohSettings, open_session
+from micro_worker.service.worker import Worker
 from services.cluster import free_port
 from conftest import shear
 
@@ -260,7 +260,7 @@ def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, refer
     step is accepted), w1 holds none (it writes every batch at once): at each commit the
     server recomputes what w0 lost — and the result is the in-process one, bit for bit.
     A trial state credited to a worker that does not exist is recomputed too."""
-    from macro_server.remote_material import RemoteRVEMaterial, TrialState
+    from macro_server.rve.remote import RemoteRVEMaterial, TrialState
     deployment.spawn("w0", "--hold-states", "2")
     deployment.spawn("w1", "--hold-states", "0")
     disp = deployment.dispatcher(timeout_s=60)

@@ -2,14 +2,14 @@
 import numpy as np
 import pytest
 
-from micro_worker.relax import DampedParams, FireParams, relax
-from micro_worker.stability import critical_time_step, stiffness_matrix
+from micro_worker.dem.relax import DampedParams, FireParams, relax
+from micro_worker.dem.stability import critical_time_step, stiffness_matrix
 from conftest import shear
 
 
 @pytest.fixture(scope="module")
 def sheared(packing64):
-    from micro_worker.relax import LinearCoulomb, RelaxParams
+    from micro_worker.dem.relax import LinearCoulomb, RelaxParams
     params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5))
     res = relax(packing64, shear(2e-3), params)
     assert res.converged

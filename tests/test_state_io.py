@@ -3,9 +3,9 @@ import h5py
 import numpy as np
 import pytest
 
-from micro_worker.loading import simple_shear_path
-from micro_worker.relax import relax
-from micro_worker.state import FORMAT_VERSION, RVEState, StateFormatError, load_state, save_state
+from micro_worker.dem.loading import simple_shear_path
+from micro_worker.dem.relax import relax
+from micro_worker.dem.state import FORMAT_VERSION, RVEState, StateFormatError, load_state, save_state
 from conftest import shear
 
 
@@ -111,8 +111,8 @@ def test_packed_states_round_trip_bitwise(tmp_path, packing64):
     """save_states/load_states: several states (with and without contacts, disks and an
     ellipse state) in one group, read back in any order, bitwise."""
     import h5py
-    from micro_worker.relax import LinearCoulomb, RelaxParams, relax
-    from micro_worker.state import ellipse_state, load_states, save_states
+    from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
+    from micro_worker.dem.state import ellipse_state, load_states, save_states
     sheared = relax(packing64, np.array([[1.0, 0.002], [0.0, 1.0]]),
                     RelaxParams(contact=LinearCoulomb(mu=0.5))).state
     lone = ellipse_state([[0.5, 0.5], [2.0, 2.0]], [0.6, 0.5], [0.3, 0.4], [0.1, 1.2], np.eye(2) * 4)
@@ -139,7 +139,7 @@ def test_packed_states_round_trip_bitwise(tmp_path, packing64):
 def test_packed_states_of_format_version_1_are_still_read(tmp_path, packing64):
     """Stores written before the compound tables (one dataset per field with offsets)."""
     import h5py
-    from micro_worker.state import _ARRAY_FIELDS, load_states
+    from micro_worker.dem.state import _ARRAY_FIELDS, load_states
     states = [packing64, packing64.replace(F=np.array([[1.0, 0.01], [0.0, 1.0]]))]
     with h5py.File(tmp_path / "v1.h5", "w") as fh:
         g = fh.create_group("g")

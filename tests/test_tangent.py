@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from micro_worker.frame import build_frame
-from micro_worker.relax import BC_NAMES, BoundaryParams, LinearCoulomb, RelaxParams, relax
-from micro_worker.tangent import condensed_tangent, fd_tangent, linearization
+from micro_worker.dem.frame import build_frame
+from micro_worker.dem.relax import BC_NAMES, BoundaryParams, LinearCoulomb, RelaxParams, relax
+from micro_worker.dem.tangent import condensed_tangent, fd_tangent, linearization
 from conftest import KN, KT, shear, triangular_lattice
 
 STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stress_tol=1e-9)

@@ -6,12 +6,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from micro_worker import wire
-from micro_worker.batch import TangentSettings
-from micro_worker.frame import build_frame
-from micro_worker.keys import Keys
-from micro_worker.relax import BoundaryParams, LinearCoulomb, relax
-from micro_worker.store import RVEStore, StoreError, params_from_dict, params_to_dict
+from micro_worker.service import wire
+from micro_worker.service.batch import TangentSettings
+from micro_worker.dem.frame import build_frame
+from micro_worker.service.keys import Keys
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, relax
+from micro_worker.service.store import RVEStore, StoreError, params_from_dict, params_to_dict
 from conftest import shear
 
 

@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
 from macro_server.job import build_mesh  # noqa: E402
-from macro_server.schema import load_job  # noqa: E402
+from macro_server.job.schema import load_job  # noqa: E402
 
 
 def _read(out, k):

@@ -4,7 +4,7 @@ The lifespan starts the :class:`~.manager.JobManager` (reloading the job records
 starting the runner thread) and stops it; a pure ASGI middleware caps the request body
 (``413`` above ``max_body_bytes``, checked on ``Content-Length`` and on the bytes actually
 received); validation errors answer ``422`` with one item per wrong field and the same as
-text, in the format of :func:`macro_server.schema.parse_job`'s messages.
+text, in the format of :func:`macro_server.job.schema.parse_job`'s messages.
 """
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from .config import ApiSettings
-from .manager import JobManager
-from .routes import open_router, router
+from services.api.config import ApiSettings
+from services.api.manager import JobManager
+from services.api.routes import open_router, router
 
 log = logging.getLogger("fe2dem.api")
 

@@ -4,7 +4,7 @@
     fe2dem api --workers 2 --store ./store          # router + 2 workers in one command
 
 A router, workers serving ``--store`` and one ``fe2dem api`` make a complete deployment:
-the API's zenoh session carries a :class:`macro_server.dispatch.Dispatcher` through which
+the API's zenoh session carries a :class:`macro_server.distributed.dispatch.Dispatcher` through which
 the queued RVE jobs are evaluated.  This module is imported when the parser is built, so it
 imports nothing heavy at module level.
 """
@@ -20,8 +20,8 @@ log = logging.getLogger("fe2dem.api")
 
 def _add_api_parser(sub) -> None:
     """Add the ``api`` sub-command to the ``fe2dem`` sub-parsers ``sub``."""
-    from ..cli import _count as _int_at_least   # the CLI's integer option type
-    from .config import DEFAULT_MAX_BODY_BYTES, DEFAULT_MAX_JOB_SIZE, TOKEN_ENV
+    from services.cli import _count as _int_at_least   # the CLI's integer option type
+    from services.api.config import DEFAULT_MAX_BODY_BYTES, DEFAULT_MAX_JOB_SIZE, TOKEN_ENV
     api = sub.add_parser("api", help="the REST job service (and macro server) on a deployment",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     api.add_argument("--connect", action="append", default=[],
@@ -70,7 +70,7 @@ def _fail(message: str) -> int:
 
 def run_api(args) -> int:
     """Run ``fe2dem api`` until SIGTERM/SIGINT; returns the exit status (2: bad settings)."""
-    from .config import ApiSettings, SettingsError
+    from services.api.config import ApiSettings, SettingsError
 
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -84,9 +84,9 @@ def run_api(args) -> int:
         return _fail(f"--store: cannot create {settings.store} ({exc.strerror or exc})")
     if settings.workers > 0:
         return _with_local_deployment(settings)
-    from macro_server.dispatch import Dispatcher
-    from micro_worker.keys import Keys
-    from micro_worker.transport import ZenohSettings, open_session
+    from macro_server.distributed.dispatch import Dispatcher
+    from micro_worker.service.keys import Keys
+    from micro_worker.service.transport import ZenohSettings, open_session
     try:
         mode = "peer" if settings.listen else "client"
         zenoh_settings = ZenohSettings(mode=mode, connect=settings.connect, listen=settings.listen,
@@ -106,7 +106,7 @@ def run_api(args) -> int:
 
 
 def _with_local_deployment(settings) -> int:
-    from ..cluster import LocalDeployment
+    from services.cluster import LocalDeployment
     with LocalDeployment(settings.workers, settings.store, namespace=settings.namespace,
                          quiet=False) as deployment:
         log.info("local deployment: router on %s, %d worker(s)", deployment.endpoint,
@@ -118,9 +118,9 @@ def _serve(settings, session, dispatcher, keys) -> int:
     """uvicorn on the application until it is asked to stop; the manager is stopped too."""
     import uvicorn
 
-    from ..cluster import stop_on_signals
-    from .app import create_app
-    from .manager import JobManager
+    from services.cluster import stop_on_signals
+    from services.api.app import create_app
+    from services.api.manager import JobManager
 
     manager = JobManager(settings.store, dispatcher=dispatcher, session=session, keys=keys)
     app = create_app(settings, manager)

@@ -81,7 +81,7 @@ class ApiSettings(BaseModel):
 
     @model_validator(mode="after")
     def _check(self):
-        from micro_worker.keys import Keys
+        from micro_worker.service.keys import Keys
         Keys(self.namespace)          # ValueError naming the namespace
         if self.token is not None and not self.token.get_secret_value():
             raise ValueError("the token is empty")

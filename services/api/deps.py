@@ -8,8 +8,8 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from .config import ApiSettings
-from .manager import JobManager, UnknownJob, valid_job_id
+from services.api.config import ApiSettings
+from services.api.manager import JobManager, UnknownJob, valid_job_id
 
 _bearer = HTTPBearer(auto_error=False, description="the service's token (FE2DEM_API_TOKEN "
                                                    "or --token-file)")

@@ -44,7 +44,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from macro_server.schema import Job, JobError, parse_job
+from macro_server.job.schema import Job, JobError, parse_job
 
 log = logging.getLogger("fe2dem.api")
 
@@ -225,12 +225,12 @@ class JobManager:
     ----------
     store : Path
         The store root; jobs live in ``<store>/jobs/<id>/``.
-    dispatcher : macro_server.dispatch.Dispatcher or None
+    dispatcher : macro_server.distributed.dispatch.Dispatcher or None
         Runs the RVEs of RVE jobs on the micro workers serving ``store``; None: RVE jobs
         run in this process (``workers=0``).
     session : zenoh.Session or None
         Where progress is published (None: not published).
-    keys : micro_worker.keys.Keys or None
+    keys : micro_worker.service.keys.Keys or None
         The key namespace for the progress messages.
     publish_interval_s : float
         Smallest interval between two progress events of a job (SSE and zenoh).
@@ -379,7 +379,7 @@ class JobManager:
         return self.jobs_dir / job_id
 
     def workers(self) -> list:
-        """The dispatcher's :class:`~macro_server.dispatch.WorkerInfo` list (empty without one)."""
+        """The dispatcher's :class:`~macro_server.distributed.dispatch.WorkerInfo` list (empty without one)."""
         if self.dispatcher is None:
             return []
         return sorted(list(self.dispatcher.workers.values()), key=lambda w: w.worker)
@@ -453,7 +453,7 @@ class JobManager:
 
     def _run_one(self, record: JobRecord) -> None:
         from macro_server.job import JobFailed, RemoteContext, run_job
-        from macro_server.mesh import MeshError
+        from macro_server.fe.mesh import MeshError
 
         folder = self.jobs_dir / record.id
         try:
@@ -507,7 +507,7 @@ class JobManager:
         self._publish(record, force=True)
 
     def _on_progress(self, record: JobRecord, progress) -> None:
-        from macro_server.progress import eta_seconds
+        from macro_server.distributed.progress import eta_seconds
         data = dataclasses.asdict(progress)
         now = time.monotonic()
         with self._lock:
@@ -543,7 +543,7 @@ class JobManager:
             self._fan_out(record, "progress", {**view, "workers_alive": alive})
         if self.session is None or self.keys is None:
             return
-        from micro_worker import wire
+        from micro_worker.service import wire
         try:
             self.session.put(self.keys.job_progress(record.id),
                              wire.encode("progress", job=record.id, state=state, **progress,

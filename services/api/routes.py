@@ -29,11 +29,11 @@ from fastapi import APIRouter, Depends, HTTPException, Response, status
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from macro_server.schema import Job
+from macro_server.job.schema import Job
 
-from .deps import JobId, ManagerDep, SettingsDep, require_token
-from .manager import TERMINAL, JobConflict, Subscription, job_size, json_safe
-from .models import (Health, JobList, JobResult, JobStatus, JobSubmitted, Problem,
+from services.api.deps import JobId, ManagerDep, SettingsDep, require_token
+from services.api.manager import TERMINAL, JobConflict, Subscription, job_size, json_safe
+from services.api.models import (Health, JobList, JobResult, JobStatus, JobSubmitted, Problem,
                      ValidationProblem, WorkerModel, WorkersReport)
 
 # routes needing the token (when one is set); /health and the docs are open

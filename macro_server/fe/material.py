@@ -1,0 +1,163 @@
+"""Constitutive interface of the macro solver, and a neo-Hookean reference material.
+
+A material answers ONE batched call for all Gauss points of the mesh,
+
+    evaluate(F (n_gp, 2, 2), committed_states) -> MaterialResponse(P, A, trial_states, status),
+
+with P the first Piola–Kirchhoff stress and A[i, J, k, L] = ∂P_iJ/∂F_kL. The call
+is batched because the production material is a DEM RVE per Gauss point, farmed
+out to workers: one round trip per global iteration, never one per point.
+
+States: a material with history returns trial states computed *from the committed
+states it was given*; it never keeps them itself. The solver holds the committed
+states and replaces them by the trial states only when a load step converges, so a
+rejected (cut-back) step leaves them untouched. Stateless materials use ``None``.
+
+Status: one integer per Gauss point, 0 = ok. A material must not raise on a bad
+point (inverted element, RVE not relaxed...): it sets a nonzero status (its own
+codes) and may return NaN there; the solver rejects the step and cuts it back.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+STATUS_OK = 0
+# det F <= 0 or F not finite: the point is inverted and was not evaluated. A bit above the
+# RVE relaxation's flags (micro_worker.dem.relax: 1 … 256), so that a code names one cause.
+STATUS_NONPOSITIVE_JACOBIAN = 1 << 20
+
+
+@dataclass(frozen=True, eq=False)
+class MaterialResponse:
+    """Answer of :meth:`Material.evaluate` for all n_gp Gauss points.
+
+    Attributes
+    ----------
+    P : ndarray, shape (n_gp, 2, 2)
+        First Piola–Kirchhoff stress (NaN allowed where status != 0).
+    A : ndarray, shape (n_gp, 2, 2, 2, 2), or None
+        Tangent A[g, i, J, k, L] = ∂P_iJ/∂F_kL; None when it was not requested.
+    trial_states : sequence of length n_gp, or None
+        States after this evaluation, to be committed by the solver on convergence.
+    status : ndarray of int, shape (n_gp,)
+        0 = ok, anything else = this point failed.
+    """
+
+    P: np.ndarray
+    A: np.ndarray | None
+    trial_states: Sequence[Any] | None
+    status: np.ndarray
+
+    @property
+    def ok(self) -> bool:
+        return bool(np.all(self.status == STATUS_OK))
+
+    def failure_summary(self) -> str:
+        """``"material status nonzero at 3 of 64 Gauss points (codes [1])"``, or ``""``."""
+        bad = np.flatnonzero(self.status != STATUS_OK)
+        if bad.size == 0:
+            return ""
+        inverted = np.flatnonzero(self.status & STATUS_NONPOSITIVE_JACOBIAN)
+        if inverted.size:
+            return (f"inverted deformation (det F <= 0 or not finite) at {inverted.size} of "
+                    f"{self.status.size} Gauss points (first point {inverted[0]})")
+        return (f"material status nonzero at {bad.size} of {self.status.size} Gauss points "
+                f"(codes {sorted(set(int(s) for s in self.status[bad]))}, first point {bad[0]})")
+
+
+def inverted_points(F: np.ndarray) -> np.ndarray:
+    """Mask (n,) of the deformation gradients (n, 2, 2) that are not finite or have det F <= 0."""
+    F = np.asarray(F, dtype=float)
+    with np.errstate(invalid="ignore"):
+        det = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+        return ~(np.isfinite(F).all(axis=(1, 2)) & (det > 0.0))
+
+
+def inverted_response(inverted: np.ndarray, need_tangent: bool) -> MaterialResponse:
+    """The answer for a call with inverted points, given without calling the material
+    (an RVE cannot be deformed by det F <= 0): NaN everywhere, the inverted points flagged."""
+    n = inverted.shape[0]
+    status = np.where(inverted, STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
+    return MaterialResponse(np.full((n, 2, 2), np.nan),
+                            np.full((n, 2, 2, 2, 2), np.nan) if need_tangent else None, None,
+                            status)
+
+
+@runtime_checkable
+class Material(Protocol):
+    """What the macro solver needs from a constitutive model (see the module docstring)."""
+
+    name: str
+
+    def initial_states(self, n_points: int) -> Sequence[Any] | None:
+        """Committed states of an undeformed body with ``n_points`` Gauss points."""
+        ...
+
+    def evaluate(self, F: np.ndarray, committed_states: Sequence[Any] | None,
+                 need_tangent: bool = True) -> MaterialResponse:
+        """P, A (unless ``need_tangent`` is False), trial states and status at all points.
+
+        ``need_tangent=False`` lets explicit solvers skip the tangent, which for a DEM
+        RVE costs more than the stress; a material may compute it anyway.
+        """
+        ...
+
+
+def _inverse_and_det(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    J = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
+    adjugate = np.empty_like(F)
+    adjugate[:, 0, 0], adjugate[:, 1, 1] = F[:, 1, 1], F[:, 0, 0]
+    adjugate[:, 0, 1], adjugate[:, 1, 0] = -F[:, 0, 1], -F[:, 1, 0]
+    return adjugate / J[:, None, None], J
+
+
+@dataclass(frozen=True)
+class NeoHooke:
+    """Compressible plane-strain neo-Hookean solid (per unit thickness).
+
+    Strain energy, with C = FᵀF and J = det F (2×2),
+
+        ψ = μ/2 (tr C − 2 − 2 ln J) + λ/2 (ln J)²,
+
+    first Piola–Kirchhoff stress and tangent
+
+        P = μ (F − F⁻ᵀ) + λ ln J F⁻ᵀ,
+        A_iJkL = μ δ_ik δ_JL + (μ − λ ln J) F⁻¹_Li F⁻¹_Jk + λ F⁻¹_Ji F⁻¹_Lk.
+
+    At small strain this is linear elasticity with Lamé constants μ, λ. Stateless.
+    Points with det F <= 0 get status :data:`STATUS_NONPOSITIVE_JACOBIAN` and NaN
+    stress and tangent (never an exception).
+    """
+
+    mu: float
+    lam: float
+    name: str = "neo-Hooke"
+
+    def initial_states(self, n_points: int) -> None:
+        return None
+
+    def evaluate(self, F: np.ndarray, committed_states=None,
+                 need_tangent: bool = True) -> MaterialResponse:
+        F = np.asarray(F, dtype=float)
+        _, J = _inverse_and_det(F)
+        inverted = ~(J > 0.0)                     # also catches NaN
+        # evaluate the good points only; an identity stands in for the inverted ones
+        F_safe = np.where(inverted[:, None, None], np.eye(2), F)
+        F_inv, J = _inverse_and_det(F_safe)
+        F_inv_T = np.swapaxes(F_inv, 1, 2)
+        log_J = np.log(J)
+        P = self.mu * (F_safe - F_inv_T) + self.lam * log_J[:, None, None] * F_inv_T
+        A = None
+        if need_tangent:
+            eye = np.eye(2)
+            A = (self.mu * np.einsum("ik,JL->iJkL", eye, eye)[None]
+                 + (self.mu - self.lam * log_J)[:, None, None, None, None]
+                 * np.einsum("gLi,gJk->giJkL", F_inv, F_inv)
+                 + self.lam * np.einsum("gJi,gLk->giJkL", F_inv, F_inv))
+            A[inverted] = np.nan
+        P[inverted] = np.nan
+        status = np.where(inverted, STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
+        return MaterialResponse(P, A, None, status)

@@ -1,0 +1,643 @@
+"""Nonlinear solvers for one load step, and load stepping with automatic cut-back.
+
+A load step starts from a committed equilibrium (λ_n, u_n, states_n) and seeks u at
+λ_{n+1} with
+
+    R_free(u) = [f_int(u) − f_ext(u, λ_{n+1})]_free = 0,     u_fixed = ū(λ_{n+1}),
+
+every material call being made from the committed states_n (a path-dependent
+material integrates its history from there). The step's trial states are handed
+back in the :class:`StepResult`; only :func:`solve_path` commits them, and only
+for a converged step.
+
+Convergence (the :class:`Tolerances`):
+
+    force:      ‖R_free‖ <= max(atol, rtol · max(‖f_ext,free‖, ‖reactions‖, tiny)),
+    increment:  ‖Δu‖ <= utol · ‖u‖        (Newton-type solvers only),
+
+with ‖reactions‖ the norm of the residual on the fixed DOFs, so a purely
+displacement-driven step (f_ext = 0) is measured against the forces it induces.
+
+Solvers (all with the signature ``solver(problem, start, lam, on_iteration=None)``
+once their settings are bound with :func:`functools.partial`):
+
+* :func:`newton`: full Newton–Raphson, the consistent tangent (material and follower
+  load stiffness) re-assembled and factorized at every iteration; quadratic
+  convergence near the solution. No line search.
+* :func:`modified_newton`: the tangent is fixed to the initial elastic one, i.e. the
+  tangent of the undeformed reference state (u = 0, initial states, λ = 0) computed
+  once by :func:`reference_tangent` and reused by every iteration of every step; linear
+  convergence, no tangent from the material after the first. With ``tangent="step"`` it
+  is the tangent of the step's converged start instead (:func:`step_tangent`, one
+  material call with tangent per step): the classic modified Newton–Raphson, which
+  follows the material's softening from step to step.
+* :func:`dynamic_relaxation`: explicit pseudo-dynamics M v̇ = −R with lumped fictitious
+  masses from the tangent's absolute row sums, m_i = s·(Δt²/4) Σ_j |K_ij| with Δt = 1,
+  which by Gershgorin's theorem bounds the highest frequency by ω_max Δt <= 2/√s, the
+  central-difference stability limit being 2 (Underwood, "Dynamic relaxation", in
+  Belytschko & Hughes (eds.), Computational Methods for Transient Analysis,
+  North-Holland 1983, ch. 5); safety s = 1.5 by default. Kinetic damping: when the
+  kinetic energy ½ vᵀM v passes a peak the velocities are reset to zero, at the peak's
+  estimated position. It needs one tangent per step for the masses (or given masses)
+  and no linear solve.
+
+In the first iteration of the Newton-type solvers the prescribed increment Δū enters
+the linear solve (K_ff Δu_f = −R_f − K_fp Δū), so the interior follows the boundary
+instead of the boundary elements absorbing the whole jump.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from macro_server.fe.problem import Evaluation, Problem, evaluate
+
+
+# ----------------------------------------------------------------- data
+@dataclass(frozen=True)
+class Tolerances:
+    """Convergence tolerances (see the module docstring for the criteria)."""
+
+    rtol: float = 1e-8
+    atol: float = 0.0
+    utol: float = 1e-8
+    tiny: float = 1e-30
+
+    def force_limit(self, f_ext_norm: float, reaction_norm: float) -> float:
+        return max(self.atol, self.rtol * max(f_ext_norm, reaction_norm, self.tiny))
+
+    def describe(self, increment: bool) -> str:
+        text = (f"‖R_free‖ <= max(atol={self.atol:g}, rtol={self.rtol:g}·max(‖f_ext,free‖, "
+                f"‖reactions‖, {self.tiny:g}))")
+        return text + (f" and ‖Δu‖ <= utol={self.utol:g}·‖u‖" if increment else " (force only)")
+
+
+@dataclass(frozen=True, eq=False)
+class EquilibriumState:
+    """A committed (converged) state of the path.
+
+    Attributes
+    ----------
+    lam : float
+        Load factor.
+    u : ndarray, shape (n_dofs,)
+        Displacements, DOF 2·node + component.
+    material_states : sequence of length n_gp, or None
+        Committed material states.
+    """
+
+    lam: float
+    u: np.ndarray
+    material_states: Sequence[Any] | None
+
+
+def initial_state(problem: Problem) -> EquilibriumState:
+    """λ = 0, u = 0 and the material's initial states."""
+    return EquilibriumState(0.0, np.zeros(problem.n_dofs),
+                            problem.material.initial_states(problem.kinematics.n_points))
+
+
+@dataclass(frozen=True)
+class IterationInfo:
+    """What ``on_iteration`` receives after every material evaluation of a step."""
+
+    solver: str
+    iteration: int
+    residual_norm: float
+    force_limit: float
+    increment_norm: float
+
+
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """Outcome of one load step.
+
+    Attributes
+    ----------
+    converged : bool
+    iterations : int
+        Corrections applied (Newton-type: linear solves; dynamic relaxation: time steps).
+    material_evaluations : int
+        Batched material calls made by the step.
+    residual_history : tuple of float
+        ‖R_free‖ after every material evaluation.
+    increment_norm : float
+        ‖Δu‖ of the last correction (inf if none was made).
+    u : ndarray, shape (n_dofs,)
+        Last iterate (the solution if converged).
+    trial_states : sequence or None
+        Material states at ``u``, to commit if converged.
+    residual : ndarray, shape (n_dofs,)
+        f_int − f_ext at ``u`` (reactions on the fixed DOFs); NaN where the material failed.
+    message : str
+        ``"converged"`` or the reason of the failure.
+    criteria : str
+        The convergence criteria that were applied.
+    material_failed : bool
+        The step failed because the material reported a nonzero status (a cut-back may
+        help; another solver from the same state would meet the same point).
+    """
+
+    converged: bool
+    iterations: int
+    material_evaluations: int
+    residual_history: tuple[float, ...]
+    increment_norm: float
+    u: np.ndarray
+    trial_states: Sequence[Any] | None
+    residual: np.ndarray
+    message: str
+    criteria: str
+    material_failed: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceTangent:
+    """Factorized initial tangent for :func:`modified_newton`.
+
+    Attributes
+    ----------
+    lu : scipy.sparse.linalg.SuperLU
+        LU factors of K_ff at u = 0, λ = 0 with the initial material states.
+    K_fp : scipy.sparse.csr_matrix, shape (n_free, n_fixed)
+        Coupling block, for the prescribed increment of a step's first iteration.
+    """
+
+    lu: Any
+    K_fp: sp.csr_matrix
+
+
+def reference_tangent(problem: Problem) -> ReferenceTangent:
+    """Tangent of the undeformed state (one material call) restricted and factorized."""
+    return step_tangent(problem, initial_state(problem), "reference tangent")
+
+
+STEP_TANGENT_GIVE_UP_GROWTH = 10.0
+"""The step-tangent attempt of :func:`modified_newton` is abandoned (for the initial
+tangent) once ‖R_free‖ exceeds this multiple of its smallest value after the first
+correction: a tangent softer than the secant makes the iteration diverge, and hundreds of
+iterations would be spent before ``max_iter`` says so."""
+
+
+def step_tangent(problem: Problem, start: EquilibriumState,
+                 what: str = "step tangent") -> ReferenceTangent:
+    """Tangent of a converged state (u, λ and committed states of ``start``), restricted
+    and factorized: one material call with tangent. Raises ValueError (starting with
+    ``what``) if the material fails there or K_ff is singular."""
+    ev = evaluate(problem, start.u, start.lam, start.material_states, need_tangent=True)
+    if not ev.response.ok:
+        raise ValueError(f"{what}: {ev.response.failure_summary()}")
+    K_ff, K_fp = _blocks(problem, ev.tangent)
+    try:
+        return ReferenceTangent(spla.splu(K_ff.tocsc()), K_fp)
+    except RuntimeError as exc:   # SuperLU: "Factor is exactly singular"
+        raise ValueError(f"{what} singular: {exc}") from None
+
+
+def _blocks(problem: Problem, K: sp.csr_matrix) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    free, fixed = problem.free_dofs, problem.fixed_dofs
+    K_free_rows = K[free]
+    return K_free_rows[:, free], K_free_rows[:, fixed]
+
+
+def _force_measure(problem: Problem, ev: Evaluation, tol: Tolerances) -> tuple[float, float]:
+    residual_norm = float(np.linalg.norm(ev.residual[problem.free_dofs]))
+    limit = tol.force_limit(float(np.linalg.norm(ev.f_ext[problem.free_dofs])),
+                            float(np.linalg.norm(ev.residual[problem.fixed_dofs])))
+    return residual_norm, limit
+
+
+# ----------------------------------------------------------------- Newton-type solvers
+def newton(problem: Problem, start: EquilibriumState, lam: float,
+           on_iteration: Callable[[IterationInfo], None] | None = None, *,
+           tol: Tolerances = Tolerances(), max_iter: int = 25) -> StepResult:
+    """Full Newton–Raphson from ``start`` to load factor ``lam``.
+
+    Each iteration: one material call with tangent, assembly of K = K_mat − K_load,
+    LU solve of K_ff Δu_f = −R_f (− K_fp Δū in the first iteration). Converged when
+    both the force and the increment criteria hold (module docstring).
+    """
+    return _newton_like(problem, start, lam, on_iteration, tol, max_iter, None, "newton")
+
+
+def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
+                    on_iteration: Callable[[IterationInfo], None] | None = None, *,
+                    reference: ReferenceTangent | None = None, tol: Tolerances = Tolerances(),
+                    max_iter: int = 300, anderson: int = 0, tangent: str = "initial") -> StepResult:
+    """Modified Newton: every iteration solves with one fixed tangent.
+
+    The tangent is that of the undeformed reference state (u = 0, λ = 0, initial
+    states) — from the first step, reused. Pass ``reference=reference_tangent(problem)``
+    (e.g. through :func:`functools.partial`) so that it is computed and factorized once
+    for the whole path; without it each call computes it again (one more material call).
+    Material calls then never ask for a tangent. Convergence is linear.
+
+    ``anderson`` = m > 0 accelerates the fixed-point iteration x ← x + K₀⁻¹(−R(x)) over the
+    free displacements by Anderson mixing of depth m (Walker & Ni, SIAM J. Numer. Anal. 49
+    (2011) 1715–1735, type II): with f_k = K₀⁻¹(−R(x_k)) and the differences ΔX, ΔF of the
+    last m iterates and corrections, x_{k+1} = x_k + f_k − (ΔX + ΔF) γ, γ = argmin
+    ‖f_k − ΔF γ‖. No extra material call; the history restarts when the residual grows
+    beyond twice its smallest value in the step (softening RVEs make R rough). When the
+    initial tangent is much stiffer than the current one (post-peak), plain modified
+    Newton creeps; the mixing recovers the soft directions from the secant information.
+
+    ``tangent="step"``: the fixed tangent is that of ``start`` (:func:`step_tangent`), a
+    material call with tangent at the start of each step (for the RVE material 2·4 + 1
+    relaxations per Gauss point, about as many as nine iterations), in exchange for a
+    contraction rate that follows the softening. Should that tangent be unusable
+    (singular K_ff, a material failure at the start) or its iteration fail (not converged,
+    an iterate the material rejects, or a residual growing past
+    :data:`STEP_TANGENT_GIVE_UP_GROWTH` × its best), the step is done again from ``start``
+    with ``reference`` (the initial tangent); the message says so, and the counts add up.
+    """
+    if tangent not in ("initial", "step"):
+        raise ValueError(f"tangent = {tangent!r}; admissible 'initial' or 'step'")
+    if not 0 <= anderson <= 50:
+        raise ValueError(f"anderson = {anderson} is outside the admissible range [0, 50]")
+    if reference is None:
+        reference = reference_tangent(problem)
+    if tangent == "initial":
+        return _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
+                            "modified_newton", anderson=anderson)
+    try:
+        own = step_tangent(problem, start)
+    except ValueError as exc:
+        first, reason = None, str(exc)
+    else:
+        first = _newton_like(problem, start, lam, on_iteration, tol, max_iter, own,
+                             "modified_newton", anderson=anderson,
+                             give_up_growth=STEP_TANGENT_GIVE_UP_GROWTH)
+        if first.converged:
+            return replace(first, material_evaluations=first.material_evaluations + 1)
+        reason = first.message
+    # the step's own tangent is singular, or its iterates failed (a softened tangent can
+    # throw an iterate far enough to invert elements): the initial tangent, stiffer, is safe
+    second = _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
+                          "modified_newton", anderson=anderson)
+    return retried(first, second, f"{second.message} (initial tangent, after the step tangent: "
+                                  f"{reason})", extra_evaluations=1)
+
+
+def retried(first: StepResult | None, second: StepResult, message: str,
+            extra_evaluations: int = 0) -> StepResult:
+    """``second``, a step redone from the same start after ``first`` failed (None: an
+    attempt that never iterated), with the iterations, material calls and residuals of
+    both attempts, ``extra_evaluations`` material calls made outside them, and ``message``."""
+    iterations, evaluations, history = ((0, 0, ()) if first is None else
+                                        (first.iterations, first.material_evaluations,
+                                         first.residual_history))
+    return replace(second, iterations=iterations + second.iterations,
+                   material_evaluations=evaluations + second.material_evaluations
+                   + extra_evaluations,
+                   residual_history=history + second.residual_history, message=message)
+
+
+def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
+                 on_iteration, tol: Tolerances, max_iter: int,
+                 reference: ReferenceTangent | None, name: str, anderson: int = 0,
+                 give_up_growth: float | None = None) -> StepResult:
+    free, fixed = problem.free_dofs, problem.fixed_dofs
+    mixing = _AndersonMixing(anderson) if anderson > 0 else None
+    criteria = tol.describe(increment=True)
+    u = np.array(start.u, dtype=float, copy=True)
+    du_fixed = problem.fixed_values(lam) - u[fixed]
+    history: list[float] = []
+    increment_norm = math.inf
+
+    def finish(converged: bool, message: str, ev: Evaluation, iterations: int) -> StepResult:
+        return StepResult(converged, iterations, len(history), tuple(history), increment_norm,
+                          u.copy(), ev.response.trial_states, ev.residual, message, criteria,
+                          not ev.response.ok)
+
+    for iteration in range(max_iter + 1):
+        ev = evaluate(problem, u, lam, start.material_states, need_tangent=reference is None)
+        if not ev.response.ok:
+            history.append(math.nan)
+            return finish(False, ev.response.failure_summary(), ev, iteration)
+        residual_norm, limit = _force_measure(problem, ev, tol)
+        history.append(residual_norm)
+        if on_iteration is not None:
+            on_iteration(IterationInfo(name, iteration, residual_norm, limit, increment_norm))
+        if not math.isfinite(residual_norm):
+            return finish(False, "residual not finite", ev, iteration)
+        if (give_up_growth is not None and iteration > 1
+                and residual_norm > give_up_growth * min(history[1:])):
+            return finish(False, f"diverging: ‖R_free‖ = {residual_norm:.3e} is more than "
+                                 f"{give_up_growth:g} × its smallest value in the step", ev,
+                          iteration)
+        if (iteration > 0 and residual_norm <= limit
+                and increment_norm <= tol.utol * float(np.linalg.norm(u))):
+            return finish(True, "converged", ev, iteration)
+        if iteration == max_iter:
+            return finish(False, f"not converged in {max_iter} iterations (‖R_free‖ = "
+                                 f"{residual_norm:.3e}, limit {limit:.3e}, ‖Δu‖ = "
+                                 f"{increment_norm:.3e})", ev, iteration)
+        if reference is None:
+            K_ff, K_fp = _blocks(problem, ev.tangent)
+            try:
+                lu = spla.splu(K_ff.tocsc())
+            except RuntimeError as exc:   # SuperLU: "Factor is exactly singular"
+                return finish(False, f"tangent singular: {exc}", ev, iteration)
+        else:
+            lu, K_fp = reference.lu, reference.K_fp
+        rhs = -ev.residual[free]
+        if np.any(du_fixed):
+            rhs = rhs - K_fp @ du_fixed
+        du_free = lu.solve(rhs)
+        if not np.all(np.isfinite(du_free)):
+            return finish(False, "linear solve gave non-finite corrections", ev, iteration)
+        if mixing is not None and not np.any(du_fixed):   # the prescribed part is applied first
+            du_free = mixing.step(u[free], du_free, residual_norm)
+        u[free] += du_free
+        u[fixed] += du_fixed
+        increment_norm = float(np.sqrt(du_free @ du_free + du_fixed @ du_fixed))
+        du_fixed = np.zeros_like(du_fixed)
+    raise AssertionError("unreachable")
+
+
+class _AndersonMixing:
+    """Anderson mixing of depth m for x ← x + f(x) (see :func:`modified_newton`)."""
+
+    def __init__(self, depth: int):
+        self.depth = depth
+        self.x: list[np.ndarray] = []
+        self.f: list[np.ndarray] = []
+        self.best = math.inf
+
+    def step(self, x: np.ndarray, f: np.ndarray, residual_norm: float) -> np.ndarray:
+        """The mixed correction to add to x."""
+        if residual_norm > 2.0 * self.best:   # diverging: forget the secant history
+            self.x, self.f = [], []
+        self.best = min(self.best, residual_norm)
+        self.x.append(x.copy())
+        self.f.append(f.copy())
+        if len(self.x) > self.depth + 1:
+            self.x.pop(0)
+            self.f.pop(0)
+        if len(self.x) < 2:
+            return f
+        dX = np.column_stack([b - a for a, b in zip(self.x[:-1], self.x[1:])])
+        dF = np.column_stack([b - a for a, b in zip(self.f[:-1], self.f[1:])])
+        gamma, *_ = np.linalg.lstsq(dF, f, rcond=1e-10)
+        return f - (dX + dF) @ gamma
+
+
+# ----------------------------------------------------------------- dynamic relaxation
+def lumped_masses(K_ff: sp.spmatrix, safety: float = 1.0) -> np.ndarray:
+    """Fictitious masses m_i = safety · ¼ Σ_j |K_ij| (Δt = 1 stable by Gershgorin)."""
+    return safety * 0.25 * np.asarray(abs(K_ff).sum(axis=1)).ravel()
+
+
+def dynamic_relaxation(problem: Problem, start: EquilibriumState, lam: float,
+                       on_iteration: Callable[[IterationInfo], None] | None = None, *,
+                       tol: Tolerances = Tolerances(), max_iter: int = 100_000,
+                       masses: np.ndarray | None = None, mass_safety: float = 1.5,
+                       divergence_factor: float = 1e6) -> StepResult:
+    """Dynamic relaxation with kinetic damping from ``start`` to ``lam``.
+
+    Leapfrog with Δt = 1 on the free DOFs, the fixed ones set to ū(λ) at once:
+
+        v_{n+½} = v_{n−½} + M⁻¹ (f_ext − f_int)(u_n),     u_{n+1} = u_n + v_{n+½}.
+
+    Kinetic damping: if ½ v_{n+½}ᵀ M v_{n+½} < ½ v_{n−½}ᵀ M v_{n−½}, the kinetic energy
+    peaked; the usual correction of Barnes' kinetic damping, u* = u_{n+1} − 3/2 v_{n+½}
+    + ½ M⁻¹R_n (e.g. Topping & Khan, Parallel Finite Element Computations, 1996), which
+    with the leapfrog update is u* = u_n − ½ v_{n−½}, puts the peak there. The motion
+    restarts from rest at u* with the half step v_{½} = ½ M⁻¹ (f_ext − f_int)(u*), which
+    costs one more material call per reset. Restarting at u_n instead (no correction) was
+    measured to fall into a reset every other step (13 829 steps against 281 with the
+    correction on a 12×12 quad4 block, mass_safety 1.8); with it the counts are regular
+    (~25–30 resets per step on the test problems).
+
+    Masses m_i = mass_safety · ¼ Σ_j |K_ij| (module docstring) come from the tangent at
+    the step's start point (prescribed values applied) unless ``masses`` (n_free,) are
+    given. Gershgorin gives ω_max Δt <= 2/√mass_safety, and ω Δt = 2 is itself the
+    leapfrog limit, attained by checkerboard modes: mass_safety = 1 was measured to go
+    unstable, 1.5 (default) to be safe on the test meshes with room for stiffening.
+
+    The prescribed jump ū(λ_{n+1}) − ū(λ_n) is applied at once, so a step must be small
+    enough for the boundary elements (cut-back takes care of that). The step fails if
+    ‖R_free‖ grows by ``divergence_factor`` over its starting value (instability).
+    Converged on the force criterion alone: the per-step motion is a pseudo-time
+    increment, not a correction. ``iterations`` counts time steps; material calls
+    (one per step, one per reset, one at the start) are ``material_evaluations``.
+    """
+    free, fixed = problem.free_dofs, problem.fixed_dofs
+    criteria = tol.describe(increment=False)
+    u = np.array(start.u, dtype=float, copy=True)
+    u[fixed] = problem.fixed_values(lam)
+    history: list[float] = []
+    increment_norm = math.inf
+    iteration = 0
+
+    def finish(converged: bool, message: str, ev: Evaluation) -> StepResult:
+        return StepResult(converged, iteration, len(history), tuple(history), increment_norm,
+                          u.copy(), ev.response.trial_states, ev.residual, message, criteria,
+                          not ev.response.ok)
+
+    def failed_material(ev: Evaluation) -> StepResult:
+        history.append(math.nan)
+        return finish(False, ev.response.failure_summary(), ev)
+
+    ev = evaluate(problem, u, lam, start.material_states, need_tangent=masses is None)
+    if not ev.response.ok:
+        return failed_material(ev)
+    if masses is None:
+        masses = lumped_masses(_blocks(problem, ev.tangent)[0], mass_safety)
+    masses = np.asarray(masses, dtype=float)
+    if masses.shape != free.shape or not np.all(masses > 0.0):
+        return finish(False, "fictitious masses must be positive for every free DOF (a free "
+                             "DOF without stiffness?)", ev)
+    velocity = np.zeros_like(masses)
+    kinetic_energy = 0.0
+    restart = True
+    first_norm = None
+    while True:
+        residual_norm, limit = _force_measure(problem, ev, tol)
+        history.append(residual_norm)
+        first_norm = residual_norm if first_norm is None else first_norm
+        if on_iteration is not None:
+            on_iteration(IterationInfo("dynamic_relaxation", iteration, residual_norm, limit,
+                                       increment_norm))
+        if not math.isfinite(residual_norm):
+            return finish(False, "residual not finite", ev)
+        if residual_norm <= limit:
+            return finish(True, "converged", ev)
+        if residual_norm > divergence_factor * max(first_norm, limit):
+            return finish(False, f"diverged: ‖R_free‖ grew from {first_norm:.3e} to "
+                                 f"{residual_norm:.3e} (masses too small for the stiffness?)", ev)
+        if iteration == max_iter:
+            return finish(False, f"not converged in {max_iter} iterations (‖R_free‖ = "
+                                 f"{residual_norm:.3e}, limit {limit:.3e})", ev)
+        acceleration = -ev.residual[free] / masses
+        if restart:
+            velocity = 0.5 * acceleration
+            restart = False
+        else:
+            new_velocity = velocity + acceleration
+            if 0.5 * float(masses @ new_velocity**2) < kinetic_energy:
+                # kinetic-energy peak: back to its estimate u_n − ½ v_{n−½}, restart from rest
+                u[free] -= 0.5 * velocity
+                increment_norm = 0.5 * float(np.linalg.norm(velocity))
+                kinetic_energy = 0.0
+                restart = True
+                ev = evaluate(problem, u, lam, start.material_states, need_tangent=False)
+                if not ev.response.ok:
+                    return failed_material(ev)
+                continue
+            velocity = new_velocity
+        kinetic_energy = 0.5 * float(masses @ velocity**2)
+        u[free] += velocity
+        increment_norm = float(np.linalg.norm(velocity))
+        iteration += 1
+        ev = evaluate(problem, u, lam, start.material_states, need_tangent=False)
+        if not ev.response.ok:
+            return failed_material(ev)
+
+
+# ----------------------------------------------------------------- load stepping
+Solver = Callable[..., StepResult]
+
+
+@dataclass(frozen=True, eq=False)
+class StepRecord:
+    """One attempted load step of a path.
+
+    Attributes
+    ----------
+    attempt : int
+        Running number of the attempt (accepted or not).
+    lam_from, lam_to : float
+    accepted : bool
+    result : StepResult
+    reactions : dict[str, ndarray (2,)] or None
+        Per Dirichlet node set, for accepted steps.
+    next_step : float
+        The Δλ the stepper tries next (for resuming a path exactly where it stopped).
+    committed_states : sequence or None
+        For accepted steps, the material states committed (``result.trial_states``, or
+        what the material's ``commit`` made of them).
+    """
+
+    attempt: int
+    lam_from: float
+    lam_to: float
+    accepted: bool
+    result: StepResult
+    reactions: dict | None
+    next_step: float = math.nan
+    committed_states: Sequence | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class PathResult:
+    """Outcome of :func:`solve_path`.
+
+    Attributes
+    ----------
+    completed : bool
+        All load targets were reached.
+    message : str
+    states : tuple of EquilibriumState
+        The committed states, the start first.
+    records : tuple of StepRecord
+        Every attempt, rejected ones included.
+    """
+
+    completed: bool
+    message: str
+    states: tuple[EquilibriumState, ...]
+    records: tuple[StepRecord, ...]
+
+    @property
+    def final(self) -> EquilibriumState:
+        return self.states[-1]
+
+    @property
+    def accepted(self) -> tuple[StepRecord, ...]:
+        return tuple(record for record in self.records if record.accepted)
+
+    @property
+    def rejected(self) -> tuple[StepRecord, ...]:
+        return tuple(record for record in self.records if not record.accepted)
+
+
+def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
+               start: EquilibriumState | None = None, dlam_min: float = 1e-4,
+               growth: float = 2.0, on_step: Callable[[StepRecord], None] | None = None,
+               on_iteration: Callable[[IterationInfo], None] | None = None,
+               initial_step: float | None = None) -> PathResult:
+    """Follow the load factors ``loads`` (targets, in order) with automatic cut-back.
+
+    Between consecutive targets the nominal step is their difference. A step whose
+    solver does not converge — including any nonzero material status, which the
+    solvers report as non-convergence — is halved and retried from the committed
+    state; after an accepted cut step the step grows by ``growth`` up to the nominal
+    one. The attempt at Δλ = ``dlam_min`` is the last: if it fails the path stops with
+    ``"step from λ=… to λ=… failed at Δλ = floor = …: <reason>"``. Only accepted steps
+    commit the solver's trial states (through ``problem.material.commit(trial_states)``
+    when the material has one).
+
+    ``solver(problem, start, lam, on_iteration=...)`` is :func:`newton`,
+    :func:`modified_newton` or :func:`dynamic_relaxation` with settings bound by
+    :func:`functools.partial`.
+
+    ``initial_step``: the first Δλ towards the first target (default: the nominal
+    step); a resumed path passes the ``next_step`` of its last record so that it
+    takes the same steps as an uninterrupted one.
+    """
+    if dlam_min <= 0.0:
+        raise ValueError(f"dlam_min must be positive, got {dlam_min}")
+    state = start if start is not None else initial_state(problem)
+    states = [state]
+    # a material whose states live elsewhere (the job store) promotes accepted trial states
+    commit = getattr(problem.material, "commit", None)
+    records: list[StepRecord] = []
+
+    def record(lam_from: float, lam_to: float, accepted: bool, result: StepResult,
+               next_step: float, committed=None):
+        entry = StepRecord(len(records), lam_from, lam_to, accepted, result,
+                           problem.reactions(result.residual) if accepted else None,
+                           next_step, committed)
+        records.append(entry)
+        if on_step is not None:
+            on_step(entry)
+
+    for index, target in enumerate(loads):
+        target = float(target)
+        nominal = abs(target - state.lam)
+        direction = math.copysign(1.0, target - state.lam)
+        step = nominal
+        if index == 0 and initial_step is not None and initial_step > 0.0:
+            step = min(float(initial_step), nominal)
+        # the last piece of an interval may be shorter than dlam_min: compare with round-off
+        while abs(target - state.lam) > 1e-12 * max(1.0, abs(target)):
+            remaining = abs(target - state.lam)
+            size = min(step, remaining)
+            lam_to = target if size == remaining else state.lam + direction * size
+            result = solver(problem, state, lam_to, on_iteration=on_iteration)
+            if result.converged:
+                if step < nominal:
+                    step = min(growth * step, nominal)
+                committed = result.trial_states
+                if committed is not None and commit is not None:
+                    committed = commit(committed)
+                record(state.lam, lam_to, True, result, step, committed)
+                state = EquilibriumState(lam_to, result.u, committed)
+                states.append(state)
+                continue
+            floor_reached = size <= dlam_min * (1.0 + 1e-12)
+            step = max(0.5 * size, dlam_min)
+            record(state.lam, lam_to, False, result, step)
+            if floor_reached:
+                message = (f"step from λ={state.lam:.6g} to λ={lam_to:.6g} failed at Δλ = floor "
+                           f"= {size:.3g}: {result.message}")
+                return PathResult(False, message, tuple(states), tuple(records))
+    message = (f"completed: {len(states) - 1} accepted step(s), "
+               f"{sum(not r.accepted for r in records)} rejected")
+    return PathResult(True, message, tuple(states), tuple(records))

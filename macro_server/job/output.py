@@ -1,0 +1,241 @@
+"""Outputs of a macro job: per-step fields (HDF5 + an XDMF index ParaView opens), the
+load–displacement CSV and the figures.
+
+Strain measures at a Gauss point (from the Hencky strain H = ½ ln C, C = FᵀF):
+volumetric ε_v = tr H = ln J; deviatoric ε_d = √2 |dev H| (2D deviator), which is the
+engineering shear strain γ for a small simple shear.
+
+Field files (folder ``fields/``)::
+
+    fields/mesh.h5            /nodes (n_nodes, 2), /elements (n_el, k), attrs kind
+    fields/step_<k>.h5        attrs load, step;  u (n_nodes, 2), u3 (n_nodes, 3) (zero z, for
+                              XDMF);  gauss/{x (n_gp, 2), F, P, sigma (n_gp, 2, 2), vol_strain,
+                              dev_strain (n_gp,), contacts, iterations, coordination (n_gp,)};
+                              cell/{dev_strain, vol_strain, pressure, q (n_el,)} element averages
+    fields.xdmf               the temporal collection of all steps (ParaView, meshio)
+
+One file per converged step, written to a temporary name and renamed: an interruption never
+leaves a half-written step, and the cost of a step does not grow with the number of steps
+(HDF5 files are not safe to append to across a crash).
+"""
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+XDMF_TOPOLOGY = {"quad4": ("Quadrilateral", 4), "tri3": ("Triangle", 3)}
+
+
+def hencky_strains(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ε_v, ε_d) of deformation gradients F (n, 2, 2): ε_v = ln J, ε_d = √2 |dev ½ ln C|."""
+    C = np.einsum("nki,nkj->nij", F, F)
+    w, V = np.linalg.eigh(C)
+    logs = 0.5 * np.log(w)
+    H = np.einsum("nij,nj,nkj->nik", V, logs, V)
+    vol = np.trace(H, axis1=1, axis2=2)
+    dev = H - 0.5 * vol[:, None, None] * np.eye(2)
+    return vol, np.sqrt(2.0) * np.linalg.norm(dev, axis=(1, 2))
+
+
+def _atomic_replace(tmp: Path, final: Path):
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+
+
+class FieldWriter:
+    """Writes each converged step to ``fields/step_<k>.h5`` and rewrites ``fields.xdmf``."""
+
+    def __init__(self, folder: Path, mesh):
+        self.folder = Path(folder)
+        self.dir = self.folder / "fields"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.xdmf = self.folder / "fields.xdmf"
+        self.mesh = mesh
+        self._loads = {}  # step -> load factor, so the XDMF index is rebuilt without re-reading
+        for step in sorted(int(p.stem.split("_")[1]) for p in self.dir.glob("step_*.h5")):
+            with h5py.File(self.step_file(step), "r") as fh:
+                self._loads[step] = float(fh.attrs["load"])
+        mesh_file = self.dir / "mesh.h5"
+        if not mesh_file.exists():
+            tmp = mesh_file.with_suffix(".h5.tmp")
+            with h5py.File(tmp, "w") as fh:
+                fh.create_dataset("nodes", data=np.asarray(mesh.nodes))
+                fh.create_dataset("elements", data=np.asarray(mesh.elements))
+                fh.attrs["kind"] = mesh.kind
+            _atomic_replace(tmp, mesh_file)
+
+    def step_file(self, step: int) -> Path:
+        return self.dir / f"step_{step:05d}.h5"
+
+    def steps(self) -> list[int]:
+        return sorted(self._loads)
+
+    def truncate(self, n_steps: int):
+        """Drop steps numbered >= n_steps (resume from an earlier checkpoint)."""
+        for step in self.steps():
+            if step >= n_steps:
+                self.step_file(step).unlink()
+                del self._loads[step]
+        self._write_xdmf()
+
+    def write_step(self, step: int, load: float, u: np.ndarray, gauss: dict, points_per_element: int):
+        final = self.step_file(step)
+        tmp = final.with_suffix(".h5.tmp")
+        with h5py.File(tmp, "w") as g:
+            g.attrs["load"] = float(load)
+            g.attrs["step"] = int(step)
+            u2 = np.asarray(u).reshape(-1, 2)
+            g.create_dataset("u", data=u2)
+            # XDMF vectors have three components (ParaView reads "Vector" as 3-vectors)
+            g.create_dataset("u3", data=np.column_stack([u2, np.zeros(len(u2))]))
+            gg = g.create_group("gauss")
+            for key, value in gauss.items():
+                gg.create_dataset(key, data=np.asarray(value))
+            cell = g.create_group("cell")
+            k = points_per_element
+            sigma = np.asarray(gauss["sigma"])
+            cell.create_dataset("dev_strain", data=np.asarray(gauss["dev_strain"]).reshape(-1, k).mean(1))
+            cell.create_dataset("vol_strain", data=np.asarray(gauss["vol_strain"]).reshape(-1, k).mean(1))
+            p = -0.5 * np.trace(sigma, axis1=1, axis2=2)
+            dev = sigma + p[:, None, None] * np.eye(2)
+            q = np.sqrt(1.5) * np.linalg.norm(dev, axis=(1, 2))
+            cell.create_dataset("pressure", data=p.reshape(-1, k).mean(1))
+            cell.create_dataset("q", data=q.reshape(-1, k).mean(1))
+        _atomic_replace(tmp, final)
+        self._loads[step] = float(load)
+        self._write_xdmf()
+
+    def _write_xdmf(self):
+        kind = self.mesh.kind
+        topo, k = XDMF_TOPOLOGY[kind]
+        n_nodes = len(self.mesh.nodes)
+        n_el = len(self.mesh.elements)
+        mesh_ref = f"{self.dir.name}/mesh.h5"
+        grids = []
+        for step, load in sorted(self._loads.items()):
+            ref = f"{self.dir.name}/{self.step_file(step).name}"
+            cells = "".join(
+                f'<Attribute Name="{a}" AttributeType="Scalar" Center="Cell">'
+                f'<DataItem Dimensions="{n_el}" Format="HDF" NumberType="Float" Precision="8">'
+                f'{ref}:/cell/{a}</DataItem></Attribute>'
+                for a in ("dev_strain", "vol_strain", "pressure", "q"))
+            grids.append(
+                f'<Grid Name="step {step}" GridType="Uniform"><Time Value="{load:.12g}"/>'
+                f'<Topology TopologyType="{topo}" NumberOfElements="{n_el}">'
+                f'<DataItem Dimensions="{n_el} {k}" Format="HDF" NumberType="Int" Precision="8">'
+                f'{mesh_ref}:/elements</DataItem></Topology>'
+                f'<Geometry GeometryType="XY"><DataItem Dimensions="{n_nodes} 2" Format="HDF" '
+                f'NumberType="Float" Precision="8">{mesh_ref}:/nodes</DataItem></Geometry>'
+                f'<Attribute Name="displacement" AttributeType="Vector" Center="Node">'
+                f'<DataItem Dimensions="{n_nodes} 3" Format="HDF" NumberType="Float" Precision="8">'
+                f'{ref}:/u3</DataItem></Attribute>{cells}</Grid>')
+        text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
+                '<Grid Name="fe2dem" GridType="Collection" CollectionType="Temporal">'
+                + "\n".join(grids) + "</Grid></Domain></Xdmf>\n")
+        tmp = self.xdmf.with_suffix(".xdmf.tmp")
+        tmp.write_text(text)
+        _atomic_replace(tmp, self.xdmf)
+
+
+def write_load_csv(path: Path, steps: list[dict]):
+    """One row per converged step: step, load, iterations, rve_solves, wall_s, R<set>_x, R<set>_y."""
+    sets = sorted({name for s in steps for name in s["reactions"]})
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "load", "iterations", "rve_solves", "wall_s"]
+                   + [f"R_{name}_{c}" for name in sets for c in "xy"]
+                   + [f"u_{name}_{c}" for name in sets for c in "xy"])
+        for k, s in enumerate(steps):
+            w.writerow([k, s["load"], s["iterations"], s["rve_solves"], s["wall_s"]]
+                       + [s["reactions"][name][c] for name in sets for c in range(2)]
+                       + [s.get("displacements", {}).get(name, [np.nan, np.nan])[c]
+                          for name in sets for c in range(2)])
+
+
+# ------------------------------------------------------------------ figures
+def plot_load_displacement(path: Path, steps: list[dict], set_name: str, component: int):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    u = [s.get("displacements", {}).get(set_name, [np.nan, np.nan])[component] for s in steps]
+    R = [s["reactions"].get(set_name, [np.nan, np.nan])[component] for s in steps]
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.plot(np.abs(u), np.abs(R), "o-", ms=3)
+    ax.set_xlabel(f"|u_{'xy'[component]}| of {set_name}")
+    ax.set_ylabel(f"|R_{'xy'[component]}| on {set_name}")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_deformed_mesh(path: Path, mesh, u: np.ndarray, cell_values: np.ndarray, label: str,
+                       scale: float = 1.0):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+    x = np.asarray(mesh.nodes) + scale * np.asarray(u).reshape(-1, 2)
+    polys = x[np.asarray(mesh.elements)]
+    fig, ax = plt.subplots(figsize=(4.5, 6))
+    pc = PolyCollection(polys, array=np.asarray(cell_values), cmap="viridis", edgecolors="k",
+                        linewidths=0.3)
+    ax.add_collection(pc)
+    ax.autoscale()
+    ax.set_aspect("equal")
+    fig.colorbar(pc, ax=ax, label=label)
+    ax.set_title(f"deformed mesh (displacements × {scale:g})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_rve(path: Path, state, contact, title: str = ""):
+    """Particles of an RVE state and its contact forces as lines (width ∝ normal force)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Ellipse
+
+    from micro_worker.dem.contact.geometry import ellipse_contact
+
+    x = np.asarray(state.positions)
+    a = np.asarray(state.radii)
+    b = np.asarray(state.semi_minor)
+    theta = np.asarray(state.rotations)
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    for i in range(len(x)):
+        ax.add_patch(Ellipse(x[i], 2 * a[i], 2 * b[i], angle=np.degrees(theta[i]), fc="0.88",
+                             ec="0.5", lw=0.4))
+    cell = np.asarray(state.cell)
+    pairs = np.asarray(state.contact_pairs)
+    forces, segs = [], []
+    for (i, j), normal in zip(pairs, np.asarray(state.contact_normal)):
+        d = x[j] - x[i]
+        s = np.linalg.solve(cell, d)
+        d = d - cell @ np.round(s)  # minimum image
+        if np.isclose(a[i], b[i]) and np.isclose(a[j], b[j]):
+            delta = a[i] + a[j] - np.linalg.norm(d)
+        else:
+            status, delta = ellipse_contact(0.0, 0.0, a[i], b[i], theta[i], d[0], d[1], a[j],
+                                            b[j], theta[j], float(np.arctan2(normal[1], normal[0])),
+                                            True)[:2]
+        forces.append(max(contact.kn * delta, 0.0))
+        segs.append((x[i], x[i] + d))
+    if forces:
+        fmax = max(forces) or 1.0
+        for (p, q), f in zip(segs, forces):
+            ax.plot([p[0], q[0]], [p[1], q[1]], color="firebrick", lw=0.2 + 3.0 * f / fmax)
+    corners = np.array([[0, 0], cell[:, 0], cell[:, 0] + cell[:, 1], cell[:, 1], [0, 0]])
+    ax.plot(corners[:, 0], corners[:, 1], "k--", lw=0.6)
+    ax.set_aspect("equal")
+    ax.autoscale()
+    ax.set_title(title or "RVE: contact forces (line width ∝ normal force)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

@@ -1,0 +1,398 @@
+"""Penalty support forces of the D, P and S boundary constraints (numba kernels).
+
+See :mod:`micro_worker.dem.frame` for the constraints and the frame.  The arrays
+describing a frame are passed as plain arrays (no objects inside ``@njit``):
+
+frame_idx (M,) int, frame_X (M, 2), frame_theta (M,), area_normal (M, 2),
+ties (K, 2) int, tie_jump (K, 2) = [[X]] of each tie, pin int, pin_X (2,).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+BC_PERIODIC = 0
+BC_D = 1
+BC_P = 2
+BC_S = 3
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _frame_moment(vec, frame_idx, area_normal, free, only_free):
+    """Σ_q vec_q ⊗ A_q over the frame copies (only the free ones if ``only_free``)."""
+    g00 = 0.0
+    g01 = 0.0
+    g10 = 0.0
+    g11 = 0.0
+    for m in range(frame_idx.shape[0]):
+        q = frame_idx[m]
+        if only_free and not free[q]:
+            continue
+        g00 += vec[q, 0] * area_normal[m, 0]
+        g01 += vec[q, 0] * area_normal[m, 1]
+        g10 += vec[q, 1] * area_normal[m, 0]
+        g11 += vec[q, 1] * area_normal[m, 1]
+    return g00, g01, g10, g11
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, area_normal,
+                   ties, tie_jump, pin, pin_X, eps_f, eps_c, preload_force, preload_couple,
+                   force, torque, support):
+    """Add the applied support forces/couples of constraint ``bc`` to ``force``/``torque``.
+
+    ``preload_force``/``preload_couple`` (n, 2)/(n,): S only — the boundary forces of
+    the periodic equilibrium, so that S prescribes uniform *increments* of traction
+    from the packing's state (zero arrays: the total form of the seed).
+
+    ``support`` (n, 2) receives the support forces alone (for σ = Σ f_q ⊗ x_q / |v|).
+    ``ties``: P — every pair of copies of a frame particle; S — the ties of the
+    frame particles kept periodic under S (those that cannot carry a traction).
+
+    Returns the constraint violation: D max |x_q − F X_q|, P max |[[x]] − F[[X]]|,
+    S |Σ x ⊗ A − |V| F| / |V|.
+    """
+    support[:, :] = 0.0
+    violation = 0.0
+    if bc == BC_D:
+        for m in range(frame_idx.shape[0]):
+            q = frame_idx[m]
+            ex = x[q, 0] - (F[0, 0] * frame_X[m, 0] + F[0, 1] * frame_X[m, 1])
+            ey = x[q, 1] - (F[1, 0] * frame_X[m, 0] + F[1, 1] * frame_X[m, 1])
+            support[q, 0] -= eps_f * ex
+            support[q, 1] -= eps_f * ey
+            torque[q] -= eps_c * (theta[q] - frame_theta[m])
+            violation = max(violation, math.sqrt(ex * ex + ey * ey))
+    elif bc == BC_P or bc == BC_S:
+        # P: all ties; S: the ties of frame particles kept periodic (Frame.periodic_ties)
+        for k in range(ties.shape[0]):
+            a = ties[k, 0]
+            b = ties[k, 1]
+            ex = x[b, 0] - x[a, 0] - (F[0, 0] * tie_jump[k, 0] + F[0, 1] * tie_jump[k, 1])
+            ey = x[b, 1] - x[a, 1] - (F[1, 0] * tie_jump[k, 0] + F[1, 1] * tie_jump[k, 1])
+            support[b, 0] -= eps_f * ex
+            support[b, 1] -= eps_f * ey
+            support[a, 0] += eps_f * ex
+            support[a, 1] += eps_f * ey
+            et = theta[b] - theta[a]
+            torque[b] -= eps_c * et
+            torque[a] += eps_c * et
+            if bc == BC_P:
+                violation = max(violation, math.sqrt(ex * ex + ey * ey))
+        if bc == BC_S:
+            g00, g01, g10, g11 = _frame_moment(x, frame_idx, area_normal, np.zeros(0, np.bool_), False)
+            g00 -= volume * F[0, 0]
+            g01 -= volume * F[0, 1]
+            g10 -= volume * F[1, 0]
+            g11 -= volume * F[1, 1]
+            for m in range(frame_idx.shape[0]):
+                q = frame_idx[m]
+                support[q, 0] -= eps_f * (g00 * area_normal[m, 0] + g01 * area_normal[m, 1])
+                support[q, 1] -= eps_f * (g10 * area_normal[m, 0] + g11 * area_normal[m, 1])
+                support[q, 0] += preload_force[q, 0]
+                support[q, 1] += preload_force[q, 1]
+                torque[q] += preload_couple[q]
+            violation = math.sqrt(g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11) / volume
+        # pin against rigid translation (its force vanishes at equilibrium)
+        ex = x[pin, 0] - (F[0, 0] * pin_X[0] + F[0, 1] * pin_X[1])
+        ey = x[pin, 1] - (F[1, 0] * pin_X[0] + F[1, 1] * pin_X[1])
+        support[pin, 0] -= eps_f * ex
+        support[pin, 1] -= eps_f * ey
+    for q in range(x.shape[0]):
+        force[q, 0] += support[q, 0]
+        force[q, 1] += support[q, 1]
+    return violation
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def penalty_rows(bc, n, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c):
+    """Gershgorin row sums (n, 3) of the penalty stiffness in q = (x, y, rθ)."""
+    rows = np.zeros((n, 3))
+    if bc == BC_D:
+        for m in range(frame_idx.shape[0]):
+            q = frame_idx[m]
+            rows[q, 0] += eps_f
+            rows[q, 1] += eps_f
+            rows[q, 2] += eps_c / radii[q] ** 2
+    if bc == BC_P or bc == BC_S:
+        for k in range(ties.shape[0]):
+            for q in (ties[k, 0], ties[k, 1]):
+                rows[q, 0] += 2.0 * eps_f
+                rows[q, 1] += 2.0 * eps_f
+                rows[q, 2] += 2.0 * eps_c / radii[q] ** 2
+    if bc == BC_S:
+        total = 0.0
+        for m in range(frame_idx.shape[0]):
+            total += math.hypot(area_normal[m, 0], area_normal[m, 1])
+        for m in range(frame_idx.shape[0]):
+            q = frame_idx[m]
+            a = math.hypot(area_normal[m, 0], area_normal[m, 1]) * total * eps_f
+            rows[q, 0] += a
+            rows[q, 1] += a
+    if bc == BC_P or bc == BC_S:
+        rows[pin, 0] += eps_f
+        rows[pin, 1] += eps_f
+    return rows
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def penalty_eigen_lower(bc, inv_m, inv_mr, radii, frame_idx, area_normal, ties, eps_f, eps_c):
+    """A lower bound of λ_max(M⁻¹ K_penalty): a step beyond 2/√ of it is surely unstable.
+
+    D: ε_f / m and ε_c / (r² m_ψ) per frame copy (exact, the penalty is diagonal);
+    P: ε (1/m_a + 1/m_b) of one tie; S: ε_f λ_max(Σ_q A_q A_qᵀ / m_q) (exact).
+    """
+    lam = 0.0
+    if bc == BC_D:
+        for m in range(frame_idx.shape[0]):
+            q = frame_idx[m]
+            lam = max(lam, eps_f * inv_m[q], eps_c * inv_mr[q] / radii[q] ** 2)
+    if bc == BC_P or bc == BC_S:
+        for k in range(ties.shape[0]):
+            a = ties[k, 0]
+            b = ties[k, 1]
+            lam = max(lam, eps_f * (inv_m[a] + inv_m[b]),
+                      eps_c * (inv_mr[a] / radii[a] ** 2 + inv_mr[b] / radii[b] ** 2))
+    if bc == BC_S:
+        s00 = 0.0
+        s01 = 0.0
+        s11 = 0.0
+        for m in range(frame_idx.shape[0]):
+            q = frame_idx[m]
+            s00 += inv_m[q] * area_normal[m, 0] ** 2
+            s01 += inv_m[q] * area_normal[m, 0] * area_normal[m, 1]
+            s11 += inv_m[q] * area_normal[m, 1] ** 2
+        mean = 0.5 * (s00 + s11)
+        lam = max(lam, eps_f * (mean + math.sqrt(0.25 * (s00 - s11) ** 2 + s01 * s01)))
+    return lam
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def pair_weights(pi, pj, copy_of, offset, copy_start, copy_members, weight):
+    """weight_k = 1 / (number of copy pairs realizing the same contact as pair k).
+
+    Pair (a, b) of copies of particles (i, j) with lattice offsets t_a, t_b is
+    realized again by every (a', b') with t_b' − t_a' = t_b − t_a.
+    """
+    for k in range(pi.shape[0]):
+        a = pi[k]
+        b = pj[k]
+        i = copy_of[a]
+        j = copy_of[b]
+        d0 = offset[b, 0] - offset[a, 0]
+        d1 = offset[b, 1] - offset[a, 1]
+        count = 0
+        for u in range(copy_start[i], copy_start[i + 1]):
+            ca = copy_members[u]
+            for v in range(copy_start[j], copy_start[j + 1]):
+                cb = copy_members[v]
+                if offset[cb, 0] - offset[ca, 0] == d0 and offset[cb, 1] - offset[ca, 1] == d1:
+                    count += 1
+        weight[k] = 1.0 / max(count, 1)
+
+
+# ---------------------------------------------------------------- preconditioning mass
+# Penalties of stiffness ε >> k_n would force the explicit step down by √(ε/k_n).  The
+# relaxation therefore uses the fictitious mass matrix M = I + K_pen / c (c: the Gershgorin
+# bound of the contact stiffness): then K = K_c + K_pen <= c M, so λ_max(M⁻¹K) <= c and the
+# stable step is that of the contacts alone, for any ε; and the common motion of tied
+# copies keeps unit mass, so the relaxation does not slow down as ε grows.  M is diagonal
+# for D, block-diagonal over the copies of one particle for P, and identity plus a rank-2
+# term for S (inverted by the Woodbury identity).
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c,
+               copy_of, enabled):
+    """Arrays of M = I + K_pen/c (translation) and its rotational analogue.
+
+    Returns (diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv):
+    diag, diag_r (n,): diagonal of M outside groups (D, pin, unit elsewhere);
+    groups (P): copies of one particle, with dense inverses of their blocks;
+    s_rows (M,) frame copies with their A (S), s_z (n, 2) the columns D⁻¹ a_b of the
+    Woodbury update (a_b: the b-th component of A_q placed at the free frame copies;
+    D the diagonal/group part, which under S holds the ties of periodic frame
+    particles) and s_inv (2, 2) the core (c/ε + Āᵀ D⁻¹ Ā)⁻¹.
+    With ``enabled`` False, M = I (the step must then respect the penalties).
+    """
+    diag = np.ones(n)
+    diag_r = np.ones(n)
+    g_start = np.zeros(1, np.int64)
+    g_members = np.zeros(0, np.int64)
+    g_inv = np.zeros(0)
+    g_inv_r = np.zeros(0)
+    s_rows = np.zeros(0, np.int64)
+    s_z = np.zeros((n, 2))
+    s_inv = np.zeros((2, 2))
+    if not enabled or bc == BC_PERIODIC:
+        return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
+    beta = eps_f / c
+    if bc == BC_D:
+        for m in range(frame_idx.shape[0]):
+            q = frame_idx[m]
+            if free[q]:
+                diag[q] += beta
+                diag_r[q] += eps_c / (radii[q] ** 2 * c)
+    if bc == BC_P or bc == BC_S:
+        diag[pin] += beta
+    if bc == BC_P or bc == BC_S:
+        # groups: the copies of each tied particle (ties are (canonical, other))
+        owner = -np.ones(n, np.int64)
+        count = 0
+        for k in range(ties.shape[0]):
+            for q in (ties[k, 0], ties[k, 1]):
+                if owner[q] < 0:
+                    owner[q] = copy_of[q]
+                    count += 1
+        g_members = np.empty(count, np.int64)
+        groups = np.unique(owner[owner >= 0])
+        g_start = np.zeros(groups.shape[0] + 1, np.int64)
+        pos = 0
+        sizes = 0
+        for g in range(groups.shape[0]):
+            for q in range(n):
+                if owner[q] == groups[g]:
+                    g_members[pos] = q
+                    pos += 1
+            g_start[g + 1] = pos
+            sizes += (g_start[g + 1] - g_start[g]) ** 2
+        g_inv = np.zeros(sizes)
+        g_inv_r = np.zeros(sizes)
+        off = 0
+        for g in range(groups.shape[0]):
+            a = g_start[g]
+            size = g_start[g + 1] - a
+            block = np.zeros((size, size))
+            block_r = np.zeros((size, size))
+            for u in range(size):
+                block[u, u] = diag[g_members[a + u]]
+                block_r[u, u] = 1.0
+            for k in range(ties.shape[0]):
+                ua = -1
+                ub = -1
+                for u in range(size):
+                    if g_members[a + u] == ties[k, 0]:
+                        ua = u
+                    if g_members[a + u] == ties[k, 1]:
+                        ub = u
+                if ua >= 0 and ub >= 0:
+                    br = eps_c / (radii[ties[k, 0]] ** 2 * c)
+                    block[ua, ua] += beta
+                    block[ub, ub] += beta
+                    block[ua, ub] -= beta
+                    block[ub, ua] -= beta
+                    block_r[ua, ua] += br
+                    block_r[ub, ub] += br
+                    block_r[ua, ub] -= br
+                    block_r[ub, ua] -= br
+            inv = np.linalg.inv(block)
+            inv_r = np.linalg.inv(block_r)
+            for u in range(size):
+                for t in range(size):
+                    g_inv[off + u * size + t] = inv[u, t]
+                    g_inv_r[off + u * size + t] = inv_r[u, t]
+            off += size * size
+    if bc == BC_S:
+        cnt = 0
+        for m in range(frame_idx.shape[0]):
+            if free[frame_idx[m]]:
+                cnt += 1
+        s_rows = np.empty(cnt, np.int64)
+        abar = np.zeros((n, 2))
+        cnt = 0
+        for m in range(frame_idx.shape[0]):
+            q = frame_idx[m]
+            if free[q]:
+                s_rows[cnt] = m
+                cnt += 1
+                abar[q, 0] += area_normal[m, 0]
+                abar[q, 1] += area_normal[m, 1]
+        # Z = D⁻¹ Ā: the two columns of Ā are treated as the two "components" of a field
+        _apply_groups(free, abar, np.zeros(n), diag, diag_r, g_start, g_members, g_inv,
+                      g_inv_r, s_z, np.zeros(n))
+        core = np.zeros((2, 2))
+        for k in range(cnt):
+            q = frame_idx[s_rows[k]]
+            for a in range(2):
+                for b in range(2):
+                    core[a, b] += abar[q, a] * s_z[q, b]
+        core[0, 0] += 1.0 / beta
+        core[1, 1] += 1.0 / beta
+        s_inv = np.linalg.inv(core)
+    return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r,
+                  acc, acc_r):
+    """acc = D⁻¹ force, acc_r = D_r⁻¹ gen: the diagonal and tie-group part of M; 0 if held."""
+    n = force.shape[0]
+    for i in range(n):
+        if free[i]:
+            acc[i, 0] = force[i, 0] / diag[i]
+            acc[i, 1] = force[i, 1] / diag[i]
+            acc_r[i] = gen[i] / diag_r[i]
+        else:
+            acc[i, 0] = 0.0
+            acc[i, 1] = 0.0
+            acc_r[i] = 0.0
+    off = 0
+    for g in range(g_start.shape[0] - 1):
+        a = g_start[g]
+        size = g_start[g + 1] - a
+        for u in range(size):
+            q = g_members[a + u]
+            s0 = 0.0
+            s1 = 0.0
+            sr = 0.0
+            for t in range(size):
+                p = g_members[a + t]
+                s0 += g_inv[off + u * size + t] * force[p, 0]
+                s1 += g_inv[off + u * size + t] * force[p, 1]
+                sr += g_inv_r[off + u * size + t] * gen[p]
+            acc[q, 0] = s0
+            acc[q, 1] = s1
+            acc_r[q] = sr
+        off += size * size
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, diag, diag_r, g_start,
+                       g_members, g_inv, g_inv_r, s_rows, s_z, s_inv, acc, acc_r):
+    """acc = M⁻¹ force (translations), acc_r = M_r⁻¹ gen (scaled rotations); 0 if held."""
+    _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, acc, acc_r)
+    if bc == BC_S:
+        # Woodbury: M⁻¹ f = D⁻¹f − Z (c/ε + Āᵀ Z)⁻¹ Āᵀ D⁻¹ f per component, Z = D⁻¹ Ā
+        t00, t01, t10, t11 = _frame_moment(acc, frame_idx, area_normal, free, True)
+        u00 = t00 * s_inv[0, 0] + t01 * s_inv[1, 0]
+        u01 = t00 * s_inv[0, 1] + t01 * s_inv[1, 1]
+        u10 = t10 * s_inv[0, 0] + t11 * s_inv[1, 0]
+        u11 = t10 * s_inv[0, 1] + t11 * s_inv[1, 1]
+        for q in range(acc.shape[0]):
+            if free[q]:
+                acc[q, 0] -= u00 * s_z[q, 0] + u01 * s_z[q, 1]
+                acc[q, 1] -= u10 * s_z[q, 0] + u11 * s_z[q, 1]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def mass_norm2(bc, free, v, w, frame_idx, area_normal, ties, diag, diag_r, eps_f, eps_c,
+               radii, c, enabled):
+    """vᵀ M v + wᵀ M_r w for the mass matrix of :func:`mass_setup`."""
+    total = 0.0
+    for i in range(v.shape[0]):
+        if free[i]:
+            total += diag[i] * (v[i, 0] ** 2 + v[i, 1] ** 2) + diag_r[i] * w[i] ** 2
+    if not enabled:
+        return total
+    beta = eps_f / c
+    if bc == BC_P or bc == BC_S:
+        for k in range(ties.shape[0]):
+            a = ties[k, 0]
+            b = ties[k, 1]
+            total += beta * ((v[b, 0] - v[a, 0]) ** 2 + (v[b, 1] - v[a, 1]) ** 2)
+            total += eps_c / (radii[a] ** 2 * c) * (w[b] - w[a]) ** 2
+    if bc == BC_S:
+        g00, g01, g10, g11 = _frame_moment(v, frame_idx, area_normal, free, True)
+        total += beta * (g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
+    return total

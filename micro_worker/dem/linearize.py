@@ -1,0 +1,260 @@
+"""Forces and stress of a relaxed state as functions of perturbations (w, F), springs frozen.
+
+Used for the finite-difference stiffness (stability.py) and the condensed tangent
+(tangent.py).  The committed springs are updated by the kernel's own incremental
+law from the relaxed state (one trial step), so every block of the linearization
+is the kernel's, not a re-derivation of it.
+
+Kinematics
+----------
+* Periodic cell: centres x = (F F₀⁻¹) x₀ + w (fluctuations w about the affine map),
+  images through the cell h = F H.
+* Boundary frame (D, P, S; :mod:`micro_worker.dem.frame`): the framed aggregate has no
+  periodic images and its centres are absolute, so free copies are x = x₀ + w; the
+  held copies (``Frame.held``) have no degree of freedom and move with F,
+  x = F X, θ = Θ.  F enters only through them and through the penalty targets of
+  :func:`micro_worker.dem.constraints.support_forces`.  (Mapping the free copies
+  affinely too would only reparametrize w; the condensed tangent is the same.)
+
+Scaled rotations ψ = r (θ − θ₀) are the rotational degrees of freedom in both cases.
+
+Branches of the Coulomb law
+---------------------------
+``"sticking"``: μ = ∞ for every contact (the elastic tangent, f_t = f_t⁰ − k_t Δu_t);
+``"auto"``: contacts at the Coulomb limit |f_t⁰| >= μ f_n (1 − slip_tol) of the relaxed
+state slide, f_t = sgn(f_t⁰) μ f_n (the tangential force follows the normal force: the
+non-symmetric slip tangent), the others stick; ``"law"``: the incremental law as it is
+(μ finite for all; one-sided at the cap, so only for the stiffness bound of stability.py).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from micro_worker.dem.constraints import BC_PERIODIC, pair_weights, support_forces
+from micro_worker.dem.contact.kernel import contact_forces_shaped
+from micro_worker.dem.neighbors import build_pairs, transfer_history
+from micro_worker.dem.state import RVEState
+
+BRANCHES = ("sticking", "auto", "law")
+
+# A committed spring this large always exceeds the Coulomb cap μ f_n, so the kernel's
+# trial step returns f_t = sgn · μ f_n(x) for any small perturbation: the sliding branch
+# is imposed through the kernel's own cap, without a second implementation of the law.
+_SLIDE_SPRING = 1e300
+
+
+class Linearization:
+    """Generalized forces r(w, F) and P(w, F) of a relaxed state, springs frozen.
+
+    Parameters
+    ----------
+    state : RVEState
+        Relaxed state (periodic, or the framed aggregate relaxed with ``frame``).
+    law_code, law_params : contact law of :func:`micro_worker.dem.contact.kernel.contact_forces_shaped`.
+    skin : float
+        Absolute pair-list skin (pairs closer than r_i + r_j + skin are linearized).
+    sticking : bool
+        Shorthand kept for stability.py: True → ``branch="sticking"``, False → ``"law"``.
+    branch : {"sticking", "auto", "law"} or None
+        Branch of the Coulomb law (module docstring); overrides ``sticking``.
+    slip_tol : float
+        Relative tolerance of the Coulomb limit for ``branch="auto"``.
+    bc : int
+        Constraint code (0 periodic, 1 D, 2 P, 3 S).
+    frame : Frame or None
+        The boundary frame (needed when bc != 0).
+    frame_arrays : tuple or None
+        ``micro_worker.dem.relax._frame_arrays(frame, params, state)``: the penalty data,
+        the free mask and the copy tables, exactly as the relaxation kernel gets them.
+
+    Attributes
+    ----------
+    n : number of particles (copies); dofs : (3 n_free,) indices of the free degrees of
+    freedom in the (3n,) vectors; n_sliding : contacts on the sliding branch;
+    rattlers : free particles without a touching contact.
+    """
+
+    def __init__(self, state: RVEState, law_code: int, law_params: np.ndarray,
+                 skin: float, sticking: bool = True, *, branch: str | None = None,
+                 slip_tol: float = 1e-6, bc: int = BC_PERIODIC, frame=None,
+                 frame_arrays=None):
+        if branch is None:
+            branch = "sticking" if sticking else "law"
+        if branch not in BRANCHES:
+            raise ValueError(f"branch: {branch!r} is not one of {list(BRANCHES)}")
+        if (frame is None) != (bc == BC_PERIODIC) or (frame is not None and frame_arrays is None):
+            raise ValueError("Linearization: a frame (with its frame_arrays) is needed "
+                             "exactly when bc != periodic")
+        self.state = state
+        self.F0 = np.asarray(state.F)
+        self.x0 = np.ascontiguousarray(state.positions)
+        self.theta0 = np.array(state.rotations)
+        self.radii = np.asarray(state.radii)
+        self.semi_minor = np.asarray(state.semi_minor)
+        self.code = law_code
+        self.bc = bc
+        self.branch = branch
+        n = state.n_particles
+        self.n = n
+        self.V = state.reference_volume
+        self.periodic = frame is None
+        if self.periodic:
+            pi, pj, _, ok = build_pairs(self.x0, self.radii, state.cell, skin)
+            if not ok:
+                raise ValueError("cell too small for the minimum image")
+            weight = np.ones(len(pi))
+            free = np.ones(n, bool)
+            d = self.x0[pj] - self.x0[pi]
+            s = np.linalg.solve(state.cell, d.T).T
+            self.images = -np.round(s)  # integer images of the pairs, kept while F changes
+            self.shift = None
+        else:
+            # as in relax: no periodic images, a search cell three times the RVE; its
+            # shifts are zero and stay so while F changes
+            pi, pj, sh, ok = build_pairs(self.x0, self.radii, 3.0 * state.cell, skin)
+            if not ok:
+                raise ValueError("framed aggregate: pair search failed")
+            (_, _, _, _, _, _, _, _, _, _, _, _, free, copy_of, offset, start,
+             members) = frame_arrays
+            weight = np.ones(len(pi))
+            pair_weights(pi, pj, copy_of, offset, start, members, weight)
+            self.images = None
+            self.shift = np.ascontiguousarray(sh)
+            self.frame_arrays = frame_arrays
+            free = np.asarray(free, bool)
+            self.X_held = np.ascontiguousarray(frame.reference[~free])
+            self.theta_held = np.array(frame.reference_rotation[~free])
+        self.free = free
+        self.held = ~free
+        self.dofs = np.flatnonzero(np.repeat(free, 3))
+        self.pi, self.pj = pi, pj
+        m = len(pi)
+        spring = np.zeros(m)
+        normal = np.zeros((m, 2))
+        offset_t = np.zeros(m)
+        touching = np.zeros(m, bool)
+        transfer_history(n, state.contact_pairs[:, 0].copy(), state.contact_pairs[:, 1].copy(),
+                         np.array(state.contact_spring), np.array(state.contact_normal),
+                         np.array(state.contact_offset), np.ones(len(state.contact_pairs), bool),
+                         pi, pj, spring, normal, offset_t, touching)
+        self.spring, self.normal, self.offset, self.touching = spring, normal, offset_t, touching
+        self.weight = weight
+        law = np.array(law_params, dtype=np.float64)
+        stick = law.copy()
+        stick[2] = np.inf
+        sliding = np.zeros(m, bool)
+        if branch == "auto" and np.isfinite(law[2]):
+            fn = self._normal_forces(law)
+            cap = law[2] * fn
+            sliding = touching & (fn > 0.0) & (np.abs(spring) >= cap * (1.0 - slip_tol))
+        self.sliding = sliding
+        self.n_sliding = int(sliding.sum())
+        contacts = np.zeros(n, np.int64)
+        np.add.at(contacts, pi[touching], 1)
+        np.add.at(contacts, pj[touching], 1)
+        self.rattlers = int(np.sum(free & (contacts == 0)))
+        # pair groups, each with its own law and committed springs (a per-contact branch
+        # without per-contact parameters in the kernel): (indices, law, springs)
+        if branch == "law":
+            specs = [(np.arange(m), law, spring)]
+        else:
+            slide = np.flatnonzero(sliding)
+            specs = [(np.flatnonzero(~sliding), stick, spring[~sliding])]
+            if len(slide):
+                specs.append((slide, law, np.where(spring[slide] >= 0.0, _SLIDE_SPRING,
+                                                   -_SLIDE_SPRING)))
+        self._groups = []
+        for idx, group_law, group_spring in specs:
+            self._groups.append(dict(
+                pi=np.ascontiguousarray(pi[idx]), pj=np.ascontiguousarray(pj[idx]),
+                idx=idx, law=group_law, spring=np.array(group_spring, dtype=np.float64),
+                normal=np.ascontiguousarray(normal[idx]), offset=np.array(offset_t[idx]),
+                touching=np.array(touching[idx]), weight=np.ascontiguousarray(weight[idx])))
+
+    # ------------------------------------------------------------------ helpers
+    def _normal_forces(self, law):
+        """f_n of every pair at the relaxed state, from the kernel's own geometry.
+
+        With μ = 1 and a committed spring above any cap, the trial step returns the
+        capped spring f_t = μ f_n = f_n per pair (0 for pairs not touching).
+        """
+        probe = law.copy()
+        probe[2] = 1.0
+        m = len(self.pi)
+        spring = np.full(m, _SLIDE_SPRING)
+        shift = self._shift_all(self.F0)
+        n = self.n
+        contact_forces_shaped(self.x0, self.theta0, self.theta0, self.radii, self.semi_minor,
+                              self.pi, self.pj, shift, spring, self.normal.copy(),
+                              self.offset.copy(), self.touching.copy(), self.code, probe,
+                              np.zeros((n, 2)), np.zeros(n), np.zeros((2, 2)), np.ones(m))
+        return np.where(self.touching, spring, 0.0)
+
+    def _shift_all(self, F):
+        if self.periodic:
+            return np.ascontiguousarray(self.images @ (F @ self.state.H).T)
+        return self.shift
+
+    def positions(self, dq: np.ndarray, F: np.ndarray):
+        """Centres and rotations at the perturbation dq (3n,) and deformation F."""
+        dq = np.asarray(dq).reshape(self.n, 3)
+        if self.periodic:
+            x = self.x0 @ (F @ np.linalg.inv(self.F0)).T + dq[:, :2]
+        else:
+            x = self.x0 + dq[:, :2]
+            x[self.held] = self.X_held @ F.T
+        theta = self.theta0 + dq[:, 2] / self.radii
+        if not self.periodic:
+            theta[self.held] = self.theta_held
+        return np.ascontiguousarray(x), theta
+
+    def contacts(self, x, theta, F):
+        """Weighted contact forces (n, 2), torques (n,) and Σ f ⊗ l (2, 2), all groups."""
+        n = self.n
+        force = np.zeros((n, 2))
+        torque = np.zeros(n)
+        stress = np.zeros((2, 2))
+        f_g = np.zeros((n, 2))
+        t_g = np.zeros(n)
+        s_g = np.zeros((2, 2))
+        shift = self._shift_all(F)
+        for g in self._groups:
+            if len(g["idx"]) == 0:
+                continue
+            contact_forces_shaped(x, theta, self.theta0, self.radii, self.semi_minor, g["pi"],
+                                  g["pj"], np.ascontiguousarray(shift[g["idx"]]),
+                                  g["spring"].copy(), g["normal"].copy(), g["offset"].copy(),
+                                  g["touching"].copy(), self.code, g["law"], f_g, t_g, s_g,
+                                  g["weight"])
+            force += f_g
+            torque += t_g
+            stress += s_g
+        return force, torque, stress
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, dq: np.ndarray, F: np.ndarray | None = None):
+        """Generalized forces r (3n,) = (f_x, f_y, m/r) and P (2, 2) at w, ψ = dq and F.
+
+        Periodic cell: σ = sym(Σ_c f_c ⊗ l_c) / (J |V|) (Love–Weber).  Frame: the
+        support-force stress of :func:`micro_worker.dem.relax.relax`,
+        σ = sym(Σ_q (s_q − ρ_q) ⊗ x_q) / (J |V|), s the penalty support forces and
+        ρ_q the net force (contacts and penalty) on held copies.  P = J σ F⁻ᵀ.
+        Entries of r on held copies are zero (they have no degree of freedom).
+        """
+        F = self.F0 if F is None else np.asarray(F, dtype=np.float64)
+        x, theta = self.positions(dq, F)
+        force, torque, stress = self.contacts(x, theta, F)
+        J = np.linalg.det(F)
+        if self.periodic:
+            sigma = stress / (J * self.V)
+        else:
+            support = np.zeros((self.n, 2))
+            support_forces(self.bc, x, theta, F, self.V, *self.frame_arrays[:12], force, torque,
+                           support)
+            # held copies: the support is the reaction to their net force (as in the kernel)
+            reaction = np.where(self.held[:, None], force, 0.0)
+            sigma = (support - reaction).T @ x / (J * self.V)
+            force[self.held] = 0.0
+            torque[self.held] = 0.0
+        sigma = 0.5 * (sigma + sigma.T)
+        return np.column_stack([force, torque / self.radii]).ravel(), J * sigma @ np.linalg.inv(F).T

@@ -1,0 +1,181 @@
+"""Quasi-static load paths of a single RVE: a sequence of deformation gradients."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from micro_worker.dem.relax import RelaxParams, describe_status, relax
+from micro_worker.dem.state import RVEState
+
+
+class PathFormatError(ValueError):
+    """A load-path file cannot be read."""
+
+
+def simple_shear_path(gamma: float, steps: int) -> np.ndarray:
+    """F_k = [[1, γ_k], [0, 1]], γ_k = k γ / steps, k = 0..steps (index 0: unloaded)."""
+    if steps < 1:
+        raise ValueError(f"steps = {steps}: must be >= 1")
+    if not np.isfinite(gamma):
+        raise ValueError(f"gamma = {gamma}: must be finite")
+    path = np.repeat(np.eye(2)[None], steps + 1, axis=0)
+    path[:, 0, 1] = np.linspace(0.0, gamma, steps + 1)
+    return path
+
+
+def load_path_file(path) -> np.ndarray:
+    """Read a path of deformation gradients: one ``F11 F12 F21 F22`` per line
+    (comma or blank separated, ``#`` comments); F = I is prepended when the first
+    line is not the identity."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PathFormatError(f"{path}: cannot read path file ({exc})") from None
+    rows = []
+    for k, line in enumerate(text.splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        cols = line.replace(",", " ").split()
+        if len(cols) != 4:
+            raise PathFormatError(f"{path}: line {k}: expected 4 values F11 F12 F21 F22, got {len(cols)}")
+        try:
+            F = np.array([float(c) for c in cols]).reshape(2, 2)
+        except ValueError:
+            raise PathFormatError(f"{path}: line {k}: values must be numbers") from None
+        if not np.all(np.isfinite(F)) or np.linalg.det(F) <= 0:
+            raise PathFormatError(f"{path}: line {k}: F must be finite with det(F) > 0")
+        rows.append(F)
+    if not rows:
+        raise PathFormatError(f"{path}: no deformation gradients found")
+    if not np.allclose(rows[0], np.eye(2)):
+        rows.insert(0, np.eye(2))
+    return np.array(rows)
+
+
+@dataclass
+class PathResult:
+    """Response along a path; index 0 is the initial (unloaded) state.
+
+    ``iterations[k]`` sums the iterations of all attempts of increment k (failed
+    attempts included); ``substeps[k]`` is the number of sub-increments it was
+    finally relaxed in (1: no cut-back) and ``cutbacks`` the total count of failed
+    attempts that were halved.
+    """
+
+    F: list = field(default_factory=list)
+    sigma: list = field(default_factory=list)
+    P: list = field(default_factory=list)
+    contacts: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    unbalanced: list = field(default_factory=list)
+    sigma_contacts: list = field(default_factory=list)
+    constraint_violation: list = field(default_factory=list)
+    substeps: list = field(default_factory=list)
+    cutbacks: int = 0
+    status: str = "done"
+    message: str = ""
+    wall_s: float = 0.0
+    final_state: RVEState | None = None
+
+    def to_json(self) -> dict:
+        return {
+            "gamma": [float(F[0][1]) for F in self.F],
+            "F": self.F, "sigma": self.sigma, "P": self.P, "contacts": self.contacts,
+            "iterations": self.iterations, "unbalanced": self.unbalanced,
+            "sigma_contacts": self.sigma_contacts,
+            "constraint_violation": self.constraint_violation,
+            "substeps": self.substeps, "cutbacks": self.cutbacks,
+            "status": self.status, "message": self.message, "wall_s": self.wall_s,
+        }
+
+
+def relax_increment(state: RVEState, F: np.ndarray, params: RelaxParams, frame=None,
+                    max_cutbacks: int = 0):
+    """Relax from ``state`` (at F₀ = state.F) to ``F``, halving the step on failure.
+
+    A failed relaxation (any status flag) of the sub-increment F_a → F_b is retried
+    as F_a → ½(F_a + F_b) → F_b, down to 2^-max_cutbacks of the increment; the
+    sub-increments are interpolated linearly in F (det F > 0 stays true on the
+    segment for the paths used here and is checked by ``relax``).
+
+    Returns (result, iterations, fractions, cutbacks): the last sub-increment's
+    :class:`RelaxResult` (a failure if the floor was reached), the iterations of
+    all attempts, the end points s of the sub-increments relaxed (F₀ + s (F − F₀),
+    the last is 1 on success) and the number of halvings.
+    """
+    F0 = np.asarray(state.F, dtype=np.float64)
+    F = np.asarray(F, dtype=np.float64)
+    # stack of (fraction start, fraction end, depth) still to relax, in order
+    pending = [(0.0, 1.0, 0)]
+    current = state
+    iterations = 0
+    fractions = []
+    cutbacks = 0
+    res = None
+    while pending:
+        a, b, depth = pending.pop()
+        target = F0 + b * (F - F0)
+        res = relax(current, target, params, frame=frame)
+        iterations += res.iterations
+        if res.converged:
+            current = res.state
+            fractions.append(b)
+            continue
+        if depth >= max_cutbacks:
+            break
+        cutbacks += 1
+        mid = 0.5 * (a + b)
+        pending.append((mid, b, depth + 1))
+        pending.append((a, mid, depth + 1))
+    return res, iterations, fractions, cutbacks
+
+
+def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
+             on_step=None, frame=None, max_cutbacks: int = 0) -> PathResult:
+    """Relax ``state`` along ``path`` (path[0] must be ``state.F``).
+
+    ``frame``: the boundary frame of a framed aggregate (``params.boundary.bc``
+    D, P or S); None for the periodic cell.  ``max_cutbacks``: an increment whose
+    relaxation fails is halved, recursively, up to this many times
+    (:func:`relax_increment`); 0 = no cut-back.
+
+    The first entry relaxes the initial state at path[0] (it is normally
+    already in equilibrium).  Stops at the first increment that fails even at the
+    smallest sub-increment and reports it in ``status``/``message``; the results
+    up to it are kept.
+    """
+    t0 = time.perf_counter()
+    out = PathResult()
+    current = state
+    for k, F in enumerate(path):
+        res, iterations, fractions, cutbacks = relax_increment(current, F, params, frame=frame,
+                                                              max_cutbacks=max_cutbacks)
+        out.cutbacks += cutbacks
+        if not res.converged:
+            out.status = "failed"
+            out.message = (f"increment {k} (F = {F.tolist()}) did not converge: "
+                           f"{', '.join(describe_status(res.status))} after {res.iterations} "
+                           f"iterations, unbalanced ratio {res.unbalanced:.3g}"
+                           + (f", after {cutbacks} cut-backs (floor 2^-{max_cutbacks} of the "
+                              f"increment)" if max_cutbacks else ""))
+            break
+        current = res.state
+        out.F.append(F.tolist())
+        out.sigma.append(res.sigma.tolist())
+        out.P.append(res.P.tolist())
+        out.contacts.append(res.n_contacts)
+        out.iterations.append(iterations)
+        out.unbalanced.append(res.unbalanced)
+        out.sigma_contacts.append(res.sigma_contacts.tolist())
+        out.constraint_violation.append(res.constraint_violation)
+        out.substeps.append(len(fractions))
+        if on_step is not None:
+            on_step(k, res)
+    out.wall_s = time.perf_counter() - t0
+    out.final_state = current
+    return out

@@ -1,0 +1,291 @@
+"""Dense periodic disk packings: generation by isotropic compression, CSV input.
+
+Generation follows the standard protocol (e.g. O'Hern et al., PRE 68 (2003)
+011306; Agnolin & Roux, PRE 76 (2007) 061302): random centres in a dilute
+periodic cell, then frictionless isotropic compression with energy
+minimization at each stage until the pressure reaches the target; friction
+is switched on afterwards (the springs start at zero), by the contact law of
+the run that uses the packing.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
+from micro_worker.dem.state import RVEState, disk_state, ellipse_state
+
+
+class PackingFormatError(ValueError):
+    """A packing file cannot be read; the message names the line and the field."""
+
+
+@dataclass(frozen=True)
+class PackingReport:
+    """Statistics of a packing (a frictionless packing's rattlers: fewer than 3 contacts).
+
+    packing_fraction : φ = Σ π r² / |v|
+    pressure : p = −tr σ / 2
+    coordination : mean contacts per particle over non-rattlers (Z)
+    mean_contacts : 2 N_c / N over all particles
+    rattlers : number of rattlers (iteratively removed, threshold ``min_contacts``)
+    """
+
+    n_particles: int
+    packing_fraction: float
+    pressure: float
+    coordination: float
+    mean_contacts: float
+    rattlers: int
+    n_contacts: int
+
+
+def rattler_mask(state: RVEState, min_contacts: int = 3) -> np.ndarray:
+    """True for rattlers: particles left with < ``min_contacts`` contacts after
+    iteratively discarding the contacts of rattlers (d + 1 = 3 in 2D, frictionless)."""
+    n = state.n_particles
+    pairs = state.contact_pairs
+    alive = np.ones(len(pairs), bool)
+    rattler = np.zeros(n, bool)
+    while True:
+        counts = np.bincount(pairs[alive].ravel(), minlength=n)
+        new = (~rattler) & (counts < min_contacts)
+        if not new.any():
+            return rattler
+        rattler |= new
+        alive &= ~(rattler[pairs[:, 0]] | rattler[pairs[:, 1]])
+
+
+def packing_report(state: RVEState, sigma: np.ndarray, min_contacts: int = 3) -> PackingReport:
+    rattler = rattler_mask(state, min_contacts)
+    pairs = state.contact_pairs
+    keep = ~(rattler[pairs[:, 0]] | rattler[pairs[:, 1]])
+    n_active = int((~rattler).sum())
+    return PackingReport(
+        n_particles=state.n_particles,
+        packing_fraction=state.packing_fraction,
+        pressure=float(-0.5 * np.trace(sigma)),
+        coordination=float(2 * keep.sum() / n_active) if n_active else 0.0,
+        mean_contacts=float(2 * len(pairs) / state.n_particles),
+        rattlers=int(rattler.sum()),
+        n_contacts=int(len(pairs)),
+    )
+
+
+def sample_radii(n: int, radius_min: float, radius_max: float, rng, distribution="bidisperse"):
+    """Radii: "bidisperse" (half r_min, half r_max, shuffled) or "uniform" in [r_min, r_max]."""
+    if n < 2:
+        raise ValueError(f"particles = {n}: need at least 2")
+    if not (0 < radius_min <= radius_max):
+        raise ValueError(f"radius range [{radius_min}, {radius_max}]: need 0 < radius_min <= radius_max")
+    if distribution == "bidisperse":
+        radii = np.where(np.arange(n) < n // 2, radius_min, radius_max).astype(float)
+        rng.shuffle(radii)
+        return radii
+    if distribution == "uniform":
+        return rng.uniform(radius_min, radius_max, n)
+    raise ValueError(f"distribution: {distribution!r} is not one of ['bidisperse', 'uniform']")
+
+
+def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 0.7,
+                     pressure: float = 100.0, seed: int = 0, kn: float = 1.0e5,
+                     distribution: str = "bidisperse", radii=None,
+                     pressure_rtol: float = 0.02, tol: float = 1e-6,
+                     max_stages: int = 200, aspect: float = 1.0, aspect_spread: float = 0.0):
+    """Frictionless isotropic compression of random disks or ellipses to a target pressure.
+
+    Parameters
+    ----------
+    n, radius_min, radius_max, distribution : particle count and radius distribution
+        (``radii`` overrides them with an explicit list).  For ellipses the radius is
+        the equivalent radius √(ab): a = r √α, b = r / √α for the aspect ratio α.
+    aspect, aspect_spread : aspect ratio α = a/b >= 1 of ellipses (1: disks), drawn
+        uniformly from α (1 ± spread) and clipped at 1; orientations uniform.
+    pressure : target p = −tr σ / 2 (force per length), reached within ``pressure_rtol``.
+    seed : random seed (the result is a deterministic function of the inputs).
+    kn : normal stiffness used during compression (k_t = μ = 0).
+
+    Returns
+    -------
+    state : RVEState with F = I, H the compressed cell, zero springs.
+    report : PackingReport.
+    """
+    if not (pressure > 0 and math.isfinite(pressure)):
+        raise ValueError(f"pressure = {pressure!r}: must be > 0")
+    rng = np.random.default_rng(seed)
+    radii = np.asarray(radii, float) if radii is not None else sample_radii(
+        n, radius_min, radius_max, rng, distribution)
+    n = len(radii)
+    if not (aspect >= 1.0 and math.isfinite(aspect)):
+        raise ValueError(f"aspect = {aspect!r}: must be >= 1")
+    if not (0.0 <= aspect_spread < 1.0):
+        raise ValueError(f"aspect_spread = {aspect_spread!r}: must be in [0, 1)")
+    area = np.pi * np.sum(radii**2)
+    phi0 = 0.5
+    side = math.sqrt(area / phi0)
+    positions = rng.uniform(0.0, side, (n, 2))
+    if aspect == 1.0 and aspect_spread == 0.0:
+        state = disk_state(positions, radii, np.eye(2) * side)
+    else:
+        ratio = np.maximum(1.0, aspect * rng.uniform(1 - aspect_spread, 1 + aspect_spread, n))
+        angles = rng.uniform(-np.pi, np.pi, n)
+        state = ellipse_state(positions, radii * np.sqrt(ratio), radii / np.sqrt(ratio), angles,
+                              np.eye(2) * side)
+    params = RelaxParams(contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0), tol=tol,
+                         stress_tol=1e-3, overlap_limit=math.inf, diverge_factor=1e12,
+                         max_iter=200_000, force_tol=tol * pressure * float(np.mean(radii)))
+
+    def relaxed_at(state, phi):
+        s = math.sqrt(state.packing_fraction / phi)
+        res = relax(state, state.F * s, params)
+        if not res.converged:
+            raise RuntimeError(f"packing generation: relaxation failed at φ = {phi:.4f} "
+                               f"({', '.join(res.flags)})")
+        return res.state, res.sigma
+
+    def pressure_of(sigma):
+        return -0.5 * float(np.trace(sigma))
+
+    state, sigma = relaxed_at(state, phi0)
+    low = (phi0, pressure_of(sigma), state, sigma)
+    # stage 1: compress in steps of Δφ until the pressure exceeds the target
+    high = None
+    for _ in range(max_stages):
+        phi = low[0] + 0.02
+        state, sigma = relaxed_at(low[2], phi)
+        if pressure_of(sigma) >= pressure:
+            high = (phi, pressure_of(sigma), state, sigma)
+            break
+        low = (phi, pressure_of(sigma), state, sigma)
+    if high is None:
+        raise RuntimeError(f"packing generation: pressure {pressure} not reached by φ = {low[0]:.3f}")
+    # stage 2: secant (bisection while unjammed) between the bracket ends.  Trials
+    # decompress the lowest state found above the target: compression can jump across
+    # the target at a rearrangement, the decompression branch of a jammed state is
+    # continuous down to its unjamming point.
+    best = high
+    for _ in range(max_stages):
+        if abs(best[1] - pressure) <= pressure_rtol * pressure:
+            break
+        width = high[0] - low[0]
+        if width < 1e-12:
+            raise RuntimeError(f"packing generation: pressure jumps across the target {pressure} "
+                               f"at φ = {high[0]:.6f}; try another seed or pressure")
+        if low[1] > 0:
+            phi = low[0] + (pressure - low[1]) * width / (high[1] - low[1])
+            phi = min(max(phi, low[0] + 0.05 * width), high[0] - 0.05 * width)
+        else:
+            phi = 0.5 * (low[0] + high[0])
+        state, sigma = relaxed_at(high[2], phi)
+        trial = (phi, pressure_of(sigma), state, sigma)
+        if trial[1] < pressure:
+            low = trial
+        else:
+            high = trial
+        best = trial
+    else:
+        raise RuntimeError(f"packing generation: pressure {pressure} not reached within "
+                           f"{pressure_rtol:.0%} in {max_stages} stages")
+    state, sigma = best[2], best[3]
+    # make the compressed cell the reference: H ← F H, F ← I
+    final = state.replace(H=state.F @ state.H, F=np.eye(2),
+                          contact_spring=np.zeros_like(state.contact_spring))
+    return final, packing_report(final, sigma)
+
+
+# ----------------------------------------------------------------- CSV I/O
+_L_RE = re.compile(r"(?<![A-Za-z_])L\s*=\s*([^\s,;]+)")
+_CELL_RE = re.compile(r"^#\s*cell\s+(\S+)\s+(\S+)\s*$")
+
+
+def _float(text, what, line):
+    try:
+        value = float(text)
+    except ValueError:
+        raise PackingFormatError(f"line {line}: {what} = {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise PackingFormatError(f"line {line}: {what} = {text!r} must be finite")
+    return value
+
+
+def load_packing_csv(path, density: float = 1.0) -> RVEState:
+    """Read a disk packing.
+
+    Format: a first comment line giving the square cell side ``# ... L=<side> ...``
+    or the rectangle ``# cell LX LY``; then the header ``x,y,radius``; then one
+    particle per line.  Positions are wrapped into the cell.
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PackingFormatError(f"{path}: cannot read packing file ({exc})") from None
+    if not lines or not lines[0].startswith("#"):
+        raise PackingFormatError(f"{path}: line 1 must be a comment giving the cell, "
+                                 "'# ... L=<side> ...' or '# cell LX LY'")
+    first = lines[0].strip()
+    match = _CELL_RE.match(first)
+    if match:
+        lx, ly = (_float(g, name, 1) for g, name in zip(match.groups(), ("LX", "LY")))
+    else:
+        match = _L_RE.search(first)
+        if not match:
+            raise PackingFormatError(f"{path}: line 1 gives no cell size "
+                                     "('L=<side>' or '# cell LX LY')")
+        lx = ly = _float(match.group(1), "L", 1)
+    if lx <= 0 or ly <= 0:
+        raise PackingFormatError(f"{path}: line 1: cell size must be > 0, got {lx}, {ly}")
+    body = [(k + 1, ln.strip()) for k, ln in enumerate(lines) if k > 0 and ln.strip()
+            and not ln.lstrip().startswith("#")]
+    headers = {("x", "y", "radius"): "disk", ("x", "y", "a", "b", "angle"): "ellipse"}
+    header = tuple(c.strip() for c in body[0][1].split(",")) if body else ()
+    if header not in headers:
+        raise PackingFormatError(f"{path}: expected the header 'x,y,radius' (disks) or "
+                                 "'x,y,a,b,angle' (ellipses) after the cell line")
+    rows = []
+    for line, text in body[1:]:
+        cols = text.split(",")
+        if len(cols) != len(header):
+            raise PackingFormatError(f"{path}: line {line}: expected {len(header)} columns "
+                                     f"{','.join(header)}, got {len(cols)}")
+        values = [_float(c, name, line) for c, name in zip(cols, header)]
+        for name, value in zip(header, values):
+            if name in ("radius", "a", "b") and value <= 0:
+                raise PackingFormatError(f"{path}: line {line}: {name} = {value} must be > 0")
+        if headers[header] == "ellipse" and values[3] > values[2]:
+            raise PackingFormatError(f"{path}: line {line}: b = {values[3]} must not exceed "
+                                     f"a = {values[2]}")
+        rows.append(values)
+    if len(rows) < 2:
+        raise PackingFormatError(f"{path}: need at least 2 particles, found {len(rows)}")
+    data = np.array(rows)
+    if 4 * data[:, 2].max() >= min(lx, ly):
+        raise PackingFormatError(f"{path}: cell {lx} x {ly} is too small for radius "
+                                 f"{data[:, 2].max()} (need side > 4 r_max)")
+    H = np.diag([lx, ly])
+    positions = np.mod(data[:, :2], [lx, ly])
+    if headers[header] == "disk":
+        return disk_state(positions, data[:, 2], H, density=density)
+    return ellipse_state(positions, data[:, 2], data[:, 3], data[:, 4], H, density=density)
+
+
+def save_packing_csv(path, state: RVEState) -> None:
+    """Write a packing with F = I and a rectangular cell in the format read above."""
+    H = state.cell
+    if abs(H[0, 1]) > 0 or abs(H[1, 0]) > 0:
+        raise ValueError("save_packing_csv: only rectangular cells can be written")
+    with open(path, "w") as fh:
+        fh.write(f"# cell {float(H[0, 0])!r} {float(H[1, 1])!r}\n")
+        if np.all(state.is_disk):
+            fh.write("x,y,radius\n")
+            for (x, y), r in zip(state.positions.tolist(), state.radii.tolist()):
+                fh.write(f"{x!r},{y!r},{r!r}\n")
+        else:
+            fh.write("x,y,a,b,angle\n")
+            for (x, y), a, b, t in zip(state.positions.tolist(), state.radii.tolist(),
+                                       state.semi_minor.tolist(), state.rotations.tolist()):
+                fh.write(f"{x!r},{y!r},{a!r},{b!r},{t!r}\n")

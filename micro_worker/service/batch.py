@@ -1,0 +1,121 @@
+"""Stress (and tangent) of a batch of RVEs: the unit of work of a micro worker.
+
+For each RVE of the batch, its committed state c is relaxed to the requested deformation
+gradient F (:func:`micro_worker.dem.relax.relax`), giving the homogenized stresses
+
+    σ = 1/|v| Σ_c sym(f_c ⊗ l_c)  (periodic cell)  or  1/(2|v|) Σ_q (f_q⊗x_q + x_q⊗f_q)  (frame),
+    P = J σ F⁻ᵀ,
+
+and, when asked, the tangent A = ∂P/∂F by central differences of relaxations
+(:func:`micro_worker.dem.tangent.fd_tangent`, see :class:`TangentSettings`).  The same function
+serves the in-process RVE material (``macro_server.rve.material``) and the zenoh worker
+(:mod:`micro_worker.service.worker`), so that both give the same numbers.
+
+Reference: Miehe & Dettmar, CMAME 193 (2004) 225–256.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from micro_worker.dem.relax import relax
+from micro_worker.dem.tangent import fd_tangent
+
+TANGENT_FAILED = 1 << 12   # the stress converged but a tangent relaxation did not
+
+
+@dataclass(frozen=True)
+class TangentSettings:
+    """FD tangent of the RVE: step h on F and the tolerance of its relaxations.
+
+    origin : "committed" — A = [P(c, F + h e) − P(c, F − h e)] / 2h with P(c, ·) the
+        relaxation from the *committed* state c, i.e. the derivative of exactly the map
+        the macro residual is built from (consistent: Newton converges fast also when
+        contacts slide); "trial" — differences of relaxations from the relaxed trial
+        state (the incremental stiffness there: cheaper, but with friction it averages
+        continued loading and unloading, and Newton then converges only linearly).
+    """
+
+    step: float = 1e-5
+    tol: float = 1e-8
+    max_iter: int = 200_000
+    origin: str = "committed"
+
+    def __post_init__(self):
+        if self.origin not in ("committed", "trial"):
+            raise ValueError(f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']")
+        if not (0.0 < self.step <= 1e-2):
+            raise ValueError(f"tangent step = {self.step!r} is outside the admissible range (0, 0.01]")
+        if not (0.0 < self.tol < 1.0):
+            raise ValueError(f"tangent tol = {self.tol!r} is outside the admissible range (0, 1)")
+
+
+@dataclass(frozen=True, eq=False)
+class BatchResult:
+    """Results of k RVEs.
+
+    P, sigma : (k, 2, 2) first Piola–Kirchhoff and Cauchy stress (NaN where status != 0).
+    A : (k, 2, 2, 2, 2) tangent ∂P_iJ/∂F_kL, or None when not requested.
+    trial_states : k relaxed states (the committed one where status != 0).
+    status : (k,) relaxation flags (micro_worker.dem.relax) | TANGENT_FAILED.
+    iterations : (k,) iterations of the stress relaxation (fallback attempts included).
+    contacts : (k,) touching pairs at the end.
+    fallbacks : (k,) bool, the fallback method gave the result.
+    n_particles : (k,) particles of each RVE.
+    """
+
+    P: np.ndarray
+    sigma: np.ndarray
+    A: np.ndarray | None
+    trial_states: list
+    status: np.ndarray
+    iterations: np.ndarray
+    contacts: np.ndarray
+    fallbacks: np.ndarray
+    n_particles: np.ndarray
+
+
+def evaluate_points(states, F, params, frames, need_tangent: bool,
+                    settings: TangentSettings) -> BatchResult:
+    """Relax the committed ``states`` (k of them) to ``F`` (k, 2, 2).
+
+    params : k RelaxParams; frames : k frames (None entries: periodic cell) or None.
+    """
+    k = len(states)
+    F = np.asarray(F, dtype=np.float64).reshape(k, 2, 2)
+    P = np.full((k, 2, 2), np.nan)
+    sigma = np.full((k, 2, 2), np.nan)
+    A = np.full((k, 2, 2, 2, 2), np.nan) if need_tangent else None
+    status = np.zeros(k, np.int64)
+    iterations = np.zeros(k, np.int64)
+    contacts = np.zeros(k, np.int64)
+    fallbacks = np.zeros(k, bool)
+    trial = []
+    for m, (state, point_params) in enumerate(zip(states, params)):
+        frame = frames[m] if frames is not None else None
+        res = relax(state, F[m], point_params, frame=frame)
+        status[m] = res.status
+        iterations[m] = res.iterations
+        contacts[m] = res.n_contacts
+        fallbacks[m] = res.method != point_params.method
+        trial.append(res.state)
+        if not res.converged:
+            continue
+        P[m] = res.P
+        sigma[m] = res.sigma
+        if need_tangent:
+            try:
+                tangent_params = point_params.with_(tol=settings.tol, stress_tol=settings.tol,
+                                                    max_iter=settings.max_iter)
+                if fallbacks[m]:  # differentiate the branch that gave the stress
+                    tangent_params = tangent_params.with_(method=res.method, fallback=None)
+                origin = state if settings.origin == "committed" else res.state
+                A[m] = fd_tangent(origin, tangent_params, frame=frame, step=settings.step,
+                                  F=F[m] if settings.origin == "committed" else None)
+            except RuntimeError:
+                status[m] |= TANGENT_FAILED
+                P[m] = np.nan
+    return BatchResult(P=P, sigma=sigma, A=A, trial_states=trial, status=status,
+                       iterations=iterations, contacts=contacts, fallbacks=fallbacks,
+                       n_particles=np.array([s.n_particles for s in trial], np.int64))

@@ -1,0 +1,391 @@
+"""The RVE state store of one job (h5py files on a filesystem every process shares).
+
+Layout under the job's folder ``<store root>/<job>/rve/``::
+
+    setup.h5                     per-point relaxation settings, frames, tangent settings
+    committed/step_<k>/          the committed RVE states of converged step k:
+        manifest.json            {"step": k, "points": {gp: [file, sha256]}}
+        *.h5                     state files (hard links of the accepted trial files)
+    trial/<request>-<worker>.h5  trial states written by workers (one file per batch)
+    steps.json                   the commit record: {"committed": [0, 1, ...]}
+
+Writes are atomic: a temporary file in the same folder, ``fsync``, then ``os.replace``
+(readers never see a torn file).  Every state file is checksummed (SHA-256 of its bytes,
+kept in the manifest or the reply) and verified when read, so a corrupt or truncated file
+is reported (:class:`StoreError`, naming the file) rather than relaxed.  Trial files live
+under ``trial/`` with the request id and the worker id in their name and can never
+overwrite a committed file.  A step is committed by (1) hard-linking the accepted trial
+files into ``committed/step_<k>/``, (2) writing its manifest, (3) rewriting ``steps.json``
+— only (3) makes it visible, so a crash at any point leaves the last committed step
+readable and a half-written step is discarded on resume (:meth:`RVEStore.discard_after`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import shutil
+import uuid
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from micro_worker.service.batch import TangentSettings
+from micro_worker.dem.frame import Frame
+from micro_worker.dem.relax import BoundaryParams, DampedParams, FireParams, LinearCoulomb, RelaxParams
+from micro_worker.dem.state import (RVEState, StateFormatError, load_state, load_states, save_state,
+                    save_states)
+
+STORE_FORMAT = 1
+_TRIAL_NAME = re.compile(r"^trial/[0-9a-f]{8,64}-[A-Za-z0-9_-]{1,64}\.h5$")
+_VERIFIED: dict = {}   # (path, inode, mtime, size, sha256) of files whose checksum matched
+
+
+class StoreError(RuntimeError):
+    """A store file is missing, corrupt, truncated or of another format (the message names it).
+
+    ``retry``: the file may yet appear (a step or state not visible here — on a shared
+    filesystem another worker may see it); a corrupt or foreign file fails anywhere.
+    """
+
+    def __init__(self, message: str, retry: bool = False):
+        super().__init__(message)
+        self.retry = retry
+
+
+# ------------------------------------------------------------------ small helpers
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename or link in ``folder`` durable (the entry, not only the file's data)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_replace(tmp: Path, path: Path) -> None:
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    tmp.write_text(json.dumps(data))
+    _fsync_replace(tmp, path)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise StoreError(f"{path}: missing", retry=True) from None
+    except (OSError, ValueError) as exc:
+        raise StoreError(f"{path}: unreadable ({exc})") from None
+
+
+def params_to_dict(params: RelaxParams) -> dict:
+    data = dataclasses.asdict(params)
+    data["contact"].pop("code", None)
+    return data
+
+
+def params_from_dict(data: dict) -> RelaxParams:
+    data = dict(data)
+    return RelaxParams(contact=LinearCoulomb(**data.pop("contact")),
+                       fire=FireParams(**data.pop("fire")),
+                       damped=DampedParams(**data.pop("damped")),
+                       boundary=BoundaryParams(**data.pop("boundary")), **data)
+
+
+_FRAME_ARRAYS = ("copy_of", "offset", "reference", "reference_rotation", "slaved", "loose",
+                 "frame", "area_normal", "ties", "polygon", "H", "realized")
+
+
+def _save_frame(group, frame: Frame) -> None:
+    for name in _FRAME_ARRAYS:
+        value = getattr(frame, name)
+        if value is not None:
+            group.create_dataset(name, data=value)
+    group.attrs["pin"] = int(frame.pin)
+    group.attrs["volume"] = float(frame.volume)
+    if frame.reference_state is not None:
+        save_state(group.create_group("reference_state"), frame.reference_state)
+
+
+def _load_frame(group) -> Frame:
+    arrays = {name: np.array(group[name]) for name in _FRAME_ARRAYS if name in group}
+    arrays.setdefault("realized", None)
+    ref = load_state(group["reference_state"]) if "reference_state" in group else None
+    return Frame(pin=int(group.attrs["pin"]), volume=float(group.attrs["volume"]),
+                 reference_state=ref, **arrays)
+
+
+# ------------------------------------------------------------------ the store
+class RVEStore:
+    """The RVE states of one job, in ``folder`` (normally ``<store root>/<job>/rve``)."""
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+
+    # paths
+    @property
+    def setup_file(self) -> Path:
+        return self.folder / "setup.h5"
+
+    @property
+    def steps_file(self) -> Path:
+        return self.folder / "steps.json"
+
+    def step_folder(self, step: int) -> Path:
+        return self.folder / "committed" / f"step_{step:06d}"
+
+    @property
+    def trial_folder(self) -> Path:
+        return self.folder / "trial"
+
+    # ---------------------------------------------------------------- set-up (server)
+    def create(self, params: list[RelaxParams], frames: list | None, tangent: TangentSettings,
+               initial_states: list[RVEState]) -> None:
+        """Write the set-up and the initial states as committed step 0 (a new store)."""
+        n = len(initial_states)
+        if len(params) != n or (frames is not None and len(frames) != n):
+            raise ValueError(f"create: {len(params)} params and "
+                             f"{None if frames is None else len(frames)} frames for {n} RVEs")
+        if self.steps_file.exists():
+            raise StoreError(f"{self.folder}: a store already exists here")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.trial_folder.mkdir(exist_ok=True)
+        groups, index = [], []
+        for p in params:  # one entry per distinct parameter set (shared by most points)
+            key = json.dumps(params_to_dict(p), sort_keys=True)
+            if key not in groups:
+                groups.append(key)
+            index.append(groups.index(key))
+        tmp = self.folder / f".setup.{uuid.uuid4().hex}.tmp"
+        with h5py.File(tmp, "w") as fh:
+            fh.attrs["format"] = "fe2dem.rve_store"
+            fh.attrs["format_version"] = STORE_FORMAT
+            fh.attrs["n_points"] = n
+            fh.attrs["params"] = json.dumps(groups)
+            fh.attrs["tangent"] = json.dumps(dataclasses.asdict(tangent))
+            fh.create_dataset("params_index", data=np.array(index, np.int64))
+            if frames is not None:
+                unique, frame_index = [], []
+                for f in frames:
+                    k = next((i for i, u in enumerate(unique) if u is f), None)
+                    if k is None:
+                        unique.append(f)
+                        k = len(unique) - 1
+                    frame_index.append(k)
+                fh.create_dataset("frame_index", data=np.array(frame_index, np.int64))
+                g = fh.create_group("frames")
+                for k, f in enumerate(unique):
+                    _save_frame(g.create_group(str(k)), f)
+        _fsync_replace(tmp, self.setup_file)
+        folder = self.step_folder(0)
+        folder.mkdir(parents=True, exist_ok=True)
+        name = "initial.h5"
+        sha = self._write_states(folder / name, range(n), initial_states)
+        _write_json(folder / "manifest.json",
+                    {"step": 0, "points": {str(gp): [name, sha] for gp in range(n)}})
+        _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": [0]})
+
+    def read_setup(self) -> tuple[list[RelaxParams], list | None, TangentSettings]:
+        """(params per point, frames per point or None, tangent settings)."""
+        path = self.setup_file
+        try:
+            with h5py.File(path, "r") as fh:
+                if fh.attrs.get("format") != "fe2dem.rve_store":
+                    raise StoreError(f"{path}: not an fe2dem RVE store set-up file")
+                if int(fh.attrs.get("format_version", -1)) != STORE_FORMAT:
+                    raise StoreError(f"{path}: format_version {fh.attrs.get('format_version')} "
+                                     f"is not {STORE_FORMAT}")
+                groups = [params_from_dict(json.loads(g)) for g in json.loads(fh.attrs["params"])]
+                params = [groups[i] for i in np.array(fh["params_index"])]
+                tangent = TangentSettings(**json.loads(fh.attrs["tangent"]))
+                frames = None
+                if "frame_index" in fh:
+                    unique = [_load_frame(fh["frames"][str(k)]) for k in range(len(fh["frames"]))]
+                    frames = [unique[i] for i in np.array(fh["frame_index"])]
+        except StoreError:
+            raise
+        except (OSError, KeyError, ValueError, TypeError, StateFormatError) as exc:
+            raise StoreError(f"{path}: unreadable or corrupt ({type(exc).__name__}: {exc})") from None
+        return params, frames, tangent
+
+    # ---------------------------------------------------------------- states
+    @staticmethod
+    def _write_states(path: Path, points, states, durable: bool = True) -> str:
+        """Write atomically; ``durable=False`` skips the fsync (trial files: most are never
+        committed, and :meth:`commit` syncs the ones it promotes)."""
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+        with h5py.File(tmp, "w") as fh:
+            fh.attrs["format"] = "fe2dem.rve_states"
+            fh.create_dataset("points", data=np.asarray(list(points), np.int64))
+            save_states(fh.create_group("states"), states)
+        sha = sha256_of(tmp)
+        if durable:
+            _fsync_replace(tmp, path)
+        else:
+            os.replace(tmp, path)
+        return sha
+
+    @staticmethod
+    def _read_states(path: Path, sha: str, points) -> list[RVEState]:
+        try:
+            stat = path.stat()
+            key = (str(path), stat.st_ino, stat.st_mtime_ns, stat.st_size, sha)
+            if key not in _VERIFIED:   # hash a file once per process while it is unchanged
+                if sha256_of(path) != sha:
+                    raise StoreError(f"{path}: checksum mismatch (corrupt or truncated file)")
+                _VERIFIED[key] = True
+                while len(_VERIFIED) > 4096:
+                    _VERIFIED.pop(next(iter(_VERIFIED)))
+        except FileNotFoundError:
+            raise StoreError(f"{path}: missing", retry=True) from None
+        try:
+            with h5py.File(path, "r") as fh:
+                row = {int(gp): k for k, gp in enumerate(np.array(fh["points"]))}
+                missing = [int(gp) for gp in points if int(gp) not in row]
+                if missing:
+                    raise StoreError(f"{path}: holds no state of Gauss points {missing[:5]}")
+                return load_states(fh["states"], [row[int(gp)] for gp in points])
+        except (OSError, KeyError, StateFormatError) as exc:
+            raise StoreError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
+
+    def write_trial(self, request: str, worker: str, points, states) -> tuple[str, str]:
+        """Write a batch's trial states; returns (file name relative to the store, sha256)."""
+        name = f"trial/{request}-{worker}.h5"
+        sha = self._write_states(self.folder / name, points, states, durable=False)
+        return name, sha
+
+    def read_trial(self, name: str, sha: str, points) -> list[RVEState]:
+        return self._read_states(self._inside(name), sha, points)
+
+    def _inside(self, name: str) -> Path:
+        path = (self.folder / name).resolve()
+        if self.folder.resolve() not in path.parents:
+            raise StoreError(f"{name!r}: outside the store {self.folder}")
+        return path
+
+    def manifest(self, step: int) -> dict:
+        """{gp: (file, sha256)} of committed step ``step``."""
+        data = _read_json(self.step_folder(step) / "manifest.json")
+        try:
+            return {int(gp): (str(f), str(s)) for gp, (f, s) in data["points"].items()}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StoreError(f"{self.step_folder(step)}/manifest.json: malformed ({exc})") from None
+
+    def committed_manifest(self, step: int) -> dict:
+        """The manifest of ``step``; StoreError unless the step is committed."""
+        steps = self.committed_steps()
+        if step not in steps:
+            raise StoreError(f"{self.folder}: step {step} is not committed "
+                             f"(committed: {steps[-3:]}...)", retry=True)
+        return self.manifest(step)
+
+    def read_committed(self, step: int, points, manifest: dict | None = None) -> list[RVEState]:
+        """The committed states of ``points`` at ``step`` (checksums verified); ``manifest``:
+        that of :meth:`committed_manifest`, when the caller already has it."""
+        manifest = self.committed_manifest(step) if manifest is None else manifest
+        by_file: dict[tuple, list] = {}
+        for gp in points:
+            if int(gp) not in manifest:
+                raise StoreError(f"{self.step_folder(step)}: no state of Gauss point {gp}")
+            by_file.setdefault(manifest[int(gp)], []).append(int(gp))
+        out = {}
+        for (name, sha), gps in by_file.items():
+            for gp, state in zip(gps, self._read_states(self.step_folder(step) / name, sha, gps)):
+                out[gp] = state
+        return [out[int(gp)] for gp in points]
+
+    # ---------------------------------------------------------------- commit (server)
+    def committed_steps(self) -> list[int]:
+        data = _read_json(self.steps_file)
+        try:
+            return [int(k) for k in data["committed"]]
+        except (KeyError, TypeError, ValueError):
+            raise StoreError(f"{self.steps_file}: malformed commit record") from None
+
+    def latest_step(self) -> int:
+        return self.committed_steps()[-1]
+
+    def commit(self, step: int, trial: dict[int, tuple[str, str]], keep: int | None = None) -> None:
+        """Promote the accepted trial states ``{gp: (trial file, sha256)}`` to step ``step``.
+
+        ``step`` must follow the latest committed one.  ``keep``: committed steps to keep
+        (None: all; at least 2, so that a checkpoint one step behind stays resumable).
+        """
+        steps = self.committed_steps()
+        if step != steps[-1] + 1:
+            raise StoreError(f"commit: step {step} does not follow the latest committed {steps[-1]}")
+        n = len(self.manifest(steps[-1]))
+        if sorted(trial) != list(range(n)):
+            raise StoreError(f"commit: trial states of {len(trial)} points for {n} RVEs")
+        folder = self.step_folder(step)
+        if folder.exists():  # left over by a crash before the commit record: redo it
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        points = {}
+        for gp, (name, sha) in trial.items():
+            if not _TRIAL_NAME.match(name):   # only workers' trial files can be promoted
+                raise StoreError(f"commit: {name!r} is not a trial file name "
+                                 "(trial/<request>-<worker>.h5)")
+            source = self._inside(name)
+            target = folder / source.name
+            if not target.exists():
+                if sha256_of(source) != sha:   # a torn or forged file never becomes committed
+                    raise StoreError(f"commit: {source} does not match its checksum")
+                with open(source, "rb") as f:   # the worker did not sync it: do it now
+                    os.fsync(f.fileno())
+                try:
+                    os.link(source, target)
+                except OSError:  # a filesystem without hard links
+                    shutil.copy2(source, target)
+            points[str(gp)] = [source.name, sha]
+        _fsync_dir(folder)   # the links, before the manifest that names them
+        _write_json(folder / "manifest.json", {"step": step, "points": points})
+        _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": steps + [step]})
+        self.clear_trials()
+        if keep is not None:
+            self.prune(max(2, keep))
+
+    def clear_trials(self, keep: set | None = None) -> None:
+        """Delete the trial files (and workers' leftover temporaries) except ``keep`` names."""
+        for f in self.trial_folder.glob("*"):
+            if keep is None or f"trial/{f.name}" not in keep:
+                f.unlink(missing_ok=True)
+
+    def prune(self, keep: int) -> None:
+        steps = self.committed_steps()
+        kept = [k for k in steps if k == 0 or k in steps[-keep:]]
+        # the record first: a crash in between leaves folders nobody lists, never the reverse
+        _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": kept})
+        for k in steps:
+            if k not in kept:
+                shutil.rmtree(self.step_folder(k), ignore_errors=True)
+
+    def discard_after(self, step: int) -> None:
+        """Forget every step after ``step`` (a resume from an older checkpoint) and the trials."""
+        steps = self.committed_steps()
+        if step not in steps:
+            raise StoreError(f"{self.folder}: cannot resume from step {step}; committed: {steps}")
+        _write_json(self.steps_file, {"format": STORE_FORMAT,
+                                      "committed": [k for k in steps if k <= step]})
+        for folder in (self.folder / "committed").glob("step_*"):
+            if int(folder.name.split("_")[1]) > step:
+                shutil.rmtree(folder, ignore_errors=True)
+        self.clear_trials()

@@ -1,0 +1,309 @@
+"""A stateless micro worker: restore RVE states from the store, relax them, reply with stress.
+
+Protocol (:mod:`micro_worker.service.wire`, keys :mod:`micro_worker.service.keys`): the worker declares a
+liveliness token ``<ns>/alive/worker/<id>`` and a queryable ``<ns>/worker/<id>/solve``.  A
+``solve`` query names a job folder under the worker's store root, a committed step, Gauss
+points and their F; the worker
+
+1. restores each point's committed state of that step from ``<root>/<job>/rve``
+   (:class:`micro_worker.service.store.RVEStore`; checksums verified; an in-memory cache keyed by
+   file checksum and point, so a hit and a miss give the same state),
+2. relaxes it (:func:`micro_worker.service.batch.evaluate_points`, the same function the in-process
+   material calls: same numbers),
+3. holds the trial states of the batch in memory under the request id (or, if the
+   request says ``persist``, writes them to ``trial/<request>-<worker>.h5`` at once), and
+4. replies ``solve_reply`` (P, σ, A, status flags, iterations, timings, the trial file or
+   none).
+
+A ``persist`` query (the server accepted a load step) writes the held trial states of
+the named requests to trial files and names them, and the ones it no longer holds; the
+worker then forgets the job's held states. Held states are a cache, not the record: the
+server recomputes what a worker lost (evicted, killed) from the committed state — the
+relaxation is deterministic — so the worker stays stateless in what matters. Most
+iterations' trial states are never committed, and writing each would cost more than
+the transport (docs/benchmarks.md).
+
+A malformed or unknown-version message, a job folder outside the root or a corrupt store
+file gets an ``error`` reply naming the field or file; the worker goes on serving.
+Queries are taken from a queue by the main thread (the relaxation holds the GIL; zenoh's
+callback thread only enqueues), one at a time.  ``stop`` (SIGTERM) lets the batch in hand
+finish and answers the queued ones with an error ("worker leaving") so that the server
+re-sends them at once, then withdraws the token and closes the session.
+"""
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import queue
+import socket
+import threading
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+from micro_worker.service import wire
+from micro_worker.service.batch import evaluate_points
+from micro_worker.service.keys import Keys
+from micro_worker.service.store import RVEStore, StoreError
+from micro_worker.service.transport import ZenohSettings, open_session
+
+log = logging.getLogger("fe2dem.worker")
+
+
+def _alive(parent: int) -> bool:
+    """The worker's parent is still ``parent`` (an orphan is re-parented to init or a
+    subreaper, so its parent id changes even if the old id is reused)."""
+    return os.getppid() == parent
+
+
+def default_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40]
+    return f"{host}-{os.getpid()}"
+
+
+class _StateCache:
+    """LRU of restored states keyed by (file checksum, Gauss point)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.items: OrderedDict = OrderedDict()
+        self.hits = self.misses = 0
+
+    def get(self, key):
+        if key in self.items:
+            self.items.move_to_end(key)
+            self.hits += 1
+            return self.items[key]
+        self.misses += 1
+        return None
+
+    def put(self, key, value):
+        if self.capacity <= 0:
+            return
+        self.items[key] = value
+        self.items.move_to_end(key)
+        while len(self.items) > self.capacity:
+            self.items.popitem(last=False)
+
+
+class _HeldTrials:
+    """Trial states of answered requests, oldest dropped first beyond ``capacity`` states."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.batches: OrderedDict = OrderedDict()   # (job, request) -> (store, points, states)
+        self.count = 0
+
+    def put(self, job: str, request: str, store: RVEStore, points, states) -> bool:
+        if len(states) > self.capacity:
+            return False
+        self.batches[(job, request)] = (store, points, states)
+        self.count += len(states)
+        while self.count > self.capacity:
+            _, (_, _, dropped) = self.batches.popitem(last=False)
+            self.count -= len(dropped)
+        return True
+
+    def pop(self, job: str, request: str):
+        entry = self.batches.pop((job, request), None)
+        if entry is not None:
+            self.count -= len(entry[2])
+        return entry
+
+    def forget(self, job: str) -> None:
+        for key in [k for k in self.batches if k[0] == job]:
+            self.pop(*key)
+
+
+class Worker:
+    """The work of a worker without the transport (tested directly).
+
+    root : the store root every job folder lies under; worker_id : this worker's name;
+    cache_states : committed RVE states kept in memory (0: none);  hold_states : trial
+    states held in memory until a ``persist`` (0: every batch is written at once).
+    """
+
+    def __init__(self, root, worker_id: str, cache_states: int = 4096, hold_states: int = 4096):
+        self.root = Path(root).resolve()
+        self.worker_id = worker_id
+        self.cache = _StateCache(cache_states)
+        self.held = _HeldTrials(hold_states)
+        self._setups: dict = {}
+        self.served = 0
+
+    def _store(self, job: str) -> RVEStore:
+        folder = (self.root / job / "rve").resolve()
+        if self.root not in folder.parents:
+            raise wire.WireError("job", f"{job!r} lies outside the store root")
+        if not folder.is_dir():
+            raise StoreError(f"{folder}: no RVE store for job {job!r}")
+        return RVEStore(folder)
+
+    def _setup(self, store: RVEStore):
+        stat = store.setup_file.stat()
+        key = (str(store.folder), stat.st_ino, stat.st_mtime_ns)
+        if key not in self._setups:
+            self._setups = {key: store.read_setup()}   # one job at a time is the normal case
+        return self._setups[key]
+
+    def _restore(self, store: RVEStore, step: int, points) -> list:
+        manifest = store.committed_manifest(step)
+        states, missing = [None] * len(points), []
+        for m, gp in enumerate(points):
+            entry = manifest.get(int(gp))
+            if entry is None:
+                raise StoreError(f"{store.step_folder(step)}: no state of Gauss point {gp}")
+            states[m] = self.cache.get((entry[1], int(gp)))
+            if states[m] is None:
+                missing.append(m)
+        if missing:
+            read = store.read_committed(step, [points[m] for m in missing], manifest=manifest)
+            for m, state in zip(missing, read):
+                states[m] = state
+                self.cache.put((manifest[int(points[m])][1], int(points[m])), state)
+        return states
+
+    def handle(self, payload) -> tuple[bool, bytes]:
+        """(ok, reply bytes) for one query payload; never raises for bad input."""
+        request = None
+        try:
+            t0 = time.perf_counter()
+            msg = wire.decode(payload)
+            if msg["kind"] == "persist":
+                return True, self._persist(msg)
+            if msg["kind"] != "solve":
+                raise wire.WireError("kind", f"a worker serves 'solve' and 'persist', not "
+                                     f"{msg['kind']!r}")
+            request = msg["request"]
+            return True, self._solve(msg, t0)
+        except (wire.WireError, StoreError, ValueError, OSError) as exc:
+            log.warning("worker %s: request %s rejected: %s", self.worker_id, request, exc)
+            return False, self.error(request, exc)
+        except Exception as exc:   # a bug or MemoryError: answer, and keep serving
+            log.exception("worker %s: request %s failed", self.worker_id, request)
+            return False, self.error(request, RuntimeError(f"{type(exc).__name__}: {exc}"),
+                                     retry=False)
+
+    def _solve(self, msg: dict, t0: float) -> bytes:
+        request = msg["request"]
+        store = self._store(msg["job"])
+        params, frames, tangent = self._setup(store)
+        points = msg["points"]
+        if points.max() >= len(params):
+            raise wire.WireError("points", f"index {int(points.max())} outside the job's "
+                                 f"{len(params)} Gauss points")
+        hits, misses = self.cache.hits, self.cache.misses
+        states = self._restore(store, msg["step"], points)
+        t1 = time.perf_counter()
+        batch = evaluate_points(states, msg["F"], [params[gp] for gp in points],
+                                [frames[gp] for gp in points] if frames is not None else None,
+                                msg["tangent"], tangent)
+        t2 = time.perf_counter()
+        trial = sha = None
+        if msg["persist"] or not self.held.put(msg["job"], request, store, points,
+                                               batch.trial_states):
+            trial, sha = store.write_trial(request, self.worker_id, points, batch.trial_states)
+        t3 = time.perf_counter()
+        self.served += 1
+        return wire.encode(
+            "solve_reply", request=request, worker=self.worker_id, points=points,
+            P=batch.P, sigma=batch.sigma, A=batch.A, status=batch.status,
+            iterations=batch.iterations, contacts=batch.contacts,
+            n_particles=batch.n_particles,
+            fallbacks=batch.fallbacks, trial=trial, trial_sha256=sha,
+            timing={"restore_s": t1 - t0, "relax_s": t2 - t1, "write_s": t3 - t2,
+                    "wall_s": t3 - t0},
+            cache_hits=self.cache.hits - hits, cache_misses=self.cache.misses - misses)
+
+    def _persist(self, msg: dict) -> bytes:
+        """Write the held trial states of the named requests; forget the job's others."""
+        job = msg["job"]
+        files, missing = {}, []
+        try:
+            for request in msg["requests"]:
+                entry = self.held.pop(job, request)
+                if entry is None:
+                    missing.append(request)
+                    continue
+                store, points, states = entry
+                name, sha = store.write_trial(request, self.worker_id, points, states)
+                files[request] = [name, sha]
+                # the commit links this very file (same checksum): the next step's first
+                # iteration, on this worker, then restores these states without a read
+                for gp, state in zip(points, states):
+                    self.cache.put((sha, int(gp)), state)
+        finally:
+            self.held.forget(job)
+        return wire.encode("persist_reply", worker=self.worker_id, files=files, missing=missing)
+
+    def error(self, request, exc, retry: bool | None = None) -> bytes:
+        """An ``error`` message; ``retry``: another worker may succeed.  Default: a store
+        file not there (yet: a shared filesystem may show it later to another worker) or a
+        transient operating-system error is retried; a bad request, a checksum or format
+        error, a missing set-up file, a full disk or a permission error fails anywhere."""
+        kind = "store" if isinstance(exc, (StoreError, OSError)) else "request"
+        if retry is None:
+            if isinstance(exc, StoreError):
+                retry = exc.retry
+            elif isinstance(exc, OSError):
+                retry = exc.errno not in (errno.ENOSPC, errno.EACCES, errno.EPERM, errno.ENOENT,
+                                          errno.EROFS, errno.EDQUOT)
+            else:
+                retry = False
+        return wire.encode("error", request=request, worker=self.worker_id,
+                           error=f"{kind}: {exc}", field=getattr(exc, "field", None),
+                           retry=bool(retry))
+
+
+def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | None = None,
+          stop: threading.Event | None = None, cache_states: int = 4096,
+          on_ready=None, heartbeat=None, parent_pid: int | None = None,
+          hold_states: int = 4096) -> int:
+    """Serve ``solve`` and ``persist`` queries until ``stop`` is set; returns the number of
+    batches served.
+
+    heartbeat : a file touched by the loop between batches (a health check's evidence that
+    the loop is not hung);  parent_pid : leave when that process is gone (a worker started
+    by ``fe2dem run`` must not outlive it);  hold_states : trial states held in memory."""
+    worker = Worker(root, worker_id or default_worker_id(), cache_states, hold_states)
+    stop = stop or threading.Event()
+    inbox: queue.Queue = queue.Queue()
+    with open_session(settings) as session:
+        queryable = session.declare_queryable(keys.worker_solve(worker.worker_id), inbox.put)
+        token = session.liveliness().declare_token(keys.worker_alive(worker.worker_id))
+        log.info("worker %s serving %s under %s", worker.worker_id, keys.ns, worker.root)
+        if on_ready is not None:
+            on_ready(worker.worker_id)
+        try:
+            while not stop.is_set():
+                if heartbeat is not None:
+                    Path(heartbeat).touch()
+                if parent_pid is not None and not _alive(parent_pid):
+                    log.warning("worker %s: parent %d is gone; leaving", worker.worker_id, parent_pid)
+                    break
+                try:
+                    query = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                with query:
+                    ok, reply = worker.handle(query.payload)
+                    try:
+                        if ok:
+                            query.reply(query.key_expr, reply)
+                        else:
+                            query.reply_err(reply)
+                    except Exception:   # the querier is gone (timed out): it re-sends
+                        log.exception("worker %s: could not reply", worker.worker_id)
+        finally:
+            token.undeclare()
+            queryable.undeclare()
+            while True:   # queued but not started: tell the server at once
+                try:
+                    query = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                with query:
+                    query.reply_err(worker.error(None, wire.WireError("worker", "worker leaving"),
+                                                retry=True))
+    return worker.served
