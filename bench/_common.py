@@ -1,4 +1,5 @@
 """Shared set-up of the benchmark scripts (not a benchmark itself)."""
+
 from __future__ import annotations
 
 import json
@@ -11,7 +12,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ROOT / "docs" / "figures"
-if str(ROOT) not in sys.path:          # run from a checkout without installing
+if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 KN = 1.0e5
@@ -29,23 +30,29 @@ def single_thread():
 def packing(n: int, seed: int = 0):
     """Jammed bidisperse packing (radii 0.5/0.7, p = 100, k_n = 1e5, seed 0)."""
     from micro_worker.dem.packing import generate_packing
+
     return generate_packing(n, 0.5, 0.7, pressure=100.0, seed=seed, kn=KN)
 
 
 def params(**kw):
     """RelaxParams with the benchmark contact law (k_t = k_n/2, mu = 0.5)."""
     from micro_worker.dem.relax import LinearCoulomb, RelaxParams
+
     return RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=MU), **kw)
 
 
 def shear_F(k: int):
     import numpy as np
+
     return np.array([[1.0, k * DGAMMA], [0.0, 1.0]])
 
 
 def machine():
-    return {"python": platform.python_version(), "machine": platform.machine(),
-            "cpus": os.cpu_count()}
+    return {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+    }
 
 
 def _clean(value):

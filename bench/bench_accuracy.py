@@ -12,6 +12,7 @@ Prints one JSON object; writes docs/figures/bench_accuracy.png.
     python bench/bench_accuracy.py            # a few minutes
     python bench/bench_accuracy.py --quick    # N = 64, fewer points
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,9 +49,10 @@ def main():
     tols = [1e-2, 1e-3, 1e-4] if args.quick else [1e-2, 1e-3, 1e-4, 1e-5, 1e-6]
     epss = [10.0, 1000.0] if args.quick else [1.0, 10.0, 100.0, 1000.0]
     path = simple_shear_path(0.004, 20)
-    shapes = {"disk": generate_packing(n, 0.5, 0.7, pressure=100.0, seed=0, kn=C.KN)[0],
-              "ellipse": generate_packing(n, 0.5, 0.7, pressure=100.0, seed=0, kn=C.KN,
-                                          aspect=1.5)[0]}
+    shapes = {
+        "disk": generate_packing(n, 0.5, 0.7, pressure=100.0, seed=0, kn=C.KN)[0],
+        "ellipse": generate_packing(n, 0.5, 0.7, pressure=100.0, seed=0, kn=C.KN, aspect=1.5)[0],
+    }
     runs = []
     for shape, state in shapes.items():
         run_path(state, simple_shear_path(4e-4, 2), C.params())  # warm the numba cache
@@ -59,9 +61,14 @@ def main():
         for method in ("fire", "damped"):
             for tol in tols:
                 res, wall = timed(state, path, C.params(method=method, tol=tol, max_iter=300_000))
-                row = {"shape": shape, "method": method, "tol": tol, "wall_s": wall,
-                       "status": res.status,
-                       "mean_iterations": float(np.mean(res.iterations[1:])) if res.sigma else None}
+                row = {
+                    "shape": shape,
+                    "method": method,
+                    "tol": tol,
+                    "wall_s": wall,
+                    "status": res.status,
+                    "mean_iterations": float(np.mean(res.iterations[1:])) if res.sigma else None,
+                }
                 if res.status == "done":
                     row["error"] = error(np.array(res.sigma)[:, 0, 1], ref_s12)
                 runs.append(row)
@@ -76,14 +83,26 @@ def main():
             row = {"bc": bc, "eps_f_over_kn": eps, "status": res.status, "wall_s": wall}
             if res.status == "done":
                 s12 = np.array(res.sigma)[:, 0, 1]
-                row.update({"max_violation": float(np.max(res.constraint_violation)),
-                            "mean_iterations": float(np.mean(res.iterations[1:])),
-                            "deviation_from_periodic": error(s12, periodic),
-                            "final_sigma12": float(s12[-1])})
+                row.update(
+                    {
+                        "max_violation": float(np.max(res.constraint_violation)),
+                        "mean_iterations": float(np.mean(res.iterations[1:])),
+                        "deviation_from_periodic": error(s12, periodic),
+                        "final_sigma12": float(s12[-1]),
+                    }
+                )
             penalty.append(row)
-    out = {"benchmark": "accuracy", "quick": args.quick, "n": n, "gamma": 0.004, "steps": 20,
-           "machine": C.machine(), "tolerance_runs": runs, "penalty_runs": penalty,
-           "periodic_final_sigma12": float(periodic[-1])}
+    out = {
+        "benchmark": "accuracy",
+        "quick": args.quick,
+        "n": n,
+        "gamma": 0.004,
+        "steps": 20,
+        "machine": C.machine(),
+        "tolerance_runs": runs,
+        "penalty_runs": penalty,
+        "periodic_final_sigma12": float(periodic[-1]),
+    }
     if not args.no_plot:
         fig = C.figure_path("bench_accuracy.png", args.quick)
         plot(runs, penalty, fig)
@@ -93,16 +112,26 @@ def main():
 
 def plot(runs, penalty, out):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(15, 4.2))
-    for (shape, method), mark in {("disk", "fire"): "o-", ("disk", "damped"): "s--",
-                                  ("ellipse", "fire"): "^-", ("ellipse", "damped"): "v--"}.items():
+    for (shape, method), mark in {
+        ("disk", "fire"): "o-",
+        ("disk", "damped"): "s--",
+        ("ellipse", "fire"): "^-",
+        ("ellipse", "damped"): "v--",
+    }.items():
         rows = [r for r in runs if r["shape"] == shape and r["method"] == method and "error" in r]
         if not rows:
             continue
-        ax.loglog([r["wall_s"] for r in rows], [max(r["error"], 1e-7) for r in rows], mark,
-                  label=f"{shape}, {method}")
+        ax.loglog(
+            [r["wall_s"] for r in rows],
+            [max(r["error"], 1e-7) for r in rows],
+            mark,
+            label=f"{shape}, {method}",
+        )
         for r in rows:
             ax.annotate(f"{r['tol']:.0e}", (r["wall_s"], max(r["error"], 1e-7)), fontsize=6)
     ax.set_xlabel("wall time of the path (s)")
@@ -117,9 +146,12 @@ def plot(runs, penalty, out):
         cx.semilogx(eps, [r["mean_iterations"] for r in rows], "o-", color=color, label=bc)
     p_rows = [r for r in penalty if r["bc"] == "P" and r["status"] == "done"]
     bx2 = bx.twinx()
-    bx2.loglog([r["eps_f_over_kn"] for r in p_rows],
-               [max(r["deviation_from_periodic"], 1e-7) for r in p_rows], "k^:",
-               label="P vs periodic cell")
+    bx2.loglog(
+        [r["eps_f_over_kn"] for r in p_rows],
+        [max(r["deviation_from_periodic"], 1e-7) for r in p_rows],
+        "k^:",
+        label="P vs periodic cell",
+    )
     bx2.set_ylabel("P: deviation from the periodic cell")
     bx.set_xlabel(r"$\epsilon_f / k_n$")
     bx.set_ylabel("max constraint violation")

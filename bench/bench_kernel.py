@@ -18,6 +18,7 @@ and writes docs/figures/bench_kernel.png (--quick: into the temp dir).
     python bench/bench_kernel.py            # N = 256, 1024, 4096 (~2 min, mostly packing generation)
     python bench/bench_kernel.py --quick    # N = 128, 256, a few seconds
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,12 +37,43 @@ from micro_worker.dem.relax import relax  # noqa: E402
 
 
 @njit(cache=False)
-def _repeat(calls, x, theta, radii, pi, pj, sh, spring, normal, touching, law, law_params,
-            force, torque, stress):
+def _repeat(
+    calls,
+    x,
+    theta,
+    radii,
+    pi,
+    pj,
+    sh,
+    spring,
+    normal,
+    touching,
+    law,
+    law_params,
+    force,
+    torque,
+    stress,
+):
     weight = np.ones(len(pi))
     for _ in range(calls):
-        contact_forces(x, theta, theta, radii, pi, pj, sh, spring, normal, touching,
-                       law, law_params, force, torque, stress, weight)
+        contact_forces(
+            x,
+            theta,
+            theta,
+            radii,
+            pi,
+            pj,
+            sh,
+            spring,
+            normal,
+            touching,
+            law,
+            law_params,
+            force,
+            torque,
+            stress,
+            weight,
+        )
 
 
 def kernel_rate(state, p, target):
@@ -53,14 +85,39 @@ def kernel_rate(state, p, target):
     pi, pj, sh, ok = build_pairs(x, radii, state.cell, p.skin * radii.min())
     assert ok
     spring, normal, touching = np.zeros(len(pi)), np.zeros((len(pi), 2)), np.zeros(len(pi), bool)
-    transfer_history(n, state.contact_pairs[:, 0].copy(), state.contact_pairs[:, 1].copy(),
-                     np.array(state.contact_spring), np.array(state.contact_normal),
-                     np.array(state.contact_offset), np.ones(len(state.contact_pairs), bool),
-                     pi, pj, spring, normal, np.zeros(len(pi)), touching)
+    transfer_history(
+        n,
+        state.contact_pairs[:, 0].copy(),
+        state.contact_pairs[:, 1].copy(),
+        np.array(state.contact_spring),
+        np.array(state.contact_normal),
+        np.array(state.contact_offset),
+        np.ones(len(state.contact_pairs), bool),
+        pi,
+        pj,
+        spring,
+        normal,
+        np.zeros(len(pi)),
+        touching,
+    )
     law = p.contact.array()
     force, torque, stress = np.zeros((n, 2)), np.zeros(n), np.zeros((2, 2))
-    args = (x, theta, radii, pi, pj, sh, spring, normal, touching, LAW_LINEAR_COULOMB, law,
-            force, torque, stress)
+    args = (
+        x,
+        theta,
+        radii,
+        pi,
+        pj,
+        sh,
+        spring,
+        normal,
+        touching,
+        LAW_LINEAR_COULOMB,
+        law,
+        force,
+        torque,
+        stress,
+    )
     calls = max(20, int(target / n))
     _repeat(2, *args)  # warm-up (compiles the loop)
     best = np.inf
@@ -71,13 +128,34 @@ def kernel_rate(state, p, target):
     py_calls = max(10, calls // 10)
     t0 = time.perf_counter()
     for _ in range(py_calls):
-        contact_forces(x, theta, theta, radii, pi, pj, sh, spring, normal, touching,
-                       LAW_LINEAR_COULOMB, law, force, torque, stress, np.ones(len(pi)))
+        contact_forces(
+            x,
+            theta,
+            theta,
+            radii,
+            pi,
+            pj,
+            sh,
+            spring,
+            normal,
+            touching,
+            LAW_LINEAR_COULOMB,
+            law,
+            force,
+            torque,
+            stress,
+            np.ones(len(pi)),
+        )
     py_time = time.perf_counter() - t0
-    return {"pairs": len(pi), "contacts": int(touching.sum()), "calls": calls,
-            "time_s": best, "particle_iter_per_s": n * calls / best,
-            "python_loop_particle_iter_per_s": n * py_calls / py_time,
-            "python_loop_us_per_call": 1e6 * py_time / py_calls}
+    return {
+        "pairs": len(pi),
+        "contacts": int(touching.sum()),
+        "calls": calls,
+        "time_s": best,
+        "particle_iter_per_s": n * calls / best,
+        "python_loop_particle_iter_per_s": n * py_calls / py_time,
+        "python_loop_us_per_call": 1e6 * py_time / py_calls,
+    }
 
 
 def relax_rate(state, p, increments, repeats=3):
@@ -89,8 +167,12 @@ def relax_rate(state, p, increments, repeats=3):
     runs = [_relax_once(state, p, increments) for _ in range(repeats)]
     rates = [r["particle_iter_per_s"] for r in runs]
     best = runs[int(np.argmax(rates))]
-    return {**best, "repeats": repeats, "particle_iter_per_s_median": float(np.median(rates)),
-            "particle_iter_per_s_all": rates}
+    return {
+        **best,
+        "repeats": repeats,
+        "particle_iter_per_s_median": float(np.median(rates)),
+        "particle_iter_per_s_all": rates,
+    }
 
 
 def _relax_once(state, p, increments):
@@ -109,21 +191,39 @@ def _relax_once(state, p, increments):
             iters.append(res.iterations)
             times.append(dt)
     total = float(np.sum(times)) if times else float("nan")
-    return {"increments": len(iters), "mean_iterations": float(np.mean(iters)) if iters else None,
-            "time_s": total, "particle_iter_per_s": n * float(np.sum(iters)) / total,
-            "ms_per_increment": 1e3 * total / max(len(iters), 1), "failed": failed}
+    return {
+        "increments": len(iters),
+        "mean_iterations": float(np.mean(iters)) if iters else None,
+        "time_s": total,
+        "particle_iter_per_s": n * float(np.sum(iters)) / total,
+        "ms_per_increment": 1e3 * total / max(len(iters), 1),
+        "failed": failed,
+    }
 
 
 def plot(rows, out):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     ns = [r["n"] for r in rows]
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    ax.plot(ns, [r["kernel"]["particle_iter_per_s"] for r in rows], "o-", label="contact_forces (jitted loop)")
-    ax.plot(ns, [r["kernel"]["python_loop_particle_iter_per_s"] for r in rows], "s--",
-            label="contact_forces (Python calls)")
-    ax.plot(ns, [r["relax"]["particle_iter_per_s"] for r in rows], "^-", label="relax() (FIRE, shear)")
+    ax.plot(
+        ns,
+        [r["kernel"]["particle_iter_per_s"] for r in rows],
+        "o-",
+        label="contact_forces (jitted loop)",
+    )
+    ax.plot(
+        ns,
+        [r["kernel"]["python_loop_particle_iter_per_s"] for r in rows],
+        "s--",
+        label="contact_forces (Python calls)",
+    )
+    ax.plot(
+        ns, [r["relax"]["particle_iter_per_s"] for r in rows], "^-", label="relax() (FIRE, shear)"
+    )
     ax.set_xscale("log", base=2)
     ax.set_ylim(bottom=0)
     ax.set_xlabel("particles N")
@@ -142,23 +242,38 @@ def main():
     args = ap.parse_args()
     sizes = [128, 256] if args.quick else [256, 1024, 4096]
     increments = 5 if args.quick else 50
-    target = 2e6 if args.quick else 3e7   # particle-iterations per timed kernel batch
+    target = 2e6 if args.quick else 3e7  # particle-iterations per timed kernel batch
     p = C.params(tol=1e-4)
     rows = []
     for n in sizes:
         t0 = time.perf_counter()
         state, report = C.packing(n)
         gen = time.perf_counter() - t0
-        rows.append({"n": n, "packing_fraction": report.packing_fraction,
-                     "packing_contacts": report.n_contacts, "generation_s": gen,
-                     "kernel": kernel_rate(state, p, target),
-                     "relax": relax_rate(state, p, increments)})
+        rows.append(
+            {
+                "n": n,
+                "packing_fraction": report.packing_fraction,
+                "packing_contacts": report.n_contacts,
+                "generation_s": gen,
+                "kernel": kernel_rate(state, p, target),
+                "relax": relax_rate(state, p, increments),
+            }
+        )
     # ellipses (a/b = 1.5): whole relaxations only (the timed kernel loop is the disk law)
     from micro_worker.dem.packing import generate_packing
+
     ellipses, _ = generate_packing(256, 0.5, 0.7, pressure=100.0, seed=0, kn=C.KN, aspect=1.5)
-    out = {"benchmark": "kernel", "quick": args.quick, "threads": 1, "method": p.method,
-           "tol": p.tol, "dgamma": C.DGAMMA, "machine": C.machine(), "sizes": rows,
-           "ellipses_256_aspect_1.5": {"relax": relax_rate(ellipses, p, increments)}}
+    out = {
+        "benchmark": "kernel",
+        "quick": args.quick,
+        "threads": 1,
+        "method": p.method,
+        "tol": p.tol,
+        "dgamma": C.DGAMMA,
+        "machine": C.machine(),
+        "sizes": rows,
+        "ellipses_256_aspect_1.5": {"relax": relax_rate(ellipses, p, increments)},
+    }
     if not args.no_plot:
         fig = C.figure_path("bench_kernel.png", args.quick)
         plot(rows, fig)

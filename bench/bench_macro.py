@@ -16,6 +16,7 @@ Prints one JSON object; writes docs/figures/bench_macro_<nx>x<ny>.png (error aga
     python bench/bench_macro.py --nx 4 --ny 8   # the example's mesh, about 6 minutes
     python bench/bench_macro.py --quick         # 2 × 2 mesh, 2 steps
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,21 +44,41 @@ def _weak_cell_elements(mesh, nx, ny):
 def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
     method, _, tangent = method.partition(":")
     height = base.mesh.height
-    bcs = base.bc.model_copy(update={"displacement": [
-        d.model_copy(update={"value": -strain * height}) if d.set == "top" else d
-        for d in base.bc.displacement]})
-    return base.model_copy(update={
-        "mesh": base.mesh.model_copy(update={"nx": nx, "ny": ny}),
-        "bc": bcs,
-        "material": base.material.model_copy(update={
-            "tol": rve_tol, "imperfections": [i.model_copy(update={
-                "elements": _weak_cell_elements(base.mesh, nx, ny)})
-                for i in base.material.imperfections]}),
-        "solver": base.solver.model_copy(update={"method": method, "steps": steps, "rtol": rtol,
-                                                 "utol": rtol, "max_iter": max_iter,
-                                                 "tangent": tangent or "initial",
-                                                 "min_step": 1.0 / 16}),
-        "output": base.output.model_copy(update={"figures": False})})
+    bcs = base.bc.model_copy(
+        update={
+            "displacement": [
+                d.model_copy(update={"value": -strain * height}) if d.set == "top" else d
+                for d in base.bc.displacement
+            ]
+        }
+    )
+    return base.model_copy(
+        update={
+            "mesh": base.mesh.model_copy(update={"nx": nx, "ny": ny}),
+            "bc": bcs,
+            "material": base.material.model_copy(
+                update={
+                    "tol": rve_tol,
+                    "imperfections": [
+                        i.model_copy(update={"elements": _weak_cell_elements(base.mesh, nx, ny)})
+                        for i in base.material.imperfections
+                    ],
+                }
+            ),
+            "solver": base.solver.model_copy(
+                update={
+                    "method": method,
+                    "steps": steps,
+                    "rtol": rtol,
+                    "utol": rtol,
+                    "max_iter": max_iter,
+                    "tangent": tangent or "initial",
+                    "min_step": 1.0 / 16,
+                }
+            ),
+            "output": base.output.model_copy(update={"figures": False}),
+        }
+    )
 
 
 def main():
@@ -73,6 +94,7 @@ def main():
     steps = 2 if args.quick else args.steps
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
+
         def run(method, rtol, rve_tol, max_iter, tag):
             job = _job(base, nx, ny, steps, args.strain, method, rtol, rve_tol, max_iter)
             t0 = time.perf_counter()
@@ -80,33 +102,53 @@ def main():
             wall = time.perf_counter() - t0
             steps_out = result["steps"][1:]
             top = [s["reactions"]["top"][1] for s in result["steps"]]
-            return {"method": method, "rtol": rtol, "rve_tol": rve_tol, "status": result["status"],
-                    "message": result["message"], "wall_s": wall,
-                    "iterations": [s["iterations"] for s in steps_out],
-                    "rve_solves": [s["rve_solves"] for s in steps_out],
-                    "step_wall_s": [s["wall_s"] for s in steps_out],
-                    "attempts": [s["attempts"] for s in steps_out],
-                    "loads": [s["load"] for s in result["steps"]], "top_reaction": top}
+            return {
+                "method": method,
+                "rtol": rtol,
+                "rve_tol": rve_tol,
+                "status": result["status"],
+                "message": result["message"],
+                "wall_s": wall,
+                "iterations": [s["iterations"] for s in steps_out],
+                "rve_solves": [s["rve_solves"] for s in steps_out],
+                "step_wall_s": [s["wall_s"] for s in steps_out],
+                "attempts": [s["attempts"] for s in steps_out],
+                "loads": [s["load"] for s in result["steps"]],
+                "top_reaction": top,
+            }
 
         reference = run("modified_newton", 1e-4, 1e-6, 3000, "reference")
-        for method, tolerances, max_iter in (("newton", (1e-2, 1e-3), 30),
-                                             ("modified_newton", (1e-2, 1e-3), 300),
-                                             ("modified_newton:step", (1e-2, 1e-3), 300),
-                                             ("dynamic_relaxation", (1e-2, 1e-3), 5_000)):
+        for method, tolerances, max_iter in (
+            ("newton", (1e-2, 1e-3), 30),
+            ("modified_newton", (1e-2, 1e-3), 300),
+            ("modified_newton:step", (1e-2, 1e-3), 300),
+            ("dynamic_relaxation", (1e-2, 1e-3), 5_000),
+        ):
             for rtol in tolerances:
                 row = run(method, rtol, 1e-4, max_iter, f"{method.replace(':', '-')}-{rtol:g}")
                 if row["status"] == "done" and reference["status"] == "done":
-                    row["error"] = abs(row["top_reaction"][-1] - reference["top_reaction"][-1]) / abs(
-                        reference["top_reaction"][-1] - reference["top_reaction"][0])
+                    row["error"] = abs(
+                        row["top_reaction"][-1] - reference["top_reaction"][-1]
+                    ) / abs(reference["top_reaction"][-1] - reference["top_reaction"][0])
                 runs.append(row)
     fig = C.figure_path(f"bench_macro_{nx}x{ny}.png", args.quick)
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     f, ax = plt.subplots(figsize=(5.5, 4))
-    for method, marker in (("newton", "o"), ("modified_newton", "s"), ("modified_newton:step", "D"),
-                           ("dynamic_relaxation", "^")):
-        pts = [(r["wall_s"], r["error"], r["rtol"]) for r in runs if r["method"] == method and "error" in r]
+    for method, marker in (
+        ("newton", "o"),
+        ("modified_newton", "s"),
+        ("modified_newton:step", "D"),
+        ("dynamic_relaxation", "^"),
+    ):
+        pts = [
+            (r["wall_s"], r["error"], r["rtol"])
+            for r in runs
+            if r["method"] == method and "error" in r
+        ]
         if pts:
             w, e, t = zip(*pts)
             ax.loglog(w, np.maximum(e, 1e-12), marker + "-", label=method)
@@ -114,15 +156,28 @@ def main():
                 ax.annotate(f"{ti:g}", (wi, max(ei, 1e-12)), fontsize=7)
     ax.set_xlabel("wall time of the path [s]")
     ax.set_ylabel("error of the final top reaction (rel. to its change)")
-    ax.set_title(f"biaxial, {nx}×{ny} cells ({base.mesh.element}), {steps} steps to "
-                 f"{args.strain:g} axial strain", fontsize=9)
+    ax.set_title(
+        f"biaxial, {nx}×{ny} cells ({base.mesh.element}), {steps} steps to "
+        f"{args.strain:g} axial strain",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     f.tight_layout()
     f.savefig(fig, dpi=130)
-    C.emit({"benchmark": "macro", "quick": args.quick, "machine": C.machine(), "mesh": [nx, ny],
-            "steps": steps, "strain": args.strain, "reference": reference, "runs": runs,
-            "figure": str(fig)})
+    C.emit(
+        {
+            "benchmark": "macro",
+            "quick": args.quick,
+            "machine": C.machine(),
+            "mesh": [nx, ny],
+            "steps": steps,
+            "strain": args.strain,
+            "reference": reference,
+            "runs": runs,
+            "figure": str(fig),
+        }
+    )
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ dt/dt_crit, failed runs marked; per-increment iterations at the default step).
     python bench/bench_methods.py            # ~30 s
     python bench/bench_methods.py --quick    # fewer increments/factors, max_iter 20000
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,41 +49,65 @@ def shear_run(state, p, increments):
     for k in range(1, increments + 1):
         res = relax(current, C.shear_F(k), p)
         if dt_limit is None:
-            dt_limit = getattr(res, "dt_limit", None)   # Gershgorin-bound step, newer API
+            dt_limit = getattr(res, "dt_limit", None)  # Gershgorin-bound step, newer API
         if not res.converged:
-            failed = {"increment": k, "flags": res.flags, "status": res.status,
-                      "iterations": res.iterations, "unbalanced": res.unbalanced}
+            failed = {
+                "increment": k,
+                "flags": res.flags,
+                "status": res.status,
+                "iterations": res.iterations,
+                "unbalanced": res.unbalanced,
+            }
             break
         current = res.state
         iters.append(res.iterations)
         sigma12 = float(res.sigma[0, 1])
     wall = time.perf_counter() - t0
     its = np.array(iters, float)
-    return {"increments": len(iters), "failed": failed, "wall_s": wall, "dt_limit": dt_limit,
-            "mean_iterations": its.mean() if len(its) else None,
-            "median_iterations": float(np.median(its)) if len(its) else None,
-            "max_iterations": its.max() if len(its) else None,
-            "sigma12_final": sigma12, "iterations": iters}
+    return {
+        "increments": len(iters),
+        "failed": failed,
+        "wall_s": wall,
+        "dt_limit": dt_limit,
+        "mean_iterations": its.mean() if len(its) else None,
+        "median_iterations": float(np.median(its)) if len(its) else None,
+        "max_iterations": its.max() if len(its) else None,
+        "sigma12_final": sigma12,
+        "iterations": iters,
+    }
 
 
 def plot(compare, sweep, dt_default, dt_cap, out):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
     style = {"fire": ("o-", "C0"), "damped": ("s-", "C1"), "fire_unlimited": ("^--", "C2")}
     for method, runs in sweep.items():
         mark, color = style[method]
         ok = [r for r in runs if r["failed"] is None]
-        ax.plot([r["factor"] for r in ok], [r["mean_iterations"] for r in ok], mark, color=color,
-                label=f"{method}")
+        ax.plot(
+            [r["factor"] for r in ok],
+            [r["mean_iterations"] for r in ok],
+            mark,
+            color=color,
+            label=f"{method}",
+        )
         for r in runs:
             if r["failed"] is None:
                 continue
             y = r["mean_iterations"] or r["failed"]["iterations"]
             ax.plot(r["factor"], y, "x", color=color, ms=11, mew=2.5)
-            ax.annotate(",".join(r["failed"]["flags"]), (r["factor"], y), fontsize=7, color=color,
-                        xytext=(4, 4), textcoords="offset points")
+            ax.annotate(
+                ",".join(r["failed"]["flags"]),
+                (r["factor"], y),
+                fontsize=7,
+                color=color,
+                xytext=(4, 4),
+                textcoords="offset points",
+            )
     ax.plot([], [], "kx", ms=9, mew=2, label="failed (first failed increment's flags)")
     ax.axvline(1.0, color="k", lw=0.8, ls=":")
     ax.axvline(dt_default, color="grey", lw=0.8, ls="--", label=r"default $t_c/6$")
@@ -97,8 +122,15 @@ def plot(compare, sweep, dt_default, dt_cap, out):
     ax.legend(fontsize=7, loc="upper left", ncol=2)
     for method, run in compare.items():
         mark, color = style[method]
-        bx.plot(np.arange(1, len(run["iterations"]) + 1), run["iterations"], mark[0] + "-",
-                color=color, ms=3, lw=0.8, label=f"{method} (mean {run['mean_iterations']:.0f})")
+        bx.plot(
+            np.arange(1, len(run["iterations"]) + 1),
+            run["iterations"],
+            mark[0] + "-",
+            color=color,
+            ms=3,
+            lw=0.8,
+            label=f"{method} (mean {run['mean_iterations']:.0f})",
+        )
     bx.set_xlabel("increment (dgamma = 2e-4)")
     bx.set_ylabel("iterations")
     bx.set_title(r"default step $t_c/6$, damping 0.7")
@@ -112,7 +144,9 @@ def plot(compare, sweep, dt_default, dt_cap, out):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="few increments and factors, a few seconds")
+    ap.add_argument(
+        "--quick", action="store_true", help="few increments and factors, a few seconds"
+    )
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args()
     n = 256
@@ -124,44 +158,77 @@ def main():
     base = C.params(tol=1e-4, max_iter=max_iter)
     tc = base.contact.contact_time()
     dt_crit = critical_time_step(state, base)
-    relax(state, C.shear_F(1), base)                       # warm-up (numba cache)
+    relax(state, C.shear_F(1), base)  # warm-up (numba cache)
     relax(state, C.shear_F(1), base.with_(method="damped"))
 
-    compare = {m: shear_run(state, base.with_(method=m, damped=DampedParams(damping=0.7)),
-                            compare_increments) for m in ("fire", "damped")}
+    compare = {
+        m: shear_run(
+            state, base.with_(method=m, damped=DampedParams(damping=0.7)), compare_increments
+        )
+        for m in ("fire", "damped")
+    }
     # reference end point of the sweep's path: default FIRE, tol 1e-6
     reference = shear_run(state, base.with_(tol=1e-6), sweep_increments)["sigma12_final"]
     sweep = {m: [] for m in ("fire", "damped") + (("fire_unlimited",) if HAS_LIMIT else ())}
     for f in factors:
         dt = f * dt_crit
-        runs = {"fire": base.with_(method="fire", fire=FireParams(dt_max_factor=dt / tc, dt_start_factor=0.5)),
-                "damped": base.with_(method="damped", damped=DampedParams(dt_factor=dt / tc, damping=0.7))}
+        runs = {
+            "fire": base.with_(
+                method="fire", fire=FireParams(dt_max_factor=dt / tc, dt_start_factor=0.5)
+            ),
+            "damped": base.with_(
+                method="damped", damped=DampedParams(dt_factor=dt / tc, damping=0.7)
+            ),
+        }
         if HAS_LIMIT:
-            runs["fire_unlimited"] = base.with_(method="fire", fire=FireParams(
-                dt_max_factor=dt / tc, dt_start_factor=0.5, limit_dt=False))
+            runs["fire_unlimited"] = base.with_(
+                method="fire",
+                fire=FireParams(dt_max_factor=dt / tc, dt_start_factor=0.5, limit_dt=False),
+            )
         for method, p in runs.items():
             r = shear_run(state, p, sweep_increments)
             r["factor"] = f
             r["dt"] = dt
             if r["failed"] is None:
                 # a transient beyond the limit slides contacts: the end point moves
-                r["sigma12_rel_dev_from_reference"] = abs(r["sigma12_final"] - reference) / abs(reference)
+                r["sigma12_rel_dev_from_reference"] = abs(r["sigma12_final"] - reference) / abs(
+                    reference
+                )
             sweep[method].append(r)
     dt_default = base.time_step() / dt_crit
-    out = {"benchmark": "methods", "quick": args.quick, "n": n, "tol": base.tol,
-           "dgamma": C.DGAMMA, "damping": 0.7, "max_iter": max_iter,
-           "packing_fraction": report.packing_fraction,
-           "contact_time": tc, "dt_crit": dt_crit, "dt_crit_over_tc": dt_crit / tc,
-           "default_dt_over_dt_crit": dt_default, "sigma12_reference": reference, "fire_limit_dt_default": HAS_LIMIT and FireParams().limit_dt,
-           "dt_limit_over_dt_crit": (compare["fire"]["dt_limit"] or np.nan) / dt_crit,
-           "compare": {m: {k: v for k, v in r.items() if k != "iterations"} for m, r in compare.items()},
-           "iteration_ratio_damped_over_fire": (compare["damped"]["mean_iterations"] or np.nan)
-           / (compare["fire"]["mean_iterations"] or np.nan),
-           "sweep": {m: [{k: v for k, v in r.items() if k != "iterations"} for r in runs]
-                     for m, runs in sweep.items()},
-           "failed_runs": [{"method": m, "factor": r["factor"], **r["failed"]}
-                           for m, runs in sweep.items() for r in runs if r["failed"]],
-           "machine": C.machine()}
+    out = {
+        "benchmark": "methods",
+        "quick": args.quick,
+        "n": n,
+        "tol": base.tol,
+        "dgamma": C.DGAMMA,
+        "damping": 0.7,
+        "max_iter": max_iter,
+        "packing_fraction": report.packing_fraction,
+        "contact_time": tc,
+        "dt_crit": dt_crit,
+        "dt_crit_over_tc": dt_crit / tc,
+        "default_dt_over_dt_crit": dt_default,
+        "sigma12_reference": reference,
+        "fire_limit_dt_default": HAS_LIMIT and FireParams().limit_dt,
+        "dt_limit_over_dt_crit": (compare["fire"]["dt_limit"] or np.nan) / dt_crit,
+        "compare": {
+            m: {k: v for k, v in r.items() if k != "iterations"} for m, r in compare.items()
+        },
+        "iteration_ratio_damped_over_fire": (compare["damped"]["mean_iterations"] or np.nan)
+        / (compare["fire"]["mean_iterations"] or np.nan),
+        "sweep": {
+            m: [{k: v for k, v in r.items() if k != "iterations"} for r in runs]
+            for m, runs in sweep.items()
+        },
+        "failed_runs": [
+            {"method": m, "factor": r["factor"], **r["failed"]}
+            for m, runs in sweep.items()
+            for r in runs
+            if r["failed"]
+        ],
+        "machine": C.machine(),
+    }
     if not args.no_plot:
         fig = C.figure_path("bench_methods.png", args.quick)
         plot(compare, sweep, dt_default, out["dt_limit_over_dt_crit"], fig)

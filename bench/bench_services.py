@@ -25,6 +25,7 @@ tiny (16-disk) tasks that keep 2 workers waiting on the server.
     python bench/bench_services.py            # 64 tasks, 1 and 2 workers
     python bench/bench_services.py --quick    # 8 tasks (a smoke run; figure to the temp dir)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,9 +40,9 @@ C.single_thread()
 import numpy as np  # noqa: E402
 
 from macro_server.distributed.dispatch import DispatchSettings  # noqa: E402
+from micro_worker.dem.relax import relax  # noqa: E402
 from micro_worker.service import wire  # noqa: E402
 from micro_worker.service.batch import TangentSettings, evaluate_points  # noqa: E402
-from micro_worker.dem.relax import relax  # noqa: E402
 from micro_worker.service.store import RVEStore  # noqa: E402
 from services.cluster import LocalDeployment  # noqa: E402
 
@@ -53,15 +54,16 @@ def _store(root: Path, n_particles: int, tasks: int) -> tuple[RVEStore, list]:
     params = C.params()
     start = relax(state, C.shear_F(1), params)
     assert start.converged, start.flags
-    other = relax(state, C.shear_F(3), params)   # different content: the cache is by checksum
+    other = relax(state, C.shear_F(3), params)  # different content: the cache is by checksum
     for job, initial in (("warm", other.state), ("bench", start.state)):
         store = RVEStore(root / job / "rve")
         store.create([params] * tasks, None, TangentSettings(), [initial] * tasks)
     return store, [params] * tasks
 
 
-def _call(deployment, points: int, batch: int, F, job: str = "bench",
-          persist: bool = False) -> tuple[float, list, float]:
+def _call(
+    deployment, points: int, batch: int, F, job: str = "bench", persist: bool = False
+) -> tuple[float, list, float]:
     """One dispatcher call over ``points`` RVEs in batches of ``batch``; (wall, replies,
     mean server round trip per batch)."""
     disp = deployment.dispatcher
@@ -70,9 +72,17 @@ def _call(deployment, points: int, batch: int, F, job: str = "bench",
         gps = np.arange(a, min(a + batch, points), dtype=np.int64)
 
         def build(request, gps=gps):
-            return wire.encode("solve", job=job, request=request, step=0, points=gps,
-                               F=np.broadcast_to(F, (gps.size, 2, 2)).copy(), tangent=False,
-                               persist=persist)
+            return wire.encode(
+                "solve",
+                job=job,
+                request=request,
+                step=0,
+                points=gps,
+                F=np.broadcast_to(F, (gps.size, 2, 2)).copy(),
+                tangent=False,
+                persist=persist,
+            )
+
         builders.append(build)
     before = {w: i.busy_s for w, i in disp.workers.items()}
     t0 = time.perf_counter()
@@ -88,34 +98,47 @@ def _measure(root: Path, workers: int, points: int, batch: int, F, repeats: int)
     caches, as the iterations after the first of a macro step do."""
     settings = DispatchSettings(timeout_s=600, max_in_flight=2)
     with LocalDeployment(workers, root, dispatch_settings=settings) as deployment:
-        _call(deployment, points, batch, F, job="warm")   # imports, kernels from numba's cache
+        _call(deployment, points, batch, F, job="warm")  # imports, kernels from numba's cache
         rows = []
         for _ in range(repeats + 1):
             wall, replies, round_trip = _call(deployment, points, batch, F)
             assert all(np.all(r["status"] == 0) for r in replies)
             timing = [r["timing"] for r in replies]
             n = [len(r["points"]) for r in replies]
-            per = {k: sum(t[k] for t in timing) / points
-                   for k in ("relax_s", "restore_s", "write_s", "wall_s")}
-            rows.append({"wall_s": wall, "throughput": points / wall, **per,
-                         "round_trip_per_point_s": round_trip * len(n) / points,
-                         "cache_misses": sum(r["cache_misses"] for r in replies)})
+            per = {
+                k: sum(t[k] for t in timing) / points
+                for k in ("relax_s", "restore_s", "write_s", "wall_s")
+            }
+            rows.append(
+                {
+                    "wall_s": wall,
+                    "throughput": points / wall,
+                    **per,
+                    "round_trip_per_point_s": round_trip * len(n) / points,
+                    "cache_misses": sum(r["cache_misses"] for r in replies),
+                }
+            )
         # the commit's write: the held trial states of the last call, one persist per worker
         held = {}
         for r in replies:
             held.setdefault(r["worker"], []).append(r["request"])
         t0 = time.perf_counter()
         answers = deployment.dispatcher.ask(
-            [(w, wire.encode("persist", job="bench", requests=reqs)) for w, reqs in held.items()])
+            [(w, wire.encode("persist", job="bench", requests=reqs)) for w, reqs in held.items()]
+        )
         persist_s = time.perf_counter() - t0
         assert all(o == "ok" and not m["missing"] for o, m in answers), answers
         wall, replies, _ = _call(deployment, points, batch, F, persist=True)
-        write_each = {"throughput": points / wall,
-                      "write_s": sum(r["timing"]["write_s"] for r in replies) / points,
-                      "relax_s": sum(r["timing"]["relax_s"] for r in replies) / points}
+        write_each = {
+            "throughput": points / wall,
+            "write_s": sum(r["timing"]["write_s"] for r in replies) / points,
+            "relax_s": sum(r["timing"]["relax_s"] for r in replies) / points,
+        }
         write_each["overhead_fraction"] = workers * wall / points / write_each["relax_s"] - 1.0
-        cold, warm = rows[0], rows[1:]   # cold: every state read from HDF5 (cache misses)
-        assert cold["cache_misses"] == points   # (later calls: hits, unless another worker gets the point)
+        cold, warm = rows[0], rows[1:]  # cold: every state read from HDF5 (cache misses)
+        assert (
+            cold["cache_misses"] == points
+        )  # (later calls: hits, unless another worker gets the point)
         best = max(warm, key=lambda r: r["throughput"])
         for row in (cold, best):
             # end to end: wall time per RVE of the whole call against the relaxation alone
@@ -123,9 +146,16 @@ def _measure(root: Path, workers: int, points: int, batch: int, F, repeats: int)
             # difference is what encoding, transport, scheduling and HDF5 add)
             row["per_point_s"] = 1.0 / row["throughput"]
             row["overhead_fraction"] = workers * row["per_point_s"] / row["relax_s"] - 1.0
-        return {"workers": workers, "points": points, "batch": batch, "cold": cold,
-                "best": best, "runs": rows, "write_each_iteration": write_each,
-                "commit_persist_per_point_s": persist_s / points}
+        return {
+            "workers": workers,
+            "points": points,
+            "batch": batch,
+            "cold": cold,
+            "best": best,
+            "runs": rows,
+            "write_each_iteration": write_each,
+            "commit_persist_per_point_s": persist_s / points,
+        }
 
 
 def main():
@@ -146,8 +176,9 @@ def main():
         # in-process baseline: the same relaxations, serial, no transport and no files
         states = store.read_committed(0, range(tasks))
         t0 = time.perf_counter()
-        evaluate_points(states, np.broadcast_to(F, (tasks, 2, 2)), params, None, False,
-                        TangentSettings())
+        evaluate_points(
+            states, np.broadcast_to(F, (tasks, 2, 2)), params, None, False, TangentSettings()
+        )
         out["in_process_per_task_s"] = (time.perf_counter() - t0) / tasks
         out["batches"] = {}
         for batch in batches:
@@ -165,14 +196,17 @@ def main():
             "compute_per_point_s": one["relax_s"],
             "overhead_fraction_warm": one["overhead_fraction"],
             "overhead_fraction_cold": by_workers[1]["cold"]["overhead_fraction"],
-            "overhead_fraction_writing_each_iteration":
-                by_workers[1]["write_each_iteration"]["overhead_fraction"],
+            "overhead_fraction_writing_each_iteration": by_workers[1]["write_each_iteration"][
+                "overhead_fraction"
+            ],
             "write_per_point_s": by_workers[1]["write_each_iteration"]["write_s"],
             "commit_persist_per_point_s": by_workers[1]["commit_persist_per_point_s"],
             "speedup_two_workers": two["throughput"] / one["throughput"],
-            "model_throughput": {n: min(n / t_worker, batch / t_server)
-                                 for n in (1, 2, 10, 100, 1000)},
-            "workers_at_server_limit": batch * t_worker / t_server}
+            "model_throughput": {
+                n: min(n / t_worker, batch / t_server) for n in (1, 2, 10, 100, 1000)
+            },
+            "workers_at_server_limit": batch * t_worker / t_server,
+        }
     out["t_server_per_task_s"] = t_server
     _figure(out, C.figure_path("bench_services.png", args.quick))
     C.emit(out)
@@ -180,6 +214,7 @@ def main():
 
 def _figure(out, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -201,9 +236,14 @@ def _figure(out, path):
     for b in batches:
         model = out["summary"][b]["model_throughput"]
         ns = np.array(sorted(model))
-        line, = ax2.loglog(ns, [model[n] for n in ns], "--", label=f"model, {b} per task")
-        ax2.loglog([1, 2], [out["batches"][b][w]["best"]["throughput"] for w in (1, 2)], "o",
-                   color=line.get_color(), label=f"measured, {b} per task")
+        (line,) = ax2.loglog(ns, [model[n] for n in ns], "--", label=f"model, {b} per task")
+        ax2.loglog(
+            [1, 2],
+            [out["batches"][b][w]["best"]["throughput"] for w in (1, 2)],
+            "o",
+            color=line.get_color(),
+            label=f"measured, {b} per task",
+        )
     ax2.set_xlabel("workers")
     ax2.set_ylabel("RVEs per second")
     ax2.legend(fontsize=7)

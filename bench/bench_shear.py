@@ -18,6 +18,7 @@ Prints one JSON object; writes docs/figures/bench_shear.png (sigma12 and
     python bench/bench_shear.py            # ~15 s
     python bench/bench_shear.py --quick    # N = 64, gamma = 0.004 in 20 steps
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,33 +53,67 @@ def fe2dem_command():
 def run_child(cmd):
     """Run cmd; return (exit code, wall s, user s, sys s, max RSS MB, stderr)."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            cwd=C.ROOT, env=dict(os.environ))
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=C.ROOT, env=dict(os.environ)
+    )
     stderr = proc.stderr.read().decode(errors="replace")
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     proc.returncode = os.waitstatus_to_exitcode(status)
     proc.stderr.close()
-    return {"exit_code": proc.returncode, "wall_s": wall, "user_s": usage.ru_utime,
-            "sys_s": usage.ru_stime, "cpu_s": usage.ru_utime + usage.ru_stime,
-            "max_rss_mb": usage.ru_maxrss / 1024.0, "stderr": stderr.strip()[-2000:]}
+    return {
+        "exit_code": proc.returncode,
+        "wall_s": wall,
+        "user_s": usage.ru_utime,
+        "sys_s": usage.ru_stime,
+        "cpu_s": usage.ru_utime + usage.ru_stime,
+        "max_rss_mb": usage.ru_maxrss / 1024.0,
+        "stderr": stderr.strip()[-2000:],
+    }
 
 
 def shear(packing, out_json, tol, gamma, steps, pin):
-    cmd = (["taskset", "-c", "0"] if pin else []) + fe2dem_command() + [
-        "rve", "shear", "--packing", str(packing), "--json", str(out_json), "--quiet",
-        "--kn", repr(C.KN), "--kt", repr(C.KT), "--mu", repr(C.MU),
-        "--gamma", repr(gamma), "--steps", str(steps), "--tol", repr(tol)]
+    cmd = (
+        (["taskset", "-c", "0"] if pin else [])
+        + fe2dem_command()
+        + [
+            "rve",
+            "shear",
+            "--packing",
+            str(packing),
+            "--json",
+            str(out_json),
+            "--quiet",
+            "--kn",
+            repr(C.KN),
+            "--kt",
+            repr(C.KT),
+            "--mu",
+            repr(C.MU),
+            "--gamma",
+            repr(gamma),
+            "--steps",
+            str(steps),
+            "--tol",
+            repr(tol),
+        ]
+    )
     timing = run_child(cmd)
     data = json.loads(out_json.read_text()) if out_json.exists() else None
     summary = {"command": " ".join(cmd), "tol": tol, "pinned": pin, **timing}
     if data is not None:
         its = np.array(data["iterations"][1:], float)
-        summary.update({"status": data["status"], "message": data["message"],
-                        "increments": len(data["sigma"]) - 1, "run_path_wall_s": data["wall_s"],
-                        "mean_iterations": its.mean() if len(its) else None,
-                        "max_iterations": its.max() if len(its) else None,
-                        "total_iterations": its.sum()})
+        summary.update(
+            {
+                "status": data["status"],
+                "message": data["message"],
+                "increments": len(data["sigma"]) - 1,
+                "run_path_wall_s": data["wall_s"],
+                "mean_iterations": its.mean() if len(its) else None,
+                "max_iterations": its.max() if len(its) else None,
+                "total_iterations": its.sum(),
+            }
+        )
     return summary, data
 
 
@@ -91,16 +126,22 @@ def curve_difference(a, b):
     scale = np.abs(s_b).max()
     diff = np.abs(s_a - s_b) / scale
     early = g <= EARLY_GAMMA + 1e-12
-    return {"compared_increments": m - 1, "max_abs_sigma12_ref": scale,
-            "max_rel_diff_sigma12_all": diff.max(),
-            "max_rel_diff_sigma12_early": diff[early].max(),
-            "gamma_of_max_diff": g[int(np.argmax(diff))], "early_gamma": EARLY_GAMMA}
+    return {
+        "compared_increments": m - 1,
+        "max_abs_sigma12_ref": scale,
+        "max_rel_diff_sigma12_all": diff.max(),
+        "max_rel_diff_sigma12_early": diff[early].max(),
+        "gamma_of_max_diff": g[int(np.argmax(diff))],
+        "early_gamma": EARLY_GAMMA,
+    }
 
 
 def plot(curves, n, out):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6, 4))
     for (tol, data), ls in zip(curves.items(), ("-", "--")):
         g = np.array(data["gamma"])
@@ -135,15 +176,27 @@ def main():
         for name, tol in (("tol_1e-4", 1e-4), ("tol_1e-5", 1e-5)):
             runs[name], curves[tol] = shear(packing, tmp / f"{name}.json", tol, gamma, steps, pin)
         # the machine's speed drifts: repeat the headline run, report best and median CPU
-        repeats = [shear(packing, tmp / f"rep{k}.json", 1e-4, gamma, steps, pin)[0]["cpu_s"]
-                   for k in range(3)]
+        repeats = [
+            shear(packing, tmp / f"rep{k}.json", 1e-4, gamma, steps, pin)[0]["cpu_s"]
+            for k in range(3)
+        ]
         runs["tol_1e-4"]["cpu_s_repeats"] = [runs["tol_1e-4"]["cpu_s"], *repeats]
         runs["tol_1e-4"]["cpu_s_best"] = min(runs["tol_1e-4"]["cpu_s_repeats"])
         runs["tol_1e-4"]["cpu_s_median"] = float(np.median(runs["tol_1e-4"]["cpu_s_repeats"]))
-    out = {"benchmark": "shear", "quick": args.quick, "n": n, "gamma": gamma, "steps": steps,
-           "packing_fraction": report.packing_fraction, "packing_contacts": report.n_contacts,
-           "taskset": pin, "warmup_wall_s": warm["wall_s"], "warmup_exit_code": warm["exit_code"],
-           "runs": runs, "machine": C.machine()}
+    out = {
+        "benchmark": "shear",
+        "quick": args.quick,
+        "n": n,
+        "gamma": gamma,
+        "steps": steps,
+        "packing_fraction": report.packing_fraction,
+        "packing_contacts": report.n_contacts,
+        "taskset": pin,
+        "warmup_wall_s": warm["wall_s"],
+        "warmup_exit_code": warm["exit_code"],
+        "runs": runs,
+        "machine": C.machine(),
+    }
     if all(c is not None and c["sigma"] for c in curves.values()):
         out["tolerance_effect"] = curve_difference(curves[1e-4], curves[1e-5])
         if not args.no_plot:

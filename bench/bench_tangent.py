@@ -10,6 +10,7 @@ with the penalty support forces and the support-force stress.
     python bench/bench_tangent.py            # N = 64, 256; frame P at N = 64
     python bench/bench_tangent.py --quick    # N = 64; frame P at N = 64
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,7 +33,7 @@ def main():
     args = ap.parse_args()
     params = RelaxParams(contact=LinearCoulomb(kn=C.KN, kt=C.KT, mu=1e9), tol=1e-9, stress_tol=1e-9)
     rows = []
-    for n in ([64] if args.quick else [64, 256]):
+    for n in [64] if args.quick else [64, 256]:
         state, _ = C.packing(n)
         res = relax(state, np.array([[1.0, 1e-3], [0.0, 1.0]]), params)
         condensed_tangent(res.state, params)  # warm-up
@@ -43,15 +44,23 @@ def main():
         t0 = time.perf_counter()
         A_fd = fd_tangent(res.state, params)
         t_fd = time.perf_counter() - t0
-        rows.append({"n": n, "dofs": info["dofs"], "condensed_s": t_c, "fd_s": t_fd,
-                     "max_rel_diff": float(np.abs(A_c - A_fd).max() / np.abs(A_fd).max()),
-                     "A_1212": float(A_c[0, 1, 0, 1])})
+        rows.append(
+            {
+                "n": n,
+                "dofs": info["dofs"],
+                "condensed_s": t_c,
+                "fd_s": t_fd,
+                "max_rel_diff": float(np.abs(A_c - A_fd).max() / np.abs(A_fd).max()),
+                "A_1212": float(A_c[0, 1, 0, 1]),
+            }
+        )
     frames = []
     for n in [64]:
         state, _ = C.packing(n)
         framed, frame = build_frame(state)
-        fparams = params.with_(boundary=BoundaryParams(bc="P", eps_f_factor=100.0),
-                               max_iter=300_000)
+        fparams = params.with_(
+            boundary=BoundaryParams(bc="P", eps_f_factor=100.0), max_iter=300_000
+        )
         r0 = relax(framed, np.eye(2), fparams, frame=frame)
         res = relax(r0.state, np.array([[1.0, 1e-3], [0.0, 1.0]]), fparams, frame=frame)
         condensed_tangent(res.state, fparams, frame=frame)  # warm-up
@@ -62,13 +71,29 @@ def main():
         t0 = time.perf_counter()
         A_fd = fd_tangent(res.state, fparams, frame=frame)
         t_fd = time.perf_counter() - t0
-        frames.append({"bc": "P", "eps_f_factor": 100.0, "n": n, "copies": framed.n_particles,
-                       "dofs": info["dofs"], "zero_modes": info["zero_modes"],
-                       "condensed_s": t_c, "fd_s": t_fd,
-                       "max_rel_diff": float(np.abs(A_c - A_fd).max() / np.abs(A_fd).max()),
-                       "A_1212": float(A_c[0, 1, 0, 1])})
-    C.emit({"benchmark": "tangent", "quick": args.quick, "machine": C.machine(), "sizes": rows,
-            "frames": frames})
+        frames.append(
+            {
+                "bc": "P",
+                "eps_f_factor": 100.0,
+                "n": n,
+                "copies": framed.n_particles,
+                "dofs": info["dofs"],
+                "zero_modes": info["zero_modes"],
+                "condensed_s": t_c,
+                "fd_s": t_fd,
+                "max_rel_diff": float(np.abs(A_c - A_fd).max() / np.abs(A_fd).max()),
+                "A_1212": float(A_c[0, 1, 0, 1]),
+            }
+        )
+    C.emit(
+        {
+            "benchmark": "tangent",
+            "quick": args.quick,
+            "machine": C.machine(),
+            "sizes": rows,
+            "frames": frames,
+        }
+    )
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ process on a free loopback port, N worker processes connected to it, and a
 :class:`macro_server.distributed.dispatch.Dispatcher` on the router's session — the real architecture,
 on one machine.
 """
+
 from __future__ import annotations
 
 import logging
@@ -63,8 +64,11 @@ def warm_numba_cache() -> None:
     from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
 
     state, _ = generate_packing(16, 0.5, 0.7, pressure=100.0, seed=0)
-    relax(state, np.array([[1.0, 1e-4], [0.0, 1.0]]),
-          RelaxParams(contact=LinearCoulomb(), max_iter=2000))
+    relax(
+        state,
+        np.array([[1.0, 1e-4], [0.0, 1.0]]),
+        RelaxParams(contact=LinearCoulomb(), max_iter=2000),
+    )
 
 
 class LocalDeployment:
@@ -75,8 +79,15 @@ class LocalDeployment:
     long to wait for every worker's liveliness token.
     """
 
-    def __init__(self, workers: int, root, namespace: str | None = None,
-                 dispatch_settings=None, start_timeout_s: float = 180.0, quiet: bool = True):
+    def __init__(
+        self,
+        workers: int,
+        root,
+        namespace: str | None = None,
+        dispatch_settings=None,
+        start_timeout_s: float = 180.0,
+        quiet: bool = True,
+    ):
         if workers < 1:
             raise ValueError(f"workers = {workers}: a local deployment needs at least 1")
         self.n_workers = workers
@@ -91,27 +102,46 @@ class LocalDeployment:
         self.processes: list[subprocess.Popen] = []
 
     def worker_command(self, index: int) -> list[str]:
-        return [sys.executable, "-m", "services.cli", "worker", "--connect", self.endpoint,
-                "--store", str(self.root), "--namespace", self.keys.ns,
-                "--id", f"local-{index}-{os.getpid()}", "--parent-pid", str(os.getpid())]
+        return [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "worker",
+            "--connect",
+            self.endpoint,
+            "--store",
+            str(self.root),
+            "--namespace",
+            self.keys.ns,
+            "--id",
+            f"local-{index}-{os.getpid()}",
+            "--parent-pid",
+            str(os.getpid()),
+        ]
 
     def start_worker(self, index: int) -> subprocess.Popen:
-        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1",
-                   OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        env = dict(
+            os.environ,
+            NUMBA_NUM_THREADS="1",
+            OMP_NUM_THREADS="1",
+            OPENBLAS_NUM_THREADS="1",
+            MKL_NUM_THREADS="1",
+        )
         out = subprocess.DEVNULL if self.quiet else None
         proc = subprocess.Popen(self.worker_command(index), env=env, stdout=out, stderr=out)
         self.processes.append(proc)
         return proc
 
     def __enter__(self):
-        from macro_server.distributed.dispatch import DispatchSettings, Dispatcher
+        from macro_server.distributed.dispatch import Dispatcher, DispatchSettings
 
         self.root.mkdir(parents=True, exist_ok=True)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.session = open_session(ZenohSettings(mode="router", listen=(self.endpoint,)))
         try:
-            self.dispatcher = Dispatcher(self.session, self.keys,
-                                         self.dispatch_settings or DispatchSettings())
+            self.dispatcher = Dispatcher(
+                self.session, self.keys, self.dispatch_settings or DispatchSettings()
+            )
             warm_numba_cache()
             for i in range(self.n_workers):
                 self.start_worker(i)
@@ -121,8 +151,10 @@ class LocalDeployment:
                 if dead:
                     raise RuntimeError(f"worker process(es) {dead} exited at start-up")
                 if time.monotonic() > deadline:
-                    raise RuntimeError(f"{len(self.dispatcher.alive())} of {self.n_workers} "
-                                       f"workers up after {self.start_timeout_s:.0f} s")
+                    raise RuntimeError(
+                        f"{len(self.dispatcher.alive())} of {self.n_workers} "
+                        f"workers up after {self.start_timeout_s:.0f} s"
+                    )
                 self.dispatcher.wait_for_workers(self.n_workers, 0.5)
         except BaseException:
             self.__exit__(None, None, None)

@@ -34,7 +34,10 @@ def shear(gamma):
 def triangular_lattice(nx, ny, radius, spacing, offset=(0.1, 0.1)):
     """Triangular lattice of equal disks; ny must be even for periodicity."""
     assert ny % 2 == 0
-    pos = [((i + 0.5 * (j % 2)) * spacing, j * spacing * np.sqrt(3) / 2)
-           for j in range(ny) for i in range(nx)]
+    pos = [
+        ((i + 0.5 * (j % 2)) * spacing, j * spacing * np.sqrt(3) / 2)
+        for j in range(ny)
+        for i in range(nx)
+    ]
     H = np.diag([nx * spacing, ny * spacing * np.sqrt(3) / 2])
     return disk_state(np.array(pos) + np.array(offset), np.full(nx * ny, radius), H)

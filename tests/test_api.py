@@ -9,6 +9,7 @@ converged steps and the queue goes on, records survive a killed and a stopped se
 interrupted job resumes to the numbers of an uninterrupted run), and no URL reaches a file
 outside the job folder.
 """
+
 import http.client
 import json
 import os
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import pytest
 import uvicorn
+from test_services import _job_toml
 
 from macro_server.distributed.dispatch import Dispatcher
 from macro_server.job import run_job
@@ -35,19 +37,26 @@ from services.api.app import create_app
 from services.api.config import ApiSettings, SettingsError
 from services.api.manager import JobManager
 from services.cluster import free_port
-from test_services import _job_toml
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _neo_hooke(steps=3, nx=2, name="nh"):
     """A neo-Hookean shear job (no workers needed): ~10-30 ms per load step."""
-    return {"name": name, "mesh": {"nx": nx, "ny": nx},
-            "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-            "bc": {"displacement": [{"set": "bottom", "component": "x"},
-                                    {"set": "bottom", "component": "y"},
-                                    {"set": "top", "component": "x", "value": 0.3}]},
-            "solver": {"steps": steps}, "output": {"figures": False}}
+    return {
+        "name": name,
+        "mesh": {"nx": nx, "ny": nx},
+        "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+        "bc": {
+            "displacement": [
+                {"set": "bottom", "component": "x"},
+                {"set": "bottom", "component": "y"},
+                {"set": "top", "component": "x", "value": 0.3},
+            ]
+        },
+        "solver": {"steps": steps},
+        "output": {"figures": False},
+    }
 
 
 # ------------------------------------------------------------------ HTTP client (stdlib)
@@ -68,8 +77,13 @@ class Client:
             data = json.dumps(body).encode()
             hdrs["Content-Type"] = "application/json"
         try:
-            conn.request(method, path, body=data, headers=hdrs,
-                         encode_chunked=data is not None and not isinstance(data, bytes))
+            conn.request(
+                method,
+                path,
+                body=data,
+                headers=hdrs,
+                encode_chunked=data is not None and not isinstance(data, bytes),
+            )
             resp = conn.getresponse()
             content = resp.read()
         finally:
@@ -99,7 +113,9 @@ class Client:
                 line = line.decode().rstrip("\r\n")
                 if not line:
                     if "data" in current:
-                        events.append((current.get("event", "message"), json.loads(current["data"])))
+                        events.append(
+                            (current.get("event", "message"), json.loads(current["data"]))
+                        )
                     current = {}
                 elif line.startswith(":"):
                     continue
@@ -140,20 +156,28 @@ class ApiServer:
 
     def __init__(self, store, endpoint, ns, **settings):
         self.store, self.endpoint, self.keys = Path(store), endpoint, Keys(ns)
-        self.settings = ApiSettings.build(store=self.store, port=free_port(),
-                                          connect=(endpoint,), namespace=ns, **settings)
+        self.settings = ApiSettings.build(
+            store=self.store, port=free_port(), connect=(endpoint,), namespace=ns, **settings
+        )
         self.session = self.dispatcher = self.thread = None
 
     def __enter__(self):
         self.session = open_session(ZenohSettings(mode="client", connect=(self.endpoint,)))
         try:
             self.dispatcher = Dispatcher(self.session, self.keys)
-            self.manager = JobManager(self.store, self.dispatcher, self.session, self.keys,
-                                      publish_interval_s=0.1)
+            self.manager = JobManager(
+                self.store, self.dispatcher, self.session, self.keys, publish_interval_s=0.1
+            )
             app = create_app(self.settings, self.manager)
-            self.server = uvicorn.Server(uvicorn.Config(
-                app, host="127.0.0.1", port=self.settings.port, timeout_graceful_shutdown=5,
-                log_level="warning"))
+            self.server = uvicorn.Server(
+                uvicorn.Config(
+                    app,
+                    host="127.0.0.1",
+                    port=self.settings.port,
+                    timeout_graceful_shutdown=5,
+                    log_level="warning",
+                )
+            )
             self.thread = threading.Thread(target=self.server.run, daemon=True)
             self.thread.start()
             deadline = time.monotonic() + 30
@@ -163,8 +187,9 @@ class ApiServer:
         except BaseException:
             self.__exit__()
             raise
-        self.client = Client(self.settings.port, token=self.settings.token and
-                             self.settings.token.get_secret_value())
+        self.client = Client(
+            self.settings.port, token=self.settings.token and self.settings.token.get_secret_value()
+        )
         return self
 
     def __exit__(self, *exc):
@@ -183,11 +208,30 @@ class ApiServer:
 def _api_process(store, endpoint, ns, port, env_extra=(), args=()):
     env = {k: v for k, v in os.environ.items() if k != "FE2DEM_API_TOKEN"}
     env.update(dict(env_extra), NUMBA_NUM_THREADS="1")
-    return subprocess.Popen([sys.executable, "-m", "services.cli", "api", "--connect", endpoint,
-                             "--store", str(store), "--namespace", ns, "--port", str(port),
-                             "--log-level", "WARNING", *args],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "api",
+            "--connect",
+            endpoint,
+            "--store",
+            str(store),
+            "--namespace",
+            ns,
+            "--port",
+            str(port),
+            "--log-level",
+            "WARNING",
+            *args,
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def _wait_health(proc, port, timeout=60):
@@ -214,8 +258,11 @@ def _ns():
 
 
 def _numbers(result):
-    return ([s["load"] for s in result["steps"]], [s["reactions"] for s in result["steps"]],
-            result["gauss"]["P"])
+    return (
+        [s["load"] for s in result["steps"]],
+        [s["reactions"] for s in result["steps"]],
+        result["gauss"]["P"],
+    )
 
 
 # ------------------------------------------------------------------ 1. the REST flow
@@ -225,14 +272,33 @@ def test_rest_flow_rve_job_on_a_worker_equals_the_in_process_run(router, tmp_pat
     ns, store = _ns(), tmp_path / "store"
     store.mkdir()
     body = tomllib.loads(_job_toml())
-    worker = subprocess.Popen([sys.executable, "-m", "services.cli", "worker", "--connect",
-                               router.endpoint, "--store", str(store), "--namespace", ns,
-                               "--id", "w0", "--log-level", "WARNING"], cwd=REPO,
-                              env=dict(os.environ, NUMBA_NUM_THREADS="1"),
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    worker = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "worker",
+            "--connect",
+            router.endpoint,
+            "--store",
+            str(store),
+            "--namespace",
+            ns,
+            "--id",
+            "w0",
+            "--log-level",
+            "WARNING",
+        ],
+        cwd=REPO,
+        env=dict(os.environ, NUMBA_NUM_THREADS="1"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     published = []
-    sub = router.session.declare_subscriber(Keys(ns).all_progress,
-                                            lambda s: published.append(wire.decode(s.payload)))
+    sub = router.session.declare_subscriber(
+        Keys(ns).all_progress, lambda s: published.append(wire.decode(s.payload))
+    )
     try:
         with ApiServer(store, router.endpoint, ns) as api:
             c = api.client
@@ -251,8 +317,12 @@ def test_rest_flow_rve_job_on_a_worker_equals_the_in_process_run(router, tmp_pat
             last_kind, last = events[-1]
             assert last_kind == "state" and last["state"] == "done", last
             progress = [d for k, d in events if k == "progress"]
-            assert any(d["state"] == "running" and d["progress"]["phase"] == "solving"
-                       and d["workers_alive"] == 1 for d in progress)
+            assert any(
+                d["state"] == "running"
+                and d["progress"]["phase"] == "solving"
+                and d["workers_alive"] == 1
+                for d in progress
+            )
             loads = [d["progress"]["load"] for d in progress]
             assert loads == sorted(loads) and last["progress"]["load"] == 1.0
             assert c.json("GET", f"/jobs/{job_id}")["state"] == "done"
@@ -270,12 +340,12 @@ def test_rest_flow_rve_job_on_a_worker_equals_the_in_process_run(router, tmp_pat
         reference = run_job(parse_job(body), tmp_path / "local", workers=0)
         assert got["state"] == "done" and got["result"]["status"] == "done"
         assert _numbers(got["result"]) == _numbers(reference)
-        assert served >= 4        # the RVEs were relaxed by the worker, not in the service
+        assert served >= 4  # the RVEs were relaxed by the worker, not in the service
         mine = [m for m in published if m["job"] == job_id]
         assert mine and {m["state"] for m in mine} >= {"running", "done"}
         assert mine[-1]["state"] == "done" and any(m["workers_alive"] == 1 for m in mine)
         etas = [m["eta_s"] for m in mine if m.get("phase") == "solving" and m.get("load", 0) > 0]
-        assert etas and all(e is not None and e >= 0 for e in etas)   # ETA once λ moves
+        assert etas and all(e is not None and e >= 0 for e in etas)  # ETA once λ moves
     finally:
         sub.undeclare()
         _stop(worker)
@@ -286,32 +356,42 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
     with ApiServer(tmp_path / "s", router.endpoint, _ns(), max_job_size=10_000) as api:
         c = api.client
         for job, where, words in (
-                ({**_neo_hooke(), "colour": "red"}, "colour", "Extra inputs are not permitted"),
-                ({**_neo_hooke(), "mesh": {"nx": 0, "ny": 2}}, "mesh.rectangle.nx",
-                 "greater than or equal to 1"),
-                ({**_neo_hooke(), "solver": {"steps": "many"}}, "solver.steps",
-                 "valid integer"),
-                ({**_neo_hooke(), "material": {"type": "neo_hooke", "mu": -1, "lam": 1}},
-                 "material.neo_hooke.mu", "greater than 0")):
+            ({**_neo_hooke(), "colour": "red"}, "colour", "Extra inputs are not permitted"),
+            (
+                {**_neo_hooke(), "mesh": {"nx": 0, "ny": 2}},
+                "mesh.rectangle.nx",
+                "greater than or equal to 1",
+            ),
+            ({**_neo_hooke(), "solver": {"steps": "many"}}, "solver.steps", "valid integer"),
+            (
+                {**_neo_hooke(), "material": {"type": "neo_hooke", "mu": -1, "lam": 1}},
+                "material.neo_hooke.mu",
+                "greater than 0",
+            ),
+        ):
             status, _, content = c.request("POST", "/jobs", job)
             assert status == 422, content
             problem = json.loads(content)
             assert where in problem["message"] and words in problem["message"], problem
             assert any(".".join(map(str, d["loc"])) == where for d in problem["detail"])
-        status, _, content = c.request("POST", "/jobs", raw=b"{not json",
-                                       headers={"Content-Type": "application/json"})
+        status, _, content = c.request(
+            "POST", "/jobs", raw=b"{not json", headers={"Content-Type": "application/json"}
+        )
         assert status == 422
         # a Gmsh mesh is refused over REST, whatever its path
-        status, _, content = c.request("POST", "/jobs", {**_neo_hooke(),
-                                       "mesh": {"type": "gmsh", "file": "../../etc/x.msh"}})
+        status, _, content = c.request(
+            "POST", "/jobs", {**_neo_hooke(), "mesh": {"type": "gmsh", "file": "../../etc/x.msh"}}
+        )
         assert status == 422 and b"Gmsh mesh is not accepted" in content
         # job size: 10 × 10 elements × 4 Gauss points × 128 particles = 51 200 > 10 000
         big = {**tomllib.loads(_job_toml()), "mesh": {"nx": 10, "ny": 10}}
         big["material"] = {**big["material"], "particles": 128, "imperfections": []}
         status, _, content = c.request("POST", "/jobs", big)
         assert status == 422, content
-        assert "job size 51200 (elements 100 × Gauss points per element 4 × particles per " \
+        assert (
+            "job size 51200 (elements 100 × Gauss points per element 4 × particles per "
             "RVE 128) exceeds the limit 10000 (--max-job-size)" in content.decode()
+        )
         # triangles: 2 per cell (diagonal) or 4 (crossed), one Gauss point each
         for pattern, total in (("diagonal", 25600), ("crossed", 51200)):
             mesh = {"nx": 10, "ny": 10, "element": "tri3", "pattern": pattern}
@@ -322,10 +402,11 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
         status, _, content = c.request("POST", "/jobs", huge)
         assert status == 413 and b"1000000 bytes" in content
         chunks = (b'{"name": "' if i == 0 else b"y" * 65536 for i in range(20))
-        status, _, content = c.request("POST", "/jobs", raw=chunks,
-                                       headers={"Content-Type": "application/json"})
+        status, _, content = c.request(
+            "POST", "/jobs", raw=chunks, headers={"Content-Type": "application/json"}
+        )
         assert status == 413, content
-        assert c.json("GET", "/jobs")["jobs"] == []          # nothing was queued
+        assert c.json("GET", "/jobs")["jobs"] == []  # nothing was queued
         assert list((tmp_path / "s" / "jobs").iterdir()) == []
         # just below the limits, the same kinds of bodies are accepted
         fine = c.json("POST", "/jobs", {**_neo_hooke(), "name": "x" * 900_000}, expect=201)
@@ -335,8 +416,13 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
 # ------------------------------------------------------------------ 3. token
 def test_token_guards_every_route_but_health_and_docs(router, tmp_path):
     port, ns = free_port(), _ns()
-    proc = _api_process(tmp_path / "store", router.endpoint, ns, port,
-                        env_extra={"FE2DEM_API_TOKEN": "s3cret-token"})
+    proc = _api_process(
+        tmp_path / "store",
+        router.endpoint,
+        ns,
+        port,
+        env_extra={"FE2DEM_API_TOKEN": "s3cret-token"},
+    )
     try:
         _wait_health(proc, port)
         anon, wrong, good = Client(port), Client(port, "s3cret-tokeN"), Client(port, "s3cret-token")
@@ -346,9 +432,13 @@ def test_token_guards_every_route_but_health_and_docs(router, tmp_path):
                 assert status == 401 and headers.get("www-authenticate") == "Bearer", path
         status, _, _ = anon.request("POST", "/jobs", _neo_hooke())
         assert status == 401
-        assert anon.request("GET", "/jobs", headers={"Authorization": "Basic s3cret-token"})[0] == 401
-        assert not (tmp_path / "store" / "jobs").exists() or \
-            list((tmp_path / "store" / "jobs").iterdir()) == []
+        assert (
+            anon.request("GET", "/jobs", headers={"Authorization": "Basic s3cret-token"})[0] == 401
+        )
+        assert (
+            not (tmp_path / "store" / "jobs").exists()
+            or list((tmp_path / "store" / "jobs").iterdir()) == []
+        )
         assert anon.json("GET", "/health")["status"] == "ok"
         assert anon.request("GET", "/docs")[0] == 200
         assert "/jobs/{job_id}/events" in anon.json("GET", "/openapi.json")["paths"]
@@ -356,22 +446,34 @@ def test_token_guards_every_route_but_health_and_docs(router, tmp_path):
         job_id = good.json("POST", "/jobs", _neo_hooke(), expect=201)["id"]
         assert good.wait(job_id)["state"] == "done"
         assert good.json("GET", f"/jobs/{job_id}/result")["result"]["status"] == "done"
-        proc.send_signal(signal.SIGTERM)            # a clean exit, zenoh session closed
+        proc.send_signal(signal.SIGTERM)  # a clean exit, zenoh session closed
         assert proc.wait(timeout=30) == 0, proc.stdout.read()
     finally:
         _stop(proc)
     # beyond loopback without a token: refused before anything starts
-    refused = _api_process(tmp_path / "store", router.endpoint, ns, free_port(),
-                           args=("--host", "0.0.0.0"))
+    refused = _api_process(
+        tmp_path / "store", router.endpoint, ns, free_port(), args=("--host", "0.0.0.0")
+    )
     out, _ = refused.communicate(timeout=60)
     assert refused.returncode == 2
     assert "binds beyond loopback: a bearer token is then mandatory" in out, out
     # the token file wins over the environment; an empty one is refused
     token_file = tmp_path / "token"
     token_file.write_text("from-the-file\n")
-    args = Namespace(store=tmp_path, host="0.0.0.0", port=8000, token_file=token_file,
-                     connect=[router.endpoint], listen=[], zenoh_config=None, namespace="fe2dem",
-                     workers=0, log_level="INFO", max_body_bytes=None, max_job_size=None)
+    args = Namespace(
+        store=tmp_path,
+        host="0.0.0.0",
+        port=8000,
+        token_file=token_file,
+        connect=[router.endpoint],
+        listen=[],
+        zenoh_config=None,
+        namespace="fe2dem",
+        workers=0,
+        log_level="INFO",
+        max_body_bytes=None,
+        max_job_size=None,
+    )
     settings = ApiSettings.from_args(args, environ={"FE2DEM_API_TOKEN": "from-env"})
     assert settings.token.get_secret_value() == "from-the-file"
     token_file.write_text("  \n")
@@ -384,7 +486,9 @@ def test_cancel_keeps_the_committed_steps_and_the_queue_goes_on(router, tmp_path
     store = tmp_path / "s"
     with ApiServer(store, router.endpoint, _ns()) as api:
         c = api.client
-        long_id = c.json("POST", "/jobs", _neo_hooke(steps=5000, nx=4, name="long"), expect=201)["id"]
+        long_id = c.json("POST", "/jobs", _neo_hooke(steps=5000, nx=4, name="long"), expect=201)[
+            "id"
+        ]
         next_id = c.json("POST", "/jobs", _neo_hooke(name="next"), expect=201)["id"]
         third_id = c.json("POST", "/jobs", _neo_hooke(name="third"), expect=201)["id"]
         assert c.json("GET", f"/jobs/{next_id}")["state"] == "queued"
@@ -396,7 +500,7 @@ def test_cancel_keeps_the_committed_steps_and_the_queue_goes_on(router, tmp_path
         assert answer["cancel_requested"] and answer["state"] in ("running", "cancelled")
         cancelled = c.wait(long_id, timeout=30)
         assert cancelled["state"] == "cancelled", cancelled
-        assert c.wait(next_id)["state"] == "done"      # the service ran the next job
+        assert c.wait(next_id)["state"] == "done"  # the service ran the next job
         result = c.json("GET", f"/jobs/{long_id}/result")["result"]
         steps = len(result["steps"]) - 1
         assert result["status"] == "cancelled" and 3 <= steps < 5000
@@ -409,8 +513,9 @@ def test_cancel_keeps_the_committed_steps_and_the_queue_goes_on(router, tmp_path
         assert c.request("DELETE", f"/jobs/{long_id}")[0] == 409
         assert c.request("DELETE", "/jobs/20990101T000000-00000000")[0] == 404
     # the kept steps are the first steps of the path: resuming continues from them
-    resumed = run_job(parse_job(_neo_hooke(steps=5000, nx=4, name="long")), folder,
-                      resume=True, stop_after=1)
+    resumed = run_job(
+        parse_job(_neo_hooke(steps=5000, nx=4, name="long")), folder, resume=True, stop_after=1
+    )
     assert resumed["status"] == "interrupted" and len(resumed["steps"]) == steps + 2
 
 
@@ -435,8 +540,10 @@ def test_records_survive_a_killed_and_a_stopped_service(router, tmp_path):
         proc.wait()
     finally:
         _stop(proc)
-    on_disk = {p.name: json.loads((p / "record.json").read_text())["state"]
-               for p in (store / "jobs").iterdir()}
+    on_disk = {
+        p.name: json.loads((p / "record.json").read_text())["state"]
+        for p in (store / "jobs").iterdir()
+    }
     assert on_disk == {first: "done", long_id: "running", queued: "queued"}
     with ApiServer(store, router.endpoint, ns) as api:
         c = api.client
@@ -472,29 +579,42 @@ def test_no_url_reaches_outside_the_job_folder(router, tmp_path):
         (folder / "link.txt").symlink_to(secret)
         (folder / "fields" / "up").symlink_to(tmp_path)
         rel = os.path.relpath(secret, folder)
-        for path in ("/jobs/..%2F..%2Fetc/result", "/jobs/../../etc/passwd",
-                     "/jobs/..%2F..%2F..%2Fsecret.txt/files/x", f"/jobs/{job_id}/files/{rel}",
-                     f"/jobs/{job_id}/files/..%2F..%2F..%2Fsecret.txt",
-                     f"/jobs/{job_id}/files/%2E%2E/%2E%2E/%2E%2E/secret.txt",
-                     f"/jobs/{job_id}/files/fields/../../../../secret.txt",
-                     f"/jobs/{job_id}/files/{secret}", f"/jobs/{job_id}/files//{secret}",
-                     f"/jobs/{job_id}/files/link.txt", f"/jobs/{job_id}/files/fields/up/secret.txt",
-                     f"/jobs/{job_id}/files/fields", f"/jobs/{job_id}/files/",
-                     f"/jobs/{job_id}/files/record.json.tmp", "/jobs/a.b/result",
-                     "/jobs/%00/result", f"/jobs/{job_id}%2F..%2F..%2F/result"):
+        for path in (
+            "/jobs/..%2F..%2Fetc/result",
+            "/jobs/../../etc/passwd",
+            "/jobs/..%2F..%2F..%2Fsecret.txt/files/x",
+            f"/jobs/{job_id}/files/{rel}",
+            f"/jobs/{job_id}/files/..%2F..%2F..%2Fsecret.txt",
+            f"/jobs/{job_id}/files/%2E%2E/%2E%2E/%2E%2E/secret.txt",
+            f"/jobs/{job_id}/files/fields/../../../../secret.txt",
+            f"/jobs/{job_id}/files/{secret}",
+            f"/jobs/{job_id}/files//{secret}",
+            f"/jobs/{job_id}/files/link.txt",
+            f"/jobs/{job_id}/files/fields/up/secret.txt",
+            f"/jobs/{job_id}/files/fields",
+            f"/jobs/{job_id}/files/",
+            f"/jobs/{job_id}/files/record.json.tmp",
+            "/jobs/a.b/result",
+            "/jobs/%00/result",
+            f"/jobs/{job_id}%2F..%2F..%2F/result",
+        ):
             status, _, content = c.request("GET", path)
             assert status in (404, 422), (path, status)
             assert b"TOP-SECRET" not in content
-        for path in ("/jobs/20990101T000000-00000000/events", "/jobs/..%2F..%2Fetc/events",
-                     "/jobs/20990101T000000-00000000/result"):
+        for path in (
+            "/jobs/20990101T000000-00000000/events",
+            "/jobs/..%2F..%2Fetc/events",
+            "/jobs/20990101T000000-00000000/result",
+        ):
             assert c.request("GET", path)[0] == 404, path
         # the events of a finished job: its state, and the stream ends
-        assert [(k, d["state"]) for k, d in c.events(f"/jobs/{job_id}/events")] == \
-            [("state", "done")]
+        assert [(k, d["state"]) for k, d in c.events(f"/jobs/{job_id}/events")] == [
+            ("state", "done")
+        ]
         status, _, content = c.request("GET", f"/jobs/{job_id}/files/result.json")
         assert status == 200 and json.loads(content)["status"] == "done"
         status, _, content = c.request("GET", f"/jobs/{job_id}/files/fields/../result.json")
-        assert status == 404          # no '..' at all, even one that stays inside
+        assert status == 404  # no '..' at all, even one that stays inside
 
 
 # ------------------------------------------------------------------ 7. one-command local service
@@ -504,11 +624,29 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
     service and its worker."""
     store, port = tmp_path / "store", free_port()
     env = {k: v for k, v in os.environ.items() if k != "FE2DEM_API_TOKEN"}
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "api", "--workers", "1",
-                             "--store", str(store), "--namespace", _ns(), "--port", str(port),
-                             "--log-level", "WARNING"], cwd=REPO,
-                            env=dict(env, NUMBA_NUM_THREADS="1"), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "api",
+            "--workers",
+            "1",
+            "--store",
+            str(store),
+            "--namespace",
+            _ns(),
+            "--port",
+            str(port),
+            "--log-level",
+            "WARNING",
+        ],
+        cwd=REPO,
+        env=dict(env, NUMBA_NUM_THREADS="1"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     body = tomllib.loads(_job_toml(steps=2))
     try:
         _wait_health(proc, port, timeout=120)
@@ -521,8 +659,9 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
         assert c.wait(job_id, timeout=300)["state"] == "done"
         got = c.json("GET", f"/jobs/{job_id}/result")["result"]
         served = c.json("GET", "/workers")["workers"][0]["served"]
-        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
-                                  text=True).stdout.split()
+        children = subprocess.run(
+            ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
+        ).stdout.split()
         assert children, "the service started no worker process"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0

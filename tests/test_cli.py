@@ -1,4 +1,5 @@
 """`fe2dem rve shear`: the JSON contract, the plot, the state file, and clear errors."""
+
 import json
 import subprocess
 import sys
@@ -16,16 +17,28 @@ SMALL = ["--particles", "64", "--seed", "3"]
 
 
 def run(*args, cwd=None):
-    return subprocess.run([*FE2DEM, "rve", "shear", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=600)
+    return subprocess.run(
+        [*FE2DEM, "rve", "shear", *args], capture_output=True, text=True, cwd=cwd, timeout=600
+    )
 
 
 def test_shear_json_plot_and_state(tmp_path):
     out = tmp_path / "out.json"
     png = tmp_path / "out.png"
     h5 = tmp_path / "final.h5"
-    proc = run(*SMALL, "--gamma", "0.004", "--steps", "8", "--json", str(out), "--plot", str(png),
-               "--save-state", str(h5))
+    proc = run(
+        *SMALL,
+        "--gamma",
+        "0.004",
+        "--steps",
+        "8",
+        "--json",
+        str(out),
+        "--plot",
+        str(png),
+        "--save-state",
+        str(h5),
+    )
     assert proc.returncode == 0, proc.stderr
     data = json.loads(out.read_text())
     for key in ("gamma", "sigma", "P", "contacts", "iterations", "wall_s"):
@@ -47,6 +60,7 @@ def test_shear_json_plot_and_state(tmp_path):
 
 def test_path_file_and_packing_csv(tmp_path, packing64):
     from micro_worker.dem.packing import save_packing_csv
+
     csv = tmp_path / "p.csv"
     save_packing_csv(csv, packing64)
     path = tmp_path / "path.txt"
@@ -61,20 +75,23 @@ def test_path_file_and_packing_csv(tmp_path, packing64):
     assert sigma[-1, 1, 1] < sigma[-1, 0, 0]
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--particles", "1"], "--particles must be >= 2"),
-    (["--kn", "-5"], "--kn must be > 0"),
-    (["--mu", "abc"], "--mu must be a number"),
-    (["--method", "verlet"], "invalid choice"),
-    (["--bc", "X"], "invalid choice"),
-    (["--bc", "D", "--eps-f", "0"], "--eps-f must be > 0"),
-    (["--radius-min", "0.8", "--radius-max", "0.5"], "--radius-min"),
-    (["--tol", "3"], "--tol"),
-    (["--packing", "/nonexistent/p.csv"], "cannot read"),
-    (["--steps", "0"], "--steps must be >= 1"),
-    (["--shape", "ellipse", "--aspect", "0.5"], "--aspect must be >= 1"),
-    (["--shape", "square"], "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--particles", "1"], "--particles must be >= 2"),
+        (["--kn", "-5"], "--kn must be > 0"),
+        (["--mu", "abc"], "--mu must be a number"),
+        (["--method", "verlet"], "invalid choice"),
+        (["--bc", "X"], "invalid choice"),
+        (["--bc", "D", "--eps-f", "0"], "--eps-f must be > 0"),
+        (["--radius-min", "0.8", "--radius-max", "0.5"], "--radius-min"),
+        (["--tol", "3"], "--tol"),
+        (["--packing", "/nonexistent/p.csv"], "cannot read"),
+        (["--steps", "0"], "--steps must be >= 1"),
+        (["--shape", "ellipse", "--aspect", "0.5"], "--aspect must be >= 1"),
+        (["--shape", "square"], "invalid choice"),
+    ],
+)
 def test_bad_options(args, message):
     proc = run(*args)
     assert proc.returncode == 2
@@ -107,15 +124,35 @@ def test_frame_constraints_from_the_command_line(tmp_path, bc):
     assert data["bc"] == bc and len(data["constraint_violation"]) == 5
     assert all(0 < v < 1e-3 for v in data["constraint_violation"])
     # the support-force stress equals the Love–Weber sum at equilibrium
-    np.testing.assert_allclose(np.array(data["sigma"]), np.array(data["sigma_contacts"]),
-                               atol=2e-3 * np.abs(np.array(data["sigma"])).max())
+    np.testing.assert_allclose(
+        np.array(data["sigma"]),
+        np.array(data["sigma_contacts"]),
+        atol=2e-3 * np.abs(np.array(data["sigma"])).max(),
+    )
 
 
 def test_bounds_command(tmp_path):
     out = tmp_path / "b"
-    proc = subprocess.run([*FE2DEM, "rve", "bounds", *SMALL, "--gamma", "0.002", "--steps", "4",
-                           "--eps-study", "1000", "--out", str(out), "--quiet"],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            *FE2DEM,
+            "rve",
+            "bounds",
+            *SMALL,
+            "--gamma",
+            "0.002",
+            "--steps",
+            "4",
+            "--eps-study",
+            "1000",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     runs = json.loads((out / "bounds.json").read_text())
     assert {"D", "P", "S", "periodic", "D@eps_f=1000"} <= set(runs)
@@ -127,18 +164,37 @@ def test_bounds_command(tmp_path):
 
 
 def test_bounds_bad_options(tmp_path):
-    proc = subprocess.run([*FE2DEM, "rve", "bounds", *SMALL, "--eps-study", "1,x",
-                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [*FE2DEM, "rve", "bounds", *SMALL, "--eps-study", "1,x", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 2 and "--eps-study" in proc.stderr
-    proc = subprocess.run([*FE2DEM, "rve", "bounds", *SMALL], capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run(
+        [*FE2DEM, "rve", "bounds", *SMALL], capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 2 and "--out" in proc.stderr
 
 
 def test_ellipse_shear(tmp_path):
     out = tmp_path / "e.json"
-    proc = run("--particles", "64", "--seed", "4", "--shape", "ellipse", "--aspect", "1.8",
-               "--gamma", "0.002", "--steps", "4", "--json", str(out))
+    proc = run(
+        "--particles",
+        "64",
+        "--seed",
+        "4",
+        "--shape",
+        "ellipse",
+        "--aspect",
+        "1.8",
+        "--gamma",
+        "0.002",
+        "--steps",
+        "4",
+        "--json",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     assert "ellipses a/b=1.8" in proc.stderr
     data = json.loads(out.read_text())
@@ -146,16 +202,39 @@ def test_ellipse_shear(tmp_path):
 
 
 def test_size_study(tmp_path):
-    proc = subprocess.run([*FE2DEM, "rve", "size-study", "--sizes", "32,64", "--seeds", "2",
-                           "--bcs", "periodic,P", "--gamma", "0.001", "--steps", "2",
-                           "--out", str(tmp_path), "--quiet"],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            *FE2DEM,
+            "rve",
+            "size-study",
+            "--sizes",
+            "32,64",
+            "--seeds",
+            "2",
+            "--bcs",
+            "periodic,P",
+            "--gamma",
+            "0.001",
+            "--steps",
+            "2",
+            "--out",
+            str(tmp_path),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     data = json.loads((tmp_path / "size.json").read_text())
     assert len(data["runs"]) == 2 * 2 * 2
     assert set(data["summary"]) == {"periodic/32", "periodic/64", "P/32", "P/64"}
     assert all(s["samples"] == 2 and s["mean"] > 0 for s in data["summary"].values())
     assert (tmp_path / "size.png").exists()
-    bad = subprocess.run([*FE2DEM, "rve", "size-study", "--bcs", "Q", "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600)
+    bad = subprocess.run(
+        [*FE2DEM, "rve", "size-study", "--bcs", "Q", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert bad.returncode == 2 and "--bcs" in bad.stderr

@@ -1,10 +1,11 @@
 """Contact kernel: forces are −∂E/∂q, Newton's third law, moment balance, Coulomb, objectivity."""
+
 import numpy as np
 import pytest
+from conftest import KN, KT
 
 from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces
 from micro_worker.dem.neighbors import build_pairs
-from conftest import KN, KT
 
 
 def evaluate(x, theta, theta_prev, radii, pairs, spring, normal, touching, law_params):
@@ -17,17 +18,33 @@ def evaluate(x, theta, theta_prev, radii, pairs, spring, normal, touching, law_p
     normal = normal.copy()
     touching = touching.copy()
     pi, pj, sh = pairs
-    out = contact_forces(x, theta, theta_prev, radii, pi, pj, sh, spring, normal, touching,
-                         LAW_LINEAR_COULOMB, law_params, force, torque, stress,
-                         np.ones(len(pi)))
+    out = contact_forces(
+        x,
+        theta,
+        theta_prev,
+        radii,
+        pi,
+        pj,
+        sh,
+        spring,
+        normal,
+        touching,
+        LAW_LINEAR_COULOMB,
+        law_params,
+        force,
+        torque,
+        stress,
+        np.ones(len(pi)),
+    )
     return force, torque, stress, spring, touching, out
 
 
 def elastic_energy(x, theta, x0, theta0, radii, pairs, spring0, normal0, touching0, law_params):
     """E = Σ ½ k_n δ² + f_t² / (2 k_t), f_t the trial spring after the step q0 → q."""
     pi, pj, sh = pairs
-    _, _, _, spring, touching, _ = evaluate(x, theta, theta0, radii, pairs, spring0, normal0,
-                                            touching0, law_params)
+    _, _, _, spring, touching, _ = evaluate(
+        x, theta, theta0, radii, pairs, spring0, normal0, touching0, law_params
+    )
     d = x[pj] - x[pi] + sh
     delta = radii[pi] + radii[pj] - np.linalg.norm(d, axis=1)
     delta = np.where(touching, delta, 0.0)
@@ -84,15 +101,26 @@ def test_newton_third_law_and_moment_balance(loaded_packing):
     rng = np.random.default_rng(3)
     x = x0 + rng.normal(0, 1e-3, x0.shape)
     theta = theta0 + rng.normal(0, 1e-3, theta0.shape)
-    force, torque, stress, *_ = evaluate(x, theta, theta0, radii, pairs, spring, normal, touching, law)
+    force, torque, stress, *_ = evaluate(
+        x, theta, theta0, radii, pairs, spring, normal, touching, law
+    )
     scale = np.abs(force).max()
     np.testing.assert_allclose(force.sum(axis=0), 0.0, atol=1e-10 * scale * len(radii))
     # pair by pair: f_i + f_j = 0 and x_i × f_i + x_j' × f_j + m_i + m_j = 0 (x_j' the image)
     pi, pj, sh = pairs
     for k in np.flatnonzero(touching)[:40]:
-        one = tuple(a[k:k + 1] for a in pairs)
-        f, m, *_ = evaluate(x, theta, theta0, radii, one, spring[k:k + 1], normal[k:k + 1],
-                            touching[k:k + 1], law)
+        one = tuple(a[k : k + 1] for a in pairs)
+        f, m, *_ = evaluate(
+            x,
+            theta,
+            theta0,
+            radii,
+            one,
+            spring[k : k + 1],
+            normal[k : k + 1],
+            touching[k : k + 1],
+            law,
+        )
         i, j = pi[k], pj[k]
         xj = x[j] + sh[k]
         np.testing.assert_allclose(f[i] + f[j], 0.0, atol=1e-9 * scale)
@@ -110,9 +138,17 @@ def two_disks(gap, r=1.0):
 def test_no_tension_and_spring_reset():
     x, radii, pairs = two_disks(gap=-0.01)  # separated
     law = np.array([KN, KT, 0.5])
-    f, m, _, spring, touching, out = evaluate(x, np.zeros(2), np.zeros(2), radii, pairs,
-                                              np.array([3.0]), np.array([[1.0, 0.0]]),
-                                              np.array([True]), law)
+    f, m, _, spring, touching, out = evaluate(
+        x,
+        np.zeros(2),
+        np.zeros(2),
+        radii,
+        pairs,
+        np.array([3.0]),
+        np.array([[1.0, 0.0]]),
+        np.array([True]),
+        law,
+    )
     assert np.all(f == 0) and np.all(m == 0)
     assert spring[0] == 0.0 and not touching[0] and out[0] == 0
 
@@ -128,8 +164,9 @@ def test_coulomb_cap_and_slip_is_kept():
     x = x0.copy()
 
     def step(x_new, spring, normal, touching):
-        f, m, _, spring, touching, _ = evaluate(x_new, np.zeros(2), np.zeros(2), radii, pairs,
-                                                spring, normal, touching, law)
+        f, m, _, spring, touching, _ = evaluate(
+            x_new, np.zeros(2), np.zeros(2), radii, pairs, spring, normal, touching, law
+        )
         d = x_new[1] - x_new[0]
         return f, spring, (d / np.linalg.norm(d))[None], touching, KN * (2 - np.linalg.norm(d))
 
@@ -152,14 +189,16 @@ def test_rigid_rotation_is_objective(loaded_packing):
     """Rotating centres, images and rotations by φ rotates forces and keeps the springs."""
     x0, theta0, radii, pairs, spring, normal, touching = loaded_packing
     law = np.array([KN, KT, 0.5])
-    force0, torque0, stress0, spring0, *_ = evaluate(x0, theta0, theta0, radii, pairs, spring,
-                                                     normal, touching, law)
+    force0, torque0, stress0, spring0, *_ = evaluate(
+        x0, theta0, theta0, radii, pairs, spring, normal, touching, law
+    )
     phi = 0.6
     R = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
     pi, pj, sh = pairs
     rotated_pairs = (pi, pj, sh @ R.T)
-    force1, torque1, stress1, spring1, *_ = evaluate(x0 @ R.T, theta0 + phi, theta0, radii,
-                                                     rotated_pairs, spring, normal, touching, law)
+    force1, torque1, stress1, spring1, *_ = evaluate(
+        x0 @ R.T, theta0 + phi, theta0, radii, rotated_pairs, spring, normal, touching, law
+    )
     scale = np.abs(force0).max()
     np.testing.assert_allclose(spring1, spring0, atol=1e-9 * scale)
     np.testing.assert_allclose(force1, force0 @ R.T, atol=1e-9 * scale)

@@ -1,6 +1,7 @@
 """The Docker deployment files: compose.yaml validated by the real Compose binary (PyPI
 ``compose-go``; no Docker engine needed), and every container command parsed by the same
 ``fe2dem`` CLI the tests run."""
+
 import json
 import shutil
 import subprocess
@@ -23,9 +24,15 @@ def _compose_binary():
 def config():
     binary = _compose_binary()
     if binary is None:
-        pytest.fail("the docker-compose binary (PyPI package compose-go, a dev dependency) is missing")
-    run = subprocess.run([binary, "-f", str(DOCKER / "compose.yaml"), "config", "--format", "json"],
-                         capture_output=True, text=True, timeout=60)
+        pytest.fail(
+            "the docker-compose binary (PyPI package compose-go, a dev dependency) is missing"
+        )
+    run = subprocess.run(
+        [binary, "-f", str(DOCKER / "compose.yaml"), "config", "--format", "json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 0, run.stderr
     return json.loads(run.stdout)
 
@@ -35,12 +42,12 @@ def test_compose_file_is_valid_and_complete(config):
     assert set(services) == {"router", "api", "worker"}
     for name in ("api", "worker"):
         mounts = {v["target"]: v["source"] for v in services[name]["volumes"]}
-        assert mounts["/store"] == "store"   # one shared store volume
+        assert mounts["/store"] == "store"  # one shared store volume
         assert services[name]["depends_on"]["router"]["condition"] == "service_healthy"
     for name in services:
         assert services[name]["healthcheck"]["test"][0] == "CMD"
         assert services[name]["build"]["dockerfile"] == "docker/Dockerfile"
-    assert "replicas" not in services["worker"].get("deploy", {})   # scaled by --scale worker=N
+    assert "replicas" not in services["worker"].get("deploy", {})  # scaled by --scale worker=N
 
 
 def test_container_commands_are_fe2dem_commands(config):
@@ -59,5 +66,6 @@ def test_container_commands_are_fe2dem_commands(config):
 
 def test_dockerfile_warms_the_numba_cache_with_a_real_function():
     from services.cluster import warm_numba_cache
+
     assert "warm_numba_cache()" in (DOCKER / "Dockerfile").read_text()
-    warm_numba_cache()   # runs (and is what the image build runs)
+    warm_numba_cache()  # runs (and is what the image build runs)

@@ -1,4 +1,5 @@
 """Ellipse contact geometry against exact constructions, dense polygons and the disk law."""
+
 import numpy as np
 import pytest
 
@@ -81,7 +82,9 @@ def test_disk_law_is_reproduced_exactly():
         theta = rng.uniform(-np.pi, np.pi)
         dist = (r1 + r2) * rng.uniform(0.9, 0.999)
         c2 = c1 + dist * np.array([np.cos(theta), np.sin(theta)])
-        status, depth, nx, ny, px, py, *_ = contact((c1, r1, r1, rng.uniform()), (c2, r2, r2, rng.uniform()))
+        status, depth, nx, ny, px, py, *_ = contact(
+            (c1, r1, r1, rng.uniform()), (c2, r2, r2, rng.uniform())
+        )
         assert status == CONTACT
         assert depth == pytest.approx(r1 + r2 - dist, abs=1e-13)
         np.testing.assert_allclose([nx, ny], (c2 - c1) / dist, atol=1e-12)
@@ -130,6 +133,7 @@ def test_against_dense_polygons_random_configurations():
 def test_non_convergence_is_flagged():
     e1 = (np.zeros(2), 3.0, 1.0, 0.3)
     e2 = (np.array([1.0, 0.5]), 3.0, 1.0, -0.4)
-    status, *_ = ellipse_contact(0.0, 0.0, 3.0, 1.0, 0.3, 1.0, 0.5, 3.0, 1.0, -0.4, 0.0, False,
-                                 1e-30, 1)
+    status, *_ = ellipse_contact(
+        0.0, 0.0, 3.0, 1.0, 0.3, 1.0, 0.5, 3.0, 1.0, -0.4, 0.0, False, 1e-30, 1
+    )
     assert status == NOT_CONVERGED

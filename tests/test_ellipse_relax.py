@@ -1,17 +1,18 @@
 """Ellipses in the relaxation: energy-consistent forces and torques, objectivity, disk limit."""
+
 import h5py
 import numpy as np
 import pytest
+from conftest import KN, KT, shear
 
-from micro_worker.dem.contact.kernel import contact_forces_shaped
 from micro_worker.dem.contact.geometry import CONTACT, ellipse_contact
+from micro_worker.dem.contact.kernel import contact_forces_shaped
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.loading import run_path, simple_shear_path
 from micro_worker.dem.neighbors import build_pairs, transfer_history
 from micro_worker.dem.packing import generate_packing, load_packing_csv, save_packing_csv
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.dem.state import load_state, save_state
-from conftest import KN, KT, shear
 
 PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
 
@@ -48,22 +49,52 @@ def _energy_and_forces(state, q, law):
     pi, pj, sh, _ = build_pairs(x0, r, state.cell, 0.2)
     m = len(pi)
     spring, normal, offset, touch = np.zeros(m), np.zeros((m, 2)), np.zeros(m), np.zeros(m, bool)
-    transfer_history(n, state.contact_pairs[:, 0].copy(), state.contact_pairs[:, 1].copy(),
-                     np.array(state.contact_spring), np.array(state.contact_normal),
-                     np.array(state.contact_offset), np.ones(len(state.contact_pairs), bool),
-                     pi, pj, spring, normal, offset, touch)
+    transfer_history(
+        n,
+        state.contact_pairs[:, 0].copy(),
+        state.contact_pairs[:, 1].copy(),
+        np.array(state.contact_spring),
+        np.array(state.contact_normal),
+        np.array(state.contact_offset),
+        np.ones(len(state.contact_pairs), bool),
+        pi,
+        pj,
+        spring,
+        normal,
+        offset,
+        touch,
+    )
     q = q.reshape(n, 3)
     x = np.ascontiguousarray(x0 + q[:, :2])
     theta = theta0 + q[:, 2]
     force, torque = np.zeros((n, 2)), np.zeros(n)
-    contact_forces_shaped(x, theta, theta0, r, b, pi, pj, sh, spring, normal, offset, touch, 0,
-                          law, force, torque, np.zeros((2, 2)), np.ones(m))
+    contact_forces_shaped(
+        x,
+        theta,
+        theta0,
+        r,
+        b,
+        pi,
+        pj,
+        sh,
+        spring,
+        normal,
+        offset,
+        touch,
+        0,
+        law,
+        force,
+        torque,
+        np.zeros((2, 2)),
+        np.ones(m),
+    )
     energy = 0.0
     for k in np.flatnonzero(touch):
         i, j = pi[k], pj[k]
         xj = x[j] + sh[k]
-        status, delta, *_ = ellipse_contact(x[i, 0], x[i, 1], r[i], b[i], theta[i], xj[0], xj[1],
-                                            r[j], b[j], theta[j], 0.0, False)
+        status, delta, *_ = ellipse_contact(
+            x[i, 0], x[i, 1], r[i], b[i], theta[i], xj[0], xj[1], r[j], b[j], theta[j], 0.0, False
+        )
         assert status == CONTACT
         energy += 0.5 * law[0] * delta**2 + spring[k] ** 2 / (2 * law[1])
     return energy, np.column_stack([force, torque]).ravel()
@@ -110,8 +141,11 @@ def test_nearly_circular_ellipses_are_disks(packing64):
     disks = run_path(packing64, path, PARAMS.with_(tol=1e-7, stress_tol=1e-7))
     ellipses = run_path(almost, path, PARAMS.with_(tol=1e-7, stress_tol=1e-7))
     assert disks.status == ellipses.status == "done"
-    np.testing.assert_allclose(np.array(ellipses.sigma), np.array(disks.sigma),
-                               atol=1e-4 * np.abs(np.array(disks.sigma)).max())
+    np.testing.assert_allclose(
+        np.array(ellipses.sigma),
+        np.array(disks.sigma),
+        atol=1e-4 * np.abs(np.array(disks.sigma)).max(),
+    )
 
 
 @pytest.mark.parametrize("bc", ["D", "P", "S"])
@@ -121,8 +155,11 @@ def test_frame_constraints_with_ellipses(ellipses64, bc):
     p = PARAMS.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=100.0), max_iter=300_000)
     res = run_path(framed, simple_shear_path(1e-3, 2), p, frame=frame)
     assert res.status == "done", res.message
-    np.testing.assert_allclose(np.array(res.sigma), np.array(res.sigma_contacts),
-                               atol=2e-3 * np.abs(np.array(res.sigma)).max())
+    np.testing.assert_allclose(
+        np.array(res.sigma),
+        np.array(res.sigma_contacts),
+        atol=2e-3 * np.abs(np.array(res.sigma)).max(),
+    )
 
 
 def test_bound_ordering_with_ellipses(ellipses64):
@@ -143,5 +180,6 @@ def test_bound_ordering_with_ellipses(ellipses64):
 
 def test_disk_closed_form_refuses_ellipses(ellipses64):
     from micro_worker.dem.homogenize import love_weber_stress
+
     with pytest.raises(ValueError, match="for disks"):
         love_weber_stress(ellipses64[0], PARAMS.contact)

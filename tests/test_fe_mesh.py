@@ -1,10 +1,19 @@
 """Meshes: structured rectangles, validation, distortion and Gmsh input."""
+
 import meshio
 import numpy as np
 import pytest
 
-from macro_server.fe.mesh import (Mesh, MeshError, boundary_edges, boundary_nodes, distort,
-                               read_gmsh, rectangle, signed_areas)
+from macro_server.fe.mesh import (
+    Mesh,
+    MeshError,
+    boundary_edges,
+    boundary_nodes,
+    distort,
+    read_gmsh,
+    rectangle,
+    signed_areas,
+)
 
 SIDES = {"bottom": (0.0, -1.0), "right": (1.0, 0.0), "top": (0.0, 1.0), "left": (-1.0, 0.0)}
 
@@ -15,9 +24,10 @@ def outward_normals(mesh, edges):
     return normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
 
-@pytest.mark.parametrize("kind, pattern, per_cell", [("quad4", "diagonal", 1),
-                                                     ("tri3", "diagonal", 2),
-                                                     ("tri3", "crossed", 4)])
+@pytest.mark.parametrize(
+    "kind, pattern, per_cell",
+    [("quad4", "diagonal", 1), ("tri3", "diagonal", 2), ("tri3", "crossed", 4)],
+)
 def test_rectangle_geometry_and_sets(kind, pattern, per_cell):
     mesh = rectangle(3.0, 2.0, 6, 4, kind=kind, origin=(1.0, -1.0), pattern=pattern)
     centres = 6 * 4 if pattern == "crossed" else 0
@@ -37,8 +47,12 @@ def test_rectangle_geometry_and_sets(kind, pattern, per_cell):
         assert np.count_nonzero(np.isclose(coordinate, value)) == nodes.size
         assert np.allclose(outward_normals(mesh, mesh.edge_sets[side]), SIDES[side])
         assert set(np.unique(mesh.edge_sets[side])) == set(nodes)
-    corners = {"bottom_left": (1, -1), "bottom_right": (4, -1), "top_left": (1, 1),
-               "top_right": (4, 1)}
+    corners = {
+        "bottom_left": (1, -1),
+        "bottom_right": (4, -1),
+        "top_left": (1, 1),
+        "top_right": (4, 1),
+    }
     for name, point in corners.items():
         assert mesh.node_sets[name].size == 1
         assert np.allclose(mesh.nodes[mesh.node_sets[name][0]], point)
@@ -50,9 +64,9 @@ def test_rectangle_geometry_and_sets(kind, pattern, per_cell):
 def test_validation_refuses_bad_elements():
     nodes = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [2, 0]], float)
     with pytest.raises(MeshError, match="negative area"):
-        Mesh(nodes, [[0, 3, 2, 1]], "quad4")                   # clockwise
+        Mesh(nodes, [[0, 3, 2, 1]], "quad4")  # clockwise
     with pytest.raises(MeshError, match="zero or negative area"):
-        Mesh(nodes, [[0, 1, 4]], "tri3")                       # collinear
+        Mesh(nodes, [[0, 1, 4]], "tri3")  # collinear
     with pytest.raises(MeshError, match="not strictly convex"):
         dart = np.array([[0, 0], [2, 0], [0.5, 0.5], [0, 2]], float)
         Mesh(dart, [[0, 1, 2, 3]], "quad4")
@@ -91,15 +105,25 @@ def test_distort_moves_only_interior_nodes(kind):
 def two_quads_meshio():
     """Two unit quads side by side; the second is clockwise, the top line runs left to right
     (body on its right) — both must be fixed by read_gmsh."""
-    points = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0],
-                       [5, 5, 0]], float)                   # node 6: a stray geometry point
-    cells = [("quad", np.array([[0, 1, 4, 3], [1, 4, 5, 2]])),
-             ("line", np.array([[0, 1], [1, 2], [3, 4], [4, 5], [2, 5]])),
-             ("vertex", np.array([[3]]))]
-    cell_data = {"gmsh:physical": [np.array([10, 10]), np.array([1, 1, 2, 2, 3]), np.array([4])],
-                 "gmsh:geometrical": [np.array([1, 1]), np.array([1, 1, 2, 2, 3]), np.array([1])]}
-    field_data = {"body": np.array([10, 2]), "bottom": np.array([1, 1]), "top": np.array([2, 1]),
-                  "right": np.array([3, 1]), "anchor": np.array([4, 0])}
+    points = np.array(
+        [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0], [5, 5, 0]], float
+    )  # node 6: a stray geometry point
+    cells = [
+        ("quad", np.array([[0, 1, 4, 3], [1, 4, 5, 2]])),
+        ("line", np.array([[0, 1], [1, 2], [3, 4], [4, 5], [2, 5]])),
+        ("vertex", np.array([[3]])),
+    ]
+    cell_data = {
+        "gmsh:physical": [np.array([10, 10]), np.array([1, 1, 2, 2, 3]), np.array([4])],
+        "gmsh:geometrical": [np.array([1, 1]), np.array([1, 1, 2, 2, 3]), np.array([1])],
+    }
+    field_data = {
+        "body": np.array([10, 2]),
+        "bottom": np.array([1, 1]),
+        "top": np.array([2, 1]),
+        "right": np.array([3, 1]),
+        "anchor": np.array([4, 0]),
+    }
     return meshio.Mesh(points, cells, cell_data=cell_data, field_data=field_data)
 
 
@@ -107,7 +131,7 @@ def test_read_gmsh22_sets_orientation_and_renumbering(tmp_path):
     path = tmp_path / "two.msh"
     meshio.write(path, two_quads_meshio(), file_format="gmsh22", binary=False)
     mesh = read_gmsh(path)
-    assert mesh.kind == "quad4" and mesh.n_nodes == 6          # stray point dropped
+    assert mesh.kind == "quad4" and mesh.n_nodes == 6  # stray point dropped
     assert np.all(signed_areas(mesh.nodes, mesh.elements) > 0)  # clockwise quad fixed
     for side in ("bottom", "top", "right"):
         assert np.allclose(outward_normals(mesh, mesh.edge_sets[side]), SIDES[side])

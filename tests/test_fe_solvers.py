@@ -1,4 +1,5 @@
 """Nonlinear solvers, load stepping and boundary conditions: physics that each test can fail."""
+
 import dataclasses
 import re
 from functools import partial
@@ -12,8 +13,15 @@ from macro_server.fe.elements import deformation_gradients, shape_derivatives, s
 from macro_server.fe.material import MaterialResponse, NeoHooke
 from macro_server.fe.mesh import boundary_nodes, distort, rectangle
 from macro_server.fe.problem import Problem, evaluate
-from macro_server.fe.solvers import (Tolerances, dynamic_relaxation, initial_state, modified_newton,
-                                  newton, reference_tangent, solve_path)
+from macro_server.fe.solvers import (
+    Tolerances,
+    dynamic_relaxation,
+    initial_state,
+    modified_newton,
+    newton,
+    reference_tangent,
+    solve_path,
+)
 
 MATERIAL = NeoHooke(mu=1.0, lam=2.0)
 
@@ -21,8 +29,16 @@ MATERIAL = NeoHooke(mu=1.0, lam=2.0)
 def sheared_block(kind="quad4", n=8, shear=0.2, compression=0.15):
     """Unit block, bottom clamped, top moved by (shear, −compression)·λ."""
     mesh = rectangle(1.0, 1.0, n, n, kind)
-    return Problem(mesh, MATERIAL, (Dirichlet("bottom", 0), Dirichlet("bottom", 1),
-                                    Dirichlet("top", 0, shear), Dirichlet("top", 1, -compression)))
+    return Problem(
+        mesh,
+        MATERIAL,
+        (
+            Dirichlet("bottom", 0),
+            Dirichlet("bottom", 1),
+            Dirichlet("top", 0, shear),
+            Dirichlet("top", 1, -compression),
+        ),
+    )
 
 
 def convergence_orders(result, problem, floor=1e-13):
@@ -56,11 +72,15 @@ def test_newton_converges_quadratically_with_follower_pressure():
     2). With the load stiffness left out of the tangent (checked by hand) the orders are
     1.43, 1.31, 1.27, 1.14 and it takes 7 iterations."""
     mesh = rectangle(4.0, 1.0, 16, 4, "tri3")
-    problem = Problem(mesh, MATERIAL, (Dirichlet("left", 0), Dirichlet("left", 1)),
-                      (Pressure("top", 0.004, follower=True),))
+    problem = Problem(
+        mesh,
+        MATERIAL,
+        (Dirichlet("left", 0), Dirichlet("left", 1)),
+        (Pressure("top", 0.004, follower=True),),
+    )
     result = newton(problem, initial_state(problem), 1.0, tol=Tolerances(rtol=1e-10))
     assert result.converged, result.message
-    assert np.abs(result.u).max() > 0.2                     # a large deflection, not linear
+    assert np.abs(result.u).max() > 0.2  # a large deflection, not linear
     errors, orders = convergence_orders(result, problem)
     assert errors[-1] < 1e-10
     assert orders[-1] >= 1.7 and orders[-2] >= 1.7
@@ -77,11 +97,16 @@ def test_modified_newton_and_dynamic_relaxation_reach_the_newton_solution():
     loads = [0.25, 0.5, 0.75, 1.0]
     paths = {
         "newton": solve_path(problem, partial(newton, tol=Tolerances(rtol=1e-10)), loads),
-        "modified_newton": solve_path(problem, partial(modified_newton,
-                                                       reference=reference_tangent(problem),
-                                                       tol=Tolerances(rtol=1e-9)), loads),
-        "dynamic_relaxation": solve_path(problem, partial(dynamic_relaxation,
-                                                          tol=Tolerances(rtol=1e-9)), loads),
+        "modified_newton": solve_path(
+            problem,
+            partial(
+                modified_newton, reference=reference_tangent(problem), tol=Tolerances(rtol=1e-9)
+            ),
+            loads,
+        ),
+        "dynamic_relaxation": solve_path(
+            problem, partial(dynamic_relaxation, tol=Tolerances(rtol=1e-9)), loads
+        ),
     }
     iterations = {}
     for name, path in paths.items():
@@ -105,8 +130,12 @@ AMPLITUDE = 0.1
 
 def exact_displacement(X):
     x, y = X[:, 0], X[:, 1]
-    return AMPLITUDE * np.column_stack([np.sin(np.pi * x) * np.cos(0.5 * np.pi * y) + x * y,
-                                        np.sin(0.5 * np.pi * (x + y)) - 0.5 * x * x])
+    return AMPLITUDE * np.column_stack(
+        [
+            np.sin(np.pi * x) * np.cos(0.5 * np.pi * y) + x * y,
+            np.sin(0.5 * np.pi * (x + y)) - 0.5 * x * x,
+        ]
+    )
 
 
 def exact_deformation_gradient(X):
@@ -136,7 +165,7 @@ def l2_error(mesh, u):
     g, w = np.polynomial.legendre.leggauss(4)
     xi = np.array([[a, b] for a in g for b in g])
     weights = np.outer(w, w).ravel()
-    if mesh.kind == "tri3":       # Duffy map of [−1, 1]² onto the unit triangle
+    if mesh.kind == "tri3":  # Duffy map of [−1, 1]² onto the unit triangle
         s, t = (xi[:, 0] + 1) / 2, (xi[:, 1] + 1) / 2
         xi, weights = np.column_stack([s * (1 - t), t]), weights * (1 - t) / 8
     N = shape_functions(mesh.kind, xi)
@@ -144,8 +173,9 @@ def l2_error(mesh, u):
     det_J = np.linalg.det(np.einsum("eai,gaj->egij", X, shape_derivatives(mesh.kind, xi)))
     points = np.einsum("ga,eai->egi", N, X).reshape(-1, 2)
     u_h = np.einsum("ga,eai->egi", N, u.reshape(-1, 2)[mesh.elements]).reshape(-1, 2)
-    return np.sqrt(np.sum((det_J * weights).ravel()
-                          * np.sum((u_h - exact_displacement(points)) ** 2, axis=1)))
+    return np.sqrt(
+        np.sum((det_J * weights).ravel() * np.sum((u_h - exact_displacement(points)) ** 2, axis=1))
+    )
 
 
 @pytest.mark.parametrize("kind", ["quad4", "tri3"])
@@ -159,9 +189,15 @@ def test_mesh_convergence_of_manufactured_solution(kind):
         boundary = boundary_nodes(mesh)
         mesh = mesh.with_sets(node_sets={"boundary": boundary})
         u_boundary = exact_displacement(mesh.nodes[boundary])
-        problem = Problem(mesh, MATERIAL, (Dirichlet("boundary", 0, u_boundary[:, 0]),
-                                           Dirichlet("boundary", 1, u_boundary[:, 1])),
-                          body_forces=(BodyForce(manufactured_body_force),))
+        problem = Problem(
+            mesh,
+            MATERIAL,
+            (
+                Dirichlet("boundary", 0, u_boundary[:, 0]),
+                Dirichlet("boundary", 1, u_boundary[:, 1]),
+            ),
+            body_forces=(BodyForce(manufactured_body_force),),
+        )
         result = newton(problem, initial_state(problem), 1.0, tol=Tolerances(rtol=1e-10))
         assert result.converged, result.message
         errors.append(l2_error(mesh, result.u))
@@ -177,8 +213,15 @@ def test_reaction_of_uniaxial_stretch_is_P11_times_height(kind):
     so the reaction on "right" is ∫ P·N dS = (P11·H, 0) and on "left" its negative."""
     width, height, stretch = 2.0, 1.5, 1.3
     mesh = distort(rectangle(width, height, 4, 3, kind), 0.25, seed=5)
-    problem = Problem(mesh, MATERIAL, (Dirichlet("left", 0), Dirichlet("bottom_left", 1),
-                                       Dirichlet("right", 0, (stretch - 1.0) * width)))
+    problem = Problem(
+        mesh,
+        MATERIAL,
+        (
+            Dirichlet("left", 0),
+            Dirichlet("bottom_left", 1),
+            Dirichlet("right", 0, (stretch - 1.0) * width),
+        ),
+    )
     path = solve_path(problem, partial(newton, tol=Tolerances(rtol=1e-12)), [0.5, 1.0])
     assert path.completed, path.message
     mu, lam = MATERIAL.mu, MATERIAL.lam
@@ -191,7 +234,7 @@ def test_reaction_of_uniaxial_stretch_is_P11_times_height(kind):
     reactions = path.records[-1].reactions
     assert np.allclose(reactions["right"], [P11 * height, 0.0], atol=1e-10)
     assert np.allclose(reactions["left"], [-P11 * height, 0.0], atol=1e-10)
-    assert abs(reactions["bottom_left"][1]) < 1e-10     # its y support carries nothing
+    assert abs(reactions["bottom_left"][1]) < 1e-10  # its y support carries nothing
     u = path.final.u.reshape(-1, 2)
     assert np.allclose(u[mesh.node_sets["top_left"], 1], (s - 1.0) * height, atol=1e-10)
 
@@ -207,9 +250,12 @@ def test_dead_pressure_stays_put_and_follower_pressure_rotates_with_the_edge():
     rotation_u = mesh.nodes @ (R - np.eye(2)).T
     p, height = 0.3, 1.0
     for follower in (False, True):
-        problem = Problem(mesh, MATERIAL, (Dirichlet("all", 0, rotation_u[:, 0]),
-                                           Dirichlet("all", 1, rotation_u[:, 1])),
-                          (Pressure("right", p, follower=follower),))
+        problem = Problem(
+            mesh,
+            MATERIAL,
+            (Dirichlet("all", 0, rotation_u[:, 0]), Dirichlet("all", 1, rotation_u[:, 1])),
+            (Pressure("right", p, follower=follower),),
+        )
         f_reference = pressure_forces(mesh, problem.pressures, np.zeros(mesh.n_dofs), 1.0)[0]
         result = newton(problem, initial_state(problem), 1.0)
         assert result.converged, result.message
@@ -234,7 +280,7 @@ class IncrementLimited:
 
     def __init__(self, limit):
         self.limit = limit
-        self.seen_commits = []          # committed count seen by every evaluation
+        self.seen_commits = []  # committed count seen by every evaluation
 
     def initial_states(self, n_points):
         states = np.zeros(n_points, dtype=self.dtype)
@@ -246,7 +292,7 @@ class IncrementLimited:
         base = MATERIAL.evaluate(F, None, need_tangent)
         change = np.abs(F - committed_states["F"]).max(axis=(1, 2))
         status = np.where(change > self.limit, 1, base.status)
-        trial = committed_states.copy()      # never write into the committed array
+        trial = committed_states.copy()  # never write into the committed array
         trial["F"] = F
         trial["commits"] += 1
         return MaterialResponse(base.P, base.A, trial, status)
@@ -257,44 +303,65 @@ def test_cut_back_halves_failing_steps_and_commits_only_accepted_ones():
     (λ_from → λ_to): 0→1 ✗, 0→0.5 ✗, 0→0.25 ✓, 0.25→0.75 ✗ (grown back), 0.25→0.5 ✓,
     0.5→1 ✗, 0.5→0.75 ✓, 0.75→1 ✓: 4 accepted, 4 rejected, 4 Newton iterations each."""
     material = IncrementLimited(limit=0.12)
-    problem = Problem(rectangle(1.0, 1.0, 4, 4, "quad4"), material,
-                      (Dirichlet("bottom", 0), Dirichlet("bottom", 1), Dirichlet("top", 0, 0.4),
-                       Dirichlet("top", 1, -0.1)))
+    problem = Problem(
+        rectangle(1.0, 1.0, 4, 4, "quad4"),
+        material,
+        (
+            Dirichlet("bottom", 0),
+            Dirichlet("bottom", 1),
+            Dirichlet("top", 0, 0.4),
+            Dirichlet("top", 1, -0.1),
+        ),
+    )
     attempts = []
-    path = solve_path(problem, partial(newton, tol=Tolerances(rtol=1e-10)), [1.0],
-                      on_step=attempts.append)
+    path = solve_path(
+        problem, partial(newton, tol=Tolerances(rtol=1e-10)), [1.0], on_step=attempts.append
+    )
     assert path.completed, path.message
     assert path.final.lam == 1.0 and len(attempts) == len(path.records)
     accepted, rejected = path.accepted, path.rejected
     assert len(rejected) >= 2 and len(accepted) >= 4
-    assert rejected[0].lam_to == 1.0 and rejected[1].lam_to == 0.5          # halving
+    assert rejected[0].lam_to == 1.0 and rejected[1].lam_to == 0.5  # halving
     assert all("material status nonzero" in r.result.message for r in rejected)
     # after a successful cut step the step doubles (here it is tried and may be cut again)
     steps = [(r.lam_to - r.lam_from, r.accepted) for r in path.records]
-    assert any(size_next == pytest.approx(2 * size) for (size, ok), (size_next, _)
-               in zip(steps, steps[1:]) if ok and size < 1.0)
+    assert any(
+        size_next == pytest.approx(2 * size)
+        for (size, ok), (size_next, _) in zip(steps, steps[1:])
+        if ok and size < 1.0
+    )
     # commits: every point was committed once per accepted step, never by a rejected one
     assert np.all(path.final.material_states["commits"] == len(accepted))
-    for index, state in enumerate(path.states):          # committed arrays never mutated
+    for index, state in enumerate(path.states):  # committed arrays never mutated
         assert np.all(state.material_states["commits"] == index)
     counts_seen = sorted({int(c.max()) for c in material.seen_commits})
-    assert counts_seen == list(range(len(accepted)))     # the last commit is never evaluated
+    assert counts_seen == list(range(len(accepted)))  # the last commit is never evaluated
     for c in material.seen_commits:
         assert c.min() == c.max()
     # path-independent elastic response: the same solution as one direct Newton step
-    direct = newton(Problem(problem.mesh, MATERIAL, problem.dirichlet), initial_state(problem), 1.0,
-                    tol=Tolerances(rtol=1e-10))
+    direct = newton(
+        Problem(problem.mesh, MATERIAL, problem.dirichlet),
+        initial_state(problem),
+        1.0,
+        tol=Tolerances(rtol=1e-10),
+    )
     assert np.allclose(path.final.u, direct.u, atol=1e-8)
 
 
 def test_cut_back_reports_failure_at_the_floor_and_keeps_committed_states():
     material = IncrementLimited(limit=0.12)
-    problem = Problem(rectangle(1.0, 1.0, 4, 4, "quad4"), material,
-                      (Dirichlet("bottom", 0), Dirichlet("bottom", 1), Dirichlet("top", 0, 0.4)))
+    problem = Problem(
+        rectangle(1.0, 1.0, 4, 4, "quad4"),
+        material,
+        (Dirichlet("bottom", 0), Dirichlet("bottom", 1), Dirichlet("top", 0, 0.4)),
+    )
     path = solve_path(problem, newton, [1.0], dlam_min=0.3)
     assert not path.completed
-    assert re.match(r"step from λ=0 to λ=0\.3 failed at Δλ = floor = 0\.3: material status "
-                    r"nonzero", path.message), path.message
+    assert re.match(
+        r"step from λ=0 to λ=0\.3 failed at Δλ = floor = 0\.3: material status "
+        r"nonzero",
+        path.message,
+    ), path.message
     assert [r.lam_to for r in path.records] == [1.0, 0.5, 0.3]
     assert len(path.states) == 1 and np.all(path.final.material_states["commits"] == 0)
     assert np.allclose(path.final.material_states["F"], np.eye(2))
@@ -305,8 +372,12 @@ def test_cut_back_also_handles_solver_non_convergence():
     5): measured 0→1 ✗, 0→0.5 ✓, 0.5→1 ✓."""
     problem = sheared_block()
     iterations = []
-    path = solve_path(problem, partial(newton, max_iter=4), [1.0],
-                      on_iteration=lambda info: iterations.append(info.iteration))
+    path = solve_path(
+        problem,
+        partial(newton, max_iter=4),
+        [1.0],
+        on_iteration=lambda info: iterations.append(info.iteration),
+    )
     assert path.completed, path.message
     assert path.rejected and "not converged in 4 iterations" in path.rejected[0].result.message
     assert len(iterations) == sum(r.result.material_evaluations for r in path.records)
@@ -339,8 +410,18 @@ def test_anderson_mixing_recovers_a_soft_response_that_modified_newton_creeps_th
     reference = reference_tangent(stiff)
     tol = Tolerances(rtol=1e-9)
     exact = newton(problem, initial_state(problem), 1.0, tol=Tolerances(rtol=1e-11))
-    results = {m: modified_newton(problem, initial_state(problem), 1.0, reference=reference,
-                                  tol=tol, max_iter=600, anderson=m) for m in (0, 5)}
+    results = {
+        m: modified_newton(
+            problem,
+            initial_state(problem),
+            1.0,
+            reference=reference,
+            tol=tol,
+            max_iter=600,
+            anderson=m,
+        )
+        for m in (0, 5)
+    }
     for m, result in results.items():
         assert result.converged, (m, result.message)
         error = np.abs(result.u - exact.u).max() / np.abs(exact.u).max()
@@ -364,12 +445,17 @@ def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_
     exact = solve_path(problem, partial(newton, tol=Tolerances(rtol=1e-10)), loads).final.u
     per_step = {}
     for tangent in ("initial", "step"):
-        path = solve_path(problem, partial(modified_newton, reference=reference_tangent(problem),
-                                           tol=tol, tangent=tangent), loads)
+        path = solve_path(
+            problem,
+            partial(
+                modified_newton, reference=reference_tangent(problem), tol=tol, tangent=tangent
+            ),
+            loads,
+        )
         assert path.completed and not path.rejected, path.message
         assert np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
         per_step[tangent] = [r.result.iterations for r in path.records]
-    assert per_step["step"][0] == per_step["initial"][0]       # the same tangent in step 1
+    assert per_step["step"][0] == per_step["initial"][0]  # the same tangent in step 1
     assert sum(per_step["step"][1:]) < 0.8 * sum(per_step["initial"][1:]), per_step
 
     class ZeroTangentAwayFromReference(NeoHooke):
@@ -379,16 +465,24 @@ def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_
                 return dataclasses.replace(response, A=np.zeros_like(response.A))
             return response
 
-    odd = Problem(problem.mesh, ZeroTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam),
-                  problem.dirichlet)
-    path = solve_path(odd, partial(modified_newton, reference=reference_tangent(odd), tol=tol,
-                                   tangent="step"), loads)
+    odd = Problem(
+        problem.mesh, ZeroTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam), problem.dirichlet
+    )
+    path = solve_path(
+        odd,
+        partial(modified_newton, reference=reference_tangent(odd), tol=tol, tangent="step"),
+        loads,
+    )
     assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
-    assert "(initial tangent, after the step tangent: step tangent singular" in path.records[-1].result.message
+    assert (
+        "(initial tangent, after the step tangent: step tangent singular"
+        in path.records[-1].result.message
+    )
     # tangents 1/1000 and 0.3 × the true one: the iteration diverges (×2.3 per correction
     # for 0.3) and is abandoned at 10 × its best residual, long before max_iter, and the
     # step is done again with the initial tangent
     for factor, reason, most in ((1e-3, "diverging", 60), (0.3, "diverging", 40)):
+
         class SoftTangentAwayFromReference(NeoHooke):
             def evaluate(self, F, committed_states=None, need_tangent=True):
                 response = super().evaluate(F, committed_states, need_tangent)
@@ -396,14 +490,27 @@ def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_
                     return dataclasses.replace(response, A=factor * response.A)
                 return response
 
-        soft = Problem(problem.mesh, SoftTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam),
-                       problem.dirichlet)
-        path = solve_path(soft, partial(modified_newton, reference=reference_tangent(soft),
-                                        tol=tol, tangent="step", max_iter=200), loads)
+        soft = Problem(
+            problem.mesh, SoftTangentAwayFromReference(MATERIAL.mu, MATERIAL.lam), problem.dirichlet
+        )
+        path = solve_path(
+            soft,
+            partial(
+                modified_newton,
+                reference=reference_tangent(soft),
+                tol=tol,
+                tangent="step",
+                max_iter=200,
+            ),
+            loads,
+        )
         assert path.completed and np.abs(path.final.u - exact).max() < 1e-7 * np.abs(exact).max()
         retried = [r.result for r in path.records[1:]]
-        assert all(f"(initial tangent, after the step tangent: {reason}" in r.message
-                   and r.iterations < most for r in retried), [r.message for r in retried]
+        assert all(
+            f"(initial tangent, after the step tangent: {reason}" in r.message
+            and r.iterations < most
+            for r in retried
+        ), [r.message for r in retried]
     with pytest.raises(ValueError, match="tangent"):
         modified_newton(problem, initial_state(problem), 1.0, tangent="secant")
 
@@ -422,16 +529,25 @@ def test_an_iterate_that_inverts_elements_is_cut_back_without_calling_the_materi
             return super().evaluate(F, committed_states, need_tangent)
 
     mesh = rectangle(1.0, 1.0, 4, 4, "quad4")
-    problem = Problem(mesh, RefusesInverted(1.0, 2.0),
-                      (Dirichlet("bottom", 0), Dirichlet("bottom", 1), Dirichlet("top", 0, 2.0),
-                       Dirichlet("top", 1, -0.5)))
+    problem = Problem(
+        mesh,
+        RefusesInverted(1.0, 2.0),
+        (
+            Dirichlet("bottom", 0),
+            Dirichlet("bottom", 1),
+            Dirichlet("top", 0, 2.0),
+            Dirichlet("top", 1, -0.5),
+        ),
+    )
     path = solve_path(problem, partial(newton, tol=Tolerances(rtol=1e-8)), [1.0])
     assert path.completed, path.message
     assert path.rejected and "inverted deformation" in path.rejected[0].result.message
     assert path.rejected[0].result.material_failed
     u = np.zeros(problem.n_dofs)
-    u[problem.fixed_dofs] = problem.fixed_values(1.0)       # the boundary jump alone
+    u[problem.fixed_dofs] = problem.fixed_values(1.0)  # the boundary jump alone
     ev = evaluate(problem, u, 1.0, None)
     assert not ev.response.ok and np.all(np.isnan(ev.residual[problem.free_dofs]))
-    assert np.all(ev.response.status[inverted_points(
-        deformation_gradients(problem.kinematics, u))] == STATUS_NONPOSITIVE_JACOBIAN)
+    assert np.all(
+        ev.response.status[inverted_points(deformation_gradients(problem.kinematics, u))]
+        == STATUS_NONPOSITIVE_JACOBIAN
+    )

@@ -1,21 +1,36 @@
 """Boundary frame and the D / P / S constraints (Miehe & Dettmar)."""
+
 import numpy as np
 import pytest
+from conftest import KN, KT, shear, triangular_lattice
 
-from micro_worker.dem.constraints import (BC_D, BC_P, BC_S, apply_inverse_mass, mass_norm2,
-                                      mass_setup, support_forces)
+from micro_worker.dem.constraints import (
+    BC_D,
+    BC_P,
+    BC_S,
+    apply_inverse_mass,
+    mass_norm2,
+    mass_setup,
+    support_forces,
+)
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.homogenize import love_weber_stress
-from micro_worker.dem.relax import (PENALTY_UNSTABLE, BoundaryParams, LinearCoulomb,
-                                RelaxParams, _frame_arrays, relax)
-from conftest import KN, KT, shear, triangular_lattice
+from micro_worker.dem.relax import (
+    PENALTY_UNSTABLE,
+    BoundaryParams,
+    LinearCoulomb,
+    RelaxParams,
+    _frame_arrays,
+    relax,
+)
 
 R = 1.0
 SPACING = 2 * R - 1e-3
 P0 = np.sqrt(3) * KN * 1e-3 / SPACING
 G_AFFINE = np.sqrt(3) / 4 * (KN + KT) - 0.75 * P0  # lattice shear modulus (periodic, exact)
-STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-8, stress_tol=1e-8,
-                    max_iter=300_000)
+STICK = RelaxParams(
+    contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-8, stress_tol=1e-8, max_iter=300_000
+)
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +70,9 @@ def test_face_area_normals(jammed):
     state, _, _ = jammed
     framed, frame = build_frame(state, area_normals="faces")
     V = np.linalg.det(state.H)
-    np.testing.assert_allclose(frame.reference[frame.frame].T @ frame.area_normal, V * np.eye(2),
-                               atol=1e-10 * V)
+    np.testing.assert_allclose(
+        frame.reference[frame.frame].T @ frame.area_normal, V * np.eye(2), atol=1e-10 * V
+    )
     # rectangular cell: every A_q is a sum of axis-aligned face normals
     corner_like = np.all(np.abs(frame.area_normal) > 1e-12, axis=1)
     assert corner_like.sum() <= 4 * 4  # only copies on two faces have two components
@@ -80,11 +96,13 @@ def test_framed_aggregate_carries_the_packings_contacts(jammed):
     d = framed.positions[pairs[:, 1]] - framed.positions[pairs[:, 0]]
     rho = np.linalg.norm(d, axis=1)
     fn = KN * (framed.radii[pairs[:, 0]] + framed.radii[pairs[:, 1]] - rho)
-    weights = np.array([1.0 / realizations[tuple(sorted((frame.copy_of[a], frame.copy_of[b])))]
-                        for a, b in pairs])
+    weights = np.array(
+        [1.0 / realizations[tuple(sorted((frame.copy_of[a], frame.copy_of[b])))] for a, b in pairs]
+    )
     sigma = -np.einsum("c,ci,cj->ij", weights * fn / rho, d, d) / frame.volume
-    np.testing.assert_allclose(sigma, love_weber_stress(state, law), rtol=1e-12,
-                               atol=1e-12 * np.abs(sigma).max())
+    np.testing.assert_allclose(
+        sigma, love_weber_stress(state, law), rtol=1e-12, atol=1e-12 * np.abs(sigma).max()
+    )
 
 
 def _relaxed(framed, frame, bc, eps, F=None, params=STICK):
@@ -147,8 +165,15 @@ def test_frame_p_converges_to_the_periodic_cell(jammed):
 def test_stable_step_independent_of_penalty(lattice, bc):
     state, framed, frame = lattice
     params = STICK.with_(max_iter=10)  # the step is fixed before the first iteration
-    limits = [relax(framed, shear(1e-4), params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps)),
-                    frame=frame).dt_limit for eps in (10.0, 1e3, 1e6)]
+    limits = [
+        relax(
+            framed,
+            shear(1e-4),
+            params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps)),
+            frame=frame,
+        ).dt_limit
+        for eps in (10.0, 1e3, 1e6)
+    ]
     np.testing.assert_allclose(limits, limits[0], rtol=1e-12)
     periodic = relax(state, shear(1e-4), params).dt_limit
     assert limits[0] == pytest.approx(periodic, rel=0.05)
@@ -157,8 +182,9 @@ def test_stable_step_independent_of_penalty(lattice, bc):
 def test_penalty_beyond_the_step_is_flagged(lattice):
     """Without the preconditioning mass, a penalty the explicit step cannot carry is refused."""
     state, framed, frame = lattice
-    p = STICK.with_(method="damped", boundary=BoundaryParams(bc="D", eps_f_factor=100.0,
-                                                             mass_scaling=False))
+    p = STICK.with_(
+        method="damped", boundary=BoundaryParams(bc="D", eps_f_factor=100.0, mass_scaling=False)
+    )
     res = relax(framed, np.eye(2), p, frame=frame)
     assert res.status & PENALTY_UNSTABLE and np.all(np.isnan(res.sigma))
     ok = p.with_(boundary=BoundaryParams(bc="D", eps_f_factor=0.1, mass_scaling=False))
@@ -171,10 +197,28 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
     (S with 4 support contacts: part of the frame tied, the block + Woodbury inverse)."""
     state, framed, frame = lattice
     name = {BC_D: "D", BC_P: "P", BC_S: "S"}[bc]
-    params = STICK.with_(boundary=BoundaryParams(bc=name, eps_f_factor=50.0,
-                                                 s_support_contacts=support_contacts))
-    (frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
-     _, _, free, copy_of, offset, start, members) = _frame_arrays(frame, params, framed)
+    params = STICK.with_(
+        boundary=BoundaryParams(bc=name, eps_f_factor=50.0, s_support_contacts=support_contacts)
+    )
+    (
+        frame_idx,
+        frame_X,
+        frame_theta,
+        area_normal,
+        ties,
+        tie_jump,
+        pin,
+        pin_X,
+        eps_f,
+        eps_c,
+        _,
+        _,
+        free,
+        copy_of,
+        offset,
+        start,
+        members,
+    ) = _frame_arrays(frame, params, framed)
     if support_contacts == 4:
         assert 0 < len(ties) < len(frame.ties)
     n = framed.n_particles
@@ -187,9 +231,28 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
         force = np.zeros((n, 2))
         torque = np.zeros(n)
         support = np.zeros((n, 2))
-        support_forces(bc, x0 + q[:, :2], theta0 + q[:, 2] / radii, np.eye(2), frame.volume,
-                       frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump, pin, pin_X,
-                       eps_f, eps_c, np.zeros((n, 2)), np.zeros(n), force, torque, support)
+        support_forces(
+            bc,
+            x0 + q[:, :2],
+            theta0 + q[:, 2] / radii,
+            np.eye(2),
+            frame.volume,
+            frame_idx,
+            frame_X,
+            frame_theta,
+            area_normal,
+            ties,
+            tie_jump,
+            pin,
+            pin_X,
+            eps_f,
+            eps_c,
+            np.zeros((n, 2)),
+            np.zeros(n),
+            force,
+            torque,
+            support,
+        )
         return np.column_stack([force, torque / radii]).ravel()
 
     h = 1e-2  # the support forces are linear in q: any step is exact but for round-off
@@ -205,22 +268,46 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
     c = 3.7e5
     M = np.eye(3 * n) + K / c
     dofs = np.flatnonzero(np.repeat(free, 3))
-    arrays = mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c,
-                        copy_of, True)
+    arrays = mass_setup(
+        bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c, copy_of, True
+    )
     rng = np.random.default_rng(0)
     f = rng.normal(size=(n, 3))
     f[~free] = 0.0
     acc = np.zeros((n, 2))
     acc_r = np.zeros(n)
-    apply_inverse_mass(bc, free, np.ascontiguousarray(f[:, :2]), f[:, 2].copy(), frame_idx,
-                       area_normal, *arrays, acc, acc_r)
+    apply_inverse_mass(
+        bc,
+        free,
+        np.ascontiguousarray(f[:, :2]),
+        f[:, 2].copy(),
+        frame_idx,
+        area_normal,
+        *arrays,
+        acc,
+        acc_r,
+    )
     got = np.column_stack([acc, acc_r]).ravel()[dofs]
     Mf = M[np.ix_(dofs, dofs)]
     np.testing.assert_allclose(Mf @ got, f.ravel()[dofs], atol=1e-8 * np.abs(f).max())
     v = rng.normal(size=(n, 3))
     v[~free] = 0.0
-    vmv = mass_norm2(bc, free, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), frame_idx,
-                     area_normal, ties, arrays[0], arrays[1], eps_f, eps_c, radii, c, True)
+    vmv = mass_norm2(
+        bc,
+        free,
+        np.ascontiguousarray(v[:, :2]),
+        v[:, 2].copy(),
+        frame_idx,
+        area_normal,
+        ties,
+        arrays[0],
+        arrays[1],
+        eps_f,
+        eps_c,
+        radii,
+        c,
+        True,
+    )
     assert vmv == pytest.approx(v.ravel()[dofs] @ Mf @ v.ravel()[dofs], rel=1e-8)
 
 
@@ -229,8 +316,12 @@ def test_all_constraints_start_from_the_periodic_equilibrium(jammed, bc):
     state, framed, frame = jammed
     params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
     periodic = relax(state, np.eye(2), params)
-    r0 = relax(framed, np.eye(2), params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=1000.0)),
-               frame=frame)
+    r0 = relax(
+        framed,
+        np.eye(2),
+        params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=1000.0)),
+        frame=frame,
+    )
     assert r0.converged
     np.testing.assert_allclose(r0.sigma, periodic.sigma, atol=5e-3 * np.abs(periodic.sigma).max())
 
@@ -240,14 +331,19 @@ def test_bound_ordering_frictional_disks(seed):
     """D >= P >= S: small-strain stiffness, and the stress on average over a curve."""
     from micro_worker.dem.loading import run_path, simple_shear_path
     from micro_worker.dem.packing import generate_packing
+
     state, _ = generate_packing(64, 0.5, 0.7, pressure=100.0, seed=seed, kn=KN)
     framed, frame = build_frame(state)
     params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), max_iter=300_000)
     path = simple_shear_path(4e-3, 10)
     curves = {}
     for bc in ("D", "P", "S"):
-        res = run_path(framed, path, params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=100.0)),
-                       frame=frame)
+        res = run_path(
+            framed,
+            path,
+            params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=100.0)),
+            frame=frame,
+        )
         assert res.status == "done", res.message
         curves[bc] = np.array(res.sigma)[:, 0, 1]
     periodic = np.array(run_path(state, path, params).sigma)[:, 0, 1]
@@ -264,8 +360,9 @@ def test_s_keeps_weakly_supported_frame_particles_periodic(jammed):
     kept periodic iff it is load-free or one of its copies realizes < 3 contacts; tied copies
     carry no dead preload, the others carry the periodic equilibrium's boundary force."""
     state, framed, frame = jammed
-    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5),
-                         boundary=BoundaryParams(bc="S"))
+    params = RelaxParams(
+        contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), boundary=BoundaryParams(bc="S")
+    )
     realized = np.bincount(framed.contact_pairs.ravel(), minlength=frame.n_copies)
     mask = frame.periodic_ties(3)
     for (a, b), tied in zip(frame.ties, mask):
@@ -287,13 +384,20 @@ def test_s_with_every_frame_particle_tied_is_p(jammed):
     """Periodic jumps satisfy Σ x ⊗ A = |V| F exactly (opposite chains are translates), so S
     with all frame particles kept periodic is P: the S constraint sits between S and P."""
     from micro_worker.dem.loading import run_path, simple_shear_path
+
     state, framed, frame = jammed
     params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), tol=1e-6, stress_tol=1e-6)
     path = simple_shear_path(2e-3, 4)
     curves = {}
     for bc, support in (("P", 3), ("S", 100), ("S", 3)):
-        res = run_path(framed, path, params.with_(boundary=BoundaryParams(
-            bc=bc, eps_f_factor=100.0, s_support_contacts=support)), frame=frame)
+        res = run_path(
+            framed,
+            path,
+            params.with_(
+                boundary=BoundaryParams(bc=bc, eps_f_factor=100.0, s_support_contacts=support)
+            ),
+            frame=frame,
+        )
         assert res.status == "done", res.message
         curves[bc, support] = np.array(res.sigma)[:, 0, 1]
     scale = np.abs(curves["P", 3]).max()

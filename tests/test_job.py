@@ -1,5 +1,6 @@
 """Jobs end to end: FE² against standalone RVE relaxations, Newton with the RVE tangent,
 cut-back on a failing RVE, resume, outputs and the job command's errors."""
+
 import json
 import xml.etree.ElementTree as ET
 
@@ -7,14 +8,14 @@ import h5py
 import numpy as np
 import pytest
 
-from macro_server.job import JobFailed, run_job
+from macro_server.fe.bc import Dirichlet, Pressure
 from macro_server.fe.mesh import distort, rectangle
 from macro_server.fe.problem import Problem
-from macro_server.fe.bc import Dirichlet, Pressure
+from macro_server.fe.solvers import Tolerances, newton, solve_path
+from macro_server.job import JobFailed, run_job
+from macro_server.job.schema import parse_job
 from macro_server.rve.material import TangentSettings
 from macro_server.rve.setup import build_rve_material, relax_params
-from macro_server.job.schema import parse_job
-from macro_server.fe.solvers import Tolerances, newton, solve_path
 from micro_worker.dem.loading import run_path
 from micro_worker.dem.packing import generate_packing
 from services.cli import main
@@ -23,15 +24,23 @@ RVE = {"type": "rve", "particles": 64, "pressure": 100.0, "mu": 0.5, "seed": 0}
 
 
 def _shear_job(steps=4, gamma=0.004, **material):
-    return parse_job({
-        "name": "shear",
-        "mesh": {"nx": 1, "ny": 1},
-        "bc": {"displacement": [
-            {"set": "bottom", "component": "x"}, {"set": "bottom", "component": "y"},
-            {"set": "top", "component": "x", "value": gamma}, {"set": "top", "component": "y"}]},
-        "material": {**RVE, **material},
-        "solver": {"steps": steps, "rtol": 1e-3, "utol": 1e-3},
-        "output": {"figures": False}})
+    return parse_job(
+        {
+            "name": "shear",
+            "mesh": {"nx": 1, "ny": 1},
+            "bc": {
+                "displacement": [
+                    {"set": "bottom", "component": "x"},
+                    {"set": "bottom", "component": "y"},
+                    {"set": "top", "component": "x", "value": gamma},
+                    {"set": "top", "component": "y"},
+                ]
+            },
+            "material": {**RVE, **material},
+            "solver": {"steps": steps, "rtol": 1e-3, "utol": 1e-3},
+            "output": {"figures": False},
+        }
+    )
 
 
 def test_one_element_equals_standalone_relaxations(tmp_path):
@@ -41,8 +50,9 @@ def test_one_element_equals_standalone_relaxations(tmp_path):
     result = run_job(job, tmp_path)
     assert result["status"] == "done" and len(result["steps"]) == 5
     spec = job.material
-    state, _ = generate_packing(64, spec.radius_min, spec.radius_max, pressure=spec.pressure,
-                                seed=spec.seed, kn=spec.kn)
+    state, _ = generate_packing(
+        64, spec.radius_min, spec.radius_max, pressure=spec.pressure, seed=spec.seed, kn=spec.kn
+    )
     path = np.array([[[1.0, 0.004 * k / 4], [0.0, 1.0]] for k in range(5)])
     ref = run_path(state, path, relax_params(spec))
     for k in range(5):
@@ -51,7 +61,9 @@ def test_one_element_equals_standalone_relaxations(tmp_path):
             F = np.array(fh["gauss"]["F"])
             np.testing.assert_allclose(F, np.broadcast_to(path[k], F.shape), rtol=0, atol=1e-14)
             for g in range(4):
-                np.testing.assert_allclose(P[g], ref.P[k], rtol=1e-9, atol=1e-9 * np.abs(ref.P[k]).max())
+                np.testing.assert_allclose(
+                    P[g], ref.P[k], rtol=1e-9, atol=1e-9 * np.abs(ref.P[k]).max()
+                )
     # reactions balance and equal the stress resultant on the top edge (width 1): R = P·N
     top = result["steps"][-1]["reactions"]["top"]
     np.testing.assert_allclose(top, [ref.P[-1][0][1], ref.P[-1][1][1]], rtol=1e-6)
@@ -68,15 +80,28 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
         mesh = rectangle(1.0, 1.0, 2, 2)
         spec = parse_job({"material": {**RVE, "tol": 1e-7}}).material
         material = build_rve_material(spec, mesh.n_elements, 4)
-        material.tangent = TangentSettings(step=spec.tangent_step, tol=spec.tangent_tol,
-                                           origin=origin)
-        problem = Problem(mesh, material,
-                          dirichlet=[Dirichlet("bottom", 1, 0.0), Dirichlet("left", 0, 0.0),
-                                     Dirichlet("top", 1, -2e-4)],
-                          pressures=[Pressure("right", lambda lam: spec.pressure)])
+        material.tangent = TangentSettings(
+            step=spec.tangent_step, tol=spec.tangent_tol, origin=origin
+        )
+        problem = Problem(
+            mesh,
+            material,
+            dirichlet=[
+                Dirichlet("bottom", 1, 0.0),
+                Dirichlet("left", 0, 0.0),
+                Dirichlet("top", 1, -2e-4),
+            ],
+            pressures=[Pressure("right", lambda lam: spec.pressure)],
+        )
         tol = Tolerances(rtol=1e-7, utol=1e-7)
-        result = solve_path(problem, lambda p, s, lam, on_iteration=None: newton(
-            p, s, lam, on_iteration, tol=tol, max_iter=12), [1.0], dlam_min=1.0)
+        result = solve_path(
+            problem,
+            lambda p, s, lam, on_iteration=None: newton(
+                p, s, lam, on_iteration, tol=tol, max_iter=12
+            ),
+            [1.0],
+            dlam_min=1.0,
+        )
         assert result.completed, result.message
         step = result.accepted[0].result
         counts[origin] = step.iterations
@@ -102,8 +127,9 @@ def test_a_failing_rve_triggers_the_cut_back(tmp_path):
     failed = run_job(job, tmp_path / "floor")
     assert failed["status"] == "failed" and "material status nonzero" in failed["message"]
     # a material failure is the cut-back's business: the solver fallback is not tried on it
-    job = job.model_copy(update={"solver": job.solver.model_copy(
-        update={"fallback": "dynamic_relaxation"})})
+    job = job.model_copy(
+        update={"solver": job.solver.model_copy(update={"fallback": "dynamic_relaxation"})}
+    )
     again = run_job(job, tmp_path / "floor_fallback")
     assert again["status"] == "failed" and "material status nonzero" in again["message"]
     assert "by the fallback" not in again["message"] and "after:" not in again["message"]
@@ -114,21 +140,36 @@ def test_resume_gives_the_uninterrupted_result(tmp_path, material):
     if material == "rve":
         job = _shear_job(steps=4)
     else:
-        job = parse_job({"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-                         "bc": {"displacement": [{"set": "bottom", "component": "x"},
-                                                 {"set": "bottom", "component": "y"},
-                                                 {"set": "top", "component": "x", "value": 0.3}]},
-                         "solver": {"steps": 5}, "output": {"figures": False}})
+        job = parse_job(
+            {
+                "mesh": {"nx": 2, "ny": 2},
+                "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+                "bc": {
+                    "displacement": [
+                        {"set": "bottom", "component": "x"},
+                        {"set": "bottom", "component": "y"},
+                        {"set": "top", "component": "x", "value": 0.3},
+                    ]
+                },
+                "solver": {"steps": 5},
+                "output": {"figures": False},
+            }
+        )
     whole = run_job(job, tmp_path / "whole")
     part = run_job(job, tmp_path / "part", stop_after=2)
     assert part["status"] == "interrupted" and len(part["steps"]) == 3
     # a step file written after the last checkpoint (a crash between the two) is dropped
     import shutil
+
     stray = tmp_path / "part" / "fields" / "step_00009.h5"
     shutil.copy(tmp_path / "part" / "fields" / "step_00002.h5", stray)
     resumed = run_job(job, tmp_path / "part", resume=True)
     assert not stray.exists()
-    grids = ET.parse(tmp_path / "part" / "fields.xdmf").getroot().findall(".//Grid[@GridType='Uniform']")
+    grids = (
+        ET.parse(tmp_path / "part" / "fields.xdmf")
+        .getroot()
+        .findall(".//Grid[@GridType='Uniform']")
+    )
     assert len(grids) == len(resumed["steps"])
     assert resumed["status"] == "done"
     assert [s["load"] for s in resumed["steps"]] == [s["load"] for s in whole["steps"]]
@@ -136,7 +177,9 @@ def test_resume_gives_the_uninterrupted_result(tmp_path, material):
         assert a["reactions"] == b["reactions"]
     assert resumed["gauss"]["P"] == whole["gauss"]["P"]
     # a changed job refuses the old checkpoint
-    other = job.model_copy(update={"name": "other", "solver": job.solver.model_copy(update={"steps": 7})})
+    other = job.model_copy(
+        update={"name": "other", "solver": job.solver.model_copy(update={"steps": 7})}
+    )
     with pytest.raises(JobFailed, match="another job"):
         run_job(other, tmp_path / "part", resume=True)
 
@@ -144,9 +187,17 @@ def test_resume_gives_the_uninterrupted_result(tmp_path, material):
 def test_outputs_open(tmp_path):
     job = _shear_job(steps=2).model_copy(update={"output": parse_job({}).output})
     result = run_job(job, tmp_path)
-    for name in ("result.json", "fields/mesh.h5", "fields/step_00002.h5", "fields.xdmf",
-                 "load_displacement.csv",
-                 "load_displacement.png", "deformed_dev_strain.png", "rve_0.png", "checkpoint.h5"):
+    for name in (
+        "result.json",
+        "fields/mesh.h5",
+        "fields/step_00002.h5",
+        "fields.xdmf",
+        "load_displacement.csv",
+        "load_displacement.png",
+        "deformed_dev_strain.png",
+        "rve_0.png",
+        "checkpoint.h5",
+    ):
         assert (tmp_path / name).exists(), name
     root = ET.parse(tmp_path / "fields.xdmf").getroot()
     grids = root.findall(".//Grid[@GridType='Uniform']")
@@ -157,6 +208,7 @@ def test_outputs_open(tmp_path):
             assert file.startswith("fields/") and dataset in fh
     # an independent reader (meshio's XDMF time series) opens it: mesh, times, fields
     import meshio
+
     reader = meshio.xdmf.TimeSeriesReader(tmp_path / "fields.xdmf")
     points, cells = reader.read_points_cells()
     assert points.shape == (4, 2) and cells[0].type == "quad" and reader.num_steps == 3
@@ -180,8 +232,10 @@ def test_run_command_errors(tmp_path, capsys):
     assert exit_info.value.code == 2
     assert "material.rve.particles" in capsys.readouterr().err
     missing = tmp_path / "missing_set.toml"
-    missing.write_text('[[bc.displacement]]\nset = "rim"\ncomponent = "x"\n'
-                       '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 1.0\n')
+    missing.write_text(
+        '[[bc.displacement]]\nset = "rim"\ncomponent = "x"\n'
+        '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 1.0\n'
+    )
     assert main(["run", str(missing), "--quiet", "--out", str(tmp_path / "o")]) == 1
     assert "bc.displacement[0].set = 'rim'" in capsys.readouterr().err
 
@@ -195,6 +249,7 @@ def test_patch_test_with_the_rve_material(kind):
     from macro_server.fe.problem import evaluate
     from macro_server.fe.solvers import initial_state
     from micro_worker.dem.relax import relax
+
     F_patch = np.array([[1.002, 0.0015], [-0.0005, 0.999]])
     mesh = distort(rectangle(1.0, 1.0, 2, 2, kind), 0.25, seed=3)
     boundary = boundary_nodes(mesh)
@@ -203,14 +258,24 @@ def test_patch_test_with_the_rve_material(kind):
     spec = parse_job({"material": RVE}).material
     points = 4 if kind == "quad4" else 1
     material = build_rve_material(spec, mesh.n_elements, points)
-    problem = Problem(mesh, material, (Dirichlet("boundary", 0, exact[boundary, 0]),
-                                       Dirichlet("boundary", 1, exact[boundary, 1])))
+    problem = Problem(
+        mesh,
+        material,
+        (
+            Dirichlet("boundary", 0, exact[boundary, 0]),
+            Dirichlet("boundary", 1, exact[boundary, 1]),
+        ),
+    )
     start = initial_state(problem)
     ev = evaluate(problem, exact.ravel(), 1.0, start.material_states, need_tangent=False)
     assert ev.response.ok
     standalone = relax(material.initial[0], F_patch, material.params[0]).P
-    np.testing.assert_allclose(ev.response.P, np.broadcast_to(standalone, ev.response.P.shape),
-                               rtol=0, atol=1e-9 * np.abs(standalone).max())
+    np.testing.assert_allclose(
+        ev.response.P,
+        np.broadcast_to(standalone, ev.response.P.shape),
+        rtol=0,
+        atol=1e-9 * np.abs(standalone).max(),
+    )
     interior = np.setdiff1d(np.arange(mesh.n_nodes), boundary)
     residual = ev.residual.reshape(-1, 2)[interior]
     reaction_scale = np.abs(ev.residual.reshape(-1, 2)[boundary]).max()
@@ -223,12 +288,14 @@ def test_patch_test_with_the_rve_material(kind):
 
 def test_run_command_with_progress_and_resume(tmp_path, capsys):
     job = tmp_path / "nh.toml"
-    job.write_text('[mesh]\nnx = 2\nny = 2\n'
-                   '[[bc.displacement]]\nset = "bottom"\ncomponent = "x"\n'
-                   '[[bc.displacement]]\nset = "bottom"\ncomponent = "y"\n'
-                   '[[bc.displacement]]\nset = "top"\ncomponent = "y"\nvalue = -0.1\n'
-                   '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 2.0\n'
-                   '[solver]\nsteps = 3\nrtol = 1e-10\nutol = 1e-10\n[output]\nfolder = "o"\n')
+    job.write_text(
+        "[mesh]\nnx = 2\nny = 2\n"
+        '[[bc.displacement]]\nset = "bottom"\ncomponent = "x"\n'
+        '[[bc.displacement]]\nset = "bottom"\ncomponent = "y"\n'
+        '[[bc.displacement]]\nset = "top"\ncomponent = "y"\nvalue = -0.1\n'
+        '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 2.0\n'
+        '[solver]\nsteps = 3\nrtol = 1e-10\nutol = 1e-10\n[output]\nfolder = "o"\n'
+    )
     assert main(["run", str(job)]) == 0
     captured = capsys.readouterr()
     assert "done: completed" in captured.out and "λ" in captured.err  # the progress bar
@@ -242,13 +309,21 @@ def test_run_command_with_progress_and_resume(tmp_path, capsys):
 
 def _compression_job():
     """A neo-Hookean 2 × 2 block compressed by 30 % in 5 steps (tight tolerances)."""
-    return parse_job({"mesh": {"nx": 2, "ny": 2},
-                      "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-                      "bc": {"displacement": [{"set": "bottom", "component": "x"},
-                                              {"set": "bottom", "component": "y"},
-                                              {"set": "top", "component": "y", "value": -0.3}]},
-                      "solver": {"steps": 5, "rtol": 1e-10, "utol": 1e-10},
-                      "output": {"figures": False}})
+    return parse_job(
+        {
+            "mesh": {"nx": 2, "ny": 2},
+            "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+            "bc": {
+                "displacement": [
+                    {"set": "bottom", "component": "x"},
+                    {"set": "bottom", "component": "y"},
+                    {"set": "top", "component": "y", "value": -0.3},
+                ]
+            },
+            "solver": {"steps": 5, "rtol": 1e-10, "utol": 1e-10},
+            "output": {"figures": False},
+        }
+    )
 
 
 def test_an_interruption_leaves_a_resumable_checkpoint(tmp_path):
@@ -273,20 +348,23 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     two quads (bottom fixed vertically, anchor pinned, top pulled): the top reaction is the
     neo-Hookean P22 times the width 2."""
     import meshio
-
-    from macro_server.fe.material import NeoHooke
     from test_fe_mesh import two_quads_meshio
+
+
     (tmp_path / "meshes").mkdir()
-    meshio.write(tmp_path / "meshes" / "two.msh", two_quads_meshio(), file_format="gmsh22",
-                 binary=False)
+    meshio.write(
+        tmp_path / "meshes" / "two.msh", two_quads_meshio(), file_format="gmsh22", binary=False
+    )
     job_file = tmp_path / "job.toml"
-    job_file.write_text('[mesh]\ntype = "gmsh"\nfile = "meshes/two.msh"\n'
-                        '[[bc.displacement]]\nset = "bottom"\ncomponent = "y"\n'
-                        '[[bc.displacement]]\nset = "anchor"\ncomponent = "x"\n'
-                        '[[bc.displacement]]\nset = "top"\ncomponent = "y"\nvalue = 0.1\n'
-                        '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 0.0\n'
-                        '[solver]\nsteps = 2\nrtol = 1e-12\nutol = 1e-12\n'
-                        '[output]\nfolder = "out"\nfigures = false\n')
+    job_file.write_text(
+        '[mesh]\ntype = "gmsh"\nfile = "meshes/two.msh"\n'
+        '[[bc.displacement]]\nset = "bottom"\ncomponent = "y"\n'
+        '[[bc.displacement]]\nset = "anchor"\ncomponent = "x"\n'
+        '[[bc.displacement]]\nset = "top"\ncomponent = "y"\nvalue = 0.1\n'
+        '[material]\ntype = "neo_hooke"\nmu = 1.0\nlam = 0.0\n'
+        "[solver]\nsteps = 2\nrtol = 1e-12\nutol = 1e-12\n"
+        '[output]\nfolder = "out"\nfigures = false\n'
+    )
     assert main(["run", str(job_file), "--quiet"]) == 0
     result = json.loads((tmp_path / "out" / "result.json").read_text())
     # Lamé λ = 0: P11 = μ (F11 − 1/F11) = 0 gives F11 = 1, so F = diag(1, 1.1), P22 = μ (1.1 − 1/1.1)
@@ -298,23 +376,41 @@ def test_a_step_the_primary_solver_cannot_finish_is_retried_by_dynamic_relaxatio
     """Modified Newton allowed 2 iterations cannot converge a neo-Hookean block to 1e-8, not
     even with cut-backs: without a fallback the job fails at the floor; with the DR fallback
     each step converges at its nominal size, to the solution of a tight Newton run."""
-    base = {"mesh": {"nx": 2, "ny": 2}, "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-            "bc": {"displacement": [{"set": "bottom", "component": "x"},
-                                    {"set": "bottom", "component": "y"},
-                                    {"set": "top", "component": "y", "value": -0.2}]},
-            "output": {"figures": False}}
-    solver = {"method": "modified_newton", "max_iter": 2, "steps": 2, "rtol": 1e-8, "utol": 1e-8,
-              "min_step": 1.0 / 64}
+    base = {
+        "mesh": {"nx": 2, "ny": 2},
+        "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+        "bc": {
+            "displacement": [
+                {"set": "bottom", "component": "x"},
+                {"set": "bottom", "component": "y"},
+                {"set": "top", "component": "y", "value": -0.2},
+            ]
+        },
+        "output": {"figures": False},
+    }
+    solver = {
+        "method": "modified_newton",
+        "max_iter": 2,
+        "steps": 2,
+        "rtol": 1e-8,
+        "utol": 1e-8,
+        "min_step": 1.0 / 64,
+    }
     plain = run_job(parse_job({**base, "solver": solver}), tmp_path / "plain")
     assert plain["status"] == "failed" and "floor" in plain["message"]
-    fallback = run_job(parse_job({**base, "solver": {**solver, "fallback": "dynamic_relaxation"}}),
-                       tmp_path / "fallback")
+    fallback = run_job(
+        parse_job({**base, "solver": {**solver, "fallback": "dynamic_relaxation"}}),
+        tmp_path / "fallback",
+    )
     assert fallback["status"] == "done"
     assert [s["attempts"] for s in fallback["steps"][1:]] == [1, 1]
-    tight = run_job(parse_job({**base, "solver": {"steps": 2, "rtol": 1e-10, "utol": 1e-10}}),
-                    tmp_path / "tight")
-    np.testing.assert_allclose(fallback["steps"][-1]["reactions"]["top"],
-                               tight["steps"][-1]["reactions"]["top"], rtol=1e-6)
+    tight = run_job(
+        parse_job({**base, "solver": {"steps": 2, "rtol": 1e-10, "utol": 1e-10}}),
+        tmp_path / "tight",
+    )
+    np.testing.assert_allclose(
+        fallback["steps"][-1]["reactions"]["top"], tight["steps"][-1]["reactions"]["top"], rtol=1e-6
+    )
 
 
 def test_an_unexpected_error_is_reported_in_the_result_and_the_run_resumes(tmp_path, caplog):

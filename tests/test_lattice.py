@@ -1,9 +1,10 @@
 """Analytic moduli of a perfect triangular lattice of equal disks (affine by symmetry)."""
+
 import numpy as np
 import pytest
+from conftest import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
-from conftest import KN, KT, shear, triangular_lattice
 
 R = 1.0
 OVERLAP0 = 1e-3

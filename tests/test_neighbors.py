@@ -1,4 +1,5 @@
 """Verlet lists through the deformed periodic cell against brute force over images."""
+
 import numpy as np
 import pytest
 
@@ -24,13 +25,16 @@ def brute_force_pairs(x, radii, h, skin):
     return found
 
 
-@pytest.mark.parametrize("F", [
-    np.eye(2),
-    np.array([[1.0, 0.5], [0.0, 1.0]]),
-    np.array([[1.0, 1.0], [0.0, 1.0]]),
-    np.array([[1.0, 1.6], [0.0, 1.0]]),
-    np.array([[1.2, -0.8], [0.3, 0.9]]),
-])
+@pytest.mark.parametrize(
+    "F",
+    [
+        np.eye(2),
+        np.array([[1.0, 0.5], [0.0, 1.0]]),
+        np.array([[1.0, 1.0], [0.0, 1.0]]),
+        np.array([[1.0, 1.6], [0.0, 1.0]]),
+        np.array([[1.2, -0.8], [0.3, 0.9]]),
+    ],
+)
 @pytest.mark.parametrize("n", [30, 400])  # brute-force branch and cell-list branch
 def test_pairs_match_brute_force(F, n):
     rng = np.random.default_rng(n)

@@ -1,10 +1,16 @@
 """Packing generation (isotropic frictionless compression) and CSV input."""
+
 import numpy as np
 import pytest
 
 from micro_worker.dem.homogenize import love_weber_stress, pressure
-from micro_worker.dem.packing import (PackingFormatError, generate_packing, load_packing_csv,
-                                  rattler_mask, save_packing_csv)
+from micro_worker.dem.packing import (
+    PackingFormatError,
+    generate_packing,
+    load_packing_csv,
+    rattler_mask,
+    save_packing_csv,
+)
 from micro_worker.dem.relax import LinearCoulomb
 
 
@@ -28,12 +34,22 @@ def test_generation_reaches_target_and_is_reproducible():
 
 def test_rattler_mask_iterates():
     from micro_worker.dem.state import RVEState
+
     # a chain 0-1-2 and a triangle 3-4-5 closed by 3-6, 4-6, 5-6: 0,1,2 are rattlers
     pairs = np.array([[0, 1], [1, 2], [3, 4], [3, 5], [3, 6], [4, 5], [4, 6], [5, 6]])
     n = 7
-    s = RVEState(positions=np.zeros((n, 2)), rotations=np.zeros(n), radii=np.ones(n),
-                 masses=np.ones(n), inertias=np.ones(n), H=np.eye(2) * 10, F=np.eye(2),
-                 contact_pairs=pairs, contact_spring=np.zeros(8), contact_normal=np.zeros((8, 2)))
+    s = RVEState(
+        positions=np.zeros((n, 2)),
+        rotations=np.zeros(n),
+        radii=np.ones(n),
+        masses=np.ones(n),
+        inertias=np.ones(n),
+        H=np.eye(2) * 10,
+        F=np.eye(2),
+        contact_pairs=pairs,
+        contact_spring=np.zeros(8),
+        contact_normal=np.zeros((8, 2)),
+    )
     assert rattler_mask(s).tolist() == [True, True, True, False, False, False, False]
 
 
@@ -54,19 +70,22 @@ def test_csv_square_cell_header(tmp_path):
     np.testing.assert_allclose(state.positions[1], [2.0, 3.0])  # wrapped
 
 
-@pytest.mark.parametrize("text, message", [
-    ("x,y,radius\n1,1,0.5\n", "line 1"),
-    ("# no size here\nx,y,radius\n1,1,0.5\n2,2,0.5\n", "cell size"),
-    ("# cell 10 ten\nx,y,radius\n1,1,0.5\n2,2,0.5\n", "LY"),
-    ("# cell 10 -1\nx,y,radius\n1,1,0.5\n2,2,0.5\n", "> 0"),
-    ("# cell 10 10\nx,y,r\n1,1,0.5\n2,2,0.5\n", "header"),
-    ("# cell 10 10\nx,y,radius\n1,1\n2,2,0.5\n", "line 3"),
-    ("# cell 10 10\nx,y,radius\n1,1,0.5\n2,abc,0.5\n", "y = 'abc'"),
-    ("# cell 10 10\nx,y,radius\n1,1,0.5\n2,2,-0.5\n", "radius"),
-    ("# cell 10 10\nx,y,radius\n1,1,0.5\n2,2,nan\n", "finite"),
-    ("# cell 10 10\nx,y,radius\n1,1,0.5\n", "at least 2"),
-    ("# cell 2 2\nx,y,radius\n1,1,0.5\n0.2,0.2,0.6\n", "too small"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("x,y,radius\n1,1,0.5\n", "line 1"),
+        ("# no size here\nx,y,radius\n1,1,0.5\n2,2,0.5\n", "cell size"),
+        ("# cell 10 ten\nx,y,radius\n1,1,0.5\n2,2,0.5\n", "LY"),
+        ("# cell 10 -1\nx,y,radius\n1,1,0.5\n2,2,0.5\n", "> 0"),
+        ("# cell 10 10\nx,y,r\n1,1,0.5\n2,2,0.5\n", "header"),
+        ("# cell 10 10\nx,y,radius\n1,1\n2,2,0.5\n", "line 3"),
+        ("# cell 10 10\nx,y,radius\n1,1,0.5\n2,abc,0.5\n", "y = 'abc'"),
+        ("# cell 10 10\nx,y,radius\n1,1,0.5\n2,2,-0.5\n", "radius"),
+        ("# cell 10 10\nx,y,radius\n1,1,0.5\n2,2,nan\n", "finite"),
+        ("# cell 10 10\nx,y,radius\n1,1,0.5\n", "at least 2"),
+        ("# cell 2 2\nx,y,radius\n1,1,0.5\n0.2,0.2,0.6\n", "too small"),
+    ],
+)
 def test_csv_errors_are_clear(tmp_path, text, message):
     path = tmp_path / "bad.csv"
     path.write_text(text)

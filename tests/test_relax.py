@@ -1,13 +1,14 @@
 """Relaxation: equilibrium reached and verified independently, minimum energy, path behaviour, flags."""
+
 import numpy as np
 import pytest
+from conftest import KN, KT, shear
 from scipy.optimize import minimize
 
 from micro_worker.dem.homogenize import branch_vectors, contact_force_vectors, love_weber_stress
-from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.loading import run_path, simple_shear_path
+from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.relax import MAX_ITER, LinearCoulomb, RelaxParams, relax
-from conftest import KN, KT, shear
 
 
 def unbalanced_ratio(state, contact):
@@ -35,14 +36,21 @@ def test_converged_increments_are_in_equilibrium(packing64, frictional):
         assert res.unbalanced < frictional.tol
         assert unbalanced_ratio(res.state, frictional.contact) < frictional.tol
         # the stress is the Love–Weber sum of the committed contacts (independent formula)
-        np.testing.assert_allclose(love_weber_stress(res.state, frictional.contact), res.sigma,
-                                   rtol=1e-10, atol=1e-10 * np.abs(res.sigma).max())
+        np.testing.assert_allclose(
+            love_weber_stress(res.state, frictional.contact),
+            res.sigma,
+            rtol=1e-10,
+            atol=1e-10 * np.abs(res.sigma).max(),
+        )
         # moment equilibrium makes the raw contact sum symmetric
         assert res.sigma_skew < 10 * frictional.tol
         # Coulomb holds for every committed spring
         pairs = res.state.contact_pairs
-        delta = (res.state.radii[pairs[:, 0]] + res.state.radii[pairs[:, 1]]
-                 - np.linalg.norm(branch_vectors(res.state), axis=1))
+        delta = (
+            res.state.radii[pairs[:, 0]]
+            + res.state.radii[pairs[:, 1]]
+            - np.linalg.norm(branch_vectors(res.state), axis=1)
+        )
         assert np.all(np.abs(res.state.contact_spring) <= 0.5 * KN * (delta + 1e-12))
         state = res.state
 
@@ -91,10 +99,19 @@ def test_fire_reaches_the_lbfgs_minimum(packing64):
     x0 = packing64.positions @ F.T
     radii = np.asarray(packing64.radii)
     pairs = build_pairs(np.ascontiguousarray(x0), radii, h, 0.5)[:3]
-    opt = minimize(_energy_and_gradient, x0.ravel(), args=(radii, pairs), jac=True,
-                   method="L-BFGS-B", options={"gtol": 1e-12, "ftol": 1e-16, "maxiter": 50000, "maxcor": 50})
-    e_fire = _energy_and_gradient(np.ascontiguousarray(res.state.positions).ravel(), radii,
-                                  build_pairs(np.ascontiguousarray(res.state.positions), radii, h, 0.5)[:3])[0]
+    opt = minimize(
+        _energy_and_gradient,
+        x0.ravel(),
+        args=(radii, pairs),
+        jac=True,
+        method="L-BFGS-B",
+        options={"gtol": 1e-12, "ftol": 1e-16, "maxiter": 50000, "maxcor": 50},
+    )
+    e_fire = _energy_and_gradient(
+        np.ascontiguousarray(res.state.positions).ravel(),
+        radii,
+        build_pairs(np.ascontiguousarray(res.state.positions), radii, h, 0.5)[:3],
+    )[0]
     assert e_fire == pytest.approx(opt.fun, rel=1e-10)
     # same stress: σ = (1/|v|) Σ f ⊗ l at the L-BFGS minimum
     x = opt.x.reshape(-1, 2)
@@ -192,7 +209,9 @@ def test_frictionless_relaxation_lowers_the_energy(packing64):
         h = F @ packing64.H
         radii = np.asarray(packing64.radii)
         x_affine = np.ascontiguousarray(packing64.positions @ F.T)
-        e_affine = _energy_and_gradient(x_affine.ravel(), radii, build_pairs(x_affine, radii, h, 0.5)[:3])[0]
+        e_affine = _energy_and_gradient(
+            x_affine.ravel(), radii, build_pairs(x_affine, radii, h, 0.5)[:3]
+        )[0]
         res = relax(packing64, F, params)
         assert res.converged
         x = np.ascontiguousarray(res.state.positions)
@@ -205,16 +224,18 @@ def test_cut_back_halves_a_failing_increment_and_equals_the_refined_path(packing
     limit) fails without cut-back; with cut-back it is relaxed in halves, and the result is
     exactly that of the path refined at the same points."""
     from micro_worker.dem.loading import relax_increment
+
     big = shear(0.3)
     res, _, fractions, cutbacks = relax_increment(packing64, big, frictional, max_cutbacks=0)
     assert not res.converged and "overlap" in res.flags and fractions == [] and cutbacks == 0
     res, its, fractions, cutbacks = relax_increment(packing64, big, frictional, max_cutbacks=4)
     assert res.converged and len(fractions) >= 2 and cutbacks >= 1
     assert fractions[-1] == 1.0 and np.all(np.diff(fractions) > 0)
-    assert min(np.diff([0.0] + fractions)) >= 1.0 / 2 ** 4  # the floor is respected
+    assert min(np.diff([0.0] + fractions)) >= 1.0 / 2**4  # the floor is respected
     assert np.allclose(res.state.F, big)
-    refined = run_path(packing64, np.array([np.eye(2)] + [shear(0.3 * f) for f in fractions]),
-                       frictional)
+    refined = run_path(
+        packing64, np.array([np.eye(2)] + [shear(0.3 * f) for f in fractions]), frictional
+    )
     direct = run_path(packing64, np.array([np.eye(2), big]), frictional, max_cutbacks=4)
     assert refined.status == "done" and direct.status == "done"
     assert direct.cutbacks == cutbacks and direct.substeps[1] == len(fractions)
@@ -228,9 +249,12 @@ def test_cut_back_halves_a_failing_increment_and_equals_the_refined_path(packing
 # --------------------------------------------------------------- fallback method
 def _fire_cycle_case():
     """A committed 64-disk state and an F at which FIRE cycles (tests/data/fire_cycle.h5)."""
-    import h5py
     from pathlib import Path
+
+    import h5py
+
     from micro_worker.dem.state import load_state
+
     with h5py.File(Path(__file__).parent / "data" / "fire_cycle.h5", "r") as fh:
         return load_state(fh["state"]), np.array(fh.attrs["F"])
 

@@ -1,12 +1,13 @@
 """The RVE material: batched evaluation equals standalone relaxations, in and out of process."""
+
 import numpy as np
 import pytest
+from conftest import KN, KT, shear
 
 from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.dem.tangent import fd_tangent
-from conftest import KN, KT, shear
 
 PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
 
@@ -31,8 +32,9 @@ def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
             for L in range(2):
                 dF = np.zeros((2, 2))
                 dF[k, L] = 1e-5
-                column = (relax(packing64, F[g] + dF, tight).P
-                          - relax(packing64, F[g] - dF, tight).P) / 2e-5
+                column = (
+                    relax(packing64, F[g] + dF, tight).P - relax(packing64, F[g] - dF, tight).P
+                ) / 2e-5
                 np.testing.assert_array_equal(out.A[g][:, :, k, L], column)
     assert committed[0] is packing64  # evaluation never touches the committed states
     # a second evaluation from the same committed states gives the same answer (stateless)
@@ -66,8 +68,9 @@ def test_failure_is_a_status_not_an_exception(packing64):
 
 
 def test_trial_origin_tangent_is_the_incremental_stiffness_of_the_relaxed_state(packing64):
-    material = RVEMaterial(initial=[packing64], params=PARAMS, workers=1,
-                           tangent=TangentSettings(origin="trial"))
+    material = RVEMaterial(
+        initial=[packing64], params=PARAMS, workers=1, tangent=TangentSettings(origin="trial")
+    )
     out = material.evaluate(_gradients()[:1], material.initial_states(1))
     A = fd_tangent(out.trial_states[0], PARAMS.with_(tol=1e-8, stress_tol=1e-8), step=1e-5)
     np.testing.assert_array_equal(out.A[0], A)

@@ -1,4 +1,5 @@
 """Job file validation: wrong fields are named with their admissible values."""
+
 from pathlib import Path
 
 import pytest
@@ -8,7 +9,7 @@ from macro_server.job.schema import JobError, load_job, parse_job
 
 def test_defaults_and_a_full_job(tmp_path):
     path = tmp_path / "job.toml"
-    path.write_text('''
+    path.write_text("""
 name = "shear"
 [mesh]
 type = "rectangle"
@@ -28,7 +29,7 @@ bc = "P"
 [solver]
 method = "modified_newton"
 steps = 4
-''')
+""")
     job = load_job(path)
     assert job.mesh.nx == 2 and job.mesh.element == "tri3"
     assert job.bc.displacement[0].value == 0.0 and not job.bc.pressure[0].ramp
@@ -36,17 +37,39 @@ steps = 4
     assert parse_job({}).material.type == "rve"
 
 
-@pytest.mark.parametrize("data, field, words", [
-    ({"material": {"type": "rve", "particles": 3}}, "material.rve.particles", "greater than or equal to 16"),
-    ({"solver": {"method": "magic"}}, "solver.method", "'newton'"),
-    ({"mesh": {"type": "rectangle", "nx": 0}}, "mesh.rectangle.nx", "greater than or equal to 1"),
-    ({"material": {"type": "neo_hooke", "mu": -1.0, "lam": 1.0}}, "material.neo_hooke.mu", "greater than 0"),
-    ({"solver": {"stepz": 3}}, "solver.stepz", "Extra inputs"),
-    ({"material": {"type": "rve", "radius_min": 0.9, "radius_max": 0.7}}, "material.rve", "radius_min"),
-    ({"material": {"type": "rve", "mu": float("nan")}}, "material.rve.mu", "finite"),
-    ({"mesh": {"type": "rectangle", "element": "tri3", "fbar": True}}, "mesh.rectangle",
-     "fbar = true applies to element = 'quad4'"),
-])
+@pytest.mark.parametrize(
+    "data, field, words",
+    [
+        (
+            {"material": {"type": "rve", "particles": 3}},
+            "material.rve.particles",
+            "greater than or equal to 16",
+        ),
+        ({"solver": {"method": "magic"}}, "solver.method", "'newton'"),
+        (
+            {"mesh": {"type": "rectangle", "nx": 0}},
+            "mesh.rectangle.nx",
+            "greater than or equal to 1",
+        ),
+        (
+            {"material": {"type": "neo_hooke", "mu": -1.0, "lam": 1.0}},
+            "material.neo_hooke.mu",
+            "greater than 0",
+        ),
+        ({"solver": {"stepz": 3}}, "solver.stepz", "Extra inputs"),
+        (
+            {"material": {"type": "rve", "radius_min": 0.9, "radius_max": 0.7}},
+            "material.rve",
+            "radius_min",
+        ),
+        ({"material": {"type": "rve", "mu": float("nan")}}, "material.rve.mu", "finite"),
+        (
+            {"mesh": {"type": "rectangle", "element": "tri3", "fbar": True}},
+            "mesh.rectangle",
+            "fbar = true applies to element = 'quad4'",
+        ),
+    ],
+)
 def test_wrong_fields_are_named(data, field, words):
     with pytest.raises(JobError) as err:
         parse_job(data, "job.toml")
@@ -62,13 +85,17 @@ def test_unreadable_and_malformed_files(tmp_path):
         load_job(bad)
 
 
-@pytest.mark.parametrize("example", sorted((Path(__file__).resolve().parents[1] / "examples")
-                                           .glob("*.toml")), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "example",
+    sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.toml")),
+    ids=lambda p: p.name,
+)
 def test_every_example_job_file_is_valid_and_builds_its_mesh(example):
     """The job files the README runs parse, and their meshes, boundary sets and
     imperfection elements exist (a stale example fails here, not after minutes of a run)."""
-    from macro_server.job import build_mesh, build_problem
     from macro_server.fe.material import NeoHooke
+    from macro_server.job import build_mesh, build_problem
+
     job = load_job(example)
     mesh = build_mesh(job, example.parent)
     build_problem(job, mesh, NeoHooke(1.0, 1.0))

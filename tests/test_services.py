@@ -3,6 +3,7 @@ the macro server in this one (or its own), the RVE store on disk.
 
 The distributed result must equal the in-process one to the last bit, whatever the number of
 workers, the batch size, the order of the answers, or a worker killed mid-iteration."""
+
 import json
 import os
 import signal
@@ -14,8 +15,9 @@ import uuid
 
 import numpy as np
 import pytest
+from conftest import shear
 
-from macro_server.distributed.dispatch import DispatchError, DispatchSettings, Dispatcher
+from macro_server.distributed.dispatch import Dispatcher, DispatchError, DispatchSettings
 from macro_server.job import RemoteContext, run_job
 from macro_server.job.schema import parse_job
 from micro_worker.service import wire
@@ -25,7 +27,6 @@ from micro_worker.service.store import RVEStore
 from micro_worker.service.transport import ZenohSettings, open_session
 from micro_worker.service.worker import Worker
 from services.cluster import free_port
-from conftest import shear
 
 
 def _job_toml(steps=3, name="fe2", method="newton"):
@@ -75,8 +76,11 @@ def _job(**kw):
 
 
 def _numbers(result):
-    return ([s["reactions"] for s in result["steps"]], result["gauss"]["P"],
-            [s["load"] for s in result["steps"]])
+    return (
+        [s["reactions"] for s in result["steps"]],
+        result["gauss"]["P"],
+        [s["load"] for s in result["steps"]],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -104,11 +108,29 @@ def deployment(tmp_path):
 
     def spawn(worker_id, *options):
         env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "worker", "--connect",
-                                 endpoint, "--store", str(root), "--namespace", keys.ns,
-                                 "--id", worker_id, "--log-level", "WARNING", *options],
-                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                text=True)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "worker",
+                "--connect",
+                endpoint,
+                "--store",
+                str(root),
+                "--namespace",
+                keys.ns,
+                "--id",
+                worker_id,
+                "--log-level",
+                "WARNING",
+                *options,
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         procs.append(proc)
         return proc
 
@@ -141,17 +163,29 @@ def _wait_alive(dispatcher, n, timeout=120):
 
 
 # ------------------------------------------------------------------ worker without transport
-def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(tmp_path, packing64,
-                                                                      frictional):
+def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(
+    tmp_path, packing64, frictional
+):
     store = RVEStore(tmp_path / "jobs" / "j1" / "rve")
-    store.create([frictional, frictional.with_(contact=frictional.contact.__class__(mu=0.2))],
-                 None, TangentSettings(), [packing64, packing64])
+    store.create(
+        [frictional, frictional.with_(contact=frictional.contact.__class__(mu=0.2))],
+        None,
+        TangentSettings(),
+        [packing64, packing64],
+    )
     worker = Worker(tmp_path, "w0")
     F = np.stack([shear(0.002), np.diag([1.001, 0.998])])
 
     def request(**changes):
-        fields = dict(job="jobs/j1", request=uuid.uuid4().hex, step=0,
-                      points=np.array([1, 0], np.int64), F=F[::-1], tangent=False, persist=False)
+        fields = dict(
+            job="jobs/j1",
+            request=uuid.uuid4().hex,
+            step=0,
+            points=np.array([1, 0], np.int64),
+            F=F[::-1],
+            tangent=False,
+            persist=False,
+        )
         fields.update(changes)
         return wire.encode("solve", **fields)
 
@@ -163,25 +197,33 @@ def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(tmp_path, 
     direct = evaluate_points([packing64] * 2, F[::-1], [params[1], params[0]], None, False, tangent)
     np.testing.assert_array_equal(reply["P"], direct.P)
     np.testing.assert_array_equal(reply["status"], direct.status)
-    ok, raw = worker.handle(request())              # from the cache: the same answer
+    ok, raw = worker.handle(request())  # from the cache: the same answer
     again = wire.decode(raw)
     assert ok and again["cache_hits"] == 2
     np.testing.assert_array_equal(again["P"], reply["P"])
     # persist: the held states of the named requests are written (bitwise those of the
     # direct call), an unknown request is reported missing, and the job's others forgotten
     unknown = uuid.uuid4().hex
-    ok, raw = worker.handle(wire.encode("persist", job="jobs/j1",
-                                        requests=[reply["request"], unknown]))
+    ok, raw = worker.handle(
+        wire.encode("persist", job="jobs/j1", requests=[reply["request"], unknown])
+    )
     persisted = wire.decode(raw)
-    assert ok and persisted["missing"] == [unknown] and list(persisted["files"]) == [reply["request"]]
+    assert (
+        ok and persisted["missing"] == [unknown] and list(persisted["files"]) == [reply["request"]]
+    )
     trial = store.read_trial(*persisted["files"][reply["request"]], [1, 0])
     for got, expected in zip(trial, direct.trial_states):
         assert got.equals(expected)
     assert worker.held.count == 0
     # the written states are cached under the file's checksum: once the server has
     # committed that file, a request for the new step is answered without reading it
-    store.commit(1, {1: tuple(persisted["files"][reply["request"]]),
-                     0: tuple(persisted["files"][reply["request"]])})
+    store.commit(
+        1,
+        {
+            1: tuple(persisted["files"][reply["request"]]),
+            0: tuple(persisted["files"][reply["request"]]),
+        },
+    )
     ok, raw = worker.handle(request(step=1))
     assert ok and wire.decode(raw)["cache_misses"] == 0
     hot = wire.decode(raw)
@@ -194,18 +236,21 @@ def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(tmp_path, 
     ok, raw = worker.handle(request(persist=True))
     written = wire.decode(raw)
     assert ok and written["trial"] is not None
-    for got, expected in zip(store.read_trial(written["trial"], written["trial_sha256"], [1, 0]),
-                             direct.trial_states):
+    for got, expected in zip(
+        store.read_trial(written["trial"], written["trial_sha256"], [1, 0]), direct.trial_states
+    ):
         assert got.equals(expected)
     # a worker holding nothing (hold_states = 0) writes every batch at once
     ok, raw = Worker(tmp_path, "w9", hold_states=0).handle(request())
     assert ok and wire.decode(raw)["trial"] is not None
     # a step not (yet) visible may appear to another worker on a shared filesystem: retried
-    for bad, words, retry in ((b"\x00garbage", "payload", False),
-                              (request(job="../outside"), "job", False),
-                              (request(step=4), "step 4 is not committed", True),
-                              (request(points=np.array([5], np.int64), F=F[:1]), "outside the job", False),
-                              (wire.encode("progress", job="x"), "kind", False)):
+    for bad, words, retry in (
+        (b"\x00garbage", "payload", False),
+        (request(job="../outside"), "job", False),
+        (request(step=4), "step 4 is not committed", True),
+        (request(points=np.array([5], np.int64), F=F[:1]), "outside the job", False),
+        (wire.encode("progress", job="x"), "kind", False),
+    ):
         ok, raw = worker.handle(bad)
         err = wire.decode(raw)
         assert not ok and err["kind"] == "error" and words in err["error"]
@@ -246,12 +291,16 @@ def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference
             killed["at"] = (p.step, p.iteration, p.points_done)
 
     out = deployment.root / "b"
-    result = run_job(_job(), out, remote=RemoteContext(disp, deployment.root, batch_points=1),
-                     on_progress=on_progress)
+    result = run_job(
+        _job(),
+        out,
+        remote=RemoteContext(disp, deployment.root, batch_points=1),
+        on_progress=on_progress,
+    )
     assert killed, "the worker was not killed during the run"
     assert result["status"] == "done", result["message"]
     assert _numbers(result) == _numbers(reference)
-    assert disp.workers["w0"].failures >= 1   # its in-flight batch came back empty: re-sent
+    assert disp.workers["w0"].failures >= 1  # its in-flight batch came back empty: re-sent
     assert not disp.workers["w0"].alive and disp.workers["w1"].served > disp.workers["w0"].served
 
 
@@ -261,6 +310,7 @@ def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, refer
     server recomputes what w0 lost — and the result is the in-process one, bit for bit.
     A trial state credited to a worker that does not exist is recomputed too."""
     from macro_server.rve.remote import RemoteRVEMaterial, TrialState
+
     deployment.spawn("w0", "--hold-states", "2")
     deployment.spawn("w1", "--hold-states", "0")
     disp = deployment.dispatcher(timeout_s=60)
@@ -277,8 +327,14 @@ def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, refer
     files = material._written(ghost)
     assert sorted(files) == list(range(8))
     params, frames, tangent = store.read_setup()
-    direct = evaluate_points(store.read_committed(0, range(8)), np.tile(np.eye(2), (8, 1, 1)),
-                             params, frames, False, tangent)
+    direct = evaluate_points(
+        store.read_committed(0, range(8)),
+        np.tile(np.eye(2), (8, 1, 1)),
+        params,
+        frames,
+        False,
+        tangent,
+    )
     for g, (name, sha) in files.items():
         assert store.read_trial(name, sha, [g])[0].equals(direct.trial_states[g])
 
@@ -292,11 +348,14 @@ def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
     def on_progress(p):
         if p.step >= 1 and not joined:
             deployment.spawn("late")
-            joined["alive"] = _wait_alive(disp, 2)   # the job pauses here until it is up
+            joined["alive"] = _wait_alive(disp, 2)  # the job pauses here until it is up
 
-    result = run_job(_job(), deployment.root / "join",
-                     remote=RemoteContext(disp, deployment.root, batch_points=1),
-                     on_progress=on_progress)
+    result = run_job(
+        _job(),
+        deployment.root / "join",
+        remote=RemoteContext(disp, deployment.root, batch_points=1),
+        on_progress=on_progress,
+    )
     assert joined["alive"] == ["late", "w0"]
     assert result["status"] == "done" and _numbers(result) == _numbers(reference)
     assert disp.workers["late"].served >= 1
@@ -317,9 +376,12 @@ def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, refere
             stopped["at"] = p.step
 
     try:
-        result = run_job(_job(), deployment.root / "hung",
-                         remote=RemoteContext(disp, deployment.root, batch_points=1),
-                         on_progress=on_progress)
+        result = run_job(
+            _job(),
+            deployment.root / "hung",
+            remote=RemoteContext(disp, deployment.root, batch_points=1),
+            on_progress=on_progress,
+        )
     finally:
         victim.send_signal(signal.SIGCONT)
     assert stopped and result["status"] == "done"
@@ -327,14 +389,12 @@ def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, refere
     assert disp.workers["w0"].failures >= 1
 
 
-def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(deployment,
-                                                                             reference):
+def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(deployment, reference):
     proc = deployment.spawn("w0")
     disp = deployment.dispatcher()
     _wait_alive(disp, 1)
     key = deployment.keys.worker_solve("w0")
-    for garbage in (b"", b"\xff\xfe", wire.encode("solve", job="x"),
-                    json.dumps({"v": 1}).encode()):
+    for garbage in (b"", b"\xff\xfe", wire.encode("solve", job="x"), json.dumps({"v": 1}).encode()):
         replies = list(deployment.session.get(key, payload=garbage, timeout=30))
         assert len(replies) == 1 and replies[0].ok is None
         err = wire.decode(replies[0].err.payload)
@@ -361,11 +421,11 @@ def test_no_worker_waits_then_fails_clearly(deployment):
     assert 1.0 <= time.monotonic() - t0 < 10 and seen and "waiting for workers" in seen[0]
 
 
-def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deployment,
-                                                                           reference):
+def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deployment, reference):
     """Cancel while batches are in flight; the same dispatcher then runs another job to the
     in-process result (no worker left looking busy)."""
     import threading
+
     deployment.spawn("w0")
     disp = deployment.dispatcher()
     _wait_alive(disp, 1)
@@ -375,11 +435,17 @@ def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deplo
         if p.step >= 1 and p.points_done >= 1:
             cancel.set()
 
-    first = run_job(_job(), deployment.root / "first",
-                    remote=RemoteContext(disp, deployment.root, batch_points=1),
-                    on_progress=on_progress, cancel=cancel)
+    first = run_job(
+        _job(),
+        deployment.root / "first",
+        remote=RemoteContext(disp, deployment.root, batch_points=1),
+        on_progress=on_progress,
+        cancel=cancel,
+    )
     assert first["status"] == "cancelled"
-    second = run_job(_job(), deployment.root / "second", remote=RemoteContext(disp, deployment.root))
+    second = run_job(
+        _job(), deployment.root / "second", remote=RemoteContext(disp, deployment.root)
+    )
     assert second["status"] == "done" and _numbers(second) == _numbers(reference)
     assert all(info.in_flight == 0 for info in disp.workers.values())
 
@@ -389,19 +455,19 @@ def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
     within a second as "cancelled" (before any step: nothing to resume), and runs once a
     worker is there."""
     import threading
+
     disp = deployment.dispatcher(wait_for_workers_s=600.0)
     cancel = threading.Event()
     waits = []
 
-    def status(text):   # cancel once the dispatcher is seen waiting
+    def status(text):  # cancel once the dispatcher is seen waiting
         waits.append(text)
         cancel.set()
 
     disp.status = status
     out = deployment.root / "waiting"
     t0 = time.monotonic()
-    result = run_job(_job(steps=1), out, remote=RemoteContext(disp, deployment.root),
-                     cancel=cancel)
+    result = run_job(_job(steps=1), out, remote=RemoteContext(disp, deployment.root), cancel=cancel)
     assert result["status"] == "cancelled" and time.monotonic() - t0 < 30 and waits
     assert json.loads((out / "result.json").read_text())["status"] == "cancelled"
     deployment.spawn("w0")
@@ -420,17 +486,31 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     disp = deployment.dispatcher()
     _wait_alive(disp, 1)
     out = deployment.root / "server"
-    cmd = [sys.executable, "-m", "services.cli", "run", str(job_file), "--out", str(out),
-           "--connect", deployment.endpoint, "--store", str(deployment.root),
-           "--namespace", deployment.keys.ns, "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "run",
+        str(job_file),
+        "--out",
+        str(out),
+        "--connect",
+        deployment.endpoint,
+        "--store",
+        str(deployment.root),
+        "--namespace",
+        deployment.keys.ns,
+        "--quiet",
+    ]
     progress = []
     listener = deployment.session.declare_subscriber(
-        deployment.keys.all_progress, lambda sample: progress.append(wire.decode(sample.payload)))
+        deployment.keys.all_progress, lambda sample: progress.append(wire.decode(sample.payload))
+    )
     server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and server.poll() is None:
         csv = out / "load_displacement.csv"
-        if csv.exists() and len(csv.read_text().splitlines()) >= 4:   # header + λ=0 + 2 steps
+        if csv.exists() and len(csv.read_text().splitlines()) >= 4:  # header + λ=0 + 2 steps
             break
         time.sleep(0.02)
     assert server.poll() is None, f"the server ended before it was killed: {server.stdout.read()}"
@@ -478,7 +558,7 @@ def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
     result = run_job(_job(), out, remote=RemoteContext(disp, deployment.root), resume=True)
     assert result["status"] == "failed"
     assert "checksum mismatch" in result["message"] and name in result["message"]
-    assert store.committed_steps()[-1] == step   # nothing committed over it
+    assert store.committed_steps()[-1] == step  # nothing committed over it
 
 
 def _children_of(pid):
@@ -504,9 +584,23 @@ def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
     job_file = tmp_path / "job.toml"
     job_file.write_text(_job_toml(steps=40, name="long"))
     out = tmp_path / "long"
-    run = subprocess.Popen([sys.executable, "-m", "services.cli", "run", str(job_file),
-                            "--out", str(out), "--workers", "2", "--quiet"],
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "run",
+            str(job_file),
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and run.poll() is None:
         csv = out / "load_displacement.csv"
@@ -521,12 +615,18 @@ def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
         result = json.loads((out / "result.json").read_text())
         assert result["status"] == "interrupted" and (out / "checkpoint.h5").exists()
     deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and any(os.path.exists(f"/proc/{p}") and
-                                              b"zombie" not in open(f"/proc/{p}/status", "rb").read().lower()
-                                              for p in workers):
+    while time.monotonic() < deadline and any(
+        os.path.exists(f"/proc/{p}")
+        and b"zombie" not in open(f"/proc/{p}/status", "rb").read().lower()
+        for p in workers
+    ):
         time.sleep(0.1)
-    left = [p for p in workers if os.path.exists(f"/proc/{p}")
-            and b"zombie" not in open(f"/proc/{p}/status", "rb").read().lower()]
+    left = [
+        p
+        for p in workers
+        if os.path.exists(f"/proc/{p}")
+        and b"zombie" not in open(f"/proc/{p}/status", "rb").read().lower()
+    ]
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left, f"workers {left} outlived fe2dem run"
@@ -538,15 +638,43 @@ def test_fe2dem_router_process_serves_a_job_and_stops_on_sigterm(tmp_path, refer
     keys = Keys(f"r{uuid.uuid4().hex[:10]}")
     root = tmp_path / "store"
     root.mkdir()
-    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint,
-                               "--log-level", "WARNING"], stdout=subprocess.PIPE, text=True)
+    router = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "router",
+            "--listen",
+            endpoint,
+            "--log-level",
+            "WARNING",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     worker = None
     try:
         assert "router listening" in router.stdout.readline()
-        worker = subprocess.Popen([sys.executable, "-m", "services.cli", "worker", "--connect",
-                                   endpoint, "--store", str(root), "--namespace", keys.ns,
-                                   "--id", "w0", "--log-level", "WARNING"],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        worker = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "worker",
+                "--connect",
+                endpoint,
+                "--store",
+                str(root),
+                "--namespace",
+                keys.ns,
+                "--id",
+                "w0",
+                "--log-level",
+                "WARNING",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         with open_session(ZenohSettings(mode="client", connect=(endpoint,))) as session:
             disp = Dispatcher(session, keys)
             try:
@@ -571,6 +699,7 @@ class _FakeSession:
     class _Sample:
         def __init__(self, key):
             import zenoh
+
             self.key_expr, self.kind = key, zenoh.SampleKind.PUT
 
     class _Reply:
@@ -589,6 +718,7 @@ class _FakeSession:
                 for worker in session.delays:
                     callback(_FakeSession._Sample(session.keys.worker_alive(worker)))
                 return type("Sub", (), {"undeclare": lambda self: None})()
+
         return _Liveliness()
 
     def get(self, key, payload=None, timeout=None):
@@ -598,12 +728,23 @@ class _FakeSession:
         k = len(msg["points"])
         zeros = np.zeros((k, 2, 2))
         points = msg["points"] + (1000 if worker in self.liars else 0)
-        reply = wire.encode("solve_reply", request=msg["request"], worker=worker,
-                            points=points, P=zeros, sigma=zeros, A=None,
-                            status=np.zeros(k, np.int64), iterations=np.zeros(k, np.int64),
-                            contacts=np.zeros(k, np.int64), n_particles=np.zeros(k, np.int64),
-                            fallbacks=np.zeros(k, bool), trial="trial/x.h5", trial_sha256="0",
-                            timing={})
+        reply = wire.encode(
+            "solve_reply",
+            request=msg["request"],
+            worker=worker,
+            points=points,
+            P=zeros,
+            sigma=zeros,
+            A=None,
+            status=np.zeros(k, np.int64),
+            iterations=np.zeros(k, np.int64),
+            contacts=np.zeros(k, np.int64),
+            n_particles=np.zeros(k, np.int64),
+            fallbacks=np.zeros(k, bool),
+            trial="trial/x.h5",
+            trial_sha256="0",
+            timing={},
+        )
         return [self._Reply(reply)]
 
 
@@ -612,12 +753,25 @@ def test_faster_workers_get_more_batches():
     the fast one about four times as many (measured 47 : 13; with equal delays 30 : 30), and
     every batch comes back once, in order."""
     keys = Keys("fake")
-    disp = Dispatcher(_FakeSession(keys, {"fast": 0.01, "slow": 0.04}), keys,
-                      DispatchSettings(max_in_flight=1))
+    disp = Dispatcher(
+        _FakeSession(keys, {"fast": 0.01, "slow": 0.04}), keys, DispatchSettings(max_in_flight=1)
+    )
     try:
-        builders = [(lambda request, g=g: wire.encode(
-            "solve", job="j", request=request, step=0, points=np.array([g], np.int64),
-            F=np.eye(2)[None], tangent=False, persist=False)) for g in range(60)]
+        builders = [
+            (
+                lambda request, g=g: wire.encode(
+                    "solve",
+                    job="j",
+                    request=request,
+                    step=0,
+                    points=np.array([g], np.int64),
+                    F=np.eye(2)[None],
+                    tangent=False,
+                    persist=False,
+                )
+            )
+            for g in range(60)
+        ]
         replies = disp.run(builders)
     finally:
         disp.close()
@@ -634,13 +788,28 @@ def test_a_reply_for_other_points_or_without_the_tangent_is_sent_again():
     keys = Keys("fake")
 
     def builders(tangent):
-        return [(lambda request, g=g: wire.encode(
-            "solve", job="j", request=request, step=0, points=np.array([g], np.int64),
-            F=np.eye(2)[None], tangent=tangent, persist=False)) for g in range(12)]
+        return [
+            (
+                lambda request, g=g: wire.encode(
+                    "solve",
+                    job="j",
+                    request=request,
+                    step=0,
+                    points=np.array([g], np.int64),
+                    F=np.eye(2)[None],
+                    tangent=tangent,
+                    persist=False,
+                )
+            )
+            for g in range(12)
+        ]
 
     expect = [(np.array([g], np.int64), False) for g in range(12)]
-    disp = Dispatcher(_FakeSession(keys, {"liar": 0.001, "honest": 0.001}, liars={"liar"}), keys,
-                      DispatchSettings(max_in_flight=1, quarantine_s=0.0, max_attempts=100))
+    disp = Dispatcher(
+        _FakeSession(keys, {"liar": 0.001, "honest": 0.001}, liars={"liar"}),
+        keys,
+        DispatchSettings(max_in_flight=1, quarantine_s=0.0, max_attempts=100),
+    )
     try:
         replies = disp.run(builders(False), expect=expect)
         assert [int(r["points"][0]) for r in replies] == list(range(12))

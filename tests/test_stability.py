@@ -1,15 +1,17 @@
 """Stability where methods fail: time steps beyond 2/ω_max are detected, never returned as stress."""
+
 import numpy as np
 import pytest
+from conftest import shear
 
 from micro_worker.dem.relax import DampedParams, FireParams, relax
 from micro_worker.dem.stability import critical_time_step, stiffness_matrix
-from conftest import shear
 
 
 @pytest.fixture(scope="module")
 def sheared(packing64):
     from micro_worker.dem.relax import LinearCoulomb, RelaxParams
+
     params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5))
     res = relax(packing64, shear(2e-3), params)
     assert res.converged
@@ -38,8 +40,11 @@ def test_default_steps_are_inside_the_limit(sheared):
 def test_damped_beyond_limit_is_flagged(sheared, factor):
     state, params, dt_crit = sheared
     tc = params.contact.contact_time()
-    res = relax(state, shear(2.5e-3), params.with_(method="damped",
-                                                   damped=DampedParams(dt_factor=factor * dt_crit / tc)))
+    res = relax(
+        state,
+        shear(2.5e-3),
+        params.with_(method="damped", damped=DampedParams(dt_factor=factor * dt_crit / tc)),
+    )
     assert not res.converged
     assert set(res.flags) & {"unstable", "overlap", "not_finite"}
     assert np.all(np.isnan(res.sigma)) and res.state is state
@@ -51,8 +56,11 @@ def test_damped_inside_its_limit_converges(sheared):
     tc = params.contact.contact_time()
     lam = 0.7
     dt = 0.9 * dt_crit / np.sqrt(1 + lam)
-    res = relax(state, shear(2.5e-3), params.with_(method="damped",
-                                                   damped=DampedParams(dt_factor=dt / tc, damping=lam)))
+    res = relax(
+        state,
+        shear(2.5e-3),
+        params.with_(method="damped", damped=DampedParams(dt_factor=dt / tc, damping=lam)),
+    )
     assert res.converged, res.flags
 
 
@@ -60,8 +68,9 @@ def test_damped_inside_its_limit_converges(sheared):
 def test_fire_without_cutback_beyond_limit_is_flagged(sheared, factor):
     state, params, dt_crit = sheared
     tc = params.contact.contact_time()
-    fire = FireParams(dt_max_factor=factor * dt_crit / tc, dt_start_factor=1.0, dt_min_factor=1.0,
-                      limit_dt=False)
+    fire = FireParams(
+        dt_max_factor=factor * dt_crit / tc, dt_start_factor=1.0, dt_min_factor=1.0, limit_dt=False
+    )
     res = relax(state, shear(2.5e-3), params.with_(fire=fire))
     assert not res.converged
     assert set(res.flags) & {"unstable", "overlap", "not_finite", "fire_stalled"}

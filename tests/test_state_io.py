@@ -1,12 +1,18 @@
 """HDF5 round trip of the RVE state is bitwise; restart equals an uninterrupted run; bad files are named."""
+
 import h5py
 import numpy as np
 import pytest
 
 from micro_worker.dem.loading import simple_shear_path
 from micro_worker.dem.relax import relax
-from micro_worker.dem.state import FORMAT_VERSION, RVEState, StateFormatError, load_state, save_state
-from conftest import shear
+from micro_worker.dem.state import (
+    FORMAT_VERSION,
+    RVEState,
+    StateFormatError,
+    load_state,
+    save_state,
+)
 
 
 @pytest.fixture
@@ -65,18 +71,45 @@ def _write(tmp_path, state, mutate):
     return path
 
 
-@pytest.mark.parametrize("mutate, message", [
-    (lambda g: g.__delitem__("contact_spring"), "contact_spring"),
-    (lambda g: g.attrs.__setitem__("format_version", 99), "format_version"),
-    (lambda g: g.attrs.__delitem__("format"), "format"),
-    (lambda g: (g.__delitem__("radii"), g.create_dataset("radii", data=np.ones(3))), "radii"),
-    (lambda g: (g.__delitem__("positions"), g.create_dataset("positions", data=np.ones((64, 2), np.float32))), "positions"),
-    (lambda g: (g.__delitem__("F"), g.create_dataset("F", data=np.array([[1.0, 0], [0, -1.0]]))), "F"),
-    (lambda g: (g.__delitem__("contact_pairs"),
-                g.create_dataset("contact_pairs", data=np.zeros((g["contact_spring"].shape[0], 2), np.int64))),
-     "contact_pairs"),
-    (lambda g: (g.__delitem__("rotations"), g.create_dataset("rotations", data=np.full(64, np.nan))), "rotations"),
-])
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda g: g.__delitem__("contact_spring"), "contact_spring"),
+        (lambda g: g.attrs.__setitem__("format_version", 99), "format_version"),
+        (lambda g: g.attrs.__delitem__("format"), "format"),
+        (lambda g: (g.__delitem__("radii"), g.create_dataset("radii", data=np.ones(3))), "radii"),
+        (
+            lambda g: (
+                g.__delitem__("positions"),
+                g.create_dataset("positions", data=np.ones((64, 2), np.float32)),
+            ),
+            "positions",
+        ),
+        (
+            lambda g: (
+                g.__delitem__("F"),
+                g.create_dataset("F", data=np.array([[1.0, 0], [0, -1.0]])),
+            ),
+            "F",
+        ),
+        (
+            lambda g: (
+                g.__delitem__("contact_pairs"),
+                g.create_dataset(
+                    "contact_pairs", data=np.zeros((g["contact_spring"].shape[0], 2), np.int64)
+                ),
+            ),
+            "contact_pairs",
+        ),
+        (
+            lambda g: (
+                g.__delitem__("rotations"),
+                g.create_dataset("rotations", data=np.full(64, np.nan)),
+            ),
+            "rotations",
+        ),
+    ],
+)
 def test_malformed_group_is_named(tmp_path, loaded_state, mutate, message):
     path = _write(tmp_path, loaded_state, mutate)
     with h5py.File(path, "r") as fh, pytest.raises(StateFormatError, match=message):
@@ -103,19 +136,31 @@ def test_truncated_file(tmp_path, loaded_state):
 
 def test_constructor_validates():
     with pytest.raises(StateFormatError, match="radii"):
-        RVEState(positions=np.zeros((2, 2)), rotations=np.zeros(2), radii=[1.0, -1.0],
-                 masses=np.ones(2), inertias=np.ones(2), H=np.eye(2) * 10, F=np.eye(2))
+        RVEState(
+            positions=np.zeros((2, 2)),
+            rotations=np.zeros(2),
+            radii=[1.0, -1.0],
+            masses=np.ones(2),
+            inertias=np.ones(2),
+            H=np.eye(2) * 10,
+            F=np.eye(2),
+        )
 
 
 def test_packed_states_round_trip_bitwise(tmp_path, packing64):
     """save_states/load_states: several states (with and without contacts, disks and an
     ellipse state) in one group, read back in any order, bitwise."""
     import h5py
+
     from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
     from micro_worker.dem.state import ellipse_state, load_states, save_states
-    sheared = relax(packing64, np.array([[1.0, 0.002], [0.0, 1.0]]),
-                    RelaxParams(contact=LinearCoulomb(mu=0.5))).state
-    lone = ellipse_state([[0.5, 0.5], [2.0, 2.0]], [0.6, 0.5], [0.3, 0.4], [0.1, 1.2], np.eye(2) * 4)
+
+    sheared = relax(
+        packing64, np.array([[1.0, 0.002], [0.0, 1.0]]), RelaxParams(contact=LinearCoulomb(mu=0.5))
+    ).state
+    lone = ellipse_state(
+        [[0.5, 0.5], [2.0, 2.0]], [0.6, 0.5], [0.3, 0.4], [0.1, 1.2], np.eye(2) * 4
+    )
     states = [packing64, sheared, lone]
     with h5py.File(tmp_path / "s.h5", "w") as fh:
         save_states(fh.create_group("g"), states)
@@ -126,7 +171,7 @@ def test_packed_states_round_trip_bitwise(tmp_path, packing64):
             load_states(fh["g"], [3])
     with h5py.File(tmp_path / "s.h5", "a") as fh:
         rves = fh["g"]["rves"][()]
-        rves["n_contacts"][1] += 1           # the counts no longer match the contacts table
+        rves["n_contacts"][1] += 1  # the counts no longer match the contacts table
         del fh["g"]["rves"]
         fh["g"].create_dataset("rves", data=rves)
         with pytest.raises(StateFormatError, match="contact counts"):
@@ -139,13 +184,17 @@ def test_packed_states_round_trip_bitwise(tmp_path, packing64):
 def test_packed_states_of_format_version_1_are_still_read(tmp_path, packing64):
     """Stores written before the compound tables (one dataset per field with offsets)."""
     import h5py
+
     from micro_worker.dem.state import _ARRAY_FIELDS, load_states
+
     states = [packing64, packing64.replace(F=np.array([[1.0, 0.01], [0.0, 1.0]]))]
     with h5py.File(tmp_path / "v1.h5", "w") as fh:
         g = fh.create_group("g")
         g.attrs.update({"format": "fe2dem.RVEStates", "format_version": 1, "count": 2})
-        for kind, rows in (("particle", [s.n_particles for s in states]),
-                           ("contact", [s.contact_pairs.shape[0] for s in states])):
+        for kind, rows in (
+            ("particle", [s.n_particles for s in states]),
+            ("contact", [s.contact_pairs.shape[0] for s in states]),
+        ):
             g.create_dataset(f"{kind}_offsets", data=np.concatenate([[0], np.cumsum(rows)]))
         for name in _ARRAY_FIELDS:
             g.create_dataset(name, data=np.concatenate([getattr(s, name) for s in states]))

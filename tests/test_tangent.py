@@ -1,11 +1,12 @@
 """Homogenized tangent: condensation against finite differences and the lattice modulus."""
+
 import numpy as np
 import pytest
+from conftest import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BC_NAMES, BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.dem.tangent import condensed_tangent, fd_tangent, linearization
-from conftest import KN, KT, shear, triangular_lattice
 
 STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stress_tol=1e-9)
 
@@ -63,14 +64,16 @@ def sheared(packing64, framed64):
                 cache[bc] = (res, params, frame)
             assert cache[bc][0].converged, cache[bc][0].flags
         return cache[bc]
+
     return get
 
 
 @pytest.fixture(scope="module")
 def sliding(packing64):
     """μ = 0.1, sheared in five increments of 2e-4: some contacts at the Coulomb limit."""
-    params = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.1), tol=1e-9,
-                         stress_tol=1e-9, max_iter=300_000)
+    params = RelaxParams(
+        contact=LinearCoulomb(kn=KN, kt=KT, mu=0.1), tol=1e-9, stress_tol=1e-9, max_iter=300_000
+    )
     res = relax(packing64, np.eye(2), params)
     for k in range(1, 6):
         res = relax(res.state, shear(2e-4 * k), params)
@@ -80,8 +83,9 @@ def sliding(packing64):
 
 def test_fd_tangent_with_a_frame(packing64, framed64):
     framed, frame = framed64
-    params = STICK.with_(tol=1e-8, stress_tol=1e-8,
-                         boundary=BoundaryParams(bc="P", eps_f_factor=1000.0))
+    params = STICK.with_(
+        tol=1e-8, stress_tol=1e-8, boundary=BoundaryParams(bc="P", eps_f_factor=1000.0)
+    )
     res = relax(framed, np.eye(2), params, frame=frame, tangent="fd")
     periodic = relax(packing64, np.eye(2), STICK, tangent="condensed")
     assert np.max(np.abs(res.A - periodic.A)) < 0.02 * np.max(np.abs(periodic.A))

@@ -1,25 +1,31 @@
 """Wire schema (msgpack, versioned), key expressions, and the HDF5 RVE store."""
+
 import json
 import uuid
 
 import msgpack
 import numpy as np
 import pytest
+from conftest import shear
 
+from micro_worker.dem.frame import build_frame
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, relax
 from micro_worker.service import wire
 from micro_worker.service.batch import TangentSettings
-from micro_worker.dem.frame import build_frame
 from micro_worker.service.keys import Keys
-from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, relax
 from micro_worker.service.store import RVEStore, StoreError, params_from_dict, params_to_dict
-from conftest import shear
 
 
 def _solve(**changes):
-    fields = dict(job="jobs/a1", request=uuid.uuid4().hex, step=3,
-                  points=np.array([4, 0, 7], np.int64),
-                  F=np.stack([np.eye(2), shear(0.01), np.diag([1.01, 0.99])]), tangent=True,
-                  persist=False)
+    fields = dict(
+        job="jobs/a1",
+        request=uuid.uuid4().hex,
+        step=3,
+        points=np.array([4, 0, 7], np.int64),
+        F=np.stack([np.eye(2), shear(0.01), np.diag([1.01, 0.99])]),
+        tangent=True,
+        persist=False,
+    )
     fields.update(changes)
     return fields
 
@@ -34,14 +40,24 @@ def test_arrays_round_trip_bitwise():
     assert message["F"].flags.writeable  # a copy, not a view into the message buffer
 
 
-@pytest.mark.parametrize("changes, field", [
-    ({"job": "../etc"}, "job"), ({"job": "/abs"}, "job"), ({"job": "a//b"}, "job"),
-    ({"request": "XYZ"}, "request"), ({"step": -1}, "step"), ({"step": True}, "step"),
-    ({"points": np.array([1, 1, 2])}, "points"), ({"points": np.array([0.5, 1, 2])}, "points"),
-    ({"F": np.zeros((3, 2, 2))}, "F"), ({"F": np.ones((2, 2, 2))}, "F"),
-    ({"F": np.full((3, 2, 2), np.nan)}, "F"), ({"tangent": 1}, "tangent"),
-    ({"persist": None}, "persist"),
-])
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"job": "../etc"}, "job"),
+        ({"job": "/abs"}, "job"),
+        ({"job": "a//b"}, "job"),
+        ({"request": "XYZ"}, "request"),
+        ({"step": -1}, "step"),
+        ({"step": True}, "step"),
+        ({"points": np.array([1, 1, 2])}, "points"),
+        ({"points": np.array([0.5, 1, 2])}, "points"),
+        ({"F": np.zeros((3, 2, 2))}, "F"),
+        ({"F": np.ones((2, 2, 2))}, "F"),
+        ({"F": np.full((3, 2, 2), np.nan)}, "F"),
+        ({"tangent": 1}, "tangent"),
+        ({"persist": None}, "persist"),
+    ],
+)
 def test_bad_solve_fields_are_named(changes, field):
     with pytest.raises(wire.WireError) as info:
         wire.decode(wire.encode("solve", **_solve(**changes)))
@@ -64,32 +80,52 @@ def test_missing_field_version_kind_and_garbage():
     with pytest.raises(wire.WireError, match="array.data"):
         wire.decode(msgpack.packb({"v": wire.WIRE_VERSION, "kind": "solve", "F": bad_array}))
     with pytest.raises(wire.WireError, match="array.dtype"):
-        wire.decode(msgpack.packb({"v": wire.WIRE_VERSION, "kind": "solve",
-                                   "F": {**bad_array, "dtype": "|O"}}))
+        wire.decode(
+            msgpack.packb(
+                {"v": wire.WIRE_VERSION, "kind": "solve", "F": {**bad_array, "dtype": "|O"}}
+            )
+        )
 
 
 def test_persist_messages_are_validated():
     ids = [uuid.uuid4().hex, uuid.uuid4().hex]
     assert wire.decode(wire.encode("persist", job="a", requests=ids))["requests"] == ids
-    for fields, field in (({"job": "a", "requests": []}, "requests"),
-                          ({"job": "a", "requests": ["nothex!"]}, "requests[0]"),
-                          ({"job": "../a", "requests": ids}, "job")):
+    for fields, field in (
+        ({"job": "a", "requests": []}, "requests"),
+        ({"job": "a", "requests": ["nothex!"]}, "requests[0]"),
+        ({"job": "../a", "requests": ids}, "job"),
+    ):
         with pytest.raises(wire.WireError) as info:
             wire.decode(wire.encode("persist", **fields))
         assert info.value.field == field
-    reply = wire.decode(wire.encode("persist_reply", worker="w", files={ids[0]: ["trial/x.h5", "ab"]},
-                                    missing=[ids[1]]))
+    reply = wire.decode(
+        wire.encode(
+            "persist_reply", worker="w", files={ids[0]: ["trial/x.h5", "ab"]}, missing=[ids[1]]
+        )
+    )
     assert reply["files"][ids[0]] == ["trial/x.h5", "ab"] and reply["missing"] == [ids[1]]
     with pytest.raises(wire.WireError, match="files"):
         wire.decode(wire.encode("persist_reply", worker="w", files={ids[0]: "x"}, missing=[]))
-    with pytest.raises(wire.WireError, match="trial"):   # a file without its checksum
-        wire.decode(wire.encode("solve_reply", request=ids[0], worker="w",
-                                points=np.array([0], np.int64), P=np.zeros((1, 2, 2)),
-                                sigma=np.zeros((1, 2, 2)), A=None,
-                                **{k: np.zeros(1, np.int64) for k in
-                                   ("status", "iterations", "contacts", "n_particles")},
-                                fallbacks=np.zeros(1, bool), trial="trial/x.h5", trial_sha256=None,
-                                timing={}))
+    with pytest.raises(wire.WireError, match="trial"):  # a file without its checksum
+        wire.decode(
+            wire.encode(
+                "solve_reply",
+                request=ids[0],
+                worker="w",
+                points=np.array([0], np.int64),
+                P=np.zeros((1, 2, 2)),
+                sigma=np.zeros((1, 2, 2)),
+                A=None,
+                **{
+                    k: np.zeros(1, np.int64)
+                    for k in ("status", "iterations", "contacts", "n_particles")
+                },
+                fallbacks=np.zeros(1, bool),
+                trial="trial/x.h5",
+                trial_sha256=None,
+                timing={},
+            )
+        )
 
 
 def test_keys_are_validated():
@@ -114,8 +150,11 @@ def relaxed_pair(packing64, frictional):
 
 
 def test_params_serialize_exactly(frictional):
-    p = frictional.with_(fallback="damped", boundary=BoundaryParams(bc="S", s_support_contacts=4),
-                         contact=LinearCoulomb(kn=2e5, kt=7e4, mu=0.3))
+    p = frictional.with_(
+        fallback="damped",
+        boundary=BoundaryParams(bc="S", s_support_contacts=4),
+        contact=LinearCoulomb(kn=2e5, kt=7e4, mu=0.3),
+    )
     assert params_from_dict(json.loads(json.dumps(params_to_dict(p)))) == p
 
 
@@ -133,14 +172,14 @@ def test_store_commit_cycle(tmp_path, packing64, frictional, relaxed_pair):
     req1, req2 = uuid.uuid4().hex, uuid.uuid4().hex
     f1 = store.write_trial(req1, "w1", [0, 1], [a, b])
     f2 = store.write_trial(req2, "w2", [2], [b])
-    store.write_trial(req2, "w1", [2], [a])    # a late answer of another worker: another file
+    store.write_trial(req2, "w1", [2], [a])  # a late answer of another worker: another file
     store.commit(1, {0: f1, 1: f1, 2: f2})
     assert store.committed_steps() == [0, 1]
     got = store.read_committed(1, [0, 1, 2])
     for state, want in zip(got, (a, b, b)):
         np.testing.assert_array_equal(state.positions, want.positions)
         np.testing.assert_array_equal(state.contact_spring, want.contact_spring)
-    assert not list(store.trial_folder.glob("*.h5"))   # obsolete trials removed
+    assert not list(store.trial_folder.glob("*.h5"))  # obsolete trials removed
     with pytest.raises(StoreError, match="does not follow"):
         store.commit(3, {0: f1, 1: f1, 2: f2})
     # only trial files can be promoted, and only when they match their checksum
@@ -153,8 +192,9 @@ def test_store_commit_cycle(tmp_path, packing64, frictional, relaxed_pair):
     assert store.committed_steps() == [0, 1]
 
 
-def test_store_detects_corruption_and_never_leaves_a_torn_step(tmp_path, packing64, frictional,
-                                                                 relaxed_pair):
+def test_store_detects_corruption_and_never_leaves_a_torn_step(
+    tmp_path, packing64, frictional, relaxed_pair
+):
     store = RVEStore(tmp_path / "rve")
     store.create([frictional] * 2, None, TangentSettings(), [packing64] * 2)
     a, b = relaxed_pair
@@ -168,7 +208,7 @@ def test_store_detects_corruption_and_never_leaves_a_torn_step(tmp_path, packing
     np.testing.assert_array_equal(store.read_committed(1, [1])[0].positions, b.positions)
     with pytest.raises(StoreError, match="step 2 is not committed"):
         store.read_committed(2, [0])
-    store.commit(2, {0: g, 1: g})   # redone cleanly over the leftover
+    store.commit(2, {0: g, 1: g})  # redone cleanly over the leftover
     assert not (store.step_folder(2) / "junk.h5").exists()
     # flip one byte in a committed file: detected, named
     name, _ = store.manifest(2)[0]
@@ -178,7 +218,7 @@ def test_store_detects_corruption_and_never_leaves_a_torn_step(tmp_path, packing
     path.write_bytes(bytes(data))
     with pytest.raises(StoreError, match=f"{name}: checksum mismatch"):
         store.read_committed(2, [0])
-    path.write_bytes(bytes(data[: len(data) // 3]))   # truncated
+    path.write_bytes(bytes(data[: len(data) // 3]))  # truncated
     with pytest.raises(StoreError, match="checksum mismatch"):
         store.read_committed(2, [1])
     (store.folder / "steps.json").write_text("{not json")
@@ -186,8 +226,9 @@ def test_store_detects_corruption_and_never_leaves_a_torn_step(tmp_path, packing
         store.committed_steps()
 
 
-def test_store_resume_discards_later_steps_and_prunes(tmp_path, packing64, frictional,
-                                                      relaxed_pair):
+def test_store_resume_discards_later_steps_and_prunes(
+    tmp_path, packing64, frictional, relaxed_pair
+):
     store = RVEStore(tmp_path / "rve")
     store.create([frictional], None, TangentSettings(), [packing64])
     a, b = relaxed_pair
@@ -210,7 +251,7 @@ def test_frames_round_trip(tmp_path, packing64, frictional):
     store = RVEStore(tmp_path / "rve")
     store.create([params] * 2, [frame, frame], TangentSettings(), [state, state])
     _, frames, _ = store.read_setup()
-    assert frames[0] is frames[1]   # one shared frame stays one
+    assert frames[0] is frames[1]  # one shared frame stays one
     direct = relax(state, shear(0.002), params, frame=frame)
     restored = relax(store.read_committed(0, [1])[0], shear(0.002), params, frame=frames[1])
     assert direct.converged

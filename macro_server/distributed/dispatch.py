@@ -19,6 +19,7 @@ zenoh does not balance load over several queryables on one key, so the server sc
 Results do not depend on which worker answers nor in which order: every RVE is relaxed
 from its committed state by the same deterministic function.
 """
+
 from __future__ import annotations
 
 import logging
@@ -89,30 +90,41 @@ class DispatchSettings:
     quarantine_s: float = 30.0
 
     def __post_init__(self):
-        for name, low, high in (("timeout_s", 0.1, 86_400.0), ("max_in_flight", 1, 64),
-                                ("max_attempts", 1, 100), ("wait_for_workers_s", 0.0, 86_400.0 * 7),
-                                ("quarantine_s", 0.0, 86_400.0)):
+        for name, low, high in (
+            ("timeout_s", 0.1, 86_400.0),
+            ("max_in_flight", 1, 64),
+            ("max_attempts", 1, 100),
+            ("wait_for_workers_s", 0.0, 86_400.0 * 7),
+            ("quarantine_s", 0.0, 86_400.0),
+        ):
             value = getattr(self, name)
             if not (low <= value <= high):
-                raise ValueError(f"dispatch.{name} = {value!r} is outside the admissible range "
-                                 f"[{low}, {high}]")
+                raise ValueError(
+                    f"dispatch.{name} = {value!r} is outside the admissible range [{low}, {high}]"
+                )
 
 
 class Dispatcher:
     """Batches → replies over the live workers of namespace ``keys`` on ``session``."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys = Keys(),
-                 settings: DispatchSettings = DispatchSettings(), status=None):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys = Keys(),
+        settings: DispatchSettings = DispatchSettings(),
+        status=None,
+    ):
         self.session = session
         self.keys = keys
         self.settings = settings
-        self.status = status            # status(str) while waiting for workers, or None
+        self.status = status  # status(str) while waiting for workers, or None
         self.workers: dict[str, WorkerInfo] = {}
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._pool = ThreadPoolExecutor(max_workers=64, thread_name_prefix="fe2dem-get")
         self._liveliness = session.liveliness().declare_subscriber(
-            keys.workers_alive, self._on_liveliness, history=True)
+            keys.workers_alive, self._on_liveliness, history=True
+        )
 
     # -- discovery
     def _on_liveliness(self, sample):
@@ -151,10 +163,11 @@ class Dispatcher:
     def _query(self, worker: str, payload: bytes):
         """("ok", message) | ("error", message) | ("lost", reason) for one query."""
         try:
-            replies = self.session.get(self.keys.worker_solve(worker), payload=payload,
-                                       timeout=self.settings.timeout_s)
+            replies = self.session.get(
+                self.keys.worker_solve(worker), payload=payload, timeout=self.settings.timeout_s
+            )
             got = list(replies)
-        except Exception as exc:   # the session closed under us, or zenoh failed
+        except Exception as exc:  # the session closed under us, or zenoh failed
             return "lost", f"query failed ({type(exc).__name__}: {exc})"
         if not got:
             return "lost", "no reply (the worker vanished)"
@@ -182,20 +195,21 @@ class Dispatcher:
         for future in futures:
             try:
                 out.append(future.result())
-            except Exception as exc:   # (the pool was shut down)
+            except Exception as exc:  # (the pool was shut down)
                 out.append(("lost", f"{type(exc).__name__}: {exc}"))
         return out
 
     # -- a call
-    def run(self, builders: list, on_done=None, cancel=None, expect: list | None = None) -> list[dict]:
+    def run(
+        self, builders: list, on_done=None, cancel=None, expect: list | None = None
+    ) -> list[dict]:
         """Send every batch (``builders[i](request_id) -> payload bytes``); return the
         ``solve_reply`` messages in the order of ``builders``.  ``expect[i]`` = (points,
         tangent) of batch i: a reply with other points, or without A when a tangent was
         asked for, is re-sent like a lost one.  ``on_done(i, reply)`` after each.
         ``cancel`` (a threading.Event) ends the call with :class:`DispatchCancelled` within
         half a second, also while it waits for workers (answers still in flight are dropped)."""
-        tasks = [Task(i, b, None if expect is None else expect[i])
-                 for i, b in enumerate(builders)]
+        tasks = [Task(i, b, None if expect is None else expect[i]) for i, b in enumerate(builders)]
         pending = list(reversed(tasks))
         results: list = [None] * len(tasks)
         done: queue.Queue = queue.Queue()
@@ -203,12 +217,18 @@ class Dispatcher:
         waiting_since = None
         while pending or in_flight:
             if cancel is not None and cancel.is_set():
-                raise DispatchCancelled(f"cancelled with {len(pending)} batches unsent and "
-                                        f"{in_flight} in flight")
+                raise DispatchCancelled(
+                    f"cancelled with {len(pending)} batches unsent and {in_flight} in flight"
+                )
             with self._changed:
-                free = sorted((info for info in self.workers.values()
-                               if info.usable and info.in_flight < self.settings.max_in_flight),
-                              key=lambda info: (info.in_flight, -info.served))
+                free = sorted(
+                    (
+                        info
+                        for info in self.workers.values()
+                        if info.usable and info.in_flight < self.settings.max_in_flight
+                    ),
+                    key=lambda info: (info.in_flight, -info.served),
+                )
                 for info in free:
                     while pending and info.in_flight < self.settings.max_in_flight:
                         task = pending.pop()
@@ -224,8 +244,10 @@ class Dispatcher:
                 waiting_since = waiting_since or time.monotonic()
                 waited = time.monotonic() - waiting_since
                 if waited > self.settings.wait_for_workers_s:
-                    raise DispatchError(f"no micro worker alive for {waited:.0f} s "
-                                        f"(wait_for_workers_s = {self.settings.wait_for_workers_s})")
+                    raise DispatchError(
+                        f"no micro worker alive for {waited:.0f} s "
+                        f"(wait_for_workers_s = {self.settings.wait_for_workers_s})"
+                    )
                 if self.status is not None:
                     self.status(f"waiting for workers ({waited:.0f} s)")
                 with self._changed:
@@ -237,7 +259,7 @@ class Dispatcher:
             except queue.Empty:
                 continue
             in_flight -= 1
-            with self._changed:   # (info.in_flight was given back by _send)
+            with self._changed:  # (info.in_flight was given back by _send)
                 if outcome == "ok":
                     info.served += 1
                     info.busy_s += elapsed
@@ -246,7 +268,9 @@ class Dispatcher:
                     if outcome == "timeout":
                         info.quarantined_until = time.monotonic() + self.settings.quarantine_s
                     elif outcome == "lost":  # killed: its token goes too; else retry it soon
-                        info.quarantined_until = time.monotonic() + min(2.0, self.settings.quarantine_s)
+                        info.quarantined_until = time.monotonic() + min(
+                            2.0, self.settings.quarantine_s
+                        )
                 self._changed.notify_all()
             if outcome == "ok":
                 results[task.index] = message
@@ -259,8 +283,10 @@ class Dispatcher:
             if not retry:
                 raise DispatchError(f"worker {info.worker} rejected batch {task.index}: {reason}")
             if task.attempts >= self.settings.max_attempts:
-                raise DispatchError(f"batch {task.index} failed {task.attempts} times "
-                                    f"(workers {task.tried}); last: {outcome} — {reason}")
+                raise DispatchError(
+                    f"batch {task.index} failed {task.attempts} times "
+                    f"(workers {task.tried}); last: {outcome} — {reason}"
+                )
             pending.append(task)
         return results
 

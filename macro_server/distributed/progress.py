@@ -5,6 +5,7 @@ elapsed_s and eta_s (from the rate of λ since the first step: (1 − λ) · ela
 before the first step).  At most ``max_rate`` messages per second, except that a change of
 phase or step is always sent.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,8 +27,9 @@ def eta_seconds(load: float, elapsed: float, load_start: float = 0.0) -> float |
 class ProgressPublisher:
     """``publisher(progress)`` publishes a :class:`macro_server.job.Progress` snapshot."""
 
-    def __init__(self, session, keys: Keys, job: str, dispatcher=None, max_rate: float = 5.0,
-                 extra=None):
+    def __init__(
+        self, session, keys: Keys, job: str, dispatcher=None, max_rate: float = 5.0, extra=None
+    ):
         self.publisher = session.declare_publisher(keys.job_progress(wire.job_name(job)))
         self.job = job
         self.dispatcher = dispatcher
@@ -35,7 +37,7 @@ class ProgressPublisher:
         self.extra = extra or {}
         self.t0 = time.monotonic()
         self.load_start = None
-        self._last = (None, None, -math.inf)   # phase, step, time
+        self._last = (None, None, -math.inf)  # phase, step, time
 
     def snapshot(self, progress) -> dict:
         data = dataclasses.asdict(progress)
@@ -46,10 +48,13 @@ class ProgressPublisher:
         if self.load_start is not None:
             eta = eta_seconds(data["load"], time.monotonic() - self.t_solve, self.load_start)
         residual = data.get("residual")
-        data.update(elapsed_s=elapsed, eta_s=eta,
-                    residual=None if residual is None or not math.isfinite(residual) else residual,
-                    workers_alive=len(self.dispatcher.alive()) if self.dispatcher else None,
-                    **self.extra)
+        data.update(
+            elapsed_s=elapsed,
+            eta_s=eta,
+            residual=None if residual is None or not math.isfinite(residual) else residual,
+            workers_alive=len(self.dispatcher.alive()) if self.dispatcher else None,
+            **self.extra,
+        )
         return data
 
     def __call__(self, progress) -> None:

@@ -16,6 +16,7 @@ H = ∂B/∂u · P is zero for B = G and the F-bar curvature term otherwise
 DOF numbering: 2·node + component. K is built as one vectorized COO array over all
 elements (no Python loop) and converted to CSR, which sums the duplicate entries.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -41,12 +42,14 @@ def internal_force(kin: Kinematics, P: np.ndarray, u: np.ndarray) -> np.ndarray:
     P = _per_element(kin, P, (2, 2)).reshape(kin.n_elements, kin.points_per_element, 4)
     B = strain_operator(kin, u)
     f_el = np.einsum("egj,egjm,eg->em", P, B, kin.dV)
-    return np.bincount(element_dofs(kin.elements).ravel(), weights=f_el.ravel(),
-                       minlength=kin.n_dofs)
+    return np.bincount(
+        element_dofs(kin.elements).ravel(), weights=f_el.ravel(), minlength=kin.n_dofs
+    )
 
 
-def tangent_stiffness(kin: Kinematics, A: np.ndarray, u: np.ndarray,
-                      P: np.ndarray | None = None) -> sp.csr_matrix:
+def tangent_stiffness(
+    kin: Kinematics, A: np.ndarray, u: np.ndarray, P: np.ndarray | None = None
+) -> sp.csr_matrix:
     """K = Σ (Bᵀ A B + H) dV for tangents A[i, J, k, L] = ∂P_iJ/∂F_kL (n_gp_total, 2, 2, 2, 2).
 
     ``P`` (n_gp_total, 2, 2) is needed for the F-bar curvature term H. Returns a CSR
@@ -62,8 +65,9 @@ def tangent_stiffness(kin: Kinematics, A: np.ndarray, u: np.ndarray,
         if P is None:
             raise ValueError("the F-bar tangent needs the stresses P")
         P = _per_element(kin, P, (2, 2))
-        H = fbar_geometric_stiffness(P, *compatible_gradients(kin, u), kin.gradient_operator,
-                                     kin.centre_operator)
+        H = fbar_geometric_stiffness(
+            P, *compatible_gradients(kin, u), kin.gradient_operator, kin.centre_operator
+        )
         k_el = k_el + np.einsum("egmn,eg->emn", H, kin.dV)
     n_local = B.shape[-1]
     dofs = element_dofs(kin.elements)

@@ -25,10 +25,12 @@ Reactions of a named node set: the sum over the set's constrained DOFs of the
 residual f_int − f_ext, as [R_x, R_y] (the force the supports exert on the body
 is its negative).
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Union
+from typing import Union
 
 import numpy as np
 import scipy.sparse as sp
@@ -36,7 +38,7 @@ import scipy.sparse as sp
 from macro_server.fe.elements import Kinematics
 from macro_server.fe.mesh import Mesh
 
-Value = Union[float, np.ndarray, Callable[[float], Union[float, np.ndarray]]]
+Value = Union[float, np.ndarray, Callable[[float], float | np.ndarray]]
 
 
 def scaled_value(value: Value, lam: float) -> float | np.ndarray:
@@ -104,14 +106,16 @@ class BodyForce:
     value: np.ndarray | Callable[[np.ndarray, float], np.ndarray]
 
 
-def body_force_vector(kin: Kinematics, body_forces: tuple[BodyForce, ...], lam: float
-                      ) -> np.ndarray:
+def body_force_vector(
+    kin: Kinematics, body_forces: tuple[BodyForce, ...], lam: float
+) -> np.ndarray:
     """f_ext[a, i] = Σ_g N_a(ξ_g) b_i(X_g) dV_g summed over the body forces: shape (n_dofs,)."""
     f = np.zeros(kin.n_dofs)
     for load in body_forces:
         if callable(load.value):
-            b = np.broadcast_to(np.asarray(load.value(kin.points, lam), dtype=float),
-                                (kin.n_points, 2))
+            b = np.broadcast_to(
+                np.asarray(load.value(kin.points, lam), dtype=float), (kin.n_points, 2)
+            )
         else:
             b = np.broadcast_to(np.asarray(load.value, dtype=float) * lam, (kin.n_points, 2))
         b = b.reshape(kin.n_elements, kin.points_per_element, 2)
@@ -137,8 +141,9 @@ def prescribed_dofs(mesh: Mesh, dirichlet: tuple[Dirichlet, ...]) -> np.ndarray:
     """Sorted unique DOFs (2·node + component) fixed by the Dirichlet conditions."""
     if not dirichlet:
         return np.zeros(0, dtype=np.int64)
-    return np.unique(np.concatenate([2 * _node_set(mesh, bc.node_set) + bc.component
-                                     for bc in dirichlet]))
+    return np.unique(
+        np.concatenate([2 * _node_set(mesh, bc.node_set) + bc.component for bc in dirichlet])
+    )
 
 
 def prescribed_values(mesh: Mesh, dirichlet: tuple[Dirichlet, ...], lam: float) -> np.ndarray:
@@ -154,8 +159,10 @@ def prescribed_values(mesh: Mesh, dirichlet: tuple[Dirichlet, ...], lam: float) 
         nodes = _node_set(mesh, bc.node_set)
         value = np.asarray(scaled_value(bc.value, lam), dtype=float)
         if value.shape not in ((), nodes.shape):
-            raise ValueError(f"Dirichlet on {bc.node_set!r}: {value.shape} values for a set of "
-                             f"{nodes.size} nodes (give one value, or one per node)")
+            raise ValueError(
+                f"Dirichlet on {bc.node_set!r}: {value.shape} values for a set of "
+                f"{nodes.size} nodes (give one value, or one per node)"
+            )
         value = np.broadcast_to(value, nodes.shape)
         dofs.append(2 * nodes + bc.component)
         values.append(value)
@@ -169,13 +176,20 @@ def prescribed_values(mesh: Mesh, dirichlet: tuple[Dirichlet, ...], lam: float) 
     clash = np.flatnonzero(high - low > tolerance)
     if clash.size:
         dof = unique[clash[0]]
-        raise ValueError(f"conflicting Dirichlet values at λ={lam}: node {dof // 2} component "
-                         f"{dof % 2} gets {low[clash[0]]} and {high[clash[0]]}")
+        raise ValueError(
+            f"conflicting Dirichlet values at λ={lam}: node {dof // 2} component "
+            f"{dof % 2} gets {low[clash[0]]} and {high[clash[0]]}"
+        )
     return values[first]
 
 
-def pressure_forces(mesh: Mesh, pressures: tuple[Pressure, ...], u: np.ndarray, lam: float,
-                    need_tangent: bool = True) -> tuple[np.ndarray, sp.csr_matrix | None]:
+def pressure_forces(
+    mesh: Mesh,
+    pressures: tuple[Pressure, ...],
+    u: np.ndarray,
+    lam: float,
+    need_tangent: bool = True,
+) -> tuple[np.ndarray, sp.csr_matrix | None]:
     """External nodal forces f_ext (n_dofs,) of the pressures at λ and displacements u.
 
     Returns (f_ext, K_load) with K_load = ∂f_ext/∂u (CSR, non-symmetric) from the
@@ -192,8 +206,8 @@ def pressure_forces(mesh: Mesh, pressures: tuple[Pressure, ...], u: np.ndarray, 
             continue
         p = float(scaled_value(load.pressure, lam))
         coords = current if load.follower else mesh.nodes
-        delta = coords[edges[:, 1]] - coords[edges[:, 0]]        # (m, 2)
-        force = -0.5 * p * np.column_stack([delta[:, 1], -delta[:, 0]])   # per node of the edge
+        delta = coords[edges[:, 1]] - coords[edges[:, 0]]  # (m, 2)
+        force = -0.5 * p * np.column_stack([delta[:, 1], -delta[:, 0]])  # per node of the edge
         for node in (edges[:, 0], edges[:, 1]):
             np.add.at(f_ext, 2 * node, force[:, 0])
             np.add.at(f_ext, 2 * node + 1, force[:, 1])
@@ -207,13 +221,16 @@ def pressure_forces(mesh: Mesh, pressures: tuple[Pressure, ...], u: np.ndarray, 
                 vals += [half, -half, -half, half]
     K_load = None
     if rows:
-        K_load = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                               shape=(n_dofs, n_dofs)).tocsr()
+        K_load = sp.coo_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(n_dofs, n_dofs),
+        ).tocsr()
     return f_ext, K_load
 
 
-def reactions(mesh: Mesh, dirichlet: tuple[Dirichlet, ...], residual: np.ndarray
-              ) -> dict[str, np.ndarray]:
+def reactions(
+    mesh: Mesh, dirichlet: tuple[Dirichlet, ...], residual: np.ndarray
+) -> dict[str, np.ndarray]:
     """[R_x, R_y] per node set carrying a Dirichlet condition: Σ (f_int − f_ext) over its
     constrained DOFs (a DOF counts if any condition fixes it; free DOFs of the set do not).
     """
@@ -222,6 +239,6 @@ def reactions(mesh: Mesh, dirichlet: tuple[Dirichlet, ...], residual: np.ndarray
     result = {}
     for name in dict.fromkeys(bc.node_set for bc in dirichlet):
         nodes = _node_set(mesh, name)
-        dofs = np.stack([2 * nodes, 2 * nodes + 1], axis=1)       # (m, 2)
+        dofs = np.stack([2 * nodes, 2 * nodes + 1], axis=1)  # (m, 2)
         result[name] = np.sum(np.where(fixed[dofs], residual[dofs], 0.0), axis=0)
     return result

@@ -14,6 +14,7 @@ Gauss points are numbered element-major: point g of element e is e·n_gp + g.
 With ``fbar`` (quad4 only) the material sees F̄ = (det F₀ / det F)^{1/2} F instead of F
 (:mod:`macro_server.fe.fbar`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -48,8 +49,10 @@ def shape_functions(kind: str, xi: np.ndarray) -> np.ndarray:
     """
     xi = np.atleast_2d(np.asarray(xi, dtype=float))
     if kind == "quad4":
-        return 0.25 * ((1.0 + xi[:, None, 0] * _QUAD_NODES_XI[None, :, 0])
-                       * (1.0 + xi[:, None, 1] * _QUAD_NODES_XI[None, :, 1]))
+        return 0.25 * (
+            (1.0 + xi[:, None, 0] * _QUAD_NODES_XI[None, :, 0])
+            * (1.0 + xi[:, None, 1] * _QUAD_NODES_XI[None, :, 1])
+        )
     if kind == "tri3":
         return np.column_stack([1.0 - xi[:, 0] - xi[:, 1], xi[:, 0], xi[:, 1]])
     raise ValueError(f"unknown element kind {kind!r}")
@@ -64,8 +67,9 @@ def shape_derivatives(kind: str, xi: np.ndarray) -> np.ndarray:
         d_eta = 0.25 * sy * (1.0 + xi[:, None, 0] * sx)
         return np.stack([d_xi, d_eta], axis=-1)
     if kind == "tri3":
-        return np.broadcast_to(np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]),
-                               (len(xi), 3, 2)).copy()
+        return np.broadcast_to(
+            np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]), (len(xi), 3, 2)
+        ).copy()
     raise ValueError(f"unknown element kind {kind!r}")
 
 
@@ -110,7 +114,7 @@ class Kinematics:
     fbar: bool = False
 
     @classmethod
-    def from_mesh(cls, mesh: Mesh, fbar: bool = False) -> "Kinematics":
+    def from_mesh(cls, mesh: Mesh, fbar: bool = False) -> Kinematics:
         if fbar and mesh.kind != "quad4":
             raise ValueError(f"F-bar applies to quad4 elements, not {mesh.kind!r}")
         xi, weights = gauss_rule(mesh.kind)
@@ -118,15 +122,25 @@ class Kinematics:
         grad_N, det_J = _reference_gradients(mesh, xi)
         centre = np.zeros((1, 2)) if mesh.kind == "quad4" else np.full((1, 2), 1.0 / 3.0)
         grad_N_centre = _reference_gradients(mesh, centre)[0][:, 0]
-        X = mesh.nodes[mesh.elements]                        # (n_el, k, 2)
+        X = mesh.nodes[mesh.elements]  # (n_el, k, 2)
         points = np.einsum("ga,eai->egi", N, X).reshape(-1, 2)
         G = _gradient_operator(grad_N)
         G0 = _gradient_operator(grad_N_centre[:, None])[:, 0]
         arrays = [mesh.elements, N, grad_N, det_J * weights[None, :], points, G, G0]
         for array in arrays:
             array.setflags(write=False)
-        return cls(mesh.kind, mesh.elements, mesh.n_nodes, N, grad_N, det_J * weights[None, :],
-                   points, G, G0, bool(fbar))
+        return cls(
+            mesh.kind,
+            mesh.elements,
+            mesh.n_nodes,
+            N,
+            grad_N,
+            det_J * weights[None, :],
+            points,
+            G,
+            G0,
+            bool(fbar),
+        )
 
     @property
     def n_elements(self) -> int:
@@ -148,9 +162,9 @@ class Kinematics:
 
 def _reference_gradients(mesh: Mesh, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """∇_X N_a (n_el, n_pts, k, 2) and det J (n_el, n_pts) at reference points ``xi``."""
-    dN_dxi = shape_derivatives(mesh.kind, xi)                # (n_pts, k, 2)
-    X = mesh.nodes[mesh.elements]                            # (n_el, k, 2)
-    J = np.einsum("eai,gaj->egij", X, dN_dxi)                # ∂X_i/∂ξ_j
+    dN_dxi = shape_derivatives(mesh.kind, xi)  # (n_pts, k, 2)
+    X = mesh.nodes[mesh.elements]  # (n_el, k, 2)
+    J = np.einsum("eai,gaj->egij", X, dN_dxi)  # ∂X_i/∂ξ_j
     det_J = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
     if np.any(det_J <= 0.0):
         e = int(np.argwhere(det_J <= 0.0)[0, 0])
@@ -180,16 +194,18 @@ def nodal_array(kin: Kinematics, u: np.ndarray) -> np.ndarray:
         return u.reshape(-1, 2)
     if u.shape == (kin.n_nodes, 2):
         return u
-    raise ValueError(f"displacements of shape {u.shape}; expected ({kin.n_dofs},) or "
-                     f"({kin.n_nodes}, 2)")
+    raise ValueError(
+        f"displacements of shape {u.shape}; expected ({kin.n_dofs},) or ({kin.n_nodes}, 2)"
+    )
 
 
 def compatible_gradients(kin: Kinematics, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """F = 1 + Σ_a u_a ⊗ ∇_X N_a at the Gauss points (n_el, n_gp, 2, 2) and at the
     element centres (n_el, 2, 2)."""
-    u_el = nodal_array(kin, u)[kin.elements].reshape(kin.n_elements, -1)   # (n_el, 2k)
+    u_el = nodal_array(kin, u)[kin.elements].reshape(kin.n_elements, -1)  # (n_el, 2k)
     F = np.einsum("egjm,em->egj", kin.gradient_operator, u_el).reshape(
-        kin.n_elements, kin.points_per_element, 2, 2) + np.eye(2)
+        kin.n_elements, kin.points_per_element, 2, 2
+    ) + np.eye(2)
     F0 = np.einsum("ejm,em->ej", kin.centre_operator, u_el).reshape(-1, 2, 2) + np.eye(2)
     return F, F0
 
@@ -212,12 +228,12 @@ def strain_operator(kin: Kinematics, u: np.ndarray) -> np.ndarray:
     """
     if not kin.fbar:
         return kin.gradient_operator
-    return fbar_operator(*compatible_gradients(kin, u), kin.gradient_operator,
-                         kin.centre_operator)
+    return fbar_operator(*compatible_gradients(kin, u), kin.gradient_operator, kin.centre_operator)
 
 
 def interpolate(kin: Kinematics, nodal_values: np.ndarray) -> np.ndarray:
     """Σ_a N_a v_a at every Gauss point for nodal values (n_nodes, m): shape (n_el·n_gp, m)."""
     values = np.asarray(nodal_values, dtype=float)
     return np.einsum("ga,eam->egm", kin.shape_values, values[kin.elements]).reshape(
-        -1, values.shape[1])
+        -1, values.shape[1]
+    )

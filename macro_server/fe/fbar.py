@@ -33,6 +33,7 @@ for large strain analysis of nearly incompressible solids, IJSS 33, 3277–3296.
 Moran, Ortiz & Shih (1990), Formulation of implicit finite element methods for
 multiplicative finite deformation plasticity, IJNME 29, 483–514.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -69,8 +70,7 @@ def _volume_terms(F, F0, G, G0):
     J0, F0_inv_T = _inverse_transpose(F0)
     alpha = np.sqrt(J0[:, None] / J)
     c = np.einsum("egj,egjm->egm", F_inv_T.reshape(n_el, n_gp, 4), G)
-    c0 = np.broadcast_to(np.einsum("ej,ejm->em", F0_inv_T.reshape(-1, 4), G0)[:, None, :],
-                         c.shape)
+    c0 = np.broadcast_to(np.einsum("ej,ejm->em", F0_inv_T.reshape(-1, 4), G0)[:, None, :], c.shape)
     return alpha, c, c0, F_inv_T, F0_inv_T
 
 
@@ -87,8 +87,9 @@ def fbar_operator(F: np.ndarray, F0: np.ndarray, G: np.ndarray, G0: np.ndarray) 
     return alpha[..., None, None] * B
 
 
-def fbar_geometric_stiffness(P: np.ndarray, F: np.ndarray, F0: np.ndarray, G: np.ndarray,
-                             G0: np.ndarray) -> np.ndarray:
+def fbar_geometric_stiffness(
+    P: np.ndarray, F: np.ndarray, F0: np.ndarray, G: np.ndarray, G0: np.ndarray
+) -> np.ndarray:
     """H = ∂²(P* : F̄)/∂u² at fixed P* = P (n_el, n_gp, 2, 2): shape (n_el, n_gp, m, m).
 
     The part of the tangent that comes from the curvature of u ↦ F̄ (the module
@@ -110,7 +111,12 @@ def fbar_geometric_stiffness(P: np.ndarray, F: np.ndarray, F0: np.ndarray, G: np
     def outer(a, b):
         return a[..., :, None] * b[..., None, :]
 
-    volumetric = (0.25 * outer(c0, c0) - 0.5 * T0 + 0.25 * outer(c, c) + 0.5 * T
-                  - 0.25 * (outer(c0, c) + outer(c, c0)))
+    volumetric = (
+        0.25 * outer(c0, c0)
+        - 0.5 * T0
+        + 0.25 * outer(c, c)
+        + 0.5 * T
+        - 0.25 * (outer(c0, c) + outer(c, c0))
+    )
     mixed = (outer(p, c0) + outer(c0, p)) - (outer(p, c) + outer(c, p))
     return alpha[..., None, None] * (s[..., None, None] * volumetric + 0.5 * mixed)

@@ -17,10 +17,12 @@ Status: one integer per Gauss point, 0 = ok. A material must not raise on a bad
 point (inverted element, RVE not relaxed...): it sets a nonzero status (its own
 codes) and may return NaN there; the solver rejects the step and cuts it back.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -62,10 +64,14 @@ class MaterialResponse:
             return ""
         inverted = np.flatnonzero(self.status & STATUS_NONPOSITIVE_JACOBIAN)
         if inverted.size:
-            return (f"inverted deformation (det F <= 0 or not finite) at {inverted.size} of "
-                    f"{self.status.size} Gauss points (first point {inverted[0]})")
-        return (f"material status nonzero at {bad.size} of {self.status.size} Gauss points "
-                f"(codes {sorted(set(int(s) for s in self.status[bad]))}, first point {bad[0]})")
+            return (
+                f"inverted deformation (det F <= 0 or not finite) at {inverted.size} of "
+                f"{self.status.size} Gauss points (first point {inverted[0]})"
+            )
+        return (
+            f"material status nonzero at {bad.size} of {self.status.size} Gauss points "
+            f"(codes {sorted(set(int(s) for s in self.status[bad]))}, first point {bad[0]})"
+        )
 
 
 def inverted_points(F: np.ndarray) -> np.ndarray:
@@ -81,9 +87,12 @@ def inverted_response(inverted: np.ndarray, need_tangent: bool) -> MaterialRespo
     (an RVE cannot be deformed by det F <= 0): NaN everywhere, the inverted points flagged."""
     n = inverted.shape[0]
     status = np.where(inverted, STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
-    return MaterialResponse(np.full((n, 2, 2), np.nan),
-                            np.full((n, 2, 2, 2, 2), np.nan) if need_tangent else None, None,
-                            status)
+    return MaterialResponse(
+        np.full((n, 2, 2), np.nan),
+        np.full((n, 2, 2, 2, 2), np.nan) if need_tangent else None,
+        None,
+        status,
+    )
 
 
 @runtime_checkable
@@ -96,8 +105,9 @@ class Material(Protocol):
         """Committed states of an undeformed body with ``n_points`` Gauss points."""
         ...
 
-    def evaluate(self, F: np.ndarray, committed_states: Sequence[Any] | None,
-                 need_tangent: bool = True) -> MaterialResponse:
+    def evaluate(
+        self, F: np.ndarray, committed_states: Sequence[Any] | None, need_tangent: bool = True
+    ) -> MaterialResponse:
         """P, A (unless ``need_tangent`` is False), trial states and status at all points.
 
         ``need_tangent=False`` lets explicit solvers skip the tangent, which for a DEM
@@ -139,11 +149,12 @@ class NeoHooke:
     def initial_states(self, n_points: int) -> None:
         return None
 
-    def evaluate(self, F: np.ndarray, committed_states=None,
-                 need_tangent: bool = True) -> MaterialResponse:
+    def evaluate(
+        self, F: np.ndarray, committed_states=None, need_tangent: bool = True
+    ) -> MaterialResponse:
         F = np.asarray(F, dtype=float)
         _, J = _inverse_and_det(F)
-        inverted = ~(J > 0.0)                     # also catches NaN
+        inverted = ~(J > 0.0)  # also catches NaN
         # evaluate the good points only; an identity stands in for the inverted ones
         F_safe = np.where(inverted[:, None, None], np.eye(2), F)
         F_inv, J = _inverse_and_det(F_safe)
@@ -153,10 +164,12 @@ class NeoHooke:
         A = None
         if need_tangent:
             eye = np.eye(2)
-            A = (self.mu * np.einsum("ik,JL->iJkL", eye, eye)[None]
-                 + (self.mu - self.lam * log_J)[:, None, None, None, None]
-                 * np.einsum("gLi,gJk->giJkL", F_inv, F_inv)
-                 + self.lam * np.einsum("gJi,gLk->giJkL", F_inv, F_inv))
+            A = (
+                self.mu * np.einsum("ik,JL->iJkL", eye, eye)[None]
+                + (self.mu - self.lam * log_J)[:, None, None, None, None]
+                * np.einsum("gLi,gJk->giJkL", F_inv, F_inv)
+                + self.lam * np.einsum("gJi,gLk->giJkL", F_inv, F_inv)
+            )
             A[inverted] = np.nan
         P[inverted] = np.nan
         status = np.where(inverted, STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)

@@ -15,6 +15,7 @@ Sources of meshes: :func:`rectangle` (structured, with the sides and corners
 named), :func:`read_gmsh` (Gmsh ``.msh`` through meshio, physical groups as
 named sets) and :func:`distort` (random interior perturbation for patch tests).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -77,26 +78,37 @@ class Mesh:
 
     def __post_init__(self):
         if self.kind not in NODES_PER_ELEMENT:
-            raise MeshError(f"unknown element kind {self.kind!r}; expected one of "
-                            f"{sorted(NODES_PER_ELEMENT)}")
+            raise MeshError(
+                f"unknown element kind {self.kind!r}; expected one of {sorted(NODES_PER_ELEMENT)}"
+            )
         nodes = _frozen_array(self.nodes, float, "nodes", 2)
         elements = _frozen_array(self.elements, np.int64, "elements", 2)
         if nodes.shape[1] != 2:
             raise MeshError(f"nodes must be (n_nodes, 2), got {nodes.shape}")
         if elements.shape[1] != NODES_PER_ELEMENT[self.kind]:
-            raise MeshError(f"{self.kind} elements need {NODES_PER_ELEMENT[self.kind]} nodes, "
-                            f"got connectivity of shape {elements.shape}")
+            raise MeshError(
+                f"{self.kind} elements need {NODES_PER_ELEMENT[self.kind]} nodes, "
+                f"got connectivity of shape {elements.shape}"
+            )
         if elements.size and (elements.min() < 0 or elements.max() >= len(nodes)):
             raise MeshError("element connectivity refers to nodes that do not exist")
-        node_sets = {name: _frozen_array(v, np.int64, f"node set {name!r}", 1)
-                     for name, v in self.node_sets.items()}
-        edge_sets = {name: _frozen_array(np.reshape(v, (-1, 2)), np.int64,
-                                         f"edge set {name!r}", 2)
-                     for name, v in self.edge_sets.items()}
-        element_sets = {name: _frozen_array(v, np.int64, f"element set {name!r}", 1)
-                        for name, v in self.element_sets.items()}
-        for label, sets, bound in (("node", node_sets, len(nodes)), ("edge", edge_sets, len(nodes)),
-                                   ("element", element_sets, len(elements))):
+        node_sets = {
+            name: _frozen_array(v, np.int64, f"node set {name!r}", 1)
+            for name, v in self.node_sets.items()
+        }
+        edge_sets = {
+            name: _frozen_array(np.reshape(v, (-1, 2)), np.int64, f"edge set {name!r}", 2)
+            for name, v in self.edge_sets.items()
+        }
+        element_sets = {
+            name: _frozen_array(v, np.int64, f"element set {name!r}", 1)
+            for name, v in self.element_sets.items()
+        }
+        for label, sets, bound in (
+            ("node", node_sets, len(nodes)),
+            ("edge", edge_sets, len(nodes)),
+            ("element", element_sets, len(elements)),
+        ):
             for name, members in sets.items():
                 if members.size and (members.min() < 0 or members.max() >= bound):
                     raise MeshError(f"{label} set {name!r} refers to indices out of range")
@@ -121,10 +133,13 @@ class Mesh:
         """Two displacement components per node, numbered 2·node + component."""
         return 2 * len(self.nodes)
 
-    def with_sets(self, node_sets: dict | None = None, edge_sets: dict | None = None) -> "Mesh":
+    def with_sets(self, node_sets: dict | None = None, edge_sets: dict | None = None) -> Mesh:
         """A copy with the given named sets added (or replaced)."""
-        return dataclasses.replace(self, node_sets={**self.node_sets, **(node_sets or {})},
-                                   edge_sets={**self.edge_sets, **(edge_sets or {})})
+        return dataclasses.replace(
+            self,
+            node_sets={**self.node_sets, **(node_sets or {})},
+            edge_sets={**self.edge_sets, **(edge_sets or {})},
+        )
 
 
 def signed_areas(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
@@ -157,14 +172,18 @@ def _check_orientation(nodes: np.ndarray, elements: np.ndarray, kind: str) -> No
     zero = 1e-12 * np.max(np.abs(areas))
     bad = np.flatnonzero(areas <= zero)
     if bad.size:
-        raise MeshError(f"{bad.size} element(s) with zero or negative area (clockwise or "
-                        f"degenerate), first: element {bad[0]} with area {areas[bad[0]]:.3g}")
+        raise MeshError(
+            f"{bad.size} element(s) with zero or negative area (clockwise or "
+            f"degenerate), first: element {bad[0]} with area {areas[bad[0]]:.3g}"
+        )
     if kind == "quad4":
         corners = corner_jacobians(nodes, elements)
         bad = np.flatnonzero(np.any(corners <= zero, axis=1))
         if bad.size:
-            raise MeshError(f"{bad.size} quadrilateral(s) not strictly convex (det J <= 0 at a "
-                            f"corner), first: element {bad[0]}")
+            raise MeshError(
+                f"{bad.size} quadrilateral(s) not strictly convex (det J <= 0 at a "
+                f"corner), first: element {bad[0]}"
+            )
 
 
 def _check_edge_sets(edge_sets: dict, elements: np.ndarray, n_nodes: int) -> None:
@@ -174,8 +193,10 @@ def _check_edge_sets(edge_sets: dict, elements: np.ndarray, n_nodes: int) -> Non
         wrong = np.flatnonzero(~np.isin(edges @ np.array([n_nodes, 1]), element_keys))
         if wrong.size:
             a, b = edges[wrong[0]]
-            raise MeshError(f"edge set {name!r}: {wrong.size} edge(s) are not element edges with "
-                            f"the body on their left, first: ({a}, {b})")
+            raise MeshError(
+                f"edge set {name!r}: {wrong.size} edge(s) are not element edges with "
+                f"the body on their left, first: ({a}, {b})"
+            )
 
 
 def directed_edges(elements: np.ndarray) -> np.ndarray:
@@ -196,8 +217,15 @@ def boundary_nodes(mesh: Mesh) -> np.ndarray:
     return np.unique(boundary_edges(mesh))
 
 
-def rectangle(width: float, height: float, nx: int, ny: int, kind: str = "quad4",
-              origin: tuple[float, float] = (0.0, 0.0), pattern: str = "diagonal") -> Mesh:
+def rectangle(
+    width: float,
+    height: float,
+    nx: int,
+    ny: int,
+    kind: str = "quad4",
+    origin: tuple[float, float] = (0.0, 0.0),
+    pattern: str = "diagonal",
+) -> Mesh:
     """Structured mesh of the rectangle [x0, x0 + width] × [y0, y0 + height].
 
     Node (i, j), i = 0..nx, j = 0..ny, has index j·(nx + 1) + i and coordinates
@@ -221,8 +249,9 @@ def rectangle(width: float, height: float, nx: int, ny: int, kind: str = "quad4"
     if pattern not in ("diagonal", "crossed") or (pattern == "crossed" and kind != "tri3"):
         raise MeshError(f"pattern {pattern!r}: 'diagonal', or 'crossed' for tri3")
     i, j = np.meshgrid(np.arange(nx + 1), np.arange(ny + 1))
-    nodes = np.column_stack([origin[0] + i.ravel() * (width / nx),
-                             origin[1] + j.ravel() * (height / ny)])
+    nodes = np.column_stack(
+        [origin[0] + i.ravel() * (width / nx), origin[1] + j.ravel() * (height / ny)]
+    )
     index = np.arange((nx + 1) * (ny + 1)).reshape(ny + 1, nx + 1)
     lower_left = index[:-1, :-1].ravel()
     lower_right = index[:-1, 1:].ravel()
@@ -232,13 +261,22 @@ def rectangle(width: float, height: float, nx: int, ny: int, kind: str = "quad4"
         elements = np.column_stack([lower_left, lower_right, upper_right, upper_left])
     elif pattern == "crossed":
         centre = (nx + 1) * (ny + 1) + np.arange(nx * ny)
-        nodes = np.vstack([nodes, 0.25 * (nodes[lower_left] + nodes[lower_right]
-                                          + nodes[upper_right] + nodes[upper_left])])
-        elements = np.stack([np.column_stack([lower_left, lower_right, centre]),
-                             np.column_stack([lower_right, upper_right, centre]),
-                             np.column_stack([upper_right, upper_left, centre]),
-                             np.column_stack([upper_left, lower_left, centre])],
-                            axis=1).reshape(-1, 3)
+        nodes = np.vstack(
+            [
+                nodes,
+                0.25
+                * (nodes[lower_left] + nodes[lower_right] + nodes[upper_right] + nodes[upper_left]),
+            ]
+        )
+        elements = np.stack(
+            [
+                np.column_stack([lower_left, lower_right, centre]),
+                np.column_stack([lower_right, upper_right, centre]),
+                np.column_stack([upper_right, upper_left, centre]),
+                np.column_stack([upper_left, lower_left, centre]),
+            ],
+            axis=1,
+        ).reshape(-1, 3)
     else:
         # each cell's two triangles, kept together so element 2c, 2c+1 belong to cell c
         lower = np.column_stack([lower_left, lower_right, upper_right])
@@ -246,14 +284,23 @@ def rectangle(width: float, height: float, nx: int, ny: int, kind: str = "quad4"
         elements = np.stack([lower, upper], axis=1).reshape(-1, 3)
     bottom, top = index[0, :], index[-1, :]
     left, right = index[:, 0], index[:, -1]
-    node_sets = {"bottom": bottom, "top": top, "left": left, "right": right,
-                 "bottom_left": index[:1, 0], "bottom_right": index[:1, -1],
-                 "top_left": index[-1:, 0], "top_right": index[-1:, -1]}
+    node_sets = {
+        "bottom": bottom,
+        "top": top,
+        "left": left,
+        "right": right,
+        "bottom_left": index[:1, 0],
+        "bottom_right": index[:1, -1],
+        "top_left": index[-1:, 0],
+        "top_right": index[-1:, -1],
+    }
     # counter-clockwise traversal: bottom left→right, right up, top right→left, left down
-    edge_sets = {"bottom": np.column_stack([bottom[:-1], bottom[1:]]),
-                 "right": np.column_stack([right[:-1], right[1:]]),
-                 "top": np.column_stack([top[1:], top[:-1]]),
-                 "left": np.column_stack([left[1:], left[:-1]])}
+    edge_sets = {
+        "bottom": np.column_stack([bottom[:-1], bottom[1:]]),
+        "right": np.column_stack([right[:-1], right[1:]]),
+        "top": np.column_stack([top[1:], top[:-1]]),
+        "left": np.column_stack([left[1:], left[:-1]]),
+    }
     return Mesh(nodes, elements, kind, node_sets, edge_sets)
 
 
@@ -301,7 +348,9 @@ def read_gmsh(path) -> Mesh:
     try:
         raw = meshio.read(path, file_format="gmsh")
     except Exception as exc:  # meshio raises many kinds (ReadError, ValueError, IndexError...)
-        raise MeshError(f"{path}: cannot read as a Gmsh mesh ({type(exc).__name__}: {exc})") from exc
+        raise MeshError(
+            f"{path}: cannot read as a Gmsh mesh ({type(exc).__name__}: {exc})"
+        ) from exc
     try:
         return _mesh_from_meshio(raw)
     except MeshError as exc:
@@ -315,8 +364,11 @@ def _mesh_from_meshio(raw) -> Mesh:
     if points.shape[1] == 3 and np.ptp(points[:, 2]) > 1e-12 * max(np.ptp(points[:, :2]), 1.0):
         raise MeshError("the mesh is not planar (z varies); only 2D meshes are supported")
     physical = raw.cell_data.get("gmsh:physical")
-    names = {(int(tag_dim[1]), int(tag_dim[0])): name for name, tag_dim in raw.field_data.items()
-             if len(tag_dim) >= 2}
+    names = {
+        (int(tag_dim[1]), int(tag_dim[0])): name
+        for name, tag_dim in raw.field_data.items()
+        if len(tag_dim) >= 2
+    }
 
     surface_blocks, line_blocks, point_blocks = [], [], []
     for index, block in enumerate(raw.cells):
@@ -328,8 +380,9 @@ def _mesh_from_meshio(raw) -> Mesh:
         elif block.type == "vertex":
             point_blocks.append((np.asarray(block.data).ravel(), tags))
         elif block.type in _UNSUPPORTED_2D:
-            raise MeshError(f"element type {block.type!r} is not supported (only linear quad and "
-                            f"triangle)")
+            raise MeshError(
+                f"element type {block.type!r} is not supported (only linear quad and triangle)"
+            )
         # other blocks (e.g. 3D elements, higher-order lines) carry no 2D meaning: refuse
         else:
             raise MeshError(f"cell type {block.type!r} is not supported in a 2D mesh")
@@ -337,8 +390,9 @@ def _mesh_from_meshio(raw) -> Mesh:
         raise MeshError("no quadrilateral or triangle elements")
     kinds = {block_type for block_type, _, _ in surface_blocks}
     if len(kinds) > 1:
-        raise MeshError(f"mixed element kinds {sorted(kinds)}: use one kind (all quads or all "
-                        f"triangles)")
+        raise MeshError(
+            f"mixed element kinds {sorted(kinds)}: use one kind (all quads or all triangles)"
+        )
     kind = _MESHIO_KIND[kinds.pop()]
 
     elements = np.concatenate([data for _, data, _ in surface_blocks]).astype(np.int64)
@@ -353,8 +407,9 @@ def _mesh_from_meshio(raw) -> Mesh:
 
     def group_name(dim: int, tag: int) -> str:
         if (dim, tag) not in names:
-            raise MeshError(f"physical group {tag} of dimension {dim} has no name in "
-                            f"$PhysicalNames")
+            raise MeshError(
+                f"physical group {tag} of dimension {dim} has no name in $PhysicalNames"
+            )
         return names[(dim, tag)]
 
     def mapped(old: np.ndarray, what: str) -> np.ndarray:
@@ -369,7 +424,8 @@ def _mesh_from_meshio(raw) -> Mesh:
         if tags is not None:
             for tag in np.unique(tags[tags > 0]):
                 element_sets.setdefault(group_name(2, int(tag)), []).append(
-                    offset + np.flatnonzero(tags == tag))
+                    offset + np.flatnonzero(tags == tag)
+                )
         offset += len(data)
 
     edge_lists: dict[str, list] = {}
@@ -378,24 +434,37 @@ def _mesh_from_meshio(raw) -> Mesh:
             continue
         for tag in np.unique(tags[tags > 0]):
             name = group_name(1, int(tag))
-            edge_lists.setdefault(name, []).append(mapped(data[tags == tag], f"line group {name!r}"))
+            edge_lists.setdefault(name, []).append(
+                mapped(data[tags == tag], f"line group {name!r}")
+            )
     node_lists: dict[str, list] = {}
     for data, tags in point_blocks:
         if tags is None:
             continue
         for tag in np.unique(tags[tags > 0]):
             name = group_name(0, int(tag))
-            node_lists.setdefault(name, []).append(mapped(data[tags == tag], f"point group {name!r}"))
+            node_lists.setdefault(name, []).append(
+                mapped(data[tags == tag], f"point group {name!r}")
+            )
 
-    edge_sets = {name: _orient_edges(np.concatenate(parts), elements, len(nodes), name)
-                 for name, parts in edge_lists.items()}
+    edge_sets = {
+        name: _orient_edges(np.concatenate(parts), elements, len(nodes), name)
+        for name, parts in edge_lists.items()
+    }
     node_sets = {name: np.unique(np.concatenate(parts)) for name, parts in node_lists.items()}
     for name, edges in edge_sets.items():
         nodes_of_edges = np.unique(edges)
-        node_sets[name] = (np.union1d(node_sets[name], nodes_of_edges) if name in node_sets
-                           else nodes_of_edges)
-    return Mesh(nodes, elements, kind, node_sets, edge_sets,
-                {name: np.concatenate(parts) for name, parts in element_sets.items()})
+        node_sets[name] = (
+            np.union1d(node_sets[name], nodes_of_edges) if name in node_sets else nodes_of_edges
+        )
+    return Mesh(
+        nodes,
+        elements,
+        kind,
+        node_sets,
+        edge_sets,
+        {name: np.concatenate(parts) for name, parts in element_sets.items()},
+    )
 
 
 def _orient_edges(edges: np.ndarray, elements: np.ndarray, n_nodes: int, name: str) -> np.ndarray:
@@ -409,8 +478,10 @@ def _orient_edges(edges: np.ndarray, elements: np.ndarray, n_nodes: int, name: s
     missing = np.flatnonzero(~forward & ~backward)
     if missing.size:
         a, b = edges[missing[0]]
-        raise MeshError(f"line group {name!r}: {missing.size} segment(s) are not element edges, "
-                        f"first: nodes ({a}, {b}) after renumbering")
+        raise MeshError(
+            f"line group {name!r}: {missing.size} segment(s) are not element edges, "
+            f"first: nodes ({a}, {b}) after renumbering"
+        )
     flip = backward & ~forward
     oriented = edges.copy()
     oriented[flip] = oriented[flip][:, ::-1]

@@ -8,17 +8,27 @@ The discrete equilibrium equations at load factor λ are
 with the tangent ∂R/∂u = K_material − K_load (K_load from follower pressures).
 The residual on the prescribed DOFs is the vector of reactions.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from macro_server.fe.assembly import internal_force, tangent_stiffness
-from macro_server.fe.bc import (BodyForce, Dirichlet, Pressure, body_force_vector, prescribed_dofs,
-                 prescribed_values, pressure_forces, reactions)
+from macro_server.fe.bc import (
+    BodyForce,
+    Dirichlet,
+    Pressure,
+    body_force_vector,
+    prescribed_dofs,
+    prescribed_values,
+    pressure_forces,
+    reactions,
+)
 from macro_server.fe.elements import Kinematics, deformation_gradients
 from macro_server.fe.material import Material, MaterialResponse, inverted_points, inverted_response
 from macro_server.fe.mesh import Mesh
@@ -61,8 +71,9 @@ class Problem:
         object.__setattr__(self, "body_forces", tuple(self.body_forces))
         for load in self.pressures:
             if load.edge_set not in self.mesh.edge_sets:
-                raise KeyError(f"no edge set {load.edge_set!r}; the mesh has "
-                               f"{sorted(self.mesh.edge_sets)}")
+                raise KeyError(
+                    f"no edge set {load.edge_set!r}; the mesh has {sorted(self.mesh.edge_sets)}"
+                )
         fixed = prescribed_dofs(self.mesh, self.dirichlet)
         # check the values' shapes and consistency now rather than in the first step
         prescribed_values(self.mesh, self.dirichlet, 1.0)
@@ -103,8 +114,13 @@ class Evaluation:
     response: MaterialResponse
 
 
-def evaluate(problem: Problem, u: np.ndarray, lam: float, committed_states: Sequence[Any] | None,
-             need_tangent: bool = True) -> Evaluation:
+def evaluate(
+    problem: Problem,
+    u: np.ndarray,
+    lam: float,
+    committed_states: Sequence[Any] | None,
+    need_tangent: bool = True,
+) -> Evaluation:
     """One material call for all Gauss points, then f_int, f_ext and (optionally) the tangent.
 
     If the material reports a failure (any nonzero status) the residual is NaN where
@@ -127,8 +143,9 @@ def evaluate(problem: Problem, u: np.ndarray, lam: float, committed_states: Sequ
     tangent = None
     if need_tangent and response.ok:
         if response.A is None:
-            raise ValueError(f"material {problem.material.name!r} returned no tangent although "
-                             f"it was requested")
+            raise ValueError(
+                f"material {problem.material.name!r} returned no tangent although it was requested"
+            )
         tangent = tangent_stiffness(kin, response.A, u, response.P)
         if K_load is not None:
             tangent = (tangent - K_load).tocsr()

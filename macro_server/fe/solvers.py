@@ -45,11 +45,13 @@ In the first iteration of the Newton-type solvers the prescribed increment Δū 
 the linear solve (K_ff Δu_f = −R_f − K_fp Δū), so the interior follows the boundary
 instead of the boundary elements absorbing the whole jump.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -72,8 +74,10 @@ class Tolerances:
         return max(self.atol, self.rtol * max(f_ext_norm, reaction_norm, self.tiny))
 
     def describe(self, increment: bool) -> str:
-        text = (f"‖R_free‖ <= max(atol={self.atol:g}, rtol={self.rtol:g}·max(‖f_ext,free‖, "
-                f"‖reactions‖, {self.tiny:g}))")
+        text = (
+            f"‖R_free‖ <= max(atol={self.atol:g}, rtol={self.rtol:g}·max(‖f_ext,free‖, "
+            f"‖reactions‖, {self.tiny:g}))"
+        )
         return text + (f" and ‖Δu‖ <= utol={self.utol:g}·‖u‖" if increment else " (force only)")
 
 
@@ -98,8 +102,9 @@ class EquilibriumState:
 
 def initial_state(problem: Problem) -> EquilibriumState:
     """λ = 0, u = 0 and the material's initial states."""
-    return EquilibriumState(0.0, np.zeros(problem.n_dofs),
-                            problem.material.initial_states(problem.kinematics.n_points))
+    return EquilibriumState(
+        0.0, np.zeros(problem.n_dofs), problem.material.initial_states(problem.kinematics.n_points)
+    )
 
 
 @dataclass(frozen=True)
@@ -184,8 +189,9 @@ correction: a tangent softer than the secant makes the iteration diverge, and hu
 iterations would be spent before ``max_iter`` says so."""
 
 
-def step_tangent(problem: Problem, start: EquilibriumState,
-                 what: str = "step tangent") -> ReferenceTangent:
+def step_tangent(
+    problem: Problem, start: EquilibriumState, what: str = "step tangent"
+) -> ReferenceTangent:
     """Tangent of a converged state (u, λ and committed states of ``start``), restricted
     and factorized: one material call with tangent. Raises ValueError (starting with
     ``what``) if the material fails there or K_ff is singular."""
@@ -195,7 +201,7 @@ def step_tangent(problem: Problem, start: EquilibriumState,
     K_ff, K_fp = _blocks(problem, ev.tangent)
     try:
         return ReferenceTangent(spla.splu(K_ff.tocsc()), K_fp)
-    except RuntimeError as exc:   # SuperLU: "Factor is exactly singular"
+    except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
         raise ValueError(f"{what} singular: {exc}") from None
 
 
@@ -207,15 +213,23 @@ def _blocks(problem: Problem, K: sp.csr_matrix) -> tuple[sp.csr_matrix, sp.csr_m
 
 def _force_measure(problem: Problem, ev: Evaluation, tol: Tolerances) -> tuple[float, float]:
     residual_norm = float(np.linalg.norm(ev.residual[problem.free_dofs]))
-    limit = tol.force_limit(float(np.linalg.norm(ev.f_ext[problem.free_dofs])),
-                            float(np.linalg.norm(ev.residual[problem.fixed_dofs])))
+    limit = tol.force_limit(
+        float(np.linalg.norm(ev.f_ext[problem.free_dofs])),
+        float(np.linalg.norm(ev.residual[problem.fixed_dofs])),
+    )
     return residual_norm, limit
 
 
 # ----------------------------------------------------------------- Newton-type solvers
-def newton(problem: Problem, start: EquilibriumState, lam: float,
-           on_iteration: Callable[[IterationInfo], None] | None = None, *,
-           tol: Tolerances = Tolerances(), max_iter: int = 25) -> StepResult:
+def newton(
+    problem: Problem,
+    start: EquilibriumState,
+    lam: float,
+    on_iteration: Callable[[IterationInfo], None] | None = None,
+    *,
+    tol: Tolerances = Tolerances(),
+    max_iter: int = 25,
+) -> StepResult:
     """Full Newton–Raphson from ``start`` to load factor ``lam``.
 
     Each iteration: one material call with tangent, assembly of K = K_mat − K_load,
@@ -225,10 +239,18 @@ def newton(problem: Problem, start: EquilibriumState, lam: float,
     return _newton_like(problem, start, lam, on_iteration, tol, max_iter, None, "newton")
 
 
-def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
-                    on_iteration: Callable[[IterationInfo], None] | None = None, *,
-                    reference: ReferenceTangent | None = None, tol: Tolerances = Tolerances(),
-                    max_iter: int = 300, anderson: int = 0, tangent: str = "initial") -> StepResult:
+def modified_newton(
+    problem: Problem,
+    start: EquilibriumState,
+    lam: float,
+    on_iteration: Callable[[IterationInfo], None] | None = None,
+    *,
+    reference: ReferenceTangent | None = None,
+    tol: Tolerances = Tolerances(),
+    max_iter: int = 300,
+    anderson: int = 0,
+    tangent: str = "initial",
+) -> StepResult:
     """Modified Newton: every iteration solves with one fixed tangent.
 
     The tangent is that of the undeformed reference state (u = 0, λ = 0, initial
@@ -262,45 +284,90 @@ def modified_newton(problem: Problem, start: EquilibriumState, lam: float,
     if reference is None:
         reference = reference_tangent(problem)
     if tangent == "initial":
-        return _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
-                            "modified_newton", anderson=anderson)
+        return _newton_like(
+            problem,
+            start,
+            lam,
+            on_iteration,
+            tol,
+            max_iter,
+            reference,
+            "modified_newton",
+            anderson=anderson,
+        )
     try:
         own = step_tangent(problem, start)
     except ValueError as exc:
         first, reason = None, str(exc)
     else:
-        first = _newton_like(problem, start, lam, on_iteration, tol, max_iter, own,
-                             "modified_newton", anderson=anderson,
-                             give_up_growth=STEP_TANGENT_GIVE_UP_GROWTH)
+        first = _newton_like(
+            problem,
+            start,
+            lam,
+            on_iteration,
+            tol,
+            max_iter,
+            own,
+            "modified_newton",
+            anderson=anderson,
+            give_up_growth=STEP_TANGENT_GIVE_UP_GROWTH,
+        )
         if first.converged:
             return replace(first, material_evaluations=first.material_evaluations + 1)
         reason = first.message
     # the step's own tangent is singular, or its iterates failed (a softened tangent can
     # throw an iterate far enough to invert elements): the initial tangent, stiffer, is safe
-    second = _newton_like(problem, start, lam, on_iteration, tol, max_iter, reference,
-                          "modified_newton", anderson=anderson)
-    return retried(first, second, f"{second.message} (initial tangent, after the step tangent: "
-                                  f"{reason})", extra_evaluations=1)
+    second = _newton_like(
+        problem,
+        start,
+        lam,
+        on_iteration,
+        tol,
+        max_iter,
+        reference,
+        "modified_newton",
+        anderson=anderson,
+    )
+    return retried(
+        first,
+        second,
+        f"{second.message} (initial tangent, after the step tangent: {reason})",
+        extra_evaluations=1,
+    )
 
 
-def retried(first: StepResult | None, second: StepResult, message: str,
-            extra_evaluations: int = 0) -> StepResult:
+def retried(
+    first: StepResult | None, second: StepResult, message: str, extra_evaluations: int = 0
+) -> StepResult:
     """``second``, a step redone from the same start after ``first`` failed (None: an
     attempt that never iterated), with the iterations, material calls and residuals of
     both attempts, ``extra_evaluations`` material calls made outside them, and ``message``."""
-    iterations, evaluations, history = ((0, 0, ()) if first is None else
-                                        (first.iterations, first.material_evaluations,
-                                         first.residual_history))
-    return replace(second, iterations=iterations + second.iterations,
-                   material_evaluations=evaluations + second.material_evaluations
-                   + extra_evaluations,
-                   residual_history=history + second.residual_history, message=message)
+    iterations, evaluations, history = (
+        (0, 0, ())
+        if first is None
+        else (first.iterations, first.material_evaluations, first.residual_history)
+    )
+    return replace(
+        second,
+        iterations=iterations + second.iterations,
+        material_evaluations=evaluations + second.material_evaluations + extra_evaluations,
+        residual_history=history + second.residual_history,
+        message=message,
+    )
 
 
-def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
-                 on_iteration, tol: Tolerances, max_iter: int,
-                 reference: ReferenceTangent | None, name: str, anderson: int = 0,
-                 give_up_growth: float | None = None) -> StepResult:
+def _newton_like(
+    problem: Problem,
+    start: EquilibriumState,
+    lam: float,
+    on_iteration,
+    tol: Tolerances,
+    max_iter: int,
+    reference: ReferenceTangent | None,
+    name: str,
+    anderson: int = 0,
+    give_up_growth: float | None = None,
+) -> StepResult:
     free, fixed = problem.free_dofs, problem.fixed_dofs
     mixing = _AndersonMixing(anderson) if anderson > 0 else None
     criteria = tol.describe(increment=True)
@@ -310,9 +377,19 @@ def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
     increment_norm = math.inf
 
     def finish(converged: bool, message: str, ev: Evaluation, iterations: int) -> StepResult:
-        return StepResult(converged, iterations, len(history), tuple(history), increment_norm,
-                          u.copy(), ev.response.trial_states, ev.residual, message, criteria,
-                          not ev.response.ok)
+        return StepResult(
+            converged,
+            iterations,
+            len(history),
+            tuple(history),
+            increment_norm,
+            u.copy(),
+            ev.response.trial_states,
+            ev.residual,
+            message,
+            criteria,
+            not ev.response.ok,
+        )
 
     for iteration in range(max_iter + 1):
         ev = evaluate(problem, u, lam, start.material_states, need_tangent=reference is None)
@@ -325,23 +402,38 @@ def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
             on_iteration(IterationInfo(name, iteration, residual_norm, limit, increment_norm))
         if not math.isfinite(residual_norm):
             return finish(False, "residual not finite", ev, iteration)
-        if (give_up_growth is not None and iteration > 1
-                and residual_norm > give_up_growth * min(history[1:])):
-            return finish(False, f"diverging: ‖R_free‖ = {residual_norm:.3e} is more than "
-                                 f"{give_up_growth:g} × its smallest value in the step", ev,
-                          iteration)
-        if (iteration > 0 and residual_norm <= limit
-                and increment_norm <= tol.utol * float(np.linalg.norm(u))):
+        if (
+            give_up_growth is not None
+            and iteration > 1
+            and residual_norm > give_up_growth * min(history[1:])
+        ):
+            return finish(
+                False,
+                f"diverging: ‖R_free‖ = {residual_norm:.3e} is more than "
+                f"{give_up_growth:g} × its smallest value in the step",
+                ev,
+                iteration,
+            )
+        if (
+            iteration > 0
+            and residual_norm <= limit
+            and increment_norm <= tol.utol * float(np.linalg.norm(u))
+        ):
             return finish(True, "converged", ev, iteration)
         if iteration == max_iter:
-            return finish(False, f"not converged in {max_iter} iterations (‖R_free‖ = "
-                                 f"{residual_norm:.3e}, limit {limit:.3e}, ‖Δu‖ = "
-                                 f"{increment_norm:.3e})", ev, iteration)
+            return finish(
+                False,
+                f"not converged in {max_iter} iterations (‖R_free‖ = "
+                f"{residual_norm:.3e}, limit {limit:.3e}, ‖Δu‖ = "
+                f"{increment_norm:.3e})",
+                ev,
+                iteration,
+            )
         if reference is None:
             K_ff, K_fp = _blocks(problem, ev.tangent)
             try:
                 lu = spla.splu(K_ff.tocsc())
-            except RuntimeError as exc:   # SuperLU: "Factor is exactly singular"
+            except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
                 return finish(False, f"tangent singular: {exc}", ev, iteration)
         else:
             lu, K_fp = reference.lu, reference.K_fp
@@ -351,7 +443,7 @@ def _newton_like(problem: Problem, start: EquilibriumState, lam: float,
         du_free = lu.solve(rhs)
         if not np.all(np.isfinite(du_free)):
             return finish(False, "linear solve gave non-finite corrections", ev, iteration)
-        if mixing is not None and not np.any(du_fixed):   # the prescribed part is applied first
+        if mixing is not None and not np.any(du_fixed):  # the prescribed part is applied first
             du_free = mixing.step(u[free], du_free, residual_norm)
         u[free] += du_free
         u[fixed] += du_fixed
@@ -371,7 +463,7 @@ class _AndersonMixing:
 
     def step(self, x: np.ndarray, f: np.ndarray, residual_norm: float) -> np.ndarray:
         """The mixed correction to add to x."""
-        if residual_norm > 2.0 * self.best:   # diverging: forget the secant history
+        if residual_norm > 2.0 * self.best:  # diverging: forget the secant history
             self.x, self.f = [], []
         self.best = min(self.best, residual_norm)
         self.x.append(x.copy())
@@ -393,11 +485,18 @@ def lumped_masses(K_ff: sp.spmatrix, safety: float = 1.0) -> np.ndarray:
     return safety * 0.25 * np.asarray(abs(K_ff).sum(axis=1)).ravel()
 
 
-def dynamic_relaxation(problem: Problem, start: EquilibriumState, lam: float,
-                       on_iteration: Callable[[IterationInfo], None] | None = None, *,
-                       tol: Tolerances = Tolerances(), max_iter: int = 100_000,
-                       masses: np.ndarray | None = None, mass_safety: float = 1.5,
-                       divergence_factor: float = 1e6) -> StepResult:
+def dynamic_relaxation(
+    problem: Problem,
+    start: EquilibriumState,
+    lam: float,
+    on_iteration: Callable[[IterationInfo], None] | None = None,
+    *,
+    tol: Tolerances = Tolerances(),
+    max_iter: int = 100_000,
+    masses: np.ndarray | None = None,
+    mass_safety: float = 1.5,
+    divergence_factor: float = 1e6,
+) -> StepResult:
     """Dynamic relaxation with kinetic damping from ``start`` to ``lam``.
 
     Leapfrog with Δt = 1 on the free DOFs, the fixed ones set to ū(λ) at once:
@@ -436,9 +535,19 @@ def dynamic_relaxation(problem: Problem, start: EquilibriumState, lam: float,
     iteration = 0
 
     def finish(converged: bool, message: str, ev: Evaluation) -> StepResult:
-        return StepResult(converged, iteration, len(history), tuple(history), increment_norm,
-                          u.copy(), ev.response.trial_states, ev.residual, message, criteria,
-                          not ev.response.ok)
+        return StepResult(
+            converged,
+            iteration,
+            len(history),
+            tuple(history),
+            increment_norm,
+            u.copy(),
+            ev.response.trial_states,
+            ev.residual,
+            message,
+            criteria,
+            not ev.response.ok,
+        )
 
     def failed_material(ev: Evaluation) -> StepResult:
         history.append(math.nan)
@@ -451,8 +560,11 @@ def dynamic_relaxation(problem: Problem, start: EquilibriumState, lam: float,
         masses = lumped_masses(_blocks(problem, ev.tangent)[0], mass_safety)
     masses = np.asarray(masses, dtype=float)
     if masses.shape != free.shape or not np.all(masses > 0.0):
-        return finish(False, "fictitious masses must be positive for every free DOF (a free "
-                             "DOF without stiffness?)", ev)
+        return finish(
+            False,
+            "fictitious masses must be positive for every free DOF (a free DOF without stiffness?)",
+            ev,
+        )
     velocity = np.zeros_like(masses)
     kinetic_energy = 0.0
     restart = True
@@ -462,18 +574,27 @@ def dynamic_relaxation(problem: Problem, start: EquilibriumState, lam: float,
         history.append(residual_norm)
         first_norm = residual_norm if first_norm is None else first_norm
         if on_iteration is not None:
-            on_iteration(IterationInfo("dynamic_relaxation", iteration, residual_norm, limit,
-                                       increment_norm))
+            on_iteration(
+                IterationInfo("dynamic_relaxation", iteration, residual_norm, limit, increment_norm)
+            )
         if not math.isfinite(residual_norm):
             return finish(False, "residual not finite", ev)
         if residual_norm <= limit:
             return finish(True, "converged", ev)
         if residual_norm > divergence_factor * max(first_norm, limit):
-            return finish(False, f"diverged: ‖R_free‖ grew from {first_norm:.3e} to "
-                                 f"{residual_norm:.3e} (masses too small for the stiffness?)", ev)
+            return finish(
+                False,
+                f"diverged: ‖R_free‖ grew from {first_norm:.3e} to "
+                f"{residual_norm:.3e} (masses too small for the stiffness?)",
+                ev,
+            )
         if iteration == max_iter:
-            return finish(False, f"not converged in {max_iter} iterations (‖R_free‖ = "
-                                 f"{residual_norm:.3e}, limit {limit:.3e})", ev)
+            return finish(
+                False,
+                f"not converged in {max_iter} iterations (‖R_free‖ = "
+                f"{residual_norm:.3e}, limit {limit:.3e})",
+                ev,
+            )
         acceleration = -ev.residual[free] / masses
         if restart:
             velocity = 0.5 * acceleration
@@ -567,11 +688,18 @@ class PathResult:
         return tuple(record for record in self.records if not record.accepted)
 
 
-def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
-               start: EquilibriumState | None = None, dlam_min: float = 1e-4,
-               growth: float = 2.0, on_step: Callable[[StepRecord], None] | None = None,
-               on_iteration: Callable[[IterationInfo], None] | None = None,
-               initial_step: float | None = None) -> PathResult:
+def solve_path(
+    problem: Problem,
+    solver: Solver,
+    loads: Sequence[float],
+    *,
+    start: EquilibriumState | None = None,
+    dlam_min: float = 1e-4,
+    growth: float = 2.0,
+    on_step: Callable[[StepRecord], None] | None = None,
+    on_iteration: Callable[[IterationInfo], None] | None = None,
+    initial_step: float | None = None,
+) -> PathResult:
     """Follow the load factors ``loads`` (targets, in order) with automatic cut-back.
 
     Between consecutive targets the nominal step is their difference. A step whose
@@ -599,11 +727,24 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
     commit = getattr(problem.material, "commit", None)
     records: list[StepRecord] = []
 
-    def record(lam_from: float, lam_to: float, accepted: bool, result: StepResult,
-               next_step: float, committed=None):
-        entry = StepRecord(len(records), lam_from, lam_to, accepted, result,
-                           problem.reactions(result.residual) if accepted else None,
-                           next_step, committed)
+    def record(
+        lam_from: float,
+        lam_to: float,
+        accepted: bool,
+        result: StepResult,
+        next_step: float,
+        committed=None,
+    ):
+        entry = StepRecord(
+            len(records),
+            lam_from,
+            lam_to,
+            accepted,
+            result,
+            problem.reactions(result.residual) if accepted else None,
+            next_step,
+            committed,
+        )
         records.append(entry)
         if on_step is not None:
             on_step(entry)
@@ -635,9 +776,13 @@ def solve_path(problem: Problem, solver: Solver, loads: Sequence[float], *,
             step = max(0.5 * size, dlam_min)
             record(state.lam, lam_to, False, result, step)
             if floor_reached:
-                message = (f"step from λ={state.lam:.6g} to λ={lam_to:.6g} failed at Δλ = floor "
-                           f"= {size:.3g}: {result.message}")
+                message = (
+                    f"step from λ={state.lam:.6g} to λ={lam_to:.6g} failed at Δλ = floor "
+                    f"= {size:.3g}: {result.message}"
+                )
                 return PathResult(False, message, tuple(states), tuple(records))
-    message = (f"completed: {len(states) - 1} accepted step(s), "
-               f"{sum(not r.accepted for r in records)} rejected")
+    message = (
+        f"completed: {len(states) - 1} accepted step(s), "
+        f"{sum(not r.accepted for r in records)} rejected"
+    )
     return PathResult(True, message, tuple(states), tuple(records))

@@ -18,6 +18,7 @@ One file per converged step, written to a temporary name and renamed: an interru
 leaves a half-written step, and the cost of a step does not grow with the number of steps
 (HDF5 files are not safe to append to across a crash).
 """
+
 from __future__ import annotations
 
 import csv
@@ -83,7 +84,9 @@ class FieldWriter:
                 del self._loads[step]
         self._write_xdmf()
 
-    def write_step(self, step: int, load: float, u: np.ndarray, gauss: dict, points_per_element: int):
+    def write_step(
+        self, step: int, load: float, u: np.ndarray, gauss: dict, points_per_element: int
+    ):
         final = self.step_file(step)
         tmp = final.with_suffix(".h5.tmp")
         with h5py.File(tmp, "w") as g:
@@ -99,8 +102,12 @@ class FieldWriter:
             cell = g.create_group("cell")
             k = points_per_element
             sigma = np.asarray(gauss["sigma"])
-            cell.create_dataset("dev_strain", data=np.asarray(gauss["dev_strain"]).reshape(-1, k).mean(1))
-            cell.create_dataset("vol_strain", data=np.asarray(gauss["vol_strain"]).reshape(-1, k).mean(1))
+            cell.create_dataset(
+                "dev_strain", data=np.asarray(gauss["dev_strain"]).reshape(-1, k).mean(1)
+            )
+            cell.create_dataset(
+                "vol_strain", data=np.asarray(gauss["vol_strain"]).reshape(-1, k).mean(1)
+            )
             p = -0.5 * np.trace(sigma, axis1=1, axis2=2)
             dev = sigma + p[:, None, None] * np.eye(2)
             q = np.sqrt(1.5) * np.linalg.norm(dev, axis=(1, 2))
@@ -122,21 +129,26 @@ class FieldWriter:
             cells = "".join(
                 f'<Attribute Name="{a}" AttributeType="Scalar" Center="Cell">'
                 f'<DataItem Dimensions="{n_el}" Format="HDF" NumberType="Float" Precision="8">'
-                f'{ref}:/cell/{a}</DataItem></Attribute>'
-                for a in ("dev_strain", "vol_strain", "pressure", "q"))
+                f"{ref}:/cell/{a}</DataItem></Attribute>"
+                for a in ("dev_strain", "vol_strain", "pressure", "q")
+            )
             grids.append(
                 f'<Grid Name="step {step}" GridType="Uniform"><Time Value="{load:.12g}"/>'
                 f'<Topology TopologyType="{topo}" NumberOfElements="{n_el}">'
                 f'<DataItem Dimensions="{n_el} {k}" Format="HDF" NumberType="Int" Precision="8">'
-                f'{mesh_ref}:/elements</DataItem></Topology>'
+                f"{mesh_ref}:/elements</DataItem></Topology>"
                 f'<Geometry GeometryType="XY"><DataItem Dimensions="{n_nodes} 2" Format="HDF" '
                 f'NumberType="Float" Precision="8">{mesh_ref}:/nodes</DataItem></Geometry>'
                 f'<Attribute Name="displacement" AttributeType="Vector" Center="Node">'
                 f'<DataItem Dimensions="{n_nodes} 3" Format="HDF" NumberType="Float" Precision="8">'
-                f'{ref}:/u3</DataItem></Attribute>{cells}</Grid>')
-        text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
-                '<Grid Name="fe2dem" GridType="Collection" CollectionType="Temporal">'
-                + "\n".join(grids) + "</Grid></Domain></Xdmf>\n")
+                f"{ref}:/u3</DataItem></Attribute>{cells}</Grid>"
+            )
+        text = (
+            '<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
+            '<Grid Name="fe2dem" GridType="Collection" CollectionType="Temporal">'
+            + "\n".join(grids)
+            + "</Grid></Domain></Xdmf>\n"
+        )
         tmp = self.xdmf.with_suffix(".xdmf.tmp")
         tmp.write_text(text)
         _atomic_replace(tmp, self.xdmf)
@@ -147,21 +159,30 @@ def write_load_csv(path: Path, steps: list[dict]):
     sets = sorted({name for s in steps for name in s["reactions"]})
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["step", "load", "iterations", "rve_solves", "wall_s"]
-                   + [f"R_{name}_{c}" for name in sets for c in "xy"]
-                   + [f"u_{name}_{c}" for name in sets for c in "xy"])
+        w.writerow(
+            ["step", "load", "iterations", "rve_solves", "wall_s"]
+            + [f"R_{name}_{c}" for name in sets for c in "xy"]
+            + [f"u_{name}_{c}" for name in sets for c in "xy"]
+        )
         for k, s in enumerate(steps):
-            w.writerow([k, s["load"], s["iterations"], s["rve_solves"], s["wall_s"]]
-                       + [s["reactions"][name][c] for name in sets for c in range(2)]
-                       + [s.get("displacements", {}).get(name, [np.nan, np.nan])[c]
-                          for name in sets for c in range(2)])
+            w.writerow(
+                [k, s["load"], s["iterations"], s["rve_solves"], s["wall_s"]]
+                + [s["reactions"][name][c] for name in sets for c in range(2)]
+                + [
+                    s.get("displacements", {}).get(name, [np.nan, np.nan])[c]
+                    for name in sets
+                    for c in range(2)
+                ]
+            )
 
 
 # ------------------------------------------------------------------ figures
 def plot_load_displacement(path: Path, steps: list[dict], set_name: str, component: int):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     u = [s.get("displacements", {}).get(set_name, [np.nan, np.nan])[component] for s in steps]
     R = [s["reactions"].get(set_name, [np.nan, np.nan])[component] for s in steps]
     fig, ax = plt.subplots(figsize=(5, 4))
@@ -174,17 +195,21 @@ def plot_load_displacement(path: Path, steps: list[dict], set_name: str, compone
     plt.close(fig)
 
 
-def plot_deformed_mesh(path: Path, mesh, u: np.ndarray, cell_values: np.ndarray, label: str,
-                       scale: float = 1.0):
+def plot_deformed_mesh(
+    path: Path, mesh, u: np.ndarray, cell_values: np.ndarray, label: str, scale: float = 1.0
+):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import PolyCollection
+
     x = np.asarray(mesh.nodes) + scale * np.asarray(u).reshape(-1, 2)
     polys = x[np.asarray(mesh.elements)]
     fig, ax = plt.subplots(figsize=(4.5, 6))
-    pc = PolyCollection(polys, array=np.asarray(cell_values), cmap="viridis", edgecolors="k",
-                        linewidths=0.3)
+    pc = PolyCollection(
+        polys, array=np.asarray(cell_values), cmap="viridis", edgecolors="k", linewidths=0.3
+    )
     ax.add_collection(pc)
     ax.autoscale()
     ax.set_aspect("equal")
@@ -198,6 +223,7 @@ def plot_deformed_mesh(path: Path, mesh, u: np.ndarray, cell_values: np.ndarray,
 def plot_rve(path: Path, state, contact, title: str = ""):
     """Particles of an RVE state and its contact forces as lines (width ∝ normal force)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Ellipse
@@ -210,8 +236,11 @@ def plot_rve(path: Path, state, contact, title: str = ""):
     theta = np.asarray(state.rotations)
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
     for i in range(len(x)):
-        ax.add_patch(Ellipse(x[i], 2 * a[i], 2 * b[i], angle=np.degrees(theta[i]), fc="0.88",
-                             ec="0.5", lw=0.4))
+        ax.add_patch(
+            Ellipse(
+                x[i], 2 * a[i], 2 * b[i], angle=np.degrees(theta[i]), fc="0.88", ec="0.5", lw=0.4
+            )
+        )
     cell = np.asarray(state.cell)
     pairs = np.asarray(state.contact_pairs)
     forces, segs = [], []
@@ -222,9 +251,20 @@ def plot_rve(path: Path, state, contact, title: str = ""):
         if np.isclose(a[i], b[i]) and np.isclose(a[j], b[j]):
             delta = a[i] + a[j] - np.linalg.norm(d)
         else:
-            status, delta = ellipse_contact(0.0, 0.0, a[i], b[i], theta[i], d[0], d[1], a[j],
-                                            b[j], theta[j], float(np.arctan2(normal[1], normal[0])),
-                                            True)[:2]
+            status, delta = ellipse_contact(
+                0.0,
+                0.0,
+                a[i],
+                b[i],
+                theta[i],
+                d[0],
+                d[1],
+                a[j],
+                b[j],
+                theta[j],
+                float(np.arctan2(normal[1], normal[0])),
+                True,
+            )[:2]
         forces.append(max(contact.kn * delta, 0.0))
         segs.append((x[i], x[i] + d))
     if forces:

@@ -30,6 +30,7 @@ file and a rename, so an interruption at any moment leaves the last converged st
 readable; ``resume=True`` continues from it and takes the same steps as an uninterrupted
 run (the RVE relaxations are deterministic and the HDF5 round trip is bitwise).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -46,23 +47,36 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from micro_worker.dem.state import StateFormatError, load_state, save_state
-from micro_worker.service.store import RVEStore, StoreError
-
-from macro_server.fe.bc import Dirichlet, Pressure
 from macro_server.distributed.dispatch import DispatchCancelled, DispatchError
+from macro_server.fe.bc import Dirichlet, Pressure
 from macro_server.fe.elements import deformation_gradients, gauss_rule
 from macro_server.fe.material import NeoHooke
 from macro_server.fe.mesh import MeshError, read_gmsh, rectangle
-from macro_server.job.output import (FieldWriter, hencky_strains, plot_deformed_mesh, plot_load_displacement,
-                     plot_rve, write_load_csv)
 from macro_server.fe.problem import Problem, evaluate
-from macro_server.rve.remote import RemoteRVEMaterial, StoredState
-from macro_server.rve.material import RVEMaterial
-from macro_server.rve.setup import build_rve_material
+from macro_server.fe.solvers import (
+    EquilibriumState,
+    Tolerances,
+    dynamic_relaxation,
+    modified_newton,
+    newton,
+    reference_tangent,
+    retried,
+    solve_path,
+)
+from macro_server.job.output import (
+    FieldWriter,
+    hencky_strains,
+    plot_deformed_mesh,
+    plot_load_displacement,
+    plot_rve,
+    write_load_csv,
+)
 from macro_server.job.schema import Job
-from macro_server.fe.solvers import (EquilibriumState, Tolerances, dynamic_relaxation, modified_newton, newton,
-                      reference_tangent, retried, solve_path)
+from macro_server.rve.material import RVEMaterial
+from macro_server.rve.remote import RemoteRVEMaterial, StoredState
+from macro_server.rve.setup import build_rve_material
+from micro_worker.dem.state import StateFormatError, load_state, save_state
+from micro_worker.service.store import RVEStore, StoreError
 
 log = logging.getLogger("fe2dem.job")
 
@@ -107,8 +121,9 @@ def build_mesh(job: Job, base: Path):
     m = job.mesh
     if m.type == "rectangle":
         try:
-            return rectangle(m.width, m.height, m.nx, m.ny, kind=m.element, origin=m.origin,
-                             pattern=m.pattern)
+            return rectangle(
+                m.width, m.height, m.nx, m.ny, kind=m.element, origin=m.origin, pattern=m.pattern
+            )
         except MeshError as exc:
             raise JobFailed(f"mesh: {exc}") from None
     path = Path(m.file)
@@ -124,34 +139,41 @@ def build_problem(job: Job, mesh, material) -> Problem:
     dirichlet = []
     for k, bc in enumerate(job.bc.displacement):
         if bc.set not in mesh.node_sets:
-            raise JobFailed(f"bc.displacement[{k}].set = {bc.set!r}: no such node set; the mesh "
-                            f"has {sorted(mesh.node_sets)}")
+            raise JobFailed(
+                f"bc.displacement[{k}].set = {bc.set!r}: no such node set; the mesh "
+                f"has {sorted(mesh.node_sets)}"
+            )
         dirichlet.append(Dirichlet(bc.set, "xy".index(bc.component), bc.value))
     pressures = []
     for k, bc in enumerate(job.bc.pressure):
         if bc.set not in mesh.edge_sets:
-            raise JobFailed(f"bc.pressure[{k}].set = {bc.set!r}: no such edge set; the mesh has "
-                            f"{sorted(mesh.edge_sets)}")
-        pressures.append(Pressure(bc.set, bc.value if bc.ramp else _constant(bc.value),
-                                  follower=bc.follower))
+            raise JobFailed(
+                f"bc.pressure[{k}].set = {bc.set!r}: no such edge set; the mesh has "
+                f"{sorted(mesh.edge_sets)}"
+            )
+        pressures.append(
+            Pressure(bc.set, bc.value if bc.ramp else _constant(bc.value), follower=bc.follower)
+        )
     if job.mesh.fbar and mesh.kind != "quad4":
-        raise JobFailed(f"mesh.fbar = true applies to quad4 meshes; this mesh has {mesh.kind} "
-                        f"elements")
+        raise JobFailed(
+            f"mesh.fbar = true applies to quad4 meshes; this mesh has {mesh.kind} elements"
+        )
     try:
-        return Problem(mesh, material, dirichlet=dirichlet, pressures=pressures,
-                       fbar=job.mesh.fbar)
+        return Problem(mesh, material, dirichlet=dirichlet, pressures=pressures, fbar=job.mesh.fbar)
     except (KeyError, ValueError) as exc:
         raise JobFailed(f"boundary conditions: {exc}") from None
 
 
-def build_material(job: Job, n_elements: int, points_per_element: int, workers: int,
-                   on_packing=None):
+def build_material(
+    job: Job, n_elements: int, points_per_element: int, workers: int, on_packing=None
+):
     spec = job.material
     if spec.type == "neo_hooke":
         return NeoHooke(spec.mu, spec.lam)
     try:
-        return build_rve_material(spec, n_elements, points_per_element, workers=workers,
-                                  on_packing=on_packing)
+        return build_rve_material(
+            spec, n_elements, points_per_element, workers=workers, on_packing=on_packing
+        )
     except RuntimeError as exc:  # packing generation did not reach the target
         raise JobFailed(f"material: {exc}") from None
     except ValueError as exc:
@@ -169,8 +191,7 @@ def with_fallback(primary, fallback):
         if first.converged or first.material_failed:
             return first
         second = fallback(problem, start, lam, on_iteration=on_iteration)
-        return retried(first, second, f"{second.message} (by the fallback, after: "
-                                      f"{first.message})")
+        return retried(first, second, f"{second.message} (by the fallback, after: {first.message})")
 
     return solver
 
@@ -181,14 +202,20 @@ def build_solver(job: Job, problem: Problem):
     if s.method == "newton":
         solver = partial(newton, tol=tol, max_iter=s.max_iter)
     elif s.method == "modified_newton":
-        solver = partial(modified_newton, tol=tol, max_iter=s.max_iter,
-                         reference=reference_tangent(problem), anderson=s.anderson,
-                         tangent=s.tangent)
+        solver = partial(
+            modified_newton,
+            tol=tol,
+            max_iter=s.max_iter,
+            reference=reference_tangent(problem),
+            anderson=s.anderson,
+            tangent=s.tangent,
+        )
     else:
         solver = partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter)
     if s.fallback == "dynamic_relaxation" and s.method != "dynamic_relaxation":
-        solver = with_fallback(solver, partial(dynamic_relaxation, tol=tol,
-                                               max_iter=s.fallback_max_iter))
+        solver = with_fallback(
+            solver, partial(dynamic_relaxation, tol=tol, max_iter=s.fallback_max_iter)
+        )
     return solver, tol
 
 
@@ -203,8 +230,9 @@ def job_digest(job: Job) -> str:
 
 
 # ------------------------------------------------------------------ checkpoint
-def _write_checkpoint(path: Path, digest: str, lam: float, next_step: float, u: np.ndarray,
-                      states, steps: list):
+def _write_checkpoint(
+    path: Path, digest: str, lam: float, next_step: float, u: np.ndarray, states, steps: list
+):
     tmp = path.with_suffix(".h5.tmp")
     with h5py.File(tmp, "w") as fh:
         fh.attrs["format"] = "fe2dem.checkpoint"
@@ -215,7 +243,7 @@ def _write_checkpoint(path: Path, digest: str, lam: float, next_step: float, u: 
         fh.attrs["steps"] = json.dumps(steps)
         fh.create_dataset("u", data=u)
         if states is not None and isinstance(states[0], StoredState):
-            fh.attrs["store_step"] = states[0].step   # the states are in the job's RVE store
+            fh.attrs["store_step"] = states[0].step  # the states are in the job's RVE store
         elif states is not None:
             g = fh.create_group("rve")
             for k, state in enumerate(states):
@@ -231,11 +259,15 @@ def _read_checkpoint(path: Path, digest: str, n_points: int, stateful: bool):
             if fh.attrs.get("format") != "fe2dem.checkpoint":
                 raise JobFailed(f"{path}: not an fe2dem checkpoint")
             if int(fh.attrs.get("format_version", -1)) != CHECKPOINT_FORMAT:
-                raise JobFailed(f"{path}: checkpoint format_version "
-                                f"{fh.attrs.get('format_version')} is not {CHECKPOINT_FORMAT}")
+                raise JobFailed(
+                    f"{path}: checkpoint format_version "
+                    f"{fh.attrs.get('format_version')} is not {CHECKPOINT_FORMAT}"
+                )
             if fh.attrs["job_digest"] != digest:
-                raise JobFailed(f"{path}: the checkpoint belongs to another job (the job file "
-                                f"changed); remove it or run without --resume")
+                raise JobFailed(
+                    f"{path}: the checkpoint belongs to another job (the job file "
+                    f"changed); remove it or run without --resume"
+                )
             lam = float(fh.attrs["lam"])
             next_step = float(fh.attrs["next_step"])
             steps = json.loads(fh.attrs["steps"])
@@ -271,8 +303,15 @@ def _gauss_block(problem: Problem, u: np.ndarray, response) -> dict:
     if sigma is None:
         sigma = np.einsum("nij,nkj->nik", P, F) / J[:, None, None]
     vol, dev = hencky_strains(F)
-    return {"x": kin.points[:, 0], "y": kin.points[:, 1], "F": F, "P": P, "sigma": np.asarray(sigma),
-            "vol_strain": vol, "dev_strain": dev}
+    return {
+        "x": kin.points[:, 0],
+        "y": kin.points[:, 1],
+        "F": F,
+        "P": P,
+        "sigma": np.asarray(sigma),
+        "vol_strain": vol,
+        "dev_strain": dev,
+    }
 
 
 def _set_displacements(problem: Problem, u: np.ndarray) -> dict:
@@ -284,9 +323,17 @@ def _set_displacements(problem: Problem, u: np.ndarray) -> dict:
     return out
 
 
-def run_job(job: Job, out: Path | None = None, workers: int = 1, resume: bool = False,
-            base: Path | None = None, on_progress=None, stop_after: int | None = None,
-            remote: RemoteContext | None = None, cancel=None) -> dict:
+def run_job(
+    job: Job,
+    out: Path | None = None,
+    workers: int = 1,
+    resume: bool = False,
+    base: Path | None = None,
+    on_progress=None,
+    stop_after: int | None = None,
+    remote: RemoteContext | None = None,
+    cancel=None,
+) -> dict:
     """Run ``job``; returns the result.json mapping (also written to ``out``).
 
     workers : local RVE worker processes (0/1: in this process); ignored with ``remote``.
@@ -315,15 +362,20 @@ def run_job(job: Job, out: Path | None = None, workers: int = 1, resume: bool = 
     per_el = len(gauss_rule(mesh.kind)[1])  # the Problem builds the kinematics once, later
     n_points = n_el * per_el
     tell(phase="packing", points_total=n_points)
-    material = build_material(job, n_el, per_el, 0 if remote is not None else workers,
-                              on_packing=lambda k, total: tell(points_done=k))
+    material = build_material(
+        job,
+        n_el,
+        per_el,
+        0 if remote is not None else workers,
+        on_packing=lambda k, total: tell(points_done=k),
+    )
     if remote is not None and isinstance(material, RVEMaterial):
         material = _remote_material(material, out, remote, resume, cancel)
     if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
         material.progress = lambda done, total: tell(points_done=done, points_total=total)
     try:
         return _run(job, out, mesh, material, resume, tell, stop_after, cancel)
-    except (DispatchError, StoreError) as exc:   # before the first step (set-up evaluations)
+    except (DispatchError, StoreError) as exc:  # before the first step (set-up evaluations)
         status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
         return _early_result(out, job, status, f"{status} before a step was solved: {exc}")
     finally:
@@ -346,23 +398,32 @@ def _write_result(out: Path, result: dict) -> None:
     os.replace(tmp, out / "result.json")
 
 
-def _remote_material(local: RVEMaterial, out: Path, remote: RemoteContext, resume: bool,
-                     cancel=None):
+def _remote_material(
+    local: RVEMaterial, out: Path, remote: RemoteContext, resume: bool, cancel=None
+):
     """The remote twin of ``local``; a fresh run (re)creates the job's RVE store."""
     try:
         job_path = out.resolve().relative_to(Path(remote.root).resolve()).as_posix()
     except ValueError:
-        raise JobFailed(f"output folder {out} is not inside the workers' store root "
-                        f"{remote.root}") from None
+        raise JobFailed(
+            f"output folder {out} is not inside the workers' store root {remote.root}"
+        ) from None
     store = RVEStore(out / "rve")
     if not resume:
         if store.folder.exists():
             shutil.rmtree(store.folder)
         frames = local.frames if local.frames is not None else None
         store.create(local.params, frames, local.tangent, local.initial)
-    return RemoteRVEMaterial(store, job_path, remote.dispatcher, local.n_points, local.params,
-                             batch_points=remote.batch_points, keep_steps=remote.keep_steps,
-                             cancel=cancel)
+    return RemoteRVEMaterial(
+        store,
+        job_path,
+        remote.dispatcher,
+        local.n_points,
+        local.params,
+        batch_points=remote.batch_points,
+        keep_steps=remote.keep_steps,
+        cancel=cancel,
+    )
 
 
 class _Recording:
@@ -373,12 +434,12 @@ class _Recording:
         self.inner = material
         self.name = material.name
         self.last = None
-        self.fallbacks = 0   # RVE relaxations whose fallback method gave the stress
+        self.fallbacks = 0  # RVE relaxations whose fallback method gave the stress
 
     def initial_states(self, n_points):
         return self.inner.initial_states(n_points)
 
-    def __getattr__(self, name):   # commit (states kept elsewhere), load_state, ...
+    def __getattr__(self, name):  # commit (states kept elsewhere), load_state, ...
         return getattr(self.inner, name)
 
     def evaluate(self, F, committed_states, need_tangent=True):
@@ -407,9 +468,11 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
         if not stateful:
             states = material.initial_states(n_points)
         elif isinstance(states, int) != isinstance(material, RemoteRVEMaterial):
-            raise JobFailed(f"{checkpoint}: written by a run with{'' if isinstance(states, int) else 'out'}"
-                            f" remote workers; resume it the same way")
-        elif isinstance(states, int):   # the RVE states are in the store at that step
+            raise JobFailed(
+                f"{checkpoint}: written by a run with{'' if isinstance(states, int) else 'out'}"
+                f" remote workers; resume it the same way"
+            )
+        elif isinstance(states, int):  # the RVE states are in the store at that step
             try:
                 material.store.discard_after(states)
             except StoreError as exc:
@@ -426,7 +489,6 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
     solver, tol = build_solver(job, problem)
     criteria = tol.describe(job.solver.method != "dynamic_relaxation")
 
-
     def write_step(lam, u, response, record_info):
         gauss = _gauss_block(problem, u, response)
         if stateful:
@@ -442,14 +504,29 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
         t0 = time.perf_counter()
         ev = evaluate(problem, start.u, 0.0, start.material_states, need_tangent=False)
         if not ev.response.ok:
-            raise JobFailed(f"the unloaded state does not evaluate: {ev.response.failure_summary()}")
-        info = {"load": 0.0, "iterations": 0, "rve_solves": n_points if stateful else 0,
-                "attempts": 1, "rve_fallbacks": recorder.fallbacks, "wall_s": time.perf_counter() - t0,
-                "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
-                "displacements": _set_displacements(problem, start.u)}
+            raise JobFailed(
+                f"the unloaded state does not evaluate: {ev.response.failure_summary()}"
+            )
+        info = {
+            "load": 0.0,
+            "iterations": 0,
+            "rve_solves": n_points if stateful else 0,
+            "attempts": 1,
+            "rve_fallbacks": recorder.fallbacks,
+            "wall_s": time.perf_counter() - t0,
+            "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
+            "displacements": _set_displacements(problem, start.u),
+        }
         write_step(0.0, start.u, ev.response, info)
-        _write_checkpoint(checkpoint, digest, 0.0, math.nan, start.u,
-                          start.material_states if stateful else None, steps)
+        _write_checkpoint(
+            checkpoint,
+            digest,
+            0.0,
+            math.nan,
+            start.u,
+            start.material_states if stateful else None,
+            steps,
+        )
 
     tally = _StepTally()
     new_steps = 0
@@ -474,17 +551,27 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
         u = record.result.u
         ev_states = record.committed_states
         response = recorder.last
-        info = {"load": float(record.lam_to), "iterations": int(record.result.iterations),
-                "rve_solves": int(tally.rve_solves), "attempts": int(tally.attempts),
-                "rve_fallbacks": recorder.fallbacks - tally.fallbacks_before,
-                "wall_s": time.perf_counter() - tally.t0,
-                "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
-                "displacements": _set_displacements(problem, u)}
+        info = {
+            "load": float(record.lam_to),
+            "iterations": int(record.result.iterations),
+            "rve_solves": int(tally.rve_solves),
+            "attempts": int(tally.attempts),
+            "rve_fallbacks": recorder.fallbacks - tally.fallbacks_before,
+            "wall_s": time.perf_counter() - tally.t0,
+            "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
+            "displacements": _set_displacements(problem, u),
+        }
         write_step(record.lam_to, u, response, info)
         at_target = bool(np.any(np.isclose(record.lam_to, targets, rtol=0, atol=1e-12)))
-        _write_checkpoint(checkpoint, digest, float(record.lam_to),
-                          math.nan if at_target else float(record.next_step), u,
-                          ev_states if stateful else None, steps)
+        _write_checkpoint(
+            checkpoint,
+            digest,
+            float(record.lam_to),
+            math.nan if at_target else float(record.next_step),
+            u,
+            ev_states if stateful else None,
+            steps,
+        )
         tally = _StepTally(fallbacks_before=recorder.fallbacks)
         new_steps += 1
         tell(step=len(steps) - 1, load=float(record.lam_to))
@@ -494,9 +581,16 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
     remaining = [t for t in targets if t > start.lam + 1e-12]
     status, message = "done", "completed"
     try:
-        result = solve_path(problem, solver, remaining, start=start, dlam_min=dlam_min,
-                            on_step=on_step, on_iteration=on_iteration,
-                            initial_step=None if math.isnan(next_step) else next_step)
+        result = solve_path(
+            problem,
+            solver,
+            remaining,
+            start=start,
+            dlam_min=dlam_min,
+            on_step=on_step,
+            on_iteration=on_iteration,
+            initial_step=None if math.isnan(next_step) else next_step,
+        )
         if not result.completed:
             status, message = "failed", result.message
         else:
@@ -505,26 +599,40 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
         status, message = "interrupted", f"stopped after {new_steps} new step(s) (stop_after)"
     except DispatchCancelled:
         status, message = "cancelled", f"cancelled after {new_steps} new step(s); resumable"
-    except (DispatchError, StoreError) as exc:   # the workers or the store failed for good
+    except (DispatchError, StoreError) as exc:  # the workers or the store failed for good
         status, message = "failed", f"RVE evaluation failed: {exc}"
     except _Cancelled:
         status, message = "cancelled", f"cancelled after {new_steps} new step(s); resumable"
     except KeyboardInterrupt:
         status, message = "interrupted", "interrupted; resume with --resume"
-    except Exception as exc:   # a defect: reported in result.json (resumable), traceback logged
+    except Exception as exc:  # a defect: reported in result.json (resumable), traceback logged
         log.exception("job %s: unexpected error", job.name)
-        status, message = "failed", (f"internal error ({type(exc).__name__}: {exc}); the "
-                                     f"converged steps are kept, --resume continues from them")
+        status, message = (
+            "failed",
+            (
+                f"internal error ({type(exc).__name__}: {exc}); the "
+                f"converged steps are kept, --resume continues from them"
+            ),
+        )
 
     with h5py.File(fields.step_file(len(steps) - 1), "r") as fh:
         g = fh["gauss"]
-        gauss = {k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")}
+        gauss = {
+            k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")
+        }
         gauss["x"] = np.array(g["x"]).tolist()
         gauss["y"] = np.array(g["y"]).tolist()
         u_last = np.array(fh["u"]).ravel()
         dev_cell = np.array(fh["cell"]["dev_strain"])
-    result_json = {"status": status, "message": message, "criteria": criteria,
-                   "job": job.name, "gauss_points": n_points, "steps": steps, "gauss": gauss}
+    result_json = {
+        "status": status,
+        "message": message,
+        "criteria": criteria,
+        "job": job.name,
+        "gauss_points": n_points,
+        "steps": steps,
+        "gauss": gauss,
+    }
     _write_result(out, result_json)
     if job.output.figures and status not in ("interrupted", "cancelled"):
         _figures(job, out, problem, steps, u_last, dev_cell, material)
@@ -533,16 +641,29 @@ def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
 
 
 def _figures(job, out, problem, steps, u, dev_cell, material):
-    loaded = next((bc for bc in problem.dirichlet
-                   if not callable(bc.value) and np.any(np.asarray(bc.value) != 0.0)), None)
+    loaded = next(
+        (
+            bc
+            for bc in problem.dirichlet
+            if not callable(bc.value) and np.any(np.asarray(bc.value) != 0.0)
+        ),
+        None,
+    )
     if loaded is not None:
-        plot_load_displacement(out / "load_displacement.png", steps, loaded.node_set,
-                               loaded.component)
+        plot_load_displacement(
+            out / "load_displacement.png", steps, loaded.node_set, loaded.component
+        )
     extent = np.ptp(np.asarray(problem.mesh.nodes), axis=0).max()
     umax = np.abs(u).max()
     scale = 1.0 if umax == 0 or umax > 0.05 * extent else 0.05 * extent / umax
-    plot_deformed_mesh(out / "deformed_dev_strain.png", problem.mesh, u, dev_cell,
-                       "deviatoric strain ε_d", scale=round(scale, 1) if scale > 1 else 1.0)
+    plot_deformed_mesh(
+        out / "deformed_dev_strain.png",
+        problem.mesh,
+        u,
+        dev_cell,
+        "deviatoric strain ε_d",
+        scale=round(scale, 1) if scale > 1 else 1.0,
+    )
     if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
         k = min(job.output.snapshot_point, problem.kinematics.n_points - 1)
         with h5py.File(out / "checkpoint.h5", "r") as fh:
@@ -551,5 +672,9 @@ def _figures(job, out, problem, steps, u, dev_cell, material):
             else:
                 state = load_state(fh["rve"][str(k)])
         params = material.params[k]
-        plot_rve(out / f"rve_{k}.png", state, params.contact,
-                 title=f"RVE of Gauss point {k} at λ = {steps[-1]['load']:.3g}")
+        plot_rve(
+            out / f"rve_{k}.png",
+            state,
+            params.contact,
+            title=f"RVE of Gauss point {k} at λ = {steps[-1]['load']:.3g}",
+        )

@@ -9,6 +9,7 @@ per wrong field, naming it (dotted path) with the admissible values.
 Units are those of the RVE: lengths in particle-radius units, stresses in k_n per unit
 length (plane, unit thickness); tension positive.
 """
+
 from __future__ import annotations
 
 import tomllib
@@ -59,7 +60,7 @@ class GmshMesh(_Model):
 
     type: Literal["gmsh"]
     file: str
-    fbar: bool = False      # quad4 meshes only (see RectangleMesh)
+    fbar: bool = False  # quad4 meshes only (see RectangleMesh)
 
 
 class DisplacementBC(_Model):
@@ -126,10 +127,14 @@ class RVEMaterialSpec(_Model):
     @model_validator(mode="after")
     def _radii(self):
         if self.radius_min > self.radius_max:
-            raise ValueError(f"radius_min = {self.radius_min} must not exceed radius_max = {self.radius_max}")
+            raise ValueError(
+                f"radius_min = {self.radius_min} must not exceed radius_max = {self.radius_max}"
+            )
         if self.fallback_method == self.method:
-            raise ValueError(f"fallback_method = {self.fallback_method!r} must differ from method "
-                             f"(one of 'auto', 'none', or the other method)")
+            raise ValueError(
+                f"fallback_method = {self.fallback_method!r} must differ from method "
+                f"(one of 'auto', 'none', or the other method)"
+            )
         return self
 
 
@@ -182,8 +187,9 @@ class Job(_Model):
     name: str = "job"
     mesh: RectangleMesh | GmshMesh = Field(default_factory=RectangleMesh, discriminator="type")
     bc: BoundaryConditions = Field(default_factory=BoundaryConditions)
-    material: RVEMaterialSpec | NeoHookeSpec = Field(default_factory=RVEMaterialSpec,
-                                                     discriminator="type")
+    material: RVEMaterialSpec | NeoHookeSpec = Field(
+        default_factory=RVEMaterialSpec, discriminator="type"
+    )
     solver: SolverSpec = Field(default_factory=SolverSpec)
     output: OutputSpec = Field(default_factory=OutputSpec)
 

@@ -19,6 +19,7 @@ and an RVE's history never sees a rejected iterate.
 Worker processes receive the (immutable) frames once at start-up and, per call, only the
 committed states and the deformation gradients of their share of the Gauss points.
 """
+
 from __future__ import annotations
 
 import concurrent.futures as cf
@@ -29,10 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from micro_worker.service.batch import TANGENT_FAILED, TangentSettings, evaluate_points
-from micro_worker.dem.relax import RelaxParams
-
 from macro_server.fe.material import MaterialResponse, inverted_points
+from micro_worker.dem.relax import RelaxParams
+from micro_worker.service.batch import TANGENT_FAILED, TangentSettings, evaluate_points
 
 __all__ = ["RVEMaterial", "RVEResponse", "TangentSettings", "TANGENT_FAILED"]
 
@@ -73,7 +73,9 @@ def check_deformation_gradients(F, n_states: int) -> np.ndarray:
         raise ValueError(f"evaluate: F of shape {F.shape} for {n_states} committed states")
     bad = np.flatnonzero(inverted_points(F))
     if bad.size:
-        raise ValueError(f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}")
+        raise ValueError(
+            f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}"
+        )
     return F
 
 
@@ -81,9 +83,15 @@ def gather_response(n: int, need_tangent: bool, parts, t0: float) -> RVEResponse
     """The RVEResponse of n points from ``parts``: (point indices, fields, trial states), the
     fields a mapping with the per-point arrays P, sigma, A, status, iterations, contacts,
     fallbacks and n_particles of those points (a BatchResult's or a worker reply's)."""
-    shapes = {"P": ((2, 2), float), "sigma": ((2, 2), float), "status": ((), np.int64),
-              "iterations": ((), np.int64), "contacts": ((), np.int64),
-              "fallbacks": ((), bool), "n_particles": ((), np.int64)}
+    shapes = {
+        "P": ((2, 2), float),
+        "sigma": ((2, 2), float),
+        "status": ((), np.int64),
+        "iterations": ((), np.int64),
+        "contacts": ((), np.int64),
+        "fallbacks": ((), bool),
+        "n_particles": ((), np.int64),
+    }
     out = {name: np.empty((n, *shape), dtype) for name, (shape, dtype) in shapes.items()}
     A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None
     trial = [None] * n
@@ -134,20 +142,24 @@ class RVEMaterial:
     workers: int = 1
     tangent: TangentSettings = field(default_factory=TangentSettings)
     name: str = "rve"
-    progress: object = None   # progress(done, total) after each finished chunk of points
+    progress: object = None  # progress(done, total) after each finished chunk of points
     _pool: cf.Executor | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         if self.workers < 0:
             raise ValueError(f"workers = {self.workers}: must be >= 0")
         if self.frames is not None and len(self.frames) != len(self.initial):
-            raise ValueError(f"frames: {len(self.frames)} given for {len(self.initial)} Gauss points")
+            raise ValueError(
+                f"frames: {len(self.frames)} given for {len(self.initial)} Gauss points"
+            )
         if all(f is None for f in (self.frames or [None])):
             self.frames = None
         if isinstance(self.params, RelaxParams):
             self.params = [self.params] * len(self.initial)
         if len(self.params) != len(self.initial):
-            raise ValueError(f"params: {len(self.params)} given for {len(self.initial)} Gauss points")
+            raise ValueError(
+                f"params: {len(self.params)} given for {len(self.initial)} Gauss points"
+            )
 
     @property
     def n_points(self) -> int:
@@ -155,7 +167,9 @@ class RVEMaterial:
 
     def initial_states(self, n_gp: int) -> list:
         if n_gp != self.n_points:
-            raise ValueError(f"the RVE material has {self.n_points} RVEs, the mesh {n_gp} Gauss points")
+            raise ValueError(
+                f"the RVE material has {self.n_points} RVEs, the mesh {n_gp} Gauss points"
+            )
         return list(self.initial)
 
     # -- pool lifetime: created on first parallel use, closed by close() / with-block
@@ -166,8 +180,12 @@ class RVEMaterial:
             for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
                 os.environ.setdefault(var, "1")
             ctx = mp.get_context("spawn")  # no fork: safe with threads (numba, zenoh) in the parent
-            self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
-                                                initializer=_init_worker, initargs=(self.frames,))
+            self._pool = cf.ProcessPoolExecutor(
+                max_workers=self.workers,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(self.frames,),
+            )
         return self._pool
 
     def close(self):
@@ -181,7 +199,9 @@ class RVEMaterial:
     def __exit__(self, *exc):
         self.close()
 
-    def evaluate(self, F: np.ndarray, committed_states: list, need_tangent: bool = True) -> RVEResponse:
+    def evaluate(
+        self, F: np.ndarray, committed_states: list, need_tangent: bool = True
+    ) -> RVEResponse:
         """P, A and the trial states of all Gauss points at the deformation gradients F (n_gp, 2, 2)."""
         committed = committed_states
         tangent = need_tangent
@@ -191,21 +211,40 @@ class RVEMaterial:
         if self.workers <= 1 or n == 1:
             parts = []
             for i in range(n):  # point by point, so that progress can be reported
-                parts.append(_evaluate_points([i], [committed[i]], F[i:i + 1], [self.params[i]],
-                                              self.frames, tangent, self.tangent))
+                parts.append(
+                    _evaluate_points(
+                        [i],
+                        [committed[i]],
+                        F[i : i + 1],
+                        [self.params[i]],
+                        self.frames,
+                        tangent,
+                        self.tangent,
+                    )
+                )
                 if self.progress is not None:
                     self.progress(i + 1, n)
         else:
             chunks = [c for c in np.array_split(np.arange(n), min(self.workers, n)) if len(c)]
             pool = self._executor()
-            futures = [pool.submit(_evaluate_points, c.tolist(), [committed[i] for i in c], F[c],
-                                   [self.params[i] for i in c], None, tangent, self.tangent)
-                       for c in chunks]
+            futures = [
+                pool.submit(
+                    _evaluate_points,
+                    c.tolist(),
+                    [committed[i] for i in c],
+                    F[c],
+                    [self.params[i] for i in c],
+                    None,
+                    tangent,
+                    self.tangent,
+                )
+                for c in chunks
+            ]
             parts = []
             for future in cf.as_completed(futures):
                 parts.append(future.result())
                 if self.progress is not None:
                     self.progress(sum(len(p[0]) for p in parts), n)
-        return gather_response(n, tangent, [(idx, vars(batch), batch.trial_states)
-                                            for idx, batch in parts], t0)
-
+        return gather_response(
+            n, tangent, [(idx, vars(batch), batch.trial_states) for idx, batch in parts], t0
+        )

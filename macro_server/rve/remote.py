@@ -15,6 +15,7 @@ the committed state and the trial's F — any a worker no longer holds (evicted,
 promotes the files to the next committed step of the store; a rejected step's trial states
 are never written.
 """
+
 from __future__ import annotations
 
 import logging
@@ -24,11 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from micro_worker.service import wire
-from micro_worker.service.store import RVEStore
-
 from macro_server.distributed.dispatch import Dispatcher
 from macro_server.rve.material import RVEResponse, check_deformation_gradients, gather_response
+from micro_worker.service import wire
+from micro_worker.service.store import RVEStore
 
 log = logging.getLogger("fe2dem.remote")
 
@@ -68,18 +68,27 @@ class RemoteRVEMaterial:
 
     name = "rve"
 
-    def __init__(self, store: RVEStore, job: str, dispatcher: Dispatcher, n_points: int,
-                 params: list, batch_points: int | None = None, keep_steps: int | None = None,
-                 progress=None, cancel=None):
+    def __init__(
+        self,
+        store: RVEStore,
+        job: str,
+        dispatcher: Dispatcher,
+        n_points: int,
+        params: list,
+        batch_points: int | None = None,
+        keep_steps: int | None = None,
+        progress=None,
+        cancel=None,
+    ):
         self.store = store
         self.job = wire.job_name(job)
         self.dispatcher = dispatcher
         self.n = n_points
-        self.params = params            # per point, for figures (the workers read the store)
+        self.params = params  # per point, for figures (the workers read the store)
         self.batch_points = batch_points
         self.keep_steps = keep_steps
-        self.progress = progress        # progress(done, total) after each batch
-        self.cancel = cancel            # threading.Event: abandon a call (DispatchCancelled)
+        self.progress = progress  # progress(done, total) after each batch
+        self.cancel = cancel  # threading.Event: abandon a call (DispatchCancelled)
 
     # -- states
     def initial_states(self, n_gp: int) -> list:
@@ -107,16 +116,22 @@ class RemoteRVEMaterial:
                 held[t.worker].add(t.request)
         workers = sorted(held)
         answers = self.dispatcher.ask(
-            [(w, wire.encode("persist", job=self.job, requests=sorted(held[w]))) for w in workers])
+            [(w, wire.encode("persist", job=self.job, requests=sorted(held[w]))) for w in workers]
+        )
         written = {}
         for worker, (outcome, message) in zip(workers, answers):
             if outcome == "ok" and message.get("kind") == "persist_reply":
-                written.update({r: tuple(f) for r, f in message["files"].items()
-                                if r in held[worker]})
+                written.update(
+                    {r: tuple(f) for r, f in message["files"].items() if r in held[worker]}
+                )
             else:
                 reason = message if isinstance(message, str) else message.get("error", message)
-                log.warning("persist on worker %s: %s (%s); recomputing its trial states",
-                            worker, outcome, reason)
+                log.warning(
+                    "persist on worker %s: %s (%s); recomputing its trial states",
+                    worker,
+                    outcome,
+                    reason,
+                )
         lost = []
         for t in trials:
             if t.file is None:
@@ -140,25 +155,43 @@ class RemoteRVEMaterial:
         gps = np.array(sorted(by_gp), np.int64)
         batches = [gps[b] for b in self._batches(len(gps))]
         replies = self.dispatcher.run(
-            [self._solve_builder(step, b, np.array([by_gp[g].F for g in b]), tangent=False,
-                                 persist=True) for b in batches], cancel=self.cancel,
-            expect=[(b, False) for b in batches])
+            [
+                self._solve_builder(
+                    step, b, np.array([by_gp[g].F for g in b]), tangent=False, persist=True
+                )
+                for b in batches
+            ],
+            cancel=self.cancel,
+            expect=[(b, False) for b in batches],
+        )
         files = {}
         for points, reply in zip(batches, replies):
             if reply["trial"] is None:
-                raise ValueError(f"worker {reply['worker']} did not write the trial states it "
-                                 f"was asked to persist")
+                raise ValueError(
+                    f"worker {reply['worker']} did not write the trial states it "
+                    f"was asked to persist"
+                )
             files.update({int(g): (reply["trial"], reply["trial_sha256"]) for g in points})
         return files
 
-    def _solve_builder(self, step: int, points: np.ndarray, F: np.ndarray, tangent: bool,
-                       persist: bool):
+    def _solve_builder(
+        self, step: int, points: np.ndarray, F: np.ndarray, tangent: bool, persist: bool
+    ):
         """``build(request_id) -> payload`` of a ``solve`` for one batch (the dispatcher
         calls it once per send, with a fresh request id)."""
+
         def build(request):
-            return wire.encode("solve", job=self.job, request=request, step=step,
-                               points=points.astype(np.int64), F=F, tangent=bool(tangent),
-                               persist=persist)
+            return wire.encode(
+                "solve",
+                job=self.job,
+                request=request,
+                step=step,
+                points=points.astype(np.int64),
+                F=F,
+                tangent=bool(tangent),
+                persist=persist,
+            )
+
         return build
 
     def load_state(self, state: StoredState):
@@ -176,13 +209,17 @@ class RemoteRVEMaterial:
             size = int(min(64, max(1, np.ceil(n / (4 * workers)))))
         return [np.arange(a, min(a + size, n)) for a in range(0, n, size)]
 
-    def evaluate(self, F: np.ndarray, committed_states: list, need_tangent: bool = True) -> RVEResponse:
+    def evaluate(
+        self, F: np.ndarray, committed_states: list, need_tangent: bool = True
+    ) -> RVEResponse:
         t0 = time.perf_counter()
         F = check_deformation_gradients(F, len(committed_states))
         n = F.shape[0]
         steps = {s.step for s in committed_states}
         if len(steps) != 1 or any(s.gp != g for g, s in enumerate(committed_states)):
-            raise ValueError("evaluate: the committed states must be one store step, in point order")
+            raise ValueError(
+                "evaluate: the committed states must be one store step, in point order"
+            )
         step = steps.pop()
         batches = self._batches(n)
 
@@ -195,14 +232,35 @@ class RemoteRVEMaterial:
 
         replies = self.dispatcher.run(
             [self._solve_builder(step, b, F[b], need_tangent, persist=False) for b in batches],
-            on_done=on_done, cancel=self.cancel, expect=[(b, need_tangent) for b in batches])
+            on_done=on_done,
+            cancel=self.cancel,
+            expect=[(b, need_tangent) for b in batches],
+        )
         # the solver commits the trial states of its last call only: older trial files
         # (earlier iterations, re-sent batches, failed attempts) can go
         self.store.clear_trials(keep={r["trial"] for r in replies if r["trial"] is not None})
         # (the dispatcher has checked that each reply answers its batch's points)
         return gather_response(
-            n, need_tangent,
-            [(points, reply, [TrialState(int(g), step, F[g].copy(), reply["worker"], reply["request"],
-                                         reply["trial"], reply["trial_sha256"])
-                              for g in points])
-             for points, reply in zip(batches, replies)], t0)
+            n,
+            need_tangent,
+            [
+                (
+                    points,
+                    reply,
+                    [
+                        TrialState(
+                            int(g),
+                            step,
+                            F[g].copy(),
+                            reply["worker"],
+                            reply["request"],
+                            reply["trial"],
+                            reply["trial_sha256"],
+                        )
+                        for g in points
+                    ],
+                )
+                for points, reply in zip(batches, replies)
+            ],
+            t0,
+        )

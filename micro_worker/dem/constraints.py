@@ -6,6 +6,7 @@ describing a frame are passed as plain arrays (no objects inside ``@njit``):
 frame_idx (M,) int, frame_X (M, 2), frame_theta (M,), area_normal (M, 2),
 ties (K, 2) int, tie_jump (K, 2) = [[X]] of each tie, pin int, pin_X (2,).
 """
+
 from __future__ import annotations
 
 import math
@@ -38,9 +39,28 @@ def _frame_moment(vec, frame_idx, area_normal, free, only_free):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, area_normal,
-                   ties, tie_jump, pin, pin_X, eps_f, eps_c, preload_force, preload_couple,
-                   force, torque, support):
+def support_forces(
+    bc,
+    x,
+    theta,
+    F,
+    volume,
+    frame_idx,
+    frame_X,
+    frame_theta,
+    area_normal,
+    ties,
+    tie_jump,
+    pin,
+    pin_X,
+    eps_f,
+    eps_c,
+    preload_force,
+    preload_couple,
+    force,
+    torque,
+    support,
+):
     """Add the applied support forces/couples of constraint ``bc`` to ``force``/``torque``.
 
     ``preload_force``/``preload_couple`` (n, 2)/(n,): S only — the boundary forces of
@@ -82,7 +102,9 @@ def support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta, are
             if bc == BC_P:
                 violation = max(violation, math.sqrt(ex * ex + ey * ey))
         if bc == BC_S:
-            g00, g01, g10, g11 = _frame_moment(x, frame_idx, area_normal, np.zeros(0, np.bool_), False)
+            g00, g01, g10, g11 = _frame_moment(
+                x, frame_idx, area_normal, np.zeros(0, np.bool_), False
+            )
             g00 -= volume * F[0, 0]
             g01 -= volume * F[0, 1]
             g10 -= volume * F[1, 0]
@@ -153,8 +175,11 @@ def penalty_eigen_lower(bc, inv_m, inv_mr, radii, frame_idx, area_normal, ties, 
         for k in range(ties.shape[0]):
             a = ties[k, 0]
             b = ties[k, 1]
-            lam = max(lam, eps_f * (inv_m[a] + inv_m[b]),
-                      eps_c * (inv_mr[a] / radii[a] ** 2 + inv_mr[b] / radii[b] ** 2))
+            lam = max(
+                lam,
+                eps_f * (inv_m[a] + inv_m[b]),
+                eps_c * (inv_mr[a] / radii[a] ** 2 + inv_mr[b] / radii[b] ** 2),
+            )
     if bc == BC_S:
         s00 = 0.0
         s01 = 0.0
@@ -202,9 +227,11 @@ def pair_weights(pi, pj, copy_of, offset, copy_start, copy_members, weight):
 # for D, block-diagonal over the copies of one particle for P, and identity plus a rank-2
 # term for S (inverted by the Woodbury identity).
 
+
 @njit(cache=True, nogil=True, error_model="numpy")
-def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c,
-               copy_of, enabled):
+def mass_setup(
+    bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c, copy_of, enabled
+):
     """Arrays of M = I + K_pen/c (translation) and its rotational analogue.
 
     Returns (diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv):
@@ -309,8 +336,19 @@ def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps
                 abar[q, 0] += area_normal[m, 0]
                 abar[q, 1] += area_normal[m, 1]
         # Z = D⁻¹ Ā: the two columns of Ā are treated as the two "components" of a field
-        _apply_groups(free, abar, np.zeros(n), diag, diag_r, g_start, g_members, g_inv,
-                      g_inv_r, s_z, np.zeros(n))
+        _apply_groups(
+            free,
+            abar,
+            np.zeros(n),
+            diag,
+            diag_r,
+            g_start,
+            g_members,
+            g_inv,
+            g_inv_r,
+            s_z,
+            np.zeros(n),
+        )
         core = np.zeros((2, 2))
         for k in range(cnt):
             q = frame_idx[s_rows[k]]
@@ -324,8 +362,7 @@ def mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r,
-                  acc, acc_r):
+def _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, acc, acc_r):
     """acc = D⁻¹ force, acc_r = D_r⁻¹ gen: the diagonal and tie-group part of M; 0 if held."""
     n = force.shape[0]
     for i in range(n):
@@ -358,8 +395,25 @@ def _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_i
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, diag, diag_r, g_start,
-                       g_members, g_inv, g_inv_r, s_rows, s_z, s_inv, acc, acc_r):
+def apply_inverse_mass(
+    bc,
+    free,
+    force,
+    gen,
+    frame_idx,
+    area_normal,
+    diag,
+    diag_r,
+    g_start,
+    g_members,
+    g_inv,
+    g_inv_r,
+    s_rows,
+    s_z,
+    s_inv,
+    acc,
+    acc_r,
+):
     """acc = M⁻¹ force (translations), acc_r = M_r⁻¹ gen (scaled rotations); 0 if held."""
     _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, acc, acc_r)
     if bc == BC_S:
@@ -376,8 +430,9 @@ def apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, diag, diag_
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def mass_norm2(bc, free, v, w, frame_idx, area_normal, ties, diag, diag_r, eps_f, eps_c,
-               radii, c, enabled):
+def mass_norm2(
+    bc, free, v, w, frame_idx, area_normal, ties, diag, diag_r, eps_f, eps_c, radii, c, enabled
+):
     """vᵀ M v + wᵀ M_r w for the mass matrix of :func:`mass_setup`."""
     total = 0.0
     for i in range(v.shape[0]):

@@ -44,6 +44,7 @@ Constraints (penalties; applied support forces f_q, couples m_q)
 Macro stress σ = 1/(2|v|) Σ_q (f_q ⊗ x_q + x_q ⊗ f_q) over the support forces
 (the reactions of slaved copies included), |v| = det(F) |V|.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -143,8 +144,9 @@ class Frame:
         weak = np.zeros(int(self.copy_of.max()) + 1, bool)
         cut = np.zeros(self.n_copies, bool)
         cut[self.frame] = True
-        np.logical_or.at(weak, self.copy_of[cut],
-                         (self.realized[cut] < min_contacts) | self.slaved[cut])
+        np.logical_or.at(
+            weak, self.copy_of[cut], (self.realized[cut] < min_contacts) | self.slaved[cut]
+        )
         return weak[self.copy_of[self.ties[:, 0]]]
 
     def copy_table(self):
@@ -198,8 +200,10 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
     for i in range(n):
         o0 = _near_lines(s[i, 0], radii[i] / w0)
         o1 = _near_lines(s[i, 1], radii[i] / w1)
-        near[i] = [(1 if o0 == (0, 1) else -1) if len(o0) == 2 else 0,
-                   (1 if o1 == (0, 1) else -1) if len(o1) == 2 else 0]
+        near[i] = [
+            (1 if o0 == (0, 1) else -1) if len(o0) == 2 else 0,
+            (1 if o1 == (0, 1) else -1) if len(o1) == 2 else 0,
+        ]
         for a in o0:
             for b in o1:
                 copy_of.append(i)
@@ -217,28 +221,44 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
     frame_particles = np.flatnonzero(cut)
     bottom = sorted((s[i, 0], index[(i, 0, minus(1, i))]) for i in frame_particles if near[i, 1])
     right = sorted((s[i, 1], index[(i, minus(0, i) + 1, 0)]) for i in frame_particles if near[i, 0])
-    top = sorted(((s[i, 0] if i != corner else 1.0), index[(i, 0 if i != corner else 1, minus(1, i) + 1)])
-                 for i in frame_particles if near[i, 1])[::-1]
-    left = sorted(((s[i, 1] if i != corner else 1.0), index[(i, minus(0, i), 0 if i != corner else 1)])
-                  for i in frame_particles if near[i, 0])[::-1]
+    top = sorted(
+        ((s[i, 0] if i != corner else 1.0), index[(i, 0 if i != corner else 1, minus(1, i) + 1)])
+        for i in frame_particles
+        if near[i, 1]
+    )[::-1]
+    left = sorted(
+        ((s[i, 1] if i != corner else 1.0), index[(i, minus(0, i), 0 if i != corner else 1)])
+        for i in frame_particles
+        if near[i, 0]
+    )[::-1]
     polygon = np.array([k for _, k in bottom + right + top + left], np.int64)
     if area_normals == "polygon":
         verts = reference[polygon]
         edge = np.roll(verts, -1, axis=0) - verts
         edge_normal = np.column_stack([edge[:, 1], -edge[:, 0]])  # L n, outward for CCW
-        lumped = [(int(k), 0.5 * (a + b)) for k, a, b in
-                  zip(polygon, edge_normal, np.roll(edge_normal, 1, axis=0))]
+        lumped = [
+            (int(k), 0.5 * (a + b))
+            for k, a, b in zip(polygon, edge_normal, np.roll(edge_normal, 1, axis=0))
+        ]
     elif area_normals == "faces":
         lumped = []
         L0, L1 = H[:, 0], H[:, 1]
-        chains = [(bottom, L0, index[(corner, 1, 0)]), (right, L1, index[(corner, 1, 1)]),
-                  (top, -L0, index[(corner, 0, 1)]), (left, -L1, index[(corner, 0, 0)])]
+        chains = [
+            (bottom, L0, index[(corner, 1, 0)]),
+            (right, L1, index[(corner, 1, 1)]),
+            (top, -L0, index[(corner, 0, 1)]),
+            (left, -L1, index[(corner, 0, 0)]),
+        ]
         for chain, direction, end in chains:
             length = float(np.linalg.norm(direction))
             outward = np.array([direction[1], -direction[0]]) / length
             # face coordinate ξ ∈ [0, |L|] from the sorting key (a fraction along the face)
-            xi = np.array([(key if direction @ (L0 + L1) > 0 else 1.0 - key) for key, _ in chain]
-                          + [1.0]) * length
+            xi = (
+                np.array(
+                    [(key if direction @ (L0 + L1) > 0 else 1.0 - key) for key, _ in chain] + [1.0]
+                )
+                * length
+            )
             copies = [k for _, k in chain] + [end]
             gaps = np.diff(xi)
             weights = 0.5 * (np.concatenate([gaps, [0.0]]) + np.concatenate([[0.0], gaps]))
@@ -259,8 +279,11 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
     history = _realized_history(state, copy_of, offsets, s)
     # load-free frame particles (rattlers, < 2 contacts) and the contacts each copy realizes:
     # they decide which frame particles stay periodic under S (Frame.periodic_ties)
-    realized = np.bincount(history["contact_pairs"].ravel(), minlength=len(copy_of)) \
-        if history else np.zeros(len(copy_of), np.int64)
+    realized = (
+        np.bincount(history["contact_pairs"].ravel(), minlength=len(copy_of))
+        if history
+        else np.zeros(len(copy_of), np.int64)
+    )
     slaved = cut[copy_of] & load_free[copy_of]
     loose = cut[copy_of] & ~slaved & (realized < 2)
     copies_of = {}
@@ -269,20 +292,38 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
     ties = [(members[0], other) for members in copies_of.values() for other in members[1:]]
     ties = np.array(ties, np.int64).reshape(-1, 2)
     bearing_copies = [k for k in copies_of.get(corner, []) if not (slaved[k] or loose[k])]
-    pin_candidates = bearing_copies or [k for ks in copies_of.values() for k in ks
-                                        if not (slaved[k] or loose[k])]
+    pin_candidates = bearing_copies or [
+        k for ks in copies_of.values() for k in ks if not (slaved[k] or loose[k])
+    ]
     if not pin_candidates:
         raise FrameError("build_frame: no load-bearing frame copy to pin")
-    frame_obj = Frame(copy_of=copy_of, offset=offsets, reference=reference,
-                      reference_rotation=np.asarray(state.rotations)[copy_of].copy(),
-                      slaved=slaved, loose=loose, frame=frame, area_normal=area_normal, ties=ties,
-                      pin=pin_candidates[0], polygon=polygon, volume=volume, H=H.copy(),
-                      realized=realized)
-    framed = RVEState(positions=reference, rotations=frame_obj.reference_rotation,
-                      radii=radii[copy_of], semi_minor=np.asarray(state.semi_minor)[copy_of],
-                      masses=np.asarray(state.masses)[copy_of],
-                      inertias=np.asarray(state.inertias)[copy_of], H=H, F=np.eye(2),
-                      **history)
+    frame_obj = Frame(
+        copy_of=copy_of,
+        offset=offsets,
+        reference=reference,
+        reference_rotation=np.asarray(state.rotations)[copy_of].copy(),
+        slaved=slaved,
+        loose=loose,
+        frame=frame,
+        area_normal=area_normal,
+        ties=ties,
+        pin=pin_candidates[0],
+        polygon=polygon,
+        volume=volume,
+        H=H.copy(),
+        realized=realized,
+    )
+    framed = RVEState(
+        positions=reference,
+        rotations=frame_obj.reference_rotation,
+        radii=radii[copy_of],
+        semi_minor=np.asarray(state.semi_minor)[copy_of],
+        masses=np.asarray(state.masses)[copy_of],
+        inertias=np.asarray(state.inertias)[copy_of],
+        H=H,
+        F=np.eye(2),
+        **history,
+    )
     object.__setattr__(frame_obj, "reference_state", framed)
     return framed, frame_obj
 
@@ -303,12 +344,26 @@ def _reference_support(frame: Frame, contact):
     force = np.zeros((n, 2))
     torque = np.zeros(n)
     theta = np.array(state.rotations)
-    contact_forces_shaped(np.ascontiguousarray(state.positions), theta, theta,
-                          np.asarray(state.radii), np.asarray(state.semi_minor), pi, pj,
-                          np.zeros((len(pi), 2)), np.array(state.contact_spring),
-                          np.array(state.contact_normal), np.array(state.contact_offset),
-                          np.ones(len(pi), np.bool_), contact.code, contact.array(), force,
-                          torque, np.zeros((2, 2)), weight)
+    contact_forces_shaped(
+        np.ascontiguousarray(state.positions),
+        theta,
+        theta,
+        np.asarray(state.radii),
+        np.asarray(state.semi_minor),
+        pi,
+        pj,
+        np.zeros((len(pi), 2)),
+        np.array(state.contact_spring),
+        np.array(state.contact_normal),
+        np.array(state.contact_offset),
+        np.ones(len(pi), np.bool_),
+        contact.code,
+        contact.array(),
+        force,
+        torque,
+        np.zeros((2, 2)),
+        weight,
+    )
     return -force, -torque
 
 
@@ -318,12 +373,13 @@ def _realized_history(state, copy_of, offset, s):
     start = np.searchsorted(copy_of[order], np.arange(state.n_particles + 1))
     members = order
     out_pairs, out_spring, out_normal, out_offset = [], [], [], []
-    for (i, j), spring, normal, off in zip(state.contact_pairs, state.contact_spring,
-                                          state.contact_normal, state.contact_offset):
+    for (i, j), spring, normal, off in zip(
+        state.contact_pairs, state.contact_spring, state.contact_normal, state.contact_offset
+    ):
         d = s[j] - s[i]
         image = -np.round(d)  # minimum image of j seen from i, in lattice units
-        for a in members[start[i]:start[i + 1]]:
-            for b in members[start[j]:start[j + 1]]:
+        for a in members[start[i] : start[i + 1]]:
+            for b in members[start[j] : start[j + 1]]:
                 if np.array_equal(offset[b] - offset[a], image.astype(np.int64)):
                     key = (min(a, b), max(a, b))
                     sign = 1.0 if a < b else -1.0  # the normal points from the lower index
@@ -334,7 +390,9 @@ def _realized_history(state, copy_of, offset, s):
     if not out_pairs:
         return {}
     order = np.lexsort((np.array(out_pairs)[:, 1], np.array(out_pairs)[:, 0]))
-    return {"contact_pairs": np.array(out_pairs, np.int64)[order],
-            "contact_spring": np.array(out_spring)[order] * 1.0,
-            "contact_normal": np.array(out_normal)[order],
-            "contact_offset": np.array(out_offset)[order]}
+    return {
+        "contact_pairs": np.array(out_pairs, np.int64)[order],
+        "contact_spring": np.array(out_spring)[order] * 1.0,
+        "contact_normal": np.array(out_normal)[order],
+        "contact_offset": np.array(out_offset)[order],
+    }

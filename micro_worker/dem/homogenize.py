@@ -14,6 +14,7 @@ References: Love, A Treatise on the Mathematical Theory of Elasticity (1927);
 Weber, Cahiers Français de Rhéologie 2 (1966) 161–170; Christoffersen, Mehrabadi
 & Nemat-Nasser, J. Appl. Mech. 48 (1981) 339–344.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -38,8 +39,10 @@ def contact_force_vectors(state: RVEState, contact: LinearCoulomb) -> np.ndarray
     An independent closed form for disks (δ = r_i + r_j − ρ); ellipses are refused.
     """
     if not np.all(state.is_disk):
-        raise ValueError("contact_force_vectors: the closed form is for disks; for ellipses use "
-                         "RelaxResult.sigma_contacts")
+        raise ValueError(
+            "contact_force_vectors: the closed form is for disks; for ellipses use "
+            "RelaxResult.sigma_contacts"
+        )
     l = branch_vectors(state)
     rho = np.linalg.norm(l, axis=1)
     n = l / rho[:, None]
@@ -50,7 +53,9 @@ def contact_force_vectors(state: RVEState, contact: LinearCoulomb) -> np.ndarray
     return -(fn[:, None] * n + state.contact_spring[:, None] * t)
 
 
-def love_weber_stress(state: RVEState, contact: LinearCoulomb, symmetric: bool = True) -> np.ndarray:
+def love_weber_stress(
+    state: RVEState, contact: LinearCoulomb, symmetric: bool = True
+) -> np.ndarray:
     """Cauchy stress σ = (1/|v|) Σ_c f_c ⊗ l_c of a state (tension positive)."""
     sigma = np.einsum("ci,cj->ij", contact_force_vectors(state, contact), branch_vectors(state))
     sigma /= state.volume

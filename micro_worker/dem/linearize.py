@@ -26,6 +26,7 @@ state slide, f_t = sgn(f_t⁰) μ f_n (the tangential force follows the normal f
 non-symmetric slip tangent), the others stick; ``"law"``: the incremental law as it is
 (μ finite for all; one-sided at the cap, so only for the stiffness bound of stability.py).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -74,17 +75,29 @@ class Linearization:
     rattlers : free particles without a touching contact.
     """
 
-    def __init__(self, state: RVEState, law_code: int, law_params: np.ndarray,
-                 skin: float, sticking: bool = True, *, branch: str | None = None,
-                 slip_tol: float = 1e-6, bc: int = BC_PERIODIC, frame=None,
-                 frame_arrays=None):
+    def __init__(
+        self,
+        state: RVEState,
+        law_code: int,
+        law_params: np.ndarray,
+        skin: float,
+        sticking: bool = True,
+        *,
+        branch: str | None = None,
+        slip_tol: float = 1e-6,
+        bc: int = BC_PERIODIC,
+        frame=None,
+        frame_arrays=None,
+    ):
         if branch is None:
             branch = "sticking" if sticking else "law"
         if branch not in BRANCHES:
             raise ValueError(f"branch: {branch!r} is not one of {list(BRANCHES)}")
         if (frame is None) != (bc == BC_PERIODIC) or (frame is not None and frame_arrays is None):
-            raise ValueError("Linearization: a frame (with its frame_arrays) is needed "
-                             "exactly when bc != periodic")
+            raise ValueError(
+                "Linearization: a frame (with its frame_arrays) is needed "
+                "exactly when bc != periodic"
+            )
         self.state = state
         self.F0 = np.asarray(state.F)
         self.x0 = np.ascontiguousarray(state.positions)
@@ -114,8 +127,9 @@ class Linearization:
             pi, pj, sh, ok = build_pairs(self.x0, self.radii, 3.0 * state.cell, skin)
             if not ok:
                 raise ValueError("framed aggregate: pair search failed")
-            (_, _, _, _, _, _, _, _, _, _, _, _, free, copy_of, offset, start,
-             members) = frame_arrays
+            (_, _, _, _, _, _, _, _, _, _, _, _, free, copy_of, offset, start, members) = (
+                frame_arrays
+            )
             weight = np.ones(len(pi))
             pair_weights(pi, pj, copy_of, offset, start, members, weight)
             self.images = None
@@ -133,10 +147,21 @@ class Linearization:
         normal = np.zeros((m, 2))
         offset_t = np.zeros(m)
         touching = np.zeros(m, bool)
-        transfer_history(n, state.contact_pairs[:, 0].copy(), state.contact_pairs[:, 1].copy(),
-                         np.array(state.contact_spring), np.array(state.contact_normal),
-                         np.array(state.contact_offset), np.ones(len(state.contact_pairs), bool),
-                         pi, pj, spring, normal, offset_t, touching)
+        transfer_history(
+            n,
+            state.contact_pairs[:, 0].copy(),
+            state.contact_pairs[:, 1].copy(),
+            np.array(state.contact_spring),
+            np.array(state.contact_normal),
+            np.array(state.contact_offset),
+            np.ones(len(state.contact_pairs), bool),
+            pi,
+            pj,
+            spring,
+            normal,
+            offset_t,
+            touching,
+        )
         self.spring, self.normal, self.offset, self.touching = spring, normal, offset_t, touching
         self.weight = weight
         law = np.array(law_params, dtype=np.float64)
@@ -161,15 +186,24 @@ class Linearization:
             slide = np.flatnonzero(sliding)
             specs = [(np.flatnonzero(~sliding), stick, spring[~sliding])]
             if len(slide):
-                specs.append((slide, law, np.where(spring[slide] >= 0.0, _SLIDE_SPRING,
-                                                   -_SLIDE_SPRING)))
+                specs.append(
+                    (slide, law, np.where(spring[slide] >= 0.0, _SLIDE_SPRING, -_SLIDE_SPRING))
+                )
         self._groups = []
         for idx, group_law, group_spring in specs:
-            self._groups.append(dict(
-                pi=np.ascontiguousarray(pi[idx]), pj=np.ascontiguousarray(pj[idx]),
-                idx=idx, law=group_law, spring=np.array(group_spring, dtype=np.float64),
-                normal=np.ascontiguousarray(normal[idx]), offset=np.array(offset_t[idx]),
-                touching=np.array(touching[idx]), weight=np.ascontiguousarray(weight[idx])))
+            self._groups.append(
+                dict(
+                    pi=np.ascontiguousarray(pi[idx]),
+                    pj=np.ascontiguousarray(pj[idx]),
+                    idx=idx,
+                    law=group_law,
+                    spring=np.array(group_spring, dtype=np.float64),
+                    normal=np.ascontiguousarray(normal[idx]),
+                    offset=np.array(offset_t[idx]),
+                    touching=np.array(touching[idx]),
+                    weight=np.ascontiguousarray(weight[idx]),
+                )
+            )
 
     # ------------------------------------------------------------------ helpers
     def _normal_forces(self, law):
@@ -184,10 +218,26 @@ class Linearization:
         spring = np.full(m, _SLIDE_SPRING)
         shift = self._shift_all(self.F0)
         n = self.n
-        contact_forces_shaped(self.x0, self.theta0, self.theta0, self.radii, self.semi_minor,
-                              self.pi, self.pj, shift, spring, self.normal.copy(),
-                              self.offset.copy(), self.touching.copy(), self.code, probe,
-                              np.zeros((n, 2)), np.zeros(n), np.zeros((2, 2)), np.ones(m))
+        contact_forces_shaped(
+            self.x0,
+            self.theta0,
+            self.theta0,
+            self.radii,
+            self.semi_minor,
+            self.pi,
+            self.pj,
+            shift,
+            spring,
+            self.normal.copy(),
+            self.offset.copy(),
+            self.touching.copy(),
+            self.code,
+            probe,
+            np.zeros((n, 2)),
+            np.zeros(n),
+            np.zeros((2, 2)),
+            np.ones(m),
+        )
         return np.where(self.touching, spring, 0.0)
 
     def _shift_all(self, F):
@@ -221,11 +271,26 @@ class Linearization:
         for g in self._groups:
             if len(g["idx"]) == 0:
                 continue
-            contact_forces_shaped(x, theta, self.theta0, self.radii, self.semi_minor, g["pi"],
-                                  g["pj"], np.ascontiguousarray(shift[g["idx"]]),
-                                  g["spring"].copy(), g["normal"].copy(), g["offset"].copy(),
-                                  g["touching"].copy(), self.code, g["law"], f_g, t_g, s_g,
-                                  g["weight"])
+            contact_forces_shaped(
+                x,
+                theta,
+                self.theta0,
+                self.radii,
+                self.semi_minor,
+                g["pi"],
+                g["pj"],
+                np.ascontiguousarray(shift[g["idx"]]),
+                g["spring"].copy(),
+                g["normal"].copy(),
+                g["offset"].copy(),
+                g["touching"].copy(),
+                self.code,
+                g["law"],
+                f_g,
+                t_g,
+                s_g,
+                g["weight"],
+            )
             force += f_g
             torque += t_g
             stress += s_g
@@ -249,8 +314,9 @@ class Linearization:
             sigma = stress / (J * self.V)
         else:
             support = np.zeros((self.n, 2))
-            support_forces(self.bc, x, theta, F, self.V, *self.frame_arrays[:12], force, torque,
-                           support)
+            support_forces(
+                self.bc, x, theta, F, self.V, *self.frame_arrays[:12], force, torque, support
+            )
             # held copies: the support is the reaction to their net force (as in the kernel)
             reaction = np.where(self.held[:, None], force, 0.0)
             sigma = (support - reaction).T @ x / (J * self.V)

@@ -1,4 +1,5 @@
 """Quasi-static load paths of a single RVE: a sequence of deformation gradients."""
+
 from __future__ import annotations
 
 import time
@@ -42,7 +43,9 @@ def load_path_file(path) -> np.ndarray:
             continue
         cols = line.replace(",", " ").split()
         if len(cols) != 4:
-            raise PathFormatError(f"{path}: line {k}: expected 4 values F11 F12 F21 F22, got {len(cols)}")
+            raise PathFormatError(
+                f"{path}: line {k}: expected 4 values F11 F12 F21 F22, got {len(cols)}"
+            )
         try:
             F = np.array([float(c) for c in cols]).reshape(2, 2)
         except ValueError:
@@ -85,17 +88,25 @@ class PathResult:
     def to_json(self) -> dict:
         return {
             "gamma": [float(F[0][1]) for F in self.F],
-            "F": self.F, "sigma": self.sigma, "P": self.P, "contacts": self.contacts,
-            "iterations": self.iterations, "unbalanced": self.unbalanced,
+            "F": self.F,
+            "sigma": self.sigma,
+            "P": self.P,
+            "contacts": self.contacts,
+            "iterations": self.iterations,
+            "unbalanced": self.unbalanced,
             "sigma_contacts": self.sigma_contacts,
             "constraint_violation": self.constraint_violation,
-            "substeps": self.substeps, "cutbacks": self.cutbacks,
-            "status": self.status, "message": self.message, "wall_s": self.wall_s,
+            "substeps": self.substeps,
+            "cutbacks": self.cutbacks,
+            "status": self.status,
+            "message": self.message,
+            "wall_s": self.wall_s,
         }
 
 
-def relax_increment(state: RVEState, F: np.ndarray, params: RelaxParams, frame=None,
-                    max_cutbacks: int = 0):
+def relax_increment(
+    state: RVEState, F: np.ndarray, params: RelaxParams, frame=None, max_cutbacks: int = 0
+):
     """Relax from ``state`` (at F₀ = state.F) to ``F``, halving the step on failure.
 
     A failed relaxation (any status flag) of the sub-increment F_a → F_b is retried
@@ -135,8 +146,14 @@ def relax_increment(state: RVEState, F: np.ndarray, params: RelaxParams, frame=N
     return res, iterations, fractions, cutbacks
 
 
-def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
-             on_step=None, frame=None, max_cutbacks: int = 0) -> PathResult:
+def run_path(
+    state: RVEState,
+    path: np.ndarray,
+    params: RelaxParams,
+    on_step=None,
+    frame=None,
+    max_cutbacks: int = 0,
+) -> PathResult:
     """Relax ``state`` along ``path`` (path[0] must be ``state.F``).
 
     ``frame``: the boundary frame of a framed aggregate (``params.boundary.bc``
@@ -153,16 +170,22 @@ def run_path(state: RVEState, path: np.ndarray, params: RelaxParams,
     out = PathResult()
     current = state
     for k, F in enumerate(path):
-        res, iterations, fractions, cutbacks = relax_increment(current, F, params, frame=frame,
-                                                              max_cutbacks=max_cutbacks)
+        res, iterations, fractions, cutbacks = relax_increment(
+            current, F, params, frame=frame, max_cutbacks=max_cutbacks
+        )
         out.cutbacks += cutbacks
         if not res.converged:
             out.status = "failed"
-            out.message = (f"increment {k} (F = {F.tolist()}) did not converge: "
-                           f"{', '.join(describe_status(res.status))} after {res.iterations} "
-                           f"iterations, unbalanced ratio {res.unbalanced:.3g}"
-                           + (f", after {cutbacks} cut-backs (floor 2^-{max_cutbacks} of the "
-                              f"increment)" if max_cutbacks else ""))
+            out.message = (
+                f"increment {k} (F = {F.tolist()}) did not converge: "
+                f"{', '.join(describe_status(res.status))} after {res.iterations} "
+                f"iterations, unbalanced ratio {res.unbalanced:.3g}"
+                + (
+                    f", after {cutbacks} cut-backs (floor 2^-{max_cutbacks} of the increment)"
+                    if max_cutbacks
+                    else ""
+                )
+            )
             break
         current = res.state
         out.F.append(F.tolist())

@@ -11,6 +11,7 @@ too small for the particles and the build reports it.
 Pairs are returned sorted by the key i·n + j (i < j) so contact history can be
 carried over between lists by a linear merge.
 """
+
 from __future__ import annotations
 
 import math
@@ -174,8 +175,21 @@ def build_pairs(x, radii, h, skin):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def transfer_history(n, old_i, old_j, old_spring, old_normal, old_offset, old_touching,
-                     new_i, new_j, new_spring, new_normal, new_offset, new_touching):
+def transfer_history(
+    n,
+    old_i,
+    old_j,
+    old_spring,
+    old_normal,
+    old_offset,
+    old_touching,
+    new_i,
+    new_j,
+    new_spring,
+    new_normal,
+    new_offset,
+    new_touching,
+):
     """Copy contact history from one key-sorted pair list to another (linear merge).
 
     Returns the number of touching old pairs that are missing from the new

@@ -7,6 +7,7 @@ minimization at each stage until the pressure reaches the target; friction
 is switched on afterwards (the springs start at zero), by the contact law of
 the run that uses the packing.
 """
+
 from __future__ import annotations
 
 import math
@@ -81,7 +82,9 @@ def sample_radii(n: int, radius_min: float, radius_max: float, rng, distribution
     if n < 2:
         raise ValueError(f"particles = {n}: need at least 2")
     if not (0 < radius_min <= radius_max):
-        raise ValueError(f"radius range [{radius_min}, {radius_max}]: need 0 < radius_min <= radius_max")
+        raise ValueError(
+            f"radius range [{radius_min}, {radius_max}]: need 0 < radius_min <= radius_max"
+        )
     if distribution == "bidisperse":
         radii = np.where(np.arange(n) < n // 2, radius_min, radius_max).astype(float)
         rng.shuffle(radii)
@@ -91,11 +94,21 @@ def sample_radii(n: int, radius_min: float, radius_max: float, rng, distribution
     raise ValueError(f"distribution: {distribution!r} is not one of ['bidisperse', 'uniform']")
 
 
-def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 0.7,
-                     pressure: float = 100.0, seed: int = 0, kn: float = 1.0e5,
-                     distribution: str = "bidisperse", radii=None,
-                     pressure_rtol: float = 0.02, tol: float = 1e-6,
-                     max_stages: int = 200, aspect: float = 1.0, aspect_spread: float = 0.0):
+def generate_packing(
+    n: int = 256,
+    radius_min: float = 0.5,
+    radius_max: float = 0.7,
+    pressure: float = 100.0,
+    seed: int = 0,
+    kn: float = 1.0e5,
+    distribution: str = "bidisperse",
+    radii=None,
+    pressure_rtol: float = 0.02,
+    tol: float = 1e-6,
+    max_stages: int = 200,
+    aspect: float = 1.0,
+    aspect_spread: float = 0.0,
+):
     """Frictionless isotropic compression of random disks or ellipses to a target pressure.
 
     Parameters
@@ -117,8 +130,11 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
     if not (pressure > 0 and math.isfinite(pressure)):
         raise ValueError(f"pressure = {pressure!r}: must be > 0")
     rng = np.random.default_rng(seed)
-    radii = np.asarray(radii, float) if radii is not None else sample_radii(
-        n, radius_min, radius_max, rng, distribution)
+    radii = (
+        np.asarray(radii, float)
+        if radii is not None
+        else sample_radii(n, radius_min, radius_max, rng, distribution)
+    )
     n = len(radii)
     if not (aspect >= 1.0 and math.isfinite(aspect)):
         raise ValueError(f"aspect = {aspect!r}: must be >= 1")
@@ -133,18 +149,26 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
     else:
         ratio = np.maximum(1.0, aspect * rng.uniform(1 - aspect_spread, 1 + aspect_spread, n))
         angles = rng.uniform(-np.pi, np.pi, n)
-        state = ellipse_state(positions, radii * np.sqrt(ratio), radii / np.sqrt(ratio), angles,
-                              np.eye(2) * side)
-    params = RelaxParams(contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0), tol=tol,
-                         stress_tol=1e-3, overlap_limit=math.inf, diverge_factor=1e12,
-                         max_iter=200_000, force_tol=tol * pressure * float(np.mean(radii)))
+        state = ellipse_state(
+            positions, radii * np.sqrt(ratio), radii / np.sqrt(ratio), angles, np.eye(2) * side
+        )
+    params = RelaxParams(
+        contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0),
+        tol=tol,
+        stress_tol=1e-3,
+        overlap_limit=math.inf,
+        diverge_factor=1e12,
+        max_iter=200_000,
+        force_tol=tol * pressure * float(np.mean(radii)),
+    )
 
     def relaxed_at(state, phi):
         s = math.sqrt(state.packing_fraction / phi)
         res = relax(state, state.F * s, params)
         if not res.converged:
-            raise RuntimeError(f"packing generation: relaxation failed at φ = {phi:.4f} "
-                               f"({', '.join(res.flags)})")
+            raise RuntimeError(
+                f"packing generation: relaxation failed at φ = {phi:.4f} ({', '.join(res.flags)})"
+            )
         return res.state, res.sigma
 
     def pressure_of(sigma):
@@ -162,7 +186,9 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
             break
         low = (phi, pressure_of(sigma), state, sigma)
     if high is None:
-        raise RuntimeError(f"packing generation: pressure {pressure} not reached by φ = {low[0]:.3f}")
+        raise RuntimeError(
+            f"packing generation: pressure {pressure} not reached by φ = {low[0]:.3f}"
+        )
     # stage 2: secant (bisection while unjammed) between the bracket ends.  Trials
     # decompress the lowest state found above the target: compression can jump across
     # the target at a rearrangement, the decompression branch of a jammed state is
@@ -173,8 +199,10 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
             break
         width = high[0] - low[0]
         if width < 1e-12:
-            raise RuntimeError(f"packing generation: pressure jumps across the target {pressure} "
-                               f"at φ = {high[0]:.6f}; try another seed or pressure")
+            raise RuntimeError(
+                f"packing generation: pressure jumps across the target {pressure} "
+                f"at φ = {high[0]:.6f}; try another seed or pressure"
+            )
         if low[1] > 0:
             phi = low[0] + (pressure - low[1]) * width / (high[1] - low[1])
             phi = min(max(phi, low[0] + 0.05 * width), high[0] - 0.05 * width)
@@ -188,12 +216,15 @@ def generate_packing(n: int = 256, radius_min: float = 0.5, radius_max: float = 
             high = trial
         best = trial
     else:
-        raise RuntimeError(f"packing generation: pressure {pressure} not reached within "
-                           f"{pressure_rtol:.0%} in {max_stages} stages")
+        raise RuntimeError(
+            f"packing generation: pressure {pressure} not reached within "
+            f"{pressure_rtol:.0%} in {max_stages} stages"
+        )
     state, sigma = best[2], best[3]
     # make the compressed cell the reference: H ← F H, F ← I
-    final = state.replace(H=state.F @ state.H, F=np.eye(2),
-                          contact_spring=np.zeros_like(state.contact_spring))
+    final = state.replace(
+        H=state.F @ state.H, F=np.eye(2), contact_spring=np.zeros_like(state.contact_spring)
+    )
     return final, packing_report(final, sigma)
 
 
@@ -225,8 +256,10 @@ def load_packing_csv(path, density: float = 1.0) -> RVEState:
     except (OSError, UnicodeDecodeError) as exc:
         raise PackingFormatError(f"{path}: cannot read packing file ({exc})") from None
     if not lines or not lines[0].startswith("#"):
-        raise PackingFormatError(f"{path}: line 1 must be a comment giving the cell, "
-                                 "'# ... L=<side> ...' or '# cell LX LY'")
+        raise PackingFormatError(
+            f"{path}: line 1 must be a comment giving the cell, "
+            "'# ... L=<side> ...' or '# cell LX LY'"
+        )
     first = lines[0].strip()
     match = _CELL_RE.match(first)
     if match:
@@ -234,38 +267,49 @@ def load_packing_csv(path, density: float = 1.0) -> RVEState:
     else:
         match = _L_RE.search(first)
         if not match:
-            raise PackingFormatError(f"{path}: line 1 gives no cell size "
-                                     "('L=<side>' or '# cell LX LY')")
+            raise PackingFormatError(
+                f"{path}: line 1 gives no cell size ('L=<side>' or '# cell LX LY')"
+            )
         lx = ly = _float(match.group(1), "L", 1)
     if lx <= 0 or ly <= 0:
         raise PackingFormatError(f"{path}: line 1: cell size must be > 0, got {lx}, {ly}")
-    body = [(k + 1, ln.strip()) for k, ln in enumerate(lines) if k > 0 and ln.strip()
-            and not ln.lstrip().startswith("#")]
+    body = [
+        (k + 1, ln.strip())
+        for k, ln in enumerate(lines)
+        if k > 0 and ln.strip() and not ln.lstrip().startswith("#")
+    ]
     headers = {("x", "y", "radius"): "disk", ("x", "y", "a", "b", "angle"): "ellipse"}
     header = tuple(c.strip() for c in body[0][1].split(",")) if body else ()
     if header not in headers:
-        raise PackingFormatError(f"{path}: expected the header 'x,y,radius' (disks) or "
-                                 "'x,y,a,b,angle' (ellipses) after the cell line")
+        raise PackingFormatError(
+            f"{path}: expected the header 'x,y,radius' (disks) or "
+            "'x,y,a,b,angle' (ellipses) after the cell line"
+        )
     rows = []
     for line, text in body[1:]:
         cols = text.split(",")
         if len(cols) != len(header):
-            raise PackingFormatError(f"{path}: line {line}: expected {len(header)} columns "
-                                     f"{','.join(header)}, got {len(cols)}")
+            raise PackingFormatError(
+                f"{path}: line {line}: expected {len(header)} columns "
+                f"{','.join(header)}, got {len(cols)}"
+            )
         values = [_float(c, name, line) for c, name in zip(cols, header)]
         for name, value in zip(header, values):
             if name in ("radius", "a", "b") and value <= 0:
                 raise PackingFormatError(f"{path}: line {line}: {name} = {value} must be > 0")
         if headers[header] == "ellipse" and values[3] > values[2]:
-            raise PackingFormatError(f"{path}: line {line}: b = {values[3]} must not exceed "
-                                     f"a = {values[2]}")
+            raise PackingFormatError(
+                f"{path}: line {line}: b = {values[3]} must not exceed a = {values[2]}"
+            )
         rows.append(values)
     if len(rows) < 2:
         raise PackingFormatError(f"{path}: need at least 2 particles, found {len(rows)}")
     data = np.array(rows)
     if 4 * data[:, 2].max() >= min(lx, ly):
-        raise PackingFormatError(f"{path}: cell {lx} x {ly} is too small for radius "
-                                 f"{data[:, 2].max()} (need side > 4 r_max)")
+        raise PackingFormatError(
+            f"{path}: cell {lx} x {ly} is too small for radius "
+            f"{data[:, 2].max()} (need side > 4 r_max)"
+        )
     H = np.diag([lx, ly])
     positions = np.mod(data[:, :2], [lx, ly])
     if headers[header] == "disk":
@@ -286,6 +330,10 @@ def save_packing_csv(path, state: RVEState) -> None:
                 fh.write(f"{x!r},{y!r},{r!r}\n")
         else:
             fh.write("x,y,a,b,angle\n")
-            for (x, y), a, b, t in zip(state.positions.tolist(), state.radii.tolist(),
-                                       state.semi_minor.tolist(), state.rotations.tolist()):
+            for (x, y), a, b, t in zip(
+                state.positions.tolist(),
+                state.radii.tolist(),
+                state.semi_minor.tolist(),
+                state.rotations.tolist(),
+            ):
                 fh.write(f"{x!r},{y!r},{a!r},{b!r},{t!r}\n")

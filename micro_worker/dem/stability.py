@@ -8,6 +8,7 @@ K is obtained here by central differences of the contact kernel itself, with
 sticking contacts (μ → ∞: the stiffest, hence the conservative, branch),
 which makes it an independent check of both the kernel and the step choice.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,12 +18,21 @@ from micro_worker.dem.relax import RelaxParams
 from micro_worker.dem.state import RVEState
 
 
-def stiffness_matrix(state: RVEState, params: RelaxParams | None = None, sticking: bool = True,
-                     step: float | None = None) -> np.ndarray:
+def stiffness_matrix(
+    state: RVEState,
+    params: RelaxParams | None = None,
+    sticking: bool = True,
+    step: float | None = None,
+) -> np.ndarray:
     """Dense stiffness K = −∂f/∂q (3n × 3n) by central differences of the contact kernel."""
     params = params or RelaxParams()
-    lin = Linearization(state, params.contact.code, params.contact.array(),
-                        0.2 * float(state.radii.min()), sticking=sticking)
+    lin = Linearization(
+        state,
+        params.contact.code,
+        params.contact.array(),
+        0.2 * float(state.radii.min()),
+        sticking=sticking,
+    )
     h = step if step is not None else 1e-7 * float(state.radii.min())
     size = 3 * state.n_particles
     K = np.empty((size, size))

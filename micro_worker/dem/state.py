@@ -5,6 +5,7 @@ geometry and kinematics, the periodic cell, the current deformation gradient
 and the contact history (one tangential spring per touching pair).  It holds
 no solver settings; those live in :class:`micro_worker.dem.relax.RelaxParams`.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -129,13 +130,13 @@ class RVEState:
     def packing_fraction(self) -> float:
         return float(np.pi * np.sum(self.radii * self.semi_minor) / self.volume)
 
-    def replace(self, **changes) -> "RVEState":
+    def replace(self, **changes) -> RVEState:
         """Return a copy with some fields replaced (the original is unchanged)."""
         values = {name: getattr(self, name) for name in (*_ARRAY_FIELDS, "H", "F")}
         values.update(changes)
         return RVEState(**values)
 
-    def equals(self, other: "RVEState") -> bool:
+    def equals(self, other: RVEState) -> bool:
         """Bitwise equality of every field."""
         return all(
             np.array_equal(getattr(self, name), getattr(other, name))
@@ -149,10 +150,16 @@ def ellipse_state(positions, semi_major, semi_minor, angles, H, density=1.0) -> 
     a = np.asarray(semi_major, dtype=np.float64)
     b = np.asarray(semi_minor, dtype=np.float64)
     masses = density * np.pi * a * b
-    return RVEState(positions=np.asarray(positions, dtype=np.float64),
-                    rotations=np.asarray(angles, dtype=np.float64), radii=a, masses=masses,
-                    inertias=0.25 * masses * (a * a + b * b), H=np.asarray(H, dtype=np.float64),
-                    F=np.eye(2), semi_minor=b)
+    return RVEState(
+        positions=np.asarray(positions, dtype=np.float64),
+        rotations=np.asarray(angles, dtype=np.float64),
+        radii=a,
+        masses=masses,
+        inertias=0.25 * masses * (a * a + b * b),
+        H=np.asarray(H, dtype=np.float64),
+        F=np.eye(2),
+        semi_minor=b,
+    )
 
 
 def disk_state(positions, radii, H, density=1.0, F=None, rotations=None) -> RVEState:
@@ -180,15 +187,27 @@ def _validate(state: RVEState) -> None:
         expected = (count,) + trailing
         if arr.shape != expected:
             source = "positions" if kind == "particle" else "contact_pairs"
-            raise StateFormatError(f"{name}: shape {arr.shape}, expected {expected} "
-                                   f"({count} {kind}s from {source!r})")
+            raise StateFormatError(
+                f"{name}: shape {arr.shape}, expected {expected} ({count} {kind}s from {source!r})"
+            )
     for name in ("H", "F"):
         if getattr(state, name).shape != (2, 2):
             raise StateFormatError(f"{name}: shape {getattr(state, name).shape}, expected (2, 2)")
     if n < 1:
         raise StateFormatError("radii: at least one particle is required")
-    for name in ("positions", "rotations", "radii", "masses", "inertias", "H", "F",
-                 "contact_spring", "contact_normal", "semi_minor", "contact_offset"):
+    for name in (
+        "positions",
+        "rotations",
+        "radii",
+        "masses",
+        "inertias",
+        "H",
+        "F",
+        "contact_spring",
+        "contact_normal",
+        "semi_minor",
+        "contact_offset",
+    ):
         if not np.all(np.isfinite(getattr(state, name))):
             raise StateFormatError(f"{name}: contains NaN or infinite values")
     if np.any(state.radii <= 0):
@@ -240,12 +259,15 @@ def load_state(group) -> RVEState:
     if isinstance(fmt, bytes):
         fmt = fmt.decode()
     if fmt != "fe2dem.RVEState":
-        raise StateFormatError(f"group {group.name!r}: attribute 'format' is {fmt!r}, "
-                               "expected 'fe2dem.RVEState'")
+        raise StateFormatError(
+            f"group {group.name!r}: attribute 'format' is {fmt!r}, expected 'fe2dem.RVEState'"
+        )
     version = group.attrs.get("format_version")
     if version not in (1, FORMAT_VERSION):
-        raise StateFormatError(f"group {group.name!r}: format_version {version!r}, "
-                               f"this code reads versions 1 and {FORMAT_VERSION}")
+        raise StateFormatError(
+            f"group {group.name!r}: format_version {version!r}, "
+            f"this code reads versions 1 and {FORMAT_VERSION}"
+        )
     values = {}
     for name in (*_ARRAY_FIELDS, "H", "F"):
         if version == 1 and name in _ADDED_IN_V2:
@@ -255,20 +277,32 @@ def load_state(group) -> RVEState:
         data = group[name][()]
         expected = _ARRAY_FIELDS[name][0] if name in _ARRAY_FIELDS else np.float64
         if np.asarray(data).dtype != expected:
-            raise StateFormatError(f"dataset {name!r}: dtype {np.asarray(data).dtype}, "
-                                   f"expected {np.dtype(expected)}")
+            raise StateFormatError(
+                f"dataset {name!r}: dtype {np.asarray(data).dtype}, expected {np.dtype(expected)}"
+            )
         values[name] = data
     return RVEState(**values)
 
 
 PACKED_FORMAT_VERSION = 2
-_PER_STATE_DTYPE = np.dtype([("n_particles", np.int64), ("n_contacts", np.int64),
-                             ("H", np.float64, (2, 2)), ("F", np.float64, (2, 2))])
+_PER_STATE_DTYPE = np.dtype(
+    [
+        ("n_particles", np.int64),
+        ("n_contacts", np.int64),
+        ("H", np.float64, (2, 2)),
+        ("F", np.float64, (2, 2)),
+    ]
+)
 
 
 def _table_dtype(per: str) -> np.dtype:
-    return np.dtype([(name, dtype, trailing) for name, (dtype, trailing, kind)
-                     in _ARRAY_FIELDS.items() if kind == per])
+    return np.dtype(
+        [
+            (name, dtype, trailing)
+            for name, (dtype, trailing, kind) in _ARRAY_FIELDS.items()
+            if kind == per
+        ]
+    )
 
 
 _TABLE_DTYPES = {"particle": _table_dtype("particle"), "contact": _table_dtype("contact")}
@@ -294,7 +328,10 @@ def save_states(group, states) -> None:
     for name in ("H", "F"):
         per_state[name] = np.array([getattr(s, name) for s in states]).reshape(-1, 2, 2)
     group.create_dataset("rves", data=per_state)
-    for per, counts in (("particle", per_state["n_particles"]), ("contact", per_state["n_contacts"])):
+    for per, counts in (
+        ("particle", per_state["n_particles"]),
+        ("contact", per_state["n_contacts"]),
+    ):
         table = np.zeros(int(counts.sum()), _TABLE_DTYPES[per])
         for name in table.dtype.names:
             if states:
@@ -309,8 +346,10 @@ def _packed_v1_columns(group):
     columns = {name: group[name] for name in _ARRAY_FIELDS}
     for name, (dtype, _, per) in _ARRAY_FIELDS.items():
         if columns[name].dtype != dtype or columns[name].shape[0] != offsets[per][-1]:
-            raise StateFormatError(f"group {group.name!r}: dataset {name!r} does not match "
-                                   f"the offsets or has dtype {columns[name].dtype}")
+            raise StateFormatError(
+                f"group {group.name!r}: dataset {name!r} does not match "
+                f"the offsets or has dtype {columns[name].dtype}"
+            )
     return count, offsets, columns, group["H"], group["F"]
 
 
@@ -322,18 +361,24 @@ def _packed_v2_columns(group):
     for name, data in (("rves", per_state), *((f"{p}s", t) for p, t in tables.items())):
         expected = _PER_STATE_DTYPE if name == "rves" else _TABLE_DTYPES[name[:-1]]
         if data.dtype.names != expected.names or any(
-                data.dtype[field] != expected[field] for field in expected.names):
-            raise StateFormatError(f"group {group.name!r}: table {name!r} has columns "
-                                   f"{data.dtype}, expected {expected}")
+            data.dtype[field] != expected[field] for field in expected.names
+        ):
+            raise StateFormatError(
+                f"group {group.name!r}: table {name!r} has columns "
+                f"{data.dtype}, expected {expected}"
+            )
     if per_state.shape != (count,):
-        raise StateFormatError(f"group {group.name!r}: table 'rves' has {per_state.shape[0]} "
-                               f"rows for {count} states")
+        raise StateFormatError(
+            f"group {group.name!r}: table 'rves' has {per_state.shape[0]} rows for {count} states"
+        )
     offsets = {}
     for per, key in (("particle", "n_particles"), ("contact", "n_contacts")):
         offsets[per] = np.concatenate([[0], np.cumsum(per_state[key])])
         if np.any(per_state[key] < 0) or offsets[per][-1] != tables[per].shape[0]:
-            raise StateFormatError(f"group {group.name!r}: the {per} counts of 'rves' do not "
-                                   f"match the {tables[per].shape[0]} rows of '{per}s'")
+            raise StateFormatError(
+                f"group {group.name!r}: the {per} counts of 'rves' do not "
+                f"match the {tables[per].shape[0]} rows of '{per}s'"
+            )
     columns = {name: tables[per][name] for name, (_, _, per) in _ARRAY_FIELDS.items()}
     return count, offsets, columns, per_state["H"], per_state["F"]
 
@@ -352,9 +397,11 @@ def load_states(group, indices=None) -> list[RVEState]:
     if isinstance(version, np.integer):
         version = int(version)
     if fmt != "fe2dem.RVEStates" or version not in (1, PACKED_FORMAT_VERSION):
-        raise StateFormatError(f"group {group.name!r}: not an fe2dem.RVEStates group of "
-                               f"version 1 or {PACKED_FORMAT_VERSION} (format {fmt!r}, "
-                               f"version {version!r})")
+        raise StateFormatError(
+            f"group {group.name!r}: not an fe2dem.RVEStates group of "
+            f"version 1 or {PACKED_FORMAT_VERSION} (format {fmt!r}, "
+            f"version {version!r})"
+        )
     try:
         reader = _packed_v1_columns if version == 1 else _packed_v2_columns
         count, offsets, columns, H, F = reader(group)

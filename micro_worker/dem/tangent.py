@@ -21,6 +21,7 @@ Two independent routes:
 
 Index convention: A[i, J, k, L] = ∂P_iJ / ∂F_kL.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,8 +33,7 @@ from micro_worker.dem.state import RVEState
 _COMPONENTS = [(0, 0), (0, 1), (1, 0), (1, 1)]
 
 
-def fd_tangent(state: RVEState, params: RelaxParams, frame=None, step: float = 1e-6,
-               F=None):
+def fd_tangent(state: RVEState, params: RelaxParams, frame=None, step: float = 1e-6, F=None):
     """A by central differences of relaxations from ``state`` to F ± step e_k ⊗ e_L.
 
     F defaults to ``state.F`` (the incremental stiffness of a relaxed state); another F gives
@@ -47,14 +47,16 @@ def fd_tangent(state: RVEState, params: RelaxParams, frame=None, step: float = 1
         plus = relax(state, F + dF, params, frame=frame)
         minus = relax(state, F - dF, params, frame=frame)
         if not (plus.converged and minus.converged):
-            raise RuntimeError(f"fd_tangent: relaxation at F ± h e_{k}{L} failed "
-                               f"({plus.flags or minus.flags})")
+            raise RuntimeError(
+                f"fd_tangent: relaxation at F ± h e_{k}{L} failed ({plus.flags or minus.flags})"
+            )
         A[:, :, k, L] = (plus.P - minus.P) / (2 * step)
     return A
 
 
-def linearization(state: RVEState, params: RelaxParams, frame=None, branch: str = "auto",
-                  slip_tol: float = 1e-6) -> Linearization:
+def linearization(
+    state: RVEState, params: RelaxParams, frame=None, branch: str = "auto", slip_tol: float = 1e-6
+) -> Linearization:
     """The :class:`Linearization` of a relaxed state under the constraint of ``params``.
 
     ``frame`` is required exactly when ``params.boundary.bc`` is "D", "P" or "S";
@@ -62,17 +64,33 @@ def linearization(state: RVEState, params: RelaxParams, frame=None, branch: str 
     """
     bc = BC_NAMES.index(params.boundary.bc)
     if (frame is None) != (bc == 0):
-        raise ValueError(f"boundary.bc = {params.boundary.bc!r} needs "
-                         + ("no frame" if frame is None else "a frame"))
+        raise ValueError(
+            f"boundary.bc = {params.boundary.bc!r} needs "
+            + ("no frame" if frame is None else "a frame")
+        )
     arrays = None if frame is None else _frame_arrays(frame, params, state)
-    return Linearization(state, params.contact.code, params.contact.array(),
-                         params.skin * float(state.radii.min()), branch=branch,
-                         slip_tol=slip_tol, bc=bc, frame=frame, frame_arrays=arrays)
+    return Linearization(
+        state,
+        params.contact.code,
+        params.contact.array(),
+        params.skin * float(state.radii.min()),
+        branch=branch,
+        slip_tol=slip_tol,
+        bc=bc,
+        frame=frame,
+        frame_arrays=arrays,
+    )
 
 
-def condensed_tangent(state: RVEState, params: RelaxParams, frame=None,
-                      step: float | None = None, regularization: float = 1e-9,
-                      branch: str = "auto", slip_tol: float = 1e-6):
+def condensed_tangent(
+    state: RVEState,
+    params: RelaxParams,
+    frame=None,
+    step: float | None = None,
+    regularization: float = 1e-9,
+    branch: str = "auto",
+    slip_tol: float = 1e-6,
+):
     """A = ∂P/∂F by static condensation of the linearized equilibrium.
 
     With the generalized residual r(w, F) (contact forces and couples/r, plus on a
@@ -155,5 +173,10 @@ def condensed_tangent(state: RVEState, params: RelaxParams, frame=None,
     for r, (i, J) in enumerate(_COMPONENTS):
         for c, (k, L) in enumerate(_COMPONENTS):
             A[i, J, k, L] = A4[r, c]
-    return A, {"dofs": size, "zero_modes": int(np.sum(~keep)), "rattlers": lin.rattlers,
-               "sliding": lin.n_sliding, "branch": branch}
+    return A, {
+        "dofs": size,
+        "zero_modes": int(np.sum(~keep)),
+        "rattlers": lin.rattlers,
+        "sliding": lin.n_sliding,
+        "branch": branch,
+    }

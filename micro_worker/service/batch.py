@@ -13,6 +13,7 @@ serves the in-process RVE material (``macro_server.rve.material``) and the zenoh
 
 Reference: Miehe & Dettmar, CMAME 193 (2004) 225–256.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ import numpy as np
 from micro_worker.dem.relax import relax
 from micro_worker.dem.tangent import fd_tangent
 
-TANGENT_FAILED = 1 << 12   # the stress converged but a tangent relaxation did not
+TANGENT_FAILED = 1 << 12  # the stress converged but a tangent relaxation did not
 
 
 @dataclass(frozen=True)
@@ -44,9 +45,13 @@ class TangentSettings:
 
     def __post_init__(self):
         if self.origin not in ("committed", "trial"):
-            raise ValueError(f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']")
+            raise ValueError(
+                f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']"
+            )
         if not (0.0 < self.step <= 1e-2):
-            raise ValueError(f"tangent step = {self.step!r} is outside the admissible range (0, 0.01]")
+            raise ValueError(
+                f"tangent step = {self.step!r} is outside the admissible range (0, 0.01]"
+            )
         if not (0.0 < self.tol < 1.0):
             raise ValueError(f"tangent tol = {self.tol!r} is outside the admissible range (0, 1)")
 
@@ -76,8 +81,9 @@ class BatchResult:
     n_particles: np.ndarray
 
 
-def evaluate_points(states, F, params, frames, need_tangent: bool,
-                    settings: TangentSettings) -> BatchResult:
+def evaluate_points(
+    states, F, params, frames, need_tangent: bool, settings: TangentSettings
+) -> BatchResult:
     """Relax the committed ``states`` (k of them) to ``F`` (k, 2, 2).
 
     params : k RelaxParams; frames : k frames (None entries: periodic cell) or None.
@@ -106,16 +112,30 @@ def evaluate_points(states, F, params, frames, need_tangent: bool,
         sigma[m] = res.sigma
         if need_tangent:
             try:
-                tangent_params = point_params.with_(tol=settings.tol, stress_tol=settings.tol,
-                                                    max_iter=settings.max_iter)
+                tangent_params = point_params.with_(
+                    tol=settings.tol, stress_tol=settings.tol, max_iter=settings.max_iter
+                )
                 if fallbacks[m]:  # differentiate the branch that gave the stress
                     tangent_params = tangent_params.with_(method=res.method, fallback=None)
                 origin = state if settings.origin == "committed" else res.state
-                A[m] = fd_tangent(origin, tangent_params, frame=frame, step=settings.step,
-                                  F=F[m] if settings.origin == "committed" else None)
+                A[m] = fd_tangent(
+                    origin,
+                    tangent_params,
+                    frame=frame,
+                    step=settings.step,
+                    F=F[m] if settings.origin == "committed" else None,
+                )
             except RuntimeError:
                 status[m] |= TANGENT_FAILED
                 P[m] = np.nan
-    return BatchResult(P=P, sigma=sigma, A=A, trial_states=trial, status=status,
-                       iterations=iterations, contacts=contacts, fallbacks=fallbacks,
-                       n_particles=np.array([s.n_particles for s in trial], np.int64))
+    return BatchResult(
+        P=P,
+        sigma=sigma,
+        A=A,
+        trial_states=trial,
+        status=status,
+        iterations=iterations,
+        contacts=contacts,
+        fallbacks=fallbacks,
+        n_particles=np.array([s.n_particles for s in trial], np.int64),
+    )

@@ -13,6 +13,7 @@ macro server discovers workers through their liveliness tokens and schedules its
 ``<job>`` may contain ``/`` (a nested store folder); it is validated by
 :func:`micro_worker.service.wire.job_name`.
 """
+
 from __future__ import annotations
 
 import re
@@ -52,7 +53,7 @@ class Keys:
         prefix = f"{self.ns}/alive/worker/"
         if not str(alive_key).startswith(prefix):
             raise ValueError(f"{alive_key!r} is not a worker liveliness key under {prefix}")
-        return _segment(str(alive_key)[len(prefix):], "worker id")
+        return _segment(str(alive_key)[len(prefix) :], "worker id")
 
     def job_progress(self, job: str) -> str:
         return f"{self.ns}/job/{job}/progress"

@@ -19,6 +19,7 @@ files into ``committed/step_<k>/``, (2) writing its manifest, (3) rewriting ``st
 — only (3) makes it visible, so a crash at any point leaves the last committed step
 readable and a half-written step is discarded on resume (:meth:`RVEStore.discard_after`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -33,15 +34,27 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from micro_worker.service.batch import TangentSettings
 from micro_worker.dem.frame import Frame
-from micro_worker.dem.relax import BoundaryParams, DampedParams, FireParams, LinearCoulomb, RelaxParams
-from micro_worker.dem.state import (RVEState, StateFormatError, load_state, load_states, save_state,
-                    save_states)
+from micro_worker.dem.relax import (
+    BoundaryParams,
+    DampedParams,
+    FireParams,
+    LinearCoulomb,
+    RelaxParams,
+)
+from micro_worker.dem.state import (
+    RVEState,
+    StateFormatError,
+    load_state,
+    load_states,
+    save_state,
+    save_states,
+)
+from micro_worker.service.batch import TangentSettings
 
 STORE_FORMAT = 1
 _TRIAL_NAME = re.compile(r"^trial/[0-9a-f]{8,64}-[A-Za-z0-9_-]{1,64}\.h5$")
-_VERIFIED: dict = {}   # (path, inode, mtime, size, sha256) of files whose checksum matched
+_VERIFIED: dict = {}  # (path, inode, mtime, size, sha256) of files whose checksum matched
 
 
 class StoreError(RuntimeError):
@@ -104,14 +117,29 @@ def params_to_dict(params: RelaxParams) -> dict:
 
 def params_from_dict(data: dict) -> RelaxParams:
     data = dict(data)
-    return RelaxParams(contact=LinearCoulomb(**data.pop("contact")),
-                       fire=FireParams(**data.pop("fire")),
-                       damped=DampedParams(**data.pop("damped")),
-                       boundary=BoundaryParams(**data.pop("boundary")), **data)
+    return RelaxParams(
+        contact=LinearCoulomb(**data.pop("contact")),
+        fire=FireParams(**data.pop("fire")),
+        damped=DampedParams(**data.pop("damped")),
+        boundary=BoundaryParams(**data.pop("boundary")),
+        **data,
+    )
 
 
-_FRAME_ARRAYS = ("copy_of", "offset", "reference", "reference_rotation", "slaved", "loose",
-                 "frame", "area_normal", "ties", "polygon", "H", "realized")
+_FRAME_ARRAYS = (
+    "copy_of",
+    "offset",
+    "reference",
+    "reference_rotation",
+    "slaved",
+    "loose",
+    "frame",
+    "area_normal",
+    "ties",
+    "polygon",
+    "H",
+    "realized",
+)
 
 
 def _save_frame(group, frame: Frame) -> None:
@@ -129,8 +157,12 @@ def _load_frame(group) -> Frame:
     arrays = {name: np.array(group[name]) for name in _FRAME_ARRAYS if name in group}
     arrays.setdefault("realized", None)
     ref = load_state(group["reference_state"]) if "reference_state" in group else None
-    return Frame(pin=int(group.attrs["pin"]), volume=float(group.attrs["volume"]),
-                 reference_state=ref, **arrays)
+    return Frame(
+        pin=int(group.attrs["pin"]),
+        volume=float(group.attrs["volume"]),
+        reference_state=ref,
+        **arrays,
+    )
 
 
 # ------------------------------------------------------------------ the store
@@ -157,13 +189,20 @@ class RVEStore:
         return self.folder / "trial"
 
     # ---------------------------------------------------------------- set-up (server)
-    def create(self, params: list[RelaxParams], frames: list | None, tangent: TangentSettings,
-               initial_states: list[RVEState]) -> None:
+    def create(
+        self,
+        params: list[RelaxParams],
+        frames: list | None,
+        tangent: TangentSettings,
+        initial_states: list[RVEState],
+    ) -> None:
         """Write the set-up and the initial states as committed step 0 (a new store)."""
         n = len(initial_states)
         if len(params) != n or (frames is not None and len(frames) != n):
-            raise ValueError(f"create: {len(params)} params and "
-                             f"{None if frames is None else len(frames)} frames for {n} RVEs")
+            raise ValueError(
+                f"create: {len(params)} params and "
+                f"{None if frames is None else len(frames)} frames for {n} RVEs"
+            )
         if self.steps_file.exists():
             raise StoreError(f"{self.folder}: a store already exists here")
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -199,8 +238,10 @@ class RVEStore:
         folder.mkdir(parents=True, exist_ok=True)
         name = "initial.h5"
         sha = self._write_states(folder / name, range(n), initial_states)
-        _write_json(folder / "manifest.json",
-                    {"step": 0, "points": {str(gp): [name, sha] for gp in range(n)}})
+        _write_json(
+            folder / "manifest.json",
+            {"step": 0, "points": {str(gp): [name, sha] for gp in range(n)}},
+        )
         _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": [0]})
 
     def read_setup(self) -> tuple[list[RelaxParams], list | None, TangentSettings]:
@@ -211,8 +252,10 @@ class RVEStore:
                 if fh.attrs.get("format") != "fe2dem.rve_store":
                     raise StoreError(f"{path}: not an fe2dem RVE store set-up file")
                 if int(fh.attrs.get("format_version", -1)) != STORE_FORMAT:
-                    raise StoreError(f"{path}: format_version {fh.attrs.get('format_version')} "
-                                     f"is not {STORE_FORMAT}")
+                    raise StoreError(
+                        f"{path}: format_version {fh.attrs.get('format_version')} "
+                        f"is not {STORE_FORMAT}"
+                    )
                 groups = [params_from_dict(json.loads(g)) for g in json.loads(fh.attrs["params"])]
                 params = [groups[i] for i in np.array(fh["params_index"])]
                 tangent = TangentSettings(**json.loads(fh.attrs["tangent"]))
@@ -223,7 +266,9 @@ class RVEStore:
         except StoreError:
             raise
         except (OSError, KeyError, ValueError, TypeError, StateFormatError) as exc:
-            raise StoreError(f"{path}: unreadable or corrupt ({type(exc).__name__}: {exc})") from None
+            raise StoreError(
+                f"{path}: unreadable or corrupt ({type(exc).__name__}: {exc})"
+            ) from None
         return params, frames, tangent
 
     # ---------------------------------------------------------------- states
@@ -248,7 +293,7 @@ class RVEStore:
         try:
             stat = path.stat()
             key = (str(path), stat.st_ino, stat.st_mtime_ns, stat.st_size, sha)
-            if key not in _VERIFIED:   # hash a file once per process while it is unchanged
+            if key not in _VERIFIED:  # hash a file once per process while it is unchanged
                 if sha256_of(path) != sha:
                     raise StoreError(f"{path}: checksum mismatch (corrupt or truncated file)")
                 _VERIFIED[key] = True
@@ -293,8 +338,10 @@ class RVEStore:
         """The manifest of ``step``; StoreError unless the step is committed."""
         steps = self.committed_steps()
         if step not in steps:
-            raise StoreError(f"{self.folder}: step {step} is not committed "
-                             f"(committed: {steps[-3:]}...)", retry=True)
+            raise StoreError(
+                f"{self.folder}: step {step} is not committed (committed: {steps[-3:]}...)",
+                retry=True,
+            )
         return self.manifest(step)
 
     def read_committed(self, step: int, points, manifest: dict | None = None) -> list[RVEState]:
@@ -331,7 +378,9 @@ class RVEStore:
         """
         steps = self.committed_steps()
         if step != steps[-1] + 1:
-            raise StoreError(f"commit: step {step} does not follow the latest committed {steps[-1]}")
+            raise StoreError(
+                f"commit: step {step} does not follow the latest committed {steps[-1]}"
+            )
         n = len(self.manifest(steps[-1]))
         if sorted(trial) != list(range(n)):
             raise StoreError(f"commit: trial states of {len(trial)} points for {n} RVEs")
@@ -341,22 +390,23 @@ class RVEStore:
         folder.mkdir(parents=True)
         points = {}
         for gp, (name, sha) in trial.items():
-            if not _TRIAL_NAME.match(name):   # only workers' trial files can be promoted
-                raise StoreError(f"commit: {name!r} is not a trial file name "
-                                 "(trial/<request>-<worker>.h5)")
+            if not _TRIAL_NAME.match(name):  # only workers' trial files can be promoted
+                raise StoreError(
+                    f"commit: {name!r} is not a trial file name (trial/<request>-<worker>.h5)"
+                )
             source = self._inside(name)
             target = folder / source.name
             if not target.exists():
-                if sha256_of(source) != sha:   # a torn or forged file never becomes committed
+                if sha256_of(source) != sha:  # a torn or forged file never becomes committed
                     raise StoreError(f"commit: {source} does not match its checksum")
-                with open(source, "rb") as f:   # the worker did not sync it: do it now
+                with open(source, "rb") as f:  # the worker did not sync it: do it now
                     os.fsync(f.fileno())
                 try:
                     os.link(source, target)
                 except OSError:  # a filesystem without hard links
                     shutil.copy2(source, target)
             points[str(gp)] = [source.name, sha]
-        _fsync_dir(folder)   # the links, before the manifest that names them
+        _fsync_dir(folder)  # the links, before the manifest that names them
         _write_json(folder / "manifest.json", {"step": step, "points": points})
         _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": steps + [step]})
         self.clear_trials()
@@ -383,8 +433,9 @@ class RVEStore:
         steps = self.committed_steps()
         if step not in steps:
             raise StoreError(f"{self.folder}: cannot resume from step {step}; committed: {steps}")
-        _write_json(self.steps_file, {"format": STORE_FORMAT,
-                                      "committed": [k for k in steps if k <= step]})
+        _write_json(
+            self.steps_file, {"format": STORE_FORMAT, "committed": [k for k in steps if k <= step]}
+        )
         for folder in (self.folder / "committed").glob("step_*"):
             if int(folder.name.split("_")[1]) > step:
                 shutil.rmtree(folder, ignore_errors=True)

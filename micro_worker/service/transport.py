@@ -9,6 +9,7 @@ lease decides how fast a hung peer's liveliness tokens disappear (zenoh's defaul
 Every session must be closed (``with open_session(...) as s``): zenoh's callback threads are
 not daemons, and a process with an open session hangs at exit.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,16 +43,18 @@ class ZenohSettings:
         for name in ("connect", "listen"):
             for endpoint in getattr(self, name):
                 if not _ENDPOINT.match(endpoint):
-                    raise ValueError(f"--{name}: {endpoint!r} is not a zenoh endpoint "
-                                     "like tcp/127.0.0.1:7447")
+                    raise ValueError(
+                        f"--{name}: {endpoint!r} is not a zenoh endpoint like tcp/127.0.0.1:7447"
+                    )
         if not (100 <= self.lease_ms <= 600_000):
-            raise ValueError(f"lease_ms = {self.lease_ms} is outside the admissible range [100, 600000]")
+            raise ValueError(
+                f"lease_ms = {self.lease_ms} is outside the admissible range [100, 600000]"
+            )
         if self.config_file is not None and not Path(self.config_file).is_file():
             raise ValueError(f"--zenoh-config: {self.config_file} is not a file")
 
     def config(self) -> zenoh.Config:
-        conf = (zenoh.Config.from_file(self.config_file) if self.config_file
-                else zenoh.Config())
+        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
         if not self.config_file:
             conf.insert_json5("scouting/multicast/enabled", "false")
             conf.insert_json5("scouting/gossip/enabled", "false")

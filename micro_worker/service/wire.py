@@ -41,6 +41,7 @@ Kinds
 ``progress`` (server → anyone, published on ``keys.job_progress(job)``)
     job : str, and the fields of :class:`macro_server.job.Progress`
 """
+
 from __future__ import annotations
 
 import math
@@ -51,7 +52,7 @@ import msgpack
 import numpy as np
 
 WIRE_VERSION = 2
-MAX_POINTS = 100_000          # Gauss points in one batch
+MAX_POINTS = 100_000  # Gauss points in one batch
 MAX_MESSAGE_BYTES = 256 << 20  # what a worker accepts (a batch of 100 000 points is ~40 MB)
 DTYPES = {"<f8": np.float64, "<i8": np.int64, "|b1": np.bool_}
 KINDS = ("solve", "solve_reply", "persist", "persist_reply", "error", "progress")
@@ -71,11 +72,19 @@ class WireError(ValueError):
 def _pack_default(obj):
     if isinstance(obj, np.ndarray):
         array = np.ascontiguousarray(obj)
-        code = array.dtype.newbyteorder("<").str if array.dtype.byteorder != "|" else array.dtype.str
+        code = (
+            array.dtype.newbyteorder("<").str if array.dtype.byteorder != "|" else array.dtype.str
+        )
         if code not in DTYPES:
-            raise TypeError(f"wire: arrays of dtype {array.dtype} are not sent (only {sorted(DTYPES)})")
-        return {"__nd__": 1, "dtype": code, "shape": list(array.shape),
-                "data": array.astype(code, copy=False).tobytes()}
+            raise TypeError(
+                f"wire: arrays of dtype {array.dtype} are not sent (only {sorted(DTYPES)})"
+            )
+        return {
+            "__nd__": 1,
+            "dtype": code,
+            "shape": list(array.shape),
+            "data": array.astype(code, copy=False).tobytes(),
+        }
     if isinstance(obj, (np.integer,)):
         return int(obj)
     if isinstance(obj, (np.floating,)):
@@ -91,12 +100,18 @@ def _array_hook(obj):
     dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
     if dtype not in DTYPES:
         raise WireError("array.dtype", f"{dtype!r} is not one of {sorted(DTYPES)}")
-    if not (isinstance(shape, list) and all(isinstance(n, int) and n >= 0 for n in shape)
-            and len(shape) <= 8):
+    if not (
+        isinstance(shape, list)
+        and all(isinstance(n, int) and n >= 0 for n in shape)
+        and len(shape) <= 8
+    ):
         raise WireError("array.shape", f"{shape!r} is not a list of at most 8 sizes >= 0")
     if not isinstance(data, bytes) or len(data) != math.prod(shape) * np.dtype(dtype).itemsize:
-        raise WireError("array.data", f"{len(data) if isinstance(data, bytes) else type(data).__name__}"
-                        f" bytes do not hold a {dtype} array of shape {shape}")
+        raise WireError(
+            "array.data",
+            f"{len(data) if isinstance(data, bytes) else type(data).__name__}"
+            f" bytes do not hold a {dtype} array of shape {shape}",
+        )
     return np.frombuffer(data, dtype=dtype).reshape(shape).astype(DTYPES[dtype])
 
 
@@ -104,21 +119,23 @@ def encode(kind: str, **fields) -> bytes:
     """The msgpack bytes of a message of ``kind`` (fields are not validated here)."""
     if kind not in KINDS:
         raise ValueError(f"kind: {kind!r} is not one of {list(KINDS)}")
-    return msgpack.packb({"v": WIRE_VERSION, "kind": kind, **fields}, default=_pack_default,
-                         use_bin_type=True)
+    return msgpack.packb(
+        {"v": WIRE_VERSION, "kind": kind, **fields}, default=_pack_default, use_bin_type=True
+    )
 
 
 def decode(payload) -> dict[str, Any]:
     """Decode and validate a message; returns its fields (with ``kind``). Raises WireError."""
-    if hasattr(payload, "to_bytes"):   # zenoh.ZBytes
+    if hasattr(payload, "to_bytes"):  # zenoh.ZBytes
         payload = payload.to_bytes()
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise WireError("payload", f"expected bytes, got {type(payload).__name__}")
     if len(payload) > MAX_MESSAGE_BYTES:
         raise WireError("payload", f"{len(payload)} bytes exceed the limit of {MAX_MESSAGE_BYTES}")
     try:
-        message = msgpack.unpackb(bytes(payload), raw=False, object_hook=_array_hook,
-                                  strict_map_key=True)
+        message = msgpack.unpackb(
+            bytes(payload), raw=False, object_hook=_array_hook, strict_map_key=True
+        )
     except WireError:
         raise
     except Exception as exc:  # msgpack raises several types for garbage
@@ -127,7 +144,9 @@ def decode(payload) -> dict[str, Any]:
         raise WireError("payload", f"expected a map, got {type(message).__name__}")
     version = message.get("v")
     if version != WIRE_VERSION:
-        raise WireError("v", f"wire version {version!r} is not supported (this side speaks {WIRE_VERSION})")
+        raise WireError(
+            "v", f"wire version {version!r} is not supported (this side speaks {WIRE_VERSION})"
+        )
     kind = message.get("kind")
     if kind not in KINDS:
         raise WireError("kind", f"{kind!r} is not one of {list(KINDS)}")
@@ -153,8 +172,12 @@ def _array(message, name, dtype, shape):
     value = _field(message, name, np.ndarray, f"a {np.dtype(dtype).name} array of shape {shape}")
     if value.dtype != dtype:
         raise WireError(name, f"dtype {value.dtype} is not {np.dtype(dtype).name}")
-    if value.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, value.shape)):
-        raise WireError(name, f"shape {value.shape} is not {tuple('k' if s is None else s for s in shape)}")
+    if value.ndim != len(shape) or any(
+        s is not None and s != n for s, n in zip(shape, value.shape)
+    ):
+        raise WireError(
+            name, f"shape {value.shape} is not {tuple('k' if s is None else s for s in shape)}"
+        )
     return value
 
 
@@ -165,8 +188,11 @@ def job_name(value: str, field: str = "job") -> str:
         raise WireError(field, "expected a non-empty relative path")
     parts = value.split("/")
     if len(parts) > 8 or any(not _NAME.match(p) or p in (".", "..") for p in parts):
-        raise WireError(field, f"{value!r} is not a relative path of 1–8 segments of "
-                        "letters, digits, '_', '.', '-' (no '.' or '..' segment)")
+        raise WireError(
+            field,
+            f"{value!r} is not a relative path of 1–8 segments of "
+            "letters, digits, '_', '.', '-' (no '.' or '..' segment)",
+        )
     return value
 
 
@@ -230,8 +256,9 @@ def _validate_persist_reply(m):
     files = _field(m, "files", dict, "a map request -> [file, sha256]")
     for request, entry in files.items():
         _request_id(request, "files")
-        if not (isinstance(entry, list) and len(entry) == 2
-                and all(isinstance(x, str) for x in entry)):
+        if not (
+            isinstance(entry, list) and len(entry) == 2 and all(isinstance(x, str) for x in entry)
+        ):
             raise WireError(f"files[{request}]", "expected [file, sha256]")
     for k, request in enumerate(_field(m, "missing", list, "a list of request ids")):
         _request_id(request, f"missing[{k}]")
@@ -249,6 +276,11 @@ def _validate_progress(m):
     job_name(_field(m, "job", str, "the job's id"))
 
 
-_VALIDATORS = {"solve": _validate_solve, "solve_reply": _validate_solve_reply,
-               "persist": _validate_persist, "persist_reply": _validate_persist_reply,
-               "error": _validate_error, "progress": _validate_progress}
+_VALIDATORS = {
+    "solve": _validate_solve,
+    "solve_reply": _validate_solve_reply,
+    "persist": _validate_persist,
+    "persist_reply": _validate_persist_reply,
+    "error": _validate_error,
+    "progress": _validate_progress,
+}

@@ -30,6 +30,7 @@ callback thread only enqueues), one at a time.  ``stop`` (SIGTERM) lets the batc
 finish and answers the queued ones with an error ("worker leaving") so that the server
 re-sends them at once, then withdraws the token and closes the session.
 """
+
 from __future__ import annotations
 
 import errno
@@ -92,7 +93,7 @@ class _HeldTrials:
 
     def __init__(self, capacity: int):
         self.capacity = capacity
-        self.batches: OrderedDict = OrderedDict()   # (job, request) -> (store, points, states)
+        self.batches: OrderedDict = OrderedDict()  # (job, request) -> (store, points, states)
         self.count = 0
 
     def put(self, job: str, request: str, store: RVEStore, points, states) -> bool:
@@ -144,7 +145,7 @@ class Worker:
         stat = store.setup_file.stat()
         key = (str(store.folder), stat.st_ino, stat.st_mtime_ns)
         if key not in self._setups:
-            self._setups = {key: store.read_setup()}   # one job at a time is the normal case
+            self._setups = {key: store.read_setup()}  # one job at a time is the normal case
         return self._setups[key]
 
     def _restore(self, store: RVEStore, step: int, points) -> list:
@@ -173,17 +174,19 @@ class Worker:
             if msg["kind"] == "persist":
                 return True, self._persist(msg)
             if msg["kind"] != "solve":
-                raise wire.WireError("kind", f"a worker serves 'solve' and 'persist', not "
-                                     f"{msg['kind']!r}")
+                raise wire.WireError(
+                    "kind", f"a worker serves 'solve' and 'persist', not {msg['kind']!r}"
+                )
             request = msg["request"]
             return True, self._solve(msg, t0)
         except (wire.WireError, StoreError, ValueError, OSError) as exc:
             log.warning("worker %s: request %s rejected: %s", self.worker_id, request, exc)
             return False, self.error(request, exc)
-        except Exception as exc:   # a bug or MemoryError: answer, and keep serving
+        except Exception as exc:  # a bug or MemoryError: answer, and keep serving
             log.exception("worker %s: request %s failed", self.worker_id, request)
-            return False, self.error(request, RuntimeError(f"{type(exc).__name__}: {exc}"),
-                                     retry=False)
+            return False, self.error(
+                request, RuntimeError(f"{type(exc).__name__}: {exc}"), retry=False
+            )
 
     def _solve(self, msg: dict, t0: float) -> bytes:
         request = msg["request"]
@@ -191,30 +194,52 @@ class Worker:
         params, frames, tangent = self._setup(store)
         points = msg["points"]
         if points.max() >= len(params):
-            raise wire.WireError("points", f"index {int(points.max())} outside the job's "
-                                 f"{len(params)} Gauss points")
+            raise wire.WireError(
+                "points", f"index {int(points.max())} outside the job's {len(params)} Gauss points"
+            )
         hits, misses = self.cache.hits, self.cache.misses
         states = self._restore(store, msg["step"], points)
         t1 = time.perf_counter()
-        batch = evaluate_points(states, msg["F"], [params[gp] for gp in points],
-                                [frames[gp] for gp in points] if frames is not None else None,
-                                msg["tangent"], tangent)
+        batch = evaluate_points(
+            states,
+            msg["F"],
+            [params[gp] for gp in points],
+            [frames[gp] for gp in points] if frames is not None else None,
+            msg["tangent"],
+            tangent,
+        )
         t2 = time.perf_counter()
         trial = sha = None
-        if msg["persist"] or not self.held.put(msg["job"], request, store, points,
-                                               batch.trial_states):
+        if msg["persist"] or not self.held.put(
+            msg["job"], request, store, points, batch.trial_states
+        ):
             trial, sha = store.write_trial(request, self.worker_id, points, batch.trial_states)
         t3 = time.perf_counter()
         self.served += 1
         return wire.encode(
-            "solve_reply", request=request, worker=self.worker_id, points=points,
-            P=batch.P, sigma=batch.sigma, A=batch.A, status=batch.status,
-            iterations=batch.iterations, contacts=batch.contacts,
+            "solve_reply",
+            request=request,
+            worker=self.worker_id,
+            points=points,
+            P=batch.P,
+            sigma=batch.sigma,
+            A=batch.A,
+            status=batch.status,
+            iterations=batch.iterations,
+            contacts=batch.contacts,
             n_particles=batch.n_particles,
-            fallbacks=batch.fallbacks, trial=trial, trial_sha256=sha,
-            timing={"restore_s": t1 - t0, "relax_s": t2 - t1, "write_s": t3 - t2,
-                    "wall_s": t3 - t0},
-            cache_hits=self.cache.hits - hits, cache_misses=self.cache.misses - misses)
+            fallbacks=batch.fallbacks,
+            trial=trial,
+            trial_sha256=sha,
+            timing={
+                "restore_s": t1 - t0,
+                "relax_s": t2 - t1,
+                "write_s": t3 - t2,
+                "wall_s": t3 - t0,
+            },
+            cache_hits=self.cache.hits - hits,
+            cache_misses=self.cache.misses - misses,
+        )
 
     def _persist(self, msg: dict) -> bytes:
         """Write the held trial states of the named requests; forget the job's others."""
@@ -247,19 +272,38 @@ class Worker:
             if isinstance(exc, StoreError):
                 retry = exc.retry
             elif isinstance(exc, OSError):
-                retry = exc.errno not in (errno.ENOSPC, errno.EACCES, errno.EPERM, errno.ENOENT,
-                                          errno.EROFS, errno.EDQUOT)
+                retry = exc.errno not in (
+                    errno.ENOSPC,
+                    errno.EACCES,
+                    errno.EPERM,
+                    errno.ENOENT,
+                    errno.EROFS,
+                    errno.EDQUOT,
+                )
             else:
                 retry = False
-        return wire.encode("error", request=request, worker=self.worker_id,
-                           error=f"{kind}: {exc}", field=getattr(exc, "field", None),
-                           retry=bool(retry))
+        return wire.encode(
+            "error",
+            request=request,
+            worker=self.worker_id,
+            error=f"{kind}: {exc}",
+            field=getattr(exc, "field", None),
+            retry=bool(retry),
+        )
 
 
-def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | None = None,
-          stop: threading.Event | None = None, cache_states: int = 4096,
-          on_ready=None, heartbeat=None, parent_pid: int | None = None,
-          hold_states: int = 4096) -> int:
+def serve(
+    settings: ZenohSettings,
+    root,
+    keys: Keys = Keys(),
+    worker_id: str | None = None,
+    stop: threading.Event | None = None,
+    cache_states: int = 4096,
+    on_ready=None,
+    heartbeat=None,
+    parent_pid: int | None = None,
+    hold_states: int = 4096,
+) -> int:
     """Serve ``solve`` and ``persist`` queries until ``stop`` is set; returns the number of
     batches served.
 
@@ -280,7 +324,9 @@ def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | N
                 if heartbeat is not None:
                     Path(heartbeat).touch()
                 if parent_pid is not None and not _alive(parent_pid):
-                    log.warning("worker %s: parent %d is gone; leaving", worker.worker_id, parent_pid)
+                    log.warning(
+                        "worker %s: parent %d is gone; leaving", worker.worker_id, parent_pid
+                    )
                     break
                 try:
                     query = inbox.get(timeout=0.2)
@@ -293,17 +339,18 @@ def serve(settings: ZenohSettings, root, keys: Keys = Keys(), worker_id: str | N
                             query.reply(query.key_expr, reply)
                         else:
                             query.reply_err(reply)
-                    except Exception:   # the querier is gone (timed out): it re-sends
+                    except Exception:  # the querier is gone (timed out): it re-sends
                         log.exception("worker %s: could not reply", worker.worker_id)
         finally:
             token.undeclare()
             queryable.undeclare()
-            while True:   # queued but not started: tell the server at once
+            while True:  # queued but not started: tell the server at once
                 try:
                     query = inbox.get_nowait()
                 except queue.Empty:
                     break
                 with query:
-                    query.reply_err(worker.error(None, wire.WireError("worker", "worker leaving"),
-                                                retry=True))
+                    query.reply_err(
+                        worker.error(None, wire.WireError("worker", "worker leaving"), retry=True)
+                    )
     return worker.served

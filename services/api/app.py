@@ -6,6 +6,7 @@ starting the runner thread) and stops it; a pure ASGI middleware caps the reques
 received); validation errors answer ``422`` with one item per wrong field and the same as
 text, in the format of :func:`macro_server.job.schema.parse_job`'s messages.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ from services.api.routes import open_router, router
 log = logging.getLogger("fe2dem.api")
 
 _BODYLESS = frozenset({"GET", "HEAD", "OPTIONS"})
-DRAIN_BYTES = 64 << 20      # an oversized body is read and dropped up to this size
+DRAIN_BYTES = 64 << 20  # an oversized body is read and dropped up to this size
 
 
 class BodyLimitMiddleware:
@@ -61,8 +62,9 @@ class BodyLimitMiddleware:
             body = message.get("body", b"")
             total += len(body)
             if total > self.max_bytes:
-                await self._too_large(receive if message.get("more_body", False) else None, send,
-                                      total)
+                await self._too_large(
+                    receive if message.get("more_body", False) else None, send, total
+                )
                 return
             chunks.append(body)
             if not message.get("more_body", False):
@@ -86,20 +88,30 @@ class BodyLimitMiddleware:
             while received < DRAIN_BYTES:
                 message = await receive()
                 if message["type"] != "http.request":
-                    return                      # the client left
+                    return  # the client left
                 received += len(message.get("body", b""))
                 if not message.get("more_body", False):
                     break
-        await self._reply(send, 413, f"the request body exceeds the limit of {self.max_bytes} "
-                                     f"bytes (--max-body-bytes)")
+        await self._reply(
+            send,
+            413,
+            f"the request body exceeds the limit of {self.max_bytes} bytes (--max-body-bytes)",
+        )
 
     @staticmethod
     async def _reply(send, status: int, detail: str):
         body = json.dumps({"detail": detail}).encode()
-        await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": status,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -134,17 +146,23 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         manager.start()
-        log.info("job service on store %s (%s)", settings.store,
-                 "token required" if settings.token is not None else "no token")
+        log.info(
+            "job service on store %s (%s)",
+            settings.store,
+            "token required" if settings.token is not None else "no token",
+        )
         try:
             yield
         finally:
             manager.stop()
 
-    app = FastAPI(title="fe2dem job service",
-                  description="Queue two-scale FE×DEM jobs, follow their progress, fetch their "
-                              "results. The body of POST /jobs is the TOML job file as JSON.",
-                  version="1", lifespan=lifespan)
+    app = FastAPI(
+        title="fe2dem job service",
+        description="Queue two-scale FE×DEM jobs, follow their progress, fetch their "
+        "results. The body of POST /jobs is the TOML job file as JSON.",
+        version="1",
+        lifespan=lifespan,
+    )
     app.state.settings = settings
     app.state.manager = manager
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)

@@ -10,6 +10,7 @@ here, so that ``fe2dem api`` refuses a bad configuration with one clear message:
 * a host beyond loopback (``0.0.0.0``, a LAN address, a host name) requires a token;
 * the namespace must be a valid zenoh key segment.
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -34,7 +35,7 @@ def is_loopback(host: str) -> bool:
         return True
     try:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:          # a host name other than localhost: may be any interface
+    except ValueError:  # a host name other than localhost: may be any interface
         return False
 
 
@@ -82,18 +83,25 @@ class ApiSettings(BaseModel):
     @model_validator(mode="after")
     def _check(self):
         from micro_worker.service.keys import Keys
-        Keys(self.namespace)          # ValueError naming the namespace
+
+        Keys(self.namespace)  # ValueError naming the namespace
         if self.token is not None and not self.token.get_secret_value():
             raise ValueError("the token is empty")
         if self.token is None and not is_loopback(self.host):
-            raise ValueError(f"--host {self.host} binds beyond loopback: a bearer token is then "
-                             f"mandatory (set {TOKEN_ENV} or give --token-file)")
+            raise ValueError(
+                f"--host {self.host} binds beyond loopback: a bearer token is then "
+                f"mandatory (set {TOKEN_ENV} or give --token-file)"
+            )
         if self.workers > 0 and (self.connect or self.listen):
-            raise ValueError(f"--workers {self.workers} starts its own router: do not give "
-                             "--connect/--listen with it")
+            raise ValueError(
+                f"--workers {self.workers} starts its own router: do not give "
+                "--connect/--listen with it"
+            )
         if self.workers == 0 and not (self.connect or self.listen or self.zenoh_config):
-            raise ValueError("give the deployment's router with --connect (e.g. "
-                             "tcp/127.0.0.1:7447), or --workers N for a local deployment")
+            raise ValueError(
+                "give the deployment's router with --connect (e.g. "
+                "tcp/127.0.0.1:7447), or --workers N for a local deployment"
+            )
         return self
 
     @property
@@ -102,7 +110,7 @@ class ApiSettings(BaseModel):
         return self.store / "jobs"
 
     @classmethod
-    def build(cls, **values) -> "ApiSettings":
+    def build(cls, **values) -> ApiSettings:
         """Validate ``values``; a :class:`SettingsError` names every wrong setting."""
         try:
             return cls(**values)
@@ -115,7 +123,7 @@ class ApiSettings(BaseModel):
             raise SettingsError("; ".join(lines)) from None
 
     @classmethod
-    def from_args(cls, args, environ=None) -> "ApiSettings":
+    def from_args(cls, args, environ=None) -> ApiSettings:
         """Settings from the parsed ``fe2dem api`` arguments and the environment.
 
         The token is the content of ``--token-file`` when given, else ``$FE2DEM_API_TOKEN``.
@@ -126,16 +134,25 @@ class ApiSettings(BaseModel):
             try:
                 token = Path(args.token_file).read_text().strip()
             except OSError as exc:
-                raise SettingsError(f"--token-file: cannot read {args.token_file} "
-                                    f"({exc.strerror or exc})") from None
+                raise SettingsError(
+                    f"--token-file: cannot read {args.token_file} ({exc.strerror or exc})"
+                ) from None
             if not token:
                 raise SettingsError(f"--token-file: {args.token_file} is empty")
         elif environ.get(TOKEN_ENV):
             token = environ[TOKEN_ENV].strip()
-        values = dict(store=args.store, host=args.host, port=args.port, token=token,
-                      connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
-                      zenoh_config=args.zenoh_config, namespace=args.namespace,
-                      workers=args.workers, log_level=args.log_level)
+        values = dict(
+            store=args.store,
+            host=args.host,
+            port=args.port,
+            token=token,
+            connect=tuple(args.connect or ()),
+            listen=tuple(args.listen or ()),
+            zenoh_config=args.zenoh_config,
+            namespace=args.namespace,
+            workers=args.workers,
+            log_level=args.log_level,
+        )
         if args.max_body_bytes is not None:
             values["max_body_bytes"] = args.max_body_bytes
         if args.max_job_size is not None:

@@ -1,5 +1,6 @@
 """Typed dependencies of the path operations: the settings, the job manager, the bearer token,
 an existing job's id."""
+
 from __future__ import annotations
 
 import hmac
@@ -11,8 +12,9 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from services.api.config import ApiSettings
 from services.api.manager import JobManager, UnknownJob, valid_job_id
 
-_bearer = HTTPBearer(auto_error=False, description="the service's token (FE2DEM_API_TOKEN "
-                                                   "or --token-file)")
+_bearer = HTTPBearer(
+    auto_error=False, description="the service's token (FE2DEM_API_TOKEN or --token-file)"
+)
 
 
 def get_settings(request: Request) -> ApiSettings:
@@ -27,9 +29,10 @@ SettingsDep = Annotated[ApiSettings, Depends(get_settings)]
 ManagerDep = Annotated[JobManager, Depends(get_manager)]
 
 
-def require_token(settings: SettingsDep,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None,
-                                         Depends(_bearer)]) -> None:
+def require_token(
+    settings: SettingsDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
     """401 unless the request carries ``Authorization: Bearer <token>`` (when a token is set).
 
     The comparison takes the same time whatever the given token (``hmac.compare_digest``)."""
@@ -37,20 +40,28 @@ def require_token(settings: SettingsDep,
         return
     expected = settings.token.get_secret_value().encode()
     given = credentials.credentials.encode() if credentials is not None else b""
-    if credentials is None or credentials.scheme.lower() != "bearer" \
-            or not hmac.compare_digest(given, expected):
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED,
-                            "a valid bearer token is required (Authorization: Bearer <token>)",
-                            headers={"WWW-Authenticate": "Bearer"})
+    if (
+        credentials is None
+        or credentials.scheme.lower() != "bearer"
+        or not hmac.compare_digest(given, expected)
+    ):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "a valid bearer token is required (Authorization: Bearer <token>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
 
 
-def existing_job(manager: ManagerDep,
-                 job_id: Annotated[str, Path(description="a job id from POST /jobs")]) -> str:
+def existing_job(
+    manager: ManagerDep, job_id: Annotated[str, Path(description="a job id from POST /jobs")]
+) -> str:
     """The ``job_id`` path parameter of a job that exists (404 otherwise, also for an id
     that is not of the job-id form — it can never name a folder outside the store)."""
     if not valid_job_id(job_id):
-        raise HTTPException(status.HTTP_404_NOT_FOUND,
-                            f"no job {job_id!r} (ids are 1–64 letters, digits, '_' or '-')")
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"no job {job_id!r} (ids are 1–64 letters, digits, '_' or '-')",
+        )
     try:
         manager.folder(job_id)
     except UnknownJob:

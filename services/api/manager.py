@@ -25,6 +25,7 @@ fed through ``loop.call_soon_threadsafe``) and published on zenoh at
 ``keys.job_progress(id)`` as a wire ``progress`` message — both at most every
 ``publish_interval_s`` (a phase change is always sent).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -40,7 +41,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -74,11 +75,11 @@ def valid_job_id(job_id: str) -> bool:
 
 def new_job_id() -> str:
     """A fresh id: UTC timestamp and 8 hex digits, e.g. ``20250101T120000-1a2b3c4d``."""
-    return f"{datetime.now(timezone.utc):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
+    return f"{datetime.now(UTC):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
 def json_safe(value):
@@ -143,26 +144,37 @@ class JobRecord:
     started: str | None = None
     finished: str | None = None
     message: str = ""
-    runs: int = 0                       # runs started (a resumed run counts again)
+    runs: int = 0  # runs started (a resumed run counts again)
     progress: dict = field(default_factory=lambda: dataclasses.asdict(_progress_type()()))
     cancel_requested: bool = False
 
     def to_json(self) -> dict:
-        return {"format": RECORD_FORMAT, "format_version": RECORD_VERSION, "id": self.id,
-                "state": self.state, "submitted": self.submitted, "started": self.started,
-                "finished": self.finished, "message": self.message, "runs": self.runs,
-                "progress": json_safe(self.progress), "job": self.job}
+        return {
+            "format": RECORD_FORMAT,
+            "format_version": RECORD_VERSION,
+            "id": self.id,
+            "state": self.state,
+            "submitted": self.submitted,
+            "started": self.started,
+            "finished": self.finished,
+            "message": self.message,
+            "runs": self.runs,
+            "progress": json_safe(self.progress),
+            "job": self.job,
+        }
 
     @classmethod
-    def from_json(cls, data: dict, folder_name: str) -> "JobRecord":
+    def from_json(cls, data: dict, folder_name: str) -> JobRecord:
         if not isinstance(data, dict) or data.get("format") != RECORD_FORMAT:
             raise ValueError("not an fe2dem job record")
         if data.get("format_version") != RECORD_VERSION:
-            raise ValueError(f"record format_version {data.get('format_version')!r} is not "
-                             f"{RECORD_VERSION}")
+            raise ValueError(
+                f"record format_version {data.get('format_version')!r} is not {RECORD_VERSION}"
+            )
         if data.get("id") != folder_name or not valid_job_id(folder_name):
-            raise ValueError(f"record id {data.get('id')!r} does not match its folder "
-                             f"{folder_name!r}")
+            raise ValueError(
+                f"record id {data.get('id')!r} does not match its folder {folder_name!r}"
+            )
         if data.get("state") not in STATES:
             raise ValueError(f"state {data.get('state')!r} is not one of {list(STATES)}")
         if not isinstance(data.get("job"), dict):
@@ -171,22 +183,37 @@ class JobRecord:
         progress.update({k: v for k, v in (data.get("progress") or {}).items() if k in progress})
         if progress["residual"] is None:
             progress["residual"] = math.nan
-        return cls(id=data["id"], job=data["job"], state=data["state"],
-                   submitted=str(data.get("submitted") or _now()), started=data.get("started"),
-                   finished=data.get("finished"), message=str(data.get("message") or ""),
-                   runs=int(data.get("runs") or 0), progress=progress)
+        return cls(
+            id=data["id"],
+            job=data["job"],
+            state=data["state"],
+            submitted=str(data.get("submitted") or _now()),
+            started=data.get("started"),
+            finished=data.get("finished"),
+            message=str(data.get("message") or ""),
+            runs=int(data.get("runs") or 0),
+            progress=progress,
+        )
 
     def view(self) -> dict:
         """A JSON-safe snapshot (the API's job status)."""
-        return {"id": self.id, "name": self.job.get("name", "job"), "state": self.state,
-                "submitted": self.submitted, "started": self.started, "finished": self.finished,
-                "message": self.message, "cancel_requested": self.cancel_requested,
-                "material": (self.job.get("material") or {}).get("type"),
-                "progress": json_safe(dict(self.progress))}
+        return {
+            "id": self.id,
+            "name": self.job.get("name", "job"),
+            "state": self.state,
+            "submitted": self.submitted,
+            "started": self.started,
+            "finished": self.finished,
+            "message": self.message,
+            "cancel_requested": self.cancel_requested,
+            "material": (self.job.get("material") or {}).get("type"),
+            "progress": json_safe(dict(self.progress)),
+        }
 
 
 def _progress_type():
     from macro_server.job import Progress
+
     return Progress
 
 
@@ -238,16 +265,23 @@ class JobManager:
         How long :meth:`stop` waits for the running job to reach the end of its iteration.
     """
 
-    def __init__(self, store, dispatcher=None, session=None, keys=None,
-                 publish_interval_s: float = 0.2, stop_timeout_s: float = 60.0,
-                 queue_size: int = 256):
+    def __init__(
+        self,
+        store,
+        dispatcher=None,
+        session=None,
+        keys=None,
+        publish_interval_s: float = 0.2,
+        stop_timeout_s: float = 60.0,
+        queue_size: int = 256,
+    ):
         self.store = Path(store)
         self.jobs_dir = self.store / "jobs"
         self.dispatcher = dispatcher
         self.session = session
         self.keys = keys
         self.publish_interval_s = publish_interval_s
-        self._solve_start: dict[str, tuple[float, float]] = {}   # job id → (time, λ)
+        self._solve_start: dict[str, tuple[float, float]] = {}  # job id → (time, λ)
         self.stop_timeout_s = stop_timeout_s
         self.queue_size = queue_size
         self._lock = threading.Lock()
@@ -275,7 +309,7 @@ class JobManager:
                 continue
             try:
                 record = JobRecord.from_json(json.loads(path.read_text()), folder.name)
-            except (OSError, ValueError) as exc:   # json.JSONDecodeError is a ValueError
+            except (OSError, ValueError) as exc:  # json.JSONDecodeError is a ValueError
                 log.error("%s: unreadable job record, ignored: %s", path, exc)
                 continue
             loaded.append(record)
@@ -286,16 +320,19 @@ class JobManager:
                 if record.state in ("queued", "running"):
                     if record.state == "running":
                         resumable = (self.jobs_dir / record.id / "checkpoint.h5").is_file()
-                        record.message = ("the service stopped during the run; queued again"
-                                          + (" (resumes from its checkpoint)" if resumable
-                                             else " (no step had converged: starts afresh)"))
+                        record.message = "the service stopped during the run; queued again" + (
+                            " (resumes from its checkpoint)"
+                            if resumable
+                            else " (no step had converged: starts afresh)"
+                        )
                         record.state = "queued"
                         self._save(record)
                     self._queue.put(record.id)
         log.info("loaded %d job record(s), %d queued", len(loaded), self._queue.qsize())
         self._stopping.clear()
-        self._runner = threading.Thread(target=self._run_loop, name="fe2dem-api-runner",
-                                        daemon=True)
+        self._runner = threading.Thread(
+            target=self._run_loop, name="fe2dem-api-runner", daemon=True
+        )
         self._runner.start()
         self._started = True
         if self.dispatcher is not None and getattr(self.dispatcher, "status", None) is None:
@@ -319,8 +356,10 @@ class JobManager:
         self._runner.join(self.stop_timeout_s if timeout is None else timeout)
         ended = not self._runner.is_alive()
         if not ended:
-            log.warning("the running job did not stop within %.0f s; it resumes at the next "
-                        "start", self.stop_timeout_s if timeout is None else timeout)
+            log.warning(
+                "the running job did not stop within %.0f s; it resumes at the next start",
+                self.stop_timeout_s if timeout is None else timeout,
+            )
         self.end_streams()
         self._started = False
         return ended
@@ -368,7 +407,7 @@ class JobManager:
                 record.message = "cancelled before it started"
                 self._save(record)
                 self._fan_out(record, "state", record.view())
-            elif job_id in self._cancel:     # else the run is ending right now
+            elif job_id in self._cancel:  # else the run is ending right now
                 self._cancel[job_id].set()
             return record.view()
 
@@ -416,7 +455,7 @@ class JobManager:
     def _deliver(self, sub: _Subscriber, item) -> None:
         try:
             sub.loop.call_soon_threadsafe(_offer, sub.queue, item)
-        except RuntimeError:    # that event loop is closed: the client is gone
+        except RuntimeError:  # that event loop is closed: the client is gone
             log.debug("event loop of a subscriber is closed")
 
     def _fan_out(self, record: JobRecord, kind: str, data: dict) -> None:
@@ -441,19 +480,19 @@ class JobManager:
             with self._lock:
                 record = self._records.get(job_id)
                 if record is None or record.state != "queued":
-                    continue        # cancelled while it waited
+                    continue  # cancelled while it waited
             try:
                 self._run_one(record)
-            except Exception:   # a failure of the manager itself (disk full, ...): keep serving
+            except Exception:  # a failure of the manager itself (disk full, ...): keep serving
                 log.exception("job %s: the manager failed around the run", job_id)
                 try:
                     self._finish(record, "failed", "internal error of the job service; see its log")
-                except Exception:   # even the record cannot be written: keep the thread alive
+                except Exception:  # even the record cannot be written: keep the thread alive
                     log.exception("job %s: could not record the failure", job_id)
 
     def _run_one(self, record: JobRecord) -> None:
-        from macro_server.job import JobFailed, RemoteContext, run_job
         from macro_server.fe.mesh import MeshError
+        from macro_server.job import JobFailed, RemoteContext, run_job
 
         folder = self.jobs_dir / record.id
         try:
@@ -465,7 +504,7 @@ class JobManager:
         cancel = threading.Event()
         with self._lock:
             if self._stopping.is_set() or record.state != "queued":
-                return      # stop() (it stays queued, on disk too) or DELETE came meanwhile
+                return  # stop() (it stays queued, on disk too) or DELETE came meanwhile
             self._cancel[record.id] = cancel
             record.state, record.started, record.finished = "running", _now(), None
             record.runs += 1
@@ -478,12 +517,19 @@ class JobManager:
         if job.material.type == "rve" and self.dispatcher is not None:
             remote = RemoteContext(self.dispatcher, self.store)
         try:
-            result = run_job(job, folder, workers=0, resume=resume, base=folder,
-                             on_progress=lambda p: self._on_progress(record, p),
-                             remote=remote, cancel=cancel)
+            result = run_job(
+                job,
+                folder,
+                workers=0,
+                resume=resume,
+                base=folder,
+                on_progress=lambda p: self._on_progress(record, p),
+                remote=remote,
+                cancel=cancel,
+            )
         except (JobFailed, MeshError) as exc:
             state, message = "failed", str(exc)
-        except Exception as exc:     # a bug or an unexpected failure: the job fails, we go on
+        except Exception as exc:  # a bug or an unexpected failure: the job fails, we go on
             log.exception("job %s raised", record.id)
             state, message = "failed", f"{type(exc).__name__}: {exc}"
         else:
@@ -494,7 +540,9 @@ class JobManager:
                 self._cancel.pop(record.id, None)
         if state == "cancelled" and self._stopping.is_set() and not record.cancel_requested:
             state = "queued"
-            message = f"interrupted by the service's shutdown ({message}); resumes at the next start"
+            message = (
+                f"interrupted by the service's shutdown ({message}); resumes at the next start"
+            )
         self._finish(record, state, message)
 
     def _finish(self, record: JobRecord, state: str, message: str) -> None:
@@ -508,10 +556,11 @@ class JobManager:
 
     def _on_progress(self, record: JobRecord, progress) -> None:
         from macro_server.distributed.progress import eta_seconds
+
         data = dataclasses.asdict(progress)
         now = time.monotonic()
         with self._lock:
-            if data["phase"] == "solving":   # ETA from λ's rate since solving (re)started
+            if data["phase"] == "solving":  # ETA from λ's rate since solving (re)started
                 t0, lam0 = self._solve_start.setdefault(record.id, (now, data["load"]))
                 data["eta_s"] = eta_seconds(data["load"], now - t0, lam0)
             phase_changed = data["phase"] != record.progress.get("phase")
@@ -536,7 +585,7 @@ class JobManager:
                 return
             self._last_emit[record.id] = now
             view = record.view()
-            progress = json_safe(dict(record.progress))     # no NaN on the wire either
+            progress = json_safe(dict(record.progress))  # no NaN on the wire either
             state = record.state
         alive = self.workers_alive()
         with self._lock:
@@ -544,11 +593,15 @@ class JobManager:
         if self.session is None or self.keys is None:
             return
         from micro_worker.service import wire
+
         try:
-            self.session.put(self.keys.job_progress(record.id),
-                             wire.encode("progress", job=record.id, state=state, **progress,
-                                         workers_alive=alive))
-        except Exception as exc:     # a closed session must not fail the job
+            self.session.put(
+                self.keys.job_progress(record.id),
+                wire.encode(
+                    "progress", job=record.id, state=state, **progress, workers_alive=alive
+                ),
+            )
+        except Exception as exc:  # a closed session must not fail the job
             log.warning("job %s: progress not published on zenoh: %s", record.id, exc)
 
     # ------------------------------------------------------------ misc

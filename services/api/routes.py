@@ -16,6 +16,7 @@ Jobs submitted over REST must use a rectangle mesh: a Gmsh mesh names a file on 
 server's disk, which a client has no business choosing, so it is refused (422).  The job's
 ``output.folder`` is ignored: the output is the job folder ``<store>/jobs/<id>/``.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -30,45 +31,71 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from macro_server.job.schema import Job
-
 from services.api.deps import JobId, ManagerDep, SettingsDep, require_token
 from services.api.manager import TERMINAL, JobConflict, Subscription, job_size, json_safe
-from services.api.models import (Health, JobList, JobResult, JobStatus, JobSubmitted, Problem,
-                     ValidationProblem, WorkerModel, WorkersReport)
+from services.api.models import (
+    Health,
+    JobList,
+    JobResult,
+    JobStatus,
+    JobSubmitted,
+    Problem,
+    ValidationProblem,
+    WorkerModel,
+    WorkersReport,
+)
 
 # routes needing the token (when one is set); /health and the docs are open
-router = APIRouter(dependencies=[Depends(require_token)],
-                   responses={401: {"model": Problem, "description": "missing or wrong token"}})
+router = APIRouter(
+    dependencies=[Depends(require_token)],
+    responses={401: {"model": Problem, "description": "missing or wrong token"}},
+)
 open_router = APIRouter()
 
 
 def rejection(loc: list, msg: str, kind: str) -> JSONResponse:
     """A 422 answer in the shape of the validation errors."""
     where = ".".join(str(p) for p in loc) or "(top level)"
-    return JSONResponse(status_code=422, content={
-        "detail": [{"loc": loc, "msg": msg, "type": kind}], "message": f"{where}: {msg}"})
+    return JSONResponse(
+        status_code=422,
+        content={"detail": [{"loc": loc, "msg": msg, "type": kind}], "message": f"{where}: {msg}"},
+    )
 
 
-@router.post("/jobs", status_code=status.HTTP_201_CREATED, response_model=JobSubmitted,
-             responses={422: {"model": ValidationProblem,
-                              "description": "a wrong field, a Gmsh mesh, or a job above "
-                                             "--max-job-size"},
-                        413: {"model": Problem, "description": "body above --max-body-bytes"}})
+@router.post(
+    "/jobs",
+    status_code=status.HTTP_201_CREATED,
+    response_model=JobSubmitted,
+    responses={
+        422: {
+            "model": ValidationProblem,
+            "description": "a wrong field, a Gmsh mesh, or a job above --max-job-size",
+        },
+        413: {"model": Problem, "description": "body above --max-body-bytes"},
+    },
+)
 def submit_job(job: Job, manager: ManagerDep, settings: SettingsDep, response: Response):
     """Queue a job. The body is the TOML job file's content as JSON (``tomllib`` output).
 
     The job runs in the folder ``<store>/jobs/<id>/`` (its ``output.folder`` is ignored);
     jobs run one at a time, in submission order."""
     if job.mesh.type != "rectangle":
-        return rejection(["mesh", "type"], "a Gmsh mesh is not accepted over REST (the file "
-                         "would be on the server); use a rectangle mesh or `fe2dem run`",
-                         "gmsh_refused")
+        return rejection(
+            ["mesh", "type"],
+            "a Gmsh mesh is not accepted over REST (the file "
+            "would be on the server); use a rectangle mesh or `fe2dem run`",
+            "gmsh_refused",
+        )
     size = job_size(job)
     if size.total > settings.max_job_size:
-        return rejection(["mesh"], f"job size {size.total} (elements {size.elements} × Gauss "
-                         f"points per element {size.points_per_element} × particles per RVE "
-                         f"{size.particles}) exceeds the limit {settings.max_job_size} "
-                         f"(--max-job-size)", "job_too_large")
+        return rejection(
+            ["mesh"],
+            f"job size {size.total} (elements {size.elements} × Gauss "
+            f"points per element {size.points_per_element} × particles per RVE "
+            f"{size.particles}) exceeds the limit {settings.max_job_size} "
+            f"(--max-job-size)",
+            "job_too_large",
+        )
     view = manager.submit(job)
     response.headers["Location"] = f"/jobs/{view['id']}"
     return {"id": view["id"], "state": view["state"]}
@@ -86,9 +113,14 @@ def get_job(job_id: JobId, manager: ManagerDep):
     return manager.get(job_id)
 
 
-@router.delete("/jobs/{job_id}", response_model=JobStatus,
-               responses={404: {"model": Problem},
-                          409: {"model": Problem, "description": "the job has finished"}})
+@router.delete(
+    "/jobs/{job_id}",
+    response_model=JobStatus,
+    responses={
+        404: {"model": Problem},
+        409: {"model": Problem, "description": "the job has finished"},
+    },
+)
 def cancel_job(job_id: JobId, manager: ManagerDep):
     """Cancel a job: a queued one never runs; a running one stops after its current solver
     iteration with state "cancelled" (its converged steps, checkpoint and fields are kept).
@@ -109,10 +141,12 @@ async def job_subscription(job_id: JobId, manager: ManagerDep) -> AsyncIterable[
         manager.unsubscribe(subscription)
 
 
-@router.get("/jobs/{job_id}/events", response_class=EventSourceResponse,
-            responses={404: {"model": Problem}})
-async def job_events(subscription: Annotated[Subscription, Depends(job_subscription)]
-                     ) -> AsyncIterable[ServerSentEvent]:
+@router.get(
+    "/jobs/{job_id}/events", response_class=EventSourceResponse, responses={404: {"model": Problem}}
+)
+async def job_events(
+    subscription: Annotated[Subscription, Depends(job_subscription)],
+) -> AsyncIterable[ServerSentEvent]:
     """Server-sent events of a job: first ``state`` (its status now), then ``progress``
     events (at most 5 per second) and a ``state`` event at every change of state; the
     stream ends after the ``state`` event of a finished job (done, failed, cancelled).
@@ -125,8 +159,10 @@ async def job_events(subscription: Annotated[Subscription, Depends(job_subscript
     while True:
         kind, data = await subscription.queue.get()
         if kind == "shutdown":
-            yield ServerSentEvent(event="shutdown", data={"id": subscription.job_id,
-                                                          "message": "the service is stopping"})
+            yield ServerSentEvent(
+                event="shutdown",
+                data={"id": subscription.job_id, "message": "the service is stopping"},
+            )
             return
         yield ServerSentEvent(event=kind, data=data)
         if kind == "state" and data["state"] in TERMINAL:
@@ -145,35 +181,54 @@ def _result_files(folder: Path, job_id: str) -> list[dict]:
             if name.endswith(".tmp"):
                 continue
             rel = (rel_root / name).as_posix()
-            files.append({"path": rel, "bytes": (Path(root) / name).stat().st_size,
-                          "url": f"/jobs/{job_id}/files/{rel}"})
+            files.append(
+                {
+                    "path": rel,
+                    "bytes": (Path(root) / name).stat().st_size,
+                    "url": f"/jobs/{job_id}/files/{rel}",
+                }
+            )
     return files
 
 
-@router.get("/jobs/{job_id}/result", response_model=JobResult,
-            responses={404: {"model": Problem, "description": "no such job, or it ended "
-                                                              "without a result"},
-                       409: {"model": Problem, "description": "the job has not finished"}})
+@router.get(
+    "/jobs/{job_id}/result",
+    response_model=JobResult,
+    responses={
+        404: {"model": Problem, "description": "no such job, or it ended without a result"},
+        409: {"model": Problem, "description": "the job has not finished"},
+    },
+)
 def job_result(job_id: JobId, manager: ManagerDep):
     """The run's ``result.json`` (status, message, steps with reactions and displacements,
     the Gauss-point fields of the last converged step) and links to the files of the job
     folder (fields, XDMF, load–displacement CSV, checkpoint, figures)."""
     view = manager.get(job_id)
     if view["state"] not in TERMINAL:
-        raise HTTPException(status.HTTP_409_CONFLICT,
-                            f"job {job_id} is {view['state']}: no result yet")
+        raise HTTPException(
+            status.HTTP_409_CONFLICT, f"job {job_id} is {view['state']}: no result yet"
+        )
     folder = manager.folder(job_id)
     path = folder / "result.json"
     if not path.is_file():
-        raise HTTPException(status.HTTP_404_NOT_FOUND,
-                            f"job {job_id} is {view['state']} without a result: {view['message']}")
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"job {job_id} is {view['state']} without a result: {view['message']}",
+        )
     result = json_safe(json.loads(path.read_text()))
-    return {"id": job_id, "state": view["state"], "result": result,
-            "files": _result_files(folder, job_id)}
+    return {
+        "id": job_id,
+        "state": view["state"],
+        "result": result,
+        "files": _result_files(folder, job_id),
+    }
 
 
-@router.get("/jobs/{job_id}/files/{path:path}", response_class=FileResponse,
-            responses={404: {"model": Problem}})
+@router.get(
+    "/jobs/{job_id}/files/{path:path}",
+    response_class=FileResponse,
+    responses={404: {"model": Problem}},
+)
 def job_file(job_id: JobId, path: str, manager: ManagerDep):
     """One file of the job folder (as linked by ``/result``). The path is relative to the
     job folder and can never leave it (no ``..``, no absolute path, symbolic links
@@ -184,8 +239,12 @@ def job_file(job_id: JobId, path: str, manager: ManagerDep):
     if not path or "\x00" in path or "\\" in path or path.startswith("/") or ".." in parts:
         raise missing
     target = (folder / path).resolve()
-    if not target.is_relative_to(folder) or target == folder or not target.is_file() \
-            or target.name.endswith(".tmp"):
+    if (
+        not target.is_relative_to(folder)
+        or target == folder
+        or not target.is_file()
+        or target.name.endswith(".tmp")
+    ):
         raise missing
     return FileResponse(target, filename=target.name)
 
@@ -193,8 +252,17 @@ def job_file(job_id: JobId, path: str, manager: ManagerDep):
 @router.get("/workers", response_model=WorkersReport)
 def workers(manager: ManagerDep):
     """The micro workers the dispatcher knows (found by their liveliness tokens)."""
-    infos = [WorkerModel(worker=w.worker, alive=w.alive, in_flight=w.in_flight, served=w.served,
-                         busy_s=w.busy_s, failures=w.failures) for w in manager.workers()]
+    infos = [
+        WorkerModel(
+            worker=w.worker,
+            alive=w.alive,
+            in_flight=w.in_flight,
+            served=w.served,
+            busy_s=w.busy_s,
+            failures=w.failures,
+        )
+        for w in manager.workers()
+    ]
     return {"alive": sum(w.alive for w in infos), "workers": infos}
 
 

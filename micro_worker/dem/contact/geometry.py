@@ -23,6 +23,7 @@ For a = b it reproduces the disk law exactly (δ = r₁ + r₂ − |d|, n = d/|d
 References: the common-normal formulation, e.g. Lin & Ng, Géotechnique 45 (1995);
 support functions: Schneider, Convex Bodies (2014), §1.7.
 """
+
 from __future__ import annotations
 
 import math
@@ -72,8 +73,9 @@ def _turn(nx, ny, step):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def ellipse_contact_n(c1x, c1y, a1, b1, cos1, sin1, c2x, c2y, a2, b2, cos2, sin2,
-                      n0x, n0y, warm, tol, max_iter):
+def ellipse_contact_n(
+    c1x, c1y, a1, b1, cos1, sin1, c2x, c2y, a2, b2, cos2, sin2, n0x, n0y, warm, tol, max_iter
+):
     """:func:`ellipse_contact` with precomputed cos/sin of the orientations and the
     previous normal as a vector (the form the contact kernel calls)."""
     dx = c2x - c1x
@@ -112,8 +114,9 @@ def ellipse_contact_n(c1x, c1y, a1, b1, cos1, sin1, c2x, c2y, a2, b2, cos2, sin2
         accepted = False
         for _ in range(60):
             mx, my = _turn(nx, ny, step)
-            gn, g1n, g2n, q1x, q1y, q2x, q2y = _gap(a1, b1, cos1, sin1, a2, b2, cos2, sin2,
-                                                      dx, dy, mx, my)
+            gn, g1n, g2n, q1x, q1y, q2x, q2y = _gap(
+                a1, b1, cos1, sin1, a2, b2, cos2, sin2, dx, dy, mx, my
+            )
             if gn <= g:
                 accepted = True
                 break
@@ -141,8 +144,9 @@ def ellipse_contact_n(c1x, c1y, a1, b1, cos1, sin1, c2x, c2y, a2, b2, cos2, sin2
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def ellipse_contact(c1x, c1y, a1, b1, phi1, c2x, c2y, a2, b2, phi2, alpha0, warm,
-                    tol=1e-12, max_iter=60):
+def ellipse_contact(
+    c1x, c1y, a1, b1, phi1, c2x, c2y, a2, b2, phi2, alpha0, warm, tol=1e-12, max_iter=60
+):
     """Overlap of ellipse 1 and ellipse 2 along their common normal.
 
     Parameters
@@ -162,6 +166,22 @@ def ellipse_contact(c1x, c1y, a1, b1, phi1, c2x, c2y, a2, b2, phi2, alpha0, warm
     iterations : int
     """
     status, g, nx, ny, px, py, it = ellipse_contact_n(
-        c1x, c1y, a1, b1, math.cos(phi1), math.sin(phi1), c2x, c2y, a2, b2, math.cos(phi2),
-        math.sin(phi2), math.cos(alpha0), math.sin(alpha0), warm, tol, max_iter)
+        c1x,
+        c1y,
+        a1,
+        b1,
+        math.cos(phi1),
+        math.sin(phi1),
+        c2x,
+        c2y,
+        a2,
+        b2,
+        math.cos(phi2),
+        math.sin(phi2),
+        math.cos(alpha0),
+        math.sin(alpha0),
+        warm,
+        tol,
+        max_iter,
+    )
     return status, g, nx, ny, px, py, math.atan2(ny, nx), it

@@ -25,6 +25,7 @@ spring is reset to the cap step by step, as LAMMPS and YADE do).
 Reference: Cundall & Strack, Géotechnique 29 (1979) 47–65; Luding, Granular
 Matter 10 (2008) 235–246 (objective tangential springs).
 """
+
 from __future__ import annotations
 
 import math
@@ -53,21 +54,70 @@ def _normal_rotation(nx0, ny0, nx, ny):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def contact_forces(x, theta, theta_prev, radii, pair_i, pair_j, shift,
-                   spring, normal_prev, touching, law, law_params,
-                   force, torque, stress, weight):
+def contact_forces(
+    x,
+    theta,
+    theta_prev,
+    radii,
+    pair_i,
+    pair_j,
+    shift,
+    spring,
+    normal_prev,
+    touching,
+    law,
+    law_params,
+    force,
+    torque,
+    stress,
+    weight,
+):
     """Disk contacts: :func:`contact_forces_shaped` with b = a (see there)."""
     offset = np.zeros(pair_i.shape[0])
     n_contacts, sum_force, max_overlap, _ = contact_forces_shaped(
-        x, theta, theta_prev, radii, radii, pair_i, pair_j, shift, spring, normal_prev, offset,
-        touching, law, law_params, force, torque, stress, weight)
+        x,
+        theta,
+        theta_prev,
+        radii,
+        radii,
+        pair_i,
+        pair_j,
+        shift,
+        spring,
+        normal_prev,
+        offset,
+        touching,
+        law,
+        law_params,
+        force,
+        torque,
+        stress,
+        weight,
+    )
     return n_contacts, sum_force, max_overlap
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_j, shift,
-                          spring, normal_prev, offset_prev, touching, law, law_params,
-                          force, torque, stress, weight):
+def contact_forces_shaped(
+    x,
+    theta,
+    theta_prev,
+    radii,
+    semi_minor,
+    pair_i,
+    pair_j,
+    shift,
+    spring,
+    normal_prev,
+    offset_prev,
+    touching,
+    law,
+    law_params,
+    force,
+    torque,
+    stress,
+    weight,
+):
     """Contact forces, couples and the Love–Weber stress sum over a pair list.
 
     Disks (b = a) use the closed form; a pair with an ellipse uses the common
@@ -134,9 +184,24 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
                     sin_t[q] = math.sin(theta[q])
                 have_trig = True
             status, delta, nx, ny, px, py, _ = ellipse_contact_n(
-                x[i, 0], x[i, 1], radii[i], semi_minor[i], cos_t[i], sin_t[i],
-                x[i, 0] + dx, x[i, 1] + dy, radii[j], semi_minor[j], cos_t[j], sin_t[j],
-                normal_prev[k, 0], normal_prev[k, 1], touching[k], 1e-9, 60)
+                x[i, 0],
+                x[i, 1],
+                radii[i],
+                semi_minor[i],
+                cos_t[i],
+                sin_t[i],
+                x[i, 0] + dx,
+                x[i, 1] + dy,
+                radii[j],
+                semi_minor[j],
+                cos_t[j],
+                sin_t[j],
+                normal_prev[k, 0],
+                normal_prev[k, 1],
+                touching[k],
+                1e-9,
+                60,
+            )
             if status != CONTACT or delta <= 0.0:
                 if status == NOT_CONVERGED:
                     n_failed += 1
@@ -174,9 +239,12 @@ def contact_forces_shaped(x, theta, theta_prev, radii, semi_minor, pair_i, pair_
         # ---- contact law
         if law == LAW_LINEAR_COULOMB:
             dalpha = _normal_rotation(normal_prev[k, 0], normal_prev[k, 1], nx, ny)
-            du_t = (d_n * dalpha + (d_t - offset_prev[k])
-                    + (theta[j] - theta_prev[j]) * (rjx * nx + rjy * ny)
-                    - (theta[i] - theta_prev[i]) * (rix * nx + riy * ny))
+            du_t = (
+                d_n * dalpha
+                + (d_t - offset_prev[k])
+                + (theta[j] - theta_prev[j]) * (rjx * nx + rjy * ny)
+                - (theta[i] - theta_prev[i]) * (rix * nx + riy * ny)
+            )
             fn = kn * delta
             ft = spring[k] - kt * du_t
             cap = mu * fn

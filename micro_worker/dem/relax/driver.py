@@ -33,6 +33,7 @@ displacements (so FIRE's back-steps are accounted for as displacements,
 slip once reached is kept) and committed only in the returned state of a
 converged increment; the input state is never modified.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,28 +44,45 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from micro_worker.dem.constraints import (BC_PERIODIC, apply_inverse_mass, mass_norm2, mass_setup, pair_weights,
-                          penalty_eigen_lower, penalty_rows, support_forces)
-from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces_shaped, stiffness_rows
+from micro_worker.dem.constraints import (
+    BC_PERIODIC,
+    apply_inverse_mass,
+    mass_norm2,
+    mass_setup,
+    pair_weights,
+    penalty_eigen_lower,
+    penalty_rows,
+    support_forces,
+)
+from micro_worker.dem.contact.kernel import (
+    LAW_LINEAR_COULOMB,
+    contact_forces_shaped,
+    stiffness_rows,
+)
 from micro_worker.dem.neighbors import build_pairs, transfer_history
 from micro_worker.dem.state import RVEState
 
 # ----------------------------------------------------------------- status flags
 OK = 0
-MAX_ITER = 1          # iteration budget spent before convergence
-NOT_FINITE = 2        # NaN or inf in forces or positions
-OVERLAP = 4           # overlap beyond overlap_limit · min radius
-UNSTABLE = 8          # residual grew by diverge_factor: time step beyond stability
-FIRE_STALLED = 16     # more than n_negative_max FIRE steps with P <= 0
-CELL_TOO_SMALL = 32   # cut-off >= half the cell width: minimum image ambiguous
-HISTORY_LOST = 64     # a touching pair fell out of the pair list (internal error)
+MAX_ITER = 1  # iteration budget spent before convergence
+NOT_FINITE = 2  # NaN or inf in forces or positions
+OVERLAP = 4  # overlap beyond overlap_limit · min radius
+UNSTABLE = 8  # residual grew by diverge_factor: time step beyond stability
+FIRE_STALLED = 16  # more than n_negative_max FIRE steps with P <= 0
+CELL_TOO_SMALL = 32  # cut-off >= half the cell width: minimum image ambiguous
+HISTORY_LOST = 64  # a touching pair fell out of the pair list (internal error)
 PENALTY_UNSTABLE = 128  # a boundary penalty alone is unstable at the time step
 CONTACT_NOT_CONVERGED = 256  # an ellipse pair's common normal failed for 20 iterations running
 
 STATUS_NAMES = {
-    MAX_ITER: "max_iterations", NOT_FINITE: "not_finite", OVERLAP: "overlap",
-    UNSTABLE: "unstable", FIRE_STALLED: "fire_stalled", CELL_TOO_SMALL: "cell_too_small",
-    HISTORY_LOST: "history_lost", PENALTY_UNSTABLE: "penalty_unstable",
+    MAX_ITER: "max_iterations",
+    NOT_FINITE: "not_finite",
+    OVERLAP: "overlap",
+    UNSTABLE: "unstable",
+    FIRE_STALLED: "fire_stalled",
+    CELL_TOO_SMALL: "cell_too_small",
+    HISTORY_LOST: "history_lost",
+    PENALTY_UNSTABLE: "penalty_unstable",
     CONTACT_NOT_CONVERGED: "contact_not_converged",
 }
 RETRYABLE = MAX_ITER | FIRE_STALLED | UNSTABLE
@@ -221,8 +239,9 @@ class RelaxParams:
     def __post_init__(self):
         if self.method not in _METHODS:
             raise ValueError(f"method: {self.method!r} is not one of {sorted(_METHODS)}")
-        if self.fallback is not None and (self.fallback not in _METHODS
-                                          or self.fallback == self.method):
+        if self.fallback is not None and (
+            self.fallback not in _METHODS or self.fallback == self.method
+        ):
             others = [m for m in sorted(_METHODS) if m != self.method]
             raise ValueError(f"fallback: {self.fallback!r} is not one of {[None] + others}")
         _check_range("tol", self.tol, 0.0, 1.0, low_open=True)
@@ -235,7 +254,7 @@ class RelaxParams:
         _check_range("damped.dt_factor", self.damped.dt_factor, 0.0, 100.0, low_open=True)
         _check_range("damped.damping", self.damped.damping, 0.0, 1.0)
 
-    def with_(self, **changes) -> "RelaxParams":
+    def with_(self, **changes) -> RelaxParams:
         values = {f: getattr(self, f) for f in self.__dataclass_fields__}
         values.update(changes)
         return RelaxParams(**values)
@@ -252,7 +271,9 @@ def _check_range(name, value, low, high, low_open=False):
     bad = (value <= low) if low_open else (value < low)
     if np.isnan(value) or bad or value > high or (math.isinf(value) and math.isfinite(high)):
         bracket = "(" if low_open else "["
-        raise ValueError(f"{name} = {value!r} is outside the admissible range {bracket}{low}, {high}]")
+        raise ValueError(
+            f"{name} = {value!r} is outside the admissible range {bracket}{low}, {high}]"
+        )
 
 
 # ----------------------------------------------------------------- results
@@ -337,11 +358,44 @@ def _build(x, radii, h, skin, bc, copy_of, offset, copy_start, copy_members):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, hist_spring,
-                  hist_normal, hist_offset, law, law_params, method, ctrl, ictrl,
-                  bc, F, volume, frame_idx, frame_X, frame_theta, area_normal, ties, tie_jump,
-                  pin, pin_X, eps_f, eps_c, preload_force, preload_couple, free, copy_of, offset,
-                  copy_start, copy_members):
+def _relax_kernel(
+    x,
+    theta,
+    theta_ref,
+    radii,
+    semi_minor,
+    h,
+    hist_i,
+    hist_j,
+    hist_spring,
+    hist_normal,
+    hist_offset,
+    law,
+    law_params,
+    method,
+    ctrl,
+    ictrl,
+    bc,
+    F,
+    volume,
+    frame_idx,
+    frame_X,
+    frame_theta,
+    area_normal,
+    ties,
+    tie_jump,
+    pin,
+    pin_X,
+    eps_f,
+    eps_c,
+    preload_force,
+    preload_couple,
+    free,
+    copy_of,
+    offset,
+    copy_start,
+    copy_members,
+):
     """Relaxation loop; x, theta are modified in place.
 
     ctrl  = [tol, stress_tol, overlap_limit, skin, diverge_factor, dt_max, dt_start,
@@ -383,30 +437,63 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
     force = np.zeros((n, 2))
     torque = np.zeros(n)
     support = np.zeros((n, 2))
-    reaction = np.zeros((n, 2))   # contact force on held copies (their support is −reaction)
+    reaction = np.zeros((n, 2))  # contact force on held copies (their support is −reaction)
     v = np.zeros((n, 2))
     w = np.zeros(n)  # scaled angular velocity r ω
     last_step = np.zeros((n, 3))  # displacement (dx, dy, dψ) actually applied last step
-    gen = np.zeros(n)             # generalized rotational force m_i / r_i
+    gen = np.zeros(n)  # generalized rotational force m_i / r_i
     inv_r = 1.0 / radii
     theta_prev = theta_ref.copy()
     violation = 0.0
 
     # pair list with the committed history
-    pi, pj, sh, ok, weight = _build(x, radii, h, skin, bc, copy_of, offset, copy_start,
-                                    copy_members)
+    pi, pj, sh, ok, weight = _build(
+        x, radii, h, skin, bc, copy_of, offset, copy_start, copy_members
+    )
     if not ok:
-        return (CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0),
-                np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.bool_), 0.0, support, reaction,
-                violation, 0)
+        return (
+            CELL_TOO_SMALL,
+            0,
+            math.inf,
+            0,
+            0.0,
+            stress,
+            pi,
+            pj,
+            np.zeros(0),
+            np.zeros((0, 2)),
+            np.zeros(0),
+            np.zeros(0, np.bool_),
+            0.0,
+            support,
+            reaction,
+            violation,
+            0,
+        )
     m = pi.shape[0]
     spring = np.zeros(m)
     normal = np.zeros((m, 2))
     tan_offset = np.zeros(m)
     touching = np.zeros(m, np.bool_)
     hist_touch = np.ones(hist_i.shape[0], np.bool_)
-    if transfer_history(n, hist_i, hist_j, hist_spring, hist_normal, hist_offset, hist_touch,
-                        pi, pj, spring, normal, tan_offset, touching) > 0:
+    if (
+        transfer_history(
+            n,
+            hist_i,
+            hist_j,
+            hist_spring,
+            hist_normal,
+            hist_offset,
+            hist_touch,
+            pi,
+            pj,
+            spring,
+            normal,
+            tan_offset,
+            touching,
+        )
+        > 0
+    ):
         status |= HISTORY_LOST
     x_build = x.copy()
     half_skin2 = (0.5 * skin) ** 2
@@ -421,9 +508,21 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             contact_max = max(contact_max, rows[i, d])
     contact_max = max(contact_max, 1e-300)
     use_mass = mass_scaling and bc != BC_PERIODIC
-    (m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z,
-     s_inv) = mass_setup(bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c,
-                         contact_max, copy_of, use_mass)
+    (m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv) = mass_setup(
+        bc,
+        n,
+        free,
+        radii,
+        frame_idx,
+        area_normal,
+        ties,
+        pin,
+        eps_f,
+        eps_c,
+        contact_max,
+        copy_of,
+        use_mass,
+    )
     ones = np.ones(n)
     if use_mass:
         dt_limit = 2.0 / math.sqrt(contact_max)
@@ -433,12 +532,30 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
         dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
     step_used = dt_max if method == METHOD_FIRE else dt
     if not use_mass:
-        lam_pen = penalty_eigen_lower(bc, ones, ones, radii, frame_idx, area_normal, ties,
-                                      eps_f, eps_c)
+        lam_pen = penalty_eigen_lower(
+            bc, ones, ones, radii, frame_idx, area_normal, ties, eps_f, eps_c
+        )
         if step_used * step_used * lam_pen > 4.0:
             # the penalty alone is unstable at this step: refuse instead of diverging
-            return (PENALTY_UNSTABLE, 0, math.inf, 0, 0.0, stress, pi, pj, spring, normal,
-                    tan_offset, touching, dt_limit, support, reaction, violation, 0)
+            return (
+                PENALTY_UNSTABLE,
+                0,
+                math.inf,
+                0,
+                0.0,
+                stress,
+                pi,
+                pj,
+                spring,
+                normal,
+                tan_offset,
+                touching,
+                dt_limit,
+                support,
+                reaction,
+                violation,
+                0,
+            )
     acc = force if not use_mass else np.zeros((n, 2))
     acc_r = gen if not use_mass else np.zeros(n)
     damped_force = np.zeros((n, 2))
@@ -460,12 +577,48 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             n_free += 1
     while True:
         n_contacts, sum_force, max_overlap, n_failed = contact_forces_shaped(
-            x, theta, theta_prev, radii, semi_minor, pi, pj, sh, spring, normal, tan_offset,
-            touching, law, law_params, force, torque, stress, weight)
+            x,
+            theta,
+            theta_prev,
+            radii,
+            semi_minor,
+            pi,
+            pj,
+            sh,
+            spring,
+            normal,
+            tan_offset,
+            touching,
+            law,
+            law_params,
+            force,
+            torque,
+            stress,
+            weight,
+        )
         if bc != BC_PERIODIC:
-            violation = support_forces(bc, x, theta, F, volume, frame_idx, frame_X, frame_theta,
-                                       area_normal, ties, tie_jump, pin, pin_X, eps_f, eps_c,
-                                       preload_force, preload_couple, force, torque, support)
+            violation = support_forces(
+                bc,
+                x,
+                theta,
+                F,
+                volume,
+                frame_idx,
+                frame_X,
+                frame_theta,
+                area_normal,
+                ties,
+                tie_jump,
+                pin,
+                pin_X,
+                eps_f,
+                eps_c,
+                preload_force,
+                preload_couple,
+                force,
+                torque,
+                support,
+            )
         # one pass: residual, FIRE's power P = f·v, |f|², |v|² (generalized coordinates)
         res = 0.0
         power = 0.0
@@ -532,9 +685,9 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
 
         # ---------------------------------------------------------- integrator
         back_step = False
-        keep = 1.0       # weight of the old velocity
-        keep_dt = dt     # weight of the acceleration M⁻¹f
-        push = 0.0       # weight of the force direction (FIRE mixing)
+        keep = 1.0  # weight of the old velocity
+        keep_dt = dt  # weight of the acceleration M⁻¹f
+        push = 0.0  # weight of the force direction (FIRE mixing)
         if method == METHOD_FIRE:
             if power > 0.0:
                 n_pos += 1
@@ -556,15 +709,48 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             # FIRE in the mass metric (y = M^½ q): a = M⁻¹f, v' = v + Δt a, mixing
             # v'' = (1−α) v' + α |v'|_M a / |f|_M⁻¹ with |v'|²_M = |v|²_M + 2Δt P + Δt² f·a
             if use_mass:
-                apply_inverse_mass(bc, free, force, gen, frame_idx, area_normal, m_diag,
-                                   m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv,
-                                   acc, acc_r)
+                apply_inverse_mass(
+                    bc,
+                    free,
+                    force,
+                    gen,
+                    frame_idx,
+                    area_normal,
+                    m_diag,
+                    m_diag_r,
+                    g_start,
+                    g_members,
+                    g_inv,
+                    g_inv_r,
+                    s_rows,
+                    s_z,
+                    s_inv,
+                    acc,
+                    acc_r,
+                )
                 fa = 0.0
                 for i in range(n):
                     fa += force[i, 0] * acc[i, 0] + force[i, 1] * acc[i, 1] + gen[i] * acc_r[i]
-                vmv = 0.0 if back_step else mass_norm2(
-                    bc, free, v, w, frame_idx, area_normal, ties, m_diag, m_diag_r, eps_f, eps_c,
-                    radii, contact_max, True)
+                vmv = (
+                    0.0
+                    if back_step
+                    else mass_norm2(
+                        bc,
+                        free,
+                        v,
+                        w,
+                        frame_idx,
+                        area_normal,
+                        ties,
+                        m_diag,
+                        m_diag_r,
+                        eps_f,
+                        eps_c,
+                        radii,
+                        contact_max,
+                        True,
+                    )
+                )
             else:
                 fa = ff
                 vmv = 0.0 if back_step else vv
@@ -590,9 +776,25 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
                     g *= 1.0 + damping
                 damped_gen[i] = g
             if use_mass:
-                apply_inverse_mass(bc, free, damped_force, damped_gen, frame_idx, area_normal,
-                                   m_diag, m_diag_r, g_start, g_members, g_inv, g_inv_r, s_rows,
-                                   s_z, s_inv, acc, acc_r)
+                apply_inverse_mass(
+                    bc,
+                    free,
+                    damped_force,
+                    damped_gen,
+                    frame_idx,
+                    area_normal,
+                    m_diag,
+                    m_diag_r,
+                    g_start,
+                    g_members,
+                    g_inv,
+                    g_inv_r,
+                    s_rows,
+                    s_z,
+                    s_inv,
+                    acc,
+                    acc_r,
+                )
             else:
                 acc = damped_force
                 acc_r = damped_gen
@@ -648,8 +850,9 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             break
         if disp2 > half_skin2:
             rebuilds += 1
-            npi, npj, nsh, ok, nweight = _build(x, radii, h, skin, bc, copy_of, offset,
-                                                copy_start, copy_members)
+            npi, npj, nsh, ok, nweight = _build(
+                x, radii, h, skin, bc, copy_of, offset, copy_start, copy_members
+            )
             if not ok:
                 status |= CELL_TOO_SMALL
                 break
@@ -658,8 +861,24 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
             nnormal = np.zeros((m, 2))
             noffset = np.zeros(m)
             ntouch = np.zeros(m, np.bool_)
-            if transfer_history(n, pi, pj, spring, normal, tan_offset, touching,
-                                npi, npj, nspring, nnormal, noffset, ntouch) > 0:
+            if (
+                transfer_history(
+                    n,
+                    pi,
+                    pj,
+                    spring,
+                    normal,
+                    tan_offset,
+                    touching,
+                    npi,
+                    npj,
+                    nspring,
+                    nnormal,
+                    noffset,
+                    ntouch,
+                )
+                > 0
+            ):
                 status |= HISTORY_LOST
             pi, pj, sh, weight = npi, npj, nsh, nweight
             spring, normal, tan_offset, touching = nspring, nnormal, noffset, ntouch
@@ -671,8 +890,25 @@ def _relax_kernel(x, theta, theta_ref, radii, semi_minor, h, hist_i, hist_j, his
                 dt_limit = _stable_step(rows + pen, ones, ones, dt_limit)
             if method == METHOD_FIRE and limit_dt:
                 dt_max, dt, dt_min = _cap_steps(dt_limit, dt_max, dt, dt_min)
-    return (status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
-            tan_offset, touching, dt_limit, support, reaction, violation, rebuilds)
+    return (
+        status,
+        it,
+        unbalanced,
+        n_contacts,
+        max_overlap,
+        stress,
+        pi,
+        pj,
+        spring,
+        normal,
+        tan_offset,
+        touching,
+        dt_limit,
+        support,
+        reaction,
+        violation,
+        rebuilds,
+    )
 
 
 # ----------------------------------------------------------------- driver
@@ -695,14 +931,38 @@ def _control_arrays(params: RelaxParams, r_min: float):
         dt_start = fire.dt_start_factor * dt_max
     else:
         dt_start = dt_max
-    ctrl = np.array([
-        params.tol, params.stress_tol, params.overlap_limit, params.skin * r_min,
-        params.diverge_factor, dt_max, dt_start, fire.dt_min_factor * dt_start,
-        fire.f_inc, fire.f_dec, fire.alpha_start, fire.f_alpha,
-        fire.max_step_factor * r_min, params.damped.damping, params.force_tol], dtype=np.float64)
-    ictrl = np.array([params.max_iter, params.check_interval, fire.n_delay,
-                      fire.n_negative_max, int(fire.initial_delay), int(fire.limit_dt),
-                      int(params.boundary.mass_scaling)], dtype=np.int64)
+    ctrl = np.array(
+        [
+            params.tol,
+            params.stress_tol,
+            params.overlap_limit,
+            params.skin * r_min,
+            params.diverge_factor,
+            dt_max,
+            dt_start,
+            fire.dt_min_factor * dt_start,
+            fire.f_inc,
+            fire.f_dec,
+            fire.alpha_start,
+            fire.f_alpha,
+            fire.max_step_factor * r_min,
+            params.damped.damping,
+            params.force_tol,
+        ],
+        dtype=np.float64,
+    )
+    ictrl = np.array(
+        [
+            params.max_iter,
+            params.check_interval,
+            fire.n_delay,
+            fire.n_negative_max,
+            int(fire.initial_delay),
+            int(fire.limit_dt),
+            int(params.boundary.mass_scaling),
+        ],
+        dtype=np.int64,
+    )
     return ctrl, ictrl
 
 
@@ -716,11 +976,28 @@ def _frame_arrays(frame, params, state):
     if frame is None:
         if _NO_FRAME is None or _NO_FRAME[0] != n:
             ints = np.zeros(0, np.int64)
-            _NO_FRAME = (n, (ints, np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
-                             np.zeros((0, 2), np.int64), np.zeros((0, 2)), 0, np.zeros(2), 0.0, 0.0,
-                             np.zeros((n, 2)), np.zeros(n), np.ones(n, np.bool_), np.arange(n, dtype=np.int64),
-                             np.zeros((n, 2), np.int64), np.arange(n + 1, dtype=np.int64),
-                             np.arange(n, dtype=np.int64)))
+            _NO_FRAME = (
+                n,
+                (
+                    ints,
+                    np.zeros((0, 2)),
+                    np.zeros(0),
+                    np.zeros((0, 2)),
+                    np.zeros((0, 2), np.int64),
+                    np.zeros((0, 2)),
+                    0,
+                    np.zeros(2),
+                    0.0,
+                    0.0,
+                    np.zeros((n, 2)),
+                    np.zeros(n),
+                    np.ones(n, np.bool_),
+                    np.arange(n, dtype=np.int64),
+                    np.zeros((n, 2), np.int64),
+                    np.arange(n + 1, dtype=np.int64),
+                    np.arange(n, dtype=np.int64),
+                ),
+            )
         return _NO_FRAME[1]
     if frame.n_copies != n:
         raise ValueError(f"frame: built for {frame.n_copies} copies, the state has {n} particles")
@@ -732,13 +1009,24 @@ def _frame_arrays(frame, params, state):
     if params.boundary.bc == "S":
         ties = ties[frame.periodic_ties(params.boundary.s_support_contacts)]
     tie_jump = frame.reference[ties[:, 1]] - frame.reference[ties[:, 0]]
-    return (frame_idx, np.ascontiguousarray(frame.reference[frame_idx]),
-            np.ascontiguousarray(frame.reference_rotation[frame_idx]),
-            np.ascontiguousarray(frame.area_normal), np.ascontiguousarray(ties),
-            np.ascontiguousarray(tie_jump), int(frame.pin),
-            np.ascontiguousarray(frame.reference[frame.pin]), float(eps_f), float(eps_c),
-            *_preload(frame, params, n, ties),
-            ~frame.held(BC_NAMES.index(params.boundary.bc)), frame.copy_of, np.ascontiguousarray(frame.offset), start, members)
+    return (
+        frame_idx,
+        np.ascontiguousarray(frame.reference[frame_idx]),
+        np.ascontiguousarray(frame.reference_rotation[frame_idx]),
+        np.ascontiguousarray(frame.area_normal),
+        np.ascontiguousarray(ties),
+        np.ascontiguousarray(tie_jump),
+        int(frame.pin),
+        np.ascontiguousarray(frame.reference[frame.pin]),
+        float(eps_f),
+        float(eps_c),
+        *_preload(frame, params, n, ties),
+        ~frame.held(BC_NAMES.index(params.boundary.bc)),
+        frame.copy_of,
+        np.ascontiguousarray(frame.offset),
+        start,
+        members,
+    )
 
 
 def _preload(frame, params, n, ties):
@@ -755,8 +1043,13 @@ def _preload(frame, params, n, ties):
     return np.zeros((n, 2)), np.zeros(n)
 
 
-def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
-          tangent: str | None = None) -> RelaxResult:
+def relax(
+    state: RVEState,
+    F_new,
+    params: RelaxParams | None = None,
+    frame=None,
+    tangent: str | None = None,
+) -> RelaxResult:
     """Relax ``state`` to static equilibrium under the deformation gradient ``F_new``.
 
     A pure function: ``state`` is not modified; the returned state carries the
@@ -782,8 +1075,9 @@ def relax(state: RVEState, F_new, params: RelaxParams | None = None, frame=None,
     params = params or RelaxParams()
     result = _relax_once(state, F_new, params, frame, tangent, t0)
     if result.status & RETRYABLE and params.fallback is not None:
-        retry = _relax_once(state, F_new, params.with_(method=params.fallback, fallback=None),
-                            frame, tangent, t0)
+        retry = _relax_once(
+            state, F_new, params.with_(method=params.fallback, fallback=None), frame, tangent, t0
+        )
         result = dataclasses.replace(retry, iterations=result.iterations + retry.iterations)
     return result
 
@@ -799,8 +1093,10 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
         raise ValueError(f"tangent: {tangent!r} is not one of [None, 'fd', 'condensed']")
     bc = BC_NAMES.index(params.boundary.bc)
     if (frame is None) != (bc == 0):
-        raise ValueError(f"boundary.bc = {params.boundary.bc!r} needs "
-                         + ("no frame" if frame is None else "a frame (micro_worker.dem.frame.build_frame)"))
+        raise ValueError(
+            f"boundary.bc = {params.boundary.bc!r} needs "
+            + ("no frame" if frame is None else "a frame (micro_worker.dem.frame.build_frame)")
+        )
     dF = F_new @ np.linalg.inv(state.F)
     h = F_new @ state.H
     x = np.ascontiguousarray(state.positions @ dF.T)
@@ -813,15 +1109,46 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
         theta[held] = frame.reference_rotation[held]
         h = 3.0 * h  # no periodic images: a search cell three times the RVE
     ctrl, ictrl = _control_arrays(params, float(state.radii.min()))
-    (status, iterations, unbalanced, n_contacts, max_overlap, stress_sum,
-     pi, pj, spring, normal, offset, touching, dt_limit, support, reaction,
-     violation, rebuilds) = _relax_kernel(
-        x, theta, theta_ref, np.asarray(state.radii), np.asarray(state.semi_minor), h,
-        np.ascontiguousarray(state.contact_pairs[:, 0]), np.ascontiguousarray(state.contact_pairs[:, 1]),
-        np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
+    (
+        status,
+        iterations,
+        unbalanced,
+        n_contacts,
+        max_overlap,
+        stress_sum,
+        pi,
+        pj,
+        spring,
+        normal,
+        offset,
+        touching,
+        dt_limit,
+        support,
+        reaction,
+        violation,
+        rebuilds,
+    ) = _relax_kernel(
+        x,
+        theta,
+        theta_ref,
+        np.asarray(state.radii),
+        np.asarray(state.semi_minor),
+        h,
+        np.ascontiguousarray(state.contact_pairs[:, 0]),
+        np.ascontiguousarray(state.contact_pairs[:, 1]),
+        np.asarray(state.contact_spring),
+        np.ascontiguousarray(state.contact_normal),
         np.asarray(state.contact_offset),
-        params.contact.code, params.contact.array(), _METHODS[params.method], ctrl, ictrl,
-        bc, F_new, state.reference_volume, *arrays)
+        params.contact.code,
+        params.contact.array(),
+        _METHODS[params.method],
+        ctrl,
+        ictrl,
+        bc,
+        F_new,
+        state.reference_volume,
+        *arrays,
+    )
     volume = J * state.reference_volume
     raw = stress_sum / volume
     sym = 0.5 * (raw + raw.T)
@@ -829,10 +1156,14 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
     skew = float(np.linalg.norm(0.5 * (raw - raw.T)) / norm) if norm > 0 else 0.0
     if status == OK:
         new_state = state.replace(
-            positions=wrap_positions(x, h) if frame is None else x, rotations=theta, F=F_new,
+            positions=wrap_positions(x, h) if frame is None else x,
+            rotations=theta,
+            F=F_new,
             contact_pairs=np.stack([pi[touching], pj[touching]], axis=1),
-            contact_spring=spring[touching], contact_normal=normal[touching],
-            contact_offset=offset[touching])
+            contact_spring=spring[touching],
+            contact_normal=normal[touching],
+            contact_offset=offset[touching],
+        )
         if frame is None:
             sigma = sym
         else:
@@ -849,12 +1180,28 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
     A = None
     if tangent is not None and status == OK:
         from micro_worker.dem.tangent import condensed_tangent, fd_tangent
-        A = (condensed_tangent(new_state, params, frame=frame)[0] if tangent == "condensed"
-             else fd_tangent(new_state, params, frame=frame))
-    return RelaxResult(state=new_state, sigma=sigma, P=P, status=int(status),
-                       iterations=int(iterations), unbalanced=float(unbalanced),
-                       n_contacts=int(n_contacts), max_overlap=float(max_overlap),
-                       sigma_skew=skew, dt_limit=float(dt_limit), time_step=params.time_step(),
-                       sigma_contacts=sigma_contacts, constraint_violation=float(violation),
-                       wall_s=time.perf_counter() - t0, A=A, rebuilds=int(rebuilds),
-                       method=params.method)
+
+        A = (
+            condensed_tangent(new_state, params, frame=frame)[0]
+            if tangent == "condensed"
+            else fd_tangent(new_state, params, frame=frame)
+        )
+    return RelaxResult(
+        state=new_state,
+        sigma=sigma,
+        P=P,
+        status=int(status),
+        iterations=int(iterations),
+        unbalanced=float(unbalanced),
+        n_contacts=int(n_contacts),
+        max_overlap=float(max_overlap),
+        sigma_skew=skew,
+        dt_limit=float(dt_limit),
+        time_step=params.time_step(),
+        sigma_contacts=sigma_contacts,
+        constraint_violation=float(violation),
+        wall_s=time.perf_counter() - t0,
+        A=A,
+        rebuilds=int(rebuilds),
+        method=params.method,
+    )
