@@ -19,6 +19,11 @@ BC_D = 1
 BC_P = 2
 BC_S = 3
 
+BC_NAMES = ["periodic", "D", "P", "S"]
+"""Boundary constraints by name, in the order of their codes (``BC_NAMES[code]``)."""
+BC_CODES = {name: code for code, name in enumerate(BC_NAMES)}
+"""Name → kernel code."""
+
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _frame_moment(vec, frame_idx, area_normal, free, only_free):

@@ -55,12 +55,6 @@ from micro_worker.dem.neighbors import cell_widths
 from micro_worker.dem.packing import rattler_mask
 from micro_worker.dem.state import RVEState
 
-BC_PERIODIC = 0
-BC_D = 1
-BC_P = 2
-BC_S = 3
-BC_CODES = {"periodic": BC_PERIODIC, "D": BC_D, "P": BC_P, "S": BC_S}
-
 
 class FrameError(ValueError):
     """A frame cannot be built from the given packing."""

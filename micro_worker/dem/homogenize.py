@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from micro_worker.dem.relax import LinearCoulomb
+from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.state import RVEState
 
 

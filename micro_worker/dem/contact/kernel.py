@@ -34,12 +34,7 @@ import numpy as np
 from numba import njit
 
 from micro_worker.dem.contact.geometry import CONTACT, NOT_CONVERGED, ellipse_contact_n
-
-LAW_LINEAR_COULOMB = 0
-"""Linear normal spring, incremental tangential spring, Coulomb cap: params [k_n, k_t, μ]."""
-
-LAW_NAMES = {LAW_LINEAR_COULOMB: "linear_coulomb"}
-LAW_PARAM_NAMES = {LAW_LINEAR_COULOMB: ("kn", "kt", "mu")}
+from micro_worker.dem.contact.laws import LAW_LINEAR_COULOMB
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -281,12 +276,6 @@ def contact_forces_shaped(
         if delta > max_overlap * r_small:
             max_overlap = delta / r_small
     return n_contacts, sum_force, max_overlap, n_failed
-
-
-def law_array(law: int, params: dict) -> np.ndarray:
-    """Pack a law's named parameters into the float array the kernels read."""
-    names = LAW_PARAM_NAMES[law]
-    return np.array([float(params[name]) for name in names], dtype=np.float64)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

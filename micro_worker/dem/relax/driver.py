@@ -39,12 +39,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from micro_worker.dem.constraints import (
+    BC_NAMES,
     BC_PERIODIC,
     apply_inverse_mass,
     mass_norm2,
@@ -55,228 +56,30 @@ from micro_worker.dem.constraints import (
     support_forces,
 )
 from micro_worker.dem.contact.kernel import (
-    LAW_LINEAR_COULOMB,
     contact_forces_shaped,
     stiffness_rows,
 )
 from micro_worker.dem.neighbors import build_pairs, transfer_history
+from micro_worker.dem.relax.methods import METHOD_FIRE, METHODS
+from micro_worker.dem.relax.params import (
+    RelaxParams,
+)
 from micro_worker.dem.state import RVEState
+from micro_worker.status import RETRYABLE, Status, describe_status
 
-# ----------------------------------------------------------------- status flags
-OK = 0
-MAX_ITER = 1  # iteration budget spent before convergence
-NOT_FINITE = 2  # NaN or inf in forces or positions
-OVERLAP = 4  # overlap beyond overlap_limit · min radius
-UNSTABLE = 8  # residual grew by diverge_factor: time step beyond stability
-FIRE_STALLED = 16  # more than n_negative_max FIRE steps with P <= 0
-CELL_TOO_SMALL = 32  # cut-off >= half the cell width: minimum image ambiguous
-HISTORY_LOST = 64  # a touching pair fell out of the pair list (internal error)
-PENALTY_UNSTABLE = 128  # a boundary penalty alone is unstable at the time step
-CONTACT_NOT_CONVERGED = 256  # an ellipse pair's common normal failed for 20 iterations running
-
-STATUS_NAMES = {
-    MAX_ITER: "max_iterations",
-    NOT_FINITE: "not_finite",
-    OVERLAP: "overlap",
-    UNSTABLE: "unstable",
-    FIRE_STALLED: "fire_stalled",
-    CELL_TOO_SMALL: "cell_too_small",
-    HISTORY_LOST: "history_lost",
-    PENALTY_UNSTABLE: "penalty_unstable",
-    CONTACT_NOT_CONVERGED: "contact_not_converged",
-}
-RETRYABLE = MAX_ITER | FIRE_STALLED | UNSTABLE
-"""Failures of the solver rather than of the model: another method may converge."""
-
-METHOD_FIRE = 0
-METHOD_DAMPED = 1
-_METHODS = {"fire": METHOD_FIRE, "damped": METHOD_DAMPED}
+# the kernel's status codes (numba reads module-level ints; the values come from Status)
+OK = int(Status.OK)
+MAX_ITER = int(Status.MAX_ITER)
+NOT_FINITE = int(Status.NOT_FINITE)
+OVERLAP = int(Status.OVERLAP)
+UNSTABLE = int(Status.UNSTABLE)
+FIRE_STALLED = int(Status.FIRE_STALLED)
+CELL_TOO_SMALL = int(Status.CELL_TOO_SMALL)
+HISTORY_LOST = int(Status.HISTORY_LOST)
+PENALTY_UNSTABLE = int(Status.PENALTY_UNSTABLE)
+CONTACT_NOT_CONVERGED = int(Status.CONTACT_NOT_CONVERGED)
 
 
-def describe_status(status: int) -> list[str]:
-    """Names of the flags set in ``status`` (empty list: converged)."""
-    return [name for bit, name in STATUS_NAMES.items() if status & bit]
-
-
-# ----------------------------------------------------------------- parameters
-@dataclass(frozen=True)
-class LinearCoulomb:
-    """Linear spring contact with Coulomb friction (per unit thickness).
-
-    kn : normal stiffness k_n > 0;  kt : tangential stiffness k_t >= 0;
-    mu : friction coefficient μ >= 0.
-    """
-
-    kn: float = 1.0e5
-    kt: float = 5.0e4
-    mu: float = 0.5
-    code: int = field(default=LAW_LINEAR_COULOMB, init=False)
-
-    def __post_init__(self):
-        _check_range("kn", self.kn, 0.0, math.inf, low_open=True)
-        _check_range("kt", self.kt, 0.0, math.inf)
-        _check_range("mu", self.mu, 0.0, math.inf)
-
-    def array(self) -> np.ndarray:
-        return np.array([self.kn, self.kt, self.mu], dtype=np.float64)
-
-    def contact_time(self) -> float:
-        """t_c = π √(m_eff / k_eff) of a binary contact between unit masses."""
-        return math.pi * math.sqrt(0.5 / max(self.kn, 2.0 * self.kt))
-
-
-@dataclass(frozen=True)
-class FireParams:
-    """FIRE 2.0 constants (Guénolé et al. 2020, Table 1) and step control.
-
-    dt_max_factor : Δt_max as a fraction of the contact time t_c.
-    dt_start_factor : Δt₀ as a fraction of Δt_max.
-    dt_min_factor : Δt_min as a fraction of Δt₀ (0.02).
-    max_step_factor : max displacement per step as a fraction of min radius.
-    limit_dt : cap Δt_max at the guaranteed-stable step 2/√λ_G (Gershgorin bound
-        of the stiffness, about 0.65 of the true limit 2/ω_max on jammed packings):
-        with friction an unstable transient slides contacts and changes the
-        answer even when FIRE's cut-back later recovers, so it is prevented.
-    """
-
-    dt_max_factor: float = 1.0 / 6.0
-    dt_start_factor: float = 0.5
-    dt_min_factor: float = 0.02
-    n_delay: int = 20
-    f_inc: float = 1.1
-    f_dec: float = 0.5
-    alpha_start: float = 0.25
-    f_alpha: float = 0.99
-    n_negative_max: int = 2000
-    max_step_factor: float = 0.05
-    initial_delay: bool = True
-    limit_dt: bool = True
-
-
-@dataclass(frozen=True)
-class DampedParams:
-    """Explicit dynamics with Cundall local damping λ, step Δt = dt_factor · t_c."""
-
-    dt_factor: float = 1.0 / 6.0
-    damping: float = 0.7
-
-
-BC_NAMES = ["periodic", "D", "P", "S"]
-
-
-@dataclass(frozen=True)
-class BoundaryParams:
-    """Boundary constraint of the RVE and its penalty factors.
-
-    bc : "periodic" (deforming periodic cell h = F H, exact) or "D", "P", "S" on a
-        boundary frame (micro_worker.dem.frame).
-    eps_f_factor : ε_f = eps_f_factor · k_n (constraint error ~ f/ε_f).
-    eps_c_factor : ε_c = eps_c_factor · ε_f · r̄² (couples).
-    mass_scaling : precondition with the mass M = I + K_pen / c so that the stable
-        step does not depend on ε_f.
-    s_preload : S prescribes uniform *increments* of traction on top of the boundary
-        forces of the packing's periodic equilibrium (D, P and S then start from the
-        same equilibrium state).  False: the total form Σ x⊗A = |V|F alone, under
-        which a jammed frictional packing's boundary layer loses its pre-stress.
-    s_support_contacts : under S a frame particle carries the uniform traction only if
-        each of its copies realizes at least this many contacts; otherwise its copies
-        stay periodic (tied as under P).  A copy held on one or two contacts by a dead
-        traction rolls or slides off them and is driven through the aggregate (no
-        equilibrium).  At least 2: a copy on fewer than two contacts is always kept periodic.
-    """
-
-    bc: str = "periodic"
-    eps_f_factor: float = 100.0
-    eps_c_factor: float = 1.0
-    mass_scaling: bool = True
-    s_preload: bool = True
-    s_support_contacts: int = 3
-
-    def __post_init__(self):
-        if self.bc not in BC_NAMES:
-            raise ValueError(f"boundary.bc: {self.bc!r} is not one of {BC_NAMES}")
-        _check_range("boundary.eps_f_factor", self.eps_f_factor, 0.0, 1e12, low_open=True)
-        _check_range("boundary.eps_c_factor", self.eps_c_factor, 0.0, 1e12)
-        _check_range("boundary.s_support_contacts", self.s_support_contacts, 2, 100)
-
-
-@dataclass(frozen=True)
-class RelaxParams:
-    """Settings of one relaxation.
-
-    tol : unbalanced-force ratio to reach (default 1e-4).
-    stress_tol : relative stress change allowed over ``check_interval`` iterations.
-    overlap_limit : largest admissible δ / min(r_i, r_j).
-    skin : Verlet skin as a fraction of the smallest radius.
-    diverge_factor : residual growth (over the start of the increment) taken as divergence.
-    affine_rotation : add the polar rotation of ΔF to the particle rotations.
-    force_tol : absolute alternative to ``tol``: mean |net force| below it also
-        converges (0 = off; used for unjammed states whose contact forces vanish).
-    fallback : method that retries, from the same input state, a relaxation whose
-        ``method`` failed for a solver reason (:data:`RETRYABLE`: iteration budget,
-        FIRE stall, instability) — None: no retry.  With Coulomb friction FIRE is not a
-        descent on an energy and can settle into a stick–slip cycle near unjamming (a
-        64-disk RVE of the biaxial example cycled at an unbalanced ratio of 0.007–0.02
-        for 4·10⁶ iterations; damped dynamics converged in 2 289).
-    """
-
-    contact: LinearCoulomb = field(default_factory=LinearCoulomb)
-    method: str = "fire"
-    tol: float = 1e-4
-    stress_tol: float = 1e-4
-    max_iter: int = 100_000
-    check_interval: int = 10
-    overlap_limit: float = 0.2
-    skin: float = 0.2
-    diverge_factor: float = 1e4
-    affine_rotation: bool = True
-    force_tol: float = 0.0
-    fallback: str | None = None
-    fire: FireParams = field(default_factory=FireParams)
-    damped: DampedParams = field(default_factory=DampedParams)
-    boundary: BoundaryParams = field(default_factory=BoundaryParams)
-
-    def __post_init__(self):
-        if self.method not in _METHODS:
-            raise ValueError(f"method: {self.method!r} is not one of {sorted(_METHODS)}")
-        if self.fallback is not None and (
-            self.fallback not in _METHODS or self.fallback == self.method
-        ):
-            others = [m for m in sorted(_METHODS) if m != self.method]
-            raise ValueError(f"fallback: {self.fallback!r} is not one of {[None] + others}")
-        _check_range("tol", self.tol, 0.0, 1.0, low_open=True)
-        _check_range("stress_tol", self.stress_tol, 0.0, 1.0, low_open=True)
-        _check_range("max_iter", self.max_iter, 1, 10**9)
-        _check_range("check_interval", self.check_interval, 1, 10**6)
-        _check_range("overlap_limit", self.overlap_limit, 0.0, math.inf, low_open=True)
-        _check_range("skin", self.skin, 0.0, 10.0, low_open=True)
-        _check_range("fire.dt_max_factor", self.fire.dt_max_factor, 0.0, 100.0, low_open=True)
-        _check_range("damped.dt_factor", self.damped.dt_factor, 0.0, 100.0, low_open=True)
-        _check_range("damped.damping", self.damped.damping, 0.0, 1.0)
-
-    def with_(self, **changes) -> RelaxParams:
-        values = {f: getattr(self, f) for f in self.__dataclass_fields__}
-        values.update(changes)
-        return RelaxParams(**values)
-
-    def time_step(self) -> float:
-        """Δt_max (FIRE) or Δt (damped) in units of the fictitious unit mass."""
-        tc = self.contact.contact_time()
-        if self.method == "fire":
-            return self.fire.dt_max_factor * tc
-        return self.damped.dt_factor * tc
-
-
-def _check_range(name, value, low, high, low_open=False):
-    bad = (value <= low) if low_open else (value < low)
-    if np.isnan(value) or bad or value > high or (math.isinf(value) and math.isfinite(high)):
-        bracket = "(" if low_open else "["
-        raise ValueError(
-            f"{name} = {value!r} is outside the admissible range {bracket}{low}, {high}]"
-        )
-
-
-# ----------------------------------------------------------------- results
 @dataclass(frozen=True, eq=False)
 class RelaxResult:
     """Outcome of :func:`relax`.
@@ -1141,7 +944,7 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
         np.asarray(state.contact_offset),
         params.contact.code,
         params.contact.array(),
-        _METHODS[params.method],
+        METHODS[params.method],
         ctrl,
         ictrl,
         bc,

@@ -1,0 +1,150 @@
+"""Settings of a relaxation: the method's constants, the boundary constraint, tolerances."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from micro_worker.dem.checks import check_range
+from micro_worker.dem.constraints import BC_NAMES
+from micro_worker.dem.contact.laws import LinearCoulomb
+from micro_worker.dem.relax.methods import METHODS
+
+
+@dataclass(frozen=True)
+class FireParams:
+    """FIRE 2.0 constants (Guénolé et al. 2020, Table 1) and step control.
+
+    dt_max_factor : Δt_max as a fraction of the contact time t_c.
+    dt_start_factor : Δt₀ as a fraction of Δt_max.
+    dt_min_factor : Δt_min as a fraction of Δt₀ (0.02).
+    max_step_factor : max displacement per step as a fraction of min radius.
+    limit_dt : cap Δt_max at the guaranteed-stable step 2/√λ_G (Gershgorin bound
+        of the stiffness, about 0.65 of the true limit 2/ω_max on jammed packings):
+        with friction an unstable transient slides contacts and changes the
+        answer even when FIRE's cut-back later recovers, so it is prevented.
+    """
+
+    dt_max_factor: float = 1.0 / 6.0
+    dt_start_factor: float = 0.5
+    dt_min_factor: float = 0.02
+    n_delay: int = 20
+    f_inc: float = 1.1
+    f_dec: float = 0.5
+    alpha_start: float = 0.25
+    f_alpha: float = 0.99
+    n_negative_max: int = 2000
+    max_step_factor: float = 0.05
+    initial_delay: bool = True
+    limit_dt: bool = True
+
+
+@dataclass(frozen=True)
+class DampedParams:
+    """Explicit dynamics with Cundall local damping λ, step Δt = dt_factor · t_c."""
+
+    dt_factor: float = 1.0 / 6.0
+    damping: float = 0.7
+
+
+@dataclass(frozen=True)
+class BoundaryParams:
+    """Boundary constraint of the RVE and its penalty factors.
+
+    bc : "periodic" (deforming periodic cell h = F H, exact) or "D", "P", "S" on a
+        boundary frame (micro_worker.dem.frame).
+    eps_f_factor : ε_f = eps_f_factor · k_n (constraint error ~ f/ε_f).
+    eps_c_factor : ε_c = eps_c_factor · ε_f · r̄² (couples).
+    mass_scaling : precondition with the mass M = I + K_pen / c so that the stable
+        step does not depend on ε_f.
+    s_preload : S prescribes uniform *increments* of traction on top of the boundary
+        forces of the packing's periodic equilibrium (D, P and S then start from the
+        same equilibrium state).  False: the total form Σ x⊗A = |V|F alone, under
+        which a jammed frictional packing's boundary layer loses its pre-stress.
+    s_support_contacts : under S a frame particle carries the uniform traction only if
+        each of its copies realizes at least this many contacts; otherwise its copies
+        stay periodic (tied as under P).  A copy held on one or two contacts by a dead
+        traction rolls or slides off them and is driven through the aggregate (no
+        equilibrium).  At least 2: a copy on fewer than two contacts is always kept periodic.
+    """
+
+    bc: str = "periodic"
+    eps_f_factor: float = 100.0
+    eps_c_factor: float = 1.0
+    mass_scaling: bool = True
+    s_preload: bool = True
+    s_support_contacts: int = 3
+
+    def __post_init__(self):
+        if self.bc not in BC_NAMES:
+            raise ValueError(f"boundary.bc: {self.bc!r} is not one of {BC_NAMES}")
+        check_range("boundary.eps_f_factor", self.eps_f_factor, 0.0, 1e12, low_open=True)
+        check_range("boundary.eps_c_factor", self.eps_c_factor, 0.0, 1e12)
+        check_range("boundary.s_support_contacts", self.s_support_contacts, 2, 100)
+
+
+@dataclass(frozen=True)
+class RelaxParams:
+    """Settings of one relaxation.
+
+    tol : unbalanced-force ratio to reach (default 1e-4).
+    stress_tol : relative stress change allowed over ``check_interval`` iterations.
+    overlap_limit : largest admissible δ / min(r_i, r_j).
+    skin : Verlet skin as a fraction of the smallest radius.
+    diverge_factor : residual growth (over the start of the increment) taken as divergence.
+    affine_rotation : add the polar rotation of ΔF to the particle rotations.
+    force_tol : absolute alternative to ``tol``: mean |net force| below it also
+        converges (0 = off; used for unjammed states whose contact forces vanish).
+    fallback : method that retries, from the same input state, a relaxation whose
+        ``method`` failed for a solver reason (:data:`RETRYABLE`: iteration budget,
+        FIRE stall, instability) — None: no retry.  With Coulomb friction FIRE is not a
+        descent on an energy and can settle into a stick–slip cycle near unjamming (a
+        64-disk RVE of the biaxial example cycled at an unbalanced ratio of 0.007–0.02
+        for 4·10⁶ iterations; damped dynamics converged in 2 289).
+    """
+
+    contact: LinearCoulomb = field(default_factory=LinearCoulomb)
+    method: str = "fire"
+    tol: float = 1e-4
+    stress_tol: float = 1e-4
+    max_iter: int = 100_000
+    check_interval: int = 10
+    overlap_limit: float = 0.2
+    skin: float = 0.2
+    diverge_factor: float = 1e4
+    affine_rotation: bool = True
+    force_tol: float = 0.0
+    fallback: str | None = None
+    fire: FireParams = field(default_factory=FireParams)
+    damped: DampedParams = field(default_factory=DampedParams)
+    boundary: BoundaryParams = field(default_factory=BoundaryParams)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method: {self.method!r} is not one of {sorted(METHODS)}")
+        if self.fallback is not None and (
+            self.fallback not in METHODS or self.fallback == self.method
+        ):
+            others = [m for m in sorted(METHODS) if m != self.method]
+            raise ValueError(f"fallback: {self.fallback!r} is not one of {[None] + others}")
+        check_range("tol", self.tol, 0.0, 1.0, low_open=True)
+        check_range("stress_tol", self.stress_tol, 0.0, 1.0, low_open=True)
+        check_range("max_iter", self.max_iter, 1, 10**9)
+        check_range("check_interval", self.check_interval, 1, 10**6)
+        check_range("overlap_limit", self.overlap_limit, 0.0, math.inf, low_open=True)
+        check_range("skin", self.skin, 0.0, 10.0, low_open=True)
+        check_range("fire.dt_max_factor", self.fire.dt_max_factor, 0.0, 100.0, low_open=True)
+        check_range("damped.dt_factor", self.damped.dt_factor, 0.0, 100.0, low_open=True)
+        check_range("damped.damping", self.damped.damping, 0.0, 1.0)
+
+    def with_(self, **changes) -> RelaxParams:
+        values = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        values.update(changes)
+        return RelaxParams(**values)
+
+    def time_step(self) -> float:
+        """Δt_max (FIRE) or Δt (damped) in units of the fictitious unit mass."""
+        tc = self.contact.contact_time()
+        if self.method == "fire":
+            return self.fire.dt_max_factor * tc
+        return self.damped.dt_factor * tc
