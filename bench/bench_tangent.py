@@ -24,7 +24,8 @@ import numpy as np  # noqa: E402
 
 from micro_worker.dem.frame import build_frame  # noqa: E402
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax  # noqa: E402
-from micro_worker.dem.tangent import condensed_tangent, fd_tangent  # noqa: E402
+from micro_worker.dem.relax import fd_tangent  # noqa: E402
+from micro_worker.dem.tangent import condensed_tangent  # noqa: E402
 
 
 def main():

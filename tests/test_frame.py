@@ -13,14 +13,13 @@ from micro_worker.dem.constraints import (
     mass_setup,
     support_forces,
 )
-from micro_worker.dem.frame import build_frame
+from micro_worker.dem.frame import build_frame, frame_constraint
 from micro_worker.dem.homogenize import love_weber_stress
 from micro_worker.dem.relax import (
     PENALTY_UNSTABLE,
     BoundaryParams,
     LinearCoulomb,
     RelaxParams,
-    _frame_arrays,
     relax,
 )
 
@@ -200,25 +199,8 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
     params = STICK.with_(
         boundary=BoundaryParams(bc=name, eps_f_factor=50.0, s_support_contacts=support_contacts)
     )
-    (
-        frame_idx,
-        frame_X,
-        frame_theta,
-        area_normal,
-        ties,
-        tie_jump,
-        pin,
-        pin_X,
-        eps_f,
-        eps_c,
-        _,
-        _,
-        free,
-        copy_of,
-        offset,
-        start,
-        members,
-    ) = _frame_arrays(frame, params, framed)
+    cons = frame_constraint(frame, params, framed)
+    ties = cons.ties
     if support_contacts == 4:
         assert 0 < len(ties) < len(frame.ties)
     n = framed.n_particles
@@ -232,23 +214,11 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
         torque = np.zeros(n)
         support = np.zeros((n, 2))
         support_forces(
-            bc,
+            cons._replace(preload_force=np.zeros((n, 2)), preload_couple=np.zeros(n)),
             x0 + q[:, :2],
             theta0 + q[:, 2] / radii,
             np.eye(2),
             frame.volume,
-            frame_idx,
-            frame_X,
-            frame_theta,
-            area_normal,
-            ties,
-            tie_jump,
-            pin,
-            pin_X,
-            eps_f,
-            eps_c,
-            np.zeros((n, 2)),
-            np.zeros(n),
             force,
             torque,
             support,
@@ -267,48 +237,17 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
         K[:, b] = -(fp - fm) / (2 * h)
     c = 3.7e5
     M = np.eye(3 * n) + K / c
-    dofs = np.flatnonzero(np.repeat(free, 3))
-    arrays = mass_setup(
-        bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c, copy_of, True
-    )
+    mass = mass_setup(cons, n, radii, c, True)
     rng = np.random.default_rng(0)
     f = rng.normal(size=(n, 3))
-    f[~free] = 0.0
     acc = np.zeros((n, 2))
     acc_r = np.zeros(n)
-    apply_inverse_mass(
-        bc,
-        free,
-        np.ascontiguousarray(f[:, :2]),
-        f[:, 2].copy(),
-        frame_idx,
-        area_normal,
-        *arrays,
-        acc,
-        acc_r,
-    )
-    got = np.column_stack([acc, acc_r]).ravel()[dofs]
-    Mf = M[np.ix_(dofs, dofs)]
-    np.testing.assert_allclose(Mf @ got, f.ravel()[dofs], atol=1e-8 * np.abs(f).max())
+    apply_inverse_mass(cons, mass, np.ascontiguousarray(f[:, :2]), f[:, 2].copy(), acc, acc_r)
+    got = np.column_stack([acc, acc_r]).ravel()
+    np.testing.assert_allclose(M @ got, f.ravel(), atol=1e-8 * np.abs(f).max())
     v = rng.normal(size=(n, 3))
-    v[~free] = 0.0
-    vmv = mass_norm2(
-        bc,
-        free,
-        np.ascontiguousarray(v[:, :2]),
-        v[:, 2].copy(),
-        frame_idx,
-        area_normal,
-        ties,
-        arrays[0],
-        arrays[1],
-        eps_f,
-        eps_c,
-        radii,
-        c,
-        True,
-    )
-    assert vmv == pytest.approx(v.ravel()[dofs] @ Mf @ v.ravel()[dofs], rel=1e-8)
+    vmv = mass_norm2(cons, mass, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), radii)
+    assert vmv == pytest.approx(v.ravel() @ M @ v.ravel(), rel=1e-8)
 
 
 @pytest.mark.parametrize("bc", ["D", "P", "S"])
@@ -370,14 +309,13 @@ def test_s_keeps_weakly_supported_frame_particles_periodic(jammed):
         weak = bool(np.any(realized[copies] < 3) or frame.slaved[a])
         assert tied == weak
     assert 0 < mask.sum() < len(mask)
-    arrays = _frame_arrays(frame, params, framed)
-    ties, preload = arrays[4], arrays[10]
+    cons = frame_constraint(frame, params, framed)
+    ties, preload = cons.ties, cons.preload_force
     force, _ = frame.preload(params.contact)
     tied = np.zeros(frame.n_copies, bool)
     tied[ties.ravel()] = True
     assert np.all(preload[tied] == 0.0)
     np.testing.assert_array_equal(preload[~tied], force[~tied])
-    assert not frame.held(BC_S).any()
 
 
 def test_s_with_every_frame_particle_tied_is_p(jammed):

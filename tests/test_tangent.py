@@ -5,7 +5,7 @@ import pytest
 from conftest import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.frame import build_frame
-from micro_worker.dem.relax import BC_NAMES, BoundaryParams, LinearCoulomb, RelaxParams, relax
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.dem.tangent import condensed_tangent, fd_tangent, linearization
 
 STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stress_tol=1e-9)
@@ -104,7 +104,7 @@ def test_condensed_equals_finite_differences_on_a_frame(sheared, bc):
     assert _rel(A, A_fd) < 1e-3
     # the packing has rattlers: their modes are regularized, not an error
     assert info["rattlers"] > 0 and info["zero_modes"] >= 3 * info["rattlers"]
-    assert info["dofs"] == 3 * int(np.sum(~frame.held(BC_NAMES.index(bc))))  # held: no DOFs
+    assert info["dofs"] == 3 * res.state.n_particles  # every copy: x, y, ψ
     assert info["sliding"] == 0
     # relax(..., tangent="condensed") on a frame gives the same A
     again = relax(res.state, res.state.F, params, frame=frame, tangent="condensed")

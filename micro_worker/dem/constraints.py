@@ -1,15 +1,20 @@
-"""Penalty support forces of the D, P and S boundary constraints (numba kernels).
+"""The boundary constraints of an RVE: their codes, their kernel data and their penalty forces.
 
-See :mod:`micro_worker.dem.frame` for the constraints and the frame.  The arrays
-describing a frame are passed as plain arrays (no objects inside ``@njit``):
+This module is the one home of the constraint codes (``BC_NAMES``, ``BC_CODES``). The
+kernels receive a constraint as one :class:`Constraint` named tuple (numba compiles named
+tuples like structs) and the relaxation's preconditioning mass as one :class:`Mass`.
+The constraints themselves (Miehe & Dettmar, IJNME 2010):
 
-frame_idx (M,) int, frame_X (M, 2), frame_theta (M,), area_normal (M, 2),
-ties (K, 2) int, tie_jump (K, 2) = [[X]] of each tie, pin int, pin_X (2,).
+* D: x_q = F X_q and θ_q = Θ_q on the frame copies q;
+* P: [[x]] = F [[X]] and [[θ]] = 0 between the copies of a frame particle (ties);
+* S: Σ_q x_q ⊗ A_q = |V| F (uniform traction), each imposed by a penalty ε_f (ε_c for
+  rotations). :mod:`micro_worker.dem.frame` builds the frame.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -25,17 +30,96 @@ BC_CODES = {name: code for code, name in enumerate(BC_NAMES)}
 """Name → kernel code."""
 
 
+class Constraint(NamedTuple):
+    """A boundary constraint as the kernels read it (empty frame arrays: periodic cell).
+
+    bc : constraint code (``BC_CODES``); frame_idx (M,) the frame copies, frame_X (M, 2)
+    and frame_theta (M,) their reference centres and rotations, area_normal (M, 2) their
+    area normals A_q; ties (K, 2) pairs of copies of one particle, tie_jump (K, 2) their
+    [[X]]; pin, pin_X the copy held against rigid translation (P, S) and its reference;
+    eps_f, eps_c the penalties; preload_force (n, 2), preload_couple (n,) the S preload;
+    copy_of (n,) the particle of each copy, offset (n, 2) its lattice offset, and
+    copy_start, copy_members the CSR table of the copies of each particle.
+    """
+
+    bc: int
+    frame_idx: np.ndarray
+    frame_X: np.ndarray
+    frame_theta: np.ndarray
+    area_normal: np.ndarray
+    ties: np.ndarray
+    tie_jump: np.ndarray
+    pin: int
+    pin_X: np.ndarray
+    eps_f: float
+    eps_c: float
+    preload_force: np.ndarray
+    preload_couple: np.ndarray
+    copy_of: np.ndarray
+    offset: np.ndarray
+    copy_start: np.ndarray
+    copy_members: np.ndarray
+
+
+_PERIODIC: dict[int, Constraint] = {}
+
+
+def periodic_constraint(n: int) -> Constraint:
+    """The periodic cell's :class:`Constraint` for n particles: no frame, every particle
+    its own copy (built once per n and shared; the kernels never write to it)."""
+    if n not in _PERIODIC:
+        ints = np.zeros(0, np.int64)
+        arrays = [
+            ints,
+            np.zeros((0, 2)),
+            np.zeros(0),
+            np.zeros((0, 2)),
+            np.zeros((0, 2), np.int64),
+            np.zeros((0, 2)),
+            np.zeros(2),
+            np.zeros((n, 2)),
+            np.zeros(n),
+            np.arange(n, dtype=np.int64),
+            np.zeros((n, 2), np.int64),
+            np.arange(n + 1, dtype=np.int64),
+            np.arange(n, dtype=np.int64),
+        ]
+        (idx, fx, ft, an, ties, jump, pin_x, pf, pc, copy_of, off, start, members) = arrays
+        _PERIODIC[n] = Constraint(
+            BC_PERIODIC, idx, fx, ft, an, ties, jump, 0, pin_x, 0.0, 0.0, pf, pc, copy_of, off,
+            start, members,
+        )  # fmt: skip
+    return _PERIODIC[n]
+
+
+class Mass(NamedTuple):
+    """The preconditioning mass M = I + K_pen / c of :func:`mass_setup` (see there).
+
+    enabled : False → M = I; c : the contact stiffness bound it is scaled with.
+    """
+
+    enabled: bool
+    c: float
+    diag: np.ndarray
+    diag_r: np.ndarray
+    g_start: np.ndarray
+    g_members: np.ndarray
+    g_inv: np.ndarray
+    g_inv_r: np.ndarray
+    s_rows: np.ndarray
+    s_z: np.ndarray
+    s_inv: np.ndarray
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
-def _frame_moment(vec, frame_idx, area_normal, free, only_free):
-    """Σ_q vec_q ⊗ A_q over the frame copies (only the free ones if ``only_free``)."""
+def _frame_moment(vec, frame_idx, area_normal):
+    """Σ_q vec_q ⊗ A_q over the frame copies."""
     g00 = 0.0
     g01 = 0.0
     g10 = 0.0
     g11 = 0.0
     for m in range(frame_idx.shape[0]):
         q = frame_idx[m]
-        if only_free and not free[q]:
-            continue
         g00 += vec[q, 0] * area_normal[m, 0]
         g01 += vec[q, 0] * area_normal[m, 1]
         g10 += vec[q, 1] * area_normal[m, 0]
@@ -44,31 +128,11 @@ def _frame_moment(vec, frame_idx, area_normal, free, only_free):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def support_forces(
-    bc,
-    x,
-    theta,
-    F,
-    volume,
-    frame_idx,
-    frame_X,
-    frame_theta,
-    area_normal,
-    ties,
-    tie_jump,
-    pin,
-    pin_X,
-    eps_f,
-    eps_c,
-    preload_force,
-    preload_couple,
-    force,
-    torque,
-    support,
-):
-    """Add the applied support forces/couples of constraint ``bc`` to ``force``/``torque``.
+def support_forces(c, x, theta, F, volume, force, torque, support):
+    """Add the applied support forces/couples of the :class:`Constraint` ``c`` to
+    ``force``/``torque``.
 
-    ``preload_force``/``preload_couple`` (n, 2)/(n,): S only — the boundary forces of
+    ``c.preload_force``/``c.preload_couple`` (n, 2)/(n,): S only — the boundary forces of
     the periodic equilibrium, so that S prescribes uniform *increments* of traction
     from the packing's state (zero arrays: the total form of the seed).
 
@@ -79,6 +143,15 @@ def support_forces(
     Returns the constraint violation: D max |x_q − F X_q|, P max |[[x]] − F[[X]]|,
     S |Σ x ⊗ A − |V| F| / |V|.
     """
+    bc = c.bc
+    frame_idx, frame_X, frame_theta, area_normal = (
+        c.frame_idx,
+        c.frame_X,
+        c.frame_theta,
+        c.area_normal,
+    )
+    ties, tie_jump, pin, pin_X, eps_f, eps_c = c.ties, c.tie_jump, c.pin, c.pin_X, c.eps_f, c.eps_c
+    preload_force, preload_couple = c.preload_force, c.preload_couple
     support[:, :] = 0.0
     violation = 0.0
     if bc == BC_D:
@@ -107,9 +180,7 @@ def support_forces(
             if bc == BC_P:
                 violation = max(violation, math.sqrt(ex * ex + ey * ey))
         if bc == BC_S:
-            g00, g01, g10, g11 = _frame_moment(
-                x, frame_idx, area_normal, np.zeros(0, np.bool_), False
-            )
+            g00, g01, g10, g11 = _frame_moment(x, frame_idx, area_normal)
             g00 -= volume * F[0, 0]
             g01 -= volume * F[0, 1]
             g10 -= volume * F[1, 0]
@@ -134,8 +205,10 @@ def support_forces(
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def penalty_rows(bc, n, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c):
+def penalty_rows(c, n, radii):
     """Gershgorin row sums (n, 3) of the penalty stiffness in q = (x, y, rθ)."""
+    bc, frame_idx, area_normal, ties, pin = c.bc, c.frame_idx, c.area_normal, c.ties, c.pin
+    eps_f, eps_c = c.eps_f, c.eps_c
     rows = np.zeros((n, 3))
     if bc == BC_D:
         for m in range(frame_idx.shape[0]):
@@ -165,12 +238,14 @@ def penalty_rows(bc, n, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def penalty_eigen_lower(bc, inv_m, inv_mr, radii, frame_idx, area_normal, ties, eps_f, eps_c):
+def penalty_eigen_lower(c, inv_m, inv_mr, radii):
     """A lower bound of λ_max(M⁻¹ K_penalty): a step beyond 2/√ of it is surely unstable.
 
     D: ε_f / m and ε_c / (r² m_ψ) per frame copy (exact, the penalty is diagonal);
     P: ε (1/m_a + 1/m_b) of one tie; S: ε_f λ_max(Σ_q A_q A_qᵀ / m_q) (exact).
     """
+    bc, frame_idx, area_normal, ties = c.bc, c.frame_idx, c.area_normal, c.ties
+    eps_f, eps_c = c.eps_f, c.eps_c
     lam = 0.0
     if bc == BC_D:
         for m in range(frame_idx.shape[0]):
@@ -234,20 +309,22 @@ def pair_weights(pi, pj, copy_of, offset, copy_start, copy_members, weight):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def mass_setup(
-    bc, n, free, radii, frame_idx, area_normal, ties, pin, eps_f, eps_c, c, copy_of, enabled
-):
-    """Arrays of M = I + K_pen/c (translation) and its rotational analogue.
+def mass_setup(cons, n, radii, c, enabled):
+    """M = I + K_pen/c (translation) and its rotational analogue for :class:`Constraint` cons.
 
-    Returns (diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv):
-    diag, diag_r (n,): diagonal of M outside groups (D, pin, unit elsewhere);
+    The :class:`Mass` holds diag, diag_r (n,): diagonal of M outside groups (D, pin, unit elsewhere);
     groups (P): copies of one particle, with dense inverses of their blocks;
     s_rows (M,) frame copies with their A (S), s_z (n, 2) the columns D⁻¹ a_b of the
     Woodbury update (a_b: the b-th component of A_q placed at the free frame copies;
     D the diagonal/group part, which under S holds the ties of periodic frame
     particles) and s_inv (2, 2) the core (c/ε + Āᵀ D⁻¹ Ā)⁻¹.
     With ``enabled`` False, M = I (the step must then respect the penalties).
+    Returns a :class:`Mass`.
     """
+    bc, frame_idx, area_normal, ties, pin = (
+        cons.bc, cons.frame_idx, cons.area_normal, cons.ties, cons.pin,
+    )  # fmt: skip
+    eps_f, eps_c, copy_of = cons.eps_f, cons.eps_c, cons.copy_of
     diag = np.ones(n)
     diag_r = np.ones(n)
     g_start = np.zeros(1, np.int64)
@@ -258,14 +335,15 @@ def mass_setup(
     s_z = np.zeros((n, 2))
     s_inv = np.zeros((2, 2))
     if not enabled or bc == BC_PERIODIC:
-        return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
+        return Mass(
+            enabled, c, diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
+        )
     beta = eps_f / c
     if bc == BC_D:
         for m in range(frame_idx.shape[0]):
             q = frame_idx[m]
-            if free[q]:
-                diag[q] += beta
-                diag_r[q] += eps_c / (radii[q] ** 2 * c)
+            diag[q] += beta
+            diag_r[q] += eps_c / (radii[q] ** 2 * c)
     if bc == BC_P or bc == BC_S:
         diag[pin] += beta
     if bc == BC_P or bc == BC_S:
@@ -326,23 +404,18 @@ def mass_setup(
                     g_inv_r[off + u * size + t] = inv_r[u, t]
             off += size * size
     if bc == BC_S:
-        cnt = 0
-        for m in range(frame_idx.shape[0]):
-            if free[frame_idx[m]]:
-                cnt += 1
+        cnt = frame_idx.shape[0]
         s_rows = np.empty(cnt, np.int64)
         abar = np.zeros((n, 2))
         cnt = 0
         for m in range(frame_idx.shape[0]):
             q = frame_idx[m]
-            if free[q]:
-                s_rows[cnt] = m
-                cnt += 1
-                abar[q, 0] += area_normal[m, 0]
-                abar[q, 1] += area_normal[m, 1]
+            s_rows[cnt] = m
+            cnt += 1
+            abar[q, 0] += area_normal[m, 0]
+            abar[q, 1] += area_normal[m, 1]
         # Z = D⁻¹ Ā: the two columns of Ā are treated as the two "components" of a field
         _apply_groups(
-            free,
             abar,
             np.zeros(n),
             diag,
@@ -362,23 +435,18 @@ def mass_setup(
                     core[a, b] += abar[q, a] * s_z[q, b]
         core[0, 0] += 1.0 / beta
         core[1, 1] += 1.0 / beta
-        s_inv = np.linalg.inv(core)
-    return diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
+        s_inv = np.ascontiguousarray(np.linalg.inv(core))
+    return Mass(enabled, c, diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, acc, acc_r):
-    """acc = D⁻¹ force, acc_r = D_r⁻¹ gen: the diagonal and tie-group part of M; 0 if held."""
+def _apply_groups(force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, acc, acc_r):
+    """acc = D⁻¹ force, acc_r = D_r⁻¹ gen: the diagonal and tie-group part of M."""
     n = force.shape[0]
     for i in range(n):
-        if free[i]:
-            acc[i, 0] = force[i, 0] / diag[i]
-            acc[i, 1] = force[i, 1] / diag[i]
-            acc_r[i] = gen[i] / diag_r[i]
-        else:
-            acc[i, 0] = 0.0
-            acc[i, 1] = 0.0
-            acc_r[i] = 0.0
+        acc[i, 0] = force[i, 0] / diag[i]
+        acc[i, 1] = force[i, 1] / diag[i]
+        acc_r[i] = gen[i] / diag_r[i]
     off = 0
     for g in range(g_start.shape[0] - 1):
         a = g_start[g]
@@ -400,50 +468,34 @@ def _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_i
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def apply_inverse_mass(
-    bc,
-    free,
-    force,
-    gen,
-    frame_idx,
-    area_normal,
-    diag,
-    diag_r,
-    g_start,
-    g_members,
-    g_inv,
-    g_inv_r,
-    s_rows,
-    s_z,
-    s_inv,
-    acc,
-    acc_r,
-):
-    """acc = M⁻¹ force (translations), acc_r = M_r⁻¹ gen (scaled rotations); 0 if held."""
-    _apply_groups(free, force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, acc, acc_r)
-    if bc == BC_S:
+def apply_inverse_mass(c, mass, force, gen, acc, acc_r):
+    """acc = M⁻¹ force (translations), acc_r = M_r⁻¹ gen (scaled rotations)."""
+    _apply_groups(
+        force, gen, mass.diag, mass.diag_r, mass.g_start, mass.g_members, mass.g_inv,
+        mass.g_inv_r, acc, acc_r,
+    )  # fmt: skip
+    if c.bc == BC_S:
+        s_inv, s_z = mass.s_inv, mass.s_z
         # Woodbury: M⁻¹ f = D⁻¹f − Z (c/ε + Āᵀ Z)⁻¹ Āᵀ D⁻¹ f per component, Z = D⁻¹ Ā
-        t00, t01, t10, t11 = _frame_moment(acc, frame_idx, area_normal, free, True)
+        t00, t01, t10, t11 = _frame_moment(acc, c.frame_idx, c.area_normal)
         u00 = t00 * s_inv[0, 0] + t01 * s_inv[1, 0]
         u01 = t00 * s_inv[0, 1] + t01 * s_inv[1, 1]
         u10 = t10 * s_inv[0, 0] + t11 * s_inv[1, 0]
         u11 = t10 * s_inv[0, 1] + t11 * s_inv[1, 1]
         for q in range(acc.shape[0]):
-            if free[q]:
-                acc[q, 0] -= u00 * s_z[q, 0] + u01 * s_z[q, 1]
-                acc[q, 1] -= u10 * s_z[q, 0] + u11 * s_z[q, 1]
+            acc[q, 0] -= u00 * s_z[q, 0] + u01 * s_z[q, 1]
+            acc[q, 1] -= u10 * s_z[q, 0] + u11 * s_z[q, 1]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def mass_norm2(
-    bc, free, v, w, frame_idx, area_normal, ties, diag, diag_r, eps_f, eps_c, radii, c, enabled
-):
-    """vᵀ M v + wᵀ M_r w for the mass matrix of :func:`mass_setup`."""
+def mass_norm2(cons, mass, v, w, radii):
+    """vᵀ M v + wᵀ M_r w for the :class:`Mass` of :func:`mass_setup`."""
+    diag, diag_r, c = mass.diag, mass.diag_r, mass.c
+    bc, ties, eps_f, eps_c = cons.bc, cons.ties, cons.eps_f, cons.eps_c
     total = 0.0
     for i in range(v.shape[0]):
-        if free[i]:
-            total += diag[i] * (v[i, 0] ** 2 + v[i, 1] ** 2) + diag_r[i] * w[i] ** 2
-    if not enabled:
+        total += diag[i] * (v[i, 0] ** 2 + v[i, 1] ** 2) + diag_r[i] * w[i] ** 2
+    if not mass.enabled:
         return total
     beta = eps_f / c
     if bc == BC_P or bc == BC_S:
@@ -453,6 +505,6 @@ def mass_norm2(
             total += beta * ((v[b, 0] - v[a, 0]) ** 2 + (v[b, 1] - v[a, 1]) ** 2)
             total += eps_c / (radii[a] ** 2 * c) * (w[b] - w[a]) ** 2
     if bc == BC_S:
-        g00, g01, g10, g11 = _frame_moment(v, frame_idx, area_normal, free, True)
+        g00, g01, g10, g11 = _frame_moment(v, cons.frame_idx, cons.area_normal)
         total += beta * (g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
     return total

@@ -51,9 +51,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from micro_worker.dem.constraints import BC_CODES, Constraint, pair_weights, periodic_constraint
+from micro_worker.dem.contact.kernel import contact_forces_shaped
 from micro_worker.dem.neighbors import cell_widths
-from micro_worker.dem.packing import rattler_mask
-from micro_worker.dem.state import RVEState
+from micro_worker.dem.state import RVEState, rattler_mask
 
 
 class FrameError(ValueError):
@@ -113,17 +114,6 @@ class Frame:
             cache[key] = _reference_support(self, contact)
         return cache[key]
 
-    def held(self, bc: int) -> np.ndarray:
-        """Copies without degrees of freedom under constraint ``bc``: none.
-
-        Kept for the kernel's interface (held copies follow x = F X, θ = Θ).  Under D the
-        penalty holds every frame copy; under P and S the ties keep the copies of a
-        load-free or weakly supported particle together (:meth:`periodic_ties`), and it
-        behaves as in the periodic cell — holding them at F X instead made S stiffer
-        than P on frictional 64-disk packings.
-        """
-        return np.zeros(self.n_copies, bool)
-
     def periodic_ties(self, min_contacts: int) -> np.ndarray:
         """Mask over ``ties``: the frame particles kept periodic under S.
 
@@ -150,6 +140,58 @@ class Frame:
         start = np.zeros(n + 1, np.int64)
         np.add.at(start, self.copy_of + 1, 1)
         return np.cumsum(start), order.astype(np.int64)
+
+
+def frame_constraint(frame: Frame | None, params, state: RVEState) -> Constraint:
+    """The :class:`~micro_worker.dem.constraints.Constraint` the kernels get for ``params``.
+
+    ``frame`` None: the periodic cell. Otherwise the penalties are ε_f = eps_f_factor · k_n
+    and ε_c = eps_c_factor · ε_f · r̄² (r̄ the mean radius); under S only the ties of the
+    frame particles kept periodic (:meth:`Frame.periodic_ties`) are kept and, with
+    ``s_preload``, the periodic equilibrium's boundary forces are the preload.
+    """
+    n = state.n_particles
+    if frame is None:
+        return periodic_constraint(n)
+    if frame.n_copies != n:
+        raise ValueError(f"frame: built for {frame.n_copies} copies, the state has {n} particles")
+    boundary = params.boundary
+    eps_f = boundary.eps_f_factor * params.contact.kn
+    eps_c = boundary.eps_c_factor * eps_f * float(np.mean(state.radii)) ** 2
+    frame_idx = frame.frame
+    start, members = frame.copy_table()
+    ties = frame.ties
+    if boundary.bc == "S":
+        ties = ties[frame.periodic_ties(boundary.s_support_contacts)]
+    tie_jump = frame.reference[ties[:, 1]] - frame.reference[ties[:, 0]]
+    if boundary.bc == "S" and boundary.s_preload:
+        # copies kept periodic (``ties``) get no preload: their ties balance them as under P
+        force, couple = frame.preload(params.contact)
+        force = np.array(force)
+        couple = np.array(couple)
+        force[ties.ravel()] = 0.0
+        couple[ties.ravel()] = 0.0
+    else:
+        force, couple = np.zeros((n, 2)), np.zeros(n)
+    return Constraint(
+        bc=BC_CODES[boundary.bc],
+        frame_idx=frame_idx,
+        frame_X=np.ascontiguousarray(frame.reference[frame_idx]),
+        frame_theta=np.ascontiguousarray(frame.reference_rotation[frame_idx]),
+        area_normal=np.ascontiguousarray(frame.area_normal),
+        ties=np.ascontiguousarray(ties),
+        tie_jump=np.ascontiguousarray(tie_jump),
+        pin=int(frame.pin),
+        pin_X=np.ascontiguousarray(frame.reference[frame.pin]),
+        eps_f=float(eps_f),
+        eps_c=float(eps_c),
+        preload_force=np.ascontiguousarray(force),
+        preload_couple=np.ascontiguousarray(couple),
+        copy_of=frame.copy_of,
+        offset=np.ascontiguousarray(frame.offset),
+        copy_start=start,
+        copy_members=members,
+    )
 
 
 def _near_lines(s, r_over_w):
@@ -324,8 +366,6 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
 
 def _reference_support(frame: Frame, contact):
     """−(weighted net contact force, couple) on every copy in the reference state."""
-    from micro_worker.dem.constraints import pair_weights
-    from micro_worker.dem.contact.kernel import contact_forces_shaped
 
     state = frame.reference_state
     n = state.n_particles

@@ -10,11 +10,10 @@ Kinematics
 * Periodic cell: centres x = (F F₀⁻¹) x₀ + w (fluctuations w about the affine map),
   images through the cell h = F H.
 * Boundary frame (D, P, S; :mod:`micro_worker.dem.frame`): the framed aggregate has no
-  periodic images and its centres are absolute, so free copies are x = x₀ + w; the
-  held copies (``Frame.held``) have no degree of freedom and move with F,
-  x = F X, θ = Θ.  F enters only through them and through the penalty targets of
-  :func:`micro_worker.dem.constraints.support_forces`.  (Mapping the free copies
-  affinely too would only reparametrize w; the condensed tangent is the same.)
+  periodic images and its centres are absolute, so the copies are x = x₀ + w. F enters
+  only through the penalty targets of :func:`micro_worker.dem.constraints.support_forces`.
+  (Mapping the copies affinely too would only reparametrize w; the condensed tangent is
+  the same.)
 
 Scaled rotations ψ = r (θ − θ₀) are the rotational degrees of freedom in both cases.
 
@@ -31,7 +30,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from micro_worker.dem.constraints import BC_PERIODIC, pair_weights, support_forces
+from micro_worker.dem.constraints import (
+    BC_PERIODIC,
+    Constraint,
+    pair_weights,
+    periodic_constraint,
+    support_forces,
+)
 from micro_worker.dem.contact.kernel import contact_forces_shaped
 from micro_worker.dem.neighbors import build_pairs, transfer_history
 from micro_worker.dem.state import RVEState
@@ -60,19 +65,15 @@ class Linearization:
         Branch of the Coulomb law (module docstring); overrides ``sticking``.
     slip_tol : float
         Relative tolerance of the Coulomb limit for ``branch="auto"``.
-    bc : int
-        Constraint code (0 periodic, 1 D, 2 P, 3 S).
-    frame : Frame or None
-        The boundary frame (needed when bc != 0).
-    frame_arrays : tuple or None
-        ``micro_worker.dem.relax._frame_arrays(frame, params, state)``: the penalty data,
-        the free mask and the copy tables, exactly as the relaxation kernel gets them.
+    constraint : Constraint or None
+        The boundary constraint as the relaxation kernel gets it
+        (:func:`micro_worker.dem.frame.frame_constraint`); None: the periodic cell.
 
     Attributes
     ----------
-    n : number of particles (copies); dofs : (3 n_free,) indices of the free degrees of
-    freedom in the (3n,) vectors; n_sliding : contacts on the sliding branch;
-    rattlers : free particles without a touching contact.
+    n : number of particles (copies); dofs : (3n,) indices of the degrees of freedom in
+    the (3n,) vectors; n_sliding : contacts on the sliding branch; rattlers : particles
+    without a touching contact.
     """
 
     def __init__(
@@ -85,19 +86,12 @@ class Linearization:
         *,
         branch: str | None = None,
         slip_tol: float = 1e-6,
-        bc: int = BC_PERIODIC,
-        frame=None,
-        frame_arrays=None,
+        constraint: Constraint | None = None,
     ):
         if branch is None:
             branch = "sticking" if sticking else "law"
         if branch not in BRANCHES:
             raise ValueError(f"branch: {branch!r} is not one of {list(BRANCHES)}")
-        if (frame is None) != (bc == BC_PERIODIC) or (frame is not None and frame_arrays is None):
-            raise ValueError(
-                "Linearization: a frame (with its frame_arrays) is needed "
-                "exactly when bc != periodic"
-            )
         self.state = state
         self.F0 = np.asarray(state.F)
         self.x0 = np.ascontiguousarray(state.positions)
@@ -105,18 +99,19 @@ class Linearization:
         self.radii = np.asarray(state.radii)
         self.semi_minor = np.asarray(state.semi_minor)
         self.code = law_code
-        self.bc = bc
+        n = state.n_particles
+        self.constraint = constraint if constraint is not None else periodic_constraint(n)
+        self.bc = self.constraint.bc
         self.branch = branch
         n = state.n_particles
         self.n = n
         self.V = state.reference_volume
-        self.periodic = frame is None
+        self.periodic = self.bc == BC_PERIODIC
         if self.periodic:
             pi, pj, _, ok = build_pairs(self.x0, self.radii, state.cell, skin)
             if not ok:
                 raise ValueError("cell too small for the minimum image")
             weight = np.ones(len(pi))
-            free = np.ones(n, bool)
             d = self.x0[pj] - self.x0[pi]
             s = np.linalg.solve(state.cell, d.T).T
             self.images = -np.round(s)  # integer images of the pairs, kept while F changes
@@ -127,20 +122,12 @@ class Linearization:
             pi, pj, sh, ok = build_pairs(self.x0, self.radii, 3.0 * state.cell, skin)
             if not ok:
                 raise ValueError("framed aggregate: pair search failed")
-            (_, _, _, _, _, _, _, _, _, _, _, _, free, copy_of, offset, start, members) = (
-                frame_arrays
-            )
+            c = self.constraint
             weight = np.ones(len(pi))
-            pair_weights(pi, pj, copy_of, offset, start, members, weight)
+            pair_weights(pi, pj, c.copy_of, c.offset, c.copy_start, c.copy_members, weight)
             self.images = None
             self.shift = np.ascontiguousarray(sh)
-            self.frame_arrays = frame_arrays
-            free = np.asarray(free, bool)
-            self.X_held = np.ascontiguousarray(frame.reference[~free])
-            self.theta_held = np.array(frame.reference_rotation[~free])
-        self.free = free
-        self.held = ~free
-        self.dofs = np.flatnonzero(np.repeat(free, 3))
+        self.dofs = np.arange(3 * n)
         self.pi, self.pj = pi, pj
         m = len(pi)
         spring = np.zeros(m)
@@ -177,7 +164,7 @@ class Linearization:
         contacts = np.zeros(n, np.int64)
         np.add.at(contacts, pi[touching], 1)
         np.add.at(contacts, pj[touching], 1)
-        self.rattlers = int(np.sum(free & (contacts == 0)))
+        self.rattlers = int(np.sum(contacts == 0))
         # pair groups, each with its own law and committed springs (a per-contact branch
         # without per-contact parameters in the kernel): (indices, law, springs)
         if branch == "law":
@@ -252,10 +239,7 @@ class Linearization:
             x = self.x0 @ (F @ np.linalg.inv(self.F0)).T + dq[:, :2]
         else:
             x = self.x0 + dq[:, :2]
-            x[self.held] = self.X_held @ F.T
         theta = self.theta0 + dq[:, 2] / self.radii
-        if not self.periodic:
-            theta[self.held] = self.theta_held
         return np.ascontiguousarray(x), theta
 
     def contacts(self, x, theta, F):
@@ -302,9 +286,7 @@ class Linearization:
 
         Periodic cell: σ = sym(Σ_c f_c ⊗ l_c) / (J |V|) (Love–Weber).  Frame: the
         support-force stress of :func:`micro_worker.dem.relax.relax`,
-        σ = sym(Σ_q (s_q − ρ_q) ⊗ x_q) / (J |V|), s the penalty support forces and
-        ρ_q the net force (contacts and penalty) on held copies.  P = J σ F⁻ᵀ.
-        Entries of r on held copies are zero (they have no degree of freedom).
+        σ = sym(Σ_q s_q ⊗ x_q) / (J |V|), s the penalty support forces.  P = J σ F⁻ᵀ.
         """
         F = self.F0 if F is None else np.asarray(F, dtype=np.float64)
         x, theta = self.positions(dq, F)
@@ -314,13 +296,7 @@ class Linearization:
             sigma = stress / (J * self.V)
         else:
             support = np.zeros((self.n, 2))
-            support_forces(
-                self.bc, x, theta, F, self.V, *self.frame_arrays[:12], force, torque, support
-            )
-            # held copies: the support is the reaction to their net force (as in the kernel)
-            reaction = np.where(self.held[:, None], force, 0.0)
-            sigma = (support - reaction).T @ x / (J * self.V)
-            force[self.held] = 0.0
-            torque[self.held] = 0.0
+            support_forces(self.constraint, x, theta, F, self.V, force, torque, support)
+            sigma = support.T @ x / (J * self.V)
         sigma = 0.5 * (sigma + sigma.T)
         return np.column_stack([force, torque / self.radii]).ravel(), J * sigma @ np.linalg.inv(F).T

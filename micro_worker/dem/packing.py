@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
-from micro_worker.dem.state import RVEState, disk_state, ellipse_state
+from micro_worker.dem.state import RVEState, disk_state, ellipse_state, rattler_mask
 
 
 class PackingFormatError(ValueError):
@@ -43,22 +43,6 @@ class PackingReport:
     mean_contacts: float
     rattlers: int
     n_contacts: int
-
-
-def rattler_mask(state: RVEState, min_contacts: int = 3) -> np.ndarray:
-    """True for rattlers: particles left with < ``min_contacts`` contacts after
-    iteratively discarding the contacts of rattlers (d + 1 = 3 in 2D, frictionless)."""
-    n = state.n_particles
-    pairs = state.contact_pairs
-    alive = np.ones(len(pairs), bool)
-    rattler = np.zeros(n, bool)
-    while True:
-        counts = np.bincount(pairs[alive].ravel(), minlength=n)
-        new = (~rattler) & (counts < min_contacts)
-        if not new.any():
-            return rattler
-        rattler |= new
-        alive &= ~(rattler[pairs[:, 0]] | rattler[pairs[:, 1]])
 
 
 def packing_report(state: RVEState, sigma: np.ndarray, min_contacts: int = 3) -> PackingReport:

@@ -429,3 +429,19 @@ def load_states(group, indices=None) -> list[RVEState]:
             values[name] = columns[name][a:b]
         out.append(RVEState(H=H[i], F=F[i], **values))
     return out
+
+
+def rattler_mask(state: RVEState, min_contacts: int = 3) -> np.ndarray:
+    """True for rattlers: particles left with < ``min_contacts`` contacts after
+    iteratively discarding the contacts of rattlers (d + 1 = 3 in 2D, frictionless)."""
+    n = state.n_particles
+    pairs = state.contact_pairs
+    alive = np.ones(len(pairs), bool)
+    rattler = np.zeros(n, bool)
+    while True:
+        counts = np.bincount(pairs[alive].ravel(), minlength=n)
+        new = (~rattler) & (counts < min_contacts)
+        if not new.any():
+            return rattler
+        rattler |= new
+        alive &= ~(rattler[pairs[:, 0]] | rattler[pairs[:, 1]])

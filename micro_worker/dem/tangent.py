@@ -16,42 +16,36 @@ Two independent routes:
   its zero modes (rigid translation of the periodic cell, rattlers, rolling modes).
   Sticking contacts give the elastic tangent; contacts at the Coulomb limit may be
   put on the sliding branch (the non-symmetric slip tangent).
-* :func:`fd_tangent` — central differences of four extra pairs of relaxations
-  (F ± h e_a ⊗ e_b), for any boundary constraint: the oracle.
+* :func:`micro_worker.dem.relax.fd_tangent` — central differences of four extra pairs of
+  relaxations (F ± h e_a ⊗ e_b), for any boundary constraint: the oracle.
 
 Index convention: A[i, J, k, L] = ∂P_iJ / ∂F_kL.
 """
 
 from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING
+
 import numpy as np
 
+from micro_worker.dem.constraints import BC_CODES
+from micro_worker.dem.frame import frame_constraint
 from micro_worker.dem.linearize import Linearization
-from micro_worker.dem.relax import BC_NAMES, RelaxParams, _frame_arrays, relax
 from micro_worker.dem.state import RVEState
 
-_COMPONENTS = [(0, 0), (0, 1), (1, 0), (1, 1)]
+if TYPE_CHECKING:  # the relaxation uses this module, not the other way round
+    from micro_worker.dem.relax.params import RelaxParams
+
+COMPONENTS = [(0, 0), (0, 1), (1, 0), (1, 1)]
+"""The (k, L) order of the four components of F in flattened tangents."""
 
 
-def fd_tangent(state: RVEState, params: RelaxParams, frame=None, step: float = 1e-6, F=None):
-    """A by central differences of relaxations from ``state`` to F ± step e_k ⊗ e_L.
-
-    F defaults to ``state.F`` (the incremental stiffness of a relaxed state); another F gives
-    the derivative of the map F → P(relax(state, F)), e.g. from a committed state.
-    """
-    F = np.asarray(state.F if F is None else F, dtype=np.float64)
-    A = np.empty((2, 2, 2, 2))
-    for k, L in _COMPONENTS:
-        dF = np.zeros((2, 2))
-        dF[k, L] = step
-        plus = relax(state, F + dF, params, frame=frame)
-        minus = relax(state, F - dF, params, frame=frame)
-        if not (plus.converged and minus.converged):
-            raise RuntimeError(
-                f"fd_tangent: relaxation at F ± h e_{k}{L} failed ({plus.flags or minus.flags})"
-            )
-        A[:, :, k, L] = (plus.P - minus.P) / (2 * step)
-    return A
+def __getattr__(name):
+    # fd_tangent lived here until the dem/ layout; kept one release (README changelog)
+    if name == "fd_tangent":
+        return importlib.import_module("micro_worker.dem.relax.driver").fd_tangent
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def linearization(
@@ -60,15 +54,14 @@ def linearization(
     """The :class:`Linearization` of a relaxed state under the constraint of ``params``.
 
     ``frame`` is required exactly when ``params.boundary.bc`` is "D", "P" or "S";
-    the penalty data are those the relaxation kernel gets (``relax._frame_arrays``).
+    the penalty data are those the relaxation kernel gets (:func:`frame_constraint`).
     """
-    bc = BC_NAMES.index(params.boundary.bc)
+    bc = BC_CODES[params.boundary.bc]
     if (frame is None) != (bc == 0):
         raise ValueError(
             f"boundary.bc = {params.boundary.bc!r} needs "
             + ("no frame" if frame is None else "a frame")
         )
-    arrays = None if frame is None else _frame_arrays(frame, params, state)
     return Linearization(
         state,
         params.contact.code,
@@ -76,9 +69,7 @@ def linearization(
         params.skin * float(state.radii.min()),
         branch=branch,
         slip_tol=slip_tol,
-        bc=bc,
-        frame=frame,
-        frame_arrays=arrays,
+        constraint=frame_constraint(frame, params, state),
     )
 
 
@@ -154,7 +145,7 @@ def condensed_tangent(
     hF = 1e-7
     dfdF = np.empty((size, 4))
     dPdF = np.empty((4, 4))
-    for c, (k, L) in enumerate(_COMPONENTS):
+    for c, (k, L) in enumerate(COMPONENTS):
         dF = np.zeros((2, 2))
         dF[k, L] = hF
         fp, Pp = lin.evaluate(zero, F0 + dF)
@@ -170,8 +161,8 @@ def condensed_tangent(
     dw = Vt[keep].T @ ((U[:, keep].T @ dfdF) / s[keep, None])
     A4 = dPdF + dPdw @ dw
     A = np.empty((2, 2, 2, 2))
-    for r, (i, J) in enumerate(_COMPONENTS):
-        for c, (k, L) in enumerate(_COMPONENTS):
+    for r, (i, J) in enumerate(COMPONENTS):
+        for c, (k, L) in enumerate(COMPONENTS):
             A[i, J, k, L] = A4[r, c]
     return A, {
         "dofs": size,

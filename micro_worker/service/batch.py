@@ -20,8 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from micro_worker.dem.relax import relax
-from micro_worker.dem.tangent import fd_tangent
+from micro_worker.dem.relax import fd_tangent, relax
 
 TANGENT_FAILED = 1 << 12  # the stress converged but a tangent relaxation did not
 
