@@ -312,7 +312,8 @@ def pair_weights(pi, pj, copy_of, offset, copy_start, copy_members, weight):
 def mass_setup(cons, n, radii, c, enabled):
     """M = I + K_pen/c (translation) and its rotational analogue for :class:`Constraint` cons.
 
-    The :class:`Mass` holds diag, diag_r (n,): diagonal of M outside groups (D, pin, unit elsewhere);
+    The :class:`Mass` holds diag, diag_r (n,): diagonal of M outside groups (D, pin, unit
+    elsewhere);
     groups (P): copies of one particle, with dense inverses of their blocks;
     s_rows (M,) frame copies with their A (S), s_z (n, 2) the columns D⁻¹ a_b of the
     Woodbury update (a_b: the b-th component of A_q placed at the free frame copies;

@@ -56,7 +56,8 @@ class Linearization:
     ----------
     state : RVEState
         Relaxed state (periodic, or the framed aggregate relaxed with ``frame``).
-    law_code, law_params : contact law of :func:`micro_worker.dem.contact.kernel.contact_forces_shaped`.
+    law_code, law_params : the contact law (code and parameter array) of the kernel
+        :func:`micro_worker.dem.contact.kernel.contact_forces_shaped`.
     skin : float
         Absolute pair-list skin (pairs closer than r_i + r_j + skin are linearized).
     sticking : bool

@@ -21,8 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from micro_worker.dem.relax import fd_tangent, relax
+from micro_worker.status import Status
 
-TANGENT_FAILED = 1 << 12  # the stress converged but a tangent relaxation did not
+TANGENT_FAILED = int(Status.TANGENT_FAILED)  # the stress converged, a tangent relaxation not
 
 
 @dataclass(frozen=True)

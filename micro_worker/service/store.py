@@ -28,12 +28,12 @@ import json
 import os
 import re
 import shutil
-import uuid
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from micro_worker import files
 from micro_worker.dem.frame import Frame
 from micro_worker.dem.relax import (
     BoundaryParams,
@@ -76,28 +76,6 @@ def sha256_of(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename or link in ``folder`` durable (the entry, not only the file's data)."""
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_replace(tmp: Path, path: Path) -> None:
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_text(json.dumps(data))
-    _fsync_replace(tmp, path)
 
 
 def _read_json(path: Path):
@@ -213,7 +191,7 @@ class RVEStore:
             if key not in groups:
                 groups.append(key)
             index.append(groups.index(key))
-        tmp = self.folder / f".setup.{uuid.uuid4().hex}.tmp"
+        tmp = files.temporary_name(self.setup_file)
         with h5py.File(tmp, "w") as fh:
             fh.attrs["format"] = "fe2dem.rve_store"
             fh.attrs["format_version"] = STORE_FORMAT
@@ -233,16 +211,16 @@ class RVEStore:
                 g = fh.create_group("frames")
                 for k, f in enumerate(unique):
                     _save_frame(g.create_group(str(k)), f)
-        _fsync_replace(tmp, self.setup_file)
+        files.commit(tmp, self.setup_file)
         folder = self.step_folder(0)
         folder.mkdir(parents=True, exist_ok=True)
         name = "initial.h5"
         sha = self._write_states(folder / name, range(n), initial_states)
-        _write_json(
+        files.write_json(
             folder / "manifest.json",
             {"step": 0, "points": {str(gp): [name, sha] for gp in range(n)}},
         )
-        _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": [0]})
+        files.write_json(self.steps_file, {"format": STORE_FORMAT, "committed": [0]})
 
     def read_setup(self) -> tuple[list[RelaxParams], list | None, TangentSettings]:
         """(params per point, frames per point or None, tangent settings)."""
@@ -276,16 +254,12 @@ class RVEStore:
     def _write_states(path: Path, points, states, durable: bool = True) -> str:
         """Write atomically; ``durable=False`` skips the fsync (trial files: most are never
         committed, and :meth:`commit` syncs the ones it promotes)."""
-        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-        with h5py.File(tmp, "w") as fh:
-            fh.attrs["format"] = "fe2dem.rve_states"
-            fh.create_dataset("points", data=np.asarray(list(points), np.int64))
-            save_states(fh.create_group("states"), states)
-        sha = sha256_of(tmp)
-        if durable:
-            _fsync_replace(tmp, path)
-        else:
-            os.replace(tmp, path)
+        with files.atomic_path(path, durable=durable) as tmp:
+            with h5py.File(tmp, "w") as fh:
+                fh.attrs["format"] = "fe2dem.rve_states"
+                fh.create_dataset("points", data=np.asarray(list(points), np.int64))
+                save_states(fh.create_group("states"), states)
+            sha = sha256_of(tmp)
         return sha
 
     @staticmethod
@@ -406,9 +380,9 @@ class RVEStore:
                 except OSError:  # a filesystem without hard links
                     shutil.copy2(source, target)
             points[str(gp)] = [source.name, sha]
-        _fsync_dir(folder)  # the links, before the manifest that names them
-        _write_json(folder / "manifest.json", {"step": step, "points": points})
-        _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": steps + [step]})
+        files.fsync_folder(folder)  # the links, before the manifest that names them
+        files.write_json(folder / "manifest.json", {"step": step, "points": points})
+        files.write_json(self.steps_file, {"format": STORE_FORMAT, "committed": steps + [step]})
         self.clear_trials()
         if keep is not None:
             self.prune(max(2, keep))
@@ -423,7 +397,7 @@ class RVEStore:
         steps = self.committed_steps()
         kept = [k for k in steps if k == 0 or k in steps[-keep:]]
         # the record first: a crash in between leaves folders nobody lists, never the reverse
-        _write_json(self.steps_file, {"format": STORE_FORMAT, "committed": kept})
+        files.write_json(self.steps_file, {"format": STORE_FORMAT, "committed": kept})
         for k in steps:
             if k not in kept:
                 shutil.rmtree(self.step_folder(k), ignore_errors=True)
@@ -433,7 +407,7 @@ class RVEStore:
         steps = self.committed_steps()
         if step not in steps:
             raise StoreError(f"{self.folder}: cannot resume from step {step}; committed: {steps}")
-        _write_json(
+        files.write_json(
             self.steps_file, {"format": STORE_FORMAT, "committed": [k for k in steps if k <= step]}
         )
         for folder in (self.folder / "committed").glob("step_*"):

@@ -1,8 +1,8 @@
 """A stateless micro worker: restore RVE states from the store, relax them, reply with stress.
 
-Protocol (:mod:`micro_worker.service.wire`, keys :mod:`micro_worker.service.keys`): the worker declares a
-liveliness token ``<ns>/alive/worker/<id>`` and a queryable ``<ns>/worker/<id>/solve``.  A
-``solve`` query names a job folder under the worker's store root, a committed step, Gauss
+Protocol (:mod:`micro_worker.service.wire`, keys :mod:`micro_worker.service.keys`): the worker
+declares a liveliness token ``<ns>/alive/worker/<id>`` and a queryable ``<ns>/worker/<id>/solve``.
+A ``solve`` query names a job folder under the worker's store root, a committed step, Gauss
 points and their F; the worker
 
 1. restores each point's committed state of that step from ``<root>/<job>/rve``
@@ -295,7 +295,7 @@ class Worker:
 def serve(
     settings: ZenohSettings,
     root,
-    keys: Keys = Keys(),
+    keys: Keys | None = None,
     worker_id: str | None = None,
     stop: threading.Event | None = None,
     cache_states: int = 4096,
@@ -310,6 +310,7 @@ def serve(
     heartbeat : a file touched by the loop between batches (a health check's evidence that
     the loop is not hung);  parent_pid : leave when that process is gone (a worker started
     by ``fe2dem run`` must not outlive it);  hold_states : trial states held in memory."""
+    keys = keys if keys is not None else Keys()
     worker = Worker(root, worker_id or default_worker_id(), cache_states, hold_states)
     stop = stop or threading.Event()
     inbox: queue.Queue = queue.Queue()

@@ -18,7 +18,7 @@ from micro_worker.dem.relax.integrator import Integrator, advance
 
 
 class DampedControl(NamedTuple):
-    """Δt (absolute) and the damping λ (see :class:`~micro_worker.dem.relax.params.DampedParams`)."""
+    """Δt (absolute) and the damping λ (:class:`~micro_worker.dem.relax.params.DampedParams`)."""
 
     dt: float
     damping: float

@@ -18,11 +18,10 @@ degree of freedom then has the same contact time, which is what makes the
 relaxation fast.  Physical masses play no role in a quasi-static solve.
 
 The step is chosen from the binary contact time t_c = π √(m_eff / k_eff),
-m_eff = ½, k_eff = max(k_n, 2 k_t): FIRE's Δt_max = t_c / 6 (the textbook
-10·Δt₀ overshoots the stability limit and triples the iteration count),
-damped dynamics Δt = t_c / 6 by default.  Beyond the stability limit 2/ω_max
-the dynamics diverge; this is detected (``UNSTABLE``/``OVERLAP``/``NOT_FINITE``)
-and returned as a failure, never as a stress.
+m_eff = ½, k_eff = max(k_n, 2 k_t): FIRE's Δt_max = t_c / 6 (below the stability
+limit, docs/micro-model.md), damped dynamics Δt = t_c / 6 by default.  Beyond the
+stability limit 2/ω_max the dynamics diverge; this is detected
+(``UNSTABLE``/``OVERLAP``/``NOT_FINITE``) and returned as a failure, never as a stress.
 
 Convergence: unbalanced-force ratio ū = mean_i |(f_i, m_i / r_i)| /
 mean_c |f_c| < ``tol`` and relative change of the stress over the last

@@ -23,7 +23,7 @@ from micro_worker.dem.relax.integrator import Integrator, advance
 
 
 class FireControl(NamedTuple):
-    """FIRE's constants in absolute units (see :class:`~micro_worker.dem.relax.params.FireParams`)."""
+    """FIRE's constants in absolute units (:class:`~micro_worker.dem.relax.params.FireParams`)."""
 
     dt_max: float
     dt_start: float

@@ -46,7 +46,7 @@ UNSTABLE = int(Status.UNSTABLE)
 
 
 class Control(NamedTuple):
-    """The loop's settings in absolute units (see :class:`~micro_worker.dem.relax.params.RelaxParams`).
+    """The loop's settings in absolute units (:class:`~micro_worker.dem.relax.params.RelaxParams`).
 
     skin : Verlet skin (length); mass_scaling : precondition penalties with their mass.
     """

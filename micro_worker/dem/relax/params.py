@@ -98,9 +98,8 @@ class RelaxParams:
     fallback : method that retries, from the same input state, a relaxation whose
         ``method`` failed for a solver reason (:data:`RETRYABLE`: iteration budget,
         FIRE stall, instability) — None: no retry.  With Coulomb friction FIRE is not a
-        descent on an energy and can settle into a stick–slip cycle near unjamming (a
-        64-disk RVE of the biaxial example cycled at an unbalanced ratio of 0.007–0.02
-        for 4·10⁶ iterations; damped dynamics converged in 2 289).
+        descent on an energy and can settle into a stick–slip cycle near unjamming,
+        where damped dynamics still converges (docs/micro-model.md, "Relaxation").
     """
 
     contact: LinearCoulomb = field(default_factory=LinearCoulomb)
