@@ -11,9 +11,9 @@ zenoh does not balance load over several queryables on one key, so the server sc
   with zero replies and no error), times out (a hung worker), or gets an error reply
   marked ``retry`` (a worker leaving) is re-sent to another worker under a new request
   id; the worker is passed over for ``quarantine_s`` (timed out) or 2 s (no reply), and
-  for good once its liveliness token is withdrawn.  An error reply without ``retry`` (a request the worker
-  rejects, a corrupt store file) fails the call: re-sending would fail the same way.
-  After ``max_attempts`` sends of one batch the call fails;
+  for good once its liveliness token is withdrawn.  An error reply without ``retry`` (a
+  request the worker rejects, a corrupt store file) fails the call: re-sending would fail
+  the same way. After ``max_attempts`` sends of one batch the call fails;
 * **no workers** — the call waits for one (``status`` reports it) up to ``wait_for_workers_s``.
 
 Results do not depend on which worker answers nor in which order: every RVE is relaxed
@@ -33,18 +33,20 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from macro_server.distributed.errors import DispatchCancelled, DispatchError
 from micro_worker.service import wire
 from micro_worker.service.keys import Keys
 
 log = logging.getLogger("fe2dem.dispatch")
 
-
-class DispatchError(RuntimeError):
-    """A batch could not be computed (the message says why and by which worker)."""
-
-
-class DispatchCancelled(DispatchError):
-    """The call was cancelled (its ``cancel`` event was set) before every batch came back."""
+__all__ = [
+    "DispatchCancelled",
+    "DispatchError",
+    "DispatchSettings",
+    "Dispatcher",
+    "Task",
+    "WorkerInfo",
+]
 
 
 @dataclass
@@ -110,10 +112,11 @@ class Dispatcher:
     def __init__(
         self,
         session: zenoh.Session,
-        keys: Keys = Keys(),
+        keys: Keys | None = None,
         settings: DispatchSettings = DispatchSettings(),
         status=None,
     ):
+        keys = keys if keys is not None else Keys()
         self.session = session
         self.keys = keys
         self.settings = settings

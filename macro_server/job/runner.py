@@ -47,7 +47,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from macro_server.distributed.dispatch import DispatchCancelled, DispatchError
+from macro_server.distributed.errors import DispatchCancelled, DispatchError
 from macro_server.fe.bc import Dirichlet, Pressure
 from macro_server.fe.elements import deformation_gradients, gauss_rule
 from macro_server.fe.material import NeoHooke

@@ -22,13 +22,16 @@ import logging
 import time
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from macro_server.distributed.dispatch import Dispatcher
 from macro_server.rve.material import RVEResponse, check_deformation_gradients, gather_response
 from micro_worker.service import wire
 from micro_worker.service.store import RVEStore
+
+if TYPE_CHECKING:  # the dispatcher needs zenoh; the remote material only calls it
+    from macro_server.distributed.dispatch import Dispatcher
 
 log = logging.getLogger("fe2dem.remote")
 
