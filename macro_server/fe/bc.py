@@ -30,7 +30,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Union
 
 import numpy as np
 import scipy.sparse as sp
@@ -38,7 +37,7 @@ import scipy.sparse as sp
 from macro_server.fe.elements import Kinematics
 from macro_server.fe.mesh import Mesh
 
-Value = Union[float, np.ndarray, Callable[[float], float | np.ndarray]]
+Value = float | np.ndarray | Callable[[float], float | np.ndarray]
 
 
 def scaled_value(value: Value, lam: float) -> float | np.ndarray:

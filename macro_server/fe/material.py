@@ -26,10 +26,13 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-STATUS_OK = 0
-# det F <= 0 or F not finite: the point is inverted and was not evaluated. A bit above the
-# RVE relaxation's flags (micro_worker.dem.relax: 1 … 256), so that a code names one cause.
-STATUS_NONPOSITIVE_JACOBIAN = 1 << 20
+from micro_worker.status import Status
+
+# Plain ints (the status arrays are int64), their values from the one table of flags.
+STATUS_OK = int(Status.OK)
+"""Converged: the point's stress (and tangent) are valid."""
+STATUS_NONPOSITIVE_JACOBIAN = int(Status.NONPOSITIVE_JACOBIAN)
+"""det F <= 0 or F not finite: the point is inverted and was not evaluated."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -155,7 +155,8 @@ class FieldWriter:
 
 
 def write_load_csv(path: Path, steps: list[dict]):
-    """One row per converged step: step, load, iterations, rve_solves, wall_s, R<set>_x, R<set>_y."""
+    """One row per converged step: step, load, iterations, rve_solves, wall_s, then
+    R_<set>_x, R_<set>_y and u_<set>_x, u_<set>_y of every node set with a reaction."""
     sets = sorted({name for s in steps for name in s["reactions"]})
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)

@@ -1,4 +1,5 @@
-"""The RVE material: every Gauss point owns a granular RVE relaxed by :func:`micro_worker.dem.relax`.
+"""The RVE material: every Gauss point owns a granular RVE relaxed by
+:func:`micro_worker.dem.relax`.
 
 First Piola–Kirchhoff stress and tangent of a Gauss point with deformation gradient F,
 
@@ -32,7 +33,11 @@ import numpy as np
 
 from macro_server.fe.material import MaterialResponse, inverted_points
 from micro_worker.dem.relax import RelaxParams
-from micro_worker.service.batch import TANGENT_FAILED, TangentSettings, evaluate_points
+from micro_worker.service.batch import TangentSettings, evaluate_points
+from micro_worker.status import Status
+
+TANGENT_FAILED = int(Status.TANGENT_FAILED)
+"""Status bit: the stress converged but a tangent relaxation did not."""
 
 __all__ = ["RVEMaterial", "RVEResponse", "TangentSettings", "TANGENT_FAILED"]
 
@@ -202,7 +207,7 @@ class RVEMaterial:
     def evaluate(
         self, F: np.ndarray, committed_states: list, need_tangent: bool = True
     ) -> RVEResponse:
-        """P, A and the trial states of all Gauss points at the deformation gradients F (n_gp, 2, 2)."""
+        """P, A and the trial states of all Gauss points at deformation gradients F (n_gp, 2, 2)."""
         committed = committed_states
         tangent = need_tangent
         t0 = time.perf_counter()
