@@ -21,10 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from macro_server.fe.element_types import element_type, fbar_types
 from macro_server.fe.fbar import fbar_gradients, fbar_operator
 from macro_server.fe.mesh import Mesh
-
-_QUAD_NODES_XI = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
 
 def gauss_rule(kind: str) -> tuple[np.ndarray, np.ndarray]:
@@ -32,14 +31,10 @@ def gauss_rule(kind: str) -> tuple[np.ndarray, np.ndarray]:
 
     quad4: 2×2 points ξ, η = ±1/√3 on [−1, 1]², weights 1 (sum 4 = reference area).
     tri3: the centroid (1/3, 1/3) of the unit triangle, weight 1/2 (its area).
+    (:mod:`macro_server.fe.element_types` holds the rules.)
     """
-    if kind == "quad4":
-        g = 1.0 / np.sqrt(3.0)
-        # counter-clockwise like the nodes, so point g sits nearest node g
-        return np.array([[-g, -g], [g, -g], [g, g], [-g, g]]), np.ones(4)
-    if kind == "tri3":
-        return np.array([[1.0 / 3.0, 1.0 / 3.0]]), np.array([0.5])
-    raise ValueError(f"unknown element kind {kind!r}")
+    t = element_type(kind)
+    return t.gauss_points.copy(), t.gauss_weights.copy()
 
 
 def shape_functions(kind: str, xi: np.ndarray) -> np.ndarray:
@@ -47,30 +42,12 @@ def shape_functions(kind: str, xi: np.ndarray) -> np.ndarray:
 
     quad4: N_a = ¼ (1 + ξ ξ_a)(1 + η η_a); tri3: N = (1 − ξ − η, ξ, η).
     """
-    xi = np.atleast_2d(np.asarray(xi, dtype=float))
-    if kind == "quad4":
-        return 0.25 * (
-            (1.0 + xi[:, None, 0] * _QUAD_NODES_XI[None, :, 0])
-            * (1.0 + xi[:, None, 1] * _QUAD_NODES_XI[None, :, 1])
-        )
-    if kind == "tri3":
-        return np.column_stack([1.0 - xi[:, 0] - xi[:, 1], xi[:, 0], xi[:, 1]])
-    raise ValueError(f"unknown element kind {kind!r}")
+    return element_type(kind).shape_functions(xi)
 
 
 def shape_derivatives(kind: str, xi: np.ndarray) -> np.ndarray:
     """Reference gradients ∂N_a/∂ξ_j at ``xi`` (n_pts, 2): shape (n_pts, k, 2)."""
-    xi = np.atleast_2d(np.asarray(xi, dtype=float))
-    if kind == "quad4":
-        sx, sy = _QUAD_NODES_XI[None, :, 0], _QUAD_NODES_XI[None, :, 1]
-        d_xi = 0.25 * sx * (1.0 + xi[:, None, 1] * sy)
-        d_eta = 0.25 * sy * (1.0 + xi[:, None, 0] * sx)
-        return np.stack([d_xi, d_eta], axis=-1)
-    if kind == "tri3":
-        return np.broadcast_to(
-            np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]), (len(xi), 3, 2)
-        ).copy()
-    raise ValueError(f"unknown element kind {kind!r}")
+    return element_type(kind).shape_derivatives(xi)
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,9 +74,11 @@ class Kinematics:
         G with dF = G du_e (dF row-major, du_e the element DOFs node-major):
         G[(i, J), (a, k)] = δ_ik ∂N_a/∂X_J.
     centre_operator : ndarray, shape (n_el, 4, 2k)
-        The same map at the element centre ξ = 0 (quad4) or the centroid (tri3).
+        The same map at the element centre (``ElementType.centre``: ξ = 0 for quad4, the
+        centroid for tri3).
     fbar : bool
-        The material sees F̄ (quad4 only; a tri3's F is one value per element already).
+        The material sees F̄ (element types with ``fbar``: quad4; a tri3's F is one value
+        per element already).
     """
 
     kind: str
@@ -115,12 +94,15 @@ class Kinematics:
 
     @classmethod
     def from_mesh(cls, mesh: Mesh, fbar: bool = False) -> Kinematics:
-        if fbar and mesh.kind != "quad4":
-            raise ValueError(f"F-bar applies to quad4 elements, not {mesh.kind!r}")
+        etype = element_type(mesh.kind)
+        if fbar and not etype.fbar:
+            raise ValueError(
+                f"F-bar applies to {' and '.join(fbar_types())} elements, not {mesh.kind!r}"
+            )
         xi, weights = gauss_rule(mesh.kind)
-        N = shape_functions(mesh.kind, xi)
+        N = etype.shape_functions(xi)
         grad_N, det_J = _reference_gradients(mesh, xi)
-        centre = np.zeros((1, 2)) if mesh.kind == "quad4" else np.full((1, 2), 1.0 / 3.0)
+        centre = etype.centre[None, :].copy()
         grad_N_centre = _reference_gradients(mesh, centre)[0][:, 0]
         X = mesh.nodes[mesh.elements]  # (n_el, k, 2)
         points = np.einsum("ga,eai->egi", N, X).reshape(-1, 2)

@@ -24,8 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
-NODES_PER_ELEMENT = {"quad4": 4, "tri3": 3}
-_MESHIO_KIND = {"quad": "quad4", "triangle": "tri3"}
+from macro_server.fe.element_types import (
+    ELEMENT_TYPES,
+    CellCorners,
+    ElementType,
+    by_meshio_cell,
+    element_type,
+)
+
+NODES_PER_ELEMENT = {name: t.n_nodes for name, t in ELEMENT_TYPES.items()}
+"""Nodes per element of every kind (derived from the element registry)."""
 # meshio cell types of higher-order or other 2D elements, refused by name
 _UNSUPPORTED_2D = {"quad8", "quad9", "triangle6", "triangle7", "polygon"}
 
@@ -77,17 +85,17 @@ class Mesh:
     element_sets: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.kind not in NODES_PER_ELEMENT:
-            raise MeshError(
-                f"unknown element kind {self.kind!r}; expected one of {sorted(NODES_PER_ELEMENT)}"
-            )
+        try:
+            etype = element_type(self.kind)
+        except ValueError as exc:
+            raise MeshError(str(exc)) from None
         nodes = _frozen_array(self.nodes, float, "nodes", 2)
         elements = _frozen_array(self.elements, np.int64, "elements", 2)
         if nodes.shape[1] != 2:
             raise MeshError(f"nodes must be (n_nodes, 2), got {nodes.shape}")
-        if elements.shape[1] != NODES_PER_ELEMENT[self.kind]:
+        if elements.shape[1] != etype.n_nodes:
             raise MeshError(
-                f"{self.kind} elements need {NODES_PER_ELEMENT[self.kind]} nodes, "
+                f"{self.kind} elements need {etype.n_nodes} nodes, "
                 f"got connectivity of shape {elements.shape}"
             )
         if elements.size and (elements.min() < 0 or elements.max() >= len(nodes)):
@@ -117,8 +125,13 @@ class Mesh:
         object.__setattr__(self, "node_sets", node_sets)
         object.__setattr__(self, "edge_sets", edge_sets)
         object.__setattr__(self, "element_sets", element_sets)
-        _check_orientation(nodes, elements, self.kind)
+        _check_orientation(nodes, elements, etype)
         _check_edge_sets(edge_sets, elements, len(nodes))
+
+    @property
+    def element_type(self) -> ElementType:
+        """The registry entry of :attr:`kind`."""
+        return element_type(self.kind)
 
     @property
     def n_nodes(self) -> int:
@@ -164,7 +177,7 @@ def corner_jacobians(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
     return forward[..., 0] * backward[..., 1] - forward[..., 1] * backward[..., 0]
 
 
-def _check_orientation(nodes: np.ndarray, elements: np.ndarray, kind: str) -> None:
+def _check_orientation(nodes: np.ndarray, elements: np.ndarray, etype: ElementType) -> None:
     if len(elements) == 0:
         raise MeshError("the mesh has no elements")
     areas = signed_areas(nodes, elements)
@@ -176,12 +189,12 @@ def _check_orientation(nodes: np.ndarray, elements: np.ndarray, kind: str) -> No
             f"{bad.size} element(s) with zero or negative area (clockwise or "
             f"degenerate), first: element {bad[0]} with area {areas[bad[0]]:.3g}"
         )
-    if kind == "quad4":
+    if etype.convex:
         corners = corner_jacobians(nodes, elements)
         bad = np.flatnonzero(np.any(corners <= zero, axis=1))
         if bad.size:
             raise MeshError(
-                f"{bad.size} quadrilateral(s) not strictly convex (det J <= 0 at a "
+                f"{bad.size} {etype.noun}(s) not strictly convex (det J <= 0 at a "
                 f"corner), first: element {bad[0]}"
             )
 
@@ -229,9 +242,11 @@ def rectangle(
     """Structured mesh of the rectangle [x0, x0 + width] × [y0, y0 + height].
 
     Node (i, j), i = 0..nx, j = 0..ny, has index j·(nx + 1) + i and coordinates
-    (x0 + i·width/nx, y0 + j·height/ny). ``"tri3"`` splits each cell along the
-    diagonal from its lower-left to its upper-right corner (``pattern="diagonal"``:
-    elements 2c, 2c+1 in cell c = j·nx + i), or, with ``pattern="crossed"``, into four
+    (x0 + i·width/nx, y0 + j·height/ny); cell c = j·nx + i is split into elements by the
+    element type (:meth:`~macro_server.fe.element_types.ElementType.tile`, ``pattern``
+    one of its :attr:`~macro_server.fe.element_types.ElementType.patterns`): ``"tri3"``
+    along the diagonal from its lower-left to its upper-right corner
+    (``pattern="diagonal"``: elements 2c, 2c+1), or, with ``pattern="crossed"``, into four
     triangles about a node at its centre (index (nx+1)(ny+1) + c; elements 4c..4c+3) —
     the crossed pattern has no preferred diagonal, so a shear band is free to take either
     direction.
@@ -244,44 +259,28 @@ def rectangle(
         raise MeshError(f"rectangle needs nx, ny >= 1, got {nx}, {ny}")
     if not (width > 0 and height > 0):
         raise MeshError(f"rectangle needs positive width and height, got {width}, {height}")
-    if kind not in NODES_PER_ELEMENT:
-        raise MeshError(f"unknown element kind {kind!r}")
-    if pattern not in ("diagonal", "crossed") or (pattern == "crossed" and kind != "tri3"):
-        raise MeshError(f"pattern {pattern!r}: 'diagonal', or 'crossed' for tri3")
+    try:
+        etype = element_type(kind)
+    except ValueError as exc:
+        raise MeshError(str(exc)) from None
+    if pattern not in etype.patterns:
+        raise MeshError(
+            f"pattern {pattern!r} does not apply to {kind} elements; expected one of "
+            f"{list(etype.patterns)}"
+        )
     i, j = np.meshgrid(np.arange(nx + 1), np.arange(ny + 1))
     nodes = np.column_stack(
         [origin[0] + i.ravel() * (width / nx), origin[1] + j.ravel() * (height / ny)]
     )
     index = np.arange((nx + 1) * (ny + 1)).reshape(ny + 1, nx + 1)
-    lower_left = index[:-1, :-1].ravel()
-    lower_right = index[:-1, 1:].ravel()
-    upper_right = index[1:, 1:].ravel()
-    upper_left = index[1:, :-1].ravel()
-    if kind == "quad4":
-        elements = np.column_stack([lower_left, lower_right, upper_right, upper_left])
-    elif pattern == "crossed":
-        centre = (nx + 1) * (ny + 1) + np.arange(nx * ny)
-        nodes = np.vstack(
-            [
-                nodes,
-                0.25
-                * (nodes[lower_left] + nodes[lower_right] + nodes[upper_right] + nodes[upper_left]),
-            ]
-        )
-        elements = np.stack(
-            [
-                np.column_stack([lower_left, lower_right, centre]),
-                np.column_stack([lower_right, upper_right, centre]),
-                np.column_stack([upper_right, upper_left, centre]),
-                np.column_stack([upper_left, lower_left, centre]),
-            ],
-            axis=1,
-        ).reshape(-1, 3)
-    else:
-        # each cell's two triangles, kept together so element 2c, 2c+1 belong to cell c
-        lower = np.column_stack([lower_left, lower_right, upper_right])
-        upper = np.column_stack([lower_left, upper_right, upper_left])
-        elements = np.stack([lower, upper], axis=1).reshape(-1, 3)
+    corners = CellCorners(
+        lower_left=index[:-1, :-1].ravel(),
+        lower_right=index[:-1, 1:].ravel(),
+        upper_right=index[1:, 1:].ravel(),
+        upper_left=index[1:, :-1].ravel(),
+    )
+    tiling = etype.tile(nodes, corners, pattern)
+    nodes, elements = tiling.nodes, tiling.elements
     bottom, top = index[0, :], index[-1, :]
     left, right = index[:, 0], index[:, -1]
     node_sets = {
@@ -373,7 +372,7 @@ def _mesh_from_meshio(raw) -> Mesh:
     surface_blocks, line_blocks, point_blocks = [], [], []
     for index, block in enumerate(raw.cells):
         tags = None if physical is None else np.asarray(physical[index], dtype=np.int64)
-        if block.type in _MESHIO_KIND:
+        if by_meshio_cell(block.type) is not None:
             surface_blocks.append((block.type, np.asarray(block.data), tags))
         elif block.type == "line":
             line_blocks.append((np.asarray(block.data), tags))
@@ -381,19 +380,22 @@ def _mesh_from_meshio(raw) -> Mesh:
             point_blocks.append((np.asarray(block.data).ravel(), tags))
         elif block.type in _UNSUPPORTED_2D:
             raise MeshError(
-                f"element type {block.type!r} is not supported (only linear quad and triangle)"
+                f"element type {block.type!r} is not supported (only linear "
+                f"{' and '.join(t.meshio_cell for t in ELEMENT_TYPES.values())})"
             )
         # other blocks (e.g. 3D elements, higher-order lines) carry no 2D meaning: refuse
         else:
             raise MeshError(f"cell type {block.type!r} is not supported in a 2D mesh")
     if not surface_blocks:
-        raise MeshError("no quadrilateral or triangle elements")
+        nouns = " or ".join(t.noun for t in ELEMENT_TYPES.values())
+        raise MeshError(f"no {nouns} elements")
     kinds = {block_type for block_type, _, _ in surface_blocks}
     if len(kinds) > 1:
         raise MeshError(
-            f"mixed element kinds {sorted(kinds)}: use one kind (all quads or all triangles)"
+            f"mixed element kinds {sorted(kinds)}: use one kind (all "
+            f"{' or all '.join(t.noun + 's' for t in ELEMENT_TYPES.values())})"
         )
-    kind = _MESHIO_KIND[kinds.pop()]
+    kind = by_meshio_cell(kinds.pop()).name
 
     elements = np.concatenate([data for _, data, _ in surface_blocks]).astype(np.int64)
     used = np.unique(elements)

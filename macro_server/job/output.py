@@ -28,7 +28,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-XDMF_TOPOLOGY = {"quad4": ("Quadrilateral", 4), "tri3": ("Triangle", 3)}
+from macro_server.fe.element_types import ELEMENT_TYPES, element_type
+
+XDMF_TOPOLOGY = {name: (t.xdmf_topology, t.n_nodes) for name, t in ELEMENT_TYPES.items()}
+"""XDMF topology name and nodes per element of every kind (from the element registry)."""
 
 
 def hencky_strains(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -118,8 +121,8 @@ class FieldWriter:
         self._write_xdmf()
 
     def _write_xdmf(self):
-        kind = self.mesh.kind
-        topo, k = XDMF_TOPOLOGY[kind]
+        etype = element_type(self.mesh.kind)
+        topo, k = etype.xdmf_topology, etype.n_nodes
         n_nodes = len(self.mesh.nodes)
         n_el = len(self.mesh.elements)
         mesh_ref = f"{self.dir.name}/mesh.h5"

@@ -49,7 +49,8 @@ import numpy as np
 
 from macro_server.distributed.errors import DispatchCancelled, DispatchError
 from macro_server.fe.bc import Dirichlet, Pressure
-from macro_server.fe.elements import deformation_gradients, gauss_rule
+from macro_server.fe.element_types import fbar_types
+from macro_server.fe.elements import deformation_gradients
 from macro_server.fe.material import NeoHooke
 from macro_server.fe.mesh import MeshError, read_gmsh, rectangle
 from macro_server.fe.problem import Problem, evaluate
@@ -154,9 +155,10 @@ def build_problem(job: Job, mesh, material) -> Problem:
         pressures.append(
             Pressure(bc.set, bc.value if bc.ramp else _constant(bc.value), follower=bc.follower)
         )
-    if job.mesh.fbar and mesh.kind != "quad4":
+    if job.mesh.fbar and not mesh.element_type.fbar:
         raise JobFailed(
-            f"mesh.fbar = true applies to quad4 meshes; this mesh has {mesh.kind} elements"
+            f"mesh.fbar = true applies to {' and '.join(fbar_types())} meshes; this mesh has "
+            f"{mesh.kind} elements"
         )
     try:
         return Problem(mesh, material, dirichlet=dirichlet, pressures=pressures, fbar=job.mesh.fbar)
@@ -359,7 +361,7 @@ def run_job(
 
     mesh = build_mesh(job, base)
     n_el = mesh.n_elements
-    per_el = len(gauss_rule(mesh.kind)[1])  # the Problem builds the kinematics once, later
+    per_el = mesh.element_type.n_gauss  # the Problem builds the kinematics once, later
     n_points = n_el * per_el
     tell(phase="packing", points_total=n_points)
     material = build_material(

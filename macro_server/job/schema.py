@@ -18,6 +18,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from macro_server.fe.element_types import ELEMENT_NAMES, PATTERNS, element_type, fbar_types
+
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -40,9 +42,10 @@ class RectangleMesh(_Model):
     height: Positive = 1.0
     nx: Annotated[int, Field(ge=1, le=2000)] = 1
     ny: Annotated[int, Field(ge=1, le=2000)] = 1
-    element: Literal["quad4", "tri3"] = "quad4"
+    # the choices are the element registry's (macro_server.fe.element_types)
+    element: Literal[ELEMENT_NAMES] = "quad4"
     # tri3 only: "diagonal" (two triangles per cell) or "crossed" (four, about the centre)
-    pattern: Literal["diagonal", "crossed"] = "diagonal"
+    pattern: Literal[PATTERNS] = "diagonal"
     origin: tuple[Finite, Finite] = (0.0, 0.0)
     # quad4 only: F-bar elements (the volume change of the element centre at every Gauss
     # point), which do not lock when the granular flow constrains the volume (shear bands)
@@ -50,8 +53,9 @@ class RectangleMesh(_Model):
 
     @model_validator(mode="after")
     def _fbar_needs_quadrilaterals(self):
-        if self.fbar and self.element != "quad4":
-            raise ValueError(f"fbar = true applies to element = 'quad4', not {self.element!r}")
+        if self.fbar and not element_type(self.element).fbar:
+            admissible = " or ".join(repr(name) for name in fbar_types())
+            raise ValueError(f"fbar = true applies to element = {admissible}, not {self.element!r}")
         return self
 
 
