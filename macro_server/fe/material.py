@@ -13,6 +13,10 @@ states it was given*; it never keeps them itself. The solver holds the committed
 states and replaces them by the trial states only when a load step converges, so a
 rejected (cut-back) step leaves them untouched. Stateless materials use ``None``.
 
+A material that owns granular RVEs says so with ``holds_rve_states = True`` (the job runner
+then checkpoints their states, writes RVE statistics and closes the material's workers);
+other materials may leave the attribute out (False).
+
 Status: one integer per Gauss point, 0 = ok. A material must not raise on a bad
 point (inverted element, RVE not relaxed...): it sets a nonzero status (its own
 codes) and may return NaN there; the solver rejects the step and cuts it back.
@@ -22,7 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -148,6 +152,7 @@ class NeoHooke:
     mu: float
     lam: float
     name: str = "neo-Hooke"
+    holds_rve_states: ClassVar[bool] = False  # stateless (see macro_server.job.runner)
 
     def initial_states(self, n_points: int) -> None:
         return None

@@ -22,13 +22,13 @@ leaves a half-written step, and the cost of a step does not grow with the number
 from __future__ import annotations
 
 import csv
-import os
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from macro_server.fe.element_types import ELEMENT_TYPES, element_type
+from micro_worker.files import atomic_path, write_text
 
 XDMF_TOPOLOGY = {name: (t.xdmf_topology, t.n_nodes) for name, t in ELEMENT_TYPES.items()}
 """XDMF topology name and nodes per element of every kind (from the element registry)."""
@@ -43,12 +43,6 @@ def hencky_strains(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     vol = np.trace(H, axis1=1, axis2=2)
     dev = H - 0.5 * vol[:, None, None] * np.eye(2)
     return vol, np.sqrt(2.0) * np.linalg.norm(dev, axis=(1, 2))
-
-
-def _atomic_replace(tmp: Path, final: Path):
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
 
 
 class FieldWriter:
@@ -66,12 +60,10 @@ class FieldWriter:
                 self._loads[step] = float(fh.attrs["load"])
         mesh_file = self.dir / "mesh.h5"
         if not mesh_file.exists():
-            tmp = mesh_file.with_suffix(".h5.tmp")
-            with h5py.File(tmp, "w") as fh:
+            with atomic_path(mesh_file) as tmp, h5py.File(tmp, "w") as fh:
                 fh.create_dataset("nodes", data=np.asarray(mesh.nodes))
                 fh.create_dataset("elements", data=np.asarray(mesh.elements))
                 fh.attrs["kind"] = mesh.kind
-            _atomic_replace(tmp, mesh_file)
 
     def step_file(self, step: int) -> Path:
         return self.dir / f"step_{step:05d}.h5"
@@ -90,9 +82,7 @@ class FieldWriter:
     def write_step(
         self, step: int, load: float, u: np.ndarray, gauss: dict, points_per_element: int
     ):
-        final = self.step_file(step)
-        tmp = final.with_suffix(".h5.tmp")
-        with h5py.File(tmp, "w") as g:
+        with atomic_path(self.step_file(step)) as tmp, h5py.File(tmp, "w") as g:
             g.attrs["load"] = float(load)
             g.attrs["step"] = int(step)
             u2 = np.asarray(u).reshape(-1, 2)
@@ -116,7 +106,6 @@ class FieldWriter:
             q = np.sqrt(1.5) * np.linalg.norm(dev, axis=(1, 2))
             cell.create_dataset("pressure", data=p.reshape(-1, k).mean(1))
             cell.create_dataset("q", data=q.reshape(-1, k).mean(1))
-        _atomic_replace(tmp, final)
         self._loads[step] = float(load)
         self._write_xdmf()
 
@@ -152,16 +141,14 @@ class FieldWriter:
             + "\n".join(grids)
             + "</Grid></Domain></Xdmf>\n"
         )
-        tmp = self.xdmf.with_suffix(".xdmf.tmp")
-        tmp.write_text(text)
-        _atomic_replace(tmp, self.xdmf)
+        write_text(self.xdmf, text)
 
 
 def write_load_csv(path: Path, steps: list[dict]):
     """One row per converged step: step, load, iterations, rve_solves, wall_s, then
     R_<set>_x, R_<set>_y and u_<set>_x, u_<set>_y of every node set with a reaction."""
     sets = sorted({name for s in steps for name in s["reactions"]})
-    with open(path, "w", newline="") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(
             ["step", "load", "iterations", "rve_solves", "wall_s"]

@@ -37,7 +37,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -64,6 +63,12 @@ from macro_server.fe.solvers import (
     retried,
     solve_path,
 )
+from macro_server.job.checkpoint import (
+    CHECKPOINT_FORMAT,
+    Checkpoint,
+    CheckpointError,
+    read_point_state,
+)
 from macro_server.job.output import (
     FieldWriter,
     hencky_strains,
@@ -74,14 +79,27 @@ from macro_server.job.output import (
 )
 from macro_server.job.schema import Job
 from macro_server.rve.material import RVEMaterial
-from macro_server.rve.remote import RemoteRVEMaterial, StoredState
+from macro_server.rve.remote import RemoteRVEMaterial
 from macro_server.rve.setup import build_rve_material
-from micro_worker.dem.state import StateFormatError, load_state, save_state
+from micro_worker.files import write_json
 from micro_worker.service.store import RVEStore, StoreError
 
 log = logging.getLogger("fe2dem.job")
 
-CHECKPOINT_FORMAT = 1
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "JobFailed",
+    "JobRun",
+    "Progress",
+    "RemoteContext",
+    "build_material",
+    "build_mesh",
+    "build_problem",
+    "build_solver",
+    "job_digest",
+    "run_job",
+    "with_fallback",
+]
 
 
 class JobFailed(RuntimeError):
@@ -231,69 +249,23 @@ def job_digest(job: Job) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
-# ------------------------------------------------------------------ checkpoint
-def _write_checkpoint(
-    path: Path, digest: str, lam: float, next_step: float, u: np.ndarray, states, steps: list
-):
-    tmp = path.with_suffix(".h5.tmp")
-    with h5py.File(tmp, "w") as fh:
-        fh.attrs["format"] = "fe2dem.checkpoint"
-        fh.attrs["format_version"] = CHECKPOINT_FORMAT
-        fh.attrs["job_digest"] = digest
-        fh.attrs["lam"] = lam
-        fh.attrs["next_step"] = next_step
-        fh.attrs["steps"] = json.dumps(steps)
-        fh.create_dataset("u", data=u)
-        if states is not None and isinstance(states[0], StoredState):
-            fh.attrs["store_step"] = states[0].step  # the states are in the job's RVE store
-        elif states is not None:
-            g = fh.create_group("rve")
-            for k, state in enumerate(states):
-                save_state(g.create_group(str(k)), state)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _read_checkpoint(path: Path, digest: str, n_points: int, stateful: bool):
-    try:
-        with h5py.File(path, "r") as fh:
-            if fh.attrs.get("format") != "fe2dem.checkpoint":
-                raise JobFailed(f"{path}: not an fe2dem checkpoint")
-            if int(fh.attrs.get("format_version", -1)) != CHECKPOINT_FORMAT:
-                raise JobFailed(
-                    f"{path}: checkpoint format_version "
-                    f"{fh.attrs.get('format_version')} is not {CHECKPOINT_FORMAT}"
-                )
-            if fh.attrs["job_digest"] != digest:
-                raise JobFailed(
-                    f"{path}: the checkpoint belongs to another job (the job file "
-                    f"changed); remove it or run without --resume"
-                )
-            lam = float(fh.attrs["lam"])
-            next_step = float(fh.attrs["next_step"])
-            steps = json.loads(fh.attrs["steps"])
-            u = np.array(fh["u"])
-            states = None
-            if stateful and "store_step" in fh.attrs:
-                states = int(fh.attrs["store_step"])
-            elif stateful:
-                g = fh["rve"]
-                if len(g) != n_points:
-                    raise JobFailed(f"{path}: {len(g)} RVE states for {n_points} Gauss points")
-                states = [load_state(g[str(k)]) for k in range(n_points)]
-    except (OSError, KeyError, StateFormatError) as exc:
-        raise JobFailed(f"{path}: cannot resume from this checkpoint ({exc})") from None
-    return lam, next_step, u, states, steps
-
-
 # ------------------------------------------------------------------ one run
 @dataclass
 class _StepTally:
+    """What the attempts of the step in progress cost (rejected attempts included)."""
+
     attempts: int = 0
     rve_solves: int = 0
     fallbacks_before: int = 0
     t0: float = field(default_factory=time.perf_counter)
+
+
+class _Stop(Exception):
+    """``stop_after`` new steps are done (raised out of the path from the step callback)."""
+
+
+class _Cancelled(Exception):
+    """The ``cancel`` event is set (raised out of the path from the iteration callback)."""
 
 
 def _gauss_block(problem: Problem, u: np.ndarray, response) -> dict:
@@ -325,6 +297,338 @@ def _set_displacements(problem: Problem, u: np.ndarray) -> dict:
     return out
 
 
+class _Recording:
+    """The material, remembering its last response (the fields of a converged step are
+    those of the solver's last material call, made at the accepted iterate)."""
+
+    def __init__(self, material):
+        self.inner = material
+        self.name = material.name
+        self.last = None
+        self.fallbacks = 0  # RVE relaxations whose fallback method gave the stress
+
+    def initial_states(self, n_points):
+        return self.inner.initial_states(n_points)
+
+    def __getattr__(self, name):  # commit (states kept elsewhere), load_state, ...
+        return getattr(self.inner, name)
+
+    def evaluate(self, F, committed_states, need_tangent=True):
+        self.last = self.inner.evaluate(F, committed_states, need_tangent=need_tangent)
+        used = getattr(self.last, "fallbacks", None)
+        self.fallbacks += int(np.sum(used)) if used is not None else 0
+        return self.last
+
+
+class JobRun:
+    """One run of a job in folder ``out``: set-up, the load path with its per-step outputs
+    and checkpoints, and result.json (see :func:`run_job`, which drives it).
+
+    The material's ``holds_rve_states`` decides what is RVE-specific: RVE statistics in the
+    fields, RVE states in the checkpoint, the RVE snapshot figure, the progress of the
+    point evaluations and the closing of the material's workers.
+    """
+
+    def __init__(self, job: Job, out: Path, on_progress=None, stop_after=None, cancel=None):
+        self.job = job
+        self.out = out
+        self.on_progress = on_progress
+        self.stop_after = stop_after
+        self.cancel = cancel
+        self.progress = Progress()
+        self.mesh = None
+        self.material = None
+        self.steps: list[dict] = []
+        self.new_steps = 0
+        self.tally = _StepTally()
+
+    # -- set-up
+    def tell(self, **changes) -> None:
+        """Update the progress and hand it to ``on_progress``."""
+        for k, v in changes.items():
+            setattr(self.progress, k, v)
+        if self.on_progress is not None:
+            self.on_progress(self.progress)
+
+    def build(self, base: Path, workers: int, remote: RemoteContext | None, resume: bool):
+        """The mesh and the material (the RVE packings: the slow part of the set-up)."""
+        job = self.job
+        self.mesh = build_mesh(job, base)
+        n_el = self.mesh.n_elements
+        per_el = self.mesh.element_type.n_gauss  # the Problem builds the kinematics later
+        self.tell(phase="packing", points_total=n_el * per_el)
+        material = build_material(
+            job,
+            n_el,
+            per_el,
+            0 if remote is not None else workers,
+            on_packing=lambda k, total: self.tell(points_done=k),
+        )
+        if remote is not None and material.holds_rve_states:
+            material = _remote_material(material, self.out, remote, resume, self.cancel)
+        if material.holds_rve_states:
+            material.progress = lambda done, total: self.tell(points_done=done, points_total=total)
+        self.material = material
+
+    @property
+    def stateful(self) -> bool:
+        """The material holds RVE states (checkpointed, plotted, closed at the end)."""
+        return self.material.holds_rve_states
+
+    def close(self) -> None:
+        """Release the material's worker processes (RVE materials)."""
+        if self.material is not None and self.stateful:
+            self.material.close()
+
+    # -- the run
+    def solve(self, resume: bool) -> dict:
+        """Solve the path from the start (or the checkpoint) and write result.json."""
+        job = self.job
+        self.recorder = _Recording(self.material)
+        self.problem = build_problem(job, self.mesh, self.recorder)
+        self.n_points = self.problem.kinematics.n_points
+        self.digest = job_digest(job)
+        self.checkpoint_path = self.out / "checkpoint.h5"
+        self.fields = FieldWriter(self.out, self.mesh)
+        steps_nominal = job.solver.steps
+        self.targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
+        dlam_min = job.solver.min_step / steps_nominal
+
+        start, next_step = self._resume() if resume else self._fresh_start()
+        self.tell(phase="solving")
+        solver, tol = build_solver(job, self.problem)
+        criteria = tol.describe(job.solver.method != "dynamic_relaxation")
+        if not self.steps:
+            self._unloaded_step(start)
+
+        self.tally = _StepTally()
+        self.new_steps = 0
+        remaining = [t for t in self.targets if t > start.lam + 1e-12]
+        status, message = "done", "completed"
+        try:
+            result = solve_path(
+                self.problem,
+                solver,
+                remaining,
+                start=start,
+                dlam_min=dlam_min,
+                on_step=self.on_step,
+                on_iteration=self.on_iteration,
+                initial_step=None if math.isnan(next_step) else next_step,
+            )
+            if not result.completed:
+                status, message = "failed", result.message
+            else:
+                message = result.message
+        except _Stop:
+            status = "interrupted"
+            message = f"stopped after {self.new_steps} new step(s) (stop_after)"
+        except DispatchCancelled:
+            status = "cancelled"
+            message = f"cancelled after {self.new_steps} new step(s); resumable"
+        except (DispatchError, StoreError) as exc:  # the workers or the store failed for good
+            status, message = "failed", f"RVE evaluation failed: {exc}"
+        except _Cancelled:
+            status = "cancelled"
+            message = f"cancelled after {self.new_steps} new step(s); resumable"
+        except KeyboardInterrupt:
+            status, message = "interrupted", "interrupted; resume with --resume"
+        except Exception as exc:  # a defect: reported in result.json (resumable), traceback logged
+            log.exception("job %s: unexpected error", job.name)
+            status, message = (
+                "failed",
+                (
+                    f"internal error ({type(exc).__name__}: {exc}); the "
+                    f"converged steps are kept, --resume continues from them"
+                ),
+            )
+        return self.write_result(status, message, criteria)
+
+    def _fresh_start(self) -> tuple[EquilibriumState, float]:
+        states = self.material.initial_states(self.n_points)
+        self.steps = []
+        return EquilibriumState(0.0, np.zeros(self.problem.n_dofs), states), math.nan
+
+    def _resume(self) -> tuple[EquilibriumState, float]:
+        """The committed state of ``checkpoint.h5``; the fields of later steps are dropped."""
+        path = self.checkpoint_path
+        if not path.exists():
+            raise JobFailed(f"--resume: no checkpoint in {self.out}")
+        try:
+            cp = Checkpoint.read(path, self.digest, self.n_points, self.stateful)
+        except CheckpointError as exc:
+            raise JobFailed(str(exc)) from None
+        if not self.stateful:
+            states = self.material.initial_states(self.n_points)
+        elif (cp.store_step is not None) != self.material.states_in_store:
+            raise JobFailed(
+                f"{path}: written by a run with{'' if cp.store_step is not None else 'out'}"
+                f" remote workers; resume it the same way"
+            )
+        elif cp.store_step is not None:  # the RVE states are in the store at that step
+            try:
+                states = self.material.rewind(cp.store_step)
+            except StoreError as exc:
+                raise JobFailed(f"cannot resume: {exc}") from None
+        else:
+            states = cp.rve_states
+        self.fields.truncate(len(cp.steps))
+        self.steps = cp.steps
+        return EquilibriumState(cp.lam, cp.u, states), cp.next_step
+
+    def _unloaded_step(self, start: EquilibriumState) -> None:
+        """λ = 0 evaluated once (the RVEs' initial stress): step 0 and the first checkpoint."""
+        problem = self.problem
+        t0 = time.perf_counter()
+        ev = evaluate(problem, start.u, 0.0, start.material_states, need_tangent=False)
+        if not ev.response.ok:
+            raise JobFailed(
+                f"the unloaded state does not evaluate: {ev.response.failure_summary()}"
+            )
+        info = {
+            "load": 0.0,
+            "iterations": 0,
+            "rve_solves": self.n_points if self.stateful else 0,
+            "attempts": 1,
+            "rve_fallbacks": self.recorder.fallbacks,
+            "wall_s": time.perf_counter() - t0,
+            "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
+            "displacements": _set_displacements(problem, start.u),
+        }
+        self.write_step(0.0, start.u, ev.response, info)
+        self.checkpoint(0.0, math.nan, start.u, start.material_states)
+
+    # -- callbacks of the path
+    def on_iteration(self, info) -> None:
+        """After every solver iteration: progress, and the cancel request."""
+        self.tell(iteration=info.iteration, residual=info.residual_norm)
+        if self.cancel is not None and self.cancel.is_set():
+            raise _Cancelled
+
+    def on_step(self, record) -> None:
+        """After every step attempt: count it; an accepted one is written and checkpointed."""
+        tally = self.tally
+        tally.attempts += 1
+        if self.stateful:  # every material call relaxes every RVE
+            tally.rve_solves += record.result.material_evaluations * self.n_points
+        if not record.accepted:
+            return
+        u = record.result.u
+        info = {
+            "load": float(record.lam_to),
+            "iterations": int(record.result.iterations),
+            "rve_solves": int(tally.rve_solves),
+            "attempts": int(tally.attempts),
+            "rve_fallbacks": self.recorder.fallbacks - tally.fallbacks_before,
+            "wall_s": time.perf_counter() - tally.t0,
+            "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
+            "displacements": _set_displacements(self.problem, u),
+        }
+        self.write_step(record.lam_to, u, self.recorder.last, info)
+        at_target = bool(np.any(np.isclose(record.lam_to, self.targets, rtol=0, atol=1e-12)))
+        self.checkpoint(
+            float(record.lam_to),
+            math.nan if at_target else float(record.next_step),
+            u,
+            record.committed_states,
+        )
+        self.tally = _StepTally(fallbacks_before=self.recorder.fallbacks)
+        self.new_steps += 1
+        self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
+        if self.stop_after is not None and self.new_steps >= self.stop_after:
+            raise _Stop
+
+    # -- outputs
+    def write_step(self, lam: float, u: np.ndarray, response, info: dict) -> dict:
+        """The fields of a converged step, its row of the step list and of the load CSV."""
+        gauss = _gauss_block(self.problem, u, response)
+        if self.stateful:
+            gauss["contacts"] = np.asarray(response.contacts)
+            gauss["iterations"] = np.asarray(response.iterations)
+            gauss["coordination"] = 2.0 * np.asarray(response.contacts) / response.n_particles
+        self.fields.write_step(
+            len(self.steps), lam, u, gauss, self.problem.kinematics.points_per_element
+        )
+        self.steps.append(info)
+        write_load_csv(self.out / "load_displacement.csv", self.steps)
+        return gauss
+
+    def checkpoint(self, lam: float, next_step: float, u: np.ndarray, states) -> None:
+        """Commit the converged state to ``checkpoint.h5`` (atomically)."""
+        Checkpoint(
+            job_digest=self.digest,
+            lam=lam,
+            next_step=next_step,
+            u=u,
+            steps=self.steps,
+            rve_states=states if self.stateful else None,
+        ).write(self.checkpoint_path)
+
+    def write_result(self, status: str, message: str, criteria: str) -> dict:
+        """result.json from the last converged step's field file; the figures."""
+        job, steps = self.job, self.steps
+        with h5py.File(self.fields.step_file(len(steps) - 1), "r") as fh:
+            g = fh["gauss"]
+            gauss = {
+                k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")
+            }
+            gauss["x"] = np.array(g["x"]).tolist()
+            gauss["y"] = np.array(g["y"]).tolist()
+            u_last = np.array(fh["u"]).ravel()
+            dev_cell = np.array(fh["cell"]["dev_strain"])
+        result_json = {
+            "status": status,
+            "message": message,
+            "criteria": criteria,
+            "job": job.name,
+            "gauss_points": self.n_points,
+            "steps": steps,
+            "gauss": gauss,
+        }
+        write_json(self.out / "result.json", result_json)
+        if job.output.figures and status not in ("interrupted", "cancelled"):
+            self.figures(u_last, dev_cell)
+        self.tell(phase=status)
+        return result_json
+
+    def figures(self, u: np.ndarray, dev_cell: np.ndarray) -> None:
+        """Load–displacement curve, deformed mesh, and (RVE materials) one RVE snapshot."""
+        job, out, problem, steps = self.job, self.out, self.problem, self.steps
+        loaded = next(
+            (
+                bc
+                for bc in problem.dirichlet
+                if not callable(bc.value) and np.any(np.asarray(bc.value) != 0.0)
+            ),
+            None,
+        )
+        if loaded is not None:
+            plot_load_displacement(
+                out / "load_displacement.png", steps, loaded.node_set, loaded.component
+            )
+        extent = np.ptp(np.asarray(problem.mesh.nodes), axis=0).max()
+        umax = np.abs(u).max()
+        scale = 1.0 if umax == 0 or umax > 0.05 * extent else 0.05 * extent / umax
+        plot_deformed_mesh(
+            out / "deformed_dev_strain.png",
+            problem.mesh,
+            u,
+            dev_cell,
+            "deviatoric strain ε_d",
+            scale=round(scale, 1) if scale > 1 else 1.0,
+        )
+        if self.stateful:
+            k = min(job.output.snapshot_point, problem.kinematics.n_points - 1)
+            state = self.material.load_state(read_point_state(self.checkpoint_path, k))
+            params = self.material.params[k]
+            plot_rve(
+                out / f"rve_{k}.png",
+                state,
+                params.contact,
+                title=f"RVE of Gauss point {k} at λ = {steps[-1]['load']:.3g}",
+            )
+
+
 def run_job(
     job: Job,
     out: Path | None = None,
@@ -351,53 +655,23 @@ def run_job(
     out = Path(out if out is not None else job.output.folder)
     out.mkdir(parents=True, exist_ok=True)
     base = Path(base) if base is not None else Path.cwd()
-    progress = Progress()
-
-    def tell(**changes):
-        for k, v in changes.items():
-            setattr(progress, k, v)
-        if on_progress is not None:
-            on_progress(progress)
-
-    mesh = build_mesh(job, base)
-    n_el = mesh.n_elements
-    per_el = mesh.element_type.n_gauss  # the Problem builds the kinematics once, later
-    n_points = n_el * per_el
-    tell(phase="packing", points_total=n_points)
-    material = build_material(
-        job,
-        n_el,
-        per_el,
-        0 if remote is not None else workers,
-        on_packing=lambda k, total: tell(points_done=k),
-    )
-    if remote is not None and isinstance(material, RVEMaterial):
-        material = _remote_material(material, out, remote, resume, cancel)
-    if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
-        material.progress = lambda done, total: tell(points_done=done, points_total=total)
+    run = JobRun(job, out, on_progress=on_progress, stop_after=stop_after, cancel=cancel)
+    run.build(base, workers, remote, resume)
     try:
-        return _run(job, out, mesh, material, resume, tell, stop_after, cancel)
+        return run.solve(resume)
     except (DispatchError, StoreError) as exc:  # before the first step (set-up evaluations)
         status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
-        return _early_result(out, job, status, f"{status} before a step was solved: {exc}")
+        return early_result(out, job, status, f"{status} before a step was solved: {exc}")
     finally:
-        if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
-            material.close()
+        run.close()
 
 
-def _early_result(out: Path, job: Job, status: str, message: str) -> dict:
+def early_result(out: Path, job: Job, status: str, message: str) -> dict:
     """result.json of a run that ended before solving a step (committed steps of an earlier
     run, if any, stay in the checkpoint; a resumed run rewrites this file)."""
     result = {"status": status, "message": message, "job": job.name, "steps": [], "gauss": None}
-    _write_result(out, result)
+    write_json(out / "result.json", result)
     return result
-
-
-def _write_result(out: Path, result: dict) -> None:
-    """result.json, written through a temporary file and a rename."""
-    tmp = out / "result.json.tmp"
-    tmp.write_text(json.dumps(result))
-    os.replace(tmp, out / "result.json")
 
 
 def _remote_material(
@@ -426,257 +700,3 @@ def _remote_material(
         keep_steps=remote.keep_steps,
         cancel=cancel,
     )
-
-
-class _Recording:
-    """The material, remembering its last response (the fields of a converged step are
-    those of the solver's last material call, made at the accepted iterate)."""
-
-    def __init__(self, material):
-        self.inner = material
-        self.name = material.name
-        self.last = None
-        self.fallbacks = 0  # RVE relaxations whose fallback method gave the stress
-
-    def initial_states(self, n_points):
-        return self.inner.initial_states(n_points)
-
-    def __getattr__(self, name):  # commit (states kept elsewhere), load_state, ...
-        return getattr(self.inner, name)
-
-    def evaluate(self, F, committed_states, need_tangent=True):
-        self.last = self.inner.evaluate(F, committed_states, need_tangent=need_tangent)
-        used = getattr(self.last, "fallbacks", None)
-        self.fallbacks += int(np.sum(used)) if used is not None else 0
-        return self.last
-
-
-def _run(job, out, mesh, material, resume, tell, stop_after, cancel) -> dict:
-    recorder = _Recording(material)
-    problem = build_problem(job, mesh, recorder)
-    n_points = problem.kinematics.n_points
-    stateful = isinstance(material, (RVEMaterial, RemoteRVEMaterial))
-    digest = job_digest(job)
-    checkpoint = out / "checkpoint.h5"
-    fields = FieldWriter(out, mesh)
-    steps_nominal = job.solver.steps
-    targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
-    dlam_min = job.solver.min_step / steps_nominal
-
-    if resume:
-        if not checkpoint.exists():
-            raise JobFailed(f"--resume: no checkpoint in {out}")
-        lam, next_step, u, states, steps = _read_checkpoint(checkpoint, digest, n_points, stateful)
-        if not stateful:
-            states = material.initial_states(n_points)
-        elif isinstance(states, int) != isinstance(material, RemoteRVEMaterial):
-            raise JobFailed(
-                f"{checkpoint}: written by a run with{'' if isinstance(states, int) else 'out'}"
-                f" remote workers; resume it the same way"
-            )
-        elif isinstance(states, int):  # the RVE states are in the store at that step
-            try:
-                material.store.discard_after(states)
-            except StoreError as exc:
-                raise JobFailed(f"cannot resume: {exc}") from None
-            states = material.states_at(states)
-        fields.truncate(len(steps))
-        start = EquilibriumState(lam, u, states)
-    else:
-        states = material.initial_states(n_points)
-        start = EquilibriumState(0.0, np.zeros(problem.n_dofs), states)
-        next_step = math.nan
-        steps = []
-    tell(phase="solving")
-    solver, tol = build_solver(job, problem)
-    criteria = tol.describe(job.solver.method != "dynamic_relaxation")
-
-    def write_step(lam, u, response, record_info):
-        gauss = _gauss_block(problem, u, response)
-        if stateful:
-            gauss["contacts"] = np.asarray(response.contacts)
-            gauss["iterations"] = np.asarray(response.iterations)
-            gauss["coordination"] = 2.0 * np.asarray(response.contacts) / response.n_particles
-        fields.write_step(len(steps), lam, u, gauss, problem.kinematics.points_per_element)
-        steps.append(record_info)
-        write_load_csv(out / "load_displacement.csv", steps)
-        return gauss
-
-    if not steps:  # the unloaded state: λ = 0 evaluated once (the RVEs' initial stress)
-        t0 = time.perf_counter()
-        ev = evaluate(problem, start.u, 0.0, start.material_states, need_tangent=False)
-        if not ev.response.ok:
-            raise JobFailed(
-                f"the unloaded state does not evaluate: {ev.response.failure_summary()}"
-            )
-        info = {
-            "load": 0.0,
-            "iterations": 0,
-            "rve_solves": n_points if stateful else 0,
-            "attempts": 1,
-            "rve_fallbacks": recorder.fallbacks,
-            "wall_s": time.perf_counter() - t0,
-            "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
-            "displacements": _set_displacements(problem, start.u),
-        }
-        write_step(0.0, start.u, ev.response, info)
-        _write_checkpoint(
-            checkpoint,
-            digest,
-            0.0,
-            math.nan,
-            start.u,
-            start.material_states if stateful else None,
-            steps,
-        )
-
-    tally = _StepTally()
-    new_steps = 0
-
-    class _Stop(Exception):
-        pass
-
-    class _Cancelled(Exception):
-        pass
-
-    def on_iteration(info):
-        tell(iteration=info.iteration, residual=info.residual_norm)
-        if cancel is not None and cancel.is_set():
-            raise _Cancelled
-
-    def on_step(record):
-        nonlocal tally, new_steps
-        tally.attempts += 1
-        tally.rve_solves += record.result.material_evaluations * n_points if stateful else 0
-        if not record.accepted:
-            return
-        u = record.result.u
-        ev_states = record.committed_states
-        response = recorder.last
-        info = {
-            "load": float(record.lam_to),
-            "iterations": int(record.result.iterations),
-            "rve_solves": int(tally.rve_solves),
-            "attempts": int(tally.attempts),
-            "rve_fallbacks": recorder.fallbacks - tally.fallbacks_before,
-            "wall_s": time.perf_counter() - tally.t0,
-            "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
-            "displacements": _set_displacements(problem, u),
-        }
-        write_step(record.lam_to, u, response, info)
-        at_target = bool(np.any(np.isclose(record.lam_to, targets, rtol=0, atol=1e-12)))
-        _write_checkpoint(
-            checkpoint,
-            digest,
-            float(record.lam_to),
-            math.nan if at_target else float(record.next_step),
-            u,
-            ev_states if stateful else None,
-            steps,
-        )
-        tally = _StepTally(fallbacks_before=recorder.fallbacks)
-        new_steps += 1
-        tell(step=len(steps) - 1, load=float(record.lam_to))
-        if stop_after is not None and new_steps >= stop_after:
-            raise _Stop
-
-    remaining = [t for t in targets if t > start.lam + 1e-12]
-    status, message = "done", "completed"
-    try:
-        result = solve_path(
-            problem,
-            solver,
-            remaining,
-            start=start,
-            dlam_min=dlam_min,
-            on_step=on_step,
-            on_iteration=on_iteration,
-            initial_step=None if math.isnan(next_step) else next_step,
-        )
-        if not result.completed:
-            status, message = "failed", result.message
-        else:
-            message = result.message
-    except _Stop:
-        status, message = "interrupted", f"stopped after {new_steps} new step(s) (stop_after)"
-    except DispatchCancelled:
-        status, message = "cancelled", f"cancelled after {new_steps} new step(s); resumable"
-    except (DispatchError, StoreError) as exc:  # the workers or the store failed for good
-        status, message = "failed", f"RVE evaluation failed: {exc}"
-    except _Cancelled:
-        status, message = "cancelled", f"cancelled after {new_steps} new step(s); resumable"
-    except KeyboardInterrupt:
-        status, message = "interrupted", "interrupted; resume with --resume"
-    except Exception as exc:  # a defect: reported in result.json (resumable), traceback logged
-        log.exception("job %s: unexpected error", job.name)
-        status, message = (
-            "failed",
-            (
-                f"internal error ({type(exc).__name__}: {exc}); the "
-                f"converged steps are kept, --resume continues from them"
-            ),
-        )
-
-    with h5py.File(fields.step_file(len(steps) - 1), "r") as fh:
-        g = fh["gauss"]
-        gauss = {
-            k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")
-        }
-        gauss["x"] = np.array(g["x"]).tolist()
-        gauss["y"] = np.array(g["y"]).tolist()
-        u_last = np.array(fh["u"]).ravel()
-        dev_cell = np.array(fh["cell"]["dev_strain"])
-    result_json = {
-        "status": status,
-        "message": message,
-        "criteria": criteria,
-        "job": job.name,
-        "gauss_points": n_points,
-        "steps": steps,
-        "gauss": gauss,
-    }
-    _write_result(out, result_json)
-    if job.output.figures and status not in ("interrupted", "cancelled"):
-        _figures(job, out, problem, steps, u_last, dev_cell, material)
-    tell(phase=status)
-    return result_json
-
-
-def _figures(job, out, problem, steps, u, dev_cell, material):
-    loaded = next(
-        (
-            bc
-            for bc in problem.dirichlet
-            if not callable(bc.value) and np.any(np.asarray(bc.value) != 0.0)
-        ),
-        None,
-    )
-    if loaded is not None:
-        plot_load_displacement(
-            out / "load_displacement.png", steps, loaded.node_set, loaded.component
-        )
-    extent = np.ptp(np.asarray(problem.mesh.nodes), axis=0).max()
-    umax = np.abs(u).max()
-    scale = 1.0 if umax == 0 or umax > 0.05 * extent else 0.05 * extent / umax
-    plot_deformed_mesh(
-        out / "deformed_dev_strain.png",
-        problem.mesh,
-        u,
-        dev_cell,
-        "deviatoric strain ε_d",
-        scale=round(scale, 1) if scale > 1 else 1.0,
-    )
-    if isinstance(material, (RVEMaterial, RemoteRVEMaterial)):
-        k = min(job.output.snapshot_point, problem.kinematics.n_points - 1)
-        with h5py.File(out / "checkpoint.h5", "r") as fh:
-            if "store_step" in fh.attrs:
-                state = material.load_state(StoredState(int(fh.attrs["store_step"]), k))
-            else:
-                state = load_state(fh["rve"][str(k)])
-        params = material.params[k]
-        plot_rve(
-            out / f"rve_{k}.png",
-            state,
-            params.contact,
-            title=f"RVE of Gauss point {k} at λ = {steps[-1]['load']:.3g}",
-        )

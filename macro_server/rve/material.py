@@ -28,6 +28,7 @@ import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -147,6 +148,8 @@ class RVEMaterial:
     workers: int = 1
     tangent: TangentSettings = field(default_factory=TangentSettings)
     name: str = "rve"
+    holds_rve_states: ClassVar[bool] = True  # see macro_server.fe.material
+    states_in_store: ClassVar[bool] = False  # the states are RVEState objects in memory
     progress: object = None  # progress(done, total) after each finished chunk of points
     _pool: cf.Executor | None = field(default=None, init=False, repr=False)
 
@@ -169,6 +172,10 @@ class RVEMaterial:
     @property
     def n_points(self) -> int:
         return len(self.initial)
+
+    def load_state(self, state):
+        """The RVE state a committed state stands for: itself (the states are in memory)."""
+        return state
 
     def initial_states(self, n_gp: int) -> list:
         if n_gp != self.n_points:

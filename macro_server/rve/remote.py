@@ -70,6 +70,8 @@ class RemoteRVEMaterial:
     """
 
     name = "rve"
+    holds_rve_states = True  # see macro_server.fe.material
+    states_in_store = True  # the committed states are StoredState references into the store
 
     def __init__(
         self,
@@ -101,6 +103,14 @@ class RemoteRVEMaterial:
 
     def states_at(self, step: int) -> list:
         return [StoredState(step, g) for g in range(self.n)]
+
+    def rewind(self, step: int) -> list:
+        """Drop the store's committed steps after ``step`` (a resume); the states at it.
+
+        Raises :class:`~micro_worker.service.store.StoreError` if ``step`` is not kept.
+        """
+        self.store.discard_after(step)
+        return self.states_at(step)
 
     def commit(self, trial_states) -> list:
         """Promote the accepted trial states to the next committed step; new references."""

@@ -1,0 +1,104 @@
+"""checkpoint.h5: the dataclass reads files in the layout the runner has always written
+(format_version 1), so a run checkpointed before the Checkpoint class resumes unchanged."""
+
+import json
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from macro_server.job import JobFailed, run_job
+from macro_server.job.checkpoint import Checkpoint, CheckpointError, read_point_state
+from macro_server.job.runner import job_digest
+from macro_server.job.schema import parse_job
+from macro_server.rve.remote import StoredState
+
+JOB = {
+    "name": "checkpoint",
+    "mesh": {"type": "rectangle", "nx": 2, "ny": 1, "element": "tri3"},
+    "bc": {
+        "displacement": [
+            {"set": "bottom", "component": "x"},
+            {"set": "bottom", "component": "y"},
+            {"set": "top", "component": "x", "value": 0.2},
+        ]
+    },
+    "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+    "solver": {"steps": 4, "rtol": 1e-10, "utol": 1e-10},
+    "output": {"figures": False},
+}
+
+
+def write_v1(path, digest, lam, next_step, u, steps, store_step=None):
+    """A checkpoint exactly as the runner wrote it before job/checkpoint.py existed."""
+    with h5py.File(path, "w") as fh:
+        fh.attrs["format"] = "fe2dem.checkpoint"
+        fh.attrs["format_version"] = 1
+        fh.attrs["job_digest"] = digest
+        fh.attrs["lam"] = lam
+        fh.attrs["next_step"] = next_step
+        fh.attrs["steps"] = json.dumps(steps)
+        fh.create_dataset("u", data=u)
+        if store_step is not None:
+            fh.attrs["store_step"] = store_step
+
+
+def without_wall(result):
+    return [{k: v for k, v in s.items() if k != "wall_s"} for s in result["steps"]]
+
+
+def test_a_run_checkpointed_in_the_old_layout_resumes_to_the_uninterrupted_result(tmp_path):
+    job = parse_job(JOB)
+    full = run_job(job, out=tmp_path / "full", workers=0)
+    part = run_job(job, out=tmp_path / "part", workers=0, stop_after=2)
+    assert part["status"] == "interrupted" and len(part["steps"]) == 3
+    path = tmp_path / "part" / "checkpoint.h5"
+    new = Checkpoint.read(path, job_digest(job), n_points=4, stateful=False)
+    write_v1(path, new.job_digest, new.lam, new.next_step, new.u, new.steps)  # rewrite it
+    resumed = run_job(job, out=tmp_path / "part", workers=0, resume=True)
+    assert resumed["status"] == "done"
+    assert without_wall(resumed) == without_wall(full)
+    assert resumed["gauss"] == full["gauss"]
+
+
+def test_checkpoint_round_trip_and_remote_layout(tmp_path):
+    u = np.linspace(-1.0, 1.0, 6)
+    steps = [{"load": 0.0}, {"load": 0.25}]
+    Checkpoint("abc", 0.25, 0.125, u, steps, [StoredState(7, k) for k in range(3)]).write(
+        tmp_path / "new.h5"
+    )
+    write_v1(tmp_path / "old.h5", "abc", 0.25, 0.125, u, steps, store_step=7)
+    for name in ("new.h5", "old.h5"):
+        cp = Checkpoint.read(tmp_path / name, "abc", n_points=3, stateful=True)
+        assert (cp.lam, cp.next_step, cp.steps, cp.store_step) == (0.25, 0.125, steps, 7)
+        assert np.array_equal(cp.u, u) and cp.rve_states == [StoredState(7, k) for k in range(3)]
+        assert read_point_state(tmp_path / name, 2) == StoredState(7, 2)
+    with h5py.File(tmp_path / "new.h5") as fh:  # the same layout: nothing but these
+        assert sorted(fh.attrs) == sorted(
+            ["format", "format_version", "job_digest", "lam", "next_step", "steps", "store_step"]
+        )
+        assert list(fh) == ["u"]
+    stateless = Checkpoint("abc", 1.0, math.nan, u, steps)
+    stateless.write(tmp_path / "plain.h5")
+    assert math.isnan(Checkpoint.read(tmp_path / "plain.h5", "abc", 3, False).next_step)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new.h5", "old.h5", "plain.h5"]
+
+
+def test_foreign_or_newer_checkpoints_are_refused_by_name(tmp_path):
+    u = np.zeros(4)
+    write_v1(tmp_path / "c.h5", "abc", 0.5, math.nan, u, [])
+    with pytest.raises(CheckpointError, match="belongs to another job"):
+        Checkpoint.read(tmp_path / "c.h5", "xyz", 2, False)
+    with h5py.File(tmp_path / "c.h5", "a") as fh:
+        fh.attrs["format_version"] = 2
+    with pytest.raises(CheckpointError, match="format_version 2 is not 1"):
+        Checkpoint.read(tmp_path / "c.h5", "abc", 2, False)
+    with pytest.raises(CheckpointError, match="cannot resume"):  # in-file RVE states missing
+        write_v1(tmp_path / "d.h5", "abc", 0.5, math.nan, u, [])
+        Checkpoint.read(tmp_path / "d.h5", "abc", 2, True)
+    job = parse_job(JOB)
+    (tmp_path / "run").mkdir()
+    write_v1(tmp_path / "run" / "checkpoint.h5", "abc", 0.5, math.nan, u, [])
+    with pytest.raises(JobFailed, match="belongs to another job"):
+        run_job(job, out=tmp_path / "run", workers=0, resume=True)
