@@ -65,9 +65,8 @@ def tangent_stiffness(
         if P is None:
             raise ValueError("the F-bar tangent needs the stresses P")
         P = _per_element(kin, P, (2, 2))
-        H = fbar_geometric_stiffness(
-            P, *compatible_gradients(kin, u), kin.gradient_operator, kin.centre_operator
-        )
+        g = compatible_gradients(kin, u)
+        H = fbar_geometric_stiffness(P, g.F, g.F0, kin.gradient_operator, kin.centre_operator)
         k_el = k_el + np.einsum("egmn,eg->emn", H, kin.dV)
     n_local = B.shape[-1]
     dofs = element_dofs(kin.elements)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -182,13 +183,20 @@ def prescribed_values(mesh: Mesh, dirichlet: tuple[Dirichlet, ...], lam: float) 
     return values[first]
 
 
+class PressureForces(NamedTuple):
+    """External nodal forces of the pressures and their follower-load stiffness."""
+
+    f_ext: np.ndarray  # (n_dofs,)
+    K_load: sp.csr_matrix | None  # ∂f_ext/∂u, None without follower loads or tangent
+
+
 def pressure_forces(
     mesh: Mesh,
     pressures: tuple[Pressure, ...],
     u: np.ndarray,
     lam: float,
     need_tangent: bool = True,
-) -> tuple[np.ndarray, sp.csr_matrix | None]:
+) -> PressureForces:
     """External nodal forces f_ext (n_dofs,) of the pressures at λ and displacements u.
 
     Returns (f_ext, K_load) with K_load = ∂f_ext/∂u (CSR, non-symmetric) from the
@@ -224,7 +232,7 @@ def pressure_forces(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
             shape=(n_dofs, n_dofs),
         ).tocsr()
-    return f_ext, K_load
+    return PressureForces(f_ext, K_load)
 
 
 def reactions(

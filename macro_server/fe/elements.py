@@ -18,6 +18,7 @@ With ``fbar`` (quad4 only) the material sees F̄ = (det F₀ / det F)^{1/2} F in
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -26,7 +27,21 @@ from macro_server.fe.fbar import fbar_gradients, fbar_operator
 from macro_server.fe.mesh import Mesh
 
 
-def gauss_rule(kind: str) -> tuple[np.ndarray, np.ndarray]:
+class GaussRule(NamedTuple):
+    """Reference points ξ (n_gp, 2) and weights (n_gp,) of an element's Gauss rule."""
+
+    points: np.ndarray
+    weights: np.ndarray
+
+
+class CompatibleGradients(NamedTuple):
+    """F at the Gauss points (n_el, n_gp, 2, 2) and F₀ at the element centres (n_el, 2, 2)."""
+
+    F: np.ndarray
+    F0: np.ndarray
+
+
+def gauss_rule(kind: str) -> GaussRule:
     """Reference points (n_gp, 2) and weights (n_gp,) of the element's Gauss rule.
 
     quad4: 2×2 points ξ, η = ±1/√3 on [−1, 1]², weights 1 (sum 4 = reference area).
@@ -34,7 +49,7 @@ def gauss_rule(kind: str) -> tuple[np.ndarray, np.ndarray]:
     (:mod:`macro_server.fe.element_types` holds the rules.)
     """
     t = element_type(kind)
-    return t.gauss_points.copy(), t.gauss_weights.copy()
+    return GaussRule(t.gauss_points.copy(), t.gauss_weights.copy())
 
 
 def shape_functions(kind: str, xi: np.ndarray) -> np.ndarray:
@@ -181,7 +196,7 @@ def nodal_array(kin: Kinematics, u: np.ndarray) -> np.ndarray:
     )
 
 
-def compatible_gradients(kin: Kinematics, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def compatible_gradients(kin: Kinematics, u: np.ndarray) -> CompatibleGradients:
     """F = 1 + Σ_a u_a ⊗ ∇_X N_a at the Gauss points (n_el, n_gp, 2, 2) and at the
     element centres (n_el, 2, 2)."""
     u_el = nodal_array(kin, u)[kin.elements].reshape(kin.n_elements, -1)  # (n_el, 2k)
@@ -189,7 +204,7 @@ def compatible_gradients(kin: Kinematics, u: np.ndarray) -> tuple[np.ndarray, np
         kin.n_elements, kin.points_per_element, 2, 2
     ) + np.eye(2)
     F0 = np.einsum("ejm,em->ej", kin.centre_operator, u_el).reshape(-1, 2, 2) + np.eye(2)
-    return F, F0
+    return CompatibleGradients(F, F0)
 
 
 def deformation_gradients(kin: Kinematics, u: np.ndarray) -> np.ndarray:
@@ -197,9 +212,8 @@ def deformation_gradients(kin: Kinematics, u: np.ndarray) -> np.ndarray:
 
     F = 1 + Σ_a u_a ⊗ ∇_X N_a, or F̄ = (det F₀ / det F)^{1/2} F with ``kin.fbar``.
     """
-    F, F0 = compatible_gradients(kin, u)
-    if kin.fbar:
-        F = fbar_gradients(F, F0)
+    g = compatible_gradients(kin, u)
+    F = fbar_gradients(g.F, g.F0) if kin.fbar else g.F
     return F.reshape(-1, 2, 2)
 
 
@@ -210,7 +224,8 @@ def strain_operator(kin: Kinematics, u: np.ndarray) -> np.ndarray:
     """
     if not kin.fbar:
         return kin.gradient_operator
-    return fbar_operator(*compatible_gradients(kin, u), kin.gradient_operator, kin.centre_operator)
+    g = compatible_gradients(kin, u)
+    return fbar_operator(g.F, g.F0, kin.gradient_operator, kin.centre_operator)
 
 
 def interpolate(kin: Kinematics, nodal_values: np.ndarray) -> np.ndarray:

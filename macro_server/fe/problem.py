@@ -136,7 +136,8 @@ def evaluate(
         response = inverted_response(inverted, need_tangent)
     else:
         response = problem.material.evaluate(F, committed_states, need_tangent=need_tangent)
-    f_ext, K_load = pressure_forces(problem.mesh, problem.pressures, u, lam, need_tangent)
+    loads = pressure_forces(problem.mesh, problem.pressures, u, lam, need_tangent)
+    f_ext, K_load = loads.f_ext, loads.K_load
     if problem.body_forces:
         f_ext = f_ext + body_force_vector(kin, problem.body_forces, lam)
     residual = internal_force(kin, response.P, u) - f_ext

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import NamedTuple
 
 import h5py
 import numpy as np
@@ -34,7 +35,14 @@ XDMF_TOPOLOGY = {name: (t.xdmf_topology, t.n_nodes) for name, t in ELEMENT_TYPES
 """XDMF topology name and nodes per element of every kind (from the element registry)."""
 
 
-def hencky_strains(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+class HenckyStrains(NamedTuple):
+    """Volumetric ε_v = ln J and deviatoric ε_d = √2 |dev ½ ln C| strains, each (n,)."""
+
+    volumetric: np.ndarray
+    deviatoric: np.ndarray
+
+
+def hencky_strains(F: np.ndarray) -> HenckyStrains:
     """(ε_v, ε_d) of deformation gradients F (n, 2, 2): ε_v = ln J, ε_d = √2 |dev ½ ln C|."""
     C = np.einsum("nki,nkj->nij", F, F)
     w, V = np.linalg.eigh(C)
@@ -42,7 +50,7 @@ def hencky_strains(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     H = np.einsum("nij,nj,nkj->nik", V, logs, V)
     vol = np.trace(H, axis1=1, axis2=2)
     dev = H - 0.5 * vol[:, None, None] * np.eye(2)
-    return vol, np.sqrt(2.0) * np.linalg.norm(dev, axis=(1, 2))
+    return HenckyStrains(vol, np.sqrt(2.0) * np.linalg.norm(dev, axis=(1, 2)))
 
 
 class FieldWriter:

@@ -276,15 +276,15 @@ def _gauss_block(problem: Problem, u: np.ndarray, response) -> dict:
     sigma = getattr(response, "sigma", None)
     if sigma is None:
         sigma = np.einsum("nij,nkj->nik", P, F) / J[:, None, None]
-    vol, dev = hencky_strains(F)
+    strains = hencky_strains(F)
     return {
         "x": kin.points[:, 0],
         "y": kin.points[:, 1],
         "F": F,
         "P": P,
         "sigma": np.asarray(sigma),
-        "vol_strain": vol,
-        "dev_strain": dev,
+        "vol_strain": strains.volumetric,
+        "dev_strain": strains.deviatoric,
     }
 
 

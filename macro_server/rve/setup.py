@@ -12,11 +12,15 @@ of the RVEs of the listed elements.
 
 from __future__ import annotations
 
-from macro_server.job.schema import RVEMaterialSpec
+from typing import TYPE_CHECKING
+
 from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams
+
+if TYPE_CHECKING:  # the recipe's type only: the RVE layer does not import the job layer
+    from macro_server.job.schema import RVEMaterialSpec
 
 
 def relax_params(spec: RVEMaterialSpec, mu: float | None = None) -> RelaxParams:
