@@ -2,6 +2,7 @@
 
 Modules, each usable alone:
 
+* :mod:`~macro_server.fe.element_types` — the registry of element types (one entry each);
 * :mod:`~macro_server.fe.mesh` — :class:`Mesh`, ``rectangle``, ``read_gmsh``, ``distort``;
 * :mod:`~macro_server.fe.elements` — Gauss rules, shape functions, :class:`Kinematics`, F;
 * :mod:`~macro_server.fe.assembly` — f_int = ∫ Bᵀ P dV and K = ∫ Bᵀ A B dV (CSR);
@@ -11,6 +12,10 @@ Modules, each usable alone:
 * :mod:`~macro_server.fe.problem` — :class:`Problem` and its residual/tangent ``evaluate``;
 * :mod:`~macro_server.fe.solvers` — ``newton``, ``modified_newton``, ``dynamic_relaxation``
   and ``solve_path`` (load stepping with cut-back).
+
+Above the FE core: :mod:`macro_server.rve` (the RVE material), :mod:`macro_server.distributed`
+(zenoh dispatch; its ``errors`` need no zenoh) and :mod:`macro_server.job` (schema, run,
+checkpoint, output); docs/architecture-macro.md says where to change what.
 """
 
 from micro_worker.legacy import install as _install_legacy_paths

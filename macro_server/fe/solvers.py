@@ -508,16 +508,15 @@ def dynamic_relaxation(
     + ½ M⁻¹R_n (e.g. Topping & Khan, Parallel Finite Element Computations, 1996), which
     with the leapfrog update is u* = u_n − ½ v_{n−½}, puts the peak there. The motion
     restarts from rest at u* with the half step v_{½} = ½ M⁻¹ (f_ext − f_int)(u*), which
-    costs one more material call per reset. Restarting at u_n instead (no correction) was
-    measured to fall into a reset every other step (13 829 steps against 281 with the
-    correction on a 12×12 quad4 block, mass_safety 1.8); with it the counts are regular
-    (~25–30 resets per step on the test problems).
+    costs one more material call per reset. Without the correction (a restart at u_n) the
+    motion falls into a reset every other step and needs far more steps (docs/macro.md,
+    History).
 
     Masses m_i = mass_safety · ¼ Σ_j |K_ij| (module docstring) come from the tangent at
     the step's start point (prescribed values applied) unless ``masses`` (n_free,) are
     given. Gershgorin gives ω_max Δt <= 2/√mass_safety, and ω Δt = 2 is itself the
-    leapfrog limit, attained by checkerboard modes: mass_safety = 1 was measured to go
-    unstable, 1.5 (default) to be safe on the test meshes with room for stiffening.
+    leapfrog limit, attained by checkerboard modes: mass_safety = 1 sits on that limit and
+    is unstable; 1.5 (default) leaves room for the tangent to stiffen during the step.
 
     The prescribed jump ū(λ_{n+1}) − ū(λ_n) is applied at once, so a step must be small
     enough for the boundary elements (cut-back takes care of that). The step fails if

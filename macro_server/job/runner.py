@@ -21,14 +21,18 @@ the solver's corrections of the accepted attempt, ``rve_solves`` the RVE stress
 relaxations of all attempts of the step (rejected ones included; the tangent's extra
 relaxations are not counted), ``rve_fallbacks`` those of them whose stress came from the
 relaxation's fallback method (``material.fallback_method``), ``wall_s`` the wall time.
-``gauss`` is the last converged
-step; ``displacements`` the mean displacement of each Dirichlet node set.
+``gauss`` is the last converged step; ``displacements`` the mean displacement of each
+Dirichlet node set.
+
+:class:`JobRun` holds one run (set-up, the path's callbacks, the outputs); :func:`run_job`
+drives it.
 
 Resume: after every converged step the committed state (λ, u, every RVE's state, the
-stepper's next Δλ and the step list) is written to ``checkpoint.h5`` through a temporary
-file and a rename, so an interruption at any moment leaves the last converged step
-readable; ``resume=True`` continues from it and takes the same steps as an uninterrupted
-run (the RVE relaxations are deterministic and the HDF5 round trip is bitwise).
+stepper's next Δλ and the step list) is written to ``checkpoint.h5``
+(:class:`macro_server.job.checkpoint.Checkpoint`) through a temporary file and a rename,
+so an interruption at any moment leaves the last converged step readable; ``resume=True``
+continues from it and takes the same steps as an uninterrupted run (the RVE relaxations are
+deterministic and the HDF5 round trip is bitwise).
 """
 
 from __future__ import annotations

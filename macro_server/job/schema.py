@@ -156,8 +156,8 @@ class SolverSpec(_Model):
     steps : nominal number of equal load steps from λ = 0 to 1.
     min_step : smallest Δλ a cut-back may reach (as a fraction of the nominal step).
     fallback : a step whose iteration does not converge (the material did not fail) is
-        retried from the same committed state by dynamic relaxation before it is cut back;
-        in a run of biaxial_512 DR passed the post-peak step at which modified Newton stalled.
+        retried from the same committed state by dynamic relaxation before it is cut back
+        (DR needs no tangent, so it passes post-peak steps where a stale tangent stalls).
     rtol : residual ‖R_free‖ <= rtol · force scale;  utol : ‖Δu‖ <= utol · ‖u‖.
         The defaults (1e-4) match the RVE's relaxation tolerance: an RVE stress is only as
         accurate as its relaxation, so a tighter macro residual is not reachable with the
