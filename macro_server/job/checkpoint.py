@@ -18,7 +18,6 @@ uninterrupted one.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -133,11 +132,6 @@ class Checkpoint:
                 )
         except (OSError, KeyError, StateFormatError) as exc:
             raise CheckpointError(f"{path}: cannot resume from this checkpoint ({exc})") from None
-
-    @property
-    def nominal_next(self) -> bool:
-        """The next step is the nominal one (no cut-back in progress)."""
-        return math.isnan(self.next_step)
 
 
 def read_point_state(path: Path, k: int):
