@@ -1,4 +1,5 @@
-"""The RVE material: every Gauss point owns a granular RVE relaxed by :func:`micro_worker.dem.relax`.
+"""The RVE material: every Gauss point owns a granular RVE relaxed by
+:func:`micro_worker.dem.relax`.
 
 First Piola–Kirchhoff stress and tangent of a Gauss point with deformation gradient F,
 
@@ -27,12 +28,17 @@ import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from macro_server.fe.material import MaterialResponse, inverted_points
 from micro_worker.dem.relax import RelaxParams
-from micro_worker.service.batch import TANGENT_FAILED, TangentSettings, evaluate_points
+from micro_worker.service.batch import TangentSettings, evaluate_points
+from micro_worker.status import Status
+
+TANGENT_FAILED = int(Status.TANGENT_FAILED)
+"""Status bit: the stress converged but a tangent relaxation did not."""
 
 __all__ = ["RVEMaterial", "RVEResponse", "TangentSettings", "TANGENT_FAILED"]
 
@@ -142,6 +148,8 @@ class RVEMaterial:
     workers: int = 1
     tangent: TangentSettings = field(default_factory=TangentSettings)
     name: str = "rve"
+    holds_rve_states: ClassVar[bool] = True  # see macro_server.fe.material
+    states_in_store: ClassVar[bool] = False  # the states are RVEState objects in memory
     progress: object = None  # progress(done, total) after each finished chunk of points
     _pool: cf.Executor | None = field(default=None, init=False, repr=False)
 
@@ -164,6 +172,10 @@ class RVEMaterial:
     @property
     def n_points(self) -> int:
         return len(self.initial)
+
+    def load_state(self, state):
+        """The RVE state a committed state stands for: itself (the states are in memory)."""
+        return state
 
     def initial_states(self, n_gp: int) -> list:
         if n_gp != self.n_points:
@@ -202,7 +214,7 @@ class RVEMaterial:
     def evaluate(
         self, F: np.ndarray, committed_states: list, need_tangent: bool = True
     ) -> RVEResponse:
-        """P, A and the trial states of all Gauss points at the deformation gradients F (n_gp, 2, 2)."""
+        """P, A and the trial states of all Gauss points at deformation gradients F (n_gp, 2, 2)."""
         committed = committed_states
         tangent = need_tangent
         t0 = time.perf_counter()

@@ -22,13 +22,16 @@ import logging
 import time
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from macro_server.distributed.dispatch import Dispatcher
 from macro_server.rve.material import RVEResponse, check_deformation_gradients, gather_response
 from micro_worker.service import wire
 from micro_worker.service.store import RVEStore
+
+if TYPE_CHECKING:  # the dispatcher needs zenoh; the remote material only calls it
+    from macro_server.distributed.dispatch import Dispatcher
 
 log = logging.getLogger("fe2dem.remote")
 
@@ -67,6 +70,8 @@ class RemoteRVEMaterial:
     """
 
     name = "rve"
+    holds_rve_states = True  # see macro_server.fe.material
+    states_in_store = True  # the committed states are StoredState references into the store
 
     def __init__(
         self,
@@ -98,6 +103,14 @@ class RemoteRVEMaterial:
 
     def states_at(self, step: int) -> list:
         return [StoredState(step, g) for g in range(self.n)]
+
+    def rewind(self, step: int) -> list:
+        """Drop the store's committed steps after ``step`` (a resume); the states at it.
+
+        Raises :class:`~micro_worker.service.store.StoreError` if ``step`` is not kept.
+        """
+        self.store.discard_after(step)
+        return self.states_at(step)
 
     def commit(self, trial_states) -> list:
         """Promote the accepted trial states to the next committed step; new references."""
