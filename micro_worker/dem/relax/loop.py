@@ -2,7 +2,7 @@
 
 The loop lives here once; a method (:mod:`.fire`, :mod:`.damped`) only provides ``init``,
 ``cap`` and ``step`` over the :class:`~micro_worker.dem.relax.integrator.Integrator` state,
-dispatched by its code in :func:`method_init`, :func:`method_cap` and the loop's step.
+dispatched by its code in :mod:`.methods`.
 
 Convergence: unbalanced-force ratio ū = mean_i |(f_i, m_i / r_i)| / mean_c |f_c| < ``tol``
 (or mean |net force| < ``force_tol``) and a relative change of the stress below
@@ -29,14 +29,12 @@ from micro_worker.dem.constraints import (
 )
 from micro_worker.dem.contact.kernel import contact_forces_shaped, stiffness_rows
 from micro_worker.dem.neighbors import build_pairs, transfer_history
-from micro_worker.dem.relax import damped, fire
 from micro_worker.dem.relax.integrator import Motion
-from micro_worker.dem.relax.methods import METHOD_FIRE
+from micro_worker.dem.relax.methods import method_cap, method_init, method_step
 from micro_worker.status import Status
 
 CELL_TOO_SMALL = int(Status.CELL_TOO_SMALL)
 CONTACT_NOT_CONVERGED = int(Status.CONTACT_NOT_CONVERGED)
-FIRE_STALLED = int(Status.FIRE_STALLED)
 HISTORY_LOST = int(Status.HISTORY_LOST)
 MAX_ITER = int(Status.MAX_ITER)
 NOT_FINITE = int(Status.NOT_FINITE)
@@ -91,22 +89,6 @@ class Outcome(NamedTuple):
     support: np.ndarray  # penalty support forces on the frame copies
     violation: float
     rebuilds: int
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def method_init(method, fire_ctl, damped_ctl):
-    """The method's initial :class:`Integrator`."""
-    if method == METHOD_FIRE:
-        return fire.init(fire_ctl)
-    return damped.init(damped_ctl)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def method_cap(method, s, fire_ctl, damped_ctl, dt_limit):
-    """Let the method cap its steps at the stable step ``dt_limit``."""
-    if method == METHOD_FIRE:
-        return fire.cap(s, fire_ctl, dt_limit)
-    return damped.cap(s, damped_ctl, dt_limit)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -280,18 +262,13 @@ def relax_loop(
         it += 1
 
         # one step of the method (the table of methods: methods.py)
-        if method == METHOD_FIRE:
-            integ, stalled, disp2, step2_max = fire.step(
-                integ, fire_ctl, it, power, ff, vv, force, gen, x, theta, radii, inv_r,
-                x_build, motion, cons, mass,
-            )  # fmt: skip
-            if stalled:
-                status |= FIRE_STALLED
-                break
-        else:
-            integ, disp2, step2_max = damped.step(
-                integ, damped_ctl, force, gen, x, theta, inv_r, x_build, motion, cons, mass
-            )
+        integ, failed, disp2, step2_max = method_step(
+            method, integ, fire_ctl, damped_ctl, it, power, ff, vv, force, gen, x, theta,
+            radii, inv_r, x_build, motion, cons, mass,
+        )  # fmt: skip
+        if failed:
+            status |= failed
+            break
         if step2_max > half_skin2:
             # no quasi-static relaxation moves a particle half the skin in one step
             status |= UNSTABLE
