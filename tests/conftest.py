@@ -1,12 +1,10 @@
-import numpy as np
+"""Fixtures only; the shared builders are in helpers.py."""
+
 import pytest
+from helpers import KN, KT
 
 from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import LinearCoulomb, RelaxParams
-from micro_worker.dem.state import disk_state
-
-KN = 1.0e5
-KT = 5.0e4
 
 
 @pytest.fixture(scope="session")
@@ -25,19 +23,3 @@ def packing256():
 @pytest.fixture
 def frictional():
     return RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
-
-
-def shear(gamma):
-    return np.array([[1.0, gamma], [0.0, 1.0]])
-
-
-def triangular_lattice(nx, ny, radius, spacing, offset=(0.1, 0.1)):
-    """Triangular lattice of equal disks; ny must be even for periodicity."""
-    assert ny % 2 == 0
-    pos = [
-        ((i + 0.5 * (j % 2)) * spacing, j * spacing * np.sqrt(3) / 2)
-        for j in range(ny)
-        for i in range(nx)
-    ]
-    H = np.diag([nx * spacing, ny * spacing * np.sqrt(3) / 2])
-    return disk_state(np.array(pos) + np.array(offset), np.full(nx * ny, radius), H)

@@ -87,7 +87,7 @@ def test_unreadable_and_malformed_files(tmp_path):
 
 @pytest.mark.parametrize(
     "example",
-    sorted((Path(__file__).resolve().parents[1] / "examples").glob("*.toml")),
+    sorted((Path(__file__).resolve().parents[2] / "examples").glob("*.toml")),
     ids=lambda p: p.name,
 )
 def test_every_example_job_file_is_valid_and_builds_its_mesh(example):

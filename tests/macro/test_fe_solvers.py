@@ -484,7 +484,7 @@ def test_modified_newton_with_the_step_tangent_follows_the_stiffening_and_falls_
     for factor, reason, most in ((1e-3, "diverging", 60), (0.3, "diverging", 40)):
 
         class SoftTangentAwayFromReference(NeoHooke):
-            def evaluate(self, F, committed_states=None, need_tangent=True):
+            def evaluate(self, F, committed_states=None, need_tangent=True, factor=factor):
                 response = super().evaluate(F, committed_states, need_tangent)
                 if need_tangent and not np.allclose(F, np.eye(2)):
                     return dataclasses.replace(response, A=factor * response.A)

@@ -1,4 +1,5 @@
-"""HDF5 round trip of the RVE state is bitwise; restart equals an uninterrupted run; bad files are named."""
+"""HDF5 round trip of the RVE state is bitwise; restart equals an uninterrupted run; bad files are
+named."""
 
 import h5py
 import numpy as np

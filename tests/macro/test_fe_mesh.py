@@ -3,6 +3,7 @@
 import meshio
 import numpy as np
 import pytest
+from helpers import two_quads_meshio
 
 from macro_server.fe.mesh import (
     Mesh,
@@ -102,29 +103,6 @@ def test_distort_moves_only_interior_nodes(kind):
 
 
 # ------------------------------------------------------------------ Gmsh
-def two_quads_meshio():
-    """Two unit quads side by side; the second is clockwise, the top line runs left to right
-    (body on its right) — both must be fixed by read_gmsh."""
-    points = np.array(
-        [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0], [5, 5, 0]], float
-    )  # node 6: a stray geometry point
-    cells = [
-        ("quad", np.array([[0, 1, 4, 3], [1, 4, 5, 2]])),
-        ("line", np.array([[0, 1], [1, 2], [3, 4], [4, 5], [2, 5]])),
-        ("vertex", np.array([[3]])),
-    ]
-    cell_data = {
-        "gmsh:physical": [np.array([10, 10]), np.array([1, 1, 2, 2, 3]), np.array([4])],
-        "gmsh:geometrical": [np.array([1, 1]), np.array([1, 1, 2, 2, 3]), np.array([1])],
-    }
-    field_data = {
-        "body": np.array([10, 2]),
-        "bottom": np.array([1, 1]),
-        "top": np.array([2, 1]),
-        "right": np.array([3, 1]),
-        "anchor": np.array([4, 0]),
-    }
-    return meshio.Mesh(points, cells, cell_data=cell_data, field_data=field_data)
 
 
 def test_read_gmsh22_sets_orientation_and_renumbering(tmp_path):

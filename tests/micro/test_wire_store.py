@@ -6,7 +6,7 @@ import uuid
 import msgpack
 import numpy as np
 import pytest
-from conftest import shear
+from helpers import shear
 
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, relax

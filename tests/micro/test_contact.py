@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import KN, KT
+from helpers import KN, KT
 
 from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces
 from micro_worker.dem.neighbors import build_pairs
@@ -69,6 +69,10 @@ def loaded_packing(packing64):
     return x, theta, radii, pairs, spring, normal, touching
 
 
+def _cross(a, b):
+    return a[0] * b[1] - a[1] * b[0]
+
+
 def test_forces_are_energy_gradient(loaded_packing):
     x0, theta0, radii, pairs, spring, normal, touching = loaded_packing
     assert touching.sum() > 50
@@ -124,8 +128,7 @@ def test_newton_third_law_and_moment_balance(loaded_packing):
         i, j = pi[k], pj[k]
         xj = x[j] + sh[k]
         np.testing.assert_allclose(f[i] + f[j], 0.0, atol=1e-9 * scale)
-        cross = lambda a, b: a[0] * b[1] - a[1] * b[0]
-        moment = cross(x[i], f[i]) + cross(xj, f[j]) + m[i] + m[j]
+        moment = _cross(x[i], f[i]) + _cross(xj, f[j]) + m[i] + m[j]
         assert abs(moment) < 1e-9 * scale * np.abs(x).max()
 
 

@@ -3,7 +3,7 @@
 import h5py
 import numpy as np
 import pytest
-from conftest import KN, KT, shear
+from helpers import KN, KT, shear
 
 from micro_worker.dem.contact.geometry import CONTACT, ellipse_contact
 from micro_worker.dem.contact.kernel import contact_forces_shaped

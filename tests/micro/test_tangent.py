@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import KN, KT, shear, triangular_lattice
+from helpers import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BC_NAMES, BoundaryParams, LinearCoulomb, RelaxParams, relax

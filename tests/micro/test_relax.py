@@ -1,8 +1,9 @@
-"""Relaxation: equilibrium reached and verified independently, minimum energy, path behaviour, flags."""
+"""Relaxation: equilibrium reached and verified independently, minimum energy, path behaviour,
+flags."""
 
 import numpy as np
 import pytest
-from conftest import KN, KT, shear
+from helpers import KN, KT, shear
 from scipy.optimize import minimize
 
 from micro_worker.dem.homogenize import branch_vectors, contact_force_vectors, love_weber_stress

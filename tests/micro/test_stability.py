@@ -1,8 +1,9 @@
-"""Stability where methods fail: time steps beyond 2/ω_max are detected, never returned as stress."""
+"""Stability where methods fail: time steps beyond 2/ω_max are detected, never returned as
+stress."""
 
 import numpy as np
 import pytest
-from conftest import shear
+from helpers import shear
 
 from micro_worker.dem.relax import DampedParams, FireParams, relax
 from micro_worker.dem.stability import critical_time_step, stiffness_matrix

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 import uvicorn
-from test_services import _job_toml
+from helpers import job_toml
 
 from macro_server.distributed.dispatch import Dispatcher
 from macro_server.job import run_job
@@ -38,7 +38,7 @@ from services.api.config import ApiSettings, SettingsError
 from services.api.manager import JobManager
 from services.cluster import free_port
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _neo_hooke(steps=3, nx=2, name="nh"):
@@ -271,7 +271,7 @@ def test_rest_flow_rve_job_on_a_worker_equals_the_in_process_run(router, tmp_pat
     is the in-process run's to the last bit; its progress is also published on zenoh."""
     ns, store = _ns(), tmp_path / "store"
     store.mkdir()
-    body = tomllib.loads(_job_toml())
+    body = tomllib.loads(job_toml())
     worker = subprocess.Popen(
         [
             sys.executable,
@@ -384,7 +384,7 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
         )
         assert status == 422 and b"Gmsh mesh is not accepted" in content
         # job size: 10 × 10 elements × 4 Gauss points × 128 particles = 51 200 > 10 000
-        big = {**tomllib.loads(_job_toml()), "mesh": {"nx": 10, "ny": 10}}
+        big = {**tomllib.loads(job_toml()), "mesh": {"nx": 10, "ny": 10}}
         big["material"] = {**big["material"], "particles": 128, "imperfections": []}
         status, _, content = c.request("POST", "/jobs", big)
         assert status == 422, content
@@ -647,7 +647,7 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
         stderr=subprocess.STDOUT,
         text=True,
     )
-    body = tomllib.loads(_job_toml(steps=2))
+    body = tomllib.loads(job_toml(steps=2))
     try:
         _wait_health(proc, port, timeout=120)
         c = Client(port)

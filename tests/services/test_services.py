@@ -15,7 +15,7 @@ import uuid
 
 import numpy as np
 import pytest
-from conftest import shear
+from helpers import job_toml, shear
 
 from macro_server.distributed.dispatch import Dispatcher, DispatchError, DispatchSettings
 from macro_server.job import RemoteContext, run_job
@@ -29,50 +29,8 @@ from micro_worker.service.worker import Worker
 from services.cluster import free_port
 
 
-def _job_toml(steps=3, name="fe2", method="newton"):
-    """2×1 elements, 8 Gauss points of 64-disk RVEs; element 1 weaker: the points differ."""
-    return f"""
-name = "{name}"
-[mesh]
-width = 2.0
-height = 1.0
-nx = 2
-ny = 1
-[[bc.displacement]]
-set = "bottom"
-component = "y"
-[[bc.displacement]]
-set = "bottom_left"
-component = "x"
-[[bc.displacement]]
-set = "top"
-component = "y"
-value = -0.004
-[[bc.pressure]]
-set = "left"
-value = 100.0
-[[bc.pressure]]
-set = "right"
-value = 100.0
-[material]
-type = "rve"
-particles = 64
-pressure = 100.0
-mu = 0.5
-seed = 0
-imperfections = [{{ elements = [1], mu = 0.3 }}]
-[solver]
-method = "{method}"
-steps = {steps}
-rtol = 1e-3
-utol = 1e-3
-[output]
-figures = false
-"""
-
-
 def _job(**kw):
-    return parse_job(tomllib.loads(_job_toml(**kw)))
+    return parse_job(tomllib.loads(job_toml(**kw)))
 
 
 def _numbers(result):
@@ -480,7 +438,7 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     """The macro server in its own process (fe2dem run --connect), killed with SIGKILL after
     its second converged step, then resumed: the same numbers as an undisturbed run."""
     job_file = tmp_path / "job.toml"
-    job_file.write_text(_job_toml(steps=8, name="resumable"))
+    job_file.write_text(job_toml(steps=8, name="resumable"))
     job = _job(steps=8, name="resumable")
     deployment.spawn("w0")
     disp = deployment.dispatcher()
@@ -582,7 +540,7 @@ def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
     like Ctrl-C (status "interrupted", resumable); after SIGKILL its workers notice the
     parent is gone and leave."""
     job_file = tmp_path / "job.toml"
-    job_file.write_text(_job_toml(steps=40, name="long"))
+    job_file.write_text(job_toml(steps=40, name="long"))
     out = tmp_path / "long"
     run = subprocess.Popen(
         [

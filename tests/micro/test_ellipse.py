@@ -133,7 +133,5 @@ def test_against_dense_polygons_random_configurations():
 def test_non_convergence_is_flagged():
     e1 = (np.zeros(2), 3.0, 1.0, 0.3)
     e2 = (np.array([1.0, 0.5]), 3.0, 1.0, -0.4)
-    status, *_ = ellipse_contact(
-        0.0, 0.0, 3.0, 1.0, 0.3, 1.0, 0.5, 3.0, 1.0, -0.4, 0.0, False, 1e-30, 1
-    )
+    status, *_ = ellipse_contact(*e1[0], *e1[1:], *e2[0], *e2[1:], 0.0, False, 1e-30, 1)
     assert status == NOT_CONVERGED

@@ -91,12 +91,12 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
                 Dirichlet("left", 0, 0.0),
                 Dirichlet("top", 1, -2e-4),
             ],
-            pressures=[Pressure("right", lambda lam: spec.pressure)],
+            pressures=[Pressure("right", lambda lam, p=spec.pressure: p)],
         )
         tol = Tolerances(rtol=1e-7, utol=1e-7)
         result = solve_path(
             problem,
-            lambda p, s, lam, on_iteration=None: newton(
+            lambda p, s, lam, on_iteration=None, tol=tol: newton(
                 p, s, lam, on_iteration, tol=tol, max_iter=12
             ),
             [1.0],
@@ -348,8 +348,7 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     two quads (bottom fixed vertically, anchor pinned, top pulled): the top reaction is the
     neo-Hookean P22 times the width 2."""
     import meshio
-    from test_fe_mesh import two_quads_meshio
-
+    from helpers import two_quads_meshio
 
     (tmp_path / "meshes").mkdir()
     meshio.write(
@@ -367,7 +366,8 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     )
     assert main(["run", str(job_file), "--quiet"]) == 0
     result = json.loads((tmp_path / "out" / "result.json").read_text())
-    # Lamé λ = 0: P11 = μ (F11 − 1/F11) = 0 gives F11 = 1, so F = diag(1, 1.1), P22 = μ (1.1 − 1/1.1)
+    # Lamé λ = 0: P11 = μ (F11 − 1/F11) = 0 gives F11 = 1, so F = diag(1, 1.1),
+    # P22 = μ (1.1 − 1/1.1)
     expected = 1.0 * (1.1 - 1 / 1.1) * 2.0
     assert result["steps"][-1]["reactions"]["top"][1] == pytest.approx(expected, rel=1e-9)
 

@@ -12,7 +12,7 @@ import pytest
 
 from services.cli import build_parser
 
-DOCKER = Path(__file__).resolve().parents[1] / "docker"
+DOCKER = Path(__file__).resolve().parents[2] / "docker"
 
 
 def _compose_binary():

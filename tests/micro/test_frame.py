@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import KN, KT, shear, triangular_lattice
+from helpers import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.constraints import (
     BC_D,
@@ -365,7 +365,7 @@ def test_s_keeps_weakly_supported_frame_particles_periodic(jammed):
     )
     realized = np.bincount(framed.contact_pairs.ravel(), minlength=frame.n_copies)
     mask = frame.periodic_ties(3)
-    for (a, b), tied in zip(frame.ties, mask):
+    for (a, _b), tied in zip(frame.ties, mask, strict=True):
         copies = frame.frame[frame.copy_of[frame.frame] == frame.copy_of[a]]
         weak = bool(np.any(realized[copies] < 3) or frame.slaved[a])
         assert tied == weak

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import KN, KT, shear
+from helpers import KN, KT, shear
 
 from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame

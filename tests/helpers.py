@@ -1,0 +1,93 @@
+"""Shared builders of the tests (imported as ``from helpers import ...``; tests/ is on
+pytest's ``pythonpath``). Fixtures live in conftest.py; no test imports another test file."""
+
+import meshio
+import numpy as np
+
+from micro_worker.dem.state import disk_state
+
+KN = 1.0e5
+KT = 5.0e4
+
+
+def shear(gamma):
+    return np.array([[1.0, gamma], [0.0, 1.0]])
+
+
+def triangular_lattice(nx, ny, radius, spacing, offset=(0.1, 0.1)):
+    """Triangular lattice of equal disks; ny must be even for periodicity."""
+    assert ny % 2 == 0
+    pos = [
+        ((i + 0.5 * (j % 2)) * spacing, j * spacing * np.sqrt(3) / 2)
+        for j in range(ny)
+        for i in range(nx)
+    ]
+    H = np.diag([nx * spacing, ny * spacing * np.sqrt(3) / 2])
+    return disk_state(np.array(pos) + np.array(offset), np.full(nx * ny, radius), H)
+
+
+def job_toml(steps=3, name="fe2", method="newton"):
+    """2×1 elements, 8 Gauss points of 64-disk RVEs; element 1 weaker: the points differ."""
+    return f"""
+name = "{name}"
+[mesh]
+width = 2.0
+height = 1.0
+nx = 2
+ny = 1
+[[bc.displacement]]
+set = "bottom"
+component = "y"
+[[bc.displacement]]
+set = "bottom_left"
+component = "x"
+[[bc.displacement]]
+set = "top"
+component = "y"
+value = -0.004
+[[bc.pressure]]
+set = "left"
+value = 100.0
+[[bc.pressure]]
+set = "right"
+value = 100.0
+[material]
+type = "rve"
+particles = 64
+pressure = 100.0
+mu = 0.5
+seed = 0
+imperfections = [{{ elements = [1], mu = 0.3 }}]
+[solver]
+method = "{method}"
+steps = {steps}
+rtol = 1e-3
+utol = 1e-3
+[output]
+figures = false
+"""
+
+
+def two_quads_meshio():
+    """Two unit quads side by side; the second is clockwise, the top line runs left to right
+    (body on its right) — both must be fixed by read_gmsh."""
+    points = np.array(
+        [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0], [5, 5, 0]], float
+    )  # node 6: a stray geometry point
+    cells = [
+        ("quad", np.array([[0, 1, 4, 3], [1, 4, 5, 2]])),
+        ("line", np.array([[0, 1], [1, 2], [3, 4], [4, 5], [2, 5]])),
+        ("vertex", np.array([[3]])),
+    ]
+    cell_data = {
+        "gmsh:physical": [np.array([10, 10]), np.array([1, 1, 2, 2, 3]), np.array([4])],
+        "gmsh:geometrical": [np.array([1, 1]), np.array([1, 1, 2, 2, 3]), np.array([1])],
+    }
+    field_data = {
+        "body": np.array([10, 2]),
+        "bottom": np.array([1, 1]),
+        "top": np.array([2, 1]),
+        "right": np.array([3, 1]),
+        "anchor": np.array([4, 0]),
+    }
+    return meshio.Mesh(points, cells, cell_data=cell_data, field_data=field_data)
