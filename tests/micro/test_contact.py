@@ -184,7 +184,9 @@ def test_coulomb_cap_and_slip_is_kept():
     u_back = 0.5 * cap0 / KT
     x[1, 1] -= u_back
     f, spring_back, normal, touching, fn = step(x, spring, normal, touching)
-    assert spring_back[0] == pytest.approx(spring[0] + KT * u_back, rel=1e-2)
+    # measured 3.2e-6 (the normal turns while the disk moves along y); a lever arm of
+    # r_i + r_j instead of the centre distance d_n in Δu_t = d_n Δα is 5e-4 off
+    assert spring_back[0] == pytest.approx(spring[0] + KT * u_back, rel=1.5e-5)
     assert abs(spring_back[0]) < 0.5 * fn
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from micro_worker.dem.homogenize import love_weber_stress, pressure
+from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.packing import (
     PackingFormatError,
     generate_packing,
@@ -20,9 +21,21 @@ def test_generation_reaches_target_and_is_reproducible():
     c, _ = generate_packing(64, 0.5, 0.7, pressure=50.0, seed=12)
     assert a.equals(b) and not a.equals(c)
     assert rep.pressure == pytest.approx(50.0, rel=0.02)
-    # the stress is the Love–Weber sum of the (frictionless) contacts
+    # the reported pressure is that of the contacts, summed here from the geometry:
+    # p = Σ_c k_n δ_c |d_c| / (2 |V|) (frictionless, f_c ∥ d_c), and φ = Σ π r² / |V|
+    x, r = np.ascontiguousarray(a.positions), np.asarray(a.radii)
+    pi, pj, sh = build_pairs(x, r, a.cell, 0.1 * r.min())[:3]
+    dist = np.linalg.norm(x[pj] - x[pi] + sh, axis=1)
+    delta = r[pi] + r[pj] - dist
+    touching = delta > 0
+    volume = abs(np.linalg.det(a.cell))
+    p_direct = np.sum(1e5 * delta[touching] * dist[touching]) / (2 * volume)
+    assert p_direct == pytest.approx(rep.pressure, rel=1e-12)
+    assert touching.sum() == rep.n_contacts == len(a.contact_pairs)
+    assert np.pi * np.sum(r**2) / volume == pytest.approx(rep.packing_fraction, rel=1e-14)
+    # and the Love–Weber stress of the same contacts has that pressure
     sigma = love_weber_stress(a, LinearCoulomb(kn=1e5, kt=0, mu=0))
-    assert pressure(sigma) == pytest.approx(rep.pressure, rel=1e-9)
+    assert pressure(sigma) == pytest.approx(p_direct, rel=1e-12)
     # fixed-shape compression leaves a residual shear stress of order p/√N in a small cell
     assert abs(sigma[0, 1]) < 0.15 * rep.pressure
     # jammed 2D bidisperse disks at small p/k_n: φ ≈ 0.84, isostatic Z ≈ 4 (+ small excess)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from helpers import shear
 
+from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.relax import DampedParams, FireParams, relax
 from micro_worker.dem.stability import critical_time_step, stiffness_matrix
 
@@ -28,7 +29,48 @@ def test_stiffness_is_positive_semidefinite_and_matches_analytic_bound(sheared):
     assert lam.max() <= np.abs(K).sum(axis=1).max() * (1 + 1e-12)
     # a single contact's largest eigenvalue 2 k_n bounds ω_max from below
     assert lam.max() >= 2 * params.contact.kn
-    assert dt_crit == pytest.approx(2 / np.sqrt(lam.max()))
+
+
+def _contact_stiffness(state, kn, kt):
+    """Material stiffness Σ_c k_n b_n b_nᵀ + k_t b_t b_tᵀ of the touching sticking contacts in
+    q = (x, y, ψ = r θ), assembled here from the contact geometry: Δu_n = n·(Δx_j − Δx_i),
+    Δu_t = t·(Δx_j − Δx_i) − (l_i/r_i) Δψ_i − (l_j/r_j) Δψ_j, l = r − δ/2.  It leaves out the
+    geometric terms (f/d, a fraction δ/d ≈ 1e-3 of it)."""
+    x = np.ascontiguousarray(state.positions)
+    r = np.asarray(state.radii, dtype=float)
+    n = len(r)
+    pi, pj, sh = build_pairs(x, r, state.cell, 0.1 * r.min())[:3]
+    K = np.zeros((3 * n, 3 * n))
+    contacts = 0
+    for i, j, s in zip(pi, pj, sh, strict=True):
+        d = x[j] + s - x[i]
+        rho = np.linalg.norm(d)
+        if rho >= r[i] + r[j]:
+            continue
+        contacts += 1
+        normal = d / rho
+        t = np.array([-normal[1], normal[0]])
+        delta = r[i] + r[j] - rho
+        bn = np.zeros(3 * n)
+        bt = np.zeros(3 * n)
+        bn[3 * i : 3 * i + 2], bn[3 * j : 3 * j + 2] = -normal, normal
+        bt[3 * i : 3 * i + 2], bt[3 * j : 3 * j + 2] = -t, t
+        bt[3 * i + 2] = -(r[i] - delta / 2) / r[i]
+        bt[3 * j + 2] = -(r[j] - delta / 2) / r[j]
+        K += kn * np.outer(bn, bn) + kt * np.outer(bt, bt)
+    return K, contacts
+
+
+def test_critical_step_is_that_of_the_contact_network(sheared):
+    """Δt_crit = 2/ω_max against the largest eigenvalue of the stiffness assembled from the
+    contacts (not the kernel): measured 2.0e-4 apart (the geometric terms), K itself 1.3e-3."""
+    state, params, dt_crit = sheared
+    K_ana, contacts = _contact_stiffness(state, params.contact.kn, params.contact.kt)
+    assert contacts == len(state.contact_pairs) > 64
+    K = stiffness_matrix(state, params)
+    assert np.abs(K - K_ana).max() < 5e-3 * np.abs(K_ana).max()
+    lam_max = np.linalg.eigvalsh(K_ana).max()
+    assert dt_crit == pytest.approx(2 / np.sqrt(lam_max), rel=1e-3)
 
 
 def test_default_steps_are_inside_the_limit(sheared):

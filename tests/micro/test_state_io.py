@@ -125,14 +125,41 @@ def test_missing_group(tmp_path):
             load_state(fh.create_group("other"))
 
 
-def test_truncated_file(tmp_path, loaded_state):
-    path = tmp_path / "t.h5"
+@pytest.mark.parametrize(
+    "name, garbage",
+    [("radii", -1.0), ("rotations", np.nan), ("masses", 0.0), ("contact_normal", np.inf)],
+)
+def test_bytes_overwritten_in_a_real_file_are_named(tmp_path, loaded_state, name, garbage):
+    """A state file whose data bytes are overwritten on disk (h5py still opens it): load_state
+    rejects it with its own error, naming the dataset."""
+    path = tmp_path / "c.h5"
     with h5py.File(path, "w") as fh:
         save_state(fh.create_group("rve"), loaded_state)
+        offset = fh["rve"][name].id.get_offset()  # contiguous raw data: file position
+    assert offset is not None
+    with open(path, "r+b") as raw:
+        raw.seek(offset)
+        raw.write(np.float64(garbage).tobytes())
+    with h5py.File(path, "r") as fh, pytest.raises(StateFormatError, match=name):
+        load_state(fh["rve"])
+
+
+def test_truncated_state_file_is_named(tmp_path, loaded_state, frictional):
+    """A truncated RVE-states file (its checksum made to match, so the HDF5 reader itself
+    meets the truncation) fails with the store's error naming the file, not an OSError."""
+    from micro_worker.service.batch import TangentSettings
+    from micro_worker.service.store import RVEStore, StoreError, sha256_of
+
+    store = RVEStore(tmp_path / "rve")
+    store.create([frictional], None, TangentSettings(), [loaded_state])
+    name, sha = store.write_trial("0" * 32, "w1", [0], [loaded_state])
+    assert store.read_trial(name, sha, [0])[0].equals(loaded_state)
+    path = store.folder / name
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 3])
-    with pytest.raises(OSError):
-        h5py.File(path, "r")
+    with pytest.raises(StoreError, match=f"{path}: unreadable") as info:
+        store.read_trial(name, sha256_of(path), [0])
+    assert not isinstance(info.value, OSError) and not info.value.retry
 
 
 def test_constructor_validates():

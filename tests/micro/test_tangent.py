@@ -15,10 +15,15 @@ def test_condensed_equals_finite_differences(packing64):
     res = relax(packing64, shear(1e-3), STICK, tangent="condensed")
     assert res.converged and res.A.shape == (2, 2, 2, 2)
     A_fd = fd_tangent(res.state, STICK)
-    assert np.max(np.abs(res.A - A_fd)) < 0.01 * np.max(np.abs(A_fd))
-    # major symmetry of a hyperelastic-like sticking state holds approximately
+    # measured 9.6e-7; the initial-stress term (∂(J F⁻ᵀ)/∂F at fixed σ) is 1.7e-3 of |A|:
+    # dropping it or flipping its sign must fail this
+    err = _rel(res.A, A_fd)
+    assert err < 5e-6, err
+    # major symmetry of a hyperelastic-like sticking state holds to the relax noise
+    # (measured 6.7e-5)
     A4 = res.A.reshape(4, 4)
-    assert np.max(np.abs(A4 - A4.T)) < 0.05 * np.abs(A4).max()
+    asym = float(np.max(np.abs(A4 - A4.T)) / np.abs(A4).max())
+    assert asym < 3e-4, asym
 
 
 def test_condensed_tangent_of_the_lattice_is_analytic():
@@ -88,10 +93,13 @@ def test_fd_tangent_with_a_frame(packing64, framed64):
     )
     res = relax(framed, np.eye(2), params, frame=frame, tangent="fd")
     periodic = relax(packing64, np.eye(2), STICK, tangent="condensed")
-    assert np.max(np.abs(res.A - periodic.A)) < 0.02 * np.max(np.abs(periodic.A))
+    # the penalty error at ε_f = 1000 k_n: measured 1.9e-4
+    err = _rel(res.A, periodic.A)
+    assert err < 6e-4, err
     # the condensed tangent of the frame (relax passes the frame through) is the FD one
     condensed = relax(framed, np.eye(2), params, frame=frame, tangent="condensed")
-    assert _rel(condensed.A, res.A) < 1e-3
+    err = _rel(condensed.A, res.A)  # measured 5.4e-5 (FD of relaxations to tol 1e-8)
+    assert err < 3e-4, err
 
 
 @pytest.mark.parametrize("bc", ["D", "P", "S"])
@@ -101,14 +109,15 @@ def test_condensed_equals_finite_differences_on_a_frame(sheared, bc):
     res, params, frame = sheared(bc)
     A, info = condensed_tangent(res.state, params, frame=frame)
     A_fd = fd_tangent(res.state, params, frame=frame)
-    assert _rel(A, A_fd) < 1e-3
+    err = _rel(A, A_fd)  # measured 3.5e-6 (D), 5.8e-6 (P), 3.2e-6 (S)
+    assert err < 3e-5, err
     # the packing has rattlers: their modes are regularized, not an error
     assert info["rattlers"] > 0 and info["zero_modes"] >= 3 * info["rattlers"]
     assert info["dofs"] == 3 * int(np.sum(~frame.held(BC_NAMES.index(bc))))  # held: no DOFs
     assert info["sliding"] == 0
     # relax(..., tangent="condensed") on a frame gives the same A
     again = relax(res.state, res.state.F, params, frame=frame, tangent="condensed")
-    assert _rel(again.A, A) < 1e-4
+    assert _rel(again.A, A) < 1e-12  # measured 0
 
 
 @pytest.mark.parametrize("case", ["periodic", "D", "P", "S", "sliding"])
