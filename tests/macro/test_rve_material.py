@@ -7,7 +7,7 @@ from helpers import KN, KT, shear
 from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
-from micro_worker.dem.tangent import fd_tangent
+from micro_worker.dem.tangent import condensed_tangent
 
 PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
 
@@ -68,11 +68,44 @@ def test_failure_is_a_status_not_an_exception(packing64):
 
 
 def test_trial_origin_tangent_is_the_incremental_stiffness_of_the_relaxed_state(packing64):
+    """origin="trial": differences of relaxations from the relaxed trial state.  Sticking
+    contacts: it is the condensed tangent of that state (a second formula: linearization and
+    static condensation; measured 9.6e-7 and 8.6e-7), unlike the committed-origin tangent
+    (3e-2 and 5e-5 away).  With friction (contacts at the Coulomb cap) the central difference
+    averages continued loading and unloading: the shear column lies between the sliding and
+    the sticking branch of the condensed tangent."""
+    stick = PARAMS.with_(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stress_tol=1e-9)
+    F = _gradients()[[0, 2]]
+    settings = {"step": 1e-6, "tol": 1e-9}
+    trial = RVEMaterial(
+        initial=[packing64] * 2,
+        params=stick,
+        workers=1,
+        tangent=TangentSettings(origin="trial", **settings),
+    ).evaluate(F, [packing64] * 2)
+    committed = RVEMaterial(
+        initial=[packing64] * 2, params=stick, workers=1, tangent=TangentSettings(**settings)
+    ).evaluate(F, [packing64] * 2)
+    for g in range(2):
+        A, info = condensed_tangent(trial.trial_states[g], stick)
+        assert info["sliding"] == 0
+        scale = np.abs(A).max()
+        assert np.abs(trial.A[g] - A).max() < 5e-6 * scale
+        assert np.abs(committed.A[g] - A).max() > 2e-5 * scale  # the origin is used
+
     material = RVEMaterial(
         initial=[packing64], params=PARAMS, workers=1, tangent=TangentSettings(origin="trial")
     )
     out = material.evaluate(_gradients()[:1], material.initial_states(1))
-    A = fd_tangent(out.trial_states[0], PARAMS.with_(tol=1e-8, stress_tol=1e-8), step=1e-5)
-    np.testing.assert_array_equal(out.A[0], A)
+    state = out.trial_states[0]
+    sliding, info = condensed_tangent(state, PARAMS)
+    sticking, _ = condensed_tangent(state, PARAMS, branch="sticking")
+    assert info["sliding"] > 0
+    column = out.A[0][:, :, 0, 1]
+    low = np.minimum(sliding, sticking)[:, :, 0, 1]
+    high = np.maximum(sliding, sticking)[:, :, 0, 1]
+    margin = 1e-3 * np.abs(sticking).max()
+    assert np.all(column > low - margin) and np.all(column < high + margin)
+    assert np.abs(column - sticking[:, :, 0, 1]).max() > 0.05 * np.abs(sticking).max()
     with pytest.raises(ValueError, match="origin"):
         TangentSettings(origin="elsewhere")
