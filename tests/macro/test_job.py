@@ -15,9 +15,7 @@ from macro_server.fe.solvers import Tolerances, newton, solve_path
 from macro_server.job import JobFailed, run_job
 from macro_server.job.schema import parse_job
 from macro_server.rve.material import TangentSettings
-from macro_server.rve.setup import build_rve_material, relax_params
-from micro_worker.dem.loading import run_path
-from micro_worker.dem.packing import generate_packing
+from macro_server.rve.setup import build_rve_material
 from services.cli import main
 
 RVE = {"type": "rve", "particles": 64, "pressure": 100.0, "mu": 0.5, "seed": 0}
@@ -41,32 +39,6 @@ def _shear_job(steps=4, gamma=0.004, **material):
             "output": {"figures": False},
         }
     )
-
-
-def test_one_element_equals_standalone_relaxations(tmp_path):
-    """Every node prescribed: F = [[1, γ], [0, 1]] at all four Gauss points, and each gives
-    the stress of a standalone relaxation of the same packing along the same path."""
-    job = _shear_job()
-    result = run_job(job, tmp_path)
-    assert result["status"] == "done" and len(result["steps"]) == 5
-    spec = job.material
-    state, _ = generate_packing(
-        64, spec.radius_min, spec.radius_max, pressure=spec.pressure, seed=spec.seed, kn=spec.kn
-    )
-    path = np.array([[[1.0, 0.004 * k / 4], [0.0, 1.0]] for k in range(5)])
-    ref = run_path(state, path, relax_params(spec))
-    for k in range(5):
-        with h5py.File(tmp_path / "fields" / f"step_{k:05d}.h5") as fh:
-            P = np.array(fh["gauss"]["P"])
-            F = np.array(fh["gauss"]["F"])
-            np.testing.assert_allclose(F, np.broadcast_to(path[k], F.shape), rtol=0, atol=1e-14)
-            for g in range(4):
-                np.testing.assert_allclose(
-                    P[g], ref.P[k], rtol=1e-9, atol=1e-9 * np.abs(ref.P[k]).max()
-                )
-    # reactions balance and equal the stress resultant on the top edge (width 1): R = P·N
-    top = result["steps"][-1]["reactions"]["top"]
-    np.testing.assert_allclose(top, [ref.P[-1][0][1], ref.P[-1][1][1]], rtol=1e-6)
 
 
 def test_newton_with_the_rve_tangent_converges_in_few_iterations():

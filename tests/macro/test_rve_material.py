@@ -43,6 +43,7 @@ def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
     assert again.A is None
 
 
+@pytest.mark.slow
 def test_worker_processes_give_the_same_numbers(packing64):
     framed, frame = build_frame(packing64)
     params = PARAMS.with_(boundary=BoundaryParams(bc="P"))
@@ -67,6 +68,7 @@ def test_failure_is_a_status_not_an_exception(packing64):
         material.initial_states(5)
 
 
+@pytest.mark.slow
 def test_trial_origin_tangent_is_the_incremental_stiffness_of_the_relaxed_state(packing64):
     """origin="trial": differences of relaxations from the relaxed trial state.  Sticking
     contacts: it is the condensed tangent of that state (a second formula: linearization and

@@ -99,6 +99,7 @@ def polygon(c, a, b, phi, m):
     return pts @ R.T + c
 
 
+@pytest.mark.slow
 def test_against_dense_polygons_random_configurations():
     """Random (not constructed) overlapping pairs: the depth along the returned normal from
     polygons of 200 000 vertices, the minimality of that depth over directions, and the

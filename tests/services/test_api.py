@@ -38,6 +38,8 @@ from services.api.config import ApiSettings, SettingsError
 from services.api.manager import JobManager
 from services.cluster import free_port
 
+pytestmark = pytest.mark.zenoh  # every test here uses a zenoh router (and API server)
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -266,6 +268,7 @@ def _numbers(result):
 
 
 # ------------------------------------------------------------------ 1. the REST flow
+@pytest.mark.slow
 def test_rest_flow_rve_job_on_a_worker_equals_the_in_process_run(router, tmp_path):
     """POST the RVE job of tests/test_services.py; follow its events to the end; its result
     is the in-process run's to the last bit; its progress is also published on zenoh."""

@@ -222,6 +222,8 @@ def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(
 
 
 # ------------------------------------------------------------------ over zenoh
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_two_process_job_equals_the_in_process_run(deployment, reference):
     """The local two-process integration test: one worker process, the server here."""
     deployment.spawn("w0")
@@ -234,6 +236,8 @@ def test_two_process_job_equals_the_in_process_run(deployment, reference):
     assert RVEStore(out / "rve").committed_steps() == list(range(len(result["steps"])))
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference):
     """Two workers, batches of one point (answers arrive in any order); worker w0 is
     killed with SIGKILL in the middle of the second step: its batches are re-sent."""
@@ -262,6 +266,7 @@ def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference
     assert not disp.workers["w0"].alive and disp.workers["w1"].served > disp.workers["w0"].served
 
 
+@pytest.mark.zenoh
 def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, reference, caplog):
     """w0 holds only its last two 1-point batches (the others are evicted before the
     step is accepted), w1 holds none (it writes every batch at once): at each commit the
@@ -297,6 +302,7 @@ def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, refer
         assert store.read_trial(name, sha, [g])[0].equals(direct.trial_states[g])
 
 
+@pytest.mark.zenoh
 def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
     deployment.spawn("w0")
     disp = deployment.dispatcher()
@@ -319,6 +325,8 @@ def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
     assert disp.workers["late"].served >= 1
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, reference):
     """SIGSTOP one of two workers in the middle of a step: its queries time out (timeout_s = 3)
     or end when its link lease expires; the batches are re-sent, the result is unchanged."""
@@ -347,6 +355,7 @@ def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, refere
     assert disp.workers["w0"].failures >= 1
 
 
+@pytest.mark.zenoh
 def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(deployment, reference):
     proc = deployment.spawn("w0")
     disp = deployment.dispatcher()
@@ -369,6 +378,7 @@ def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(depl
     assert disp.alive() == []
 
 
+@pytest.mark.zenoh
 def test_no_worker_waits_then_fails_clearly(deployment):
     disp = deployment.dispatcher(wait_for_workers_s=1.0)
     seen = []
@@ -379,6 +389,7 @@ def test_no_worker_waits_then_fails_clearly(deployment):
     assert 1.0 <= time.monotonic() - t0 < 10 and seen and "waiting for workers" in seen[0]
 
 
+@pytest.mark.zenoh
 def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deployment, reference):
     """Cancel while batches are in flight; the same dispatcher then runs another job to the
     in-process result (no worker left looking busy)."""
@@ -408,6 +419,7 @@ def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deplo
     assert all(info.in_flight == 0 for info in disp.workers.values())
 
 
+@pytest.mark.zenoh
 def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
     """No worker alive: the job waits (up to wait_for_workers_s = 600 s) — cancel ends it
     within a second as "cancelled" (before any step: nothing to resume), and runs once a
@@ -434,6 +446,8 @@ def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
     assert again["status"] == "done"
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     """The macro server in its own process (fe2dem run --connect), killed with SIGKILL after
     its second converged step, then resumed: the same numbers as an undisturbed run."""
@@ -488,6 +502,7 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     assert any(m["eta_s"] is not None for m in solving)
 
 
+@pytest.mark.zenoh
 def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
     """A committed file corrupted on disk is named when a worker reads it. (A worker that
     wrote the file keeps its states in memory under its checksum and would answer from
@@ -535,6 +550,7 @@ def _children_of(pid):
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.zenoh
 def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
     """fe2dem run --workers 2 (router in-process, two worker processes): SIGTERM stops it
     like Ctrl-C (status "interrupted", resumable); after SIGKILL its workers notice the
@@ -590,6 +606,7 @@ def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
     assert not left, f"workers {left} outlived fe2dem run"
 
 
+@pytest.mark.zenoh
 def test_fe2dem_router_process_serves_a_job_and_stops_on_sigterm(tmp_path, reference):
     """The router as its own process (fe2dem router), a worker and this server as clients."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
