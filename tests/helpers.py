@@ -91,3 +91,49 @@ def two_quads_meshio():
         "anchor": np.array([4, 0]),
     }
     return meshio.Mesh(points, cells, cell_data=cell_data, field_data=field_data)
+
+
+# ------------------------------------------------------------------ ports
+def port_in_use(exc) -> bool:
+    """``exc`` (or a process's output) says the address was taken."""
+    text = str(exc).lower()
+    return "address already in use" in text or "errno 98" in text
+
+
+def with_free_port(start, attempts=5):
+    """``(port, start(port))`` on a free loopback port.  free_port() releases the port it
+    found before ``start`` binds it, so another process may take it in between: ``start`` is
+    then called again with another port when it fails with "address already in use"."""
+    from services.cluster import free_port
+
+    for attempt in range(attempts):
+        port = free_port()
+        try:
+            return port, start(port)
+        except Exception as exc:
+            if attempt == attempts - 1 or not port_in_use(exc):
+                raise
+    raise AssertionError("unreachable")
+
+
+def bound_socket():
+    """A listening loopback TCP socket on a port of the kernel's choosing (no race: it is
+    handed to the server as it is)."""
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(128)
+    return sock
+
+
+def open_router():
+    """A zenoh router in this process on a free loopback port: (endpoint, session)."""
+    from micro_worker.service.transport import ZenohSettings, open_session
+
+    def start(port):
+        endpoint = f"tcp/127.0.0.1:{port}"
+        return endpoint, open_session(ZenohSettings(mode="router", listen=(endpoint,)))
+
+    return with_free_port(start)[1]

@@ -10,6 +10,7 @@ interrupted job resumes to the numbers of an uninterrupted run), and no URL reac
 outside the job folder.
 """
 
+import functools
 import http.client
 import json
 import os
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import pytest
 import uvicorn
-from helpers import job_toml
+from helpers import bound_socket, job_toml, open_router, port_in_use, with_free_port
 
 from macro_server.distributed.dispatch import Dispatcher
 from macro_server.job import run_job
@@ -144,8 +145,7 @@ class Client:
 @pytest.fixture(scope="module")
 def router():
     """A zenoh router in this process (what ``fe2dem router`` runs)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_session(ZenohSettings(mode="router", listen=(endpoint,)))
+    endpoint, session = open_router()
     try:
         yield Namespace(endpoint=endpoint, session=session)
     finally:
@@ -158,8 +158,13 @@ class ApiServer:
 
     def __init__(self, store, endpoint, ns, **settings):
         self.store, self.endpoint, self.keys = Path(store), endpoint, Keys(ns)
+        self.socket = bound_socket()  # handed to uvicorn: no window for another process
         self.settings = ApiSettings.build(
-            store=self.store, port=free_port(), connect=(endpoint,), namespace=ns, **settings
+            store=self.store,
+            port=self.socket.getsockname()[1],
+            connect=(endpoint,),
+            namespace=ns,
+            **settings,
         )
         self.session = self.dispatcher = self.thread = None
 
@@ -180,7 +185,9 @@ class ApiServer:
                     log_level="warning",
                 )
             )
-            self.thread = threading.Thread(target=self.server.run, daemon=True)
+            self.thread = threading.Thread(
+                target=self.server.run, kwargs={"sockets": [self.socket]}, daemon=True
+            )
             self.thread.start()
             deadline = time.monotonic() + 30
             while not self.server.started:
@@ -204,6 +211,7 @@ class ApiServer:
             self.dispatcher.close()
         if self.session is not None:
             self.session.close()
+        self.socket.close()
         return False
 
 
@@ -236,17 +244,53 @@ def _api_process(store, endpoint, ns, port, env_extra=(), args=()):
     )
 
 
+class _Exited(AssertionError):
+    pass
+
+
 def _wait_health(proc, port, timeout=60):
+    """Poll /health until 200, sleeping between attempts (backoff 0.05 s to 1 s) up to a
+    deadline; the process exiting ends the wait at once (_Exited, with its output)."""
     client = Client(port)
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, f"fe2dem api exited: {proc.stdout.read()}"
+    pause = 0.05
+    while True:
+        if proc.poll() is not None:
+            raise _Exited(f"fe2dem api exited: {proc.stdout.read()}")
         try:
             if client.request("GET", "/health")[0] == 200:
                 return
         except OSError:
-            time.sleep(0.1)
-    raise AssertionError("fe2dem api did not answer /health")
+            pass
+        if time.monotonic() + pause > deadline:
+            raise AssertionError(f"fe2dem api did not answer /health within {timeout} s")
+        time.sleep(pause)
+        pause = min(2 * pause, 1.0)
+
+
+def _start_api(store, endpoint, ns, timeout=60, **kw):
+    """``fe2dem api`` on a free port, healthy: (port, process)."""
+    return _healthy(lambda port: _api_process(store, endpoint, ns, port, **kw), timeout)
+
+
+def _healthy(popen, timeout=60):
+    """``popen(port)`` on a free port, waited for until healthy: (port, process); started
+    again on another port if the one found was taken before uvicorn bound it."""
+
+    def start(port):
+        proc = popen(port)
+        try:
+            _wait_health(proc, port, timeout)
+        except _Exited as exc:
+            if port_in_use(exc):
+                raise OSError(f"address already in use: {exc}") from None
+            raise
+        except BaseException:
+            _stop(proc)
+            raise
+        return proc
+
+    return with_free_port(start)
 
 
 def _stop(proc):
@@ -418,16 +462,11 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
 
 # ------------------------------------------------------------------ 3. token
 def test_token_guards_every_route_but_health_and_docs(router, tmp_path):
-    port, ns = free_port(), _ns()
-    proc = _api_process(
-        tmp_path / "store",
-        router.endpoint,
-        ns,
-        port,
-        env_extra={"FE2DEM_API_TOKEN": "s3cret-token"},
+    ns = _ns()
+    port, proc = _start_api(
+        tmp_path / "store", router.endpoint, ns, env_extra={"FE2DEM_API_TOKEN": "s3cret-token"}
     )
     try:
-        _wait_health(proc, port)
         anon, wrong, good = Client(port), Client(port, "s3cret-tokeN"), Client(port, "s3cret-token")
         for path in ("/jobs", "/workers", "/jobs/x", "/jobs/x/result"):
             for client in (anon, wrong):
@@ -523,22 +562,28 @@ def test_cancel_keeps_the_committed_steps_and_the_queue_goes_on(router, tmp_path
 
 
 # ------------------------------------------------------------------ 5. restart
-def test_records_survive_a_killed_and_a_stopped_service(router, tmp_path):
+def _freeze(proc):
+    proc.send_signal(signal.SIGSTOP)
+    return True
+
+
+def test_records_survive_a_killed_and_a_stopped_service(router, tmp_path, monkeypatch):
     """fe2dem api is SIGKILLed mid-run: the new service lists every job with its state,
     resumes the interrupted one and runs the queued one; stopped gracefully mid-run, the
     job is recorded queued and resumes at the next start; the interrupted job ends with
     the numbers of an uninterrupted run."""
-    store, ns, port = tmp_path / "store", _ns(), free_port()
+    store, ns = tmp_path / "store", _ns()
     long_job = _neo_hooke(steps=120, nx=4, name="long")
-    proc = _api_process(store, router.endpoint, ns, port)
+    port, proc = _start_api(store, router.endpoint, ns)
     try:
-        _wait_health(proc, port)
         c = Client(port)
         first = c.json("POST", "/jobs", _neo_hooke(name="first"), expect=201)["id"]
         c.wait(first)
         long_id = c.json("POST", "/jobs", long_job, expect=201)["id"]
         queued = c.json("POST", "/jobs", _neo_hooke(name="queued"), expect=201)["id"]
-        c.wait(long_id, ("running",), until=lambda j: j["progress"]["step"] >= 3)
+        # frozen (SIGSTOP) the moment step 3 is seen, then killed: no window in which the
+        # job could run to its end before the kill
+        c.wait(long_id, ("running",), until=lambda j: j["progress"]["step"] >= 3 and _freeze(proc))
         proc.kill()
         proc.wait()
     finally:
@@ -548,14 +593,33 @@ def test_records_survive_a_killed_and_a_stopped_service(router, tmp_path):
         for p in (store / "jobs").iterdir()
     }
     assert on_disk == {first: "done", long_id: "running", queued: "queued"}
-    with ApiServer(store, router.endpoint, ns) as api:
-        c = api.client
-        listed = c.json("GET", "/jobs")["jobs"]
-        assert [j["id"] for j in listed] == [first, long_id, queued]
-        assert listed[0]["state"] == "done" and listed[2]["state"] == "queued"
-        assert listed[1]["state"] in ("queued", "running")
-        at = c.wait(long_id, ("running",), until=lambda j: j["progress"]["step"] >= 20)
-        assert "resum" in at["message"]
+    # the resumed run parks at step 20 until the service is stopped (its cancel event is
+    # set): the graceful stop cannot come after the job's end
+    import macro_server.job
+
+    parked = threading.Event()
+
+    def parking_run_job(*args, on_progress=None, cancel=None, **kw):
+        def progress(p):
+            if on_progress is not None:
+                on_progress(p)
+            if p.step >= 20 and cancel is not None and not cancel.is_set():
+                parked.set()
+                assert cancel.wait(120), "the service did not cancel the parked job"
+
+        return run_job(*args, on_progress=progress, cancel=cancel, **kw)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(macro_server.job, "run_job", parking_run_job)
+        with ApiServer(store, router.endpoint, ns) as api:
+            c = api.client
+            listed = c.json("GET", "/jobs")["jobs"]
+            assert [j["id"] for j in listed] == [first, long_id, queued]
+            assert listed[0]["state"] == "done" and listed[2]["state"] == "queued"
+            assert listed[1]["state"] in ("queued", "running")
+            at = c.wait(long_id, ("running",), until=lambda j: j["progress"]["step"] >= 20)
+            assert "resum" in at["message"]
+            assert parked.wait(60)
     record = json.loads((store / "jobs" / long_id / "record.json").read_text())
     assert record["state"] == "queued" and "shutdown" in record["message"], record
     assert record["runs"] == 2
@@ -625,25 +689,24 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
     """``fe2dem api --workers 1`` alone (its own router and worker process, nothing else
     running): the RVE job posted to it gives the in-process numbers, and SIGTERM stops the
     service and its worker."""
-    store, port = tmp_path / "store", free_port()
+    store = tmp_path / "store"
     env = {k: v for k, v in os.environ.items() if k != "FE2DEM_API_TOKEN"}
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "api",
-            "--workers",
-            "1",
-            "--store",
-            str(store),
-            "--namespace",
-            _ns(),
-            "--port",
-            str(port),
-            "--log-level",
-            "WARNING",
-        ],
+    argv = [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "api",
+        "--workers",
+        "1",
+        "--store",
+        str(store),
+        "--namespace",
+        _ns(),
+        "--log-level",
+        "WARNING",
+    ]
+    popen = functools.partial(
+        subprocess.Popen,
         cwd=REPO,
         env=dict(env, NUMBA_NUM_THREADS="1"),
         stdout=subprocess.PIPE,
@@ -651,8 +714,8 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
         text=True,
     )
     body = tomllib.loads(job_toml(steps=2))
+    port, proc = _healthy(lambda port: popen([*argv, "--port", str(port)]), 120)
     try:
-        _wait_health(proc, port, timeout=120)
         c = Client(port)
         deadline = time.monotonic() + 120
         while (w := c.json("GET", "/workers"))["alive"] < 1:

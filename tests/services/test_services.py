@@ -15,7 +15,7 @@ import uuid
 
 import numpy as np
 import pytest
-from helpers import job_toml, shear
+from helpers import job_toml, open_router, shear, with_free_port
 
 from macro_server.distributed.dispatch import Dispatcher, DispatchError, DispatchSettings
 from macro_server.job import RemoteContext, run_job
@@ -26,7 +26,6 @@ from micro_worker.service.keys import Keys
 from micro_worker.service.store import RVEStore
 from micro_worker.service.transport import ZenohSettings, open_session
 from micro_worker.service.worker import Worker
-from services.cluster import free_port
 
 
 def _job(**kw):
@@ -50,11 +49,10 @@ def reference(tmp_path_factory):
 @pytest.fixture
 def deployment(tmp_path):
     """A router in this process, a client session for the server, and worker spawning."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(f"t{uuid.uuid4().hex[:10]}")
     root = tmp_path / "store"
     root.mkdir()
-    router = open_session(ZenohSettings(mode="router", listen=(endpoint,)))
+    endpoint, router = open_router()
     session = open_session(ZenohSettings(mode="client", connect=(endpoint,)))
     procs = []
 
@@ -332,8 +330,20 @@ def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, refere
     or end when its link lease expires; the batches are re-sent, the result is unchanged."""
     victim = deployment.spawn("w0")
     deployment.spawn("w1")
-    disp = deployment.dispatcher(timeout_s=3.0, quarantine_s=60.0)
+    disp = deployment.dispatcher()
     _wait_alive(disp, 2)
+    # warm both workers (imports, numba caches) with the default timeout first: a 3 s
+    # deadline on a worker's first batch would time out a compiling, not a hung, worker
+    for attempt in range(5):
+        run_job(
+            _job(steps=1, name=f"warm{attempt}"),
+            deployment.root / f"warm{attempt}",
+            remote=RemoteContext(disp, deployment.root, batch_points=1),
+        )
+        if all(disp.workers[w].served >= 1 for w in ("w0", "w1")):
+            break
+    assert all(disp.workers[w].served >= 1 for w in ("w0", "w1"))
+    disp.settings = DispatchSettings(timeout_s=3.0, quarantine_s=60.0)
     stopped = {}
 
     def on_progress(p):
@@ -609,27 +619,36 @@ def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
 @pytest.mark.zenoh
 def test_fe2dem_router_process_serves_a_job_and_stops_on_sigterm(tmp_path, reference):
     """The router as its own process (fe2dem router), a worker and this server as clients."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(f"r{uuid.uuid4().hex[:10]}")
     root = tmp_path / "store"
     root.mkdir()
-    router = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "router",
-            "--listen",
-            endpoint,
-            "--log-level",
-            "WARNING",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+
+    def start_router(port):
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "router",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+                "--log-level",
+                "WARNING",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        first = proc.stdout.readline()
+        if "router listening" not in first:
+            rest = proc.communicate(timeout=30)[0]
+            raise RuntimeError(f"fe2dem router did not start: {first}{rest}")
+        return proc
+
+    port, router = with_free_port(start_router)
+    endpoint = f"tcp/127.0.0.1:{port}"
     worker = None
     try:
-        assert "router listening" in router.stdout.readline()
         worker = subprocess.Popen(
             [
                 sys.executable,
