@@ -567,6 +567,7 @@ def _freeze(proc):
     return True
 
 
+@pytest.mark.slow
 def test_records_survive_a_killed_and_a_stopped_service(router, tmp_path, monkeypatch):
     """fe2dem api is SIGKILLed mid-run: the new service lists every job with its state,
     resumes the interrupted one and runs the queued one; stopped gracefully mid-run, the
@@ -685,6 +686,7 @@ def test_no_url_reaches_outside_the_job_folder(router, tmp_path):
 
 
 # ------------------------------------------------------------------ 7. one-command local service
+@pytest.mark.slow
 def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
     """``fe2dem api --workers 1`` alone (its own router and worker process, nothing else
     running): the RVE job posted to it gives the in-process numbers, and SIGTERM stops the
