@@ -15,7 +15,7 @@ import uuid
 
 import numpy as np
 import pytest
-from conftest import shear
+from helpers import job_toml, open_router, shear, with_free_port
 
 from macro_server.distributed.dispatch import Dispatcher, DispatchError, DispatchSettings
 from macro_server.job import RemoteContext, run_job
@@ -26,53 +26,10 @@ from micro_worker.service.keys import Keys
 from micro_worker.service.store import RVEStore
 from micro_worker.service.transport import ZenohSettings, open_session
 from micro_worker.service.worker import Worker
-from services.cluster import free_port
-
-
-def _job_toml(steps=3, name="fe2", method="newton"):
-    """2×1 elements, 8 Gauss points of 64-disk RVEs; element 1 weaker: the points differ."""
-    return f"""
-name = "{name}"
-[mesh]
-width = 2.0
-height = 1.0
-nx = 2
-ny = 1
-[[bc.displacement]]
-set = "bottom"
-component = "y"
-[[bc.displacement]]
-set = "bottom_left"
-component = "x"
-[[bc.displacement]]
-set = "top"
-component = "y"
-value = -0.004
-[[bc.pressure]]
-set = "left"
-value = 100.0
-[[bc.pressure]]
-set = "right"
-value = 100.0
-[material]
-type = "rve"
-particles = 64
-pressure = 100.0
-mu = 0.5
-seed = 0
-imperfections = [{{ elements = [1], mu = 0.3 }}]
-[solver]
-method = "{method}"
-steps = {steps}
-rtol = 1e-3
-utol = 1e-3
-[output]
-figures = false
-"""
 
 
 def _job(**kw):
-    return parse_job(tomllib.loads(_job_toml(**kw)))
+    return parse_job(tomllib.loads(job_toml(**kw)))
 
 
 def _numbers(result):
@@ -92,11 +49,10 @@ def reference(tmp_path_factory):
 @pytest.fixture
 def deployment(tmp_path):
     """A router in this process, a client session for the server, and worker spawning."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(f"t{uuid.uuid4().hex[:10]}")
     root = tmp_path / "store"
     root.mkdir()
-    router = open_session(ZenohSettings(mode="router", listen=(endpoint,)))
+    endpoint, router = open_router()
     session = open_session(ZenohSettings(mode="client", connect=(endpoint,)))
     procs = []
 
@@ -264,6 +220,8 @@ def test_worker_answers_like_evaluate_points_and_rejects_bad_requests(
 
 
 # ------------------------------------------------------------------ over zenoh
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_two_process_job_equals_the_in_process_run(deployment, reference):
     """The local two-process integration test: one worker process, the server here."""
     deployment.spawn("w0")
@@ -276,6 +234,8 @@ def test_two_process_job_equals_the_in_process_run(deployment, reference):
     assert RVEStore(out / "rve").committed_steps() == list(range(len(result["steps"])))
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference):
     """Two workers, batches of one point (answers arrive in any order); worker w0 is
     killed with SIGKILL in the middle of the second step: its batches are re-sent."""
@@ -304,6 +264,7 @@ def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference
     assert not disp.workers["w0"].alive and disp.workers["w1"].served > disp.workers["w0"].served
 
 
+@pytest.mark.zenoh
 def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, reference, caplog):
     """w0 holds only its last two 1-point batches (the others are evicted before the
     step is accepted), w1 holds none (it writes every batch at once): at each commit the
@@ -339,6 +300,7 @@ def test_trial_states_no_worker_holds_are_recomputed_at_commit(deployment, refer
         assert store.read_trial(name, sha, [g])[0].equals(direct.trial_states[g])
 
 
+@pytest.mark.zenoh
 def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
     deployment.spawn("w0")
     disp = deployment.dispatcher()
@@ -361,13 +323,27 @@ def test_a_worker_started_mid_job_joins_the_work(deployment, reference):
     assert disp.workers["late"].served >= 1
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, reference):
     """SIGSTOP one of two workers in the middle of a step: its queries time out (timeout_s = 3)
     or end when its link lease expires; the batches are re-sent, the result is unchanged."""
     victim = deployment.spawn("w0")
     deployment.spawn("w1")
-    disp = deployment.dispatcher(timeout_s=3.0, quarantine_s=60.0)
+    disp = deployment.dispatcher()
     _wait_alive(disp, 2)
+    # warm both workers (imports, numba caches) with the default timeout first: a 3 s
+    # deadline on a worker's first batch would time out a compiling, not a hung, worker
+    for attempt in range(5):
+        run_job(
+            _job(steps=1, name=f"warm{attempt}"),
+            deployment.root / f"warm{attempt}",
+            remote=RemoteContext(disp, deployment.root, batch_points=1),
+        )
+        if all(disp.workers[w].served >= 1 for w in ("w0", "w1")):
+            break
+    assert all(disp.workers[w].served >= 1 for w in ("w0", "w1"))
+    disp.settings = DispatchSettings(timeout_s=3.0, quarantine_s=60.0)
     stopped = {}
 
     def on_progress(p):
@@ -389,6 +365,7 @@ def test_a_hung_worker_times_out_and_its_batches_go_elsewhere(deployment, refere
     assert disp.workers["w0"].failures >= 1
 
 
+@pytest.mark.zenoh
 def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(deployment, reference):
     proc = deployment.spawn("w0")
     disp = deployment.dispatcher()
@@ -411,6 +388,7 @@ def test_malformed_messages_do_not_harm_a_worker_and_sigterm_leaves_cleanly(depl
     assert disp.alive() == []
 
 
+@pytest.mark.zenoh
 def test_no_worker_waits_then_fails_clearly(deployment):
     disp = deployment.dispatcher(wait_for_workers_s=1.0)
     seen = []
@@ -421,6 +399,7 @@ def test_no_worker_waits_then_fails_clearly(deployment):
     assert 1.0 <= time.monotonic() - t0 < 10 and seen and "waiting for workers" in seen[0]
 
 
+@pytest.mark.zenoh
 def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deployment, reference):
     """Cancel while batches are in flight; the same dispatcher then runs another job to the
     in-process result (no worker left looking busy)."""
@@ -450,6 +429,7 @@ def test_a_dispatcher_serves_the_next_job_after_one_was_cancelled_mid_step(deplo
     assert all(info.in_flight == 0 for info in disp.workers.values())
 
 
+@pytest.mark.zenoh
 def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
     """No worker alive: the job waits (up to wait_for_workers_s = 600 s) — cancel ends it
     within a second as "cancelled" (before any step: nothing to resume), and runs once a
@@ -476,11 +456,13 @@ def test_a_job_waiting_for_workers_can_be_cancelled(deployment):
     assert again["status"] == "done"
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     """The macro server in its own process (fe2dem run --connect), killed with SIGKILL after
     its second converged step, then resumed: the same numbers as an undisturbed run."""
     job_file = tmp_path / "job.toml"
-    job_file.write_text(_job_toml(steps=8, name="resumable"))
+    job_file.write_text(job_toml(steps=8, name="resumable"))
     job = _job(steps=8, name="resumable")
     deployment.spawn("w0")
     disp = deployment.dispatcher()
@@ -530,6 +512,7 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
     assert any(m["eta_s"] is not None for m in solving)
 
 
+@pytest.mark.zenoh
 def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
     """A committed file corrupted on disk is named when a worker reads it. (A worker that
     wrote the file keeps its states in memory under its checksum and would answer from
@@ -577,12 +560,13 @@ def _children_of(pid):
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.zenoh
 def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
     """fe2dem run --workers 2 (router in-process, two worker processes): SIGTERM stops it
     like Ctrl-C (status "interrupted", resumable); after SIGKILL its workers notice the
     parent is gone and leave."""
     job_file = tmp_path / "job.toml"
-    job_file.write_text(_job_toml(steps=40, name="long"))
+    job_file.write_text(job_toml(steps=40, name="long"))
     out = tmp_path / "long"
     run = subprocess.Popen(
         [
@@ -632,29 +616,39 @@ def test_embedded_run_stopped_leaves_no_worker_behind(tmp_path, signum):
     assert not left, f"workers {left} outlived fe2dem run"
 
 
+@pytest.mark.zenoh
 def test_fe2dem_router_process_serves_a_job_and_stops_on_sigterm(tmp_path, reference):
     """The router as its own process (fe2dem router), a worker and this server as clients."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(f"r{uuid.uuid4().hex[:10]}")
     root = tmp_path / "store"
     root.mkdir()
-    router = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "router",
-            "--listen",
-            endpoint,
-            "--log-level",
-            "WARNING",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+
+    def start_router(port):
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "router",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+                "--log-level",
+                "WARNING",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        first = proc.stdout.readline()
+        if "router listening" not in first:
+            rest = proc.communicate(timeout=30)[0]
+            raise RuntimeError(f"fe2dem router did not start: {first}{rest}")
+        return proc
+
+    port, router = with_free_port(start_router)
+    endpoint = f"tcp/127.0.0.1:{port}"
     worker = None
     try:
-        assert "router listening" in router.stdout.readline()
         worker = subprocess.Popen(
             [
                 sys.executable,

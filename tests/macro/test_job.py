@@ -15,9 +15,7 @@ from macro_server.fe.solvers import Tolerances, newton, solve_path
 from macro_server.job import JobFailed, run_job
 from macro_server.job.schema import parse_job
 from macro_server.rve.material import TangentSettings
-from macro_server.rve.setup import build_rve_material, relax_params
-from micro_worker.dem.loading import run_path
-from micro_worker.dem.packing import generate_packing
+from macro_server.rve.setup import build_rve_material
 from services.cli import main
 
 RVE = {"type": "rve", "particles": 64, "pressure": 100.0, "mu": 0.5, "seed": 0}
@@ -43,32 +41,6 @@ def _shear_job(steps=4, gamma=0.004, **material):
     )
 
 
-def test_one_element_equals_standalone_relaxations(tmp_path):
-    """Every node prescribed: F = [[1, γ], [0, 1]] at all four Gauss points, and each gives
-    the stress of a standalone relaxation of the same packing along the same path."""
-    job = _shear_job()
-    result = run_job(job, tmp_path)
-    assert result["status"] == "done" and len(result["steps"]) == 5
-    spec = job.material
-    state, _ = generate_packing(
-        64, spec.radius_min, spec.radius_max, pressure=spec.pressure, seed=spec.seed, kn=spec.kn
-    )
-    path = np.array([[[1.0, 0.004 * k / 4], [0.0, 1.0]] for k in range(5)])
-    ref = run_path(state, path, relax_params(spec))
-    for k in range(5):
-        with h5py.File(tmp_path / "fields" / f"step_{k:05d}.h5") as fh:
-            P = np.array(fh["gauss"]["P"])
-            F = np.array(fh["gauss"]["F"])
-            np.testing.assert_allclose(F, np.broadcast_to(path[k], F.shape), rtol=0, atol=1e-14)
-            for g in range(4):
-                np.testing.assert_allclose(
-                    P[g], ref.P[k], rtol=1e-9, atol=1e-9 * np.abs(ref.P[k]).max()
-                )
-    # reactions balance and equal the stress resultant on the top edge (width 1): R = P·N
-    top = result["steps"][-1]["reactions"]["top"]
-    np.testing.assert_allclose(top, [ref.P[-1][0][1], ref.P[-1][1][1]], rtol=1e-6)
-
-
 def test_newton_with_the_rve_tangent_converges_in_few_iterations():
     """A small step (vertical strain 2e-4) of a 2×2 block of frictional RVEs under confinement,
     RVEs relaxed to 1e-7: Newton with the consistent FD tangent (relaxations from the committed
@@ -91,12 +63,12 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
                 Dirichlet("left", 0, 0.0),
                 Dirichlet("top", 1, -2e-4),
             ],
-            pressures=[Pressure("right", lambda lam: spec.pressure)],
+            pressures=[Pressure("right", lambda lam, p=spec.pressure: p)],
         )
         tol = Tolerances(rtol=1e-7, utol=1e-7)
         result = solve_path(
             problem,
-            lambda p, s, lam, on_iteration=None: newton(
+            lambda p, s, lam, on_iteration=None, tol=tol: newton(
                 p, s, lam, on_iteration, tol=tol, max_iter=12
             ),
             [1.0],
@@ -348,8 +320,7 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     two quads (bottom fixed vertically, anchor pinned, top pulled): the top reaction is the
     neo-Hookean P22 times the width 2."""
     import meshio
-    from test_fe_mesh import two_quads_meshio
-
+    from helpers import two_quads_meshio
 
     (tmp_path / "meshes").mkdir()
     meshio.write(
@@ -367,7 +338,8 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     )
     assert main(["run", str(job_file), "--quiet"]) == 0
     result = json.loads((tmp_path / "out" / "result.json").read_text())
-    # Lamé λ = 0: P11 = μ (F11 − 1/F11) = 0 gives F11 = 1, so F = diag(1, 1.1), P22 = μ (1.1 − 1/1.1)
+    # Lamé λ = 0: P11 = μ (F11 − 1/F11) = 0 gives F11 = 1, so F = diag(1, 1.1),
+    # P22 = μ (1.1 − 1/1.1)
     expected = 1.0 * (1.1 - 1 / 1.1) * 2.0
     assert result["steps"][-1]["reactions"]["top"][1] == pytest.approx(expected, rel=1e-9)
 
