@@ -15,7 +15,7 @@ k_t = k_n/2, mu = 0.5) of N = 256, 1024, 4096 particles:
 NUMBA_NUM_THREADS=1 is set before numba is imported.  Prints one JSON object
 and writes docs/figures/bench_kernel.png (--quick: into the temp dir).
 
-    python bench/bench_kernel.py            # N = 256, 1024, 4096 (~2 min, mostly packing generation)
+    python bench/bench_kernel.py            # N = 256, 1024, 4096 (~2 min, mostly packings)
     python bench/bench_kernel.py --quick    # N = 128, 256, a few seconds
 """
 

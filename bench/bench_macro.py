@@ -2,8 +2,8 @@
 
 The job is examples/biaxial_small.toml (plane-strain biaxial compression under confining
 pressure, RVEs of 64 disks, crossed triangles, the weak cell at the left edge just below
-mid-height) on a coarser ``--nx`` × ``--ny`` mesh (default 2 × 4 cells, 32 RVEs), shortened to the first ``--strain`` of axial strain (default 0.5 %, before the
-peak) in ``--steps`` steps so that all three solvers finish in minutes. For each
+mid-height) on a coarser ``--nx`` × ``--ny`` mesh (default 2 × 4 cells, 32 RVEs), shortened
+to the first ``--strain`` of axial strain (default 0.5 %, before the peak) in ``--steps`` steps so that all three solvers finish in minutes. For each
 solver (modified Newton with the initial and with the step tangent, both with the example's
 Anderson mixing) and macro tolerance rtol (= utol): iterations, RVE solves and wall time per step,
 and the error of the final top reaction against a reference (modified Newton — the most

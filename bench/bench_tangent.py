@@ -23,8 +23,13 @@ C.single_thread()
 import numpy as np  # noqa: E402
 
 from micro_worker.dem.frame import build_frame  # noqa: E402
-from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax  # noqa: E402
-from micro_worker.dem.relax import fd_tangent  # noqa: E402
+from micro_worker.dem.relax import (  # noqa: E402
+    BoundaryParams,
+    LinearCoulomb,
+    RelaxParams,
+    fd_tangent,  # noqa: E402
+    relax,
+)
 from micro_worker.dem.tangent import condensed_tangent  # noqa: E402
 
 

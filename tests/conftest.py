@@ -1,10 +1,11 @@
 """Fixtures only; the shared builders are in helpers.py."""
 
 import pytest
-from helpers import KN, KT
 
 from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import LinearCoulomb, RelaxParams
+
+from helpers import KN, KT
 
 
 @pytest.fixture(scope="session")

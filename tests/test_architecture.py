@@ -62,7 +62,7 @@ GRAPH = {
 
 def test_no_private_names_imported_across_modules():
     bad = []
-    for name, path in MODULES.items():
+    for path in MODULES.values():
         for module, names, line in _imports(path):
             if module.split(".")[0] not in PACKAGES:
                 continue

@@ -1,6 +1,7 @@
 """Deviatoric strain of a two-scale run at chosen steps, side by side, from its field files.
 
-    python docs/examples/plot_band.py examples/biaxial_small.toml out/biaxial_small OUT.png 10,20,30,40
+    python docs/examples/plot_band.py examples/biaxial_small.toml out/biaxial_small OUT.png \
+        10,20,30,40
     python docs/examples/plot_band.py JOB OUT_DIR OUT.png 10,20,30,40 increments
 
 The first form draws the cell-averaged ε_d at each listed step; with ``increments`` each

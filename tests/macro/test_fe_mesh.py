@@ -3,7 +3,6 @@
 import meshio
 import numpy as np
 import pytest
-from helpers import two_quads_meshio
 
 from macro_server.fe.mesh import (
     Mesh,
@@ -15,6 +14,8 @@ from macro_server.fe.mesh import (
     rectangle,
     signed_areas,
 )
+
+from helpers import two_quads_meshio
 
 SIDES = {"bottom": (0.0, -1.0), "right": (1.0, 0.0), "top": (0.0, 1.0), "left": (-1.0, 0.0)}
 

@@ -320,6 +320,7 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     two quads (bottom fixed vertically, anchor pinned, top pulled): the top reaction is the
     neo-Hookean P22 times the width 2."""
     import meshio
+
     from helpers import two_quads_meshio
 
     (tmp_path / "meshes").mkdir()

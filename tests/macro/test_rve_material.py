@@ -2,12 +2,13 @@
 
 import numpy as np
 import pytest
-from helpers import KN, KT, shear
 
 from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.dem.tangent import condensed_tangent
+
+from helpers import KN, KT, shear
 
 PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
 

@@ -2,10 +2,11 @@
 
 import numpy as np
 import pytest
-from helpers import KN, KT
 
 from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces
 from micro_worker.dem.neighbors import build_pairs
+
+from helpers import KN, KT
 
 
 def evaluate(x, theta, theta_prev, radii, pairs, spring, normal, touching, law_params):

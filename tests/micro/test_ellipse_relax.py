@@ -3,7 +3,6 @@
 import h5py
 import numpy as np
 import pytest
-from helpers import KN, KT, shear
 
 from micro_worker.dem.contact.geometry import CONTACT, ellipse_contact
 from micro_worker.dem.contact.kernel import contact_forces_shaped
@@ -13,6 +12,8 @@ from micro_worker.dem.neighbors import build_pairs, transfer_history
 from micro_worker.dem.packing import generate_packing, load_packing_csv, save_packing_csv
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.dem.state import load_state, save_state
+
+from helpers import KN, KT, shear
 
 PARAMS = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5))
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from helpers import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.constraints import (
     BC_D,
@@ -22,6 +21,8 @@ from micro_worker.dem.relax import (
     RelaxParams,
     relax,
 )
+
+from helpers import KN, KT, shear, triangular_lattice
 
 R = 1.0
 SPACING = 2 * R - 1e-3

@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-from helpers import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
+
+from helpers import KN, KT, shear, triangular_lattice
 
 R = 1.0
 OVERLAP0 = 1e-3

@@ -3,13 +3,14 @@ flags."""
 
 import numpy as np
 import pytest
-from helpers import KN, KT, shear
 from scipy.optimize import minimize
 
 from micro_worker.dem.homogenize import branch_vectors, contact_force_vectors, love_weber_stress
 from micro_worker.dem.loading import run_path, simple_shear_path
 from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.relax import MAX_ITER, LinearCoulomb, RelaxParams, relax
+
+from helpers import KN, KT, shear
 
 
 def unbalanced_ratio(state, contact):

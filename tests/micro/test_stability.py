@@ -3,11 +3,12 @@ stress."""
 
 import numpy as np
 import pytest
-from helpers import shear
 
 from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.relax import DampedParams, FireParams, relax
 from micro_worker.dem.stability import critical_time_step, stiffness_matrix
+
+from helpers import shear
 
 
 @pytest.fixture(scope="module")

@@ -2,11 +2,12 @@
 
 import numpy as np
 import pytest
-from helpers import KN, KT, shear, triangular_lattice
 
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.dem.tangent import condensed_tangent, fd_tangent, linearization
+
+from helpers import KN, KT, shear, triangular_lattice
 
 STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stress_tol=1e-9)
 

@@ -6,7 +6,6 @@ import uuid
 import msgpack
 import numpy as np
 import pytest
-from helpers import shear
 
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, relax
@@ -14,6 +13,8 @@ from micro_worker.service import wire
 from micro_worker.service.batch import TangentSettings
 from micro_worker.service.keys import Keys
 from micro_worker.service.store import RVEStore, StoreError, params_from_dict, params_to_dict
+
+from helpers import shear
 
 
 def _solve(**changes):

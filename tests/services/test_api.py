@@ -26,7 +26,6 @@ from pathlib import Path
 
 import pytest
 import uvicorn
-from helpers import bound_socket, job_toml, open_router, port_in_use, with_free_port
 
 from macro_server.distributed.dispatch import Dispatcher
 from macro_server.job import run_job
@@ -38,6 +37,8 @@ from services.api.app import create_app
 from services.api.config import ApiSettings, SettingsError
 from services.api.manager import JobManager
 from services.cluster import free_port
+
+from helpers import bound_socket, job_toml, open_router, port_in_use, with_free_port
 
 pytestmark = pytest.mark.zenoh  # every test here uses a zenoh router (and API server)
 

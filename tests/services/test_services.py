@@ -15,7 +15,6 @@ import uuid
 
 import numpy as np
 import pytest
-from helpers import job_toml, open_router, shear, with_free_port
 
 from macro_server.distributed.dispatch import Dispatcher, DispatchError, DispatchSettings
 from macro_server.job import RemoteContext, run_job
@@ -26,6 +25,8 @@ from micro_worker.service.keys import Keys
 from micro_worker.service.store import RVEStore
 from micro_worker.service.transport import ZenohSettings, open_session
 from micro_worker.service.worker import Worker
+
+from helpers import job_toml, open_router, shear, with_free_port
 
 
 def _job(**kw):

@@ -12,7 +12,7 @@ from pathlib import Path
 from macro_server.job import run_job
 from macro_server.job.schema import load_job, parse_job
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 NEO_HOOKE = {
     "name": "neo_hooke_tension",
