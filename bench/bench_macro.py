@@ -1,14 +1,15 @@
 """Macro solvers on the biaxial example: Newton vs modified Newton vs dynamic relaxation.
 
 The job is examples/biaxial_small.toml (plane-strain biaxial compression under confining
-pressure, RVEs of 64 disks, crossed triangles, the weak cell at the left edge just below
-mid-height) on a coarser ``--nx`` × ``--ny`` mesh (default 2 × 4 cells, 32 RVEs), shortened
-to the first ``--strain`` of axial strain (default 0.5 %, before the peak) in ``--steps`` steps so that all three solvers finish in minutes. For each
-solver (modified Newton with the initial and with the step tangent, both with the example's
-Anderson mixing) and macro tolerance rtol (= utol): iterations, RVE solves and wall time per step,
-and the error of the final top reaction against a reference (modified Newton — the most
-robust of the three here — at rtol 1e-4 with RVEs relaxed to 1e-6; a reference at rtol 1e-5 on
-the 4 × 8 mesh spent 400 s and 394 112 RVE relaxations on its second step and was stopped).
+pressure, RVEs of 64 disks, crossed triangles, the weak cell at the left edge just below mid-
+height) on a coarser ``--nx`` × ``--ny`` mesh (default 2 × 4 cells, 32 RVEs), shortened to the
+first ``--strain`` of axial strain (default 0.5 %, before the peak) in ``--steps`` steps so that
+all three solvers finish in minutes. For each solver (modified Newton with the initial and with
+the step tangent, both with the example's Anderson mixing) and macro tolerance rtol (= utol):
+iterations, RVE solves and wall time per step, and the error of the final top reaction against a
+reference (modified Newton — the most robust of the three here — at rtol 1e-4 with RVEs relaxed
+to 1e-6; a reference at rtol 1e-5 on the 4 × 8 mesh spent 400 s and 394 112 RVE relaxations on
+its second step and was stopped).
 
 Prints one JSON object; writes docs/figures/bench_macro_<nx>x<ny>.png (error against wall time).
 
