@@ -9,7 +9,8 @@ Layout (after the FastAPI full-stack template):
 * :mod:`.deps`       — typed dependencies (the manager, the settings, the bearer token);
 * :mod:`.routes`     — the path operations;
 * :mod:`.app`        — :func:`~.app.create_app` (middleware, error handlers, lifespan);
-* :mod:`.cli_entry`  — the ``fe2dem api`` sub-command.
+* :mod:`.serve`      — :func:`~.serve.serve`: settings → zenoh session and dispatcher → app
+  → uvicorn (the ``fe2dem api`` options are parsed in :mod:`services.cli.api`).
 
 Importing this package is cheap: FastAPI and zenoh are imported by the modules that need them.
 """

@@ -1,0 +1,358 @@
+"""``fe2dem rve shear|bounds|size-study``: single-RVE (micro-scale) runs.
+
+This module parses and checks the options, builds the contact law, the loading path and
+the packing from them, calls :mod:`services.studies`, writes the JSON and the figures
+(:mod:`services.plots`) and prints. Exit status 1: the packing could not be generated, no
+frame could be built or a relaxation failed (the results written so far are kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from services.cli.options import CliError, int_at_least, nonneg_float, positive_float
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr)
+
+
+def add_parsers(sub) -> None:
+    """Add ``rve`` and its sub-commands to the ``fe2dem`` sub-parsers ``sub``."""
+    rve = sub.add_parser("rve", help="single-RVE (micro-scale) runs")
+    rve_sub = rve.add_subparsers(dest="rve_command", required=True)
+    shear = rve_sub.add_parser(
+        "shear",
+        help="quasi-static simple shear F = [[1, γ], [0, 1]]",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_rve_options(shear, shear=True)
+    shear.set_defaults(handler=rve_shear)
+    bounds = rve_sub.add_parser(
+        "bounds",
+        help="simple shear of one packing under D, P, S and the periodic cell",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_rve_options(bounds, shear=False)
+    bounds.set_defaults(handler=rve_bounds)
+    size = rve_sub.add_parser(
+        "size-study",
+        help="scatter of the homogenized stress over seeds against RVE size",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_size_options(size)
+    size.set_defaults(handler=rve_size_study)
+
+
+def _add_rve_options(cmd, shear: bool):
+    """The options of ``rve shear`` (``shear=True``) and ``rve bounds``."""
+    g = cmd.add_argument_group("packing")
+    if shear:
+        g.add_argument(
+            "--packing", type=Path, help="CSV packing (x,y,radius); overrides generation"
+        )
+    g.add_argument("--particles", type=int_at_least("--particles", 2), default=256)
+    g.add_argument("--shape", choices=["disk", "ellipse"], default="disk")
+    g.add_argument(
+        "--aspect",
+        type=positive_float("--aspect"),
+        default=1.5,
+        help="ellipses: aspect ratio a/b (>= 1)",
+    )
+    g.add_argument(
+        "--aspect-spread",
+        type=nonneg_float("--aspect-spread"),
+        default=0.0,
+        help="ellipses: aspect ratios drawn uniformly in aspect (1 ± spread)",
+    )
+    g.add_argument("--radius-min", type=positive_float("--radius-min"), default=0.5)
+    g.add_argument("--radius-max", type=positive_float("--radius-max"), default=0.7)
+    g.add_argument("--distribution", choices=["bidisperse", "uniform"], default="bidisperse")
+    g.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
+    g.add_argument(
+        "--pressure",
+        type=positive_float("--pressure"),
+        default=100.0,
+        help="confining pressure of the generated packing (force/length)",
+    )
+    g = cmd.add_argument_group("model")
+    if shear:
+        g.add_argument(
+            "--bc",
+            choices=["periodic", "D", "P", "S"],
+            default="periodic",
+            help="boundary constraint: periodic = deforming periodic cell h = F H; on "
+            "the boundary frame D = linear displacements, P = periodic, "
+            "S = uniform traction",
+        )
+        g.add_argument(
+            "--eps-f",
+            type=positive_float("--eps-f"),
+            default=100.0,
+            help="frame penalty ε_f in units of k_n (D, P, S)",
+        )
+    else:
+        g.add_argument(
+            "--eps-f",
+            type=positive_float("--eps-f"),
+            default=100.0,
+            help="frame penalty ε_f in units of k_n for the main curves",
+        )
+        g.add_argument(
+            "--eps-study",
+            default="10,1000",
+            help="further ε_f/k_n values (comma-separated, '' for none) whose curves "
+            "show the penalty's effect",
+        )
+    g.add_argument("--kn", type=positive_float("--kn"), default=1.0e5)
+    g.add_argument("--kt", type=nonneg_float("--kt"), default=None, help="default kn/2")
+    g.add_argument("--mu", type=nonneg_float("--mu"), default=0.5)
+    g = cmd.add_argument_group("loading")
+    g.add_argument("--gamma", type=float, default=0.1)
+    g.add_argument("--steps", type=int_at_least("--steps", 1), default=500)
+    if shear:
+        g.add_argument(
+            "--path", type=Path, help="file of F's (F11 F12 F21 F22 per line) instead of shear"
+        )
+    g = cmd.add_argument_group("relaxation")
+    g.add_argument("--method", choices=["fire", "damped"], default="fire")
+    g.add_argument(
+        "--tol", type=positive_float("--tol"), default=1e-4, help="unbalanced-force ratio to reach"
+    )
+    g.add_argument("--max-iter", type=int_at_least("--max-iter", 1), default=100_000)
+    g.add_argument(
+        "--cutbacks",
+        type=int_at_least("--cutbacks", 0),
+        default=4,
+        help="halve a failing increment up to this many times (default 4)",
+    )
+    g = cmd.add_argument_group("output")
+    if shear:
+        g.add_argument("--json", type=Path, help="write the response as JSON")
+        g.add_argument("--plot", type=Path, help="write a stress-strain plot (PNG)")
+        g.add_argument("--save-state", type=Path, help="write the final RVE state (HDF5)")
+    else:
+        g.add_argument(
+            "--out", type=Path, required=True, help="folder for bounds.json and bounds.png"
+        )
+    g.add_argument("--quiet", action="store_true")
+
+
+def _add_size_options(size):
+    """The options of ``rve size-study``."""
+    size.add_argument("--sizes", default="64,128,256,512", help="particle counts, comma-separated")
+    size.add_argument(
+        "--seeds", type=int_at_least("--seeds", 1), default=4, help="packings per size"
+    )
+    size.add_argument("--bcs", default="periodic,D,P,S", help="constraints, comma-separated")
+    size.add_argument("--shape", choices=["disk", "ellipse"], default="disk")
+    size.add_argument("--aspect", type=positive_float("--aspect"), default=1.5)
+    size.add_argument("--gamma", type=positive_float("--gamma"), default=0.002)
+    size.add_argument("--steps", type=int_at_least("--steps", 1), default=10)
+    size.add_argument("--eps-f", type=positive_float("--eps-f"), default=100.0)
+    size.add_argument("--kn", type=positive_float("--kn"), default=1.0e5)
+    size.add_argument("--mu", type=nonneg_float("--mu"), default=0.5)
+    size.add_argument("--pressure", type=positive_float("--pressure"), default=100.0)
+    size.add_argument("--tol", type=positive_float("--tol"), default=1e-4)
+    size.add_argument(
+        "--cutbacks",
+        type=int_at_least("--cutbacks", 0),
+        default=4,
+        help="halve a failing increment up to this many times (default 4)",
+    )
+    size.add_argument(
+        "--max-iter",
+        type=int_at_least("--max-iter", 1),
+        default=300_000,
+        help="relaxation iterations allowed per increment",
+    )
+    size.add_argument("--out", type=Path, required=True, help="folder for size.json and size.png")
+    size.add_argument("--quiet", action="store_true")
+
+
+def _setup(args):
+    """Contact parameters, load path and the packing of an rve command (CliError on bad input;
+    RuntimeError when the packing generation cannot reach its target)."""
+    from micro_worker.dem.loading import PathFormatError, load_path_file, simple_shear_path
+    from micro_worker.dem.packing import PackingFormatError, generate_packing, load_packing_csv
+    from micro_worker.dem.relax import LinearCoulomb, RelaxParams
+
+    if args.radius_min > args.radius_max:
+        raise CliError(
+            f"--radius-min ({args.radius_min}) must not exceed --radius-max ({args.radius_max})"
+        )
+    if args.tol >= 1:
+        raise CliError(f"--tol must be in (0, 1), got {args.tol}")
+    if args.shape == "ellipse" and args.aspect < 1:
+        raise CliError(f"--aspect must be >= 1, got {args.aspect}")
+    if args.aspect_spread >= 1:
+        raise CliError(f"--aspect-spread must be in [0, 1), got {args.aspect_spread}")
+    kt = args.kn / 2 if args.kt is None else args.kt
+    try:
+        params = RelaxParams(
+            contact=LinearCoulomb(kn=args.kn, kt=kt, mu=args.mu),
+            method=args.method,
+            tol=args.tol,
+            max_iter=args.max_iter,
+        )
+        path_file = getattr(args, "path", None)
+        path = load_path_file(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
+        if getattr(args, "packing", None):
+            state = load_packing_csv(args.packing)
+            origin = str(args.packing)
+        else:
+            ellipse = args.shape == "ellipse"
+            state, report = generate_packing(
+                args.particles,
+                args.radius_min,
+                args.radius_max,
+                pressure=args.pressure,
+                seed=args.seed,
+                kn=args.kn,
+                distribution=args.distribution,
+                aspect=args.aspect if ellipse else 1.0,
+                aspect_spread=args.aspect_spread if ellipse else 0.0,
+            )
+            shape = f"ellipses a/b={args.aspect:g}" if ellipse else "disks"
+            origin = (
+                f"generated N={report.n_particles} {shape} phi={report.packing_fraction:.4f} "
+                f"Z={report.coordination:.3f} rattlers={report.rattlers} p={report.pressure:.4g}"
+            )
+    except (PackingFormatError, PathFormatError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    return params, path, state, origin
+
+
+def rve_shear(args) -> int:
+    """``fe2dem rve shear``."""
+    from micro_worker.dem.frame import FrameError
+    from micro_worker.files import write_json
+    from services.plots import plot_shear
+    from services.studies import run_constraint, summary
+
+    try:
+        params, path, state, origin = _setup(args)
+    except RuntimeError as exc:  # packing generation could not reach the target
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"packing: {origin}", file=sys.stderr)
+    log = None if args.quiet else _stderr
+    try:
+        data, result = run_constraint(state, path, params, args.bc, args.eps_f, args.cutbacks, log)
+    except FrameError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        write_json(args.json, data)
+    if args.save_state and result.final_state is not None:
+        import h5py
+
+        from micro_worker.dem.state import save_state
+        from micro_worker.files import atomic_path
+
+        with atomic_path(args.save_state) as tmp, h5py.File(tmp, "w") as fh:
+            save_state(fh.create_group("rve"), result.final_state)
+    if args.plot and result.sigma:
+        plot_shear(data, args.plot)
+    if not args.quiet:
+        print(summary(data))
+    if result.status != "done":
+        print(f"fe2dem: relaxation failed: {result.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def rve_bounds(args) -> int:
+    """``fe2dem rve bounds``."""
+    from micro_worker.dem.frame import FrameError
+    from micro_worker.files import write_json
+    from services.plots import plot_bounds
+    from services.studies import bounds_study
+
+    try:
+        study = [float(v) for v in args.eps_study.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(
+            f"--eps-study must be comma-separated numbers, got {args.eps_study!r}"
+        ) from None
+    if any(not (v > 0 and math.isfinite(v)) for v in study):
+        raise CliError(f"--eps-study values must be > 0, got {args.eps_study!r}")
+    try:
+        params, path, state, origin = _setup(args)
+    except RuntimeError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"packing: {origin}", file=sys.stderr)
+    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        runs = bounds_study(
+            state,
+            path,
+            params,
+            args.eps_f,
+            study,
+            args.cutbacks,
+            log=None if args.quiet else _stderr,
+        )
+    except FrameError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    failed = [k for k, d in runs.items() if d["status"] != "done"]
+    write_json(args.out / "bounds.json", runs)
+    plot_bounds(runs, args.out / "bounds.png", origin)
+    if not args.quiet:
+        print(f"wrote {args.out / 'bounds.json'} and {args.out / 'bounds.png'}")
+    if failed:
+        for k in failed:
+            print(f"fe2dem: {k} failed: {runs[k]['message']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def rve_size_study(args) -> int:
+    """``fe2dem rve size-study``."""
+    from micro_worker.files import write_json
+    from services.plots import plot_size
+    from services.studies import BOUNDARY_CONDITIONS, size_study
+
+    try:
+        sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
+    if not sizes or min(sizes) < 16:
+        raise CliError(f"--sizes: need particle counts >= 16, got {args.sizes!r}")
+    bcs = [b.strip() for b in args.bcs.split(",") if b.strip()]
+    bad = [b for b in bcs if b not in BOUNDARY_CONDITIONS]
+    if bad or not bcs:
+        raise CliError(f"--bcs: {bad or bcs} not in {list(BOUNDARY_CONDITIONS)}")
+    rows, summary = size_study(
+        sizes,
+        args.seeds,
+        bcs,
+        shape=args.shape,
+        aspect=args.aspect,
+        gamma=args.gamma,
+        steps=args.steps,
+        eps_f=args.eps_f,
+        kn=args.kn,
+        mu=args.mu,
+        pressure=args.pressure,
+        tol=args.tol,
+        cutbacks=args.cutbacks,
+        max_iter=args.max_iter,
+        log=None if args.quiet else _stderr,
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(
+        args.out / "size.json",
+        {"runs": rows, "summary": summary, "gamma": args.gamma, "shape": args.shape},
+    )
+    plot_size(rows, summary, bcs, sizes, args.out / "size.png")
+    if not args.quiet:
+        print(f"wrote {args.out / 'size.json'} and {args.out / 'size.png'}")
+    return 1 if any(r.get("status") != "done" for r in rows) else 0

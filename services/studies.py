@@ -1,0 +1,180 @@
+"""Single-RVE studies behind ``fe2dem rve``: one loading path under one boundary
+constraint, the bounds study (D, P, S and the periodic cell on one packing) and the
+RVE-size study (scatter of the shear modulus over seeds against the particle count).
+
+Plain functions on micro_worker objects, free of argument parsing, so that scripts and
+benchmarks run the same studies as the command line. Progress lines go to ``log`` (a
+callable taking one line, or None for silence); the CLI prints them on stderr.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+BOUNDARY_CONDITIONS = ("periodic", "D", "P", "S")
+
+
+def run_constraint(state, path, params, bc, eps_f, cutbacks=0, log=None):
+    """Run ``path`` under constraint ``bc`` (frame penalty ``eps_f`` k_n for D, P, S);
+    returns (the ``rve shear`` JSON dict, the :class:`~micro_worker.dem.loading.PathResult`).
+    """
+    from micro_worker.dem.frame import build_frame
+    from micro_worker.dem.loading import run_path
+    from micro_worker.dem.relax import BoundaryParams
+
+    params = params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps_f))
+    frame = None
+    frame_info = None
+    if bc != "periodic":
+        state, frame = build_frame(state)
+        total = len(set(frame.copy_of[frame.ties[:, 0]].tolist()))
+        frame_info = {"copies": int(frame.n_copies), "frame_particles": total}
+        extra = ""
+        if bc == "S":
+            tied = frame.periodic_ties(params.boundary.s_support_contacts)
+            weak = len(set(frame.copy_of[frame.ties[tied, 0]].tolist()))
+            frame_info["traction_particles"] = total - weak
+            extra = f", {total - weak} of {total} frame particles carry the traction"
+        if log is not None:
+            log(
+                f"{bc}: frame of {len(frame.frame)} copies ({frame.n_copies} in all{extra}), "
+                f"eps_f = {eps_f:g} k_n"
+            )
+    result = run_path(state, path, params, frame=frame, max_cutbacks=cutbacks)
+    data = result.to_json()
+    data["bc"] = bc
+    data["eps_f"] = eps_f if bc != "periodic" else None
+    data["frame"] = frame_info
+    return data, result
+
+
+def summary(data) -> str:
+    """One line on a :func:`run_constraint` result: status, increments, final stresses."""
+    import numpy as np
+
+    its = np.array(data["iterations"][1:]) if len(data["iterations"]) > 1 else np.zeros(1)
+    last = data["sigma"][-1] if data["sigma"] else [[math.nan] * 2] * 2
+    return (
+        f"{data['status']}: {len(data['sigma']) - 1} increments, final gamma "
+        f"{data['gamma'][-1] if data['gamma'] else 0:.4g}, sigma12 {last[0][1]:.6g}, "
+        f"sigma22 {last[1][1]:.6g}, mean iterations {its.mean():.1f}, wall {data['wall_s']:.2f} s"
+    )
+
+
+def bounds_study(state, path, params, eps_f, eps_study=(), cutbacks=0, log=None) -> dict:
+    """``path`` on one packing under the periodic cell and D, P, S at ``eps_f``, then D, P, S
+    at each further penalty of ``eps_study`` (keys ``"<bc>@eps_f=<value>"``).
+
+    Returns {key: :func:`run_constraint` JSON dict}; a run that fails is kept with its
+    status. Raises :class:`~micro_worker.dem.frame.FrameError` when no frame can be built.
+    """
+    runs = {}
+    for bc in BOUNDARY_CONDITIONS:
+        runs[bc], _ = run_constraint(state, path, params, bc, eps_f, cutbacks, log)
+        if log is not None:
+            log(f"{bc}: {summary(runs[bc])}")
+    for eps in eps_study:
+        for bc in ("D", "P", "S"):
+            runs[f"{bc}@eps_f={eps:g}"], _ = run_constraint(state, path, params, bc, eps, cutbacks)
+    return runs
+
+
+def size_study(
+    sizes,
+    seeds: int,
+    bcs,
+    *,
+    shape: str = "disk",
+    aspect: float = 1.5,
+    gamma: float = 0.002,
+    steps: int = 10,
+    eps_f: float = 100.0,
+    kn: float = 1.0e5,
+    mu: float = 0.5,
+    pressure: float = 100.0,
+    tol: float = 1e-4,
+    cutbacks: int = 4,
+    max_iter: int = 300_000,
+    log=None,
+):
+    """Simple shear to ``gamma`` of ``seeds`` generated packings per particle count in
+    ``sizes``, under each constraint of ``bcs``.
+
+    Returns (rows, summary): one row per packing and constraint (``n``, ``seed``, ``bc``,
+    ``status``, ``cpu_s``, ``message`` and, when done, the secant ``shear_modulus``
+    Δσ12/γ, ``sigma12`` and ``pressure``; a packing that could not be generated gives one
+    row with ``error``), and per ``"<bc>/<n>"`` the mean and std of the shear modulus over
+    the finished seeds, their number and the mean CPU time.
+    """
+    import numpy as np
+
+    from micro_worker.dem.loading import simple_shear_path
+    from micro_worker.dem.packing import generate_packing
+    from micro_worker.dem.relax import LinearCoulomb, RelaxParams
+
+    params = RelaxParams(
+        contact=LinearCoulomb(kn=kn, kt=kn / 2, mu=mu),
+        tol=tol,
+        max_iter=max_iter,
+    )
+    path = simple_shear_path(gamma, steps)
+    rows = []
+    for n in sizes:
+        for seed in range(seeds):
+            try:
+                state, report = generate_packing(
+                    n,
+                    0.5,
+                    0.7,
+                    pressure=pressure,
+                    seed=seed,
+                    kn=kn,
+                    aspect=aspect if shape == "ellipse" else 1.0,
+                )
+            except RuntimeError as exc:
+                rows.append({"n": n, "seed": seed, "error": str(exc)})
+                continue
+            for bc in bcs:
+                t0 = time.process_time()
+                data, result = run_constraint(state, path, params, bc, eps_f, cutbacks)
+                row = {
+                    "n": n,
+                    "seed": seed,
+                    "bc": bc,
+                    "status": data["status"],
+                    "cpu_s": time.process_time() - t0,
+                    "message": data["message"],
+                }
+                if data["status"] == "done":
+                    sigma = np.array(data["sigma"])
+                    row.update(
+                        {
+                            "shear_modulus": float((sigma[-1, 0, 1] - sigma[0, 0, 1]) / gamma),
+                            "sigma12": float(sigma[-1, 0, 1]),
+                            "pressure": float(-0.5 * np.trace(sigma[-1])),
+                        }
+                    )
+                rows.append(row)
+                if log is not None:
+                    log(
+                        f"N={n} seed={seed} {bc}: {data['status']} "
+                        f"G={row.get('shear_modulus', float('nan')):.4g} cpu {row['cpu_s']:.2f} s"
+                    )
+    table = {}
+    for bc in bcs:
+        for n in sizes:
+            g = [
+                r["shear_modulus"]
+                for r in rows
+                if r.get("bc") == bc and r["n"] == n and r.get("status") == "done"
+            ]
+            cost = [r["cpu_s"] for r in rows if r.get("bc") == bc and r["n"] == n]
+            if g:
+                table[f"{bc}/{n}"] = {
+                    "mean": float(np.mean(g)),
+                    "std": float(np.std(g)),
+                    "samples": len(g),
+                    "mean_cpu_s": float(np.mean(cost)),
+                }
+    return rows, table
