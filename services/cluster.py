@@ -5,8 +5,8 @@ the package registries; a Python router serves), listening on the given endpoint
 ``fe2dem worker``  — :func:`micro_worker.service.worker.serve` until SIGTERM/SIGINT.
 :class:`LocalDeployment` — what ``fe2dem run JOB --workers N`` starts: a router in this
 process on a free loopback port, N worker processes connected to it, and a
-:class:`macro_server.distributed.dispatch.Dispatcher` on the router's session — the real architecture,
-on one machine.
+:class:`macro_server.distributed.dispatch.Dispatcher` on the router's session — the real
+architecture, on one machine.
 """
 
 from __future__ import annotations

@@ -11,13 +11,14 @@ States::
     queued ──► running ──► done | failed | cancelled
        └──────────────────────────────► cancelled      (DELETE before it started)
 
-Records survive a restart: ``<store>/jobs/<id>/record.json`` (written through a temporary
-file and ``os.replace``) holds the state, the submitted/started/finished times, the message
-and the validated job.  :meth:`JobManager.start` reloads every record: a job found
-``queued`` is queued again; a job found ``running`` (the service died mid-run) is queued
-again too, and resumes from its checkpoint when it has one (``run_job(resume=True)`` takes
-exactly the steps of an uninterrupted run).  A graceful stop interrupts the running job
-after its current solver iteration and records it ``queued``: it resumes at the next start.
+Records survive a restart: ``<store>/jobs/<id>/record.json`` (written atomically and
+durably by :func:`micro_worker.files.write_json`) holds the state, the
+submitted/started/finished times, the message and the validated job.
+:meth:`JobManager.start` reloads every record: a job found ``queued`` is queued again; a
+job found ``running`` (the service died mid-run) is queued again too, and resumes from its
+checkpoint when it has one (``run_job(resume=True)`` takes exactly the steps of an
+uninterrupted run). A graceful stop interrupts the running job after its current solver
+iteration and records it ``queued``: it resumes at the next start.
 
 Progress: the latest :class:`macro_server.job.Progress` of each job is kept in memory (for
 ``GET /jobs/{id}`` and the event streams), handed to the SSE subscribers (asyncio queues,
@@ -34,7 +35,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import queue
 import re
 import threading
@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from macro_server.job.schema import Job, JobError, parse_job
+from micro_worker.files import write_json
 
 log = logging.getLogger("fe2dem.api")
 
@@ -91,16 +92,6 @@ def json_safe(value):
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
     return value
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write ``data`` as JSON to ``path`` through a temporary file, fsync and ``os.replace``."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        json.dump(data, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 class JobSize(NamedTuple):
@@ -418,7 +409,8 @@ class JobManager:
         return self.jobs_dir / job_id
 
     def workers(self) -> list:
-        """The dispatcher's :class:`~macro_server.distributed.dispatch.WorkerInfo` list (empty without one)."""
+        """The dispatcher's :class:`~macro_server.distributed.dispatch.WorkerInfo` list (empty
+        without one)."""
         if self.dispatcher is None:
             return []
         return sorted(list(self.dispatcher.workers.values()), key=lambda w: w.worker)
@@ -470,7 +462,7 @@ class JobManager:
         return self._records[job_id]
 
     def _save(self, record: JobRecord) -> None:
-        write_json_atomic(self.jobs_dir / record.id / "record.json", record.to_json())
+        write_json(self.jobs_dir / record.id / "record.json", record.to_json())
 
     def _run_loop(self) -> None:
         while True:

@@ -1,4 +1,5 @@
-"""Response models of the REST job service (the request body is :class:`macro_server.job.schema.Job`)."""
+"""Response models of the REST job service (the request body is
+:class:`macro_server.job.schema.Job`)."""
 
 from __future__ import annotations
 
