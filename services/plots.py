@@ -1,6 +1,7 @@
 """The figures of ``fe2dem rve``: a stress-strain curve, the bounds study and the RVE-size
 study. Each is written atomically (:func:`micro_worker.files.atomic_path`), in the format
-named by the file's suffix (PNG without one), with matplotlib's non-interactive backend.
+named by the file's suffix (without one: PNG, ``.png`` appended, as ``savefig`` does), with
+matplotlib's non-interactive backend.
 """
 
 from __future__ import annotations
@@ -21,12 +22,20 @@ def _pyplot():
 
 def save_figure(fig, out) -> None:
     """``fig.savefig(out, dpi=120)`` through a temporary file; the figure is closed."""
+    import matplotlib
+
     from micro_worker.files import atomic_path
 
+    # the temporary name ends in .tmp, so the format is taken from the final name here as
+    # savefig would: its suffix, else savefig.format (PNG) appended to the name
     out = Path(out)
+    fmt = out.suffix[1:]
+    if not fmt:
+        fmt = matplotlib.rcParams["savefig.format"]
+        out = out.with_name(out.name.rstrip(".") + "." + fmt)
     try:
         with atomic_path(out) as tmp:
-            fig.savefig(tmp, dpi=120, format=out.suffix[1:] or None)
+            fig.savefig(tmp, dpi=120, format=fmt)
     finally:
         _pyplot().close(fig)
 
