@@ -8,6 +8,7 @@ no solver settings; those live in :class:`micro_worker.dem.relax.RelaxParams`.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -244,6 +245,23 @@ def save_state(group, state: RVEState) -> None:
         group.create_dataset(name, data=getattr(state, name))
 
 
+def _in_file(read):
+    """Prefix a StateFormatError of ``read(group, ...)`` with the HDF5 file's name."""
+
+    @functools.wraps(read)
+    def wrapper(group, *args, **kwargs):
+        try:
+            return read(group, *args, **kwargs)
+        except StateFormatError as exc:
+            filename = getattr(getattr(group, "file", None), "filename", None)
+            if filename is None or str(exc).startswith(filename):
+                raise
+            raise StateFormatError(f"{filename}: {exc}") from None
+
+    return wrapper
+
+
+@_in_file
 def load_state(group) -> RVEState:
     """Read a state written by :func:`save_state`.
 
@@ -383,6 +401,7 @@ def _packed_v2_columns(group):
     return count, offsets, columns, per_state["H"], per_state["F"]
 
 
+@_in_file
 def load_states(group, indices=None) -> list[RVEState]:
     """Read the states ``indices`` (default: all) written by :func:`save_states`
     (format version 2, or version 1: one dataset per field).

@@ -131,7 +131,7 @@ def test_missing_group(tmp_path):
 )
 def test_bytes_overwritten_in_a_real_file_are_named(tmp_path, loaded_state, name, garbage):
     """A state file whose data bytes are overwritten on disk (h5py still opens it): load_state
-    rejects it with its own error, naming the dataset."""
+    rejects it with its own error, naming the file and the dataset."""
     path = tmp_path / "c.h5"
     with h5py.File(path, "w") as fh:
         save_state(fh.create_group("rve"), loaded_state)
@@ -140,8 +140,9 @@ def test_bytes_overwritten_in_a_real_file_are_named(tmp_path, loaded_state, name
     with open(path, "r+b") as raw:
         raw.seek(offset)
         raw.write(np.float64(garbage).tobytes())
-    with h5py.File(path, "r") as fh, pytest.raises(StateFormatError, match=name):
+    with h5py.File(path, "r") as fh, pytest.raises(StateFormatError, match=name) as info:
         load_state(fh["rve"])
+    assert str(info.value).startswith(f"{path}: ")
 
 
 def test_truncated_state_file_is_named(tmp_path, loaded_state, frictional):
