@@ -20,8 +20,7 @@ from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams
 
 def relax_params(spec: RVEMaterialSpec, mu: float | None = None) -> RelaxParams:
     """Relaxation settings of the recipe (friction ``mu`` overrides the recipe's)."""
-    kt = spec.kn / 2 if spec.kt is None else spec.kt
-    contact = LinearCoulomb(kn=spec.kn, kt=kt, mu=spec.mu if mu is None else mu)
+    contact = LinearCoulomb.from_spec(kn=spec.kn, kt=spec.kt, mu=spec.mu if mu is None else mu)
     fallback = {"auto": "damped" if spec.method == "fire" else "fire", "none": None}.get(
         spec.fallback_method, spec.fallback_method
     )

@@ -36,8 +36,14 @@ def branch_vectors(state: RVEState) -> np.ndarray:
 def contact_force_vectors(state: RVEState, contact: LinearCoulomb) -> np.ndarray:
     """Force on i by j, f_c = −(k_n δ n + f_t t), of each committed contact (m, 2).
 
-    An independent closed form for disks (δ = r_i + r_j − ρ); ellipses are refused.
+    An independent closed form for disks (δ = r_i + r_j − ρ) and the linear law
+    (f_n = k_n δ); ellipses and other laws are refused.
     """
+    if not isinstance(contact, LinearCoulomb):
+        raise ValueError(
+            f"contact_force_vectors: the closed form is for the linear_coulomb law, "
+            f"not {type(contact).__name__}; use RelaxResult.sigma_contacts"
+        )
     if not np.all(state.is_disk):
         raise ValueError(
             "contact_force_vectors: the closed form is for disks; for ellipses use "

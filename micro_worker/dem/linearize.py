@@ -33,6 +33,7 @@ import numpy as np
 
 from micro_worker.dem.constraints import BC_PERIODIC, pair_weights, support_forces
 from micro_worker.dem.contact.kernel import contact_forces_shaped
+from micro_worker.dem.contact.laws import law_from_array
 from micro_worker.dem.neighbors import build_pairs, transfer_history
 from micro_worker.dem.state import RVEState
 
@@ -51,7 +52,8 @@ class Linearization:
     ----------
     state : RVEState
         Relaxed state (periodic, or the framed aggregate relaxed with ``frame``).
-    law_code, law_params : contact law of :func:`micro_worker.dem.contact.kernel.contact_forces_shaped`.
+    law_code, law_params : contact law (code and kernel array,
+        :mod:`micro_worker.dem.contact.laws`) of the kernels.
     skin : float
         Absolute pair-list skin (pairs closer than r_i + r_j + skin are linearized).
     sticking : bool
@@ -165,12 +167,12 @@ class Linearization:
         self.spring, self.normal, self.offset, self.touching = spring, normal, offset_t, touching
         self.weight = weight
         law = np.array(law_params, dtype=np.float64)
-        stick = law.copy()
-        stick[2] = np.inf
+        record = law_from_array(law_code, law)
+        stick = record.sticking().array()
         sliding = np.zeros(m, bool)
-        if branch == "auto" and np.isfinite(law[2]):
-            fn = self._normal_forces(law)
-            cap = law[2] * fn
+        if branch == "auto" and np.isfinite(record.slip_limit(1.0)):
+            fn = self._normal_forces(record.normal_force_probe().array())
+            cap = record.slip_limit(fn)
             sliding = touching & (fn > 0.0) & (np.abs(spring) >= cap * (1.0 - slip_tol))
         self.sliding = sliding
         self.n_sliding = int(sliding.sum())
@@ -206,14 +208,13 @@ class Linearization:
             )
 
     # ------------------------------------------------------------------ helpers
-    def _normal_forces(self, law):
+    def _normal_forces(self, probe):
         """f_n of every pair at the relaxed state, from the kernel's own geometry.
 
-        With μ = 1 and a committed spring above any cap, the trial step returns the
-        capped spring f_t = μ f_n = f_n per pair (0 for pairs not touching).
+        With the law's probe variant (μ = 1: ``ContactLaw.normal_force_probe``) and a
+        committed spring above any cap, the trial step returns the capped spring
+        f_t = f_n per pair (0 for pairs not touching).
         """
-        probe = law.copy()
-        probe[2] = 1.0
         m = len(self.pi)
         spring = np.full(m, _SLIDE_SPRING)
         shift = self._shift_all(self.F0)

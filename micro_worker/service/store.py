@@ -34,12 +34,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from micro_worker.dem.contact.laws import law_from_dict
 from micro_worker.dem.frame import Frame
 from micro_worker.dem.relax import (
     BoundaryParams,
     DampedParams,
     FireParams,
-    LinearCoulomb,
     RelaxParams,
 )
 from micro_worker.dem.state import (
@@ -111,14 +111,14 @@ def _read_json(path: Path):
 
 def params_to_dict(params: RelaxParams) -> dict:
     data = dataclasses.asdict(params)
-    data["contact"].pop("code", None)
+    data["contact"] = params.contact.to_dict()
     return data
 
 
 def params_from_dict(data: dict) -> RelaxParams:
     data = dict(data)
     return RelaxParams(
-        contact=LinearCoulomb(**data.pop("contact")),
+        contact=law_from_dict(data.pop("contact")),
         fire=FireParams(**data.pop("fire")),
         damped=DampedParams(**data.pop("damped")),
         boundary=BoundaryParams(**data.pop("boundary")),

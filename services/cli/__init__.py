@@ -402,10 +402,9 @@ def _setup(args):
         raise CliError(f"--aspect must be >= 1, got {args.aspect}")
     if args.aspect_spread >= 1:
         raise CliError(f"--aspect-spread must be in [0, 1), got {args.aspect_spread}")
-    kt = args.kn / 2 if args.kt is None else args.kt
     try:
         params = RelaxParams(
-            contact=LinearCoulomb(kn=args.kn, kt=kt, mu=args.mu),
+            contact=LinearCoulomb.from_spec(kn=args.kn, kt=args.kt, mu=args.mu),
             method=args.method,
             tol=args.tol,
             max_iter=args.max_iter,
@@ -586,7 +585,7 @@ def _rve_size_study(args) -> int:
     if bad or not bcs:
         raise CliError(f"--bcs: {bad or bcs} not in ['periodic', 'D', 'P', 'S']")
     params = RelaxParams(
-        contact=LinearCoulomb(kn=args.kn, kt=args.kn / 2, mu=args.mu),
+        contact=LinearCoulomb.from_spec(kn=args.kn, mu=args.mu),
         tol=args.tol,
         max_iter=args.max_iter,
     )

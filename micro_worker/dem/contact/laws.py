@@ -1,13 +1,47 @@
-"""Contact laws: one record per law (code, parameters, names, defaults, bounds).
+"""Contact laws: the registry, one record per law (the one place a law's knowledge lives).
+
+A record is a frozen dataclass deriving from :class:`ContactLaw`; its init fields are the
+law's parameters (their defaults are the law's defaults) and its class attributes give
+
+* ``code``: the integer the numba kernels dispatch on, ``name``: its name in files and jobs;
+* ``bounds``: the admissible range of every parameter (checked on construction, the error
+  names the field and the range);
+* :meth:`~ContactLaw.array`: the float array the kernels read (the parameters in order);
+* :meth:`~ContactLaw.stiffness`: (k_n, k_t) of the stiffest branch, from which the
+  contact time t_c = π √(m_eff / k_eff) (m_eff = ½ for unit masses, k_eff = max(k_n, 2 k_t))
+  follows; the kernels' Gershgorin bound (``kernel.law_stiffness``) uses the same pair;
+* :meth:`~ContactLaw.sticking` (the elastic branch for the linearization, μ → ∞),
+  :meth:`~ContactLaw.normal_force_probe` (a variant whose capped tangential force is f_n)
+  and :meth:`~ContactLaw.slip_limit` (the Coulomb cap), used by
+  :mod:`micro_worker.dem.linearize`;
+* :meth:`~ContactLaw.to_dict` / :func:`law_from_dict` (the store's JSON) and
+  :func:`law_from_array` (code and kernel array back to a record).
 
 The kernels (:mod:`micro_worker.dem.contact.kernel`) select a law by its integer ``code`` and
-read its parameters from a float array, as LAMMPS GRANULAR's sub-models do.
+read its parameters from the float array, as LAMMPS GRANULAR's sub-models do.
+
+Adding a law
+------------
+1. here: a record (a ``ContactLaw`` dataclass with a new ``code`` and ``name``) and its
+   entry in :data:`LAWS`;
+2. in :mod:`micro_worker.dem.contact.kernel`: its branch ``if law == CODE`` in
+   ``law_force`` (f_n, f_t from δ, Δu_t and the committed spring) and in
+   ``law_stiffness`` (the stiffness bound), the only two dispatch points numba needs;
+3. in :mod:`macro_server.job.schema` (``RVEMaterialSpec``) and the CLI: the job fields
+   that select it.
+
+JSON: :meth:`ContactLaw.to_dict` gives the parameters, plus ``"law": name`` for every law
+but :data:`DEFAULT_LAW` (the only law of store format 1, whose dicts carry no name: the
+files written so far stay byte-identical, and a dict without ``"law"`` is that law).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -16,37 +50,145 @@ from micro_worker.dem.checks import check_range
 LAW_LINEAR_COULOMB = 0
 """Linear normal spring, incremental tangential spring, Coulomb cap: params [k_n, k_t, μ]."""
 
-LAW_NAMES = {LAW_LINEAR_COULOMB: "linear_coulomb"}
-LAW_PARAM_NAMES = {LAW_LINEAR_COULOMB: ("kn", "kt", "mu")}
 
+class ContactLaw:
+    """Base of the law records (see the module docstring); subclasses are frozen dataclasses.
 
-def law_array(law: int, params: dict) -> np.ndarray:
-    """Pack a law's named parameters into the float array the kernels read."""
-    names = LAW_PARAM_NAMES[law]
-    return np.array([float(params[name]) for name in names], dtype=np.float64)
+    ``bounds``: {parameter: (low, high, low_open)}, checked by :func:`check_range`.
+    """
+
+    code: ClassVar[int]
+    name: ClassVar[str]
+    bounds: ClassVar[dict]
+
+    def __post_init__(self):
+        for name in self.param_names():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"{self.name}.{name} = {value!r} is not a real number")
+            low, high, low_open = self.bounds[name]
+            check_range(f"{self.name}.{name}", value, low, high, low_open=low_open)
+
+    @classmethod
+    def param_names(cls) -> tuple[str, ...]:
+        """The parameters, in the order of :meth:`array`."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.init)
+
+    def array(self) -> np.ndarray:
+        """The float array the kernels read."""
+        return np.array([getattr(self, name) for name in self.param_names()], dtype=np.float64)
+
+    def to_dict(self) -> dict:
+        """The parameters by name (and ``"law"`` unless this is :data:`DEFAULT_LAW`)."""
+        data = {name: getattr(self, name) for name in self.param_names()}
+        if type(self) is not DEFAULT_LAW:
+            data["law"] = self.name
+        return data
+
+    def stiffness(self) -> tuple[float, float]:
+        """(k_n, k_t) of the stiffest branch (sticking), for the stable step and t_c."""
+        raise NotImplementedError
+
+    def contact_time(self) -> float:
+        """t_c = π √(m_eff / k_eff) of a binary contact between unit masses."""
+        kn, kt = self.stiffness()
+        return math.pi * math.sqrt(0.5 / max(kn, 2.0 * kt))
+
+    def sticking(self) -> ContactLaw:
+        """The law on its sticking branch (no slip: the elastic tangent)."""
+        raise NotImplementedError
+
+    def normal_force_probe(self) -> ContactLaw:
+        """A variant whose tangential force, capped from a huge committed spring, is f_n."""
+        raise NotImplementedError
+
+    def slip_limit(self, fn):
+        """The largest |f_t| at normal force ``fn`` (inf: the law never slides)."""
+        raise NotImplementedError
 
 
 @dataclass(frozen=True)
-class LinearCoulomb:
+class LinearCoulomb(ContactLaw):
     """Linear spring contact with Coulomb friction (per unit thickness).
 
     kn : normal stiffness k_n > 0;  kt : tangential stiffness k_t >= 0;
-    mu : friction coefficient μ >= 0.
+    mu : friction coefficient μ >= 0 (inf: no slip).
     """
+
+    name: ClassVar[str] = "linear_coulomb"
+    bounds: ClassVar[dict] = {
+        "kn": (0.0, math.inf, True),
+        "kt": (0.0, math.inf, False),
+        "mu": (0.0, math.inf, False),
+    }
 
     kn: float = 1.0e5
     kt: float = 5.0e4
     mu: float = 0.5
+    # a field, not a ClassVar, as before: dataclasses.asdict(RelaxParams) holds it
     code: int = field(default=LAW_LINEAR_COULOMB, init=False)
 
-    def __post_init__(self):
-        check_range("kn", self.kn, 0.0, math.inf, low_open=True)
-        check_range("kt", self.kt, 0.0, math.inf)
-        check_range("mu", self.mu, 0.0, math.inf)
+    @classmethod
+    def from_spec(cls, kn: float = 1.0e5, kt: float | None = None, mu: float = 0.5):
+        """The law of a job or command line: k_t defaults to k_n / 2."""
+        return cls(kn=kn, kt=kn / 2 if kt is None else kt, mu=mu)
 
-    def array(self) -> np.ndarray:
-        return np.array([self.kn, self.kt, self.mu], dtype=np.float64)
+    def stiffness(self) -> tuple[float, float]:
+        return self.kn, self.kt
 
-    def contact_time(self) -> float:
-        """t_c = π √(m_eff / k_eff) of a binary contact between unit masses."""
-        return math.pi * math.sqrt(0.5 / max(self.kn, 2.0 * self.kt))
+    def sticking(self) -> LinearCoulomb:
+        return dataclasses.replace(self, mu=math.inf)
+
+    def normal_force_probe(self) -> LinearCoulomb:
+        return dataclasses.replace(self, mu=1.0)
+
+    def slip_limit(self, fn):
+        return self.mu * fn
+
+
+LAWS: dict[str, type[ContactLaw]] = {LinearCoulomb.name: LinearCoulomb}
+"""The registry: every law by name."""
+
+LAWS_BY_CODE: dict[int, type[ContactLaw]] = {law.code: law for law in LAWS.values()}
+
+DEFAULT_LAW = LinearCoulomb
+
+
+def law_class(name: str) -> type[ContactLaw]:
+    """The record of the law ``name`` (ValueError naming the known laws)."""
+    try:
+        return LAWS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"contact law {name!r} is not one of {sorted(LAWS)}") from None
+
+
+def law_from_dict(data: dict) -> ContactLaw:
+    """The law of a :meth:`ContactLaw.to_dict` dict (no ``"law"``: :data:`DEFAULT_LAW`)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"contact law: expected a dict of parameters, got {data!r}")
+    data = dict(data)
+    cls = law_class(data.pop("law", DEFAULT_LAW.name))
+    unknown = sorted(set(data) - set(cls.param_names()))
+    if unknown:
+        raise ValueError(
+            f"contact law {cls.name}: unknown parameter(s) {unknown}; "
+            f"its parameters are {list(cls.param_names())}"
+        )
+    return cls(**data)
+
+
+def law_from_array(code: int, params) -> ContactLaw:
+    """The law of a kernel code and parameter array (the inverse of :meth:`ContactLaw.array`)."""
+    try:
+        cls = LAWS_BY_CODE[int(code)]
+    except KeyError:
+        raise ValueError(
+            f"contact law code {code!r} is not one of {sorted(LAWS_BY_CODE)}"
+        ) from None
+    values = [float(v) for v in np.asarray(params, dtype=np.float64).ravel()]
+    names = cls.param_names()
+    if len(values) != len(names):
+        raise ValueError(
+            f"contact law {cls.name}: {len(values)} parameters given, expected {list(names)}"
+        )
+    return cls(**dict(zip(names, values, strict=True)))
