@@ -1,4 +1,8 @@
-"""Contact geometry of two ellipses (or an ellipse and a disk) by the common normal.
+"""Contact geometry of a pair: disks in closed form, ellipses by the common normal.
+
+:func:`pair_geometry` is the one geometry the kernels call (overlap, normal, lever
+vectors, d·n, d·t and a status); the rest of this module is the common normal of two
+ellipses (or an ellipse and a disk):
 
 An ellipse with centre c, semi-axes a >= b and orientation φ has the shape
 matrix Q = R(φ) diag(a², b²) R(φ)ᵀ, the support function h(n) = √(nᵀQn) (the
@@ -185,3 +189,73 @@ def ellipse_contact(
         max_iter,
     )
     return status, g, nx, ny, px, py, math.atan2(ny, nx), it
+
+
+# ---------------------------------------------------------------- the pair geometry of the kernels
+@njit(cache=True, nogil=True, error_model="numpy")
+def orientations(theta, radii, semi_minor, cos_t, sin_t):
+    """cos θ, sin θ of every particle into ``cos_t``, ``sin_t`` if any is an ellipse (b < a).
+
+    Returns whether it did (a disk-only system needs no orientations).
+    """
+    n = theta.shape[0]
+    for q in range(n):
+        if semi_minor[q] != radii[q]:
+            for p in range(n):
+                cos_t[p] = math.cos(theta[p])
+                sin_t[p] = math.sin(theta[p])
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def pair_geometry(xi, yi, ai, bi, ci, si, aj, bj, cj, sj, dx, dy, n0x, n0y, warm):
+    """Overlap, normal and lever vectors of the pair (i, j), disks or ellipses.
+
+    Parameters
+    ----------
+    xi, yi : centre of i;  ai, bi, aj, bj : semi-axes a >= b (b = a: a disk)
+    ci, si, cj, sj : cos/sin of the orientations (:func:`orientations`; read for ellipses)
+    dx, dy : branch vector d = x_j − x_i through the pair's periodic image
+    n0x, n0y, warm : previous normal, and whether to warm-start from it (ellipses)
+
+    Returns
+    -------
+    status : CONTACT, SEPARATED (also: bounding circles apart, d = 0, δ <= 0) or
+        NOT_CONVERGED (the common normal of an ellipse pair);
+    delta : overlap δ > 0;  nx, ny : unit normal from i to j;
+    rix, riy, rjx, rjy : lever vectors r = p − x of the contact point p (x_j through
+        the image);  d_n, d_t : d·n and d·t, t = (−n_y, n_x).
+    Disks (both b = a) have the closed form ρ = |d|, δ = a_i + a_j − ρ, n = d/ρ,
+    r_i = l_i n, r_j = −l_j n with l = a − δ/2, d·n = ρ, d·t = 0; a pair with an
+    ellipse uses the common normal (:func:`ellipse_contact_n`, tolerance 1e-9 rad,
+    60 iterations) and the midpoint of the support points.
+    """
+    d2 = dx * dx + dy * dy
+    rsum = ai + aj
+    if d2 >= rsum * rsum or d2 == 0.0:  # bounding circles apart
+        return SEPARATED, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    if bi != ai or bj != aj:
+        status, delta, nx, ny, px, py, _ = ellipse_contact_n(
+            xi, yi, ai, bi, ci, si, xi + dx, yi + dy, aj, bj, cj, sj, n0x, n0y, warm, 1e-9, 60
+        )
+        if status != CONTACT or delta <= 0.0:
+            if status == CONTACT:
+                status = SEPARATED
+            return status, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        rix = px - xi
+        riy = py - yi
+        rjx = rix - dx
+        rjy = riy - dy
+        d_n = dx * nx + dy * ny
+        d_t = -dx * ny + dy * nx
+        return CONTACT, delta, nx, ny, rix, riy, rjx, rjy, d_n, d_t
+    d_n = math.sqrt(d2)
+    delta = rsum - d_n
+    if delta <= 0.0:  # d2 < rsum² can still round to ρ = rsum
+        return SEPARATED, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    nx = dx / d_n
+    ny = dy / d_n
+    li = ai - 0.5 * delta
+    lj = aj - 0.5 * delta
+    return CONTACT, delta, nx, ny, li * nx, li * ny, -lj * nx, -lj * ny, d_n, 0.0

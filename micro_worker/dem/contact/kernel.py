@@ -1,8 +1,15 @@
-"""Contact laws for 2D disks as stateless numba kernels (LAMMPS GRANULAR style).
+"""Contact forces of 2D disks and ellipses as stateless numba kernels (LAMMPS GRANULAR style).
 
-A law is selected by an integer code and parametrized by a float array, so new
-laws (rolling resistance, Hertz) slot in without changing the call sites and
-without globals or dispatch through objects inside ``@njit`` code.
+Per pair, :func:`pair_forces` runs geometry → history → law → accumulation:
+:func:`micro_worker.dem.contact.geometry.pair_geometry` (overlap, normal, lever vectors),
+the tangential increment Δu_t against the pair's history (spring, normal, d·t),
+:func:`law_force` (f_n, f_t) and the sums of forces, couples and Σ f ⊗ l.
+
+A law is selected by an integer code and parametrized by a float array (the record's
+``array()`` in :mod:`micro_worker.dem.contact.laws`, which also says how to add one), so new
+laws (rolling resistance, Hertz) slot in without changing the call sites and without
+globals or dispatch through objects inside ``@njit`` code: their ``if law == CODE``
+branches live in :func:`law_force` and :func:`law_stiffness` only.
 
 Geometry of a pair (i, j) with branch vector d = x_j − x_i (through the
 periodic image), ρ = |d|, normal n = d/ρ from i to j, tangent t = ẑ × n,
@@ -29,12 +36,34 @@ Matter 10 (2008) 235–246 (objective tangential springs).
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
 
-from micro_worker.dem.contact.geometry import CONTACT, NOT_CONVERGED, ellipse_contact_n
+from micro_worker.dem.contact.geometry import (
+    CONTACT,
+    NOT_CONVERGED,
+    orientations,
+    pair_geometry,
+)
 from micro_worker.dem.contact.laws import LAW_LINEAR_COULOMB
+
+Bodies = namedtuple("Bodies", ["x", "theta", "theta_prev", "radii", "semi_minor"])
+"""x (n, 2) centres (unwrapped; images via the pairs' shift), θ now and at the previous
+call (n,), semi-axes a = radii and b = semi_minor (n,) (b = a: a disk)."""
+
+Pairs = namedtuple("Pairs", ["i", "j", "shift", "weight"])
+"""Candidate pairs i < j (m,), image vectors (m, 2) added to x_j − x_i, and the share
+(m,) of the contact a pair carries (1 in a periodic cell; 1/k for a contact realized by
+k pairs of frame copies)."""
+
+History = namedtuple("History", ["spring", "normal", "offset", "touching"])
+"""Per pair, updated in place: tangential spring f_t (m,), normal (m, 2) and d·t (m,) at
+the last update, and whether it was touching then (m,) bool."""
+
+Sums = namedtuple("Sums", ["force", "torque", "stress"])
+"""Outputs, overwritten: force (n, 2), torque (n,), Σ_c f_c ⊗ l_c (2, 2)."""
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -48,6 +77,147 @@ def _normal_rotation(nx0, ny0, nx, ny):
     return math.atan2(c, d)
 
 
+# ---------------------------------------------------------------- the laws
+@njit(cache=True, nogil=True, error_model="numpy")
+def law_force(law, params, delta, du_t, spring):
+    """(f_n, f_t) of the law ``law`` at overlap δ > 0, tangential increment Δu_t and the
+    committed spring f_t⁰ (zero forces for an unknown code).
+
+    ``LAW_LINEAR_COULOMB`` (params [k_n, k_t, μ]): f_n = k_n δ, f_t = f_t⁰ − k_t Δu_t
+    clipped to |f_t| <= μ f_n.
+    """
+    if law == LAW_LINEAR_COULOMB:
+        fn = params[0] * delta
+        ft = spring - params[1] * du_t
+        cap = params[2] * fn
+        if ft > cap:
+            ft = cap
+        elif ft < -cap:
+            ft = -cap
+        return fn, ft
+    return 0.0, 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def law_stiffness(law, params):
+    """(k_n, k_t) of the law's stiffest (sticking) branch, for :func:`stiffness_rows`
+    (as ``ContactLaw.stiffness`` of the record)."""
+    if law == LAW_LINEAR_COULOMB:
+        return params[0], params[1]
+    return 0.0, 0.0
+
+
+# ---------------------------------------------------------------- kinematics and history
+@njit(cache=True, nogil=True, error_model="numpy")
+def _tangential_increment(n0x, n0y, nx, ny, d_n, d_t, d_t0, dth_i, dth_j, rix, riy, rjx, rjy):
+    """Δu_t = (d·n) Δα + Δ(d·t) + Δθ_j (r_j·n) − Δθ_i (r_i·n) since the last update."""
+    dalpha = _normal_rotation(n0x, n0y, nx, ny)
+    return (
+        d_n * dalpha + (d_t - d_t0) + dth_j * (rjx * nx + rjy * ny) - dth_i * (rix * nx + riy * ny)
+    )
+
+
+# ---------------------------------------------------------------- the pair loop
+@njit(cache=True, nogil=True, error_model="numpy")
+def pair_forces(bodies, pairs, history, law, law_params, out):
+    """:func:`contact_forces_shaped` on named tuples (:data:`Bodies`, :data:`Pairs`,
+    :data:`History`, :data:`Sums`); same returns."""
+    x, theta, theta_prev, radii, semi_minor = bodies
+    pair_i, pair_j, shift, weight = pairs
+    spring, normal_prev, offset_prev, touching = history
+    force, torque, stress = out
+    force[:, :] = 0.0
+    torque[:] = 0.0
+    stress[:, :] = 0.0
+    n_contacts = 0
+    n_failed = 0
+    sum_force = 0.0
+    max_overlap = 0.0
+    cos_t = np.empty(x.shape[0])
+    sin_t = np.empty(x.shape[0])
+    orientations(theta, radii, semi_minor, cos_t, sin_t)
+    for k in range(pair_i.shape[0]):
+        i = pair_i[k]
+        j = pair_j[k]
+        dx = x[j, 0] - x[i, 0] + shift[k, 0]
+        dy = x[j, 1] - x[i, 1] + shift[k, 1]
+        # ---- geometry: overlap δ, normal n, lever vectors r_i, r_j (contact point − centre)
+        status, delta, nx, ny, rix, riy, rjx, rjy, d_n, d_t = pair_geometry(
+            x[i, 0],
+            x[i, 1],
+            radii[i],
+            semi_minor[i],
+            cos_t[i],
+            sin_t[i],
+            radii[j],
+            semi_minor[j],
+            cos_t[j],
+            sin_t[j],
+            dx,
+            dy,
+            normal_prev[k, 0],
+            normal_prev[k, 1],
+            touching[k],
+        )
+        if status != CONTACT:
+            if status == NOT_CONVERGED:
+                n_failed += 1
+            touching[k] = False
+            spring[k] = 0.0
+            continue
+        # ---- history: a new contact starts unloaded with its current frame
+        if not touching[k]:
+            touching[k] = True
+            spring[k] = 0.0
+            normal_prev[k, 0] = nx
+            normal_prev[k, 1] = ny
+            offset_prev[k] = d_t
+        du_t = _tangential_increment(
+            normal_prev[k, 0],
+            normal_prev[k, 1],
+            nx,
+            ny,
+            d_n,
+            d_t,
+            offset_prev[k],
+            theta[i] - theta_prev[i],
+            theta[j] - theta_prev[j],
+            rix,
+            riy,
+            rjx,
+            rjy,
+        )
+        # ---- contact law
+        fn, ft = law_force(law, law_params, delta, du_t, spring[k])
+        spring[k] = ft
+        normal_prev[k, 0] = nx
+        normal_prev[k, 1] = ny
+        offset_prev[k] = d_t
+        # ---- force on j (its negative acts on i), t = (−n_y, n_x), applied at the contact point
+        wk = weight[k]
+        fn *= wk
+        ft *= wk
+        fx = fn * nx - ft * ny
+        fy = fn * ny + ft * nx
+        force[j, 0] += fx
+        force[j, 1] += fy
+        force[i, 0] -= fx
+        force[i, 1] -= fy
+        torque[i] -= rix * fy - riy * fx
+        torque[j] += rjx * fy - rjy * fx
+        stress[0, 0] -= fx * dx
+        stress[0, 1] -= fx * dy
+        stress[1, 0] -= fy * dx
+        stress[1, 1] -= fy * dy
+        n_contacts += 1
+        sum_force += math.sqrt(fn * fn + ft * ft)
+        r_small = min(semi_minor[i], semi_minor[j])
+        if delta > max_overlap * r_small:
+            max_overlap = delta / r_small
+    return n_contacts, sum_force, max_overlap, n_failed
+
+
+# ---------------------------------------------------------------- the entry points
 @njit(cache=True, nogil=True, error_model="numpy")
 def contact_forces(
     x,
@@ -69,25 +239,13 @@ def contact_forces(
 ):
     """Disk contacts: :func:`contact_forces_shaped` with b = a (see there)."""
     offset = np.zeros(pair_i.shape[0])
-    n_contacts, sum_force, max_overlap, _ = contact_forces_shaped(
-        x,
-        theta,
-        theta_prev,
-        radii,
-        radii,
-        pair_i,
-        pair_j,
-        shift,
-        spring,
-        normal_prev,
-        offset,
-        touching,
+    n_contacts, sum_force, max_overlap, _ = pair_forces(
+        Bodies(x, theta, theta_prev, radii, radii),
+        Pairs(pair_i, pair_j, shift, weight),
+        History(spring, normal_prev, offset, touching),
         law,
         law_params,
-        force,
-        torque,
-        stress,
-        weight,
+        Sums(force, torque, stress),
     )
     return n_contacts, sum_force, max_overlap
 
@@ -123,6 +281,7 @@ def contact_forces_shaped(
     the disk law ρΔα − l_iΔθ_i − l_jΔθ_j for disks (d·t = 0, r·n = ±l).
     ``offset_prev`` (m,) keeps d·t of each pair at its last update (in place).
     Returns additionally the number of pairs whose common normal did not converge.
+    The same as :func:`pair_forces` with the arguments grouped in named tuples.
 
     Parameters
     ----------
@@ -144,138 +303,16 @@ def contact_forces_shaped(
     Returns
     -------
     n_contacts : int, sum_force : float (Σ_c |f_c|), max_overlap : float
-        (max δ / min(r_i, r_j))
+        (max δ / min(r_i, r_j)), n_failed : int
     """
-    force[:, :] = 0.0
-    torque[:] = 0.0
-    stress[:, :] = 0.0
-    kn = law_params[0]
-    kt = law_params[1]
-    mu = law_params[2]
-    n_contacts = 0
-    n_failed = 0
-    sum_force = 0.0
-    max_overlap = 0.0
-    # orientations' cos/sin, computed once per call when the first ellipse pair comes up
-    have_trig = False
-    cos_t = np.empty(x.shape[0])
-    sin_t = np.empty(x.shape[0])
-    for k in range(pair_i.shape[0]):
-        i = pair_i[k]
-        j = pair_j[k]
-        dx = x[j, 0] - x[i, 0] + shift[k, 0]
-        dy = x[j, 1] - x[i, 1] + shift[k, 1]
-        d2 = dx * dx + dy * dy
-        rsum = radii[i] + radii[j]
-        if d2 >= rsum * rsum or d2 == 0.0:  # bounding circles apart
-            touching[k] = False
-            spring[k] = 0.0
-            continue
-        # ---- geometry: overlap δ, normal n, lever vectors r_i, r_j (contact point − centre)
-        if semi_minor[i] != radii[i] or semi_minor[j] != radii[j]:
-            if not have_trig:
-                for q in range(x.shape[0]):
-                    cos_t[q] = math.cos(theta[q])
-                    sin_t[q] = math.sin(theta[q])
-                have_trig = True
-            status, delta, nx, ny, px, py, _ = ellipse_contact_n(
-                x[i, 0],
-                x[i, 1],
-                radii[i],
-                semi_minor[i],
-                cos_t[i],
-                sin_t[i],
-                x[i, 0] + dx,
-                x[i, 1] + dy,
-                radii[j],
-                semi_minor[j],
-                cos_t[j],
-                sin_t[j],
-                normal_prev[k, 0],
-                normal_prev[k, 1],
-                touching[k],
-                1e-9,
-                60,
-            )
-            if status != CONTACT or delta <= 0.0:
-                if status == NOT_CONVERGED:
-                    n_failed += 1
-                touching[k] = False
-                spring[k] = 0.0
-                continue
-            rix = px - x[i, 0]
-            riy = py - x[i, 1]
-            rjx = rix - dx
-            rjy = riy - dy
-            d_n = dx * nx + dy * ny
-            d_t = -dx * ny + dy * nx
-        else:
-            d_n = math.sqrt(d2)
-            delta = rsum - d_n
-            if delta <= 0.0:  # d2 < rsum² can still round to ρ = rsum
-                touching[k] = False
-                spring[k] = 0.0
-                continue
-            nx = dx / d_n
-            ny = dy / d_n
-            li = radii[i] - 0.5 * delta
-            lj = radii[j] - 0.5 * delta
-            rix = li * nx
-            riy = li * ny
-            rjx = -lj * nx
-            rjy = -lj * ny
-            d_t = 0.0
-        if not touching[k]:
-            touching[k] = True
-            spring[k] = 0.0
-            normal_prev[k, 0] = nx
-            normal_prev[k, 1] = ny
-            offset_prev[k] = d_t
-        # ---- contact law
-        if law == LAW_LINEAR_COULOMB:
-            dalpha = _normal_rotation(normal_prev[k, 0], normal_prev[k, 1], nx, ny)
-            du_t = (
-                d_n * dalpha
-                + (d_t - offset_prev[k])
-                + (theta[j] - theta_prev[j]) * (rjx * nx + rjy * ny)
-                - (theta[i] - theta_prev[i]) * (rix * nx + riy * ny)
-            )
-            fn = kn * delta
-            ft = spring[k] - kt * du_t
-            cap = mu * fn
-            if ft > cap:
-                ft = cap
-            elif ft < -cap:
-                ft = -cap
-        else:
-            fn = 0.0
-            ft = 0.0
-        spring[k] = ft
-        normal_prev[k, 0] = nx
-        normal_prev[k, 1] = ny
-        offset_prev[k] = d_t
-        # ---- force on j (its negative acts on i), t = (−n_y, n_x), applied at the contact point
-        wk = weight[k]
-        fn *= wk
-        ft *= wk
-        fx = fn * nx - ft * ny
-        fy = fn * ny + ft * nx
-        force[j, 0] += fx
-        force[j, 1] += fy
-        force[i, 0] -= fx
-        force[i, 1] -= fy
-        torque[i] -= rix * fy - riy * fx
-        torque[j] += rjx * fy - rjy * fx
-        stress[0, 0] -= fx * dx
-        stress[0, 1] -= fx * dy
-        stress[1, 0] -= fy * dx
-        stress[1, 1] -= fy * dy
-        n_contacts += 1
-        sum_force += math.sqrt(fn * fn + ft * ft)
-        r_small = min(semi_minor[i], semi_minor[j])
-        if delta > max_overlap * r_small:
-            max_overlap = delta / r_small
-    return n_contacts, sum_force, max_overlap, n_failed
+    return pair_forces(
+        Bodies(x, theta, theta_prev, radii, semi_minor),
+        Pairs(pair_i, pair_j, shift, weight),
+        History(spring, normal_prev, offset_prev, touching),
+        law,
+        law_params,
+        Sums(force, torque, stress),
+    )
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -289,8 +326,7 @@ def stiffness_rows(x, radii, pair_i, pair_j, shift, law, law_params):
     """
     n = x.shape[0]
     rows = np.zeros((n, 3))
-    kn = law_params[0]
-    kt = law_params[1]
+    kn, kt = law_stiffness(law, law_params)
     for k in range(pair_i.shape[0]):
         i = pair_i[k]
         j = pair_j[k]
