@@ -114,7 +114,7 @@ def size_study(
     from micro_worker.dem.relax import LinearCoulomb, RelaxParams
 
     params = RelaxParams(
-        contact=LinearCoulomb(kn=kn, kt=kn / 2, mu=mu),
+        contact=LinearCoulomb.from_spec(kn=kn, mu=mu),
         tol=tol,
         max_iter=max_iter,
     )

@@ -190,10 +190,9 @@ def _setup(args):
         raise CliError(f"--aspect must be >= 1, got {args.aspect}")
     if args.aspect_spread >= 1:
         raise CliError(f"--aspect-spread must be in [0, 1), got {args.aspect_spread}")
-    kt = args.kn / 2 if args.kt is None else args.kt
     try:
         params = RelaxParams(
-            contact=LinearCoulomb(kn=args.kn, kt=kt, mu=args.mu),
+            contact=LinearCoulomb.from_spec(kn=args.kn, kt=args.kt, mu=args.mu),
             method=args.method,
             tol=args.tol,
             max_iter=args.max_iter,
