@@ -12,7 +12,10 @@ from __future__ import annotations
 import math
 import time
 
-BOUNDARY_CONDITIONS = ("periodic", "D", "P", "S")
+from micro_worker.dem.constraints import BC_NAMES
+
+BOUNDARY_CONDITIONS = tuple(BC_NAMES)
+FRAME_CONSTRAINTS = BOUNDARY_CONDITIONS[1:]  # D, P, S: the constraints on a boundary frame
 
 
 def run_constraint(state, path, params, bc, eps_f, cutbacks=0, log=None):
@@ -75,7 +78,7 @@ def bounds_study(state, path, params, eps_f, eps_study=(), cutbacks=0, log=None)
         if log is not None:
             log(f"{bc}: {summary(runs[bc])}")
     for eps in eps_study:
-        for bc in ("D", "P", "S"):
+        for bc in FRAME_CONSTRAINTS:
             runs[f"{bc}@eps_f={eps:g}"], _ = run_constraint(state, path, params, bc, eps, cutbacks)
     return runs
 

@@ -19,6 +19,10 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from macro_server.fe.element_types import ELEMENT_NAMES, PATTERNS, element_type, fbar_types
+from micro_worker.dem.constraints import BC_NAMES
+from micro_worker.dem.contact.laws import LinearCoulomb
+from micro_worker.dem.relax.methods import METHODS
+from micro_worker.dem.relax.params import BoundaryParams, RelaxParams
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -110,19 +114,19 @@ class RVEMaterialSpec(_Model):
     radius_min: Positive = 0.5
     radius_max: Positive = 0.7
     distribution: Literal["bidisperse", "uniform"] = "bidisperse"
-    kn: Positive = 1.0e5
+    kn: Positive = LinearCoulomb.kn
     kt: NonNegative | None = None
-    mu: NonNegative = 0.5
-    bc: Literal["periodic", "D", "P", "S"] = "periodic"
-    eps_f: Annotated[float, Field(gt=0, le=1e8)] = 100.0
+    mu: NonNegative = LinearCoulomb.mu
+    bc: Literal[tuple(BC_NAMES)] = "periodic"
+    eps_f: Annotated[float, Field(gt=0, le=1e8)] = BoundaryParams.eps_f_factor
     pressure: Positive = 100.0
     seed: Annotated[int, Field(ge=0)] = 0
     packing: Literal["shared", "per_point"] = "shared"
-    method: Literal["fire", "damped"] = "fire"
+    method: Literal[tuple(METHODS)] = "fire"
     # a relaxation that fails for a solver reason (budget, stall, instability) is retried from
     # the committed state by this method; "auto": the other one; "none": no retry
-    fallback_method: Literal["auto", "none", "fire", "damped"] = "auto"
-    tol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
+    fallback_method: Literal[("auto", "none", *METHODS)] = "auto"
+    tol: Annotated[float, Field(gt=0, lt=1)] = RelaxParams.tol
     max_iter: Annotated[int, Field(ge=1, le=10**9)] = 200_000
     tangent_step: Annotated[float, Field(gt=0, le=1e-2)] = 1e-5
     tangent_tol: Annotated[float, Field(gt=0, lt=1)] = 1e-8

@@ -13,6 +13,10 @@ import math
 import sys
 from pathlib import Path
 
+from micro_worker.dem.constraints import BC_NAMES
+from micro_worker.dem.contact.laws import LinearCoulomb
+from micro_worker.dem.relax.methods import METHODS
+from micro_worker.dem.relax.params import BoundaryParams, RelaxParams
 from services.cli.options import CliError, int_at_least, nonneg_float, positive_float
 
 
@@ -82,7 +86,7 @@ def _add_rve_options(cmd, shear: bool):
     if shear:
         g.add_argument(
             "--bc",
-            choices=["periodic", "D", "P", "S"],
+            choices=BC_NAMES,
             default="periodic",
             help="boundary constraint: periodic = deforming periodic cell h = F H; on "
             "the boundary frame D = linear displacements, P = periodic, "
@@ -91,7 +95,7 @@ def _add_rve_options(cmd, shear: bool):
         g.add_argument(
             "--eps-f",
             type=positive_float("--eps-f"),
-            default=100.0,
+            default=BoundaryParams.eps_f_factor,
             help="frame penalty ε_f in units of k_n (D, P, S)",
         )
     else:
@@ -107,9 +111,9 @@ def _add_rve_options(cmd, shear: bool):
             help="further ε_f/k_n values (comma-separated, '' for none) whose curves "
             "show the penalty's effect",
         )
-    g.add_argument("--kn", type=positive_float("--kn"), default=1.0e5)
+    g.add_argument("--kn", type=positive_float("--kn"), default=LinearCoulomb.kn)
     g.add_argument("--kt", type=nonneg_float("--kt"), default=None, help="default kn/2")
-    g.add_argument("--mu", type=nonneg_float("--mu"), default=0.5)
+    g.add_argument("--mu", type=nonneg_float("--mu"), default=LinearCoulomb.mu)
     g = cmd.add_argument_group("loading")
     g.add_argument("--gamma", type=float, default=0.1)
     g.add_argument("--steps", type=int_at_least("--steps", 1), default=500)
@@ -118,9 +122,12 @@ def _add_rve_options(cmd, shear: bool):
             "--path", type=Path, help="file of F's (F11 F12 F21 F22 per line) instead of shear"
         )
     g = cmd.add_argument_group("relaxation")
-    g.add_argument("--method", choices=["fire", "damped"], default="fire")
+    g.add_argument("--method", choices=list(METHODS), default="fire")
     g.add_argument(
-        "--tol", type=positive_float("--tol"), default=1e-4, help="unbalanced-force ratio to reach"
+        "--tol",
+        type=positive_float("--tol"),
+        default=RelaxParams.tol,
+        help="unbalanced-force ratio to reach",
     )
     g.add_argument("--max-iter", type=int_at_least("--max-iter", 1), default=100_000)
     g.add_argument(
@@ -152,11 +159,13 @@ def _add_size_options(size):
     size.add_argument("--aspect", type=positive_float("--aspect"), default=1.5)
     size.add_argument("--gamma", type=positive_float("--gamma"), default=0.002)
     size.add_argument("--steps", type=int_at_least("--steps", 1), default=10)
-    size.add_argument("--eps-f", type=positive_float("--eps-f"), default=100.0)
-    size.add_argument("--kn", type=positive_float("--kn"), default=1.0e5)
-    size.add_argument("--mu", type=nonneg_float("--mu"), default=0.5)
+    size.add_argument(
+        "--eps-f", type=positive_float("--eps-f"), default=BoundaryParams.eps_f_factor
+    )
+    size.add_argument("--kn", type=positive_float("--kn"), default=LinearCoulomb.kn)
+    size.add_argument("--mu", type=nonneg_float("--mu"), default=LinearCoulomb.mu)
     size.add_argument("--pressure", type=positive_float("--pressure"), default=100.0)
-    size.add_argument("--tol", type=positive_float("--tol"), default=1e-4)
+    size.add_argument("--tol", type=positive_float("--tol"), default=RelaxParams.tol)
     size.add_argument(
         "--cutbacks",
         type=int_at_least("--cutbacks", 0),
