@@ -61,6 +61,13 @@ def packing_report(state: RVEState, sigma: np.ndarray, min_contacts: int = 3) ->
     )
 
 
+SHAPES = ("disk", "ellipse")
+"""Particle shapes of a generated packing (an ellipse packing has ``aspect`` >= 1)."""
+
+DISTRIBUTIONS = ("bidisperse", "uniform")
+"""Radius distributions of :func:`sample_radii`."""
+
+
 def sample_radii(n: int, radius_min: float, radius_max: float, rng, distribution="bidisperse"):
     """Radii: "bidisperse" (half r_min, half r_max, shuffled) or "uniform" in [r_min, r_max]."""
     if n < 2:
@@ -75,7 +82,7 @@ def sample_radii(n: int, radius_min: float, radius_max: float, rng, distribution
         return radii
     if distribution == "uniform":
         return rng.uniform(radius_min, radius_max, n)
-    raise ValueError(f"distribution: {distribution!r} is not one of ['bidisperse', 'uniform']")
+    raise ValueError(f"distribution: {distribution!r} is not one of {list(DISTRIBUTIONS)}")
 
 
 def generate_packing(
@@ -84,7 +91,7 @@ def generate_packing(
     radius_max: float = 0.7,
     pressure: float = 100.0,
     seed: int = 0,
-    kn: float = 1.0e5,
+    kn: float = LinearCoulomb.kn,
     distribution: str = "bidisperse",
     radii=None,
     pressure_rtol: float = 0.02,
