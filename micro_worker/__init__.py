@@ -83,5 +83,12 @@ _install_legacy_paths(
         "micro_worker.contact": "micro_worker.dem.contact.kernel",
         "micro_worker.ellipse": "micro_worker.dem.contact.geometry",
         "micro_worker.relax": "micro_worker.dem.relax",
-    }
+    },
+    extra={
+        "micro_worker.tangent": {"fd_tangent": "micro_worker.dem.relax"},
+        "micro_worker.frame": {
+            name: "micro_worker.dem.constraints"
+            for name in ("BC_PERIODIC", "BC_D", "BC_P", "BC_S", "BC_CODES")
+        },
+    },
 )

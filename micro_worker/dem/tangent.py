@@ -24,7 +24,6 @@ Index convention: A[i, J, k, L] = ∂P_iJ / ∂F_kL.
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,13 +38,6 @@ if TYPE_CHECKING:  # the relaxation uses this module, not the other way round
 
 COMPONENTS = [(0, 0), (0, 1), (1, 0), (1, 1)]
 """The (k, L) order of the four components of F in flattened tangents."""
-
-
-def __getattr__(name):
-    # fd_tangent lived here until the dem/ layout; kept one release (README changelog)
-    if name == "fd_tangent":
-        return importlib.import_module("micro_worker.dem.relax.driver").fd_tangent
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def linearization(

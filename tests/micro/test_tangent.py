@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from micro_worker.dem.frame import build_frame
-from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
-from micro_worker.dem.tangent import condensed_tangent, fd_tangent, linearization
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, fd_tangent, relax
+from micro_worker.dem.tangent import condensed_tangent, linearization
 
 from helpers import KN, KT, shear, triangular_lattice
 
