@@ -34,12 +34,8 @@ import h5py
 import numpy as np
 
 from micro_worker import files
-from micro_worker.dem.contact.laws import law_from_dict
 from micro_worker.dem.frame import Frame
 from micro_worker.dem.relax import (
-    BoundaryParams,
-    DampedParams,
-    FireParams,
     RelaxParams,
 )
 from micro_worker.dem.state import (
@@ -88,20 +84,13 @@ def _read_json(path: Path):
 
 
 def params_to_dict(params: RelaxParams) -> dict:
-    data = dataclasses.asdict(params)
-    data["contact"] = params.contact.to_dict()
-    return data
+    """The set-up file's form of ``params`` (:meth:`RelaxParams.to_dict`)."""
+    return params.to_dict()
 
 
 def params_from_dict(data: dict) -> RelaxParams:
-    data = dict(data)
-    return RelaxParams(
-        contact=law_from_dict(data.pop("contact")),
-        fire=FireParams(**data.pop("fire")),
-        damped=DampedParams(**data.pop("damped")),
-        boundary=BoundaryParams(**data.pop("boundary")),
-        **data,
-    )
+    """``RelaxParams`` from the set-up file's form (:meth:`RelaxParams.from_dict`)."""
+    return RelaxParams.from_dict(data)
 
 
 _FRAME_ARRAYS = (

@@ -9,12 +9,31 @@ x ← x + Δt v with a fixed Δt: the field's baseline relaxation.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 from numba import njit
 
+from micro_worker.dem.checks import check_range
 from micro_worker.dem.constraints import apply_inverse_mass
 from micro_worker.dem.relax.integrator import Integrator, advance
+
+
+@dataclass(frozen=True)
+class DampedParams:
+    """Explicit dynamics with Cundall local damping λ, step Δt = dt_factor · t_c."""
+
+    dt_factor: float = 1.0 / 6.0
+    damping: float = 0.7
+
+    def __post_init__(self):
+        check_range("damped.dt_factor", self.dt_factor, 0.0, 100.0, low_open=True)
+        check_range("damped.damping", self.damping, 0.0, 1.0)
+
+
+def time_step(params) -> float:
+    """Δt = dt_factor · t_c (``params``: RelaxParams)."""
+    return params.damped.dt_factor * params.contact.contact_time()
 
 
 class DampedControl(NamedTuple):
@@ -26,8 +45,7 @@ class DampedControl(NamedTuple):
 
 def control(params, r_min: float) -> DampedControl:
     """The constants of damped dynamics for ``params`` (RelaxParams)."""
-    return DampedControl(float(params.damped.dt_factor * params.contact.contact_time()),
-                         float(params.damped.damping))  # fmt: skip
+    return DampedControl(float(time_step(params)), float(params.damped.damping))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -44,9 +44,8 @@ import numpy as np
 
 from micro_worker.dem.constraints import BC_CODES
 from micro_worker.dem.frame import frame_constraint
-from micro_worker.dem.relax import damped, fire
 from micro_worker.dem.relax.loop import Control, History, relax_loop
-from micro_worker.dem.relax.methods import METHODS
+from micro_worker.dem.relax.methods import METHODS, controls
 from micro_worker.dem.relax.params import RelaxParams
 from micro_worker.dem.state import RVEState
 from micro_worker.dem.tangent import COMPONENTS, condensed_tangent
@@ -213,8 +212,8 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
     out = relax_loop(
         x, theta, theta_ref, np.asarray(state.radii), np.asarray(state.semi_minor), h, history,
         params.contact.code, params.contact.array(), METHODS[params.method],
-        loop_control(params, r_min), fire.control(params, r_min),
-        damped.control(params, r_min), constraint, F_new, state.reference_volume,
+        loop_control(params, r_min), controls(params, r_min), constraint, F_new,
+        state.reference_volume,
     )  # fmt: skip
     status = out.status
     pi, pj, touching = out.pair_i, out.pair_j, out.touching

@@ -14,12 +14,50 @@ move clipped to ``max_step``. In the mass metric y = M^½ q the mixing uses
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 from numba import njit
 
+from micro_worker.dem.checks import check_range
 from micro_worker.dem.constraints import apply_inverse_mass, mass_norm2
 from micro_worker.dem.relax.integrator import Integrator, advance
+
+
+@dataclass(frozen=True)
+class FireParams:
+    """FIRE 2.0 constants (Guénolé et al. 2020, Table 1) and step control.
+
+    dt_max_factor : Δt_max as a fraction of the contact time t_c.
+    dt_start_factor : Δt₀ as a fraction of Δt_max.
+    dt_min_factor : Δt_min as a fraction of Δt₀ (0.02).
+    max_step_factor : max displacement per step as a fraction of min radius.
+    limit_dt : cap Δt_max at the guaranteed-stable step 2/√λ_G (Gershgorin bound
+        of the stiffness, about 0.65 of the true limit 2/ω_max on jammed packings):
+        with friction an unstable transient slides contacts and changes the
+        answer even when FIRE's cut-back later recovers, so it is prevented.
+    """
+
+    dt_max_factor: float = 1.0 / 6.0
+    dt_start_factor: float = 0.5
+    dt_min_factor: float = 0.02
+    n_delay: int = 20
+    f_inc: float = 1.1
+    f_dec: float = 0.5
+    alpha_start: float = 0.25
+    f_alpha: float = 0.99
+    n_negative_max: int = 2000
+    max_step_factor: float = 0.05
+    initial_delay: bool = True
+    limit_dt: bool = True
+
+    def __post_init__(self):
+        check_range("fire.dt_max_factor", self.dt_max_factor, 0.0, 100.0, low_open=True)
+
+
+def time_step(params) -> float:
+    """Δt_max = dt_max_factor · t_c (``params``: RelaxParams)."""
+    return params.fire.dt_max_factor * params.contact.contact_time()
 
 
 class FireControl(NamedTuple):
@@ -42,7 +80,7 @@ class FireControl(NamedTuple):
 def control(params, r_min: float) -> FireControl:
     """FIRE's constants for ``params`` (RelaxParams) and the smallest radius ``r_min``."""
     fire = params.fire
-    dt_max = params.time_step()
+    dt_max = time_step(params)
     dt_start = fire.dt_start_factor * dt_max
     return FireControl(
         float(dt_max), float(dt_start), float(fire.dt_min_factor * dt_start),

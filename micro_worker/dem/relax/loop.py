@@ -113,10 +113,12 @@ def build(x, radii, h, skin, cons):
 @njit(cache=True, nogil=True, error_model="numpy")
 def relax_loop(
     x, theta, theta_ref, radii, semi_minor, h, history, law, law_params, method, ctl,
-    fire_ctl, damped_ctl, cons, F, volume,
+    method_ctl, cons, F, volume,
 ):  # fmt: skip
     """Relax x, theta (in place) to static equilibrium; returns an :class:`Outcome`.
 
+    ctl : the loop's :class:`Control`; method_ctl : every method's constants
+    (:class:`~micro_worker.dem.relax.methods.MethodControls`), ``method`` picks one;
     theta_ref : rotations at which the history springs were last updated; h : the
     periodic cell, or for a framed aggregate a cell large enough to have no images;
     cons : the :class:`~micro_worker.dem.constraints.Constraint` (periodic: bc = 0).
@@ -179,8 +181,7 @@ def relax_loop(
         dt_limit = 2.0 / math.sqrt(contact_max)
     else:
         dt_limit = stable_step(rows + pen, math.inf)
-    integ = method_cap(method, method_init(method, fire_ctl, damped_ctl), fire_ctl,
-                       damped_ctl, dt_limit)  # fmt: skip
+    integ = method_cap(method, method_init(method, method_ctl), method_ctl, dt_limit)
     if not use_mass:
         lam_pen = penalty_eigen_lower(cons, ones, ones, radii)
         if integ.dt_max * integ.dt_max * lam_pen > 4.0:
@@ -263,8 +264,8 @@ def relax_loop(
 
         # one step of the method (the table of methods: methods.py)
         integ, failed, disp2, step2_max = method_step(
-            method, integ, fire_ctl, damped_ctl, it, power, ff, vv, force, gen, x, theta,
-            radii, inv_r, x_build, motion, cons, mass,
+            method, integ, method_ctl, it, power, ff, vv, force, gen, x, theta, radii, inv_r,
+            x_build, motion, cons, mass,
         )  # fmt: skip
         if failed:
             status |= failed
@@ -298,7 +299,7 @@ def relax_loop(
                 dt_limit = min(dt_limit, 2.0 / math.sqrt(max(rows.max(), contact_max)))
             else:
                 dt_limit = stable_step(rows + pen, dt_limit)
-            integ = method_cap(method, integ, fire_ctl, damped_ctl, dt_limit)
+            integ = method_cap(method, integ, method_ctl, dt_limit)
     return Outcome(
         status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
         tan_offset, touching, dt_limit, support, violation, rebuilds,

@@ -2,49 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 from micro_worker.dem.checks import check_range
 from micro_worker.dem.constraints import BC_NAMES
-from micro_worker.dem.contact.laws import LinearCoulomb
-from micro_worker.dem.relax.methods import METHODS
-
-
-@dataclass(frozen=True)
-class FireParams:
-    """FIRE 2.0 constants (Guénolé et al. 2020, Table 1) and step control.
-
-    dt_max_factor : Δt_max as a fraction of the contact time t_c.
-    dt_start_factor : Δt₀ as a fraction of Δt_max.
-    dt_min_factor : Δt_min as a fraction of Δt₀ (0.02).
-    max_step_factor : max displacement per step as a fraction of min radius.
-    limit_dt : cap Δt_max at the guaranteed-stable step 2/√λ_G (Gershgorin bound
-        of the stiffness, about 0.65 of the true limit 2/ω_max on jammed packings):
-        with friction an unstable transient slides contacts and changes the
-        answer even when FIRE's cut-back later recovers, so it is prevented.
-    """
-
-    dt_max_factor: float = 1.0 / 6.0
-    dt_start_factor: float = 0.5
-    dt_min_factor: float = 0.02
-    n_delay: int = 20
-    f_inc: float = 1.1
-    f_dec: float = 0.5
-    alpha_start: float = 0.25
-    f_alpha: float = 0.99
-    n_negative_max: int = 2000
-    max_step_factor: float = 0.05
-    initial_delay: bool = True
-    limit_dt: bool = True
-
-
-@dataclass(frozen=True)
-class DampedParams:
-    """Explicit dynamics with Cundall local damping λ, step Δt = dt_factor · t_c."""
-
-    dt_factor: float = 1.0 / 6.0
-    damping: float = 0.7
+from micro_worker.dem.contact.laws import LinearCoulomb, law_from_dict
+from micro_worker.dem.relax.damped import DampedParams
+from micro_worker.dem.relax.fire import FireParams
+from micro_worker.dem.relax.methods import METHOD_PARAMS, METHODS, time_step
 
 
 @dataclass(frozen=True)
@@ -132,9 +99,6 @@ class RelaxParams:
         check_range("check_interval", self.check_interval, 1, 10**6)
         check_range("overlap_limit", self.overlap_limit, 0.0, math.inf, low_open=True)
         check_range("skin", self.skin, 0.0, 10.0, low_open=True)
-        check_range("fire.dt_max_factor", self.fire.dt_max_factor, 0.0, 100.0, low_open=True)
-        check_range("damped.dt_factor", self.damped.dt_factor, 0.0, 100.0, low_open=True)
-        check_range("damped.damping", self.damped.damping, 0.0, 1.0)
 
     def with_(self, **changes) -> RelaxParams:
         values = {f: getattr(self, f) for f in self.__dataclass_fields__}
@@ -142,8 +106,23 @@ class RelaxParams:
         return RelaxParams(**values)
 
     def time_step(self) -> float:
-        """Δt_max (FIRE) or Δt (damped) in units of the fictitious unit mass."""
-        tc = self.contact.contact_time()
-        if self.method == "fire":
-            return self.fire.dt_max_factor * tc
-        return self.damped.dt_factor * tc
+        """The method's largest (FIRE) or fixed (damped) step in units of the unit mass."""
+        return time_step(self)
+
+    def to_dict(self) -> dict:
+        """Plain data (JSON-able): every field, the contact law by its registry's dict."""
+        data = dataclasses.asdict(self)
+        data["contact"] = self.contact.to_dict()
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> RelaxParams:
+        """The inverse of :meth:`to_dict` (errors name the field)."""
+        data = dict(data)
+        nested = {name: kind(**data.pop(name)) for name, kind in METHOD_PARAMS.items()}
+        return cls(
+            contact=law_from_dict(data.pop("contact")),
+            boundary=BoundaryParams(**data.pop("boundary")),
+            **nested,
+            **data,
+        )
