@@ -15,7 +15,7 @@ Modules, each usable alone:
 
 Above the FE core: :mod:`macro_server.rve` (the RVE material), :mod:`macro_server.distributed`
 (zenoh dispatch; its ``errors`` need no zenoh) and :mod:`macro_server.job` (schema, run,
-checkpoint, output); docs/architecture-macro.md says where to change what.
+checkpoint, output); docs/architecture.md says where to change what.
 """
 
 from micro_worker.legacy import install as _install_legacy_paths

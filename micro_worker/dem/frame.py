@@ -24,7 +24,8 @@ Construction (from a periodic packing at F = I)
   a copy travelled three radii, no equilibrium); left free without load it would
   absorb the S constraint at no cost.  Keeping them periodic narrows the
   S-admissible motions towards P's, so the response stays between S and P
-  (with every frame particle tied S is P, tested).  No copy is held.
+  (with every frame particle tied S is P, tested).  No copy is held kinematically:
+  every copy is a degree of freedom, constrained only by the penalties and ties.
 * The frame polygon runs through the frame copies along the four edges
   (bottom, right, top, left, counter-clockwise).  Opposite edges are exact
   translates, so it tiles the plane and encloses |V| = det H: |V| is the cell

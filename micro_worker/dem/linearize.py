@@ -62,7 +62,8 @@ class Linearization:
     skin : float
         Absolute pair-list skin (pairs closer than r_i + r_j + skin are linearized).
     sticking : bool
-        Shorthand kept for stability.py: True → ``branch="sticking"``, False → ``"law"``.
+        True → ``branch="sticking"``, False → ``"law"``: the two branches of the stiffness
+        matrix of :mod:`micro_worker.dem.stability`.
     branch : {"sticking", "auto", "law"} or None
         Branch of the Coulomb law (module docstring); overrides ``sticking``.
     slip_tol : float

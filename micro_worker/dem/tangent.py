@@ -4,8 +4,8 @@ Two independent routes:
 
 * :func:`condensed_tangent` — static condensation, the discrete analogue of
   Miehe's condensation for continua (Miehe, CMAME 192 (2003) 559–591): with the
-  free degrees of freedom w (fluctuations in the periodic cell, absolute centres
-  of the free copies on a boundary frame) and the scaled rotations ψ, equilibrium
+  degrees of freedom w (fluctuations in the periodic cell, absolute centres of
+  every copy on a boundary frame) and the scaled rotations ψ, equilibrium
   r(w, F) = 0 gives
 
       A = ∂P/∂F|_w + ∂P/∂w · K⁻¹ · ∂r/∂F|_w,     K = −∂r/∂w,
@@ -42,7 +42,7 @@ COMPONENTS = [(0, 0), (0, 1), (1, 0), (1, 1)]
 
 
 def __getattr__(name):
-    # fd_tangent lived here until the dem/ layout; kept one release (README changelog)
+    # the old path of fd_tangent (now micro_worker.dem.relax), for one release (README changelog)
     if name == "fd_tangent":
         return importlib.import_module("micro_worker.dem.relax.driver").fd_tangent
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -101,8 +101,8 @@ def condensed_tangent(
     params : RelaxParams
         Contact law and constraint (``params.boundary``), as used for the relaxation.
     frame : Frame, optional
-        The boundary frame; required for bc in D, P, S.  Held copies (x = F X,
-        θ = Θ) carry no degree of freedom; free copies are absolute positions.
+        The boundary frame; required for bc in D, P, S.  Every copy is a degree of
+        freedom (absolute centre and ψ); the constraints act through their penalties.
     step : float, optional
         Finite-difference step of w (default 1e-7 · min radius); F is perturbed by 1e-7.
     regularization : float

@@ -7,7 +7,7 @@ gradient F (:func:`micro_worker.dem.relax.relax`), giving the homogenized stress
     P = J σ F⁻ᵀ,
 
 and, when asked, the tangent A = ∂P/∂F by central differences of relaxations
-(:func:`micro_worker.dem.tangent.fd_tangent`, see :class:`TangentSettings`).  The same function
+(:func:`micro_worker.dem.relax.fd_tangent`, see :class:`TangentSettings`).  The same function
 serves the in-process RVE material (``macro_server.rve.material``) and the zenoh worker
 (:mod:`micro_worker.service.worker`), so that both give the same numbers.
 

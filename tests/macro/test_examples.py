@@ -21,8 +21,8 @@ EXAMPLES = ROOT / "examples"
 def test_one_element_shear_equals_standalone_relaxations(tmp_path):
     """Every node prescribed: F = [[1, γ], [0, 1]], γ = 0.01 λ, at all four Gauss points, and
     each gives the stress of a standalone relaxation of the same packing along the same path
-    (what the example's header claims), to the end of the path.  (It replaces the same check
-    on a smaller copy of this job in test_job.py.)"""
+    (what the example's header claims), to the end of the path.  The example file itself is
+    run, so the job users start from is the one tested."""
     job = load_job(EXAMPLES / "one_element_shear.toml")
     steps = job.solver.steps
     result = run_job(job, tmp_path, workers=0, base=EXAMPLES)

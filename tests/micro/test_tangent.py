@@ -105,8 +105,9 @@ def test_fd_tangent_with_a_frame(packing64, framed64):
 
 @pytest.mark.parametrize("bc", ["D", "P", "S"])
 def test_condensed_equals_finite_differences_on_a_frame(sheared, bc):
-    """D, P, S on the 64-disk packing: condensation (penalties, held copies, support-force
-    stress) against central differences of relaxations (measured: 2e-6 to 6e-6)."""
+    """D, P, S on the 64-disk packing: condensation (penalties and ties, every copy a degree
+    of freedom, support-force stress) against central differences of relaxations (measured:
+    2e-6 to 6e-6)."""
     res, params, frame = sheared(bc)
     A, info = condensed_tangent(res.state, params, frame=frame)
     A_fd = fd_tangent(res.state, params, frame=frame)

@@ -315,8 +315,9 @@ def _numbers(result):
 # ------------------------------------------------------------------ 1. the REST flow
 @pytest.mark.slow
 def test_rest_flow_rve_job_on_a_worker_equals_the_in_process_run(router, tmp_path):
-    """POST the RVE job of tests/test_services.py; follow its events to the end; its result
-    is the in-process run's to the last bit; its progress is also published on zenoh."""
+    """POST the RVE job of tests/services/test_services.py (helpers.job_toml); follow its events
+    to the end; its result is the in-process run's to the last bit; its progress is also
+    published on zenoh."""
     ns, store = _ns(), tmp_path / "store"
     store.mkdir()
     body = tomllib.loads(job_toml())

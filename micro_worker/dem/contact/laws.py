@@ -125,7 +125,7 @@ class LinearCoulomb(ContactLaw):
     kn: float = 1.0e5
     kt: float = 5.0e4
     mu: float = 0.5
-    # a field, not a ClassVar, as before: dataclasses.asdict(RelaxParams) holds it
+    # a field, not a ClassVar, so that dataclasses.asdict(RelaxParams) includes the code
     code: int = field(default=LAW_LINEAR_COULOMB, init=False)
 
     @classmethod
