@@ -250,7 +250,7 @@ def test_cut_back_halves_a_failing_increment_and_equals_the_refined_path(packing
 
 # --------------------------------------------------------------- fallback method
 def _fire_cycle_case():
-    """A committed 64-disk state and an F at which FIRE cycles (tests/data/fire_cycle.h5)."""
+    """A committed 64-disk state and an F at which FIRE cycles (tests/micro/data/fire_cycle.h5)."""
     from pathlib import Path
 
     import h5py
