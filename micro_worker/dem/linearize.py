@@ -28,6 +28,8 @@ non-symmetric slip tangent), the others stick; ``"law"``: the incremental law as
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from micro_worker.dem.constraints import (
@@ -48,6 +50,13 @@ BRANCHES = ("sticking", "auto", "law")
 # trial step returns f_t = sgn · μ f_n(x) for any small perturbation: the sliding branch
 # is imposed through the kernel's own cap, without a second implementation of the law.
 _SLIDE_SPRING = 1e300
+
+
+class LinearResponse(NamedTuple):
+    """Generalized forces r (3n,) = (f_x, f_y, m/r) per particle and the stress P (2, 2)."""
+
+    r: np.ndarray
+    P: np.ndarray
 
 
 class Linearization:
@@ -111,8 +120,9 @@ class Linearization:
         self.V = state.reference_volume
         self.periodic = self.bc == BC_PERIODIC
         if self.periodic:
-            pi, pj, _, ok = build_pairs(self.x0, self.radii, state.cell, skin)
-            if not ok:
+            pairs = build_pairs(self.x0, self.radii, state.cell, skin)
+            pi, pj = pairs.i, pairs.j
+            if not pairs.ok:
                 raise ValueError("cell too small for the minimum image")
             weight = np.ones(len(pi))
             d = self.x0[pj] - self.x0[pi]
@@ -122,8 +132,9 @@ class Linearization:
         else:
             # as in relax: no periodic images, a search cell three times the RVE; its
             # shifts are zero and stay so while F changes
-            pi, pj, sh, ok = build_pairs(self.x0, self.radii, 3.0 * state.cell, skin)
-            if not ok:
+            pairs = build_pairs(self.x0, self.radii, 3.0 * state.cell, skin)
+            pi, pj, sh = pairs.i, pairs.j, pairs.shift
+            if not pairs.ok:
                 raise ValueError("framed aggregate: pair search failed")
             c = self.constraint
             weight = np.ones(len(pi))
@@ -301,4 +312,5 @@ class Linearization:
             support_forces(self.constraint, x, theta, F, self.V, force, torque, support)
             sigma = support.T @ x / (J * self.V)
         sigma = 0.5 * (sigma + sigma.T)
-        return np.column_stack([force, torque / self.radii]).ravel(), J * sigma @ np.linalg.inv(F).T
+        r = np.column_stack([force, torque / self.radii]).ravel()
+        return LinearResponse(r, J * sigma @ np.linalg.inv(F).T)

@@ -15,6 +15,7 @@ carried over between lists by a linear merge.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -61,6 +62,16 @@ def _pair_within(x, radii, h, hinv, skin, i, j, out_shift):
     return False
 
 
+class PairList(NamedTuple):
+    """Candidate pairs (i < j) with their image vectors; ``ok`` False if the cell is too small
+    for the minimum image (the lists are then empty)."""
+
+    i: np.ndarray
+    j: np.ndarray
+    shift: np.ndarray
+    ok: bool
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def build_pairs(x, radii, h, skin):
     """All pairs with |x_j − x_i + image| < r_i + r_j + skin.
@@ -77,7 +88,7 @@ def build_pairs(x, radii, h, skin):
     w0, w1 = cell_widths(h)
     empty_i = np.zeros(0, np.int64)
     if rc >= 0.5 * min(w0, w1):
-        return empty_i, empty_i.copy(), np.zeros((0, 2)), False
+        return PairList(empty_i, empty_i.copy(), np.zeros((0, 2)), np.bool_(False))
     nb0 = int(w0 / rc)
     nb1 = int(w1 / rc)
     buf = np.zeros(2)
@@ -100,7 +111,7 @@ def build_pairs(x, radii, h, skin):
                     sh[c, 0] = buf[0]
                     sh[c, 1] = buf[1]
                     c += 1
-        return pi, pj, sh, True
+        return PairList(pi, pj, sh, np.bool_(True))
     # counting sort of the particles by bin of their wrapped fractional coordinates
     s = np.empty((n, 2))
     bins = np.empty((n, 2), np.int64)
@@ -171,7 +182,7 @@ def build_pairs(x, radii, h, skin):
                     sh[a, 0] = h[0, 0] * k0 + h[0, 1] * k1
                     sh[a, 1] = h[1, 0] * k0 + h[1, 1] * k1
                     c += 1
-    return pi[:c].copy(), pj[:c].copy(), sh[:c].copy(), True
+    return PairList(pi[:c].copy(), pj[:c].copy(), sh[:c].copy(), np.bool_(True))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -39,9 +39,9 @@ def stiffness_matrix(
     e = np.zeros(size)
     for b in range(size):
         e[b] = h
-        fp = lin.evaluate(e)[0]
+        fp = lin.evaluate(e).r
         e[b] = -h
-        fm = lin.evaluate(e)[0]
+        fm = lin.evaluate(e).r
         e[b] = 0.0
         K[:, b] = -(fp - fm) / (2 * h)
     return K

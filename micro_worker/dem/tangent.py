@@ -128,22 +128,22 @@ def condensed_tangent(
     e = np.zeros(3 * lin.n)
     for c, b in enumerate(dofs):
         e[b] = h
-        fp, Pp = lin.evaluate(e, F0)
+        plus = lin.evaluate(e, F0)
         e[b] = -h
-        fm, Pm = lin.evaluate(e, F0)
+        minus = lin.evaluate(e, F0)
         e[b] = 0.0
-        K[:, c] = -(fp - fm)[dofs] / (2 * h)
-        dPdw[:, c] = (Pp - Pm).ravel() / (2 * h)
+        K[:, c] = -(plus.r - minus.r)[dofs] / (2 * h)
+        dPdw[:, c] = (plus.P - minus.P).ravel() / (2 * h)
     hF = 1e-7
     dfdF = np.empty((size, 4))
     dPdF = np.empty((4, 4))
     for c, (k, L) in enumerate(COMPONENTS):
         dF = np.zeros((2, 2))
         dF[k, L] = hF
-        fp, Pp = lin.evaluate(zero, F0 + dF)
-        fm, Pm = lin.evaluate(zero, F0 - dF)
-        dfdF[:, c] = (fp - fm)[dofs] / (2 * hF)
-        dPdF[:, c] = (Pp - Pm).ravel() / (2 * hF)
+        plus = lin.evaluate(zero, F0 + dF)
+        minus = lin.evaluate(zero, F0 - dF)
+        dfdF[:, c] = (plus.r - minus.r)[dofs] / (2 * hF)
+        dPdF[:, c] = (plus.P - minus.P).ravel() / (2 * hF)
     # K is kept as it is: non-symmetric with sliding contacts (and, slightly, through the
     # initial-stress terms of the incremental law).  Truncated SVD instead of a diagonal
     # shift: the zero modes are dropped without perturbing the soft genuine modes, whose

@@ -154,7 +154,7 @@ def test_no_tension_and_spring_reset():
         law,
     )
     assert np.all(f == 0) and np.all(m == 0)
-    assert spring[0] == 0.0 and not touching[0] and out[0] == 0
+    assert spring[0] == 0.0 and not touching[0] and out.n_contacts == 0
 
 
 def test_coulomb_cap_and_slip_is_kept():

@@ -31,7 +31,9 @@ support functions: Schneider, Convex Bodies (2014), §1.7.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import numpy as np
 from numba import njit
 
 CONTACT = 0
@@ -147,6 +149,19 @@ def ellipse_contact_n(
     return CONTACT, g, nx, ny, px, py, it
 
 
+class EllipseContact(NamedTuple):
+    """Result of :func:`ellipse_contact`."""
+
+    status: int
+    delta: float
+    nx: float
+    ny: float
+    px: float
+    py: float
+    alpha: float
+    iterations: int
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def ellipse_contact(
     c1x, c1y, a1, b1, phi1, c2x, c2y, a2, b2, phi2, alpha0, warm, tol=1e-12, max_iter=60
@@ -162,6 +177,7 @@ def ellipse_contact(
 
     Returns
     -------
+    An :class:`EllipseContact`:
     status : int     CONTACT, SEPARATED or NOT_CONVERGED
     delta : float    penetration depth (> 0 for CONTACT)
     nx, ny : float   unit normal from 1 to 2
@@ -188,7 +204,7 @@ def ellipse_contact(
         tol,
         max_iter,
     )
-    return status, g, nx, ny, px, py, math.atan2(ny, nx), it
+    return EllipseContact(np.int64(status), g, nx, ny, px, py, math.atan2(ny, nx), it)
 
 
 # ---------------------------------------------------------------- the pair geometry of the kernels
@@ -206,6 +222,21 @@ def orientations(theta, radii, semi_minor, cos_t, sin_t):
                 sin_t[p] = math.sin(theta[p])
             return True
     return False
+
+
+class PairGeometry(NamedTuple):
+    """Contact geometry of a pair (see :func:`pair_geometry`)."""
+
+    status: int
+    delta: float
+    nx: float
+    ny: float
+    rix: float
+    riy: float
+    rjx: float
+    rjy: float
+    d_n: float
+    d_t: float
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -234,7 +265,7 @@ def pair_geometry(xi, yi, ai, bi, ci, si, aj, bj, cj, sj, dx, dy, n0x, n0y, warm
     d2 = dx * dx + dy * dy
     rsum = ai + aj
     if d2 >= rsum * rsum or d2 == 0.0:  # bounding circles apart
-        return SEPARATED, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        return PairGeometry(np.int64(SEPARATED), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     if bi != ai or bj != aj:
         status, delta, nx, ny, px, py, _ = ellipse_contact_n(
             xi, yi, ai, bi, ci, si, xi + dx, yi + dy, aj, bj, cj, sj, n0x, n0y, warm, 1e-9, 60
@@ -242,20 +273,22 @@ def pair_geometry(xi, yi, ai, bi, ci, si, aj, bj, cj, sj, dx, dy, n0x, n0y, warm
         if status != CONTACT or delta <= 0.0:
             if status == CONTACT:
                 status = SEPARATED
-            return status, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+            return PairGeometry(np.int64(status), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         rix = px - xi
         riy = py - yi
         rjx = rix - dx
         rjy = riy - dy
         d_n = dx * nx + dy * ny
         d_t = -dx * ny + dy * nx
-        return CONTACT, delta, nx, ny, rix, riy, rjx, rjy, d_n, d_t
+        return PairGeometry(np.int64(CONTACT), delta, nx, ny, rix, riy, rjx, rjy, d_n, d_t)
     d_n = math.sqrt(d2)
     delta = rsum - d_n
     if delta <= 0.0:  # d2 < rsum² can still round to ρ = rsum
-        return SEPARATED, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        return PairGeometry(np.int64(SEPARATED), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     nx = dx / d_n
     ny = dy / d_n
     li = ai - 0.5 * delta
     lj = aj - 0.5 * delta
-    return CONTACT, delta, nx, ny, li * nx, li * ny, -lj * nx, -lj * ny, d_n, 0.0
+    return PairGeometry(
+        np.int64(CONTACT), delta, nx, ny, li * nx, li * ny, -lj * nx, -lj * ny, d_n, 0.0
+    )

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from collections import namedtuple
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -64,6 +65,16 @@ the last update, and whether it was touching then (m,) bool."""
 
 Sums = namedtuple("Sums", ["force", "torque", "stress"])
 """Outputs, overwritten: force (n, 2), torque (n,), Σ_c f_c ⊗ l_c (2, 2)."""
+
+
+class ContactTotals(NamedTuple):
+    """Totals of one pass over a pair list: touching pairs, Σ_c |f_c|, the largest
+    δ / min(r_i, r_j), and the ellipse pairs whose common normal did not converge."""
+
+    n_contacts: int
+    sum_force: float
+    max_overlap: float
+    n_failed: int
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -142,7 +153,7 @@ def pair_forces(bodies, pairs, history, law, law_params, out):
         dx = x[j, 0] - x[i, 0] + shift[k, 0]
         dy = x[j, 1] - x[i, 1] + shift[k, 1]
         # ---- geometry: overlap δ, normal n, lever vectors r_i, r_j (contact point − centre)
-        status, delta, nx, ny, rix, riy, rjx, rjy, d_n, d_t = pair_geometry(
+        g = pair_geometry(
             x[i, 0],
             x[i, 1],
             radii[i],
@@ -159,12 +170,14 @@ def pair_forces(bodies, pairs, history, law, law_params, out):
             normal_prev[k, 1],
             touching[k],
         )
-        if status != CONTACT:
-            if status == NOT_CONVERGED:
+        if g.status != CONTACT:
+            if g.status == NOT_CONVERGED:
                 n_failed += 1
             touching[k] = False
             spring[k] = 0.0
             continue
+        delta, nx, ny, d_n, d_t = g.delta, g.nx, g.ny, g.d_n, g.d_t
+        rix, riy, rjx, rjy = g.rix, g.riy, g.rjx, g.rjy
         # ---- history: a new contact starts unloaded with its current frame
         if not touching[k]:
             touching[k] = True
@@ -214,7 +227,7 @@ def pair_forces(bodies, pairs, history, law, law_params, out):
         r_small = min(semi_minor[i], semi_minor[j])
         if delta > max_overlap * r_small:
             max_overlap = delta / r_small
-    return n_contacts, sum_force, max_overlap, n_failed
+    return ContactTotals(n_contacts, sum_force, max_overlap, n_failed)
 
 
 # ---------------------------------------------------------------- the entry points
@@ -237,9 +250,10 @@ def contact_forces(
     stress,
     weight,
 ):
-    """Disk contacts: :func:`contact_forces_shaped` with b = a (see there)."""
+    """Disk contacts: :func:`contact_forces_shaped` with b = a (see there); a
+    :class:`ContactTotals`."""
     offset = np.zeros(pair_i.shape[0])
-    n_contacts, sum_force, max_overlap, _ = pair_forces(
+    return pair_forces(
         Bodies(x, theta, theta_prev, radii, radii),
         Pairs(pair_i, pair_j, shift, weight),
         History(spring, normal_prev, offset, touching),
@@ -247,7 +261,6 @@ def contact_forces(
         law_params,
         Sums(force, torque, stress),
     )
-    return n_contacts, sum_force, max_overlap
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

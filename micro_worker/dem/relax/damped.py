@@ -12,11 +12,12 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
 from numba import njit
 
 from micro_worker.dem.checks import check_range
 from micro_worker.dem.constraints import apply_inverse_mass
-from micro_worker.dem.relax.integrator import Integrator, advance
+from micro_worker.dem.relax.integrator import Integrator, StepOutcome, advance
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ def cap(s, ctl, dt_limit):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def step(s, ctl, force, gen, x, theta, inv_r, x_build, motion, cons, mass):
-    """Damp the forces, v ← v + Δt M⁻¹ f_damped, move. Returns (state, disp2, step2_max)."""
+    """Damp the forces, v ← v + Δt M⁻¹ f_damped, move; a :class:`StepOutcome`."""
     damping = ctl.damping
     v = motion.v
     w = motion.w
@@ -95,4 +96,4 @@ def step(s, ctl, force, gen, x, theta, inv_r, x_build, motion, cons, mass):
         v[i, 1] += dt * acc[i, 1]
         w[i] += dt * acc_r[i]
     disp2, step2_max = advance(x, theta, inv_r, x_build, motion, dt, math.inf)
-    return s, disp2, step2_max
+    return StepOutcome(s, np.int64(0), disp2, step2_max)

@@ -17,11 +17,15 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
 from numba import njit
 
 from micro_worker.dem.checks import check_range
 from micro_worker.dem.constraints import apply_inverse_mass, mass_norm2
-from micro_worker.dem.relax.integrator import Integrator, advance
+from micro_worker.dem.relax.integrator import Integrator, StepOutcome, advance
+from micro_worker.status import Status
+
+FIRE_STALLED = int(Status.FIRE_STALLED)
 
 
 @dataclass(frozen=True)
@@ -113,7 +117,7 @@ def step(
     """One FIRE step: adapt Δt and α to the power P, mix the velocities, move.
 
     ``it`` counts the steps taken (this one included), ``ff`` = |f|², ``vv`` = |v|².
-    Returns (new state, stalled, disp2, step2_max): ``stalled`` when more than
+    Returns a :class:`StepOutcome`, failed with ``FIRE_STALLED`` when more than
     ``n_negative_max`` consecutive steps had P <= 0 (nothing moved then).
     """
     dt = s.dt
@@ -131,7 +135,8 @@ def step(
         n_pos = 0
         n_neg += 1
         if n_neg > ctl.n_negative_max:
-            return Integrator(dt, s.dt_max, s.dt_min, alpha, n_pos, n_neg), True, 0.0, 0.0
+            state = Integrator(dt, s.dt_max, s.dt_min, alpha, n_pos, n_neg)
+            return StepOutcome(state, np.int64(FIRE_STALLED), 0.0, 0.0)
         if not (ctl.initial_delay and it < ctl.n_delay):
             if dt * ctl.f_dec >= s.dt_min:
                 dt *= ctl.f_dec
@@ -171,4 +176,6 @@ def step(
         v[i, 1] = keep * v[i, 1] + cm * acc[i, 1]
         w[i] = keep * w[i] + cm * acc_r[i]
     disp2, step2_max = advance(x, theta, inv_r, x_build, motion, dt, ctl.max_step)
-    return Integrator(dt, s.dt_max, s.dt_min, alpha, n_pos, n_neg), False, disp2, step2_max
+    return StepOutcome(
+        Integrator(dt, s.dt_max, s.dt_min, alpha, n_pos, n_neg), np.int64(0), disp2, step2_max
+    )

@@ -30,6 +30,17 @@ class Integrator(NamedTuple):
     n_neg: int
 
 
+class StepOutcome(NamedTuple):
+    """A method step: the new :class:`Integrator`, a failure flag (0: none; a
+    :class:`~micro_worker.status.Status` bit), the largest squared displacement since the
+    pair list was built, the largest squared move of this step."""
+
+    state: Integrator
+    failed: int
+    disp2: float
+    step2_max: float
+
+
 class Motion(NamedTuple):
     """Arrays a step updates in place: velocities v (n, 2) and w = r ω (n,), the last
     displacement (dx, dy, dψ) (n, 3), the accelerations acc (n, 2), acc_r (n,), and

@@ -103,11 +103,14 @@ def stable_step(rows, previous):
 @njit(cache=True, nogil=True, error_model="numpy")
 def build(x, radii, h, skin, cons):
     """Pair list and contact weights (1, or 1/k for contacts shared by frame copies)."""
-    pi, pj, sh, ok = build_pairs(x, radii, h, skin)
-    weight = np.ones(pi.shape[0])
+    pairs = build_pairs(x, radii, h, skin)
+    weight = np.ones(pairs.i.shape[0])
     if cons.bc != BC_PERIODIC:
-        pair_weights(pi, pj, cons.copy_of, cons.offset, cons.copy_start, cons.copy_members, weight)
-    return pi, pj, sh, ok, weight
+        pair_weights(
+            pairs.i, pairs.j, cons.copy_of, cons.offset, cons.copy_start, cons.copy_members,
+            weight,
+        )  # fmt: skip
+    return pairs.i, pairs.j, pairs.shift, pairs.ok, weight
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -199,10 +202,14 @@ def relax_loop(
     failed_streak = 0
     rebuilds = 0
     while True:
-        n_contacts, sum_force, max_overlap, n_failed = contact_forces_shaped(
+        totals = contact_forces_shaped(
             x, theta, theta_prev, radii, semi_minor, pi, pj, sh, spring, normal, tan_offset,
             touching, law, law_params, force, torque, stress, weight,
         )  # fmt: skip
+        n_contacts = totals.n_contacts
+        sum_force = totals.sum_force
+        max_overlap = totals.max_overlap
+        n_failed = totals.n_failed
         if bc != BC_PERIODIC:
             violation = support_forces(cons, x, theta, F, volume, force, torque, support)
         # one pass: residual, the power P = f·v, |f|², |v|² (generalized coordinates)
@@ -263,13 +270,16 @@ def relax_loop(
         it += 1
 
         # one step of the method (the table of methods: methods.py)
-        integ, failed, disp2, step2_max = method_step(
+        step = method_step(
             method, integ, method_ctl, it, power, ff, vv, force, gen, x, theta, radii, inv_r,
             x_build, motion, cons, mass,
         )  # fmt: skip
-        if failed:
-            status |= failed
+        integ = step.state
+        if step.failed:
+            status |= step.failed
             break
+        disp2 = step.disp2
+        step2_max = step.step2_max
         if step2_max > half_skin2:
             # no quasi-static relaxation moves a particle half the skin in one step
             status |= UNSTABLE

@@ -17,7 +17,6 @@ from numba import njit
 
 import micro_worker.dem.relax.damped as damped
 import micro_worker.dem.relax.fire as fire
-from micro_worker.status import Status
 
 METHOD_FIRE = 0
 METHOD_DAMPED = 1
@@ -54,9 +53,6 @@ def other_methods(method: str) -> list[str]:
     return [name for name in METHODS if name != method]
 
 
-_FIRE_STALLED = int(Status.FIRE_STALLED)
-
-
 @njit(cache=True, nogil=True, error_model="numpy")
 def method_init(method, ctl):
     """The method's initial :class:`Integrator` (``ctl``: :class:`MethodControls`)."""
@@ -78,19 +74,15 @@ def method_step(
     method, s, ctl, it, power, ff, vv, force, gen, x, theta, radii, inv_r, x_build, motion,
     cons, mass,
 ):  # fmt: skip
-    """One step of the method: (new state, failure flag or 0, disp2, step2_max).
+    """One step of the method: a :class:`~micro_worker.dem.relax.integrator.StepOutcome`.
 
     it : steps taken (this one included); power, ff, vv : f·v, |f|², |v|² of the forces
     ``force``, ``gen`` (generalized couples m/r); disp2 : the largest squared displacement
     since the pair list was built; step2_max : the largest squared move of this step.
     """
     if method == METHOD_FIRE:
-        s, stalled, disp2, step2_max = fire.step(
+        return fire.step(
             s, ctl.fire, it, power, ff, vv, force, gen, x, theta, radii, inv_r, x_build,
             motion, cons, mass,
         )  # fmt: skip
-        return s, _FIRE_STALLED if stalled else 0, disp2, step2_max
-    s, disp2, step2_max = damped.step(
-        s, ctl.damped, force, gen, x, theta, inv_r, x_build, motion, cons, mass
-    )
-    return s, 0, disp2, step2_max
+    return damped.step(s, ctl.damped, force, gen, x, theta, inv_r, x_build, motion, cons, mass)
