@@ -5,6 +5,7 @@ A file is written to a temporary name in its own folder, flushed to disk (``fsyn
 renamed over the final name (``os.replace``, atomic on POSIX) and the folder is synced so
 that the rename itself survives a power cut. A reader therefore sees the old file or the
 new one, never a half-written one; a crash leaves at most a ``.<name>.<id>.tmp`` file.
+Figures go the same way (:func:`save_figure`; matplotlib is imported only there).
 """
 
 from __future__ import annotations
@@ -78,3 +79,25 @@ def write_text(path: str | os.PathLike, text: str, durable: bool = True) -> None
 def write_json(path: str | os.PathLike, data, durable: bool = True, **dumps) -> None:
     """Atomically replace ``path`` with ``json.dumps(data, **dumps)``."""
     write_text(path, json.dumps(data, **dumps), durable=durable)
+
+
+def save_figure(fig, path: str | os.PathLike, **savefig_kwargs) -> Path:
+    """Atomically write a matplotlib figure: ``fig.savefig(path, **savefig_kwargs)`` through a
+    temporary file (the figure stays open; the caller closes it). Returns the final path.
+
+    Without ``format=`` the format is named by the final name's suffix, as ``savefig`` would
+    take it (the temporary name ends in ``.tmp``); a name without one gets matplotlib's
+    ``savefig.format`` (PNG) and that suffix appended, as ``savefig`` does.
+    """
+    import matplotlib
+
+    path = Path(path)
+    fmt = savefig_kwargs.pop("format", None)
+    if fmt is None:
+        fmt = path.suffix[1:]
+        if not fmt:
+            fmt = matplotlib.rcParams["savefig.format"]
+            path = path.with_name(path.name.rstrip(".") + "." + fmt)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=fmt, **savefig_kwargs)
+    return path

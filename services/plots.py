@@ -1,12 +1,10 @@
 """The figures of ``fe2dem rve``: a stress-strain curve, the bounds study and the RVE-size
-study. Each is written atomically (:func:`micro_worker.files.atomic_path`), in the format
+study. Each is written atomically (:func:`micro_worker.files.save_figure`), in the format
 named by the file's suffix (without one: PNG, ``.png`` appended, as ``savefig`` does), with
 matplotlib's non-interactive backend.
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 COLORS = {"D": "C3", "P": "C0", "S": "C2", "periodic": "k"}
 
@@ -20,22 +18,13 @@ def _pyplot():
     return plt
 
 
-def save_figure(fig, out) -> None:
-    """``fig.savefig(out, dpi=120)`` through a temporary file; the figure is closed."""
-    import matplotlib
+def _save(fig, out) -> None:
+    """``fig.savefig(out, dpi=120)`` atomically (:func:`micro_worker.files.save_figure`);
+    the figure is closed."""
+    from micro_worker.files import save_figure
 
-    from micro_worker.files import atomic_path
-
-    # the temporary name ends in .tmp, so the format is taken from the final name here as
-    # savefig would: its suffix, else savefig.format (PNG) appended to the name
-    out = Path(out)
-    fmt = out.suffix[1:]
-    if not fmt:
-        fmt = matplotlib.rcParams["savefig.format"]
-        out = out.with_name(out.name.rstrip(".") + "." + fmt)
     try:
-        with atomic_path(out) as tmp:
-            fig.savefig(tmp, dpi=120, format=fmt)
+        save_figure(fig, out, dpi=120)
     finally:
         _pyplot().close(fig)
 
@@ -57,7 +46,7 @@ def plot_shear(data, out) -> None:
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    save_figure(fig, out)
+    _save(fig, out)
 
 
 def plot_bounds(runs, out, title: str) -> None:
@@ -97,7 +86,7 @@ def plot_bounds(runs, out, title: str) -> None:
     axes[0].legend(fontsize=7)
     fig.suptitle(f"Bounds D ≥ P ≥ S: {title}", fontsize=9)
     fig.tight_layout()
-    save_figure(fig, out)
+    _save(fig, out)
 
 
 def plot_size(rows, summary, bcs, sizes, out) -> None:
@@ -139,4 +128,4 @@ def plot_size(rows, summary, bcs, sizes, out) -> None:
     for a in (ax, bx):
         a.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    save_figure(fig, out)
+    _save(fig, out)

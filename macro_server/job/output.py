@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 
 from macro_server.fe.element_types import ELEMENT_TYPES, element_type
-from micro_worker.files import atomic_path, write_text
+from micro_worker.files import atomic_path, save_figure, write_text
 
 XDMF_TOPOLOGY = {name: (t.xdmf_topology, t.n_nodes) for name, t in ELEMENT_TYPES.items()}
 """XDMF topology name and nodes per element of every kind (from the element registry)."""
@@ -190,7 +190,7 @@ def plot_load_displacement(path: Path, steps: list[dict], set_name: str, compone
     ax.set_ylabel(f"|R_{'xy'[component]}| on {set_name}")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     plt.close(fig)
 
 
@@ -215,7 +215,7 @@ def plot_deformed_mesh(
     fig.colorbar(pc, ax=ax, label=label)
     ax.set_title(f"deformed mesh (displacements × {scale:g})")
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     plt.close(fig)
 
 
@@ -276,5 +276,5 @@ def plot_rve(path: Path, state, contact, title: str = ""):
     ax.autoscale()
     ax.set_title(title or "RVE: contact forces (line width ∝ normal force)")
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     plt.close(fig)

@@ -309,11 +309,14 @@ def load_packing_csv(path, density: float = 1.0) -> RVEState:
 
 
 def save_packing_csv(path, state: RVEState) -> None:
-    """Write a packing with F = I and a rectangular cell in the format read above."""
+    """Write a packing with F = I and a rectangular cell in the format read above
+    (atomically: :func:`micro_worker.files.atomic_path`)."""
+    from micro_worker.files import atomic_path
+
     H = state.cell
     if abs(H[0, 1]) > 0 or abs(H[1, 0]) > 0:
         raise ValueError("save_packing_csv: only rectangular cells can be written")
-    with open(path, "w") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w") as fh:
         fh.write(f"# cell {float(H[0, 0])!r} {float(H[1, 1])!r}\n")
         if np.all(state.is_disk):
             fh.write("x,y,radius\n")
