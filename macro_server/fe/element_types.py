@@ -85,6 +85,13 @@ class ElementType:
         """∂N_a/∂ξ_j at reference points ``xi`` (n_pts, 2): shape (n_pts, n_nodes, 2)."""
         raise NotImplementedError
 
+    def elements_per_cell(self, pattern: str) -> int:
+        """Elements :meth:`tile` splits one rectangle cell into with ``pattern`` (so a
+        structured nx × ny rectangle has nx·ny times as many), counted by tiling a unit cell."""
+        corners = CellCorners(*(np.array([k]) for k in range(4)))
+        unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+        return len(self.tile(unit, corners, pattern).elements)
+
     def tile(self, nodes: np.ndarray, corners: CellCorners, pattern: str) -> Tiling:
         """Split the rectangle cells with the given corner nodes into elements.
 

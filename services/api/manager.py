@@ -45,6 +45,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from macro_server.fe.element_types import element_type
 from macro_server.job.schema import Job, JobError, parse_job
 from micro_worker.files import write_json
 
@@ -108,18 +109,18 @@ class JobSize(NamedTuple):
 
 def job_size(job: Job) -> JobSize:
     """Elements, Gauss points per element and particles per RVE (1 for neo-Hooke) of a job,
-    without building its mesh (a rectangle: quad4 one element per cell with 4 points; tri3
+    without building its mesh: a rectangle's cells times the elements its element type
+    splits a cell into, and that type's Gauss rule (the registry,
+    :mod:`macro_server.fe.element_types`: quad4 one element per cell with 4 points; tri3
     two ("diagonal") or four ("crossed") per cell with 1 point).
 
     Only a rectangle mesh can be sized (the REST service refuses Gmsh meshes)."""
     mesh = job.mesh
     if mesh.type != "rectangle":
         raise ValueError("only a rectangle mesh can be sized before it is read")
-    cells = mesh.nx * mesh.ny
-    if mesh.element == "quad4":
-        elements, points = cells, 4
-    else:
-        elements, points = cells * (4 if mesh.pattern == "crossed" else 2), 1
+    etype = element_type(mesh.element)
+    elements = mesh.nx * mesh.ny * etype.elements_per_cell(mesh.pattern)
+    points = etype.n_gauss
     particles = job.material.particles if job.material.type == "rve" else 1
     return JobSize(elements, points, particles)
 
