@@ -21,8 +21,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from macro_server.fe.element_types import ELEMENT_NAMES, PATTERNS, element_type, fbar_types
 from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
+from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
 from micro_worker.dem.relax.params import BoundaryParams, RelaxParams
+from micro_worker.service.batch import TangentSettings
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -107,13 +109,13 @@ class RVEMaterialSpec(_Model):
     """Granular RVE recipe (micro_worker): packing, contact law, constraint, relaxation."""
 
     type: Literal["rve"] = "rve"
-    shape: Literal["disk", "ellipse"] = "disk"
+    shape: Literal[SHAPES] = SHAPES[0]
     particles: Annotated[int, Field(ge=16, le=100_000)] = 64
     aspect: Annotated[float, Field(ge=1.0, le=5.0)] = 1.5
     aspect_spread: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
     radius_min: Positive = 0.5
     radius_max: Positive = 0.7
-    distribution: Literal["bidisperse", "uniform"] = "bidisperse"
+    distribution: Literal[DISTRIBUTIONS] = DISTRIBUTIONS[0]
     kn: Positive = LinearCoulomb.kn
     kt: NonNegative | None = None
     mu: NonNegative = LinearCoulomb.mu
@@ -122,14 +124,15 @@ class RVEMaterialSpec(_Model):
     pressure: Positive = 100.0
     seed: Annotated[int, Field(ge=0)] = 0
     packing: Literal["shared", "per_point"] = "shared"
-    method: Literal[tuple(METHODS)] = "fire"
+    method: Literal[tuple(METHODS)] = RelaxParams.method
     # a relaxation that fails for a solver reason (budget, stall, instability) is retried from
     # the committed state by this method; "auto": the other one; "none": no retry
     fallback_method: Literal[("auto", "none", *METHODS)] = "auto"
     tol: Annotated[float, Field(gt=0, lt=1)] = RelaxParams.tol
     max_iter: Annotated[int, Field(ge=1, le=10**9)] = 200_000
-    tangent_step: Annotated[float, Field(gt=0, le=1e-2)] = 1e-5
-    tangent_tol: Annotated[float, Field(gt=0, lt=1)] = 1e-8
+    # the FD tangent's step on F and relaxation tolerance (TangentSettings: defaults, ranges)
+    tangent_step: Annotated[float, Field(gt=0, le=TangentSettings.max_step)] = TangentSettings.step
+    tangent_tol: Annotated[float, Field(gt=0, lt=1)] = TangentSettings.tol
     imperfections: list[Imperfection] = Field(default_factory=list)
 
     @model_validator(mode="after")

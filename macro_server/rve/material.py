@@ -34,11 +34,7 @@ import numpy as np
 
 from macro_server.fe.material import MaterialResponse, inverted_points
 from micro_worker.dem.relax import RelaxParams
-from micro_worker.service.batch import TangentSettings, evaluate_points
-from micro_worker.status import Status
-
-TANGENT_FAILED = int(Status.TANGENT_FAILED)
-"""Status bit: the stress converged but a tangent relaxation did not."""
+from micro_worker.service.batch import TANGENT_FAILED, TangentSettings, evaluate_points
 
 __all__ = ["RVEMaterial", "RVEResponse", "TangentSettings", "TANGENT_FAILED"]
 

@@ -18,6 +18,7 @@ from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams
+from micro_worker.dem.relax.methods import METHODS
 
 if TYPE_CHECKING:  # the recipe's type only: the RVE layer does not import the job layer
     from macro_server.job.schema import RVEMaterialSpec
@@ -26,9 +27,9 @@ if TYPE_CHECKING:  # the recipe's type only: the RVE layer does not import the j
 def relax_params(spec: RVEMaterialSpec, mu: float | None = None) -> RelaxParams:
     """Relaxation settings of the recipe (friction ``mu`` overrides the recipe's)."""
     contact = LinearCoulomb.from_spec(kn=spec.kn, kt=spec.kt, mu=spec.mu if mu is None else mu)
-    fallback = {"auto": "damped" if spec.method == "fire" else "fire", "none": None}.get(
-        spec.fallback_method, spec.fallback_method
-    )
+    # "auto": the first other method of the table; "none": no retry
+    auto = next(m for m in METHODS if m != spec.method)
+    fallback = {"auto": auto, "none": None}.get(spec.fallback_method, spec.fallback_method)
     return RelaxParams(
         contact=contact,
         method=spec.method,

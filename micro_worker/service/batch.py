@@ -17,13 +17,17 @@ Reference: Miehe & Dettmar, CMAME 193 (2004) 225–256.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from micro_worker.dem.relax import fd_tangent, relax
 from micro_worker.status import Status
 
-TANGENT_FAILED = int(Status.TANGENT_FAILED)  # the stress converged, a tangent relaxation not
+TANGENT_FAILED = int(Status.TANGENT_FAILED)
+"""Status bit (as a plain int for the status arrays): the stress converged but a tangent
+relaxation did not. The one alias of :attr:`micro_worker.status.Status.TANGENT_FAILED`
+(:mod:`macro_server.rve.material` re-exports it)."""
 
 
 @dataclass(frozen=True)
@@ -42,15 +46,17 @@ class TangentSettings:
     tol: float = 1e-8
     max_iter: int = 200_000
     origin: str = "committed"
+    max_step: ClassVar[float] = 1e-2  # the largest admissible step (the job schema's too)
 
     def __post_init__(self):
         if self.origin not in ("committed", "trial"):
             raise ValueError(
                 f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']"
             )
-        if not (0.0 < self.step <= 1e-2):
+        if not (0.0 < self.step <= self.max_step):
             raise ValueError(
-                f"tangent step = {self.step!r} is outside the admissible range (0, 0.01]"
+                f"tangent step = {self.step!r} is outside the admissible range "
+                f"(0, {self.max_step!r}]"
             )
         if not (0.0 < self.tol < 1.0):
             raise ValueError(f"tangent tol = {self.tol!r} is outside the admissible range (0, 1)")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
+from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
 from micro_worker.dem.relax.params import BoundaryParams, RelaxParams
 from services.cli.options import CliError, int_at_least, nonneg_float, positive_float
@@ -59,7 +60,7 @@ def _add_rve_options(cmd, shear: bool):
             "--packing", type=Path, help="CSV packing (x,y,radius); overrides generation"
         )
     g.add_argument("--particles", type=int_at_least("--particles", 2), default=256)
-    g.add_argument("--shape", choices=["disk", "ellipse"], default="disk")
+    g.add_argument("--shape", choices=SHAPES, default=SHAPES[0])
     g.add_argument(
         "--aspect",
         type=positive_float("--aspect"),
@@ -74,7 +75,7 @@ def _add_rve_options(cmd, shear: bool):
     )
     g.add_argument("--radius-min", type=positive_float("--radius-min"), default=0.5)
     g.add_argument("--radius-max", type=positive_float("--radius-max"), default=0.7)
-    g.add_argument("--distribution", choices=["bidisperse", "uniform"], default="bidisperse")
+    g.add_argument("--distribution", choices=DISTRIBUTIONS, default=DISTRIBUTIONS[0])
     g.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
     g.add_argument(
         "--pressure",
@@ -122,7 +123,7 @@ def _add_rve_options(cmd, shear: bool):
             "--path", type=Path, help="file of F's (F11 F12 F21 F22 per line) instead of shear"
         )
     g = cmd.add_argument_group("relaxation")
-    g.add_argument("--method", choices=list(METHODS), default="fire")
+    g.add_argument("--method", choices=list(METHODS), default=RelaxParams.method)
     g.add_argument(
         "--tol",
         type=positive_float("--tol"),
@@ -154,8 +155,8 @@ def _add_size_options(size):
     size.add_argument(
         "--seeds", type=int_at_least("--seeds", 1), default=4, help="packings per size"
     )
-    size.add_argument("--bcs", default="periodic,D,P,S", help="constraints, comma-separated")
-    size.add_argument("--shape", choices=["disk", "ellipse"], default="disk")
+    size.add_argument("--bcs", default=",".join(BC_NAMES), help="constraints, comma-separated")
+    size.add_argument("--shape", choices=SHAPES, default=SHAPES[0])
     size.add_argument("--aspect", type=positive_float("--aspect"), default=1.5)
     size.add_argument("--gamma", type=positive_float("--gamma"), default=0.002)
     size.add_argument("--steps", type=int_at_least("--steps", 1), default=10)
