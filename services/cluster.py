@@ -50,9 +50,49 @@ def run_router(settings: ZenohSettings, stop: threading.Event, on_ready=None) ->
 
 
 def free_port() -> int:
+    """A loopback TCP port free at this moment (it is released again: see
+    :func:`with_free_port` for binding it without a race)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def port_in_use(exc) -> bool:
+    """``exc`` (or a process's output) says the address was taken: the OS's EADDRINUSE, as
+    Python's OSError words it (``[Errno 98] Address already in use``) or as zenoh's
+    ``ZError`` does (``... Address already in use (os error 98) ...``)."""
+    text = str(exc).lower()
+    return "address already in use" in text or "errno 98" in text or "os error 98" in text
+
+
+def with_free_port(start, attempts: int = 5):
+    """``(port, start(port))`` on a free loopback port.
+
+    :func:`free_port` releases the port it found before ``start`` binds it, so another
+    process may take it in between (zenoh cannot listen on port 0 and report the port it
+    got); ``start`` is then called again with another port when it fails with "address
+    already in use" (:func:`port_in_use`), up to ``attempts`` times. Other errors pass.
+    """
+    for attempt in range(attempts):
+        port = free_port()
+        try:
+            return port, start(port)
+        except Exception as exc:
+            if attempt == attempts - 1 or not port_in_use(exc):
+                raise
+            log.info("port %d was taken before it could be bound; trying another", port)
+    raise AssertionError("unreachable")
+
+
+def open_local_router(host: str = "127.0.0.1") -> tuple[str, object]:
+    """A zenoh router session in this process listening on a free TCP port of ``host``:
+    ``(endpoint, session)`` (:func:`with_free_port`)."""
+
+    def start(port):
+        endpoint = f"tcp/{host}:{port}"
+        return endpoint, open_session(ZenohSettings(mode="router", listen=(endpoint,)))
+
+    return with_free_port(start)[1]
 
 
 def warm_numba_cache() -> None:
@@ -136,8 +176,7 @@ class LocalDeployment:
         from macro_server.distributed.dispatch import Dispatcher, DispatchSettings
 
         self.root.mkdir(parents=True, exist_ok=True)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.session = open_session(ZenohSettings(mode="router", listen=(self.endpoint,)))
+        self.endpoint, self.session = open_local_router()
         try:
             self.dispatcher = Dispatcher(
                 self.session, self.keys, self.dispatch_settings or DispatchSettings()

@@ -94,26 +94,20 @@ def two_quads_meshio():
 
 
 # ------------------------------------------------------------------ ports
+# the ones LocalDeployment binds its router with (imported lazily: services.cluster imports
+# zenoh, which a test of the FE core alone need not have)
 def port_in_use(exc) -> bool:
-    """``exc`` (or a process's output) says the address was taken."""
-    text = str(exc).lower()
-    return "address already in use" in text or "errno 98" in text
+    """:func:`services.cluster.port_in_use`."""
+    from services.cluster import port_in_use
+
+    return port_in_use(exc)
 
 
 def with_free_port(start, attempts=5):
-    """``(port, start(port))`` on a free loopback port.  free_port() releases the port it
-    found before ``start`` binds it, so another process may take it in between: ``start`` is
-    then called again with another port when it fails with "address already in use"."""
-    from services.cluster import free_port
+    """:func:`services.cluster.with_free_port`: ``(port, start(port))`` on a free port."""
+    from services.cluster import with_free_port
 
-    for attempt in range(attempts):
-        port = free_port()
-        try:
-            return port, start(port)
-        except Exception as exc:
-            if attempt == attempts - 1 or not port_in_use(exc):
-                raise
-    raise AssertionError("unreachable")
+    return with_free_port(start, attempts)
 
 
 def bound_socket():
@@ -130,10 +124,6 @@ def bound_socket():
 
 def open_router():
     """A zenoh router in this process on a free loopback port: (endpoint, session)."""
-    from micro_worker.service.transport import ZenohSettings, open_session
+    from services.cluster import open_local_router
 
-    def start(port):
-        endpoint = f"tcp/127.0.0.1:{port}"
-        return endpoint, open_session(ZenohSettings(mode="router", listen=(endpoint,)))
-
-    return with_free_port(start)[1]
+    return open_local_router()
