@@ -148,3 +148,21 @@ def test_one_source_for_the_lists_of_names(names):
     for text in names:
         homes = [n for n, p in MODULES.items() if text in p.read_text()]
         assert len(homes) == 1, (text, homes)
+
+
+def test_macro_server_layers_import_only_layers_below_them():
+    """fe → rve → distributed → job: a layer imports the layers to its left (at run time)."""
+    rank = {"fe": 0, "rve": 1, "distributed": 2, "job": 3}
+
+    def layer(name):
+        parts = name.split(".")
+        return rank.get(parts[1]) if parts[0] == "macro_server" and len(parts) > 1 else None
+
+    bad = [
+        f"{name} imports {target}"
+        for name, targets in GRAPH.items()
+        if layer(name) is not None
+        for target in targets
+        if layer(target) is not None and layer(target) > layer(name)
+    ]
+    assert not bad, "\n".join(bad)

@@ -157,7 +157,7 @@ def frame_constraint(frame: Frame | None, params, state: RVEState) -> Constraint
     if frame.n_copies != n:
         raise ValueError(f"frame: built for {frame.n_copies} copies, the state has {n} particles")
     boundary = params.boundary
-    eps_f = boundary.eps_f_factor * params.contact.kn
+    eps_f = boundary.eps_f_factor * params.contact.stiffness()[0]  # in units of k_n
     eps_c = boundary.eps_c_factor * eps_f * float(np.mean(state.radii)) ** 2
     frame_idx = frame.frame
     start, members = frame.copy_table()
