@@ -7,6 +7,14 @@
 from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.relax.driver import (
+    RelaxResult,
+    fd_tangent,
+    loop_control,
+    polar_angle,
+    relax,
+    wrap_positions,
+)
+from micro_worker.dem.relax.loop import (
     CELL_TOO_SMALL,
     CONTACT_NOT_CONVERGED,
     FIRE_STALLED,
@@ -17,12 +25,6 @@ from micro_worker.dem.relax.driver import (
     OVERLAP,
     PENALTY_UNSTABLE,
     UNSTABLE,
-    RelaxResult,
-    fd_tangent,
-    loop_control,
-    polar_angle,
-    relax,
-    wrap_positions,
 )
 from micro_worker.dem.relax.methods import METHOD_DAMPED, METHOD_FIRE, METHODS
 from micro_worker.dem.relax.params import BoundaryParams, DampedParams, FireParams, RelaxParams

@@ -44,24 +44,12 @@ import numpy as np
 
 from micro_worker.dem.constraints import BC_CODES
 from micro_worker.dem.frame import frame_constraint
-from micro_worker.dem.relax.loop import Control, History, relax_loop
+from micro_worker.dem.relax.loop import OK, Control, History, relax_loop
 from micro_worker.dem.relax.methods import METHODS, controls
 from micro_worker.dem.relax.params import RelaxParams
 from micro_worker.dem.state import RVEState
 from micro_worker.dem.tangent import COMPONENTS, condensed_tangent
-from micro_worker.status import RETRYABLE, Status, describe_status
-
-# the kernel's status codes (numba reads module-level ints; the values come from Status)
-OK = int(Status.OK)
-MAX_ITER = int(Status.MAX_ITER)
-NOT_FINITE = int(Status.NOT_FINITE)
-OVERLAP = int(Status.OVERLAP)
-UNSTABLE = int(Status.UNSTABLE)
-FIRE_STALLED = int(Status.FIRE_STALLED)
-CELL_TOO_SMALL = int(Status.CELL_TOO_SMALL)
-HISTORY_LOST = int(Status.HISTORY_LOST)
-PENALTY_UNSTABLE = int(Status.PENALTY_UNSTABLE)
-CONTACT_NOT_CONVERGED = int(Status.CONTACT_NOT_CONVERGED)
+from micro_worker.status import RETRYABLE, describe_status
 
 
 @dataclass(frozen=True, eq=False)

@@ -33,6 +33,9 @@ from micro_worker.dem.relax.integrator import Motion
 from micro_worker.dem.relax.methods import method_cap, method_init, method_step
 from micro_worker.status import Status
 
+# numba reads module-level ints as constants; the values come from Status
+OK = int(Status.OK)
+FIRE_STALLED = int(Status.FIRE_STALLED)
 CELL_TOO_SMALL = int(Status.CELL_TOO_SMALL)
 CONTACT_NOT_CONVERGED = int(Status.CONTACT_NOT_CONVERGED)
 HISTORY_LOST = int(Status.HISTORY_LOST)
