@@ -239,7 +239,8 @@ class PairGeometry(NamedTuple):
     d_t: float
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+# inlined by numba: called once per pair, a call costs the kernel ~15 % (bench/bench_kernel.py)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def pair_geometry(xi, yi, ai, bi, ci, si, aj, bj, cj, sj, dx, dy, n0x, n0y, warm):
     """Overlap, normal and lever vectors of the pair (i, j), disks or ellipses.
 

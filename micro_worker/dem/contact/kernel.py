@@ -77,7 +77,9 @@ class ContactTotals(NamedTuple):
     n_failed: int
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+# the per-pair helpers are inlined by numba (inline="always"): as calls they cost the kernel
+# ~15 % (bench/bench_kernel.py, 2026-12-16)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _normal_rotation(nx0, ny0, nx, ny):
     """Signed angle from unit vector n0 to n (exact; series for small angles)."""
     c = nx0 * ny - ny0 * nx
@@ -89,7 +91,7 @@ def _normal_rotation(nx0, ny0, nx, ny):
 
 
 # ---------------------------------------------------------------- the laws
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def law_force(law, params, delta, du_t, spring):
     """(f_n, f_t) of the law ``law`` at overlap δ > 0, tangential increment Δu_t and the
     committed spring f_t⁰ (zero forces for an unknown code).
@@ -119,7 +121,7 @@ def law_stiffness(law, params):
 
 
 # ---------------------------------------------------------------- kinematics and history
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _tangential_increment(n0x, n0y, nx, ny, d_n, d_t, d_t0, dth_i, dth_j, rix, riy, rjx, rjy):
     """Δu_t = (d·n) Δα + Δ(d·t) + Δθ_j (r_j·n) − Δθ_i (r_i·n) since the last update."""
     dalpha = _normal_rotation(n0x, n0y, nx, ny)
