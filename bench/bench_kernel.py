@@ -31,7 +31,8 @@ C.single_thread()
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
-from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces  # noqa: E402
+from micro_worker.dem.contact.kernel import contact_forces  # noqa: E402
+from micro_worker.dem.contact.laws import LAW_LINEAR_COULOMB  # noqa: E402
 from micro_worker.dem.neighbors import build_pairs, transfer_history  # noqa: E402
 from micro_worker.dem.relax import relax  # noqa: E402
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from micro_worker.dem.contact.kernel import LAW_LINEAR_COULOMB, contact_forces
+from micro_worker.dem.contact.kernel import contact_forces
+from micro_worker.dem.contact.laws import LAW_LINEAR_COULOMB
 from micro_worker.dem.neighbors import build_pairs
 
 from helpers import KN, KT

@@ -9,7 +9,7 @@ A law is selected by an integer code and parametrized by a float array (the reco
 ``array()`` in :mod:`micro_worker.dem.contact.laws`, which also says how to add one), so new
 laws (rolling resistance, Hertz) slot in without changing the call sites and without
 globals or dispatch through objects inside ``@njit`` code: their ``if law == CODE``
-branches live in :func:`law_force` and :func:`law_stiffness` only.
+branches live in ``law_force`` and ``law_stiffness`` of the laws' module only.
 
 Geometry of a pair (i, j) with branch vector d = x_j − x_i (through the
 periodic image), ρ = |d|, normal n = d/ρ from i to j, tangent t = ẑ × n,
@@ -48,7 +48,7 @@ from micro_worker.dem.contact.geometry import (
     orientations,
     pair_geometry,
 )
-from micro_worker.dem.contact.laws import LAW_LINEAR_COULOMB
+from micro_worker.dem.contact.laws import law_force, law_stiffness
 
 Bodies = namedtuple("Bodies", ["x", "theta", "theta_prev", "radii", "semi_minor"])
 """x (n, 2) centres (unwrapped; images via the pairs' shift), θ now and at the previous
@@ -88,36 +88,6 @@ def _normal_rotation(nx0, ny0, nx, ny):
         c2 = c * c
         return c * (1.0 + c2 * (1.0 / 6.0 + 0.075 * c2))  # asin series, error < 1e-15
     return math.atan2(c, d)
-
-
-# ---------------------------------------------------------------- the laws
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def law_force(law, params, delta, du_t, spring):
-    """(f_n, f_t) of the law ``law`` at overlap δ > 0, tangential increment Δu_t and the
-    committed spring f_t⁰ (zero forces for an unknown code).
-
-    ``LAW_LINEAR_COULOMB`` (params [k_n, k_t, μ]): f_n = k_n δ, f_t = f_t⁰ − k_t Δu_t
-    clipped to |f_t| <= μ f_n.
-    """
-    if law == LAW_LINEAR_COULOMB:
-        fn = params[0] * delta
-        ft = spring - params[1] * du_t
-        cap = params[2] * fn
-        if ft > cap:
-            ft = cap
-        elif ft < -cap:
-            ft = -cap
-        return fn, ft
-    return 0.0, 0.0
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def law_stiffness(law, params):
-    """(k_n, k_t) of the law's stiffest (sticking) branch, for :func:`stiffness_rows`
-    (as ``ContactLaw.stiffness`` of the record)."""
-    if law == LAW_LINEAR_COULOMB:
-        return params[0], params[1]
-    return 0.0, 0.0
 
 
 # ---------------------------------------------------------------- kinematics and history

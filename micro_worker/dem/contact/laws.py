@@ -9,7 +9,7 @@ law's parameters (their defaults are the law's defaults) and its class attribute
 * :meth:`~ContactLaw.array`: the float array the kernels read (the parameters in order);
 * :meth:`~ContactLaw.stiffness`: (k_n, k_t) of the stiffest branch, from which the
   contact time t_c = π √(m_eff / k_eff) (m_eff = ½ for unit masses, k_eff = max(k_n, 2 k_t))
-  follows; the kernels' Gershgorin bound (``kernel.law_stiffness``) uses the same pair;
+  follows; the kernels' Gershgorin bound (:func:`law_stiffness`) uses the same pair;
 * :meth:`~ContactLaw.sticking` (the elastic branch for the linearization, μ → ∞),
   :meth:`~ContactLaw.normal_force_probe` (a variant whose capped tangential force is f_n)
   and :meth:`~ContactLaw.slip_limit` (the Coulomb cap), used by
@@ -22,12 +22,11 @@ read its parameters from the float array, as LAMMPS GRANULAR's sub-models do.
 
 Adding a law
 ------------
-1. here: a record (a ``ContactLaw`` dataclass with a new ``code`` and ``name``) and its
-   entry in :data:`LAWS`;
-2. in :mod:`micro_worker.dem.contact.kernel`: its branch ``if law == CODE`` in
-   ``law_force`` (f_n, f_t from δ, Δu_t and the committed spring) and in
-   ``law_stiffness`` (the stiffness bound), the only two dispatch points numba needs;
-3. in :mod:`macro_server.job.schema` (``RVEMaterialSpec``) and the CLI: the job fields
+1. here: a record (a ``ContactLaw`` dataclass with a new ``code`` and ``name``), its entry
+   in :data:`LAWS`, and its branch ``if law == CODE`` in :func:`law_force` (f_n, f_t from
+   δ, Δu_t and the committed spring) and :func:`law_stiffness` (the stiffness bound), the
+   only two dispatch points numba needs (at the end of this file);
+2. in :mod:`macro_server.job.schema` (``RVEMaterialSpec``) and the CLI: the job fields
    that select it.
 
 JSON: :meth:`ContactLaw.to_dict` gives the parameters, plus ``"law": name`` for every law
@@ -44,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
+from numba import njit
 
 from micro_worker.dem.checks import check_range
 
@@ -192,3 +192,36 @@ def law_from_array(code: int, params) -> ContactLaw:
             f"contact law {cls.name}: {len(values)} parameters given, expected {list(names)}"
         )
     return cls(**dict(zip(names, values, strict=True)))
+
+
+# ---------------------------------------------------------------- the laws in the kernels
+# numba dispatches on the law code inside compiled code: these two functions are the only
+# dispatch points, and they live here so that a law is one file (inlined into the kernel:
+# as calls they cost it ~15 %, bench/bench_kernel.py)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def law_force(law, params, delta, du_t, spring):
+    """(f_n, f_t) of the law ``law`` at overlap δ > 0, tangential increment Δu_t and the
+    committed spring f_t⁰ (zero forces for an unknown code).
+
+    ``LAW_LINEAR_COULOMB`` (params [k_n, k_t, μ]): f_n = k_n δ, f_t = f_t⁰ − k_t Δu_t
+    clipped to |f_t| <= μ f_n.
+    """
+    if law == LAW_LINEAR_COULOMB:
+        fn = params[0] * delta
+        ft = spring - params[1] * du_t
+        cap = params[2] * fn
+        if ft > cap:
+            ft = cap
+        elif ft < -cap:
+            ft = -cap
+        return fn, ft
+    return 0.0, 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def law_stiffness(law, params):
+    """(k_n, k_t) of the law's stiffest (sticking) branch, for :func:`stiffness_rows`
+    (as ``ContactLaw.stiffness`` of the record)."""
+    if law == LAW_LINEAR_COULOMB:
+        return params[0], params[1]
+    return 0.0, 0.0
