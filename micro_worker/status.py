@@ -49,27 +49,15 @@ STATUS_NAMES = {
 RETRYABLE = Status.MAX_ITER | Status.FIRE_STALLED | Status.UNSTABLE
 """Failures of the solver rather than of the model: another method may converge."""
 
-RELAXATION_FLAGS = (
-    Status.MAX_ITER
-    | Status.NOT_FINITE
-    | Status.OVERLAP
-    | Status.UNSTABLE
-    | Status.FIRE_STALLED
-    | Status.CELL_TOO_SMALL
-    | Status.HISTORY_LOST
-    | Status.PENALTY_UNSTABLE
-    | Status.CONTACT_NOT_CONVERGED
-)
-"""The flags a relaxation itself can return."""
+_KNOWN = 0
+for _flag in Status:
+    _KNOWN |= _flag
 
 
 def describe_status(status: int) -> list[str]:
     """Names of the flags set in ``status`` (empty list: converged); unknown bits are named."""
-    known = 0
-    for flag in Status:
-        known |= flag
-    names = Status(int(status) & known).names()
-    unknown = int(status) & ~known
+    names = Status(int(status) & _KNOWN).names()
+    unknown = int(status) & ~_KNOWN
     if unknown:
         names.append(f"unknown_bits_{unknown:#x}")
     return names

@@ -18,7 +18,7 @@ from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams
-from micro_worker.dem.relax.methods import METHODS
+from micro_worker.dem.relax.methods import other_methods
 
 if TYPE_CHECKING:  # the recipe's type only: the RVE layer does not import the job layer
     from macro_server.job.schema import RVEMaterialSpec
@@ -28,7 +28,7 @@ def relax_params(spec: RVEMaterialSpec, mu: float | None = None) -> RelaxParams:
     """Relaxation settings of the recipe (friction ``mu`` overrides the recipe's)."""
     contact = LinearCoulomb.from_spec(kn=spec.kn, kt=spec.kt, mu=spec.mu if mu is None else mu)
     # "auto": the first other method of the table; "none": no retry
-    auto = next(m for m in METHODS if m != spec.method)
+    auto = other_methods(spec.method)[0]
     fallback = {"auto": auto, "none": None}.get(spec.fallback_method, spec.fallback_method)
     return RelaxParams(
         contact=contact,

@@ -55,14 +55,6 @@ class Motion(NamedTuple):
     work_gen: np.ndarray
 
 
-def new_motion(n: int) -> Motion:
-    """Zero velocities and work arrays for n particles."""
-    return Motion(
-        np.zeros((n, 2)), np.zeros(n), np.zeros((n, 3)), np.zeros((n, 2)), np.zeros(n),
-        np.zeros((n, 2)), np.zeros(n),
-    )  # fmt: skip
-
-
 @njit(cache=True, nogil=True, error_model="numpy")
 def advance(x, theta, inv_r, x_build, motion, dt, max_step):
     """Move every particle by Δt (v, w), each move clipped to |(dx, dy, dψ)| <= max_step.

@@ -11,7 +11,7 @@ from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb, law_from_dict
 from micro_worker.dem.relax.damped import DampedParams
 from micro_worker.dem.relax.fire import FireParams
-from micro_worker.dem.relax.methods import METHOD_PARAMS, METHODS, time_step
+from micro_worker.dem.relax.methods import METHOD_PARAMS, METHODS, other_methods, time_step
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,7 @@ class RelaxParams:
         if self.fallback is not None and (
             self.fallback not in METHODS or self.fallback == self.method
         ):
-            others = [m for m in sorted(METHODS) if m != self.method]
+            others = sorted(other_methods(self.method))
             raise ValueError(f"fallback: {self.fallback!r} is not one of {[None] + others}")
         check_range("tol", self.tol, 0.0, 1.0, low_open=True)
         check_range("stress_tol", self.stress_tol, 0.0, 1.0, low_open=True)
