@@ -49,9 +49,8 @@ STATUS_NAMES = {
 RETRYABLE = Status.MAX_ITER | Status.FIRE_STALLED | Status.UNSTABLE
 """Failures of the solver rather than of the model: another method may converge."""
 
-_KNOWN = 0
-for _flag in Status:
-    _KNOWN |= _flag
+# a plain int: ~ of an IntFlag keeps only the defined bits, and unknown ones must show
+_KNOWN = sum(int(flag) for flag in Status)
 
 
 def describe_status(status: int) -> list[str]:
