@@ -115,7 +115,6 @@ class Linearization:
         self.constraint = constraint if constraint is not None else periodic_constraint(n)
         self.bc = self.constraint.bc
         self.branch = branch
-        n = state.n_particles
         self.n = n
         self.V = state.reference_volume
         self.periodic = self.bc == BC_PERIODIC

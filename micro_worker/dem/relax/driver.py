@@ -104,7 +104,6 @@ class RelaxResult:
         return describe_status(self.status)
 
 
-# ----------------------------------------------------------------- kernel
 # ----------------------------------------------------------------- driver
 def polar_angle(dF: np.ndarray) -> float:
     """Rotation angle φ of the polar decomposition ΔF = R(φ) U (exact in 2D)."""
