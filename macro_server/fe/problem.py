@@ -11,7 +11,7 @@ The residual on the prescribed DOFs is the vector of reactions.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -120,8 +120,12 @@ def evaluate(
     lam: float,
     committed_states: Sequence[Any] | None,
     need_tangent: bool = True,
+    tangent_update: Callable[[np.ndarray, MaterialResponse], np.ndarray] | None = None,
 ) -> Evaluation:
     """One material call for all Gauss points, then f_int, f_ext and (optionally) the tangent.
+
+    ``tangent_update(F, response)``, when given, returns the material tangent (n_gp, 2, 2,
+    2, 2) to assemble instead of ``response.A`` (a solver's secant correction of it).
 
     If the material reports a failure (any nonzero status) the residual is NaN where
     the stress is; callers check ``evaluation.response.ok`` first. An iterate that
@@ -147,7 +151,8 @@ def evaluate(
             raise ValueError(
                 f"material {problem.material.name!r} returned no tangent although it was requested"
             )
-        tangent = tangent_stiffness(kin, response.A, u, response.P)
+        A = response.A if tangent_update is None else tangent_update(F, response)
+        tangent = tangent_stiffness(kin, A, u, response.P)
         if K_load is not None:
             tangent = (tangent - K_load).tocsr()
     return Evaluation(residual, f_ext, tangent, response)

@@ -229,14 +229,58 @@ def newton(
     *,
     tol: Tolerances = Tolerances(),
     max_iter: int = 25,
+    secant: bool = False,
 ) -> StepResult:
     """Full Newton–Raphson from ``start`` to load factor ``lam``.
 
     Each iteration: one material call with tangent, assembly of K = K_mat − K_load,
     LU solve of K_ff Δu_f = −R_f (− K_fp Δū in the first iteration). Converged when
     both the force and the increment criteria hold (module docstring).
+
+    ``secant``: the material tangent of every Gauss point is corrected by the secant of its
+    last two iterates (:class:`SecantTangent`): for a material whose tangent is not the
+    derivative of the stress map the residual uses (the RVE's condensed tangent against
+    relaxations along a frictional path) this restores a superlinear rate; an exact
+    tangent keeps a superlinear one.
     """
-    return _newton_like(problem, start, lam, on_iteration, tol, max_iter, None, "newton")
+    return _newton_like(
+        problem, start, lam, on_iteration, tol, max_iter, None, "newton", secant=secant
+    )
+
+
+class SecantTangent:
+    """Rank-one secant correction of the material tangent per Gauss point, within a step.
+
+    With the 4-vectors f = vec F and p = vec P of a Gauss point at the last two iterates,
+    Δf = f_k − f_{k−1}, Δp = p_k − p_{k−1}, the tangent A_k (4 × 4) of iterate k becomes
+
+        A_k ← A_k + (Δp − A_k Δf) ⊗ Δf / (Δf · Δf),
+
+    the least change of A_k that satisfies the secant condition A Δf = Δp (Broyden's "good"
+    update, Dennis & Moré, SIAM Rev. 19 (1977) 46–89, applied per material point).  Points
+    that did not move (|Δf| <= 1e-12 |f|) keep their tangent.  One object per step attempt:
+    every iterate is relaxed from the same committed states, so the secants sample one map.
+    """
+
+    def __init__(self):
+        self.F: np.ndarray | None = None
+        self.P: np.ndarray | None = None
+        self.corrected = 0
+
+    def __call__(self, F: np.ndarray, response) -> np.ndarray:
+        f = np.asarray(F, dtype=float).reshape(-1, 4)
+        p = np.asarray(response.P, dtype=float).reshape(-1, 4)
+        A = np.array(response.A, dtype=float).reshape(-1, 4, 4)
+        if self.F is not None and self.F.shape == f.shape:
+            df = f - self.F
+            dp = p - self.P
+            norm2 = np.einsum("gi,gi->g", df, df)
+            moved = norm2 > (1e-12 * np.linalg.norm(f, axis=1)) ** 2
+            miss = dp[moved] - np.einsum("gij,gj->gi", A[moved], df[moved])
+            A[moved] += np.einsum("gi,gj->gij", miss, df[moved]) / norm2[moved, None, None]
+            self.corrected = int(moved.sum())
+        self.F, self.P = f.copy(), p.copy()
+        return A.reshape(-1, 2, 2, 2, 2)
 
 
 def modified_newton(
@@ -367,8 +411,10 @@ def _newton_like(
     name: str,
     anderson: int = 0,
     give_up_growth: float | None = None,
+    secant: bool = False,
 ) -> StepResult:
     free, fixed = problem.free_dofs, problem.fixed_dofs
+    update = SecantTangent() if secant and reference is None else None
     mixing = _AndersonMixing(anderson) if anderson > 0 else None
     criteria = tol.describe(increment=True)
     u = np.array(start.u, dtype=float, copy=True)
@@ -392,7 +438,14 @@ def _newton_like(
         )
 
     for iteration in range(max_iter + 1):
-        ev = evaluate(problem, u, lam, start.material_states, need_tangent=reference is None)
+        ev = evaluate(
+            problem,
+            u,
+            lam,
+            start.material_states,
+            need_tangent=reference is None,
+            tangent_update=update,
+        )
         if not ev.response.ok:
             history.append(math.nan)
             return finish(False, ev.response.failure_summary(), ev, iteration)

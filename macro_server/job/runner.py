@@ -224,7 +224,10 @@ def build_solver(job: Job, problem: Problem):
     s = job.solver
     tol = Tolerances(rtol=s.rtol, utol=s.utol)
     if s.method == "newton":
-        solver = partial(newton, tol=tol, max_iter=s.max_iter)
+        secant = s.secant == "broyden" or (
+            s.secant == "auto" and getattr(problem.material, "holds_rve_states", False)
+        )
+        solver = partial(newton, tol=tol, max_iter=s.max_iter, secant=secant)
     elif s.method == "modified_newton":
         solver = partial(
             modified_newton,

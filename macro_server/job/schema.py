@@ -24,7 +24,7 @@ from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
 from micro_worker.dem.relax.params import BoundaryParams, RelaxParams
-from micro_worker.service.batch import TangentSettings
+from micro_worker.service.batch import TANGENT_KINDS, TangentSettings
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -130,6 +130,9 @@ class RVEMaterialSpec(_Model):
     fallback_method: Literal[("auto", "none", *METHODS)] = "auto"
     tol: Annotated[float, Field(gt=0, lt=1)] = RelaxParams.tol
     max_iter: Annotated[int, Field(ge=1, le=10**9)] = 200_000
+    # the RVE tangent: static condensation of the relaxed state ("condensed": about one sparse
+    # factorization per point) or central differences of four pairs of extra relaxations
+    tangent: Literal[TANGENT_KINDS] = "condensed"
     # the FD tangent's step on F and relaxation tolerance (TangentSettings: defaults, ranges)
     tangent_step: Annotated[float, Field(gt=0, le=TangentSettings.max_step)] = TangentSettings.step
     tangent_tol: Annotated[float, Field(gt=0, lt=1)] = TangentSettings.tol
@@ -181,6 +184,10 @@ class SolverSpec(_Model):
     fallback_max_iter: Annotated[int, Field(ge=1, le=10**7)] = 5000
     # modified Newton only: Anderson mixing depth of its iterates (0: plain modified Newton)
     anderson: Annotated[int, Field(ge=0, le=50)] = 0
+    # Newton only: the material tangent of each Gauss point corrected by the secant of its last
+    # two iterates ("broyden"; fe.solvers.SecantTangent); "auto": for RVE materials, whose
+    # condensed tangent is not the derivative of the relaxation path the residual follows
+    secant: Literal["auto", "none", "broyden"] = "auto"
     # modified Newton only: its fixed tangent is the initial elastic one ("initial") or that
     # of each step's converged start ("step": one material call with tangent per step)
     tangent: Literal["initial", "step"] = "initial"

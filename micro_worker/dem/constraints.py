@@ -509,3 +509,107 @@ def mass_norm2(cons, mass, v, w, radii):
         g00, g01, g10, g11 = _frame_moment(v, cons.frame_idx, cons.area_normal)
         total += beta * (g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
     return total
+
+
+# ---------------------------------------------------------------- the penalties' stiffness
+def penalty_entries(c: Constraint) -> int:
+    """An upper bound of the triplets :func:`penalty_stiffness` writes for ``c``."""
+    frame = c.frame_idx.shape[0]
+    return 3 * frame + 12 * c.ties.shape[0] + 2 + (2 * frame * frame if c.bc == BC_S else 0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def penalty_stiffness(c, radii, volume, rows, cols, vals, dr_dF):
+    """The stiffness K = −∂r/∂q of the penalty support forces of :func:`support_forces` as
+    COO triplets, and their derivative ∂r/∂F_kL (added into ``dr_dF`` (3n, 4), column 2k + L).
+
+    The support forces are linear in (x, θ, F), so these are exact:
+    D: ε_f on x_q, ε_c / r_q² on ψ_q, ∂s_q/∂F_kL = ε_f e_k X_qL;
+    P (and the periodic ties of S): a spring ε_f between the copies of a tie (ε_c on their
+    rotations), ∂s_b/∂F_kL = −∂s_a/∂F_kL = ε_f e_k [[X]]_L;
+    S: ε_f A_q · A_q' between the same components of every two frame copies,
+    ∂s_q/∂F_kL = ε_f |V| e_k A_qL; the pin of P and S: ε_f on its x, y.
+    Degrees of freedom as in :func:`micro_worker.dem.contact.stiffness.pair_stiffness`
+    (3p + 0, 1, 2 for x, y, ψ).  Returns the number of triplets written.
+    """
+    bc = c.bc
+    eps_f, eps_c = c.eps_f, c.eps_c
+    count = 0
+    if bc == BC_D:
+        for m in range(c.frame_idx.shape[0]):
+            q = c.frame_idx[m]
+            for comp in range(2):
+                rows[count] = 3 * q + comp
+                cols[count] = 3 * q + comp
+                vals[count] = eps_f
+                count += 1
+                dr_dF[3 * q + comp, 2 * comp] += eps_f * c.frame_X[m, 0]
+                dr_dF[3 * q + comp, 2 * comp + 1] += eps_f * c.frame_X[m, 1]
+            rows[count] = 3 * q + 2
+            cols[count] = 3 * q + 2
+            vals[count] = eps_c / radii[q] ** 2
+            count += 1
+    if bc == BC_P or bc == BC_S:
+        for k in range(c.ties.shape[0]):
+            a = c.ties[k, 0]
+            b = c.ties[k, 1]
+            for comp in range(3):
+                if comp < 2:
+                    ka = eps_f
+                    kb = eps_f
+                    kab = eps_f
+                    for L in range(2):
+                        dr_dF[3 * b + comp, 2 * comp + L] += eps_f * c.tie_jump[k, L]
+                        dr_dF[3 * a + comp, 2 * comp + L] -= eps_f * c.tie_jump[k, L]
+                else:
+                    ka = eps_c / radii[a] ** 2
+                    kb = eps_c / radii[b] ** 2
+                    kab = eps_c / (radii[a] * radii[b])
+                ra = 3 * a + comp
+                rb = 3 * b + comp
+                rows[count] = ra
+                cols[count] = ra
+                vals[count] = ka
+                rows[count + 1] = rb
+                cols[count + 1] = rb
+                vals[count + 1] = kb
+                rows[count + 2] = ra
+                cols[count + 2] = rb
+                vals[count + 2] = -kab
+                rows[count + 3] = rb
+                cols[count + 3] = ra
+                vals[count + 3] = -kab
+                count += 4
+        for comp in range(2):
+            rows[count] = 3 * c.pin + comp
+            cols[count] = 3 * c.pin + comp
+            vals[count] = eps_f
+            count += 1
+            dr_dF[3 * c.pin + comp, 2 * comp] += eps_f * c.pin_X[0]
+            dr_dF[3 * c.pin + comp, 2 * comp + 1] += eps_f * c.pin_X[1]
+    if bc == BC_S:
+        an = c.area_normal
+        for m in range(c.frame_idx.shape[0]):
+            q = c.frame_idx[m]
+            for comp in range(2):
+                for L in range(2):
+                    dr_dF[3 * q + comp, 2 * comp + L] += eps_f * volume * an[m, L]
+            for u in range(c.frame_idx.shape[0]):
+                p = c.frame_idx[u]
+                value = eps_f * (an[m, 0] * an[u, 0] + an[m, 1] * an[u, 1])
+                for comp in range(2):
+                    rows[count] = 3 * q + comp
+                    cols[count] = 3 * p + comp
+                    vals[count] = value
+                    count += 1
+    return count
+
+
+def penalized_copies(c: Constraint) -> np.ndarray:
+    """The copies a penalty of ``c`` acts on (frame copies, tied copies, the pin)."""
+    if c.bc == BC_PERIODIC:
+        return np.zeros(0, np.int64)
+    parts = [c.frame_idx, c.ties.ravel()]
+    if c.bc in (BC_P, BC_S):
+        parts.append(np.array([c.pin], np.int64))
+    return np.unique(np.concatenate(parts).astype(np.int64))

@@ -6,10 +6,11 @@ gradient F (:func:`micro_worker.dem.relax.relax`), giving the homogenized stress
     σ = 1/|v| Σ_c sym(f_c ⊗ l_c)  (periodic cell)  or  1/(2|v|) Σ_q (f_q⊗x_q + x_q⊗f_q)  (frame),
     P = J σ F⁻ᵀ,
 
-and, when asked, the tangent A = ∂P/∂F by central differences of relaxations
-(:func:`micro_worker.dem.relax.fd_tangent`, see :class:`TangentSettings`).  The same function
-serves the in-process RVE material (``macro_server.rve.material``) and the zenoh worker
-(:mod:`micro_worker.service.worker`), so that both give the same numbers.
+and, when asked, the tangent A = ∂P/∂F: by sparse static condensation of the relaxed state
+(:func:`micro_worker.dem.tangent.condense`, the default) or by central differences of
+relaxations (:func:`micro_worker.dem.relax.fd_tangent`), see :class:`TangentSettings`.  The
+same function serves the in-process RVE material (``macro_server.rve.material``) and the
+zenoh worker (:mod:`micro_worker.service.worker`), so that both give the same numbers.
 
 Reference: Miehe & Dettmar, CMAME 193 (2004) 225–256.
 """
@@ -22,6 +23,7 @@ from typing import ClassVar
 import numpy as np
 
 from micro_worker.dem.relax import fd_tangent, relax
+from micro_worker.dem.tangent import condense
 from micro_worker.status import Status
 
 TANGENT_FAILED = int(Status.TANGENT_FAILED)
@@ -30,11 +32,20 @@ relaxation did not. The one alias of :attr:`micro_worker.status.Status.TANGENT_F
 (:mod:`macro_server.rve.material` re-exports it)."""
 
 
+TANGENT_KINDS = ("condensed", "fd")
+"""The RVE tangents a batch can compute (:class:`TangentSettings` ``method``)."""
+
+
 @dataclass(frozen=True)
 class TangentSettings:
-    """FD tangent of the RVE: step h on F and the tolerance of its relaxations.
+    """The RVE tangent: its method, and for the FD tangent its step h on F, the tolerance of
+    its relaxations and their origin.
 
-    origin : "committed" — A = [P(c, F + h e) − P(c, F − h e)] / 2h with P(c, ·) the
+    method : "condensed" — static condensation of the relaxed trial state with each contact
+        law's consistent stiffness (:func:`micro_worker.dem.tangent.condense`: sticking
+        contacts elastic, contacts at the Coulomb limit on the slip branch), costing about
+        one factorization; "fd" — central differences of four pairs of extra relaxations.
+    origin : (FD only) "committed" — A = [P(c, F + h e) − P(c, F − h e)] / 2h with P(c, ·) the
         relaxation from the *committed* state c, i.e. the derivative of exactly the map
         the macro residual is built from (consistent: Newton converges fast also when
         contacts slide); "trial" — differences of relaxations from the relaxed trial
@@ -46,9 +57,12 @@ class TangentSettings:
     tol: float = 1e-8
     max_iter: int = 200_000
     origin: str = "committed"
+    method: str = "condensed"
     max_step: ClassVar[float] = 1e-2  # the largest admissible step (the job schema's too)
 
     def __post_init__(self):
+        if self.method not in TANGENT_KINDS:
+            raise ValueError(f"tangent method: {self.method!r} is not one of {list(TANGENT_KINDS)}")
         if self.origin not in ("committed", "trial"):
             raise ValueError(
                 f"tangent origin: {self.origin!r} is not one of ['committed', 'trial']"
@@ -117,21 +131,8 @@ def evaluate_points(
         P[m] = res.P
         sigma[m] = res.sigma
         if need_tangent:
-            try:
-                tangent_params = point_params.with_(
-                    tol=settings.tol, stress_tol=settings.tol, max_iter=settings.max_iter
-                )
-                if fallbacks[m]:  # differentiate the branch that gave the stress
-                    tangent_params = tangent_params.with_(method=res.method, fallback=None)
-                origin = state if settings.origin == "committed" else res.state
-                A[m] = fd_tangent(
-                    origin,
-                    tangent_params,
-                    frame=frame,
-                    step=settings.step,
-                    F=F[m] if settings.origin == "committed" else None,
-                )
-            except RuntimeError:
+            A[m] = _tangent(state, res, F[m], point_params, frame, settings, fallbacks[m])
+            if not np.all(np.isfinite(A[m])):
                 status[m] |= TANGENT_FAILED
                 P[m] = np.nan
     return BatchResult(
@@ -145,3 +146,25 @@ def evaluate_points(
         fallbacks=fallbacks,
         n_particles=np.array([s.n_particles for s in trial], np.int64),
     )
+
+
+def _tangent(state, res, F, params, frame, settings: TangentSettings, fallback: bool):
+    """The tangent of one relaxed point (NaN where it failed: the caller flags it)."""
+    if fallback:  # differentiate the branch that gave the stress
+        params = params.with_(method=res.method, fallback=None)
+    if settings.method == "condensed":
+        return condense(res.state, params, frame).A
+    try:
+        tangent_params = params.with_(
+            tol=settings.tol, stress_tol=settings.tol, max_iter=settings.max_iter
+        )
+        origin = state if settings.origin == "committed" else res.state
+        return fd_tangent(
+            origin,
+            tangent_params,
+            frame=frame,
+            step=settings.step,
+            F=F if settings.origin == "committed" else None,
+        )
+    except RuntimeError:
+        return np.full((2, 2, 2, 2), np.nan)

@@ -225,7 +225,8 @@ class RVEStore:
                     )
                 groups = [params_from_dict(json.loads(g)) for g in json.loads(fh.attrs["params"])]
                 params = [groups[i] for i in np.array(fh["params_index"])]
-                tangent = TangentSettings(**json.loads(fh.attrs["tangent"]))
+                # a store written before the condensed tangent kept the FD one
+                tangent = TangentSettings(**{"method": "fd", **json.loads(fh.attrs["tangent"])})
                 frames = None
                 if "frame_index" in fh:
                     unique = [_load_frame(fh["frames"][str(k)]) for k in range(len(fh["frames"]))]

@@ -46,14 +46,21 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
     RVEs relaxed to 1e-7: Newton with the consistent FD tangent (relaxations from the committed
     states) reaches ‖R‖ <= 1e-7 · ‖reactions‖ in 5 corrections (measured: 10.7, 0.92, 1.4e-2,
     6.9e-5, 3.1e-7, 1.6e-9); the tangent from the trial states (friction: loading and unloading
-    averaged) needs more."""
+    averaged) needs more, and so does the condensed tangent of the trial states (9: it is the
+    stiffness of the relaxed state, not the derivative of the frictional relaxation path);
+    its secant correction per Gauss point recovers part of the rate (7), at one relaxation
+    per Gauss point and iteration instead of nine."""
     counts = {}
-    for origin in ("committed", "trial"):
+    for variant in ("committed", "trial", "condensed", "secant"):
         mesh = rectangle(1.0, 1.0, 2, 2)
         spec = parse_job({"material": {**RVE, "tol": 1e-7}}).material
         material = build_rve_material(spec, mesh.n_elements, 4)
+        fd = variant in ("committed", "trial")
         material.tangent = TangentSettings(
-            step=spec.tangent_step, tol=spec.tangent_tol, origin=origin
+            step=spec.tangent_step,
+            tol=spec.tangent_tol,
+            origin=variant if fd else "committed",
+            method="fd" if fd else "condensed",
         )
         problem = Problem(
             mesh,
@@ -68,21 +75,22 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
         tol = Tolerances(rtol=1e-7, utol=1e-7)
         result = solve_path(
             problem,
-            lambda p, s, lam, on_iteration=None, tol=tol: newton(
-                p, s, lam, on_iteration, tol=tol, max_iter=12
+            lambda p, s, lam, on_iteration=None, tol=tol, v=variant: newton(
+                p, s, lam, on_iteration, tol=tol, max_iter=14, secant=v == "secant"
             ),
             [1.0],
             dlam_min=1.0,
         )
         assert result.completed, result.message
         step = result.accepted[0].result
-        counts[origin] = step.iterations
-        if origin == "committed":
+        counts[variant] = step.iterations
+        if variant == "committed":
             history = np.array(step.residual_history)
             assert step.iterations <= 6
             # beyond the predictor every correction gains at least two orders of magnitude
             assert np.all(history[3:] < 1e-2 * history[2:-1])
     assert counts["committed"] < counts["trial"]
+    assert counts["secant"] < counts["condensed"], counts
 
 
 def test_a_failing_rve_triggers_the_cut_back(tmp_path):

@@ -6,7 +6,7 @@ import pytest
 from macro_server.rve.material import RVEMaterial, TangentSettings
 from micro_worker.dem.frame import build_frame
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
-from micro_worker.dem.tangent import condensed_tangent
+from micro_worker.dem.tangent import condense, condensed_tangent
 
 from helpers import KN, KT, shear
 
@@ -18,7 +18,9 @@ def _gradients():
 
 
 def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
-    material = RVEMaterial(initial=[packing64] * 3, params=PARAMS, workers=1)
+    material = RVEMaterial(
+        initial=[packing64] * 3, params=PARAMS, workers=1, tangent=TangentSettings(method="fd")
+    )
     committed = material.initial_states(3)
     F = _gradients()
     out = material.evaluate(F, committed, need_tangent=True)
@@ -42,6 +44,21 @@ def test_batch_equals_standalone_relax_and_commits_nothing(packing64):
     again = material.evaluate(F, committed, need_tangent=False)
     np.testing.assert_array_equal(again.P, out.P)
     assert again.A is None
+
+
+def test_default_tangent_is_the_condensed_one_of_the_trial_state(packing64):
+    """The default RVE tangent: static condensation of each relaxed trial state (with its own
+    parameters: an imperfect point keeps its μ)."""
+    weak = PARAMS.with_(contact=LinearCoulomb(kn=KN, kt=KT, mu=0.25))
+    material = RVEMaterial(initial=[packing64] * 3, params=[PARAMS, weak, PARAMS], workers=1)
+    assert material.tangent.method == "condensed"
+    F = _gradients()
+    out = material.evaluate(F, material.initial_states(3), need_tangent=True)
+    assert np.all(out.status == 0)
+    for g, params in enumerate([PARAMS, weak, PARAMS]):
+        np.testing.assert_array_equal(out.A[g], condense(out.trial_states[g], params).A)
+    with pytest.raises(ValueError, match="tangent method: 'exact' is not one of"):
+        TangentSettings(method="exact")
 
 
 @pytest.mark.slow
@@ -79,7 +96,7 @@ def test_trial_origin_tangent_is_the_incremental_stiffness_of_the_relaxed_state(
     the sticking branch of the condensed tangent."""
     stick = PARAMS.with_(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stress_tol=1e-9)
     F = _gradients()[[0, 2]]
-    settings = {"step": 1e-6, "tol": 1e-9}
+    settings = {"step": 1e-6, "tol": 1e-9, "method": "fd"}
     trial = RVEMaterial(
         initial=[packing64] * 2,
         params=stick,
@@ -97,7 +114,10 @@ def test_trial_origin_tangent_is_the_incremental_stiffness_of_the_relaxed_state(
         assert np.abs(committed.A[g] - A).max() > 2e-5 * scale  # the origin is used
 
     material = RVEMaterial(
-        initial=[packing64], params=PARAMS, workers=1, tangent=TangentSettings(origin="trial")
+        initial=[packing64],
+        params=PARAMS,
+        workers=1,
+        tangent=TangentSettings(origin="trial", method="fd"),
     )
     out = material.evaluate(_gradients()[:1], material.initial_states(1))
     state = out.trial_states[0]

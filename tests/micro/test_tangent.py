@@ -1,11 +1,15 @@
-"""Homogenized tangent: condensation against finite differences and the lattice modulus."""
+"""Homogenized tangent: condensation (sparse and dense) against finite differences of
+relaxations, against each other, and the lattice modulus."""
 
 import numpy as np
 import pytest
 
+import micro_worker.dem.tangent as tangent_module
+from micro_worker.dem.contact.stiffness import ENTRIES_PER_PAIR, pair_stiffness
 from micro_worker.dem.frame import build_frame
+from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, fd_tangent, relax
-from micro_worker.dem.tangent import condensed_tangent, linearization
+from micro_worker.dem.tangent import condense, condensed_tangent, linearization
 
 from helpers import KN, KT, shear, triangular_lattice
 
@@ -13,6 +17,7 @@ STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stres
 
 
 def test_condensed_equals_finite_differences(packing64):
+    """relax(..., tangent="condensed") gives the sparse condensation."""
     res = relax(packing64, shear(1e-3), STICK, tangent="condensed")
     assert res.converged and res.A.shape == (2, 2, 2, 2)
     A_fd = fd_tangent(res.state, STICK)
@@ -27,14 +32,17 @@ def test_condensed_equals_finite_differences(packing64):
     assert asym < 3e-4, asym
 
 
-def test_condensed_tangent_of_the_lattice_is_analytic():
+@pytest.mark.parametrize("method", ["sparse", "dense"])
+def test_condensed_tangent_of_the_lattice_is_analytic(method):
     r, spacing = 1.0, 2.0 - 1e-3
     state = relax(triangular_lattice(8, 8, r, spacing), np.eye(2), STICK).state
-    A, info = condensed_tangent(state, STICK)
+    A, info = condensed_tangent(state, STICK, method=method)
     p0 = np.sqrt(3) * KN * 1e-3 / spacing
     mu = np.sqrt(3) / 4 * (KN + KT) - 0.75 * p0
     assert A[0, 1, 0, 1] == pytest.approx(mu, rel=1e-4)  # ∂P12/∂F12 = ∂σ12/∂γ at F = I
-    assert info["dofs"] == 3 * 64
+    # sparse: one particle's translation holds the rigid mode; dense: the SVD drops it
+    assert info["dofs"] == 3 * 64 - (2 if method == "sparse" else 0)
+    assert info["method"] == method
 
 
 def _rel(A, B):
@@ -103,23 +111,28 @@ def test_fd_tangent_with_a_frame(packing64, framed64):
     assert err < 3e-4, err
 
 
+@pytest.mark.parametrize("method", ["sparse", "dense"])
 @pytest.mark.parametrize("bc", ["D", "P", "S"])
-def test_condensed_equals_finite_differences_on_a_frame(sheared, bc):
+def test_condensed_equals_finite_differences_on_a_frame(sheared, bc, method):
     """D, P, S on the 64-disk packing: condensation (penalties and ties, every copy a degree
     of freedom, support-force stress) against central differences of relaxations (measured:
     2e-6 to 6e-6)."""
     res, params, frame = sheared(bc)
-    A, info = condensed_tangent(res.state, params, frame=frame)
+    A, info = condensed_tangent(res.state, params, frame=frame, method=method)
     A_fd = fd_tangent(res.state, params, frame=frame)
     err = _rel(A, A_fd)  # measured 3.5e-6 (D), 5.8e-6 (P), 3.2e-6 (S)
     assert err < 3e-5, err
-    # the packing has rattlers: their modes are regularized, not an error
-    assert info["rattlers"] > 0 and info["zero_modes"] >= 3 * info["rattlers"]
-    assert info["dofs"] == 3 * res.state.n_particles  # every copy: x, y, ψ
-    assert info["sliding"] == 0
-    # relax(..., tangent="condensed") on a frame gives the same A
+    assert info["rattlers"] > 0 and info["sliding"] == 0
+    if method == "dense":  # the rattlers' modes are regularized, not an error
+        assert info["zero_modes"] >= 3 * info["rattlers"]
+        assert info["dofs"] == 3 * res.state.n_particles  # every copy: x, y, ψ
+    else:  # the rattlers are removed (3 dofs each), every other copy keeps x, y, ψ
+        assert info["removed"] >= info["rattlers"] and info["method"] == "sparse"
+        assert info["dofs"] == 3 * (res.state.n_particles - info["removed"])
+    # relax(..., tangent="condensed") on a frame gives the sparse route's A
     again = relax(res.state, res.state.F, params, frame=frame, tangent="condensed")
-    assert _rel(again.A, A) < 1e-12  # measured 0
+    sparse, _ = condensed_tangent(res.state, params, frame=frame)
+    assert _rel(again.A, sparse) < 1e-12  # measured 0
 
 
 @pytest.mark.parametrize("case", ["periodic", "D", "P", "S", "sliding"])
@@ -154,12 +167,13 @@ def test_frame_p_condensed_tangent_approaches_the_periodic_one(packing64, framed
     assert errors[1] < 0.2 * errors[0] and errors[2] < 0.2 * errors[1]
 
 
-def test_sliding_branch_follows_the_loading(sliding):
+@pytest.mark.parametrize("method", ["sparse", "dense"])
+def test_sliding_branch_follows_the_loading(sliding, method):
     """Contacts at the Coulomb limit: the 'auto' (slip) tangent predicts the one-sided
     response to further shear, the sticking one does not (measured 0.6 % against 77 %)."""
     res, params = sliding
-    A_auto, info = condensed_tangent(res.state, params)
-    A_stick, info_stick = condensed_tangent(res.state, params, branch="sticking")
+    A_auto, info = condensed_tangent(res.state, params, method=method)
+    A_stick, info_stick = condensed_tangent(res.state, params, branch="sticking", method=method)
     assert info["sliding"] > 0 and info_stick["sliding"] == 0
     h = 1e-7  # small enough that hardly a contact changes its state, above the relax noise
     F = res.state.F.copy()
@@ -169,7 +183,175 @@ def test_sliding_branch_follows_the_loading(sliding):
     column = (ahead.P - res.P) / h
     err_auto = _rel(A_auto[:, :, 0, 1], column)
     err_stick = _rel(A_stick[:, :, 0, 1], column)
-    assert err_auto < 0.02
+    assert err_auto < 0.01, err_auto
     assert err_auto < 0.1 * err_stick
     # sliding softens the shear response: the slip tangent is below the elastic one
     assert A_auto[0, 1, 0, 1] < A_stick[0, 1, 0, 1]
+
+
+# ---------------------------------------------------------------- the sparse route
+@pytest.fixture(scope="module")
+def packings():
+    """Packings the tangent was not written on: 64 disks of seed 5 (two particles with a
+    single contact, which must be removed together with that contact) and 64 ellipses of
+    aspect 1.5."""
+    return {
+        "disk": generate_packing(64, seed=5)[0],
+        "ellipse": generate_packing(64, seed=7, aspect=1.5)[0],
+    }
+
+
+@pytest.fixture(scope="module")
+def loaded(packings):
+    """(state, params, frame, committed) after three shear increments of 2e-4, per case."""
+    cache = {}
+
+    def get(shape, bc, mu):
+        key = (shape, bc, mu)
+        if key not in cache:
+            base = RelaxParams(
+                contact=LinearCoulomb(kn=KN, kt=KT, mu=mu), tol=1e-9, stress_tol=1e-9,
+                max_iter=300_000,
+            )  # fmt: skip
+            state = packings[shape]
+            frame = None
+            params = base
+            if bc != "periodic":
+                state, frame = build_frame(state)
+                params = base.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=100.0))
+            res = relax(state, np.eye(2), params, frame=frame)
+            for k in range(1, 4):
+                committed = res.state
+                res = relax(res.state, shear(2e-4 * k), params, frame=frame)
+                assert res.converged, res.flags
+            cache[key] = (res, params, frame, committed)
+        return cache[key]
+
+    return get
+
+
+CASES = [
+    ("disk", "periodic", 1e9),
+    ("disk", "periodic", 0.1),
+    ("disk", "D", 0.1),
+    ("disk", "P", 1e9),
+    ("disk", "S", 0.1),
+    ("ellipse", "periodic", 1e9),
+    ("ellipse", "D", 0.2),
+    ("ellipse", "S", 0.2),
+]
+
+
+@pytest.mark.parametrize(("shape", "bc", "mu"), CASES)
+def test_sparse_condensation_equals_the_dense_one(loaded, shape, bc, mu):
+    """Two independent assemblies of the same linearization: the per-contact consistent
+    stiffness (analytic for disks, differenced geometry for ellipses) with a sparse LU,
+    against central differences of the whole kernel with a truncated SVD (measured
+    4e-10 to 2e-8 for disks, 2e-6 to 5e-6 for ellipses)."""
+    res, params, frame, _ = loaded(shape, bc, mu)
+    c = condense(res.state, params, frame)
+    A_dense, info = condensed_tangent(res.state, params, frame, method="dense")
+    assert c.method == "sparse" and c.failed == 0 and c.residual < 1e-9
+    assert c.sliding == info["sliding"]
+    if mu < 1:
+        assert c.sliding > 0  # the slip branch is exercised
+    assert _rel(c.P, res.P) < 1e-9  # the linearization is taken at the relaxed state
+    tol = 1e-7 if shape == "disk" else 2e-5
+    assert _rel(c.A, A_dense) < tol, _rel(c.A, A_dense)
+
+
+def test_removing_a_particle_removes_its_contact(loaded):
+    """Seed 5 has particles with one contact: removing only their rows (keeping the contact's
+    stiffness on the neighbour, as if they were held) was 3.7 % off; removing the contact too
+    is exact (against the dense route, which keeps every particle)."""
+    res, params, _, _ = loaded("disk", "periodic", 1e9)
+    pairs = res.state.contact_pairs
+    contacts = np.bincount(pairs.ravel(), minlength=res.state.n_particles)
+    assert np.sum(contacts == 1) > 0
+    c = condense(res.state, params)
+    assert c.removed > c.rattlers
+    A_dense, _ = condensed_tangent(res.state, params, method="dense")
+    assert _rel(c.A, A_dense) < 1e-7
+
+
+def test_disk_stiffness_equals_differenced_geometry(loaded):
+    """The closed-form disk stiffness against the differenced geometry of the ellipse path
+    (semi-minor axes 1e-9 below the radii), pair by pair: K, ∂r/∂F and ∂S/∂q."""
+    res, params, _, _ = loaded("disk", "periodic", 0.1)
+    state = res.state
+    radii = np.asarray(state.radii)
+    pi = np.ascontiguousarray(state.contact_pairs[:, 0])
+    pj = np.ascontiguousarray(state.contact_pairs[:, 1])
+    shift = tangent_module._periodic_shift(state, pi, pj)
+    outputs = []
+    weight = np.ones(len(pi))
+    # the near-disks first: a contact overlapping by less than 1e-9 r separates there, and
+    # is then left out (weight 0) of both
+    for semi_minor in (radii * (1.0 - 1e-9), radii):
+        m, size = len(pi), 3 * state.n_particles
+        out = dict(
+            rows=np.empty(ENTRIES_PER_PAIR * m, np.int64),
+            cols=np.empty(ENTRIES_PER_PAIR * m, np.int64),
+            vals=np.zeros(ENTRIES_PER_PAIR * m),
+            dr_dF=np.zeros((size, 4)),
+            dS_dq=np.zeros((4, size)),
+            dS_dF=np.zeros((4, 4)),
+            S=np.zeros((2, 2)),
+            sliding=np.zeros(m, bool),
+            touching=np.zeros(m, bool),
+        )
+        failed = pair_stiffness(
+            np.ascontiguousarray(state.positions), np.asarray(state.rotations), radii,
+            semi_minor, pi, pj, shift, np.asarray(state.contact_spring),
+            np.ascontiguousarray(state.contact_normal), weight, params.contact.code,
+            params.contact.array(), 1e-6, np.zeros(m, np.int64), np.linalg.inv(state.F),
+            *out.values(),
+        )  # fmt: skip
+        assert failed == 0 and out["touching"].mean() > 0.95
+        weight = out["touching"].astype(float)
+        outputs.append(out)
+    near, disk = outputs
+    assert np.array_equal(disk["sliding"], near["sliding"]) and disk["sliding"].any()
+    for key in ("vals", "dr_dF", "dS_dq", "dS_dF"):
+        err = np.abs(disk[key] - near[key]).max() / np.abs(disk[key]).max()
+        assert err < 1e-5, (key, err)
+
+
+def test_fluctuation_response_predicts_the_relaxation(loaded):
+    """Δw = dq_dF · ΔF, the linearized fluctuations, against a relaxation to F + ΔF
+    (sticking contacts, ΔF = 1e-6: linear regime; measured 1e-4 relative)."""
+    res, params, _, _ = loaded("disk", "periodic", 1e9)
+    c = condense(res.state, params)
+    dF = np.array([[0.4, 1.0], [-0.3, 0.7]]) * 1e-6
+    F_new = res.state.F + dF
+    after = relax(res.state, F_new, params)
+    assert after.converged
+    # fluctuations: x = F F₀⁻¹ x₀ + w, images unwrapped against the relaxed start
+    affine = res.state.positions @ (F_new @ np.linalg.inv(res.state.F)).T
+    cell = after.state.cell
+    moved = after.state.positions - affine
+    moved -= np.round(np.linalg.solve(cell, moved.T).T) @ cell.T
+    predicted = c.dq_dF[:, :2, :] @ dF.ravel()
+    held = np.abs(c.dq_dF).sum(axis=(1, 2)) > 0
+    # the rigid translation is free in the relaxation, held in the condensation
+    moved = moved - (moved[held] - predicted[held]).mean(axis=0)
+    err = np.abs(moved[held] - predicted[held]).max() / np.abs(predicted[held]).max()
+    assert err < 1e-2, err
+    # and the stress: P(F + ΔF) = P + A : ΔF to second order
+    linear = res.P + np.einsum("ijkl,kl->ij", c.A, dF)
+    assert _rel(after.P - res.P, linear - res.P) < 1e-2
+
+
+def test_a_failed_sparse_solve_hands_over_to_the_dense_route(loaded, monkeypatch):
+    """A singular sparse solve is not used: the dense route gives the tangent, and says so."""
+    res, params, _, _ = loaded("disk", "periodic", 1e9)
+    monkeypatch.setattr(tangent_module, "_solve", lambda K, b: (None, np.inf))
+    c = condense(res.state, params)
+    assert c.method == "dense" and c.residual == np.inf
+    A_dense, _ = condensed_tangent(res.state, params, method="dense")
+    assert _rel(c.A, A_dense) < 1e-12
+
+
+def test_condensed_tangent_rejects_an_unknown_method(packing64):
+    with pytest.raises(ValueError, match="method: 'lu' is not one of"):
+        condensed_tangent(packing64, STICK, method="lu")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from micro_worker.dem.frame import build_frame
-from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, relax
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, relax
 from micro_worker.service import wire
 from micro_worker.service.batch import TangentSettings
 from micro_worker.service.keys import Keys
@@ -257,3 +257,18 @@ def test_frames_round_trip(tmp_path, packing64, frictional):
     restored = relax(store.read_committed(0, [1])[0], shear(0.002), params, frame=frames[1])
     assert direct.converged
     np.testing.assert_array_equal(restored.sigma, direct.sigma)
+
+
+def test_a_store_written_before_the_condensed_tangent_keeps_the_fd_one(tmp_path, packing64):
+    """Stores of earlier versions have no tangent method: they were FD stores and stay so
+    (a resumed job does not change its tangent); a new store records its method."""
+    import h5py
+
+    store = RVEStore(tmp_path / "rve")
+    store.create([RelaxParams()], None, TangentSettings(step=2e-5), [packing64])
+    assert store.read_setup()[2].method == "condensed"
+    with h5py.File(store.setup_file, "r+") as fh:
+        old = json.loads(fh.attrs["tangent"])
+        del old["method"]
+        fh.attrs["tangent"] = json.dumps(old)
+    assert store.read_setup()[2] == TangentSettings(step=2e-5, method="fd")

@@ -80,7 +80,7 @@ class ContactTotals(NamedTuple):
 # the per-pair helpers are inlined by numba (inline="always"): as calls they cost the kernel
 # ~15 % (bench/bench_kernel.py, 2026-12-16)
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _normal_rotation(nx0, ny0, nx, ny):
+def normal_rotation(nx0, ny0, nx, ny):
     """Signed angle from unit vector n0 to n (exact; series for small angles)."""
     c = nx0 * ny - ny0 * nx
     d = nx0 * nx + ny0 * ny
@@ -92,9 +92,9 @@ def _normal_rotation(nx0, ny0, nx, ny):
 
 # ---------------------------------------------------------------- kinematics and history
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _tangential_increment(n0x, n0y, nx, ny, d_n, d_t, d_t0, dth_i, dth_j, rix, riy, rjx, rjy):
+def tangential_increment(n0x, n0y, nx, ny, d_n, d_t, d_t0, dth_i, dth_j, rix, riy, rjx, rjy):
     """Δu_t = (d·n) Δα + Δ(d·t) + Δθ_j (r_j·n) − Δθ_i (r_i·n) since the last update."""
-    dalpha = _normal_rotation(n0x, n0y, nx, ny)
+    dalpha = normal_rotation(n0x, n0y, nx, ny)
     return (
         d_n * dalpha + (d_t - d_t0) + dth_j * (rjx * nx + rjy * ny) - dth_i * (rix * nx + riy * ny)
     )
@@ -157,7 +157,7 @@ def pair_forces(bodies, pairs, history, law, law_params, out):
             normal_prev[k, 0] = nx
             normal_prev[k, 1] = ny
             offset_prev[k] = d_t
-        du_t = _tangential_increment(
+        du_t = tangential_increment(
             normal_prev[k, 0],
             normal_prev[k, 1],
             nx,

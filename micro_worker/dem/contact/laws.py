@@ -24,8 +24,9 @@ Adding a law
 ------------
 1. here: a record (a ``ContactLaw`` dataclass with a new ``code`` and ``name``), its entry
    in :data:`LAWS`, and its branch ``if law == CODE`` in :func:`law_force` (f_n, f_t from
-   δ, Δu_t and the committed spring) and :func:`law_stiffness` (the stiffness bound), the
-   only two dispatch points numba needs (at the end of this file);
+   δ, Δu_t and the committed spring), :func:`law_tangent` (its consistent derivatives, for
+   the condensed tangent) and :func:`law_stiffness` (the stiffness bound), the only three
+   dispatch points numba needs (at the end of this file);
 2. in :mod:`macro_server.job.schema` (``RVEMaterialSpec``) and the CLI: the job fields
    that select it.
 
@@ -195,7 +196,7 @@ def law_from_array(code: int, params) -> ContactLaw:
 
 
 # ---------------------------------------------------------------- the laws in the kernels
-# numba dispatches on the law code inside compiled code: these two functions are the only
+# numba dispatches on the law code inside compiled code: these three functions are the only
 # dispatch points, and they live here so that a law is one file (inlined into the kernel:
 # as calls they cost it ~15 %, bench/bench_kernel.py)
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -216,6 +217,46 @@ def law_force(law, params, delta, du_t, spring):
             ft = -cap
         return fn, ft
     return 0.0, 0.0
+
+
+BRANCH_AUTO = 0
+"""The contact slides when its trial force is at the Coulomb limit (:func:`law_tangent`)."""
+BRANCH_STICK = 1
+"""The contact sticks (μ = ∞: the elastic branch)."""
+BRANCH_SLIDE = 2
+"""The contact slides (its tangential force follows the normal one)."""
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def law_tangent(law, params, delta, du_t, spring, slip_tol, branch):
+    """The consistent stiffness of :func:`law_force` at (δ, Δu_t, f_t⁰): the derivatives
+    (∂f_n/∂δ, ∂f_n/∂Δu_t, ∂f_t/∂δ, ∂f_t/∂Δu_t) and whether the contact slides.
+
+    ``branch``: :data:`BRANCH_AUTO` — the branch of the trial force: a contact slides when
+    |f_t⁰ − k_t Δu_t| >= μ f_n (1 − slip_tol), then its tangential force follows the normal
+    one; :data:`BRANCH_STICK` — the elastic branch (μ = ∞); :data:`BRANCH_SLIDE` — the slip
+    branch with the sign of the trial force.
+
+    ``LAW_LINEAR_COULOMB``: sticking (k_n, 0, 0, −k_t); sliding (k_n, 0, s μ k_n, 0) with
+    s = sgn(f_t), the non-symmetric slip tangent (Wriggers, Computational Contact
+    Mechanics, 2nd ed., §5.2: the return map of Coulomb's law).
+    """
+    dfn_ddelta = 0.0
+    dfn_du = 0.0
+    dft_ddelta = 0.0
+    dft_du = 0.0
+    slides = False
+    if law == LAW_LINEAR_COULOMB:
+        kn = params[0]
+        dfn_ddelta = kn
+        ft = spring - params[1] * du_t
+        cap = params[2] * kn * delta
+        if branch == BRANCH_SLIDE or (branch == BRANCH_AUTO and abs(ft) >= cap * (1.0 - slip_tol)):
+            slides = True
+            dft_ddelta = params[2] * kn if ft >= 0.0 else -params[2] * kn
+        else:
+            dft_du = -params[1]
+    return dfn_ddelta, dfn_du, dft_ddelta, dft_du, slides
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
