@@ -17,7 +17,16 @@ Measured per task:
 * the rest — wall time per RVE of a whole call with one worker (two batches in flight, so
   the worker never idles) minus compute and worker I/O: encode/decode, zenoh, scheduling;
 * in-process baseline — the same tasks by ``evaluate_points`` in this process.
-Throughput: tasks per second of a whole call with 1 and 2 workers.  Model:
+Throughput: tasks per second of a whole call with 1 and 2 workers.
+
+Whole macro steps (``--steps``, ``--iterations`` per step, ``--step-batch`` RVEs per task):
+the remote RVE material (:class:`macro_server.rve.remote.RemoteRVEMaterial`) evaluates
+``--iterations`` times per step from the committed states and commits the last iteration's
+trial states (the workers' ``persist`` and the store's commit), with dispatcher affinity on
+and off, 1 and 2 workers; one untimed step first (its first iteration reads the initial
+states no worker computed).  Overhead over the step = workers × step wall time / the
+relaxations' compute − 1, split into the first iteration, the others and the commit.
+Model:
 throughput(n) = min(n / t_worker, 1 / t_server), t_worker the per-task time of one worker
 (compute + I/O + transport), t_server the server's serial per-task cost, measured with
 tiny (16-disk) tasks that keep 2 workers waiting on the server.
@@ -40,6 +49,7 @@ C.single_thread()
 import numpy as np  # noqa: E402
 
 from macro_server.distributed.dispatch import DispatchSettings  # noqa: E402
+from macro_server.rve.remote import RemoteRVEMaterial  # noqa: E402
 from micro_worker.dem.relax import relax  # noqa: E402
 from micro_worker.service import wire  # noqa: E402
 from micro_worker.service.batch import TangentSettings, evaluate_points  # noqa: E402
@@ -158,13 +168,108 @@ def _measure(root: Path, workers: int, points: int, batch: int, F, repeats: int)
         }
 
 
+def _step_F(step: int, iteration: int, iterations: int, points: int) -> np.ndarray:
+    """F of one macro iteration: step ``step`` ends at F12 = (2 + step) Δγ; the iterations
+    before the last approach it (an iteration's correction of 1 % of the increment each)."""
+    F = C.shear_F(2 + step)
+    F[0, 1] -= 0.01 * C.DGAMMA * (iterations - 1 - iteration)
+    return np.broadcast_to(F, (points, 2, 2)).copy()
+
+
+def _measure_steps(
+    root: Path, workers: int, points: int, batch: int, affinity: bool, steps: int, iterations: int
+) -> dict:
+    """Whole macro steps through the remote RVE material (see the module docstring)."""
+    job = f"steps-{workers}-{'aff' if affinity else 'any'}"
+    state, _ = C.packing(256)
+    params = C.params()
+    start = relax(state, C.shear_F(1), params)
+    store = RVEStore(root / job / "rve")
+    store.create([params] * points, None, TangentSettings(), [start.state] * points)
+    settings = DispatchSettings(timeout_s=600, max_in_flight=2, affinity=affinity)
+    with LocalDeployment(workers, root, dispatch_settings=settings) as deployment:
+        disp = deployment.dispatcher
+        _call(deployment, points, batch, C.shear_F(2), job="warm")  # imports, numba's cache
+        calls = []
+        run = disp.run
+
+        def recorded(builders, *args, **kw):  # keep every call's replies (their timings)
+            replies = run(builders, *args, **kw)
+            calls.append(replies)
+            return replies
+
+        disp.run = recorded
+        material = RemoteRVEMaterial(store, job, disp, points, [params] * points, batch)
+        states = material.initial_states(points)
+        rows = []
+        for step in range(steps + 1):  # step 0: untimed (cold reads of the initial states)
+            first_call = len(calls)
+            stats_before = dict(vars(disp.stats))
+            t0 = time.perf_counter()
+            walls = []
+            for it in range(iterations):
+                t = time.perf_counter()
+                response = material.evaluate(
+                    _step_F(step, it, iterations, points), states, need_tangent=False
+                )
+                walls.append(time.perf_counter() - t)
+                assert np.all(response.status == 0), response.status
+            t = time.perf_counter()
+            states = material.commit(response.trial_states)
+            commit_s = time.perf_counter() - t
+            step_s = time.perf_counter() - t0
+            replies = [r for c in calls[first_call:] for r in c]  # (a recompute included)
+            per_iteration = [sum(r["timing"]["relax_s"] for r in c) for c in calls[first_call:]]
+            relax_s = sum(per_iteration)
+            first = calls[first_call]
+            rows.append(
+                {
+                    "step": step,
+                    "wall_s": step_s,
+                    "relax_s": relax_s,
+                    "iteration_wall_s": walls,
+                    "commit_s": commit_s,
+                    "overhead_fraction": workers * step_s / relax_s - 1.0,
+                    "first_iteration_overhead": workers * (walls[0] - per_iteration[0]) / relax_s,
+                    "other_iterations_overhead": workers
+                    * sum(w - c for w, c in zip(walls[1:], per_iteration[1:]))
+                    / relax_s,
+                    "commit_overhead": workers * commit_s / relax_s,
+                    "first_iteration_cache_misses": sum(r["cache_misses"] for r in first),
+                    "cache_misses": sum(r["cache_misses"] for r in replies),
+                    "first_iteration_restore_s": sum(r["timing"]["restore_s"] for r in first),
+                    "sends": {k: getattr(disp.stats, k) - stats_before[k] for k in stats_before},
+                }
+            )
+    timed = rows[1:]
+    median = float(np.median([r["overhead_fraction"] for r in timed]))
+    return {
+        "workers": workers,
+        "affinity": affinity,
+        "points": points,
+        "batch": batch,
+        "iterations_per_step": iterations,
+        "steps": rows,
+        "median_overhead_fraction": median,
+        "median_step_wall_s": float(np.median([r["wall_s"] for r in timed])),
+        "best_step_wall_s": min(r["wall_s"] for r in timed),
+    }
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--points", type=int, default=128, help="RVEs per call")
     ap.add_argument("--batches", default="1,8,32", help="points per task, comma-separated")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=4, help="timed macro steps (whole-step part)")
+    ap.add_argument("--iterations", type=int, default=4, help="macro iterations per step")
+    ap.add_argument("--step-batch", type=int, default=32, help="RVEs per task in the steps")
+    ap.add_argument("--only-steps", action="store_true", help="skip the per-call measurements")
     args = ap.parse_args()
+    for name in ("points", "steps", "iterations", "step_batch", "repeats"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} = {getattr(args, name)}: must be >= 1")
     tasks = 8 if args.quick else args.points
     batches = [1, 8] if args.quick else [int(b) for b in args.batches.split(",")]
     repeats = 1 if args.quick else args.repeats
@@ -180,6 +285,19 @@ def main():
             states, np.broadcast_to(F, (tasks, 2, 2)), params, None, False, TangentSettings()
         )
         out["in_process_per_task_s"] = (time.perf_counter() - t0) / tasks
+        steps, iterations = (1, 2) if args.quick else (args.steps, args.iterations)
+        step_batch = min(args.step_batch, tasks)
+        out["whole_steps"] = {
+            f"{w} workers, affinity {'on' if a else 'off'}": _measure_steps(
+                root, w, tasks, step_batch, a, steps, iterations
+            )
+            for w in (1, 2)
+            for a in (True, False)
+        }
+        out["whole_steps_summary"] = _steps_summary(out["whole_steps"])
+        if args.only_steps:
+            C.emit(out)
+            return
         out["batches"] = {}
         for batch in batches:
             out["batches"][batch] = {w: _measure(root, w, tasks, batch, F, repeats) for w in (1, 2)}
@@ -210,6 +328,29 @@ def main():
     out["t_server_per_task_s"] = t_server
     _figure(out, C.figure_path("bench_services.png", args.quick))
     C.emit(out)
+
+
+def _steps_summary(whole: dict) -> dict:
+    """Per configuration: median overhead over a step and its parts; speed-ups of 2 workers."""
+    summary = {}
+    for name, m in whole.items():
+        timed = m["steps"][1:]
+        summary[name] = {
+            k: float(np.median([r[k] for r in timed]))
+            for k in (
+                "overhead_fraction",
+                "first_iteration_overhead",
+                "other_iterations_overhead",
+                "commit_overhead",
+                "first_iteration_cache_misses",
+            )
+        }
+        summary[name]["median_step_wall_s"] = m["median_step_wall_s"]
+    for a in ("on", "off"):
+        one = whole[f"1 workers, affinity {a}"]["median_step_wall_s"]
+        two = whole[f"2 workers, affinity {a}"]["median_step_wall_s"]
+        summary[f"speedup_two_workers_affinity_{a}"] = one / two
+    return summary
 
 
 def _figure(out, path):

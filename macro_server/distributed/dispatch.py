@@ -14,10 +14,21 @@ zenoh does not balance load over several queryables on one key, so the server sc
   for good once its liveliness token is withdrawn.  An error reply without ``retry`` (a
   request the worker rejects, a corrupt store file) fails the call: re-sending would fail
   the same way. After ``max_attempts`` sends of one batch the call fails;
-* **no workers** — the call waits for one (``status`` reports it) up to ``wait_for_workers_s``.
+* **no workers** — the call waits for one (``status`` reports it) up to ``wait_for_workers_s``;
+* **affinity** — a batch given an affinity key (the remote material's: job and points) goes
+  to the worker that last served that key, which holds its states in memory (the trial
+  states it computed, the committed ones it wrote at the last commit), so a step's first
+  iteration reads nothing from the store.  A batch falls back to another worker when its
+  preferred one is *gone* (token withdrawn, quarantined, or not known) or *busy*: the
+  preferred worker has ``max_in_flight`` batches out while another worker has none
+  (an idle worker takes, one at a time, the last-queued batch of the preferred worker with
+  the longest queue).  A batch whose send failed loses its preference.  ``stats`` counts
+  each send's reason.
 
 Results do not depend on which worker answers nor in which order: every RVE is relaxed
-from its committed state by the same deterministic function.
+from its committed state by the same deterministic function, and a worker's in-memory copy
+of a state is used only while the store's entry for it is unchanged
+(:mod:`micro_worker.service.worker`); affinity changes only where the state is read from.
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ import queue
 import threading
 import time
 import uuid
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -43,6 +55,7 @@ __all__ = [
     "DispatchCancelled",
     "DispatchError",
     "DispatchSettings",
+    "DispatchStats",
     "Dispatcher",
     "Task",
     "WorkerInfo",
@@ -77,19 +90,49 @@ class Task:
     expect: tuple | None = None
     attempts: int = 0
     tried: list = field(default_factory=list)
+    key: object = None  # affinity key (hashable) or None
+    preferred: str | None = None  # the worker that last served ``key``
+
+
+@dataclass
+class DispatchStats:
+    """Sends of batches by why they went where they went (cumulative, or of one call).
+
+    preferred : to the worker that last served the batch's affinity key;  gone : away
+    from it because it is not usable (left, quarantined, unknown) or the batch's last send
+    failed;  busy : away from it because it had ``max_in_flight`` batches out while this
+    worker had none;  unplaced : no preference (no key, affinity off, or a key never served).
+    """
+
+    preferred: int = 0
+    gone: int = 0
+    busy: int = 0
+    unplaced: int = 0
+
+    def add(self, reason: str) -> None:
+        setattr(self, reason, getattr(self, reason) + 1)
+
+    @property
+    def sends(self) -> int:
+        return self.preferred + self.gone + self.busy + self.unplaced
 
 
 @dataclass(frozen=True)
 class DispatchSettings:
     """timeout_s : a batch's reply deadline;  max_in_flight : batches per worker at a time;
     max_attempts : sends of one batch before the call fails;  wait_for_workers_s : how long
-    a call waits while no worker is alive;  quarantine_s : a timed-out worker's pause."""
+    a call waits while no worker is alive;  quarantine_s : a timed-out worker's pause;
+    affinity : send a keyed batch to the worker that last served it (False: to any free
+    worker, as before; the results are the same either way);  affinity_keys : keys
+    remembered (least recently used dropped first)."""
 
     timeout_s: float = 600.0
     max_in_flight: int = 2
     max_attempts: int = 5
     wait_for_workers_s: float = 600.0
     quarantine_s: float = 30.0
+    affinity: bool = True
+    affinity_keys: int = 65_536
 
     def __post_init__(self):
         for name, low, high in (
@@ -98,6 +141,7 @@ class DispatchSettings:
             ("max_attempts", 1, 100),
             ("wait_for_workers_s", 0.0, 86_400.0 * 7),
             ("quarantine_s", 0.0, 86_400.0),
+            ("affinity_keys", 0, 10_000_000),
         ):
             value = getattr(self, name)
             if not (low <= value <= high):
@@ -125,6 +169,11 @@ class Dispatcher:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._pool = ThreadPoolExecutor(max_workers=64, thread_name_prefix="fe2dem-get")
+        # affinity key -> the worker that last served it (LRU-bounded: a long-lived API
+        # server sees many jobs, each with its own keys)
+        self._preferred: OrderedDict = OrderedDict()
+        self.stats = DispatchStats()  # every call's sends
+        self.last_stats = DispatchStats()  # the last call's
         self._liveliness = session.liveliness().declare_subscriber(
             keys.workers_alive, self._on_liveliness, history=True
         )
@@ -204,16 +253,29 @@ class Dispatcher:
 
     # -- a call
     def run(
-        self, builders: list, on_done=None, cancel=None, expect: list | None = None
+        self,
+        builders: list,
+        on_done=None,
+        cancel=None,
+        expect: list | None = None,
+        affinity: list | None = None,
     ) -> list[dict]:
         """Send every batch (``builders[i](request_id) -> payload bytes``); return the
         ``solve_reply`` messages in the order of ``builders``.  ``expect[i]`` = (points,
         tangent) of batch i: a reply with other points, or without A when a tangent was
         asked for, is re-sent like a lost one.  ``on_done(i, reply)`` after each.
         ``cancel`` (a threading.Event) ends the call with :class:`DispatchCancelled` within
-        half a second, also while it waits for workers (answers still in flight are dropped)."""
+        half a second, also while it waits for workers (answers still in flight are dropped).
+        ``affinity[i]``: batch i's affinity key (hashable; None: no preference), see the
+        module's *affinity*."""
         tasks = [Task(i, b, None if expect is None else expect[i]) for i, b in enumerate(builders)]
-        pending = list(reversed(tasks))
+        if affinity is not None and self.settings.affinity:
+            with self._lock:
+                for task, key in zip(tasks, affinity):
+                    task.key = key
+                    task.preferred = self._preferred.get(key) if key is not None else None
+        self.last_stats = DispatchStats()
+        pending = list(tasks)  # in order: the first is sent first
         results: list = [None] * len(tasks)
         done: queue.Queue = queue.Queue()
         in_flight = 0
@@ -224,23 +286,15 @@ class Dispatcher:
                     f"cancelled with {len(pending)} batches unsent and {in_flight} in flight"
                 )
             with self._changed:
-                free = sorted(
-                    (
-                        info
-                        for info in self.workers.values()
-                        if info.usable and info.in_flight < self.settings.max_in_flight
-                    ),
-                    key=lambda info: (info.in_flight, -info.served),
-                )
-                for info in free:
-                    while pending and info.in_flight < self.settings.max_in_flight:
-                        task = pending.pop()
-                        task.attempts += 1
-                        task.tried.append(info.worker)
-                        request = uuid.uuid4().hex
-                        info.in_flight += 1
-                        in_flight += 1
-                        self._pool.submit(self._send, info, task, request, done)
+                for info, task, reason in self._place(pending):
+                    task.attempts += 1
+                    task.tried.append(info.worker)
+                    request = uuid.uuid4().hex
+                    info.in_flight += 1
+                    in_flight += 1
+                    self.stats.add(reason)
+                    self.last_stats.add(reason)
+                    self._pool.submit(self._send, info, task, request, done)
             with self._lock:
                 none_usable = not any(i.usable for i in self.workers.values())
             if pending and not in_flight and none_usable:
@@ -277,6 +331,8 @@ class Dispatcher:
                 self._changed.notify_all()
             if outcome == "ok":
                 results[task.index] = message
+                if task.key is not None:
+                    self._remember(task.key, info.worker)
                 if on_done is not None:
                     on_done(task.index, message)
                 continue
@@ -290,8 +346,80 @@ class Dispatcher:
                     f"batch {task.index} failed {task.attempts} times "
                     f"(workers {task.tried}); last: {outcome} — {reason}"
                 )
-            pending.append(task)
+            task.preferred = None  # (where it failed, or went instead: no longer preferred)
+            pending.insert(0, task)  # re-sent first
         return results
+
+    # -- placement
+    def _place(self, pending: list) -> list:
+        """Take batches off ``pending`` for the free slots: [(worker, task, reason), …]
+        (the caller holds the lock).
+
+        Pass 1 fills each free worker (fewest in flight first, then the one that served
+        most) with its preferred batches, then with batches whose preferred worker is not
+        usable or that have none.  Pass 2 lets each worker with nothing in flight take the
+        last-queued batch of the busy worker with the longest queue: a batch waits for its
+        preferred worker only while no other is idle.  A re-sent batch does not go back to
+        the worker its last send failed on while another is usable.  Without affinity keys
+        only the "unplaced" rule applies: the pull scheduling of before.
+        """
+        limit = self.settings.max_in_flight
+        usable = {w for w, info in self.workers.items() if info.usable}
+
+        def avoid(task, worker):
+            return len(usable) > 1 and task.attempts > 0 and task.tried[-1] == worker
+
+        free = sorted(
+            (info for info in self.workers.values() if info.usable and info.in_flight < limit),
+            key=lambda info: (info.in_flight, -info.served),
+        )
+        placed = []
+        slots = {info.worker: limit - info.in_flight for info in free}
+        for info in free:
+            for want in ("preferred", "other"):
+                k = 0
+                while slots[info.worker] and k < len(pending):
+                    task = pending[k]
+                    if avoid(task, info.worker):
+                        take = False
+                    elif want == "preferred":
+                        take, reason = task.preferred == info.worker, "preferred"
+                    else:
+                        take = task.preferred is None or task.preferred not in usable
+                        first = task.preferred is None and task.attempts == 0
+                        reason = "unplaced" if first else "gone"
+                    if take:
+                        pending.pop(k)
+                        placed.append((info, task, reason))
+                        slots[info.worker] -= 1
+                    else:
+                        k += 1
+        for info in free:  # pass 2: idle workers take queued work of busy ones
+            if info.in_flight or slots[info.worker] < limit:
+                continue
+            queues: dict = {}
+            for k, task in enumerate(pending):
+                if not avoid(task, info.worker):
+                    queues.setdefault(task.preferred, []).append(k)
+            if not queues:
+                continue
+            victim = max(queues, key=lambda w: len(queues[w]))
+            task = pending.pop(queues[victim][-1])
+            placed.append((info, task, "busy" if task.preferred is not None else "gone"))
+            slots[info.worker] -= 1
+        return placed
+
+    def _remember(self, key, worker: str) -> None:
+        with self._lock:
+            self._preferred[key] = worker
+            self._preferred.move_to_end(key)
+            while len(self._preferred) > self.settings.affinity_keys:
+                self._preferred.popitem(last=False)
+
+    def preferred_worker(self, key) -> str | None:
+        """The worker that last served affinity key ``key`` (None: none yet)."""
+        with self._lock:
+            return self._preferred.get(key)
 
     def _send(self, info: WorkerInfo, task: Task, request: str, done: queue.Queue):
         t0 = time.perf_counter()

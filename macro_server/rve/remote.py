@@ -13,7 +13,10 @@ but the states never travel: the solver holds *references* —
 workers write the accepted trial states (``persist``), recomputes — deterministically, from
 the committed state and the trial's F — any a worker no longer holds (evicted, killed), and
 promotes the files to the next committed step of the store; a rejected step's trial states
-are never written.
+are never written.  Each batch carries an affinity key (its job and points): the
+dispatcher sends it to the worker that served it last, whose cache then holds the states
+the batch starts from (the trial states of the iteration before; at a step's first
+iteration the committed states that worker wrote at the commit).
 """
 
 from __future__ import annotations
@@ -207,6 +210,12 @@ class RemoteRVEMaterial:
 
         return build
 
+    def affinity_key(self, points: np.ndarray) -> tuple:
+        """The dispatcher's affinity key of a batch: the same points of the same job go to
+        the worker that served them last (it holds their trial states and, after a
+        commit, their committed states in memory)."""
+        return (self.job, np.asarray(points, np.int64).tobytes())
+
     def load_state(self, state: StoredState):
         """The RVEState a reference stands for (figures)."""
         return self.store.read_committed(state.step, [state.gp])[0]
@@ -248,6 +257,7 @@ class RemoteRVEMaterial:
             on_done=on_done,
             cancel=self.cancel,
             expect=[(b, need_tangent) for b in batches],
+            affinity=[self.affinity_key(b) for b in batches],
         )
         # the solver commits the trial states of its last call only: older trial files
         # (earlier iterations, re-sent batches, failed attempts) can go

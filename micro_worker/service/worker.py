@@ -7,7 +7,8 @@ points and their F; the worker
 
 1. restores each point's committed state of that step from ``<root>/<job>/rve``
    (:class:`micro_worker.service.store.RVEStore`; checksums verified; an in-memory cache keyed by
-   file checksum and point, so a hit and a miss give the same state),
+   file checksum and point, valid only while the file is the one the state came from, so a
+   hit and a miss give the same state),
 2. relaxes it (:func:`micro_worker.service.batch.evaluate_points`, the same function the in-process
    material calls: same numbers),
 3. holds the trial states of the batch in memory under the request id (or, if the
@@ -63,26 +64,48 @@ def default_worker_id() -> str:
     return f"{host}-{os.getpid()}"
 
 
+def file_identity(path: Path):
+    """(device, inode, size, mtime in ns) of ``path``; None if it is not there.
+
+    A store file is never rewritten in place (atomic replace gives a new inode) and a commit
+    hard-links the trial file a worker wrote (same inode, size and mtime), so an unchanged
+    identity means unchanged bytes."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
 class _StateCache:
-    """LRU of restored states keyed by (file checksum, Gauss point)."""
+    """LRU of restored states keyed by (file checksum, Gauss point), each with the identity
+    (:func:`file_identity`) of the file it was read from or written to.
+
+    A hit needs both: the store's entry names the same checksum, and its file is still the
+    one the state came from.  So a cache hit is the state a read would return (same
+    checksum, same file), and a file altered or replaced under an unchanged manifest is
+    read again — whose checksum check then reports it — never served from memory."""
 
     def __init__(self, capacity: int):
         self.capacity = capacity
         self.items: OrderedDict = OrderedDict()
         self.hits = self.misses = 0
 
-    def get(self, key):
-        if key in self.items:
+    def get(self, key, identity):
+        entry = self.items.get(key)
+        if entry is not None and identity is not None and entry[1] == identity:
             self.items.move_to_end(key)
             self.hits += 1
-            return self.items[key]
+            return entry[0]
+        if entry is not None:  # the file changed: this copy can never be served again
+            del self.items[key]
         self.misses += 1
         return None
 
-    def put(self, key, value):
-        if self.capacity <= 0:
+    def put(self, key, value, identity):
+        if self.capacity <= 0 or identity is None:
             return
-        self.items[key] = value
+        self.items[key] = (value, identity)
         self.items.move_to_end(key)
         while len(self.items) > self.capacity:
             self.items.popitem(last=False)
@@ -150,19 +173,26 @@ class Worker:
 
     def _restore(self, store: RVEStore, step: int, points) -> list:
         manifest = store.committed_manifest(step)
+        folder = store.step_folder(step)
+        identities: dict = {}  # file name -> identity, one stat per file of the batch
         states, missing = [None] * len(points), []
         for m, gp in enumerate(points):
             entry = manifest.get(int(gp))
             if entry is None:
-                raise StoreError(f"{store.step_folder(step)}: no state of Gauss point {gp}")
-            states[m] = self.cache.get((entry[1], int(gp)))
+                raise StoreError(f"{folder}: no state of Gauss point {gp}")
+            if entry[0] not in identities:
+                identities[entry[0]] = file_identity(folder / entry[0])
+            states[m] = self.cache.get((entry[1], int(gp)), identities[entry[0]])
             if states[m] is None:
                 missing.append(m)
         if missing:
             read = store.read_committed(step, [points[m] for m in missing], manifest=manifest)
             for m, state in zip(missing, read):
                 states[m] = state
-                self.cache.put((manifest[int(points[m])][1], int(points[m])), state)
+                name, sha = manifest[int(points[m])]
+                # the identity taken before the read: a file replaced during it is not
+                # cached under the new identity with the old bytes
+                self.cache.put((sha, int(points[m])), state, identities[name])
         return states
 
     def handle(self, payload) -> tuple[bool, bytes]:
@@ -254,10 +284,12 @@ class Worker:
                 store, points, states = entry
                 name, sha = store.write_trial(request, self.worker_id, points, states)
                 files[request] = [name, sha]
-                # the commit links this very file (same checksum): the next step's first
-                # iteration, on this worker, then restores these states without a read
+                # the commit hard-links this very file (same checksum, same identity): the
+                # next step's first iteration, on this worker (the dispatcher's affinity),
+                # then restores these states without a read
+                identity = file_identity(store.folder / name)
                 for gp, state in zip(points, states):
-                    self.cache.put((sha, int(gp)), state)
+                    self.cache.put((sha, int(gp)), state, identity)
         finally:
             self.held.forget(job)
         return wire.encode("persist_reply", worker=self.worker_id, files=files, missing=missing)

@@ -818,3 +818,84 @@ def test_a_reply_for_other_points_or_without_the_tangent_is_sent_again():
             disp.run(builders(True), expect=[(e[0], True) for e in expect])
     finally:
         disp.close()
+
+
+# ------------------------------------------------------------------ affinity over zenoh
+# (the placement rules and the worker's cache: tests/services/test_affinity.py)
+def _recording(disp):
+    """Wrap ``disp.run`` to keep (affinity keys, replies) of every call."""
+    calls = []
+    run = disp.run
+
+    def recorded(builders, *args, affinity=None, **kw):
+        replies = run(builders, *args, affinity=affinity, **kw)
+        calls.append((affinity, replies))
+        return replies
+
+    disp.run = recorded
+    return calls
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_affinity_holds_over_a_job_and_first_iterations_read_nothing(deployment, reference):
+    """Two workers, 4 batches of 2 points (all in flight at once): after the first call
+    every batch goes to the same worker for the whole job, and no solve reads a state from
+    the store after the first (a step's first iteration included: the worker cached the
+    states it wrote at the commit).  The result is the in-process one, bit for bit."""
+    deployment.spawn("w0")
+    deployment.spawn("w1")
+    disp = deployment.dispatcher(timeout_s=60)
+    _wait_alive(disp, 2)
+    calls = _recording(disp)
+    result = run_job(
+        _job(),
+        deployment.root / "aff",
+        remote=RemoteContext(disp, deployment.root, batch_points=2),
+    )
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    owner = {}
+    for affinity, replies in calls:
+        assert affinity is not None and len(affinity) == 4
+        for key, reply in zip(affinity, replies):
+            owner.setdefault(key, set()).add(reply["worker"])
+    assert all(len(w) == 1 for w in owner.values()), owner
+    assert set().union(*owner.values()) == {"w0", "w1"}
+    assert disp.stats.unplaced == 4 and disp.stats.gone == disp.stats.busy == 0
+    assert disp.stats.preferred == disp.stats.sends - 4 > 0
+    assert sum(r["cache_misses"] for r in calls[0][1]) == 8
+    misses = [r["cache_misses"] for _, replies in calls[1:] for r in replies]
+    assert len(misses) > 8 and sum(misses) == 0, misses
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_batches_fall_back_when_the_preferred_worker_is_killed(deployment, reference):
+    """w0 is killed (SIGKILL) in the second step: its batches go to w1 ('gone'), the
+    states it held are read or recomputed there, and the result is the in-process one."""
+    victim = deployment.spawn("w0")
+    deployment.spawn("w1")
+    disp = deployment.dispatcher(timeout_s=60)
+    _wait_alive(disp, 2)
+    calls = _recording(disp)
+    killed = {}
+
+    def on_progress(p):
+        if p.step >= 1 and p.points_done >= 2 and not killed:
+            victim.send_signal(signal.SIGKILL)
+            victim.wait()
+            killed["calls"] = len(calls)
+
+    result = run_job(
+        _job(),
+        deployment.root / "kill",
+        remote=RemoteContext(disp, deployment.root, batch_points=2),
+        on_progress=on_progress,
+    )
+    assert killed, "the worker was not killed during the run"
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    assert disp.stats.gone >= 1
+    later = [r["worker"] for _, replies in calls[killed["calls"] + 1 :] for r in replies]
+    assert later and set(later) == {"w1"}
