@@ -19,7 +19,8 @@ Measured per task:
 * in-process baseline — the same tasks by ``evaluate_points`` in this process.
 Throughput: tasks per second of a whole call with 1 and 2 workers.
 
-Whole macro steps (``--steps``, ``--iterations`` per step, ``--step-batch`` RVEs per task):
+Whole macro steps (``--steps``, ``--iterations`` per step, ``--step-points`` RVEs in
+``--step-batch`` per task: by default 8 tasks, more than the 2 × 2 slots of two workers):
 the remote RVE material (:class:`macro_server.rve.remote.RemoteRVEMaterial`) evaluates
 ``--iterations`` times per step from the committed states and commits the last iteration's
 trial states (the workers' ``persist`` and the store's commit), with dispatcher affinity on
@@ -189,7 +190,7 @@ def _measure_steps(
     settings = DispatchSettings(timeout_s=600, max_in_flight=2, affinity=affinity)
     with LocalDeployment(workers, root, dispatch_settings=settings) as deployment:
         disp = deployment.dispatcher
-        _call(deployment, points, batch, C.shear_F(2), job="warm")  # imports, numba's cache
+        _call(deployment, 8, 1, C.shear_F(2), job="warm")  # imports, numba's cache, all workers
         calls = []
         run = disp.run
 
@@ -230,9 +231,12 @@ def _measure_steps(
                     "iteration_wall_s": walls,
                     "commit_s": commit_s,
                     "overhead_fraction": workers * step_s / relax_s - 1.0,
-                    "first_iteration_overhead": workers * (walls[0] - per_iteration[0]) / relax_s,
-                    "other_iterations_overhead": workers
-                    * sum(w - c for w, c in zip(walls[1:], per_iteration[1:]))
+                    # the parts add up to overhead_fraction: (workers × wall − compute)
+                    # of each part over the step's compute
+                    "first_iteration_overhead": (workers * walls[0] - per_iteration[0]) / relax_s,
+                    "other_iterations_overhead": (
+                        workers * sum(walls[1:]) - sum(per_iteration[1:iterations])
+                    )
                     / relax_s,
                     "commit_overhead": workers * commit_s / relax_s,
                     "first_iteration_cache_misses": sum(r["cache_misses"] for r in first),
@@ -265,9 +269,10 @@ def main():
     ap.add_argument("--steps", type=int, default=4, help="timed macro steps (whole-step part)")
     ap.add_argument("--iterations", type=int, default=4, help="macro iterations per step")
     ap.add_argument("--step-batch", type=int, default=32, help="RVEs per task in the steps")
+    ap.add_argument("--step-points", type=int, default=256, help="RVEs (Gauss points) in the steps")
     ap.add_argument("--only-steps", action="store_true", help="skip the per-call measurements")
     args = ap.parse_args()
-    for name in ("points", "steps", "iterations", "step_batch", "repeats"):
+    for name in ("points", "steps", "iterations", "step_batch", "step_points", "repeats"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} = {getattr(args, name)}: must be >= 1")
     tasks = 8 if args.quick else args.points
@@ -286,10 +291,11 @@ def main():
         )
         out["in_process_per_task_s"] = (time.perf_counter() - t0) / tasks
         steps, iterations = (1, 2) if args.quick else (args.steps, args.iterations)
-        step_batch = min(args.step_batch, tasks)
+        step_points = 8 if args.quick else args.step_points
+        step_batch = min(args.step_batch, step_points)
         out["whole_steps"] = {
             f"{w} workers, affinity {'on' if a else 'off'}": _measure_steps(
-                root, w, tasks, step_batch, a, steps, iterations
+                root, w, step_points, step_batch, a, steps, iterations
             )
             for w in (1, 2)
             for a in (True, False)

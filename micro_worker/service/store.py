@@ -351,30 +351,40 @@ class RVEStore:
         if folder.exists():  # left over by a crash before the commit record: redo it
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
-        points = {}
+        points, promoted = {}, {}
         for gp, (name, sha) in trial.items():
-            if not _TRIAL_NAME.match(name):  # only workers' trial files can be promoted
-                raise StoreError(
-                    f"commit: {name!r} is not a trial file name (trial/<request>-<worker>.h5)"
-                )
-            source = self._inside(name)
-            target = folder / source.name
-            if not target.exists():
-                if sha256_of(source) != sha:  # a torn or forged file never becomes committed
-                    raise StoreError(f"commit: {source} does not match its checksum")
-                with open(source, "rb") as f:  # the worker did not sync it: do it now
-                    os.fsync(f.fileno())
-                try:
-                    os.link(source, target)
-                except OSError:  # a filesystem without hard links
-                    shutil.copy2(source, target)
-            points[str(gp)] = [source.name, sha]
+            # once per file, not per point: a worker's persist puts all its points in one
+            # file, and resolving and checking its path per point cost more than the file
+            if (name, sha) not in promoted:
+                promoted[(name, sha)] = self._promote(folder, name, sha)
+            points[str(gp)] = [promoted[(name, sha)], sha]
         files.fsync_folder(folder)  # the links, before the manifest that names them
         files.write_json(folder / "manifest.json", {"step": step, "points": points})
         files.write_json(self.steps_file, {"format": STORE_FORMAT, "committed": steps + [step]})
         self.clear_trials()
         if keep is not None:
             self.prune(max(2, keep))
+
+    def _promote(self, folder: Path, name: str, sha: str) -> str:
+        """Link trial file ``name`` (checked against ``sha``, synced) into ``folder``;
+        its name there."""
+        if not _TRIAL_NAME.match(name):  # only workers' trial files can be promoted
+            raise StoreError(
+                f"commit: {name!r} is not a trial file name (trial/<request>-<worker>.h5)"
+            )
+        source = self._inside(name)
+        target = folder / source.name
+        if target.exists():  # (the same file named with another checksum: refused below)
+            raise StoreError(f"commit: {name!r} is named with two checksums")
+        if sha256_of(source) != sha:  # a torn or forged file never becomes committed
+            raise StoreError(f"commit: {source} does not match its checksum")
+        with open(source, "rb") as f:  # the worker did not sync it: do it now
+            os.fsync(f.fileno())
+        try:
+            os.link(source, target)
+        except OSError:  # a filesystem without hard links
+            shutil.copy2(source, target)
+        return source.name
 
     def clear_trials(self, keep: set | None = None) -> None:
         """Delete the trial files (and workers' leftover temporaries) except ``keep`` names."""

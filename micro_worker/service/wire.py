@@ -31,7 +31,8 @@ Kinds
     job : str;  requests : list of 1 ≤ n ≤ MAX_POINTS request ids of ``solve`` messages this
     worker answered with held trial states
 ``persist_reply`` (worker → server)
-    worker : str;  files : {request: [file, sha256]} for the requests it held (now written);
+    worker : str;  files : {request: [file, sha256]} for the requests it held (now written;
+    several requests may name the same file, which then holds all their points);
     missing : [request, …] those it no longer holds (evicted, restarted) — the server
     recomputes them.  The worker then forgets every trial state it held for the job.
 ``error`` (worker → server, also sent as a zenoh error reply)

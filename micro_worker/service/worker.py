@@ -272,24 +272,40 @@ class Worker:
         )
 
     def _persist(self, msg: dict) -> bytes:
-        """Write the held trial states of the named requests; forget the job's others."""
+        """Write the held trial states of the named requests; forget the job's others.
+
+        The states of all the named requests go into one file (named after the first
+        request) when their points are distinct — the normal case, one batch per point of
+        the accepted iteration: HDF5's fixed costs (file, datasets, rename) and the
+        commit's checksum and fsync are then paid once per worker and commit, not once per
+        batch.  Overlapping points (not sent by the server) get a file per request."""
         job = msg["job"]
-        files, missing = {}, []
+        files, missing, entries = {}, [], []
         try:
             for request in msg["requests"]:
                 entry = self.held.pop(job, request)
                 if entry is None:
                     missing.append(request)
-                    continue
-                store, points, states = entry
-                name, sha = store.write_trial(request, self.worker_id, points, states)
-                files[request] = [name, sha]
+                else:
+                    entries.append((request, *entry))
+            points = [int(gp) for _, _, pts, _ in entries for gp in pts]
+            if len(set(points)) == len(points) and len({e[1].folder for e in entries}) <= 1:
+                groups = [entries] if entries else []
+            else:
+                groups = [[e] for e in entries]
+            for group in groups:
+                request, store = group[0][0], group[0][1]
+                pts = [int(gp) for _, _, p, _ in group for gp in p]
+                states = [s for _, _, _, st in group for s in st]
+                name, sha = store.write_trial(request, self.worker_id, pts, states)
                 # the commit hard-links this very file (same checksum, same identity): the
                 # next step's first iteration, on this worker (the dispatcher's affinity),
                 # then restores these states without a read
                 identity = file_identity(store.folder / name)
-                for gp, state in zip(points, states):
-                    self.cache.put((sha, int(gp)), state, identity)
+                for gp, state in zip(pts, states):
+                    self.cache.put((sha, gp), state, identity)
+                for r, *_ in group:
+                    files[r] = [name, sha]
         finally:
             self.held.forget(job)
         return wire.encode("persist_reply", worker=self.worker_id, files=files, missing=missing)

@@ -215,3 +215,27 @@ def test_the_cache_never_serves_a_state_whose_store_entry_changed(tmp_path, pack
     copied = wire.decode(worker.handle(_request(step=1))[1])
     assert copied["cache_misses"] == 2
     np.testing.assert_array_equal(copied["P"], linked["P"])
+
+
+def test_a_persist_of_several_batches_writes_one_file(tmp_path, packing64, frictional):
+    """The held states of two batches (points 1 and 0) persisted together land in one trial
+    file holding both, bitwise the direct evaluation's; once committed, the next step's
+    solve on this worker reads nothing."""
+    store = RVEStore(tmp_path / "j" / "rve")
+    store.create([frictional] * 2, None, TangentSettings(), [packing64] * 2)
+    worker = Worker(tmp_path, "w0")
+    F = np.stack([shear(0.002), shear(0.003)])
+    replies = [wire.decode(worker.handle(_request(points=(g,), F=F[g : g + 1]))[1]) for g in (1, 0)]
+    requests = [r["request"] for r in replies]
+    ok, raw = worker.handle(wire.encode("persist", job="j", requests=requests))
+    files = wire.decode(raw)["files"]
+    assert ok and files[requests[0]] == files[requests[1]]
+    assert len(list(store.trial_folder.glob("*.h5"))) == 1
+    name, sha = files[requests[0]]
+    params, _, tangent = store.read_setup()
+    direct = evaluate_points([packing64] * 2, F, params, None, False, tangent)
+    for g, got in enumerate(store.read_trial(name, sha, [0, 1])):
+        assert got.equals(direct.trial_states[g])
+    store.commit(1, {0: (name, sha), 1: (name, sha)})
+    hot = wire.decode(worker.handle(_request(step=1))[1])
+    assert hot["cache_misses"] == 0 and hot["cache_hits"] == 2

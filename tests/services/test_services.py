@@ -515,10 +515,10 @@ def test_server_killed_mid_job_resumes_to_the_same_result(deployment, tmp_path):
 
 @pytest.mark.zenoh
 def test_corrupt_committed_state_fails_the_job_with_the_file_named(deployment):
-    """A committed file corrupted on disk is named when a worker reads it. (A worker that
-    wrote the file keeps its states in memory under its checksum and would answer from
-    there — with the right numbers — so the resumed run uses a new worker, as a resume
-    after a crash of the whole deployment does.)"""
+    """A committed file corrupted on disk is named when a worker reads it. (The resumed run
+    uses a new worker, as a resume after a crash of the whole deployment does; a worker
+    that cached the file's states reads it again too once the file changed:
+    tests/services/test_affinity.py.)"""
     first_worker = deployment.spawn("w0")
     disp = deployment.dispatcher()
     _wait_alive(disp, 1)
