@@ -182,3 +182,60 @@ class NeoHooke:
         P[inverted] = np.nan
         status = np.where(inverted, STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
         return MaterialResponse(P, A, None, status)
+
+
+@dataclass(frozen=True)
+class SofteningElastic:
+    """A softening elastic solid with an exact tangent: the oracle for solvers past a peak.
+
+    With the small-strain measure ε = sym(F − 1) (no frame indifference: meant for
+    problems without rotations, such as a bar in uniaxial strain), the elastic energy
+    W = λ/2 (tr ε)² + μ ε:ε and its stress S = λ tr ε 1 + 2μ ε,
+
+        ψ = w₀ ln(1 + W/w₀),      g = 1 / (1 + W/w₀),
+        P = g S,
+        A_iJkL = g (λ δ_iJ δ_kL + μ (δ_ik δ_JL + δ_iL δ_Jk)) − g² S_iJ S_kL / w₀.
+
+    In uniaxial strain ε₁₁ = ε the stress M ε / (1 + M ε²/(2 w₀)) (M = λ + 2μ) peaks at
+    ε_p = √(2 w₀/M) and then softens as 1/ε, with a slope no steeper than −M/8 (at
+    ε = √3 ε_p), gentle enough that a bar of two elements, one weaker, has no snap-back
+    under displacement control: the bar of such points under displacement control
+    passes a limit point of its weakest part, where the tangent stiffness vanishes and
+    turns negative (the classic failure case of plain Newton; Crisfield, Non-linear Finite
+    Element Analysis of Solids and Structures, vol. 1, Wiley 1991, §9.3).
+
+    ``w0`` is a scalar or one value per Gauss point (a weaker zone). States: the trial
+    state of a point is its energy W at the evaluated F (it does not change the stress; it
+    lets tests check which evaluation's trial states a solver returns).
+    """
+
+    mu: float
+    lam: float
+    w0: float | tuple[float, ...]
+    name: str = "softening elastic"
+    holds_rve_states: ClassVar[bool] = False
+
+    def initial_states(self, n_points: int) -> list[float]:
+        return [0.0] * n_points
+
+    def evaluate(
+        self, F: np.ndarray, committed_states=None, need_tangent: bool = True
+    ) -> MaterialResponse:
+        F = np.asarray(F, dtype=float)
+        w0 = np.broadcast_to(np.asarray(self.w0, dtype=float), F.shape[:1])
+        eye = np.eye(2)
+        eps = 0.5 * (F + np.swapaxes(F, 1, 2)) - eye
+        tr = eps[:, 0, 0] + eps[:, 1, 1]
+        S = self.lam * tr[:, None, None] * eye + 2.0 * self.mu * eps
+        W = 0.5 * self.lam * tr**2 + self.mu * np.einsum("gij,gij->g", eps, eps)
+        g = 1.0 / (1.0 + W / w0)
+        P = g[:, None, None] * S
+        A = None
+        if need_tangent:
+            C = self.lam * np.einsum("iJ,kL->iJkL", eye, eye) + self.mu * (
+                np.einsum("ik,JL->iJkL", eye, eye) + np.einsum("iL,Jk->iJkL", eye, eye)
+            )
+            A = g[:, None, None, None, None] * C[None] - (g**2 / w0)[
+                :, None, None, None, None
+            ] * np.einsum("giJ,gkL->giJkL", S, S)
+        return MaterialResponse(P, A, [float(w) for w in W], np.zeros(F.shape[0], dtype=int))

@@ -23,7 +23,8 @@ once their settings are bound with :func:`functools.partial`):
 
 * :func:`newton`: full Newton–Raphson, the consistent tangent (material and follower
   load stiffness) re-assembled and factorized at every iteration; quadratic
-  convergence near the solution. No line search.
+  convergence near the solution, with a line search by default (:class:`LineSearch`,
+  a secant search on Δu·R(u + ηΔu); ``line_search=None`` for the plain iteration).
 * :func:`modified_newton`: the tangent is fixed to the initial elastic one, i.e. the
   tangent of the undeformed reference state (u = 0, initial states, λ = 0) computed
   once by :func:`reference_tangent` and reused by every iteration of every step; linear
@@ -44,6 +45,11 @@ once their settings are bound with :func:`functools.partial`):
 In the first iteration of the Newton-type solvers the prescribed increment Δū enters
 the linear solve (K_ff Δu_f = −R_f − K_fp Δū), so the interior follows the boundary
 instead of the boundary elements absorbing the whole jump.
+
+Line search (:class:`LineSearch`, Newton's default, optional for modified Newton): the
+correction is scaled, u ← u + η Δu, with η from a secant search on the energy's
+directional derivative s(η) = Δu·R_free(u + η Δu) or by backtracking on ‖R_free‖², every
+trial one material evaluation (counted in ``StepResult.line_search_evaluations``).
 """
 
 from __future__ import annotations
@@ -109,13 +115,35 @@ def initial_state(problem: Problem) -> EquilibriumState:
 
 @dataclass(frozen=True)
 class IterationInfo:
-    """What ``on_iteration`` receives after every material evaluation of a step."""
+    """What ``on_iteration`` receives after every iterate of a step.
+
+    Attributes
+    ----------
+    solver : str
+    iteration : int
+    residual_norm, force_limit, increment_norm : float
+        ‖R_free‖ at the iterate, the force criterion's limit, ‖Δu‖ of the correction
+        that led to it (inf before the first).
+    material_evaluations : int
+        Material calls of the step so far (line-search trials included).
+    step_length : float
+        η of the line search's accepted trial for this iterate (1: the full correction).
+    line_search_evaluations : int
+        Material calls the line search spent on this iterate beyond the full correction's.
+    line_search_failed : bool
+        No trial met the sufficient decrease; the best one (smaller merit than at η = 0,
+        but not by the Armijo amount) was taken.
+    """
 
     solver: str
     iteration: int
     residual_norm: float
     force_limit: float
     increment_norm: float
+    material_evaluations: int = 0
+    step_length: float = 1.0
+    line_search_evaluations: int = 0
+    line_search_failed: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,9 +156,10 @@ class StepResult:
     iterations : int
         Corrections applied (Newton-type: linear solves; dynamic relaxation: time steps).
     material_evaluations : int
-        Batched material calls made by the step.
+        Batched material calls made by the step (line-search trials included).
     residual_history : tuple of float
-        ‖R_free‖ after every material evaluation.
+        ‖R_free‖ at every iterate (Newton-type: the accepted trial of each correction;
+        dynamic relaxation: after every material evaluation).
     increment_norm : float
         ‖Δu‖ of the last correction (inf if none was made).
     u : ndarray, shape (n_dofs,)
@@ -146,6 +175,12 @@ class StepResult:
     material_failed : bool
         The step failed because the material reported a nonzero status (a cut-back may
         help; another solver from the same state would meet the same point).
+    line_search_evaluations : int
+        Of ``material_evaluations``, those the line search spent beyond one per
+        correction (0 when every full correction was accepted).
+    line_search_failures : int
+        Corrections whose line search found no trial with sufficient decrease and took
+        its best trial instead (see :class:`LineSearch`).
     """
 
     converged: bool
@@ -159,6 +194,105 @@ class StepResult:
     message: str
     criteria: str
     material_failed: bool = False
+    line_search_evaluations: int = 0
+    line_search_failures: int = 0
+
+
+LINE_SEARCH_KINDS = ("backtracking", "secant")
+"""The line searches of :class:`LineSearch` (the job's ``solver.line_search`` adds "none")."""
+
+
+@dataclass(frozen=True)
+class LineSearch:
+    """A line search along the Newton-type correction: u ← u + η Δu, η ∈ (0, 1].
+
+    Every trial η is one material evaluation from the committed states (with the tangent
+    when the solver needs one, so that the accepted trial is the next iterate without
+    another call); at most ``max_trials`` per correction, the first at η = 1. A trial that
+    meets the force criterion is always accepted.
+
+    ``kind="secant"`` (the default; Crisfield, Non-linear Finite Element Analysis of Solids
+    and Structures, vol. 1, Wiley 1991, §9.3–9.5; Matthies & Strang, Int. J. Numer. Meth.
+    Engng 14 (1979) 1613–1626): a root of the directional derivative of the energy,
+
+        s(η) = Δu_f · R_f(u + η Δu),
+
+    within ``|s(η)| <= slack · |s(0)|``. If s(1) has the sign of s(0) the full correction
+    is taken (it stops short of the stationary point along Δu; no extrapolation); else the
+    sign change is bracketed and narrowed by regula falsi with the Illinois modification
+    (Dowell & Jarratt, BIT 11 (1971) 168–174: an end kept twice counts half), kept 5 % off
+    the bracket's ends. A stationary point along Δu is what equilibrium asks for whether or
+    not K is positive definite there, so the search also works past a limit point.
+
+    ``kind="backtracking"``: Armijo backtracking on the merit φ(η) = ‖R_free(u + η Δu)‖²,
+
+        φ(η) <= (1 − 2 c η) φ(0)        (c = ``armijo``),
+
+    or the same slack condition on s(η); after a rejected trial the next η minimizes the
+    quadratic through φ(0), φ'(0) = −2 φ(0) (exact for the Newton correction) and φ(η),
+    η_new = φ(0) η² / (φ(η) − φ(0) + 2 φ(0) η), safeguarded to [``shrink_min`` η,
+    ``shrink_max`` η] (Dennis & Schnabel, Numerical Methods for Unconstrained Optimization
+    and Nonlinear Equations, SIAM 1996, §6.3; Nocedal & Wright, Numerical Optimization,
+    2nd ed., Springer 2006, §3.5). ‖R‖ is dominated by the stiff modes: a good correction
+    of a soft (bending, softening) mode often raises it, and the backtracking then creeps
+    (docs/benchmarks.md: more evaluations than the secant search on every softening case).
+
+    A trial at which the material fails (an inverted element, an RVE not relaxed) halves
+    η: the line search steps back from an iterate that plain Newton would have had to cut
+    back. The first correction of a step carries the prescribed increment Δū; it is
+    always applied in full and only the free part is scaled. Its s(0) and φ(0) belong to
+    the old free displacements with the new prescribed values — a material call — so their
+    linearizations −Δu_f·b and ‖b‖² are used, b = −R_f − K_fp Δū the linear system's
+    right-hand side (exact for a linear problem).
+
+    When no trial meets the condition the decision is reported, never silent: the trial
+    closest to it (smallest |s| or φ) is taken if it improves on η = 0
+    (``IterationInfo.line_search_failed``, ``StepResult.line_search_failures``; the
+    iteration goes on from there); otherwise, or if the material failed at every trial, the
+    step fails with a message saying so, and the cut-back of :func:`solve_path` (or the
+    solver fallback) takes over.
+
+    Attributes
+    ----------
+    kind : {"secant", "backtracking"}
+    max_trials : int in [1, 20]
+        Material evaluations per correction at most (the full correction's included).
+    armijo : float in (0, 0.5)
+        c of the sufficient decrease (backtracking).
+    slack : float in (0, 1)
+        Accepted ratio |s(η)| / |s(0)| (both kinds).
+    shrink_min, shrink_max : float in (0, 1)
+        Bounds of the backtracking's η_new / η.
+    """
+
+    kind: str = "secant"
+    max_trials: int = 5
+    armijo: float = 1e-4
+    slack: float = 0.8
+    shrink_min: float = 0.1
+    shrink_max: float = 0.5
+
+    def __post_init__(self):
+        if self.kind not in LINE_SEARCH_KINDS:
+            raise ValueError(f"line search kind = {self.kind!r}; admissible {LINE_SEARCH_KINDS}")
+        checks = (
+            ("max_trials", self.max_trials, 1, 20, "[1, 20]"),
+            ("armijo", self.armijo, 0.0, 0.5, "(0, 0.5)"),
+            ("slack", self.slack, 0.0, 1.0, "(0, 1)"),
+            ("shrink_min", self.shrink_min, 0.0, 1.0, "(0, 1)"),
+            ("shrink_max", self.shrink_max, 0.0, 1.0, "(0, 1)"),
+        )
+        for field_name, value, low, high, shown in checks:
+            inside = (low <= value if shown[0] == "[" else low < value) and (
+                value <= high if shown[-1] == "]" else value < high
+            )
+            if not inside:
+                raise ValueError(f"line search {field_name} = {value!r} is outside {shown}")
+        if self.shrink_min > self.shrink_max:
+            raise ValueError(
+                f"line search shrink_min = {self.shrink_min} must not exceed "
+                f"shrink_max = {self.shrink_max}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,14 +363,20 @@ def newton(
     *,
     tol: Tolerances = Tolerances(),
     max_iter: int = 25,
+    line_search: LineSearch | None = LineSearch(),
 ) -> StepResult:
     """Full Newton–Raphson from ``start`` to load factor ``lam``.
 
     Each iteration: one material call with tangent, assembly of K = K_mat − K_load,
-    LU solve of K_ff Δu_f = −R_f (− K_fp Δū in the first iteration). Converged when
-    both the force and the increment criteria hold (module docstring).
+    LU solve of K_ff Δu_f = −R_f (− K_fp Δū in the first iteration), and the update
+    u ← u + η Δu with η from the backtracking ``line_search`` (:class:`LineSearch`; η = 1
+    when the full correction decreases ‖R_free‖², which is the rule near the solution, so
+    the quadratic rate is kept; ``None``: always η = 1). Converged when both the force
+    and the increment criteria hold (module docstring).
     """
-    return _newton_like(problem, start, lam, on_iteration, tol, max_iter, None, "newton")
+    return _newton_like(
+        problem, start, lam, on_iteration, tol, max_iter, None, "newton", line_search=line_search
+    )
 
 
 def modified_newton(
@@ -250,6 +390,7 @@ def modified_newton(
     max_iter: int = 300,
     anderson: int = 0,
     tangent: str = "initial",
+    line_search: LineSearch | None = None,
 ) -> StepResult:
     """Modified Newton: every iteration solves with one fixed tangent.
 
@@ -276,6 +417,12 @@ def modified_newton(
     an iterate the material rejects, or a residual growing past
     :data:`STEP_TANGENT_GIVE_UP_GROWTH` × its best), the step is done again from ``start``
     with ``reference`` (the initial tangent); the message says so, and the counts add up.
+
+    ``line_search`` (:class:`LineSearch`, default none): backtracking on ‖R_free‖² along
+    the modified-Newton (or mixed) correction. That correction is not the Newton one, so
+    it need not be a descent direction of the merit; where it is not, the line search
+    reports its failure (a step it cannot pass is cut back). Off by default: the
+    iterations with a fixed tangent and Anderson mixing are not monotone in ‖R_free‖.
     """
     if tangent not in ("initial", "step"):
         raise ValueError(f"tangent = {tangent!r}; admissible 'initial' or 'step'")
@@ -294,6 +441,7 @@ def modified_newton(
             reference,
             "modified_newton",
             anderson=anderson,
+            line_search=line_search,
         )
     try:
         own = step_tangent(problem, start)
@@ -310,6 +458,7 @@ def modified_newton(
             own,
             "modified_newton",
             anderson=anderson,
+            line_search=line_search,
             give_up_growth=STEP_TANGENT_GIVE_UP_GROWTH,
         )
         if first.converged:
@@ -327,6 +476,7 @@ def modified_newton(
         reference,
         "modified_newton",
         anderson=anderson,
+        line_search=line_search,
     )
     return retried(
         first,
@@ -342,16 +492,24 @@ def retried(
     """``second``, a step redone from the same start after ``first`` failed (None: an
     attempt that never iterated), with the iterations, material calls and residuals of
     both attempts, ``extra_evaluations`` material calls made outside them, and ``message``."""
-    iterations, evaluations, history = (
-        (0, 0, ())
-        if first is None
-        else (first.iterations, first.material_evaluations, first.residual_history)
-    )
+    if first is None:
+        first = replace(
+            second,
+            iterations=0,
+            material_evaluations=0,
+            residual_history=(),
+            line_search_evaluations=0,
+            line_search_failures=0,
+        )
     return replace(
         second,
-        iterations=iterations + second.iterations,
-        material_evaluations=evaluations + second.material_evaluations + extra_evaluations,
-        residual_history=history + second.residual_history,
+        iterations=first.iterations + second.iterations,
+        material_evaluations=first.material_evaluations
+        + second.material_evaluations
+        + extra_evaluations,
+        residual_history=first.residual_history + second.residual_history,
+        line_search_evaluations=first.line_search_evaluations + second.line_search_evaluations,
+        line_search_failures=first.line_search_failures + second.line_search_failures,
         message=message,
     )
 
@@ -367,6 +525,7 @@ def _newton_like(
     name: str,
     anderson: int = 0,
     give_up_growth: float | None = None,
+    line_search: LineSearch | None = None,
 ) -> StepResult:
     free, fixed = problem.free_dofs, problem.fixed_dofs
     mixing = _AndersonMixing(anderson) if anderson > 0 else None
@@ -375,12 +534,20 @@ def _newton_like(
     du_fixed = problem.fixed_values(lam) - u[fixed]
     history: list[float] = []
     increment_norm = math.inf
+    counts = {"evaluations": 0, "line_search": 0, "failures": 0}
+    latest: list[Evaluation] = []  # the most recent material call
+
+    def call(at: np.ndarray) -> Evaluation:
+        ev = evaluate(problem, at, lam, start.material_states, need_tangent=reference is None)
+        counts["evaluations"] += 1
+        latest[:] = [ev]
+        return ev
 
     def finish(converged: bool, message: str, ev: Evaluation, iterations: int) -> StepResult:
         return StepResult(
             converged,
             iterations,
-            len(history),
+            counts["evaluations"],
             tuple(history),
             increment_norm,
             u.copy(),
@@ -389,17 +556,33 @@ def _newton_like(
             message,
             criteria,
             not ev.response.ok,
+            counts["line_search"],
+            counts["failures"],
         )
 
+    ev = call(u)
+    trial = _Trial(ev, 1.0, 0, False)
     for iteration in range(max_iter + 1):
-        ev = evaluate(problem, u, lam, start.material_states, need_tangent=reference is None)
+        ev = trial.ev
         if not ev.response.ok:
             history.append(math.nan)
             return finish(False, ev.response.failure_summary(), ev, iteration)
         residual_norm, limit = _force_measure(problem, ev, tol)
         history.append(residual_norm)
         if on_iteration is not None:
-            on_iteration(IterationInfo(name, iteration, residual_norm, limit, increment_norm))
+            on_iteration(
+                IterationInfo(
+                    name,
+                    iteration,
+                    residual_norm,
+                    limit,
+                    increment_norm,
+                    counts["evaluations"],
+                    trial.eta,
+                    trial.extra,
+                    trial.failed,
+                )
+            )
         if not math.isfinite(residual_norm):
             return finish(False, "residual not finite", ev, iteration)
         if (
@@ -419,6 +602,12 @@ def _newton_like(
             and residual_norm <= limit
             and increment_norm <= tol.utol * float(np.linalg.norm(u))
         ):
+            if ev is not latest[0]:
+                # the best trial of a failed line search, not the last call: evaluate it
+                # again, so that the accepted iterate is the material's last call (the
+                # remote RVE store keeps the trial states of the last call only)
+                ev = call(u)
+                counts["line_search"] += 1
             return finish(True, "converged", ev, iteration)
         if iteration == max_iter:
             return finish(
@@ -445,11 +634,206 @@ def _newton_like(
             return finish(False, "linear solve gave non-finite corrections", ev, iteration)
         if mixing is not None and not np.any(du_fixed):  # the prescribed part is applied first
             du_free = mixing.step(u[free], du_free, residual_norm)
-        u[free] += du_free
-        u[fixed] += du_fixed
-        increment_norm = float(np.sqrt(du_free @ du_free + du_fixed @ du_fixed))
+        if line_search is None:
+            trial = _Trial(call(_moved(u, free, fixed, du_free, du_fixed, 1.0)), 1.0, 0, False)
+        else:
+            # s(0) = −Δu_f·b and φ(0) = ‖b‖², b the right-hand side: exact but in the
+            # first iteration, where they linearize the residual at the new prescribed
+            # values (LineSearch docstring)
+            if line_search.kind == "secant":
+                trial = _secant(
+                    problem, call, tol, line_search, u, du_free, du_fixed, -float(du_free @ rhs)
+                )
+            else:
+                trial = _backtrack(
+                    problem,
+                    call,
+                    tol,
+                    line_search,
+                    u,
+                    du_free,
+                    du_fixed,
+                    float(rhs @ rhs),
+                    -float(du_free @ rhs),
+                )
+            counts["line_search"] += trial.extra
+            counts["failures"] += trial.failed
+            if trial.message:
+                # at the iterate, unless the material failed at every trial (a material
+                # failure: the cut-back's business, not the solver fallback's)
+                return finish(
+                    False, trial.message, ev if trial.ev.response.ok else trial.ev, iteration
+                )
+        u = _moved(u, free, fixed, du_free, du_fixed, trial.eta)
+        increment_norm = float(np.sqrt(trial.eta**2 * (du_free @ du_free) + du_fixed @ du_fixed))
         du_fixed = np.zeros_like(du_fixed)
     raise AssertionError("unreachable")
+
+
+@dataclass(frozen=True, eq=False)
+class _Trial:
+    """The outcome of one correction: the accepted evaluation and its step length η, the
+    line search's extra calls, whether it fell back on its best trial, and a failure
+    message (non-empty: the step fails, at ``ev``)."""
+
+    ev: Evaluation
+    eta: float
+    extra: int
+    failed: bool
+    message: str = ""
+
+
+def _moved(
+    u: np.ndarray,
+    free: np.ndarray,
+    fixed: np.ndarray,
+    du_free: np.ndarray,
+    du_fixed: np.ndarray,
+    eta: float,
+) -> np.ndarray:
+    """u + (η Δu_f, Δū): only the free part of a correction is scaled."""
+    moved = u.copy()
+    moved[free] += eta * du_free
+    moved[fixed] += du_fixed
+    return moved
+
+
+def _backtrack(
+    problem: Problem,
+    call: Callable[[np.ndarray], Evaluation],
+    tol: Tolerances,
+    search: LineSearch,
+    u: np.ndarray,
+    du_free: np.ndarray,
+    du_fixed: np.ndarray,
+    phi0: float,
+    s0: float,
+) -> _Trial:
+    """The backtracking of :class:`LineSearch` along (Δu_f, Δū) from ``u``."""
+    free, fixed = problem.free_dofs, problem.fixed_dofs
+    eta = 1.0
+    best: tuple[float, float, Evaluation] | None = None
+    tried: list[str] = []
+    ev = None
+    for k in range(search.max_trials):
+        ev = call(_moved(u, free, fixed, du_free, du_fixed, eta))
+        phi = math.inf
+        if ev.response.ok:
+            residual_norm, limit = _force_measure(problem, ev, tol)
+            if math.isfinite(residual_norm):
+                phi = residual_norm**2
+                s_eta = float(du_free @ ev.residual[free])
+                if (
+                    phi <= (1.0 - 2.0 * search.armijo * eta) * phi0
+                    or abs(s_eta) <= search.slack * abs(s0)
+                    or residual_norm <= limit
+                ):
+                    return _Trial(ev, eta, k, False)
+                if best is None or phi < best[0]:
+                    best = (phi, eta, ev)
+        tried.append(f"{eta:.3g}")
+        if math.isfinite(phi):
+            # minimizer of the quadratic through φ(0), φ'(0) = −2φ(0) and φ(η)
+            curvature = phi - phi0 + 2.0 * phi0 * eta
+            proposal = phi0 * eta**2 / curvature if curvature > 0.0 else search.shrink_min * eta
+            eta = min(max(proposal, search.shrink_min * eta), search.shrink_max * eta)
+        else:  # the material failed there, or the residual is not finite: halve
+            eta *= 0.5
+    extra = search.max_trials - 1
+    if best is not None and best[0] < phi0:
+        return _Trial(best[2], best[1], extra, True)
+    if best is None:  # the material failed at every trial: the step is the cut-back's
+        return _Trial(
+            ev,
+            eta,
+            extra,
+            False,
+            _all_failed(ev, tried),
+        )
+    return _Trial(
+        best[2],
+        best[1],
+        extra,
+        False,
+        f"line search: none of {search.max_trials} trials (η = {', '.join(tried)}) "
+        f"reduced ‖R_free‖ below {math.sqrt(phi0):.3e} (smallest {math.sqrt(best[0]):.3e})",
+    )
+
+
+def _secant(
+    problem: Problem,
+    call: Callable[[np.ndarray], Evaluation],
+    tol: Tolerances,
+    search: LineSearch,
+    u: np.ndarray,
+    du_free: np.ndarray,
+    du_fixed: np.ndarray,
+    s0: float,
+) -> _Trial:
+    """The Illinois search of :class:`LineSearch` (``kind="secant"``) for a root of
+    s(η) = Δu_f·R_f(u + η Δu) in (0, 1], from ``u``."""
+    free, fixed = problem.free_dofs, problem.fixed_dofs
+    a, s_a = 0.0, s0  # s(a) has the sign of s(0); s(b), once known, the other
+    b, s_b = math.nan, math.nan
+    upper = 1.0  # below the smallest η at which the material failed
+    eta, last_side = 1.0, ""
+    best: tuple[float, float, Evaluation] | None = None
+    tried: list[str] = []
+    ev = None
+    for k in range(search.max_trials):
+        ev = call(_moved(u, free, fixed, du_free, du_fixed, eta))
+        tried.append(f"{eta:.3g}")
+        if not ev.response.ok or not np.all(np.isfinite(ev.residual[free])):
+            upper, b, s_b = eta, math.nan, math.nan  # the material failed there
+            eta = a + 0.5 * (upper - a)
+            continue
+        residual_norm, limit = _force_measure(problem, ev, tol)
+        s = float(du_free @ ev.residual[free])
+        if abs(s) <= search.slack * abs(s0) or residual_norm <= limit:
+            return _Trial(ev, eta, k, False)
+        if k == 0 and s * s0 > 0.0:
+            # no sign change up to the full correction: it stops short of the stationary
+            # point along Δu (K indefinite: moves away from it); not extrapolated
+            return _Trial(ev, eta, k, False)
+        if best is None or abs(s) < best[0]:
+            best = (abs(s), eta, ev)
+        if s * s0 > 0.0:
+            a, s_a = eta, s
+            if last_side == "a" and not math.isnan(s_b):
+                s_b *= 0.5  # Illinois: an end kept twice counts half
+            last_side = "a"
+        else:
+            b, s_b = eta, s
+            if last_side == "b":
+                s_a *= 0.5
+            last_side = "b"
+        if math.isnan(b):  # no sign change below the failed η: bisect towards it
+            eta = a + 0.5 * (upper - a)
+            continue
+        # regula falsi in [a, b], kept off the ends
+        proposal = b - s_b * (b - a) / (s_b - s_a)
+        width = b - a
+        eta = min(max(proposal, a + 0.05 * width), b - 0.05 * width)
+    extra = search.max_trials - 1
+    if best is None:  # the material failed at every trial: the step is the cut-back's
+        return _Trial(ev, eta, extra, False, _all_failed(ev, tried))
+    if best[0] < abs(s0):
+        return _Trial(best[2], best[1], extra, True)
+    return _Trial(
+        best[2],
+        best[1],
+        extra,
+        False,
+        f"line search: none of {search.max_trials} trials (η = {', '.join(tried)}) "
+        f"reduced |Δu·R_free| below {abs(s0):.3e} (smallest {best[0]:.3e})",
+    )
+
+
+def _all_failed(ev: Evaluation, tried: list[str]) -> str:
+    """The message of a line search whose every trial the material rejected (it starts
+    with the material's own summary, as a failure without line search does)."""
+    summary = ev.response.failure_summary() or "residual not finite"
+    return f"{summary}, at every line-search trial (η = {', '.join(tried)})"
 
 
 class _AndersonMixing:

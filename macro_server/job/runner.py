@@ -11,6 +11,7 @@ Output contract (``DIR/result.json``)::
 
     {"status": "done" | "failed", "message": str, "criteria": str,
      "steps": [{"load": λ, "iterations": n, "rve_solves": m, "wall_s": t,
+                "material_evaluations": e, "line_search_evaluations": l,
                 "attempts": k, "rve_fallbacks": f, "reactions": {"<node set>": [Rx, Ry]},
                 "displacements": {"<node set>": [ux, uy]}}, ...],
      "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
@@ -20,7 +21,10 @@ Output contract (``DIR/result.json``)::
 the solver's corrections of the accepted attempt, ``rve_solves`` the RVE stress
 relaxations of all attempts of the step (rejected ones included; the tangent's extra
 relaxations are not counted), ``rve_fallbacks`` those of them whose stress came from the
-relaxation's fallback method (``material.fallback_method``), ``wall_s`` the wall time.
+relaxation's fallback method (``material.fallback_method``), ``wall_s`` the wall time;
+``material_evaluations`` the batched material calls of all attempts, of which
+``line_search_evaluations`` were the line search's trials beyond one per correction (both
+absent from the unloaded step and from steps written before the line search).
 ``gauss`` is the last converged step; ``displacements`` the mean displacement of each
 Dirichlet node set.
 
@@ -59,6 +63,7 @@ from macro_server.fe.mesh import MeshError, read_gmsh, rectangle
 from macro_server.fe.problem import Problem, evaluate
 from macro_server.fe.solvers import (
     EquilibriumState,
+    LineSearch,
     Tolerances,
     dynamic_relaxation,
     modified_newton,
@@ -99,6 +104,7 @@ __all__ = [
     "build_material",
     "build_mesh",
     "build_problem",
+    "build_line_search",
     "build_solver",
     "job_digest",
     "run_job",
@@ -220,11 +226,25 @@ def with_fallback(primary, fallback):
     return solver
 
 
+def build_line_search(spec) -> LineSearch | None:
+    """The :class:`LineSearch` of a ``SolverSpec`` (None: no line search)."""
+    kind = spec.resolved_line_search
+    if kind == "none":
+        return None
+    return LineSearch(
+        kind=kind,
+        max_trials=spec.line_search_max_trials,
+        slack=spec.line_search_slack,
+        armijo=spec.line_search_armijo,
+    )
+
+
 def build_solver(job: Job, problem: Problem):
     s = job.solver
     tol = Tolerances(rtol=s.rtol, utol=s.utol)
+    line_search = build_line_search(s)
     if s.method == "newton":
-        solver = partial(newton, tol=tol, max_iter=s.max_iter)
+        solver = partial(newton, tol=tol, max_iter=s.max_iter, line_search=line_search)
     elif s.method == "modified_newton":
         solver = partial(
             modified_newton,
@@ -233,6 +253,7 @@ def build_solver(job: Job, problem: Problem):
             reference=reference_tangent(problem),
             anderson=s.anderson,
             tangent=s.tangent,
+            line_search=line_search,
         )
     else:
         solver = partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter)
@@ -260,6 +281,8 @@ class _StepTally:
 
     attempts: int = 0
     rve_solves: int = 0
+    material_evaluations: int = 0
+    line_search_evaluations: int = 0
     fallbacks_before: int = 0
     t0: float = field(default_factory=time.perf_counter)
 
@@ -513,6 +536,8 @@ class JobRun:
         """After every step attempt: count it; an accepted one is written and checkpointed."""
         tally = self.tally
         tally.attempts += 1
+        tally.material_evaluations += record.result.material_evaluations
+        tally.line_search_evaluations += record.result.line_search_evaluations
         if self.stateful:  # every material call relaxes every RVE
             tally.rve_solves += record.result.material_evaluations * self.n_points
         if not record.accepted:
@@ -522,6 +547,8 @@ class JobRun:
             "load": float(record.lam_to),
             "iterations": int(record.result.iterations),
             "rve_solves": int(tally.rve_solves),
+            "material_evaluations": int(tally.material_evaluations),
+            "line_search_evaluations": int(tally.line_search_evaluations),
             "attempts": int(tally.attempts),
             "rve_fallbacks": self.recorder.fallbacks - tally.fallbacks_before,
             "wall_s": time.perf_counter() - tally.t0,

@@ -19,6 +19,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from macro_server.fe.element_types import ELEMENT_NAMES, PATTERNS, element_type, fbar_types
+from macro_server.fe.solvers import LINE_SEARCH_KINDS, LineSearch
 from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
@@ -169,6 +170,16 @@ class SolverSpec(_Model):
         The defaults (1e-4) match the RVE's relaxation tolerance: an RVE stress is only as
         accurate as its relaxation, so a tighter macro residual is not reachable with the
         RVE material (tighten both for the neo-Hookean oracle).
+    line_search : "auto" (the default: "secant" for newton, "none" for modified_newton),
+        "none", "secant" or "backtracking" (macro_server.fe.solvers.LineSearch). Each trial
+        is one material evaluation (for the RVE material: one relaxation of every RVE).
+        A job file written before the line search (no line_search field) keeps its digest,
+        so its checkpoint stays valid; resumed with method = "newton" it continues with the
+        line search (the committed states are an equilibrium to the same criteria either
+        way).
+    line_search_max_trials : evaluations per correction at most, the full one's included.
+    line_search_slack : accepted |Δu·R(u + ηΔu)| / |Δu·R(u)|.
+    line_search_armijo : sufficient decrease of ‖R_free‖² (backtracking only).
     """
 
     method: Literal["newton", "modified_newton", "dynamic_relaxation"] = "newton"
@@ -184,6 +195,28 @@ class SolverSpec(_Model):
     # modified Newton only: its fixed tangent is the initial elastic one ("initial") or that
     # of each step's converged start ("step": one material call with tangent per step)
     tangent: Literal["initial", "step"] = "initial"
+    line_search: Literal["auto", "none", *LINE_SEARCH_KINDS] = "auto"
+    line_search_max_trials: Annotated[int, Field(ge=1, le=20)] = LineSearch.max_trials
+    line_search_slack: Annotated[float, Field(gt=0, lt=1)] = LineSearch.slack
+    line_search_armijo: Annotated[float, Field(gt=0, lt=0.5)] = LineSearch.armijo
+
+    @model_validator(mode="after")
+    def _line_search_applies(self):
+        if self.method == "dynamic_relaxation" and self.line_search not in ("auto", "none"):
+            raise ValueError(
+                f"line_search = {self.line_search!r} applies to method = 'newton' or "
+                f"'modified_newton', not 'dynamic_relaxation' (use 'auto' or 'none')"
+            )
+        return self
+
+    @property
+    def resolved_line_search(self) -> str:
+        """The line search that runs: "auto" is "secant" for Newton (measured:
+        docs/benchmarks.md), "none" for modified Newton (its corrections are not Newton's,
+        and its Anderson-mixed iterations are not monotone) and dynamic relaxation."""
+        if self.line_search != "auto":
+            return self.line_search
+        return "secant" if self.method == "newton" else "none"
 
 
 class OutputSpec(_Model):
