@@ -12,15 +12,26 @@ first full correction overshoots).
 
 Prints one JSON object (per case and solver: completed, λ reached, accepted and rejected
 attempts, iterations, material evaluations, of them line-search trials, best-trial
-fallbacks; and the totals per solver). Seconds on one core.
+fallbacks; and the totals per solver). About 3 minutes on one core, nearly all of it
+modified Newton's.
+
+``--rve``: instead, the RVE job of bench/bench_macro.py (examples/biaxial_small.toml on a
+``--nx`` × ``--ny`` mesh, 64-disk RVEs, the finite-difference RVE tangent) to ``--strain``
+in ``--steps`` steps by Newton (rtol = utol = 1e-2, 30 iterations, no fallback) without and
+with the secant line search: per step iterations, attempts, material evaluations,
+line-search trials, RVE relaxations and wall time.
 
     python bench/bench_linesearch.py
+    python bench/bench_linesearch.py --rve --nx 2 --ny 4 --strain 0.02 --steps 8
 """
 
 from __future__ import annotations
 
+import argparse
+import tempfile
 import time
 from functools import partial
+from pathlib import Path
 
 import _common as C
 
@@ -140,7 +151,63 @@ def neo_hooke_cases() -> list[dict]:
     return rows
 
 
+def rve_runs(nx: int, ny: int, strain: float, steps: int) -> dict:
+    from bench_macro import _job
+
+    from macro_server.job import run_job
+    from macro_server.job.schema import load_job
+
+    base = load_job(C.ROOT / "examples" / "biaxial_small.toml")
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for line_search in ("none", "secant"):
+            job = _job(base, nx, ny, steps, strain, "newton", 1e-2, 1e-4, 30)
+            job = job.model_copy(
+                update={
+                    "solver": job.solver.model_copy(
+                        update={"line_search": line_search, "fallback": "none"}
+                    )
+                }
+            )
+            t0 = time.perf_counter()
+            result = run_job(job, Path(tmp) / line_search)
+            steps_out = result["steps"][1:]
+            runs.append(
+                {
+                    "line_search": line_search,
+                    "status": result["status"],
+                    "message": result["message"],
+                    "wall_s": time.perf_counter() - t0,
+                    "loads": [s["load"] for s in steps_out],
+                    "iterations": [s["iterations"] for s in steps_out],
+                    "attempts": [s["attempts"] for s in steps_out],
+                    "material_evaluations": [s["material_evaluations"] for s in steps_out],
+                    "line_search_evaluations": [s["line_search_evaluations"] for s in steps_out],
+                    "rve_solves": [s["rve_solves"] for s in steps_out],
+                    "step_wall_s": [s["wall_s"] for s in steps_out],
+                    "top_reaction": [s["reactions"]["top"][1] for s in result["steps"]],
+                }
+            )
+    return {"mesh": [nx, ny], "strain": strain, "steps": steps, "runs": runs}
+
+
 def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rve", action="store_true")
+    ap.add_argument("--nx", type=int, default=2)
+    ap.add_argument("--ny", type=int, default=4)
+    ap.add_argument("--strain", type=float, default=0.02)
+    ap.add_argument("--steps", type=int, default=8)
+    args = ap.parse_args()
+    if args.rve:
+        C.emit(
+            {
+                "benchmark": "linesearch_rve",
+                "machine": C.machine(),
+                **rve_runs(args.nx, args.ny, args.strain, args.steps),
+            }
+        )
+        return
     rows, totals = [], {}
     for n in (3, 4):
         for top in (-0.3, 0.3):

@@ -386,3 +386,30 @@ def test_line_search_defaults_per_method_and_old_digests_unchanged():
     other = {"solver": {"method": "newton", "line_search": "none"}}
     assert job_digest(parse_job(base)) == job_digest(parse_job(same))
     assert job_digest(parse_job(base)) != job_digest(parse_job(other))
+
+
+def test_result_json_reports_the_evaluations_of_each_step(tmp_path):
+    """A neo-Hookean Newton job: every step's evaluations are its iterations + 1 (η = 1
+    throughout, no trial), and the keys are in result.json."""
+    from macro_server.job import run_job
+
+    job = parse_job(
+        {
+            "mesh": {"nx": 2, "ny": 2},
+            "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+            "bc": {
+                "displacement": [
+                    {"set": "bottom", "component": "x"},
+                    {"set": "bottom", "component": "y"},
+                    {"set": "top", "component": "x", "value": 0.3},
+                ]
+            },
+            "solver": {"steps": 3, "rtol": 1e-8, "utol": 1e-8},
+            "output": {"figures": False},
+        }
+    )
+    result = run_job(job, tmp_path / "out")
+    assert result["status"] == "done", result["message"]
+    for step in result["steps"][1:]:
+        assert step["line_search_evaluations"] == 0
+        assert step["material_evaluations"] == step["iterations"] + 1
