@@ -791,9 +791,10 @@ def _secant(
         s = float(du_free @ ev.residual[free])
         if abs(s) <= search.slack * abs(s0) or residual_norm <= limit:
             return _Trial(ev, eta, k, False)
-        if k == 0 and s * s0 > 0.0:
+        if k == 0 and s * s0 >= 0.0:
             # no sign change up to the full correction: it stops short of the stationary
-            # point along Δu (K indefinite: moves away from it); not extrapolated
+            # point along Δu (K indefinite: moves away from it); not extrapolated. (s(0) = 0,
+            # Δu orthogonal to R: no information along Δu either way)
             return _Trial(ev, eta, k, False)
         if best is None or abs(s) < best[0]:
             best = (abs(s), eta, ev)
