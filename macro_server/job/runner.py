@@ -11,7 +11,8 @@ Output contract (``DIR/result.json``)::
 
     {"status": "done" | "failed", "message": str, "criteria": str,
      "steps": [{"load": λ, "iterations": n, "rve_solves": m, "wall_s": t,
-                "attempts": k, "rve_fallbacks": f, "reactions": {"<node set>": [Rx, Ry]},
+                "attempts": k, "rve_fallbacks": f, "rve_solves_avoided": a,
+                "rve_iterations": i, "reactions": {"<node set>": [Rx, Ry]},
                 "displacements": {"<node set>": [ux, uy]}}, ...],
      "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
                "dev_strain": [...], "vol_strain": [...]}}
@@ -20,7 +21,13 @@ Output contract (``DIR/result.json``)::
 the solver's corrections of the accepted attempt, ``rve_solves`` the RVE stress
 relaxations of all attempts of the step (rejected ones included; the tangent's extra
 relaxations are not counted), ``rve_fallbacks`` those of them whose stress came from the
-relaxation's fallback method (``material.fallback_method``), ``wall_s`` the wall time.
+relaxation's fallback method (``material.fallback_method``), ``rve_solves_avoided`` those
+whose linearized predictor was accepted without a relaxation iteration
+(``material.predictor``), ``rve_iterations`` the stress relaxations' iterations of all
+attempts (the iterations the predictor saved are measured against the affine start in
+bench/bench_predictor.py: a run does not relax twice to know them), ``wall_s`` the wall time.
+The totals of the job over all steps are ``rve_solves_avoided`` and ``rve_iterations`` of
+result.json.
 ``gauss`` is the last converged step; ``displacements`` the mean displacement of each
 Dirichlet node set.
 
@@ -264,6 +271,8 @@ class _StepTally:
     attempts: int = 0
     rve_solves: int = 0
     fallbacks_before: int = 0
+    predicted_before: int = 0
+    iterations_before: int = 0
     t0: float = field(default_factory=time.perf_counter)
 
 
@@ -313,6 +322,8 @@ class _Recording:
         self.name = material.name
         self.last = None
         self.fallbacks = 0  # RVE relaxations whose fallback method gave the stress
+        self.predicted = 0  # RVE solves avoided: the predictor accepted without iterations
+        self.relax_iterations = 0  # the stress relaxations' iterations (predictor included)
 
     def initial_states(self, n_points):
         return self.inner.initial_states(n_points)
@@ -324,6 +335,10 @@ class _Recording:
         self.last = self.inner.evaluate(F, committed_states, need_tangent=need_tangent)
         used = getattr(self.last, "fallbacks", None)
         self.fallbacks += int(np.sum(used)) if used is not None else 0
+        predicted = getattr(self.last, "predicted", None)
+        self.predicted += int(np.sum(predicted)) if predicted is not None else 0
+        iterations = getattr(self.last, "iterations", None)
+        self.relax_iterations += int(np.sum(iterations)) if iterations is not None else 0
         return self.last
 
 
@@ -408,7 +423,7 @@ class JobRun:
         if not self.steps:
             self._unloaded_step(start)
 
-        self.tally = _StepTally()
+        self.tally = self._new_tally()
         self.new_steps = 0
         remaining = [t for t in self.targets if t > start.lam + 1e-12]
         status, message = "done", "completed"
@@ -498,12 +513,22 @@ class JobRun:
             "rve_solves": self.n_points if self.stateful else 0,
             "attempts": 1,
             "rve_fallbacks": self.recorder.fallbacks,
+            "rve_solves_avoided": self.recorder.predicted,
+            "rve_iterations": self.recorder.relax_iterations,
             "wall_s": time.perf_counter() - t0,
             "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
             "displacements": _set_displacements(problem, start.u),
         }
         self.write_step(0.0, start.u, ev.response, info)
         self.checkpoint(0.0, math.nan, start.u, start.material_states)
+
+    def _new_tally(self) -> _StepTally:
+        rec = self.recorder
+        return _StepTally(
+            fallbacks_before=rec.fallbacks,
+            predicted_before=rec.predicted,
+            iterations_before=rec.relax_iterations,
+        )
 
     # -- callbacks of the path
     def on_iteration(self, info) -> None:
@@ -527,6 +552,8 @@ class JobRun:
             "rve_solves": int(tally.rve_solves),
             "attempts": int(tally.attempts),
             "rve_fallbacks": self.recorder.fallbacks - tally.fallbacks_before,
+            "rve_solves_avoided": self.recorder.predicted - tally.predicted_before,
+            "rve_iterations": self.recorder.relax_iterations - tally.iterations_before,
             "wall_s": time.perf_counter() - tally.t0,
             "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
             "displacements": _set_displacements(self.problem, u),
@@ -539,7 +566,7 @@ class JobRun:
             u,
             record.committed_states,
         )
-        self.tally = _StepTally(fallbacks_before=self.recorder.fallbacks)
+        self.tally = self._new_tally()
         self.new_steps += 1
         self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
         if self.stop_after is not None and self.new_steps >= self.stop_after:
@@ -589,6 +616,8 @@ class JobRun:
             "criteria": criteria,
             "job": job.name,
             "gauss_points": self.n_points,
+            "rve_solves_avoided": sum(int(s.get("rve_solves_avoided", 0)) for s in steps),
+            "rve_iterations": sum(int(s.get("rve_iterations", 0)) for s in steps),
             "steps": steps,
             "gauss": gauss,
         }

@@ -16,7 +16,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
 
 from macro_server.fe.element_types import ELEMENT_NAMES, PATTERNS, element_type, fbar_types
 from micro_worker.dem.constraints import BC_NAMES
@@ -136,6 +136,11 @@ class RVEMaterialSpec(_Model):
     # the FD tangent's step on F and relaxation tolerance (TangentSettings: defaults, ranges)
     tangent_step: Annotated[float, Field(gt=0, le=TangentSettings.max_step)] = TangentSettings.step
     tangent_tol: Annotated[float, Field(gt=0, lt=1)] = TangentSettings.tol
+    # start every relaxation from the committed state's linearized response (accepted without
+    # iterations when it meets the tolerance with no contact change or slip onset); off by
+    # default: measured at 256 disks it halves the iterations but is rarely accepted
+    # (docs/benchmarks.md), and it changes results within the RVE tolerance
+    predictor: StrictBool = TangentSettings.predictor
     imperfections: list[Imperfection] = Field(default_factory=list)
 
     @model_validator(mode="after")

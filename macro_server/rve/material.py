@@ -52,6 +52,8 @@ class RVEResponse(MaterialResponse):
     contacts : (n_gp,) touching pairs at the end.
     fallbacks : (n_gp,) bool, the relaxation's fallback method gave the stress.
     n_particles : (n_gp,) particles of each RVE.
+    predicted : (n_gp,) bool, the relaxation's predictor was accepted without iterations
+        (an RVE solve avoided; ``TangentSettings.predictor``).
     wall_s : wall time of the call.
     """
 
@@ -60,10 +62,13 @@ class RVEResponse(MaterialResponse):
     contacts: np.ndarray = None
     fallbacks: np.ndarray = None
     n_particles: np.ndarray = None
+    predicted: np.ndarray = None
     wall_s: float = 0.0
 
 
-_PER_POINT = ("P", "sigma", "status", "iterations", "contacts", "fallbacks", "n_particles")
+_PER_POINT = (
+    "P", "sigma", "status", "iterations", "contacts", "fallbacks", "n_particles", "predicted",
+)  # fmt: skip
 
 
 def check_deformation_gradients(F, n_states: int) -> np.ndarray:
@@ -84,7 +89,7 @@ def check_deformation_gradients(F, n_states: int) -> np.ndarray:
 def gather_response(n: int, need_tangent: bool, parts, t0: float) -> RVEResponse:
     """The RVEResponse of n points from ``parts``: (point indices, fields, trial states), the
     fields a mapping with the per-point arrays P, sigma, A, status, iterations, contacts,
-    fallbacks and n_particles of those points (a BatchResult's or a worker reply's)."""
+    fallbacks, n_particles and predicted of those points (a BatchResult's or a worker reply's)."""
     shapes = {
         "P": ((2, 2), float),
         "sigma": ((2, 2), float),
@@ -93,6 +98,7 @@ def gather_response(n: int, need_tangent: bool, parts, t0: float) -> RVEResponse
         "contacts": ((), np.int64),
         "fallbacks": ((), bool),
         "n_particles": ((), np.int64),
+        "predicted": ((), bool),
     }
     out = {name: np.empty((n, *shape), dtype) for name, (shape, dtype) in shapes.items()}
     A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None

@@ -99,7 +99,9 @@ def build_rve_material(
             frames.append(frame)
             if on_packing:
                 on_packing(k + 1, n_points)
-    tangent = TangentSettings(step=spec.tangent_step, tol=spec.tangent_tol, method=spec.tangent)
+    tangent = TangentSettings(
+        step=spec.tangent_step, tol=spec.tangent_tol, method=spec.tangent, predictor=spec.predictor
+    )
     return RVEMaterial(
         initial=states, params=params, frames=frames, workers=workers, tangent=tangent
     )

@@ -23,6 +23,7 @@ from typing import ClassVar
 import numpy as np
 
 from micro_worker.dem.relax import fd_tangent, relax
+from micro_worker.dem.relax.predictor import CONDENSATIONS
 from micro_worker.dem.tangent import condense
 from micro_worker.status import Status
 
@@ -51,6 +52,13 @@ class TangentSettings:
         contacts slide); "trial" — differences of relaxations from the relaxed trial
         state (the incremental stiffness there: cheaper, but with friction it averages
         continued loading and unloading, and Newton then converges only linearly).
+    predictor : start each relaxation from the committed state's linearized response
+        (:mod:`micro_worker.dem.relax.predictor`): accepted without iterations when one force
+        evaluation meets the relaxation's tolerance with no contact change or slip onset,
+        otherwise relaxed from there.  The committed state's condensation comes from the
+        process's :data:`~micro_worker.dem.relax.predictor.CONDENSATIONS` cache (the
+        condensed tangent of the trial state that became it, or one condensation per
+        point and step); the results do not depend on its hits.
     """
 
     step: float = 1e-5
@@ -58,6 +66,7 @@ class TangentSettings:
     max_iter: int = 200_000
     origin: str = "committed"
     method: str = "condensed"
+    predictor: bool = False
     max_step: ClassVar[float] = 1e-2  # the largest admissible step (the job schema's too)
 
     def __post_init__(self):
@@ -74,6 +83,8 @@ class TangentSettings:
             )
         if not (0.0 < self.tol < 1.0):
             raise ValueError(f"tangent tol = {self.tol!r} is outside the admissible range (0, 1)")
+        if not isinstance(self.predictor, (bool, np.bool_)):
+            raise ValueError(f"predictor = {self.predictor!r} is not one of [True, False]")
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,6 +99,8 @@ class BatchResult:
     contacts : (k,) touching pairs at the end.
     fallbacks : (k,) bool, the fallback method gave the result.
     n_particles : (k,) particles of each RVE.
+    predicted : (k,) bool, the predictor was accepted without a relaxation iteration
+        (:attr:`TangentSettings.predictor`; all False without it).
     """
 
     P: np.ndarray
@@ -99,6 +112,11 @@ class BatchResult:
     contacts: np.ndarray
     fallbacks: np.ndarray
     n_particles: np.ndarray
+    predicted: np.ndarray = None
+
+    def __post_init__(self):
+        if self.predicted is None:
+            object.__setattr__(self, "predicted", np.zeros(len(self.status), bool))
 
 
 def evaluate_points(
@@ -117,14 +135,17 @@ def evaluate_points(
     iterations = np.zeros(k, np.int64)
     contacts = np.zeros(k, np.int64)
     fallbacks = np.zeros(k, bool)
+    predicted = np.zeros(k, bool)
     trial = []
     for m, (state, point_params) in enumerate(zip(states, params)):
         frame = frames[m] if frames is not None else None
-        res = relax(state, F[m], point_params, frame=frame)
+        cond = _committed_condensation(state, point_params, frame) if settings.predictor else None
+        res = relax(state, F[m], point_params, frame=frame, predictor=cond)
         status[m] = res.status
         iterations[m] = res.iterations
         contacts[m] = res.n_contacts
         fallbacks[m] = res.method != point_params.method
+        predicted[m] = res.predicted
         trial.append(res.state)
         if not res.converged:
             continue
@@ -145,7 +166,17 @@ def evaluate_points(
         contacts=contacts,
         fallbacks=fallbacks,
         n_particles=np.array([s.n_particles for s in trial], np.int64),
+        predicted=predicted,
     )
+
+
+def _committed_condensation(state, params, frame):
+    """The condensation the predictor starts from, or None (the affine start) when it
+    cannot be had: a state that is not an equilibrium the condensation can solve."""
+    try:
+        return CONDENSATIONS.get(state, params, frame)
+    except (ValueError, RuntimeError, np.linalg.LinAlgError):
+        return None
 
 
 def _tangent(state, res, F, params, frame, settings: TangentSettings, fallback: bool):
@@ -153,6 +184,10 @@ def _tangent(state, res, F, params, frame, settings: TangentSettings, fallback: 
     if fallback:  # differentiate the branch that gave the stress
         params = params.with_(method=res.method, fallback=None)
     if settings.method == "condensed":
+        # through the cache: once this trial state is committed, its condensation is the
+        # next step's predictor (the key is the state's content, so nothing else is shared)
+        if settings.predictor:
+            return CONDENSATIONS.get(res.state, params, frame).A
         return condense(res.state, params, frame).A
     try:
         tangent_params = params.with_(

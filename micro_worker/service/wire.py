@@ -24,6 +24,8 @@ Kinds
     points : (k,) int64, as requested
     P, sigma : (k, 2, 2) float64;  A : (k, 2, 2, 2, 2) float64 or None
     status, iterations, contacts, n_particles : (k,) int64;  fallbacks : (k,) bool
+    predicted : (k,) bool, the relaxation's predictor was accepted without iterations
+    (optional within version 2: a reply without it reads as all False)
     trial, trial_sha256 : str, the file holding the trial states (relative to the job's RVE
     store) and its checksum — or both None: the worker holds them under ``request``
     timing : {"restore_s", "relax_s", "write_s", "wall_s"} floats; cache_hits, cache_misses : int
@@ -234,6 +236,10 @@ def _validate_solve_reply(m):
     for name in ("status", "iterations", "contacts", "n_particles"):
         _array(m, name, np.int64, (k,))
     _array(m, "fallbacks", np.bool_, (k,))
+    if "predicted" in m:
+        _array(m, "predicted", np.bool_, (k,))
+    else:  # a worker from before the predictor: nothing was predicted
+        m["predicted"] = np.zeros(k, np.bool_)
     held = m.get("trial") is None
     if held != (m.get("trial_sha256") is None):
         raise WireError("trial", "trial and trial_sha256 must both be strings or both None")

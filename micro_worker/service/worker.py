@@ -259,6 +259,7 @@ class Worker:
             contacts=batch.contacts,
             n_particles=batch.n_particles,
             fallbacks=batch.fallbacks,
+            predicted=batch.predicted,
             trial=trial,
             trial_sha256=sha,
             timing={

@@ -47,8 +47,9 @@ from micro_worker.dem.frame import frame_constraint
 from micro_worker.dem.relax.loop import OK, Control, History, relax_loop
 from micro_worker.dem.relax.methods import METHODS, controls
 from micro_worker.dem.relax.params import RelaxParams
+from micro_worker.dem.relax.predictor import contacts_changed, predicted_start, slip_onsets
 from micro_worker.dem.state import RVEState
-from micro_worker.dem.tangent import COMPONENTS, condensed_tangent
+from micro_worker.dem.tangent import COMPONENTS, Condensation, condensed_tangent
 from micro_worker.status import RETRYABLE, describe_status
 
 
@@ -75,6 +76,10 @@ class RelaxResult:
     wall_s : wall time of the call.
     method : the method whose result this is (``params.fallback`` when it was used;
         ``iterations`` then counts both attempts).
+    start : "affine" (the affine map of the committed state) or "predictor" (the linearized
+        predictor, :mod:`micro_worker.dem.relax.predictor`) — where the returned relaxation
+        started; ``iterations`` counts every attempt.
+    predicted : the predictor was accepted without a relaxation iteration.
     """
 
     state: RVEState
@@ -94,6 +99,8 @@ class RelaxResult:
     A: np.ndarray | None = None
     rebuilds: int = 0
     method: str = "fire"
+    start: str = "affine"
+    predicted: bool = False
 
     @property
     def converged(self) -> bool:
@@ -117,12 +124,13 @@ def wrap_positions(x: np.ndarray, h: np.ndarray) -> np.ndarray:
     return s @ h.T
 
 
-def loop_control(params: RelaxParams, r_min: float) -> Control:
+def loop_control(params: RelaxParams, r_min: float, min_iter: int = 0) -> Control:
     """The loop's settings for ``params`` with the skin in units of the smallest radius."""
     return Control(
         float(params.tol), float(params.stress_tol), float(params.overlap_limit),
         float(params.skin * r_min), float(params.diverge_factor), float(params.force_tol),
         int(params.max_iter), int(params.check_interval), bool(params.boundary.mass_scaling),
+        int(min_iter),
     )  # fmt: skip
 
 
@@ -132,6 +140,7 @@ def relax(
     params: RelaxParams | None = None,
     frame=None,
     tangent: str | None = None,
+    predictor: Condensation | None = None,
 ) -> RelaxResult:
     """Relax ``state`` to static equilibrium under the deformation gradient ``F_new``.
 
@@ -153,19 +162,74 @@ def relax(
 
     A failure in :data:`RETRYABLE` is retried by ``params.fallback`` (when set) from the
     same input state; ``RelaxResult.method`` says which method's result is returned.
+
+    ``predictor``: the :class:`~micro_worker.dem.tangent.Condensation` of ``state`` (a relaxed
+    state; :func:`micro_worker.dem.tangent.condense`).  The relaxation then starts from the
+    linearized prediction x = affine(F_new) + dq_dF · ΔF, θ = θ₀ + Δψ/r
+    (:mod:`micro_worker.dem.relax.predictor`) instead of the affine map.  The prediction is
+    accepted with 0 iterations (``RelaxResult.predicted``) when one force evaluation there
+    meets the convergence test and no contact opened, closed or began to slip; otherwise it
+    is relaxed from there (at least one iteration, so the stress change is tested too), and
+    if that fails it is relaxed from the affine map as without a predictor (``iterations``
+    counts every attempt).
     """
     t0 = time.perf_counter()
     params = params or RelaxParams()
+    if predictor is not None and predictor.method == "sparse":
+        result, wasted = _relax_predicted(state, F_new, params, frame, predictor, t0)
+        if result is not None:
+            return _with_tangent(result, params, frame, tangent)
+    else:
+        wasted = 0
     result = _relax_once(state, F_new, params, frame, tangent, t0)
     if result.status & RETRYABLE and params.fallback is not None:
         retry = _relax_once(
             state, F_new, params.with_(method=params.fallback, fallback=None), frame, tangent, t0
         )
         result = dataclasses.replace(retry, iterations=result.iterations + retry.iterations)
+    if wasted:
+        result = dataclasses.replace(result, iterations=result.iterations + wasted)
     return result
 
 
-def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
+def _relax_predicted(state, F_new, params, frame, cond, t0):
+    """(the relaxation from the predictor, 0), or (None, its iterations) when it failed
+    and the affine start has to be used."""
+    F_new = np.asarray(F_new, dtype=np.float64)
+    periodic = frame is None
+    start = predicted_start(state, F_new, cond, periodic)
+    first = _relax_once(state, F_new, params, frame, None, t0, start=start)
+    if first.converged and first.iterations == 0:
+        if not contacts_changed(state, first.state) and not slip_onsets(
+            state, start[0], start[1], F_new, params
+        ):
+            accepted = dataclasses.replace(
+                first, start="predictor", predicted=True, wall_s=time.perf_counter() - t0
+            )
+            return accepted, 0
+        # the residual holds but the linearization does not: relax, testing the stress too
+        first = _relax_once(state, F_new, params, frame, None, t0, start=start, min_iter=1)
+    if first.converged:
+        return dataclasses.replace(first, start="predictor"), 0
+    return None, first.iterations
+
+
+def _with_tangent(result: RelaxResult, params, frame, tangent) -> RelaxResult:
+    if tangent is None or not result.converged:
+        return result
+    if tangent not in ("fd", "condensed"):
+        raise ValueError(f"tangent: {tangent!r} is not one of [None, 'fd', 'condensed']")
+    A = (
+        condensed_tangent(result.state, params, frame=frame)[0]
+        if tangent == "condensed"
+        else fd_tangent(result.state, params, frame=frame)
+    )
+    return dataclasses.replace(result, A=A)
+
+
+def _relax_once(
+    state, F_new, params, frame, tangent, t0, start=None, min_iter: int = 0
+) -> RelaxResult:
     F_new = np.asarray(F_new, dtype=np.float64)
     if F_new.shape != (2, 2) or not np.all(np.isfinite(F_new)):
         raise ValueError(f"F_new: expected a finite (2, 2) array, got shape {F_new.shape}")
@@ -182,9 +246,13 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
         )
     dF = F_new @ np.linalg.inv(state.F)
     h = F_new @ state.H
-    x = np.ascontiguousarray(state.positions @ dF.T)
     theta_ref = np.array(state.rotations)
-    theta = theta_ref + (polar_angle(dF) if params.affine_rotation else 0.0)
+    if start is None:
+        x = np.ascontiguousarray(state.positions @ dF.T)
+        theta = theta_ref + (polar_angle(dF) if params.affine_rotation else 0.0)
+    else:  # the predictor's rotations are total: no affine rotation on top
+        x = np.array(start[0], dtype=np.float64)
+        theta = np.array(start[1], dtype=np.float64)
     constraint = frame_constraint(frame, params, state)
     if frame is not None:
         h = 3.0 * h  # no periodic images: a search cell three times the RVE
@@ -199,7 +267,7 @@ def _relax_once(state, F_new, params, frame, tangent, t0) -> RelaxResult:
     out = relax_loop(
         x, theta, theta_ref, np.asarray(state.radii), np.asarray(state.semi_minor), h, history,
         params.contact.code, params.contact.array(), METHODS[params.method],
-        loop_control(params, r_min), controls(params, r_min), constraint, F_new,
+        loop_control(params, r_min, min_iter), controls(params, r_min), constraint, F_new,
         state.reference_volume,
     )  # fmt: skip
     status = out.status

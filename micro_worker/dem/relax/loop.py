@@ -49,7 +49,11 @@ UNSTABLE = int(Status.UNSTABLE)
 class Control(NamedTuple):
     """The loop's settings in absolute units (:class:`~micro_worker.dem.relax.params.RelaxParams`).
 
-    skin : Verlet skin (length); mass_scaling : precondition penalties with their mass.
+    skin : Verlet skin (length); mass_scaling : precondition penalties with their mass;
+    min_iter : iterations before the loop may stop (0: a start that already meets ``tol``
+    returns at once — the acceptance test of the predictor, :mod:`.predictor`; 1: the
+    stress change is checked at least once, for a predicted start rejected for a contact
+    change or slip onset).
     """
 
     tol: float
@@ -61,6 +65,7 @@ class Control(NamedTuple):
     max_iter: int
     check_interval: int
     mass_scaling: bool
+    min_iter: int = 0
 
 
 class History(NamedTuple):
@@ -255,16 +260,17 @@ def relax_loop(
             status |= UNSTABLE
             break
         if unbalanced < ctl.tol or res < ctl.force_tol:
-            if it == 0:
+            if it == 0 and ctl.min_iter == 0:
                 break
-            ds = 0.0
-            sn = 0.0
-            for a in range(2):
-                for b in range(2):
-                    ds += (stress[a, b] - stress_ref[a, b]) ** 2
-                    sn += stress[a, b] ** 2
-            if ds <= (ctl.stress_tol * ctl.stress_tol) * sn:
-                break
+            if it >= ctl.min_iter:
+                ds = 0.0
+                sn = 0.0
+                for a in range(2):
+                    for b in range(2):
+                        ds += (stress[a, b] - stress_ref[a, b]) ** 2
+                        sn += stress[a, b] ** 2
+                if ds <= (ctl.stress_tol * ctl.stress_tol) * sn:
+                    break
         if it % ctl.check_interval == 0:
             stress_ref[:, :] = stress
         if it >= ctl.max_iter:
