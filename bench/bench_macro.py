@@ -3,19 +3,21 @@
 The job is examples/biaxial_small.toml (plane-strain biaxial compression under confining
 pressure, RVEs of 64 disks, crossed triangles, the weak cell at the left edge just below mid-
 height) on a coarser ``--nx`` × ``--ny`` mesh (default 2 × 4 cells, 32 RVEs), shortened to the
-first ``--strain`` of axial strain (default 0.5 %, before the peak) in ``--steps`` steps so that
-all three solvers finish in minutes. For each solver (modified Newton with the initial and with
-the step tangent, both with the example's Anderson mixing) and macro tolerance rtol (= utol):
-iterations, RVE solves and wall time per step, and the error of the final top reaction against a
-reference (modified Newton — the most robust of the three here — at rtol 1e-4 with RVEs relaxed
-to 1e-6; a reference at rtol 1e-5 on the 4 × 8 mesh spent 400 s and 394 112 RVE relaxations on
-its second step and was stopped).
+first ``--strain`` of axial strain (default 0.5 %, before the peak; ``--strain 0.02 --steps 16``
+passes it) in ``--steps`` steps. For each solver configuration of :data:`VARIANTS` (Newton on the
+condensed RVE tangent with its secant correction, with and without the line search and the
+predictor, without the secant, on the FD tangent; modified Newton with the initial and the step
+tangent and Anderson mixing of depth 5; dynamic relaxation; every one with the dynamic-relaxation
+fallback of the example) and macro tolerance rtol (= utol): iterations, material calls, RVE
+solves and wall time per step, and the error of the final top reaction against a reference
+(modified Newton with the step tangent at rtol 1e-4, RVEs relaxed to 1e-6).
 
 Prints one JSON object; writes docs/figures/bench_macro_<nx>x<ny>.png (error against wall time).
 
-    python bench/bench_macro.py                 # 2 × 4 mesh, about a minute
-    python bench/bench_macro.py --nx 4 --ny 8   # the example's mesh, about 6 minutes
-    python bench/bench_macro.py --quick         # 2 × 2 mesh, 2 steps
+    python bench/bench_macro.py                             # 2 × 4 mesh, 0.5 %
+    python bench/bench_macro.py --strain 0.02 --steps 16    # past the peak
+    python bench/bench_macro.py --only newton modified_newton:step
+    python bench/bench_macro.py --quick                     # 2 × 2 mesh, 2 steps
 """
 
 from __future__ import annotations
@@ -42,8 +44,29 @@ def _weak_cell_elements(mesh, nx, ny):
     return [per_cell * cell + k for k in range(per_cell)]
 
 
+VARIANTS = {
+    # label: (solver overrides, material overrides)
+    "newton": ({"method": "newton", "line_search": "none"}, {}),
+    "newton+line_search": ({"method": "newton", "line_search": "secant"}, {}),
+    "newton+predictor": ({"method": "newton", "line_search": "none"}, {"predictor": True}),
+    "newton, no secant": ({"method": "newton", "line_search": "none", "secant": "none"}, {}),
+    "newton, FD tangent": (
+        {"method": "newton", "line_search": "none", "secant": "none"},
+        {"tangent": "fd"},
+    ),
+    "modified_newton": ({"method": "modified_newton", "tangent": "initial"}, {}),
+    "modified_newton:step": ({"method": "modified_newton", "tangent": "step"}, {}),
+    "modified_newton:step, FD tangent": (
+        {"method": "modified_newton", "tangent": "step"},
+        {"tangent": "fd"},
+    ),
+    "dynamic_relaxation": ({"method": "dynamic_relaxation"}, {}),
+}
+"""The solver configurations compared (RVE tangent "condensed" unless said otherwise)."""
+
+
 def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
-    method, _, tangent = method.partition(":")
+    solver, material = VARIANTS[method]
     height = base.mesh.height
     bcs = base.bc.model_copy(
         update={
@@ -60,6 +83,7 @@ def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
             "material": base.material.model_copy(
                 update={
                     "tol": rve_tol,
+                    **material,
                     "imperfections": [
                         i.model_copy(update={"elements": _weak_cell_elements(base.mesh, nx, ny)})
                         for i in base.material.imperfections
@@ -68,12 +92,14 @@ def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
             ),
             "solver": base.solver.model_copy(
                 update={
-                    "method": method,
+                    "anderson": 5,
+                    "fallback": "dynamic_relaxation",
+                    "fallback_max_iter": 5000,
+                    **solver,
                     "steps": steps,
                     "rtol": rtol,
                     "utol": rtol,
                     "max_iter": max_iter,
-                    "tangent": tangent or "initial",
                     "min_step": 1.0 / 16,
                 }
             ),
@@ -89,6 +115,7 @@ def main():
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--nx", type=int, default=2)
     ap.add_argument("--ny", type=int, default=4)
+    ap.add_argument("--only", nargs="*", choices=sorted(VARIANTS), help="these variants only")
     args = ap.parse_args()
     base = load_job(C.ROOT / "examples" / "biaxial_small.toml")
     nx, ny = (2, 2) if args.quick else (args.nx, args.ny)
@@ -105,6 +132,8 @@ def main():
             top = [s["reactions"]["top"][1] for s in result["steps"]]
             return {
                 "method": method,
+                "rve_solves_total": int(sum(s["rve_solves"] for s in result["steps"])),
+                "material_evaluations": [s.get("material_evaluations") for s in steps_out],
                 "rtol": rtol,
                 "rve_tol": rve_tol,
                 "status": result["status"],
@@ -118,15 +147,23 @@ def main():
                 "top_reaction": top,
             }
 
-        reference = run("modified_newton", 1e-4, 1e-6, 3000, "reference")
+        reference = run("modified_newton:step", 1e-4, 1e-6, 3000, "reference")
         for method, tolerances, max_iter in (
-            ("newton", (1e-2, 1e-3), 30),
-            ("modified_newton", (1e-2, 1e-3), 300),
+            ("newton", (1e-2, 1e-3), 40),
+            ("newton+line_search", (1e-3,), 40),
+            ("newton+predictor", (1e-3,), 40),
+            ("newton, no secant", (1e-3,), 40),
+            ("newton, FD tangent", (1e-3,), 40),
+            ("modified_newton", (1e-2,), 300),
             ("modified_newton:step", (1e-2, 1e-3), 300),
-            ("dynamic_relaxation", (1e-2, 1e-3), 5_000),
+            ("modified_newton:step, FD tangent", (1e-2,), 300),
+            ("dynamic_relaxation", (1e-2,), 5_000),
         ):
+            if args.only and method not in args.only:
+                continue
             for rtol in tolerances:
-                row = run(method, rtol, 1e-4, max_iter, f"{method.replace(':', '-')}-{rtol:g}")
+                tag = "".join(c if c.isalnum() else "-" for c in method) + f"-{rtol:g}"
+                row = run(method, rtol, 1e-4, max_iter, tag)
                 if row["status"] == "done" and reference["status"] == "done":
                     row["error"] = abs(
                         row["top_reaction"][-1] - reference["top_reaction"][-1]
@@ -139,12 +176,7 @@ def main():
     import matplotlib.pyplot as plt
 
     f, ax = plt.subplots(figsize=(5.5, 4))
-    for method, marker in (
-        ("newton", "o"),
-        ("modified_newton", "s"),
-        ("modified_newton:step", "D"),
-        ("dynamic_relaxation", "^"),
-    ):
+    for method, marker in zip(VARIANTS, "o*PXvsDd^", strict=True):
         pts = [
             (r["wall_s"], r["error"], r["rtol"])
             for r in runs

@@ -269,10 +269,21 @@ def build_solver(job: Job, problem: Problem):
         )
     else:
         solver = partial(dynamic_relaxation, tol=tol, max_iter=s.max_iter)
-    if s.fallback == "dynamic_relaxation" and s.method != "dynamic_relaxation":
-        solver = with_fallback(
-            solver, partial(dynamic_relaxation, tol=tol, max_iter=s.fallback_max_iter)
+    relaxation = partial(dynamic_relaxation, tol=tol, max_iter=s.fallback_max_iter)
+    if s.fallback == "modified_newton" and s.method == "newton":
+        # Newton's failures (rough RVE maps after the peak) go to modified Newton with the
+        # step tangent and Anderson mixing, and only then to dynamic relaxation
+        second = partial(
+            modified_newton,
+            tol=tol,
+            max_iter=s.fallback_max_iter,
+            reference=reference_tangent(problem),
+            anderson=s.anderson,
+            tangent="step",
         )
+        solver = with_fallback(solver, with_fallback(second, relaxation))
+    elif s.fallback != "none" and s.method != "dynamic_relaxation":
+        solver = with_fallback(solver, relaxation)
     return solver, tol
 
 

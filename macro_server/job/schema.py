@@ -173,7 +173,10 @@ class SolverSpec(_Model):
     min_step : smallest Δλ a cut-back may reach (as a fraction of the nominal step).
     fallback : a step whose iteration does not converge (the material did not fail) is
         retried from the same committed state by dynamic relaxation before it is cut back
-        (DR needs no tangent, so it passes post-peak steps where a stale tangent stalls).
+        (DR needs no tangent, so it passes post-peak steps where a stale tangent stalls);
+        "modified_newton" (method = "newton" only): first by modified Newton with the step
+        tangent and ``anderson`` mixing, then by dynamic relaxation, each for at most
+        ``fallback_max_iter`` iterations.
     rtol : residual ‖R_free‖ <= rtol · force scale;  utol : ‖Δu‖ <= utol · ‖u‖.
         The defaults (1e-4) match the RVE's relaxation tolerance: an RVE stress is only as
         accurate as its relaxation, so a tighter macro residual is not reachable with the
@@ -196,7 +199,7 @@ class SolverSpec(_Model):
     rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
     utol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
     max_iter: Annotated[int, Field(ge=1, le=10**7)] = 30
-    fallback: Literal["none", "dynamic_relaxation"] = "none"
+    fallback: Literal["none", "dynamic_relaxation", "modified_newton"] = "none"
     fallback_max_iter: Annotated[int, Field(ge=1, le=10**7)] = 5000
     # modified Newton only: Anderson mixing depth of its iterates (0: plain modified Newton)
     anderson: Annotated[int, Field(ge=0, le=50)] = 0
@@ -214,6 +217,11 @@ class SolverSpec(_Model):
 
     @model_validator(mode="after")
     def _line_search_applies(self):
+        if self.fallback == "modified_newton" and self.method != "newton":
+            raise ValueError(
+                f"fallback = 'modified_newton' applies to method = 'newton', not "
+                f"{self.method!r} (use 'dynamic_relaxation' or 'none')"
+            )
         if self.method == "dynamic_relaxation" and self.line_search not in ("auto", "none"):
             raise ValueError(
                 f"line_search = {self.line_search!r} applies to method = 'newton' or "

@@ -353,22 +353,26 @@ def test_a_gmsh_job_resolves_the_mesh_next_to_the_job_file(tmp_path):
     assert result["steps"][-1]["reactions"]["top"][1] == pytest.approx(expected, rel=1e-9)
 
 
+NEO_HOOKE_BLOCK = {
+    "mesh": {"nx": 2, "ny": 2},
+    "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+    "bc": {
+        "displacement": [
+            {"set": "bottom", "component": "x"},
+            {"set": "bottom", "component": "y"},
+            {"set": "top", "component": "y", "value": -0.2},
+        ]
+    },
+    "output": {"figures": False},
+}
+"""A neo-Hookean 2×2 block compressed by 20 %, for the solver fallbacks."""
+
+
 def test_a_step_the_primary_solver_cannot_finish_is_retried_by_dynamic_relaxation(tmp_path):
     """Modified Newton allowed 2 iterations cannot converge a neo-Hookean block to 1e-8, not
     even with cut-backs: without a fallback the job fails at the floor; with the DR fallback
     each step converges at its nominal size, to the solution of a tight Newton run."""
-    base = {
-        "mesh": {"nx": 2, "ny": 2},
-        "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-        "bc": {
-            "displacement": [
-                {"set": "bottom", "component": "x"},
-                {"set": "bottom", "component": "y"},
-                {"set": "top", "component": "y", "value": -0.2},
-            ]
-        },
-        "output": {"figures": False},
-    }
+    base = NEO_HOOKE_BLOCK
     solver = {
         "method": "modified_newton",
         "max_iter": 2,
@@ -392,6 +396,41 @@ def test_a_step_the_primary_solver_cannot_finish_is_retried_by_dynamic_relaxatio
     np.testing.assert_allclose(
         fallback["steps"][-1]["reactions"]["top"], tight["steps"][-1]["reactions"]["top"], rtol=1e-6
     )
+
+
+def test_newton_failures_go_to_modified_newton_then_dynamic_relaxation(tmp_path):
+    """fallback = "modified_newton": Newton allowed 1 iteration cannot converge a neo-Hookean
+    block to 1e-8; its steps are finished by modified Newton with the step tangent, to the
+    solution of a tight Newton run; with one iteration for each fallback the job fails at
+    the cut-back floor. The fallback is refused for other methods, naming the field."""
+    base = NEO_HOOKE_BLOCK
+    solver = {
+        "method": "newton",
+        "line_search": "none",
+        "max_iter": 1,
+        "steps": 2,
+        "rtol": 1e-8,
+        "utol": 1e-8,
+        "fallback": "modified_newton",
+        "fallback_max_iter": 200,
+    }
+    done = run_job(parse_job({**base, "solver": solver}), tmp_path / "mn")
+    assert done["status"] == "done", done["message"]
+    assert [s["attempts"] for s in done["steps"][1:]] == [1, 1]
+    tight = run_job(
+        parse_job({**base, "solver": {"steps": 2, "rtol": 1e-10, "utol": 1e-10}}),
+        tmp_path / "tight",
+    )
+    top = tight["steps"][-1]["reactions"]["top"]
+    np.testing.assert_allclose(done["steps"][-1]["reactions"]["top"], top, rtol=1e-6)
+    # the fallbacks' own limit holds: one iteration each finishes nothing, down to the floor
+    starved = run_job(
+        parse_job({**base, "solver": {**solver, "fallback_max_iter": 1, "min_step": 0.25}}),
+        tmp_path / "starved",
+    )
+    assert starved["status"] == "failed" and "floor" in starved["message"]
+    with pytest.raises(ValueError, match="fallback = 'modified_newton' applies to method"):
+        parse_job({**base, "solver": {"method": "modified_newton", "fallback": "modified_newton"}})
 
 
 def test_an_unexpected_error_is_reported_in_the_result_and_the_run_resumes(tmp_path, caplog):
