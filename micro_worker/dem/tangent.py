@@ -85,8 +85,9 @@ class Condensation(NamedTuple):
         one contact and no penalty: they follow the aggregate without loading it);
     rattlers : particles without a contact; sliding : contacts on the slip branch;
     residual : |K Δw − b|_∞ / |b|_∞ of the solve; failed : ellipse pairs whose geometry failed
-        under the difference step (their stiffness is missing);
-    method : "sparse", or "dense" when the sparse solve handed over.
+        under the difference step (then the dense route gives A);
+    method : "sparse", or "dense" when the sparse route handed over (a failed solve or failed
+        pairs).
     """
 
     A: np.ndarray
@@ -260,7 +261,7 @@ def condense(
         ):
             break
     counts = (nfree, int(n - held.sum()), rattlers, int(lin.sliding.sum()))
-    if dw is None:
+    if dw is None or lin.failed:  # singular, or pairs whose differenced geometry failed
         A, _ = _dense_tangent(state, params, frame, branch=branch, slip_tol=slip_tol)
         return Condensation(A, lin.P, np.zeros((n, 3, 4)), *counts, residual, lin.failed, "dense")
     dq = np.zeros((3 * n, 4))

@@ -355,3 +355,15 @@ def test_a_failed_sparse_solve_hands_over_to_the_dense_route(loaded, monkeypatch
 def test_condensed_tangent_rejects_an_unknown_method(packing64):
     with pytest.raises(ValueError, match="method: 'lu' is not one of"):
         condensed_tangent(packing64, STICK, method="lu")
+
+
+def test_a_failed_pair_geometry_hands_over_to_the_dense_route(loaded, monkeypatch):
+    """An ellipse pair whose differenced geometry fails leaves its stiffness out: the sparse
+    result is not used, the dense route gives A, and the count is reported."""
+    res, params, _, _ = loaded("ellipse", "periodic", 1e9)
+    real = tangent_module.pair_stiffness
+    monkeypatch.setattr(tangent_module, "pair_stiffness", lambda *a: real(*a) + 1)
+    c = condense(res.state, params)
+    assert c.method == "dense" and c.failed == 1
+    A_dense, _ = condensed_tangent(res.state, params, method="dense")
+    assert _rel(c.A, A_dense) < 1e-12
