@@ -41,7 +41,7 @@ from micro_worker.dem.constraints import (
 )
 from micro_worker.dem.contact.kernel import contact_forces_shaped
 from micro_worker.dem.contact.laws import law_from_array
-from micro_worker.dem.neighbors import build_pairs, transfer_history
+from micro_worker.dem.neighbors import build_pairs, minimum_images, transfer_history
 from micro_worker.dem.state import RVEState
 
 BRANCHES = ("sticking", "auto", "law")
@@ -124,9 +124,8 @@ class Linearization:
             if not pairs.ok:
                 raise ValueError("cell too small for the minimum image")
             weight = np.ones(len(pi))
-            d = self.x0[pj] - self.x0[pi]
-            s = np.linalg.solve(state.cell, d.T).T
-            self.images = -np.round(s)  # integer images of the pairs, kept while F changes
+            # integer images of the pairs, kept while F changes
+            self.images = minimum_images(self.x0, state.cell, pi, pj)
             self.shift = None
         else:
             # as in relax: no periodic images, a search cell three times the RVE; its
@@ -207,37 +206,11 @@ class Linearization:
 
     # ------------------------------------------------------------------ helpers
     def _normal_forces(self, probe):
-        """f_n of every pair at the relaxed state, from the kernel's own geometry.
-
-        With the law's probe variant (μ = 1: ``ContactLaw.normal_force_probe``) and a
-        committed spring above any cap, the trial step returns the capped spring
-        f_t = f_n per pair (0 for pairs not touching).
-        """
-        m = len(self.pi)
-        spring = np.full(m, _SLIDE_SPRING)
-        shift = self._shift_all(self.F0)
-        n = self.n
-        contact_forces_shaped(
-            self.x0,
-            self.theta0,
-            self.theta0,
-            self.radii,
-            self.semi_minor,
-            self.pi,
-            self.pj,
-            shift,
-            spring,
-            self.normal.copy(),
-            self.offset.copy(),
-            self.touching.copy(),
-            self.code,
-            probe,
-            np.zeros((n, 2)),
-            np.zeros(n),
-            np.zeros((2, 2)),
-            np.ones(m),
-        )
-        return np.where(self.touching, spring, 0.0)
+        """f_n of every pair at the relaxed state (:func:`normal_forces`)."""
+        return normal_forces(
+            self.x0, self.theta0, self.theta0, self.radii, self.semi_minor, self.pi, self.pj,
+            self._shift_all(self.F0), self.normal, self.offset, self.touching, self.code, probe,
+        )  # fmt: skip
 
     def _shift_all(self, F):
         if self.periodic:
@@ -313,3 +286,24 @@ class Linearization:
         sigma = 0.5 * (sigma + sigma.T)
         r = np.column_stack([force, torque / self.radii]).ravel()
         return LinearResponse(r, J * sigma @ np.linalg.inv(F).T)
+
+
+def normal_forces(
+    x, theta, theta_prev, radii, semi_minor, pi, pj, shift, normal, offset, touching, law, probe
+):
+    """f_n of every pair (0 where it does not touch) from the kernel's own geometry.
+
+    With the law's probe variant ``probe`` (μ = 1: ``ContactLaw.normal_force_probe``) and a
+    committed spring above any cap, the kernel's trial step returns the capped spring
+    f_t = f_n per pair; ``touching``, ``normal``, ``offset`` are the history it starts from
+    (not changed).  Pairs not touching in that history give 0.
+    """
+    m = len(pi)
+    n = x.shape[0]
+    spring = np.full(m, _SLIDE_SPRING)
+    contact_forces_shaped(
+        x, theta, theta_prev, radii, semi_minor, pi, pj, shift, spring, normal.copy(),
+        offset.copy(), touching.copy(), law, probe, np.zeros((n, 2)), np.zeros(n),
+        np.zeros((2, 2)), np.ones(m),
+    )  # fmt: skip
+    return np.where(touching, spring, 0.0)

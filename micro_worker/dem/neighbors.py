@@ -228,3 +228,10 @@ def transfer_history(
         else:
             missing += 1
     return missing
+
+
+def minimum_images(positions, cell, pair_i, pair_j) -> np.ndarray:
+    """Integer lattice images (m, 2) of the pairs' minimum image through ``cell``:
+    x_j − x_i + cell · image is the shortest branch vector of each pair (i, j)."""
+    d = positions[pair_j] - positions[pair_i]
+    return -np.round(np.linalg.solve(cell, d.T).T)

@@ -50,6 +50,7 @@ from micro_worker.dem.contact.laws import BRANCH_AUTO, BRANCH_STICK
 from micro_worker.dem.contact.stiffness import ENTRIES_PER_PAIR, pair_stiffness
 from micro_worker.dem.frame import frame_constraint
 from micro_worker.dem.linearize import Linearization
+from micro_worker.dem.neighbors import minimum_images
 from micro_worker.dem.state import RVEState
 
 if TYPE_CHECKING:  # the relaxation uses this module, not the other way round
@@ -105,9 +106,7 @@ class Condensation(NamedTuple):
 def _periodic_shift(state: RVEState, pi, pj):
     """Image vectors of the pairs: the minimum image through the current cell."""
     cell = state.cell
-    d = state.positions[pj] - state.positions[pi]
-    images = -np.round(np.linalg.solve(cell, d.T).T)
-    return np.ascontiguousarray(images @ cell.T)
+    return np.ascontiguousarray(minimum_images(state.positions, cell, pi, pj) @ cell.T)
 
 
 _STICK_ROUNDS = 4

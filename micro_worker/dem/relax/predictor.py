@@ -36,13 +36,13 @@ import numpy as np
 
 from micro_worker.dem.constraints import BC_CODES, BC_PERIODIC
 from micro_worker.dem.contact.kernel import contact_forces_shaped
+from micro_worker.dem.linearize import normal_forces
+from micro_worker.dem.neighbors import minimum_images
 from micro_worker.dem.state import RVEState
 from micro_worker.dem.tangent import Condensation, condense
 
 SLIP_TOL = 1e-6
 """Relative tolerance of the Coulomb cap in the slip-onset test (that of :func:`condense`)."""
-
-_HUGE_SPRING = 1e300  # capped by the probe law to f_n (linearize._SLIDE_SPRING)
 
 
 def predicted_start(
@@ -77,23 +77,21 @@ def _at_cap(state, x, theta, shift, law):
     n = state.n_particles
     pi = np.ascontiguousarray(state.contact_pairs[:, 0])
     pj = np.ascontiguousarray(state.contact_pairs[:, 1])
-    out = []
-    for variant, spring0 in (
-        (law.sticking(), np.array(state.contact_spring, dtype=np.float64)),
-        (law.normal_force_probe(), np.full(m, _HUGE_SPRING)),
-    ):
-        spring = spring0.copy()
-        contact_forces_shaped(
-            x, theta, np.asarray(state.rotations), np.asarray(state.radii),
-            np.asarray(state.semi_minor), pi, pj, shift, spring,
-            np.array(state.contact_normal, dtype=np.float64),
-            np.array(state.contact_offset, dtype=np.float64), np.ones(m, np.bool_),
-            law.code, variant.array(), np.zeros((n, 2)), np.zeros(n), np.zeros((2, 2)),
-            np.ones(m),
-        )  # fmt: skip
-        out.append(spring)
-    trial_ft, fn = out
-    fn = np.where(fn < _HUGE_SPRING, fn, 0.0)  # not touching: the spring stays huge
+    theta_prev = np.asarray(state.rotations)
+    radii, semi_minor = np.asarray(state.radii), np.asarray(state.semi_minor)
+    normal = np.array(state.contact_normal, dtype=np.float64)
+    offset = np.array(state.contact_offset, dtype=np.float64)
+    touching = np.ones(m, np.bool_)
+    trial_ft = np.array(state.contact_spring, dtype=np.float64)
+    contact_forces_shaped(
+        x, theta, theta_prev, radii, semi_minor, pi, pj, shift, trial_ft, normal.copy(),
+        offset.copy(), touching.copy(), law.code, law.sticking().array(), np.zeros((n, 2)),
+        np.zeros(n), np.zeros((2, 2)), np.ones(m),
+    )  # fmt: skip
+    fn = normal_forces(
+        x, theta, theta_prev, radii, semi_minor, pi, pj, shift, normal, offset, touching,
+        law.code, law.normal_force_probe().array(),
+    )  # fmt: skip
     return (fn > 0.0) & (np.abs(trial_ft) >= law.slip_limit(fn) * (1.0 - SLIP_TOL))
 
 
@@ -109,8 +107,7 @@ def slip_onsets(state: RVEState, x: np.ndarray, theta: np.ndarray, F_new, params
         return 0
     pi, pj = state.contact_pairs[:, 0], state.contact_pairs[:, 1]
     if BC_CODES[params.boundary.bc] == BC_PERIODIC:
-        d = state.positions[pj] - state.positions[pi]
-        images = -np.round(np.linalg.solve(state.cell, d.T).T)
+        images = minimum_images(state.positions, state.cell, pi, pj)
         shift0 = np.ascontiguousarray(images @ state.cell.T)
         shift = np.ascontiguousarray(images @ (np.asarray(F_new) @ state.H).T)
     else:
