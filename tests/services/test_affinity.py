@@ -8,7 +8,7 @@ import shutil
 import uuid
 
 import numpy as np
-from test_services import _FakeSession
+from test_services import _FakeSession, solve_builders
 
 from macro_server.distributed.dispatch import Dispatcher, DispatchSettings
 from micro_worker.dem.relax import relax
@@ -22,24 +22,6 @@ from helpers import shear
 
 
 # ------------------------------------------------------------------ placement, no transport
-def _builders(n):
-    return [
-        (
-            lambda request, g=g: wire.encode(
-                "solve",
-                job="j",
-                request=request,
-                step=0,
-                points=np.array([g], np.int64),
-                F=np.eye(2)[None],
-                tangent=False,
-                persist=False,
-            )
-        )
-        for g in range(n)
-    ]
-
-
 def _served_by(replies):
     return [r["worker"] for r in replies]
 
@@ -53,15 +35,15 @@ def test_a_batch_goes_back_to_the_worker_that_served_it():
     )
     affinity = [("j", g) for g in range(8)]
     try:
-        first = _served_by(disp.run(_builders(8), affinity=affinity))
+        first = _served_by(disp.run(solve_builders(8), affinity=affinity))
         assert disp.last_stats.unplaced == 8 and set(first) == {"a", "b"}
         for _ in range(3):
-            again = _served_by(disp.run(_builders(8), affinity=affinity))
+            again = _served_by(disp.run(solve_builders(8), affinity=affinity))
             assert again == first
             assert disp.last_stats.preferred == 8 and disp.last_stats.sends == 8
         assert disp.preferred_worker(("j", 0)) == first[0]
         # without keys (or with affinity off) nothing is preferred
-        disp.run(_builders(8))
+        disp.run(solve_builders(8))
         assert disp.last_stats.unplaced == 8
     finally:
         disp.close()
@@ -69,8 +51,8 @@ def test_a_batch_goes_back_to_the_worker_that_served_it():
         _FakeSession(keys, {"a": 0.001}), keys, DispatchSettings(max_in_flight=1, affinity=False)
     )
     try:
-        off.run(_builders(2), affinity=[1, 2])
-        off.run(_builders(2), affinity=[1, 2])
+        off.run(solve_builders(2), affinity=[1, 2])
+        off.run(solve_builders(2), affinity=[1, 2])
         assert off.last_stats.unplaced == 2 and off.preferred_worker(1) is None
     finally:
         off.close()
@@ -85,11 +67,11 @@ def test_a_batch_falls_back_when_its_worker_is_gone_or_busy_while_another_idles(
     disp = Dispatcher(session, keys, DispatchSettings(max_in_flight=1))
     affinity = [("j", g) for g in range(8)]
     try:
-        first = _served_by(disp.run(_builders(8), affinity=affinity))
+        first = _served_by(disp.run(solve_builders(8), affinity=affinity))
         on_b = [g for g, w in enumerate(first) if w == "b"]
         assert on_b
         disp.workers["b"].alive = False  # (what its liveliness DELETE sets)
-        replies = disp.run(_builders(8), affinity=affinity)
+        replies = disp.run(solve_builders(8), affinity=affinity)
         assert [int(r["points"][0]) for r in replies] == list(range(8))
         assert set(_served_by(replies)) == {"a"}
         assert disp.last_stats.gone == len(on_b)
@@ -99,7 +81,7 @@ def test_a_batch_falls_back_when_its_worker_is_gone_or_busy_while_another_idles(
         for g in range(8):
             disp._remember(("j", g), "b")
         session.delays.update(a=0.01, b=0.3)
-        replies = disp.run(_builders(8), affinity=affinity)
+        replies = disp.run(solve_builders(8), affinity=affinity)
         assert [int(r["points"][0]) for r in replies] == list(range(8))
         served = _served_by(replies)
         assert disp.last_stats.busy >= 3 and served.count("a") == disp.last_stats.busy
@@ -123,7 +105,7 @@ def test_a_failed_send_drops_the_preference():
         for g in range(4):
             disp._remember(("j", g), "liar")
         replies = disp.run(
-            _builders(4),
+            solve_builders(4),
             expect=[(np.array([g], np.int64), False) for g in range(4)],
             affinity=[("j", g) for g in range(4)],
         )

@@ -687,6 +687,25 @@ def test_fe2dem_router_process_serves_a_job_and_stops_on_sigterm(tmp_path, refer
             assert worker.wait(timeout=20) == 0
 
 
+def solve_builders(n, tangent=False):
+    """Request builders of n one-point solve batches (points 0 … n−1, F = 1) of job "j"."""
+    return [
+        (
+            lambda request, g=g: wire.encode(
+                "solve",
+                job="j",
+                request=request,
+                step=0,
+                points=np.array([g], np.int64),
+                F=np.eye(2)[None],
+                tangent=tangent,
+                persist=False,
+            )
+        )
+        for g in range(n)
+    ]
+
+
 class _FakeSession:
     """Just enough of a zenoh session for the dispatcher: two workers that answer every
     query after their own delay (the scheduling policy, without the transport)."""
@@ -783,21 +802,7 @@ def test_a_reply_for_other_points_or_without_the_tangent_is_sent_again():
     keys = Keys("fake")
 
     def builders(tangent):
-        return [
-            (
-                lambda request, g=g: wire.encode(
-                    "solve",
-                    job="j",
-                    request=request,
-                    step=0,
-                    points=np.array([g], np.int64),
-                    F=np.eye(2)[None],
-                    tangent=tangent,
-                    persist=False,
-                )
-            )
-            for g in range(12)
-        ]
+        return solve_builders(12, tangent)
 
     expect = [(np.array([g], np.int64), False) for g in range(12)]
     disp = Dispatcher(
