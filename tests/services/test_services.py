@@ -771,22 +771,7 @@ def test_faster_workers_get_more_batches():
         _FakeSession(keys, {"fast": 0.01, "slow": 0.04}), keys, DispatchSettings(max_in_flight=1)
     )
     try:
-        builders = [
-            (
-                lambda request, g=g: wire.encode(
-                    "solve",
-                    job="j",
-                    request=request,
-                    step=0,
-                    points=np.array([g], np.int64),
-                    F=np.eye(2)[None],
-                    tangent=False,
-                    persist=False,
-                )
-            )
-            for g in range(60)
-        ]
-        replies = disp.run(builders)
+        replies = disp.run(solve_builders(60))
     finally:
         disp.close()
     assert [int(r["points"][0]) for r in replies] == list(range(60))
