@@ -24,7 +24,7 @@ from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
-from micro_worker.dem.relax.params import BoundaryParams, RelaxParams
+from micro_worker.dem.relax.params import SPRING_UPDATES, BoundaryParams, RelaxParams
 from micro_worker.service.batch import TANGENT_KINDS, TangentSettings
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -131,6 +131,10 @@ class RVEMaterialSpec(_Model):
     fallback_method: Literal[("auto", "none", *METHODS)] = "auto"
     tol: Annotated[float, Field(gt=0, lt=1)] = RelaxParams.tol
     max_iter: Annotated[int, Field(ge=1, le=10**9)] = 200_000
+    # tangential springs per relaxation iteration ("path", slip as it happens) or per macro
+    # increment ("increment": the backward-Euler return map, whose derivative is the condensed
+    # tangent: macro Newton converges at its rate; docs/micro-model.md, "Spring update")
+    spring_update: Literal[SPRING_UPDATES] = RelaxParams.spring_update
     # the RVE tangent: static condensation of the relaxed state ("condensed": about one sparse
     # factorization per point) or central differences of four pairs of extra relaxations
     tangent: Literal[TANGENT_KINDS] = "condensed"

@@ -36,6 +36,7 @@ def relax_params(spec: RVEMaterialSpec, mu: float | None = None) -> RelaxParams:
         tol=spec.tol,
         max_iter=spec.max_iter,
         fallback=fallback,
+        spring_update=spec.spring_update,
         boundary=BoundaryParams(bc=spec.bc, eps_f_factor=spec.eps_f),
     )
 

@@ -17,7 +17,7 @@ from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
-from micro_worker.dem.relax.params import BoundaryParams, RelaxParams
+from micro_worker.dem.relax.params import SPRING_UPDATES, BoundaryParams, RelaxParams
 from services.cli.options import CliError, int_at_least, nonneg_float, positive_float
 
 
@@ -125,6 +125,13 @@ def _add_rve_options(cmd, shear: bool):
     g = cmd.add_argument_group("relaxation")
     g.add_argument("--method", choices=list(METHODS), default=RelaxParams.method)
     g.add_argument(
+        "--spring-update",
+        choices=list(SPRING_UPDATES),
+        default=RelaxParams.spring_update,
+        help="tangential springs follow the relaxation's path (default) or each increment "
+        "(backward Euler)",
+    )
+    g.add_argument(
         "--tol",
         type=positive_float("--tol"),
         default=RelaxParams.tol,
@@ -206,6 +213,7 @@ def _setup(args):
             method=args.method,
             tol=args.tol,
             max_iter=args.max_iter,
+            spring_update=args.spring_update,
         )
         path_file = getattr(args, "path", None)
         path = load_path_file(path_file) if path_file else simple_shear_path(args.gamma, args.steps)

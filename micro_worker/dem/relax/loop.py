@@ -54,6 +54,10 @@ class Control(NamedTuple):
     returns at once — the acceptance test of the predictor, :mod:`.predictor`; 1: the
     stress change is checked at least once, for a predicted start rejected for a contact
     change or slip onset).
+    increment : the tangential springs follow the increment, not the relaxation's path: every
+    force evaluation starts from the committed history (springs, normals, offsets, rotations
+    ``theta_ref``), so f_t = clip(f_t⁰ − k_t Δu_t) with Δu_t over the whole increment (the
+    backward-Euler return map; ``RelaxParams.spring_update = "increment"``).
     """
 
     tol: float
@@ -66,6 +70,7 @@ class Control(NamedTuple):
     check_interval: int
     mass_scaling: bool
     min_iter: int = 0
+    increment: bool = False
 
 
 class History(NamedTuple):
@@ -173,6 +178,13 @@ def relax_loop(
     )  # fmt: skip
     if lost > 0:
         status |= HISTORY_LOST
+    increment = ctl.increment
+    if increment:  # the committed history on the pair list, restored before every evaluation
+        c_spring, c_normal, c_offset, c_touching = (
+            spring.copy(), normal.copy(), tan_offset.copy(), touching.copy(),
+        )  # fmt: skip
+    else:
+        c_spring, c_normal, c_offset, c_touching = spring, normal, tan_offset, touching
     x_build = x.copy()
     half_skin2 = (0.5 * skin) ** 2
 
@@ -210,6 +222,12 @@ def relax_loop(
     failed_streak = 0
     rebuilds = 0
     while True:
+        if increment:
+            spring[:] = c_spring
+            normal[:, :] = c_normal
+            tan_offset[:] = c_offset
+            touching[:] = c_touching
+            theta_prev[:] = theta_ref
         totals = contact_forces_shaped(
             x, theta, theta_prev, radii, semi_minor, pi, pj, sh, spring, normal, tan_offset,
             touching, law, law_params, force, torque, stress, weight,
@@ -308,8 +326,18 @@ def relax_loop(
                 n, pi, pj, spring, normal, tan_offset, touching, npi, npj, nspring, nnormal,
                 noffset, ntouch,
             )  # fmt: skip
-            if lost > 0:
+            if lost > 0 and not increment:
                 status |= HISTORY_LOST
+            if increment:
+                # the committed history again (a committed pair no longer listed is out of reach)
+                c_spring = np.zeros(m)
+                c_normal = np.zeros((m, 2))
+                c_offset = np.zeros(m)
+                c_touching = np.zeros(m, np.bool_)
+                transfer_history(
+                    n, history.i, history.j, history.spring, history.normal, history.offset,
+                    hist_touch, npi, npj, c_spring, c_normal, c_offset, c_touching,
+                )  # fmt: skip
             pi, pj, sh, weight = npi, npj, nsh, nweight
             spring, normal, tan_offset, touching = nspring, nnormal, noffset, ntouch
             x_build[:, :] = x

@@ -13,6 +13,9 @@ from micro_worker.dem.relax.damped import DampedParams
 from micro_worker.dem.relax.fire import FireParams
 from micro_worker.dem.relax.methods import METHOD_PARAMS, METHODS, other_methods, time_step
 
+SPRING_UPDATES = ("path", "increment")
+"""RelaxParams.spring_update: per relaxation iteration, or per increment (backward Euler)."""
+
 
 @dataclass(frozen=True)
 class BoundaryParams:
@@ -67,6 +70,13 @@ class RelaxParams:
         FIRE stall, instability) — None: no retry.  With Coulomb friction FIRE is not a
         descent on an energy and can settle into a stick–slip cycle near unjamming,
         where damped dynamics still converges (docs/micro-model.md, "Relaxation").
+    spring_update : how the tangential springs follow the relaxation — "path": updated at
+        every iteration from the actual displacements, slip kept as it happens (as LAMMPS
+        and YADE do); "increment": from the committed spring over the whole increment,
+        f_t = clip(f_t⁰ − k_t Δu_t(x − x⁰)), the backward-Euler return map (Simo & Hughes,
+        Computational Inelasticity, 1998, §1.4), whose derivative is the condensed tangent
+        (:mod:`micro_worker.dem.tangent`): macro Newton then converges at its rate.  The two
+        maps agree as the increment shrinks (docs/micro-model.md, "Spring update").
     """
 
     contact: LinearCoulomb = field(default_factory=LinearCoulomb)
@@ -81,6 +91,7 @@ class RelaxParams:
     affine_rotation: bool = True
     force_tol: float = 0.0
     fallback: str | None = None
+    spring_update: str = "path"
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
     boundary: BoundaryParams = field(default_factory=BoundaryParams)
@@ -93,6 +104,10 @@ class RelaxParams:
         ):
             others = sorted(other_methods(self.method))
             raise ValueError(f"fallback: {self.fallback!r} is not one of {[None] + others}")
+        if self.spring_update not in SPRING_UPDATES:
+            raise ValueError(
+                f"spring_update: {self.spring_update!r} is not one of {list(SPRING_UPDATES)}"
+            )
         check_range("tol", self.tol, 0.0, 1.0, low_open=True)
         check_range("stress_tol", self.stress_tol, 0.0, 1.0, low_open=True)
         check_range("max_iter", self.max_iter, 1, 10**9)
@@ -113,6 +128,9 @@ class RelaxParams:
         """Plain data (JSON-able): every field, the contact law by its registry's dict."""
         data = dataclasses.asdict(self)
         data["contact"] = self.contact.to_dict()
+        if self.spring_update == "path":
+            # the default is left out: stores written before the field existed stay identical
+            del data["spring_update"]
         return data
 
     @classmethod

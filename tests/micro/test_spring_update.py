@@ -1,0 +1,119 @@
+"""The tangential springs updated per increment (backward Euler) against per iteration (path).
+
+Per increment the relaxation solves one fixed nonlinear system (the committed springs plus the
+trial over the increment, capped): its result does not depend on the relaxation method, its
+derivative with respect to F is the condensed tangent of the relaxed state, and the curve does
+not depend on how finely the path is cut much more than the per-iteration one does."""
+
+import numpy as np
+import pytest
+
+from micro_worker.dem.frame import build_frame
+from micro_worker.dem.packing import generate_packing
+from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, fd_tangent, relax
+from micro_worker.dem.tangent import condense
+
+from helpers import KN, KT, shear
+
+
+def _params(mu, update, **kw):
+    return RelaxParams(
+        contact=LinearCoulomb(kn=KN, kt=KT, mu=mu), tol=1e-9, stress_tol=1e-9,
+        max_iter=300_000, spring_update=update, **kw,
+    )  # fmt: skip
+
+
+def _rel(A, B):
+    return float(np.max(np.abs(A - B)) / np.max(np.abs(B)))
+
+
+@pytest.fixture(scope="module")
+def packings():
+    """Packings this mode was not written on: 64 disks of seed 5, 64 ellipses of seed 7."""
+    return {
+        "disk": generate_packing(64, seed=5)[0],
+        "ellipse": generate_packing(64, seed=7, aspect=1.5)[0],
+    }
+
+
+def _committed(state, params, frame=None, increments=3, dg=2e-4):
+    res = relax(state, np.eye(2), params, frame=frame)
+    for k in range(1, increments + 1):
+        res = relax(res.state, shear(dg * k), params, frame=frame)
+        assert res.converged, res.flags
+    return res.state
+
+
+@pytest.mark.parametrize(
+    ("shape", "bc", "mu"),
+    [("disk", "periodic", 0.5), ("ellipse", "periodic", 0.3), ("disk", "P", 0.5)],
+)
+def test_the_condensed_tangent_is_the_derivative_of_the_increment_map(packings, shape, bc, mu):
+    """A(trial state) = ∂P/∂F of F ↦ relax(committed, F) at the trial F, with contacts sliding.
+
+    Measured (64 disks, μ = 0.5, ΔF12 = 1e-3): 3e-5 per increment, against 11 % for the
+    per-iteration springs, whose map slips more the further F goes (bench/bench_tangent.py).
+    """
+    params = _params(mu, "increment")
+    state, frame = packings[shape], None
+    if bc != "periodic":
+        state, frame = build_frame(state)
+        params = params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=100.0))
+    committed = _committed(state, params, frame)
+    trial = relax(committed, committed.F + np.array([[0.0, 1e-3], [0.0, 0.0]]), params, frame=frame)
+    assert trial.converged, trial.flags
+    cond = condense(trial.state, params, frame)
+    assert cond.sliding > 0  # the increment slides contacts: the slip branch is exercised
+    A_map = fd_tangent(committed, params, frame=frame, F=trial.state.F, step=1e-6)
+    err = _rel(cond.A, A_map)
+    assert err < 2e-3, err
+
+
+def test_the_increment_map_does_not_depend_on_the_relaxation_method(packings):
+    """FIRE and damped dynamics reach the same equilibrium per increment (measured 5e-10),
+    unlike per-iteration springs, where each method's transient slips differently (1.3e-3)."""
+    p_inc, p_path = _params(0.5, "increment"), _params(0.5, "path")
+    gaps = {}
+    for name, params in (("increment", p_inc), ("path", p_path)):
+        committed = _committed(packings["disk"], params)
+        F = shear(1.6e-3)
+        fire = relax(committed, F, params)
+        damped = relax(committed, F, params.with_(method="damped"))
+        assert fire.converged and damped.converged
+        gaps[name] = _rel(fire.P, damped.P)
+    assert gaps["increment"] < 1e-7, gaps
+    assert gaps["path"] > 100 * gaps["increment"], gaps
+
+
+def test_the_increment_curve_hardly_depends_on_the_step():
+    """σ12 at γ = 4e-3 with Δγ = 4e-4 and 1e-4: measured 3e-5 apart per increment and 1.1 %
+    per iteration (64 disks, seed 5, μ = 0.5); the per-iteration curve approaches the
+    per-increment one as Δγ shrinks (41.07, 41.35, 41.53 against 41.77)."""
+    state = generate_packing(64, seed=5)[0]
+    end = {}
+    for update in ("path", "increment"):
+        params = _params(0.5, update).with_(tol=1e-7, stress_tol=1e-7)
+        for dg in (4e-4, 1e-4):
+            res = relax(state, np.eye(2), params)
+            for k in range(1, int(round(4e-3 / dg)) + 1):
+                res = relax(res.state, shear(dg * k), params)
+                assert res.converged, res.flags
+            end[update, dg] = res.P[0, 1]
+    inc_gap = abs(end["increment", 4e-4] / end["increment", 1e-4] - 1)
+    path_gap = abs(end["path", 4e-4] / end["path", 1e-4] - 1)
+    assert inc_gap < 2e-3, end
+    assert path_gap > 3 * inc_gap, end
+    # the per-iteration curve moves towards the per-increment one as the step shrinks
+    assert abs(end["path", 1e-4] - end["increment", 1e-4]) < abs(
+        end["path", 4e-4] - end["increment", 1e-4]
+    ), end
+
+
+def test_spring_update_is_checked_and_round_trips():
+    with pytest.raises(ValueError, match=r"spring_update: 'iteration' is not one of"):
+        RelaxParams(spring_update="iteration")
+    params = RelaxParams(spring_update="increment")
+    assert RelaxParams.from_dict(params.to_dict()) == params
+    # the default is not written: set-up files of earlier stores stay identical
+    assert "spring_update" not in RelaxParams().to_dict()
+    assert RelaxParams.from_dict(RelaxParams().to_dict()).spring_update == "path"
