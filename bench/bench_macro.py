@@ -6,7 +6,8 @@ height) on a coarser ``--nx`` × ``--ny`` mesh (default 2 × 4 cells, 32 RVEs), 
 first ``--strain`` of axial strain (default 0.5 %, before the peak; ``--strain 0.02 --steps 16``
 passes it) in ``--steps`` steps. For each solver configuration of :data:`VARIANTS` (Newton on the
 condensed RVE tangent with its secant correction, with and without the line search and the
-predictor, without the secant, on the FD tangent; modified Newton with the initial and the step
+predictor, without the secant, on the FD tangent, on the tangential springs updated per
+increment (``material.spring_update = "increment"``); modified Newton with the initial and the step
 tangent and Anderson mixing of depth 5; dynamic relaxation; every one with the dynamic-relaxation
 fallback of the example) and macro tolerance rtol (= utol): iterations, material calls, RVE
 solves and wall time per step, and the error of the final top reaction against a reference
@@ -61,6 +62,10 @@ VARIANTS = {
         {"tangent": "fd"},
     ),
     "dynamic_relaxation": ({"method": "dynamic_relaxation"}, {}),
+    "newton, increment springs": (
+        {"method": "newton", "line_search": "none", "secant": "none"},
+        {"spring_update": "increment"},
+    ),
 }
 """The solver configurations compared (RVE tangent "condensed" unless said otherwise)."""
 
@@ -83,6 +88,9 @@ def _job(base, nx, ny, steps, strain, method, rtol, rve_tol, max_iter):
             "material": base.material.model_copy(
                 update={
                     "tol": rve_tol,
+                    # the example pins the FD tangent for its documented results: the
+                    # variants use the condensed one unless they say otherwise
+                    "tangent": "condensed",
                     **material,
                     "imperfections": [
                         i.model_copy(update={"elements": _weak_cell_elements(base.mesh, nx, ny)})
@@ -158,6 +166,7 @@ def main():
             ("modified_newton:step", (1e-2, 1e-3), 300),
             ("modified_newton:step, FD tangent", (1e-2,), 300),
             ("dynamic_relaxation", (1e-2,), 5_000),
+            ("newton, increment springs", (1e-3,), 40),
         ):
             if args.only and method not in args.only:
                 continue
@@ -169,14 +178,16 @@ def main():
                         row["top_reaction"][-1] - reference["top_reaction"][-1]
                     ) / abs(reference["top_reaction"][-1] - reference["top_reaction"][0])
                 runs.append(row)
-    fig = C.figure_path(f"bench_macro_{nx}x{ny}.png", args.quick)
+    # the default path keeps its figure's name; another strain gets its own
+    suffix = "" if args.strain == 0.005 else f"_to{args.strain:g}"
+    fig = C.figure_path(f"bench_macro_{nx}x{ny}{suffix}.png", args.quick)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     f, ax = plt.subplots(figsize=(5.5, 4))
-    for method, marker in zip(VARIANTS, "o*PXvsDd^", strict=True):
+    for method, marker in zip(VARIANTS, "o*PXvsDd^>", strict=True):
         pts = [
             (r["wall_s"], r["error"], r["rtol"])
             for r in runs

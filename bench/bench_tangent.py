@@ -16,7 +16,8 @@ contacts at the Coulomb limit); periodic cell and the D, P, S frames (ε_f = 100
 Consistency with the map the macro residual uses (the relaxation from the committed state):
 ``consistency`` compares the condensed tangent of the relaxed trial state with central
 differences of relaxations from the committed state at the trial F (μ = 0.5, default
-tolerance), for the shear component A_1212 and the whole tangent.
+tolerance), for the shear component A_1212 and the whole tangent, with the tangential springs
+updated per relaxation iteration ("path", the default) and per increment.
 
     python bench/bench_tangent.py            # N = 64, 256
     python bench/bench_tangent.py --quick    # N = 64
@@ -116,11 +117,14 @@ def case(n, shape, bc, mu, dense=True, fd=True):
     return row
 
 
-def consistency(n, seed, pre, dg):
+def consistency(n, seed, pre, dg, update="path"):
     """The condensed tangent of the trial state against the derivative of the relaxation map
-    from the committed state (central differences, h = 1e-6, relaxations to 1e-8)."""
+    from the committed state (central differences, h = 1e-6, relaxations to 1e-8), with the
+    tangential springs updated per relaxation iteration ("path") or per increment."""
     state = generate_packing(n, seed=seed)[0]
-    params = RelaxParams(contact=LinearCoulomb(kn=C.KN, kt=C.KT, mu=0.5))
+    params = RelaxParams(
+        contact=LinearCoulomb(kn=C.KN, kt=C.KT, mu=0.5), spring_update=update, fallback="damped"
+    )
     res = relax(state, np.eye(2), params)
     g = 0.0
     while g < pre - 1e-12:
@@ -135,6 +139,7 @@ def consistency(n, seed, pre, dg):
     return {
         "n": n,
         "seed": seed,
+        "spring_update": update,
         "pre_shear": pre,
         "increment": dg,
         "sliding": c.sliding,
@@ -157,7 +162,12 @@ def main():
         for bc in ("D", "P", "S"):
             rows.append(case(n, "disk", bc, 0.1, dense=n <= 64, fd=n <= 64))
         rows.append(case(n, "ellipse", "periodic", 0.2, fd=n <= 64))
-    gaps = [consistency(n, 11, pre, dg) for n in sizes for pre, dg in ((0.0, 1e-3), (2e-3, 2e-4))]
+    gaps = [
+        consistency(n, 11, pre, dg, update)
+        for n in sizes
+        for update in ("path", "increment")
+        for pre, dg in ((0.0, 1e-3), (2e-3, 2e-4), (4e-3, 1e-3))
+    ]
     C.emit(
         {
             "benchmark": "tangent",

@@ -23,6 +23,7 @@ class Status(IntFlag):
     HISTORY_LOST = 64  # a touching pair fell out of the pair list (internal error)
     PENALTY_UNSTABLE = 128  # a boundary penalty alone is unstable at the time step
     CONTACT_NOT_CONVERGED = 256  # an ellipse pair's common normal failed 20 iterations running
+    NO_PROGRESS = 512  # the residual did not halve within stall_window iterations (a cycle)
     TANGENT_FAILED = 1 << 12  # the stress converged but a tangent relaxation did not
     NONPOSITIVE_JACOBIAN = 1 << 20  # det F <= 0 or F not finite: the point was not evaluated
 
@@ -41,12 +42,13 @@ STATUS_NAMES = {
     Status.HISTORY_LOST: "history_lost",
     Status.PENALTY_UNSTABLE: "penalty_unstable",
     Status.CONTACT_NOT_CONVERGED: "contact_not_converged",
+    Status.NO_PROGRESS: "no_progress",
     Status.TANGENT_FAILED: "tangent_failed",
     Status.NONPOSITIVE_JACOBIAN: "nonpositive_jacobian",
 }
 """The names written to logs and result files."""
 
-RETRYABLE = Status.MAX_ITER | Status.FIRE_STALLED | Status.UNSTABLE
+RETRYABLE = Status.MAX_ITER | Status.FIRE_STALLED | Status.UNSTABLE | Status.NO_PROGRESS
 """Failures of the solver rather than of the model: another method may converge."""
 
 # a plain int: ~ of an IntFlag keeps only the defined bits, and unknown ones must show

@@ -55,6 +55,10 @@ def test_the_condensed_tangent_is_the_derivative_of_the_increment_map(packings, 
     per-iteration springs, whose map slips more the further F goes (bench/bench_tangent.py).
     """
     params = _params(mu, "increment")
+    if shape == "ellipse":
+        # the common normal is warm-started from the committed one at every evaluation, which
+        # leaves a residual floor near 2e-9 (measured): relax to 1e-8
+        params = params.with_(tol=1e-8, stress_tol=1e-8)
     state, frame = packings[shape], None
     if bc != "periodic":
         state, frame = build_frame(state)
@@ -109,11 +113,36 @@ def test_the_increment_curve_hardly_depends_on_the_step():
     ), end
 
 
+def test_a_relaxation_without_progress_is_flagged_and_handed_over(packings):
+    """The no-progress window ends a relaxation whose residual stops halving (the stick–slip
+    cycle FIRE can fall into per increment: measured on 256 disks, seed 1, the residual
+    hovering at 2e-4–2e-3 for 30 000 iterations) with ``no_progress``; the fallback method
+    then relaxes from the committed state.  A window of 5 iterations forces it here."""
+    params = _params(0.5, "increment").with_(tol=1e-4, stress_tol=1e-4)
+    committed = _committed(packings["disk"], params)
+    F = shear(1.6e-3)
+    stalled = relax(committed, F, params.with_(stall_window=5))
+    assert stalled.flags == ["no_progress"] and np.isnan(stalled.P).all()
+    assert stalled.state is committed
+    handed = relax(committed, F, params.with_(stall_window=5, fallback="damped"))
+    assert handed.converged and handed.method == "damped"
+    plain = relax(committed, F, params)
+    assert plain.converged and plain.method == "fire"
+    # both reach the increment's one equilibrium (to the relaxation tolerance)
+    assert _rel(handed.P, plain.P) < 1e-3
+    assert RelaxParams(spring_update="increment").stall_iterations() == 2000
+    # damped dynamics converges per increment where FIRE cycles (slowly): no window
+    assert RelaxParams(spring_update="increment", method="damped").stall_iterations() == 0
+    assert RelaxParams().stall_iterations() == 0  # per-iteration springs dissipate: no cycle
+
+
 def test_spring_update_is_checked_and_round_trips():
     with pytest.raises(ValueError, match=r"spring_update: 'iteration' is not one of"):
         RelaxParams(spring_update="iteration")
+    with pytest.raises(ValueError, match=r"stall_window"):
+        RelaxParams(stall_window=-1)
     params = RelaxParams(spring_update="increment")
     assert RelaxParams.from_dict(params.to_dict()) == params
     # the default is not written: set-up files of earlier stores stay identical
-    assert "spring_update" not in RelaxParams().to_dict()
+    assert not {"spring_update", "stall_window"} & set(RelaxParams().to_dict())
     assert RelaxParams.from_dict(RelaxParams().to_dict()).spring_update == "path"

@@ -13,7 +13,8 @@ def test_every_flag_is_one_distinct_bit_with_a_name():
 def test_the_integer_values_are_those_of_the_files_and_the_wire():
     assert (Status.MAX_ITER, Status.FIRE_STALLED, Status.CONTACT_NOT_CONVERGED) == (1, 16, 256)
     assert (Status.TANGENT_FAILED, Status.NONPOSITIVE_JACOBIAN) == (1 << 12, 1 << 20)
-    assert RETRYABLE == 1 | 8 | 16
+    assert Status.NO_PROGRESS == 512
+    assert RETRYABLE == 1 | 8 | 16 | 512
 
 
 def test_describe_status_names_set_flags_in_bit_order_and_unknown_bits():

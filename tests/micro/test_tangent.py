@@ -311,7 +311,11 @@ def test_disk_stiffness_equals_differenced_geometry(loaded):
         weight = out["touching"].astype(float)
         outputs.append(out)
     near, disk = outputs
-    assert np.array_equal(disk["sliding"], near["sliding"]) and disk["sliding"].any()
+    # the branch of the contacts both geometries see (one at δ = 8e-13 r, measured with numba
+    # 0.68, is on the slip branch of the disk and separated in the near-disk)
+    both = near["touching"]
+    assert np.array_equal(disk["sliding"][both], near["sliding"][both])
+    assert disk["sliding"][both].any()
     for key in ("vals", "dr_dF", "dS_dq", "dS_dF"):
         err = np.abs(disk[key] - near[key]).max() / np.abs(disk[key]).max()
         assert err < 1e-5, (key, err)

@@ -130,7 +130,7 @@ def loop_control(params: RelaxParams, r_min: float, min_iter: int = 0) -> Contro
         float(params.tol), float(params.stress_tol), float(params.overlap_limit),
         float(params.skin * r_min), float(params.diverge_factor), float(params.force_tol),
         int(params.max_iter), int(params.check_interval), bool(params.boundary.mass_scaling),
-        int(min_iter), params.spring_update == "increment",
+        int(min_iter), params.spring_update == "increment", params.stall_iterations(),
     )  # fmt: skip
 
 

@@ -40,6 +40,7 @@ CELL_TOO_SMALL = int(Status.CELL_TOO_SMALL)
 CONTACT_NOT_CONVERGED = int(Status.CONTACT_NOT_CONVERGED)
 HISTORY_LOST = int(Status.HISTORY_LOST)
 MAX_ITER = int(Status.MAX_ITER)
+NO_PROGRESS = int(Status.NO_PROGRESS)
 NOT_FINITE = int(Status.NOT_FINITE)
 OVERLAP = int(Status.OVERLAP)
 PENALTY_UNSTABLE = int(Status.PENALTY_UNSTABLE)
@@ -58,6 +59,8 @@ class Control(NamedTuple):
     force evaluation starts from the committed history (springs, normals, offsets, rotations
     ``theta_ref``), so f_t = clip(f_t⁰ − k_t Δu_t) with Δu_t over the whole increment (the
     backward-Euler return map; ``RelaxParams.spring_update = "increment"``).
+    stall_window : stop with ``NO_PROGRESS`` when the smallest residual so far has not halved
+    within this many iterations (0: never) — a relaxation caught in a stick–slip cycle.
     """
 
     tol: float
@@ -71,6 +74,7 @@ class Control(NamedTuple):
     mass_scaling: bool
     min_iter: int = 0
     increment: bool = False
+    stall_window: int = 0
 
 
 class History(NamedTuple):
@@ -216,6 +220,8 @@ def relax_loop(
 
     unbalanced = math.inf
     unbalanced0 = -1.0
+    best = math.inf  # the smallest residual that halved the previous best, and when
+    best_it = 0
     n_contacts = 0
     max_overlap = 0.0
     it = 0
@@ -276,6 +282,12 @@ def relax_loop(
             unbalanced0 = max(unbalanced, ctl.tol)
         elif unbalanced > ctl.diverge_factor * unbalanced0:
             status |= UNSTABLE
+            break
+        if unbalanced < 0.5 * best:
+            best = unbalanced
+            best_it = it
+        elif ctl.stall_window > 0 and it - best_it > ctl.stall_window:
+            status |= NO_PROGRESS
             break
         if unbalanced < ctl.tol or res < ctl.force_tol:
             if it == 0 and ctl.min_iter == 0:

@@ -77,6 +77,11 @@ class RelaxParams:
         Computational Inelasticity, 1998, §1.4), whose derivative is the condensed tangent
         (:mod:`micro_worker.dem.tangent`): macro Newton then converges at its rate.  The two
         maps agree as the increment shrinks (docs/micro-model.md, "Spring update").
+    stall_window : FIRE's no-progress window: a FIRE relaxation whose smallest residual has
+        not halved within this many iterations ends with ``no_progress`` (retried by
+        ``fallback``); None: 2000 under ``spring_update = "increment"``, where FIRE can cycle
+        between stick and slip states (nothing dissipates within the increment), off under
+        "path"; 0: off.  Damped dynamics has no window: it converges where FIRE cycles, slowly.
     """
 
     contact: LinearCoulomb = field(default_factory=LinearCoulomb)
@@ -92,6 +97,7 @@ class RelaxParams:
     force_tol: float = 0.0
     fallback: str | None = None
     spring_update: str = "path"
+    stall_window: int | None = None
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
     boundary: BoundaryParams = field(default_factory=BoundaryParams)
@@ -108,6 +114,8 @@ class RelaxParams:
             raise ValueError(
                 f"spring_update: {self.spring_update!r} is not one of {list(SPRING_UPDATES)}"
             )
+        if self.stall_window is not None:
+            check_range("stall_window", self.stall_window, 0, 10**9)
         check_range("tol", self.tol, 0.0, 1.0, low_open=True)
         check_range("stress_tol", self.stress_tol, 0.0, 1.0, low_open=True)
         check_range("max_iter", self.max_iter, 1, 10**9)
@@ -120,6 +128,14 @@ class RelaxParams:
         values.update(changes)
         return RelaxParams(**values)
 
+    def stall_iterations(self) -> int:
+        """The no-progress window in force (0: off), see ``stall_window``."""
+        if self.method != "fire":
+            return 0
+        if self.stall_window is not None:
+            return int(self.stall_window)
+        return 2000 if self.spring_update == "increment" else 0
+
     def time_step(self) -> float:
         """The method's largest (FIRE) or fixed (damped) step in units of the unit mass."""
         return time_step(self)
@@ -128,9 +144,10 @@ class RelaxParams:
         """Plain data (JSON-able): every field, the contact law by its registry's dict."""
         data = dataclasses.asdict(self)
         data["contact"] = self.contact.to_dict()
-        if self.spring_update == "path":
-            # the default is left out: stores written before the field existed stay identical
-            del data["spring_update"]
+        for name, default in (("spring_update", "path"), ("stall_window", None)):
+            if data[name] == default:
+                # defaults are left out: stores written before these fields stay identical
+                del data[name]
         return data
 
     @classmethod
