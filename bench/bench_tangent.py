@@ -21,6 +21,7 @@ updated per relaxation iteration ("path", the default) and per increment.
 
     python bench/bench_tangent.py            # N = 64, 256
     python bench/bench_tangent.py --quick    # N = 64
+    python bench/bench_tangent.py --consistency-only   # the consistency rows alone
 """
 
 from __future__ import annotations
@@ -153,10 +154,13 @@ def consistency(n, seed, pre, dg, update="path"):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument(
+        "--consistency-only", action="store_true", help="only the consistency with the map"
+    )
     args = ap.parse_args()
     sizes = [64] if args.quick else [64, 256]
     rows = []
-    for n in sizes:
+    for n in [] if args.consistency_only else sizes:
         rows.append(case(n, "disk", "periodic", 1e9))
         rows.append(case(n, "disk", "periodic", 0.1))
         for bc in ("D", "P", "S"):

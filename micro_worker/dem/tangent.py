@@ -89,8 +89,6 @@ class Condensation(NamedTuple):
         under the difference step (then the dense route gives A);
     method : "sparse", or "dense" when the sparse route handed over (a failed solve or failed
         pairs).
-    step : (n, 3) K⁻¹ r for the ``forces`` r given to :func:`condense` (the Newton step of
-        the equilibrium, same factorization; zero on removed particles), else None.
     """
 
     A: np.ndarray
@@ -103,7 +101,6 @@ class Condensation(NamedTuple):
     residual: float
     failed: int
     method: str
-    step: np.ndarray | None = None
 
 
 def _periodic_shift(state: RVEState, pi, pj):
@@ -164,7 +161,6 @@ def condense(
     frame=None,
     branch: str = "auto",
     slip_tol: float = 1e-6,
-    forces: np.ndarray | None = None,
 ) -> Condensation:
     """A = ∂P/∂F of a relaxed state by sparse static condensation (module docstring).
 
@@ -199,10 +195,6 @@ def condense(
         (the slip tangent), the others stick; "sticking": all stick (μ = ∞).
     slip_tol : float
         Relative tolerance of the Coulomb limit.
-    forces : (3n,) array, optional
-        Generalized forces r = (f_x, f_y, m/r) of a state near equilibrium: K⁻¹ r is solved
-        with the same factorization (``Condensation.step``, the Newton correction
-        r(w + Δw) ≈ r − K Δw = 0).  Not with the dense route (then ``step`` is None).
 
     Returns
     -------
@@ -255,15 +247,14 @@ def condense(
     for _ in range(_STICK_ROUNDS):
         lin = _assemble(state, params, constraint, pi, pj, shift, weight, branches, slip_tol)
         if not nfree:
-            dw, residual = np.zeros((0, 4 if forces is None else 5)), 0.0
+            dw, residual = np.zeros((0, 4)), 0.0
             break
         keep = (index[lin.rows] >= 0) & (index[lin.cols] >= 0)
         K = sp.csc_matrix(
             (lin.vals[keep], (index[lin.rows[keep]], index[lin.cols[keep]])),
             shape=(nfree, nfree),
         )
-        rhs = lin.dr_dF[free] if forces is None else np.column_stack([lin.dr_dF, forces])[free]
-        dw, residual = _solve(K, rhs)
+        dw, residual = _solve(K, lin.dr_dF[free])
         if dw is not None or not _stick_one_per_free_rotation(
             n, pi, pj, alive & lin.touching, lin.sliding, spring, branches
         ):
@@ -272,12 +263,6 @@ def condense(
     if dw is None or lin.failed:  # singular, or pairs whose differenced geometry failed
         A, _ = _dense_tangent(state, params, frame, branch=branch, slip_tol=slip_tol)
         return Condensation(A, lin.P, np.zeros((n, 3, 4)), *counts, residual, lin.failed, "dense")
-    step = None
-    if forces is not None:
-        step = np.zeros(3 * n)
-        step[free] = dw[:, 4]
-        step = step.reshape(n, 3)
-        dw = dw[:, :4]
     dq = np.zeros((3 * n, 4))
     dq[free] = dw
     A4 = lin.dP_dF + lin.dP_dq @ dq
@@ -286,7 +271,7 @@ def condense(
         for c, (k, L) in enumerate(COMPONENTS):
             A[i, J, k, L] = A4[r, c]
     return Condensation(
-        A, lin.P, dq.reshape(n, 3, 4), *counts, residual, lin.failed, "sparse", step
+        A, lin.P, dq.reshape(n, 3, 4), *counts, residual, lin.failed, "sparse"
     )  # fmt: skip
 
 

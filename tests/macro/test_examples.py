@@ -18,12 +18,18 @@ ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"
 
 
-def test_one_element_shear_equals_standalone_relaxations(tmp_path):
+@pytest.mark.parametrize("spring_update", [None, "increment"])
+def test_one_element_shear_equals_standalone_relaxations(tmp_path, spring_update):
     """Every node prescribed: F = [[1, γ], [0, 1]], γ = 0.01 λ, at all four Gauss points, and
     each gives the stress of a standalone relaxation of the same packing along the same path
     (what the example's header claims), to the end of the path.  The example file itself is
-    run, so the job users start from is the one tested."""
+    run, so the job users start from is the one tested; and with the springs updated per
+    increment (``material.spring_update``), which must reach the relaxations of the job."""
     job = load_job(EXAMPLES / "one_element_shear.toml")
+    if spring_update is not None:
+        material = job.material.model_copy(update={"spring_update": spring_update})
+        job = job.model_copy(update={"material": material})
+        assert relax_params(job.material).spring_update == spring_update
     steps = job.solver.steps
     result = run_job(job, tmp_path, workers=0, base=EXAMPLES)
     assert result["status"] == "done" and len(result["steps"]) == steps + 1

@@ -64,6 +64,11 @@ steps = 4
         ),
         ({"material": {"type": "rve", "mu": float("nan")}}, "material.rve.mu", "finite"),
         (
+            {"material": {"type": "rve", "spring_update": "always"}},
+            "material.rve.spring_update",
+            "'path' or 'increment'",
+        ),
+        (
             {"mesh": {"type": "rectangle", "element": "tri3", "fbar": True}},
             "mesh.rectangle",
             "fbar = true applies to element = 'quad4'",

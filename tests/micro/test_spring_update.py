@@ -146,3 +146,35 @@ def test_spring_update_is_checked_and_round_trips():
     # the default is not written: set-up files of earlier stores stay identical
     assert not {"spring_update", "stall_window"} & set(RelaxParams().to_dict())
     assert RelaxParams.from_dict(RelaxParams().to_dict()).spring_update == "path"
+
+
+def _increment_cycle_case():
+    """A committed 256-disk state and an F at which FIRE cycles per increment
+    (tests/micro/data/increment_cycle.h5, its description attribute says where it is from)."""
+    from pathlib import Path
+
+    import h5py
+
+    from micro_worker.dem.state import load_state
+
+    with h5py.File(Path(__file__).parent / "data" / "increment_cycle.h5", "r") as fh:
+        return load_state(fh["state"]), np.array(fh.attrs["F"])
+
+
+def test_the_per_increment_cycle_of_fire_is_detected_and_handed_to_damped_dynamics():
+    """Measured: FIRE hovers at 2e-4–2e-3 for 30 000 iterations; damped converges in 835;
+    with per-iteration springs FIRE converges in 133 (the cycle is the increment's)."""
+    state, F = _increment_cycle_case()
+    params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5), spring_update="increment")
+    budget = relax(state, F, params.with_(stall_window=0, max_iter=20_000))
+    assert budget.flags == ["max_iterations"]
+    assert budget.unbalanced > 2 * params.tol  # a cycle, not a slow approach
+    stalled = relax(state, F, params)
+    assert stalled.flags == ["no_progress"] and stalled.iterations < 4000
+    damped = relax(state, F, params.with_(method="damped"))
+    assert damped.converged
+    handed = relax(state, F, params.with_(fallback="damped"))
+    assert handed.converged and handed.method == "damped"
+    assert handed.iterations == stalled.iterations + damped.iterations
+    np.testing.assert_array_equal(handed.sigma, damped.sigma)
+    assert relax(state, F, params.with_(spring_update="path")).converged
