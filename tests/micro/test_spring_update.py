@@ -113,27 +113,31 @@ def test_the_increment_curve_hardly_depends_on_the_step():
     ), end
 
 
-def test_a_relaxation_without_progress_is_flagged_and_handed_over(packings):
-    """The no-progress window ends a relaxation whose residual stops halving (the stick–slip
-    cycle FIRE can fall into per increment: measured on 256 disks, seed 1, the residual
-    hovering at 2e-4–2e-3 for 30 000 iterations) with ``no_progress``; the fallback method
-    then relaxes from the committed state.  A window of 5 iterations forces it here."""
-    params = _params(0.5, "increment").with_(tol=1e-4, stress_tol=1e-4)
-    committed = _committed(packings["disk"], params)
+def test_a_relaxation_without_progress_goes_on_per_iteration_or_is_flagged(packings):
+    """The no-progress window: per increment the relaxation goes on from its iterate with
+    per-iteration springs (``path_from``); per iteration it ends with ``no_progress`` and the
+    fallback method relaxes from the committed state.  A window of 5 iterations forces both."""
+    inc = _params(0.5, "increment").with_(tol=1e-4, stress_tol=1e-4)
+    committed = _committed(packings["disk"], inc)
     F = shear(1.6e-3)
-    stalled = relax(committed, F, params.with_(stall_window=5))
+    plain = relax(committed, F, inc)
+    assert plain.converged and plain.path_from == -1
+    switched = relax(committed, F, inc.with_(stall_window=5))
+    assert switched.converged and switched.path_from > 0
+    assert switched.iterations > switched.path_from
+    # switched at iteration 11, far from equilibrium, it is mostly a per-iteration relaxation:
+    # measured 1.3e-2 from the increment's solution
+    assert _rel(switched.P, plain.P) < 3e-2
+    path = inc.with_(spring_update="path", stall_window=5)
+    stalled = relax(committed, F, path)
     assert stalled.flags == ["no_progress"] and np.isnan(stalled.P).all()
     assert stalled.state is committed
-    handed = relax(committed, F, params.with_(stall_window=5, fallback="damped"))
-    assert handed.converged and handed.method == "damped"
-    plain = relax(committed, F, params)
-    assert plain.converged and plain.method == "fire"
-    # both reach the increment's one equilibrium (to the relaxation tolerance)
-    assert _rel(handed.P, plain.P) < 1e-3
+    handed = relax(committed, F, path.with_(fallback="damped"))
+    assert handed.method == "damped"  # its own window ends it too: flagged, not silent
+    assert handed.converged or handed.flags == ["no_progress"]
     assert RelaxParams(spring_update="increment").stall_iterations() == 2000
-    # damped dynamics converges per increment where FIRE cycles (slowly): no window
-    assert RelaxParams(spring_update="increment", method="damped").stall_iterations() == 0
-    assert RelaxParams().stall_iterations() == 0  # per-iteration springs dissipate: no cycle
+    assert RelaxParams(spring_update="increment", method="damped").stall_iterations() == 2000
+    assert RelaxParams().stall_iterations() == 0  # per-iteration springs dissipate
 
 
 def test_spring_update_is_checked_and_round_trips():
@@ -161,20 +165,22 @@ def _increment_cycle_case():
         return load_state(fh["state"]), np.array(fh.attrs["F"])
 
 
-def test_the_per_increment_cycle_of_fire_is_detected_and_handed_to_damped_dynamics():
-    """Measured: FIRE hovers at 2e-4–2e-3 for 30 000 iterations; damped converges in 835;
-    with per-iteration springs FIRE converges in 133 (the cycle is the increment's)."""
+def test_the_per_increment_cycle_of_fire_goes_on_per_iteration_near_the_increment_solution():
+    """Measured: FIRE hovers at 2e-4–2e-3 for 30 000 iterations per increment; after the switch
+    to per-iteration springs at 2 305 it converges 49 iterations later, 0.15 % from the
+    increment's solution (damped dynamics to 1e-8, 3 866 iterations), where per-iteration
+    springs from the start are 2.8 % off."""
     state, F = _increment_cycle_case()
     params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5), spring_update="increment")
     budget = relax(state, F, params.with_(stall_window=0, max_iter=20_000))
     assert budget.flags == ["max_iterations"]
     assert budget.unbalanced > 2 * params.tol  # a cycle, not a slow approach
-    stalled = relax(state, F, params)
-    assert stalled.flags == ["no_progress"] and stalled.iterations < 4000
-    damped = relax(state, F, params.with_(method="damped"))
-    assert damped.converged
-    handed = relax(state, F, params.with_(fallback="damped"))
-    assert handed.converged and handed.method == "damped"
-    assert handed.iterations == stalled.iterations + damped.iterations
-    np.testing.assert_array_equal(handed.sigma, damped.sigma)
-    assert relax(state, F, params.with_(spring_update="path")).converged
+    switched = relax(state, F, params)
+    assert switched.converged and 2000 < switched.path_from < switched.iterations < 4000
+    exact = relax(
+        state, F, params.with_(method="damped", tol=1e-8, stress_tol=1e-8, stall_window=0)
+    )
+    assert exact.converged and exact.path_from == -1
+    path = relax(state, F, params.with_(spring_update="path"))
+    assert path.converged
+    assert _rel(switched.P, exact.P) < 5e-3 < _rel(path.P, exact.P)

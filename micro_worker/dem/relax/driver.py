@@ -80,6 +80,9 @@ class RelaxResult:
         predictor, :mod:`micro_worker.dem.relax.predictor`) — where the returned relaxation
         started; ``iterations`` counts every attempt.
     predicted : the predictor was accepted without a relaxation iteration.
+    path_from : under ``spring_update = "increment"``, the iteration from which the springs
+        followed the relaxation's path because the increment's own iteration cycled
+        (``RelaxParams.stall_window``); -1: never.
     """
 
     state: RVEState
@@ -101,6 +104,7 @@ class RelaxResult:
     method: str = "fire"
     start: str = "affine"
     predicted: bool = False
+    path_from: int = -1
 
     @property
     def converged(self) -> bool:
@@ -323,6 +327,7 @@ def _relax_once(
         wall_s=time.perf_counter() - t0,
         A=A,
         rebuilds=int(out.rebuilds),
+        path_from=int(out.path_from),
         method=params.method,
     )
 

@@ -59,8 +59,10 @@ class Control(NamedTuple):
     force evaluation starts from the committed history (springs, normals, offsets, rotations
     ``theta_ref``), so f_t = clip(f_t⁰ − k_t Δu_t) with Δu_t over the whole increment (the
     backward-Euler return map; ``RelaxParams.spring_update = "increment"``).
-    stall_window : stop with ``NO_PROGRESS`` when the smallest residual so far has not halved
-    within this many iterations (0: never) — a relaxation caught in a stick–slip cycle.
+    stall_window : when the smallest residual so far has not halved within this many
+    iterations (0: never) — a relaxation caught in a stick–slip cycle: per increment, continue
+    from where it is with the springs updated per iteration (slip then dissipates; the window
+    is then closed); per iteration, stop with ``NO_PROGRESS``.
     """
 
     tol: float
@@ -106,6 +108,7 @@ class Outcome(NamedTuple):
     support: np.ndarray  # penalty support forces on the frame copies
     violation: float
     rebuilds: int
+    path_from: int  # the iteration from which the springs followed the path (-1: never)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -168,7 +171,7 @@ def relax_loop(
     if not ok:
         return Outcome(
             CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0),
-            np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.bool_), 0.0, support, violation, 0,
+            np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.bool_), 0.0, support, violation, 0, -1,
         )  # fmt: skip
     m = pi.shape[0]
     spring = np.zeros(m)
@@ -215,13 +218,15 @@ def relax_loop(
             # the penalty alone is unstable at this step: refuse instead of diverging
             return Outcome(
                 PENALTY_UNSTABLE, 0, math.inf, 0, 0.0, stress, pi, pj, spring, normal,
-                tan_offset, touching, dt_limit, support, violation, 0,
+                tan_offset, touching, dt_limit, support, violation, 0, -1,
             )  # fmt: skip
 
     unbalanced = math.inf
     unbalanced0 = -1.0
     best = math.inf  # the smallest residual that halved the previous best, and when
     best_it = 0
+    path_from = -1
+    stall_window = ctl.stall_window
     n_contacts = 0
     max_overlap = 0.0
     it = 0
@@ -286,9 +291,15 @@ def relax_loop(
         if unbalanced < 0.5 * best:
             best = unbalanced
             best_it = it
-        elif ctl.stall_window > 0 and it - best_it > ctl.stall_window:
-            status |= NO_PROGRESS
-            break
+        elif stall_window > 0 and it - best_it > stall_window:
+            if not increment:
+                status |= NO_PROGRESS
+                break
+            # per increment the cycle does not dissipate: go on from this iterate with the
+            # springs it reached, updated per iteration from now on (and a fresh window)
+            increment = False
+            path_from = it
+            stall_window = 0  # per iteration slip dissipates: the iteration budget bounds it
         if unbalanced < ctl.tol or res < ctl.force_tol:
             if it == 0 and ctl.min_iter == 0:
                 break
@@ -361,5 +372,5 @@ def relax_loop(
             integ = method_cap(method, integ, method_ctl, dt_limit)
     return Outcome(
         status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
-        tan_offset, touching, dt_limit, support, violation, rebuilds,
+        tan_offset, touching, dt_limit, support, violation, rebuilds, path_from,
     )  # fmt: skip

@@ -77,11 +77,14 @@ class RelaxParams:
         Computational Inelasticity, 1998, §1.4), whose derivative is the condensed tangent
         (:mod:`micro_worker.dem.tangent`): macro Newton then converges at its rate.  The two
         maps agree as the increment shrinks (docs/micro-model.md, "Spring update").
-    stall_window : FIRE's no-progress window: a FIRE relaxation whose smallest residual has
-        not halved within this many iterations ends with ``no_progress`` (retried by
-        ``fallback``); None: 2000 under ``spring_update = "increment"``, where FIRE can cycle
-        between stick and slip states (nothing dissipates within the increment), off under
-        "path"; 0: off.  Damped dynamics has no window: it converges where FIRE cycles, slowly.
+    stall_window : the no-progress window: when the smallest residual of a relaxation has not
+        halved within this many iterations, a relaxation under ``spring_update = "increment"``
+        goes on from where it is with the springs updated per iteration (once: per increment
+        nothing dissipates, and FIRE or damped dynamics can cycle between stick and slip
+        states; ``RelaxResult.path_from`` says when; the window then closes), one under
+        "path" ends with
+        ``no_progress`` (retried by ``fallback``).  None: 2000 per increment, off per
+        iteration; 0: off.
     """
 
     contact: LinearCoulomb = field(default_factory=LinearCoulomb)
@@ -130,8 +133,6 @@ class RelaxParams:
 
     def stall_iterations(self) -> int:
         """The no-progress window in force (0: off), see ``stall_window``."""
-        if self.method != "fire":
-            return 0
         if self.stall_window is not None:
             return int(self.stall_window)
         return 2000 if self.spring_update == "increment" else 0
