@@ -451,3 +451,32 @@ def test_an_unexpected_error_is_reported_in_the_result_and_the_run_resumes(tmp_p
     resumed = run_job(job, tmp_path / "part", resume=True)
     whole = run_job(job, tmp_path / "whole")
     assert resumed["status"] == "done" and resumed["gauss"]["P"] == whole["gauss"]["P"]
+
+
+def test_the_predictor_gives_the_steps_of_full_relaxations_to_the_rve_tolerance(tmp_path):
+    """One element sheared by Δγ = 3e-5 per step (every node prescribed: the reactions are the
+    RVE stresses integrated, so the macro rtol does not enter), sticking contacts: with the
+    predictor on, every converged step's reactions are those of full relaxations to the RVE
+    tolerance, and the counters say what the predictor did."""
+    tol = parse_job({"material": RVE}).material.tol  # the RVE relaxation tolerance, 1e-4
+    runs = {}
+    for predictor in (False, True):
+        job = _shear_job(steps=2, gamma=6e-5, mu=1e9, predictor=predictor)
+        runs[predictor] = run_job(job, tmp_path / str(predictor))
+        assert runs[predictor]["status"] == "done", runs[predictor]["message"]
+    off, on = runs[False]["steps"], runs[True]["steps"]
+    assert [s["load"] for s in on] == [s["load"] for s in off]
+    for a, b in zip(off, on):
+        R_off = np.array(list(a["reactions"].values()))
+        R_on = np.array(list(b["reactions"].values()))
+        # a relaxation to tol is off the exact equilibrium's stress by up to 2.9e-4 |P|
+        # (measured on 48-disk frames and cells, tests/micro/test_predictor.py), an accepted
+        # prediction by less: the two runs agree to 5 tol of the reaction scale.  Measured
+        # 1.2e-3 and 7.6e-4 on a scale of 90 (1.4e-5, 8.4e-6 of it)
+        assert np.abs(R_on - R_off).max() <= 5 * tol * np.abs(R_off).max()
+        assert a["rve_solves_avoided"] == 0
+        assert 0 <= b["rve_solves_avoided"] <= b["rve_solves"]
+    # from the committed state's tangent response a sticking increment needs fewer
+    # iterations: measured 400 against 496
+    assert runs[True]["rve_iterations"] < runs[False]["rve_iterations"]
+    assert runs[False]["rve_solves_avoided"] == 0

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from micro_worker.dem.contact.laws import LinearCoulomb
+from micro_worker.dem.frame import build_frame
 from micro_worker.dem.packing import generate_packing
-from micro_worker.dem.relax import RelaxParams, relax
+from micro_worker.dem.relax import BoundaryParams, RelaxParams, relax
 from micro_worker.dem.relax.predictor import CondensationCache, predicted_start, slip_onsets
 from micro_worker.dem.tangent import condense
 from micro_worker.service.batch import TangentSettings, evaluate_points
@@ -137,3 +138,89 @@ def test_wire_carries_predicted_and_reads_old_replies():
     np.testing.assert_array_equal(new["predicted"], [True, False])
     with pytest.raises(wire.WireError, match="predicted"):
         wire.decode(wire.encode("solve_reply", predicted=np.ones(3, bool), **fields))
+
+
+# ------------------------------------------------------------------ boundary frames
+# a packing the predictor was not written on (48 disks, seed 9), under D, P and S frames
+FRAME_TOL = RelaxParams().tol  # the job's relaxation tolerance (1e-4)
+
+
+def _rel(a, b):
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+@pytest.fixture(scope="module")
+def framed48():
+    return build_frame(generate_packing(48, seed=9)[0])
+
+
+def _framed_committed(framed48, bc, mu):
+    """The frame's state relaxed far below the tolerance (the committed state), the params."""
+    framed, frame = framed48
+    p = RelaxParams(contact=LinearCoulomb(mu=mu), boundary=BoundaryParams(bc=bc))
+    tight = p.with_(tol=1e-9, stress_tol=1e-9, max_iter=300_000)
+    start = relax(framed, np.eye(2), tight, frame=frame)
+    assert start.converged, start.flags
+    return start.state, frame, p, tight
+
+
+@pytest.mark.parametrize("bc", ["D", "P", "S"])
+def test_accepted_on_a_frame_is_the_equilibrium_to_the_tolerance(framed48, bc):
+    state, frame, p, tight = _framed_committed(framed48, bc, mu=1e9)
+    F = _shear(1e-5)
+    pred = relax(state, F, p, frame=frame, predictor=condense(state, p, frame))
+    full = relax(state, F, p, frame=frame)
+    exact = relax(state, F, tight, frame=frame)
+    assert pred.converged and pred.predicted and pred.iterations == 0, pred.flags
+    assert full.converged and exact.converged
+    # sticking contacts, none opening or closing: the response is linear in ΔF up to O(ΔF²),
+    # so the accepted prediction is an equilibrium at least as close to the exact one as a
+    # relaxation to the same tolerance (measured: 1.1e-8..1.3e-8 of |P| from the exact
+    # stress, the full relaxation 4.5e-5 (D), 1.8e-4 (P), 2.3e-4 (S))
+    assert _rel(pred.P, exact.P) <= _rel(full.P, exact.P)
+    # a wrong frame kinematics of the predictor (affine centres on a frame, say) would leave
+    # the constraint violated: it is the relaxed one (D, P: the penalty's f/ε_f, 4.6e-5; S 1.2e-9)
+    assert pred.constraint_violation <= 1.1 * exact.constraint_violation + 1e-12
+
+
+@pytest.mark.parametrize("bc", ["D", "P", "S"])
+def test_rejected_on_a_frame_at_slip_onset_equals_the_full_relaxation(framed48, bc):
+    state, frame, p, _ = _framed_committed(framed48, bc, mu=0.5)
+    cond = condense(state, p, frame)
+    F = _shear(1e-4)  # sticking, this increment is accepted (the test above at 1e-5: also)
+    x, theta = predicted_start(state, F, cond, periodic=False)
+    assert slip_onsets(state, x, theta, F, p) > 0
+    pred = relax(state, F, p, frame=frame, predictor=cond)
+    full = relax(state, F, p, frame=frame)
+    assert pred.converged and not pred.predicted and pred.iterations >= 1, pred.flags
+    assert pred.start == "predictor" and full.converged
+    # both meet the tolerance on the same slip path: each is within its relaxation error of
+    # the equilibrium (measured up to 2.9e-4 |P| against relaxations to 1e-9 at tol 1e-4),
+    # so they agree to twice that: 10 tol.  Measured 1.3e-4 (D), 2.0e-4 (P), 2.3e-4 (S)
+    assert _rel(pred.P, full.P) <= 10 * FRAME_TOL
+
+
+@pytest.mark.parametrize("bc", ["periodic", "D"])
+def test_the_predictor_follows_the_quasi_static_path(framed48, bc):
+    """On this packing a sticking increment of 1e-4 relaxed from the affine map lands on
+    another equilibrium with the same contacts (its transient opens and recloses weak
+    contacts, resetting their springs: spring differences up to 0.8 on forces of order 1,
+    |ΔP| 2.6e-4..2.9e-4 |P|); the quasi-static path (the increment in four sub-steps, each
+    relaxed to 1e-9) is the predictor's equilibrium."""
+    if bc == "periodic":
+        p = RelaxParams(contact=LinearCoulomb(mu=1e9))
+        tight = p.with_(tol=1e-9, stress_tol=1e-9, max_iter=300_000)
+        state, frame = relax(generate_packing(48, seed=9)[0], np.eye(2), tight).state, None
+    else:
+        state, frame, p, tight = _framed_committed(framed48, bc, mu=1e9)
+    F = _shear(1e-4)
+    pred = relax(state, F, p, frame=frame, predictor=condense(state, p, frame))
+    assert pred.converged and pred.predicted, pred.flags
+    path = state
+    for k in range(1, 5):
+        step = relax(path, _shear(2.5e-5 * k), tight, frame=frame)
+        assert step.converged, step.flags
+        path = step.state
+    # the prediction's own residual is 3e-6..4e-6 (below tol): measured 4.6e-7 (periodic),
+    # 1.1e-6 (D) of |P| from the quasi-static path, 250x closer than the affine start
+    assert _rel(pred.P, step.P) <= 0.1 * FRAME_TOL
