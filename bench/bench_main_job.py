@@ -10,7 +10,11 @@ per configuration of :data:`VARIANTS`:
 * ``newton`` — Newton on the condensed RVE tangent with its secant correction, no line search,
   at most 40 iterations, the dynamic-relaxation fallback (5000), rtol = utol = 1e-2;
 * ``newton_mn`` — the same Newton with at most 12 iterations, then modified Newton with the
-  step tangent and Anderson mixing, then dynamic relaxation (300 iterations each).
+  step tangent and Anderson mixing, then dynamic relaxation (300 iterations each);
+* ``newton_increment`` — Newton on the condensed tangent without the secant, with the
+  backtracking line search, the RVEs' tangential springs updated per increment
+  (``material.spring_update = "increment"``: the condensed tangent is then the derivative of
+  the RVE map), the dynamic-relaxation fallback, rtol = utol = 1e-2.
 
 Prints one JSON object (wall time, RVE relaxations, iterations and material calls per step,
 the top reaction along the path) and writes docs/figures/bench_main_job.png (the
@@ -52,6 +56,17 @@ VARIANTS = {
             "utol": 1e-2,
         },
         {"tangent": "condensed"},
+    ),
+    "newton_increment": (
+        {
+            **NEWTON,
+            "line_search": "backtracking",
+            "secant": "none",
+            "fallback": "dynamic_relaxation",
+            "rtol": 1e-2,
+            "utol": 1e-2,
+        },
+        {"tangent": "condensed", "spring_update": "increment"},
     ),
 }
 """Solver and material overrides of the example, per configuration."""
@@ -151,7 +166,10 @@ def main():
         for r in runs
         if base is not None and r is not base
     }
-    fig = C.figure_path("bench_main_job.png")
+    # a subset of the variants gets its own figure (the documented one shows them side by side)
+    fig = C.figure_path(
+        "bench_main_job" + ("_" + "_".join(args.only) if args.only else "") + ".png"
+    )
     import matplotlib
 
     matplotlib.use("Agg")

@@ -42,6 +42,9 @@ def test_accepted_on_a_small_sticking_increment(tight):
     again = relax(state, _shear(1e-6), p, predictor=condense(state, p))
     np.testing.assert_array_equal(again.state.contact_spring, pred.state.contact_spring)
     np.testing.assert_array_equal(again.state.rotations, theta)
+    # no increment, nothing predicted: a solve at ΔF = 0 is not counted as one avoided
+    still = relax(state, state.F, p, predictor=condense(state, p))
+    assert still.converged and not still.predicted and still.start == "affine"
 
 
 def test_rejected_on_slip_onset_and_relaxed(tight):

@@ -179,7 +179,13 @@ def relax(
     """
     t0 = time.perf_counter()
     params = params or RelaxParams()
-    if predictor is not None and predictor.method == "sparse":
+    # no increment, nothing to predict: the affine start is the committed state itself, and a
+    # solve "avoided" there would inflate the predictor's count (a relaxation takes 0 iterations)
+    if (
+        predictor is not None
+        and predictor.method == "sparse"
+        and not np.array_equal(np.asarray(F_new, dtype=np.float64), state.F)
+    ):
         result, wasted = _relax_predicted(state, F_new, params, frame, predictor, t0)
         if result is not None:
             return _with_tangent(result, params, frame, tangent)
