@@ -49,11 +49,16 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
     averaged) needs more, and so does the condensed tangent of the trial states (9: it is the
     stiffness of the relaxed state, not the derivative of the frictional relaxation path);
     its secant correction per Gauss point recovers part of the rate (7), at one relaxation
-    per Gauss point and iteration instead of nine."""
+    per Gauss point and iteration instead of nine.  With the springs updated per increment
+    (``material.spring_update``) the condensed tangent is the derivative of the RVE map and
+    Newton takes the committed FD tangent's rate at one relaxation per point and iteration
+    (measured with numba 0.68: committed 5, trial 9, condensed 9, secant 8, increment 5)."""
     counts = {}
-    for variant in ("committed", "trial", "condensed", "secant"):
+    histories = {}
+    for variant in ("committed", "trial", "condensed", "secant", "increment"):
         mesh = rectangle(1.0, 1.0, 2, 2)
-        spec = parse_job({"material": {**RVE, "tol": 1e-7}}).material
+        extra = {"spring_update": "increment"} if variant == "increment" else {}
+        spec = parse_job({"material": {**RVE, "tol": 1e-7, **extra}}).material
         material = build_rve_material(spec, mesh.n_elements, 4)
         fd = variant in ("committed", "trial")
         material.tangent = TangentSettings(
@@ -84,6 +89,7 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
         assert result.completed, result.message
         step = result.accepted[0].result
         counts[variant] = step.iterations
+        histories[variant] = step.residual_history
         if variant == "committed":
             history = np.array(step.residual_history)
             assert step.iterations <= 6
@@ -91,6 +97,11 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
             assert np.all(history[3:] < 1e-2 * history[2:-1])
     assert counts["committed"] < counts["trial"]
     assert counts["secant"] < counts["condensed"], counts
+    assert counts["increment"] <= counts["committed"] + 1 < counts["condensed"], (counts, histories)
+    # measured 11, 0.97, 1.6e-2, 1.3e-4, 1.1e-6, 1.0e-8: two orders per correction, as the
+    # committed FD tangent's; the condensed tangent per iteration gains less than one (0.14)
+    inc = np.array(histories["increment"])
+    assert np.all(inc[3:] < 3e-2 * inc[2:-1]), inc
 
 
 def test_a_failing_rve_triggers_the_cut_back(tmp_path):
