@@ -13,7 +13,8 @@ Output contract (``DIR/result.json``)::
      "steps": [{"load": λ, "iterations": n, "rve_solves": m, "wall_s": t,
                 "material_evaluations": e, "line_search_evaluations": l,
                 "attempts": k, "rve_fallbacks": f, "rve_solves_avoided": a,
-                "rve_iterations": i, "reactions": {"<node set>": [Rx, Ry]},
+                "rve_iterations": i, "rve_path_springs": s,
+                "reactions": {"<node set>": [Rx, Ry]},
                 "displacements": {"<node set>": [ux, uy]}}, ...],
      "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
                "dev_strain": [...], "vol_strain": [...]}}
@@ -24,14 +25,16 @@ relaxations of all attempts of the step (rejected ones included; the tangent's e
 relaxations are not counted), ``rve_fallbacks`` those of them whose stress came from the
 relaxation's fallback method (``material.fallback_method``), ``rve_solves_avoided`` those
 whose linearized predictor was accepted without a relaxation iteration
-(``material.predictor``), ``rve_iterations`` the stress relaxations' iterations of all
+(``material.predictor``), ``rve_path_springs`` those that, with the springs updated per
+increment (``material.spring_update``), cycled and went on with per-iteration springs (a
+hand-over, like a fallback), ``rve_iterations`` the stress relaxations' iterations of all
 attempts (the iterations the predictor saved are measured against the affine start in
 bench/bench_predictor.py: a run does not relax twice to know them), ``wall_s`` the wall time;
 ``material_evaluations`` the batched material calls of all attempts, of which
 ``line_search_evaluations`` were the line search's trials beyond one per correction (both
 absent from the unloaded step and from steps written before the line search).
-The totals of the job over all steps are ``rve_solves_avoided`` and ``rve_iterations`` of
-result.json.
+The totals of the job over all steps are ``rve_solves_avoided``, ``rve_iterations`` and
+``rve_path_springs`` of result.json.
 ``gauss`` is the last converged step; ``displacements`` the mean displacement of each
 Dirichlet node set.
 
@@ -308,6 +311,7 @@ class _StepTally:
     line_search_evaluations: int = 0
     fallbacks_before: int = 0
     predicted_before: int = 0
+    path_springs_before: int = 0
     iterations_before: int = 0
     t0: float = field(default_factory=time.perf_counter)
 
@@ -359,6 +363,7 @@ class _Recording:
         self.last = None
         self.fallbacks = 0  # RVE relaxations whose fallback method gave the stress
         self.predicted = 0  # RVE solves avoided: the predictor accepted without iterations
+        self.path_springs = 0  # per-increment relaxations that went on per iteration
         self.relax_iterations = 0  # the stress relaxations' iterations (predictor included)
 
     def initial_states(self, n_points):
@@ -373,6 +378,8 @@ class _Recording:
         self.fallbacks += int(np.sum(used)) if used is not None else 0
         predicted = getattr(self.last, "predicted", None)
         self.predicted += int(np.sum(predicted)) if predicted is not None else 0
+        switched = getattr(self.last, "path_springs", None)
+        self.path_springs += int(np.sum(switched)) if switched is not None else 0
         iterations = getattr(self.last, "iterations", None)
         self.relax_iterations += int(np.sum(iterations)) if iterations is not None else 0
         return self.last
@@ -550,6 +557,7 @@ class JobRun:
             "attempts": 1,
             "rve_fallbacks": self.recorder.fallbacks,
             "rve_solves_avoided": self.recorder.predicted,
+            "rve_path_springs": self.recorder.path_springs,
             "rve_iterations": self.recorder.relax_iterations,
             "wall_s": time.perf_counter() - t0,
             "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
@@ -563,6 +571,7 @@ class JobRun:
         return _StepTally(
             fallbacks_before=rec.fallbacks,
             predicted_before=rec.predicted,
+            path_springs_before=rec.path_springs,
             iterations_before=rec.relax_iterations,
         )
 
@@ -593,6 +602,7 @@ class JobRun:
             "attempts": int(tally.attempts),
             "rve_fallbacks": self.recorder.fallbacks - tally.fallbacks_before,
             "rve_solves_avoided": self.recorder.predicted - tally.predicted_before,
+            "rve_path_springs": self.recorder.path_springs - tally.path_springs_before,
             "rve_iterations": self.recorder.relax_iterations - tally.iterations_before,
             "wall_s": time.perf_counter() - tally.t0,
             "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
@@ -658,6 +668,7 @@ class JobRun:
             "gauss_points": self.n_points,
             "rve_solves_avoided": sum(int(s.get("rve_solves_avoided", 0)) for s in steps),
             "rve_iterations": sum(int(s.get("rve_iterations", 0)) for s in steps),
+            "rve_path_springs": sum(int(s.get("rve_path_springs", 0)) for s in steps),
             "steps": steps,
             "gauss": gauss,
         }

@@ -54,6 +54,8 @@ class RVEResponse(MaterialResponse):
     n_particles : (n_gp,) particles of each RVE.
     predicted : (n_gp,) bool, the relaxation's predictor was accepted without iterations
         (an RVE solve avoided; ``TangentSettings.predictor``).
+    path_springs : (n_gp,) bool, a per-increment relaxation went on with per-iteration springs
+        (``RelaxResult.path_from``).
     wall_s : wall time of the call.
     """
 
@@ -63,11 +65,13 @@ class RVEResponse(MaterialResponse):
     fallbacks: np.ndarray = None
     n_particles: np.ndarray = None
     predicted: np.ndarray = None
+    path_springs: np.ndarray = None
     wall_s: float = 0.0
 
 
 _PER_POINT = (
     "P", "sigma", "status", "iterations", "contacts", "fallbacks", "n_particles", "predicted",
+    "path_springs",
 )  # fmt: skip
 
 
@@ -89,7 +93,8 @@ def check_deformation_gradients(F, n_states: int) -> np.ndarray:
 def gather_response(n: int, need_tangent: bool, parts, t0: float) -> RVEResponse:
     """The RVEResponse of n points from ``parts``: (point indices, fields, trial states), the
     fields a mapping with the per-point arrays P, sigma, A, status, iterations, contacts,
-    fallbacks, n_particles and predicted of those points (a BatchResult's or a worker reply's)."""
+    fallbacks, n_particles, predicted and path_springs of those points (a BatchResult's or a
+    worker reply's)."""
     shapes = {
         "P": ((2, 2), float),
         "sigma": ((2, 2), float),
@@ -99,6 +104,7 @@ def gather_response(n: int, need_tangent: bool, parts, t0: float) -> RVEResponse
         "fallbacks": ((), bool),
         "n_particles": ((), np.int64),
         "predicted": ((), bool),
+        "path_springs": ((), bool),
     }
     out = {name: np.empty((n, *shape), dtype) for name, (shape, dtype) in shapes.items()}
     A = np.empty((n, 2, 2, 2, 2)) if need_tangent else None

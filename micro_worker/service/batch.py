@@ -100,6 +100,8 @@ class BatchResult:
     fallbacks : (k,) bool, the fallback method gave the result.
     n_particles : (k,) particles of each RVE.
     predicted : (k,) bool, the predictor was accepted without a relaxation iteration
+    path_springs : (k,) bool, a per-increment relaxation went on with per-iteration springs
+        (its iteration cycled; ``RelaxResult.path_from``)
         (:attr:`TangentSettings.predictor`; all False without it).
     """
 
@@ -113,10 +115,12 @@ class BatchResult:
     fallbacks: np.ndarray
     n_particles: np.ndarray
     predicted: np.ndarray = None
+    path_springs: np.ndarray = None
 
     def __post_init__(self):
-        if self.predicted is None:
-            object.__setattr__(self, "predicted", np.zeros(len(self.status), bool))
+        for name in ("predicted", "path_springs"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(len(self.status), bool))
 
 
 def evaluate_points(
@@ -136,6 +140,7 @@ def evaluate_points(
     contacts = np.zeros(k, np.int64)
     fallbacks = np.zeros(k, bool)
     predicted = np.zeros(k, bool)
+    path_springs = np.zeros(k, bool)
     trial = []
     for m, (state, point_params) in enumerate(zip(states, params)):
         frame = frames[m] if frames is not None else None
@@ -146,6 +151,7 @@ def evaluate_points(
         contacts[m] = res.n_contacts
         fallbacks[m] = res.method != point_params.method
         predicted[m] = res.predicted
+        path_springs[m] = res.path_from >= 0
         trial.append(res.state)
         if not res.converged:
             continue
@@ -167,6 +173,7 @@ def evaluate_points(
         fallbacks=fallbacks,
         n_particles=np.array([s.n_particles for s in trial], np.int64),
         predicted=predicted,
+        path_springs=path_springs,
     )
 
 

@@ -26,6 +26,8 @@ Kinds
     status, iterations, contacts, n_particles : (k,) int64;  fallbacks : (k,) bool
     predicted : (k,) bool, the relaxation's predictor was accepted without iterations
     (optional within version 2: a reply without it reads as all False)
+    path_springs : (k,) bool, a per-increment relaxation went on with per-iteration springs
+    (optional within version 2, as ``predicted``)
     trial, trial_sha256 : str, the file holding the trial states (relative to the job's RVE
     store) and its checksum — or both None: the worker holds them under ``request``
     timing : {"restore_s", "relax_s", "write_s", "wall_s"} floats; cache_hits, cache_misses : int
@@ -236,10 +238,11 @@ def _validate_solve_reply(m):
     for name in ("status", "iterations", "contacts", "n_particles"):
         _array(m, name, np.int64, (k,))
     _array(m, "fallbacks", np.bool_, (k,))
-    if "predicted" in m:
-        _array(m, "predicted", np.bool_, (k,))
-    else:  # a worker from before the predictor: nothing was predicted
-        m["predicted"] = np.zeros(k, np.bool_)
+    for name in ("predicted", "path_springs"):
+        if name in m:
+            _array(m, name, np.bool_, (k,))
+        else:  # a worker from before the field: nothing was predicted or switched
+            m[name] = np.zeros(k, np.bool_)
     held = m.get("trial") is None
     if held != (m.get("trial_sha256") is None):
         raise WireError("trial", "trial and trial_sha256 must both be strings or both None")

@@ -260,6 +260,7 @@ class Worker:
             n_particles=batch.n_particles,
             fallbacks=batch.fallbacks,
             predicted=batch.predicted,
+            path_springs=batch.path_springs,
             trial=trial,
             trial_sha256=sha,
             timing={

@@ -66,7 +66,9 @@ def test_one_element_shear_equals_standalone_relaxations(tmp_path, spring_update
 @pytest.mark.slow  # 15 s
 def test_biaxial_small_first_steps_equal_the_committed_result(tmp_path):
     """The first three steps of examples/biaxial_small.toml give the numbers of
-    docs/examples/biaxial_small_result.json exactly (in-process, deterministic)."""
+    docs/examples/biaxial_small_result.json: the counts exactly, the reactions and
+    displacements to 1e-9 (in-process and deterministic, so bit for bit with the libraries the
+    file was written with; numba 0.68 / numpy 2.4 reassociate sums: 2e-13 apart, measured)."""
     committed = json.loads((ROOT / "docs" / "examples" / "biaxial_small_result.json").read_text())
     job = load_job(EXAMPLES / "biaxial_small.toml")
     result = run_job(job, tmp_path, workers=0, base=EXAMPLES, stop_after=3)
@@ -74,5 +76,12 @@ def test_biaxial_small_first_steps_equal_the_committed_result(tmp_path):
     got = result["steps"]
     assert len(got) == 4  # the initial state and three converged steps
     for k, (mine, theirs) in enumerate(zip(got, committed["steps"], strict=False)):
-        for key in ("load", "iterations", "rve_solves", "reactions", "displacements"):
+        for key in ("load", "iterations", "rve_solves"):
             assert mine[key] == theirs[key], (k, key, mine[key], theirs[key])
+        for key in ("reactions", "displacements"):
+            assert mine[key].keys() == theirs[key].keys()
+            for name, value in mine[key].items():
+                scale = max(np.abs(theirs[key][name]).max(), 1e-300)
+                np.testing.assert_allclose(
+                    value, theirs[key][name], rtol=0, atol=1e-9 * scale, err_msg=f"{k} {key}"
+                )

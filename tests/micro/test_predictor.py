@@ -141,6 +141,14 @@ def test_wire_carries_predicted_and_reads_old_replies():
     np.testing.assert_array_equal(new["predicted"], [True, False])
     with pytest.raises(wire.WireError, match="predicted"):
         wire.decode(wire.encode("solve_reply", predicted=np.ones(3, bool), **fields))
+    # the per-increment springs' hand-over flag, optional the same way
+    assert old["path_springs"].dtype == np.bool_ and not old["path_springs"].any()
+    switched = wire.decode(
+        wire.encode("solve_reply", path_springs=np.array([False, True]), **fields)
+    )
+    np.testing.assert_array_equal(switched["path_springs"], [False, True])
+    with pytest.raises(wire.WireError, match="path_springs"):
+        wire.decode(wire.encode("solve_reply", path_springs=np.zeros(1, bool), **fields))
 
 
 # ------------------------------------------------------------------ boundary frames

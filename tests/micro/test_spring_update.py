@@ -184,3 +184,9 @@ def test_the_per_increment_cycle_of_fire_goes_on_per_iteration_near_the_incremen
     path = relax(state, F, params.with_(spring_update="path"))
     assert path.converged
     assert _rel(switched.P, exact.P) < 5e-3 < _rel(path.P, exact.P)
+    # the hand-over is reported per point by the batch (and so in result.json per step)
+    from micro_worker.service.batch import TangentSettings, evaluate_points
+
+    batch = evaluate_points([state, state], np.stack([F, state.F]), [params] * 2, None, False,
+                            TangentSettings())  # fmt: skip
+    np.testing.assert_array_equal(batch.path_springs, [True, False])
