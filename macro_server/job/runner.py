@@ -11,6 +11,7 @@ Output contract (``DIR/result.json``)::
 
     {"status": "done" | "failed", "message": str, "criteria": str,
      "steps": [{"load": λ, "iterations": n, "rve_solves": m, "wall_s": t,
+                "unbalanced_prestress": ‖R_free‖ / ‖f_int,free‖ (the unloaded step only),
                 "material_evaluations": e, "line_search_evaluations": l,
                 "attempts": k, "rve_fallbacks": f, "rve_solves_avoided": a,
                 "rve_iterations": i, "rve_path_springs": s,
@@ -541,6 +542,31 @@ class JobRun:
         self.steps = cp.steps
         return EquilibriumState(cp.lam, cp.u, states), cp.next_step
 
+    def _unbalanced_start(self, ev) -> float:
+        """‖R_free‖ / ‖f_int,free‖ at λ = 0: the share of the RVEs' initial internal force on
+        the free DOFs that no load balances; warned about beyond 1/2 for RVE jobs.
+
+        The RVEs start pre-stressed (their packing's stress: mean pressure p, and for small
+        RVEs a deviatoric part — 64 disks of seed 0: σ = [[−110.6, −8.0], [−8.0, −90.0]] at
+        p = 100). A held confining pressure p balances most of it (the biaxial examples:
+        about 0.1 remains for the first step to take up); free edges without one balance
+        nothing (1): an unconfined granular specimen has no equilibrium to find, and Newton
+        stalls far above the tolerance.
+        """
+        free = self.problem.free_dofs
+        residual = float(np.linalg.norm(ev.residual[free]))
+        internal = float(np.linalg.norm((ev.residual + ev.f_ext)[free]))
+        ratio = residual / internal if internal > 0.0 else 0.0
+        if self.stateful and ratio > 0.5:
+            log.warning(
+                "the unloaded state (λ = 0) is not in equilibrium: %.0f %% of the RVEs' initial "
+                "internal force on the free nodes is unbalanced (‖R_free‖ = %.3g). Hold it with "
+                "a [[bc.pressure]] of the packing pressure (ramp = false) on the free edges, or "
+                "prescribe them: an unconfined granular specimen has no equilibrium to find.",
+                100.0 * ratio, residual,
+            )  # fmt: skip
+        return ratio
+
     def _unloaded_step(self, start: EquilibriumState) -> None:
         """λ = 0 evaluated once (the RVEs' initial stress): step 0 and the first checkpoint."""
         problem = self.problem
@@ -550,8 +576,10 @@ class JobRun:
             raise JobFailed(
                 f"the unloaded state does not evaluate: {ev.response.failure_summary()}"
             )
+        unbalanced = self._unbalanced_start(ev)
         info = {
             "load": 0.0,
+            "unbalanced_prestress": unbalanced,
             "iterations": 0,
             "rve_solves": self.n_points if self.stateful else 0,
             "attempts": 1,

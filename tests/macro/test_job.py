@@ -491,3 +491,47 @@ def test_the_predictor_gives_the_steps_of_full_relaxations_to_the_rve_tolerance(
     # iterations: measured 400 against 496
     assert runs[True]["rve_iterations"] < runs[False]["rve_iterations"]
     assert runs[False]["rve_solves_avoided"] == 0
+
+
+def _block_job(confined: bool, **solver):
+    """A 1 × 2 block of pre-stressed RVEs (packing pressure 100), bottom and top held, the
+    sides free — or confined by the packing pressure."""
+    bc = {
+        "displacement": [
+            {"set": "bottom", "component": "x"},
+            {"set": "bottom", "component": "y"},
+            {"set": "top", "component": "x"},
+            {"set": "top", "component": "y"},
+        ]
+    }
+    if confined:
+        bc["pressure"] = [{"set": s, "value": 100.0} for s in ("left", "right")]
+    return parse_job(
+        {
+            "name": "block",
+            "mesh": {"nx": 1, "ny": 2},
+            "bc": bc,
+            "material": RVE,
+            "solver": {"steps": 1, "max_iter": 3, "min_step": 1.0, **solver},
+            "output": {"figures": False},
+        }
+    )
+
+
+def test_an_unbalanced_unloaded_state_is_warned_about(tmp_path, caplog):
+    """Free sides against pre-stressed RVEs: λ = 0 is no equilibrium (an unconfined granular
+    block unjams; Newton stalls at ‖R_free‖ ~ 1 against a limit of 0.05, measured), which the
+    run says at once instead of leaving the user with a stalled first step; held by the
+    packing pressure most of it is balanced (the rest is the packing's deviatoric stress,
+    σ_xx = −110.6 and σ_xy = −8.0 against p = 100, which the first step takes up)."""
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="fe2dem.job"):
+        loose = run_job(_block_job(False), tmp_path / "free", stop_after=0)
+    assert loose["steps"][0]["unbalanced_prestress"] > 0.99
+    assert any("not in equilibrium" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="fe2dem.job"):
+        held = run_job(_block_job(True), tmp_path / "held", stop_after=0)
+    assert held["steps"][0]["unbalanced_prestress"] < 0.2
+    assert not any("not in equilibrium" in r.getMessage() for r in caplog.records)
