@@ -19,12 +19,14 @@ Prints one JSON object; writes docs/figures/bench_macro_<nx>x<ny>.png (error aga
     python bench/bench_macro.py --strain 0.02 --steps 16    # past the peak
     python bench/bench_macro.py --only newton modified_newton:step
     python bench/bench_macro.py --quick                     # 2 × 2 mesh, 2 steps
+    python bench/bench_macro.py --max-wall 300              # a variant stops after 5 min
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -124,6 +126,12 @@ def main():
     ap.add_argument("--nx", type=int, default=2)
     ap.add_argument("--ny", type=int, default=4)
     ap.add_argument("--only", nargs="*", choices=sorted(VARIANTS), help="these variants only")
+    ap.add_argument(
+        "--max-wall",
+        type=float,
+        default=None,
+        help="cancel a variant's run after this many seconds (its row says so)",
+    )
     args = ap.parse_args()
     base = load_job(C.ROOT / "examples" / "biaxial_small.toml")
     nx, ny = (2, 2) if args.quick else (args.nx, args.ny)
@@ -134,7 +142,15 @@ def main():
         def run(method, rtol, rve_tol, max_iter, tag):
             job = _job(base, nx, ny, steps, args.strain, method, rtol, rve_tol, max_iter)
             t0 = time.perf_counter()
-            result = run_job(job, Path(tmp) / tag)
+            cancel = threading.Event()
+            timer = threading.Timer(args.max_wall, cancel.set) if args.max_wall else None
+            if timer is not None:
+                timer.start()
+            try:
+                result = run_job(job, Path(tmp) / tag, cancel=cancel)
+            finally:
+                if timer is not None:
+                    timer.cancel()
             wall = time.perf_counter() - t0
             steps_out = result["steps"][1:]
             top = [s["reactions"]["top"][1] for s in result["steps"]]
