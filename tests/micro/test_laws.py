@@ -62,6 +62,9 @@ def test_dict_of_the_default_law_is_that_of_store_format_1():
     for params in (RelaxParams(), RelaxParams(contact=law, max_iter=17)):
         old = dataclasses.asdict(params)
         old["contact"].pop("code")
+        # fields added since (left out at their defaults, so earlier files stay identical)
+        for added in ("spring_update", "stall_window"):
+            old.pop(added)
         new = params_to_dict(params)
         assert json.dumps(new) == json.dumps(old)
         assert json.dumps(new, sort_keys=True) == json.dumps(old, sort_keys=True)
