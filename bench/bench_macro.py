@@ -197,34 +197,12 @@ def main():
     # the default path keeps its figure's name; another strain gets its own
     suffix = "" if args.strain == 0.005 else f"_to{args.strain:g}"
     fig = C.figure_path(f"bench_macro_{nx}x{ny}{suffix}.png", args.quick)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    f, ax = plt.subplots(figsize=(5.5, 4))
-    for method, marker in zip(VARIANTS, "o*PXvsDd^>", strict=True):
-        pts = [
-            (r["wall_s"], r["error"], r["rtol"])
-            for r in runs
-            if r["method"] == method and "error" in r
-        ]
-        if pts:
-            w, e, t = zip(*pts)
-            ax.loglog(w, np.maximum(e, 1e-12), marker + "-", label=method)
-            for wi, ei, ti in pts:
-                ax.annotate(f"{ti:g}", (wi, max(ei, 1e-12)), fontsize=7)
-    ax.set_xlabel("wall time of the path [s]")
-    ax.set_ylabel("error of the final top reaction (rel. to its change)")
-    ax.set_title(
+    plot(
+        runs,
+        fig,
         f"biaxial, {nx}×{ny} cells ({base.mesh.element}), {steps} steps to "
         f"{args.strain:g} axial strain",
-        fontsize=9,
     )
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    f.tight_layout()
-    f.savefig(fig, dpi=130)
     C.emit(
         {
             "benchmark": "macro",
@@ -238,6 +216,34 @@ def main():
             "figure": str(fig),
         }
     )
+
+
+def plot(runs, fig, title):
+    """Error against wall time per variant (annotated with rtol); cancelled runs have none."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    f, ax = plt.subplots(figsize=(8, 4))
+    for method, marker in zip(VARIANTS, "o*PXvsDd^>", strict=True):
+        pts = [
+            (r["wall_s"], r["error"], r["rtol"])
+            for r in runs
+            if r["method"] == method and "error" in r
+        ]
+        if pts:
+            w, e, t = zip(*pts)
+            ax.loglog(w, np.maximum(e, 1e-12), marker + "-", label=method)
+            for wi, ei, ti in pts:
+                ax.annotate(f"{ti:g}", (wi, max(ei, 1e-12)), fontsize=7)
+    ax.set_xlabel("wall time of the path [s]")
+    ax.set_ylabel("error of the final top reaction (rel. to its change)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    f.tight_layout()
+    f.savefig(fig, dpi=130)
 
 
 if __name__ == "__main__":
