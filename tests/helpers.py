@@ -26,8 +26,9 @@ def triangular_lattice(nx, ny, radius, spacing, offset=(0.1, 0.1)):
     return disk_state(np.array(pos) + np.array(offset), np.full(nx * ny, radius), H)
 
 
-def job_toml(steps=3, name="fe2", method="newton"):
-    """2×1 elements, 8 Gauss points of 64-disk RVEs; element 1 weaker: the points differ."""
+def job_toml(steps=3, name="fe2", method="newton", material=""):
+    """2×1 elements, 8 Gauss points of 64-disk RVEs; element 1 weaker: the points differ.
+    ``material``: further lines of the [material] table."""
     return f"""
 name = "{name}"
 [mesh]
@@ -58,6 +59,7 @@ pressure = 100.0
 mu = 0.5
 seed = 0
 imperfections = [{{ elements = [1], mu = 0.3 }}]
+{material}
 [solver]
 method = "{method}"
 steps = {steps}

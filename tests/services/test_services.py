@@ -237,6 +237,29 @@ def test_two_process_job_equals_the_in_process_run(deployment, reference):
 
 @pytest.mark.zenoh
 @pytest.mark.slow
+def test_the_predictor_and_per_increment_springs_over_zenoh_equal_in_process(deployment, tmp_path):
+    """With ``predictor = true`` and ``spring_update = "increment"`` (their settings reach the
+    worker through the set-up file, their counts come back on the wire) a worker process gives
+    the in-process run's numbers and counts, bit for bit."""
+    extra = 'predictor = true\nspring_update = "increment"'
+    job = parse_job(tomllib.loads(job_toml(steps=2, material=extra)))
+    local = run_job(job, tmp_path / "local", workers=0)
+    assert local["status"] == "done", local["message"]
+    deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    remote = run_job(
+        job, deployment.root / "jobs" / "p", remote=RemoteContext(disp, deployment.root)
+    )
+    assert remote["status"] == "done", remote["message"]
+    assert _numbers(remote) == _numbers(local)
+    for key in ("rve_solves_avoided", "rve_iterations", "rve_path_springs"):
+        assert [s[key] for s in remote["steps"]] == [s[key] for s in local["steps"]], key
+    assert local["rve_iterations"] > 0
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_two_workers_one_point_batches_and_a_killed_worker(deployment, reference):
     """Two workers, batches of one point (answers arrive in any order); worker w0 is
     killed with SIGKILL in the middle of the second step: its batches are re-sent."""
