@@ -296,7 +296,7 @@ def relax_loop(
                 status |= NO_PROGRESS
                 break
             # per increment the cycle does not dissipate: go on from this iterate with the
-            # springs it reached, updated per iteration from now on (and a fresh window)
+            # springs it reached, updated per iteration from now on
             increment = False
             path_from = it
             stall_window = 0  # per iteration slip dissipates: the iteration budget bounds it
