@@ -41,10 +41,16 @@ def params(**kw):
     return RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=MU), **kw)
 
 
-def shear_F(k: int):
+def shear(gamma: float):
+    """F of simple shear by γ."""
     import numpy as np
 
-    return np.array([[1.0, k * DGAMMA], [0.0, 1.0]])
+    return np.array([[1.0, gamma], [0.0, 1.0]])
+
+
+def shear_F(k: int):
+    """F of k shear increments of DGAMMA."""
+    return shear(k * DGAMMA)
 
 
 def machine():

@@ -30,10 +30,6 @@ import numpy as np  # noqa: E402
 from micro_worker.dem.relax import relax  # noqa: E402
 
 
-def _shear(g):
-    return np.array([[1.0, g], [0.0, 1.0]])
-
-
 def curve(state, update, dgamma, gamma):
     """σ12 along simple shear to ``gamma`` in increments ``dgamma``; iterations, time, failures."""
     params = C.params(spring_update=update, fallback="damped", max_iter=200_000)
@@ -43,7 +39,7 @@ def curve(state, update, dgamma, gamma):
     g, s, iters, fails, retried = [0.0], [float(res.sigma[0, 1])], [], 0, 0
     t0 = time.perf_counter()
     for k in range(1, n + 1):
-        res = relax(res.state, _shear(k * dgamma), params)
+        res = relax(res.state, C.shear(k * dgamma), params)
         if res.method != params.method:
             retried += 1
         if not res.converged:

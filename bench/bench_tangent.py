@@ -47,10 +47,6 @@ from micro_worker.dem.relax import (  # noqa: E402
 from micro_worker.dem.tangent import condense, condensed_tangent  # noqa: E402
 
 
-def _shear(g):
-    return np.array([[1.0, g], [0.0, 1.0]])
-
-
 def _best(f, repeat=5):
     """Smallest wall time of ``repeat`` calls (the first, warm-up, call excluded)."""
     f()
@@ -71,7 +67,7 @@ def _loaded(state, params, frame, increments=3, dg=2e-4):
     committed = res.state
     for k in range(1, increments + 1):
         committed = res.state
-        res = relax(res.state, _shear(dg * k), params, frame=frame)
+        res = relax(res.state, C.shear(dg * k), params, frame=frame)
         assert res.converged, res.flags
     return committed, res
 
@@ -130,9 +126,9 @@ def consistency(n, seed, pre, dg, update="path"):
     g = 0.0
     while g < pre - 1e-12:
         g += min(2e-4, pre - g)
-        res = relax(res.state, _shear(g), params)
+        res = relax(res.state, C.shear(g), params)
     committed = res.state
-    trial = relax(committed, _shear(g + dg), params)
+    trial = relax(committed, C.shear(g + dg), params)
     A_map = fd_tangent(
         committed, params.with_(tol=1e-8, stress_tol=1e-8), F=trial.state.F, step=1e-6
     )

@@ -14,6 +14,24 @@ def shear(gamma):
     return np.array([[1.0, gamma], [0.0, 1.0]])
 
 
+def max_rel_diff(A, B):
+    """max |A − B| / max |B|."""
+    return float(np.max(np.abs(A - B)) / np.max(np.abs(B)))
+
+
+def stored_case(name):
+    """A committed RVE state and a deformation gradient kept in tests/micro/data/NAME (its
+    ``description`` attribute says where they are from)."""
+    from pathlib import Path
+
+    import h5py
+
+    from micro_worker.dem.state import load_state
+
+    with h5py.File(Path(__file__).parent / "micro" / "data" / name, "r") as fh:
+        return load_state(fh["state"]), np.array(fh.attrs["F"])
+
+
 def triangular_lattice(nx, ny, radius, spacing, offset=(0.1, 0.1)):
     """Triangular lattice of equal disks; ny must be even for periodicity."""
     assert ny % 2 == 0

@@ -10,7 +10,7 @@ from micro_worker.dem.loading import run_path, simple_shear_path
 from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.relax import MAX_ITER, LinearCoulomb, RelaxParams, relax
 
-from helpers import KN, KT, shear
+from helpers import KN, KT, shear, stored_case
 
 
 def unbalanced_ratio(state, contact):
@@ -249,20 +249,8 @@ def test_cut_back_halves_a_failing_increment_and_equals_the_refined_path(packing
 
 
 # --------------------------------------------------------------- fallback method
-def _fire_cycle_case():
-    """A committed 64-disk state and an F at which FIRE cycles (tests/micro/data/fire_cycle.h5)."""
-    from pathlib import Path
-
-    import h5py
-
-    from micro_worker.dem.state import load_state
-
-    with h5py.File(Path(__file__).parent / "data" / "fire_cycle.h5", "r") as fh:
-        return load_state(fh["state"]), np.array(fh.attrs["F"])
-
-
 def test_fire_cycle_is_retried_by_damped_dynamics():
-    state, F = _fire_cycle_case()
+    state, F = stored_case("fire_cycle.h5")  # FIRE cycles there per iteration
     params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5), max_iter=20_000)
     fire = relax(state, F, params)
     assert fire.status == MAX_ITER and fire.method == "fire"

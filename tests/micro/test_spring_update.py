@@ -13,7 +13,7 @@ from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, fd_tangent, relax
 from micro_worker.dem.tangent import condense
 
-from helpers import KN, KT, shear
+from helpers import KN, KT, max_rel_diff, shear, stored_case
 
 
 def _params(mu, update, **kw):
@@ -21,10 +21,6 @@ def _params(mu, update, **kw):
         contact=LinearCoulomb(kn=KN, kt=KT, mu=mu), tol=1e-9, stress_tol=1e-9,
         max_iter=300_000, spring_update=update, **kw,
     )  # fmt: skip
-
-
-def _rel(A, B):
-    return float(np.max(np.abs(A - B)) / np.max(np.abs(B)))
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +65,7 @@ def test_the_condensed_tangent_is_the_derivative_of_the_increment_map(packings, 
     cond = condense(trial.state, params, frame)
     assert cond.sliding > 0  # the increment slides contacts: the slip branch is exercised
     A_map = fd_tangent(committed, params, frame=frame, F=trial.state.F, step=1e-6)
-    err = _rel(cond.A, A_map)
+    err = max_rel_diff(cond.A, A_map)
     assert err < 2e-3, err
 
 
@@ -84,7 +80,7 @@ def test_the_increment_map_does_not_depend_on_the_relaxation_method(packings):
         fire = relax(committed, F, params)
         damped = relax(committed, F, params.with_(method="damped"))
         assert fire.converged and damped.converged
-        gaps[name] = _rel(fire.P, damped.P)
+        gaps[name] = max_rel_diff(fire.P, damped.P)
     assert gaps["increment"] < 1e-7, gaps
     assert gaps["path"] > 100 * gaps["increment"], gaps
 
@@ -127,7 +123,7 @@ def test_a_relaxation_without_progress_goes_on_per_iteration_or_is_flagged(packi
     assert switched.iterations > switched.path_from
     # switched at iteration 11, far from equilibrium, it is mostly a per-iteration relaxation:
     # measured 1.3e-2 from the increment's solution
-    assert _rel(switched.P, plain.P) < 3e-2
+    assert max_rel_diff(switched.P, plain.P) < 3e-2
     path = inc.with_(spring_update="path", stall_window=5)
     stalled = relax(committed, F, path)
     assert stalled.flags == ["no_progress"] and np.isnan(stalled.P).all()
@@ -152,25 +148,12 @@ def test_spring_update_is_checked_and_round_trips():
     assert RelaxParams.from_dict(RelaxParams().to_dict()).spring_update == "path"
 
 
-def _increment_cycle_case():
-    """A committed 256-disk state and an F at which FIRE cycles per increment
-    (tests/micro/data/increment_cycle.h5, its description attribute says where it is from)."""
-    from pathlib import Path
-
-    import h5py
-
-    from micro_worker.dem.state import load_state
-
-    with h5py.File(Path(__file__).parent / "data" / "increment_cycle.h5", "r") as fh:
-        return load_state(fh["state"]), np.array(fh.attrs["F"])
-
-
 def test_the_per_increment_cycle_of_fire_goes_on_per_iteration_near_the_increment_solution():
     """Measured: FIRE hovers at 2e-4–2e-3 for 30 000 iterations per increment; after the switch
     to per-iteration springs at 2 305 it converges 49 iterations later, 0.15 % from the
     increment's solution (damped dynamics to 1e-8, 3 866 iterations), where per-iteration
     springs from the start are 2.8 % off."""
-    state, F = _increment_cycle_case()
+    state, F = stored_case("increment_cycle.h5")  # FIRE cycles there per increment
     params = RelaxParams(contact=LinearCoulomb(kn=1e5, kt=5e4, mu=0.5), spring_update="increment")
     budget = relax(state, F, params.with_(stall_window=0, max_iter=20_000))
     assert budget.flags == ["max_iterations"]
@@ -183,7 +166,7 @@ def test_the_per_increment_cycle_of_fire_goes_on_per_iteration_near_the_incremen
     assert exact.converged and exact.path_from == -1
     path = relax(state, F, params.with_(spring_update="path"))
     assert path.converged
-    assert _rel(switched.P, exact.P) < 5e-3 < _rel(path.P, exact.P)
+    assert max_rel_diff(switched.P, exact.P) < 5e-3 < max_rel_diff(path.P, exact.P)
     # the hand-over is reported per point by the batch (and so in result.json per step)
     from micro_worker.service.batch import TangentSettings, evaluate_points
 

@@ -11,7 +11,7 @@ from micro_worker.dem.packing import generate_packing
 from micro_worker.dem.relax import BoundaryParams, LinearCoulomb, RelaxParams, fd_tangent, relax
 from micro_worker.dem.tangent import condense, condensed_tangent, linearization
 
-from helpers import KN, KT, shear, triangular_lattice
+from helpers import KN, KT, max_rel_diff, shear, triangular_lattice
 
 STICK = RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-9, stress_tol=1e-9)
 
@@ -23,7 +23,7 @@ def test_condensed_equals_finite_differences(packing64):
     A_fd = fd_tangent(res.state, STICK)
     # measured 9.6e-7; the initial-stress term (∂(J F⁻ᵀ)/∂F at fixed σ) is 1.7e-3 of |A|:
     # dropping it or flipping its sign must fail this
-    err = _rel(res.A, A_fd)
+    err = max_rel_diff(res.A, A_fd)
     assert err < 5e-6, err
     # major symmetry of a hyperelastic-like sticking state holds to the relax noise
     # (measured 6.7e-5)
@@ -43,11 +43,6 @@ def test_condensed_tangent_of_the_lattice_is_analytic(method):
     # sparse: one particle's translation holds the rigid mode; dense: the SVD drops it
     assert info["dofs"] == 3 * 64 - (2 if method == "sparse" else 0)
     assert info["method"] == method
-
-
-def _rel(A, B):
-    """max |A − B| / max |B|."""
-    return float(np.max(np.abs(A - B)) / np.max(np.abs(B)))
 
 
 def _framed(bc, eps=100.0, base=STICK):
@@ -103,11 +98,11 @@ def test_fd_tangent_with_a_frame(packing64, framed64):
     res = relax(framed, np.eye(2), params, frame=frame, tangent="fd")
     periodic = relax(packing64, np.eye(2), STICK, tangent="condensed")
     # the penalty error at ε_f = 1000 k_n: measured 1.9e-4
-    err = _rel(res.A, periodic.A)
+    err = max_rel_diff(res.A, periodic.A)
     assert err < 6e-4, err
     # the condensed tangent of the frame (relax passes the frame through) is the FD one
     condensed = relax(framed, np.eye(2), params, frame=frame, tangent="condensed")
-    err = _rel(condensed.A, res.A)  # measured 5.4e-5 (FD of relaxations to tol 1e-8)
+    err = max_rel_diff(condensed.A, res.A)  # measured 5.4e-5 (FD of relaxations to tol 1e-8)
     assert err < 3e-4, err
 
 
@@ -120,7 +115,7 @@ def test_condensed_equals_finite_differences_on_a_frame(sheared, bc, method):
     res, params, frame = sheared(bc)
     A, info = condensed_tangent(res.state, params, frame=frame, method=method)
     A_fd = fd_tangent(res.state, params, frame=frame)
-    err = _rel(A, A_fd)  # measured 3.5e-6 (D), 5.8e-6 (P), 3.2e-6 (S)
+    err = max_rel_diff(A, A_fd)  # measured 3.5e-6 (D), 5.8e-6 (P), 3.2e-6 (S)
     assert err < 3e-5, err
     assert info["rattlers"] > 0 and info["sliding"] == 0
     if method == "dense":  # the rattlers' modes are regularized, not an error
@@ -132,7 +127,7 @@ def test_condensed_equals_finite_differences_on_a_frame(sheared, bc, method):
     # relax(..., tangent="condensed") on a frame gives the sparse route's A
     again = relax(res.state, res.state.F, params, frame=frame, tangent="condensed")
     sparse, _ = condensed_tangent(res.state, params, frame=frame)
-    assert _rel(again.A, sparse) < 1e-12  # measured 0
+    assert max_rel_diff(again.A, sparse) < 1e-12  # measured 0
 
 
 @pytest.mark.parametrize("case", ["periodic", "D", "P", "S", "sliding"])
@@ -148,7 +143,7 @@ def test_linearized_stress_is_the_relaxation_stress(sheared, sliding, case):
     if case == "sliding":
         assert lin.n_sliding > 0
     r, P = lin.evaluate(np.zeros(3 * lin.n))
-    assert _rel(P, res.P) < 1e-8
+    assert max_rel_diff(P, res.P) < 1e-8
     # and the residual is the relaxation's: equilibrium to the tolerance (|P| √|V|: a force scale)
     assert np.abs(r).max() < 1e-6 * np.abs(P).max() * np.sqrt(res.state.reference_volume)
 
@@ -162,7 +157,7 @@ def test_frame_p_condensed_tangent_approaches_the_periodic_one(packing64, framed
     for eps in (10.0, 100.0, 1000.0):
         res = relax(framed, np.eye(2), _framed("P", eps), frame=frame, tangent="condensed")
         assert res.converged, res.flags
-        errors.append(_rel(res.A, periodic.A))
+        errors.append(max_rel_diff(res.A, periodic.A))
     assert errors[2] < 0.02
     assert errors[1] < 0.2 * errors[0] and errors[2] < 0.2 * errors[1]
 
@@ -181,8 +176,8 @@ def test_sliding_branch_follows_the_loading(sliding, method):
     ahead = relax(res.state, F, params)
     assert ahead.converged
     column = (ahead.P - res.P) / h
-    err_auto = _rel(A_auto[:, :, 0, 1], column)
-    err_stick = _rel(A_stick[:, :, 0, 1], column)
+    err_auto = max_rel_diff(A_auto[:, :, 0, 1], column)
+    err_stick = max_rel_diff(A_stick[:, :, 0, 1], column)
     assert err_auto < 0.01, err_auto
     assert err_auto < 0.1 * err_stick
     # sliding softens the shear response: the slip tangent is below the elastic one
@@ -255,9 +250,9 @@ def test_sparse_condensation_equals_the_dense_one(loaded, shape, bc, mu):
     assert c.sliding == info["sliding"]
     if mu < 1:
         assert c.sliding > 0  # the slip branch is exercised
-    assert _rel(c.P, res.P) < 1e-9  # the linearization is taken at the relaxed state
+    assert max_rel_diff(c.P, res.P) < 1e-9  # the linearization is taken at the relaxed state
     tol = 1e-7 if shape == "disk" else 2e-5
-    assert _rel(c.A, A_dense) < tol, _rel(c.A, A_dense)
+    assert max_rel_diff(c.A, A_dense) < tol, max_rel_diff(c.A, A_dense)
 
 
 def test_removing_a_particle_removes_its_contact(loaded):
@@ -271,7 +266,7 @@ def test_removing_a_particle_removes_its_contact(loaded):
     c = condense(res.state, params)
     assert c.removed > c.rattlers
     A_dense, _ = condensed_tangent(res.state, params, method="dense")
-    assert _rel(c.A, A_dense) < 1e-7
+    assert max_rel_diff(c.A, A_dense) < 1e-7
 
 
 def test_disk_stiffness_equals_differenced_geometry(loaded):
@@ -343,7 +338,7 @@ def test_fluctuation_response_predicts_the_relaxation(loaded):
     assert err < 1e-2, err
     # and the stress: P(F + ΔF) = P + A : ΔF to second order
     linear = res.P + np.einsum("ijkl,kl->ij", c.A, dF)
-    assert _rel(after.P - res.P, linear - res.P) < 1e-2
+    assert max_rel_diff(after.P - res.P, linear - res.P) < 1e-2
 
 
 def test_a_failed_sparse_solve_hands_over_to_the_dense_route(loaded, monkeypatch):
@@ -353,7 +348,7 @@ def test_a_failed_sparse_solve_hands_over_to_the_dense_route(loaded, monkeypatch
     c = condense(res.state, params)
     assert c.method == "dense" and c.residual == np.inf
     A_dense, _ = condensed_tangent(res.state, params, method="dense")
-    assert _rel(c.A, A_dense) < 1e-12
+    assert max_rel_diff(c.A, A_dense) < 1e-12
 
 
 def test_condensed_tangent_rejects_an_unknown_method(packing64):
@@ -370,4 +365,4 @@ def test_a_failed_pair_geometry_hands_over_to_the_dense_route(loaded, monkeypatc
     c = condense(res.state, params)
     assert c.method == "dense" and c.failed == 1
     A_dense, _ = condensed_tangent(res.state, params, method="dense")
-    assert _rel(c.A, A_dense) < 1e-12
+    assert max_rel_diff(c.A, A_dense) < 1e-12

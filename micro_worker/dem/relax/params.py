@@ -82,9 +82,8 @@ class RelaxParams:
         goes on from where it is with the springs updated per iteration (once: per increment
         nothing dissipates, and FIRE or damped dynamics can cycle between stick and slip
         states; ``RelaxResult.path_from`` says when; the window then closes), one under
-        "path" ends with
-        ``no_progress`` (retried by ``fallback``).  None: 2000 per increment, off per
-        iteration; 0: off.
+        "path" ends with ``no_progress`` (retried by ``fallback``).  None: 2000 per
+        increment, off per iteration; 0: off.
     """
 
     contact: LinearCoulomb = field(default_factory=LinearCoulomb)
