@@ -173,3 +173,22 @@ def test_the_per_increment_cycle_of_fire_goes_on_per_iteration_near_the_incremen
     batch = evaluate_points([state, state], np.stack([F, state.F]), [params] * 2, None, False,
                             TangentSettings())  # fmt: skip
     np.testing.assert_array_equal(batch.path_springs, [True, False])
+
+
+def test_the_lattice_modulus_holds_per_increment():
+    """A perfect triangular lattice (not a generated packing) sheared per increment gives the
+    analytic shear modulus μ = √3/4 (k_n + k_t) − ¾ p₀ (p₀ the pre-stress of the overlap), as
+    per iteration, and its condensed tangent is that modulus too."""
+    from helpers import triangular_lattice
+
+    r, spacing = 1.0, 2.0 - 1e-3
+    params = _params(0.5, "increment")
+    state = relax(triangular_lattice(8, 8, r, spacing), np.eye(2), params).state
+    p0 = np.sqrt(3) * KN * 1e-3 / spacing
+    modulus = np.sqrt(3) / 4 * (KN + KT) - 0.75 * p0
+    gamma = 1e-6  # far below slip: μ f_n / k_t ≈ 1.7e-3 of the spacing
+    res = relax(state, shear(gamma), params)
+    assert res.converged
+    start = relax(state, np.eye(2), params)  # the relaxed lattice again: 0 iterations
+    assert (res.P[0, 1] - start.P[0, 1]) / gamma == pytest.approx(modulus, rel=1e-3)
+    assert condense(res.state, params).A[0, 1, 0, 1] == pytest.approx(modulus, rel=1e-4)
