@@ -30,12 +30,14 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from micro_worker.dem.checks import MAX_STRETCH, overstretched
 from micro_worker.status import Status
 
 # Plain ints (the status arrays are int64), their values from the one table of flags.
 STATUS_OK = int(Status.OK)
 """Converged: the point's stress (and tangent) are valid."""
 STATUS_NONPOSITIVE_JACOBIAN = int(Status.NONPOSITIVE_JACOBIAN)
+STATUS_STRETCH_LIMIT = int(Status.STRETCH_LIMIT)
 """det F <= 0 or F not finite: the point is inverted and was not evaluated."""
 
 
@@ -75,6 +77,12 @@ class MaterialResponse:
                 f"inverted deformation (det F <= 0 or not finite) at {inverted.size} of "
                 f"{self.status.size} Gauss points (first point {inverted[0]})"
             )
+        stretched = np.flatnonzero(self.status & STATUS_STRETCH_LIMIT)
+        if stretched.size:
+            return (
+                f"a principal stretch beyond [1/{MAX_STRETCH:g}, {MAX_STRETCH:g}] at "
+                f"{stretched.size} of {self.status.size} Gauss points (first point {stretched[0]})"
+            )
         return (
             f"material status nonzero at {bad.size} of {self.status.size} Gauss points "
             f"(codes {sorted(set(int(s) for s in self.status[bad]))}, first point {bad[0]})"
@@ -89,16 +97,24 @@ def inverted_points(F: np.ndarray) -> np.ndarray:
         return ~(np.isfinite(F).all(axis=(1, 2)) & (det > 0.0))
 
 
-def inverted_response(inverted: np.ndarray, need_tangent: bool) -> MaterialResponse:
-    """The answer for a call with inverted points, given without calling the material
-    (an RVE cannot be deformed by det F <= 0): NaN everywhere, the inverted points flagged."""
-    n = inverted.shape[0]
-    status = np.where(inverted, STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
+def unevaluable_status(F: np.ndarray) -> np.ndarray:
+    """Per deformation gradient (n, 2, 2) the status of a point no material is called at:
+    :data:`STATUS_NONPOSITIVE_JACOBIAN` (not finite, det F <= 0), :data:`STATUS_STRETCH_LIMIT`
+    (a principal stretch beyond :data:`micro_worker.dem.checks.MAX_STRETCH`), else OK."""
+    status = np.where(inverted_points(F), STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
+    return np.where(overstretched(F), STATUS_STRETCH_LIMIT, status)
+
+
+def inverted_response(status: np.ndarray, need_tangent: bool) -> MaterialResponse:
+    """The answer for a call with points that cannot be evaluated (``status`` of
+    :func:`unevaluable_status`), given without calling the material (an RVE cannot be
+    deformed by det F <= 0, nor stretched a hundredfold): NaN everywhere, those points flagged."""
+    n = status.shape[0]
     return MaterialResponse(
         np.full((n, 2, 2), np.nan),
         np.full((n, 2, 2, 2, 2), np.nan) if need_tangent else None,
         None,
-        status,
+        np.asarray(status),
     )
 
 

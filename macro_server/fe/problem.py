@@ -30,7 +30,12 @@ from macro_server.fe.bc import (
     reactions,
 )
 from macro_server.fe.elements import Kinematics, deformation_gradients
-from macro_server.fe.material import Material, MaterialResponse, inverted_points, inverted_response
+from macro_server.fe.material import (
+    Material,
+    MaterialResponse,
+    inverted_response,
+    unevaluable_status,
+)
 from macro_server.fe.mesh import Mesh
 
 
@@ -129,15 +134,16 @@ def evaluate(
 
     If the material reports a failure (any nonzero status) the residual is NaN where
     the stress is; callers check ``evaluation.response.ok`` first. An iterate that
-    inverts a Gauss point (det F <= 0, or F not finite) is such a failure, reported
-    without calling the material (status ``STATUS_NONPOSITIVE_JACOBIAN``): the solvers
-    then cut the step back.
+    inverts a Gauss point (det F <= 0, or F not finite) or stretches it beyond
+    :data:`micro_worker.dem.checks.MAX_STRETCH` is such a failure, reported without calling
+    the material (status ``STATUS_NONPOSITIVE_JACOBIAN`` or ``STATUS_STRETCH_LIMIT``): the
+    solvers then cut the step back.
     """
     kin = problem.kinematics
     F = deformation_gradients(kin, u)
-    inverted = inverted_points(F)
-    if inverted.any():
-        response = inverted_response(inverted, need_tangent)
+    unevaluable = unevaluable_status(F)
+    if unevaluable.any():
+        response = inverted_response(unevaluable, need_tangent)
     else:
         response = problem.material.evaluate(F, committed_states, need_tangent=need_tangent)
     loads = pressure_forces(problem.mesh, problem.pressures, u, lam, need_tangent)

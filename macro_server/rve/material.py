@@ -32,7 +32,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from macro_server.fe.material import MaterialResponse, inverted_points
+from macro_server.fe.material import MaterialResponse, unevaluable_status
+from micro_worker.dem.checks import MAX_STRETCH
 from micro_worker.dem.relax import RelaxParams
 from micro_worker.service.batch import TANGENT_FAILED, TangentSettings, evaluate_points
 
@@ -77,15 +78,17 @@ _PER_POINT = (
 
 def check_deformation_gradients(F, n_states: int) -> np.ndarray:
     """F as a float (n, 2, 2) array; ValueError unless it matches ``n_states`` points and
-    every F is finite with det F > 0."""
+    every F is finite with det F > 0 and principal stretches within
+    [1/MAX_STRETCH, MAX_STRETCH] (:mod:`micro_worker.dem.checks`)."""
     F = np.asarray(F, dtype=np.float64)
     n = F.shape[0]
     if F.shape != (n, 2, 2) or n_states != n:
         raise ValueError(f"evaluate: F of shape {F.shape} for {n_states} committed states")
-    bad = np.flatnonzero(inverted_points(F))
+    bad = np.flatnonzero(unevaluable_status(F))
     if bad.size:
         raise ValueError(
-            f"evaluate: F must be finite with det F > 0; Gauss points {bad[:10].tolist()}"
+            f"evaluate: F must be finite with det F > 0 and principal stretches in "
+            f"[1/{MAX_STRETCH:g}, {MAX_STRETCH:g}]; Gauss points {bad[:10].tolist()}"
         )
     return F
 

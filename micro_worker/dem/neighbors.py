@@ -89,8 +89,16 @@ def build_pairs(x, radii, h, skin):
     empty_i = np.zeros(0, np.int64)
     if rc >= 0.5 * min(w0, w1):
         return PairList(empty_i, empty_i.copy(), np.zeros((0, 2)), np.bool_(False))
-    nb0 = int(w0 / rc)
-    nb1 = int(w1 / rc)
+    most = 4 * n + 16
+    nb0 = int(min(w0 / rc, most))  # in floats first: a huge cell must not overflow int64
+    nb1 = int(min(w1 / rc, most))
+    # bins wider than the cut-off are still exact (the 3 × 3 stencil covers it); capping their
+    # number at ~4 n keeps a stretched cell (a wild F) from allocating a bin table by its area
+    while nb0 * nb1 > most and max(nb0, nb1) > 3:
+        if nb0 >= nb1:
+            nb0 = max(3, nb0 // 2)
+        else:
+            nb1 = max(3, nb1 // 2)
     buf = np.zeros(2)
     if nb0 < 3 or nb1 < 3:
         # small cell: all pairs, minimum image

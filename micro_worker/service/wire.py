@@ -14,7 +14,8 @@ Kinds
     request : str, unique id of this attempt of a batch (hex, 8–64 characters)
     step : int ≥ 0, the committed step the RVE states are restored from
     points : (k,) int64 Gauss-point indices, distinct, ≥ 0, 1 ≤ k ≤ MAX_POINTS
-    F : (k, 2, 2) float64, finite, det F > 0
+    F : (k, 2, 2) float64, finite, det F > 0, principal stretches in [1/100, 100]
+    (:data:`micro_worker.dem.checks.MAX_STRETCH`)
     tangent : bool, also return A = ∂P/∂F
     persist : bool, write the trial states to the store now (else the worker holds them in
     memory until a ``persist`` asks for them: most iterations' trial states are never
@@ -55,6 +56,8 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
+from micro_worker.dem.checks import MAX_STRETCH, overstretched
 
 WIRE_VERSION = 2
 MAX_POINTS = 100_000  # Gauss points in one batch
@@ -148,7 +151,8 @@ def decode(payload) -> dict[str, Any]:
     if not isinstance(message, dict):
         raise WireError("payload", f"expected a map, got {type(message).__name__}")
     version = message.get("v")
-    if version != WIRE_VERSION:
+    # 2.0 == 2 and True == 1 in Python: the version must be the integer itself
+    if type(version) is not int or version != WIRE_VERSION:
         raise WireError(
             "v", f"wire version {version!r} is not supported (this side speaks {WIRE_VERSION})"
         )
@@ -216,6 +220,13 @@ def _validate_solve(m):
     F = _array(m, "F", np.float64, (k, 2, 2))
     if not np.all(np.isfinite(F)) or np.any(np.linalg.det(F) <= 0.0):
         raise WireError("F", "every F must be finite with det F > 0")
+    stretched = np.flatnonzero(overstretched(F))
+    if stretched.size:
+        raise WireError(
+            "F",
+            f"the principal stretches of every F must lie in [1/{MAX_STRETCH:g}, "
+            f"{MAX_STRETCH:g}] (point {int(points[stretched[0]])} is outside)",
+        )
     _field(m, "tangent", bool, "a bool")
     _field(m, "persist", bool, "a bool")
 

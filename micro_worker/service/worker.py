@@ -35,6 +35,7 @@ re-sends them at once, then withdraws the token and closes the session.
 from __future__ import annotations
 
 import errno
+import gc
 import logging
 import os
 import queue
@@ -44,6 +45,7 @@ import time
 from collections import OrderedDict
 from pathlib import Path
 
+from micro_worker.dem.relax.predictor import CONDENSATIONS
 from micro_worker.service import wire
 from micro_worker.service.batch import evaluate_points
 from micro_worker.service.keys import Keys
@@ -212,7 +214,17 @@ class Worker:
         except (wire.WireError, StoreError, ValueError, OSError) as exc:
             log.warning("worker %s: request %s rejected: %s", self.worker_id, request, exc)
             return False, self.error(request, exc)
-        except Exception as exc:  # a bug or MemoryError: answer, and keep serving
+        except MemoryError:
+            # what the failed request held is garbage now, but the caches may be what filled
+            # the memory: drop them, so that the next request starts from an empty worker
+            log.exception("worker %s: request %s ran out of memory", self.worker_id, request)
+            self.release_memory()
+            return False, self.error(
+                request,
+                RuntimeError("MemoryError: the worker ran out of memory; its caches were freed"),
+                retry=True,
+            )
+        except Exception as exc:  # a bug: answer, and keep serving
             log.exception("worker %s: request %s failed", self.worker_id, request)
             return False, self.error(
                 request, RuntimeError(f"{type(exc).__name__}: {exc}"), retry=False
@@ -311,6 +323,16 @@ class Worker:
         finally:
             self.held.forget(job)
         return wire.encode("persist_reply", worker=self.worker_id, files=files, missing=missing)
+
+    def release_memory(self) -> None:
+        """Drop every cache (restored states, held trial states, set-ups, condensations);
+        held trial states are then reported ``missing`` by the next ``persist`` and recomputed."""
+        self.cache.items.clear()
+        self.held.batches.clear()
+        self.held.count = 0
+        self._setups = {}
+        CONDENSATIONS.clear()
+        gc.collect()
 
     def error(self, request, exc, retry: bool | None = None) -> bytes:
         """An ``error`` message; ``retry``: another worker may succeed.  Default: a store

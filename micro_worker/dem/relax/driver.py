@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from micro_worker.dem.checks import MAX_STRETCH, overstretched
 from micro_worker.dem.constraints import BC_CODES
 from micro_worker.dem.frame import frame_constraint
 from micro_worker.dem.relax.loop import OK, Control, History, relax_loop
@@ -244,8 +245,13 @@ def _relax_once(
     if F_new.shape != (2, 2) or not np.all(np.isfinite(F_new)):
         raise ValueError(f"F_new: expected a finite (2, 2) array, got shape {F_new.shape}")
     J = float(np.linalg.det(F_new))
-    if J <= 0.0:
+    if not J > 0.0:
         raise ValueError(f"F_new: det(F) = {J:g} must be > 0")
+    if overstretched(F_new)[0]:
+        raise ValueError(
+            f"F_new: a principal stretch of {np.linalg.svd(F_new, compute_uv=False)} is outside "
+            f"the admissible range [1/{MAX_STRETCH:g}, {MAX_STRETCH:g}]"
+        )
     if tangent not in (None, "fd", "condensed"):
         raise ValueError(f"tangent: {tangent!r} is not one of [None, 'fd', 'condensed']")
     bc = BC_CODES[params.boundary.bc]
