@@ -1,10 +1,14 @@
 # A complete fe2dem deployment: a zenoh router, the job API (which hosts the macro server) and
 # micro workers, sharing the RVE store volume.
 #
+#   export FE2DEM_ZENOH_PASSWORD=$(python -c "import secrets; print(secrets.token_hex(16))")
 #   docker compose -f docker/compose.yaml up -d --scale worker=4
 #   curl -H "Authorization: Bearer $FE2DEM_API_TOKEN" http://127.0.0.1:8000/health
 #
-# Workers on other machines: run the same image (or `pip install .`) there with
+# Every zenoh session authenticates with FE2DEM_ZENOH_USER / FE2DEM_ZENOH_PASSWORD (the
+# router admits that user alone): a process without them cannot join as a worker.
+# Workers on other machines: run the same image (or `pip install .`) there with the same two
+# variables set and
 #   fe2dem worker --connect tcp/<router host>:7447 --store <the same store, e.g. an NFS mount>
 # The store must be one shared filesystem for all workers and the API.
 name: fe2dem
@@ -14,6 +18,9 @@ x-image: &image
   build:
     context: ..
     dockerfile: docker/Dockerfile
+  environment:
+    FE2DEM_ZENOH_USER: ${FE2DEM_ZENOH_USER:-fe2dem}
+    FE2DEM_ZENOH_PASSWORD: ${FE2DEM_ZENOH_PASSWORD:?set FE2DEM_ZENOH_PASSWORD (the zenoh network's password)}
 
 services:
   router:

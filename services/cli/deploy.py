@@ -38,6 +38,12 @@ def add_parsers(sub) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     _zenoh_args(router, connect=False, listen=True)
+    router.add_argument(
+        "--users-file",
+        default=None,
+        help="the users admitted (lines user:password; sessions present FE2DEM_ZENOH_USER and "
+        "FE2DEM_ZENOH_PASSWORD); required to listen beyond loopback",
+    )
     router.set_defaults(handler=run_router)
     worker = sub.add_parser(
         "worker",
@@ -89,6 +95,7 @@ def _zenoh_settings(args, mode):
             connect=tuple(getattr(args, "connect", []) or ()),
             listen=tuple(getattr(args, "listen", []) or ()),
             config_file=args.zenoh_config,
+            users_file=getattr(args, "users_file", None),
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -97,14 +104,24 @@ def _zenoh_settings(args, mode):
 def run_router(args) -> int:
     """``fe2dem router``."""
     from micro_worker.service.keys import Keys
+    from micro_worker.service.transport import PASSWORD_ENV, USER_ENV, is_loopback_endpoint
     from services.cluster import run_router, stop_on_signals
 
     setup_logging(args.log_level)
     Keys(args.namespace)
     if not args.listen and not args.zenoh_config:
         raise CliError("--listen: give at least one endpoint, e.g. tcp/127.0.0.1:7447")
+    settings = _zenoh_settings(args, "router")
+    exposed = [e for e in args.listen if not is_loopback_endpoint(e)]
+    if exposed and not settings.authenticated and not args.zenoh_config:
+        # anyone who reaches an open router can declare a worker and forge stresses
+        raise CliError(
+            f"--listen {exposed[0]}: beyond loopback the router must authenticate its sessions: "
+            f"give --users-file (lines user:password) or set {USER_ENV} and {PASSWORD_ENV}, "
+            "or a --zenoh-config with authentication (e.g. mutual TLS)"
+        )
     run_router(
-        _zenoh_settings(args, "router"),
+        settings,
         stop_on_signals(),
         on_ready=lambda: print(f"router listening on {', '.join(args.listen)}", flush=True),
     )

@@ -3,6 +3,7 @@
 ``fe2dem`` CLI the tests run."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from micro_worker.service.transport import PASSWORD_ENV, USER_ENV
 from services.cli import build_parser
 
 DOCKER = Path(__file__).resolve().parents[2] / "docker"
@@ -32,6 +34,7 @@ def config():
         capture_output=True,
         text=True,
         timeout=60,
+        env={**os.environ, PASSWORD_ENV: "a-test-password"},
     )
     assert run.returncode == 0, run.stderr
     return json.loads(run.stdout)
@@ -48,6 +51,20 @@ def test_compose_file_is_valid_and_complete(config):
         assert services[name]["healthcheck"]["test"][0] == "CMD"
         assert services[name]["build"]["dockerfile"] == "docker/Dockerfile"
     assert "replicas" not in services["worker"].get("deploy", {})  # scaled by --scale worker=N
+    for name in services:  # every zenoh session authenticates (the router listens on 0.0.0.0)
+        env = services[name]["environment"]
+        assert env[USER_ENV] == "fe2dem" and env[PASSWORD_ENV] == "a-test-password"
+
+
+def test_compose_refuses_to_start_without_the_zenoh_password():
+    binary = _compose_binary()
+    env = {k: v for k, v in os.environ.items() if k != PASSWORD_ENV}
+    run = subprocess.run(
+        [binary, "-f", str(DOCKER / "compose.yaml"), "config"],
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    # (compose-go's `config` exits 0 here, but renders nothing and names the variable)
+    assert f"required variable {PASSWORD_ENV} is missing" in run.stderr and not run.stdout
 
 
 def test_container_commands_are_fe2dem_commands(config):
