@@ -16,7 +16,15 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    model_validator,
+)
 
 from macro_server.fe.element_types import ELEMENT_NAMES, PATTERNS, element_type, fbar_types
 from macro_server.fe.solvers import LINE_SEARCH_KINDS, LineSearch
@@ -34,6 +42,48 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 class JobError(ValueError):
     """A job file or body that cannot be run; the message names every wrong field."""
+
+
+NAME_MAX = 200
+
+
+def _describe_char(ch: str) -> str:
+    return f"U+{ord(ch):04X}"
+
+
+def check_name(name: str) -> str:
+    """A job name: 1 to :data:`NAME_MAX` printable characters (``str.isprintable``: no
+    control or format characters, no lone surrogates, no line or paragraph separators;
+    spaces and any script are fine). The error names the first offending character by its
+    code point, never by itself (a lone surrogate has no UTF-8)."""
+    rule = f"a job name is 1 to {NAME_MAX} printable characters"
+    if not name:
+        raise ValueError(f"{rule}; this one is empty")
+    if len(name) > NAME_MAX:
+        raise ValueError(f"{rule}; this one has {len(name)}, at most {NAME_MAX} are allowed")
+    for position, ch in enumerate(name):
+        if not ch.isprintable():
+            kind = "a lone surrogate" if 0xD800 <= ord(ch) <= 0xDFFF else "not printable"
+            raise ValueError(
+                f"{rule} (no control characters, no lone surrogates); character "
+                f"{position} is {_describe_char(ch)} ({kind})"
+            )
+    return name
+
+
+def printable(text, limit: int | None = None) -> str:
+    """``text`` with every character that is not printable escaped (``\\ud800``,
+    ``\\x07``) and cut to ``limit`` characters (``…`` appended): a string that is always safe
+    to show and to encode as UTF-8 (names and messages of records written by an old
+    version)."""
+    text = str(text)
+    if not text.isprintable():
+        text = "".join(
+            ch if ch.isprintable() else ch.encode("unicode_escape").decode("ascii") for ch in text
+        )
+    if limit is not None and len(text) > limit:
+        text = text[:limit] + "…"
+    return text
 
 
 class _Model(BaseModel):
@@ -252,7 +302,7 @@ class OutputSpec(_Model):
 class Job(_Model):
     """A whole job (the TOML file's top-level tables)."""
 
-    name: str = "job"
+    name: Annotated[str, AfterValidator(check_name)] = "job"
     mesh: RectangleMesh | GmshMesh = Field(default_factory=RectangleMesh, discriminator="type")
     bc: BoundaryConditions = Field(default_factory=BoundaryConditions)
     material: RVEMaterialSpec | NeoHookeSpec = Field(
@@ -273,12 +323,24 @@ class Job(_Model):
         return data
 
 
+SHOWN_MAX = 80  # characters of a wrong value shown in an error message
+
+
+def shown_value(value) -> str:
+    """`` = <repr>`` of a wrong value for an error message, cut to :data:`SHOWN_MAX`
+    characters (a 1 MB string is not echoed back)."""
+    text = repr(value)
+    if len(text) > SHOWN_MAX:
+        text = text[:SHOWN_MAX] + f"… ({len(text)} characters)"
+    return f" = {printable(text)}"
+
+
 def _format_errors(exc: ValidationError, source: str) -> str:
     lines = []
     for err in exc.errors():
         where = ".".join(str(p) for p in err["loc"]) or "(top level)"
         value = err.get("input")
-        shown = "" if isinstance(value, dict) else f" = {value!r}"
+        shown = "" if isinstance(value, dict) else shown_value(value)
         lines.append(f"{source}: {where}{shown}: {err['msg']}")
     return "\n".join(lines)
 

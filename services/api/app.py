@@ -17,8 +17,9 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from macro_server.job.schema import shown_value
 from services.api.config import ApiSettings
-from services.api.manager import JobManager
+from services.api.manager import JobManager, utf8_safe
 from services.api.routes import open_router, router
 
 log = logging.getLogger("fe2dem.api")
@@ -124,12 +125,25 @@ def _validation_problem(request: Request, exc: RequestValidationError) -> JSONRe
             loc = loc[1:]
         where = ".".join(str(p) for p in loc) or "(top level)"
         value = err.get("input")
-        shown = f" = {value!r}" if isinstance(value, (str, int, float, bool)) else ""
+        shown = shown_value(value) if isinstance(value, (str, int, float, bool)) else ""
         if err.get("type") == "extra_forbidden":
             shown = ""
         lines.append(f"{where}{shown}: {err['msg']}")
         detail.append({"loc": loc, "msg": err["msg"], "type": err["type"]})
     return JSONResponse(status_code=422, content={"detail": detail, "message": "\n".join(lines)})
+
+
+def _internal_error(request: Request, exc: Exception) -> JSONResponse:
+    """500 as JSON (never bare text) naming the error; the traceback goes to the log."""
+    log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+    return JSONResponse(
+        status_code=500,
+        content={
+            "detail": utf8_safe(
+                f"internal error of the job service ({type(exc).__name__}: {exc}); see its log"
+            )
+        },
+    )
 
 
 def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
@@ -167,6 +181,7 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     app.state.manager = manager
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_exception_handler(RequestValidationError, _validation_problem)
+    app.add_exception_handler(Exception, _internal_error)
     app.include_router(router)
     app.include_router(open_router)
     return app

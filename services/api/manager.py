@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from macro_server.fe.element_types import element_type
-from macro_server.job.schema import Job, JobError, parse_job
+from macro_server.job.schema import NAME_MAX, Job, JobError, parse_job, printable
 from micro_worker.files import write_json
 
 log = logging.getLogger("fe2dem.api")
@@ -84,12 +84,23 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
+def utf8_safe(text: str) -> str:
+    """``text`` with its lone surrogates (which have no UTF-8) escaped as ``\\udXXX``."""
+    if text.isascii():
+        return text
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def json_safe(value):
-    """JSON-safe copy: non-finite floats become None (JSON has no NaN)."""
+    """JSON-safe copy: non-finite floats become None (JSON has no NaN), lone surrogates in
+    strings are escaped (they have no UTF-8: a record or result written by an old version
+    may hold one)."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
+    if isinstance(value, str):
+        return utf8_safe(value)
     if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
+        return {utf8_safe(str(k)): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
     return value
@@ -172,7 +183,10 @@ class JobRecord:
         if not isinstance(data.get("job"), dict):
             raise ValueError("the record has no job")
         progress = dataclasses.asdict(_progress_type()())
-        progress.update({k: v for k, v in (data.get("progress") or {}).items() if k in progress})
+        saved = data.get("progress")
+        for key, value in (saved if isinstance(saved, dict) else {}).items():
+            if key in progress and _same_kind(value, progress[key]):
+                progress[key] = value
         if progress["residual"] is None:
             progress["residual"] = math.nan
         return cls(
@@ -180,27 +194,48 @@ class JobRecord:
             job=data["job"],
             state=data["state"],
             submitted=str(data.get("submitted") or _now()),
-            started=data.get("started"),
-            finished=data.get("finished"),
+            started=_optional_str(data.get("started")),
+            finished=_optional_str(data.get("finished")),
             message=str(data.get("message") or ""),
             runs=int(data.get("runs") or 0),
             progress=progress,
         )
 
     def view(self) -> dict:
-        """A JSON-safe snapshot (the API's job status)."""
-        return {
-            "id": self.id,
-            "name": self.job.get("name", "job"),
-            "state": self.state,
-            "submitted": self.submitted,
-            "started": self.started,
-            "finished": self.finished,
-            "message": self.message,
-            "cancel_requested": self.cancel_requested,
-            "material": (self.job.get("material") or {}).get("type"),
-            "progress": json_safe(dict(self.progress)),
-        }
+        """A JSON-safe snapshot (the API's job status). The name is shown printable and at
+        most :data:`~macro_server.job.schema.NAME_MAX` characters long (a record written
+        by an old version may hold any name: its unprintable characters are escaped);
+        the strings are valid UTF-8."""
+        material = self.job.get("material")
+        material = material.get("type") if isinstance(material, dict) else None
+        return json_safe(
+            {
+                "id": self.id,
+                "name": printable(self.job.get("name", "job"), NAME_MAX),
+                "state": self.state,
+                "submitted": self.submitted,
+                "started": self.started,
+                "finished": self.finished,
+                "message": self.message,
+                "cancel_requested": self.cancel_requested,
+                "material": material if isinstance(material, str) else None,
+                "progress": dict(self.progress),
+            }
+        )
+
+
+def _same_kind(value, default) -> bool:
+    """Whether a saved progress value may replace ``default`` (a record written by another
+    version may hold anything)."""
+    if isinstance(value, bool) or isinstance(default, bool):
+        return False
+    if isinstance(default, float):
+        return value is None or isinstance(value, (int, float))
+    return isinstance(value, type(default))
+
+
+def _optional_str(value) -> str | None:
+    return None if value is None else str(value)
 
 
 def _progress_type():

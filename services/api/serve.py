@@ -82,26 +82,30 @@ def _make_server(config, on_exit):
     return Server(config)
 
 
-def serve_on(settings: ApiSettings, session, dispatcher, keys) -> int:
-    """uvicorn on the application over an open zenoh ``session`` and ``dispatcher`` until it
-    is asked to stop; the job manager is stopped too. Returns 0 once served, 1 when the
-    server did not start."""
+def uvicorn_config(app, settings: ApiSettings):
+    """uvicorn's configuration of the service's ``app`` on ``settings``' address."""
     import uvicorn
 
-    from services.api.app import create_app
-    from services.api.manager import JobManager
-    from services.cluster import stop_on_signals
-
-    manager = JobManager(settings.store, dispatcher=dispatcher, session=session, keys=keys)
-    app = create_app(settings, manager)
-    config = uvicorn.Config(
+    return uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
         timeout_graceful_shutdown=5,
         log_level=settings.log_level.lower(),
     )
-    server = _make_server(config, on_exit=manager.end_streams)
+
+
+def serve_on(settings: ApiSettings, session, dispatcher, keys) -> int:
+    """uvicorn on the application over an open zenoh ``session`` and ``dispatcher`` until it
+    is asked to stop; the job manager is stopped too. Returns 0 once served, 1 when the
+    server did not start."""
+    from services.api.app import create_app
+    from services.api.manager import JobManager
+    from services.cluster import stop_on_signals
+
+    manager = JobManager(settings.store, dispatcher=dispatcher, session=session, keys=keys)
+    app = create_app(settings, manager)
+    server = _make_server(uvicorn_config(app, settings), on_exit=manager.end_streams)
     # uvicorn re-raises the signal it caught once it has shut down, under the handlers that
     # were there before it: ours only set an event, so the callers' finally-blocks run (the
     # zenoh session must be closed) and the exit status is 0

@@ -458,7 +458,14 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
         assert c.json("GET", "/jobs")["jobs"] == []  # nothing was queued
         assert list((tmp_path / "s" / "jobs").iterdir()) == []
         # just below the limits, the same kinds of bodies are accepted
-        fine = c.json("POST", "/jobs", {**_neo_hooke(), "name": "x" * 900_000}, expect=201)
+        padded = (json.dumps(_neo_hooke()) + " " * 900_000).encode()  # names are short
+        fine = c.json(
+            "POST",
+            "/jobs",
+            raw=padded,
+            headers={"Content-Type": "application/json"},
+            expect=201,
+        )
         assert c.wait(fine["id"])["state"] == "done"
 
 

@@ -1,0 +1,212 @@
+"""Defects of the REST job service (issue 13, items 1, 7, 8, 9), each reproduced over real
+HTTP on a real uvicorn server in a thread of this process (no zenoh: the manager has no
+dispatcher, and only neo-Hookean jobs run).
+
+What a client must see: a bad request is refused naming the field, header or path and the
+admissible values, never a bare-text 5xx, and it never breaks the service for the other
+clients; after a failed store write the state in memory is the state on disk.
+"""
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import uvicorn
+from test_api import Client, _neo_hooke
+
+from macro_server.job.schema import JobError, parse_job
+from services.api.app import create_app
+from services.api.config import ApiSettings
+from services.api.manager import JobManager
+from services.api.serve import uvicorn_config
+
+from helpers import bound_socket
+
+
+class LocalApi:
+    """``fe2dem api``'s application and uvicorn configuration (``serve.uvicorn_config``) in
+    a thread, on a socket bound here; the manager has no dispatcher."""
+
+    def __init__(self, store, **settings):
+        self.store = Path(store)
+        self.socket = bound_socket()
+        self.port = self.socket.getsockname()[1]
+        settings.setdefault("connect", ("tcp/127.0.0.1:7447",))  # never opened
+        self.settings = ApiSettings.build(store=self.store, port=self.port, **settings)
+        self.thread = None
+
+    def __enter__(self):
+        self.manager = JobManager(self.store, publish_interval_s=0.05)
+        app = create_app(self.settings, self.manager)
+        config = uvicorn_config(app, self.settings)
+        config.log_level = "warning"
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [self.socket]}, daemon=True
+        )
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            assert self.thread.is_alive() and time.monotonic() < deadline, "no start"
+            time.sleep(0.01)
+        token = self.settings.token
+        self.client = Client(self.port, token=token and token.get_secret_value())
+        return self
+
+    def __exit__(self, *exc):
+        if self.thread is not None:
+            self.manager.end_streams()
+            self.server.should_exit = True
+            self.thread.join(30)
+            assert not self.thread.is_alive(), "uvicorn did not stop"
+        self.socket.close()
+        return False
+
+
+def _problem(content) -> dict:
+    """A JSON error body (never bare text)."""
+    body = json.loads(content)
+    assert isinstance(body, dict) and "detail" in body, body
+    return body
+
+
+def _record(store, job_id) -> dict:
+    return json.loads((Path(store) / "jobs" / job_id / "record.json").read_text())
+
+
+# ------------------------------------------------------------------ item 1: job names
+BAD_NAMES = (
+    ("\ud800", "U+D800"),  # a lone surrogate: no UTF-8 for it
+    ("a\udfffb", "U+DFFF"),
+    ("tab\there", "U+0009"),
+    ("nul\x00", "U+0000"),
+    ("bell\x07", "U+0007"),
+    ("line\u2028sep", "U+2028"),
+    ("", "empty"),
+    ("x" * 201, "at most 200"),
+)
+
+
+@pytest.mark.parametrize("name, words", BAD_NAMES)
+def test_bad_job_names_are_refused_by_the_schema(name, words):
+    """The schema (job files and REST bodies alike) takes names of 1-200 printable
+    characters; the error names the field, the admissible values and the offending
+    character, escaped."""
+    with pytest.raises(JobError) as info:
+        parse_job({**_neo_hooke(), "name": name})
+    message = str(info.value)
+    assert "name" in message and words in message, message
+    assert "1 to 200 printable characters" in message, message
+    message.encode("utf-8")  # the message itself is printable
+    assert len(message) < 600, message  # the value is not echoed in full
+    for good in ("job", "ψ-shear №3 (ε = 1 %)", "a b", "x" * 200, "日本語"):
+        assert parse_job({**_neo_hooke(), "name": good}).name == good
+
+
+def test_a_lone_surrogate_name_is_a_422_and_the_service_keeps_serving(tmp_path):
+    """Reproduction: POST {"name": "\\ud800", ...} was 201, then every GET /jobs,
+    GET /jobs/{id}, /result and DELETE answered 500 for every client (also after a restart).
+    Now: 422 naming `name`, nothing stored, and the other routes answer."""
+    with LocalApi(tmp_path / "s") as api:
+        c = api.client
+        ok = c.json("POST", "/jobs", _neo_hooke(), expect=201)["id"]
+        raw = b'{"name": "\\ud800", "material": {"type": "neo_hooke", "mu": 1, "lam": 1}}'
+        status, _, content = c.request(
+            "POST", "/jobs", raw=raw, headers={"Content-Type": "application/json"}
+        )
+        assert status == 422, content
+        problem = _problem(content)
+        assert [d["loc"] for d in problem["detail"]] == [["name"]], problem
+        assert "U+D800" in problem["message"] and "printable" in problem["message"]
+        # 30 names of 990 kB each made GET /jobs 29.8 MB: now refused, 422, short answer
+        status, _, content = c.request("POST", "/jobs", {**_neo_hooke(), "name": "n" * 990_000})
+        assert status == 422 and len(content) < 2000, (status, len(content))
+        assert "at most 200" in _problem(content)["message"]
+        assert [j["id"] for j in c.json("GET", "/jobs")["jobs"]] == [ok]
+        assert c.wait(ok)["state"] == "done"
+        assert c.json("GET", f"/jobs/{ok}/result")["state"] == "done"
+        assert sorted(p.name for p in (tmp_path / "s" / "jobs").iterdir()) == [ok]
+
+
+def _write_old_record(store, job_id, name, state, job=None):
+    """A record as an old version of the service wrote it (json.dumps escapes the lone
+    surrogate as \\ud800, which json.loads turns back into one)."""
+    folder = Path(store) / "jobs" / job_id
+    folder.mkdir(parents=True)
+    job = {**(job or _neo_hooke()), "name": name}
+    record = {
+        "format": "fe2dem.api.record",
+        "format_version": 1,
+        "id": job_id,
+        "state": state,
+        "submitted": f"2026-12-01T00:00:0{len(list(folder.parent.iterdir()))}.000+00:00",
+        "started": None,
+        "finished": None,
+        "message": f"old message {name[:20]}",
+        "runs": 0,
+        "progress": {"phase": name[:10]},
+        "job": job,
+    }
+    (folder / "record.json").write_text(json.dumps(record))
+    return folder
+
+
+def test_old_records_with_bad_names_do_not_break_the_listing(tmp_path):
+    """Records written by an old version with a lone surrogate, control characters or a
+    990 kB name: the service lists them with the name escaped (and cut), answers every
+    route, and a queued one fails at its turn with the schema's message (disk agrees)."""
+    store = tmp_path / "s"
+    # the runner is busy with this one while the others wait in the queue
+    _write_old_record(store, "a-long", "long", "queued", _neo_hooke(steps=5000, nx=4))
+    _write_old_record(store, "old-done", "\ud800", "done")
+    (store / "jobs" / "old-done" / "result.json").write_text(
+        json.dumps({"status": "done", "message": "ok \udc80", "job": "\ud800", "steps": []})
+    )
+    _write_old_record(store, "old-queued", "bad\x07\ud801", "queued")
+    _write_old_record(store, "old-cancel", "\ud802", "queued")
+    _write_old_record(store, "old-long", "L" * 990_000, "failed")
+    with LocalApi(store) as api:
+        c = api.client
+        gone = c.json("DELETE", "/jobs/old-cancel")  # before the runner reaches it
+        assert gone["state"] == "cancelled" and gone["name"] == "\\ud802"
+        status, _, content = c.request("GET", "/jobs")
+        assert status == 200, content
+        jobs = {j["id"]: j for j in json.loads(content)["jobs"]}
+        assert jobs["old-done"]["name"] == "\\ud800"
+        assert len(jobs["old-long"]["name"]) <= 201 and jobs["old-long"]["name"].endswith("…")
+        assert len(content) < 20_000
+        assert c.json("GET", "/jobs/old-done")["name"] == "\\ud800"
+        assert c.json("DELETE", "/jobs/a-long")["cancel_requested"]
+        result = c.json("GET", "/jobs/old-done/result")["result"]
+        assert result["job"] == "\\ud800" and result["message"] == "ok \\udc80"
+        failed = c.wait("old-queued")
+        assert failed["state"] == "failed" and "name" in failed["message"], failed
+        assert "U+0007" in failed["message"]
+        assert _record(store, "old-queued")["state"] == "failed"
+        assert _record(store, "old-cancel")["state"] == "cancelled"
+        assert c.request("DELETE", "/jobs/old-done")[0] == 409
+        ok = c.json("POST", "/jobs", _neo_hooke(), expect=201)["id"]
+        assert c.wait(ok)["state"] == "done"
+        assert c.json("GET", "/health")["status"] == "ok"
+
+
+def test_a_corrupt_record_or_result_is_never_a_bare_text_500(tmp_path):
+    """Progress values of the wrong type in an old record are dropped; a result.json that
+    is not JSON is a JSON error naming the problem, and the service keeps serving."""
+    store = tmp_path / "s"
+    folder = _write_old_record(store, "odd", "odd", "done")
+    record = _record(store, "odd")
+    record["progress"] = {"step": "three", "residual": None, "load": 1, "phase": 7}
+    record["started"] = 12
+    (folder / "record.json").write_text(json.dumps(record))
+    (folder / "result.json").write_text("{not json")
+    with LocalApi(store) as api:
+        c = api.client
+        job = c.json("GET", "/jobs/odd")
+        assert job["progress"]["step"] == 0 and job["progress"]["load"] == 1.0
+        assert job["progress"]["phase"] == "setup" and job["started"] == "12"
+        status, _, content = c.request("GET", "/jobs/odd/result")
+        assert status == 500 and "JSONDecodeError" in _problem(content)["detail"], content
+        assert c.json("GET", "/jobs")["jobs"][0]["id"] == "odd"
