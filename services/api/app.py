@@ -19,7 +19,7 @@ from fastapi.responses import JSONResponse
 
 from macro_server.job.schema import shown_value
 from services.api.config import ApiSettings
-from services.api.manager import JobManager, utf8_safe
+from services.api.manager import JobManager, StoreError, utf8_safe
 from services.api.routes import open_router, router
 
 log = logging.getLogger("fe2dem.api")
@@ -133,6 +133,17 @@ def _validation_problem(request: Request, exc: RequestValidationError) -> JSONRe
     return JSONResponse(status_code=422, content={"detail": detail, "message": "\n".join(lines)})
 
 
+def _store_problem(request: Request, exc: StoreError) -> JSONResponse:
+    """507 when the store is full, 503 when it cannot be written otherwise; nothing was
+    changed (the state the clients see is the state on disk)."""
+    status = 507 if exc.full else 503
+    return JSONResponse(
+        status_code=status,
+        content={"detail": utf8_safe(f"{exc}; nothing was changed, retry once it is writable")},
+        headers={"Retry-After": "10"},
+    )
+
+
 def _internal_error(request: Request, exc: Exception) -> JSONResponse:
     """500 as JSON (never bare text) naming the error; the traceback goes to the log."""
     log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
@@ -181,6 +192,7 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     app.state.manager = manager
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_exception_handler(RequestValidationError, _validation_problem)
+    app.add_exception_handler(StoreError, _store_problem)
     app.add_exception_handler(Exception, _internal_error)
     app.include_router(router)
     app.include_router(open_router)

@@ -32,11 +32,13 @@ from __future__ import annotations
 import asyncio
 import collections
 import dataclasses
+import errno
 import json
 import logging
 import math
 import queue
 import re
+import shutil
 import threading
 import time
 import uuid
@@ -47,7 +49,7 @@ from typing import Any, NamedTuple
 
 from macro_server.fe.element_types import element_type
 from macro_server.job.schema import NAME_MAX, Job, JobError, parse_job, printable
-from micro_worker.files import write_json
+from micro_worker import files
 
 log = logging.getLogger("fe2dem.api")
 
@@ -68,6 +70,25 @@ class UnknownJob(KeyError):
 
 class JobConflict(RuntimeError):
     """The request does not fit the job's state (e.g. cancelling a finished job)."""
+
+
+_NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+class StoreError(RuntimeError):
+    """A write to the job store failed; nothing was changed (the state in memory is the
+    state on disk). ``path`` is what could not be written, ``errno`` the OS error code
+    (ENOSPC/EDQUOT: the store is full)."""
+
+    def __init__(self, path, exc: OSError):
+        self.path = str(path)
+        self.errno = exc.errno
+        self.reason = exc.strerror or str(exc)
+        super().__init__(f"the job store cannot be written: {self.path}: {self.reason}")
+
+    @property
+    def full(self) -> bool:
+        return self.errno in _NO_SPACE
 
 
 def valid_job_id(job_id: str) -> bool:
@@ -320,6 +341,7 @@ class JobManager:
         self._runner: threading.Thread | None = None
         self._stopping = threading.Event()
         self._started = False
+        self.store_error: str | None = None  # the last failed store write (None: fine)
 
     # ------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -347,13 +369,16 @@ class JobManager:
                 if record.state in ("queued", "running"):
                     if record.state == "running":
                         resumable = (self.jobs_dir / record.id / "checkpoint.h5").is_file()
-                        record.message = "the service stopped during the run; queued again" + (
+                        message = "the service stopped during the run; queued again" + (
                             " (resumes from its checkpoint)"
                             if resumable
                             else " (no step had converged: starts afresh)"
                         )
-                        record.state = "queued"
-                        self._save(record)
+                        try:
+                            self._transition(record, state="queued", message=message)
+                        except StoreError as exc:  # it stays "running" here and on disk
+                            log.error("job %s: not queued again: %s", record.id, exc)
+                            continue
                     self._queue.put(record.id)
         log.info("loaded %d job record(s), %d queued", len(loaded), self._queue.qsize())
         self._stopping.clear()
@@ -401,11 +426,18 @@ class JobManager:
         the output is the job folder."""
         job_id = new_job_id()
         folder = self.jobs_dir / job_id
-        folder.mkdir(parents=True, exist_ok=False)
         record = JobRecord(id=job_id, job=job.model_dump(mode="json"))
+        try:
+            folder.mkdir(parents=True, exist_ok=False)
+        except OSError as exc:
+            raise self._store_failed(exc.filename or folder, exc) from None
         with self._lock:
+            try:
+                self._save(record)  # on disk first: a job in memory is a job on disk
+            except StoreError:
+                shutil.rmtree(folder, ignore_errors=True)
+                raise
             self._records[job_id] = record
-            self._save(record)
             self._queue.put(job_id)
             view = record.view()
         log.info("job %s queued (%s)", job_id, job.name)
@@ -428,14 +460,19 @@ class JobManager:
             record = self._record(job_id)
             if record.state in TERMINAL:
                 raise JobConflict(f"job {job_id} is already {record.state}")
-            record.cancel_requested = True
             if record.state == "queued":
-                record.state, record.finished = "cancelled", _now()
-                record.message = "cancelled before it started"
-                self._save(record)
+                self._transition(
+                    record,
+                    state="cancelled",
+                    finished=_now(),
+                    message="cancelled before it started",
+                    cancel_requested=True,
+                )
                 self._fan_out(record, "state", record.view())
-            elif job_id in self._cancel:  # else the run is ending right now
-                self._cancel[job_id].set()
+            else:
+                record.cancel_requested = True
+                if job_id in self._cancel:  # else the run is ending right now
+                    self._cancel[job_id].set()
             return record.view()
 
     def folder(self, job_id: str) -> Path:
@@ -498,7 +535,64 @@ class JobManager:
         return self._records[job_id]
 
     def _save(self, record: JobRecord) -> None:
-        write_json(self.jobs_dir / record.id / "record.json", record.to_json())
+        """Write ``record.json`` (atomic, durable); StoreError if it cannot be written."""
+        path = self.jobs_dir / record.id / "record.json"
+        try:
+            files.write_json(path, record.to_json())
+        except OSError as exc:
+            raise self._store_failed(path, exc) from None
+        self.store_error = None
+
+    def _store_failed(self, path, exc: OSError) -> StoreError:
+        error = StoreError(path, exc)
+        self.store_error = str(error)
+        log.error("%s", error)
+        return error
+
+    def _transition(self, record: JobRecord, **changes) -> None:
+        """Change ``record`` on disk, then in memory (the caller holds the lock): a failed
+        write (StoreError) changes nothing."""
+        self._save(dataclasses.replace(record, **changes))
+        for name, value in changes.items():
+            setattr(record, name, value)
+
+    def _transition_waiting(self, record: JobRecord, when=None, then=None, **changes) -> bool:
+        """:meth:`_transition` for the runner: while the store cannot be written it waits
+        (0.25 s doubling to 10 s between attempts; the state stays the one on disk, and
+        ``/health`` reports the store) and tries again. ``when(record)``, checked under the
+        lock before each attempt, may call it off; ``then(record)`` runs under the lock
+        after the change. False if called off or the service stopped (nothing changed)."""
+        pause = 0.25
+        while True:
+            with self._lock:
+                if when is not None and not when(record):
+                    return False
+                try:
+                    self._transition(record, **changes)
+                except StoreError as exc:
+                    log.warning("job %s: waiting for the store: %s", record.id, exc)
+                else:
+                    self._fan_out(record, "state", record.view())
+                    if then is not None:
+                        then(record)
+                    return True
+            if self._stopping.wait(pause):
+                return False
+            pause = min(2 * pause, 10.0)
+
+    def store_status(self) -> str | None:
+        """None when the store is writable, else the last write error (path and reason).
+        After an error the store is probed again (a small file written and removed)."""
+        if self.store_error is not None:
+            probe = self.jobs_dir / ".probe"
+            try:
+                files.write_bytes(probe, b"probe")
+                probe.unlink()
+            except OSError as exc:
+                self._store_failed(exc.filename or probe, exc)
+            else:
+                self.store_error = None
+        return self.store_error
 
     def _run_loop(self) -> None:
         while True:
@@ -530,15 +624,19 @@ class JobManager:
             return
         resume = (folder / "checkpoint.h5").is_file()
         cancel = threading.Event()
-        with self._lock:
-            if self._stopping.is_set() or record.state != "queued":
-                return  # stop() (it stays queued, on disk too) or DELETE came meanwhile
-            self._cancel[record.id] = cancel
-            record.state, record.started, record.finished = "running", _now(), None
-            record.runs += 1
-            record.message = "resuming from the checkpoint" if resume else "running"
-            self._save(record)
-            self._fan_out(record, "state", record.view())
+        started = self._transition_waiting(
+            record,
+            # stop() (it stays queued, on disk too) or DELETE may come meanwhile
+            when=lambda r: not self._stopping.is_set() and r.state == "queued",
+            then=lambda r: self._cancel.__setitem__(r.id, cancel),
+            state="running",
+            started=_now(),
+            finished=None,
+            runs=record.runs + 1,
+            message="resuming from the checkpoint" if resume else "running",
+        )
+        if not started:
+            return
         log.info("job %s started%s", record.id, " (resume)" if resume else "")
         self._publish(record, force=True)
         remote = None
@@ -574,11 +672,12 @@ class JobManager:
         self._finish(record, state, message)
 
     def _finish(self, record: JobRecord, state: str, message: str) -> None:
-        with self._lock:
-            record.state, record.message = state, message
-            record.finished = _now() if state in TERMINAL else None
-            self._save(record)
-            self._fan_out(record, "state", record.view())
+        """Record the end of a run (waiting for the store while it cannot be written; a
+        stop meanwhile leaves the job ``running`` on disk and here: it resumes at the next
+        start)."""
+        finished = _now() if state in TERMINAL else None
+        if not self._transition_waiting(record, state=state, message=message, finished=finished):
+            return
         log.info("job %s %s: %s", record.id, state, message)
         self._publish(record, force=True)
 

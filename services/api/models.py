@@ -88,6 +88,9 @@ class WorkersReport(BaseModel):
 class Health(BaseModel):
     status: Literal["ok", "degraded"]
     runner: bool = Field(description="the runner thread is alive")
+    store: str | None = Field(
+        None, description="None when the job store is writable, else what cannot be written"
+    )
 
 
 class ErrorItem(BaseModel):

@@ -72,6 +72,8 @@ def rejection(loc: list, msg: str, kind: str) -> JSONResponse:
             "description": "a wrong field, a Gmsh mesh, or a job above --max-job-size",
         },
         413: {"model": Problem, "description": "body above --max-body-bytes"},
+        503: {"model": Problem, "description": "the job store cannot be written"},
+        507: {"model": Problem, "description": "the job store is full"},
     },
 )
 def submit_job(job: Job, manager: ManagerDep, settings: SettingsDep, response: Response):
@@ -119,6 +121,8 @@ def get_job(job_id: JobId, manager: ManagerDep):
     responses={
         404: {"model": Problem},
         409: {"model": Problem, "description": "the job has finished"},
+        503: {"model": Problem, "description": "the job store cannot be written"},
+        507: {"model": Problem, "description": "the job store is full"},
     },
 )
 def cancel_job(job_id: JobId, manager: ManagerDep):
@@ -268,6 +272,12 @@ def workers(manager: ManagerDep):
 
 @open_router.get("/health", response_model=Health)
 def health(manager: ManagerDep):
-    """Liveness: the service answers and its runner thread is alive (no token needed)."""
+    """Liveness: the service answers, its runner thread is alive and the job store is
+    writable (no token needed)."""
     alive = manager.runner_alive
-    return {"status": "ok" if alive else "degraded", "runner": alive}
+    store = manager.store_status()
+    return {
+        "status": "ok" if alive and store is None else "degraded",
+        "runner": alive,
+        "store": store,
+    }

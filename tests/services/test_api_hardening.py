@@ -7,7 +7,10 @@ admissible values, never a bare-text 5xx, and it never breaks the service for th
 clients; after a failed store write the state in memory is the state on disk.
 """
 
+import errno
 import json
+import os
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -16,6 +19,7 @@ import pytest
 import uvicorn
 from test_api import Client, _neo_hooke
 
+import micro_worker.files
 from macro_server.job.schema import JobError, parse_job
 from services.api.app import create_app
 from services.api.config import ApiSettings
@@ -210,3 +214,155 @@ def test_a_corrupt_record_or_result_is_never_a_bare_text_500(tmp_path):
         status, _, content = c.request("GET", "/jobs/odd/result")
         assert status == 500 and "JSONDecodeError" in _problem(content)["detail"], content
         assert c.json("GET", "/jobs")["jobs"][0]["id"] == "odd"
+
+
+# ------------------------------------------------------------------ item 7: store failures
+class FailingWrites:
+    """Fault injection: every atomic write under ``root`` (``micro_worker.files``, which the
+    records go through) raises OSError(code) naming the path, while ``on``."""
+
+    def __init__(self, monkeypatch, root, code=errno.EROFS):
+        self.root, self.code, self.on = str(root), code, False
+        real = micro_worker.files.write_bytes
+
+        def write_bytes(path, data, durable=True):
+            if self.on and str(path).startswith(self.root):
+                raise OSError(self.code, os.strerror(self.code), str(path))
+            return real(path, data, durable=durable)
+
+        monkeypatch.setattr(micro_worker.files, "write_bytes", write_bytes)
+
+
+def _same_in_memory_and_on_disk(c, store):
+    """Every job's state in GET /jobs is the state of its record.json."""
+    jobs = c.json("GET", "/jobs")["jobs"]
+    for job in jobs:
+        assert job["state"] == _record(store, job["id"])["state"], job
+    folders = sorted(p.name for p in (Path(store) / "jobs").iterdir() if p.is_dir())
+    assert folders == sorted(j["id"] for j in jobs)
+    return {j["id"]: j["state"] for j in jobs}
+
+
+@pytest.mark.parametrize(
+    "code, status, words", ((errno.EROFS, 503, "Read-only"), (errno.ENOSPC, 507, "No space"))
+)
+def test_store_write_failures_are_json_errors_and_memory_agrees_with_disk(
+    tmp_path, monkeypatch, code, status, words
+):
+    """Reproduction: with an unwritable store DELETE of a queued job answered 500 and
+    marked it cancelled in memory only (it ran again after a restart), and POST answered a
+    bare-text 500. Now: 503 (read-only) or 507 (no space) as JSON naming the path; nothing
+    changes in memory; /health says degraded with the path until the store is writable."""
+    store = tmp_path / "s"
+    faults = FailingWrites(monkeypatch, store, code)
+    with LocalApi(store) as api:
+        c = api.client
+        long_id = c.json("POST", "/jobs", _neo_hooke(steps=5000, nx=4, name="long"), expect=201)[
+            "id"
+        ]
+        queued = c.json("POST", "/jobs", _neo_hooke(name="queued"), expect=201)["id"]
+        c.wait(long_id, ("running",))
+        faults.on = True
+        status_, headers, content = c.request("DELETE", f"/jobs/{queued}")
+        assert status_ == status, content
+        detail = _problem(content)["detail"]
+        assert str(store / "jobs" / queued) in detail and words in detail, detail
+        status_, _, content = c.request("POST", "/jobs", _neo_hooke(name="new"))
+        assert status_ == status, content
+        assert str(store / "jobs") in _problem(content)["detail"]
+        assert c.json("GET", f"/jobs/{queued}")["state"] == "queued"
+        states = _same_in_memory_and_on_disk(c, store)
+        assert states == {long_id: "running", queued: "queued"}
+        health = c.json("GET", "/health")
+        assert health["status"] == "degraded" and str(store) in health["store"], health
+        # the running job fails at its next step (its files cannot be written either) and
+        # its record cannot be written: the runner waits for the store (memory keeps the
+        # state on disk) and records the end once it can
+        time.sleep(1.0)
+        assert _same_in_memory_and_on_disk(c, store)[long_id] == "running"
+        faults.on = False
+        failed = c.wait(long_id)
+        assert failed["state"] == "failed" and str(store / "jobs" / long_id) in failed["message"]
+        assert words in failed["message"], failed
+        assert c.wait(queued)["state"] == "done"
+        assert _same_in_memory_and_on_disk(c, store) == {long_id: "failed", queued: "done"}
+        assert c.json("GET", "/health") == {"status": "ok", "runner": True, "store": None}
+        assert c.json("POST", "/jobs", _neo_hooke(name="after"), expect=201)["state"] == "queued"
+    # a restart sees what the clients saw
+    with LocalApi(store) as api:
+        states = _same_in_memory_and_on_disk(api.client, store)
+        assert states[long_id] == "failed" and states[queued] == "done"
+
+
+@pytest.fixture
+def tmpfs(tmp_path):
+    """A 2 MB tmpfs mounted for the test (root only; skipped where mount is not allowed)."""
+    point = tmp_path / "mnt"
+    point.mkdir()
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=2m", "none", str(point)], capture_output=True
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield point
+    finally:
+        subprocess.run(["umount", "-l", str(point)], check=False)
+
+
+def _remount(point, mode):
+    """``mount -o remount,<mode>``, tried again while the file system is busy (a file
+    open for writing at that instant)."""
+    for _ in range(200):
+        if subprocess.run(["mount", "-o", f"remount,{mode}", str(point)]).returncode == 0:
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"cannot remount {point} {mode}")
+
+
+def test_a_really_read_only_or_full_store(tmpfs):
+    """The same on a real file system: the store is a tmpfs remounted read-only, then
+    filled up. POST and DELETE answer 503 / 507 as JSON naming the path, memory agrees
+    with disk, and the service goes on once the store is writable."""
+    store = tmpfs / "s"
+    with LocalApi(store) as api:
+        c = api.client
+        long_id = c.json("POST", "/jobs", _neo_hooke(steps=5000, nx=4, name="long"), expect=201)[
+            "id"
+        ]
+        queued = c.json("POST", "/jobs", _neo_hooke(name="queued"), expect=201)["id"]
+        c.wait(long_id, ("running",))
+        _remount(tmpfs, "ro")
+        try:
+            status, _, content = c.request("DELETE", f"/jobs/{queued}")
+            assert status == 503 and "Read-only" in _problem(content)["detail"], content
+            assert str(store / "jobs" / queued / "record.json") in _problem(content)["detail"]
+            status, _, content = c.request("POST", "/jobs", _neo_hooke())
+            assert status == 503 and "Read-only" in _problem(content)["detail"], content
+            assert str(store / "jobs") in _problem(content)["detail"]
+            time.sleep(0.5)
+            states = _same_in_memory_and_on_disk(c, store)
+            assert states == {long_id: "running", queued: "queued"}, states
+            assert c.json("GET", "/health")["status"] == "degraded"
+        finally:
+            _remount(tmpfs, "rw")
+        assert c.wait(long_id)["state"] == "failed"
+        assert c.wait(queued)["state"] == "done"
+        _fill(tmpfs)
+        status, _, content = c.request("POST", "/jobs", _neo_hooke())
+        assert status == 507 and "No space" in _problem(content)["detail"], content
+        assert _same_in_memory_and_on_disk(c, store) == {long_id: "failed", queued: "done"}
+        (tmpfs / "filler").unlink()
+        assert c.json("POST", "/jobs", _neo_hooke(), expect=201)
+        assert c.json("GET", "/health")["status"] == "ok"
+
+
+def _fill(folder):
+    """Fill the file system of ``folder`` (a file ``filler``)."""
+    with open(folder / "filler", "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+        except OSError as exc:
+            assert exc.errno == errno.ENOSPC
