@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 
 from macro_server.job.schema import shown_value
 from services.api.config import ApiSettings
+from services.api.guard import HostOriginMiddleware, TokenLimiter
 from services.api.manager import JobManager, StoreError, utf8_safe
 from services.api.routes import open_router, router
 
@@ -190,7 +191,16 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     )
     app.state.settings = settings
     app.state.manager = manager
+    app.state.token_limiter = TokenLimiter(
+        settings.token_failures, settings.token_backoff_s, settings.token_backoff_max_s
+    )
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # added last, so it runs first: a request for a host not served is refused unread
+    app.add_middleware(
+        HostOriginMiddleware,
+        host_allowed=settings.host_allowed,
+        origins=settings.allowed_origins,
+    )
     app.add_exception_handler(RequestValidationError, _validation_problem)
     app.add_exception_handler(StoreError, _store_problem)
     app.add_exception_handler(Exception, _internal_error)

@@ -8,7 +8,15 @@ here, so that ``fe2dem api`` refuses a bad configuration with one clear message:
   environment variable :data:`TOKEN_ENV`; when set it is required on every route but
   ``/health`` and the OpenAPI docs;
 * a host beyond loopback (``0.0.0.0``, a LAN address, a host name) requires a token;
-* the namespace must be a valid zenoh key segment.
+* the namespace must be a valid zenoh key segment;
+* on loopback without ``--allowed-host`` only loopback Host headers are served (a DNS
+  rebinding page cannot reach the service), and a browser's cross-origin request (an
+  ``Origin`` other than the service's own, or one of ``--allowed-origin``) is refused;
+* failed bearer tokens from one client address are answered 429 after
+  ``token_failures`` of them, for a back-off that doubles with every further failure;
+* connections: a request must arrive whole within ``request_timeout_s``, an idle
+  keep-alive connection is closed after ``keep_alive_s``, at most ``max_connections``
+  are open at once.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, m
 TOKEN_ENV = "FE2DEM_API_TOKEN"
 DEFAULT_MAX_BODY_BYTES = 1_000_000
 DEFAULT_MAX_JOB_SIZE = 10_000_000
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
 
 
 class SettingsError(ValueError):
@@ -63,6 +72,24 @@ class ApiSettings(BaseModel):
         process + N worker processes) for a one-command service.
     log_level : str
         Python logging level.
+    allowed_hosts : tuple of str
+        Host header names (without port) served besides the loopback names (``localhost``,
+        127.0.0.0/8, ``[::1]``), which are always served; "*": any. Default (empty): on
+        loopback only the loopback names, beyond loopback any.
+    allowed_origins : tuple of str
+        Browser origins (``scheme://host[:port]``) allowed besides the service's own.
+    token_failures : int
+        Failed bearer tokens from one client address answered 401; the next ones 429.
+    token_backoff_s : float
+        The first back-off after ``token_failures`` failures; it doubles with every further
+        failure, up to ``token_backoff_max_s``; a correct token ends it.
+    request_timeout_s : float
+        A connection whose request (headers and body) has not arrived whole within this
+        time from its first byte (or from the connection's opening) is closed (408).
+    keep_alive_s : int
+        An idle keep-alive connection is closed after this time.
+    max_connections : int
+        Connections open at once; one more is answered 503 and closed.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -79,6 +106,14 @@ class ApiSettings(BaseModel):
     namespace: str = "fe2dem"
     workers: Annotated[int, Field(ge=0, le=256)] = 0
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    allowed_hosts: tuple[str, ...] = ()
+    allowed_origins: tuple[str, ...] = ()
+    token_failures: Annotated[int, Field(ge=1, le=1000)] = 5
+    token_backoff_s: Annotated[float, Field(gt=0, le=3600)] = 1.0
+    token_backoff_max_s: Annotated[float, Field(gt=0, le=86400)] = 300.0
+    request_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
+    keep_alive_s: Annotated[int, Field(ge=1, le=3600)] = 5
+    max_connections: Annotated[int, Field(ge=1, le=100_000)] = 512
 
     @model_validator(mode="after")
     def _check(self):
@@ -102,7 +137,34 @@ class ApiSettings(BaseModel):
                 "give the deployment's router with --connect (e.g. "
                 "tcp/127.0.0.1:7447), or --workers N for a local deployment"
             )
+        for host in self.allowed_hosts:
+            if host != "*" and (not host or any(c in host for c in "/:@ ") and host[0] != "["):
+                raise ValueError(
+                    f"--allowed-host {host!r}: give a host name or address without scheme, "
+                    "port or path (e.g. api.example.org, 10.0.0.5, [fd00::1]), or *"
+                )
+        for origin in self.allowed_origins:
+            if not origin.startswith(("http://", "https://")) or origin.count("/") != 2:
+                raise ValueError(
+                    f"--allowed-origin {origin!r}: give scheme://host[:port] "
+                    "(e.g. https://app.example.org), no path"
+                )
         return self
+
+    @property
+    def host_allowed(self):
+        """``host_allowed(name)``: whether a Host header's name (port removed, lower case)
+        is served; None when every host is (beyond loopback without ``--allowed-host``)."""
+        if "*" in self.allowed_hosts:
+            return None
+        if not self.allowed_hosts and not is_loopback(self.host):
+            return None
+        names = frozenset(h.lower() for h in self.allowed_hosts)
+
+        def allowed(name: str) -> bool:  # loopback names are always safe to serve
+            return name in names or is_loopback(name)
+
+        return allowed
 
     @property
     def jobs_dir(self) -> Path:
@@ -152,6 +214,8 @@ class ApiSettings(BaseModel):
             namespace=args.namespace,
             workers=args.workers,
             log_level=args.log_level,
+            allowed_hosts=tuple(getattr(args, "allowed_host", None) or ()),
+            allowed_origins=tuple(getattr(args, "allowed_origin", None) or ()),
         )
         if args.max_body_bytes is not None:
             values["max_body_bytes"] = args.max_body_bytes

@@ -10,6 +10,7 @@ from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from services.api.config import ApiSettings
+from services.api.guard import TokenLimiter, retry_after
 from services.api.manager import JobManager, UnknownJob, valid_job_id
 
 _bearer = HTTPBearer(
@@ -29,15 +30,32 @@ SettingsDep = Annotated[ApiSettings, Depends(get_settings)]
 ManagerDep = Annotated[JobManager, Depends(get_manager)]
 
 
+def _too_many(wait: float, failures: int) -> HTTPException:
+    return HTTPException(
+        status.HTTP_429_TOO_MANY_REQUESTS,
+        f"too many failed bearer tokens from this address ({failures} or more): retry after "
+        f"{retry_after(wait)} s (the wait doubles with every further failure)",
+        headers={"Retry-After": retry_after(wait), "WWW-Authenticate": "Bearer"},
+    )
+
+
 def require_token(
+    request: Request,
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
-    """401 unless the request carries ``Authorization: Bearer <token>`` (when a token is set).
+    """401 unless the request carries ``Authorization: Bearer <token>`` (when a token is set);
+    429 with ``Retry-After`` while the client's address is backing off after
+    ``token_failures`` failed tokens (:class:`~services.api.guard.TokenLimiter`).
 
     The comparison takes the same time whatever the given token (``hmac.compare_digest``)."""
     if settings.token is None:
         return
+    limiter: TokenLimiter = request.app.state.token_limiter
+    address = request.client.host if request.client is not None else "?"
+    wait = limiter.blocked(address)
+    if wait > 0:
+        raise _too_many(wait, settings.token_failures)
     expected = settings.token.get_secret_value().encode()
     given = credentials.credentials.encode() if credentials is not None else b""
     if (
@@ -45,11 +63,15 @@ def require_token(
         or credentials.scheme.lower() != "bearer"
         or not hmac.compare_digest(given, expected)
     ):
+        wait = limiter.failed(address)
+        if wait > 0:
+            raise _too_many(wait, settings.token_failures)
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "a valid bearer token is required (Authorization: Bearer <token>)",
             headers={"WWW-Authenticate": "Bearer"},
         )
+    limiter.succeeded(address)
 
 
 def existing_job(

@@ -83,13 +83,21 @@ def _make_server(config, on_exit):
 
 
 def uvicorn_config(app, settings: ApiSettings):
-    """uvicorn's configuration of the service's ``app`` on ``settings``' address."""
+    """uvicorn's configuration of the service's ``app`` on ``settings``' address: the h11
+    protocol with the request-read timeout and the connection limit of
+    :func:`services.api.guard.guarded_h11`, the keep-alive timeout, and no
+    ``X-Forwarded-For`` trust (the token back-off counts the peer's address)."""
     import uvicorn
+
+    from services.api.guard import guarded_h11
 
     return uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
+        http=guarded_h11(settings.request_timeout_s, settings.max_connections),
+        timeout_keep_alive=settings.keep_alive_s,
+        proxy_headers=False,
         timeout_graceful_shutdown=5,
         log_level=settings.log_level.lower(),
     )

@@ -64,6 +64,22 @@ def add_parsers(sub) -> None:
         help="largest job: elements × Gauss points per element × particles per RVE (422 above)",
     )
     api.add_argument(
+        "--allowed-host",
+        action="append",
+        default=None,
+        metavar="HOST",
+        help="a Host header name to serve (repeatable; * for any); default: on loopback only "
+        "localhost, 127.0.0.1 and [::1], beyond loopback any",
+    )
+    api.add_argument(
+        "--allowed-origin",
+        action="append",
+        default=None,
+        metavar="ORIGIN",
+        help="a browser origin (scheme://host[:port]) allowed besides the service's own "
+        "(repeatable)",
+    )
+    api.add_argument(
         "--workers",
         type=int_at_least("--workers", 0),
         default=0,

@@ -67,11 +67,12 @@ def _neo_hooke(steps=3, nx=2, name="nh"):
 class Client:
     """Plain HTTP/1.1 requests; ``path`` is sent exactly as given (no normalisation)."""
 
-    def __init__(self, port, token=None):
-        self.port, self.token = port, token
+    def __init__(self, port, token=None, source=None):
+        self.port, self.token, self.source = port, token, source
 
     def request(self, method, path, body=None, token=None, raw=None, headers=None):
-        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=60)
+        source = None if self.source is None else (self.source, 0)
+        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=60, source_address=source)
         hdrs = dict(headers or {})
         token = self.token if token is None else token
         if token:
@@ -476,16 +477,23 @@ def test_token_guards_every_route_but_health_and_docs(router, tmp_path):
         tmp_path / "store", router.endpoint, ns, env_extra={"FE2DEM_API_TOKEN": "s3cret-token"}
     )
     try:
-        anon, wrong, good = Client(port), Client(port, "s3cret-tokeN"), Client(port, "s3cret-token")
+        good = Client(port, "s3cret-token")
+        sources = (f"127.0.{n // 250}.{1 + n % 250}" for n in range(1000))
+
+        def refused(method, path, body=None, headers=None):
+            """Without a token and with a wrong one: 401 (each try from its own address,
+            so that the back-off on failed tokens does not answer 429 instead)."""
+            for token in (None, "s3cret-tokeN"):
+                client = Client(port, token, source=next(sources))
+                status, hdrs, _ = client.request(method, path, body, headers=headers)
+                assert status == 401 and hdrs.get("www-authenticate") == "Bearer", (path, status)
+            return True
+
         for path in ("/jobs", "/workers", "/jobs/x", "/jobs/x/result"):
-            for client in (anon, wrong):
-                status, headers, _ = client.request("GET", path)
-                assert status == 401 and headers.get("www-authenticate") == "Bearer", path
-        status, _, _ = anon.request("POST", "/jobs", _neo_hooke())
-        assert status == 401
-        assert (
-            anon.request("GET", "/jobs", headers={"Authorization": "Basic s3cret-token"})[0] == 401
-        )
+            assert refused("GET", path)
+        assert refused("POST", "/jobs", _neo_hooke())
+        assert refused("GET", "/jobs", headers={"Authorization": "Basic s3cret-token"})
+        anon = Client(port, source=next(sources))
         assert (
             not (tmp_path / "store" / "jobs").exists()
             or list((tmp_path / "store" / "jobs").iterdir()) == []
@@ -497,6 +505,30 @@ def test_token_guards_every_route_but_health_and_docs(router, tmp_path):
         job_id = good.json("POST", "/jobs", _neo_hooke(), expect=201)["id"]
         assert good.wait(job_id)["state"] == "done"
         assert good.json("GET", f"/jobs/{job_id}/result")["result"]["status"] == "done"
+        # the routes of an existing job, DELETE, the event stream and the files included
+        # (docs/services.md: the token is required on every route but /health and /docs)
+        long_id = good.json("POST", "/jobs", _neo_hooke(steps=5000, nx=4), expect=201)["id"]
+        queued_id = good.json("POST", "/jobs", _neo_hooke(), expect=201)["id"]
+        for method, path in (
+            ("GET", f"/jobs/{job_id}"),
+            ("GET", f"/jobs/{job_id}/result"),
+            ("GET", f"/jobs/{job_id}/events"),
+            ("GET", f"/jobs/{long_id}/events"),
+            ("GET", f"/jobs/{job_id}/files/result.json"),
+            ("GET", f"/jobs/{job_id}/files/record.json"),
+            ("DELETE", f"/jobs/{queued_id}"),
+            ("DELETE", f"/jobs/{long_id}"),
+            ("DELETE", f"/jobs/{job_id}"),
+        ):
+            assert refused(method, path)
+        assert good.json("GET", f"/jobs/{queued_id}")["state"] == "queued"  # not cancelled
+        assert good.json("GET", f"/jobs/{long_id}")["cancel_requested"] is False
+        assert good.events(f"/jobs/{job_id}/events")[-1][1]["state"] == "done"
+        status, _, content = good.request("GET", f"/jobs/{job_id}/files/result.json")
+        assert status == 200 and json.loads(content)["status"] == "done"
+        assert good.json("DELETE", f"/jobs/{queued_id}")["state"] == "cancelled"
+        assert good.json("DELETE", f"/jobs/{long_id}")["cancel_requested"]
+        assert good.wait(long_id)["state"] == "cancelled"
         proc.send_signal(signal.SIGTERM)  # a clean exit, zenoh session closed
         assert proc.wait(timeout=30) == 0, proc.stdout.read()
     finally:

@@ -7,9 +7,12 @@ admissible values, never a bare-text 5xx, and it never breaks the service for th
 clients; after a failed store write the state in memory is the state on disk.
 """
 
+import collections
 import errno
+import http.client
 import json
 import os
+import socket
 import subprocess
 import threading
 import time
@@ -22,9 +25,10 @@ from test_api import Client, _neo_hooke
 import micro_worker.files
 from macro_server.job.schema import JobError, parse_job
 from services.api.app import create_app
-from services.api.config import ApiSettings
+from services.api.config import ApiSettings, SettingsError
 from services.api.manager import JobManager
 from services.api.serve import uvicorn_config
+from services.cli import build_parser
 
 from helpers import bound_socket
 
@@ -366,3 +370,212 @@ def _fill(folder):
                 f.flush()
         except OSError as exc:
             assert exc.errno == errno.ENOSPC
+
+
+# ------------------------------------------------------------------ item 8: web hardening
+def _call(port, method, path, token=None, headers=None, source="127.0.0.1", body=None):
+    """One request from the loopback address ``source`` (127.0.0.0/8: distinct client
+    addresses on one machine); ``headers`` may set Host and Origin. (status, headers,
+    body)."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30, source_address=(source, 0))
+    hdrs = dict(headers or {})
+    if token is not None:
+        hdrs["Authorization"] = f"Bearer {token}"
+    data = None
+    if body is not None:
+        data = json.dumps(body).encode()
+        hdrs["Content-Type"] = "application/json"
+    try:
+        conn.request(method, path, body=data, headers=hdrs)
+        resp = conn.getresponse()
+        return resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read()
+    finally:
+        conn.close()
+
+
+def test_dns_rebinding_and_cross_origin_requests_are_refused_on_loopback(tmp_path):
+    """Reproduction: on loopback without a token any Host and Origin were served, so a page
+    whose DNS name rebinds to 127.0.0.1 could queue jobs from a browser. Now: only
+    loopback Host names (any port), and no foreign Origin; 403 naming the header."""
+    store = tmp_path / "s"
+    with LocalApi(store) as api:
+        port = api.port
+        for host in (f"localhost:{port}", f"127.0.0.1:{port}", f"[::1]:{port}", "localhost"):
+            for path in ("/health", "/jobs"):
+                status, _, content = _call(port, "GET", path, headers={"Host": host})
+                assert status == 200, (host, content)
+        for host in (
+            f"evil.example:{port}",
+            "attacker.com",
+            f"localhost.evil.example:{port}",
+            f"127.0.0.1.nip.io:{port}",
+            "localhost:80x",
+            "",
+        ):
+            for method, path in (("GET", "/jobs"), ("POST", "/jobs"), ("GET", "/health")):
+                body = _neo_hooke() if method == "POST" else None
+                status, _, content = _call(port, method, path, headers={"Host": host}, body=body)
+                assert status == 403, (host, path, content)
+                assert "Host header" in _problem(content)["detail"], content
+                assert "localhost, 127.0.0.1, [::1]" in _problem(content)["detail"]
+        own = f"http://127.0.0.1:{port}"
+        for origin in (
+            "http://evil.example",
+            "null",
+            f"http://localhost:{port}",
+            "http://127.0.0.1",
+        ):
+            status, _, content = _call(
+                port, "POST", "/jobs", headers={"Origin": origin}, body=_neo_hooke()
+            )
+            assert status == 403 and "Origin header" in _problem(content)["detail"], content
+        assert (store / "jobs").exists() and list((store / "jobs").iterdir()) == []
+        status, _, content = _call(
+            port, "POST", "/jobs", headers={"Origin": own}, body=_neo_hooke()
+        )
+        assert status == 201, content
+        # an HTTP/1.0 request without a Host header
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+            sock.sendall(b"GET /jobs HTTP/1.0\r\n\r\n")
+            answer = _read_all(sock)
+        assert answer.startswith(b"HTTP/1.1 403") and b"missing" in answer, answer
+
+
+def test_allowed_hosts_and_origins_are_configurable(tmp_path):
+    """A deployment names the hosts (``--allowed-host``) and browser origins
+    (``--allowed-origin``) it serves; loopback names stay served. Beyond loopback (a token
+    is then mandatory) without ``--allowed-host`` any Host is served."""
+    with LocalApi(
+        tmp_path / "s",
+        allowed_hosts=("api.example.org", "10.0.0.5"),
+        allowed_origins=("https://app.example.org",),
+    ) as api:
+        port = api.port
+        for host, expect in (
+            ("api.example.org:8000", 200),
+            ("API.example.org", 200),
+            ("10.0.0.5:80", 200),
+            (f"localhost:{port}", 200),
+            ("evil.example", 403),
+            ("api.example.org.evil.example", 403),
+        ):
+            assert _call(port, "GET", "/jobs", headers={"Host": host})[0] == expect, host
+        hdrs = {"Host": "api.example.org", "Origin": "https://app.example.org"}
+        assert _call(port, "GET", "/jobs", headers=hdrs)[0] == 200
+        hdrs["Origin"] = "https://other.example.org"
+        assert _call(port, "GET", "/jobs", headers=hdrs)[0] == 403
+    with LocalApi(tmp_path / "t", host="0.0.0.0", token="tok") as api:
+        assert (
+            _call(api.port, "GET", "/jobs", "tok", headers={"Host": "anything.example"})[0] == 200
+        )
+    with pytest.raises(SettingsError, match="--allowed-host 'http://x.org'"):
+        ApiSettings.build(store=tmp_path, workers=1, allowed_hosts=("http://x.org",))
+    with pytest.raises(SettingsError, match="--allowed-origin 'x.org'"):
+        ApiSettings.build(store=tmp_path, workers=1, allowed_origins=("x.org",))
+    args = build_parser().parse_args(
+        ["api", "--store", str(tmp_path), "--workers", "1", "--allowed-host", "a.org",
+         "--allowed-host", "b.org", "--allowed-origin", "https://c.org"]
+    )  # fmt: skip
+    settings = ApiSettings.from_args(args, environ={})
+    assert settings.allowed_hosts == ("a.org", "b.org")
+    assert settings.allowed_origins == ("https://c.org",)
+
+
+def test_failed_tokens_back_off_per_client_address(tmp_path):
+    """Reproduction: 1 200 token guesses/s were answered 401 without limit. Now, after
+    ``token_failures`` failed tokens one address is answered 429 with Retry-After for a
+    back-off that doubles with every further failure (its token is not even compared);
+    a correct token from another address is unaffected, and a correct one after the
+    back-off clears the count."""
+    with LocalApi(tmp_path / "s", token="right", token_failures=3, token_backoff_s=1.0) as api:
+        port = api.port
+        assert [_call(port, "GET", "/jobs", "wrong")[0] for _ in range(2)] == [401, 401]
+        status, headers, content = _call(port, "GET", "/jobs", "wrong")
+        assert status == 429 and headers["retry-after"] == "1", (status, headers)
+        assert "too many failed bearer tokens" in _problem(content)["detail"]
+        # while it backs off even the right token from that address waits, on every route
+        assert _call(port, "GET", "/jobs", "right")[0] == 429
+        assert _call(port, "DELETE", "/jobs/x", "right")[0] == 429
+        assert _call(port, "GET", "/jobs", None)[0] == 429
+        assert _call(port, "GET", "/health")[0] == 200  # open route: no token involved
+        # another client address is not affected
+        assert _call(port, "GET", "/jobs", "right", source="127.0.0.2")[0] == 200
+        assert _call(port, "GET", "/jobs", "wrong", source="127.0.0.2")[0] == 401
+        time.sleep(1.05)
+        status, headers, _ = _call(port, "GET", "/jobs", "wrong")  # the 4th failure: 2 s
+        assert status == 429 and headers["retry-after"] == "2", headers
+        time.sleep(1.05)
+        assert _call(port, "GET", "/jobs", "right")[0] == 429  # still backing off
+        time.sleep(1.0)
+        assert _call(port, "GET", "/jobs", "right")[0] == 200  # after it: served, cleared
+        assert _call(port, "GET", "/jobs", "wrong")[0] == 401
+        # a guessing loop gets almost no answers it can use
+        t0, answers = time.monotonic(), collections.Counter()
+        while time.monotonic() - t0 < 1.0:
+            answers[_call(port, "GET", "/jobs", "guess")[0]] += 1
+        assert answers[401] <= 2 and answers[429] >= 10, answers
+
+
+def _read_all(sock) -> bytes:
+    """Everything the server sends until it closes the connection."""
+    data = b""
+    while True:
+        chunk = sock.recv(65536)
+        if not chunk:
+            return data
+        data += chunk
+
+
+def test_half_open_connections_are_closed_and_others_are_served(tmp_path):
+    """Reproduction: 1 100 connections that sent nothing were held open for ever. Now a
+    connection whose request has not arrived whole within ``request_timeout_s`` gets a
+    408 and is closed (nothing sent, half the headers, half the body), an idle keep-alive
+    connection is closed after ``keep_alive_s``, and meanwhile others are served."""
+    with LocalApi(tmp_path / "s", request_timeout_s=1.0, keep_alive_s=1) as api:
+        port = api.port
+        partial = (
+            b"",
+            b"GET /jobs HTTP/1.1\r\nHost: localhost\r\n",
+            b"POST /jobs HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 100\r\n\r\n{"name": ',
+        )
+        t0 = time.monotonic()
+        socks = []
+        for data in partial * 10:
+            sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+            sock.sendall(data)
+            socks.append(sock)
+        # the service answers others meanwhile
+        assert _call(port, "GET", "/health")[0] == 200
+        assert _call(port, "GET", "/jobs")[0] == 200
+        for sock in socks:
+            answer = _read_all(sock)
+            assert answer.startswith(b"HTTP/1.1 408"), answer
+            assert b"within 1 s" in answer, answer
+            sock.close()
+        elapsed = time.monotonic() - t0
+        assert 0.9 < elapsed < 3.0, elapsed
+        # keep-alive: a connection idle after its answer is closed after keep_alive_s
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+            sock.sendall(b"GET /health HTTP/1.1\r\nHost: localhost\r\n\r\n")
+            t0 = time.monotonic()
+            answer = _read_all(sock)
+            assert answer.startswith(b"HTTP/1.1 200") and 0.9 < time.monotonic() - t0 < 3.0
+
+
+def test_connections_beyond_the_limit_get_a_503(tmp_path):
+    """At most ``max_connections`` connections are open at once: one more is answered 503
+    (JSON) and closed; once the idle ones time out the service answers again."""
+    with LocalApi(tmp_path / "s", request_timeout_s=1.0, max_connections=8) as api:
+        port = api.port
+        idle = [socket.create_connection(("127.0.0.1", port), timeout=10) for _ in range(8)]
+        time.sleep(0.2)
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+            answer = _read_all(sock)  # answered at once, before any request
+        assert answer.startswith(b"HTTP/1.1 503"), answer
+        head, _, body = answer.partition(b"\r\n\r\n")
+        assert "at most 8" in json.loads(body)["detail"]
+        for sock in idle:
+            assert _read_all(sock).startswith(b"HTTP/1.1 408")
+            sock.close()
+        assert _call(port, "GET", "/health")[0] == 200
