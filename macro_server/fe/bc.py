@@ -249,3 +249,40 @@ def reactions(
         dofs = np.stack([2 * nodes, 2 * nodes + 1], axis=1)  # (m, 2)
         result[name] = np.sum(np.where(fixed[dofs], residual[dofs], 0.0), axis=0)
     return result
+
+
+RIGID_MODES = ("translation in x", "translation in y", "rotation")
+
+
+def free_rigid_modes(fixed_x, fixed_y) -> list[str]:
+    """The plane rigid-body motions u = (a − θ y, b + θ x) that prescribed displacements on
+    the points ``fixed_x`` (u_x given) and ``fixed_y`` (u_y given) leave free, named from
+    :data:`RIGID_MODES` (empty: none; the stiffness of a body with a free one is singular).
+
+    Each fixed point gives one row of the constraint on (a, b, θ): [1, 0, −y] for u_x,
+    [0, 1, x] for u_y (coordinates taken about their centre and scaled); the modes are
+    free when the rows have rank < 3 — no u_x anywhere leaves translation in x, no u_y
+    translation in y, and u_x only on one horizontal line plus u_y at one point (or the
+    like) the rotation."""
+    px = np.asarray(fixed_x, dtype=float).reshape(-1, 2)
+    py = np.asarray(fixed_y, dtype=float).reshape(-1, 2)
+    free = []
+    if len(px) == 0:
+        free.append(RIGID_MODES[0])
+    if len(py) == 0:
+        free.append(RIGID_MODES[1])
+    points = np.vstack([px, py])
+    if len(points) == 0:
+        return list(RIGID_MODES)
+    centre = points.mean(axis=0)
+    scale = max(float(np.abs(points - centre).max()), 1e-300)
+    qx, qy = (px - centre) / scale, (py - centre) / scale
+    rows = np.vstack(
+        [
+            np.column_stack([np.ones(len(qx)), np.zeros(len(qx)), -qx[:, 1]]),
+            np.column_stack([np.zeros(len(qy)), np.ones(len(qy)), qy[:, 0]]),
+        ]
+    )
+    if np.linalg.matrix_rank(rows, tol=1e-9) + len(free) < 3:
+        free.append(RIGID_MODES[2])
+    return free

@@ -66,7 +66,7 @@ import h5py
 import numpy as np
 
 from macro_server.distributed.errors import DispatchCancelled, DispatchError
-from macro_server.fe.bc import Dirichlet, Pressure
+from macro_server.fe.bc import Dirichlet, Pressure, free_rigid_modes
 from macro_server.fe.element_types import fbar_types
 from macro_server.fe.elements import deformation_gradients
 from macro_server.fe.material import NeoHooke
@@ -174,26 +174,47 @@ def _constant(value):
     return lambda lam: value
 
 
-def build_problem(job: Job, mesh, material) -> Problem:
-    """Problem from the job's boundary conditions (KeyError-free: unknown sets → JobFailed)."""
-    dirichlet = []
+def check_supports(job: Job, mesh) -> None:
+    """JobFailed naming the condition when a boundary condition's set is not in the mesh or
+    the displacement conditions leave a rigid-body motion free (the schema checked a
+    rectangle's; a Gmsh mesh's sets are known only once it is read). Called as soon as the
+    mesh is built, before the RVE packings."""
     for k, bc in enumerate(job.bc.displacement):
         if bc.set not in mesh.node_sets:
             raise JobFailed(
                 f"bc.displacement[{k}].set = {bc.set!r}: no such node set; the mesh "
                 f"has {sorted(mesh.node_sets)}"
             )
-        dirichlet.append(Dirichlet(bc.set, "xy".index(bc.component), bc.value))
-    pressures = []
     for k, bc in enumerate(job.bc.pressure):
         if bc.set not in mesh.edge_sets:
             raise JobFailed(
                 f"bc.pressure[{k}].set = {bc.set!r}: no such edge set; the mesh has "
                 f"{sorted(mesh.edge_sets)}"
             )
-        pressures.append(
-            Pressure(bc.set, bc.value if bc.ramp else _constant(bc.value), follower=bc.follower)
+    fixed = {
+        c: [mesh.nodes[mesh.node_sets[d.set]] for d in job.bc.displacement if d.component == c]
+        for c in "xy"
+    }
+    free = free_rigid_modes(*(np.vstack(fixed[c]) if fixed[c] else () for c in "xy"))
+    if free:
+        raise JobFailed(
+            "bc.displacement: the [[bc.displacement]] conditions leave the rigid-body "
+            f"{' and '.join(free)} free on this mesh: the stiffness is singular and the job "
+            "cannot run; prescribe u_x and u_y on node sets that stop every translation "
+            "and the rotation"
         )
+
+
+def build_problem(job: Job, mesh, material) -> Problem:
+    """Problem from the job's boundary conditions (KeyError-free: unknown sets → JobFailed)."""
+    check_supports(job, mesh)
+    dirichlet = [
+        Dirichlet(bc.set, "xy".index(bc.component), bc.value) for bc in job.bc.displacement
+    ]
+    pressures = [
+        Pressure(bc.set, bc.value if bc.ramp else _constant(bc.value), follower=bc.follower)
+        for bc in job.bc.pressure
+    ]
     if job.mesh.fbar and not mesh.element_type.fbar:
         raise JobFailed(
             f"mesh.fbar = true applies to {' and '.join(fbar_types())} meshes; this mesh has "
@@ -420,6 +441,7 @@ class JobRun:
         """The mesh and the material (the RVE packings: the slow part of the set-up)."""
         job = self.job
         self.mesh = build_mesh(job, base)
+        check_supports(job, self.mesh)
         n_el = self.mesh.n_elements
         per_el = self.mesh.element_type.n_gauss  # the Problem builds the kinematics later
         self.tell(phase="packing", points_total=n_el * per_el)

@@ -23,9 +23,12 @@ from pydantic import (
     Field,
     StrictBool,
     ValidationError,
+    ValidationInfo,
+    field_validator,
     model_validator,
 )
 
+from macro_server.fe.bc import free_rigid_modes
 from macro_server.fe.element_types import ELEMENT_NAMES, PATTERNS, element_type, fbar_types
 from macro_server.fe.solvers import LINE_SEARCH_KINDS, LineSearch
 from micro_worker.dem.constraints import BC_NAMES
@@ -299,17 +302,81 @@ class OutputSpec(_Model):
     figures: bool = True
 
 
+def rectangle_set_points(mesh: RectangleMesh, name: str) -> list | None:
+    """The points that stand for a named node set of a rectangle mesh in a rigid-motion
+    check (an edge by its two end corners, a corner by itself); None: no such set."""
+    x0, y0 = mesh.origin
+    x1, y1 = x0 + mesh.width, y0 + mesh.height
+    corners = {
+        "bottom_left": (x0, y0),
+        "bottom_right": (x1, y0),
+        "top_left": (x0, y1),
+        "top_right": (x1, y1),
+    }
+    edges = {
+        "bottom": ("bottom_left", "bottom_right"),
+        "top": ("top_left", "top_right"),
+        "left": ("bottom_left", "top_left"),
+        "right": ("bottom_right", "top_right"),
+    }
+    if name in corners:
+        return [corners[name]]
+    if name in edges:
+        return [corners[c] for c in edges[name]]
+    return None
+
+
 class Job(_Model):
     """A whole job (the TOML file's top-level tables)."""
 
     name: Annotated[str, AfterValidator(check_name)] = "job"
     mesh: RectangleMesh | GmshMesh = Field(default_factory=RectangleMesh, discriminator="type")
-    bc: BoundaryConditions = Field(default_factory=BoundaryConditions)
+    bc: BoundaryConditions = Field(default_factory=BoundaryConditions, validate_default=True)
     material: RVEMaterialSpec | NeoHookeSpec = Field(
         default_factory=RVEMaterialSpec, discriminator="type"
     )
     solver: SolverSpec = Field(default_factory=SolverSpec)
     output: OutputSpec = Field(default_factory=OutputSpec)
+
+    @field_validator("bc")
+    @classmethod
+    def _no_rigid_body_modes(cls, bc: BoundaryConditions, info: ValidationInfo):
+        """A body whose displacement conditions leave a rigid-body motion free has a
+        singular stiffness: the job cannot run (``{}`` was such a job: a default mesh and
+        no condition at all). For a rectangle mesh the sets' positions are known here (the
+        edges by their end corners; a rigid motion is affine); for a Gmsh mesh only the
+        translations are checked here, the rotation once the mesh is read
+        (``job.runner.build_problem``)."""
+        mesh = info.data.get("mesh")
+        if mesh is None:  # the mesh is wrong: that error is reported
+            return bc
+        fixed = {"x": [], "y": []}
+        for k, cond in enumerate(bc.displacement):
+            if mesh.type != "rectangle":
+                fixed[cond.component].append((float(k), 0.0))  # positions unknown yet
+                continue
+            points = rectangle_set_points(mesh, cond.set)
+            if points is None:
+                return bc  # an unknown set: the runner names it with the mesh's sets
+            fixed[cond.component].extend(points)
+        free = free_rigid_modes(fixed["x"], fixed["y"])
+        if mesh.type != "rectangle":
+            free = [m for m in free if m != "rotation"]
+        if free:
+            what = (
+                "there is no [[bc.displacement]]"
+                if not bc.displacement
+                else "the [[bc.displacement]] conditions leave the rigid-body "
+                + " and ".join(free)
+                + " free"
+            )
+            raise ValueError(
+                f"bc.displacement: {what}; the stiffness is singular and the job cannot "
+                "run. Prescribe u_x on at least one node set and u_y on at least one, so "
+                "that no translation or rotation is free (e.g. set = 'bottom' with "
+                "component = 'y' and set = 'bottom_left' with component = 'x')"
+            )
+        return bc
 
     @model_validator(mode="before")
     @classmethod
@@ -340,7 +407,7 @@ def _format_errors(exc: ValidationError, source: str) -> str:
     for err in exc.errors():
         where = ".".join(str(p) for p in err["loc"]) or "(top level)"
         value = err.get("input")
-        shown = "" if isinstance(value, dict) else shown_value(value)
+        shown = "" if isinstance(value, (dict, BaseModel)) else shown_value(value)
         lines.append(f"{source}: {where}{shown}: {err['msg']}")
     return "\n".join(lines)
 

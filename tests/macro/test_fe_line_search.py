@@ -22,7 +22,7 @@ from macro_server.fe.solvers import (
     solve_path,
 )
 from macro_server.job.runner import build_line_search, job_digest
-from macro_server.job.schema import JobError, parse_job
+from macro_server.job.schema import JobError, SolverSpec, parse_job
 
 TIGHT = Tolerances(rtol=1e-8, utol=1e-8)
 
@@ -350,22 +350,16 @@ def test_line_search_defaults_per_method_and_old_digests_unchanged():
     """ "auto" is the secant search for Newton and none for the other methods; the digests of
     unchanged example job files are those computed by the code before the line search (main
     at 77ffed7), so their checkpoints stay valid."""
-    assert parse_job({}).solver.resolved_line_search == "secant"
-    assert build_line_search(parse_job({}).solver) == LineSearch()
+    assert SolverSpec().resolved_line_search == "secant"
+    assert build_line_search(SolverSpec()) == LineSearch()
     for method in ("modified_newton", "dynamic_relaxation"):
-        spec = parse_job({"solver": {"method": method}}).solver
+        spec = SolverSpec(method=method)
         assert spec.resolved_line_search == "none" and build_line_search(spec) is None
-    spec = parse_job(
-        {
-            "solver": {
-                "method": "modified_newton",
-                "line_search": "backtracking",
-                "line_search_max_trials": 3,
-            }
-        }
-    ).solver
+    spec = SolverSpec(
+        method="modified_newton", line_search="backtracking", line_search_max_trials=3
+    )
     assert build_line_search(spec) == LineSearch(kind="backtracking", max_trials=3)
-    spec = parse_job({"solver": {"line_search": "none"}}).solver
+    spec = SolverSpec(line_search="none")
     assert build_line_search(spec) is None
 
     import tomllib
@@ -378,9 +372,13 @@ def test_line_search_defaults_per_method_and_old_digests_unchanged():
         job = parse_job(tomllib.loads((examples / name).read_text()))
         assert job_digest(job) == digest, name
     # stating the default explicitly keeps the digest; another choice changes it
-    base = {"solver": {"method": "newton"}}
-    same = {"solver": {"method": "newton", "line_search": "auto", "line_search_slack": 0.8}}
-    other = {"solver": {"method": "newton", "line_search": "none"}}
+    bc = {"displacement": [{"set": "bottom", "component": c} for c in "xy"]}
+    base = {"bc": bc, "solver": {"method": "newton"}}
+    same = {
+        "bc": bc,
+        "solver": {"method": "newton", "line_search": "auto", "line_search_slack": 0.8},
+    }
+    other = {"bc": bc, "solver": {"method": "newton", "line_search": "none"}}
     assert job_digest(parse_job(base)) == job_digest(parse_job(same))
     assert job_digest(parse_job(base)) != job_digest(parse_job(other))
 

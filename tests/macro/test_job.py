@@ -13,7 +13,7 @@ from macro_server.fe.mesh import distort, rectangle
 from macro_server.fe.problem import Problem
 from macro_server.fe.solvers import Tolerances, newton, solve_path
 from macro_server.job import JobFailed, run_job
-from macro_server.job.schema import parse_job
+from macro_server.job.schema import OutputSpec, RVEMaterialSpec, parse_job
 from macro_server.rve.material import TangentSettings
 from macro_server.rve.setup import build_rve_material
 from services.cli import main
@@ -58,7 +58,7 @@ def test_newton_with_the_rve_tangent_converges_in_few_iterations():
     for variant in ("committed", "trial", "condensed", "secant", "increment"):
         mesh = rectangle(1.0, 1.0, 2, 2)
         extra = {"spring_update": "increment"} if variant == "increment" else {}
-        spec = parse_job({"material": {**RVE, "tol": 1e-7, **extra}}).material
+        spec = RVEMaterialSpec(**{**RVE, "tol": 1e-7, **extra})
         material = build_rve_material(spec, mesh.n_elements, 4)
         fd = variant in ("committed", "trial")
         material.tangent = TangentSettings(
@@ -176,7 +176,7 @@ def test_resume_gives_the_uninterrupted_result(tmp_path, material):
 
 
 def test_outputs_open(tmp_path):
-    job = _shear_job(steps=2).model_copy(update={"output": parse_job({}).output})
+    job = _shear_job(steps=2).model_copy(update={"output": OutputSpec()})
     result = run_job(job, tmp_path)
     for name in (
         "result.json",
@@ -246,7 +246,7 @@ def test_patch_test_with_the_rve_material(kind):
     boundary = boundary_nodes(mesh)
     mesh = mesh.with_sets(node_sets={"boundary": boundary})
     exact = mesh.nodes @ (F_patch - np.eye(2)).T
-    spec = parse_job({"material": RVE}).material
+    spec = RVEMaterialSpec(**RVE)
     points = 4 if kind == "quad4" else 1
     material = build_rve_material(spec, mesh.n_elements, points)
     problem = Problem(
@@ -469,7 +469,7 @@ def test_the_predictor_gives_the_steps_of_full_relaxations_to_the_rve_tolerance(
     RVE stresses integrated, so the macro rtol does not enter), sticking contacts: with the
     predictor on, every converged step's reactions are those of full relaxations to the RVE
     tolerance, and the counters say what the predictor did."""
-    tol = parse_job({"material": RVE}).material.tol  # the RVE relaxation tolerance, 1e-4
+    tol = RVEMaterialSpec(**RVE).tol  # the RVE relaxation tolerance, 1e-4
     runs = {}
     for predictor in (False, True):
         job = _shear_job(steps=2, gamma=6e-5, mu=1e9, predictor=predictor)

@@ -6,6 +6,16 @@ import pytest
 
 from macro_server.job.schema import JobError, load_job, parse_job
 
+# the least boundary conditions a job needs (no rigid-body motion free)
+SUPPORTED = {
+    "bc": {
+        "displacement": [
+            {"set": "bottom", "component": "y"},
+            {"set": "bottom_left", "component": "x"},
+        ]
+    }
+}
+
 
 def test_defaults_and_a_full_job(tmp_path):
     path = tmp_path / "job.toml"
@@ -19,6 +29,9 @@ element = "tri3"
 [[bc.displacement]]
 set = "bottom"
 component = "y"
+[[bc.displacement]]
+set = "bottom_left"
+component = "x"
 [[bc.pressure]]
 set = "left"
 value = 100.0
@@ -34,7 +47,7 @@ steps = 4
     assert job.mesh.nx == 2 and job.mesh.element == "tri3"
     assert job.bc.displacement[0].value == 0.0 and not job.bc.pressure[0].ramp
     assert job.material.bc == "P" and job.solver.steps == 4
-    assert parse_job({}).material.type == "rve"
+    assert parse_job(SUPPORTED).material.type == "rve"
 
 
 @pytest.mark.parametrize(

@@ -120,7 +120,8 @@ def test_a_lone_surrogate_name_is_a_422_and_the_service_keeps_serving(tmp_path):
     with LocalApi(tmp_path / "s") as api:
         c = api.client
         ok = c.json("POST", "/jobs", _neo_hooke(), expect=201)["id"]
-        raw = b'{"name": "\\ud800", "material": {"type": "neo_hooke", "mu": 1, "lam": 1}}'
+        body = json.dumps({**_neo_hooke(), "name": "NAME"}).encode()
+        raw = body.replace(b'"NAME"', b'"\\ud800"')  # a lone surrogate, as JSON writes it
         status, _, content = c.request(
             "POST", "/jobs", raw=raw, headers={"Content-Type": "application/json"}
         )
@@ -579,3 +580,83 @@ def test_connections_beyond_the_limit_get_a_503(tmp_path):
             assert _read_all(sock).startswith(b"HTTP/1.1 408")
             sock.close()
         assert _call(port, "GET", "/health")[0] == 200
+
+
+# ------------------------------------------------------------------ item 8d: rigid modes
+SUPPORT_WORDS = "the stiffness is singular and the job cannot run"
+
+
+@pytest.mark.parametrize(
+    "displacement, free",
+    (
+        ([], "there is no [[bc.displacement]]"),
+        ([{"set": "bottom", "component": "y"}], "translation in x free"),
+        ([{"set": "left", "component": "x"}], "translation in y free"),
+        (
+            [{"set": "bottom", "component": "x"}, {"set": "bottom_left", "component": "y"}],
+            "rotation free",
+        ),
+        (
+            [{"set": "top_right", "component": "x"}, {"set": "top_right", "component": "y"}],
+            "rotation free",
+        ),
+    ),
+)
+def test_jobs_with_a_free_rigid_body_motion_are_refused_by_the_schema(displacement, free):
+    """Reproduction: ``{}`` was accepted (201): a default 1×1 rectangle of RVEs without any
+    displacement condition, whose run fails after its packings (190 s here) with "tangent
+    singular". The schema refuses every job whose displacement conditions leave a rigid
+    translation or rotation free, saying which, for job files and REST alike."""
+    body = {**_neo_hooke(), "bc": {"displacement": displacement}}
+    with pytest.raises(JobError) as info:
+        parse_job(body)
+    message = str(info.value)
+    assert "job: bc: " in message and free in message and SUPPORT_WORDS in message, message
+    if not displacement:
+        with pytest.raises(JobError, match="there is no"):
+            parse_job({})
+    for fine in (
+        [{"set": "bottom", "component": "y"}, {"set": "bottom_left", "component": "x"}],
+        [{"set": "left", "component": "x"}, {"set": "bottom", "component": "y"}],
+        [{"set": "bottom", "component": "x"}, {"set": "bottom", "component": "y"}],
+        [{"set": "top_left", "component": "x"}, {"set": "bottom_left", "component": "x"}]
+        + [{"set": "top_right", "component": "y"}],
+    ):
+        parse_job({**_neo_hooke(), "bc": {"displacement": fine}})
+
+
+def test_an_empty_job_is_a_422_naming_what_is_missing(tmp_path):
+    with LocalApi(tmp_path / "s") as api:
+        status, _, content = api.client.request("POST", "/jobs", {})
+        assert status == 422, content
+        problem = _problem(content)
+        assert [d["loc"] for d in problem["detail"]] == [["bc"]], problem
+        assert "there is no [[bc.displacement]]" in problem["message"]
+        assert "u_x on at least one node set and u_y on at least one" in problem["message"]
+        assert api.client.json("GET", "/jobs")["jobs"] == []
+
+
+def test_a_gmsh_job_with_a_free_rotation_fails_before_anything_runs(tmp_path):
+    """A Gmsh mesh's sets are known only once the mesh is read: the runner checks the
+    rotation then, before the material is built, and names it."""
+    import meshio
+
+    from macro_server.job import JobFailed, run_job
+
+    from helpers import two_quads_meshio
+
+    meshio.write(tmp_path / "two.msh", two_quads_meshio(), file_format="gmsh22", binary=False)
+    job = {
+        **_neo_hooke(),
+        "mesh": {"type": "gmsh", "file": "two.msh"},
+        "bc": {
+            "displacement": [
+                {"set": "bottom", "component": "x"},
+                {"set": "anchor", "component": "y"},
+            ]
+        },
+    }
+    with pytest.raises(JobFailed, match="rigid-body rotation free on this mesh"):
+        run_job(parse_job(job), tmp_path / "out", base=tmp_path)
+    job["bc"]["displacement"].append({"set": "bottom", "component": "y"})
+    assert run_job(parse_job(job), tmp_path / "ok", base=tmp_path)["status"] == "done"
