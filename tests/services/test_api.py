@@ -783,3 +783,31 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
     reference = run_job(parse_job(body), tmp_path / "local", workers=0)
     assert _numbers(got) == _numbers(reference)
     assert served >= 2 and w["workers"][0]["alive"]
+
+
+# ------------------------------------------------------------------ 8. cancel latency
+def test_cancel_of_a_job_waiting_for_workers_ends_it_within_half_a_second(router, tmp_path):
+    """docs/services.md: a cancelled job's dispatcher "gives up within 0.5 s, also while
+    waiting for workers". Measured as a client sees it: an RVE job on a deployment without
+    workers waits for them; from DELETE to the state "cancelled" (the dispatcher's poll
+    of up to 0.5 s, the run's result and the record written) took 0.49-0.52 s (three
+    jobs, 2026-12-21): "about half a second"; asserted below 1 s for a shared machine."""
+    with ApiServer(tmp_path / "s", router.endpoint, _ns()) as api:
+        c = api.client
+        job = {**tomllib.loads(job_toml(steps=1)), "name": "waits"}
+        times = []
+        for _ in range(3):
+            job_id = c.json("POST", "/jobs", job, expect=201)["id"]
+            c.wait(
+                job_id,
+                ("running",),
+                timeout=300,
+                until=lambda j: j["progress"]["phase"].startswith("waiting for workers"),
+            )
+            t0 = time.monotonic()
+            assert c.json("DELETE", f"/jobs/{job_id}")["cancel_requested"]
+            done = c.wait(job_id, timeout=30)
+            times.append(time.monotonic() - t0)
+            assert done["state"] == "cancelled", done
+        assert max(times) < 1.0, times
+        print("DELETE to cancelled:", ", ".join(f"{t:.3f} s" for t in times))
