@@ -17,8 +17,10 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from macro_server.job.schema import shown_value
 from services.api.config import ApiSettings
-from services.api.manager import JobManager
+from services.api.guard import HostOriginMiddleware, TokenLimiter
+from services.api.manager import JobManager, StoreError, utf8_safe
 from services.api.routes import open_router, router
 
 log = logging.getLogger("fe2dem.api")
@@ -124,12 +126,36 @@ def _validation_problem(request: Request, exc: RequestValidationError) -> JSONRe
             loc = loc[1:]
         where = ".".join(str(p) for p in loc) or "(top level)"
         value = err.get("input")
-        shown = f" = {value!r}" if isinstance(value, (str, int, float, bool)) else ""
+        shown = shown_value(value) if isinstance(value, (str, int, float, bool)) else ""
         if err.get("type") == "extra_forbidden":
             shown = ""
         lines.append(f"{where}{shown}: {err['msg']}")
         detail.append({"loc": loc, "msg": err["msg"], "type": err["type"]})
     return JSONResponse(status_code=422, content={"detail": detail, "message": "\n".join(lines)})
+
+
+def _store_problem(request: Request, exc: StoreError) -> JSONResponse:
+    """507 when the store is full, 503 when it cannot be written otherwise; nothing was
+    changed (the state the clients see is the state on disk)."""
+    status = 507 if exc.full else 503
+    return JSONResponse(
+        status_code=status,
+        content={"detail": utf8_safe(f"{exc}; nothing was changed, retry once it is writable")},
+        headers={"Retry-After": "10"},
+    )
+
+
+def _internal_error(request: Request, exc: Exception) -> JSONResponse:
+    """500 as JSON (never bare text) naming the error; the traceback goes to the log."""
+    log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+    return JSONResponse(
+        status_code=500,
+        content={
+            "detail": utf8_safe(
+                f"internal error of the job service ({type(exc).__name__}: {exc}); see its log"
+            )
+        },
+    )
 
 
 def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
@@ -165,8 +191,19 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     )
     app.state.settings = settings
     app.state.manager = manager
+    app.state.token_limiter = TokenLimiter(
+        settings.token_failures, settings.token_backoff_s, settings.token_backoff_max_s
+    )
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # added last, so it runs first: a request for a host not served is refused unread
+    app.add_middleware(
+        HostOriginMiddleware,
+        host_allowed=settings.host_allowed,
+        origins=settings.allowed_origins,
+    )
     app.add_exception_handler(RequestValidationError, _validation_problem)
+    app.add_exception_handler(StoreError, _store_problem)
+    app.add_exception_handler(Exception, _internal_error)
     app.include_router(router)
     app.include_router(open_router)
     return app
