@@ -26,7 +26,7 @@ class Status(IntFlag):
     NO_PROGRESS = 512  # the residual did not halve within stall_window iterations (a cycle)
     TANGENT_FAILED = 1 << 12  # the stress converged but a tangent relaxation did not
     NONPOSITIVE_JACOBIAN = 1 << 20  # det F <= 0 or F not finite: the point was not evaluated
-    STRETCH_LIMIT = 1 << 21  # a principal stretch beyond checks.MAX_STRETCH: not evaluated
+    STRETCH_LIMIT = 1 << 21  # a principal stretch beyond limits.MAX_STRETCH: not evaluated
 
     def names(self) -> list[str]:
         """Names of the set flags, lowest bit first (empty: converged)."""

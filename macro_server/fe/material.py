@@ -30,7 +30,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from micro_worker.dem.checks import MAX_STRETCH, overstretched
+from micro_worker.limits import MAX_STRETCH, overstretched
 from micro_worker.status import Status
 
 # Plain ints (the status arrays are int64), their values from the one table of flags.
@@ -100,7 +100,7 @@ def inverted_points(F: np.ndarray) -> np.ndarray:
 def unevaluable_status(F: np.ndarray) -> np.ndarray:
     """Per deformation gradient (n, 2, 2) the status of a point no material is called at:
     :data:`STATUS_NONPOSITIVE_JACOBIAN` (not finite, det F <= 0), :data:`STATUS_STRETCH_LIMIT`
-    (a principal stretch beyond :data:`micro_worker.dem.checks.MAX_STRETCH`), else OK."""
+    (a principal stretch beyond :data:`micro_worker.limits.MAX_STRETCH`), else OK."""
     status = np.where(inverted_points(F), STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
     return np.where(overstretched(F), STATUS_STRETCH_LIMIT, status)
 

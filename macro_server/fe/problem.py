@@ -135,7 +135,7 @@ def evaluate(
     If the material reports a failure (any nonzero status) the residual is NaN where
     the stress is; callers check ``evaluation.response.ok`` first. An iterate that
     inverts a Gauss point (det F <= 0, or F not finite) or stretches it beyond
-    :data:`micro_worker.dem.checks.MAX_STRETCH` is such a failure, reported without calling
+    :data:`micro_worker.limits.MAX_STRETCH` is such a failure, reported without calling
     the material (status ``STATUS_NONPOSITIVE_JACOBIAN`` or ``STATUS_STRETCH_LIMIT``): the
     solvers then cut the step back.
     """

@@ -22,6 +22,7 @@ from pydantic import (
     ConfigDict,
     Field,
     StrictBool,
+    StrictInt,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -100,8 +101,8 @@ class RectangleMesh(_Model):
     type: Literal["rectangle"] = "rectangle"
     width: Positive = 1.0
     height: Positive = 1.0
-    nx: Annotated[int, Field(ge=1, le=2000)] = 1
-    ny: Annotated[int, Field(ge=1, le=2000)] = 1
+    nx: Annotated[StrictInt, Field(ge=1, le=2000)] = 1
+    ny: Annotated[StrictInt, Field(ge=1, le=2000)] = 1
     # the choices are the element registry's (macro_server.fe.element_types)
     element: Literal[ELEMENT_NAMES] = "quad4"
     # tri3 only: "diagonal" (two triangles per cell) or "crossed" (four, about the centre)
@@ -109,7 +110,7 @@ class RectangleMesh(_Model):
     origin: tuple[Finite, Finite] = (0.0, 0.0)
     # quad4 only: F-bar elements (the volume change of the element centre at every Gauss
     # point), which do not lock when the granular flow constrains the volume (shear bands)
-    fbar: bool = False
+    fbar: StrictBool = False
 
     @model_validator(mode="after")
     def _fbar_needs_quadrilaterals(self):
@@ -124,7 +125,7 @@ class GmshMesh(_Model):
 
     type: Literal["gmsh"]
     file: str
-    fbar: bool = False  # quad4 meshes only (see RectangleMesh)
+    fbar: StrictBool = False  # quad4 meshes only (see RectangleMesh)
 
 
 class DisplacementBC(_Model):
@@ -142,8 +143,8 @@ class PressureBC(_Model):
 
     set: str
     value: Finite
-    ramp: bool = False
-    follower: bool = False
+    ramp: StrictBool = False
+    follower: StrictBool = False
 
 
 class BoundaryConditions(_Model):
@@ -155,7 +156,7 @@ class Imperfection(_Model):
     """A weaker zone: the RVEs of the listed elements get friction ``mu`` (and their own
     packing seed offset)."""
 
-    elements: list[Annotated[int, Field(ge=0)]]
+    elements: list[Annotated[StrictInt, Field(ge=0)]]
     mu: NonNegative
 
 
@@ -164,7 +165,7 @@ class RVEMaterialSpec(_Model):
 
     type: Literal["rve"] = "rve"
     shape: Literal[SHAPES] = SHAPES[0]
-    particles: Annotated[int, Field(ge=16, le=100_000)] = 64
+    particles: Annotated[StrictInt, Field(ge=16, le=100_000)] = 64
     aspect: Annotated[float, Field(ge=1.0, le=5.0)] = 1.5
     aspect_spread: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
     radius_min: Positive = 0.5
@@ -176,14 +177,14 @@ class RVEMaterialSpec(_Model):
     bc: Literal[tuple(BC_NAMES)] = "periodic"
     eps_f: Annotated[float, Field(gt=0, le=1e8)] = BoundaryParams.eps_f_factor
     pressure: Positive = 100.0
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[StrictInt, Field(ge=0)] = 0
     packing: Literal["shared", "per_point"] = "shared"
     method: Literal[tuple(METHODS)] = RelaxParams.method
     # a relaxation that fails for a solver reason (budget, stall, instability) is retried from
     # the committed state by this method; "auto": the other one; "none": no retry
     fallback_method: Literal[("auto", "none", *METHODS)] = "auto"
     tol: Annotated[float, Field(gt=0, lt=1)] = RelaxParams.tol
-    max_iter: Annotated[int, Field(ge=1, le=10**9)] = 200_000
+    max_iter: Annotated[StrictInt, Field(ge=1, le=10**9)] = 200_000
     # tangential springs per relaxation iteration ("path", slip as it happens) or per macro
     # increment ("increment": the backward-Euler return map, whose derivative is the condensed
     # tangent: macro Newton converges at its rate; docs/micro-model.md, "Spring update")
@@ -251,15 +252,15 @@ class SolverSpec(_Model):
     """
 
     method: Literal["newton", "modified_newton", "dynamic_relaxation"] = "newton"
-    steps: Annotated[int, Field(ge=1, le=100_000)] = 10
+    steps: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
     min_step: Annotated[float, Field(gt=0, le=1)] = 1.0 / 64
     rtol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
     utol: Annotated[float, Field(gt=0, lt=1)] = 1e-4
-    max_iter: Annotated[int, Field(ge=1, le=10**7)] = 30
+    max_iter: Annotated[StrictInt, Field(ge=1, le=10**7)] = 30
     fallback: Literal["none", "dynamic_relaxation", "modified_newton"] = "none"
-    fallback_max_iter: Annotated[int, Field(ge=1, le=10**7)] = 5000
+    fallback_max_iter: Annotated[StrictInt, Field(ge=1, le=10**7)] = 5000
     # modified Newton only: Anderson mixing depth of its iterates (0: plain modified Newton)
-    anderson: Annotated[int, Field(ge=0, le=50)] = 0
+    anderson: Annotated[StrictInt, Field(ge=0, le=50)] = 0
     # Newton only: the material tangent of each Gauss point corrected by the secant of its last
     # two iterates ("broyden"; fe.solvers.SecantTangent); "auto": for RVE materials, whose
     # condensed tangent is not the derivative of the relaxation path the residual follows
@@ -268,7 +269,7 @@ class SolverSpec(_Model):
     # of each step's converged start ("step": one material call with tangent per step)
     tangent: Literal["initial", "step"] = "initial"
     line_search: Literal["auto", "none", *LINE_SEARCH_KINDS] = "auto"
-    line_search_max_trials: Annotated[int, Field(ge=1, le=20)] = LineSearch.max_trials
+    line_search_max_trials: Annotated[StrictInt, Field(ge=1, le=20)] = LineSearch.max_trials
     line_search_slack: Annotated[float, Field(gt=0, lt=1)] = LineSearch.slack
     line_search_armijo: Annotated[float, Field(gt=0, lt=0.5)] = LineSearch.armijo
 
@@ -298,8 +299,8 @@ class SolverSpec(_Model):
 
 class OutputSpec(_Model):
     folder: str = "out"
-    snapshot_point: Annotated[int, Field(ge=0)] = 0
-    figures: bool = True
+    snapshot_point: Annotated[StrictInt, Field(ge=0)] = 0
+    figures: StrictBool = True
 
 
 def rectangle_set_points(mesh: RectangleMesh, name: str) -> list | None:

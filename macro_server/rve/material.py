@@ -33,8 +33,8 @@ from typing import ClassVar
 import numpy as np
 
 from macro_server.fe.material import MaterialResponse, unevaluable_status
-from micro_worker.dem.checks import MAX_STRETCH
 from micro_worker.dem.relax import RelaxParams
+from micro_worker.limits import MAX_STRETCH
 from micro_worker.service.batch import TANGENT_FAILED, TangentSettings, evaluate_points
 
 __all__ = ["RVEMaterial", "RVEResponse", "TangentSettings", "TANGENT_FAILED"]

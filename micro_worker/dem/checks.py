@@ -4,13 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
-MAX_STRETCH = 100.0
-"""The admissible principal stretches of a deformation gradient an RVE is deformed by lie in
-[1/MAX_STRETCH, MAX_STRETCH].  Beyond it no granular RVE is meaningful (its particles separate
-or are crushed), and the cell's search grid would grow with the stretched area."""
-
 
 def check_range(name: str, value, low, high, low_open: bool = False) -> None:
     """Raise ValueError unless ``low <= value <= high`` (``low < value`` with ``low_open``).
@@ -23,19 +16,3 @@ def check_range(name: str, value, low, high, low_open: bool = False) -> None:
         raise ValueError(
             f"{name} = {value!r} is outside the admissible range {bracket}{low}, {high}]"
         )
-
-
-def overstretched(F) -> np.ndarray:
-    """Mask (n,) of the finite deformation gradients (n, 2, 2) with det F > 0 whose principal
-    stretches (singular values) leave [1/MAX_STRETCH, MAX_STRETCH]; non-finite or inverted F
-    are left to the caller's own test (False here)."""
-    F = np.asarray(F, dtype=np.float64).reshape(-1, 2, 2)
-    out = np.zeros(F.shape[0], bool)
-    with np.errstate(invalid="ignore", over="ignore"):
-        det = F[:, 0, 0] * F[:, 1, 1] - F[:, 0, 1] * F[:, 1, 0]
-        ok = np.isfinite(F).all(axis=(1, 2)) & np.isfinite(det) & (det > 0.0)
-    if ok.any():
-        s = np.linalg.svd(F[ok], compute_uv=False)
-        out[ok] = (s[:, 0] > MAX_STRETCH) | (s[:, 1] < 1.0 / MAX_STRETCH)
-    out |= (~ok) & np.isfinite(F).all(axis=(1, 2)) & ~np.isfinite(det)
-    return out

@@ -15,7 +15,7 @@ Kinds
     step : int ≥ 0, the committed step the RVE states are restored from
     points : (k,) int64 Gauss-point indices, distinct, ≥ 0, 1 ≤ k ≤ MAX_POINTS
     F : (k, 2, 2) float64, finite, det F > 0, principal stretches in [1/100, 100]
-    (:data:`micro_worker.dem.checks.MAX_STRETCH`)
+    (:data:`micro_worker.limits.MAX_STRETCH`)
     tangent : bool, also return A = ∂P/∂F
     persist : bool, write the trial states to the store now (else the worker holds them in
     memory until a ``persist`` asks for them: most iterations' trial states are never
@@ -57,7 +57,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from micro_worker.dem.checks import MAX_STRETCH, overstretched
+from micro_worker.limits import MAX_STRETCH, overstretched
 
 WIRE_VERSION = 2
 MAX_POINTS = 100_000  # Gauss points in one batch

@@ -119,3 +119,25 @@ def test_every_example_job_file_is_valid_and_builds_its_mesh(example):
     build_problem(job, mesh, NeoHooke(1.0, 1.0))
     for weak in getattr(job.material, "imperfections", []):
         assert max(weak.elements) < mesh.n_elements, (example.name, weak.elements)
+
+
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ({"mesh": {"type": "rectangle", "nx": "2"}}, "mesh.rectangle.nx"),
+        ({"mesh": {"type": "rectangle", "nx": True}}, "mesh.rectangle.nx"),
+        ({"mesh": {"type": "rectangle", "ny": 2.0}}, "mesh.rectangle.ny"),
+        ({"solver": {"steps": "10"}}, "solver.steps"),
+        ({"material": {"type": "rve", "particles": 64.0}}, "material.rve.particles"),
+        ({"output": {"figures": "yes"}}, "output.figures"),
+        ({"mesh": {"type": "rectangle", "fbar": 1}}, "mesh.rectangle.fbar"),
+    ],
+)
+def test_integers_and_booleans_are_not_coerced(data, field):
+    """``nx = "2"``, ``true`` and ``2.0`` were accepted as integers (pydantic's lax mode): a
+    job file or REST body must say what it means (issue 13, item 8)."""
+    with pytest.raises(JobError) as err:
+        parse_job({**SUPPORTED, **data}, "job.toml")
+    assert field in str(err.value) and "valid" in str(err.value)
+    good = {**SUPPORTED, "mesh": {"type": "rectangle", "nx": 2, "ny": 2}}
+    assert parse_job(good, "job.toml").mesh.nx == 2

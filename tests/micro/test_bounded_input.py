@@ -15,9 +15,9 @@ from macro_server.fe.material import (
     STATUS_STRETCH_LIMIT,
     unevaluable_status,
 )
-from micro_worker.dem.checks import MAX_STRETCH, overstretched
 from micro_worker.dem.neighbors import build_pairs
 from micro_worker.dem.relax import RelaxParams, relax
+from micro_worker.limits import MAX_STRETCH, overstretched
 from micro_worker.service import wire
 
 from helpers import shear

@@ -42,7 +42,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from micro_worker.dem.checks import MAX_STRETCH, overstretched
 from micro_worker.dem.constraints import BC_CODES
 from micro_worker.dem.frame import frame_constraint
 from micro_worker.dem.relax.loop import OK, Control, History, relax_loop
@@ -51,6 +50,7 @@ from micro_worker.dem.relax.params import RelaxParams
 from micro_worker.dem.relax.predictor import contacts_changed, predicted_start, slip_onsets
 from micro_worker.dem.state import RVEState
 from micro_worker.dem.tangent import COMPONENTS, Condensation, condensed_tangent
+from micro_worker.limits import MAX_STRETCH, overstretched
 from micro_worker.status import RETRYABLE, describe_status
 
 
