@@ -205,7 +205,7 @@ def _measure_steps(
         rows = []
         for step in range(steps + 1):  # step 0: untimed (cold reads of the initial states)
             first_call = len(calls)
-            stats_before = dict(vars(disp.stats))
+            stats_before = {k: v for k, v in vars(disp.stats).items() if isinstance(v, int)}
             t0 = time.perf_counter()
             walls = []
             for it in range(iterations):

@@ -9,12 +9,20 @@ zenoh does not balance load over several queryables on one key, so the server sc
   back, so faster workers get more;
 * **faults** — a query that ends with no reply (the worker was killed: zenoh then answers
   with zero replies and no error), times out (a hung worker), or gets an error reply
-  marked ``retry`` (a worker leaving) is re-sent to another worker under a new request
-  id; the worker is passed over for ``quarantine_s`` (timed out) or 2 s (no reply), and
+  marked ``retry`` (a worker leaving, a store not visible there yet) is re-sent under a
+  new request id, never to a worker that already failed that batch while a usable one
+  has not.  The worker is passed over for ``quarantine_s`` when it timed out or failed
+  ``quarantine_after`` sends in a row (then given a chance again: one more failure puts
+  it aside again; ``stats.quarantined`` and the log name it), for 2 s after no reply, and
   for good once its liveliness token is withdrawn.  An error reply without ``retry`` (a
   request the worker rejects, a corrupt store file) fails the call: re-sending would fail
   the same way. After ``max_attempts`` sends of one batch the call fails;
-* **no workers** — the call waits for one (``status`` reports it) up to ``wait_for_workers_s``;
+* **stuck sends** — a send outstanding ``stuck_factor`` times longer than the median time
+  of the last answered sends (at least ``stuck_floor_s``; a worker alive but not
+  answering) has its batch sent again to another worker: the first answer is taken and a
+  later one dropped (``stats.stuck``, ``stats.late``), so a batch is answered once;
+* **no workers** — the call waits for one usable (``status`` reports it, and the workers
+  quarantined) up to ``wait_for_workers_s``;
 * **affinity** — a batch given an affinity key (the remote material's: job and points) goes
   to the worker that last served that key, which holds its states in memory (the trial
   states it computed, the committed ones it wrote at the last commit), so a step's first
@@ -38,7 +46,7 @@ import queue
 import threading
 import time
 import uuid
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -50,6 +58,9 @@ from micro_worker.service import wire
 from micro_worker.service.keys import Keys
 
 log = logging.getLogger("fe2dem.dispatch")
+
+_POLL_S = 0.1  # how often a call looks at its cancel event, stuck sends and new workers
+_STUCK_SAMPLES = 3  # answered sends needed before a send can be called stuck
 
 __all__ = [
     "DispatchCancelled",
@@ -73,10 +84,17 @@ class WorkerInfo:
     busy_s: float = 0.0
     failures: int = 0
     quarantined_until: float = 0.0
+    streak: int = 0  # failures in a row (an answer resets it)
+    last_error: str | None = None  # the last failure: "<outcome>: <reason>"
 
     @property
     def usable(self) -> bool:
         return self.alive and time.monotonic() >= self.quarantined_until
+
+    @property
+    def quarantined_s(self) -> float:
+        """Seconds of quarantine left (0: none)."""
+        return max(0.0, self.quarantined_until - time.monotonic())
 
 
 @dataclass
@@ -90,6 +108,7 @@ class Task:
     expect: tuple | None = None
     attempts: int = 0
     tried: list = field(default_factory=list)
+    failed_on: set = field(default_factory=set)  # workers whose send failed or got stuck
     key: object = None  # affinity key (hashable) or None
     preferred: str | None = None  # the worker that last served ``key``
 
@@ -102,12 +121,22 @@ class DispatchStats:
     from it because it is not usable (left, quarantined, unknown) or the batch's last send
     failed;  busy : away from it because it had ``max_in_flight`` batches out while this
     worker had none;  unplaced : no preference (no key, affinity off, or a key never served).
+
+    And what became of them: failed : sends that failed (no reply, timed out, an error
+    reply);  stuck : sends still unanswered when their batch was sent again (outstanding
+    ``stuck_factor`` times the median batch time);  late : answers dropped because another
+    send of their batch had answered first;  quarantined : worker → why it was put aside
+    (its last failure), for every worker quarantined.
     """
 
     preferred: int = 0
     gone: int = 0
     busy: int = 0
     unplaced: int = 0
+    failed: int = 0
+    stuck: int = 0
+    late: int = 0
+    quarantined: dict = field(default_factory=dict)
 
     def add(self, reason: str) -> None:
         setattr(self, reason, getattr(self, reason) + 1)
@@ -119,18 +148,25 @@ class DispatchStats:
 
 @dataclass(frozen=True)
 class DispatchSettings:
-    """timeout_s : a batch's reply deadline;  max_in_flight : batches per worker at a time;
-    max_attempts : sends of one batch before the call fails;  wait_for_workers_s : how long
-    a call waits while no worker is alive;  quarantine_s : a timed-out worker's pause;
-    affinity : send a keyed batch to the worker that last served it (False: to any free
-    worker, as before; the results are the same either way);  affinity_keys : keys
-    remembered (least recently used dropped first)."""
+    """timeout_s : a batch's reply deadline (a call may set its own);  max_in_flight :
+    batches per worker at a time;  max_attempts : sends of one batch before the call fails;
+    wait_for_workers_s : how long a call waits while no worker is usable;  quarantine_s :
+    the pause of a worker that timed out or failed ``quarantine_after`` sends in a row;
+    stuck_factor, stuck_floor_s : a send unanswered for max(stuck_floor_s, stuck_factor ×
+    the median time of the last answered batches) is *stuck*: its batch is sent again to
+    another worker, the first answer wins (stuck_factor = 0: never);  affinity : send a
+    keyed batch to the worker that last served it (False: to any free worker, as before;
+    the results are the same either way);  affinity_keys : keys remembered (least recently
+    used dropped first)."""
 
     timeout_s: float = 600.0
     max_in_flight: int = 2
     max_attempts: int = 5
     wait_for_workers_s: float = 600.0
     quarantine_s: float = 30.0
+    quarantine_after: int = 3
+    stuck_factor: float = 8.0
+    stuck_floor_s: float = 10.0
     affinity: bool = True
     affinity_keys: int = 65_536
 
@@ -141,6 +177,9 @@ class DispatchSettings:
             ("max_attempts", 1, 100),
             ("wait_for_workers_s", 0.0, 86_400.0 * 7),
             ("quarantine_s", 0.0, 86_400.0),
+            ("quarantine_after", 1, 1000),
+            ("stuck_factor", 0.0, 1e6),
+            ("stuck_floor_s", 0.0, 86_400.0),
             ("affinity_keys", 0, 10_000_000),
         ):
             value = getattr(self, name)
@@ -173,6 +212,7 @@ class Dispatcher:
         # server sees many jobs, each with its own keys)
         self._preferred: OrderedDict = OrderedDict()
         self.stats = DispatchStats()  # every call's sends
+        self._times: deque = deque(maxlen=64)  # wall times of the last answered sends
         self.last_stats = DispatchStats()  # the last call's
         self._liveliness = session.liveliness().declare_subscriber(
             keys.workers_alive, self._on_liveliness, history=True
@@ -187,8 +227,9 @@ class Dispatcher:
         with self._changed:
             info = self.workers.setdefault(worker, WorkerInfo(worker))
             info.alive = sample.kind == zenoh.SampleKind.PUT
-            if info.alive:
+            if info.alive:  # (back, or a new process under the same name)
                 info.quarantined_until = 0.0
+                info.streak = 0
             self._changed.notify_all()
         log.info("worker %s %s", worker, "joined" if info.alive else "left")
 
@@ -212,11 +253,13 @@ class Dispatcher:
         self._pool.shutdown(wait=False, cancel_futures=True)
 
     # -- one query
-    def _query(self, worker: str, payload: bytes):
-        """("ok", message) | ("error", message) | ("lost", reason) for one query."""
+    def _query(self, worker: str, payload: bytes, timeout_s: float | None = None):
+        """("ok", message) | ("error", message) | ("timeout", text) | ("lost", reason) for
+        one query (``timeout_s``: its deadline, default the settings')."""
+        timeout = self.settings.timeout_s if timeout_s is None else timeout_s
         try:
             replies = self.session.get(
-                self.keys.worker_solve(worker), payload=payload, timeout=self.settings.timeout_s
+                self.keys.worker_solve(worker), payload=payload, timeout=timeout
             )
             got = list(replies)
         except Exception as exc:  # the session closed under us, or zenoh failed
@@ -238,11 +281,16 @@ class Dispatcher:
                 return "timeout", text
             return "error", {"error": text, "retry": True}
 
-    def ask(self, requests: list[tuple[str, bytes]]) -> list[tuple[str, object]]:
+    def ask(
+        self, requests: list[tuple[str, bytes]], timeout_s: float | None = None
+    ) -> list[tuple[str, object]]:
         """One query to each named worker, concurrently, outside a call (``persist``):
         ``[(worker, payload), …] -> [(outcome, message), …]`` with outcome "ok", "error",
         "timeout" or "lost" as for a batch; never raises."""
-        futures = [self._pool.submit(self._query, worker, payload) for worker, payload in requests]
+        futures = [
+            self._pool.submit(self._query, worker, payload, timeout_s)
+            for worker, payload in requests
+        ]
         out = []
         for future in futures:
             try:
@@ -250,6 +298,27 @@ class Dispatcher:
             except Exception as exc:  # (the pool was shut down)
                 out.append(("lost", f"{type(exc).__name__}: {exc}"))
         return out
+
+    def quarantined(self) -> dict[str, float]:
+        """Live workers put aside now: worker → seconds of quarantine left."""
+        with self._lock:
+            return {
+                w: info.quarantined_s
+                for w, info in sorted(self.workers.items())
+                if info.alive and info.quarantined_s > 0
+            }
+
+    def stuck_after_s(self) -> float | None:
+        """How long a send may stay unanswered before its batch is sent again (None: not
+        yet known — fewer than three answers so far — or detection off)."""
+        with self._lock:
+            return self._stuck_after()
+
+    def _stuck_after(self) -> float | None:
+        if self.settings.stuck_factor <= 0 or len(self._times) < _STUCK_SAMPLES:
+            return None
+        median = float(np.median(self._times))
+        return max(self.settings.stuck_floor_s, self.settings.stuck_factor * median)
 
     # -- a call
     def run(
@@ -259,88 +328,98 @@ class Dispatcher:
         cancel=None,
         expect: list | None = None,
         affinity: list | None = None,
+        timeout_s: float | None = None,
     ) -> list[dict]:
         """Send every batch (``builders[i](request_id) -> payload bytes``); return the
         ``solve_reply`` messages in the order of ``builders``.  ``expect[i]`` = (points,
         tangent) of batch i: a reply with other points, or without A when a tangent was
-        asked for, is re-sent like a lost one.  ``on_done(i, reply)`` after each.
+        asked for, is re-sent like a lost one.  ``on_done(i, reply)`` after each (once per
+        batch: of a batch sent twice, the first answer counts and the other is dropped).
         ``cancel`` (a threading.Event) ends the call with :class:`DispatchCancelled` within
-        half a second, also while it waits for workers (answers still in flight are dropped).
-        ``affinity[i]``: batch i's affinity key (hashable; None: no preference), see the
-        module's *affinity*."""
+        a fifth of a second, also while it waits for workers (answers still in flight are
+        dropped).  ``affinity[i]``: batch i's affinity key (hashable; None: no preference),
+        see the module's *affinity*.  ``timeout_s``: this call's reply deadline per send
+        (None: the settings')."""
         tasks = [Task(i, b, None if expect is None else expect[i]) for i, b in enumerate(builders)]
         if affinity is not None and self.settings.affinity:
             with self._lock:
                 for task, key in zip(tasks, affinity):
                     task.key = key
                     task.preferred = self._preferred.get(key) if key is not None else None
-        self.last_stats = DispatchStats()
+        stats = self.last_stats = DispatchStats()
         pending = list(tasks)  # in order: the first is sent first
         results: list = [None] * len(tasks)
+        left = len(tasks)  # batches not answered yet
         done: queue.Queue = queue.Queue()
-        in_flight = 0
+        out: dict = {}  # request -> (task, worker, sent at) of every send not ended
+        overdue: set = set()  # requests of stuck sends (their batch was sent again)
         waiting_since = None
-        while pending or in_flight:
+        while left:
             if cancel is not None and cancel.is_set():
                 raise DispatchCancelled(
-                    f"cancelled with {len(pending)} batches unsent and {in_flight} in flight"
+                    f"cancelled with {len(pending)} batches unsent and {len(out)} in flight"
                 )
             with self._changed:
+                self._find_stuck(out, overdue, pending, stats)
                 for info, task, reason in self._place(pending):
                     task.attempts += 1
                     task.tried.append(info.worker)
                     request = uuid.uuid4().hex
                     info.in_flight += 1
-                    in_flight += 1
+                    out[request] = (task, info, time.monotonic())
                     self.stats.add(reason)
-                    self.last_stats.add(reason)
-                    self._pool.submit(self._send, info, task, request, done)
-            with self._lock:
+                    stats.add(reason)
+                    self._pool.submit(self._send, info, task, request, done, timeout_s, stats)
                 none_usable = not any(i.usable for i in self.workers.values())
-            if pending and not in_flight and none_usable:
+                aside = sorted(w for w, i in self.workers.items() if i.alive and not i.usable)
+            if pending and none_usable and len(out) == len(overdue):
                 waiting_since = waiting_since or time.monotonic()
                 waited = time.monotonic() - waiting_since
+                also = f"; quarantined: {', '.join(aside)}" if aside else ""
                 if waited > self.settings.wait_for_workers_s:
                     raise DispatchError(
                         f"no micro worker alive for {waited:.0f} s "
-                        f"(wait_for_workers_s = {self.settings.wait_for_workers_s})"
+                        f"(wait_for_workers_s = {self.settings.wait_for_workers_s}{also})"
                     )
                 if self.status is not None:
-                    self.status(f"waiting for workers ({waited:.0f} s)")
-                with self._changed:
-                    self._changed.wait(0.5)
-                continue
-            waiting_since = None
+                    self.status(f"waiting for workers ({waited:.0f} s{also})")
+            else:
+                waiting_since = None
             try:
-                task, outcome, message, info, elapsed = done.get(timeout=0.5)
+                request, outcome, message = done.get(timeout=_POLL_S)
             except queue.Empty:
                 continue
-            in_flight -= 1
-            with self._changed:  # (info.in_flight was given back by _send)
+            task, info, _ = out.pop(request)
+            was_overdue = request in overdue
+            overdue.discard(request)
+            if results[task.index] is not None:  # another send of this batch came first
                 if outcome == "ok":
-                    info.served += 1
-                    info.busy_s += elapsed
-                else:
-                    info.failures += 1
-                    if outcome == "timeout":
-                        info.quarantined_until = time.monotonic() + self.settings.quarantine_s
-                    elif outcome == "lost":  # killed: its token goes too; else retry it soon
-                        info.quarantined_until = time.monotonic() + min(
-                            2.0, self.settings.quarantine_s
-                        )
-                self._changed.notify_all()
+                    stats.late += 1
+                    self.stats.late += 1
+                    log.info("batch %d: late answer of worker %s dropped", task.index, info.worker)
+                continue
             if outcome == "ok":
                 results[task.index] = message
+                left -= 1
+                # its other sends (a stuck one, or the one sent instead) no longer matter
+                overdue.update(r for r, (t, _, _) in out.items() if t is task)
+                if was_overdue:
+                    log.info("batch %d: worker %s answered after all", task.index, info.worker)
                 if task.key is not None:
                     self._remember(task.key, info.worker)
                 if on_done is not None:
                     on_done(task.index, message)
                 continue
+            task.failed_on.add(info.worker)
             retry = outcome in ("lost", "timeout") or bool(message.get("retry"))
             reason = message if isinstance(message, str) else message.get("error")
             log.warning("batch %d on worker %s: %s (%s)", task.index, info.worker, outcome, reason)
             if not retry:
                 raise DispatchError(f"worker {info.worker} rejected batch {task.index}: {reason}")
+            if any(t is task and r not in overdue for r, (t, _, _) in out.items()):
+                continue  # another send of it is out and not stuck: wait for that one
+            if task in pending:
+                continue  # (already queued again)
             if task.attempts >= self.settings.max_attempts:
                 raise DispatchError(
                     f"batch {task.index} failed {task.attempts} times "
@@ -349,6 +428,76 @@ class Dispatcher:
             task.preferred = None  # (where it failed, or went instead: no longer preferred)
             pending.insert(0, task)  # re-sent first
         return results
+
+    def _find_stuck(self, out: dict, overdue: set, pending: list, stats: DispatchStats) -> None:
+        """Queue again (first) the batches of sends outstanding longer than
+        :meth:`stuck_after_s`, when another usable worker has not failed them and they
+        have sends left; the stuck send stays out (the first answer wins).  The caller
+        holds the lock."""
+        limit = self._stuck_after()
+        if limit is None:
+            return
+        now = time.monotonic()
+        for request, (task, info, sent) in out.items():
+            if request in overdue or now - sent <= limit or task in pending:
+                continue
+            if task.attempts >= self.settings.max_attempts:
+                continue
+            others = [
+                i
+                for w, i in self.workers.items()
+                if i.usable and w not in task.failed_on | {info.worker}
+            ]
+            if not others:
+                continue
+            overdue.add(request)
+            task.failed_on.add(info.worker)
+            task.preferred = None
+            pending.insert(0, task)
+            stats.stuck += 1
+            self.stats.stuck += 1
+            median = float(np.median(self._times))
+            log.warning(
+                "batch %d on worker %s: no answer after %.1f s (%.3g s is the median batch "
+                "time): sent again",
+                task.index,
+                info.worker,
+                now - sent,
+                median,
+            )
+            self._failed(info, "stuck", f"no answer after {now - sent:.1f} s", stats)
+
+    def _failed(self, info: WorkerInfo, outcome: str, reason, stats: DispatchStats) -> None:
+        """Count a failure of ``info``'s (the caller holds the lock): a worker that timed
+        out, or failed ``quarantine_after`` sends in a row, is put aside for
+        ``quarantine_s`` (then given a chance again: one more failure puts it aside again);
+        a vanished one (killed: its token goes too) for 2 s."""
+        info.failures += 1
+        info.streak += 1
+        info.last_error = f"{outcome}: {reason}"
+        now = time.monotonic()
+        until = 0.0
+        if outcome == "timeout":
+            until = now + self.settings.quarantine_s
+        elif outcome == "lost":
+            until = now + min(2.0, self.settings.quarantine_s)
+        streak = info.streak >= self.settings.quarantine_after
+        if streak:
+            until = max(until, now + self.settings.quarantine_s)
+        if until > info.quarantined_until:
+            newly = info.quarantined_until <= now
+            info.quarantined_until = until
+            if streak or outcome == "timeout":
+                for where in (stats, self.stats):
+                    where.quarantined[info.worker] = info.last_error
+            if newly and (streak or outcome == "timeout"):
+                log.warning(
+                    "worker %s quarantined for %.0f s after %d failure(s) in a row (last: %s)",
+                    info.worker,
+                    until - now,
+                    info.streak,
+                    info.last_error,
+                )
 
     # -- placement
     def _place(self, pending: list) -> list:
@@ -366,12 +515,12 @@ class Dispatcher:
         limit = self.settings.max_in_flight
         usable = {w for w, info in self.workers.items() if info.usable}
 
-        def avoid(task, worker):
-            return len(usable) > 1 and task.attempts > 0 and task.tried[-1] == worker
+        def avoid(task, worker):  # it failed here, and another usable worker has not failed it
+            return worker in task.failed_on and not usable <= task.failed_on
 
         free = sorted(
             (info for info in self.workers.values() if info.usable and info.in_flight < limit),
-            key=lambda info: (info.in_flight, -info.served),
+            key=lambda info: (info.streak > 0, info.in_flight, -info.served),
         )
         placed = []
         slots = {info.worker: limit - info.in_flight for info in free}
@@ -421,11 +570,19 @@ class Dispatcher:
         with self._lock:
             return self._preferred.get(key)
 
-    def _send(self, info: WorkerInfo, task: Task, request: str, done: queue.Queue):
+    def _send(
+        self,
+        info: WorkerInfo,
+        task: Task,
+        request: str,
+        done: queue.Queue,
+        timeout_s: float | None = None,
+        stats: DispatchStats | None = None,
+    ):
         t0 = time.perf_counter()
         try:
             payload = task.build(request)
-            outcome, message = self._query(info.worker, payload)
+            outcome, message = self._query(info.worker, payload, timeout_s)
             if outcome == "ok":
                 problem = _reply_problem(task.expect, request, message)
                 if problem:
@@ -433,12 +590,25 @@ class Dispatcher:
         except Exception as exc:  # never lose a task: report it as lost
             outcome, message = "lost", f"{type(exc).__name__}: {exc}"
         finally:
-            # the slot is given back here, not in run(): a call that ended early (cancel,
-            # error) must not leave the worker looking busy for the next call
+            # the slot and the worker's record are settled here, not in run(): a call that
+            # ended early (cancel, error, a stuck send overtaken) must not leave the worker
+            # looking busy for the next call
+            elapsed = time.perf_counter() - t0
             with self._changed:
                 info.in_flight -= 1
+                if outcome == "ok":
+                    info.served += 1
+                    info.busy_s += elapsed
+                    info.streak = 0
+                    self._times.append(elapsed)
+                else:
+                    reason = message if isinstance(message, str) else message.get("error")
+                    stats = stats if stats is not None else DispatchStats()
+                    stats.failed += 1
+                    self.stats.failed += 1
+                    self._failed(info, outcome, reason, stats)
                 self._changed.notify_all()
-        done.put((task, outcome, message, info, time.perf_counter() - t0))
+        done.put((request, outcome, message))
 
 
 def _reply_problem(expect: tuple | None, request: str, reply: dict) -> str:

@@ -1,0 +1,240 @@
+"""Faults of the dispatcher over real zenoh that a real worker cannot easily be made to
+show: a worker that fails every batch at once (its store lags), one that takes batches and
+never answers; the worker's SIGTERM with batches queued; how fast a cancel ends a call; the
+field an error reply names.  The fake workers are zenoh sessions of this test (a liveliness
+token and a solve queryable), next to real worker processes."""
+
+import threading
+import time
+
+import pytest
+from test_services import (
+    _FakeSession,
+    _job,
+    _numbers,
+    _wait_alive,
+    deployment,
+    reference,
+    solve_builders,
+)
+
+from macro_server.distributed.dispatch import Dispatcher, DispatchSettings
+from macro_server.job import RemoteContext, run_job
+from micro_worker.service import wire
+from micro_worker.service.keys import Keys
+from micro_worker.service.transport import ZenohSettings, open_session
+
+_FIXTURES = (deployment, reference)  # test_services' fixtures, used here by name
+
+# ------------------------------------------------------------------ placement, no transport
+_LAGGING = "store: /lagging/rve/steps.json: missing"
+
+
+class _FailingSession(_FakeSession):
+    """The fake session of test_services with workers that answer every query at once with
+    the retryable error of a lagging store (``failing``), and workers that join later
+    (``join(worker)``)."""
+
+    class _Err:
+        def __init__(self, payload):
+            self.ok, self.err = None, type("Err", (), {"payload": payload})()
+
+    def __init__(self, keys, delays, failing=(), later=()):
+        super().__init__(keys, {w: d for w, d in delays.items() if w not in later})
+        self.all_delays, self.failing = dict(delays), set(failing)
+        self.sent: list[tuple[str, int]] = []  # (worker, first point) of every query
+
+    def liveliness(self):
+        session, inner = self, super().liveliness()
+
+        class _Liveliness:
+            def declare_subscriber(self, key, callback, history=True):
+                session.callback = callback
+                return inner.declare_subscriber(key, callback, history)
+
+        return _Liveliness()
+
+    def join(self, worker):
+        self.delays[worker] = self.all_delays[worker]
+        self.callback(_FakeSession._Sample(self.keys.worker_alive(worker)))
+
+    def get(self, key, payload=None, timeout=None):
+        worker = key.split("/")[-2]
+        msg = wire.decode(payload)
+        self.sent.append((worker, int(msg["points"][0])))
+        if worker in self.failing:
+            return [
+                self._Err(
+                    wire.encode(
+                        "error",
+                        request=msg["request"],
+                        worker=worker,
+                        error=_LAGGING,
+                        field=None,
+                        retry=True,
+                    )
+                )
+            ]
+        return super().get(key, payload, timeout)
+
+
+def test_a_resent_batch_never_goes_back_to_a_worker_that_failed_it():
+    """Workers a and b fail every batch at once, c answers in 20 ms (quarantine off, to see
+    the placement rule alone): a batch failed by a and then by b waits for c instead of
+    going back to a — on the old rule (not the worker of the *last* failure) it went
+    a, b, a, b, a and failed the call after five sends."""
+    keys = Keys("fake")
+    session = _FailingSession(keys, {"a": 0.0, "b": 0.0, "c": 0.02}, failing={"a", "b"})
+    disp = Dispatcher(session, keys, DispatchSettings(max_in_flight=1, quarantine_after=1000))
+    try:
+        replies = disp.run(solve_builders(6))
+    finally:
+        disp.close()
+    assert [int(r["points"][0]) for r in replies] == list(range(6))
+    assert {r["worker"] for r in replies} == {"c"}
+    for g in range(6):  # each failing worker saw each batch at most once
+        sent = [w for w, p in session.sent if p == g]
+        assert sent.count("a") <= 1 and sent.count("b") <= 1, (g, sent)
+    assert disp.last_stats.failed == disp.workers["a"].failures + disp.workers["b"].failures
+
+
+def test_a_worker_failing_in_a_row_is_quarantined_named_and_tried_again():
+    """Only "bad" is alive at first (it fails every batch at once); "good" joins 0.5 s
+    later.  The old dispatcher sent every batch to bad five times and failed the call in
+    milliseconds; now bad is put aside after three failures in a row (named in the stats,
+    the waiting status and its WorkerInfo), the call waits, and good answers everything.
+    Its quarantine over, bad is given a chance again, and one failure puts it aside again."""
+    keys = Keys("fake")
+    session = _FailingSession(keys, {"bad": 0.0, "good": 0.01}, failing={"bad"}, later={"good"})
+    disp = Dispatcher(session, keys, DispatchSettings(quarantine_s=0.6))
+    seen = []
+    disp.status = seen.append
+    timer = threading.Timer(0.5, session.join, ["good"])
+    timer.start()
+    try:
+        replies = disp.run(solve_builders(8))
+        assert {r["worker"] for r in replies} == {"good"}
+        assert list(disp.last_stats.quarantined) == ["bad"]
+        assert "steps.json: missing" in disp.last_stats.quarantined["bad"]
+        assert any("quarantined: bad" in text for text in seen), seen
+        bad = disp.workers["bad"]
+        assert bad.served == 0 and 3 <= bad.failures <= 4 and bad.streak == bad.failures
+        assert "bad" in disp.quarantined()
+        # after its quarantine, bad gets one batch again; failing it, it is put aside again
+        time.sleep(0.7)
+        assert disp.quarantined() == {}
+        before = bad.failures
+        replies = disp.run(solve_builders(8))
+        assert {r["worker"] for r in replies} == {"good"}
+        assert 1 <= bad.failures - before <= 2 and "bad" in disp.quarantined()
+    finally:
+        timer.cancel()
+        disp.close()
+
+
+# ------------------------------------------------------------------ over zenoh
+class _FakeWorker:
+    """A worker of the test's own making on the deployment's router: ``mode`` "fail"
+    answers every solve at once with the retryable error of a lagging store; "silent"
+    takes every query and never answers (its token stays: alive, never answering)."""
+
+    def __init__(self, deployment, worker_id, mode):
+        self.worker_id, self.mode = worker_id, mode
+        self.seen = 0
+        self.held = []  # (a query dropped is answered with zero replies: keep them)
+        self.session = open_session(ZenohSettings(mode="client", connect=(deployment.endpoint,)))
+        keys = deployment.keys
+        self.queryable = self.session.declare_queryable(
+            keys.worker_solve(worker_id), self._on_query
+        )
+        self.token = self.session.liveliness().declare_token(keys.worker_alive(worker_id))
+
+    def _on_query(self, query):
+        self.seen += 1
+        if self.mode == "silent":
+            self.held.append(query)
+            return
+        try:
+            request = wire.decode(query.payload).get("request")
+        except wire.WireError:
+            request = None
+        with query:
+            query.reply_err(
+                wire.encode(
+                    "error",
+                    request=request,
+                    worker=self.worker_id,
+                    error="store: /lagging/rve/steps.json: missing",
+                    field=None,
+                    retry=True,
+                )
+            )
+
+    def close(self):
+        self.token.undeclare()
+        self.queryable.undeclare()
+        self.held.clear()
+        self.session.close()
+
+
+@pytest.fixture
+def fake_workers():
+    made = []
+
+    def make(deployment, worker_id, mode):
+        made.append(_FakeWorker(deployment, worker_id, mode))
+        return made[-1]
+
+    yield make
+    for fake in made:
+        fake.close()
+
+
+@pytest.mark.zenoh
+def test_a_worker_failing_every_batch_at_once_is_put_aside_and_named(
+    deployment, reference, fake_workers
+):
+    """Two healthy workers and one that answers every batch at once with a retryable
+    store error: it is always the least loaded, but re-sends go to the healthy ones, it
+    is quarantined after a few failures in a row, the job completes to the in-process
+    result, and the stats name it."""
+    deployment.spawn("w0")
+    deployment.spawn("w1")
+    bad = fake_workers(deployment, "bad", "fail")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 3)
+    result = run_job(
+        _job(),
+        deployment.root / "j",
+        remote=RemoteContext(disp, deployment.root, batch_points=1),
+    )
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    # it saw a send per failure before its quarantine (3 in a row, and the one in flight
+    # beside): not one per batch and iteration (on the old dispatcher: 78 in this job)
+    assert 3 <= bad.seen <= 4, bad.seen
+    assert "bad" in disp.stats.quarantined
+    assert disp.workers["bad"].served == 0
+
+
+@pytest.mark.zenoh
+def test_a_worker_that_never_answers_does_not_stall_the_job(deployment, reference, fake_workers):
+    """A worker that holds its token and takes batches but never answers, next to a
+    healthy one: its batches are re-sent once they are outstanding far longer than the
+    others take, and the job ends long before the absolute timeout (600 s)."""
+    deployment.spawn("w0")
+    silent = fake_workers(deployment, "silent", "silent")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 2)
+    t0 = time.monotonic()
+    result = run_job(
+        _job(),
+        deployment.root / "j",
+        remote=RemoteContext(disp, deployment.root, batch_points=1),
+    )
+    took = time.monotonic() - t0
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    assert silent.seen >= 1 and disp.stats.stuck >= 1
+    assert took < 120, took  # (measured: 18 s, of which 10 s is stuck_floor_s)
+    print(f"job with a silent worker: {took:.1f} s; stuck after {disp.stuck_after_s():.1f} s")
