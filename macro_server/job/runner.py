@@ -134,13 +134,16 @@ class RemoteContext:
     dispatcher : a :class:`macro_server.distributed.dispatch.Dispatcher` on an open session;
     root : the workers' store root (their ``--store``); the job's output folder must lie
     inside it, and its RVE store is ``<out>/rve``;  keep_steps : committed RVE steps kept
-    (None: all);  batch_points : Gauss points per batch (None: automatic).
+    (None: all);  batch_points : Gauss points per batch (None: automatic);
+    batch_timeout_s : a worker's deadline for one batch (None: the job's
+    ``dispatch.batch_timeout``, else the dispatcher's).
     """
 
     dispatcher: object
     root: Path
     keep_steps: int | None = None
     batch_points: int | None = None
+    batch_timeout_s: float | None = None
 
 
 @dataclass
@@ -292,12 +295,14 @@ def build_solver(job: Job, problem: Problem):
 
 
 def job_digest(job: Job) -> str:
-    """Hash of everything that determines the numbers (the output folder excluded).
+    """Hash of everything that determines the numbers (the output folder and the
+    dispatch settings excluded).
 
     Fields at their defaults are left out, so that a field added later with a default
     that keeps the old behaviour does not invalidate existing checkpoints."""
     data = job.model_dump(mode="json", exclude_defaults=True)
     data.pop("output", None)
+    data.pop("dispatch", None)
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -431,7 +436,12 @@ class JobRun:
             on_packing=lambda k, total: self.tell(points_done=k),
         )
         if remote is not None and material.holds_rve_states:
-            material = _remote_material(material, self.out, remote, resume, self.cancel)
+            timeout = remote.batch_timeout_s
+            if timeout is None:
+                timeout = job.dispatch.batch_timeout
+            material = _remote_material(
+                material, self.out, remote, resume, self.cancel, timeout_s=timeout
+            )
         if material.holds_rve_states:
             material.progress = lambda done, total: self.tell(points_done=done, points_total=total)
         self.material = material
@@ -790,7 +800,12 @@ def early_result(out: Path, job: Job, status: str, message: str) -> dict:
 
 
 def _remote_material(
-    local: RVEMaterial, out: Path, remote: RemoteContext, resume: bool, cancel=None
+    local: RVEMaterial,
+    out: Path,
+    remote: RemoteContext,
+    resume: bool,
+    cancel=None,
+    timeout_s: float | None = None,
 ):
     """The remote twin of ``local``; a fresh run (re)creates the job's RVE store."""
     try:
@@ -814,4 +829,5 @@ def _remote_material(
         batch_points=remote.batch_points,
         keep_steps=remote.keep_steps,
         cancel=cancel,
+        timeout_s=timeout_s,
     )

@@ -249,6 +249,21 @@ class OutputSpec(_Model):
     figures: bool = True
 
 
+class DispatchSpec(_Model):
+    """How a distributed run sends its RVE batches to the micro workers (ignored in
+    process).  Nothing here changes the numbers, so the table is left out of the job's
+    digest: a checkpoint resumes whatever it says.
+
+    batch_timeout : seconds a worker may take to answer one batch; then the batch is sent
+        to another worker and the silent one quarantined (None: the dispatcher's, 600 s).
+        A batch outstanding far longer than the others (``DispatchSettings.stuck_factor``
+        times their median, at least ``stuck_floor_s``) is sent again before that anyway.
+        ``fe2dem run --batch-timeout`` overrides it.
+    """
+
+    batch_timeout: Annotated[float, Field(ge=0.1, le=86_400, allow_inf_nan=False)] | None = None
+
+
 class Job(_Model):
     """A whole job (the TOML file's top-level tables)."""
 
@@ -260,6 +275,7 @@ class Job(_Model):
     )
     solver: SolverSpec = Field(default_factory=SolverSpec)
     output: OutputSpec = Field(default_factory=OutputSpec)
+    dispatch: DispatchSpec = Field(default_factory=DispatchSpec)
 
     @model_validator(mode="before")
     @classmethod

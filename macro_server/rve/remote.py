@@ -69,7 +69,8 @@ class RemoteRVEMaterial:
     job : the job's folder relative to the workers' store root (their ``--store``);
     dispatcher : a :class:`Dispatcher`;  batch_points : Gauss points per batch (None: about
     four batches per live worker, at most 64 points);  keep_steps : committed steps the store
-    keeps (None: all).
+    keeps (None: all);  timeout_s : a worker's deadline for one batch or persist (None: the
+    dispatcher's).
     """
 
     name = "rve"
@@ -87,6 +88,7 @@ class RemoteRVEMaterial:
         keep_steps: int | None = None,
         progress=None,
         cancel=None,
+        timeout_s: float | None = None,
     ):
         self.store = store
         self.job = wire.job_name(job)
@@ -97,6 +99,7 @@ class RemoteRVEMaterial:
         self.keep_steps = keep_steps
         self.progress = progress  # progress(done, total) after each batch
         self.cancel = cancel  # threading.Event: abandon a call (DispatchCancelled)
+        self.timeout_s = timeout_s
 
     # -- states
     def initial_states(self, n_gp: int) -> list:
@@ -132,7 +135,8 @@ class RemoteRVEMaterial:
                 held[t.worker].add(t.request)
         workers = sorted(held)
         answers = self.dispatcher.ask(
-            [(w, wire.encode("persist", job=self.job, requests=sorted(held[w]))) for w in workers]
+            [(w, wire.encode("persist", job=self.job, requests=sorted(held[w]))) for w in workers],
+            timeout_s=self.timeout_s,
         )
         written = {}
         for worker, (outcome, message) in zip(workers, answers):
@@ -179,6 +183,7 @@ class RemoteRVEMaterial:
             ],
             cancel=self.cancel,
             expect=[(b, False) for b in batches],
+            timeout_s=self.timeout_s,
         )
         files = {}
         for points, reply in zip(batches, replies):
@@ -258,6 +263,7 @@ class RemoteRVEMaterial:
             cancel=self.cancel,
             expect=[(b, need_tangent) for b in batches],
             affinity=[self.affinity_key(b) for b in batches],
+            timeout_s=self.timeout_s,
         )
         # the solver commits the trial states of its last call only: older trial files
         # (earlier iterations, re-sent batches, failed attempts) can go

@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.cli.options import CliError, int_at_least
+from services.cli.options import CliError, int_at_least, positive_float
 
 
 def add_parsers(sub) -> None:
@@ -57,6 +57,14 @@ def add_parsers(sub) -> None:
         type=int_at_least("--keep-steps", 2),
         default=None,
         help="committed RVE steps the store keeps (default: all; step 0 always)",
+    )
+    run.add_argument(
+        "--batch-timeout",
+        type=positive_float("--batch-timeout"),
+        default=None,
+        metavar="S",
+        help="seconds a worker may take to answer one batch of RVEs before the batch goes "
+        "to another worker (default: the job's dispatch.batch_timeout, else 600)",
     )
     run.add_argument(
         "--resume",
@@ -162,6 +170,7 @@ def _run_with_services(args, job, out, on_progress, run_job):
                     args.store,
                     common,
                     args.keep_steps,
+                    args.batch_timeout,
                 )
             finally:
                 dispatcher.close()
@@ -170,11 +179,22 @@ def _run_with_services(args, job, out, on_progress, run_job):
     out.mkdir(parents=True, exist_ok=True)
     with LocalDeployment(args.workers, out.resolve().parent) as d:
         return _run_published(
-            run_job, job, out, d.session, d.keys, d.dispatcher, d.root, common, args.keep_steps
+            run_job,
+            job,
+            out,
+            d.session,
+            d.keys,
+            d.dispatcher,
+            d.root,
+            common,
+            args.keep_steps,
+            args.batch_timeout,
         )
 
 
-def _run_published(run_job, job, out, session, keys, dispatcher, root, common, keep_steps=None):
+def _run_published(
+    run_job, job, out, session, keys, dispatcher, root, common, keep_steps=None, batch_timeout=None
+):
     """run_job on remote workers, its progress also published on zenoh."""
     from macro_server.distributed.progress import ProgressPublisher
     from macro_server.job import JobFailed, RemoteContext
@@ -197,7 +217,9 @@ def _run_published(run_job, job, out, session, keys, dispatcher, root, common, k
         return run_job(
             job,
             out,
-            remote=RemoteContext(dispatcher, root, keep_steps=keep_steps),
+            remote=RemoteContext(
+                dispatcher, root, keep_steps=keep_steps, batch_timeout_s=batch_timeout
+            ),
             **{**common, "on_progress": on_progress},
         )
     finally:

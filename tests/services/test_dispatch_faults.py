@@ -238,3 +238,83 @@ def test_a_worker_that_never_answers_does_not_stall_the_job(deployment, referenc
     assert silent.seen >= 1 and disp.stats.stuck >= 1
     assert took < 120, took  # (measured: 18 s, of which 10 s is stuck_floor_s)
     print(f"job with a silent worker: {took:.1f} s; stuck after {disp.stuck_after_s():.1f} s")
+
+
+# ------------------------------------------------------------------ the absolute timeout
+def test_the_batch_timeout_is_a_job_field_left_out_of_the_digest():
+    """``[dispatch] batch_timeout`` (TOML, and so the REST body): validated with the field
+    named; it changes no number, so the digest (checkpoints) ignores it."""
+    from macro_server.job.runner import job_digest
+    from macro_server.job.schema import JobError, parse_job
+
+    base = {"material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0}}
+    timed = parse_job({**base, "dispatch": {"batch_timeout": 5}})
+    assert timed.dispatch.batch_timeout == 5.0
+    assert parse_job(base).dispatch.batch_timeout is None
+    assert job_digest(timed) == job_digest(parse_job(base))
+    for bad in (0, -1, "soon", float("inf")):
+        with pytest.raises(JobError, match="dispatch.batch_timeout"):
+            parse_job({**base, "dispatch": {"batch_timeout": bad}})
+    with pytest.raises(JobError, match="dispatch.deadline"):
+        parse_job({**base, "dispatch": {"deadline": 5}})
+
+
+@pytest.mark.zenoh
+def test_the_jobs_batch_timeout_reaches_the_dispatcher(deployment, reference, fake_workers):
+    """The job's ``dispatch.batch_timeout = 3`` is the deadline of its sends: the silent
+    worker's batches time out (the silent worker quarantined for that reason) before the
+    stuck detection's 10 s floor, and the job ends equal to the in-process run."""
+    import tomllib
+
+    from macro_server.job.schema import parse_job
+
+    from helpers import job_toml
+
+    deployment.spawn("w0")
+    fake_workers(deployment, "silent", "silent")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 2)
+    job = parse_job(tomllib.loads(job_toml() + "\n[dispatch]\nbatch_timeout = 3\n"))
+    result = run_job(
+        job, deployment.root / "j", remote=RemoteContext(disp, deployment.root, batch_points=1)
+    )
+    assert result["status"] == "done", result["message"]
+    assert _numbers(result) == _numbers(reference)
+    assert disp.stats.quarantined["silent"].startswith("timeout")
+    assert disp.stats.stuck == 0
+
+
+@pytest.mark.zenoh
+def test_fe2dem_run_batch_timeout_overrides_the_job(deployment, tmp_path, monkeypatch):
+    """``fe2dem run --batch-timeout S`` reaches the run's RemoteContext (and wins over the
+    job's value); 0 is refused with exit status 2."""
+    import signal
+
+    import macro_server.job
+    from services.cli import main
+
+    from helpers import job_toml
+
+    seen = {}
+
+    def fake_run_job(job, out, remote=None, **kw):
+        seen.update(cli=remote.batch_timeout_s, job=job.dispatch.batch_timeout)
+        return {"status": "done", "message": "", "steps": [{}], "gauss_points": 8}
+
+    monkeypatch.setattr(macro_server.job, "run_job", fake_run_job)
+    path = tmp_path / "job.toml"
+    path.write_text(job_toml() + "\n[dispatch]\nbatch_timeout = 99\n")
+    common = ["run", str(path), "--connect", deployment.endpoint, "--store"]
+    common += [str(deployment.root), "--namespace", deployment.keys.ns, "--quiet"]
+    handler = signal.getsignal(signal.SIGTERM)
+    try:
+        out = str(deployment.root / "x")
+        assert main([*common, "--out", out, "--batch-timeout", "7.5"]) == 0
+        assert seen == {"cli": 7.5, "job": 99.0}
+        assert main([*common, "--out", out]) == 0
+        assert seen == {"cli": None, "job": 99.0}
+        with pytest.raises(SystemExit) as exit_:
+            main([*common, "--out", out, "--batch-timeout", "0"])
+        assert exit_.value.code == 2
+    finally:
+        signal.signal(signal.SIGTERM, handler)
