@@ -1,8 +1,9 @@
 """Progress of a running job, published on zenoh (``<ns>/job/<job>/progress``, wire "progress").
 
 Fields: phase, load λ, step, iteration, residual, points_done, points_total, workers_alive,
-elapsed_s and eta_s (from the rate of λ since the first step: (1 − λ) · elapsed / λ; None
-before the first step).  At most ``max_rate`` messages per second, except that a change of
+workers_quarantined (the live workers the dispatcher has put aside), elapsed_s and eta_s
+(from the rate of λ since the first step: (1 − λ) · elapsed / λ; None before the first
+step).  At most ``max_rate`` messages per second, except that a change of
 phase or step is always sent.
 """
 
@@ -53,6 +54,7 @@ class ProgressPublisher:
             eta_s=eta,
             residual=None if residual is None or not math.isfinite(residual) else residual,
             workers_alive=len(self.dispatcher.alive()) if self.dispatcher else None,
+            workers_quarantined=sorted(self.dispatcher.quarantined()) if self.dispatcher else [],
             **self.extra,
         )
         return data

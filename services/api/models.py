@@ -78,6 +78,10 @@ class WorkerModel(BaseModel):
     served: int
     busy_s: float
     failures: int
+    quarantined_s: float = Field(
+        0.0, description="seconds left of its quarantine (put aside after failing sends)"
+    )
+    last_error: str | None = Field(None, description="its last failed send: outcome: reason")
 
 
 class WorkersReport(BaseModel):

@@ -260,6 +260,8 @@ def workers(manager: ManagerDep):
             served=w.served,
             busy_s=w.busy_s,
             failures=w.failures,
+            quarantined_s=w.quarantined_s,
+            last_error=w.last_error,
         )
         for w in manager.workers()
     ]

@@ -132,6 +132,33 @@ def test_a_worker_failing_in_a_row_is_quarantined_named_and_tried_again():
         disp.close()
 
 
+def test_a_quarantined_worker_is_named_in_the_progress_and_on_get_workers():
+    """The progress message (``workers_quarantined``) and ``GET /workers`` (its quarantine
+    left and last error) name the worker put aside."""
+    from macro_server.distributed.progress import ProgressPublisher
+    from macro_server.job import Progress
+    from services.api.routes import workers
+
+    keys = Keys("fake")
+    session = _FailingSession(keys, {"bad": 0.0, "good": 0.01}, failing={"bad"})
+    sent = []
+    session.declare_publisher = lambda key: type(
+        "Pub", (), {"put": lambda self, b: sent.append(b), "undeclare": lambda self: None}
+    )()
+    disp = Dispatcher(session, keys, DispatchSettings(quarantine_after=1))
+    try:
+        disp.run(solve_builders(4))
+        publisher = ProgressPublisher(session, keys, "j", disp)
+        publisher(Progress(phase="solving"))
+        assert wire.decode(sent[-1])["workers_quarantined"] == ["bad"]
+        manager = type("M", (), {"workers": lambda self: list(disp.workers.values())})()
+        report = {w.worker: w for w in workers(manager)["workers"]}
+        assert report["bad"].quarantined_s > 0 and "steps.json" in report["bad"].last_error
+        assert report["good"].quarantined_s == 0 and report["good"].last_error is None
+    finally:
+        disp.close()
+
+
 # ------------------------------------------------------------------ over zenoh
 class _FakeWorker:
     """A worker of the test's own making on the deployment's router: ``mode`` "fail"
