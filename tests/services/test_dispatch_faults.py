@@ -7,6 +7,7 @@ token and a solve queryable), next to real worker processes."""
 import threading
 import time
 
+import numpy as np
 import pytest
 from test_services import (
     _FakeSession,
@@ -345,3 +346,140 @@ def test_fe2dem_run_batch_timeout_overrides_the_job(deployment, tmp_path, monkey
         assert exit_.value.code == 2
     finally:
         signal.signal(signal.SIGTERM, handler)
+
+
+# ------------------------------------------------------------------ claims of docs/services.md
+def _solve(points, F, tangent=False):
+    import uuid
+
+    return wire.encode(
+        "solve",
+        job="j",
+        request=uuid.uuid4().hex,
+        step=0,
+        points=np.asarray(points, np.int64),
+        F=np.asarray(F, float),
+        tangent=tangent,
+        persist=False,
+    )
+
+
+def _store(root, n, packing, params):
+    from micro_worker.service.batch import TangentSettings
+    from micro_worker.service.store import RVEStore
+
+    RVEStore(root / "j" / "rve").create([params] * n, None, TangentSettings(), [packing] * n)
+
+
+@pytest.mark.zenoh
+def test_an_error_reply_over_zenoh_names_the_field(deployment, packing64, frictional):
+    """A solve with det F < 0, one with a repeated point and one beyond the job's points:
+    each error reply names the field (``field`` and the message), and the worker goes on
+    serving (a good request after them is answered)."""
+    _store(deployment.root, 2, packing64, frictional)
+    deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    key = deployment.keys.worker_solve("w0")
+    flip = np.array([[[1.0, 0.0], [0.0, -1.0]]])
+    for payload, field in (
+        (_solve([0], flip), "F"),
+        (_solve([1, 1], np.stack([np.eye(2)] * 2)), "points"),
+        (_solve([5], np.eye(2)[None]), "points"),
+        (b"\x93garbage", "payload"),
+    ):
+        replies = list(deployment.session.get(key, payload=payload, timeout=60))
+        assert len(replies) == 1 and replies[0].ok is None
+        err = wire.decode(replies[0].err.payload)
+        assert err["kind"] == "error" and err["field"] == field and not err["retry"], err
+        assert f"{field}: " in err["error"], err
+    replies = list(deployment.session.get(key, payload=_solve([0], np.eye(2)[None]), timeout=120))
+    assert replies[0].ok is not None
+
+
+@pytest.mark.zenoh
+def test_a_worker_stopped_by_sigterm_answers_its_queued_batches_retry(
+    deployment, packing64, frictional
+):
+    """A batch in hand (200 RVEs with tangents, seconds of work) and two queued behind it
+    when SIGTERM comes: the one in hand is answered, the queued ones at once with a
+    retryable "worker leaving" error, and the worker exits 0."""
+    import signal
+
+    from helpers import shear
+
+    n = 202
+    _store(deployment.root, n, packing64, frictional)
+    proc = deployment.spawn("w0")
+    disp = deployment.dispatcher()
+    _wait_alive(disp, 1)
+    key = deployment.keys.worker_solve("w0")
+    warm = list(deployment.session.get(key, payload=_solve([0], np.eye(2)[None]), timeout=120))
+    assert warm[0].ok is not None
+    big = _solve(range(n - 2), np.stack([shear(0.05)] * (n - 2)), tangent=True)
+    small = [_solve([g], shear(0.001)[None]) for g in (n - 2, n - 1)]
+    answers = {}
+
+    def ask(name, payload):
+        t0 = time.monotonic()
+        answers[name] = (list(deployment.session.get(key, payload=payload, timeout=120)), t0)
+
+    threads = [threading.Thread(target=ask, args=("big", big))]
+    threads += [threading.Thread(target=ask, args=(k, p)) for k, p in enumerate(small)]
+    for t in threads:
+        t.start()
+        time.sleep(0.05)  # (in this order)
+    time.sleep(0.5)
+    t_term = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    for t in threads:
+        t.join(timeout=180)
+    assert proc.wait(timeout=60) == 0
+    replies, _ = answers["big"]
+    assert len(replies) == 1 and replies[0].ok is not None, "the batch in hand is answered"
+    assert wire.decode(replies[0].ok.payload)["timing"]["wall_s"] > 0.6  # (SIGTERM came mid-batch)
+    for k in range(2):
+        replies, _ = answers[k]
+        assert len(replies) == 1 and replies[0].ok is None, f"queued batch {k} was served"
+        err = wire.decode(replies[0].err.payload)
+        assert err["retry"] is True and "worker leaving" in err["error"], err
+    print(f"SIGTERM to exit: {time.monotonic() - t_term:.1f} s")
+
+
+def _cancel_time(disp, delay=0.7) -> float:
+    """Seconds from setting the cancel event (``delay`` s into a call of four batches) to
+    the call's DispatchCancelled."""
+    from macro_server.distributed.dispatch import DispatchCancelled
+
+    cancel = threading.Event()
+    at = {}
+
+    def fire():
+        at["t"] = time.monotonic()
+        cancel.set()
+
+    timer = threading.Timer(delay, fire)
+    timer.start()
+    try:
+        with pytest.raises(DispatchCancelled):
+            disp.run(solve_builders(4), cancel=cancel)
+        return time.monotonic() - at["t"]
+    finally:
+        timer.cancel()
+
+
+@pytest.mark.zenoh
+def test_a_cancelled_call_gives_up_within_half_a_second(deployment, fake_workers):
+    """docs/services.md: a cancelled call ends within 0.5 s, while it waits for workers
+    and with batches in flight (on a worker that never answers); asserted with a margin
+    of two for a loaded machine."""
+    delays = (0.71, 0.74, 0.77, 0.79)  # (the cancel at several phases of the call's polling)
+    took = {}
+    waiting = deployment.dispatcher()  # no worker yet: the call waits
+    took["waiting"] = max(_cancel_time(waiting, d) for d in delays)
+    fake_workers(deployment, "silent", "silent")
+    in_flight = deployment.dispatcher()
+    _wait_alive(in_flight, 1)
+    took["in flight"] = max(_cancel_time(in_flight, d) for d in delays)
+    print("cancel to DispatchCancelled, at most:", {k: f"{v:.3f} s" for k, v in took.items()})
+    assert all(v < 1.0 for v in took.values()), took
