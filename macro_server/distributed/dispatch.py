@@ -17,10 +17,11 @@ zenoh does not balance load over several queryables on one key, so the server sc
   for good once its liveliness token is withdrawn.  An error reply without ``retry`` (a
   request the worker rejects, a corrupt store file) fails the call: re-sending would fail
   the same way. After ``max_attempts`` sends of one batch the call fails;
-* **stuck sends** — a send outstanding ``stuck_factor`` times longer than the median time
-  of the last answered sends (at least ``stuck_floor_s``; a worker alive but not
-  answering) has its batch sent again to another worker: the first answer is taken and a
-  later one dropped (``stats.stuck``, ``stats.late``), so a batch is answered once;
+* **stuck sends** — at the tail of a call (no batch waiting for a slot), a send
+  outstanding ``stuck_factor`` times longer than the median time of the call's answered
+  sends (at least ``stuck_floor_s``; a worker alive but not answering) has its batch sent
+  again to a free worker: the first answer is taken and a later one dropped
+  (``stats.stuck``, ``stats.late``), so a batch is answered once;
 * **no workers** — the call waits for one usable (``status`` reports it, and the workers
   quarantined) up to ``wait_for_workers_s``;
 * **affinity** — a batch given an affinity key (the remote material's: job and points) goes
@@ -46,7 +47,7 @@ import queue
 import threading
 import time
 import uuid
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -153,11 +154,11 @@ class DispatchSettings:
     wait_for_workers_s : how long a call waits while no worker is usable;  quarantine_s :
     the pause of a worker that timed out or failed ``quarantine_after`` sends in a row;
     stuck_factor, stuck_floor_s : a send unanswered for max(stuck_floor_s, stuck_factor ×
-    the median time of the last answered batches) is *stuck*: its batch is sent again to
-    another worker, the first answer wins (stuck_factor = 0: never);  affinity : send a
-    keyed batch to the worker that last served it (False: to any free worker, as before;
-    the results are the same either way);  affinity_keys : keys remembered (least recently
-    used dropped first)."""
+    the median time of the call's answered batches) is *stuck*: at the call's tail its
+    batch is sent again to another worker, the first answer wins (stuck_factor = 0:
+    never);  affinity : send a keyed batch to the worker that last served it (False: to
+    any free worker, as before; the results are the same either way);  affinity_keys :
+    keys remembered (least recently used dropped first)."""
 
     timeout_s: float = 600.0
     max_in_flight: int = 2
@@ -212,7 +213,7 @@ class Dispatcher:
         # server sees many jobs, each with its own keys)
         self._preferred: OrderedDict = OrderedDict()
         self.stats = DispatchStats()  # every call's sends
-        self._times: deque = deque(maxlen=64)  # wall times of the last answered sends
+        self._last_times: list = []  # wall times of the last call's answered sends
         self.last_stats = DispatchStats()  # the last call's
         self._liveliness = session.liveliness().declare_subscriber(
             keys.workers_alive, self._on_liveliness, history=True
@@ -309,15 +310,15 @@ class Dispatcher:
             }
 
     def stuck_after_s(self) -> float | None:
-        """How long a send may stay unanswered before its batch is sent again (None: not
-        yet known — fewer than three answers so far — or detection off)."""
+        """How long a send of the last call could stay unanswered before its batch was
+        sent again (None: fewer than three answers in that call, or detection off)."""
         with self._lock:
-            return self._stuck_after()
+            return self._stuck_after(self._last_times)
 
-    def _stuck_after(self) -> float | None:
-        if self.settings.stuck_factor <= 0 or len(self._times) < _STUCK_SAMPLES:
+    def _stuck_after(self, times: list) -> float | None:
+        if self.settings.stuck_factor <= 0 or len(times) < _STUCK_SAMPLES:
             return None
-        median = float(np.median(self._times))
+        median = float(np.median(times))
         return max(self.settings.stuck_floor_s, self.settings.stuck_factor * median)
 
     # -- a call
@@ -347,20 +348,21 @@ class Dispatcher:
                     task.key = key
                     task.preferred = self._preferred.get(key) if key is not None else None
         stats = self.last_stats = DispatchStats()
+        times = self._last_times = []  # wall times of this call's answered sends
         pending = list(tasks)  # in order: the first is sent first
         results: list = [None] * len(tasks)
         left = len(tasks)  # batches not answered yet
         done: queue.Queue = queue.Queue()
         out: dict = {}  # request -> (task, worker, sent at) of every send not ended
         overdue: set = set()  # requests of stuck sends (their batch was sent again)
-        waiting_since = None
+        waiting_since = status = None
         while left:
             if cancel is not None and cancel.is_set():
                 raise DispatchCancelled(
                     f"cancelled with {len(pending)} batches unsent and {len(out)} in flight"
                 )
             with self._changed:
-                self._find_stuck(out, overdue, pending, stats)
+                self._find_stuck(out, overdue, pending, stats, times)
                 for info, task, reason in self._place(pending):
                     task.attempts += 1
                     task.tried.append(info.worker)
@@ -381,14 +383,19 @@ class Dispatcher:
                         f"no micro worker alive for {waited:.0f} s "
                         f"(wait_for_workers_s = {self.settings.wait_for_workers_s}{also})"
                     )
-                if self.status is not None:
-                    self.status(f"waiting for workers ({waited:.0f} s{also})")
+                text = f"waiting for workers ({waited:.0f} s{also})"
+                if self.status is not None and text != status:
+                    self.status(text)
+                status = text
             else:
-                waiting_since = None
+                waiting_since = status = None
             try:
-                request, outcome, message = done.get(timeout=_POLL_S)
+                request, outcome, message, elapsed = done.get(timeout=_POLL_S)
             except queue.Empty:
                 continue
+            if outcome == "ok":
+                with self._lock:
+                    times.append(elapsed)
             task, info, _ = out.pop(request)
             was_overdue = request in overdue
             overdue.discard(request)
@@ -429,16 +436,24 @@ class Dispatcher:
             pending.insert(0, task)  # re-sent first
         return results
 
-    def _find_stuck(self, out: dict, overdue: set, pending: list, stats: DispatchStats) -> None:
+    def _find_stuck(
+        self, out: dict, overdue: set, pending: list, stats: DispatchStats, times: list
+    ) -> None:
         """Queue again (first) the batches of sends outstanding longer than
-        :meth:`stuck_after_s`, when another usable worker has not failed them and they
-        have sends left; the stuck send stays out (the first answer wins).  The caller
-        holds the lock."""
-        limit = self._stuck_after()
-        if limit is None:
+        max(stuck_floor_s, stuck_factor × the median of ``times``, the call's answered
+        sends), when no batch waits for a slot, another usable worker that has not failed
+        the batch has a free one, and the batch has sends left; the stuck send stays out
+        (the first answer wins).  Only at the tail of a call, so a slow worker never
+        costs the others' capacity.  The caller holds the lock."""
+        limit = self._stuck_after(times)
+        if limit is None or pending:
             return
+        slots = self.settings.max_in_flight
+        budget = sum(max(0, slots - i.in_flight) for i in self.workers.values() if i.usable)
         now = time.monotonic()
         for request, (task, info, sent) in out.items():
+            if budget <= 0:
+                break
             if request in overdue or now - sent <= limit or task in pending:
                 continue
             if task.attempts >= self.settings.max_attempts:
@@ -446,17 +461,18 @@ class Dispatcher:
             others = [
                 i
                 for w, i in self.workers.items()
-                if i.usable and w not in task.failed_on | {info.worker}
+                if i.usable and i.in_flight < slots and w not in task.failed_on | {info.worker}
             ]
             if not others:
                 continue
+            budget -= 1
             overdue.add(request)
             task.failed_on.add(info.worker)
             task.preferred = None
             pending.insert(0, task)
             stats.stuck += 1
             self.stats.stuck += 1
-            median = float(np.median(self._times))
+            median = float(np.median(times))
             log.warning(
                 "batch %d on worker %s: no answer after %.1f s (%.3g s is the median batch "
                 "time): sent again",
@@ -600,7 +616,6 @@ class Dispatcher:
                     info.served += 1
                     info.busy_s += elapsed
                     info.streak = 0
-                    self._times.append(elapsed)
                 else:
                     reason = message if isinstance(message, str) else message.get("error")
                     stats = stats if stats is not None else DispatchStats()
@@ -608,7 +623,7 @@ class Dispatcher:
                     self.stats.failed += 1
                     self._failed(info, outcome, reason, stats)
                 self._changed.notify_all()
-        done.put((request, outcome, message))
+        done.put((request, outcome, message, elapsed))
 
 
 def _reply_problem(expect: tuple | None, request: str, reply: dict) -> str:

@@ -133,6 +133,35 @@ def test_a_worker_failing_in_a_row_is_quarantined_named_and_tried_again():
         disp.close()
 
 
+def test_a_stuck_send_is_sent_again_at_the_tail_and_its_late_answer_harms_nothing():
+    """Worker "slow" answers in 0.6 s, "fast" in 10 ms; stuck after 0.1 s (floor) here.
+    While batches wait for a slot nothing is sent twice (slow's two batches cost no one
+    capacity); at the tail slow's two are sent again to fast, whose answers win: the call
+    ends long before slow answers, each batch answered once (``on_done`` once, its own
+    points).  Slow's late answers come during the next call, which they do not disturb."""
+    keys = Keys("fake")
+    session = _FailingSession(keys, {"slow": 0.6, "fast": 0.01})
+    disp = Dispatcher(session, keys, DispatchSettings(stuck_floor_s=0.1, stuck_factor=4.0))
+    try:
+        done = []
+        t0 = time.monotonic()
+        replies = disp.run(solve_builders(12), on_done=lambda i, r: done.append(i))
+        took = time.monotonic() - t0
+        assert sorted(done) == list(range(12))
+        assert [int(r["points"][0]) for r in replies] == list(range(12))
+        assert {r["worker"] for r in replies} == {"fast"} and took < 0.5, took
+        assert disp.last_stats.stuck == 2 and disp.last_stats.sends == 14
+        assert disp.workers["slow"].streak == 2 and disp.quarantined() == {}
+        session.delays["fast"] = 0.1  # (the next call still runs when slow answers)
+        replies = disp.run(solve_builders(12))
+        assert [int(r["points"][0]) for r in replies] == list(range(12))
+        time.sleep(0.7)
+        slow = disp.workers["slow"]
+        assert slow.in_flight == 0 and slow.served >= 2 and slow.streak == 0
+    finally:
+        disp.close()
+
+
 def test_a_quarantined_worker_is_named_in_the_progress_and_on_get_workers():
     """The progress message (``workers_quarantined``) and ``GET /workers`` (its quarantine
     left and last error) name the worker put aside."""
