@@ -260,16 +260,19 @@ def test_a_worker_failing_every_batch_at_once_is_put_aside_and_named(
     bad = fake_workers(deployment, "bad", "fail")
     disp = deployment.dispatcher()
     _wait_alive(disp, 3)
+    t0 = time.monotonic()
     result = run_job(
         _job(),
         deployment.root / "j",
         remote=RemoteContext(disp, deployment.root, batch_points=1),
     )
+    took = time.monotonic() - t0
     assert result["status"] == "done", result["message"]
     assert _numbers(result) == _numbers(reference)
     # it saw a send per failure before its quarantine (3 in a row, and the one in flight
-    # beside): not one per batch and iteration (on the old dispatcher: 78 in this job)
-    assert 3 <= bad.seen <= 4, bad.seen
+    # beside), and two more per 30 s quarantine over: not one per batch and iteration (on
+    # the old dispatcher: 78 in this job)
+    assert 3 <= bad.seen <= 4 + 2 * int(took / 30), (bad.seen, took)
     assert "bad" in disp.stats.quarantined
     assert disp.workers["bad"].served == 0
 
@@ -430,14 +433,14 @@ def test_an_error_reply_over_zenoh_names_the_field(deployment, packing64, fricti
 def test_a_worker_stopped_by_sigterm_answers_its_queued_batches_retry(
     deployment, packing64, frictional
 ):
-    """A batch in hand (200 RVEs with tangents, seconds of work) and two queued behind it
+    """A batch in hand (400 RVEs with tangents, seconds of work) and two queued behind it
     when SIGTERM comes: the one in hand is answered, the queued ones at once with a
     retryable "worker leaving" error, and the worker exits 0."""
     import signal
 
     from helpers import shear
 
-    n = 202
+    n = 402
     _store(deployment.root, n, packing64, frictional)
     proc = deployment.spawn("w0")
     disp = deployment.dispatcher()
@@ -472,7 +475,8 @@ def test_a_worker_stopped_by_sigterm_answers_its_queued_batches_retry(
         assert len(replies) == 1 and replies[0].ok is None, f"queued batch {k} was served"
         err = wire.decode(replies[0].err.payload)
         assert err["retry"] is True and "worker leaving" in err["error"], err
-    print(f"SIGTERM to exit: {time.monotonic() - t_term:.1f} s")
+    wall = wire.decode(answers["big"][0][0].ok.payload)["timing"]["wall_s"]
+    print(f"batch in hand {wall:.1f} s; SIGTERM to exit {time.monotonic() - t_term:.1f} s")
 
 
 def _cancel_time(disp, delay=0.7) -> float:
