@@ -6,16 +6,39 @@ renamed over the final name (``os.replace``, atomic on POSIX) and the folder is 
 that the rename itself survives a power cut. A reader therefore sees the old file or the
 new one, never a half-written one; a crash leaves at most a ``.<name>.<id>.tmp`` file.
 Figures go the same way (:func:`save_figure`; matplotlib is imported only there).
+
+Checksums live here too (one place): :func:`sha256_of` (SHA-256 of a file's bytes, the RVE
+store keeps it in its manifests), :func:`read_checked` (a file's bytes, verified against a
+known checksum), and the *sealed* HDF5 files that carry their own checksum
+(:func:`atomic_h5` writes, :func:`open_h5` reads and verifies): the file starts with a
+512-byte HDF5 user block (which HDF5 readers skip) holding the SHA-256 of every byte after
+it, so the checksum is renamed into place with the file, never apart from it. A read
+verifies the very bytes it parses (read once, hashed, then opened from memory), so a file
+altered between a check and a read cannot slip through. An HDF5 file without the block
+(written before checksums existed) is read with a warning naming it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import io
 import json
+import logging
 import os
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+
+log = logging.getLogger("fe2dem.files")
+
+SEAL_SIZE = 512  # the HDF5 user block of a sealed file (a power of two, at least 512)
+SEAL_MAGIC = b"fe2dem-sha256 "
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+class ChecksumError(ValueError):
+    """A file whose bytes do not match its checksum: altered or corrupt (names the file)."""
 
 
 def fsync_folder(folder: str | os.PathLike) -> None:
@@ -48,9 +71,22 @@ def commit(tmp: str | os.PathLike, path: str | os.PathLike, durable: bool = True
         fsync_folder(path.parent)
 
 
+def named_error(exc: OSError, path: str | os.PathLike) -> OSError:
+    """``exc`` (raised while writing ``path`` through a temporary name) as an error of the
+    same kind that names ``path`` itself: "[Errno 30] Read-only file system: '<path>'"."""
+    if exc.errno is not None:
+        return OSError(exc.errno, exc.strerror or str(exc), str(path))
+    new = OSError(f"{path}: {exc}")  # h5py's errors carry no errno
+    new.filename = str(path)
+    return new
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, durable: bool = True) -> Iterator[Path]:
     """Yield a temporary path to write; on success it replaces ``path``, on error it is removed.
+
+    An ``OSError`` of the temporary file (a read-only or full disk, a missing folder) is
+    raised as one of the same kind naming ``path`` (:func:`named_error`).
 
     >>> with atomic_path(out / "checkpoint.h5") as tmp:   # doctest: +SKIP
     ...     with h5py.File(tmp, "w") as f: ...
@@ -59,10 +95,89 @@ def atomic_path(path: str | os.PathLike, durable: bool = True) -> Iterator[Path]
     try:
         yield tmp
         commit(tmp, path, durable=durable)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.filename in (None, str(tmp)):
+            raise named_error(exc, path) from exc
         raise
+
+
+# ------------------------------------------------------------------ checksums
+def sha256_of(path: str | os.PathLike, offset: int = 0) -> str:
+    """SHA-256 (hex) of the bytes of ``path`` from ``offset`` on."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        f.seek(offset)
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_checked(path: str | os.PathLike, sha256: str) -> bytes:
+    """The bytes of ``path``, verified against ``sha256``: ChecksumError on a mismatch (a
+    corrupt, truncated or altered file), FileNotFoundError when it is missing."""
+    data = Path(path).read_bytes()
+    if hashlib.sha256(data).hexdigest() != sha256:
+        raise ChecksumError(f"{path}: checksum mismatch (corrupt or truncated file)")
+    return data
+
+
+def _seal(data: bytes) -> bytes:
+    digest = hashlib.sha256(memoryview(data)[SEAL_SIZE:]).hexdigest().encode()
+    return (SEAL_MAGIC + digest + b"\n").ljust(SEAL_SIZE, b"\0")
+
+
+@contextlib.contextmanager
+def atomic_h5(path: str | os.PathLike, durable: bool = True) -> Iterator:
+    """Yield a new HDF5 file (``h5py.File`` open for writing) that replaces ``path``
+    atomically, sealed with the SHA-256 of its content (see the module's docstring).
+
+    >>> with atomic_h5(out / "checkpoint.h5") as fh:   # doctest: +SKIP
+    ...     fh.create_dataset("u", data=u)
+    """
+    import h5py
+
+    with atomic_path(path, durable=durable) as tmp:
+        with h5py.File(tmp, "w", userblock_size=SEAL_SIZE) as fh:
+            yield fh
+        with open(tmp, "r+b") as f:
+            block = _seal(f.read())
+            f.seek(0)
+            f.write(block)
+
+
+def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
+    """(the bytes of HDF5 file ``path``, whether they carried a checksum), verified.
+
+    ChecksumError names the file when its content does not match its seal, or when it is
+    neither sealed nor HDF5; an unsealed HDF5 file (written before checksums) is returned
+    with a warning naming it; FileNotFoundError when it is missing."""
+    data = Path(path).read_bytes()
+    head = data[: len(SEAL_MAGIC)]
+    if head == SEAL_MAGIC:
+        if len(data) < SEAL_SIZE or data[:SEAL_SIZE] != _seal(data):
+            raise ChecksumError(
+                f"{path}: checksum mismatch: the file was altered or is corrupt "
+                f"(its bytes do not match the SHA-256 it was written with)"
+            )
+        return data, True
+    if data.startswith(HDF5_SIGNATURE):
+        log.warning("%s: written without a checksum (before fe2dem checksummed it); not verified",
+                    path)  # fmt: skip
+        return data, False
+    raise ChecksumError(
+        f"{path}: the file was altered or is corrupt: neither a checksummed fe2dem file nor HDF5"
+    )
+
+
+def open_h5(path: str | os.PathLike):
+    """``h5py.File`` (read-only) on the verified bytes of ``path`` (:func:`read_sealed`):
+    what is parsed is what was checked."""
+    import h5py
+
+    data, _ = read_sealed(path)
+    return h5py.File(io.BytesIO(data), "r")
 
 
 def write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:

@@ -1,3 +1,4 @@
+import hashlib
 import json
 import os
 
@@ -90,3 +91,81 @@ def test_a_failing_savefig_keeps_the_old_figure(tmp_path):
         plt.close(fig)
     assert path.read_bytes() == old
     assert os.listdir(tmp_path) == ["curve.png"]
+
+
+# ------------------------------------------------------------------ checksums
+def _sealed(path, value=1.0):
+    import numpy as np
+
+    with files.atomic_h5(path) as fh:
+        fh.attrs["mu"] = 0.5
+        fh.create_dataset("u", data=np.full(16, value))
+
+
+def test_a_sealed_h5_file_reads_back_and_any_changed_byte_is_refused(tmp_path):
+    import h5py
+    import numpy as np
+
+    path = tmp_path / "c.h5"
+    _sealed(path)
+    with files.open_h5(path) as fh:
+        assert fh.attrs["mu"] == 0.5 and np.array_equal(fh["u"], np.ones(16))
+    with h5py.File(path, "r") as fh:  # any HDF5 reader skips the user block
+        assert fh.attrs["mu"] == 0.5
+    data = path.read_bytes()
+    assert data.startswith(files.SEAL_MAGIC) and os.listdir(tmp_path) == ["c.h5"]
+    for k in [0, 20, files.SEAL_SIZE, files.SEAL_SIZE + 3, len(data) // 2, len(data) - 1]:
+        bad = bytearray(data)
+        bad[k] ^= 0x04
+        path.write_bytes(bytes(bad))
+        with pytest.raises(files.ChecksumError, match=f"{path}: .*altered or is corrupt"):
+            files.open_h5(path)
+    path.write_bytes(data[:-100])  # truncated
+    with pytest.raises(files.ChecksumError, match="altered or is corrupt"):
+        files.open_h5(path)
+    path.write_bytes(b"garbage" * 100)
+    with pytest.raises(files.ChecksumError, match="altered or is corrupt: neither"):
+        files.open_h5(path)
+    # an attribute rewritten in place by h5py (mu = 0.4) is caught too
+    path.write_bytes(data)
+    with h5py.File(path, "a") as fh:
+        fh.attrs["mu"] = 0.4
+    with pytest.raises(files.ChecksumError, match="altered"):
+        files.open_h5(path)
+
+
+def test_an_unsealed_h5_file_of_the_previous_version_is_read_with_a_warning(tmp_path, caplog):
+    import h5py
+
+    path = tmp_path / "old.h5"
+    with h5py.File(path, "w") as fh:
+        fh.attrs["mu"] = 0.5
+    with files.open_h5(path) as fh:
+        assert fh.attrs["mu"] == 0.5
+    assert f"{path}: written without a checksum" in caplog.text
+
+
+def test_read_checked_verifies_the_bytes_it_returns(tmp_path):
+    path = tmp_path / "s.bin"
+    path.write_bytes(b"state" * 10)
+    sha = files.sha256_of(path)
+    assert files.read_checked(path, sha) == b"state" * 10
+    path.write_bytes(b"stale" * 10)
+    with pytest.raises(files.ChecksumError, match=f"{path}: checksum mismatch"):
+        files.read_checked(path, sha)
+    assert files.sha256_of(path, offset=5) == hashlib.sha256(b"stale" * 9).hexdigest()
+
+
+def test_a_failed_write_names_the_final_file_not_the_temporary(tmp_path, monkeypatch):
+    import errno
+
+    path = tmp_path / "checkpoint.h5"
+
+    def read_only(src, dst):
+        raise OSError(errno.EROFS, "Read-only file system", str(src))
+
+    monkeypatch.setattr(files.os, "replace", read_only)
+    with pytest.raises(OSError, match="Read-only file system") as info:
+        _sealed(path)
+    assert info.value.filename == str(path) and info.value.errno == errno.EROFS
+    assert os.listdir(tmp_path) == []
