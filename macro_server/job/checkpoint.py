@@ -9,10 +9,13 @@ Layout (``format = "fe2dem.checkpoint"``, ``format_version = 1``)::
 
 A run whose RVEs live on remote workers keeps their states in the job's RVE store; its
 checkpoint then names the committed store step (``store_step``) instead of holding them.
-The file is written through :func:`micro_worker.files.atomic_path` (temporary file, fsync,
+The file is written through :func:`micro_worker.files.atomic_h5` (temporary file, fsync,
 rename), so an interruption at any moment leaves the previous checkpoint readable, and the
 HDF5 round trip of the states is bitwise, so a resumed run takes the same steps as an
-uninterrupted one.
+uninterrupted one. The file is sealed with the SHA-256 of its content (the HDF5 user block,
+:mod:`micro_worker.files`) and every read verifies it: an altered or corrupt checkpoint is
+refused (:class:`CheckpointError` naming the file), never resumed from. A checkpoint
+written before the seal existed is read with a warning.
 """
 
 from __future__ import annotations
@@ -21,12 +24,11 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from macro_server.rve.remote import StoredState
 from micro_worker.dem.state import StateFormatError, load_state, save_state
-from micro_worker.files import atomic_path
+from micro_worker.files import ChecksumError, atomic_h5, open_h5
 
 FORMAT = "fe2dem.checkpoint"
 CHECKPOINT_FORMAT = 1
@@ -74,7 +76,7 @@ class Checkpoint:
 
     def write(self, path: Path) -> None:
         """Write atomically and durably to ``path``."""
-        with atomic_path(path) as tmp, h5py.File(tmp, "w") as fh:
+        with atomic_h5(path) as fh:
             fh.attrs["format"] = FORMAT
             fh.attrs["format_version"] = CHECKPOINT_FORMAT
             fh.attrs["job_digest"] = self.job_digest
@@ -98,7 +100,7 @@ class Checkpoint:
         """
         path = Path(path)
         try:
-            with h5py.File(path, "r") as fh:
+            with _open(path) as fh:
                 if fh.attrs.get("format") != FORMAT:
                     raise CheckpointError(f"{path}: not an fe2dem checkpoint")
                 if int(fh.attrs.get("format_version", -1)) != CHECKPOINT_FORMAT:
@@ -134,10 +136,18 @@ class Checkpoint:
             raise CheckpointError(f"{path}: cannot resume from this checkpoint ({exc})") from None
 
 
+def _open(path: Path):
+    """The checkpoint opened on its verified bytes; CheckpointError naming it otherwise."""
+    try:
+        return open_h5(path)
+    except ChecksumError as exc:
+        raise CheckpointError(f"{exc}; refusing to resume from it") from None
+
+
 def read_point_state(path: Path, k: int):
     """The committed state of Gauss point ``k`` in checkpoint ``path``: its RVE state, or a
     :class:`~macro_server.rve.remote.StoredState` naming it in the job's RVE store."""
-    with h5py.File(path, "r") as fh:
+    with _open(Path(path)) as fh:
         if "store_step" in fh.attrs:
             return StoredState(int(fh.attrs["store_step"]), k)
         return load_state(fh["rve"][str(k)])

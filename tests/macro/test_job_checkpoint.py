@@ -102,3 +102,49 @@ def test_foreign_or_newer_checkpoints_are_refused_by_name(tmp_path):
     write_v1(tmp_path / "run" / "checkpoint.h5", "abc", 0.5, math.nan, u, [])
     with pytest.raises(JobFailed, match="belongs to another job"):
         run_job(job, out=tmp_path / "run", workers=0, resume=True)
+
+
+def _flip_u(path, k=1):
+    """Flip one bit of u[k] in place (the file keeps its size)."""
+    with h5py.File(path, "r") as fh:
+        offset = fh["u"].id.get_offset()
+    data = bytearray(path.read_bytes())
+    data[offset + 8 * k + 6] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def test_an_altered_checkpoint_is_refused_on_resume_with_the_file_named(tmp_path):
+    """One flipped bit of ``u`` in checkpoint.h5: before checksums the resumed run ended
+    "done" from the altered displacements; now the resume refuses, naming the file, and
+    keeps the checkpoint as it is."""
+    job = parse_job(JOB)
+    part = run_job(job, out=tmp_path / "part", workers=0, stop_after=2)
+    assert part["status"] == "interrupted"
+    path = tmp_path / "part" / "checkpoint.h5"
+    _flip_u(path)
+    altered = path.read_bytes()
+    with pytest.raises(JobFailed, match=f"{path}: checksum mismatch: the file was altered"):
+        run_job(job, out=tmp_path / "part", workers=0, resume=True)
+    assert path.read_bytes() == altered  # nothing recomputed over it
+    with pytest.raises(CheckpointError, match="altered or is corrupt"):
+        read_point_state(path, 0)
+    # a checkpoint truncated or overwritten with garbage is refused the same way
+    path.write_bytes(altered[: len(altered) // 2])
+    with pytest.raises(JobFailed, match=f"{path}: checksum mismatch"):
+        run_job(job, out=tmp_path / "part", workers=0, resume=True)
+
+
+def test_a_checkpoint_of_the_previous_version_resumes_with_a_warning(tmp_path, caplog):
+    """Unsealed checkpoints (written before checksums) are accepted, with a warning naming
+    the file: refusing them would strand every job checkpointed before."""
+    job = parse_job(JOB)
+    full = run_job(job, out=tmp_path / "full", workers=0)
+    run_job(job, out=tmp_path / "part", workers=0, stop_after=1)
+    path = tmp_path / "part" / "checkpoint.h5"
+    cp = Checkpoint.read(path, job_digest(job), n_points=4, stateful=False)
+    write_v1(path, cp.job_digest, cp.lam, cp.next_step, cp.u, cp.steps)
+    assert not path.read_bytes().startswith(b"fe2dem-sha256")
+    resumed = run_job(job, out=tmp_path / "part", workers=0, resume=True)
+    assert f"{path}: written without a checksum" in caplog.text
+    assert without_wall(resumed) == without_wall(full)
+    assert (tmp_path / "part" / "checkpoint.h5").read_bytes().startswith(b"fe2dem-sha256")
