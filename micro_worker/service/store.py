@@ -11,8 +11,13 @@ Layout under the job's folder ``<store root>/<job>/rve/``::
 
 Writes are atomic: a temporary file in the same folder, ``fsync``, then ``os.replace``
 (readers never see a torn file).  Every state file is checksummed (SHA-256 of its bytes,
-kept in the manifest or the reply) and verified when read, so a corrupt or truncated file
-is reported (:class:`StoreError`, naming the file) rather than relaxed.  Trial files live
+kept in the manifest or the reply) and verified on every read — the bytes hashed are the
+bytes parsed, read once, so there is no window between the check and the read and no
+cache of earlier checks to outlive a change of the file — so a corrupt or truncated file
+is reported (:class:`StoreError`, naming the file) rather than relaxed.  ``setup.h5`` is
+sealed with the SHA-256 of its content (:func:`micro_worker.files.atomic_h5`) and verified
+the same way; one written before the seal is read with a warning.  All checksumming is
+:mod:`micro_worker.files`'.  Trial files live
 under ``trial/`` with the request id and the worker id in their name and can never
 overwrite a committed file.  A step is committed by (1) hard-linking the accepted trial
 files into ``committed/step_<k>/``, (2) writing its manifest, (3) rewriting ``steps.json``
@@ -23,7 +28,7 @@ readable and a half-written step is discarded on resume (:meth:`RVEStore.discard
 from __future__ import annotations
 
 import dataclasses
-import hashlib
+import io
 import json
 import os
 import re
@@ -50,7 +55,6 @@ from micro_worker.service.batch import TangentSettings
 
 STORE_FORMAT = 1
 _TRIAL_NAME = re.compile(r"^trial/[0-9a-f]{8,64}-[A-Za-z0-9_-]{1,64}\.h5$")
-_VERIFIED: dict = {}  # (path, inode, mtime, size, sha256) of files whose checksum matched
 
 
 class StoreError(RuntimeError):
@@ -66,12 +70,7 @@ class StoreError(RuntimeError):
 
 
 # ------------------------------------------------------------------ small helpers
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+sha256_of = files.sha256_of  # (kept under its old name: the store's checksum of a file)
 
 
 def _read_json(path: Path):
@@ -180,8 +179,7 @@ class RVEStore:
             if key not in groups:
                 groups.append(key)
             index.append(groups.index(key))
-        tmp = files.temporary_name(self.setup_file)
-        with h5py.File(tmp, "w") as fh:
+        with files.atomic_h5(self.setup_file) as fh:
             fh.attrs["format"] = "fe2dem.rve_store"
             fh.attrs["format_version"] = STORE_FORMAT
             fh.attrs["n_points"] = n
@@ -200,7 +198,6 @@ class RVEStore:
                 g = fh.create_group("frames")
                 for k, f in enumerate(unique):
                     _save_frame(g.create_group(str(k)), f)
-        files.commit(tmp, self.setup_file)
         folder = self.step_folder(0)
         folder.mkdir(parents=True, exist_ok=True)
         name = "initial.h5"
@@ -215,7 +212,7 @@ class RVEStore:
         """(params per point, frames per point or None, tangent settings)."""
         path = self.setup_file
         try:
-            with h5py.File(path, "r") as fh:
+            with files.open_h5(path) as fh:  # checksum verified (or unsealed: a warning)
                 if fh.attrs.get("format") != "fe2dem.rve_store":
                     raise StoreError(f"{path}: not an fe2dem RVE store set-up file")
                 if int(fh.attrs.get("format_version", -1)) != STORE_FORMAT:
@@ -233,6 +230,10 @@ class RVEStore:
                     frames = [unique[i] for i in np.array(fh["frame_index"])]
         except StoreError:
             raise
+        except files.ChecksumError as exc:
+            raise StoreError(str(exc)) from None
+        except FileNotFoundError:
+            raise StoreError(f"{path}: missing (the RVE store's set-up file)") from None
         except (OSError, KeyError, ValueError, TypeError, StateFormatError) as exc:
             raise StoreError(
                 f"{path}: unreadable or corrupt ({type(exc).__name__}: {exc})"
@@ -254,19 +255,19 @@ class RVEStore:
 
     @staticmethod
     def _read_states(path: Path, sha: str, points) -> list[RVEState]:
+        """The states of ``points`` in ``path``, from its bytes verified against ``sha``.
+
+        Every read hashes what it parses (no cache of earlier checks: a file altered in
+        place, even to the same size with its mtime restored, is caught on the next read;
+        the cost is one SHA-256 of the file per read, about 1 ms per MB)."""
         try:
-            stat = path.stat()
-            key = (str(path), stat.st_ino, stat.st_mtime_ns, stat.st_size, sha)
-            if key not in _VERIFIED:  # hash a file once per process while it is unchanged
-                if sha256_of(path) != sha:
-                    raise StoreError(f"{path}: checksum mismatch (corrupt or truncated file)")
-                _VERIFIED[key] = True
-                while len(_VERIFIED) > 4096:
-                    _VERIFIED.pop(next(iter(_VERIFIED)))
+            data = files.read_checked(path, sha)
         except FileNotFoundError:
             raise StoreError(f"{path}: missing", retry=True) from None
+        except files.ChecksumError as exc:
+            raise StoreError(str(exc)) from None
         try:
-            with h5py.File(path, "r") as fh:
+            with h5py.File(io.BytesIO(data), "r") as fh:
                 row = {int(gp): k for k, gp in enumerate(np.array(fh["points"]))}
                 missing = [int(gp) for gp in points if int(gp) not in row]
                 if missing:

@@ -1,6 +1,7 @@
 """Wire schema (msgpack, versioned), key expressions, and the HDF5 RVE store."""
 
 import json
+import os
 import uuid
 
 import msgpack
@@ -267,8 +268,87 @@ def test_a_store_written_before_the_condensed_tangent_keeps_the_fd_one(tmp_path,
     store = RVEStore(tmp_path / "rve")
     store.create([RelaxParams()], None, TangentSettings(step=2e-5), [packing64])
     assert store.read_setup()[2].method == "condensed"
+    as_written_before_checksums(store.setup_file)
     with h5py.File(store.setup_file, "r+") as fh:
         old = json.loads(fh.attrs["tangent"])
         del old["method"]
         fh.attrs["tangent"] = json.dumps(old)
     assert store.read_setup()[2] == TangentSettings(step=2e-5, method="fd")
+
+
+def as_written_before_checksums(path):
+    """Rewrite HDF5 file ``path`` as the previous version wrote it: no sealed user block."""
+    import h5py
+
+    tmp = path.with_name(path.name + ".old")
+    with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+        dst.attrs.update(src.attrs)
+        for name in src:
+            src.copy(src[name], dst, name=name)
+    os.replace(tmp, path)
+
+
+def _set_mu(path, mu):
+    """Rewrite the friction of every parameter set in a set-up file (in place, by h5py)."""
+    import h5py
+
+    with h5py.File(path, "r+") as fh:
+        groups = [json.loads(g) for g in json.loads(fh.attrs["params"])]
+        for g in groups:
+            g["contact"]["mu"] = mu
+        fh.attrs["params"] = json.dumps([json.dumps(g) for g in groups])
+
+
+def test_an_altered_set_up_file_is_refused_naming_it(tmp_path, packing64, frictional, caplog):
+    """μ = 0.5 rewritten to 0.4 in setup.h5: before checksums every worker relaxed with the
+    altered friction; now a read is refused, naming the file. A set-up file written before
+    the seal is read with a warning naming it."""
+    store = RVEStore(tmp_path / "rve")
+    store.create([frictional] * 2, None, TangentSettings(), [packing64] * 2)
+    assert frictional.contact.mu == 0.5
+    original = store.setup_file.read_bytes()
+    _set_mu(store.setup_file, 0.4)
+    with pytest.raises(StoreError, match=r"setup.h5: checksum mismatch: the file was altered"):
+        store.read_setup()
+    store.setup_file.write_bytes(original[: len(original) - 10])  # truncated
+    with pytest.raises(StoreError, match=r"setup.h5: checksum mismatch"):
+        store.read_setup()
+    store.setup_file.unlink()
+    with pytest.raises(StoreError, match=r"setup.h5: missing"):
+        store.read_setup()
+    store.setup_file.write_bytes(original)
+    as_written_before_checksums(store.setup_file)
+    assert store.read_setup()[0] == [frictional] * 2
+    assert f"{store.setup_file}: written without a checksum" in caplog.text
+
+
+def test_a_same_size_corruption_with_its_mtime_restored_is_caught_on_the_next_read(
+    tmp_path, packing64, frictional, relaxed_pair
+):
+    """The store used to remember a verified file by (inode, mtime, size) and skip the hash
+    while they were unchanged: a byte changed in place with the mtime put back was read,
+    unverified, by the process that had checked it once. Every read now hashes the bytes it
+    parses."""
+    store = RVEStore(tmp_path / "rve")
+    store.create([frictional] * 2, None, TangentSettings(), [packing64] * 2)
+    a, b = relaxed_pair
+    store.commit(1, {0: (f := store.write_trial(uuid.uuid4().hex, "w", [0, 1], [a, b])), 1: f})
+    name, _ = store.manifest(1)[0]
+    path = store.step_folder(1) / name
+    np.testing.assert_array_equal(store.read_committed(1, [0])[0].positions, a.positions)
+    before = os.stat(path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    with open(path, "r+b") as f:  # in place: same inode, same size
+        f.write(bytes(data))
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+    after = os.stat(path)
+    assert (after.st_ino, after.st_size, after.st_mtime_ns) == (
+        before.st_ino,
+        before.st_size,
+        before.st_mtime_ns,
+    )
+    with pytest.raises(StoreError, match=f"{name}: checksum mismatch"):
+        store.read_committed(1, [1])
+    with pytest.raises(StoreError, match=f"{name}: checksum mismatch"):
+        store.read_committed(1, [0])
