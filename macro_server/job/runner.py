@@ -805,6 +805,16 @@ def _remote_material(
             shutil.rmtree(store.folder)
         frames = local.frames if local.frames is not None else None
         store.create(local.params, frames, local.tangent, local.initial)
+    else:  # the workers will relax with the store's settings: they must be the job's
+        try:
+            params, _, _ = store.read_setup()  # its checksum verified
+        except StoreError as exc:
+            raise JobFailed(f"cannot resume: {exc}") from None
+        if params != list(local.params):
+            raise JobFailed(
+                f"cannot resume: {store.setup_file} holds other relaxation settings than "
+                f"the job's material (the store belongs to another job or was rewritten)"
+            )
     return RemoteRVEMaterial(
         store,
         job_path,
