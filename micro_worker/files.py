@@ -26,6 +26,7 @@ import io
 import json
 import logging
 import os
+import re
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -74,9 +75,13 @@ def commit(tmp: str | os.PathLike, path: str | os.PathLike, durable: bool = True
 def named_error(exc: OSError, path: str | os.PathLike) -> OSError:
     """``exc`` (raised while writing ``path`` through a temporary name) as an error of the
     same kind that names ``path`` itself: "[Errno 30] Read-only file system: '<path>'"."""
+    # h5py's errors bury the system's in their message: "errno = 30, error message = '…'"
+    found = re.search(r"errno = (\d+), error message = '([^']*)'", str(exc))
+    if found:
+        return OSError(int(found[1]), found[2], str(path))
     if exc.errno is not None:
         return OSError(exc.errno, exc.strerror or str(exc), str(path))
-    new = OSError(f"{path}: {exc}")  # h5py's errors carry no errno
+    new = OSError(f"{path}: {exc}")
     new.filename = str(path)
     return new
 

@@ -499,6 +499,9 @@ class JobRun:
             message = f"cancelled after {self.new_steps} new step(s); resumable"
         except KeyboardInterrupt:
             status, message = "interrupted", "interrupted; resume with --resume"
+        except OSError as exc:  # a file of the output folder cannot be written or read
+            status = "failed"
+            message = f"{file_error(exc)}; the converged steps are kept, --resume continues"
         except Exception as exc:  # a defect: reported in result.json (resumable), traceback logged
             log.exception("job %s: unexpected error", job.name)
             status, message = (
@@ -636,14 +639,19 @@ class JobRun:
             "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
             "displacements": _set_displacements(self.problem, u),
         }
-        self.write_step(record.lam_to, u, self.recorder.last, info)
         at_target = bool(np.any(np.isclose(record.lam_to, self.targets, rtol=0, atol=1e-12)))
-        self.checkpoint(
-            float(record.lam_to),
-            math.nan if at_target else float(record.next_step),
-            u,
-            record.committed_states,
-        )
+        committed = len(self.steps)
+        try:
+            self.write_step(record.lam_to, u, self.recorder.last, info)
+            self.checkpoint(
+                float(record.lam_to),
+                math.nan if at_target else float(record.next_step),
+                u,
+                record.committed_states,
+            )
+        except BaseException:  # not committed: the step list is the checkpoint's again (a
+            del self.steps[committed:]  # field file of the step is dropped on resume)
+            raise
         self.tally = self._new_tally()
         self.new_steps += 1
         self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
@@ -768,17 +776,32 @@ def run_job(
         deterministic stand-in for an interruption, used by the resume test.
     """
     out = Path(out if out is not None else job.output.folder)
-    out.mkdir(parents=True, exist_ok=True)
     base = Path(base) if base is not None else Path.cwd()
     run = JobRun(job, out, on_progress=on_progress, stop_after=stop_after, cancel=cancel)
-    run.build(base, workers, remote, resume)
     try:
-        return run.solve(resume)
-    except (DispatchError, StoreError) as exc:  # before the first step (set-up evaluations)
-        status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
-        return early_result(out, job, status, f"{status} before a step was solved: {exc}")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            run.build(base, workers, remote, resume)
+            return run.solve(resume)
+        except (DispatchError, StoreError) as exc:  # before the first step (set-up evaluations)
+            status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
+            return early_result(out, job, status, f"{status} before a step was solved: {exc}")
+    except OSError as exc:  # the output folder cannot be written (or read): say which file
+        raise JobFailed(
+            f"{file_error(exc)}; no step was committed"
+            if run.steps == []
+            else f"{file_error(exc)}; the committed steps are kept"
+        ) from None
     finally:
         run.close()
+
+
+def file_error(exc: OSError) -> str:
+    """The message of an ``OSError`` of the output folder (a read-only or full disk, a file
+    or folder without permission): "cannot write the job's files: <path>: <reason>"."""
+    if exc.filename is None:
+        return f"cannot write the job's files: {exc}"
+    return f"cannot write the job's files: {exc.filename}: {exc.strerror or exc}"
 
 
 def early_result(out: Path, job: Job, status: str, message: str) -> dict:

@@ -378,7 +378,15 @@ class RVEStore:
         target = folder / source.name
         if target.exists():  # (the same file named with another checksum: refused below)
             raise StoreError(f"commit: {name!r} is named with two checksums")
-        if sha256_of(source) != sha:  # a torn or forged file never becomes committed
+        try:
+            matches = sha256_of(source) == sha
+        except FileNotFoundError:
+            worker = source.stem.split("-", 1)[1]
+            raise StoreError(
+                f"commit: {source}: missing; worker {worker} reported writing it, so it "
+                f"writes to another folder: is its --store the folder this store lies in?"
+            ) from None
+        if not matches:  # a torn or forged file never becomes committed
             raise StoreError(f"commit: {source} does not match its checksum")
         with open(source, "rb") as f:  # the worker did not sync it: do it now
             os.fsync(f.fileno())

@@ -161,7 +161,10 @@ class Worker:
         if self.root not in folder.parents:
             raise wire.WireError("job", f"{job!r} lies outside the store root")
         if not folder.is_dir():
-            raise StoreError(f"{folder}: no RVE store for job {job!r}")
+            raise StoreError(
+                f"{folder}: missing: no RVE store for job {job!r} under this worker's store "
+                f"root {self.root} (is --store the folder the server's jobs are in?)"
+            )
         return RVEStore(folder)
 
     def _setup(self, store: RVEStore):

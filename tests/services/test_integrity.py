@@ -142,3 +142,184 @@ def test_an_altered_set_up_file_makes_resume_refuse_naming_it(tmp_path, referenc
     ok, raw = worker.handle(solve)
     assert ok and wire.decode(raw)["kind"] == "solve_reply"
     ctx.dispatcher.close()
+
+
+# ------------------------------------------------------------------ files that cannot be written
+NEO_HOOKE = """
+name = "nh"
+[mesh]
+type = "rectangle"
+nx = 2
+ny = 1
+element = "tri3"
+[[bc.displacement]]
+set = "bottom"
+component = "x"
+[[bc.displacement]]
+set = "bottom"
+component = "y"
+[[bc.displacement]]
+set = "top"
+component = "x"
+value = 0.2
+[material]
+type = "neo_hooke"
+mu = 1.0
+lam = 2.0
+[solver]
+steps = 4
+rtol = 1e-10
+utol = 1e-10
+[output]
+figures = false
+"""
+
+
+def _fe2dem(*argv):
+    """``fe2dem`` in this process: (exit status, stdout, stderr)."""
+    import contextlib
+    import io
+
+    from services.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([str(a) for a in argv])
+        except SystemExit as exc:
+            code = exc.code
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture
+def read_only_mount(tmp_path):
+    """A tmpfs at tmp_path/ro, remounted read-only by ``seal()`` (root writes through
+    chmod, not through a read-only mount); unmounted at the end."""
+    import subprocess
+
+    point = tmp_path / "ro"
+    point.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(point)]).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield point, lambda: subprocess.run(["mount", "-o", "remount,ro", str(point)], check=True)
+    finally:
+        subprocess.run(["umount", "-l", str(point)], check=True)
+
+
+def test_a_read_only_job_folder_ends_fe2dem_run_with_one_line_naming_the_path(
+    tmp_path, read_only_mount
+):
+    """Before: a traceback ending in OSError. Now one line "fe2dem: …" naming the path the
+    run could not write, exit status 1 — for a folder holding a finished run (with and
+    without --resume), an empty one, and one that cannot be created."""
+    point, make_read_only = read_only_mount
+    job = tmp_path / "nh.toml"
+    job.write_text(NEO_HOOKE)
+    code, _, _ = _fe2dem("run", job, "--workers", "0", "--out", point / "done", "--quiet")
+    assert code == 0
+    (point / "empty").mkdir()
+    make_read_only()
+    cases = [
+        (["--out", point / "done"], point / "done" / "fields" / "step_00000.h5"),
+        (["--out", point / "done", "--resume"], point / "done" / "fields.xdmf"),
+        (["--out", point / "empty"], point / "empty" / "fields"),
+        (["--out", point / "new"], point / "new"),
+    ]
+    for options, path in cases:
+        code, out, err = _fe2dem("run", job, "--workers", "0", "--quiet", *options)
+        assert code == 1, (options, out, err)
+        assert err == f"fe2dem: cannot write the job's files: {path}: Read-only file system; " \
+            f"no step was committed\n", (options, err)  # fmt: skip
+        assert out == ""
+
+
+def test_a_write_failing_mid_run_fails_the_job_naming_the_file_and_resume_continues(
+    tmp_path, monkeypatch
+):
+    """The third checkpoint write fails (EROFS, injected at the rename): the run fails with
+    the file named, the steps in result.json are those of the checkpoint (memory and disk
+    agree), and --resume then ends where an undisturbed run ends."""
+    import errno
+
+    from micro_worker import files
+
+    job = tmp_path / "nh.toml"
+    job.write_text(NEO_HOOKE)
+    assert _fe2dem("run", job, "--workers", "0", "--out", tmp_path / "full", "--quiet")[0] == 0
+    replace, calls = files.os.replace, []
+
+    def failing(src, dst):
+        if str(dst).endswith("checkpoint.h5"):
+            calls.append(dst)
+            if len(calls) == 3:
+                raise OSError(errno.EROFS, "Read-only file system", str(src))
+        return replace(src, dst)
+
+    monkeypatch.setattr(files.os, "replace", failing)
+    out = tmp_path / "part"
+    code, stdout, err = _fe2dem("run", job, "--workers", "0", "--out", out, "--quiet")
+    monkeypatch.undo()
+    assert code == 1 and err == ""
+    assert stdout.startswith(
+        f"failed: cannot write the job's files: {out / 'checkpoint.h5'}: Read-only file system"
+    )
+    result = json.loads((out / "result.json").read_text())
+    from macro_server.job.checkpoint import Checkpoint
+
+    cp = Checkpoint.read(out / "checkpoint.h5", result_digest(job), 4, False)
+    assert result["status"] == "failed" and result["steps"] == cp.steps and len(cp.steps) == 2
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    code, _, _ = _fe2dem("run", job, "--workers", "0", "--out", out, "--quiet", "--resume")
+    assert code == 0
+    full = json.loads((tmp_path / "full" / "result.json").read_text())
+    resumed = json.loads((out / "result.json").read_text())
+    assert _without_wall(resumed) == _without_wall(full) and resumed["gauss"] == full["gauss"]
+
+
+def result_digest(job_file):
+    from macro_server.job.runner import job_digest
+    from macro_server.job.schema import load_job
+
+    return job_digest(load_job(job_file))
+
+
+def _without_wall(result):
+    return [{k: v for k, v in s.items() if k != "wall_s"} for s in result["steps"]]
+
+
+def test_a_worker_on_another_store_root_is_named_and_keeps_serving(tmp_path):
+    """A worker whose --store is not the server's: before, the job failed with "internal
+    error (FileNotFoundError)" (a worker with a stale copy of the job) or only the job folder;
+    now the error names the missing store path and the worker's root, and the worker
+    serves the next request."""
+    import shutil
+
+    server, other = tmp_path / "server", tmp_path / "other"
+    server.mkdir()
+    other.mkdir()
+    ctx, _ = remote(server)
+    assert run_job(_job(), server / "job", remote=ctx, stop_after=1)["status"] == "interrupted"
+    # a worker on an empty root: its error reply names the store path it looked for
+    ctx, session = remote(other)
+    ctx.root = server
+    result = run_job(_job(), server / "job", remote=ctx, resume=True)
+    assert result["status"] == "failed"
+    missing = other / "job" / "rve"
+    assert f"{missing}: missing: no RVE store for job 'job' under this worker's store root " \
+        f"{other}" in result["message"]  # fmt: skip
+    assert session.errors and not session.errors[0]["retry"]
+    # ... and serves a job of its own root
+    ctx2, _ = remote(other)
+    ctx2.dispatcher = Dispatcher(session, session.keys, DispatchSettings())
+    assert run_job(_job(), other / "mine", remote=ctx2, stop_after=1)["status"] == "interrupted"
+    # a worker on a root holding a stale copy of the job: the commit names the file it
+    # did not find here
+    shutil.copytree(server / "job", other / "job")
+    ctx, _ = remote(other)
+    ctx.root = server
+    result = run_job(_job(), server / "job", remote=ctx, resume=True)
+    assert result["status"] == "failed"
+    assert f"{server / 'job' / 'rve' / 'trial'}/" in result["message"]
+    assert "missing; worker w0 reported writing it" in result["message"]
+    assert RVEStore(server / "job" / "rve").committed_steps() == [0, 1]  # nothing lost
