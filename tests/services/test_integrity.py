@@ -323,3 +323,188 @@ def test_a_worker_on_another_store_root_is_named_and_keeps_serving(tmp_path):
     assert f"{server / 'job' / 'rve' / 'trial'}/" in result["message"]
     assert "missing; worker w0 reported writing it" in result["message"]
     assert RVEStore(server / "job" / "rve").committed_steps() == [0, 1]  # nothing lost
+
+
+# ------------------------------------------------------------------ crashes and --keep-steps
+class Crash(BaseException):
+    """The process dies here (nothing in the runner catches it, as nothing outlives a kill)."""
+
+
+def _writes(monkeypatch, crash_at=None):
+    """Record every file write's rename (``files.commit``) and every hard link of the store's
+    commit, in order, as (kind, path); ``crash_at`` = (index, "before" | "after") raises
+    :class:`Crash` at that event."""
+    import os
+
+    from micro_worker import files
+
+    events = []
+    commit, link = files.commit, os.link
+
+    def event(kind, path, act):
+        k = len(events)
+        events.append((kind, Path(path)))
+        if crash_at == (k, "before"):
+            raise Crash(f"before {kind} {path}")
+        result = act()
+        if crash_at == (k, "after"):
+            raise Crash(f"after {kind} {path}")
+        return result
+
+    monkeypatch.setattr(
+        files, "commit", lambda tmp, path, durable=True: event(
+            "write", path, lambda: commit(tmp, path, durable=durable)
+        )
+    )  # fmt: skip
+    monkeypatch.setattr(os, "link", lambda src, dst: event("link", dst, lambda: link(src, dst)))
+    return events
+
+
+from pathlib import Path  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """A remote run (keep_steps=2) with the order of its writes."""
+    root = tmp_path_factory.mktemp("uninterrupted")
+    with pytest.MonkeyPatch.context() as mp:
+        events = _writes(mp)
+        ctx, _ = remote(root, keep_steps=2)
+        result = run_job(_job(), root / "job", remote=ctx)
+        ctx.dispatcher.close()
+    assert result["status"] == "done"
+    return result, events, RVEStore(root / "job" / "rve").committed_steps()
+
+
+def _label(path):
+    """A written file's name; a state file's folder (its name holds the request id)."""
+    return path.parent.name if "rve" in path.parts and path.suffix == ".h5" else path.name
+
+
+def _step_window(events):
+    """The events of the second loaded step: after step 1's checkpoint, to step 2's."""
+    marks = [k for k, (kind, p) in enumerate(events) if p.name == "checkpoint.h5"]
+    return list(range(marks[1] + 1, marks[2] + 1))
+
+
+def test_the_writes_of_a_step_are_those_the_crash_test_covers(uninterrupted):
+    result, events, steps = uninterrupted
+    names = [(kind, _label(p)) for kind, p in (events[k] for k in _step_window(events))]
+    assert names == [
+        ("write", "trial"),  # the worker's persist
+        ("link", "step_000002"),  # the store's commit: the state file linked, ...
+        ("write", "manifest.json"),  # ... the manifest, ...
+        ("write", "steps.json"),  # ... the commit record (the step is now committed) ...
+        ("write", "steps.json"),  # ... and pruned to two steps (keep_steps = 2)
+        ("write", "step_00002.h5"),  # the runner: the step's fields, ...
+        ("write", "fields.xdmf"),
+        ("write", "load_displacement.csv"),
+        ("write", "checkpoint.h5"),  # ... and the checkpoint (the step is resumable from)
+    ]
+    assert steps == [0, 2, 3]
+
+
+def _crash_points():
+    # (k-th event of the step's window, when): the link only before (its "after" is the
+    # manifest's "before"); k = 9: the end's result.json, the last write of the run
+    points = []
+    for k in range(10):
+        points.append((k, "before"))
+        if k != 1:
+            points.append((k, "after"))
+    return points
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k, when", _crash_points())
+def test_a_crash_at_any_write_of_a_commit_resumes_to_the_uninterrupted_result(
+    tmp_path, monkeypatch, uninterrupted, k, when
+):
+    """The server dies before or after each write of a step's commit (the worker's trial
+    file, the store's link, manifest, commit record and prune, the runner's fields, XDMF,
+    CSV and checkpoint) or of the final result.json: --resume, on fresh workers, continues
+    from the last committed step and ends with the numbers and the store of the
+    uninterrupted run."""
+    reference_result, events, reference_steps = uninterrupted
+    index = _step_window(events)[k] if k < 9 else len(events) - 1
+    assert k < 9 or events[index][1].name == "result.json"
+    kind, path = events[index]
+    crashing = _writes(monkeypatch, crash_at=(index, when))
+    ctx, _ = remote(tmp_path, keep_steps=2)
+    with pytest.raises(Crash):
+        run_job(_job(), tmp_path / "job", remote=ctx)
+    ctx.dispatcher.close()
+    monkeypatch.undo()
+    assert [_label(p) for _, p in crashing] == [_label(p) for _, p in events[: index + 1]]
+    assert (tmp_path / "job" / "result.json").exists() == (k == 9 and when == "after")
+    ctx, _ = remote(tmp_path, keep_steps=2)  # a new server process and new workers
+    resumed = run_job(_job(), tmp_path / "job", remote=ctx, resume=True)
+    ctx.dispatcher.close()
+    assert resumed["status"] == "done", resumed["message"]
+    assert _numbers(resumed) == _numbers(reference_result)
+    assert _without_wall(resumed) == _without_wall(reference_result)
+    assert RVEStore(tmp_path / "job" / "rve").committed_steps() == reference_steps
+    assert not list((tmp_path / "job").rglob("*.tmp"))
+
+
+def test_keep_steps_never_prunes_below_two_steps_or_step_0(tmp_path, reference):
+    """--keep-steps below 2 is refused on the command line; below it through the API
+    (RemoteContext) it is clamped to 2 and step 0 stays: the store of a 3-step job keeps
+    [0, 2, 3], and a run stopped after its second step resumes to the same numbers."""
+    job = tmp_path / "job.toml"
+    job.write_text(job_toml())
+    for bad in ("1", "0", "-3"):
+        code, _, err = _fe2dem("run", job, "--keep-steps", bad, "--quiet")
+        assert code == 2 and f"--keep-steps must be >= 2, got {bad}" in err, err
+    for keep in (1, 0, -1, 2):
+        root = tmp_path / f"keep{keep}"
+        ctx, _ = remote(root, keep_steps=keep)
+        first = run_job(_job(), root / "job", remote=ctx, stop_after=2)
+        assert first["status"] == "interrupted"
+        store = RVEStore(root / "job" / "rve")
+        assert store.committed_steps() == [0, 1, 2]
+        assert sorted(p.name for p in (store.folder / "committed").iterdir()) == [
+            "step_000000",
+            "step_000001",
+            "step_000002",
+        ]
+        ctx, _ = remote(root, keep_steps=keep)
+        resumed = run_job(_job(), root / "job", remote=ctx, resume=True)
+        assert resumed["status"] == "done" and _numbers(resumed) == _numbers(reference)
+        assert store.committed_steps() == [0, 2, 3]
+        assert sorted(p.name for p in (store.folder / "committed").iterdir()) == [
+            "step_000000",
+            "step_000002",
+            "step_000003",
+        ]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k", range(5))
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_crash_at_any_write_of_an_in_process_commit_resumes_to_the_same_result(
+    tmp_path, monkeypatch, reference, k, when
+):
+    """The same for a run with its RVEs in this process (their states in checkpoint.h5):
+    before or after the second loaded step's fields, XDMF, CSV and checkpoint, and the
+    final result.json."""
+    with pytest.MonkeyPatch.context() as mp:
+        events = _writes(mp)
+        run_job(_job(), tmp_path / "count", workers=0)
+    window = _step_window(events)
+    assert [_label(events[i][1]) for i in window] == [
+        "step_00002.h5",
+        "fields.xdmf",
+        "load_displacement.csv",
+        "checkpoint.h5",
+    ]
+    assert events[-1][1].name == "result.json"
+    index = window[k] if k < 4 else len(events) - 1
+    _writes(monkeypatch, crash_at=(index, when))
+    with pytest.raises(Crash):
+        run_job(_job(), tmp_path / "job", workers=0)
+    monkeypatch.undo()
+    resumed = run_job(_job(), tmp_path / "job", workers=0, resume=True)
+    assert resumed["status"] == "done", resumed["message"]
+    assert _numbers(resumed) == _numbers(reference)
+    assert _without_wall(resumed) == _without_wall(reference)
