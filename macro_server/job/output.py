@@ -16,7 +16,10 @@ Field files (folder ``fields/``)::
 
 One file per converged step, written to a temporary name and renamed: an interruption never
 leaves a half-written step, and the cost of a step does not grow with the number of steps
-(HDF5 files are not safe to append to across a crash).
+(HDF5 files are not safe to append to across a crash). The HDF5 files are sealed with the
+SHA-256 of their content (:func:`micro_worker.files.atomic_h5`; any HDF5 reader skips the
+seal) and the runner verifies the step files it reads back (the step index of a resumed
+run, result.json's Gauss-point block).
 """
 
 from __future__ import annotations
@@ -25,11 +28,10 @@ import csv
 from pathlib import Path
 from typing import NamedTuple
 
-import h5py
 import numpy as np
 
 from macro_server.fe.element_types import ELEMENT_TYPES, element_type
-from micro_worker.files import atomic_path, save_figure, write_text
+from micro_worker.files import atomic_h5, atomic_path, open_h5, save_figure, write_text
 
 XDMF_TOPOLOGY = {name: (t.xdmf_topology, t.n_nodes) for name, t in ELEMENT_TYPES.items()}
 """XDMF topology name and nodes per element of every kind (from the element registry)."""
@@ -56,7 +58,10 @@ def hencky_strains(F: np.ndarray) -> HenckyStrains:
 class FieldWriter:
     """Writes each converged step to ``fields/step_<k>.h5`` and rewrites ``fields.xdmf``."""
 
-    def __init__(self, folder: Path, mesh):
+    def __init__(self, folder: Path, mesh, fresh: bool = False):
+        """``fresh``: a new run, which drops the fields of an earlier run in ``folder``;
+        otherwise (a resume) the existing step files are read, their checksums verified
+        (:class:`micro_worker.files.ChecksumError` names a file that does not match)."""
         self.folder = Path(folder)
         self.dir = self.folder / "fields"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -64,17 +69,24 @@ class FieldWriter:
         self.mesh = mesh
         self._loads = {}  # step -> load factor, so the XDMF index is rebuilt without re-reading
         for step in sorted(int(p.stem.split("_")[1]) for p in self.dir.glob("step_*.h5")):
-            with h5py.File(self.step_file(step), "r") as fh:
+            if fresh:
+                self.step_file(step).unlink()
+                continue
+            with self.read_step(step) as fh:
                 self._loads[step] = float(fh.attrs["load"])
         mesh_file = self.dir / "mesh.h5"
-        if not mesh_file.exists():
-            with atomic_path(mesh_file) as tmp, h5py.File(tmp, "w") as fh:
+        if fresh or not mesh_file.exists():
+            with atomic_h5(mesh_file) as fh:
                 fh.create_dataset("nodes", data=np.asarray(mesh.nodes))
                 fh.create_dataset("elements", data=np.asarray(mesh.elements))
                 fh.attrs["kind"] = mesh.kind
 
     def step_file(self, step: int) -> Path:
         return self.dir / f"step_{step:05d}.h5"
+
+    def read_step(self, step: int):
+        """The field file of ``step``, open read-only on its verified bytes."""
+        return open_h5(self.step_file(step))
 
     def steps(self) -> list[int]:
         return sorted(self._loads)
@@ -90,7 +102,7 @@ class FieldWriter:
     def write_step(
         self, step: int, load: float, u: np.ndarray, gauss: dict, points_per_element: int
     ):
-        with atomic_path(self.step_file(step)) as tmp, h5py.File(tmp, "w") as g:
+        with atomic_h5(self.step_file(step)) as g:
             g.attrs["load"] = float(load)
             g.attrs["step"] = int(step)
             u2 = np.asarray(u).reshape(-1, 2)

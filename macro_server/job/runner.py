@@ -62,7 +62,6 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from macro_server.distributed.errors import DispatchCancelled, DispatchError
@@ -101,7 +100,7 @@ from macro_server.job.schema import Job
 from macro_server.rve.material import RVEMaterial
 from macro_server.rve.remote import RemoteRVEMaterial
 from macro_server.rve.setup import build_rve_material
-from micro_worker.files import write_json
+from micro_worker.files import ChecksumError, write_json
 from micro_worker.service.store import RVEStore, StoreError
 
 log = logging.getLogger("fe2dem.job")
@@ -455,7 +454,7 @@ class JobRun:
         self.n_points = self.problem.kinematics.n_points
         self.digest = job_digest(job)
         self.checkpoint_path = self.out / "checkpoint.h5"
-        self.fields = FieldWriter(self.out, self.mesh)
+        self.fields = FieldWriter(self.out, self.mesh, fresh=not resume)
         steps_nominal = job.solver.steps
         self.targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
         dlam_min = job.solver.min_step / steps_nominal
@@ -687,7 +686,7 @@ class JobRun:
     def write_result(self, status: str, message: str, criteria: str) -> dict:
         """result.json from the last converged step's field file; the figures."""
         job, steps = self.job, self.steps
-        with h5py.File(self.fields.step_file(len(steps) - 1), "r") as fh:
+        with self.fields.read_step(len(steps) - 1) as fh:  # verified
             g = fh["gauss"]
             gauss = {
                 k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")
@@ -786,6 +785,8 @@ def run_job(
         except (DispatchError, StoreError) as exc:  # before the first step (set-up evaluations)
             status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
             return early_result(out, job, status, f"{status} before a step was solved: {exc}")
+    except ChecksumError as exc:  # a file read back was altered (checkpoint, fields)
+        raise JobFailed(f"{exc}; refusing to use it") from None
     except OSError as exc:  # the output folder cannot be written (or read): say which file
         raise JobFailed(
             f"{file_error(exc)}; no step was committed"

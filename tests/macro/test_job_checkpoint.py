@@ -148,3 +148,54 @@ def test_a_checkpoint_of_the_previous_version_resumes_with_a_warning(tmp_path, c
     assert f"{path}: written without a checksum" in caplog.text
     assert without_wall(resumed) == without_wall(full)
     assert (tmp_path / "part" / "checkpoint.h5").read_bytes().startswith(b"fe2dem-sha256")
+
+
+def _flip_dataset(path, name, k=0):
+    """Flip one bit of element k of dataset ``name`` in place (same size)."""
+    with h5py.File(path, "r") as fh:
+        offset = fh[name].id.get_offset()
+    data = bytearray(path.read_bytes())
+    data[offset + 8 * k + 3] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_an_altered_field_file_read_back_is_refused_naming_it(tmp_path):
+    """result.json's Gauss-point block comes from the last step's field file, read back:
+    before, one flipped bit of its P went into the result of a resumed run; now the run
+    refuses, naming the file. A fresh run in the folder rewrites it."""
+    job = parse_job(JOB)
+    full = run_job(job, out=tmp_path / "run", workers=0)
+    last = tmp_path / "run" / "fields" / f"step_{len(full['steps']) - 1:05d}.h5"
+    _flip_dataset(last, "gauss/P")
+    with pytest.raises(JobFailed, match=f"{last}: checksum mismatch: the file was altered"):
+        run_job(job, out=tmp_path / "run", workers=0, resume=True)
+    again = run_job(job, out=tmp_path / "run", workers=0)
+    assert again["gauss"] == full["gauss"]
+
+
+def test_a_fresh_run_drops_the_fields_of_an_earlier_longer_run(tmp_path):
+    """Before, a fresh run in the folder of a longer one left the old later steps in
+    fields/ and in fields.xdmf (and the old mesh.h5)."""
+    run_job(parse_job({**JOB, "solver": {**JOB["solver"], "steps": 6}}), tmp_path, workers=0)
+    result = run_job(parse_job(JOB), tmp_path, workers=0)
+    files = sorted(p.name for p in (tmp_path / "fields").iterdir())
+    assert files == ["mesh.h5"] + [f"step_{k:05d}.h5" for k in range(len(result["steps"]))]
+    assert (tmp_path / "fields.xdmf").read_text().count('GridType="Uniform"') == 5
+
+
+def test_field_files_of_the_previous_version_resume_with_a_warning(tmp_path, caplog):
+    import os
+
+    job = parse_job(JOB)
+    full = run_job(job, out=tmp_path / "full", workers=0)
+    run_job(job, out=tmp_path / "part", workers=0, stop_after=2)
+    for path in (tmp_path / "part" / "fields").glob("step_*.h5"):  # as written before seals
+        tmp = path.with_name("old.h5")
+        with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+            dst.attrs.update(src.attrs)
+            for name in src:
+                src.copy(src[name], dst, name=name)
+        os.replace(tmp, path)
+    resumed = run_job(job, out=tmp_path / "part", workers=0, resume=True)
+    assert "step_00001.h5: written without a checksum" in caplog.text
+    assert without_wall(resumed) == without_wall(full) and resumed["gauss"] == full["gauss"]
