@@ -152,6 +152,16 @@ def atomic_h5(path: str | os.PathLike, durable: bool = True) -> Iterator:
             f.write(block)
 
 
+def seal_of(path: str | os.PathLike) -> str | None:
+    """The SHA-256 a sealed file says its content has (not verified: a key of what the file
+    holds, cheap to read), None for an unsealed file; FileNotFoundError when missing."""
+    with open(path, "rb") as f:
+        head = f.read(len(SEAL_MAGIC) + 64)
+    if head.startswith(SEAL_MAGIC) and len(head) == len(SEAL_MAGIC) + 64:
+        return head[len(SEAL_MAGIC) :].decode("ascii", "replace")
+    return None
+
+
 def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
     """(the bytes of HDF5 file ``path``, whether they carried a checksum), verified.
 

@@ -15,7 +15,7 @@ from macro_server.job import JobFailed, RemoteContext, run_job
 from macro_server.job.schema import parse_job
 from micro_worker.service import wire
 from micro_worker.service.keys import Keys
-from micro_worker.service.store import RVEStore
+from micro_worker.service.store import RVEStore, StoreError
 from micro_worker.service.worker import Worker
 
 from helpers import job_toml
@@ -508,3 +508,78 @@ def test_a_crash_at_any_write_of_an_in_process_commit_resumes_to_the_same_result
     assert resumed["status"] == "done", resumed["message"]
     assert _numbers(resumed) == _numbers(reference)
     assert _without_wall(resumed) == _without_wall(reference)
+
+
+# ------------------------------------------------------------------ what the workers keep in memory
+def _in_place(path, data, like):
+    """Write ``data`` into ``path``'s own inode and put back the times of stat ``like``."""
+    import os
+
+    with open(path, "r+b") as f:
+        f.write(data)
+        f.truncate()
+    os.utime(path, ns=(like.st_atime_ns, like.st_mtime_ns))
+
+
+def test_a_worker_serves_only_states_it_verified_and_a_fresh_reader_catches_the_file(
+    tmp_path, reference
+):
+    """The decision on the caches: a worker keeps the states it read (verified) or wrote
+    and serves them while the manifest names the same checksum and the file keeps its
+    identity — also when the file was changed in place to the same size with its mtime
+    put back. The numbers stay right (the copy in memory is the verified one); every
+    process that reads the file again (a resume, another worker) reports it."""
+    import os
+
+    ctx, session = remote(tmp_path)
+    out = tmp_path / "job"
+    assert run_job(_job(), out, remote=ctx, stop_after=1)["status"] == "interrupted"
+    store = RVEStore(out / "rve")
+    name, _ = store.manifest(1)[0]
+    path = store.step_folder(1) / name
+    before = os.stat(path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    _in_place(path, bytes(data), before)
+    after = os.stat(path)
+    assert (after.st_ino, after.st_size, after.st_mtime_ns) == (
+        before.st_ino,
+        before.st_size,
+        before.st_mtime_ns,
+    )
+    fresh, _ = remote(tmp_path)  # a new worker reads the file: refused, named
+    result = run_job(_job(), out, remote=fresh, resume=True)
+    assert result["status"] == "failed" and f"{name}: checksum mismatch" in result["message"]
+    assert store.committed_steps() == [0, 1]
+    # the worker that wrote it serves its verified copy: the uninterrupted numbers
+    same = RemoteContext(Dispatcher(session, session.keys, DispatchSettings()), tmp_path)
+    result = run_job(_job(), out, remote=same, resume=True)
+    assert result["status"] == "done" and _numbers(result) == _numbers(reference)
+
+
+def test_a_worker_reads_a_new_set_up_even_in_the_old_files_inode_and_mtime(
+    tmp_path, packing64, frictional
+):
+    """A job re-created in the same folder can get the old set-up file's inode back (and
+    its mtime on a coarse clock): the worker used to key the set-up it had read by
+    (inode, mtime) and went on relaxing with the old friction. It now keys it by the
+    checksum the file's seal records."""
+    import dataclasses
+    import os
+
+    from micro_worker.service.batch import TangentSettings
+
+    weak = dataclasses.replace(frictional, contact=dataclasses.replace(frictional.contact, mu=0.4))
+    a, b = RVEStore(tmp_path / "a" / "rve"), RVEStore(tmp_path / "b" / "rve")
+    a.create([frictional], None, TangentSettings(), [packing64])
+    b.create([weak], None, TangentSettings(), [packing64])
+    worker = Worker(tmp_path, "w0")
+    assert worker._setup(a)[0][0].contact.mu == 0.5
+    _in_place(a.setup_file, b.setup_file.read_bytes(), os.stat(a.setup_file))
+    assert worker._setup(a)[0][0].contact.mu == 0.4
+    data = bytearray(a.setup_file.read_bytes())  # and an altered one is refused
+    data[-1] ^= 0x01
+    _in_place(a.setup_file, bytes(data), os.stat(a.setup_file))
+    assert worker._setup(a)[0][0].contact.mu == 0.4  # (the verified copy in memory)
+    with pytest.raises(StoreError, match="setup.h5: checksum mismatch"):
+        Worker(tmp_path, "w1")._setup(a)  # ... and any other reader refuses the file
