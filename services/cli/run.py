@@ -83,6 +83,7 @@ def run_job_command(args) -> int:
     """``fe2dem run``."""
     from macro_server.fe.mesh import MeshError
     from macro_server.job import JobFailed, run_job
+    from macro_server.job.runner import file_error
     from macro_server.job.schema import JobError, load_job
 
     try:
@@ -115,10 +116,10 @@ def run_job_command(args) -> int:
 
     try:
         result = _run_with_services(args, job, out, on_progress, run_job)
-    except (JobFailed, MeshError) as exc:
+    except (JobFailed, MeshError, OSError) as exc:  # OSError: the output folder (set-up)
         if bar is not None:
             bar.close()
-        print(f"fe2dem: {exc}", file=sys.stderr)
+        print(f"fe2dem: {file_error(exc) if isinstance(exc, OSError) else exc}", file=sys.stderr)
         return 1
     if bar is not None:
         bar.close()

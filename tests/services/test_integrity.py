@@ -232,6 +232,12 @@ def test_a_read_only_job_folder_ends_fe2dem_run_with_one_line_naming_the_path(
         assert err == f"fe2dem: cannot write the job's files: {path}: Read-only file system; " \
             f"no step was committed\n", (options, err)  # fmt: skip
         assert out == ""
+    # an RVE job run the default way (embedded workers): refused before any worker starts
+    rve = tmp_path / "rve.toml"
+    rve.write_text(job_toml())
+    code, out, err = _fe2dem("run", rve, "--out", point / "new", "--quiet")
+    assert (code, out) == (1, "")
+    assert err == f"fe2dem: cannot write the job's files: {point / 'new'}: Read-only file system\n"
 
 
 def test_a_write_failing_mid_run_fails_the_job_naming_the_file_and_resume_continues(
