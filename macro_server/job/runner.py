@@ -47,7 +47,13 @@ stepper's next Δλ and the step list) is written to ``checkpoint.h5``
 (:class:`macro_server.job.checkpoint.Checkpoint`) through a temporary file and a rename,
 so an interruption at any moment leaves the last converged step readable; ``resume=True``
 continues from it and takes the same steps as an uninterrupted run (the RVE relaxations are
-deterministic and the HDF5 round trip is bitwise).
+deterministic and the HDF5 round trip is bitwise). Every file a resume reads back is
+verified: checkpoint.h5 and the field files carry the SHA-256 of their content
+(:func:`micro_worker.files.atomic_h5`), a remote run's ``rve/setup.h5`` too (checked, with
+the job's relaxation settings, before any worker relaxes); an altered or corrupt one stops
+the run with :class:`JobFailed` naming it. A file of the output folder that cannot be
+written ends the run the same way (:func:`file_error`), and a step whose files were not all
+written is not counted as committed.
 """
 
 from __future__ import annotations
@@ -498,18 +504,19 @@ class JobRun:
             message = f"cancelled after {self.new_steps} new step(s); resumable"
         except KeyboardInterrupt:
             status, message = "interrupted", "interrupted; resume with --resume"
-        except OSError as exc:  # a file of the output folder cannot be written or read
-            status = "failed"
-            message = f"{file_error(exc)}; the converged steps are kept, --resume continues"
         except Exception as exc:  # a defect: reported in result.json (resumable), traceback logged
-            log.exception("job %s: unexpected error", job.name)
-            status, message = (
-                "failed",
-                (
-                    f"internal error ({type(exc).__name__}: {exc}); the "
-                    f"converged steps are kept, --resume continues from them"
-                ),
-            )
+            if isinstance(exc, OSError) and exc.filename is not None:  # a file of the folder
+                status = "failed"
+                message = f"{file_error(exc)}; the converged steps are kept, --resume continues"
+            else:
+                log.exception("job %s: unexpected error", job.name)
+                status, message = (
+                    "failed",
+                    (
+                        f"internal error ({type(exc).__name__}: {exc}); the "
+                        f"converged steps are kept, --resume continues from them"
+                    ),
+                )
         return self.write_result(status, message, criteria)
 
     def _fresh_start(self) -> tuple[EquilibriumState, float]:
@@ -801,7 +808,7 @@ def file_error(exc: OSError) -> str:
     """The message of an ``OSError`` of the output folder (a read-only or full disk, a file
     or folder without permission): "cannot write the job's files: <path>: <reason>"."""
     if exc.filename is None:
-        return f"cannot write the job's files: {exc}"
+        return f"file system error ({type(exc).__name__}: {exc})"
     return f"cannot write the job's files: {exc.filename}: {exc.strerror or exc}"
 
 

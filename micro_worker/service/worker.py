@@ -85,7 +85,12 @@ class _StateCache:
     A hit needs both: the store's entry names the same checksum, and its file is still the
     one the state came from.  So a cache hit is the state a read would return (same
     checksum, same file), and a file altered or replaced under an unchanged manifest is
-    read again — whose checksum check then reports it — never served from memory."""
+    read again — whose checksum check then reports it — never served from memory.
+    A file changed in place that keeps its identity (same size, mtime put back) is not
+    read again: the copy served is the one verified on reading (or written here), so the
+    numbers stay right, and every process that reads the file — a resume, another
+    worker — reports it (re-hashing on every hit would cost a read of the file per batch
+    and protect nothing the numbers depend on)."""
 
     def __init__(self, capacity: int):
         self.capacity = capacity
