@@ -208,6 +208,20 @@ class RVEStore:
         )
         files.write_json(self.steps_file, {"format": STORE_FORMAT, "committed": [0]})
 
+    def setup_version(self):
+        """What tells the set-up file's content apart, cheaply (a cache key, not a check):
+        the checksum its seal records; for an unsealed one (the previous version) its
+        (device, inode, size, mtime). StoreError when it is missing."""
+        path = self.setup_file
+        try:
+            sealed = files.seal_of(path)
+            if sealed is not None:
+                return sealed
+            st = os.stat(path)
+        except FileNotFoundError:
+            raise StoreError(f"{path}: missing (the RVE store's set-up file)") from None
+        return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
     def read_setup(self) -> tuple[list[RelaxParams], list | None, TangentSettings]:
         """(params per point, frames per point or None, tangent settings)."""
         path = self.setup_file

@@ -44,7 +44,6 @@ import time
 from collections import OrderedDict
 from pathlib import Path
 
-from micro_worker import files
 from micro_worker.service import wire
 from micro_worker.service.batch import evaluate_points
 from micro_worker.service.keys import Keys
@@ -178,12 +177,7 @@ class Worker:
         worker: the key is the checksum its seal records, not the file's identity — a job
         re-created in the same folder may get the old file's inode back, and its mtime
         on a coarse clock. (An unsealed set-up of the previous version: its identity.)"""
-        path = store.setup_file
-        try:
-            content = files.seal_of(path) or file_identity(path)
-        except FileNotFoundError:
-            raise StoreError(f"{path}: missing (the RVE store's set-up file)") from None
-        key = (str(store.folder), content)
+        key = (str(store.folder), store.setup_version())
         if key not in self._setups:
             self._setups = {key: store.read_setup()}  # one job at a time is the normal case
         return self._setups[key]
