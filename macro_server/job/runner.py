@@ -47,7 +47,13 @@ stepper's next Δλ and the step list) is written to ``checkpoint.h5``
 (:class:`macro_server.job.checkpoint.Checkpoint`) through a temporary file and a rename,
 so an interruption at any moment leaves the last converged step readable; ``resume=True``
 continues from it and takes the same steps as an uninterrupted run (the RVE relaxations are
-deterministic and the HDF5 round trip is bitwise).
+deterministic and the HDF5 round trip is bitwise). Every file a resume reads back is
+verified: checkpoint.h5 and the field files carry the SHA-256 of their content
+(:func:`micro_worker.files.atomic_h5`), a remote run's ``rve/setup.h5`` too (checked, with
+the job's relaxation settings, before any worker relaxes); an altered or corrupt one stops
+the run with :class:`JobFailed` naming it. A file of the output folder that cannot be
+written ends the run the same way (:func:`file_error`), and a step whose files were not all
+written is not counted as committed.
 """
 
 from __future__ import annotations
@@ -62,7 +68,6 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from macro_server.distributed.errors import DispatchCancelled, DispatchError
@@ -101,7 +106,7 @@ from macro_server.job.schema import Job
 from macro_server.rve.material import RVEMaterial
 from macro_server.rve.remote import RemoteRVEMaterial
 from macro_server.rve.setup import build_rve_material
-from micro_worker.files import write_json
+from micro_worker.files import ChecksumError, write_json
 from micro_worker.service.store import RVEStore, StoreError
 
 log = logging.getLogger("fe2dem.job")
@@ -487,7 +492,7 @@ class JobRun:
         self.n_points = self.problem.kinematics.n_points
         self.digest = job_digest(job)
         self.checkpoint_path = self.out / "checkpoint.h5"
-        self.fields = FieldWriter(self.out, self.mesh)
+        self.fields = FieldWriter(self.out, self.mesh, fresh=not resume)
         steps_nominal = job.solver.steps
         self.targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
         dlam_min = job.solver.min_step / steps_nominal
@@ -532,14 +537,18 @@ class JobRun:
         except KeyboardInterrupt:
             status, message = "interrupted", "interrupted; resume with --resume"
         except Exception as exc:  # a defect: reported in result.json (resumable), traceback logged
-            log.exception("job %s: unexpected error", job.name)
-            status, message = (
-                "failed",
-                (
-                    f"internal error ({type(exc).__name__}: {exc}); the "
-                    f"converged steps are kept, --resume continues from them"
-                ),
-            )
+            if isinstance(exc, OSError) and exc.filename is not None:  # a file of the folder
+                status = "failed"
+                message = f"{file_error(exc)}; the converged steps are kept, --resume continues"
+            else:
+                log.exception("job %s: unexpected error", job.name)
+                status, message = (
+                    "failed",
+                    (
+                        f"internal error ({type(exc).__name__}: {exc}); the "
+                        f"converged steps are kept, --resume continues from them"
+                    ),
+                )
         return self.write_result(status, message, criteria)
 
     def _fresh_start(self) -> tuple[EquilibriumState, float]:
@@ -668,14 +677,19 @@ class JobRun:
             "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
             "displacements": _set_displacements(self.problem, u),
         }
-        self.write_step(record.lam_to, u, self.recorder.last, info)
         at_target = bool(np.any(np.isclose(record.lam_to, self.targets, rtol=0, atol=1e-12)))
-        self.checkpoint(
-            float(record.lam_to),
-            math.nan if at_target else float(record.next_step),
-            u,
-            record.committed_states,
-        )
+        committed = len(self.steps)
+        try:
+            self.write_step(record.lam_to, u, self.recorder.last, info)
+            self.checkpoint(
+                float(record.lam_to),
+                math.nan if at_target else float(record.next_step),
+                u,
+                record.committed_states,
+            )
+        except BaseException:  # not committed: the step list is the checkpoint's again (a
+            del self.steps[committed:]  # field file of the step is dropped on resume)
+            raise
         self.tally = self._new_tally()
         self.new_steps += 1
         self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
@@ -711,7 +725,7 @@ class JobRun:
     def write_result(self, status: str, message: str, criteria: str) -> dict:
         """result.json from the last converged step's field file; the figures."""
         job, steps = self.job, self.steps
-        with h5py.File(self.fields.step_file(len(steps) - 1), "r") as fh:
+        with self.fields.read_step(len(steps) - 1) as fh:  # verified
             g = fh["gauss"]
             gauss = {
                 k: np.array(g[k]).tolist() for k in ("F", "P", "sigma", "dev_strain", "vol_strain")
@@ -800,17 +814,34 @@ def run_job(
         deterministic stand-in for an interruption, used by the resume test.
     """
     out = Path(out if out is not None else job.output.folder)
-    out.mkdir(parents=True, exist_ok=True)
     base = Path(base) if base is not None else Path.cwd()
     run = JobRun(job, out, on_progress=on_progress, stop_after=stop_after, cancel=cancel)
-    run.build(base, workers, remote, resume)
     try:
-        return run.solve(resume)
-    except (DispatchError, StoreError) as exc:  # before the first step (set-up evaluations)
-        status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
-        return early_result(out, job, status, f"{status} before a step was solved: {exc}")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            run.build(base, workers, remote, resume)
+            return run.solve(resume)
+        except (DispatchError, StoreError) as exc:  # before the first step (set-up evaluations)
+            status = "cancelled" if isinstance(exc, DispatchCancelled) else "failed"
+            return early_result(out, job, status, f"{status} before a step was solved: {exc}")
+    except ChecksumError as exc:  # a file read back was altered (checkpoint, fields)
+        raise JobFailed(f"{exc}; refusing to use it") from None
+    except OSError as exc:  # the output folder cannot be written (or read): say which file
+        raise JobFailed(
+            f"{file_error(exc)}; no step was committed"
+            if run.steps == []
+            else f"{file_error(exc)}; the committed steps are kept"
+        ) from None
     finally:
         run.close()
+
+
+def file_error(exc: OSError) -> str:
+    """The message of an ``OSError`` of the output folder (a read-only or full disk, a file
+    or folder without permission): "cannot write the job's files: <path>: <reason>"."""
+    if exc.filename is None:
+        return f"file system error ({type(exc).__name__}: {exc})"
+    return f"cannot write the job's files: {exc.filename}: {exc.strerror or exc}"
 
 
 def early_result(out: Path, job: Job, status: str, message: str) -> dict:
@@ -842,6 +873,16 @@ def _remote_material(
             shutil.rmtree(store.folder)
         frames = local.frames if local.frames is not None else None
         store.create(local.params, frames, local.tangent, local.initial)
+    else:  # the workers will relax with the store's settings: they must be the job's
+        try:
+            params, _, _ = store.read_setup()  # its checksum verified
+        except StoreError as exc:
+            raise JobFailed(f"cannot resume: {exc}") from None
+        if params != list(local.params):
+            raise JobFailed(
+                f"cannot resume: {store.setup_file} holds other relaxation settings than "
+                f"the job's material (the store belongs to another job or was rewritten)"
+            )
     return RemoteRVEMaterial(
         store,
         job_path,

@@ -86,7 +86,12 @@ class _StateCache:
     A hit needs both: the store's entry names the same checksum, and its file is still the
     one the state came from.  So a cache hit is the state a read would return (same
     checksum, same file), and a file altered or replaced under an unchanged manifest is
-    read again — whose checksum check then reports it — never served from memory."""
+    read again — whose checksum check then reports it — never served from memory.
+    A file changed in place that keeps its identity (same size, mtime put back) is not
+    read again: the copy served is the one verified on reading (or written here), so the
+    numbers stay right, and every process that reads the file — a resume, another
+    worker — reports it (re-hashing on every hit would cost a read of the file per batch
+    and protect nothing the numbers depend on)."""
 
     def __init__(self, capacity: int):
         self.capacity = capacity
@@ -163,12 +168,18 @@ class Worker:
         if self.root not in folder.parents:
             raise wire.WireError("job", f"{job!r} lies outside the store root")
         if not folder.is_dir():
-            raise StoreError(f"{folder}: no RVE store for job {job!r}")
+            raise StoreError(
+                f"{folder}: missing: no RVE store for job {job!r} under this worker's store "
+                f"root {self.root} (is --store the folder the server's jobs are in?)"
+            )
         return RVEStore(folder)
 
     def _setup(self, store: RVEStore):
-        stat = store.setup_file.stat()
-        key = (str(store.folder), stat.st_ino, stat.st_mtime_ns)
+        """The job's set-up, read (its checksum verified) when its content is new to this
+        worker: the key is the checksum its seal records, not the file's identity — a job
+        re-created in the same folder may get the old file's inode back, and its mtime
+        on a coarse clock. (An unsealed set-up of the previous version: its identity.)"""
+        key = (str(store.folder), store.setup_version())
         if key not in self._setups:
             self._setups = {key: store.read_setup()}  # one job at a time is the normal case
         return self._setups[key]
