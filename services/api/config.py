@@ -31,6 +31,18 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, m
 TOKEN_ENV = "FE2DEM_API_TOKEN"
 DEFAULT_MAX_BODY_BYTES = 1_000_000
 DEFAULT_MAX_JOB_SIZE = 10_000_000
+
+
+def default_max_job_memory_mb() -> int:
+    """Half the machine's physical memory in MiB (the largest estimated job footprint the
+    service accepts by default: the job runs in this process, next to the service)."""
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not POSIX: assume 8 GiB
+        total = 8 << 30
+    return max(64, int(total // 2 >> 20))
+
+
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
 
 
@@ -65,6 +77,9 @@ class ApiSettings(BaseModel):
     max_job_size : int
         Largest job accepted, as elements × Gauss points per element × particles per RVE
         (1 for the neo-Hookean material); larger: 422.
+    max_job_memory_mb : int
+        Largest estimated memory of a job in MiB (``JobSize.estimated_bytes``, measured per
+        element and per RVE particle); larger: 422.  Default: half the physical memory.
     connect, listen, zenoh_config, namespace
         The zenoh session of the service (endpoints, a JSON5 file, the key namespace).
     workers : int
@@ -100,6 +115,9 @@ class ApiSettings(BaseModel):
     token: SecretStr | None = None
     max_body_bytes: Annotated[int, Field(ge=1024, le=1 << 31)] = DEFAULT_MAX_BODY_BYTES
     max_job_size: Annotated[int, Field(ge=1)] = DEFAULT_MAX_JOB_SIZE
+    max_job_memory_mb: Annotated[int, Field(ge=1)] = Field(
+        default_factory=default_max_job_memory_mb
+    )
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     zenoh_config: str | None = None
@@ -221,4 +239,6 @@ class ApiSettings(BaseModel):
             values["max_body_bytes"] = args.max_body_bytes
         if args.max_job_size is not None:
             values["max_job_size"] = args.max_job_size
+        if getattr(args, "max_job_memory_mb", None) is not None:
+            values["max_job_memory_mb"] = args.max_job_memory_mb
         return cls.build(**values)

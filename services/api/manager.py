@@ -127,16 +127,37 @@ def json_safe(value):
     return value
 
 
+BYTES_PER_ELEMENT = 5_100
+BYTES_PER_POINT = 3_400
+"""Peak memory of a job per element and per Gauss point (neo-Hookean): measured 4.6 kB per
+point on quad4 meshes (4 points per element) and 8.4 kB on tri3 (1 point per element), which
+these two constants reproduce (``python bench/bench_job_memory.py``,
+docs/bench_job_memory.json)."""
+
+BYTES_PER_PARTICLE = 1_500
+"""Peak memory of an RVE job per Gauss point and particle, beyond the above (the committed and
+trial states, tangents and condensations in process): measured 1.5 kB with 64-disk RVEs
+(``python bench/bench_job_memory.py``)."""
+
+
 class JobSize(NamedTuple):
     """The size of a job: ``total`` = elements × points_per_element × particles."""
 
     elements: int
     points_per_element: int
     particles: int
+    rve: bool = False
 
     @property
     def total(self) -> int:
         return self.elements * self.points_per_element * self.particles
+
+    @property
+    def estimated_bytes(self) -> int:
+        """The job's peak memory as measured per Gauss point and per RVE particle."""
+        points = self.elements * self.points_per_element
+        rve = self.total * BYTES_PER_PARTICLE if self.rve else 0
+        return self.elements * BYTES_PER_ELEMENT + points * BYTES_PER_POINT + rve
 
 
 def job_size(job: Job) -> JobSize:
@@ -153,8 +174,9 @@ def job_size(job: Job) -> JobSize:
     etype = element_type(mesh.element)
     elements = mesh.nx * mesh.ny * etype.elements_per_cell(mesh.pattern)
     points = etype.n_gauss
-    particles = job.material.particles if job.material.type == "rve" else 1
-    return JobSize(elements, points, particles)
+    rve = job.material.type == "rve"
+    particles = job.material.particles if rve else 1
+    return JobSize(elements, points, particles, rve)
 
 
 @dataclass

@@ -69,7 +69,8 @@ def rejection(loc: list, msg: str, kind: str) -> JSONResponse:
     responses={
         422: {
             "model": ValidationProblem,
-            "description": "a wrong field, a Gmsh mesh, or a job above --max-job-size",
+            "description": "a wrong field, a Gmsh mesh, or a job above --max-job-size or "
+            "--max-job-memory-mb",
         },
         413: {"model": Problem, "description": "body above --max-body-bytes"},
         503: {"model": Problem, "description": "the job store cannot be written"},
@@ -96,6 +97,16 @@ def submit_job(job: Job, manager: ManagerDep, settings: SettingsDep, response: R
             f"points per element {size.points_per_element} × particles per RVE "
             f"{size.particles}) exceeds the limit {settings.max_job_size} "
             f"(--max-job-size)",
+            "job_too_large",
+        )
+    limit = settings.max_job_memory_mb << 20
+    if size.estimated_bytes > limit:
+        return rejection(
+            ["mesh"],
+            f"job memory estimated at {size.estimated_bytes / 2**20:.0f} MiB ({size.elements} "
+            f"elements, {size.elements * size.points_per_element} Gauss points × "
+            f"{size.particles} particles) exceeds the limit {settings.max_job_memory_mb} MiB "
+            f"(--max-job-memory-mb)",
             "job_too_large",
         )
     view = manager.submit(job)

@@ -64,6 +64,12 @@ def add_parsers(sub) -> None:
         help="largest job: elements × Gauss points per element × particles per RVE (422 above)",
     )
     api.add_argument(
+        "--max-job-memory-mb",
+        type=int_at_least("--max-job-memory-mb", 1),
+        default=None,
+        help="largest estimated memory of a job in MiB (422 above; default: half the RAM)",
+    )
+    api.add_argument(
         "--allowed-host",
         action="append",
         default=None,

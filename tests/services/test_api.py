@@ -35,7 +35,7 @@ from micro_worker.service.keys import Keys
 from micro_worker.service.transport import ZenohSettings, open_session
 from services.api.app import create_app
 from services.api.config import ApiSettings, SettingsError
-from services.api.manager import JobManager
+from services.api.manager import BYTES_PER_ELEMENT, BYTES_PER_POINT, JobManager
 from services.cluster import free_port
 
 from helpers import bound_socket, job_toml, open_router, port_in_use, with_free_port
@@ -468,6 +468,18 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
             expect=201,
         )
         assert c.wait(fine["id"])["state"] == "done"
+    # job memory: 100 × 100 neo-Hookean elements (40 000 Gauss points) above 100 MiB
+    with ApiServer(tmp_path / "m", router.endpoint, _ns(), max_job_memory_mb=100) as api:
+        wide = {**_neo_hooke(), "mesh": {"nx": 100, "ny": 100}}
+        status, _, content = api.client.request("POST", "/jobs", wide)
+        assert status == 422, content
+        text = content.decode()
+        estimate = (10_000 * BYTES_PER_ELEMENT + 40_000 * BYTES_PER_POINT) / 2**20  # quad4
+        assert (
+            100 < estimate and f"job memory estimated at {estimate:.0f} MiB (10000 elements" in text
+        ), text
+        assert "exceeds the limit 100 MiB (--max-job-memory-mb)" in text
+        assert api.client.json("GET", "/jobs")["jobs"] == []
 
 
 # ------------------------------------------------------------------ 3. token
