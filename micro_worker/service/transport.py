@@ -20,6 +20,7 @@ not daemons, and a process with an open session hangs at exit.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -126,7 +127,9 @@ class ZenohSettings:
         """Whether the session presents credentials (a router: admits only known users)."""
         return self.credentials is not None or self.users_file is not None
 
-    def config(self) -> zenoh.Config:
+    def config(self, dictionary_file: str | None = None) -> zenoh.Config:
+        """The zenoh configuration; ``dictionary_file``: a router's users as zenoh reads them
+        (:func:`open_session` writes it from ``users_file`` or the credentials)."""
         conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
         if not self.config_file:
             conf.insert_json5("scouting/multicast/enabled", "false")
@@ -140,9 +143,8 @@ class ZenohSettings:
         auth = {}
         if self.credentials is not None:
             auth["user"], auth["password"] = self.credentials
-        if self.mode == "router" and self.authenticated:
-            users = read_users_file(self.users_file) if self.users_file else [self.credentials]
-            auth["dictionary_file"] = _dictionary_file(users)
+        if dictionary_file is not None:
+            auth["dictionary_file"] = dictionary_file
         if auth:
             conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
         for key, value in self.extra.items():
@@ -150,21 +152,29 @@ class ZenohSettings:
         return conf
 
 
-_DICTIONARIES: dict[tuple, str] = {}
-
-
-def _dictionary_file(users: list[tuple[str, str]]) -> str:
+@contextlib.contextmanager
+def _dictionary_file(users: list[tuple[str, str]]):
     """zenoh's dictionary file (bare ``user:password`` lines: it reads no comments) for
-    ``users``, written once per process with mode 0600 in the temporary folder."""
-    key = tuple(users)
-    if key not in _DICTIONARIES:
-        fd, path = tempfile.mkstemp(prefix="fe2dem-zenoh-users-", suffix=".txt")
+    ``users``: mode 0600 in the temporary folder, deleted as soon as the session has read it
+    (the passwords never stay on disk)."""
+    fd, path = tempfile.mkstemp(prefix="fe2dem-zenoh-users-", suffix=".txt")
+    try:
         with os.fdopen(fd, "w", encoding="utf-8") as out:
             out.writelines(f"{user}:{password}\n" for user, password in users)
-        _DICTIONARIES[key] = path
-    return _DICTIONARIES[key]
+        yield path
+    finally:
+        os.unlink(path)
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a session (use it as a context manager, or close it in ``finally``)."""
+    """Open a session (use it as a context manager, or close it in ``finally``).
+
+    A router that authenticates gets its users as zenoh's dictionary file, read when the
+    session opens and deleted right after."""
+    if settings.mode == "router" and settings.authenticated:
+        users = (
+            read_users_file(settings.users_file) if settings.users_file else [settings.credentials]
+        )
+        with _dictionary_file(users) as path:
+            return zenoh.open(settings.config(dictionary_file=path))
     return zenoh.open(settings.config())

@@ -137,3 +137,31 @@ def test_the_router_refuses_to_listen_beyond_loopback_unauthenticated(
     with pytest.raises(SystemExit):
         main(["router", "--listen", "tcp/0.0.0.0:17999", "--users-file", str(bad)])
     assert "line 1 is not user:password" in capsys.readouterr().err
+
+
+def test_the_routers_users_never_stay_on_disk(tmp_path, monkeypatch):
+    """zenoh reads its users from a file: written for the session's opening (mode 0600) and
+    deleted right after, so no password is left in the temporary folder."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    seen = []
+    real_open = __import__("zenoh").open
+
+    def spying_open(conf):
+        files = list(tmp_path.glob("fe2dem-zenoh-users-*"))
+        seen.extend((f.read_text(), f.stat().st_mode & 0o777) for f in files)
+        return real_open(conf)
+
+    monkeypatch.setattr("micro_worker.service.transport.zenoh.open", spying_open)
+
+    def start(port):
+        settings = ZenohSettings(mode="router", listen=(f"tcp/127.0.0.1:{port}",), credentials=GOOD)
+        return open_session(settings)
+
+    router = with_free_port(start)[1]
+    try:
+        assert seen == [(f"{GOOD[0]}:{GOOD[1]}\n", 0o600)]
+        assert not list(tmp_path.glob("fe2dem-zenoh-users-*"))
+    finally:
+        router.close()
