@@ -69,17 +69,25 @@ def _netns_unavailable() -> str | None:
     return None
 
 
+def _die_with_parent():
+    """In a child before exec: SIGKILL it when the test process dies (PR_SET_PDEATHSIG)."""
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
+
+
 class NetLab:
     """A router namespace holding a bridge, and one namespace per other host on a veth pair
     whose switch end (``link(role)``) is on that bridge. Names carry the test process's pid
     and a counter, so a leftover of a killed run never clashes with the next one; ``close``
-    kills every process started and deletes every namespace (their links go with them)."""
+    kills every process started and deletes every namespace (their links go with them), and
+    a process started here is killed by the kernel if the test process dies first."""
 
     _count = 0
 
     def __init__(self):
         NetLab._count += 1
-        self.tag = f"{os.getpid()}{NetLab._count}"
+        self.tag = f"{os.getpid()}x{NetLab._count}"
         self.namespaces: list[str] = []
         self.procs: list[subprocess.Popen] = []
 
@@ -132,8 +140,13 @@ class NetLab:
         return None
 
     def popen(self, role, args, env, **kw):
+        # ip netns exec execs the command: the death signal set here reaches it
         proc = subprocess.Popen(
-            ["ip", "netns", "exec", self.ns(role), *args], env=env, text=True, **kw
+            ["ip", "netns", "exec", self.ns(role), *args],
+            env=env,
+            text=True,
+            preexec_fn=_die_with_parent,
+            **kw,
         )
         self.procs.append(proc)
         return proc
@@ -150,6 +163,12 @@ class NetLab:
         for name in reversed(self.namespaces):
             _ip("netns", "del", name, check=False)
         self.namespaces.clear()
+
+    def leftovers(self):
+        """This lab's namespaces still listed, and its processes still running."""
+        listed = _ip("netns", "list").stdout
+        names = [n for n in re.findall(r"^(\S+)", listed, re.M) if n.startswith(self.ns(""))]
+        return names, [p.pid for p in self.procs if p.poll() is None]
 
 
 # ------------------------------------------------------------------ the processes
@@ -356,13 +375,17 @@ def _committed_writers(root, name):
 
 
 # ------------------------------------------------------------------ fixtures
+def _require_netns():
+    reason = _netns_unavailable()
+    if reason:
+        pytest.skip(f"no network namespaces here: {reason}")
+
+
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory):
     """Five namespaces on a bridge: router (10.213.0.1, authenticated), server, w0, w1 and
     rogue (no credentials); both workers known to the router before the first run."""
-    reason = _netns_unavailable()
-    if reason:
-        pytest.skip(f"no network namespaces here: {reason}")
+    _require_netns()
     base = tmp_path_factory.mktemp("multihost")
     root = base / "store"
     (root / "jobs").mkdir(parents=True)
@@ -382,7 +405,6 @@ def deployment(tmp_path_factory):
         yield d
     finally:
         lab.close()
-        assert not lab.namespaces
 
 
 @pytest.fixture(scope="module")
@@ -406,6 +428,29 @@ def undisturbed(deployment, reference):
 
 
 # ------------------------------------------------------------------ the tests
+def test_a_failing_test_leaves_no_namespace_link_or_process_behind():
+    """What the module's fixture relies on: a lab torn down after a failure mid-way (a
+    process running in a namespace, a link down) leaves nothing; its names are this run's."""
+    _require_netns()
+    lab = NetLab()
+    assert str(os.getpid()) in lab.ns("w0") and len(lab.link("rogue")) <= 15
+    with pytest.raises(RuntimeError, match="mid-way"):
+        try:
+            lab.build(["w0"])
+            lab.popen("w0", [sys.executable, "-c", "import time; time.sleep(60)"], _env())
+            lab.set_link("w0", up=False)
+            assert set(lab.leftovers()[0]) == {lab.ns("router"), lab.ns("w0")}
+            raise RuntimeError("the test failed mid-way")
+        finally:
+            lab.close()
+    assert lab.leftovers() == ([], [])
+
+
+def test_without_root_the_reason_to_skip_is_given(monkeypatch):
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    assert "need root" in _netns_unavailable()
+
+
 def test_an_authenticated_router_beyond_loopback_serves_a_job_equal_to_the_in_process_run(
     deployment, reference, undisturbed, record_property
 ):
