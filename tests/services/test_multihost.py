@@ -1,13 +1,14 @@
 """Beyond loopback (issue 13): the router, the macro server and two workers each in its own
 network namespace — five "hosts" on one bridge, 10.213.0.0/24 — sharing the store folder
-as NFS would (``ip netns exec`` keeps the mount namespace).
+as NFS would (``ip netns exec`` remounts /sys only: the filesystem stays the same).
 
 The router listens on its namespace's address, so it authenticates (``--users-file``; every
-process has FE2DEM_ZENOH_USER / FE2DEM_ZENOH_PASSWORD): the documented multi-host set-up. A
-worker in a fifth namespace, without the credentials, reaches the router's port but gets no
-batch. A job run over this network equals the in-process run bit for bit; so does the same
-job with one worker's link cut mid-step for longer than the zenoh lease (and, where the
-kernel has netem, delay and loss on the other worker's link). The time lost is reported.
+process has FE2DEM_ZENOH_USER / FE2DEM_ZENOH_PASSWORD): the documented multi-host set-up.
+Two workers in a fifth namespace, one without credentials and one with a guessed password,
+reach the router's port but get no batch. A job run over this network equals the in-process
+run bit for bit; so does the same job with one worker's link cut mid-step for longer than the
+zenoh lease (and, where the kernel has netem, delay and loss on the other worker's link). The
+time lost is reported.
 
 Needs root (network namespaces); skipped with the reason where they cannot be created.
 """
@@ -235,13 +236,23 @@ class _Output:
         return self.text
 
 
-def _env(credentials=True):
+def _env(credentials=CREDENTIALS):
+    """The environment of a process: the deployment's credentials, others, or none."""
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     env.pop(USER_ENV, None)
     env.pop(PASSWORD_ENV, None)
-    if credentials:
-        env[USER_ENV], env[PASSWORD_ENV] = CREDENTIALS
+    if credentials is not None:
+        env[USER_ENV], env[PASSWORD_ENV] = credentials
     return env
+
+
+# worker id: (host, the credentials in its environment); "rogue" and "guess" share a host
+WORKERS = {
+    "w0": ("w0", CREDENTIALS),
+    "w1": ("w1", CREDENTIALS),
+    "rogue": ("rogue", None),
+    "guess": ("rogue", (CREDENTIALS[0], "guessed-password")),
+}
 
 
 def _numbers(result):
@@ -256,7 +267,8 @@ def _numbers(result):
 
 
 class Deployment:
-    """The lab with its router, workers w0 and w1, and the rogue worker running."""
+    """The lab with its router, the workers of :data:`WORKERS` and a watcher of their tokens
+    (on the server's host) running."""
 
     def __init__(self, lab, root, keys_ns):
         self.lab, self.root, self.ns = lab, root, keys_ns
@@ -275,13 +287,13 @@ class Deployment:
         if "router listening" not in first:
             raise RuntimeError(f"fe2dem router did not start: {first}{router.communicate()[0]}")
         self.outputs["router"] = _Output(router.stdout)
-        for wid in ("w0", "w1", "rogue"):
+        for wid, (host, credentials) in WORKERS.items():
             self.workers[wid] = self.lab.popen(
-                wid,
+                host,
                 [sys.executable, "-m", "services.cli", "worker", "--connect", self.endpoint,
                  "--store", str(self.root), "--namespace", self.ns, "--id", wid,
                  "--parent-pid", str(os.getpid()), "--log-level", "INFO"],
-                _env(credentials=wid != "rogue"), stdout=subprocess.PIPE,
+                _env(credentials), stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
             )  # fmt: skip
             self.outputs[wid] = _Output(self.workers[wid].stdout)
@@ -384,7 +396,8 @@ def _require_netns():
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory):
     """Five namespaces on a bridge: router (10.213.0.1, authenticated), server, w0, w1 and
-    rogue (no credentials); both workers known to the router before the first run."""
+    rogue (workers without the credentials); w0 and w1 known to the router before the first
+    run."""
     _require_netns()
     base = tmp_path_factory.mktemp("multihost")
     root = base / "store"
@@ -452,29 +465,32 @@ def test_without_root_the_reason_to_skip_is_given(monkeypatch):
 
 
 def test_an_authenticated_router_beyond_loopback_serves_a_job_equal_to_the_in_process_run(
-    deployment, reference, undisturbed, record_property
+    deployment, reference, undisturbed, record_property, capsys
 ):
     """Router on 10.213.0.1 with --users-file, server and workers on their own hosts with the
-    credentials in their environment: the in-process numbers, bit for bit. The rogue worker
-    (a fifth host, no credentials) reaches the router's port but never joins."""
+    credentials in their environment: the in-process numbers, bit for bit. Two workers on a
+    fifth host, one without credentials and one with the user and a guessed password, reach
+    the router's port but never join: no token, no batch."""
     result, wall = undisturbed
     record_property("undisturbed_wall_s", round(wall, 2))
-    print(f"\nundisturbed run over five namespaces: {wall:.2f} s")
+    with capsys.disabled():  # in the output of every run, not only with -s
+        print(f"\nundisturbed run over five namespaces: {wall:.2f} s")
     assert result["status"] == "done", result["message"]
     assert _numbers(result) == _numbers(reference)
     # both workers served the job, the rogue nothing — though it reaches the router's port
     writers = _committed_writers(deployment.root, "undisturbed")
     assert set().union(*writers.values()) == {"w0", "w1"}, writers
     assert deployment.python("rogue", _PORT_OPEN, deployment.lab.address("router"), str(PORT))
-    assert "worker rogue ready" in deployment.outputs["rogue"].text
     assert deployment.alive(wait=1.0) == {"w0", "w1"}
     assert {wid for _, wid, _ in deployment.tokens()} == {"w0", "w1"}
-    rogue = deployment.stop_worker("rogue")
-    assert _served(rogue) == 0, rogue
+    for wid in ("rogue", "guess"):
+        assert f"worker {wid} ready" in deployment.outputs[wid].text  # it ran all along
+        out = deployment.stop_worker(wid)
+        assert _served(out) == 0, out
 
 
 def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
-    deployment, reference, undisturbed, record_property
+    deployment, reference, undisturbed, record_property, capsys
 ):
     """w0's link goes down (the switch end, in the router's namespace) in the middle of a
     step's iteration, stays down for the lease + 1.5 s, and comes back; where the kernel has
@@ -530,13 +546,15 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
         record_property(key, round(value, 2) if isinstance(value, float) else value)
     record_property("cut_at", "phase {}, step {}, iteration {}, points {}/{}".format(*events["at"]))
     record_property("writers_per_step", json.dumps({k: sorted(v) for k, v in writers.items()}))
-    print(
-        "\nw0's link down {:.1f} s from phase {}, step {}, iteration {}, points {}/{}; "
-        "netem on w1: {}".format(CUT_S, *events["at"], netem_missing or NETEM)
-    )
-    print(
-        f"undisturbed {base_wall:.2f} s, disturbed {wall:.2f} s: {wall - base_wall:+.2f} s lost; "
-        f"w0's token gone {gone - events['down']:.2f} s after the cut, back "
-        f"{back - events['up']:.2f} s after the link ({end - back:.2f} s before the run "
-        f"ended); committed trial files per step by {writers}"
-    )
+    with capsys.disabled():
+        print(
+            "\nw0's link down {:.1f} s from phase {}, step {}, iteration {}, points {}/{}; "
+            "netem on w1: {}".format(CUT_S, *events["at"], netem_missing or NETEM)
+        )
+        print(
+            f"undisturbed {base_wall:.2f} s, disturbed {wall:.2f} s: "
+            f"{wall - base_wall:+.2f} s lost; "
+            f"w0's token gone {gone - events['down']:.2f} s after the cut, back "
+            f"{back - events['up']:.2f} s after the link ({end - back:.2f} s before the run "
+            f"ended); committed trial files per step by {writers}"
+        )
