@@ -236,9 +236,16 @@ class _Output:
         return self.text
 
 
+_TMPDIR: list[Path] = []  # the module's temporary folder, once the fixture has made it
+
+
 def _env(credentials=CREDENTIALS):
-    """The environment of a process: the deployment's credentials, others, or none."""
+    """The environment of a process: the deployment's credentials, others, or none; its
+    temporary files (the router's zenoh dictionary, which transport.py leaves behind) go to
+    the test's temporary folder."""
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    if _TMPDIR:
+        env["TMPDIR"] = str(_TMPDIR[0])
     env.pop(USER_ENV, None)
     env.pop(PASSWORD_ENV, None)
     if credentials is not None:
@@ -405,6 +412,8 @@ def deployment(tmp_path_factory):
     users = base / "users.txt"
     users.write_text(f"# the deployment's sessions\n{CREDENTIALS[0]}:{CREDENTIALS[1]}\n")
     users.chmod(0o600)
+    (base / "tmp").mkdir()
+    _TMPDIR[:] = [base / "tmp"]
     lab = NetLab()
     try:
         lab.build(["server", "w0", "w1", "rogue"])
@@ -418,6 +427,7 @@ def deployment(tmp_path_factory):
         yield d
     finally:
         lab.close()
+        _TMPDIR.clear()
 
 
 @pytest.fixture(scope="module")
