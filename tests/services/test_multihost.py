@@ -36,8 +36,6 @@ from micro_worker.service.transport import DEFAULT_LEASE_MS, PASSWORD_ENV, USER_
 
 from helpers import job_toml
 
-pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
-
 SUBNET = "10.213.0"
 ADDRESSES = {"router": 1, "server": 2, "w0": 3, "w1": 4, "rogue": 5}
 PORT = 7447
@@ -474,6 +472,8 @@ def test_without_root_the_reason_to_skip_is_given(monkeypatch):
     assert "need root" in _netns_unavailable()
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_an_authenticated_router_beyond_loopback_serves_a_job_equal_to_the_in_process_run(
     deployment, reference, undisturbed, record_property, capsys
 ):
@@ -499,6 +499,8 @@ def test_an_authenticated_router_beyond_loopback_serves_a_job_equal_to_the_in_pr
         assert _served(out) == 0, out
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
     deployment, reference, undisturbed, record_property, capsys
 ):
@@ -540,8 +542,10 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
     # w0 came back by itself: its token went (lease) and came back after the link did
     assert deployment.alive(wait=30.0) == {"w0", "w1"}
     w0 = [(at, kind) for at, wid, kind in deployment.tokens(events["down"]) if wid == "w0"]
-    gone = next(at for at, kind in w0 if kind == "delete")
-    back = next(at for at, kind in w0 if kind == "put" and at > gone)
+    gone = next((at for at, kind in w0 if kind == "delete"), None)
+    assert gone is not None, f"w0's token never went: {w0}"
+    back = next((at for at, kind in w0 if kind == "put" and at > gone), None)
+    assert back is not None, f"w0's token never came back: {w0}"
     writers = _committed_writers(deployment.root, "disturbed")
     base_wall = undisturbed[1]
     numbers = {
