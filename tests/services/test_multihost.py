@@ -548,10 +548,16 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
     assert back is not None, f"w0's token never came back: {w0}"
     writers = _committed_writers(deployment.root, "disturbed")
     base_wall = undisturbed[1]
+    # where the time went: each load step's wall time against the undisturbed run's
+    excess = [d["wall_s"] - u["wall_s"] for d, u in zip(result["steps"], undisturbed[0]["steps"])]
+    cut_step = events["at"][1] + 1  # progress counts the converged steps
     numbers = {
         "undisturbed_wall_s": base_wall,
         "disturbed_wall_s": wall,
         "time_lost_s": wall - base_wall,
+        "cut_step": cut_step,
+        "cut_step_lost_s": excess[cut_step],
+        "lost_from_the_cut_on_s": sum(excess[cut_step:]),
         "w0_token_gone_after_cut_s": gone - events["down"],
         "w0_token_back_after_link_up_s": back - events["up"],
         "w0_back_before_run_ended_s": end - back,
@@ -567,7 +573,8 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
         )
         print(
             f"undisturbed {base_wall:.2f} s, disturbed {wall:.2f} s: "
-            f"{wall - base_wall:+.2f} s lost; "
+            f"{wall - base_wall:+.2f} s lost ({excess[cut_step]:+.2f} s in step {cut_step}, "
+            f"the cut's, {sum(excess[cut_step:]):+.2f} s from it on); "
             f"w0's token gone {gone - events['down']:.2f} s after the cut, back "
             f"{back - events['up']:.2f} s after the link ({end - back:.2f} s before the run "
             f"ended); committed trial files per step by {writers}"
