@@ -147,3 +147,17 @@ def open_router():
     from services.cluster import open_local_router
 
     return open_local_router()
+
+
+def set_setup_mu(path, mu):
+    """Rewrite the friction of every parameter set in an RVE store's set-up file, in place
+    by h5py (an alteration the store's checksum must catch)."""
+    import json
+
+    import h5py
+
+    with h5py.File(path, "r+") as fh:
+        groups = [json.loads(g) for g in json.loads(fh.attrs["params"])]
+        for g in groups:
+            g["contact"]["mu"] = mu
+        fh.attrs["params"] = json.dumps([json.dumps(g) for g in groups])

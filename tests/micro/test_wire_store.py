@@ -15,7 +15,7 @@ from micro_worker.service.batch import TangentSettings
 from micro_worker.service.keys import Keys
 from micro_worker.service.store import RVEStore, StoreError, params_from_dict, params_to_dict
 
-from helpers import shear
+from helpers import set_setup_mu, shear
 
 
 def _solve(**changes):
@@ -288,17 +288,6 @@ def as_written_before_checksums(path):
     os.replace(tmp, path)
 
 
-def _set_mu(path, mu):
-    """Rewrite the friction of every parameter set in a set-up file (in place, by h5py)."""
-    import h5py
-
-    with h5py.File(path, "r+") as fh:
-        groups = [json.loads(g) for g in json.loads(fh.attrs["params"])]
-        for g in groups:
-            g["contact"]["mu"] = mu
-        fh.attrs["params"] = json.dumps([json.dumps(g) for g in groups])
-
-
 def test_an_altered_set_up_file_is_refused_naming_it(tmp_path, packing64, frictional, caplog):
     """μ = 0.5 rewritten to 0.4 in setup.h5: before checksums every worker relaxed with the
     altered friction; now a read is refused, naming the file. A set-up file written before
@@ -307,7 +296,7 @@ def test_an_altered_set_up_file_is_refused_naming_it(tmp_path, packing64, fricti
     store.create([frictional] * 2, None, TangentSettings(), [packing64] * 2)
     assert frictional.contact.mu == 0.5
     original = store.setup_file.read_bytes()
-    _set_mu(store.setup_file, 0.4)
+    set_setup_mu(store.setup_file, 0.4)
     with pytest.raises(StoreError, match=r"setup.h5: checksum mismatch: the file was altered"):
         store.read_setup()
     store.setup_file.write_bytes(original[: len(original) - 10])  # truncated

@@ -307,7 +307,11 @@ def test_the_batch_timeout_is_a_job_field_left_out_of_the_digest():
     from macro_server.job.runner import job_digest
     from macro_server.job.schema import JobError, parse_job
 
-    base = {"material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0}}
+    supports = [{"set": "bottom", "component": "y"}, {"set": "bottom_left", "component": "x"}]
+    base = {
+        "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
+        "bc": {"displacement": supports},  # no rigid-body motion free (else refused)
+    }
     timed = parse_job({**base, "dispatch": {"batch_timeout": 5}})
     assert timed.dispatch.batch_timeout == 5.0
     assert parse_job(base).dispatch.batch_timeout is None

@@ -18,7 +18,7 @@ from micro_worker.service.keys import Keys
 from micro_worker.service.store import RVEStore, StoreError
 from micro_worker.service.worker import Worker
 
-from helpers import job_toml
+from helpers import job_toml, set_setup_mu
 
 
 def _job(steps=3, **kw):
@@ -96,16 +96,6 @@ def test_a_remote_run_on_in_process_workers_equals_the_in_process_run(tmp_path, 
     assert _numbers(result) == _numbers(reference)
 
 
-def _set_mu(path, mu):
-    import h5py
-
-    with h5py.File(path, "r+") as fh:
-        groups = [json.loads(g) for g in json.loads(fh.attrs["params"])]
-        for g in groups:
-            g["contact"]["mu"] = mu
-        fh.attrs["params"] = json.dumps([json.dumps(g) for g in groups])
-
-
 def test_an_altered_set_up_file_makes_resume_refuse_naming_it(tmp_path, reference):
     """μ 0.5 → 0.4 in the job's rve/setup.h5, then --resume: before checksums the job ended
     "done" with other numbers; now the resume refuses and names the file, and a worker
@@ -116,7 +106,7 @@ def test_an_altered_set_up_file_makes_resume_refuse_naming_it(tmp_path, referenc
     assert first["status"] == "interrupted"
     store = RVEStore(out / "rve")
     original = store.setup_file.read_bytes()
-    _set_mu(store.setup_file, 0.4)
+    set_setup_mu(store.setup_file, 0.4)
     ctx, session = remote(tmp_path)  # fresh workers, as after a restart of the deployment
     with pytest.raises(JobFailed, match=f"{store.setup_file}: checksum mismatch: the file was"):
         run_job(_job(), out, remote=ctx, resume=True)
