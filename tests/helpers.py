@@ -161,3 +161,37 @@ def set_setup_mu(path, mu):
         for g in groups:
             g["contact"]["mu"] = mu
         fh.attrs["params"] = json.dumps([json.dumps(g) for g in groups])
+
+
+class ThreadedApi:
+    """uvicorn serving ``fe2dem api``'s application with the service's own configuration
+    (``services.api.serve.uvicorn_config``) in a thread of this process, on ``sock`` (a
+    bound socket: no window for another process to take the port)."""
+
+    def __init__(self, app, settings, sock):
+        import threading
+
+        import uvicorn
+
+        from services.api.serve import uvicorn_config
+
+        config = uvicorn_config(app, settings)
+        config.log_level = "warning"
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [sock]}, daemon=True
+        )
+
+    def start(self, timeout=30.0):
+        import time
+
+        self.thread.start()
+        deadline = time.monotonic() + timeout
+        while not self.server.started:
+            assert self.thread.is_alive() and time.monotonic() < deadline, "no start"
+            time.sleep(0.01)
+
+    def stop(self, timeout=30.0):
+        self.server.should_exit = True
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "uvicorn did not stop"

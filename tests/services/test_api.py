@@ -25,7 +25,6 @@ from argparse import Namespace
 from pathlib import Path
 
 import pytest
-import uvicorn
 
 from macro_server.distributed.dispatch import Dispatcher
 from macro_server.job import run_job
@@ -38,7 +37,14 @@ from services.api.config import ApiSettings, SettingsError
 from services.api.manager import BYTES_PER_ELEMENT, BYTES_PER_POINT, JobManager
 from services.cluster import free_port
 
-from helpers import bound_socket, job_toml, open_router, port_in_use, with_free_port
+from helpers import (
+    ThreadedApi,
+    bound_socket,
+    job_toml,
+    open_router,
+    port_in_use,
+    with_free_port,
+)
 
 pytestmark = pytest.mark.zenoh  # every test here uses a zenoh router (and API server)
 
@@ -177,24 +183,11 @@ class ApiServer:
             self.manager = JobManager(
                 self.store, self.dispatcher, self.session, self.keys, publish_interval_s=0.1
             )
-            app = create_app(self.settings, self.manager)
-            self.server = uvicorn.Server(
-                uvicorn.Config(
-                    app,
-                    host="127.0.0.1",
-                    port=self.settings.port,
-                    timeout_graceful_shutdown=5,
-                    log_level="warning",
-                )
+            self.api = ThreadedApi(
+                create_app(self.settings, self.manager), self.settings, self.socket
             )
-            self.thread = threading.Thread(
-                target=self.server.run, kwargs={"sockets": [self.socket]}, daemon=True
-            )
-            self.thread.start()
-            deadline = time.monotonic() + 30
-            while not self.server.started:
-                assert self.thread.is_alive() and time.monotonic() < deadline, "no start"
-                time.sleep(0.01)
+            self.api.start()
+            self.thread = self.api.thread
         except BaseException:
             self.__exit__()
             raise
@@ -206,9 +199,7 @@ class ApiServer:
     def __exit__(self, *exc):
         if self.thread is not None:
             self.manager.end_streams()
-            self.server.should_exit = True
-            self.thread.join(30)
-            assert not self.thread.is_alive(), "uvicorn did not stop"
+            self.api.stop()
         if self.dispatcher is not None:
             self.dispatcher.close()
         if self.session is not None:

@@ -14,12 +14,10 @@ import json
 import os
 import socket
 import subprocess
-import threading
 import time
 from pathlib import Path
 
 import pytest
-import uvicorn
 from test_api import Client, _neo_hooke
 
 import micro_worker.files
@@ -27,10 +25,9 @@ from macro_server.job.schema import JobError, parse_job
 from services.api.app import create_app
 from services.api.config import ApiSettings, SettingsError
 from services.api.manager import JobManager
-from services.api.serve import uvicorn_config
 from services.cli import build_parser
 
-from helpers import bound_socket
+from helpers import ThreadedApi, bound_socket
 
 
 class LocalApi:
@@ -47,18 +44,9 @@ class LocalApi:
 
     def __enter__(self):
         self.manager = JobManager(self.store, publish_interval_s=0.05)
-        app = create_app(self.settings, self.manager)
-        config = uvicorn_config(app, self.settings)
-        config.log_level = "warning"
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(
-            target=self.server.run, kwargs={"sockets": [self.socket]}, daemon=True
-        )
-        self.thread.start()
-        deadline = time.monotonic() + 30
-        while not self.server.started:
-            assert self.thread.is_alive() and time.monotonic() < deadline, "no start"
-            time.sleep(0.01)
+        self.api = ThreadedApi(create_app(self.settings, self.manager), self.settings, self.socket)
+        self.api.start()
+        self.thread = self.api.thread
         token = self.settings.token
         self.client = Client(self.port, token=token and token.get_secret_value())
         return self
@@ -66,9 +54,7 @@ class LocalApi:
     def __exit__(self, *exc):
         if self.thread is not None:
             self.manager.end_streams()
-            self.server.should_exit = True
-            self.thread.join(30)
-            assert not self.thread.is_alive(), "uvicorn did not stop"
+            self.api.stop()
         self.socket.close()
         return False
 
