@@ -32,6 +32,7 @@ _PUBLIC = {
     "load_packing": "micro_worker.dem.packing:load_packing_csv",
     "load_packing_csv": "micro_worker.dem.packing",
     "save_packing_csv": "micro_worker.dem.packing",
+    "settle_packing": "micro_worker.dem.packing",
     "LinearCoulomb": "micro_worker.dem.contact.laws",
     "relax": "micro_worker.dem.relax",
     "RelaxParams": "micro_worker.dem.relax",

@@ -44,6 +44,29 @@ def triangular_lattice(nx, ny, radius, spacing, offset=(0.1, 0.1)):
     return disk_state(np.array(pos) + np.array(offset), np.full(nx * ny, radius), H)
 
 
+def write_csv(path, header, rows, cell):
+    """A packing file as another program writes it: the cell comment line ``cell``, the
+    ``header`` and one line of ``rows`` per particle (plain text, not fe2dem's writer)."""
+    lines = [cell, header] + [",".join(repr(float(v)) for v in row) for row in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def lattice_csv(path, nx, ny, radius, spacing, offset=(0.1, 0.1)):
+    """The CSV of the perfect triangular lattice of :func:`triangular_lattice` (no contacts
+    recorded: as a file from another program); returns the path."""
+    pos = np.array(
+        [
+            ((i + 0.5 * (j % 2)) * spacing, j * spacing * np.sqrt(3) / 2)
+            for j in range(ny)
+            for i in range(nx)
+        ]
+    ) + np.array(offset)
+    cell = f"# cell {float(nx * spacing)!r} {float(ny * spacing * np.sqrt(3) / 2)!r}"
+    rows = [(x, y, radius) for x, y in pos]
+    return write_csv(path, "x,y,radius", rows, cell)
+
+
 def job_toml(steps=3, name="fe2", method="newton", material=""):
     """2×1 elements, 8 Gauss points of 64-disk RVEs; element 1 weaker: the points differ.
     ``material``: further lines of the [material] table."""

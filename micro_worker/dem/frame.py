@@ -207,6 +207,11 @@ def _near_lines(s, r_over_w):
 def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEState, Frame]:
     """Cut the framed aggregate out of a periodic packing (at F = I).
 
+    The packing must be in periodic equilibrium at F = I with its contact list recorded, as
+    :func:`~micro_worker.dem.packing.generate_packing` and a relaxation leave it; a packing
+    read from a file has no contacts yet: settle it first
+    (:func:`~micro_worker.dem.packing.settle_packing`).
+
     area_normals : "polygon" — lumped normals of the polygon through the frame
         centres (zig-zag, so A_q tilts from copy to copy); "faces" — the cell face's
         outward normal times the copy's trapezoid share of the face length, measured
@@ -222,9 +227,18 @@ def build_frame(state: RVEState, area_normals: str = "polygon") -> tuple[RVEStat
     n = state.n_particles
     pairs = state.contact_pairs
     counts = np.bincount(pairs.ravel(), minlength=n)
+    if len(pairs) == 0:
+        raise FrameError(
+            "build_frame: the packing has no contact list (a packing read from a file has "
+            "none): relax it at F = I in its periodic cell first "
+            "(micro_worker.dem.packing.settle_packing, as fe2dem rve does)"
+        )
     load_free = rattler_mask(state, min_contacts=2)
     if load_free.all():
-        raise FrameError("build_frame: the packing has no load-bearing particles")
+        raise FrameError(
+            f"build_frame: the packing has no load-bearing particles ({len(pairs)} contacts "
+            f"among {n} particles, none with two after removing rattlers): it cannot carry load"
+        )
     corner = int(np.argmax(np.where(load_free, -1, counts)))
     s = np.linalg.solve(H, (state.positions - state.positions[corner]).T).T
     s -= np.floor(s)

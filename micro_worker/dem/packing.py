@@ -219,6 +219,116 @@ def generate_packing(
     return final, packing_report(final, sigma)
 
 
+# ------------------------------------------------- packings from elsewhere
+class PackingNotJammedError(ValueError):
+    """A packing cannot carry load: :func:`settle_packing` found it unjammed."""
+
+
+UNJAMMED_PRESSURE = 1e-6
+"""Below this p / (k_n r̄) (the overlap it implies, in mean radii) a settled packing is
+unjammed: its contact forces are at the relaxation's force floor (p / (k_n r̄) ~ 1e-9);
+jammed RVEs are run at 1e-4 to 1e-2."""
+
+
+@dataclass(frozen=True)
+class SettleReport:
+    """What :func:`settle_packing` did to a packing.
+
+    packing : statistics of the settled packing (:class:`PackingReport`).
+    max_displacement, rms_displacement : how far the centres moved, in mean radii.
+    max_rotation : largest change of orientation (rad; ellipses — disks keep theirs).
+    iterations : relaxation iterations.
+    """
+
+    packing: PackingReport
+    max_displacement: float
+    rms_displacement: float
+    max_rotation: float
+    iterations: int
+
+    def describe(self) -> str:
+        """One line: what moved, and the settled packing's φ, Z, rattlers, p, contacts."""
+        r = self.packing
+        turned = f", max rotation {self.max_rotation:.3g} rad" if self.max_rotation > 0 else ""
+        return (
+            f"settled at F = I in the periodic cell ({self.iterations} iterations): centres "
+            f"moved max {self.max_displacement:.3g}, rms {self.rms_displacement:.3g} mean radii"
+            f"{turned}; phi={r.packing_fraction:.4f} Z={r.coordination:.3f} "
+            f"rattlers={r.rattlers} p={r.pressure:.4g} contacts={r.n_contacts}"
+        )
+
+
+def settle_packing(
+    state: RVEState,
+    kn: float = LinearCoulomb.kn,
+    source: str = "packing",
+    tol: float = 1e-6,
+    max_iter: int = 200_000,
+) -> tuple[RVEState, SettleReport]:
+    """Bring a packing that fe2dem did not generate (a CSV file) to periodic equilibrium at
+    F = I, as :func:`generate_packing` leaves its packings.
+
+    A state read from a file has no contact list, and its overlaps are generally not in
+    equilibrium under fe2dem's contact law.  This relaxes it frictionlessly (normal
+    stiffness ``kn``, k_t = μ = 0, unbalanced ratio ``tol``) in its periodic cell at F = I
+    (the cell is kept), records the touching pairs and their normals, and zeroes the
+    springs: friction is switched on by the run's contact law, as for a generated packing.
+    A packing in equilibrium (a perfect lattice) does not move.
+
+    Returns the settled state and a :class:`SettleReport` (how far it moved).  Raises
+    :class:`PackingNotJammedError` (naming ``source``) when the settled packing is unjammed —
+    no particle keeps two contacts, or its pressure p / (k_n r̄) is below
+    :data:`UNJAMMED_PRESSURE`: it is too loose to carry load; RuntimeError when the
+    relaxation fails.
+    """
+    if not np.allclose(state.F, np.eye(2)):
+        raise ValueError(f"{source}: settle_packing needs a packing at F = I")
+    radius = float(np.mean(state.radii))
+    params = RelaxParams(
+        contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0),
+        tol=tol,
+        stress_tol=1e-3,
+        overlap_limit=math.inf,
+        diverge_factor=1e12,
+        max_iter=max_iter,
+        # an unjammed packing has no contact forces: converged when the mean net force is
+        # below that of an overlap of 1e-3 mean radii, times tol
+        force_tol=tol * kn * 1e-3 * radius,
+    )
+    res = relax(state, np.eye(2), params)
+    if not res.converged:
+        raise RuntimeError(
+            f"{source}: relaxing the packing at F = I in the periodic cell failed "
+            f"({', '.join(res.flags)} after {res.iterations} iterations)"
+        )
+    settled = res.state.replace(contact_spring=np.zeros_like(res.state.contact_spring))
+    H = np.asarray(state.H)
+    frac = np.linalg.solve(H, (settled.positions - state.positions).T).T
+    moved = np.linalg.norm((frac - np.round(frac)) @ H.T, axis=1) / radius
+    turned = np.abs(np.asarray(settled.rotations) - np.asarray(state.rotations))
+    turned = np.where(np.asarray(state.is_disk), 0.0, turned)
+    report = SettleReport(
+        packing=packing_report(settled, res.sigma),
+        max_displacement=float(moved.max()),
+        rms_displacement=float(np.sqrt(np.mean(moved**2))),
+        max_rotation=float(turned.max()),
+        iterations=int(res.iterations),
+    )
+    # jammed: some particles keep two contacts and the overlaps carry a pressure well above
+    # the relaxation's force floor (an unjammed packing ends with p / (k_n r̄) ~ 1e-9)
+    relative_pressure = report.packing.pressure / (kn * radius)
+    if rattler_mask(settled, min_contacts=2).all() or relative_pressure < UNJAMMED_PRESSURE:
+        raise PackingNotJammedError(
+            f"{source}: the packing cannot carry load: relaxed at F = I in its periodic "
+            f"cell it keeps {report.packing.n_contacts} contacts among {settled.n_particles} "
+            f"particles and a pressure p = {report.packing.pressure:.3g} "
+            f"(p / (k_n r_mean) = {relative_pressure:.2g}, below {UNJAMMED_PRESSURE:g}) at "
+            f"packing fraction {settled.packing_fraction:.4f}: it is too loose for an RVE "
+            "(unjammed); write a jammed packing (a smaller cell or larger particles)"
+        )
+    return settled, report
+
+
 # ----------------------------------------------------------------- CSV I/O
 _L_RE = re.compile(r"(?<![A-Za-z_])L\s*=\s*([^\s,;]+)")
 _CELL_RE = re.compile(r"^#\s*cell\s+(\S+)\s+(\S+)\s*$")

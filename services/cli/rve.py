@@ -2,8 +2,12 @@
 
 This module parses and checks the options, builds the contact law, the loading path and
 the packing from them, calls :mod:`services.studies`, writes the JSON and the figures
-(:mod:`services.plots`) and prints. Exit status 1: the packing could not be generated, no
-frame could be built or a relaxation failed (the results written so far are kept).
+(:mod:`services.plots`) and prints. A ``--packing`` file is settled at F = I in its periodic
+cell before anything else (:func:`micro_worker.dem.packing.settle_packing`: the contact list
+of every constraint, D, P and S included, comes from that periodic equilibrium); one that
+cannot carry load is refused (exit status 2). Exit status 1: the packing could not be
+generated or settled, no frame could be built or a relaxation failed (the results written so
+far are kept).
 """
 
 from __future__ import annotations
@@ -55,10 +59,13 @@ def add_parsers(sub) -> None:
 def _add_rve_options(cmd, shear: bool):
     """The options of ``rve shear`` (``shear=True``) and ``rve bounds``."""
     g = cmd.add_argument_group("packing")
-    if shear:
-        g.add_argument(
-            "--packing", type=Path, help="CSV packing (x,y,radius); overrides generation"
-        )
+    g.add_argument(
+        "--packing",
+        type=Path,
+        help="CSV packing (x,y,radius or x,y,a,b,angle; micro_worker.dem.packing."
+        "load_packing_csv); overrides generation. It is first relaxed frictionlessly at "
+        "F = I in its periodic cell (how far it moved is printed)",
+    )
     g.add_argument("--particles", type=int_at_least("--particles", 2), default=256)
     g.add_argument("--shape", choices=SHAPES, default=SHAPES[0])
     g.add_argument(
@@ -194,7 +201,12 @@ def _setup(args):
     """Contact parameters, load path and the packing of an rve command (CliError on bad input;
     RuntimeError when the packing generation cannot reach its target)."""
     from micro_worker.dem.loading import PathFormatError, load_path_file, simple_shear_path
-    from micro_worker.dem.packing import PackingFormatError, generate_packing, load_packing_csv
+    from micro_worker.dem.packing import (
+        PackingFormatError,
+        generate_packing,
+        load_packing_csv,
+        settle_packing,
+    )
     from micro_worker.dem.relax import LinearCoulomb, RelaxParams
 
     if args.radius_min > args.radius_max:
@@ -217,9 +229,13 @@ def _setup(args):
         )
         path_file = getattr(args, "path", None)
         path = load_path_file(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
-        if getattr(args, "packing", None):
-            state = load_packing_csv(args.packing)
-            origin = str(args.packing)
+        if args.packing:
+            # a file's packing has no contact list and is generally not in equilibrium under
+            # fe2dem's contact law: settle it at F = I, as generated packings are left
+            state, settled = settle_packing(
+                load_packing_csv(args.packing), kn=args.kn, source=str(args.packing)
+            )
+            origin = f"{args.packing}: {settled.describe()}"
         else:
             ellipse = args.shape == "ellipse"
             state, report = generate_packing(

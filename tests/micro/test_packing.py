@@ -109,3 +109,50 @@ def test_csv_errors_are_clear(tmp_path, text, message):
 def test_missing_csv(tmp_path):
     with pytest.raises(PackingFormatError, match="cannot read"):
         load_packing_csv(tmp_path / "nope.csv")
+
+
+# ----------------------------------------------- packings written by another program
+def test_a_file_packing_has_no_contacts_until_settled(tmp_path):
+    """A CSV packing has no contact list: build_frame says so, and settle_packing records
+    the contacts of a perfect lattice (in equilibrium: nothing moves) so the frame builds."""
+    from micro_worker.dem.frame import FrameError, build_frame
+    from micro_worker.dem.packing import settle_packing
+
+    from helpers import KN, lattice_csv
+
+    state = load_packing_csv(lattice_csv(tmp_path / "lattice.csv", 8, 8, 1.0, 2.0 - 1e-3))
+    assert len(state.contact_pairs) == 0
+    with pytest.raises(FrameError, match="no contact list.*settle_packing"):
+        build_frame(state)
+    settled, report = settle_packing(state, kn=KN, source="lattice.csv")
+    assert report.packing.n_contacts == 3 * 64 and report.packing.rattlers == 0
+    assert report.max_displacement < 1e-12 and report.max_rotation == 0.0
+    p0 = np.sqrt(3) * KN * 1e-3 / (2.0 - 1e-3)  # the lattice's pressure
+    assert report.packing.pressure == pytest.approx(p0, rel=1e-10)
+    np.testing.assert_array_equal(settled.contact_spring, 0.0)
+    np.testing.assert_array_equal(settled.H, state.H)
+    framed, frame = build_frame(settled)
+    assert frame.n_copies > settled.n_particles
+    assert "moved max" in report.describe() and "Z=6.000" in report.describe()
+
+
+def test_a_loose_file_packing_is_refused_by_name(tmp_path):
+    """Disks placed without overlap at φ = 0.3 cannot carry load: the error names the file
+    and says what is wrong (not 'no load-bearing particles')."""
+    from micro_worker.dem.packing import PackingNotJammedError, settle_packing
+
+    from helpers import write_csv
+
+    rng = np.random.default_rng(0)
+    side, placed = 12.0, []
+    while len(placed) < 40:  # random sequential addition of r = 0.5 disks
+        x = rng.uniform(0, side, 2)
+        d = np.array(placed) - x if placed else np.zeros((0, 2))
+        d -= side * np.round(d / side)
+        if np.all(np.linalg.norm(d, axis=1) > 1.0):
+            placed.append(x)
+    path = write_csv(
+        tmp_path / "loose.csv", "x,y,radius", [(*x, 0.5) for x in placed], f"# RSA, L={side}"
+    )
+    with pytest.raises(PackingNotJammedError, match=r"loose\.csv: the packing cannot carry load"):
+        settle_packing(load_packing_csv(path), source=str(path))
