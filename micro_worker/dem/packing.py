@@ -246,16 +246,26 @@ class SettleReport:
     max_rotation: float
     iterations: int
 
-    def describe(self) -> str:
-        """One line: what moved, and the settled packing's φ, Z, rattlers, p, contacts."""
+    def stats(self) -> str:
+        """The settled packing: N, φ, Z, rattlers, p."""
         r = self.packing
+        return (
+            f"N={r.n_particles} phi={r.packing_fraction:.4f} Z={r.coordination:.3f} "
+            f"rattlers={r.rattlers} p={r.pressure:.4g}"
+        )
+
+    def movement(self) -> str:
+        """How far the settling moved the particles."""
         turned = f", max rotation {self.max_rotation:.3g} rad" if self.max_rotation > 0 else ""
         return (
-            f"settled at F = I in the periodic cell ({self.iterations} iterations): centres "
-            f"moved max {self.max_displacement:.3g}, rms {self.rms_displacement:.3g} mean radii"
-            f"{turned}; phi={r.packing_fraction:.4f} Z={r.coordination:.3f} "
-            f"rattlers={r.rattlers} p={r.pressure:.4g} contacts={r.n_contacts}"
+            f"settled at F = I in its periodic cell: centres moved max "
+            f"{self.max_displacement:.3g}, rms {self.rms_displacement:.3g} mean radii{turned} "
+            f"({self.iterations} iterations)"
         )
+
+    def describe(self) -> str:
+        """One line: :meth:`stats`, then :meth:`movement`."""
+        return f"{self.stats()}, {self.movement()}"
 
 
 def settle_packing(

@@ -235,7 +235,7 @@ def _setup(args):
             state, settled = settle_packing(
                 load_packing_csv(args.packing), kn=args.kn, source=str(args.packing)
             )
-            origin = f"{args.packing}: {settled.describe()}"
+            origin = f"{args.packing} {settled.stats()}\n  {settled.movement()}"
         else:
             ellipse = args.shape == "ellipse"
             state, report = generate_packing(

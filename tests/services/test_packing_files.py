@@ -100,8 +100,8 @@ def test_jammed_file_frames_follow_the_periodic_cell(tmp_path, jammed_file, caps
     assert curves["D"][-1] > curves["P"][-1] > curves["S"][-1]
     main(["rve", "shear", "--packing", str(jammed_file), "--bc", "P", *MODEL, "--steps", "1"])
     err = capsys.readouterr().err
-    assert f"packing: {jammed_file}: settled at F = I in the periodic cell" in err
-    assert "centres moved max" in err
+    assert f"packing: {jammed_file} N=64 phi=0.8600" in err
+    assert "\n  settled at F = I in its periodic cell: centres moved max" in err
 
 
 def test_ellipse_file_under_each_constraint(tmp_path):
