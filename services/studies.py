@@ -21,6 +21,11 @@ FRAME_CONSTRAINTS = BOUNDARY_CONDITIONS[1:]  # D, P, S: the constraints on a bou
 def run_constraint(state, path, params, bc, eps_f, cutbacks=0, log=None):
     """Run ``path`` under constraint ``bc`` (frame penalty ``eps_f`` k_n for D, P, S);
     returns (the ``rve shear`` JSON dict, the :class:`~micro_worker.dem.loading.PathResult`).
+
+    ``state``: a packing in periodic equilibrium at F = I with its contacts recorded — a
+    generated one, or one read from a file and settled by
+    :func:`micro_worker.dem.packing.settle_packing` (``fe2dem rve --packing`` does it): the
+    frame of D, P and S is cut from its contact list.
     """
     from micro_worker.dem.frame import build_frame
     from micro_worker.dem.loading import run_path
