@@ -355,11 +355,15 @@ def _float(text, what, line):
 
 
 def load_packing_csv(path, density: float = 1.0) -> RVEState:
-    """Read a disk packing.
+    """Read a packing of disks or ellipses.
 
     Format: a first comment line giving the square cell side ``# ... L=<side> ...``
-    or the rectangle ``# cell LX LY``; then the header ``x,y,radius``; then one
-    particle per line.  Positions are wrapped into the cell.
+    or the rectangle ``# cell LX LY``; then the header ``x,y,radius`` (disks) or
+    ``x,y,a,b,angle`` (ellipses: semi-axes a >= b, angle of the major axis in rad); then
+    one particle per line.  Positions are wrapped into the cell.
+
+    The state has F = I and no contact list (nothing is relaxed here): settle it with
+    :func:`settle_packing` before cutting a frame or comparing it with a generated packing.
     """
     path = Path(path)
     try:
