@@ -169,9 +169,11 @@ def _dictionary_file(users: list[tuple[str, str]]):
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a session (use it as a context manager, or close it in ``finally``).
 
-    A router that authenticates gets its users as zenoh's dictionary file, read when the
-    session opens and deleted right after."""
-    if settings.mode == "router" and settings.authenticated:
+    A session that authenticates and accepts connections (a router, or a peer with ``listen``
+    endpoints: a worker's own endpoint must not be a way around the router's check) gets its
+    users as zenoh's dictionary file, read when the session opens and deleted right after."""
+    accepts = settings.mode == "router" or bool(settings.listen)
+    if accepts and settings.authenticated:
         users = (
             read_users_file(settings.users_file) if settings.users_file else [settings.credentials]
         )

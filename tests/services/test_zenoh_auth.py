@@ -165,3 +165,27 @@ def test_the_routers_users_never_stay_on_disk(tmp_path, monkeypatch):
         assert not list(tmp_path.glob("fe2dem-zenoh-users-*"))
     finally:
         router.close()
+
+
+def test_a_workers_own_listen_endpoint_is_no_way_around_the_check(secured_router):
+    """A worker (a peer) that also listens admits only the deployment's users there: a rogue
+    connecting to that endpoint instead of the router's is refused too."""
+
+    def start(port):
+        endpoint = f"tcp/127.0.0.1:{port}"
+        settings = ZenohSettings(
+            mode="peer", connect=(secured_router,), listen=(endpoint,), credentials=GOOD,
+            extra=TIMEOUT,
+        )  # fmt: skip
+        return endpoint, open_session(settings)
+
+    endpoint, worker = with_free_port(start)[1]
+    try:
+        with pytest.raises(Exception, match="Unable to connect"):
+            open_session(ZenohSettings(mode="client", connect=(endpoint,), extra=TIMEOUT))
+        friend = open_session(
+            ZenohSettings(mode="client", connect=(endpoint,), credentials=GOOD, extra=TIMEOUT)
+        )
+        friend.close()
+    finally:
+        worker.close()
