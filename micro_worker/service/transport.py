@@ -8,11 +8,12 @@ lease decides how fast a hung peer's liveliness tokens disappear (zenoh's defaul
 
 Authentication (zenoh's user/password, ``transport/auth/usrpwd``): every session of a
 deployment presents the credentials of the environment, ``FE2DEM_ZENOH_USER`` and
-``FE2DEM_ZENOH_PASSWORD`` (never on a command line, where ``ps`` shows them); a router — and any
-session with ``listen`` endpoints of its own — admits the users of its ``users_file`` (lines
-``user:password``), or, without one, the environment's user alone.  A session without the credentials of a router that has them cannot connect: it
-cannot declare a worker, answer solves or read progress.  Without credentials (the default)
-nothing is authenticated, which ``fe2dem router`` allows on loopback only.
+``FE2DEM_ZENOH_PASSWORD`` (never on a command line, where ``ps`` shows them); a router, and any
+session with ``listen`` endpoints of its own, admits the users of its ``users_file`` (lines
+``user:password``), or, without one, the environment's user alone.  A session without the
+credentials cannot connect to one that has them: it cannot declare a worker, answer solves or
+read progress.  Without credentials (the default) nothing is authenticated, which a session
+allows on loopback endpoints only (:class:`ZenohSettings` refuses to listen beyond them).
 
 Every session must be closed (``with open_session(...) as s``): zenoh's callback threads are
 not daemons, and a process with an open session hangs at exit.
@@ -21,6 +22,7 @@ not daemons, and a process with an open session hangs at exit.
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import json
 import os
 import re
@@ -75,14 +77,23 @@ def read_users_file(path) -> list[tuple[str, str]]:
     return users
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is reachable from this machine only (``localhost``, 127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a host name other than localhost: may be any interface
+        return False
+
+
 def is_loopback_endpoint(endpoint: str) -> bool:
     """Whether a zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``,
     ``tcp/localhost:7447``) is reachable from this host only (unix sockets count)."""
     proto, _, address = endpoint.partition("/")
     if proto == "unixsock-stream":
         return True
-    host = address.rsplit(":", 1)[0].strip("[]")
-    return host == "localhost" or host == "::1" or host.startswith("127.")
+    return is_loopback(address.rsplit(":", 1)[0])
 
 
 @dataclass(frozen=True)
@@ -121,6 +132,14 @@ class ZenohSettings:
             read_users_file(self.users_file)
         if self.credentials is None:
             object.__setattr__(self, "credentials", credentials_from_env())
+        exposed = [e for e in self.listen if not is_loopback_endpoint(e)]
+        if exposed and not self.authenticated and self.config_file is None:
+            # anyone who reaches an open endpoint can declare a worker and forge stresses
+            raise ValueError(
+                f"--listen {exposed[0]}: beyond loopback a zenoh session must authenticate: "
+                f"set {USER_ENV} and {PASSWORD_ENV} (a router may give --users-file instead), "
+                "or give a --zenoh-config with authentication (e.g. mutual TLS)"
+            )
 
     @property
     def authenticated(self) -> bool:

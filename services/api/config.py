@@ -21,12 +21,13 @@ here, so that ``fe2dem api`` refuses a bad configuration with one clear message:
 
 from __future__ import annotations
 
-import ipaddress
 import os
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
+
+from micro_worker.service.transport import is_loopback
 
 TOKEN_ENV = "FE2DEM_API_TOKEN"
 DEFAULT_MAX_BODY_BYTES = 1_000_000
@@ -48,16 +49,6 @@ LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
 
 class SettingsError(ValueError):
     """A configuration ``fe2dem api`` cannot start with; the message says what to change."""
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` binds to the loopback interface only (``localhost``, 127.0.0.0/8, ::1)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:  # a host name other than localhost: may be any interface
-        return False
 
 
 class ApiSettings(BaseModel):

@@ -104,24 +104,14 @@ def _zenoh_settings(args, mode):
 def run_router(args) -> int:
     """``fe2dem router``."""
     from micro_worker.service.keys import Keys
-    from micro_worker.service.transport import PASSWORD_ENV, USER_ENV, is_loopback_endpoint
     from services.cluster import run_router, stop_on_signals
 
     setup_logging(args.log_level)
     Keys(args.namespace)
     if not args.listen and not args.zenoh_config:
         raise CliError("--listen: give at least one endpoint, e.g. tcp/127.0.0.1:7447")
-    settings = _zenoh_settings(args, "router")
-    exposed = [e for e in args.listen if not is_loopback_endpoint(e)]
-    if exposed and not settings.authenticated and not args.zenoh_config:
-        # anyone who reaches an open router can declare a worker and forge stresses
-        raise CliError(
-            f"--listen {exposed[0]}: beyond loopback the router must authenticate its sessions: "
-            f"give --users-file (lines user:password) or set {USER_ENV} and {PASSWORD_ENV}, "
-            "or a --zenoh-config with authentication (e.g. mutual TLS)"
-        )
     run_router(
-        settings,
+        _zenoh_settings(args, "router"),  # refuses to listen beyond loopback unauthenticated
         stop_on_signals(),
         on_ready=lambda: print(f"router listening on {', '.join(args.listen)}", flush=True),
     )

@@ -183,9 +183,41 @@ def test_a_workers_own_listen_endpoint_is_no_way_around_the_check(secured_router
     try:
         with pytest.raises(Exception, match="Unable to connect"):
             open_session(ZenohSettings(mode="client", connect=(endpoint,), extra=TIMEOUT))
-        friend = open_session(
-            ZenohSettings(mode="client", connect=(endpoint,), credentials=GOOD, extra=TIMEOUT)
+        friend = open_session(  # a loaded machine may take more than the rogue's 1.5 s
+            ZenohSettings(
+                mode="client",
+                connect=(endpoint,),
+                credentials=GOOD,
+                extra={"connect/timeout_ms": 10_000},
+            )  # fmt: skip
         )
         friend.close()
     finally:
         worker.close()
+
+
+@pytest.mark.parametrize("mode", ["router", "peer", "client"])
+def test_no_session_listens_beyond_loopback_unauthenticated(mode, monkeypatch):
+    """Not only the router: a worker's or the API's own ``--listen`` beyond loopback without
+    credentials would admit anyone (found in review: a rogue peer declared a worker there)."""
+    for name in (USER_ENV, PASSWORD_ENV):
+        monkeypatch.delenv(name, raising=False)
+    with pytest.raises(ValueError, match=rf"--listen tcp/0.0.0.0:7447: .*{USER_ENV}"):
+        ZenohSettings(mode=mode, listen=("tcp/0.0.0.0:7447",))
+    # loopback, or with credentials, is fine
+    ZenohSettings(mode=mode, listen=("tcp/127.0.0.1:7447",))
+    ZenohSettings(mode=mode, listen=("tcp/0.0.0.0:7447",), credentials=GOOD)
+
+
+def test_fe2dem_worker_refuses_to_listen_beyond_loopback_unauthenticated(
+    tmp_path, monkeypatch, capsys
+):
+    for name in (USER_ENV, PASSWORD_ENV):
+        monkeypatch.delenv(name, raising=False)
+    with pytest.raises(SystemExit):
+        main(
+            ["worker", "--listen", "tcp/0.0.0.0:17998", "--connect", "tcp/127.0.0.1:17997",
+             "--store", str(tmp_path)]
+        )  # fmt: skip
+    err = capsys.readouterr().err
+    assert "tcp/0.0.0.0:17998" in err and PASSWORD_ENV in err
