@@ -37,8 +37,10 @@ from micro_worker.status import Status
 STATUS_OK = int(Status.OK)
 """Converged: the point's stress (and tangent) are valid."""
 STATUS_NONPOSITIVE_JACOBIAN = int(Status.NONPOSITIVE_JACOBIAN)
-STATUS_STRETCH_LIMIT = int(Status.STRETCH_LIMIT)
 """det F <= 0 or F not finite: the point is inverted and was not evaluated."""
+STATUS_STRETCH_LIMIT = int(Status.STRETCH_LIMIT)
+"""A principal stretch beyond micro_worker.limits.MAX_STRETCH at a point of an RVE material:
+not evaluated."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,11 +99,15 @@ def inverted_points(F: np.ndarray) -> np.ndarray:
         return ~(np.isfinite(F).all(axis=(1, 2)) & (det > 0.0))
 
 
-def unevaluable_status(F: np.ndarray) -> np.ndarray:
+def unevaluable_status(F: np.ndarray, rve: bool = False) -> np.ndarray:
     """Per deformation gradient (n, 2, 2) the status of a point no material is called at:
-    :data:`STATUS_NONPOSITIVE_JACOBIAN` (not finite, det F <= 0), :data:`STATUS_STRETCH_LIMIT`
-    (a principal stretch beyond :data:`micro_worker.limits.MAX_STRETCH`), else OK."""
+    :data:`STATUS_NONPOSITIVE_JACOBIAN` (not finite, det F <= 0); for a material of RVEs
+    (``rve``: its ``holds_rve_states``) also :data:`STATUS_STRETCH_LIMIT` (a principal stretch
+    beyond :data:`micro_worker.limits.MAX_STRETCH`: no granular RVE is meaningful there, and
+    a continuum law is left alone); else OK."""
     status = np.where(inverted_points(F), STATUS_NONPOSITIVE_JACOBIAN, STATUS_OK)
+    if not rve:
+        return status
     return np.where(overstretched(F), STATUS_STRETCH_LIMIT, status)
 
 

@@ -134,14 +134,14 @@ def evaluate(
 
     If the material reports a failure (any nonzero status) the residual is NaN where
     the stress is; callers check ``evaluation.response.ok`` first. An iterate that
-    inverts a Gauss point (det F <= 0, or F not finite) or stretches it beyond
-    :data:`micro_worker.limits.MAX_STRETCH` is such a failure, reported without calling
+    inverts a Gauss point (det F <= 0, or F not finite) or, for a material of RVEs, stretches
+    it beyond :data:`micro_worker.limits.MAX_STRETCH` is such a failure, reported without calling
     the material (status ``STATUS_NONPOSITIVE_JACOBIAN`` or ``STATUS_STRETCH_LIMIT``): the
     solvers then cut the step back.
     """
     kin = problem.kinematics
     F = deformation_gradients(kin, u)
-    unevaluable = unevaluable_status(F)
+    unevaluable = unevaluable_status(F, getattr(problem.material, "holds_rve_states", False))
     if unevaluable.any():
         response = inverted_response(unevaluable, need_tangent)
     else:

@@ -79,12 +79,12 @@ _PER_POINT = (
 def check_deformation_gradients(F, n_states: int) -> np.ndarray:
     """F as a float (n, 2, 2) array; ValueError unless it matches ``n_states`` points and
     every F is finite with det F > 0 and principal stretches within
-    [1/MAX_STRETCH, MAX_STRETCH] (:mod:`micro_worker.dem.checks`)."""
+    [1/MAX_STRETCH, MAX_STRETCH] (:mod:`micro_worker.limits`)."""
     F = np.asarray(F, dtype=np.float64)
     n = F.shape[0]
     if F.shape != (n, 2, 2) or n_states != n:
         raise ValueError(f"evaluate: F of shape {F.shape} for {n_states} committed states")
-    bad = np.flatnonzero(unevaluable_status(F))
+    bad = np.flatnonzero(unevaluable_status(F, rve=True))
     if bad.size:
         raise ValueError(
             f"evaluate: F must be finite with det F > 0 and principal stretches in "

@@ -122,10 +122,7 @@ def test_plain_newton_fails_past_the_peak_and_newton_with_the_line_search_passes
     attempts, 131 evaluations of which 19 trials), the top reaction past its peak."""
     plain = path(softening_block(), None)
     assert not plain.completed
-    # iterates that no material can be evaluated at: inverted, or stretched beyond the bound
-    assert "floor" in plain.message and (
-        "inverted deformation" in plain.message or "principal stretch beyond" in plain.message
-    )
+    assert "inverted deformation" in plain.message and "floor" in plain.message
 
     searched = path(softening_block(), LineSearch())
     assert searched.completed, searched.message

@@ -56,7 +56,8 @@ def test_a_stretched_cell_gives_every_pair_with_a_bounded_grid(stretch):
 
 def test_the_admissible_stretch_is_named_at_every_entry():
     """F beyond [1/MAX_STRETCH, MAX_STRETCH]: relax and the wire refuse it naming F and the
-    range; the macro problem flags the point (STRETCH_LIMIT) without calling the material."""
+    range; the macro problem of an RVE material flags the point (STRETCH_LIMIT) without calling
+    the material."""
     from micro_worker.dem.packing import generate_packing
 
     assert MAX_STRETCH == 100.0
@@ -80,8 +81,11 @@ def test_the_admissible_stretch_is_named_at_every_entry():
         and "[1/100, 100]" in str(info.value)
         and "point 9" in str(info.value)
     )
-    status = unevaluable_status(np.stack([shear(0.01), F_far, np.zeros((2, 2))]))
+    Fs = np.stack([shear(0.01), F_far, np.zeros((2, 2))])
+    status = unevaluable_status(Fs, rve=True)
     assert status.tolist() == [0, STATUS_STRETCH_LIMIT, STATUS_NONPOSITIVE_JACOBIAN]
+    # a continuum law is evaluated at any stretch (only det F <= 0 is refused)
+    assert unevaluable_status(Fs).tolist() == [0, 0, STATUS_NONPOSITIVE_JACOBIAN]
 
 
 def test_the_wire_version_is_an_integer():
