@@ -11,6 +11,10 @@ MAX_STRETCH = 100.0
 [1/MAX_STRETCH, MAX_STRETCH].  Beyond it no granular RVE is meaningful (its particles separate
 or are crushed), and the cell's search grid would grow with the stretched area."""
 
+BATCH_TIMEOUT_RANGE = (0.1, 86_400.0)
+"""Admissible seconds a worker may take to answer one batch (``[dispatch] batch_timeout``,
+``fe2dem run --batch-timeout``)."""
+
 
 def overstretched(F) -> np.ndarray:
     """Mask (n,) of the finite deformation gradients (n, 2, 2) with det F > 0 whose principal

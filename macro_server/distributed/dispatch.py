@@ -621,7 +621,17 @@ class Dispatcher:
                     stats = stats if stats is not None else DispatchStats()
                     stats.failed += 1
                     self.stats.failed += 1
-                    self._failed(info, outcome, reason, stats)
+                    if (
+                        outcome == "timeout"
+                        and timeout_s is not None
+                        and (timeout_s < self.settings.timeout_s)
+                    ):
+                        # a call's own deadline, shorter than the deployment's, is the job
+                        # giving up, not evidence against the worker: re-sent, but the worker
+                        # is not put aside (a job must not quarantine a shared service's workers)
+                        info.last_error = f"timeout: {reason} (the call's own deadline)"
+                    else:
+                        self._failed(info, outcome, reason, stats)
                 self._changed.notify_all()
         done.put((request, outcome, message, elapsed))
 

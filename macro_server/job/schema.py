@@ -37,6 +37,7 @@ from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
 from micro_worker.dem.relax.params import SPRING_UPDATES, BoundaryParams, RelaxParams
+from micro_worker.limits import BATCH_TIMEOUT_RANGE
 from micro_worker.service.batch import TANGENT_KINDS, TangentSettings
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -339,7 +340,12 @@ class DispatchSpec(_Model):
         ``fe2dem run --batch-timeout`` overrides it.
     """
 
-    batch_timeout: Annotated[float, Field(ge=0.1, le=86_400, allow_inf_nan=False)] | None = None
+    batch_timeout: (
+        Annotated[
+            float, Field(ge=BATCH_TIMEOUT_RANGE[0], le=BATCH_TIMEOUT_RANGE[1], allow_inf_nan=False)
+        ]
+        | None
+    ) = None
 
 
 class Job(_Model):

@@ -45,6 +45,23 @@ def nonneg_float(name: str):
     return parse
 
 
+def float_in(name: str, low: float, high: float):
+    """Option type: a finite number in [low, high]."""
+
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (low <= value <= high):
+            raise argparse.ArgumentTypeError(
+                f"{name} = {text} is outside the admissible range [{low:g}, {high:g}]"
+            )
+        return value
+
+    return parse
+
+
 def int_at_least(name: str, low: int):
     """Option type: an integer >= ``low``."""
 

@@ -15,7 +15,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.cli.options import CliError, int_at_least, positive_float
+from micro_worker.limits import BATCH_TIMEOUT_RANGE
+from services.cli.options import CliError, float_in, int_at_least
 
 
 def add_parsers(sub) -> None:
@@ -60,7 +61,7 @@ def add_parsers(sub) -> None:
     )
     run.add_argument(
         "--batch-timeout",
-        type=positive_float("--batch-timeout"),
+        type=float_in("--batch-timeout", *BATCH_TIMEOUT_RANGE),
         default=None,
         metavar="S",
         help="seconds a worker may take to answer one batch of RVEs before the batch goes "

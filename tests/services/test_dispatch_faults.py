@@ -326,8 +326,11 @@ def test_the_batch_timeout_is_a_job_field_left_out_of_the_digest():
 @pytest.mark.zenoh
 def test_the_jobs_batch_timeout_reaches_the_dispatcher(deployment, reference, fake_workers):
     """The job's ``dispatch.batch_timeout = 3`` is the deadline of its sends: the silent
-    worker's batches time out (the silent worker quarantined for that reason) before the
-    stuck detection's 10 s floor, and the job ends equal to the in-process run."""
+    worker's batches time out before the stuck detection's 10 s floor and are re-sent, and the
+    job ends equal to the in-process run.  A deadline shorter than the dispatcher's own is the
+    job's choice, not evidence against a worker: nobody is quarantined for it (found in
+    review: ``batch_timeout = 0.1`` in a REST job quarantined every healthy worker of the
+    service for 30 s)."""
     import tomllib
 
     from macro_server.job.schema import parse_job
@@ -344,8 +347,8 @@ def test_the_jobs_batch_timeout_reaches_the_dispatcher(deployment, reference, fa
     )
     assert result["status"] == "done", result["message"]
     assert _numbers(result) == _numbers(reference)
-    assert disp.stats.quarantined["silent"].startswith("timeout")
-    assert disp.stats.stuck == 0
+    assert disp.stats.failed > 0 and disp.stats.stuck == 0  # the silent sends timed out
+    assert "silent" not in disp.stats.quarantined and "w0" not in disp.stats.quarantined
 
 
 @pytest.mark.zenoh
