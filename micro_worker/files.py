@@ -14,8 +14,11 @@ known checksum), and the *sealed* HDF5 files that carry their own checksum
 512-byte HDF5 user block (which HDF5 readers skip) holding the SHA-256 of every byte after
 it, so the checksum is renamed into place with the file, never apart from it. A read
 verifies the very bytes it parses (read once, hashed, then opened from memory), so a file
-altered between a check and a read cannot slip through. An HDF5 file without the block
-(written before checksums existed) is read with a warning naming it.
+altered between a check and a read cannot slip through. Every sealed file also carries the
+root attribute ``fe2dem_sealed = 1`` (:data:`SEAL_ATTRIBUTE`), which a rewrite that drops
+the user block keeps (an h5py copy, ``h5repack``): such a file is refused, naming it ("its
+checksum seal was removed"), as an altered one is. An HDF5 file with neither (written
+before checksums existed) is read with a warning naming it.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ log = logging.getLogger("fe2dem.files")
 SEAL_SIZE = 512  # the HDF5 user block of a sealed file (a power of two, at least 512)
 SEAL_MAGIC = b"fe2dem-sha256 "
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+SEAL_ATTRIBUTE = "fe2dem_sealed"
 
 
 class ChecksumError(ValueError):
@@ -145,6 +149,7 @@ def atomic_h5(path: str | os.PathLike, durable: bool = True) -> Iterator:
 
     with atomic_path(path, durable=durable) as tmp:
         with h5py.File(tmp, "w", userblock_size=SEAL_SIZE) as fh:
+            fh.attrs[SEAL_ATTRIBUTE] = 1  # kept by a copy that drops the user block
             yield fh
         with open(tmp, "r+b") as f:
             block = _seal(f.read())
@@ -165,9 +170,12 @@ def seal_of(path: str | os.PathLike) -> str | None:
 def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
     """(the bytes of HDF5 file ``path``, whether they carried a checksum), verified.
 
-    ChecksumError names the file when its content does not match its seal, or when it is
-    neither sealed nor HDF5; an unsealed HDF5 file (written before checksums) is returned
-    with a warning naming it; FileNotFoundError when it is missing."""
+    ChecksumError names the file when its content does not match its seal, when its seal
+    was removed (unsealed, but marked as written sealed: :data:`SEAL_ATTRIBUTE`), or when
+    it is neither sealed nor HDF5; an unsealed, unmarked HDF5 file (written before
+    checksums) is returned with a warning naming it; FileNotFoundError when it is missing.
+    Every reader of a sealed file (setup.h5, checkpoint.h5, the field files) goes through
+    here (:func:`open_h5`)."""
     data = Path(path).read_bytes()
     head = data[: len(SEAL_MAGIC)]
     if head == SEAL_MAGIC:
@@ -178,12 +186,31 @@ def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
             )
         return data, True
     if data.startswith(HDF5_SIGNATURE):
+        if _marked(data):
+            raise ChecksumError(
+                f"{path}: its checksum seal was removed (a sealed fe2dem file rewritten "
+                f"without its HDF5 user block, e.g. by a copy or h5repack): refusing to "
+                f"read it unverified"
+            )
         log.warning("%s: written without a checksum (before fe2dem checksummed it); not verified",
                     path)  # fmt: skip
         return data, False
     raise ChecksumError(
         f"{path}: the file was altered or is corrupt: neither a checksummed fe2dem file nor HDF5"
     )
+
+
+def _marked(data: bytes) -> bool:
+    """Whether the unsealed HDF5 ``data`` carries the mark :func:`atomic_h5` gives every
+    sealed file (the root attribute SEAL_ATTRIBUTE); ChecksumError-free: an unreadable
+    file is left to its reader, which reports it."""
+    import h5py
+
+    try:
+        with h5py.File(io.BytesIO(data), "r") as fh:
+            return SEAL_ATTRIBUTE in fh.attrs
+    except (OSError, ValueError):
+        return False
 
 
 def open_h5(path: str | os.PathLike):

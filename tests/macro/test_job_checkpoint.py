@@ -13,6 +13,7 @@ from macro_server.job.checkpoint import Checkpoint, CheckpointError, read_point_
 from macro_server.job.runner import job_digest
 from macro_server.job.schema import parse_job
 from macro_server.rve.remote import StoredState
+from micro_worker.files import SEAL_ATTRIBUTE
 
 JOB = {
     "name": "checkpoint",
@@ -77,6 +78,7 @@ def test_checkpoint_round_trip_and_remote_layout(tmp_path):
     with h5py.File(tmp_path / "new.h5") as fh:  # the same layout: nothing but these
         assert sorted(fh.attrs) == sorted(
             ["format", "format_version", "job_digest", "lam", "next_step", "steps", "store_step"]
+            + [SEAL_ATTRIBUTE]  # the seal's mark (micro_worker.files)
         )
         assert list(fh) == ["u"]
     stateless = Checkpoint("abc", 1.0, math.nan, u, steps)
@@ -150,6 +152,27 @@ def test_a_checkpoint_of_the_previous_version_resumes_with_a_warning(tmp_path, c
     assert (tmp_path / "part" / "checkpoint.h5").read_bytes().startswith(b"fe2dem-sha256")
 
 
+def test_an_altered_checkpoint_copied_without_its_seal_is_refused_on_resume(tmp_path):
+    """u altered, then checkpoint.h5 copied by h5py (no user block, as h5repack): before,
+    the resume took it for a checkpoint of the previous version and went on from the
+    altered u with a warning; the seal's mark the copy keeps makes it a refusal."""
+    import os
+
+    job = parse_job(JOB)
+    run_job(job, out=tmp_path / "part", workers=0, stop_after=2)
+    path = tmp_path / "part" / "checkpoint.h5"
+    with h5py.File(path, "a") as fh:
+        fh["u"][1] += 1e-3
+    tmp = path.with_name("copy.h5")
+    with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+        dst.attrs.update(src.attrs)
+        for name in src:
+            src.copy(src[name], dst, name=name)
+    os.replace(tmp, path)
+    with pytest.raises(JobFailed, match=f"{path}: its checksum seal was removed"):
+        run_job(job, out=tmp_path / "part", workers=0, resume=True)
+
+
 def _flip_dataset(path, name, k=0):
     """Flip one bit of element k of dataset ``name`` in place (same size)."""
     with h5py.File(path, "r") as fh:
@@ -192,7 +215,7 @@ def test_field_files_of_the_previous_version_resume_with_a_warning(tmp_path, cap
     for path in (tmp_path / "part" / "fields").glob("step_*.h5"):  # as written before seals
         tmp = path.with_name("old.h5")
         with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
-            dst.attrs.update(src.attrs)
+            dst.attrs.update({k: v for k, v in src.attrs.items() if k != SEAL_ATTRIBUTE})
             for name in src:
                 src.copy(src[name], dst, name=name)
         os.replace(tmp, path)

@@ -145,6 +145,50 @@ def test_an_unsealed_h5_file_of_the_previous_version_is_read_with_a_warning(tmp_
     assert f"{path}: written without a checksum" in caplog.text
 
 
+def _copied(path, keep=None):
+    """Rewrite ``path`` by an h5py copy (its attributes and objects; no user block), as a
+    copy or ``h5repack`` does; ``keep`` filters the root attributes kept."""
+    import h5py
+
+    tmp = path.with_name(path.name + ".copy")
+    with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+        dst.attrs.update({k: v for k, v in src.attrs.items() if keep is None or keep(k)})
+        for name in src:
+            src.copy(src[name], dst, name=name)
+    os.replace(tmp, path)
+
+
+def test_a_sealed_file_whose_seal_was_stripped_is_refused_naming_it(tmp_path, caplog):
+    """A sealed file altered (mu = 0.4) and then copied without its user block: before, it
+    read as a file of the previous version (a warning) with the altered value; the mark
+    every sealed file carries (a root attribute, which a copy keeps) tells it apart."""
+    import h5py
+
+    path = tmp_path / "c.h5"
+    _sealed(path)
+    with h5py.File(path, "a") as fh:
+        fh.attrs["mu"] = 0.4
+    _copied(path)
+    assert not path.read_bytes().startswith(files.SEAL_MAGIC)
+    with pytest.raises(files.ChecksumError, match=f"{path}: its checksum seal was removed"):
+        files.open_h5(path)
+    with pytest.raises(files.ChecksumError, match="seal was removed"):
+        files.read_sealed(path)
+    assert "written without a checksum" not in caplog.text
+    # without the mark (a file of the previous version) it reads, with the warning
+    _copied(path, keep=lambda k: k != files.SEAL_ATTRIBUTE)
+    with files.open_h5(path) as fh:
+        assert fh.attrs["mu"] == 0.4
+    assert f"{path}: written without a checksum" in caplog.text
+
+
+def test_a_sealed_file_carries_the_mark(tmp_path):
+    path = tmp_path / "c.h5"
+    _sealed(path)
+    with files.open_h5(path) as fh:
+        assert fh.attrs[files.SEAL_ATTRIBUTE] == 1
+
+
 def test_read_checked_verifies_the_bytes_it_returns(tmp_path):
     path = tmp_path / "s.bin"
     path.write_bytes(b"state" * 10)

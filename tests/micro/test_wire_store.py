@@ -276,13 +276,17 @@ def test_a_store_written_before_the_condensed_tangent_keeps_the_fd_one(tmp_path,
     assert store.read_setup()[2] == TangentSettings(step=2e-5, method="fd")
 
 
-def as_written_before_checksums(path):
-    """Rewrite HDF5 file ``path`` as the previous version wrote it: no sealed user block."""
+def as_written_before_checksums(path, mark=False):
+    """Rewrite HDF5 file ``path`` as the previous version wrote it: no sealed user block and
+    no seal mark. ``mark=True`` keeps the mark: a sealed file copied without its user block
+    (an h5py copy, ``h5repack``)."""
     import h5py
+
+    from micro_worker.files import SEAL_ATTRIBUTE
 
     tmp = path.with_name(path.name + ".old")
     with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
-        dst.attrs.update(src.attrs)
+        dst.attrs.update({k: v for k, v in src.attrs.items() if mark or k != SEAL_ATTRIBUTE})
         for name in src:
             src.copy(src[name], dst, name=name)
     os.replace(tmp, path)
@@ -309,6 +313,21 @@ def test_an_altered_set_up_file_is_refused_naming_it(tmp_path, packing64, fricti
     as_written_before_checksums(store.setup_file)
     assert store.read_setup()[0] == [frictional] * 2
     assert f"{store.setup_file}: written without a checksum" in caplog.text
+
+
+def test_an_altered_set_up_file_copied_without_its_seal_is_refused(
+    tmp_path, packing64, frictional, caplog
+):
+    """μ altered, then the file copied (h5py copy, h5repack: no user block): before, it read
+    as a file of the previous version, with a warning, and every worker relaxed with the
+    altered μ; the seal mark the copy keeps makes it a refusal naming the file."""
+    store = RVEStore(tmp_path / "rve")
+    store.create([frictional] * 2, None, TangentSettings(), [packing64] * 2)
+    set_setup_mu(store.setup_file, 0.4)
+    as_written_before_checksums(store.setup_file, mark=True)
+    with pytest.raises(StoreError, match=r"setup.h5: its checksum seal was removed"):
+        store.read_setup()
+    assert "written without a checksum" not in caplog.text
 
 
 def test_a_same_size_corruption_with_its_mtime_restored_is_caught_on_the_next_read(
