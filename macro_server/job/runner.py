@@ -49,8 +49,10 @@ so an interruption at any moment leaves the last converged step readable; ``resu
 continues from it and takes the same steps as an uninterrupted run (the RVE relaxations are
 deterministic and the HDF5 round trip is bitwise). Every file a resume reads back is
 verified: checkpoint.h5 and the field files carry the SHA-256 of their content
-(:func:`micro_worker.files.atomic_h5`), a remote run's ``rve/setup.h5`` too (checked, with
-the job's relaxation settings, before any worker relaxes); an altered or corrupt one stops
+(:func:`micro_worker.files.atomic_h5`), a remote run's ``rve/setup.h5`` too (checked, and
+compared with the job's relaxation and tangent settings, frames and initial states, before
+any worker relaxes: :meth:`~micro_worker.service.store.RVEStore.check_setup` refuses the
+store of another job, naming what differs); an altered or corrupt one stops
 the run with :class:`JobFailed` naming it. A file of the output folder that cannot be
 written ends the run the same way (:func:`file_error`), and a step whose files were not all
 written is not counted as committed.
@@ -873,16 +875,11 @@ def _remote_material(
             shutil.rmtree(store.folder)
         frames = local.frames if local.frames is not None else None
         store.create(local.params, frames, local.tangent, local.initial)
-    else:  # the workers will relax with the store's settings: they must be the job's
-        try:
-            params, _, _ = store.read_setup()  # its checksum verified
+    else:  # the workers relax with the store's set-up and states: they must be the job's
+        try:  # its checksum verified; then all of it that the job determines compared
+            store.check_setup(list(local.params), local.frames, local.tangent, local.initial)
         except StoreError as exc:
             raise JobFailed(f"cannot resume: {exc}") from None
-        if params != list(local.params):
-            raise JobFailed(
-                f"cannot resume: {store.setup_file} holds other relaxation settings than "
-                f"the job's material (the store belongs to another job or was rewritten)"
-            )
     return RemoteRVEMaterial(
         store,
         job_path,

@@ -2,7 +2,8 @@
 
 Layout under the job's folder ``<store root>/<job>/rve/``::
 
-    setup.h5                     per-point relaxation settings, frames, tangent settings
+    setup.h5                     per-point relaxation settings, frames, tangent settings,
+                                 the digests of the initial states (a resume compares all)
     committed/step_<k>/          the committed RVE states of converged step k:
         manifest.json            {"step": k, "points": {gp: [file, sha256]}}
         *.h5                     state files (hard links of the accepted trial files)
@@ -28,6 +29,7 @@ readable and a half-written step is discarded on resume (:meth:`RVEStore.discard
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -131,6 +133,49 @@ def _load_frame(group) -> Frame:
     )
 
 
+def _feed(h, value) -> None:
+    """Hash ``value`` (an RVE state, a frame, an array, a number, None) into ``h``: the
+    numbers, bitwise, with dtypes normalized (int64, float64, bool) so that a value read
+    back from HDF5 hashes as the one written."""
+    if value is None:
+        h.update(b"N;")
+    elif dataclasses.is_dataclass(value):
+        h.update(type(value).__name__.encode() + b"{")
+        for f in dataclasses.fields(value):
+            h.update(f.name.encode() + b"=")
+            _feed(h, getattr(value, f.name))
+        h.update(b"}")
+    else:
+        a = np.asarray(value)
+        kind = {"i": np.int64, "u": np.int64, "f": np.float64, "b": np.bool_}.get(a.dtype.kind)
+        if kind is None:
+            raise TypeError(f"cannot digest a value of dtype {a.dtype}")
+        a = np.ascontiguousarray(a, dtype=kind)
+        h.update(f"{a.dtype.str}{a.shape};".encode())
+        h.update(a.tobytes())
+
+
+def content_digest(value) -> bytes:
+    """SHA-256 (32 bytes) of the numbers of an RVE state or a frame (:func:`_feed`)."""
+    h = hashlib.sha256()
+    _feed(h, value)
+    return h.digest()
+
+
+def _digests(values) -> list[bytes]:
+    """:func:`content_digest` of each of ``values``, each distinct object hashed once (most
+    points share one packing and one frame)."""
+    done: dict[int, bytes] = {}
+    return [
+        done[id(v)] if id(v) in done else done.setdefault(id(v), content_digest(v)) for v in values
+    ]
+
+
+def _first_difference(a: list, b: list) -> int | None:
+    """The first index where the (equally long) lists differ, None if they are equal."""
+    return next((k for k, (x, y) in enumerate(zip(a, b, strict=True)) if x != y), None)
+
+
 # ------------------------------------------------------------------ the store
 class RVEStore:
     """The RVE states of one job, in ``folder`` (normally ``<store root>/<job>/rve``)."""
@@ -186,6 +231,9 @@ class RVEStore:
             fh.attrs["params"] = json.dumps(groups)
             fh.attrs["tangent"] = json.dumps(dataclasses.asdict(tangent))
             fh.create_dataset("params_index", data=np.array(index, np.int64))
+            # what the job's initial states are (a resume compares them: check_setup)
+            digests = np.frombuffer(b"".join(_digests(initial_states)), np.uint8)
+            fh.create_dataset("initial_digests", data=digests.reshape(n, 32))
             if frames is not None:
                 unique, frame_index = [], []
                 for f in frames:
@@ -224,6 +272,69 @@ class RVEStore:
 
     def read_setup(self) -> tuple[list[RelaxParams], list | None, TangentSettings]:
         """(params per point, frames per point or None, tangent settings)."""
+        params, frames, tangent, _ = self._read_setup()
+        return params, frames, tangent
+
+    def check_setup(
+        self,
+        params: list[RelaxParams],
+        frames: list | None,
+        tangent: TangentSettings,
+        initial_states: list[RVEState],
+    ) -> None:
+        """StoreError naming ``setup.h5`` and the first item in which the store's set-up
+        differs from the given one (the job's, as :meth:`create` was given it): the number
+        of points, the relaxation settings, the tangent settings, the frames, the initial
+        states (their digests recorded in the set-up; a store written before them: the
+        states of committed step 0). A store of another job, or rewritten, is refused so.
+
+        A store that recorded no tangent method (written before the condensed tangent)
+        keeps its FD tangent: the method is then not compared."""
+        mine, my_frames, my_tangent, extra = self._read_setup()
+
+        def differs(item: str):
+            return StoreError(
+                f"{self.setup_file}: the store's set-up differs from the job's: {item} (the "
+                f"store belongs to another job or was rewritten)"
+            )
+
+        n = len(initial_states)
+        if len(params) != n or (frames is not None and len(frames) != n):
+            raise ValueError(
+                f"check_setup: {len(params)} params and "
+                f"{None if frames is None else len(frames)} frames for {n} RVEs"
+            )
+        if len(mine) != n:
+            raise differs(f"the number of Gauss points ({len(mine)} in the store, {n} in the job)")
+        k = _first_difference(mine, params)
+        if k is not None:
+            raise differs(f"the relaxation settings of Gauss point {k}")
+        stored, given = dataclasses.asdict(my_tangent), dataclasses.asdict(tangent)
+        if not extra["tangent_method"]:
+            del stored["method"], given["method"]
+        name = next((f for f in stored if stored[f] != given[f]), None)
+        if name is not None:
+            raise differs(
+                f"the tangent settings ({name}: {stored[name]!r} in the store, "
+                f"{given[name]!r} in the job)"
+            )
+        if (my_frames is None) != (frames is None):
+            where = "the store" if my_frames is None else "the job"
+            raise differs(f"the frames (none in {where})")
+        if frames is not None:
+            k = _first_difference(_digests(my_frames), _digests(frames))
+            if k is not None:
+                raise differs(f"the frame of Gauss point {k}")
+        recorded = extra["initial_digests"]
+        if recorded is None:  # written before the set-up recorded them: step 0's states
+            recorded = _digests(self.read_committed(0, range(n)))
+        k = _first_difference(recorded, _digests(initial_states))
+        if k is not None:
+            raise differs(f"the initial state of Gauss point {k}")
+
+    def _read_setup(self):
+        """read_setup's three, and {"tangent_method": whether the file records the tangent
+        method, "initial_digests": the initial states' digests per point or None}."""
         path = self.setup_file
         try:
             with files.open_h5(path) as fh:  # checksum verified (or unsealed: a warning)
@@ -237,7 +348,15 @@ class RVEStore:
                 groups = [params_from_dict(json.loads(g)) for g in json.loads(fh.attrs["params"])]
                 params = [groups[i] for i in np.array(fh["params_index"])]
                 # a store written before the condensed tangent kept the FD one
-                tangent = TangentSettings(**{"method": "fd", **json.loads(fh.attrs["tangent"])})
+                recorded = json.loads(fh.attrs["tangent"])
+                tangent = TangentSettings(**{"method": "fd", **recorded})
+                digests = None
+                if "initial_digests" in fh:
+                    table = np.array(fh["initial_digests"], np.uint8)
+                    if table.shape != (len(params), 32):
+                        raise ValueError(f"initial_digests: shape {table.shape}")
+                    digests = [row.tobytes() for row in table]
+                extra = {"tangent_method": "method" in recorded, "initial_digests": digests}
                 frames = None
                 if "frame_index" in fh:
                     unique = [_load_frame(fh["frames"][str(k)]) for k in range(len(fh["frames"]))]
@@ -252,7 +371,7 @@ class RVEStore:
             raise StoreError(
                 f"{path}: unreadable or corrupt ({type(exc).__name__}: {exc})"
             ) from None
-        return params, frames, tangent
+        return params, frames, tangent, extra
 
     # ---------------------------------------------------------------- states
     @staticmethod

@@ -260,6 +260,65 @@ def test_frames_round_trip(tmp_path, packing64, frictional):
     np.testing.assert_array_equal(restored.sigma, direct.sigma)
 
 
+def test_check_setup_names_the_first_item_that_differs_from_the_job(
+    tmp_path, packing64, frictional
+):
+    """A resume compares everything of setup.h5 that the job determines: the relaxation
+    settings, the tangent settings, the frames and the initial states (per point)."""
+    import dataclasses
+
+    state, frame = build_frame(packing64)
+    params = frictional.with_(boundary=BoundaryParams(bc="P"))
+    tangent = TangentSettings()
+    store = RVEStore(tmp_path / "rve")
+    store.create([params] * 2, [frame, frame], tangent, [state, state])
+    job = dict(params=[params] * 2, frames=[frame, frame], tangent=tangent)
+    store.check_setup(**job, initial_states=[state, state])  # the same job: passes
+    _, frames, _ = store.read_setup()  # equal, not the same objects
+    again = state.replace(positions=np.array(state.positions))
+    store.check_setup(**{**job, "frames": frames}, initial_states=[state, again])
+    other_state = state.replace(rotations=state.rotations + 1e-3)
+    other_frame = dataclasses.replace(frame, volume=frame.volume * (1 + 1e-12))
+    cases = [
+        (dict(initial_states=[state, other_state]), "the initial state of Gauss point 1"),
+        (dict(frames=[frame, other_frame]), "the frame of Gauss point 1"),
+        (dict(frames=None), r"the frames \(none in the job\)"),
+        (dict(tangent=TangentSettings(step=2e-5)), r"tangent settings \(step: 1e-05 in the"),
+        (dict(tangent=TangentSettings(method="fd")), r"tangent settings \(method: 'condensed'"),
+        (dict(params=[params, frictional]), "the relaxation settings of Gauss point 1"),
+        (
+            dict(params=[params] * 3, frames=[frame] * 3, initial_states=[state] * 3),
+            r"number of Gauss points \(2 in the store, 3 in the job",
+        ),
+    ]
+    for changes, item in cases:
+        given = {**job, "initial_states": [state, state], **changes}
+        with pytest.raises(StoreError, match=f"setup.h5: .*differs from the job's.*{item}"):
+            store.check_setup(**given)
+
+
+def test_check_setup_of_a_store_without_the_initial_digests_reads_step_0(
+    tmp_path, packing64, frictional
+):
+    """A store written before the set-up recorded its initial states' digests: the states of
+    committed step 0 are compared instead; an unrecorded tangent method is the FD one the
+    store keeps (not a difference)."""
+    import h5py
+
+    other = packing64.replace(rotations=packing64.rotations + 1e-3)
+    store = RVEStore(tmp_path / "rve")
+    store.create([frictional] * 2, None, TangentSettings(), [packing64, packing64])
+    as_written_before_checksums(store.setup_file)
+    with h5py.File(store.setup_file, "r+") as fh:
+        del fh["initial_digests"]
+        old = json.loads(fh.attrs["tangent"])
+        del old["method"]
+        fh.attrs["tangent"] = json.dumps(old)
+    store.check_setup([frictional] * 2, None, TangentSettings(), [packing64, packing64])
+    with pytest.raises(StoreError, match="setup.h5: .*the initial state of Gauss point 0"):
+        store.check_setup([frictional] * 2, None, TangentSettings(), [other, packing64])
+
+
 def test_a_store_written_before_the_condensed_tangent_keeps_the_fd_one(tmp_path, packing64):
     """Stores of earlier versions have no tangent method: they were FD stores and stay so
     (a resumed job does not change its tangent); a new store records its method."""

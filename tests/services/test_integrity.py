@@ -134,6 +134,36 @@ def test_an_altered_set_up_file_makes_resume_refuse_naming_it(tmp_path, referenc
     ctx.dispatcher.close()
 
 
+def test_a_store_of_another_job_is_refused_on_resume_naming_what_differs(tmp_path, reference):
+    """The store of a job with another seed (same relaxation settings: other packings) in
+    the job's folder: before, only the relaxation settings were compared and the resume
+    ran on the other job's RVEs; now it refuses, naming setup.h5 and the first item that
+    differs. The job's own store resumes to the uninterrupted result."""
+    import shutil
+
+    ctx, _ = remote(tmp_path)
+    other = parse_job(tomllib.loads(job_toml(steps=3).replace("seed = 0", "seed = 1")))
+    assert other.material.seed == 1
+    assert run_job(other, tmp_path / "other", remote=ctx, stop_after=1)["status"] == "interrupted"
+    out = tmp_path / "job"
+    assert run_job(_job(), out, remote=ctx, stop_after=1)["status"] == "interrupted"
+    shutil.move(out / "rve", tmp_path / "own")
+    shutil.copytree(tmp_path / "other" / "rve", out / "rve")
+    setup = out / "rve" / "setup.h5"
+    with pytest.raises(
+        JobFailed,
+        match=f"cannot resume: {setup}: the store's set-up differs from the job's: "
+        f"the initial state of Gauss point 0",
+    ):
+        run_job(_job(), out, remote=ctx, resume=True)
+    shutil.rmtree(out / "rve")
+    shutil.move(tmp_path / "own", out / "rve")
+    resumed = run_job(_job(), out, remote=ctx, resume=True)
+    ctx.dispatcher.close()
+    assert resumed["status"] == "done"
+    assert _numbers(resumed) == _numbers(reference)
+
+
 # ------------------------------------------------------------------ files that cannot be written
 NEO_HOOKE = """
 name = "nh"
