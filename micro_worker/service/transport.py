@@ -8,10 +8,11 @@ lease decides how fast a hung peer's liveliness tokens disappear (zenoh's defaul
 
 Authentication (zenoh's user/password, ``transport/auth/usrpwd``): every session of a
 deployment presents the credentials of the environment, ``FE2DEM_ZENOH_USER`` and
-``FE2DEM_ZENOH_PASSWORD`` (never on a command line, where ``ps`` shows them); a router — and any
-session with ``listen`` endpoints of its own — admits the users of its ``users_file`` (lines
-``user:password``), or, without one, the environment's user alone.  A session without the credentials of a router that has them cannot connect: it
-cannot declare a worker, answer solves or read progress.  Without credentials (the default)
+``FE2DEM_ZENOH_PASSWORD`` (never on a command line, where ``ps`` shows them); a router — and
+any session with ``listen`` endpoints of its own — admits the users of its ``users_file``
+(lines ``user:password``), or, without one, the environment's user alone.  A session without
+the credentials of a router that has them cannot connect: it cannot declare a worker, answer
+solves or read progress.  Without credentials (the default)
 nothing is authenticated, which ``fe2dem router`` allows on loopback only.
 
 Every session must be closed (``with open_session(...) as s``): zenoh's callback threads are
