@@ -51,6 +51,22 @@ def fsync_folder(folder: str | os.PathLike) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def reading() -> Iterator[None]:
+    """Mark an ``OSError`` raised inside as one of a file being read (a file read back that
+    is missing or unreadable), so that a message can say "cannot read" (:func:`was_read`)."""
+    try:
+        yield
+    except OSError as exc:
+        exc.fe2dem_read = True
+        raise
+
+
+def was_read(exc: OSError) -> bool:
+    """Whether ``exc`` was raised reading a file (:func:`reading`), not writing one."""
+    return bool(getattr(exc, "fe2dem_read", False))
+
+
 def temporary_name(path: str | os.PathLike) -> Path:
     """A unique temporary name beside ``path`` (same folder, so the rename is atomic)."""
     path = Path(path)
@@ -122,7 +138,8 @@ def sha256_of(path: str | os.PathLike, offset: int = 0) -> str:
 def read_checked(path: str | os.PathLike, sha256: str) -> bytes:
     """The bytes of ``path``, verified against ``sha256``: ChecksumError on a mismatch (a
     corrupt, truncated or altered file), FileNotFoundError when it is missing."""
-    data = Path(path).read_bytes()
+    with reading():
+        data = Path(path).read_bytes()
     if hashlib.sha256(data).hexdigest() != sha256:
         raise ChecksumError(f"{path}: checksum mismatch (corrupt or truncated file)")
     return data
@@ -167,8 +184,10 @@ def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
 
     ChecksumError names the file when its content does not match its seal, or when it is
     neither sealed nor HDF5; an unsealed HDF5 file (written before checksums) is returned
-    with a warning naming it; FileNotFoundError when it is missing."""
-    data = Path(path).read_bytes()
+    with a warning naming it; FileNotFoundError when it is missing (marked as a read:
+    :func:`was_read`)."""
+    with reading():
+        data = Path(path).read_bytes()
     head = data[: len(SEAL_MAGIC)]
     if head == SEAL_MAGIC:
         if len(data) < SEAL_SIZE or data[:SEAL_SIZE] != _seal(data):

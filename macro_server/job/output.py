@@ -59,7 +59,9 @@ class FieldWriter:
     """Writes each converged step to ``fields/step_<k>.h5`` and rewrites ``fields.xdmf``."""
 
     def __init__(self, folder: Path, mesh, fresh: bool = False):
-        """``fresh``: a new run, which drops the fields of an earlier run in ``folder``;
+        """``fresh``: a new run, which drops the fields of an earlier run in ``folder``
+        (the step files, then the XDMF index is rewritten without them; the caller has
+        removed the earlier run's checkpoint first: :meth:`JobRun.forget_earlier_run`);
         otherwise (a resume) the existing step files are read, their checksums verified
         (:class:`micro_worker.files.ChecksumError` names a file that does not match)."""
         self.folder = Path(folder)
@@ -80,6 +82,8 @@ class FieldWriter:
                 fh.create_dataset("nodes", data=np.asarray(mesh.nodes))
                 fh.create_dataset("elements", data=np.asarray(mesh.elements))
                 fh.attrs["kind"] = mesh.kind
+        if fresh:
+            self._write_xdmf()
 
     def step_file(self, step: int) -> Path:
         return self.dir / f"step_{step:05d}.h5"

@@ -52,8 +52,11 @@ verified: checkpoint.h5 and the field files carry the SHA-256 of their content
 (:func:`micro_worker.files.atomic_h5`), a remote run's ``rve/setup.h5`` too (checked, with
 the job's relaxation settings, before any worker relaxes); an altered or corrupt one stops
 the run with :class:`JobFailed` naming it. A file of the output folder that cannot be
-written ends the run the same way (:func:`file_error`), and a step whose files were not all
-written is not counted as committed.
+written (or read back) ends the run the same way (:func:`file_error`), and a step whose
+files were not all written is not counted as committed: its field file, XDMF entry and CSV
+row are dropped at once. A fresh run removes an earlier run's checkpoint.h5 and result.json
+before its fields (:meth:`JobRun.forget_earlier_run`), so a folder never holds a checkpoint
+whose fields are gone.
 """
 
 from __future__ import annotations
@@ -106,7 +109,7 @@ from macro_server.job.schema import Job
 from macro_server.rve.material import RVEMaterial
 from macro_server.rve.remote import RemoteRVEMaterial
 from macro_server.rve.setup import build_rve_material
-from micro_worker.files import ChecksumError, write_json
+from micro_worker.files import ChecksumError, fsync_folder, was_read, write_json
 from micro_worker.service.store import RVEStore, StoreError
 
 log = logging.getLogger("fe2dem.job")
@@ -462,6 +465,8 @@ class JobRun:
             0 if remote is not None else workers,
             on_packing=lambda k, total: self.tell(points_done=k),
         )
+        if not resume:  # before anything of the earlier run is dropped (its store, fields)
+            self.forget_earlier_run()
         if remote is not None and material.holds_rve_states:
             timeout = remote.batch_timeout_s
             if timeout is None:
@@ -472,6 +477,20 @@ class JobRun:
         if material.holds_rve_states:
             material.progress = lambda done, total: self.tell(points_done=done, points_total=total)
         self.material = material
+
+    def forget_earlier_run(self) -> None:
+        """A fresh run: remove an earlier run's ``checkpoint.h5`` and ``result.json`` first,
+        durably, so that an interruption before this run's first commit never leaves a
+        checkpoint whose field files (or RVE store) are gone; the fields go next
+        (:class:`FieldWriter` ``fresh``)."""
+        removed = False
+        for name in ("checkpoint.h5", "result.json"):
+            path = self.out / name
+            if path.exists():  # unlinking a missing file of a read-only folder fails
+                path.unlink()
+                removed = True
+        if removed:
+            fsync_folder(self.out)
 
     @property
     def stateful(self) -> bool:
@@ -838,15 +857,19 @@ def run_job(
 
 def file_error(exc: OSError) -> str:
     """The message of an ``OSError`` of the output folder (a read-only or full disk, a file
-    or folder without permission): "cannot write the job's files: <path>: <reason>"."""
+    or folder without permission): "cannot write the job's files: <path>: <reason>", or
+    "cannot read …" when it was raised reading a file back (a field file or checkpoint
+    that is missing or unreadable: :func:`micro_worker.files.was_read`)."""
     if exc.filename is None:
         return f"file system error ({type(exc).__name__}: {exc})"
-    return f"cannot write the job's files: {exc.filename}: {exc.strerror or exc}"
+    verb = "read" if was_read(exc) else "write"
+    return f"cannot {verb} the job's files: {exc.filename}: {exc.strerror or exc}"
 
 
 def early_result(out: Path, job: Job, status: str, message: str) -> dict:
     """result.json of a run that ended before solving a step (committed steps of an earlier
-    run, if any, stay in the checkpoint; a resumed run rewrites this file)."""
+    run, if any, stay in the checkpoint of a resumed run, which rewrites this file; a fresh
+    run has removed them)."""
     result = {"status": status, "message": message, "job": job.name, "steps": [], "gauss": None}
     write_json(out / "result.json", result)
     return result

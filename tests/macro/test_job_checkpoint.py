@@ -199,3 +199,49 @@ def test_field_files_of_the_previous_version_resume_with_a_warning(tmp_path, cap
     resumed = run_job(job, out=tmp_path / "part", workers=0, resume=True)
     assert "step_00001.h5: written without a checksum" in caplog.text
     assert without_wall(resumed) == without_wall(full) and resumed["gauss"] == full["gauss"]
+
+
+def test_an_interrupted_fresh_run_never_leaves_a_checkpoint_whose_fields_are_gone(
+    tmp_path, monkeypatch
+):
+    """Before, a fresh run in a finished run's folder unlinked the old fields/step_*.h5 at
+    once while the old checkpoint.h5 and result.json stayed until its first checkpoint: one
+    interrupted early left only fields/mesh.h5 beside the old checkpoint, and --resume then
+    failed for good ("cannot write the job's files: …/step_00004.h5: No such file"). Now
+    the checkpoint and result.json go first, so nothing is left to resume from a
+    checkpoint without its fields (a fresh run starts over), and a field file missing
+    when read back is reported as a read."""
+    from macro_server.job import runner
+
+    job = parse_job(JOB)
+    full = run_job(job, out=tmp_path, workers=0)
+
+    def crash(self, start):
+        raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(runner.JobRun, "_unloaded_step", crash)
+    with pytest.raises(RuntimeError, match="interrupted"):
+        run_job(job, out=tmp_path, workers=0)
+    monkeypatch.undo()
+    assert not (tmp_path / "checkpoint.h5").exists()
+    assert not (tmp_path / "result.json").exists()
+    assert sorted(p.name for p in (tmp_path / "fields").iterdir()) == ["mesh.h5"]
+    assert 'GridType="Uniform"' not in (tmp_path / "fields.xdmf").read_text()
+    with pytest.raises(JobFailed, match="--resume: no checkpoint"):
+        run_job(job, out=tmp_path, workers=0, resume=True)
+    again = run_job(job, out=tmp_path, workers=0)
+    assert without_wall(again) == without_wall(full) and again["gauss"] == full["gauss"]
+
+
+def test_a_field_file_missing_when_read_back_is_named_as_a_read(tmp_path):
+    """A resume whose last field file is gone: "cannot read …", not "cannot write"."""
+    job = parse_job(JOB)
+    full = run_job(job, out=tmp_path, workers=0)
+    last = tmp_path / "fields" / f"step_{len(full['steps']) - 1:05d}.h5"
+    last.unlink()
+    with pytest.raises(JobFailed) as failed:
+        run_job(job, out=tmp_path, workers=0, resume=True)
+    assert str(failed.value) == (
+        f"cannot read the job's files: {last}: No such file or directory; "
+        f"the committed steps are kept"
+    )

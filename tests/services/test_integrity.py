@@ -211,7 +211,7 @@ def test_a_read_only_job_folder_ends_fe2dem_run_with_one_line_naming_the_path(
     (point / "empty").mkdir()
     make_read_only()
     cases = [
-        (["--out", point / "done"], point / "done" / "fields" / "step_00000.h5"),
+        (["--out", point / "done"], point / "done" / "checkpoint.h5"),  # removed first
         (["--out", point / "done", "--resume"], point / "done" / "fields.xdmf"),
         (["--out", point / "empty"], point / "empty" / "fields"),
         (["--out", point / "new"], point / "new"),
