@@ -651,8 +651,7 @@ class JobRun:
             "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
             "displacements": _set_displacements(problem, start.u),
         }
-        self.write_step(0.0, start.u, ev.response, info)
-        self.checkpoint(0.0, math.nan, start.u, start.material_states)
+        self.commit(0.0, math.nan, start.u, ev.response, info, start.material_states)
 
     def _new_tally(self) -> _StepTally:
         rec = self.recorder
@@ -697,18 +696,14 @@ class JobRun:
             "displacements": _set_displacements(self.problem, u),
         }
         at_target = bool(np.any(np.isclose(record.lam_to, self.targets, rtol=0, atol=1e-12)))
-        committed = len(self.steps)
-        try:
-            self.write_step(record.lam_to, u, self.recorder.last, info)
-            self.checkpoint(
-                float(record.lam_to),
-                math.nan if at_target else float(record.next_step),
-                u,
-                record.committed_states,
-            )
-        except BaseException:  # not committed: the step list is the checkpoint's again (a
-            del self.steps[committed:]  # field file of the step is dropped on resume)
-            raise
+        self.commit(
+            float(record.lam_to),
+            math.nan if at_target else float(record.next_step),
+            u,
+            self.recorder.last,
+            info,
+            record.committed_states,
+        )
         self.tally = self._new_tally()
         self.new_steps += 1
         self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
@@ -716,6 +711,31 @@ class JobRun:
             raise _Stop
 
     # -- outputs
+    def commit(self, lam: float, next_step: float, u: np.ndarray, response, info: dict, states):
+        """Write a converged step (fields, XDMF, CSV) and commit it to the checkpoint; if any
+        of it fails the step is not committed, and the step list, the field files, the XDMF
+        index and the CSV are the checkpoint's again before the error goes on."""
+        committed = len(self.steps)
+        try:
+            self.write_step(lam, u, response, info)
+            self.checkpoint(lam, next_step, u, states)
+        except BaseException:
+            self._roll_back(committed)
+            raise
+
+    def _roll_back(self, committed: int) -> None:
+        """Drop the steps numbered >= ``committed`` (not in the checkpoint) from the step
+        list, the fields (files and XDMF) and the CSV. A folder that cannot be written keeps
+        them (a warning; the error that failed the commit is the one reported): a resume
+        drops them too."""
+        del self.steps[committed:]
+        try:
+            self.fields.truncate(committed)
+            write_load_csv(self.out / "load_displacement.csv", self.steps)
+        except OSError as exc:
+            log.warning("job %s: the step not committed stays in the fields or the CSV "
+                        "until a resume: %s", self.job.name, file_error(exc))  # fmt: skip
+
     def write_step(self, lam: float, u: np.ndarray, response, info: dict) -> dict:
         """The fields of a converged step, its row of the step list and of the load CSV."""
         gauss = _gauss_block(self.problem, u, response)

@@ -245,3 +245,21 @@ def test_a_field_file_missing_when_read_back_is_named_as_a_read(tmp_path):
         f"cannot read the job's files: {last}: No such file or directory; "
         f"the committed steps are kept"
     )
+
+
+def test_a_failed_first_commit_leaves_no_step_in_the_fields_or_the_csv(tmp_path, monkeypatch):
+    """The checkpoint of step 0 cannot be written: before, step_00000.h5 stayed in fields/,
+    fields.xdmf and load_displacement.csv though no step was committed."""
+    import errno
+
+    from macro_server.job import runner
+
+    def failing(self, lam, next_step, u, states):
+        raise OSError(errno.EROFS, "Read-only file system", str(self.checkpoint_path))
+
+    monkeypatch.setattr(runner.JobRun, "checkpoint", failing)
+    with pytest.raises(JobFailed, match="checkpoint.h5: Read-only file system; no step was"):
+        run_job(parse_job(JOB), out=tmp_path, workers=0)
+    assert sorted(p.name for p in (tmp_path / "fields").iterdir()) == ["mesh.h5"]
+    assert 'GridType="Uniform"' not in (tmp_path / "fields.xdmf").read_text()
+    assert len((tmp_path / "load_displacement.csv").read_text().splitlines()) == 1

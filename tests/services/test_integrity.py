@@ -235,7 +235,9 @@ def test_a_write_failing_mid_run_fails_the_job_naming_the_file_and_resume_contin
 ):
     """The third checkpoint write fails (EROFS, injected at the rename): the run fails with
     the file named, the steps in result.json are those of the checkpoint (memory and disk
-    agree), and --resume then ends where an undisturbed run ends."""
+    agree), and --resume then ends where an undisturbed run ends. Before, the step not
+    committed stayed in fields/, fields.xdmf and load_displacement.csv (until a resume):
+    now those agree with result.json at once."""
     import errno
 
     from micro_worker import files
@@ -266,6 +268,13 @@ def test_a_write_failing_mid_run_fails_the_job_naming_the_file_and_resume_contin
     cp = Checkpoint.read(out / "checkpoint.h5", result_digest(job), 4, False)
     assert result["status"] == "failed" and result["steps"] == cp.steps and len(cp.steps) == 2
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    steps = [f"step_{k:05d}.h5" for k in range(len(cp.steps))]
+    assert sorted(p.name for p in (out / "fields").iterdir()) == ["mesh.h5"] + steps
+    xdmf = (out / "fields.xdmf").read_text()
+    assert [name for name in steps + ["step_00002.h5"] if name in xdmf] == steps
+    assert xdmf.count('GridType="Uniform"') == len(cp.steps)
+    rows = (out / "load_displacement.csv").read_text().splitlines()[1:]
+    assert [float(r.split(",")[1]) for r in rows] == [s["load"] for s in result["steps"]]
     code, _, _ = _fe2dem("run", job, "--workers", "0", "--out", out, "--quiet", "--resume")
     assert code == 0
     full = json.loads((tmp_path / "full" / "result.json").read_text())
