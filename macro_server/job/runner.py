@@ -109,7 +109,7 @@ from macro_server.job.schema import Job
 from macro_server.rve.material import RVEMaterial
 from macro_server.rve.remote import RemoteRVEMaterial
 from macro_server.rve.setup import build_rve_material
-from micro_worker.files import ChecksumError, fsync_folder, was_read, write_json
+from micro_worker.files import ChecksumError, fsync_folder, seal_of, was_read, write_json
 from micro_worker.service.store import RVEStore, StoreError
 
 log = logging.getLogger("fe2dem.job")
@@ -714,14 +714,32 @@ class JobRun:
     def commit(self, lam: float, next_step: float, u: np.ndarray, response, info: dict, states):
         """Write a converged step (fields, XDMF, CSV) and commit it to the checkpoint; if any
         of it fails the step is not committed, and the step list, the field files, the XDMF
-        index and the CSV are the checkpoint's again before the error goes on."""
+        index and the CSV are the checkpoint's again before the error goes on — unless the
+        new checkpoint is in place (an error after its rename, such as the folder's fsync):
+        then the step is committed and everything of it is kept."""
         committed = len(self.steps)
+        before = self._checkpoint_seal()
         try:
             self.write_step(lam, u, response, info)
             self.checkpoint(lam, next_step, u, states)
         except BaseException:
+            after = self._checkpoint_seal()
+            if after is None or after != before:  # unknown, or the step is committed
+                if after is None:
+                    del self.steps[committed:]  # (the files: a resume drops what is extra)
+                raise
             self._roll_back(committed)
             raise
+
+    def _checkpoint_seal(self) -> str | None:
+        """The seal (SHA-256) of ``checkpoint.h5``: "" when there is none, None when it
+        cannot be read."""
+        try:
+            return seal_of(self.checkpoint_path) or ""
+        except FileNotFoundError:
+            return ""
+        except OSError:
+            return None
 
     def _roll_back(self, committed: int) -> None:
         """Drop the steps numbered >= ``committed`` (not in the checkpoint) from the step

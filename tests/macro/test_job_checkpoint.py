@@ -263,3 +263,42 @@ def test_a_failed_first_commit_leaves_no_step_in_the_fields_or_the_csv(tmp_path,
     assert sorted(p.name for p in (tmp_path / "fields").iterdir()) == ["mesh.h5"]
     assert 'GridType="Uniform"' not in (tmp_path / "fields.xdmf").read_text()
     assert len((tmp_path / "load_displacement.csv").read_text().splitlines()) == 1
+
+
+def test_an_error_after_the_checkpoint_is_in_place_keeps_the_committed_step(tmp_path, monkeypatch):
+    """The checkpoint's rename done, the folder's fsync fails: the step is committed, so
+    its field file, XDMF entry and CSV row stay and result.json lists it as the checkpoint
+    does (a rollback of its files would leave a checkpoint whose fields are gone)."""
+    import errno
+
+    from micro_worker import files
+
+    job = parse_job(JOB)
+    sync, replace, renamed = files.fsync_folder, files.os.replace, []
+
+    def rename(src, dst):
+        replace(src, dst)
+        if str(dst).endswith("checkpoint.h5"):
+            renamed.append(dst)
+
+    def failing(folder):
+        if len(renamed) == 3:  # step 2's checkpoint renamed: its folder's fsync fails
+            renamed.append(None)
+            raise OSError(errno.EIO, "Input/output error", str(folder))
+        return sync(folder)
+
+    monkeypatch.setattr(files.os, "replace", rename)
+    monkeypatch.setattr(files, "fsync_folder", failing)
+    result = run_job(job, out=tmp_path, workers=0)
+    monkeypatch.undo()
+    assert result["status"] == "failed", result["message"]
+    cp = Checkpoint.read(tmp_path / "checkpoint.h5", job_digest(job), 4, False)
+    assert result["steps"] == cp.steps
+    n = len(cp.steps)
+    assert sorted(p.name for p in (tmp_path / "fields").iterdir()) == ["mesh.h5"] + [
+        f"step_{k:05d}.h5" for k in range(n)
+    ]
+    assert (tmp_path / "fields.xdmf").read_text().count('GridType="Uniform"') == n
+    assert len((tmp_path / "load_displacement.csv").read_text().splitlines()) == 1 + n
+    resumed = run_job(job, out=tmp_path, workers=0, resume=True)
+    assert resumed["status"] == "done"
