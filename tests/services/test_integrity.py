@@ -362,6 +362,10 @@ def _writes(monkeypatch, crash_at=None):
         )
     )  # fmt: skip
     monkeypatch.setattr(os, "link", lambda src, dst: event("link", dst, lambda: link(src, dst)))
+    if crash_at is not None:  # a killed process rolls nothing back: a failed commit's rollback
+        from macro_server.job.runner import JobRun  # (an error, not a crash) does not run
+
+        monkeypatch.setattr(JobRun, "_roll_back", lambda self, committed: None)
     return events
 
 
