@@ -54,8 +54,11 @@ compared with the job's relaxation and tangent settings, frames and initial stat
 any worker relaxes: :meth:`~micro_worker.service.store.RVEStore.check_setup` refuses the
 store of another job, naming what differs); an altered or corrupt one stops
 the run with :class:`JobFailed` naming it. A file of the output folder that cannot be
-written ends the run the same way (:func:`file_error`), and a step whose files were not all
-written is not counted as committed.
+written (or read back) ends the run the same way (:func:`file_error`), and a step whose
+files were not all written is not counted as committed: its field file, XDMF entry and CSV
+row are dropped at once. A fresh run removes an earlier run's checkpoint.h5 and result.json
+before its fields (:meth:`JobRun.forget_earlier_run`), so a folder never holds a checkpoint
+whose fields are gone.
 """
 
 from __future__ import annotations
@@ -108,7 +111,7 @@ from macro_server.job.schema import Job
 from macro_server.rve.material import RVEMaterial
 from macro_server.rve.remote import RemoteRVEMaterial
 from macro_server.rve.setup import build_rve_material
-from micro_worker.files import ChecksumError, write_json
+from micro_worker.files import ChecksumError, fsync_folder, seal_of, was_read, write_json
 from micro_worker.service.store import RVEStore, StoreError
 
 log = logging.getLogger("fe2dem.job")
@@ -464,6 +467,8 @@ class JobRun:
             0 if remote is not None else workers,
             on_packing=lambda k, total: self.tell(points_done=k),
         )
+        if not resume:  # before anything of the earlier run is dropped (its store, fields)
+            self.forget_earlier_run()
         if remote is not None and material.holds_rve_states:
             timeout = remote.batch_timeout_s
             if timeout is None:
@@ -474,6 +479,20 @@ class JobRun:
         if material.holds_rve_states:
             material.progress = lambda done, total: self.tell(points_done=done, points_total=total)
         self.material = material
+
+    def forget_earlier_run(self) -> None:
+        """A fresh run: remove an earlier run's ``checkpoint.h5`` and ``result.json`` first,
+        durably, so that an interruption before this run's first commit never leaves a
+        checkpoint whose field files (or RVE store) are gone; the fields go next
+        (:class:`FieldWriter` ``fresh``)."""
+        removed = False
+        for name in ("checkpoint.h5", "result.json"):
+            path = self.out / name
+            if path.exists():  # unlinking a missing file of a read-only folder fails
+                path.unlink()
+                removed = True
+        if removed:
+            fsync_folder(self.out)
 
     @property
     def stateful(self) -> bool:
@@ -634,8 +653,7 @@ class JobRun:
             "reactions": {k: v.tolist() for k, v in problem.reactions(ev.residual).items()},
             "displacements": _set_displacements(problem, start.u),
         }
-        self.write_step(0.0, start.u, ev.response, info)
-        self.checkpoint(0.0, math.nan, start.u, start.material_states)
+        self.commit(0.0, math.nan, start.u, ev.response, info, start.material_states)
 
     def _new_tally(self) -> _StepTally:
         rec = self.recorder
@@ -680,18 +698,14 @@ class JobRun:
             "displacements": _set_displacements(self.problem, u),
         }
         at_target = bool(np.any(np.isclose(record.lam_to, self.targets, rtol=0, atol=1e-12)))
-        committed = len(self.steps)
-        try:
-            self.write_step(record.lam_to, u, self.recorder.last, info)
-            self.checkpoint(
-                float(record.lam_to),
-                math.nan if at_target else float(record.next_step),
-                u,
-                record.committed_states,
-            )
-        except BaseException:  # not committed: the step list is the checkpoint's again (a
-            del self.steps[committed:]  # field file of the step is dropped on resume)
-            raise
+        self.commit(
+            float(record.lam_to),
+            math.nan if at_target else float(record.next_step),
+            u,
+            self.recorder.last,
+            info,
+            record.committed_states,
+        )
         self.tally = self._new_tally()
         self.new_steps += 1
         self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
@@ -699,6 +713,49 @@ class JobRun:
             raise _Stop
 
     # -- outputs
+    def commit(self, lam: float, next_step: float, u: np.ndarray, response, info: dict, states):
+        """Write a converged step (fields, XDMF, CSV) and commit it to the checkpoint; if any
+        of it fails the step is not committed, and the step list, the field files, the XDMF
+        index and the CSV are the checkpoint's again before the error goes on — unless the
+        new checkpoint is in place (an error after its rename, such as the folder's fsync):
+        then the step is committed and everything of it is kept."""
+        committed = len(self.steps)
+        before = self._checkpoint_seal()
+        try:
+            self.write_step(lam, u, response, info)
+            self.checkpoint(lam, next_step, u, states)
+        except BaseException:
+            after = self._checkpoint_seal()
+            if after is None or after != before:  # unknown, or the step is committed
+                if after is None:
+                    del self.steps[committed:]  # (the files: a resume drops what is extra)
+                raise
+            self._roll_back(committed)
+            raise
+
+    def _checkpoint_seal(self) -> str | None:
+        """The seal (SHA-256) of ``checkpoint.h5``: "" when there is none, None when it
+        cannot be read."""
+        try:
+            return seal_of(self.checkpoint_path) or ""
+        except FileNotFoundError:
+            return ""
+        except OSError:
+            return None
+
+    def _roll_back(self, committed: int) -> None:
+        """Drop the steps numbered >= ``committed`` (not in the checkpoint) from the step
+        list, the fields (files and XDMF) and the CSV. A folder that cannot be written keeps
+        them (a warning; the error that failed the commit is the one reported): a resume
+        drops them too."""
+        del self.steps[committed:]
+        try:
+            self.fields.truncate(committed)
+            write_load_csv(self.out / "load_displacement.csv", self.steps)
+        except OSError as exc:
+            log.warning("job %s: the step not committed stays in the fields or the CSV "
+                        "until a resume: %s", self.job.name, file_error(exc))  # fmt: skip
+
     def write_step(self, lam: float, u: np.ndarray, response, info: dict) -> dict:
         """The fields of a converged step, its row of the step list and of the load CSV."""
         gauss = _gauss_block(self.problem, u, response)
@@ -840,15 +897,19 @@ def run_job(
 
 def file_error(exc: OSError) -> str:
     """The message of an ``OSError`` of the output folder (a read-only or full disk, a file
-    or folder without permission): "cannot write the job's files: <path>: <reason>"."""
+    or folder without permission): "cannot write the job's files: <path>: <reason>", or
+    "cannot read …" when it was raised reading a file back (a field file or checkpoint
+    that is missing or unreadable: :func:`micro_worker.files.was_read`)."""
     if exc.filename is None:
         return f"file system error ({type(exc).__name__}: {exc})"
-    return f"cannot write the job's files: {exc.filename}: {exc.strerror or exc}"
+    verb = "read" if was_read(exc) else "write"
+    return f"cannot {verb} the job's files: {exc.filename}: {exc.strerror or exc}"
 
 
 def early_result(out: Path, job: Job, status: str, message: str) -> dict:
     """result.json of a run that ended before solving a step (committed steps of an earlier
-    run, if any, stay in the checkpoint; a resumed run rewrites this file)."""
+    run, if any, stay in the checkpoint of a resumed run, which rewrites this file; a fresh
+    run has removed them)."""
     result = {"status": status, "message": message, "job": job.name, "steps": [], "gauss": None}
     write_json(out / "result.json", result)
     return result

@@ -241,7 +241,7 @@ def test_a_read_only_job_folder_ends_fe2dem_run_with_one_line_naming_the_path(
     (point / "empty").mkdir()
     make_read_only()
     cases = [
-        (["--out", point / "done"], point / "done" / "fields" / "step_00000.h5"),
+        (["--out", point / "done"], point / "done" / "checkpoint.h5"),  # removed first
         (["--out", point / "done", "--resume"], point / "done" / "fields.xdmf"),
         (["--out", point / "empty"], point / "empty" / "fields"),
         (["--out", point / "new"], point / "new"),
@@ -265,7 +265,9 @@ def test_a_write_failing_mid_run_fails_the_job_naming_the_file_and_resume_contin
 ):
     """The third checkpoint write fails (EROFS, injected at the rename): the run fails with
     the file named, the steps in result.json are those of the checkpoint (memory and disk
-    agree), and --resume then ends where an undisturbed run ends."""
+    agree), and --resume then ends where an undisturbed run ends. Before, the step not
+    committed stayed in fields/, fields.xdmf and load_displacement.csv (until a resume):
+    now those agree with result.json at once."""
     import errno
 
     from micro_worker import files
@@ -296,6 +298,13 @@ def test_a_write_failing_mid_run_fails_the_job_naming_the_file_and_resume_contin
     cp = Checkpoint.read(out / "checkpoint.h5", result_digest(job), 4, False)
     assert result["status"] == "failed" and result["steps"] == cp.steps and len(cp.steps) == 2
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    steps = [f"step_{k:05d}.h5" for k in range(len(cp.steps))]
+    assert sorted(p.name for p in (out / "fields").iterdir()) == ["mesh.h5"] + steps
+    xdmf = (out / "fields.xdmf").read_text()
+    assert [name for name in steps + ["step_00002.h5"] if name in xdmf] == steps
+    assert xdmf.count('GridType="Uniform"') == len(cp.steps)
+    rows = (out / "load_displacement.csv").read_text().splitlines()[1:]
+    assert [float(r.split(",")[1]) for r in rows] == [s["load"] for s in result["steps"]]
     code, _, _ = _fe2dem("run", job, "--workers", "0", "--out", out, "--quiet", "--resume")
     assert code == 0
     full = json.loads((tmp_path / "full" / "result.json").read_text())
@@ -383,6 +392,10 @@ def _writes(monkeypatch, crash_at=None):
         )
     )  # fmt: skip
     monkeypatch.setattr(os, "link", lambda src, dst: event("link", dst, lambda: link(src, dst)))
+    if crash_at is not None:  # a killed process rolls nothing back: a failed commit's rollback
+        from macro_server.job.runner import JobRun  # (an error, not a crash) does not run
+
+        monkeypatch.setattr(JobRun, "_roll_back", lambda self, committed: None)
     return events
 
 
