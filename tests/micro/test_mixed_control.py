@@ -1,0 +1,183 @@
+"""Mixed stress/strain control of the periodic cell (micro_worker.dem.mixed): per component F or
+σ prescribed, the stress-controlled components of F found by an outer Newton iteration on the
+condensed tangent of the relaxation."""
+
+import time
+
+import numpy as np
+import pytest
+
+from micro_worker.dem.mixed import (
+    MixedControl,
+    MixedParams,
+    cauchy_tangent,
+    isotropic_compression,
+    pressure_shear,
+    run_mixed,
+)
+from micro_worker.dem.packing import generate_packing
+from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
+
+from helpers import KN, KT, triangular_lattice
+
+R = 1.0
+OVERLAP0 = 1e-3
+SPACING = 2 * R - OVERLAP0
+
+
+def lattice_pressure(spacing):
+    """p = √3 k_n δ / a (tests/micro/test_lattice.py)."""
+    return np.sqrt(3) * KN * (2 * R - spacing) / spacing
+
+
+def test_cauchy_tangent_is_the_derivative_of_sigma():
+    """∂σ/∂F from A = ∂P/∂F against central differences of σ = sym(J⁻¹ P Fᵀ) for a smooth P(F)."""
+    M = np.array([[2.0, 0.3], [-0.4, 1.5]])
+
+    def piola(F):
+        return F @ M + 0.7 * F @ F.T @ F - np.linalg.inv(F).T
+
+    def cauchy(F):
+        s = piola(F) @ F.T / np.linalg.det(F)
+        return 0.5 * (s + s.T)
+
+    F0 = np.array([[1.1, 0.2], [0.05, 0.9]])
+    h = 1e-6
+    A = np.empty((2, 2, 2, 2))
+    D = np.empty((2, 2, 2, 2))
+    for k in range(2):
+        for L in range(2):
+            dF = np.zeros((2, 2))
+            dF[k, L] = h
+            A[:, :, k, L] = (piola(F0 + dF) - piola(F0 - dF)) / (2 * h)
+            D[:, :, k, L] = (cauchy(F0 + dF) - cauchy(F0 - dF)) / (2 * h)
+    np.testing.assert_allclose(cauchy_tangent(A, piola(F0), F0), D, rtol=1e-7, atol=1e-8)
+
+
+def test_control_description_is_checked_and_frozen():
+    with pytest.raises(ValueError, match="modes"):
+        MixedControl(("sigma", "P", "F"), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="shape"):
+        MixedControl(("sigma",) * 3, np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="F22 must be > 0"):
+        MixedControl(("sigma", "F", "F"), np.zeros((1, 3)))
+    c = pressure_shear(100.0, 0.01, 4)
+    assert c.modes == ("sigma", "F", "sigma") and c.steps == 4
+    with pytest.raises(ValueError):
+        c.targets[0, 0] = 1.0
+    with pytest.raises(ValueError, match="max_step"):
+        MixedParams(max_step=0.0)
+
+
+@pytest.fixture(scope="module")
+def lattice_params():
+    return RelaxParams(contact=LinearCoulomb(kn=KN, kt=KT, mu=10.0), tol=1e-10, stress_tol=1e-10)
+
+
+def test_lattice_reaches_the_pressure_of_its_bulk_modulus(lattice_params):
+    """Isotropic stress control of the perfect lattice to p = 2 p₀: the cell contracts
+    isotropically to the exact finite-strain stretch, and the volumetric strain is the linear
+    bulk modulus' Δp / K, K = −dp/d(det F) = √3 k_n r / a₀, to O(ε)."""
+    state = triangular_lattice(8, 8, R, SPACING)
+    p0 = lattice_pressure(SPACING)
+    target = 2.0 * p0
+    control = isotropic_compression(target, 1, p0)
+    res = run_mixed(state, control, lattice_params, MixedParams(rtol=1e-8))
+    assert res.status == "done", res.message
+    F = np.array(res.F[-1])
+    sigma = np.array(res.sigma[-1])
+    np.testing.assert_allclose(sigma, -target * np.eye(2), rtol=1e-8, atol=1e-8 * target)
+    assert abs(F[0, 1]) < 1e-10 and F[0, 0] == pytest.approx(F[1, 1], rel=1e-10)
+    # exact: p = √3 k_n (2r / a − 1), a = λ a₀
+    lam = 2 * R / (SPACING * (1 + target / (np.sqrt(3) * KN)))
+    ev = res.volumetric_strain[-1]
+    assert ev == pytest.approx(lam**2 - 1, rel=1e-6)
+    bulk = np.sqrt(3) * KN * R / SPACING
+    linear = -(target - p0) / bulk
+    assert ev == pytest.approx(linear, rel=3e-3)  # O(ε) = 1e-3 apart
+    assert res.outer[-1] <= 3, res.outer
+
+
+def test_lattice_ramp_meets_every_target(lattice_params):
+    """A compression–unloading–reloading cycle in stress, each increment within 1e-3."""
+    state = triangular_lattice(8, 8, R, SPACING)
+    p0 = lattice_pressure(SPACING)
+    p = p0 * np.array([1.5, 2.0, 1.2, 0.6, 1.4, 2.5])
+    targets = np.stack([-p, np.zeros_like(p), -p], axis=1)
+    res = run_mixed(state, MixedControl(("sigma",) * 3, targets), lattice_params)
+    assert res.status == "done", res.message
+    assert max(res.stress_error) <= 1e-3
+    np.testing.assert_allclose(res.p[1:], p, rtol=1e-3)
+    # elastic: the strains follow the pressure back and forth (same p, same strain)
+    ev = np.array(res.volumetric_strain)
+    assert ev[2] < ev[1] < ev[3] < 0 < ev[4]
+
+
+@pytest.fixture(scope="module")
+def jammed():
+    state, report = generate_packing(64, seed=1, pressure=100.0)
+    return state, report.pressure
+
+
+def _granular(update="path"):
+    return RelaxParams(
+        contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), tol=1e-5, stress_tol=1e-5,
+        max_iter=200_000, spring_update=update, fallback="damped",
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("update", ["path", "increment"])
+def test_constant_pressure_shear_holds_the_pressure(jammed, update):
+    """σ11 = σ22 = −p within 1e-3 of p at every increment while F12 grows to 0.01."""
+    state, _ = jammed
+    p = 100.0
+    res = run_mixed(state, pressure_shear(p, 0.01, 10), _granular(update))
+    assert res.status == "done", res.message
+    assert len(res.sigma) == 11
+    assert max(res.stress_error[1:]) <= 1e-3, res.stress_error
+    for s in res.sigma[1:]:
+        assert abs(s[0][0] + p) <= 1e-3 * p and abs(s[1][1] + p) <= 1e-3 * p
+    assert [F[0][1] for F in res.F[1:]] == pytest.approx(np.linspace(0.001, 0.01, 10), abs=1e-15)
+    # the packing is sheared: q/p mobilized, and it dilates or contracts freely
+    assert res.q_over_p[-1] > 0.1
+    print(update, res.outer, res.stress_error, res.volumetric_strain[-1], res.q_over_p[-1])
+
+
+def test_tension_on_a_cohesionless_packing_collapses(jammed):
+    """σ = +0.2 p I is out of reach without cohesion: detected and reported, not looped on."""
+    state, p0 = jammed
+    targets = np.array([[-0.5 * p0, 0.0, -0.5 * p0], [0.2 * p0, 0.0, 0.2 * p0]])
+    t0 = time.perf_counter()
+    res = run_mixed(state, MixedControl(("sigma",) * 3, targets), _granular(), MixedParams())
+    wall = time.perf_counter() - t0
+    assert res.status == "collapse", (res.status, res.message)
+    assert "increment 2" in res.message and "collapses" in res.message
+    assert len(res.sigma) == 2  # the first increment (half the pressure) was followed
+    assert res.stress_error[1] <= 1e-3
+    assert wall < 120
+    print(res.message, wall)
+
+
+def test_shear_stress_beyond_the_strength_collapses(jammed):
+    """σ12 = 0.9 p under σ11 = σ22 = −p: beyond the strength of a μ = 0.5 packing."""
+    state, _ = jammed
+    p = 100.0
+    q = np.array([0.2, 0.9]) * p
+    targets = np.stack([-np.full(2, p), q, -np.full(2, p)], axis=1)
+    t0 = time.perf_counter()
+    res = run_mixed(state, MixedControl(("sigma",) * 3, targets), _granular())
+    wall = time.perf_counter() - t0
+    assert res.status == "collapse", (res.status, res.message)
+    assert "increment 2" in res.message
+    assert res.stress_error[1] <= 1e-3
+    assert wall < 180
+    print(res.message, wall, res.cutbacks)
+
+
+def test_strain_only_control_is_the_relaxation(jammed):
+    state, _ = jammed
+    params = _granular()
+    targets = np.array([[1.0, 2e-3, 1.0]])
+    res = run_mixed(state, MixedControl(("F",) * 3, targets), params)
+    direct = relax(relax(state, np.eye(2), params).state, [[1.0, 2e-3], [0.0, 1.0]], params)
+    np.testing.assert_array_equal(np.array(res.sigma[-1]), direct.sigma)
