@@ -70,6 +70,44 @@ def summary(data) -> str:
     )
 
 
+def run_mixed_control(state, control, params, mixed=None, log=None):
+    """Follow the mixed stress/strain path ``control`` (:class:`~micro_worker.dem.mixed.
+    MixedControl`) in the periodic cell; returns (the JSON dict, the
+    :class:`~micro_worker.dem.mixed.MixedResult`). ``log`` gets one line per increment: the
+    stress error, outer iterations, volumetric strain, p, q/p and the coordination number."""
+    from micro_worker.dem.mixed import run_mixed
+
+    def on_step(k, out):
+        if log is not None:
+            log(
+                f"increment {k}: stress error {out.stress_error[-1]:.2e}, outer "
+                f"{out.outer[-1]}, eps_v {out.volumetric_strain[-1]:.5g}, "
+                f"p {out.p[-1]:.5g}, q/p {out.q_over_p[-1]:.4f}, Z {out.coordination[-1]:.3f}"
+            )
+
+    result = run_mixed(state, control, params, mixed, on_step=on_step)
+    data = result.to_json()
+    data["gamma"] = [float(F[0][1]) for F in result.F]
+    data["targets"] = control.targets.tolist()
+    data["bc"] = "periodic"
+    return data, result
+
+
+def mixed_summary(data) -> str:
+    """One line on a :func:`run_mixed_control` result."""
+    import numpy as np
+
+    errors = data["stress_error"][1:] or [0.0]
+    outer = data["outer"][1:] or [0]
+    return (
+        f"{data['status']}: {len(data['sigma']) - 1} increments, max stress error "
+        f"{max(errors):.2e}, mean outer iterations {np.mean(outer):.2f}, final eps_v "
+        f"{data['volumetric_strain'][-1] if data['sigma'] else 0:.5g}, p "
+        f"{data['p'][-1] if data['sigma'] else math.nan:.5g}, q/p "
+        f"{data['q_over_p'][-1] if data['sigma'] else math.nan:.4f}, wall {data['wall_s']:.2f} s"
+    )
+
+
 def bounds_study(state, path, params, eps_f, eps_study=(), cutbacks=0, log=None) -> dict:
     """``path`` on one packing under the periodic cell and D, P, S at ``eps_f``, then D, P, S
     at each further penalty of ``eps_study`` (keys ``"<bc>@eps_f=<value>"``).

@@ -1,6 +1,6 @@
 """The ``fe2dem`` command line.
 
-    fe2dem rve shear|bounds|size-study   single-RVE runs                   (services.cli.rve)
+    fe2dem rve shear|compress|biaxial|bounds|size-study   single-RVE runs   (services.cli.rve)
     fe2dem run JOB.toml [--workers N]     a two-scale job                   (services.cli.run)
     fe2dem router --listen tcp/127.0.0.1:7447                               (services.cli.deploy)
     fe2dem worker --connect tcp/127.0.0.1:7447 --store DIR                  (services.cli.deploy)

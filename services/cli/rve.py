@@ -1,4 +1,4 @@
-"""``fe2dem rve shear|bounds|size-study``: single-RVE (micro-scale) runs.
+"""``fe2dem rve shear|compress|biaxial|bounds|size-study``: single-RVE (micro-scale) runs.
 
 This module parses and checks the options, builds the contact law, the loading path and
 the packing from them, calls :mod:`services.studies`, writes the JSON and the figures
@@ -7,7 +7,8 @@ cell before anything else (:func:`micro_worker.dem.packing.settle_packing`: the 
 of every constraint, D, P and S included, comes from that periodic equilibrium); one that
 cannot carry load is refused (exit status 2). Exit status 1: the packing could not be
 generated or settled, no frame could be built or a relaxation failed (the results written so
-far are kept).
+far are kept), or, under mixed control (``compress``, ``shear --constant-pressure``), the
+stress targets could not be met or the sample collapsed.
 """
 
 from __future__ import annotations
@@ -40,6 +41,20 @@ def add_parsers(sub) -> None:
     )
     _add_rve_options(shear, shear=True)
     shear.set_defaults(handler=rve_shear)
+    compress = rve_sub.add_parser(
+        "compress",
+        help="isotropic compression of the periodic cell to a pressure (stress control)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_rve_options(compress, shear=False, compress=True)
+    compress.set_defaults(handler=rve_compress, gamma=0.0)
+    biaxial = rve_sub.add_parser(
+        "biaxial",
+        help="drained biaxial compression: F22 shrinks, sigma11 = -p held (mixed control)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_rve_options(biaxial, shear=False, biaxial=True)
+    biaxial.set_defaults(handler=rve_biaxial, gamma=0.0)
     bounds = rve_sub.add_parser(
         "bounds",
         help="simple shear of one packing under D, P, S and the periodic cell",
@@ -56,8 +71,12 @@ def add_parsers(sub) -> None:
     size.set_defaults(handler=rve_size_study)
 
 
-def _add_rve_options(cmd, shear: bool):
-    """The options of ``rve shear`` (``shear=True``) and ``rve bounds``."""
+def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = False):
+    """The options of ``rve shear`` (``shear=True``), ``rve bounds``, ``rve compress``
+    (``compress=True``: the generation pressure is ``--initial-pressure``, ``--pressure`` the
+    target) and ``rve biaxial`` (``biaxial=True``: ``--pressure`` the generation and the
+    confining pressure); compress and biaxial in the periodic cell only."""
+    mixed = compress or biaxial
     g = cmd.add_argument_group("packing")
     g.add_argument(
         "--packing",
@@ -85,13 +104,18 @@ def _add_rve_options(cmd, shear: bool):
     g.add_argument("--distribution", choices=DISTRIBUTIONS, default=DISTRIBUTIONS[0])
     g.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
     g.add_argument(
-        "--pressure",
-        type=positive_float("--pressure"),
+        "--initial-pressure" if compress else "--pressure",
+        dest="pressure",
+        type=positive_float("--initial-pressure" if compress else "--pressure"),
         default=100.0,
-        help="confining pressure of the generated packing (force/length)",
+        help="confining pressure of the generated packing (force/length)"
+        + ("; with --constant-pressure also the pressure held during the shear" if shear else "")
+        + ("; also the confining pressure sigma11 = -p held" if biaxial else ""),
     )
     g = cmd.add_argument_group("model")
-    if shear:
+    if mixed:
+        pass
+    elif shear:
         g.add_argument(
             "--bc",
             choices=BC_NAMES,
@@ -123,11 +147,50 @@ def _add_rve_options(cmd, shear: bool):
     g.add_argument("--kt", type=nonneg_float("--kt"), default=None, help="default kn/2")
     g.add_argument("--mu", type=nonneg_float("--mu"), default=LinearCoulomb.mu)
     g = cmd.add_argument_group("loading")
-    g.add_argument("--gamma", type=float, default=0.1)
-    g.add_argument("--steps", type=int_at_least("--steps", 1), default=500)
+    if compress:
+        g.add_argument(
+            "--pressure",
+            dest="target_pressure",
+            type=positive_float("--pressure"),
+            required=True,
+            help="pressure to compress to: sigma11 = sigma22 = -p_k, sigma12 = 0, p_k from the "
+            "packing's pressure to this one in --steps equal increments",
+        )
+        g.add_argument("--steps", type=int_at_least("--steps", 1), default=10)
+    elif biaxial:
+        g.add_argument(
+            "--strain",
+            type=positive_float("--strain"),
+            default=0.05,
+            help="axial compressive strain: F22 = 1 - k strain / steps, F12 = 0",
+        )
+        g.add_argument("--steps", type=int_at_least("--steps", 1), default=50)
+    else:
+        g.add_argument("--gamma", type=float, default=0.1)
+        g.add_argument("--steps", type=int_at_least("--steps", 1), default=500)
     if shear:
         g.add_argument(
             "--path", type=Path, help="file of F's (F11 F12 F21 F22 per line) instead of shear"
+        )
+        g.add_argument(
+            "--constant-pressure",
+            action="store_true",
+            help="hold sigma11 = sigma22 = -p (p = --pressure) while F12 grows: "
+            "constant-pressure simple shear of the periodic cell (mixed control)",
+        )
+    if shear or mixed:
+        g.add_argument(
+            "--stress-tol",
+            type=positive_float("--stress-tol"),
+            default=1e-3,
+            help="mixed control: relative error allowed on the stress-controlled components "
+            "(of the largest stress for a zero target)",
+        )
+        g.add_argument(
+            "--max-outer",
+            type=int_at_least("--max-outer", 1),
+            default=20,
+            help="mixed control: outer (Newton) iterations per increment attempt",
         )
     g = cmd.add_argument_group("relaxation")
     g.add_argument("--method", choices=list(METHODS), default=RelaxParams.method)
@@ -152,9 +215,10 @@ def _add_rve_options(cmd, shear: bool):
         help="halve a failing increment up to this many times (default 4)",
     )
     g = cmd.add_argument_group("output")
-    if shear:
+    if shear or mixed:
         g.add_argument("--json", type=Path, help="write the response as JSON")
-        g.add_argument("--plot", type=Path, help="write a stress-strain plot (PNG)")
+        if shear:
+            g.add_argument("--plot", type=Path, help="write a stress-strain plot (PNG)")
         g.add_argument("--save-state", type=Path, help="write the final RVE state (HDF5)")
     else:
         g.add_argument(
@@ -261,6 +325,12 @@ def _setup(args):
 
 def rve_shear(args) -> int:
     """``fe2dem rve shear``."""
+    if args.constant_pressure:
+        if args.bc != "periodic":
+            raise CliError(f"--constant-pressure needs --bc periodic, got --bc {args.bc}")
+        if args.path:
+            raise CliError("--constant-pressure shears along F12: it takes no --path")
+        return _mixed_command(args, "shear")
     from micro_worker.dem.frame import FrameError
     from micro_worker.files import write_json
     from services.plots import plot_shear
@@ -295,6 +365,79 @@ def rve_shear(args) -> int:
         print(summary(data))
     if result.status != "done":
         print(f"fe2dem: relaxation failed: {result.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def rve_compress(args) -> int:
+    """``fe2dem rve compress``."""
+    return _mixed_command(args, "compress")
+
+
+def rve_biaxial(args) -> int:
+    """``fe2dem rve biaxial``."""
+    if args.strain >= 1:
+        raise CliError(f"--strain must be < 1, got {args.strain}")
+    return _mixed_command(args, "biaxial")
+
+
+def _mixed_command(args, kind: str) -> int:
+    """``rve compress`` (``kind`` "compress"), ``rve biaxial`` ("biaxial") and ``rve shear
+    --constant-pressure`` ("shear"): a mixed stress/strain path of the periodic cell
+    (:mod:`micro_worker.dem.mixed`)."""
+    from micro_worker.dem.mixed import (
+        MixedParams,
+        biaxial_compression,
+        isotropic_compression,
+        pressure_shear,
+    )
+    from micro_worker.files import write_json
+    from services.plots import plot_shear
+    from services.studies import mixed_summary, run_mixed_control
+
+    try:
+        params, _, state, origin = _setup(args)
+    except RuntimeError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"packing: {origin}", file=sys.stderr)
+    mixed = MixedParams(rtol=args.stress_tol, max_outer=args.max_outer, max_cutbacks=args.cutbacks)
+    if kind == "compress":
+        import numpy as np
+
+        from micro_worker.dem.relax import relax
+
+        start = relax(state, state.F, params)  # the packing's own pressure: where the ramp starts
+        if not start.converged:
+            print(f"fe2dem: the packing did not relax: {', '.join(start.flags)}", file=sys.stderr)
+            return 1
+        p0 = float(-0.5 * np.trace(start.sigma))
+        control = isotropic_compression(args.target_pressure, args.steps, p0)
+    elif kind == "biaxial":
+        control = biaxial_compression(args.pressure, args.strain, args.steps)
+    else:
+        control = pressure_shear(args.pressure, args.gamma, args.steps)
+    data, result = run_mixed_control(
+        state, control, params, mixed, log=None if args.quiet else _stderr
+    )
+    data["command"] = "shear --constant-pressure" if kind == "shear" else kind
+    if args.json:
+        write_json(args.json, data)
+    if args.save_state and result.final_state is not None:
+        import h5py
+
+        from micro_worker.dem.state import save_state
+        from micro_worker.files import atomic_path
+
+        with atomic_path(args.save_state) as tmp, h5py.File(tmp, "w") as fh:
+            save_state(fh.create_group("rve"), result.final_state)
+    if getattr(args, "plot", None) and result.sigma:
+        plot_shear(data, args.plot)
+    if not args.quiet:
+        print(mixed_summary(data))
+    if result.status != "done":
+        print(f"fe2dem: mixed control {result.status}: {result.message}", file=sys.stderr)
         return 1
     return 0
 
