@@ -65,17 +65,23 @@ INDEX = ((0, 0), (0, 1), (1, 1))
 """(i, j) of each pair of :data:`COMPONENTS` in F and σ."""
 
 MODES = ("F", "sigma")
-"""Per pair: the component of F, or of the Cauchy stress σ (tension positive), is prescribed."""
+"""Per pair: the component of F, or of the stress (tension positive), is prescribed."""
+
+MEASURES = ("cauchy", "piola")
+"""MixedControl.measure: the prescribed stress is the Cauchy stress σ or the first
+Piola–Kirchhoff stress P = J σ F⁻ᵀ (its components P11, P12, P22)."""
 
 
 @dataclass(frozen=True, eq=False)
 class MixedControl:
     """A mixed load path: ``modes[c]`` ("F" or "sigma") for each pair c of
     :data:`COMPONENTS` (11, 12, 22) and ``targets[k, c]`` its value at increment k + 1
-    (F_c, or σ_c); F21 = 0 throughout.  Increment 0 is the initial state (not prescribed)."""
+    (F_c, or σ_c); F21 = 0 throughout.  Increment 0 is the initial state (not prescribed).
+    ``measure``: "cauchy" (σ, the default) or "piola" (P11, P12, P22 of P = J σ F⁻ᵀ)."""
 
     modes: tuple
     targets: np.ndarray
+    measure: str = "cauchy"
 
     def __post_init__(self):
         modes = tuple(self.modes)
@@ -89,6 +95,8 @@ class MixedControl:
         for c, m in enumerate(modes):
             if m == "F" and c != 1 and np.any(targets[:, c] <= 0):
                 raise ValueError(f"targets: F{COMPONENTS[c]} must be > 0")
+        if self.measure not in MEASURES:
+            raise ValueError(f"measure: {self.measure!r} is not one of {list(MEASURES)}")
         targets.setflags(write=False)
         object.__setattr__(self, "modes", modes)
         object.__setattr__(self, "targets", targets)
@@ -199,12 +207,12 @@ class MixedResult:
     """Response along a :class:`MixedControl`; index 0 is the initial state.
 
     Per increment: F, σ, P, ``stress_error`` (the largest |σ_i − σ̂_i| / max(|σ̂_i|, s_ref)
-    over the stress-controlled components; 0 at index 0), ``outer`` (outer iterations, all
-    attempts), ``iterations`` (relaxation iterations, all attempts), ``relaxations``,
-    ``substeps``, ``contacts``, ``coordination`` (Z over non-rattlers: particles left with
-    fewer than 2 contacts with friction, 3 without, removed iteratively), ``mean_contacts``
-    2 N_c / N, ``volumetric_strain``
-    det F − 1, p = −tr σ / 2, q = √((σ11 − σ22)²/4 + σ12²) and q/p.
+    over the stress-controlled components, of P under ``measure = "piola"``; 0 at index 0),
+    ``outer`` (outer iterations, all attempts), ``iterations`` (relaxation iterations, all
+    attempts), ``relaxations``, ``substeps``, ``contacts``, ``coordination`` (Z over
+    non-rattlers: particles left with fewer than 2 contacts with friction, 3 without, removed
+    iteratively), ``mean_contacts`` 2 N_c / N, ``volumetric_strain`` det F − 1,
+    p = −tr σ / 2, q = √((σ11 − σ22)²/4 + σ12²) and q/p.
     """
 
     F: list = field(default_factory=list)
@@ -223,6 +231,7 @@ class MixedResult:
     q: list = field(default_factory=list)
     q_over_p: list = field(default_factory=list)
     modes: tuple = ()
+    measure: str = "cauchy"
     cutbacks: int = 0
     status: str = "done"
     message: str = ""
@@ -232,6 +241,7 @@ class MixedResult:
     def to_json(self) -> dict:
         out = {k: getattr(self, k) for k in _JSON_FIELDS}
         out["modes"] = dict(zip(COMPONENTS, self.modes, strict=True))
+        out["measure"] = self.measure
         return out
 
     def record(self, res, error, outer, iterations, relaxations, substeps, min_contacts=3):
@@ -282,12 +292,20 @@ class _Attempt:
     relaxations: int = 0
 
 
-def _tangent(res, params) -> np.ndarray:
-    """(3, 3) ∂σ/∂u at a relaxed result; NaN when the condensation fails (then singular)."""
+def _stress(res, measure) -> np.ndarray:
+    """The controlled stress components (11, 12, 22) of a relaxation result."""
+    return _components(res.P if measure == "piola" else res.sigma)
+
+
+def _tangent(res, params, measure) -> np.ndarray:
+    """(3, 3) ∂σ/∂u (∂P/∂u for "piola") at a relaxed result; NaN when the condensation fails
+    (then singular)."""
     try:
         c = condense(res.state, params)
     except (RuntimeError, ValueError, np.linalg.LinAlgError):
         return np.full((3, 3), np.nan)
+    if measure == "piola":
+        return _jacobian(c.A)
     return _jacobian(cauchy_tangent(c.A, res.P, res.state.F))
 
 
@@ -302,13 +320,13 @@ def _solve_block(jac, s, rhs, floor):
     return np.linalg.solve(block, rhs)
 
 
-def _attempt(start: _Committed, target, modes_s, params, mp, s_floor) -> _Attempt:
+def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -> _Attempt:
     """The outer iteration of one (sub-)increment from ``start`` to ``target`` (3,)."""
     s = modes_s
     f = ~s
     state = start.res.state
     u_c = _components(state.F)
-    sig_c = _components(start.res.sigma)
+    sig_c = _stress(start.res, measure)
     scale = float(np.max(np.abs(target[s])))
     if scale == 0.0:  # every target zero: the stress scale is the committed state's
         scale = float(np.max(np.abs(sig_c)))
@@ -353,7 +371,7 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor) -> _Attemp
             out.relaxations += 1
             out.iterations += res.iterations
             if res.converged:
-                err = error_of(_components(res.sigma))
+                err = error_of(_stress(res, measure))
                 # a step at the trust-region bound is taken as it is: far from the target
                 # (or on a plateau of the stress) the strain has to move, and the bound on the
                 # increment's strain ends a run-away
@@ -371,13 +389,13 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor) -> _Attemp
             return out
         res, err = accepted
         out.error = err
-        sig = _components(res.sigma)
+        sig = _stress(res, measure)
         if err <= mp.rtol:
             out.ok = True
-            out.committed = _Committed(res, _tangent(res, params))
+            out.committed = _Committed(res, _tangent(res, params, measure))
             return out
         if mp.jacobian == "newton":
-            jac = _tangent(res, params)
+            jac = _tangent(res, params, measure)
         else:  # Broyden's update of the stress-controlled rows: J Δu = Δσ on the last step
             du_all = u - base_u
             jac[s] += np.outer(sig[s] - base_sig[s] - jac[s] @ du_all, du_all) / (du_all @ du_all)
@@ -437,14 +455,15 @@ def run_mixed(
     mp = mixed or MixedParams()
     if state.F[1, 0] != 0.0:
         raise ValueError(f"state.F = {state.F.tolist()}: mixed control needs F21 = 0")
-    out = MixedResult(modes=control.modes)
+    out = MixedResult(modes=control.modes, measure=control.measure)
     first = relax(state, state.F, params)
     if not first.converged:
         out.status = "failed"
         out.message = f"the initial state did not relax: {', '.join(first.flags)}"
         out.wall_s = time.perf_counter() - t0
         return out
-    committed = _Committed(first, _tangent(first, params))
+    measure = control.measure
+    committed = _Committed(first, _tangent(first, params, measure))
     s = control.stress_controlled
     block = committed.jac[np.ix_(s, s)]
     if not np.all(np.isfinite(block)):
@@ -461,7 +480,7 @@ def run_mixed(
         on_step(0, out)
     for k in range(control.steps):
         target = control.targets[k]
-        v0 = np.where(s, _components(committed.res.sigma), _components(committed.res.state.F))
+        v0 = np.where(s, _stress(committed.res, measure), _components(committed.res.state.F))
         pending = [(0.0, 1.0, 0)]
         outer = iterations = relaxations = substeps = 0
         failure = None
@@ -470,9 +489,9 @@ def run_mixed(
             a, b, depth = pending.pop()
             sub = v0 + b * (target - v0)
             if s.any():
-                att = _attempt(committed, sub, s, params, mp, s_floor)
+                att = _attempt(committed, sub, s, params, mp, s_floor, measure)
             else:  # nothing stress-controlled: one relaxation
-                att = _strain_only(committed, sub, params)
+                att = _strain_only(committed, sub, params, measure)
             outer += att.outer
             iterations += att.iterations
             relaxations += att.relaxations
@@ -491,21 +510,22 @@ def run_mixed(
             pending.append((mid, b, depth + 1))
             pending.append((a, mid, depth + 1))
         if failure is not None:
+            stress_name = "P" if measure == "piola" else "sigma"
             collapse = bool(collapse_reason)
             reason = failure.reason
             if collapse and collapse_reason != reason:
                 reason = f"{collapse_reason} (at the floor: {reason})"
             out.status = "collapse" if collapse else "failed"
             targets = ", ".join(
-                f"{'sigma' if m == 'sigma' else 'F'}{c} = {t:.6g}"
+                f"{stress_name if m == 'sigma' else 'F'}{c} = {t:.6g}"
                 for c, m, t in zip(COMPONENTS, control.modes, target, strict=True)
             )
-            reached = _components(committed.res.sigma)
+            reached = _stress(committed.res, measure)
             out.message = (
                 f"increment {k + 1} ({targets}) "
                 + ("cannot be followed: the sample collapses" if collapse else "failed")
                 + f": {reason}, after {mp.max_cutbacks} cut-backs (floor "
-                f"2^-{mp.max_cutbacks} of the increment); last committed sigma = "
+                f"2^-{mp.max_cutbacks} of the increment); last committed {stress_name} = "
                 f"({', '.join(f'{v:.6g}' for v in reached)}) (11, 12, 22)"
             )
             break
@@ -517,7 +537,7 @@ def run_mixed(
     return out
 
 
-def _strain_only(start: _Committed, target, params) -> _Attempt:
+def _strain_only(start: _Committed, target, params, measure) -> _Attempt:
     res = relax(start.res.state, _matrix(target), params)
     if not res.converged:
         return _Attempt(
@@ -525,6 +545,6 @@ def _strain_only(start: _Committed, target, params) -> _Attempt:
             outer=1, iterations=res.iterations, relaxations=1,
         )  # fmt: skip
     return _Attempt(
-        ok=True, committed=_Committed(res, _tangent(res, params)), error=0.0, outer=1,
+        ok=True, committed=_Committed(res, _tangent(res, params, measure)), error=0.0, outer=1,
         iterations=res.iterations, relaxations=1,
     )  # fmt: skip

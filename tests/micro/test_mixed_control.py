@@ -98,6 +98,24 @@ def test_lattice_reaches_the_pressure_of_its_bulk_modulus(lattice_params):
     assert res.outer[-1] <= 3, res.outer
 
 
+def test_lattice_under_piola_stress_control(lattice_params):
+    """P11 = P22 = −2 p₀, P12 = 0: under F = λ I, P = λ σ, so p = 2 p₀ / λ at the exact stretch
+    of that pressure."""
+    state = triangular_lattice(8, 8, R, SPACING)
+    p0 = lattice_pressure(SPACING)
+    targets = np.array([[-2 * p0, 0.0, -2 * p0]])
+    control = MixedControl(("sigma",) * 3, targets, measure="piola")
+    res = run_mixed(state, control, lattice_params, MixedParams(rtol=1e-8))
+    assert res.status == "done" and res.measure == "piola", res.message
+    P = np.array(res.P[-1])
+    np.testing.assert_allclose(P, -2 * p0 * np.eye(2), rtol=1e-8, atol=1e-8 * p0)
+    lam = np.array(res.F[-1])[0, 0]
+    assert res.p[-1] == pytest.approx(2 * p0 / lam, rel=1e-8)
+    assert res.p[-1] == pytest.approx(lattice_pressure(lam * SPACING), rel=1e-8)
+    with pytest.raises(ValueError, match="measure"):
+        MixedControl(("sigma",) * 3, targets, measure="kirchhoff")
+
+
 def test_lattice_ramp_meets_every_target(lattice_params):
     """A compression–unloading–reloading cycle in stress, each increment within 1e-3."""
     state = triangular_lattice(8, 8, R, SPACING)
@@ -126,12 +144,20 @@ def _granular(update="path"):
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("update", ["path", "increment"])
-def test_constant_pressure_shear_holds_the_pressure(jammed, update):
-    """σ11 = σ22 = −p within 1e-3 of p at every increment while F12 grows to 0.01."""
+@pytest.mark.parametrize(
+    ("update", "jacobian"), [("path", "broyden"), ("increment", "broyden"), ("path", "newton")]
+)
+def test_constant_pressure_shear_holds_the_pressure(jammed, update, jacobian):
+    """σ11 = σ22 = −p within 1e-3 of p at every increment while F12 grows to 0.01.
+
+    Measured (64 disks, seed 1): outer iterations per increment 2–4 (mean 3.4) with the path
+    springs and Broyden's update, 2–8 (4.6) with a fresh condensation at every iterate, 2–13
+    (4.4) with the increment springs; q/p 0.38–0.41 at γ = 0.01."""
     state, _ = jammed
     p = 100.0
-    res = run_mixed(state, pressure_shear(p, 0.01, 10), _granular(update))
+    res = run_mixed(
+        state, pressure_shear(p, 0.01, 10), _granular(update), MixedParams(jacobian=jacobian)
+    )
     assert res.status == "done", res.message
     assert len(res.sigma) == 11
     assert max(res.stress_error[1:]) <= 1e-3, res.stress_error
@@ -140,7 +166,21 @@ def test_constant_pressure_shear_holds_the_pressure(jammed, update):
     assert [F[0][1] for F in res.F[1:]] == pytest.approx(np.linspace(0.001, 0.01, 10), abs=1e-15)
     # the packing is sheared: q/p mobilized, and it dilates or contracts freely
     assert res.q_over_p[-1] > 0.1
-    print(update, res.outer, res.stress_error, res.volumetric_strain[-1], res.q_over_p[-1])
+    print(update, jacobian, res.outer, res.stress_error, res.volumetric_strain[-1])
+    assert max(res.outer) <= MixedParams().max_outer
+
+
+def test_constant_piola_stress_shear(jammed):
+    """P11 = P22 = −p (the nominal stress on the reference faces) while F12 grows."""
+    state, _ = jammed
+    p = 100.0
+    control = MixedControl(
+        ("sigma", "F", "sigma"), pressure_shear(p, 0.004, 4).targets, measure="piola"
+    )
+    res = run_mixed(state, control, _granular())
+    assert res.status == "done", res.message
+    for P in res.P[1:]:
+        assert abs(P[0][0] + p) <= 1e-3 * p and abs(P[1][1] + p) <= 1e-3 * p
 
 
 def test_tension_on_a_cohesionless_packing_collapses(jammed):
