@@ -183,6 +183,23 @@ def test_constant_piola_stress_shear(jammed):
         assert abs(P[0][0] + p) <= 1e-3 * p and abs(P[1][1] + p) <= 1e-3 * p
 
 
+def test_stress_controlled_unloading_reloading_cycle(jammed):
+    """Isotropic p: 200 → 400 → 200 → 500 on a frictional packing, every target within 1e-3;
+    the unloading leaves a residual compaction (measured: ε_v at p = 200 −2.469e-3 loading,
+    −2.541e-3 after the unloading; at 400 −6.617e-3 and −6.682e-3)."""
+    state, _ = jammed
+    p = np.array([200, 300, 400, 300, 200, 300, 400, 500.0])
+    control = MixedControl(("sigma",) * 3, np.stack([-p, 0 * p, -p], axis=1))
+    res = run_mixed(state, control, _granular())
+    assert res.status == "done", res.message
+    assert max(res.stress_error) <= 1e-3
+    np.testing.assert_allclose(res.p[1:], p, rtol=1e-3)
+    ev = res.volumetric_strain
+    assert ev[3] < ev[2] < ev[1] < 0  # loading compacts
+    assert ev[5] < ev[1] and ev[7] < ev[3]  # irreversible compaction over the cycle
+    assert ev[8] < ev[7]
+
+
 def test_tension_on_a_cohesionless_packing_collapses(jammed):
     """σ = +0.2 p I is out of reach without cohesion: detected and reported, not looped on."""
     state, p0 = jammed
