@@ -54,6 +54,14 @@ def test_cauchy_tangent_is_the_derivative_of_sigma():
     np.testing.assert_allclose(cauchy_tangent(A, piola(F0), F0), D, rtol=1e-7, atol=1e-8)
 
 
+def test_public_api():
+    import micro_worker
+    from micro_worker.dem import mixed
+
+    assert micro_worker.run_mixed is run_mixed and micro_worker.MixedControl is MixedControl
+    assert micro_worker.MixedParams is mixed.MixedParams
+
+
 def test_control_description_is_checked_and_frozen():
     with pytest.raises(ValueError, match="modes"):
         MixedControl(("sigma", "P", "F"), np.zeros((1, 3)))
