@@ -13,6 +13,8 @@ COMMANDS = [
     ("rve", "shear"),
     ("rve", "bounds"),
     ("rve", "size-study"),
+    ("rve", "compress"),
+    ("rve", "biaxial"),
     ("run",),
     ("router",),
     ("worker",),
