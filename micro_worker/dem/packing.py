@@ -85,6 +85,21 @@ def sample_radii(n: int, radius_min: float, radius_max: float, rng, distribution
     raise ValueError(f"distribution: {distribution!r} is not one of {list(DISTRIBUTIONS)}")
 
 
+def frictionless_params(kn: float, tol: float, max_iter: int, force_tol: float) -> RelaxParams:
+    """The relaxation of a packing's isotropic compression and of a file's settling: no
+    friction (k_t = μ = 0), any overlap admitted while it is being removed, no divergence
+    test, the stress to 1e-3; ``force_tol`` the absolute alternative to ``tol``."""
+    return RelaxParams(
+        contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0),
+        tol=tol,
+        stress_tol=1e-3,
+        overlap_limit=math.inf,
+        diverge_factor=1e12,
+        max_iter=max_iter,
+        force_tol=force_tol,
+    )
+
+
 def generate_packing(
     n: int = 256,
     radius_min: float = 0.5,
@@ -143,15 +158,7 @@ def generate_packing(
         state = ellipse_state(
             positions, radii * np.sqrt(ratio), radii / np.sqrt(ratio), angles, np.eye(2) * side
         )
-    params = RelaxParams(
-        contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0),
-        tol=tol,
-        stress_tol=1e-3,
-        overlap_limit=math.inf,
-        diverge_factor=1e12,
-        max_iter=200_000,
-        force_tol=tol * pressure * float(np.mean(radii)),
-    )
+    params = frictionless_params(kn, tol, 200_000, tol * pressure * float(np.mean(radii)))
 
     def relaxed_at(state, phi):
         s = math.sqrt(state.packing_fraction / phi)
@@ -294,17 +301,9 @@ def settle_packing(
     if not np.allclose(state.F, np.eye(2)):
         raise ValueError(f"{source}: settle_packing needs a packing at F = I")
     radius = float(np.mean(state.radii))
-    params = RelaxParams(
-        contact=LinearCoulomb(kn=kn, kt=0.0, mu=0.0),
-        tol=tol,
-        stress_tol=1e-3,
-        overlap_limit=math.inf,
-        diverge_factor=1e12,
-        max_iter=max_iter,
-        # an unjammed packing has no contact forces: converged when the mean net force is
-        # below that of an overlap of 1e-3 mean radii, times tol
-        force_tol=tol * kn * 1e-3 * radius,
-    )
+    # an unjammed packing has no contact forces: converged when the mean net force is below
+    # that of an overlap of 1e-3 mean radii, times tol
+    params = frictionless_params(kn, tol, max_iter, tol * kn * 1e-3 * radius)
     res = relax(state, np.eye(2), params)
     if not res.converged:
         raise RuntimeError(
