@@ -2,10 +2,15 @@
 
 Generation follows the standard protocol (e.g. O'Hern et al., PRE 68 (2003)
 011306; Agnolin & Roux, PRE 76 (2007) 061302): random centres in a dilute
-periodic cell, then frictionless isotropic compression with energy
-minimization at each stage until the pressure reaches the target; friction
-is switched on afterwards (the springs start at zero), by the contact law of
-the run that uses the packing.
+periodic cell, then isotropic compression with energy minimization at each
+stage until the pressure reaches the target.  Frictionless compression (the
+default) gives the densest random state; friction is then switched on by the
+contact law of the run that uses the packing (the springs start at zero).
+Compression with a friction coefficient μ_g > 0 (``friction``) jams the
+grains at a lower packing fraction, the looser the larger μ_g (the usual way
+to prepare loose samples, Agnolin & Roux 2007 for spheres; measured values for
+these disks in docs/micro-model.md, "Dense and loose packings"); the packing
+keeps the tangential forces it was compressed with.
 """
 
 from __future__ import annotations
@@ -114,8 +119,10 @@ def generate_packing(
     max_stages: int = 200,
     aspect: float = 1.0,
     aspect_spread: float = 0.0,
+    friction: float = 0.0,
 ):
-    """Frictionless isotropic compression of random disks or ellipses to a target pressure.
+    """Isotropic compression of random disks or ellipses to a target pressure, frictionless
+    (dense) or with a friction coefficient (looser).
 
     Parameters
     ----------
@@ -126,12 +133,15 @@ def generate_packing(
         uniformly from α (1 ± spread) and clipped at 1; orientations uniform.
     pressure : target p = −tr σ / 2 (force per length), reached within ``pressure_rtol``.
     seed : random seed (the result is a deterministic function of the inputs).
-    kn : normal stiffness used during compression (k_t = μ = 0).
+    kn : normal stiffness used during compression (k_t = μ = 0 unless ``friction``).
+    friction : friction coefficient μ_g >= 0 during compression (k_t = k_n / 2).  0: the dense
+        frictionless state; > 0: a looser state jammed with friction, which keeps its
+        tangential forces (the run's contact law caps them at its own μ).
 
     Returns
     -------
-    state : RVEState with F = I, H the compressed cell, zero springs.
-    report : PackingReport.
+    state : RVEState with F = I, H the compressed cell; zero springs when frictionless.
+    report : PackingReport (rattlers: fewer than 3 contacts, 2 with friction).
     """
     if not (pressure > 0 and math.isfinite(pressure)):
         raise ValueError(f"pressure = {pressure!r}: must be > 0")
@@ -158,7 +168,11 @@ def generate_packing(
         state = ellipse_state(
             positions, radii * np.sqrt(ratio), radii / np.sqrt(ratio), angles, np.eye(2) * side
         )
+    if not (friction >= 0.0 and math.isfinite(friction)):
+        raise ValueError(f"friction = {friction!r}: must be finite and >= 0")
     params = frictionless_params(kn, tol, 200_000, tol * pressure * float(np.mean(radii)))
+    if friction > 0.0:
+        params = params.with_(contact=LinearCoulomb(kn=kn, kt=0.5 * kn, mu=friction))
 
     def relaxed_at(state, phi):
         s = math.sqrt(state.packing_fraction / phi)
@@ -172,58 +186,73 @@ def generate_packing(
     def pressure_of(sigma):
         return -0.5 * float(np.trace(sigma))
 
-    state, sigma = relaxed_at(state, phi0)
-    low = (phi0, pressure_of(sigma), state, sigma)
-    # stage 1: compress in steps of Δφ until the pressure exceeds the target
-    high = None
-    for _ in range(max_stages):
-        phi = low[0] + 0.02
-        state, sigma = relaxed_at(low[2], phi)
-        if pressure_of(sigma) >= pressure:
-            high = (phi, pressure_of(sigma), state, sigma)
-            break
-        low = (phi, pressure_of(sigma), state, sigma)
-    if high is None:
+    def bracket(low, dphi):
+        """Stage 1: compress from ``low`` in steps of Δφ until the pressure exceeds the
+        target; returns the bracket (low, high)."""
+        for _ in range(max_stages):
+            phi = low[0] + dphi
+            state, sigma = relaxed_at(low[2], phi)
+            if pressure_of(sigma) >= pressure:
+                return low, (phi, pressure_of(sigma), state, sigma)
+            low = (phi, pressure_of(sigma), state, sigma)
         raise RuntimeError(
             f"packing generation: pressure {pressure} not reached by φ = {low[0]:.3f}"
         )
-    # stage 2: secant (bisection while unjammed) between the bracket ends.  Trials
-    # decompress the lowest state found above the target: compression can jump across
-    # the target at a rearrangement, the decompression branch of a jammed state is
-    # continuous down to its unjamming point.
-    best = high
-    for _ in range(max_stages):
-        if abs(best[1] - pressure) <= pressure_rtol * pressure:
-            break
-        width = high[0] - low[0]
-        if width < 1e-12:
-            raise RuntimeError(
-                f"packing generation: pressure jumps across the target {pressure} "
-                f"at φ = {high[0]:.6f}; try another seed or pressure"
-            )
-        if low[1] > 0:
-            phi = low[0] + (pressure - low[1]) * width / (high[1] - low[1])
-            phi = min(max(phi, low[0] + 0.05 * width), high[0] - 0.05 * width)
-        else:
-            phi = 0.5 * (low[0] + high[0])
-        state, sigma = relaxed_at(high[2], phi)
-        trial = (phi, pressure_of(sigma), state, sigma)
-        if trial[1] < pressure:
-            low = trial
-        else:
-            high = trial
-        best = trial
-    else:
+
+    def secant(low, high):
+        """Stage 2: secant (bisection while unjammed) between the bracket ends.  Trials
+        decompress the lowest state found above the target: compression can jump across the
+        target at a rearrangement, the decompression branch of a frictionless jammed state
+        is continuous down to its unjamming point.  With friction it is not (sliding
+        contacts let go at once), and a jammed state below the target is compressed
+        instead.  None when the pressure jumps across the target."""
+        best = high
+        for _ in range(max_stages):
+            if abs(best[1] - pressure) <= pressure_rtol * pressure:
+                return best
+            width = high[0] - low[0]
+            if width < 1e-12:
+                return None
+            if low[1] > 0:
+                phi = low[0] + (pressure - low[1]) * width / (high[1] - low[1])
+                phi = min(max(phi, low[0] + 0.05 * width), high[0] - 0.05 * width)
+            else:
+                phi = 0.5 * (low[0] + high[0])
+            start = low[2] if friction > 0.0 and low[1] > 0 else high[2]
+            state, sigma = relaxed_at(start, phi)
+            trial = (phi, pressure_of(sigma), state, sigma)
+            if trial[1] < pressure:
+                low = trial
+            else:
+                high = trial
+            best = trial
         raise RuntimeError(
             f"packing generation: pressure {pressure} not reached within "
             f"{pressure_rtol:.0%} in {max_stages} stages"
         )
+
+    state, sigma = relaxed_at(state, phi0)
+    low = (phi0, pressure_of(sigma), state, sigma)
+    # a frictional packing can jam above the target at once (its jamming is abrupt in a small
+    # cell): then the compression is repeated from the last state below the target in ten
+    # times smaller steps, so that it overshoots less
+    best = None
+    for dphi in (0.02, 0.002, 0.0002) if friction > 0.0 else (0.02,):
+        low, high = bracket(low, dphi)
+        best = secant(low, high)
+        if best is not None:
+            break
+    if best is None:
+        raise RuntimeError(
+            f"packing generation: pressure jumps across the target {pressure} "
+            f"at φ = {high[0]:.6f}; try another seed or pressure"
+        )
     state, sigma = best[2], best[3]
-    # make the compressed cell the reference: H ← F H, F ← I
-    final = state.replace(
-        H=state.F @ state.H, F=np.eye(2), contact_spring=np.zeros_like(state.contact_spring)
-    )
-    return final, packing_report(final, sigma)
+    # make the compressed cell the reference: H ← F H, F ← I (the positions and the contact
+    # forces are those of the compressed cell, so a frictional packing keeps its springs)
+    springs = state.contact_spring if friction > 0.0 else np.zeros_like(state.contact_spring)
+    final = state.replace(H=state.F @ state.H, F=np.eye(2), contact_spring=springs)
+    return final, packing_report(final, sigma, 2 if friction > 0.0 else 3)
 
 
 # ------------------------------------------------- packings from elsewhere

@@ -156,3 +156,36 @@ def test_a_loose_file_packing_is_refused_by_name(tmp_path):
     )
     with pytest.raises(PackingNotJammedError, match=r"loose\.csv: the packing cannot carry load"):
         settle_packing(load_packing_csv(path), source=str(path))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_compression_with_friction_jams_looser_and_keeps_its_forces(seed):
+    from micro_worker.dem.relax import RelaxParams, relax
+
+    dense, dense_rep = generate_packing(128, 0.5, 0.7, pressure=100.0, seed=seed)
+    loose, rep = generate_packing(128, 0.5, 0.7, pressure=100.0, seed=seed, friction=0.5)
+    assert rep.pressure == pytest.approx(100.0, rel=0.02)
+    # friction during compression jams the disks at a lower packing fraction
+    assert rep.packing_fraction < dense_rep.packing_fraction - 0.01
+    assert np.all(dense.contact_spring == 0)
+    # the loose packing keeps its tangential forces, within the Coulomb cone of μ_g
+    x, r = np.asarray(loose.positions), np.asarray(loose.radii)
+    pi, pj = loose.contact_pairs.T
+    d = x[pj] - x[pi]
+    frac = np.linalg.solve(loose.cell, d.T).T
+    d = (frac - np.round(frac)) @ np.asarray(loose.cell).T
+    fn = 1e5 * (r[pi] + r[pj] - np.linalg.norm(d, axis=1))
+    ft = np.abs(loose.contact_spring)
+    assert ft.max() > 1e-3 * fn.max()
+    assert np.all(ft <= 0.5 * fn + 1e-9 * fn.max())
+    # and it is in equilibrium with them: relaxing it at F = I under friction moves little
+    law = LinearCoulomb(kn=1e5, kt=5e4, mu=0.5)
+    res = relax(loose, np.eye(2), RelaxParams(contact=law))
+    assert res.converged
+    assert pressure(res.sigma) == pytest.approx(rep.pressure, rel=0.01)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf")])
+def test_generation_friction_is_checked(bad):
+    with pytest.raises(ValueError, match="friction"):
+        generate_packing(16, friction=bad)
