@@ -30,8 +30,22 @@ s_ref the stress scale of the increment (the largest stress-controlled |σ̂|, o
 committed |σ| component when every target is zero), so that a zero target (σ12 = 0 under
 pressure) is met to rtol of the pressure.
 
-Failure and collapse: an increment whose outer iteration fails is halved (the targets
-interpolated from the committed values) down to 2^-``max_cutbacks`` of it.  At the floor the
+Re-anchoring: near a rearrangement the map u_s ↦ σ_s from the committed state jumps (an
+avalanche of slips and contact changes sets in beyond some u_s), and no u_s in between meets
+the target; the iteration stalls at the jump.  An attempt that fails so, with a converged
+iterate within ``anchor_tol`` of the target, commits its best iterate (the F-controlled
+components already at their targets) and restarts the outer iteration from it with its own
+condensed tangent.  Past the jump the rearrangement has happened, and the response from
+there on is smooth again; an anchor short of the jump leads the next attempt across it
+(measured on 400 disks past the peak of biaxial compression: at held F22, σ11 jumped from
+−113 to −96 between F11 = 1.077744 and 1.077782, the iterates alternating between the two
+branches; bench/bench_mixed.py).  The increment's recorded state meets ``rtol``; only these
+intermediate states, at most ``max_anchors`` per increment, are off the target, by at most
+``anchor_tol`` (``MixedResult.anchors``, ``anchor_error``).
+
+Failure and collapse: an increment whose outer iteration fails (after its re-anchorings) is
+halved (the targets interpolated from the committed values) down to 2^-``max_cutbacks`` of
+it.  At the floor the
 run stops with ``status = "collapse"`` when an attempt of the increment found the target out
 of reach of the sample — the stress-controlled strain ran away (more than ``max_strain``
 from the committed values within the increment, or an inadmissible F), the stress-controlled
@@ -147,6 +161,9 @@ class MixedParams:
     max_strain : largest change of a stress-controlled component of F within one increment;
         beyond it the strain has run away (collapse).
     max_cutbacks : halvings of a failing increment.
+    max_anchors : re-anchorings per increment (module docstring; 0: none).
+    anchor_tol : largest stress error (as ``rtol``) of an iterate that is committed as an
+        anchor.
     singular : a stress-controlled block of D whose smallest singular value is below this
         fraction of the initial state's is singular (collapse).
     jacobian : "broyden" (default): the condensed tangent of the committed state, corrected by
@@ -161,17 +178,19 @@ class MixedParams:
     max_step: float = 0.02
     max_strain: float = 0.1
     max_cutbacks: int = 3
+    max_anchors: int = 4
+    anchor_tol: float = 0.25
     singular: float = 1e-6
     jacobian: str = "broyden"
 
     def __post_init__(self):
         if self.jacobian not in JACOBIANS:
             raise ValueError(f"jacobian: {self.jacobian!r} is not one of {list(JACOBIANS)}")
-        for name in ("rtol", "max_step", "max_strain", "singular"):
+        for name in ("rtol", "max_step", "max_strain", "singular", "anchor_tol"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} = {v}: must be finite and > 0")
-        for name in ("max_outer", "max_backtracks", "max_cutbacks"):
+        for name in ("max_outer", "max_backtracks", "max_cutbacks", "max_anchors"):
             if getattr(self, name) < (1 if name == "max_outer" else 0):
                 raise ValueError(f"{name} = {getattr(self, name)}: out of range")
 
@@ -209,10 +228,11 @@ class MixedResult:
     Per increment: F, σ, P, ``stress_error`` (the largest |σ_i − σ̂_i| / max(|σ̂_i|, s_ref)
     over the stress-controlled components, of P under ``measure = "piola"``; 0 at index 0),
     ``outer`` (outer iterations, all attempts), ``iterations`` (relaxation iterations, all
-    attempts), ``relaxations``, ``substeps``, ``contacts``, ``coordination`` (Z over
-    non-rattlers: particles left with fewer than 2 contacts with friction, 3 without, removed
-    iteratively), ``mean_contacts`` 2 N_c / N, ``volumetric_strain`` det F − 1,
-    p = −tr σ / 2, q = √((σ11 − σ22)²/4 + σ12²) and q/p.
+    attempts), ``relaxations``, ``substeps``, ``anchors`` (re-anchorings, module docstring)
+    and ``anchor_error`` (the largest stress error of an anchor, 0 without), ``contacts``,
+    ``coordination`` (Z over non-rattlers: particles left with fewer than 2 contacts with
+    friction, 3 without, removed iteratively), ``mean_contacts`` 2 N_c / N,
+    ``volumetric_strain`` det F − 1, p = −tr σ / 2, q = √((σ11 − σ22)²/4 + σ12²) and q/p.
     """
 
     F: list = field(default_factory=list)
@@ -223,6 +243,8 @@ class MixedResult:
     iterations: list = field(default_factory=list)
     relaxations: list = field(default_factory=list)
     substeps: list = field(default_factory=list)
+    anchors: list = field(default_factory=list)
+    anchor_error: list = field(default_factory=list)
     contacts: list = field(default_factory=list)
     coordination: list = field(default_factory=list)
     mean_contacts: list = field(default_factory=list)
@@ -244,7 +266,9 @@ class MixedResult:
         out["measure"] = self.measure
         return out
 
-    def record(self, res, error, outer, iterations, relaxations, substeps, min_contacts=3):
+    def record(
+        self, res, error, outer, iterations, relaxations, substeps, min_contacts=3, anchors=(0, 0.0)
+    ):
         sigma = res.sigma
         p = float(-0.5 * np.trace(sigma))
         q = float(math.hypot(0.5 * (sigma[0, 0] - sigma[1, 1]), sigma[0, 1]))
@@ -256,6 +280,8 @@ class MixedResult:
         self.iterations.append(int(iterations))
         self.relaxations.append(int(relaxations))
         self.substeps.append(int(substeps))
+        self.anchors.append(int(anchors[0]))
+        self.anchor_error.append(float(anchors[1]))
         self.contacts.append(int(res.n_contacts))
         report = packing_report(res.state, sigma, min_contacts)
         self.coordination.append(report.coordination)
@@ -268,7 +294,8 @@ class MixedResult:
 
 _JSON_FIELDS = (
     "F", "sigma", "P", "stress_error", "outer", "iterations", "relaxations", "substeps",
-    "contacts", "coordination", "mean_contacts", "volumetric_strain", "p", "q", "q_over_p",
+    "anchors", "anchor_error", "contacts", "coordination", "mean_contacts", "volumetric_strain",
+    "p", "q", "q_over_p",
     "cutbacks", "status", "message", "wall_s",
 )  # fmt: skip
 
@@ -290,6 +317,7 @@ class _Attempt:
     outer: int = 0
     iterations: int = 0
     relaxations: int = 0
+    best: tuple | None = None  # (relaxation result, error) of the best converged iterate
 
 
 def _stress(res, measure) -> np.ndarray:
@@ -389,6 +417,8 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -
             return out
         res, err = accepted
         out.error = err
+        if out.best is None or err < out.best[1]:
+            out.best = accepted
         sig = _stress(res, measure)
         if err <= mp.rtol:
             out.ok = True
@@ -438,6 +468,15 @@ def _is_collapse(reason: str) -> bool:
     return any(r in reason for r in COLLAPSE_REASONS)
 
 
+def _anchorable(att: _Attempt, mp: MixedParams) -> bool:
+    """A failed attempt whose best converged iterate is to be committed as an anchor (module
+    docstring): within ``anchor_tol`` of the target, and the failure not a run-away or an
+    inadmissible F (the strain left the increment's bounds)."""
+    if att.best is None or any(r in att.reason for r in ("ran away", "inadmissible")):
+        return False
+    return att.best[1] <= mp.anchor_tol
+
+
 def run_mixed(
     state: RVEState,
     control: MixedControl,
@@ -482,7 +521,8 @@ def run_mixed(
         target = control.targets[k]
         v0 = np.where(s, _stress(committed.res, measure), _components(committed.res.state.F))
         pending = [(0.0, 1.0, 0)]
-        outer = iterations = relaxations = substeps = 0
+        outer = iterations = relaxations = substeps = anchors = 0
+        anchor_error = 0.0
         failure = None
         collapse_reason = ""
         while pending:
@@ -495,6 +535,13 @@ def run_mixed(
             outer += att.outer
             iterations += att.iterations
             relaxations += att.relaxations
+            if not att.ok and anchors < mp.max_anchors and _anchorable(att, mp):
+                res = att.best[0]
+                committed = _Committed(res, _tangent(res, params, measure))
+                anchors += 1
+                anchor_error = max(anchor_error, att.best[1])
+                pending.append((a, b, depth))  # the same target, from the anchor
+                continue
             if not att.ok and not collapse_reason and _is_collapse(att.reason):
                 collapse_reason = att.reason
             if att.ok:
@@ -529,7 +576,10 @@ def run_mixed(
                 f"({', '.join(f'{v:.6g}' for v in reached)}) (11, 12, 22)"
             )
             break
-        out.record(committed.res, error, outer, iterations, relaxations, substeps, min_contacts)
+        out.record(
+            committed.res, error, outer, iterations, relaxations, substeps, min_contacts,
+            (anchors, anchor_error),
+        )  # fmt: skip
         if on_step is not None:
             on_step(k + 1, out)
     out.wall_s = time.perf_counter() - t0
