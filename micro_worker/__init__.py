@@ -48,6 +48,7 @@ _PUBLIC = {
     "run_mixed": "micro_worker.dem.mixed",
     "MixedControl": "micro_worker.dem.mixed",
     "MixedParams": "micro_worker.dem.mixed",
+    "load_mixed_path": "micro_worker.dem.mixed",
     "love_weber_stress": "micro_worker.dem.homogenize",
     "Status": "micro_worker.status",
     "describe_status": "micro_worker.status",

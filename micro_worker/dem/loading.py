@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,34 +29,160 @@ def simple_shear_path(gamma: float, steps: int) -> np.ndarray:
     return path
 
 
-def load_path_file(path) -> np.ndarray:
-    """Read a path of deformation gradients: one ``F11 F12 F21 F22`` per line
-    (comma or blank separated, ``#`` comments); F = I is prepended when the first
-    line is not the identity."""
+F_COLUMNS = ("F11", "F12", "F21", "F22")
+"""The columns of a path file without a header line, in this order."""
+
+STRESS_COLUMNS = ("sigma11", "sigma12", "sigma22", "P11", "P12", "P22")
+"""Stress columns a path file's header may name (a mixed path, :mod:`micro_worker.dem.mixed`):
+the Cauchy stress σ or the first Piola–Kirchhoff stress P, tension positive."""
+
+PATH_COLUMNS = F_COLUMNS + STRESS_COLUMNS
+"""Every column name a path file's header may use."""
+
+_NAME = re.compile(r"^[A-Za-z]+[0-9]{2}$")
+
+
+@dataclass(frozen=True)
+class PathTable:
+    """The rows of a path file: ``names`` (the header's column names, None without a header:
+    then :data:`F_COLUMNS`), ``header_line`` (its line number, 0 without one) and ``rows``, a
+    list of (line number, values)."""
+
+    source: str
+    names: tuple | None
+    header_line: int
+    rows: list
+
+    @property
+    def columns(self) -> tuple:
+        return self.names if self.names is not None else F_COLUMNS
+
+    def where(self, line: int, col: int | None = None) -> str:
+        """``"FILE: line L"`` (and ``", column C (NAME)"``) for an error message."""
+        out = f"{self.source}: line {line}"
+        if col is not None:
+            out += f", column {col + 1} ({self.columns[col]})"
+        return out
+
+
+def _tokens(text: str) -> list:
+    return text.replace(",", " ").split()
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def read_path_table(path) -> PathTable:
+    """Read a path file into a :class:`PathTable`: values comma or blank separated, ``#``
+    starts a comment. The header line is the first line before any row that names the columns:
+    an uncommented line none of whose tokens is a number, or a comment line
+    (``# F11 F12 sigma22``) whose every token looks like a column name (letters and two
+    digits; other comments are skipped). Its names must be
+    :data:`PATH_COLUMNS`, each once; every row must have one value per column (4 without a
+    header) and the values must be finite numbers. PathFormatError names the file, the line
+    and the column."""
     path = Path(path)
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise PathFormatError(f"{path}: cannot read path file ({exc})") from None
-    rows = []
-    for k, line in enumerate(text.splitlines(), start=1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
+    table = PathTable(str(path), None, 0, [])
+    names = None
+    for k, raw in enumerate(text.splitlines(), start=1):
+        stripped = raw.strip()
+        comment = stripped.startswith("#")
+        body = stripped.lstrip("#") if comment else stripped
+        cols = _tokens(body.split("#", 1)[0])
+        if not cols:
             continue
-        cols = line.replace(",", " ").split()
-        if len(cols) != 4:
+        if names is None and not table.rows:
+            if comment and all(_NAME.match(c) for c in cols):
+                names = cols
+            elif not comment and not any(_is_number(c) for c in cols):
+                names = cols
+            if names is not None:
+                table = PathTable(str(path), _check_names(path, k, names), k, [])
+                continue
+        if comment:
+            continue
+        expected = table.columns
+        if len(cols) != len(expected):
             raise PathFormatError(
-                f"{path}: line {k}: expected 4 values F11 F12 F21 F22, got {len(cols)}"
+                f"{table.where(k)}: expected {len(expected)} values {' '.join(expected)}"
+                + (f" (the header of line {table.header_line})" if table.names else "")
+                + f", got {len(cols)}"
             )
-        try:
-            F = np.array([float(c) for c in cols]).reshape(2, 2)
-        except ValueError:
-            raise PathFormatError(f"{path}: line {k}: values must be numbers") from None
-        if not np.all(np.isfinite(F)) or np.linalg.det(F) <= 0:
-            raise PathFormatError(f"{path}: line {k}: F must be finite with det(F) > 0")
+        values = []
+        for c, token in enumerate(cols):
+            try:
+                v = float(token)
+            except ValueError:
+                raise PathFormatError(f"{table.where(k, c)}: {token!r} is not a number") from None
+            if not math.isfinite(v):
+                raise PathFormatError(f"{table.where(k, c)}: {token!r} is not finite")
+            values.append(v)
+        table.rows.append((k, values))
+    if not table.rows:
+        raise PathFormatError(f"{path}: no rows of values found")
+    return table
+
+
+def _check_names(path, line, names) -> tuple:
+    seen = {}
+    for c, name in enumerate(names):
+        if name not in PATH_COLUMNS:
+            raise PathFormatError(
+                f"{path}: line {line}, column {c + 1}: unknown column name {name!r}; "
+                f"admissible: {' '.join(PATH_COLUMNS)}"
+            )
+        pair = name[-2:]
+        if pair in seen:
+            raise PathFormatError(
+                f"{path}: line {line}, column {c + 1}: component {pair} named twice "
+                f"({seen[pair]} and {name})"
+            )
+        seen[pair] = name
+    return tuple(names)
+
+
+def load_path_file(path) -> np.ndarray:
+    """Read a path of deformation gradients: one ``F11 F12 F21 F22`` per line
+    (comma or blank separated, ``#`` comments); F = I is prepended when the first
+    line is not the identity.
+
+    A header line (:func:`read_path_table`) may name the four F columns in another order,
+    or only F11 F12 F22 (then F21 = 0); a header naming a stress column is a mixed path
+    (:func:`micro_worker.dem.mixed.load_mixed_path`) and refused here."""
+    return path_from_table(read_path_table(path))
+
+
+def path_from_table(table: PathTable) -> np.ndarray:
+    """The deformation gradients of a :class:`PathTable` without stress columns."""
+    names = table.columns
+    stress = [n for n in names if n in STRESS_COLUMNS]
+    if stress:
+        raise PathFormatError(
+            f"{table.where(table.header_line)}: the header names stress columns "
+            f"({' '.join(stress)}): a mixed path (micro_worker.dem.mixed.load_mixed_path)"
+        )
+    missing = [n for n in ("F11", "F12", "F22") if n not in names]
+    if missing:
+        raise PathFormatError(
+            f"{table.where(table.header_line)}: no column {' '.join(missing)}; a path of "
+            f"deformation gradients names {' '.join(F_COLUMNS)} (F21 may be left out: 0)"
+        )
+    rows = []
+    for k, values in table.rows:
+        comp = dict(zip(names, values, strict=True))
+        F = np.array([[comp["F11"], comp["F12"]], [comp.get("F21", 0.0), comp["F22"]]])
+        if np.linalg.det(F) <= 0:
+            raise PathFormatError(f"{table.where(k)}: F must be finite with det(F) > 0")
         rows.append(F)
-    if not rows:
-        raise PathFormatError(f"{path}: no deformation gradients found")
     if not np.allclose(rows[0], np.eye(2)):
         rows.insert(0, np.eye(2))
     return np.array(rows)

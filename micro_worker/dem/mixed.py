@@ -52,6 +52,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from micro_worker.dem.loading import (
+    STRESS_COLUMNS,
+    PathFormatError,
+    PathTable,
+    path_from_table,
+    read_path_table,
+)
 from micro_worker.dem.packing import packing_report
 from micro_worker.dem.relax import RelaxParams, describe_status, relax
 from micro_worker.dem.state import RVEState
@@ -110,26 +117,103 @@ class MixedControl:
         return np.array([m == "sigma" for m in self.modes])
 
 
-def isotropic_compression(pressure: float, steps: int, p0: float) -> MixedControl:
+def isotropic_compression(
+    pressure: float, steps: int, p0: float, measure: str = "cauchy"
+) -> MixedControl:
     """σ11 = σ22 = −p_k, σ12 = 0, with p_k from ``p0`` (the initial pressure) to ``pressure``
-    linearly over ``steps`` increments."""
+    linearly over ``steps`` increments (P instead of σ under ``measure = "piola"``)."""
     p = np.linspace(p0, pressure, steps + 1)[1:]
-    return MixedControl(("sigma",) * 3, np.stack([-p, np.zeros(steps), -p], axis=1))
+    return MixedControl(("sigma",) * 3, np.stack([-p, np.zeros(steps), -p], axis=1), measure)
 
 
-def pressure_shear(pressure: float, gamma: float, steps: int) -> MixedControl:
-    """Constant-pressure simple shear: F12 = γ_k = k γ / steps, σ11 = σ22 = −``pressure``."""
+def pressure_shear(
+    pressure: float, gamma: float, steps: int, measure: str = "cauchy"
+) -> MixedControl:
+    """Constant-pressure simple shear: F12 = γ_k = k γ / steps, σ11 = σ22 = −``pressure``
+    (P11 = P22 under ``measure = "piola"``)."""
     g = np.linspace(0.0, gamma, steps + 1)[1:]
     p = np.full(steps, -float(pressure))
-    return MixedControl(("sigma", "F", "sigma"), np.stack([p, g, p], axis=1))
+    return MixedControl(("sigma", "F", "sigma"), np.stack([p, g, p], axis=1), measure)
 
 
-def biaxial_compression(pressure: float, strain: float, steps: int) -> MixedControl:
+def biaxial_compression(
+    pressure: float, strain: float, steps: int, measure: str = "cauchy"
+) -> MixedControl:
     """Drained biaxial compression: F22 = 1 − k ε / steps, σ11 = −``pressure`` (the confining
-    stress), F12 = 0."""
+    stress; P11 under ``measure = "piola"``), F12 = 0."""
     e = np.linspace(0.0, strain, steps + 1)[1:]
     p = np.full(steps, -float(pressure))
-    return MixedControl(("sigma", "F", "F"), np.stack([p, np.zeros(steps), 1.0 - e], axis=1))
+    return MixedControl(
+        ("sigma", "F", "F"), np.stack([p, np.zeros(steps), 1.0 - e], axis=1), measure
+    )
+
+
+def load_mixed_path(path) -> MixedControl:
+    """Read a mixed load path: a header line naming one column per pair 11, 12, 22 — F, or
+    the stress: ``sigma`` (Cauchy) or ``P`` (first Piola–Kirchhoff, then ``measure =
+    "piola"``), one measure per file — then one row of values per increment, e.g.::
+
+        # F11 F12 sigma22
+        1.0  0.001  -100
+        1.0  0.002  -100
+
+    (:func:`~micro_worker.dem.loading.read_path_table` for the syntax and the header rule).
+    Row k is increment k; the initial state (increment 0) is the packing's and has no row.
+    Refused with a :class:`~micro_worker.dem.loading.PathFormatError` naming the file, the
+    line and the column: no header, an F21 column (F21 = 0 under mixed control), σ and P
+    columns in one file, a pair without or with two columns, F11 or F22 ≤ 0, and everything
+    ``read_path_table`` refuses."""
+    return control_from_table(read_path_table(path))
+
+
+def load_path(path):
+    """A path file of either kind: the deformation gradients (an array, as
+    :func:`~micro_worker.dem.loading.load_path_file`) when its columns are all F's, else the
+    :class:`MixedControl` of :func:`load_mixed_path`."""
+    table = read_path_table(path)
+    if any(n in STRESS_COLUMNS for n in table.columns):
+        return control_from_table(table)
+    return path_from_table(table)
+
+
+def control_from_table(table: PathTable) -> MixedControl:
+    """The :class:`MixedControl` of a path file's table (:func:`load_mixed_path`)."""
+    names = table.names
+    if names is None:
+        raise PathFormatError(
+            f"{table.source}: no header line naming the columns (e.g. '# F11 F12 sigma22'); "
+            "a file without one is a path of F11 F12 F21 F22"
+        )
+    where = table.where(table.header_line)
+    if "F21" in names:
+        raise PathFormatError(
+            f"{table.where(table.header_line, names.index('F21'))}: under mixed control "
+            "F21 = 0 (it fixes the rotation): leave the column out"
+        )
+    kinds = sorted({n[:-2] for n in names if n in STRESS_COLUMNS})
+    if len(kinds) > 1:
+        raise PathFormatError(
+            f"{where}: sigma and P columns in one file; name the stress of every "
+            "stress-controlled pair in one measure (sigma: Cauchy, P: first Piola-Kirchhoff)"
+        )
+    order = []
+    for pair in COMPONENTS:
+        col = [c for c, n in enumerate(names) if n[-2:] == pair]
+        if not col:
+            raise PathFormatError(
+                f"{where}: no column for the pair {pair} (F{pair}, sigma{pair} or P{pair}); "
+                "a mixed path names one per pair 11, 12, 22"
+            )
+        order.append(col[0])
+    modes = tuple("F" if names[c].startswith("F") else "sigma" for c in order)
+    targets = np.array([[values[c] for c in order] for _, values in table.rows])
+    for j, c in enumerate(order):
+        if modes[j] == "F" and COMPONENTS[j] != "12":
+            bad = np.flatnonzero(targets[:, j] <= 0)
+            if bad.size:
+                k = table.rows[int(bad[0])][0]
+                raise PathFormatError(f"{table.where(k, c)}: {names[c]} must be > 0")
+    return MixedControl(modes, targets, "piola" if kinds == ["P"] else "cauchy")
 
 
 JACOBIANS = ("broyden", "newton")
