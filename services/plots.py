@@ -1,7 +1,7 @@
-"""The figures of ``fe2dem rve``: a stress-strain curve, the bounds study and the RVE-size
-study. Each is written atomically (:func:`micro_worker.files.save_figure`), in the format
-named by the file's suffix (without one: PNG, ``.png`` appended, as ``savefig`` does), with
-matplotlib's non-interactive backend.
+"""The figures of ``fe2dem rve``: a stress-strain curve, the q/p and ε_v curves of a mixed
+run, the bounds study and the RVE-size study. Each is written atomically
+(:func:`micro_worker.files.save_figure`), in the format named by the file's suffix (without
+one: PNG, ``.png`` appended, as ``savefig`` does), with matplotlib's non-interactive backend.
 """
 
 from __future__ import annotations
@@ -45,6 +45,72 @@ def plot_shear(data, out) -> None:
     ax.set_title(f"RVE simple shear ({data.get('bc', 'periodic')})")
     ax.legend()
     ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, out)
+
+
+def plot_mixed(data, out) -> None:
+    """q/p (top) and ε_v = det F − 1 (bottom, dilation positive) against the abscissa of a
+    mixed run (``data["abscissa_name"]``: ε_a = 1 − F22, γ = F12, or p under stress control
+    throughout; :func:`services.studies.mixed_abscissa`), with the peak (largest q/p: a marker
+    and a dotted vertical line on both panels) and the critical state (its window shaded, the
+    mean q/p a dashed line, ε_v's least-squares line over the window) of
+    :func:`services.studies.characteristic_states`."""
+    import numpy as np
+
+    from services.studies import ABSCISSAE, mixed_characteristics
+
+    plt = _pyplot()
+    if "abscissa_name" not in data:
+        data = {**data, **mixed_characteristics(data)}
+    name = data["abscissa_name"]
+    x = np.array(data[name], dtype=np.float64)
+    r = np.array(data["q_over_p"], dtype=np.float64)
+    ev = np.array(data["volumetric_strain"], dtype=np.float64)
+    fig, (top, bot) = plt.subplots(2, 1, sharex=True, figsize=(6, 6.4))
+    top.plot(x, r, "k.-", lw=1.2, ms=3)
+    bot.plot(x, ev, "C0.-", lw=1.2, ms=3)
+    peak, crit = data.get("peak"), data.get("critical_state")
+    if crit and crit["window"][0] is not None:
+        for ax in (top, bot):
+            ax.axvspan(*crit["window"], color="C2", alpha=0.15, lw=0)
+        if crit["q_over_p"] is not None:
+            top.axhline(
+                crit["q_over_p"],
+                color="C2",
+                ls="--",
+                lw=1.2,
+                label=f"critical state q/p = {crit['q_over_p']:.3f}"
+                + ("" if crit["steady"] else " (not steady)"),
+            )
+        if crit["dilatancy_rate"] is not None:
+            xs = x[len(x) - crit["points"] :]
+            fit = np.polyfit(xs, ev[len(x) - crit["points"] :], 1)  # the window's least squares
+            bot.plot(
+                xs[[0, -1]],
+                np.polyval(fit, xs[[0, -1]]),
+                color="C2",
+                ls="--",
+                lw=1.2,
+                label=f"critical state dε_v/dx = {crit['dilatancy_rate']:.3g}",
+            )
+    if peak and peak["q_over_p"] is not None:
+        for ax, y in ((top, peak["q_over_p"]), (bot, peak["volumetric_strain"])):
+            ax.axvline(peak["abscissa"], color="C3", ls=":", lw=1)
+            ax.plot([peak["abscissa"]], [y], "o", color="C3", ms=6)
+        top.plot([], [], "o", color="C3", label=f"peak q/p = {peak['q_over_p']:.3f}")
+    bot.axhline(0.0, color="0.6", lw=0.6)
+    top.set_ylabel("q / p")
+    bot.set_ylabel(r"$\varepsilon_v = \det F - 1$ (dilation > 0)")
+    bot.set_xlabel(ABSCISSAE.get(name, name))
+    top.set_title(
+        f"RVE {data.get('command', 'mixed control')} ({data.get('measure', 'cauchy')}"
+        f" control, {data.get('status', '')})"
+    )
+    for ax in (top, bot):
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, out)
 

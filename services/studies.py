@@ -89,8 +89,132 @@ def run_mixed_control(state, control, params, mixed=None, log=None):
     data = result.to_json()
     data["gamma"] = [float(F[0][1]) for F in result.F]
     data["targets"] = control.targets.tolist()
+    data.update(mixed_characteristics(data))
     data["bc"] = "periodic"
     return data, result
+
+
+ABSCISSAE = {
+    "axial_strain": "axial strain ε_a = 1 − F22 (compression > 0)",
+    "axial_strain_11": "axial strain ε_a = 1 − F11 (compression > 0)",
+    "gamma": "shear strain γ = F12",
+    "p": "pressure p = −tr σ / 2",
+}
+"""The abscissae of a mixed path's curves (:func:`mixed_abscissa`) and their axis labels."""
+
+STEADY_SLOPE = 0.05
+"""critical_state.steady: |dε_v/dx| over the window at most this (:func:`characteristic_states`)."""
+
+
+def mixed_abscissa(modes, F, p):
+    """(name, values) of the abscissa of a mixed path's curves: the strain of the F-controlled
+    pair that moves farthest from F = I — 22: ε_a = 1 − F22 ("axial_strain"), 12: γ = F12
+    ("gamma"), 11: 1 − F11 ("axial_strain_11"), ties in that order — and the pressure p
+    ("p") when no F-controlled component moves (stress control throughout). ``modes``: the
+    JSON's {"11": mode, ...}; ``F`` the per-increment F's; ``p`` the pressures."""
+    import numpy as np
+
+    F = np.asarray(F, dtype=np.float64).reshape(-1, 2, 2)
+    curves = {
+        "22": ("axial_strain", 1.0 - F[:, 1, 1]),
+        "12": ("gamma", F[:, 0, 1]),
+        "11": ("axial_strain_11", 1.0 - F[:, 0, 0]),
+    }
+    best, reach = None, 0.0
+    for pair in ("22", "12", "11"):
+        if modes.get(pair) != "F" or not len(F):
+            continue
+        x = curves[pair][1]
+        far = float(np.max(np.abs(x - x[0])))
+        if far > reach:
+            best, reach = curves[pair], far
+    if best is None:
+        return "p", [float(v) for v in p]
+    return best[0], [float(v) for v in best[1]]
+
+
+def _finite(v):
+    """A float for the JSON, None for NaN/inf."""
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def characteristic_states(abscissa, q_over_p, volumetric_strain, p=None) -> dict:
+    """The peak and the critical state of a q/p and ε_v curve against ``abscissa`` x (index 0
+    the initial state); returns {"peak", "critical_state"} (None where a curve has no point).
+
+    peak: the first largest q/p (NaN ignored): its ``index``, ``abscissa``, ``q_over_p``,
+    ``volumetric_strain`` and ``dilatancy`` dε_v/dx there by a central difference (one-sided at
+    the ends; None for a single point).
+
+    critical_state: over the window of the trailing increments within w = min(0.05,
+    |x_end − x_0| / 3) of x_end (x ≥ x_end − w on an increasing abscissa): the mean and the
+    standard deviation (population) of q/p, the mean p (None without ``p``), ε_v at the end,
+    ``dilatancy_rate`` the least-squares slope of ε_v over x in the window, ``steady`` =
+    |slope| ≤ :data:`STEADY_SLOPE`, and ``peak_margin`` = peak q/p / critical q/p − 1. A window
+    of fewer than 3 points is extended to the last 3 increments (all of them when there are
+    fewer; ``extended`` True), so that the slope and the deviation are defined;
+    ``points`` and ``window`` [x_first, x_end] tell which increments it holds. With fewer than
+    2 distinct abscissae in it the slope is None and ``steady`` False."""
+    import numpy as np
+
+    x = np.asarray(abscissa, dtype=np.float64)
+    r = np.asarray(q_over_p, dtype=np.float64)
+    ev = np.asarray(volumetric_strain, dtype=np.float64)
+    n = len(x)
+    if n == 0 or len(r) != n or len(ev) != n or not np.any(np.isfinite(r)):
+        return {"peak": None, "critical_state": None}
+    i = int(np.nanargmax(r))
+    lo, hi = max(i - 1, 0), min(i + 1, n - 1)
+    dilatancy = (ev[hi] - ev[lo]) / (x[hi] - x[lo]) if hi > lo and x[hi] != x[lo] else math.nan
+    peak = {
+        "index": i,
+        "abscissa": _finite(x[i]),
+        "q_over_p": _finite(r[i]),
+        "volumetric_strain": _finite(ev[i]),
+        "dilatancy": _finite(dilatancy),
+    }
+    w = min(0.05, abs(x[-1] - x[0]) / 3.0) * (1 + 1e-9)  # round-off slack: x = x_end − w is in
+    first = n - 1
+    while first > 0 and abs(x[first - 1] - x[-1]) <= w:
+        first -= 1
+    extended = n - first < 3
+    if extended:
+        first = max(n - 3, 0)
+    win = slice(first, n)
+    xs, rs, es = x[win], r[win], ev[win]
+    ok = np.isfinite(rs)
+    mean = float(np.mean(rs[ok])) if ok.any() else math.nan
+    slope = math.nan
+    if len(np.unique(xs)) >= 2:
+        slope = float(np.polyfit(xs, es, 1)[0])
+    critical = {
+        "window": [_finite(xs[0]), _finite(xs[-1])],
+        "points": int(n - first),
+        "extended": bool(extended),
+        "q_over_p": _finite(mean),
+        "q_over_p_std": _finite(np.std(rs[ok])) if ok.any() else None,
+        "p": _finite(np.mean(np.asarray(p, dtype=np.float64)[win])) if p is not None else None,
+        "volumetric_strain": _finite(ev[-1]),
+        "dilatancy_rate": _finite(slope),
+        "steady": bool(math.isfinite(slope) and abs(slope) <= STEADY_SLOPE),
+        "peak_margin": _finite(r[i] / mean - 1.0) if mean else None,
+    }
+    return {"peak": peak, "critical_state": critical}
+
+
+def mixed_characteristics(data) -> dict:
+    """The JSON fields of a mixed run's curves: ``abscissa_name``, the abscissa itself under
+    that name (:func:`mixed_abscissa`; "gamma" and "p" are there already), and ``peak`` and
+    ``critical_state`` (:func:`characteristic_states`; both None against p: under stress
+    control throughout q/p is prescribed, not a response)."""
+    name, x = mixed_abscissa(data["modes"], data["F"], data["p"])
+    out = {"abscissa_name": name, name: x}
+    if name == "p" or not x:
+        out.update(peak=None, critical_state=None)
+    else:
+        out.update(characteristic_states(x, data["q_over_p"], data["volumetric_strain"], data["p"]))
+    return out
 
 
 def mixed_summary(data) -> str:
@@ -105,6 +229,22 @@ def mixed_summary(data) -> str:
         f"{data['volumetric_strain'][-1] if data['sigma'] else 0:.5g}, p "
         f"{data['p'][-1] if data['sigma'] else math.nan:.5g}, q/p "
         f"{data['q_over_p'][-1] if data['sigma'] else math.nan:.4f}, wall {data['wall_s']:.2f} s"
+    ) + _characteristics_line(data)
+
+
+def _characteristics_line(data) -> str:
+    """ "; peak q/p … at …, critical q/p … (steady|not steady)" of a mixed run, or ""."""
+    peak, crit = data.get("peak"), data.get("critical_state")
+    if not peak or not crit:
+        return ""
+
+    def num(v, fmt):
+        return format(v, fmt) if v is not None else "n/a"
+
+    return (
+        f"; peak q/p {num(peak['q_over_p'], '.4f')} at {data['abscissa_name']} "
+        f"{num(peak['abscissa'], '.4g')}, critical q/p {num(crit['q_over_p'], '.4f')} "
+        f"(± {num(crit['q_over_p_std'], '.2g')}, {'steady' if crit['steady'] else 'not steady'})"
     )
 
 
