@@ -20,6 +20,7 @@ from pathlib import Path
 
 from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
+from micro_worker.dem.mixed import MEASURES
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
 from micro_worker.dem.relax.params import SPRING_UPDATES, BoundaryParams, RelaxParams
@@ -170,7 +171,11 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
         g.add_argument("--steps", type=int_at_least("--steps", 1), default=500)
     if shear:
         g.add_argument(
-            "--path", type=Path, help="file of F's (F11 F12 F21 F22 per line) instead of shear"
+            "--path",
+            type=Path,
+            help="file of F's (F11 F12 F21 F22 per line) instead of shear; a header line "
+            "naming F or the stress per pair 11, 12, 22 ('# F11 F12 sigma22', P for Piola) "
+            "makes it a mixed path, followed under mixed control",
         )
         g.add_argument(
             "--constant-pressure",
@@ -179,6 +184,13 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
             "constant-pressure simple shear of the periodic cell (mixed control)",
         )
     if shear or mixed:
+        g.add_argument(
+            "--measure",
+            choices=MEASURES,
+            default=None if shear else MEASURES[0],
+            help="the prescribed stress: Cauchy sigma or first Piola-Kirchhoff P"
+            + (" (with --constant-pressure; default cauchy)" if shear else ""),
+        )
         g.add_argument(
             "--stress-tol",
             type=positive_float("--stress-tol"),
@@ -217,8 +229,13 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
     g = cmd.add_argument_group("output")
     if shear or mixed:
         g.add_argument("--json", type=Path, help="write the response as JSON")
-        if shear:
-            g.add_argument("--plot", type=Path, help="write a stress-strain plot (PNG)")
+        g.add_argument(
+            "--plot",
+            type=Path,
+            help="write a figure (PNG): "
+            + ("the stresses against F12; under mixed control " if shear else "")
+            + "q/p and eps_v against the path, peak and critical state marked",
+        )
         g.add_argument("--save-state", type=Path, help="write the final RVE state (HDF5)")
     else:
         g.add_argument(
@@ -264,7 +281,8 @@ def _add_size_options(size):
 def _setup(args):
     """Contact parameters, load path and the packing of an rve command (CliError on bad input;
     RuntimeError when the packing generation cannot reach its target)."""
-    from micro_worker.dem.loading import PathFormatError, load_path_file, simple_shear_path
+    from micro_worker.dem.loading import PathFormatError, simple_shear_path
+    from micro_worker.dem.mixed import load_path
     from micro_worker.dem.packing import (
         PackingFormatError,
         generate_packing,
@@ -292,7 +310,7 @@ def _setup(args):
             spring_update=args.spring_update,
         )
         path_file = getattr(args, "path", None)
-        path = load_path_file(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
+        path = load_path(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
         if args.packing:
             # a file's packing has no contact list and is generally not in equilibrium under
             # fe2dem's contact law: settle it at F = I, as generated packings are left
@@ -325,6 +343,17 @@ def _setup(args):
 
 def rve_shear(args) -> int:
     """``fe2dem rve shear``."""
+    if args.measure is not None and not args.constant_pressure:
+        raise CliError(
+            "--measure applies to --constant-pressure (a --path file names its stress: "
+            "sigma or P columns)"
+        )
+    if args.path and not args.constant_pressure:
+        control = _mixed_path(args.path)
+        if control is not None:
+            if args.bc != "periodic":
+                raise CliError(f"a mixed --path file needs --bc periodic, got --bc {args.bc}")
+            return _mixed_command(args, "path", control)
     if args.constant_pressure:
         if args.bc != "periodic":
             raise CliError(f"--constant-pressure needs --bc periodic, got --bc {args.bc}")
@@ -369,6 +398,19 @@ def rve_shear(args) -> int:
     return 0
 
 
+def _mixed_path(path):
+    """The :class:`~micro_worker.dem.mixed.MixedControl` of a path file whose header names a
+    stress column, None for a path of F's (CliError when the file cannot be read)."""
+    from micro_worker.dem.loading import PathFormatError
+    from micro_worker.dem.mixed import MixedControl, load_path
+
+    try:
+        source = load_path(path)
+    except (PathFormatError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    return source if isinstance(source, MixedControl) else None
+
+
 def rve_compress(args) -> int:
     """``fe2dem rve compress``."""
     return _mixed_command(args, "compress")
@@ -381,9 +423,10 @@ def rve_biaxial(args) -> int:
     return _mixed_command(args, "biaxial")
 
 
-def _mixed_command(args, kind: str) -> int:
-    """``rve compress`` (``kind`` "compress"), ``rve biaxial`` ("biaxial") and ``rve shear
-    --constant-pressure`` ("shear"): a mixed stress/strain path of the periodic cell
+def _mixed_command(args, kind: str, control=None) -> int:
+    """``rve compress`` (``kind`` "compress"), ``rve biaxial`` ("biaxial"), ``rve shear
+    --constant-pressure`` ("shear") and ``rve shear --path`` of a mixed path file ("path", its
+    ``control``): a mixed stress/strain path of the periodic cell
     (:mod:`micro_worker.dem.mixed`)."""
     from micro_worker.dem.mixed import (
         MixedParams,
@@ -392,7 +435,7 @@ def _mixed_command(args, kind: str) -> int:
         pressure_shear,
     )
     from micro_worker.files import write_json
-    from services.plots import plot_shear
+    from services.plots import plot_mixed
     from services.studies import mixed_summary, run_mixed_control
 
     try:
@@ -403,7 +446,10 @@ def _mixed_command(args, kind: str) -> int:
     if not args.quiet:
         print(f"packing: {origin}", file=sys.stderr)
     mixed = MixedParams(rtol=args.stress_tol, max_outer=args.max_outer, max_cutbacks=args.cutbacks)
-    if kind == "compress":
+    measure = args.measure or "cauchy"
+    if kind == "path":
+        pass
+    elif kind == "compress":
         import numpy as np
 
         from micro_worker.dem.relax import relax
@@ -413,15 +459,15 @@ def _mixed_command(args, kind: str) -> int:
             print(f"fe2dem: the packing did not relax: {', '.join(start.flags)}", file=sys.stderr)
             return 1
         p0 = float(-0.5 * np.trace(start.sigma))
-        control = isotropic_compression(args.target_pressure, args.steps, p0)
+        control = isotropic_compression(args.target_pressure, args.steps, p0, measure)
     elif kind == "biaxial":
-        control = biaxial_compression(args.pressure, args.strain, args.steps)
+        control = biaxial_compression(args.pressure, args.strain, args.steps, measure)
     else:
-        control = pressure_shear(args.pressure, args.gamma, args.steps)
+        control = pressure_shear(args.pressure, args.gamma, args.steps, measure)
     data, result = run_mixed_control(
         state, control, params, mixed, log=None if args.quiet else _stderr
     )
-    data["command"] = "shear --constant-pressure" if kind == "shear" else kind
+    data["command"] = {"shear": "shear --constant-pressure", "path": "shear --path"}.get(kind, kind)
     if args.json:
         write_json(args.json, data)
     if args.save_state and result.final_state is not None:
@@ -432,8 +478,8 @@ def _mixed_command(args, kind: str) -> int:
 
         with atomic_path(args.save_state) as tmp, h5py.File(tmp, "w") as fh:
             save_state(fh.create_group("rve"), result.final_state)
-    if getattr(args, "plot", None) and result.sigma:
-        plot_shear(data, args.plot)
+    if args.plot and result.sigma:
+        plot_mixed(data, args.plot)
     if not args.quiet:
         print(mixed_summary(data))
     if result.status != "done":
