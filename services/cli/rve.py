@@ -7,8 +7,9 @@ cell before anything else (:func:`micro_worker.dem.packing.settle_packing`: the 
 of every constraint, D, P and S included, comes from that periodic equilibrium); one that
 cannot carry load is refused (exit status 2). Exit status 1: the packing could not be
 generated or settled, no frame could be built or a relaxation failed (the results written so
-far are kept), or, under mixed control (``compress``, ``shear --constant-pressure``), the
-stress targets could not be met or the sample collapsed.
+far are kept), or, under mixed control (``compress``, ``biaxial``, ``shear
+--constant-pressure`` and ``shear --path`` of a file with stress columns), the stress targets
+could not be met or the sample collapsed.
 """
 
 from __future__ import annotations
