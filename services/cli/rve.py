@@ -188,7 +188,7 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
         g.add_argument(
             "--measure",
             choices=MEASURES,
-            default=None if shear else MEASURES[0],
+            default=argparse.SUPPRESS if shear else MEASURES[0],  # shear: absent unless given
             help="the prescribed stress: Cauchy sigma or first Piola-Kirchhoff P"
             + (" (with --constant-pressure; default cauchy)" if shear else ""),
         )
@@ -344,7 +344,7 @@ def _setup(args):
 
 def rve_shear(args) -> int:
     """``fe2dem rve shear``."""
-    if args.measure is not None and not args.constant_pressure:
+    if hasattr(args, "measure") and not args.constant_pressure:
         raise CliError(
             "--measure applies to --constant-pressure (a --path file names its stress: "
             "sigma or P columns)"
@@ -447,7 +447,7 @@ def _mixed_command(args, kind: str, control=None) -> int:
     if not args.quiet:
         print(f"packing: {origin}", file=sys.stderr)
     mixed = MixedParams(rtol=args.stress_tol, max_outer=args.max_outer, max_cutbacks=args.cutbacks)
-    measure = args.measure or "cauchy"
+    measure = getattr(args, "measure", "cauchy")
     if kind == "path":
         pass
     elif kind == "compress":
