@@ -32,16 +32,18 @@ pressure) is met to rtol of the pressure.
 
 Re-anchoring: near a rearrangement the map u_s ↦ σ_s from the committed state jumps (an
 avalanche of slips and contact changes sets in beyond some u_s), and no u_s in between meets
-the target; the iteration stalls at the jump.  An attempt that fails so, with a converged
-iterate within ``anchor_tol`` of the target, commits its best iterate (the F-controlled
-components already at their targets) and restarts the outer iteration from it with its own
-condensed tangent.  Past the jump the rearrangement has happened, and the response from
-there on is smooth again; an anchor short of the jump leads the next attempt across it
-(measured on 400 disks past the peak of biaxial compression: at held F22, σ11 jumped from
-−113 to −96 between F11 = 1.077744 and 1.077782, the iterates alternating between the two
-branches; bench/bench_mixed.py).  The increment's recorded state meets ``rtol``; only these
-intermediate states, at most ``max_anchors`` per increment, are off the target, by at most
-``anchor_tol`` (``MixedResult.anchors``, ``anchor_error``).
+the target; the iteration stalls at the jump.  An attempt that fails so commits one of its
+converged iterates as an anchor (the F-controlled components already at their targets) and
+restarts the outer iteration from it with its own condensed tangent: where the iterates
+rearranged (moved non-affinely by more than :data:`REARRANGED` mean radii), the best of those
+past the jump, since from there on the response is smooth again; else the best iterate.  So
+a stress-controlled sample falls through its avalanche as a servo-controlled one does: the
+stress drops, and the cell is re-compressed to the target from the rearranged state.
+Measured on 400 disks in drained biaxial compression (bench/bench_mixed.py; the loose packing
+of seed 0 at ε_a = 0.084): at held F22, σ11 jumped from −101.6 to −50 between F11 = 1.081044
+and 1.081046, and the iterates alternated between the two branches.  The increment's recorded
+state meets ``rtol``; only the anchors, at most ``max_anchors`` per increment, are off the
+target, by at most ``anchor_tol`` (``MixedResult.anchors``, ``anchor_error``).
 
 Failure and collapse: an increment whose outer iteration fails (after its re-anchorings) is
 halved (the targets interpolated from the committed values) down to 2^-``max_cutbacks`` of
@@ -247,7 +249,7 @@ class MixedParams:
     max_cutbacks : halvings of a failing increment.
     max_anchors : re-anchorings per increment (module docstring; 0: none).
     anchor_tol : largest stress error (as ``rtol``) of an iterate that is committed as an
-        anchor.
+        anchor (the stress drop of an avalanche a sample is let fall through).
     singular : a stress-controlled block of D whose smallest singular value is below this
         fraction of the initial state's is singular (collapse).
     jacobian : "broyden" (default): the condensed tangent of the committed state, corrected by
@@ -263,7 +265,7 @@ class MixedParams:
     max_strain: float = 0.1
     max_cutbacks: int = 3
     max_anchors: int = 4
-    anchor_tol: float = 0.25
+    anchor_tol: float = 0.75
     singular: float = 1e-6
     jacobian: str = "broyden"
 
@@ -401,7 +403,7 @@ class _Attempt:
     outer: int = 0
     iterations: int = 0
     relaxations: int = 0
-    best: tuple | None = None  # (relaxation result, error) of the best converged iterate
+    seen: list = field(default_factory=list)  # (result, error) of every converged relaxation
 
 
 def _stress(res, measure) -> np.ndarray:
@@ -484,6 +486,7 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -
             out.iterations += res.iterations
             if res.converged:
                 err = error_of(_stress(res, measure))
+                out.seen.append((res, err))
                 # a step at the trust-region bound is taken as it is: far from the target
                 # (or on a plateau of the stress) the strain has to move, and the bound on the
                 # increment's strain ends a run-away
@@ -501,8 +504,6 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -
             return out
         res, err = accepted
         out.error = err
-        if out.best is None or err < out.best[1]:
-            out.best = accepted
         sig = _stress(res, measure)
         if err <= mp.rtol:
             out.ok = True
@@ -552,13 +553,37 @@ def _is_collapse(reason: str) -> bool:
     return any(r in reason for r in COLLAPSE_REASONS)
 
 
-def _anchorable(att: _Attempt, mp: MixedParams) -> bool:
-    """A failed attempt whose best converged iterate is to be committed as an anchor (module
-    docstring): within ``anchor_tol`` of the target, and the failure not a run-away or an
-    inadmissible F (the strain left the increment's bounds)."""
-    if att.best is None or any(r in att.reason for r in ("ran away", "inadmissible")):
-        return False
-    return att.best[1] <= mp.anchor_tol
+REARRANGED = 0.01
+"""An iterate whose rms non-affine displacement from the attempt's start exceeds this many mean
+radii has rearranged (:func:`_anchor`)."""
+
+
+def _nonaffine(start: RVEState, state: RVEState) -> float:
+    """rms |x − F F₀⁻¹ x₀| over the particles, through the periodic image."""
+    s0 = np.linalg.solve(start.cell, np.asarray(start.positions).T).T
+    s1 = np.linalg.solve(state.cell, np.asarray(state.positions).T).T
+    ds = s1 - s0
+    ds -= np.round(ds)
+    return float(np.sqrt(np.mean(np.sum((ds @ state.cell.T) ** 2, axis=1))))
+
+
+def _anchor(att: _Attempt, start: RVEState, mp: MixedParams):
+    """The iterate of a failed attempt to commit as an anchor (module docstring), or None.
+
+    Where the iterates rearranged (some moved non-affinely by more than :data:`REARRANGED`
+    mean radii from the start), the best of those that moved at least half as far as the
+    farthest: past the jump, where the response is smooth again (the best iterate overall
+    sits on the near side of the jump, and anchoring there would only creep towards it).
+    Otherwise the best iterate.  None when the failure was a run-away or an inadmissible F
+    (the strain left the increment's bounds) or the choice is more than ``anchor_tol`` off."""
+    if not att.seen or any(r in att.reason for r in ("ran away", "inadmissible")):
+        return None
+    moved = np.array([_nonaffine(start, res.state) for res, _ in att.seen])
+    candidates = att.seen
+    if moved.max() > REARRANGED * float(np.mean(start.radii)):
+        candidates = [c for c, m in zip(att.seen, moved, strict=True) if m >= 0.5 * moved.max()]
+    res, err = min(candidates, key=lambda c: c[1])
+    return (res, err) if err <= mp.anchor_tol else None
 
 
 def run_mixed(
@@ -619,11 +644,13 @@ def run_mixed(
             outer += att.outer
             iterations += att.iterations
             relaxations += att.relaxations
-            if not att.ok and anchors < mp.max_anchors and _anchorable(att, mp):
-                res = att.best[0]
-                committed = _Committed(res, _tangent(res, params, measure))
+            anchor = None
+            if not att.ok and anchors < mp.max_anchors:
+                anchor = _anchor(att, committed.res.state, mp)
+            if anchor is not None:
+                committed = _Committed(anchor[0], _tangent(anchor[0], params, measure))
                 anchors += 1
-                anchor_error = max(anchor_error, att.best[1])
+                anchor_error = max(anchor_error, anchor[1])
                 pending.append((a, b, depth))  # the same target, from the anchor
                 continue
             if not att.ok and not collapse_reason and _is_collapse(att.reason):
