@@ -134,6 +134,19 @@ class Frame:
         )
         return weak[self.copy_of[self.ties[:, 0]]]
 
+    @property
+    def n_particles(self) -> int:
+        """Particles of the periodic packing the frame was cut from."""
+        return int(self.copy_of.max()) + 1
+
+    def particle_contacts(self, contact_pairs: np.ndarray) -> np.ndarray:
+        """The distinct contacts (i < j) between the packing's particles that the copies'
+        ``contact_pairs`` realize: a contact realized by two pairs of copies counts once, a
+        copy touching a copy of the same particle (a cell narrower than two diameters) not."""
+        pairs = np.sort(self.copy_of[np.asarray(contact_pairs, np.int64).reshape(-1, 2)], axis=1)
+        pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+        return np.unique(pairs, axis=0).reshape(-1, 2)
+
     def copy_table(self):
         """CSR table of the copies of each particle: (start (n+1,), members (nc,))."""
         n = int(self.copy_of.max()) + 1

@@ -18,7 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from micro_worker.dem.relax import LinearCoulomb, RelaxParams, relax
-from micro_worker.dem.state import RVEState, disk_state, ellipse_state, rattler_mask
+from micro_worker.dem.state import (
+    RVEState,
+    disk_state,
+    ellipse_state,
+    pair_rattlers,
+    rattler_mask,
+)
 
 
 class PackingFormatError(ValueError):
@@ -46,19 +52,29 @@ class PackingReport:
 
 
 def packing_report(state: RVEState, sigma: np.ndarray, min_contacts: int = 3) -> PackingReport:
-    rattler = rattler_mask(state, min_contacts)
-    pairs = state.contact_pairs
-    keep = ~(rattler[pairs[:, 0]] | rattler[pairs[:, 1]])
-    n_active = int((~rattler).sum())
+    coordination, mean_contacts, rattlers = contact_numbers(
+        state.contact_pairs, state.n_particles, min_contacts
+    )
     return PackingReport(
         n_particles=state.n_particles,
         packing_fraction=state.packing_fraction,
         pressure=float(-0.5 * np.trace(sigma)),
-        coordination=float(2 * keep.sum() / n_active) if n_active else 0.0,
-        mean_contacts=float(2 * len(pairs) / state.n_particles),
-        rattlers=int(rattler.sum()),
-        n_contacts=int(len(pairs)),
+        coordination=coordination,
+        mean_contacts=mean_contacts,
+        rattlers=rattlers,
+        n_contacts=int(len(state.contact_pairs)),
     )
+
+
+def contact_numbers(pairs: np.ndarray, n: int, min_contacts: int = 3) -> tuple[float, float, int]:
+    """(Z over the non-rattlers, 2 N_c / N over all ``n`` particles, the number of rattlers) of
+    the contact list ``pairs`` (K, 2) (:class:`PackingReport`)."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    rattler = pair_rattlers(pairs, n, min_contacts)
+    keep = ~(rattler[pairs[:, 0]] | rattler[pairs[:, 1]])
+    n_active = int((~rattler).sum())
+    coordination = float(2 * keep.sum() / n_active) if n_active else 0.0
+    return coordination, float(2 * len(pairs) / n), int(rattler.sum())
 
 
 SHAPES = ("disk", "ellipse")

@@ -453,8 +453,12 @@ def load_states(group, indices=None) -> list[RVEState]:
 def rattler_mask(state: RVEState, min_contacts: int = 3) -> np.ndarray:
     """True for rattlers: particles left with < ``min_contacts`` contacts after
     iteratively discarding the contacts of rattlers (d + 1 = 3 in 2D, frictionless)."""
-    n = state.n_particles
-    pairs = state.contact_pairs
+    return pair_rattlers(state.contact_pairs, state.n_particles, min_contacts)
+
+
+def pair_rattlers(pairs: np.ndarray, n: int, min_contacts: int = 3) -> np.ndarray:
+    """:func:`rattler_mask` of a contact list ``pairs`` (K, 2) over ``n`` particles."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     alive = np.ones(len(pairs), bool)
     rattler = np.zeros(n, bool)
     while True:
