@@ -1,4 +1,4 @@
-"""Mixed stress/strain control of the periodic cell: per component, F or the Cauchy stress σ.
+"""Mixed stress/strain control of the RVE: per component, F or the Cauchy stress σ.
 
 The cell is deformed by an upper-triangular F = [[F11, F12], [0, F22]]: F21 = 0 fixes the
 rotation (every F is such a triangle times a rotation, its QR decomposition, and the response is
@@ -25,6 +25,22 @@ within it that does not reduce the scaled residual, or whose relaxation fails, i
 (``max_backtracks``); a step at the bound is taken as it is (far from the target the strain has
 to move); and the start is the linear prediction from the committed state's tangent.
 
+Boundary frames: with a frame (:func:`~micro_worker.dem.frame.build_frame`,
+``params.boundary.bc`` D, P or S) the unknowns are the same stress-controlled components u_s of
+F, and F(u_s, u_f) is the deformation the frame's constraint prescribes (D: x_q = F X_q on the
+frame copies, P: the jumps [[x]] = F [[X]] between a frame particle's copies, S:
+Σ_q x_q ⊗ A_q = |V| F), every relaxation and condensation of the iteration taking the frame.
+The controlled stress is the frame's: σ = sym Σ_q f_q ⊗ x_q / |v| of the penalty support
+forces (equal to the weighted Love–Weber sum at equilibrium), and A its condensed tangent with
+the penalties' stiffness.  The periodic cell is the same code with no frame (its results
+unchanged).  On a frame a packing pulled apart does not relax to a stress-free state (its ties
+and penalties keep forces where the contacts are gone): a relaxation that diverges with the
+contacts opening counts as a collapse (``MixedParams.apart``).  The coordination number and
+2 N_c / N are reported over the packing's particles, each contact once however many pairs of
+copies realize it (:meth:`~micro_worker.dem.frame.Frame.particle_contacts`): a frame copy
+realizes only part of its particle's contacts, and Z over the copies would count it as a
+rattler.
+
 Convergence: |σ_i − σ̂_i| ≤ ``rtol`` · max(|σ̂_i|, s_ref) for every stress-controlled i, with
 s_ref the stress scale of the increment (the largest stress-controlled |σ̂|, or the largest
 committed |σ| component when every target is zero), so that a zero target (σ12 = 0 under
@@ -36,10 +52,11 @@ run stops with ``status = "collapse"`` when an attempt of the increment found th
 of reach of the sample — the stress-controlled strain ran away (more than ``max_strain``
 from the committed values within the increment, or an inadmissible F), the stress-controlled
 block of D is singular (the cell carries no stress increment in those directions: a
-cohesionless packing pulled apart), or
-the iteration stopped (``max_outer``, no decrease) where that block is not positive definite (a
-limit point: the target lies beyond the peak) — and ``"failed"`` otherwise (relaxations failed,
-or the iteration did not converge on a stable branch).
+cohesionless packing pulled apart), a relaxation diverged with the contacts opening (on a
+frame: the packing came apart), or the iteration stopped (``max_outer``, no decrease) where
+that block is not positive definite (a limit point: the target lies beyond the peak) — and
+``"failed"`` otherwise (relaxations failed, or the iteration did not converge on a stable
+branch).
 The number of relaxations is bounded: at most max_outer · (1 + max_backtracks) per attempt and
 max_cutbacks + 1 failed attempts.
 """
@@ -52,11 +69,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from micro_worker.dem.packing import packing_report
+from micro_worker.dem.packing import contact_numbers
 from micro_worker.dem.relax import RelaxParams, describe_status, relax
 from micro_worker.dem.state import RVEState
 from micro_worker.dem.tangent import condense
 from micro_worker.limits import overstretched
+from micro_worker.status import Status
 
 COMPONENTS = ("11", "12", "22")
 """The controlled pairs, in the order of :attr:`MixedControl.targets`' columns."""
@@ -132,6 +150,9 @@ def biaxial_compression(pressure: float, strain: float, steps: int) -> MixedCont
     return MixedControl(("sigma", "F", "F"), np.stack([p, np.zeros(steps), 1.0 - e], axis=1))
 
 
+_DIVERGED = int(Status.UNSTABLE | Status.NOT_FINITE)
+"""Relaxation failures that, with contacts lost, mean the packing came apart."""
+
 JACOBIANS = ("broyden", "newton")
 """MixedParams.jacobian: the outer iteration's Jacobian."""
 
@@ -149,6 +170,12 @@ class MixedParams:
     max_cutbacks : halvings of a failing increment.
     singular : a stress-controlled block of D whose smallest singular value is below this
         fraction of the initial state's is singular (collapse).
+    apart : a relaxation that diverges (unstable or not finite) with fewer than this fraction
+        of the committed state's contacts left means the packing came apart (collapse): on a
+        boundary frame a packing pulled apart does not relax to the stress-free state the
+        periodic cell reaches (the ties and penalties keep forces where the contacts are gone,
+        and the unbalanced-force ratio, normalized by the vanishing mean contact force,
+        diverges).
     jacobian : "broyden" (default): the condensed tangent of the committed state, corrected by
         Broyden's update after every outer iteration (the per-iteration springs' tangent is
         too stiff in shear, docs/micro-model.md "Spring update"); "newton": the condensed
@@ -163,10 +190,13 @@ class MixedParams:
     max_cutbacks: int = 3
     singular: float = 1e-6
     jacobian: str = "broyden"
+    apart: float = 0.9
 
     def __post_init__(self):
         if self.jacobian not in JACOBIANS:
             raise ValueError(f"jacobian: {self.jacobian!r} is not one of {list(JACOBIANS)}")
+        if not 0.0 <= self.apart <= 1.0:
+            raise ValueError(f"apart = {self.apart}: must be in [0, 1]")
         for name in ("rtol", "max_step", "max_strain", "singular"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -209,9 +239,11 @@ class MixedResult:
     Per increment: F, σ, P, ``stress_error`` (the largest |σ_i − σ̂_i| / max(|σ̂_i|, s_ref)
     over the stress-controlled components, of P under ``measure = "piola"``; 0 at index 0),
     ``outer`` (outer iterations, all attempts), ``iterations`` (relaxation iterations, all
-    attempts), ``relaxations``, ``substeps``, ``contacts``, ``coordination`` (Z over
-    non-rattlers: particles left with fewer than 2 contacts with friction, 3 without, removed
-    iteratively), ``mean_contacts`` 2 N_c / N, ``volumetric_strain`` det F − 1,
+    attempts), ``relaxations``, ``substeps``, ``contacts`` (touching pairs of the relaxation;
+    on a frame pairs of copies), ``coordination`` (Z over non-rattlers: particles left with
+    fewer than 2 contacts with friction, 3 without, removed iteratively), ``mean_contacts``
+    2 N_c / N (both over the packing's particles, also on a frame), ``volumetric_strain``
+    det F − 1,
     p = −tr σ / 2, q = √((σ11 − σ22)²/4 + σ12²) and q/p.
     """
 
@@ -244,7 +276,9 @@ class MixedResult:
         out["measure"] = self.measure
         return out
 
-    def record(self, res, error, outer, iterations, relaxations, substeps, min_contacts=3):
+    def record(
+        self, res, error, outer, iterations, relaxations, substeps, min_contacts=3, frame=None
+    ):
         sigma = res.sigma
         p = float(-0.5 * np.trace(sigma))
         q = float(math.hypot(0.5 * (sigma[0, 0] - sigma[1, 1]), sigma[0, 1]))
@@ -257,9 +291,13 @@ class MixedResult:
         self.relaxations.append(int(relaxations))
         self.substeps.append(int(substeps))
         self.contacts.append(int(res.n_contacts))
-        report = packing_report(res.state, sigma, min_contacts)
-        self.coordination.append(report.coordination)
-        self.mean_contacts.append(report.mean_contacts)
+        if frame is None:
+            pairs, n = res.state.contact_pairs, res.state.n_particles
+        else:  # over the packing's particles, not the copies (a frame copy has part of them)
+            pairs, n = frame.particle_contacts(res.state.contact_pairs), frame.n_particles
+        coordination, mean_contacts, _ = contact_numbers(pairs, n, min_contacts)
+        self.coordination.append(coordination)
+        self.mean_contacts.append(mean_contacts)
         self.volumetric_strain.append(float(np.linalg.det(res.state.F) - 1.0))
         self.p.append(p)
         self.q.append(q)
@@ -297,11 +335,11 @@ def _stress(res, measure) -> np.ndarray:
     return _components(res.P if measure == "piola" else res.sigma)
 
 
-def _tangent(res, params, measure) -> np.ndarray:
+def _tangent(res, params, measure, frame) -> np.ndarray:
     """(3, 3) ∂σ/∂u (∂P/∂u for "piola") at a relaxed result; NaN when the condensation fails
     (then singular)."""
     try:
-        c = condense(res.state, params)
+        c = condense(res.state, params, frame)
     except (RuntimeError, ValueError, np.linalg.LinAlgError):
         return np.full((3, 3), np.nan)
     if measure == "piola":
@@ -320,7 +358,7 @@ def _solve_block(jac, s, rhs, floor):
     return np.linalg.solve(block, rhs)
 
 
-def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -> _Attempt:
+def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure, frame) -> _Attempt:
     """The outer iteration of one (sub-)increment from ``start`` to ``target`` (3,)."""
     s = modes_s
     f = ~s
@@ -367,7 +405,7 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -
             if overstretched(F)[0] or not np.linalg.det(F) > 0:
                 out.reason = f"the stress-controlled components reached an inadmissible F = {F}"
                 return out
-            res = relax(state, F, params)
+            res = relax(state, F, params, frame)
             out.relaxations += 1
             out.iterations += res.iterations
             if res.converged:
@@ -378,6 +416,16 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -
                 if err < prev_err or err <= mp.rtol or limited:
                     accepted = (res, err)
                     break
+            elif res.status & _DIVERGED and res.n_contacts < mp.apart * start.res.n_contacts:
+                # the step pulled the packing apart: no backtracking within the attempt (each
+                # failed relaxation runs to max_iter); the cut-backs approach the collapse
+                out.reason = (
+                    f"the packing came apart: the relaxation at (F11, F12, F22) = "
+                    f"({', '.join(f'{v:.6g}' for v in u)}) failed "
+                    f"({', '.join(res.flags)}) with {res.n_contacts} of the committed state's "
+                    f"{start.res.n_contacts} contacts left"
+                )
+                return out
             u[s] = prev_u[s] + 0.5 * (u[s] - prev_u[s])  # backtrack
             limited = False
         if accepted is None:
@@ -392,10 +440,10 @@ def _attempt(start: _Committed, target, modes_s, params, mp, s_floor, measure) -
         sig = _stress(res, measure)
         if err <= mp.rtol:
             out.ok = True
-            out.committed = _Committed(res, _tangent(res, params, measure))
+            out.committed = _Committed(res, _tangent(res, params, measure, frame))
             return out
         if mp.jacobian == "newton":
-            jac = _tangent(res, params, measure)
+            jac = _tangent(res, params, measure, frame)
         else:  # Broyden's update of the stress-controlled rows: J Δu = Δσ on the last step
             du_all = u - base_u
             jac[s] += np.outer(sig[s] - base_sig[s] - jac[s] @ du_all, du_all) / (du_all @ du_all)
@@ -430,7 +478,7 @@ def _limit_point(jac, s) -> str:
     )
 
 
-COLLAPSE_REASONS = ("ran away", "inadmissible", "singular", "limit point")
+COLLAPSE_REASONS = ("ran away", "inadmissible", "singular", "limit point", "came apart")
 """Failures of the outer iteration that mean the target is out of the sample's reach."""
 
 
@@ -444,10 +492,13 @@ def run_mixed(
     params: RelaxParams,
     mixed: MixedParams | None = None,
     on_step=None,
+    frame=None,
 ) -> MixedResult:
-    """Follow ``control`` from ``state`` (a periodic packing at rest, F21 = 0) by the outer
-    iteration of the module docstring; ``on_step(k, out)`` after every increment (``out`` the
-    :class:`MixedResult` so far, its last entry increment k).
+    """Follow ``control`` from ``state`` (a periodic packing at rest, F21 = 0, or with ``frame``
+    the framed aggregate of :func:`~micro_worker.dem.frame.build_frame` under
+    ``params.boundary.bc`` D, P or S) by the outer iteration of the module docstring;
+    ``on_step(k, out)`` after every increment (``out`` the :class:`MixedResult` so far, its last
+    entry increment k).  ValueError when ``frame`` and ``params.boundary.bc`` disagree.
 
     Stops at the first increment that cannot be followed even at 2^-max_cutbacks of it:
     ``status`` "collapse" (the target is out of reach) or "failed", with a message."""
@@ -456,14 +507,19 @@ def run_mixed(
     if state.F[1, 0] != 0.0:
         raise ValueError(f"state.F = {state.F.tolist()}: mixed control needs F21 = 0")
     out = MixedResult(modes=control.modes, measure=control.measure)
-    first = relax(state, state.F, params)
+    if (frame is None) != (params.boundary.bc == "periodic"):
+        raise ValueError(
+            f"boundary.bc = {params.boundary.bc!r} needs "
+            + ("no frame" if frame is None else "a frame (micro_worker.dem.frame.build_frame)")
+        )
+    first = relax(state, state.F, params, frame)
     if not first.converged:
         out.status = "failed"
         out.message = f"the initial state did not relax: {', '.join(first.flags)}"
         out.wall_s = time.perf_counter() - t0
         return out
     measure = control.measure
-    committed = _Committed(first, _tangent(first, params, measure))
+    committed = _Committed(first, _tangent(first, params, measure, frame))
     s = control.stress_controlled
     block = committed.jac[np.ix_(s, s)]
     if not np.all(np.isfinite(block)):
@@ -475,7 +531,7 @@ def run_mixed(
     # rattlers: fewer than d + 1 = 3 contacts without friction, 2 with (a frictional disk is
     # held by two contacts)
     min_contacts = 3 if getattr(params.contact, "mu", 1.0) == 0.0 else 2
-    out.record(first, 0.0, 0, first.iterations, 1, 1, min_contacts)
+    out.record(first, 0.0, 0, first.iterations, 1, 1, min_contacts, frame)
     if on_step is not None:
         on_step(0, out)
     for k in range(control.steps):
@@ -489,9 +545,9 @@ def run_mixed(
             a, b, depth = pending.pop()
             sub = v0 + b * (target - v0)
             if s.any():
-                att = _attempt(committed, sub, s, params, mp, s_floor, measure)
+                att = _attempt(committed, sub, s, params, mp, s_floor, measure, frame)
             else:  # nothing stress-controlled: one relaxation
-                att = _strain_only(committed, sub, params, measure)
+                att = _strain_only(committed, sub, params, measure, frame)
             outer += att.outer
             iterations += att.iterations
             relaxations += att.relaxations
@@ -529,7 +585,9 @@ def run_mixed(
                 f"({', '.join(f'{v:.6g}' for v in reached)}) (11, 12, 22)"
             )
             break
-        out.record(committed.res, error, outer, iterations, relaxations, substeps, min_contacts)
+        out.record(
+            committed.res, error, outer, iterations, relaxations, substeps, min_contacts, frame
+        )
         if on_step is not None:
             on_step(k + 1, out)
     out.wall_s = time.perf_counter() - t0
@@ -537,14 +595,14 @@ def run_mixed(
     return out
 
 
-def _strain_only(start: _Committed, target, params, measure) -> _Attempt:
-    res = relax(start.res.state, _matrix(target), params)
+def _strain_only(start: _Committed, target, params, measure, frame) -> _Attempt:
+    res = relax(start.res.state, _matrix(target), params, frame)
     if not res.converged:
         return _Attempt(
             ok=False, reason=f"relaxation failed: {', '.join(describe_status(res.status))}",
             outer=1, iterations=res.iterations, relaxations=1,
         )  # fmt: skip
     return _Attempt(
-        ok=True, committed=_Committed(res, _tangent(res, params, measure)), error=0.0, outer=1,
-        iterations=res.iterations, relaxations=1,
+        ok=True, committed=_Committed(res, _tangent(res, params, measure, frame)), error=0.0,
+        outer=1, iterations=res.iterations, relaxations=1,
     )  # fmt: skip
