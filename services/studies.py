@@ -13,9 +13,42 @@ import math
 import time
 
 from micro_worker.dem.constraints import BC_NAMES
+from micro_worker.dem.relax.params import BoundaryParams
 
 BOUNDARY_CONDITIONS = tuple(BC_NAMES)
 FRAME_CONSTRAINTS = BOUNDARY_CONDITIONS[1:]  # D, P, S: the constraints on a boundary frame
+
+
+def frame_for(state, params, bc, eps_f, log=None):
+    """The constraint ``bc`` on ``state``: (the state to relax, the frame or None, ``params``
+    with ``boundary`` set to ``bc`` and penalty ``eps_f`` k_n, the ``frame`` entry of the JSON).
+
+    For D, P and S the framed aggregate is cut from ``state`` (a packing in periodic equilibrium
+    at F = I with its contacts recorded) by :func:`~micro_worker.dem.frame.build_frame`; the
+    JSON entry gives its copies, frame particles and (S) those carrying the traction. The
+    periodic cell returns ``state`` itself, no frame and None. Raises
+    :class:`~micro_worker.dem.frame.FrameError` when no frame can be built.
+    """
+    from micro_worker.dem.frame import build_frame
+
+    params = params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps_f))
+    if bc == "periodic":
+        return state, None, params, None
+    state, frame = build_frame(state)
+    total = len(set(frame.copy_of[frame.ties[:, 0]].tolist()))
+    frame_info = {"copies": int(frame.n_copies), "frame_particles": total}
+    extra = ""
+    if bc == "S":
+        tied = frame.periodic_ties(params.boundary.s_support_contacts)
+        weak = len(set(frame.copy_of[frame.ties[tied, 0]].tolist()))
+        frame_info["traction_particles"] = total - weak
+        extra = f", {total - weak} of {total} frame particles carry the traction"
+    if log is not None:
+        log(
+            f"{bc}: frame of {len(frame.frame)} copies ({frame.n_copies} in all{extra}), "
+            f"eps_f = {eps_f:g} k_n"
+        )
+    return state, frame, params, frame_info
 
 
 def run_constraint(state, path, params, bc, eps_f, cutbacks=0, log=None):
@@ -25,30 +58,11 @@ def run_constraint(state, path, params, bc, eps_f, cutbacks=0, log=None):
     ``state``: a packing in periodic equilibrium at F = I with its contacts recorded — a
     generated one, or one read from a file and settled by
     :func:`micro_worker.dem.packing.settle_packing` (``fe2dem rve --packing`` does it): the
-    frame of D, P and S is cut from its contact list.
+    frame of D, P and S is cut from its contact list (:func:`frame_for`).
     """
-    from micro_worker.dem.frame import build_frame
     from micro_worker.dem.loading import run_path
-    from micro_worker.dem.relax import BoundaryParams
 
-    params = params.with_(boundary=BoundaryParams(bc=bc, eps_f_factor=eps_f))
-    frame = None
-    frame_info = None
-    if bc != "periodic":
-        state, frame = build_frame(state)
-        total = len(set(frame.copy_of[frame.ties[:, 0]].tolist()))
-        frame_info = {"copies": int(frame.n_copies), "frame_particles": total}
-        extra = ""
-        if bc == "S":
-            tied = frame.periodic_ties(params.boundary.s_support_contacts)
-            weak = len(set(frame.copy_of[frame.ties[tied, 0]].tolist()))
-            frame_info["traction_particles"] = total - weak
-            extra = f", {total - weak} of {total} frame particles carry the traction"
-        if log is not None:
-            log(
-                f"{bc}: frame of {len(frame.frame)} copies ({frame.n_copies} in all{extra}), "
-                f"eps_f = {eps_f:g} k_n"
-            )
+    state, frame, params, frame_info = frame_for(state, params, bc, eps_f, log)
     result = run_path(state, path, params, frame=frame, max_cutbacks=cutbacks)
     data = result.to_json()
     data["bc"] = bc
@@ -70,11 +84,15 @@ def summary(data) -> str:
     )
 
 
-def run_mixed_control(state, control, params, mixed=None, log=None):
+def run_mixed_control(
+    state, control, params, mixed=None, log=None, bc="periodic", eps_f=BoundaryParams.eps_f_factor
+):
     """Follow the mixed stress/strain path ``control`` (:class:`~micro_worker.dem.mixed.
-    MixedControl`) in the periodic cell; returns (the JSON dict, the
-    :class:`~micro_worker.dem.mixed.MixedResult`). ``log`` gets one line per increment: the
-    stress error, outer iterations, volumetric strain, p, q/p and the coordination number."""
+    MixedControl`) under constraint ``bc`` (the periodic cell, or D, P, S on the boundary frame
+    cut from ``state`` with penalty ``eps_f`` k_n, as :func:`run_constraint`); returns (the
+    JSON dict, the :class:`~micro_worker.dem.mixed.MixedResult`). ``log`` gets one line per
+    increment: the stress error, outer iterations, volumetric strain, p, q/p and the
+    coordination number (over the packing's particles, also on a frame)."""
     from micro_worker.dem.mixed import run_mixed
 
     def on_step(k, out):
@@ -85,11 +103,14 @@ def run_mixed_control(state, control, params, mixed=None, log=None):
                 f"p {out.p[-1]:.5g}, q/p {out.q_over_p[-1]:.4f}, Z {out.coordination[-1]:.3f}"
             )
 
-    result = run_mixed(state, control, params, mixed, on_step=on_step)
+    state, frame, params, frame_info = frame_for(state, params, bc, eps_f, log)
+    result = run_mixed(state, control, params, mixed, on_step=on_step, frame=frame)
     data = result.to_json()
     data["gamma"] = [float(F[0][1]) for F in result.F]
     data["targets"] = control.targets.tolist()
-    data["bc"] = "periodic"
+    data["bc"] = bc
+    data["eps_f"] = eps_f if bc != "periodic" else None
+    data["frame"] = frame_info
     return data, result
 
 
