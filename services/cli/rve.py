@@ -5,10 +5,13 @@ the packing from them, calls :mod:`services.studies`, writes the JSON and the fi
 (:mod:`services.plots`) and prints. A ``--packing`` file is settled at F = I in its periodic
 cell before anything else (:func:`micro_worker.dem.packing.settle_packing`: the contact list
 of every constraint, D, P and S included, comes from that periodic equilibrium); one that
-cannot carry load is refused (exit status 2). Exit status 1: the packing could not be
-generated or settled, no frame could be built or a relaxation failed (the results written so
-far are kept), or, under mixed control (``compress``, ``shear --constant-pressure``), the
-stress targets could not be met or the sample collapsed.
+cannot carry load is refused (exit status 2). ``shear``, ``compress`` and ``biaxial`` run in
+the periodic cell or, with ``--bc D|P|S``, on the boundary frame cut from the packing (penalty
+``--eps-f``); under mixed control (``compress``, ``biaxial``, ``shear --constant-pressure``) the
+controlled stress on a frame is its support-force stress. Exit status 1: the packing could not
+be generated or settled, no frame could be built or a relaxation failed (the results written
+so far are kept), or, under mixed control, the stress targets could not be met or the sample
+collapsed.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ def add_parsers(sub) -> None:
     shear.set_defaults(handler=rve_shear)
     compress = rve_sub.add_parser(
         "compress",
-        help="isotropic compression of the periodic cell to a pressure (stress control)",
+        help="isotropic compression to a pressure (stress control; periodic cell or D/P/S)",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     _add_rve_options(compress, shear=False, compress=True)
@@ -75,7 +78,8 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
     """The options of ``rve shear`` (``shear=True``), ``rve bounds``, ``rve compress``
     (``compress=True``: the generation pressure is ``--initial-pressure``, ``--pressure`` the
     target) and ``rve biaxial`` (``biaxial=True``: ``--pressure`` the generation and the
-    confining pressure); compress and biaxial in the periodic cell only."""
+    confining pressure); shear, compress and biaxial take ``--bc`` (the periodic cell or the
+    D, P, S frame) and ``--eps-f``, bounds ``--eps-f`` and ``--eps-study``."""
     mixed = compress or biaxial
     g = cmd.add_argument_group("packing")
     g.add_argument(
@@ -113,16 +117,15 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
         + ("; also the confining pressure sigma11 = -p held" if biaxial else ""),
     )
     g = cmd.add_argument_group("model")
-    if mixed:
-        pass
-    elif shear:
+    if shear or mixed:
         g.add_argument(
             "--bc",
             choices=BC_NAMES,
             default="periodic",
             help="boundary constraint: periodic = deforming periodic cell h = F H; on "
             "the boundary frame D = linear displacements, P = periodic, "
-            "S = uniform traction",
+            "S = uniform traction (under stress control the frame's support-force stress "
+            "is controlled)",
         )
         g.add_argument(
             "--eps-f",
@@ -176,7 +179,7 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
             "--constant-pressure",
             action="store_true",
             help="hold sigma11 = sigma22 = -p (p = --pressure) while F12 grows: "
-            "constant-pressure simple shear of the periodic cell (mixed control)",
+            "constant-pressure simple shear (mixed control; periodic cell or --bc D/P/S)",
         )
     if shear or mixed:
         g.add_argument(
@@ -326,8 +329,6 @@ def _setup(args):
 def rve_shear(args) -> int:
     """``fe2dem rve shear``."""
     if args.constant_pressure:
-        if args.bc != "periodic":
-            raise CliError(f"--constant-pressure needs --bc periodic, got --bc {args.bc}")
         if args.path:
             raise CliError("--constant-pressure shears along F12: it takes no --path")
         return _mixed_command(args, "shear")
@@ -383,8 +384,9 @@ def rve_biaxial(args) -> int:
 
 def _mixed_command(args, kind: str) -> int:
     """``rve compress`` (``kind`` "compress"), ``rve biaxial`` ("biaxial") and ``rve shear
-    --constant-pressure`` ("shear"): a mixed stress/strain path of the periodic cell
-    (:mod:`micro_worker.dem.mixed`)."""
+    --constant-pressure`` ("shear"): a mixed stress/strain path (:mod:`micro_worker.dem.mixed`)
+    of the periodic cell or, ``--bc D|P|S``, of the boundary frame."""
+    from micro_worker.dem.frame import FrameError
     from micro_worker.dem.mixed import (
         MixedParams,
         biaxial_compression,
@@ -408,7 +410,9 @@ def _mixed_command(args, kind: str) -> int:
 
         from micro_worker.dem.relax import relax
 
-        start = relax(state, state.F, params)  # the packing's own pressure: where the ramp starts
+        # the packing's own pressure (in its periodic cell, also for a frame, which starts from
+        # that equilibrium): where the ramp starts
+        start = relax(state, state.F, params)
         if not start.converged:
             print(f"fe2dem: the packing did not relax: {', '.join(start.flags)}", file=sys.stderr)
             return 1
@@ -418,9 +422,13 @@ def _mixed_command(args, kind: str) -> int:
         control = biaxial_compression(args.pressure, args.strain, args.steps)
     else:
         control = pressure_shear(args.pressure, args.gamma, args.steps)
-    data, result = run_mixed_control(
-        state, control, params, mixed, log=None if args.quiet else _stderr
-    )
+    try:
+        data, result = run_mixed_control(
+            state, control, params, mixed, None if args.quiet else _stderr, args.bc, args.eps_f
+        )
+    except FrameError as exc:
+        print(f"fe2dem: {exc}", file=sys.stderr)
+        return 1
     data["command"] = "shear --constant-pressure" if kind == "shear" else kind
     if args.json:
         write_json(args.json, data)

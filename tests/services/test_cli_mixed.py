@@ -1,6 +1,7 @@
-"""`fe2dem rve compress` and `fe2dem rve shear --constant-pressure`: mixed stress/strain control
-from the command line, its JSON (per increment the stress error, the volumetric strain, q/p and
-the coordination number) and its errors."""
+"""`fe2dem rve compress`, `rve biaxial` and `rve shear --constant-pressure`: mixed stress/strain
+control from the command line, in the periodic cell and on the D, P, S frames (`--bc`), its JSON
+(per increment the stress error, the volumetric strain, q/p and the coordination number) and its
+errors."""
 
 import json
 import subprocess
@@ -58,6 +59,7 @@ def test_biaxial_at_constant_confining_pressure(tmp_path):
     assert proc.returncode == 0, proc.stderr
     data = json.loads(out.read_text())
     assert data["modes"] == {"11": "sigma", "12": "F", "22": "F"}
+    assert data["bc"] == "periodic" and data["eps_f"] is None and data["frame"] is None
     assert [F[1][1] for F in data["F"]] == pytest.approx([1.0, 0.998, 0.996])
     assert all(F[0][1] == 0.0 for F in data["F"])
     for sigma in data["sigma"][1:]:
@@ -65,10 +67,53 @@ def test_biaxial_at_constant_confining_pressure(tmp_path):
     assert data["sigma"][-1][1][1] < data["sigma"][1][1][1] < -100.0  # the axial stress grows
 
 
+def test_compress_on_a_p_frame(tmp_path):
+    """Isotropic compression of the P frame cut from the packing: the support-force stress meets
+    every target, and the frame's numbers are in the JSON as ``rve shear --bc`` writes them."""
+    out = tmp_path / "compress.json"
+    proc = run(
+        "compress", *SMALL, "--pressure", "200", "--steps", "2", "--bc", "P", "--json", str(out)
+    )
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["status"] == "done" and data["bc"] == "P" and data["eps_f"] == 100.0
+    assert data["frame"]["copies"] > 64 and data["frame"]["frame_particles"] > 0
+    assert max(data["stress_error"]) <= 1e-3
+    for sigma, p in zip(data["sigma"][1:], (150.0, 200.0), strict=True):
+        assert sigma[0][0] == pytest.approx(-p, rel=1e-3)
+        assert sigma[1][1] == pytest.approx(-p, rel=1e-3)
+        assert abs(sigma[0][1]) <= 1e-3 * p
+    assert data["volumetric_strain"][2] < data["volumetric_strain"][1] < 0
+    assert data["coordination"][0] == pytest.approx(4.098, abs=1e-3)  # the packing's Z (seed 3)
+    assert "P: frame of" in proc.stderr
+
+
+def test_constant_pressure_shear_on_a_d_frame(tmp_path):
+    out = tmp_path / "shear.json"
+    proc = run(
+        "shear", *SMALL, "--constant-pressure", "--bc", "D", "--eps-f", "300", "--gamma", "0.004",
+        "--steps", "2", "--json", str(out),
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["command"] == "shear --constant-pressure"
+    assert data["bc"] == "D" and data["eps_f"] == 300.0 and data["frame"]["copies"] > 64
+    assert data["gamma"] == pytest.approx([0.0, 0.002, 0.004])
+    assert max(data["stress_error"]) <= 1e-3
+    for sigma in data["sigma"][1:]:
+        assert sigma[0][0] == pytest.approx(-100.0, rel=1e-3)
+        assert sigma[1][1] == pytest.approx(-100.0, rel=1e-3)
+    assert data["sigma"][-1][0][1] > data["sigma"][0][0][1]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["shear", "--constant-pressure", "--bc", "P"], "needs --bc periodic"),
+        (["shear", "--constant-pressure", "--bc", "X"], "argument --bc: invalid choice: 'X'"),
+        (["compress", "--pressure", "200", "--bc", "X"], "argument --bc: invalid choice: 'X'"),
+        (["biaxial", "--bc", "d"], "argument --bc: invalid choice: 'd'"),
+        (["compress", "--pressure", "200", "--bc", "P", "--eps-f", "0"], "--eps-f must be > 0"),
+        (["shear", "--constant-pressure", "--eps-f", "nan"], "--eps-f"),
         (["compress"], "--pressure"),
         (["compress", "--pressure", "-1"], "--pressure must be > 0"),
         (["compress", "--pressure", "100", "--stress-tol", "0"], "--stress-tol must be > 0"),
