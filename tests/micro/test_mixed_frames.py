@@ -71,9 +71,10 @@ def test_lattice_on_d_and_p_frames_reaches_the_pressure_of_its_bulk_modulus(latt
     """Isotropic stress control of the perfect lattice to 2 p₀ on a D or P frame: its affine
     response is the periodic cell's, so the frame contracts to the exact finite-strain stretch
     of each pressure up to the penalty's compliance, O(k_n / ε_f) (the frame copies lag
-    F X by f / ε_f): measured 7.1e-4 (D) and 3.6e-4 (P) at ε_f = 10³ k_n, ten times that at
-    10² k_n. The tolerance 2e-3 is twice k_n / ε_f; the linear bulk modulus K = √3 k_n r / a₀
-    gives the strain to O(ε) = 1e-3 more (3e-3 in the periodic test)."""
+    F X by f / ε_f): measured 7.1e-4 (D) and 3.6e-4 (P) at 2 p₀, 1.1e-3 and 5.5e-4 at 1.5 p₀,
+    with ε_f = 10³ k_n, ten times that at 10² k_n. The tolerance 2e-3 is twice k_n / ε_f; the
+    linear bulk modulus K = √3 k_n r / a₀ gives the strain to O(ε) = 1e-3 more (3e-3 in the
+    periodic test)."""
     res, control = _compress(lattice, bc, 1000.0)
     errors = _strain_errors(res, control)
     assert np.all(np.abs(errors) < 2e-3), errors
