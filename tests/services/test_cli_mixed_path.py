@@ -46,6 +46,20 @@ def test_mixed_path_file_runs_under_mixed_control(tmp_path):
     assert "peak q/p" in proc.stdout and "critical q/p" in proc.stdout
 
 
+def test_mixed_path_file_on_a_p_frame(tmp_path):
+    """The same file under the P frame: the frame's support-force sigma22 is held."""
+    path = tmp_path / "dss.txt"
+    path.write_text("# F11 F12 sigma22\n1 0.001 -100\n1 0.002 -100\n")
+    out = tmp_path / "dss_p.json"
+    proc = run("shear", *SMALL, "--path", str(path), "--bc", "P", "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["bc"] == "P" and data["frame"]["frame_particles"] > 0
+    assert max(data["stress_error"]) <= 1e-3
+    for sigma in data["sigma"][1:]:
+        assert sigma[1][1] == pytest.approx(-100.0, rel=1e-3)
+
+
 def test_constant_pressure_shear_under_piola_control(tmp_path):
     """--measure piola: P11 = P22 = -p within the tolerance (and sigma differs from P)."""
     out = tmp_path / "p.json"
@@ -127,7 +141,6 @@ def test_bad_path_files_exit_2_naming_file_and_line(tmp_path, text, message):
     ("args", "message"),
     [
         (["--constant-pressure"], "--constant-pressure shears along F12: it takes no --path"),
-        (["--bc", "D"], "a mixed --path file needs --bc periodic"),
         (["--measure", "piola"], "--measure applies to --constant-pressure"),
     ],
 )
