@@ -711,7 +711,7 @@ def run_mixed(
             if not att.ok and anchors < mp.max_anchors:
                 anchor = _anchor(att, committed.res.state, mp)
             if anchor is not None:
-                committed = _Committed(anchor[0], _tangent(anchor[0], params, measure))
+                committed = _Committed(anchor[0], _tangent(anchor[0], params, measure, frame))
                 anchors += 1
                 anchor_error = max(anchor_error, anchor[1])
                 pending.append((a, b, depth))  # the same target, from the anchor
