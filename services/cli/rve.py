@@ -110,6 +110,13 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
     g.add_argument("--distribution", choices=DISTRIBUTIONS, default=DISTRIBUTIONS[0])
     g.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
     g.add_argument(
+        "--generation-friction",
+        type=nonneg_float("--generation-friction"),
+        default=0.0,
+        help="friction coefficient during the packing's isotropic compression: 0 gives the "
+        "dense frictionless state, > 0 a looser one (e.g. the run's --mu)",
+    )
+    g.add_argument(
         "--initial-pressure" if compress else "--pressure",
         dest="pressure",
         type=positive_float("--initial-pressure" if compress else "--pressure"),
@@ -334,6 +341,7 @@ def _setup(args):
                 distribution=args.distribution,
                 aspect=args.aspect if ellipse else 1.0,
                 aspect_spread=args.aspect_spread if ellipse else 0.0,
+                friction=args.generation_friction,
             )
             shape = f"ellipses a/b={args.aspect:g}" if ellipse else "disks"
             origin = (

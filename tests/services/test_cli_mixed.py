@@ -138,3 +138,20 @@ def test_failure_exits_nonzero_with_the_reason(tmp_path):
     assert "fe2dem: mixed control failed" in proc.stderr
     data = json.loads(out.read_text())
     assert data["status"] == "failed" and data["message"]
+
+
+def test_generation_friction_gives_a_looser_packing(tmp_path):
+    """--generation-friction: the packing is compressed with friction and jams looser."""
+    import re
+
+    phi = {}
+    for friction in ("0", "0.5"):
+        out = tmp_path / f"b{friction}.json"
+        proc = run(
+            "biaxial", "--particles", "128", "--seed", "4", "--generation-friction", friction,
+            "--strain", "0.002", "--steps", "1", "--json", str(out),
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        phi[friction] = float(re.search(r"phi=([0-9.]+)", proc.stderr).group(1))
+        assert max(json.loads(out.read_text())["stress_error"]) <= 1e-3
+    assert phi["0.5"] < phi["0"] - 0.01
