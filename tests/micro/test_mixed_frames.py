@@ -180,3 +180,17 @@ def test_tension_on_a_frame_collapses(jammed):
     assert res.stress_error[1] <= 1e-3
     assert wall < 60
     print(res.message, wall)
+
+
+def test_unloading_an_s_frame_in_one_increment_passes_its_jump(jammed):
+    """Unloading S from p to p/2 in one increment: near the target the S stress jumps with F
+    (the boundary layer lands in another equilibrium), which stopped this path as a false
+    "collapse" (limit point) before re-anchoring; now one anchor carries it through."""
+    _, framed, frame, p0 = jammed
+    control = isotropic_compression(0.5 * p0, 1, p0)
+    res = run_mixed(framed, control, on_frame(_granular(), "S"), MixedParams(), frame=frame)
+    assert res.status == "done", res.message
+    assert res.stress_error[-1] <= 1e-3
+    assert res.p[-1] == pytest.approx(0.5 * p0, rel=1e-3)
+    assert 1 <= res.anchors[-1] <= MixedParams().max_anchors
+    assert res.anchor_error[-1] <= MixedParams().anchor_tol
