@@ -14,6 +14,9 @@
    volume, ``run_path``).  Reported: σ12/p over γ ∈ [0.02, 0.1] for both (mean, min, max)
    and the pressure of the constant-volume run.
 
+3. **Packing fractions of the two preparations** over seeds 0–7 (400 disks, p = 100):
+   frictionless and with μ_g = 0.5, and the generation time.
+
 Prints one JSON object and writes docs/figures/bench_mixed_biaxial.png (q/p and ε_v against
 ε_a, both packings) and docs/figures/bench_mixed_shear.png (σ12/p against γ, both controls).
 
@@ -107,6 +110,26 @@ def shear_pair(n, seed, gamma, steps):
     return out
 
 
+def generation_table(n, seeds):
+    rows = []
+    for seed in seeds:
+        for friction in (0.0, 0.5):
+            t0 = time.perf_counter()
+            _, report = generate_packing(
+                n, 0.5, 0.7, pressure=PRESSURE, seed=seed, kn=C.KN, friction=friction
+            )
+            rows.append(
+                {
+                    "seed": seed,
+                    "generation_friction": friction,
+                    "packing_fraction": report.packing_fraction,
+                    "pressure": report.pressure,
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
+    return rows
+
+
 def plot(biax, shear, quick):
     import matplotlib
 
@@ -161,6 +184,7 @@ def main():
         "loose": biaxial(n, 5, 0.5, strain, steps),
     }
     shear = shear_pair(n_shear, 0, gamma, shear_steps)
+    generation = generation_table(n, range(2 if args.quick else 8))
     plot(biax, shear, args.quick)
     out = {
         "bench": "mixed",
@@ -168,6 +192,7 @@ def main():
         "machine": C.machine(),
         "biaxial": biax,
         "shear": shear,
+        "generation": generation,
         "wall_s": time.perf_counter() - t0,
     }
     C.emit(out)

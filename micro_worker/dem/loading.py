@@ -38,7 +38,6 @@ the Cauchy stress σ or the first Piola–Kirchhoff stress P, tension positive."
 
 PATH_COLUMNS = F_COLUMNS + STRESS_COLUMNS
 """Every column name a path file's header may use."""
-
 _NAME = re.compile(r"^[A-Za-z]+[0-9]{2}$")
 
 
@@ -82,10 +81,10 @@ def read_path_table(path) -> PathTable:
     starts a comment. The header line is the first line before any row that names the columns:
     an uncommented line none of whose tokens is a number, or a comment line
     (``# F11 F12 sigma22``) whose every token looks like a column name (letters and two
-    digits; other comments are skipped). Its names must be
-    :data:`PATH_COLUMNS`, each once; every row must have one value per column (4 without a
-    header) and the values must be finite numbers. PathFormatError names the file, the line
-    and the column."""
+    digits) and one of which is in :data:`PATH_COLUMNS` (other comments are skipped). Its
+    names must be :data:`PATH_COLUMNS`, each once; every row must have one value per column
+    (4 without a header) and the values must be finite numbers. PathFormatError names the
+    file, the line and the column."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -101,7 +100,13 @@ def read_path_table(path) -> PathTable:
         if not cols:
             continue
         if names is None and not table.rows:
-            if comment and all(_NAME.match(c) for c in cols):
+            # a comment is the header when its tokens all look like column names and one is
+            # (so that `# F11 F12 sgma22` is refused naming the typo, `# run01` is a comment)
+            if (
+                comment
+                and all(_NAME.match(c) for c in cols)
+                and any(c in PATH_COLUMNS for c in cols)
+            ):
                 names = cols
             elif not comment and not any(_is_number(c) for c in cols):
                 names = cols

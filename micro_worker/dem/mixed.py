@@ -55,11 +55,12 @@ rearranged (moved non-affinely by more than :data:`REARRANGED` mean radii), the 
 past the jump, since from there on the response is smooth again; else the best iterate.  So
 a stress-controlled sample falls through its avalanche as a servo-controlled one does: the
 stress drops, and the cell is re-compressed to the target from the rearranged state.
-Measured on 400 disks in drained biaxial compression (bench/bench_mixed.py; the loose packing
-of seed 0 at ε_a = 0.084): at held F22, σ11 jumped from −101.6 to −50 between F11 = 1.081044
-and 1.081046, and the iterates alternated between the two branches.  The increment's recorded
-state meets ``rtol``; only the anchors, at most ``max_anchors`` per increment, are off the
-target, by at most ``anchor_tol`` (``MixedResult.anchors``, ``anchor_error``).
+Seen on 400 disks in drained biaxial compression (bench/bench_mixed_jump.py; docs/micro-model.md
+"Re-anchoring at a jump").  The increment's recorded state meets ``rtol``; only the anchors,
+at most ``max_anchors`` per increment, are off the target, by at most ``anchor_tol``
+(``MixedResult.anchors``, ``anchor_error``).  After an anchor the rest of the increment is
+rebased on it: its cut-backs interpolate from the anchor, so the F-controlled components
+only move forwards.
 
 Failure and collapse: an increment whose outer iteration fails (after its re-anchorings) is
 halved (the targets interpolated from the committed values) down to 2^-``max_cutbacks`` of
@@ -94,7 +95,7 @@ from micro_worker.dem.loading import (
 )
 from micro_worker.dem.packing import contact_numbers
 from micro_worker.dem.relax import RelaxParams, describe_status, relax
-from micro_worker.dem.state import RVEState
+from micro_worker.dem.state import RVEState, rattler_threshold
 from micro_worker.dem.tangent import condense
 from micro_worker.limits import overstretched
 from micro_worker.status import Status
@@ -608,6 +609,12 @@ def _is_collapse(reason: str) -> bool:
     return any(r in reason for r in COLLAPSE_REASONS)
 
 
+NOT_ANCHORED = ("ran away", "inadmissible", "came apart", "singular")
+"""Failures that no anchor can help: the strain left the increment's bounds, the packing lost
+its contacts, the stress-controlled stiffness vanished.  A "limit point" is anchored: the
+secant Jacobian across a jump of the response turns indefinite without one (module
+docstring), and a real limit point is reported once the anchors are spent."""
+
 REARRANGED = 0.01
 """An iterate whose rms non-affine displacement from the attempt's start exceeds this many mean
 radii has rearranged (:func:`_anchor`)."""
@@ -629,9 +636,9 @@ def _anchor(att: _Attempt, start: RVEState, mp: MixedParams):
     mean radii from the start), the best of those that moved at least half as far as the
     farthest: past the jump, where the response is smooth again (the best iterate overall
     sits on the near side of the jump, and anchoring there would only creep towards it).
-    Otherwise the best iterate.  None when the failure was a run-away or an inadmissible F
-    (the strain left the increment's bounds) or the choice is more than ``anchor_tol`` off."""
-    if not att.seen or any(r in att.reason for r in ("ran away", "inadmissible")):
+    Otherwise the best iterate.  None when the failure is one of :data:`NOT_ANCHORED` or the
+    choice is more than ``anchor_tol`` off."""
+    if not att.seen or any(r in att.reason for r in NOT_ANCHORED):
         return None
     moved = np.array([_nonaffine(start, res.state) for res, _ in att.seen])
     candidates = att.seen
@@ -665,7 +672,7 @@ def run_mixed(
     if (frame is None) != (params.boundary.bc == "periodic"):
         raise ValueError(
             f"boundary.bc = {params.boundary.bc!r} needs "
-            + ("no frame" if frame is None else "a frame (micro_worker.dem.frame.build_frame)")
+            + ("a frame (micro_worker.dem.frame.build_frame)" if frame is None else "no frame")
         )
     first = relax(state, state.F, params, frame)
     if not first.converged:
@@ -683,10 +690,9 @@ def run_mixed(
         out.wall_s = time.perf_counter() - t0
         return out
     s_floor = mp.singular * (np.linalg.svd(block, compute_uv=False)[-1] if s.any() else 1.0)
-    # rattlers: fewer than d + 1 = 3 contacts without friction, 2 with (a frictional disk is
-    # held by two contacts)
-    min_contacts = 3 if getattr(params.contact, "mu", 1.0) == 0.0 else 2
+    min_contacts = rattler_threshold(getattr(params.contact, "mu", 1.0))
     out.record(first, 0.0, 0, first.iterations, 1, 1, min_contacts, frame)
+    recorded = committed  # the last recorded increment (an anchor or a sub-step is not)
     if on_step is not None:
         on_step(0, out)
     for k in range(control.steps):
@@ -711,10 +717,18 @@ def run_mixed(
             if not att.ok and anchors < mp.max_anchors:
                 anchor = _anchor(att, committed.res.state, mp)
             if anchor is not None:
-                committed = _Committed(anchor[0], _tangent(anchor[0], params, measure, frame))
+                jac = _tangent(anchor[0], params, measure, frame)
+                if not np.all(np.isfinite(jac[np.ix_(s, s)])):
+                    anchor = None  # no tangent to restart from: not an anchor
+            if anchor is not None:
+                committed = _Committed(anchor[0], jac)
                 anchors += 1
                 anchor_error = max(anchor_error, anchor[1])
-                pending.append((a, b, depth))  # the same target, from the anchor
+                # the rest of the increment from the anchor: its F-controlled components are
+                # already at this sub-target, so the path is rebased there and goes on only
+                # forwards (a cut-back towards the old start would unload and reload)
+                v0 = np.where(s, _stress(anchor[0], measure), _components(anchor[0].state.F))
+                pending = [(0.0, 1.0, depth)]
                 continue
             if not att.ok and not collapse_reason and _is_collapse(att.reason):
                 collapse_reason = att.reason
@@ -741,7 +755,7 @@ def run_mixed(
                 f"{stress_name if m == 'sigma' else 'F'}{c} = {t:.6g}"
                 for c, m, t in zip(COMPONENTS, control.modes, target, strict=True)
             )
-            reached = _stress(committed.res, measure)
+            reached = _stress(recorded.res, measure)
             out.message = (
                 f"increment {k + 1} ({targets}) "
                 + ("cannot be followed: the sample collapses" if collapse else "failed")
@@ -754,10 +768,11 @@ def run_mixed(
             committed.res, error, outer, iterations, relaxations, substeps, min_contacts, frame,
             (anchors, anchor_error),
         )  # fmt: skip
+        recorded = committed
         if on_step is not None:
             on_step(k + 1, out)
     out.wall_s = time.perf_counter() - t0
-    out.final_state = committed.res.state
+    out.final_state = recorded.res.state
     return out
 
 

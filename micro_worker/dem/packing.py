@@ -9,7 +9,7 @@ contact law of the run that uses the packing (the springs start at zero).
 Compression with a friction coefficient μ_g > 0 (``friction``) jams the
 grains at a lower packing fraction, the looser the larger μ_g (the usual way
 to prepare loose samples, Agnolin & Roux 2007 for spheres; measured values for
-these disks in docs/micro-model.md, "Dense and loose packings"); the packing
+these disks in docs/micro-model.md, "Packing generation"); the packing
 keeps the tangential forces it was compressed with.
 """
 
@@ -29,6 +29,7 @@ from micro_worker.dem.state import (
     ellipse_state,
     pair_rattlers,
     rattler_mask,
+    rattler_threshold,
 )
 
 
@@ -221,14 +222,15 @@ def generate_packing(
         target at a rearrangement, the decompression branch of a frictionless jammed state
         is continuous down to its unjamming point.  With friction it is not (sliding
         contacts let go at once), and a jammed state below the target is compressed
-        instead.  None when the pressure jumps across the target."""
+        instead.  (best, high): best None when the pressure jumps across the target at
+        high's φ."""
         best = high
         for _ in range(max_stages):
             if abs(best[1] - pressure) <= pressure_rtol * pressure:
-                return best
+                return best, high
             width = high[0] - low[0]
             if width < 1e-12:
-                return None
+                return None, high
             if low[1] > 0:
                 phi = low[0] + (pressure - low[1]) * width / (high[1] - low[1])
                 phi = min(max(phi, low[0] + 0.05 * width), high[0] - 0.05 * width)
@@ -255,7 +257,7 @@ def generate_packing(
     best = None
     for dphi in (0.02, 0.002, 0.0002) if friction > 0.0 else (0.02,):
         low, high = bracket(low, dphi)
-        best = secant(low, high)
+        best, high = secant(low, high)
         if best is not None:
             break
     if best is None:
@@ -268,7 +270,7 @@ def generate_packing(
     # forces are those of the compressed cell, so a frictional packing keeps its springs)
     springs = state.contact_spring if friction > 0.0 else np.zeros_like(state.contact_spring)
     final = state.replace(H=state.F @ state.H, F=np.eye(2), contact_spring=springs)
-    return final, packing_report(final, sigma, 2 if friction > 0.0 else 3)
+    return final, packing_report(final, sigma, rattler_threshold(friction))
 
 
 # ------------------------------------------------- packings from elsewhere

@@ -450,6 +450,12 @@ def load_states(group, indices=None) -> list[RVEState]:
     return out
 
 
+def rattler_threshold(friction: float) -> int:
+    """The fewest contacts that hold a disk in 2D: d + 1 = 3 without friction, 2 with (a
+    frictional contact also carries a tangential force)."""
+    return 3 if friction == 0.0 else 2
+
+
 def rattler_mask(state: RVEState, min_contacts: int = 3) -> np.ndarray:
     """True for rattlers: particles left with < ``min_contacts`` contacts after
     iteratively discarding the contacts of rattlers (d + 1 = 3 in 2D, frictionless)."""

@@ -320,6 +320,11 @@ def _setup(args):
             max_iter=args.max_iter,
             spring_update=args.spring_update,
         )
+        if args.packing and args.generation_friction > 0:
+            raise CliError(
+                "--generation-friction applies to generated packings, not to --packing "
+                f"{args.packing} (a file's packing is settled frictionlessly)"
+            )
         path_file = getattr(args, "path", None)
         path = load_path(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
         if args.packing:

@@ -246,3 +246,64 @@ def test_strain_only_control_is_the_relaxation(jammed):
     res = run_mixed(state, MixedControl(("F",) * 3, targets), params)
     direct = relax(relax(state, np.eye(2), params).state, [[1.0, 2e-3], [0.0, 1.0]], params)
     np.testing.assert_array_equal(np.array(res.sigma[-1]), direct.sigma)
+
+
+# ------------------------------------------------------------------ re-anchoring
+def _iterate(state, shift):
+    """A stand-in for a relaxation result: ``state`` with its centres moved by ``shift``."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(state=state.replace(positions=np.asarray(state.positions) + shift))
+
+
+def test_the_anchor_is_the_best_iterate_past_the_jump(jammed):
+    from micro_worker.dem import mixed as M
+
+    state, _ = jammed
+    n, r = state.n_particles, float(np.mean(state.radii))
+    rng = np.random.default_rng(0)
+    near = _iterate(state, 0.0)  # no rearrangement: the near side of the jump
+    far = [_iterate(state, rng.normal(0, 0.2 * r, (n, 2))) for _ in range(2)]
+    # a whole cell vector is no displacement (the periodic image)
+    image = _iterate(state, np.asarray(state.cell)[:, 0])
+    reason = "outer iteration 3: no step along the Newton direction reduced the stress error"
+    mp = MixedParams()
+    seen = [(near, 0.01), (far[0], 0.4), (far[1], 0.3), (image, 0.02)]
+    att = M._Attempt(ok=False, reason=reason, seen=seen)
+    assert M._anchor(att, state, mp) == (far[1], 0.3)  # the best of the rearranged ones
+    # nothing rearranged: the best iterate overall (the periodic image counts as not moved)
+    att = M._Attempt(ok=False, reason=reason, seen=[(near, 0.05), (image, 0.02)])
+    assert M._anchor(att, state, mp) == (image, 0.02)
+    # beyond anchor_tol, or a failure no anchor can help: none
+    assert M._anchor(att, state, MixedParams(anchor_tol=0.01)) is None
+    for why in ("the stress-controlled strain ran away", "the packing came apart", "is singular"):
+        assert M._anchor(M._Attempt(ok=False, reason=why, seen=seen), state, mp) is None
+
+
+def test_after_an_anchor_the_strain_only_moves_forwards(jammed, monkeypatch):
+    """An anchor rebases the increment: the cut-backs that follow interpolate from the anchor,
+    so the prescribed F22 never steps back towards the increment's start; a run that then fails
+    keeps the last recorded increment as its final state (not the off-target anchor)."""
+    from micro_worker.dem import mixed as M
+
+    state, p0 = jammed
+    params = _granular()
+    control = MixedControl(("sigma", "F", "F"), [[-p0, 0.0, 0.996]])
+    calls = []
+
+    def fake_attempt(start, target, s, params, mp, s_floor, measure, frame):
+        calls.append(float(target[2]))
+        if len(calls) > 1:  # every later attempt fails, with nothing to anchor at
+            return M._Attempt(ok=False, reason="outer iteration 1: no step reduced the error")
+        u = M._components(start.res.state.F)
+        u[~s] = target[~s]
+        res = relax(start.res.state, M._matrix(u), params)
+        assert res.converged
+        return M._Attempt(ok=False, reason="outer iteration 2: no step", seen=[(res, 0.1)])
+
+    monkeypatch.setattr(M, "_attempt", fake_attempt)
+    res = run_mixed(state, control, params, MixedParams(max_cutbacks=2))
+    assert res.status == "failed"
+    assert calls[0] == 0.996 and len(calls) == 4  # anchored, retried, cut back twice
+    assert all(c == pytest.approx(0.996, abs=1e-15) for c in calls[1:])
+    assert len(res.F) == 1 and np.array_equal(res.final_state.F, state.F)

@@ -109,9 +109,9 @@ def test_lattice_on_an_s_frame_is_softer(lattice):
 def test_frame_and_bc_must_agree(lattice):
     framed, frame = lattice
     control = isotropic_compression(2 * P0, 1, P0)
-    with pytest.raises(ValueError, match="needs a frame"):
+    with pytest.raises(ValueError, match="'periodic' needs no frame"):
         run_mixed(framed, control, LATTICE, frame=frame)
-    with pytest.raises(ValueError, match="needs no frame"):
+    with pytest.raises(ValueError, match="'P' needs a frame"):
         run_mixed(framed, control, on_frame(LATTICE, "P"))
     with pytest.raises(ValueError, match="apart"):
         MixedParams(apart=1.5)

@@ -80,3 +80,13 @@ def test_each_reader_refuses_the_other_kind(tmp_path):
         load_path_file(write(tmp_path, "\n1 0 0\n", "c.txt"))
     with pytest.raises(PathFormatError, match=r"line 1, column 4 \(F22\): 'abc' is not a num"):
         load_path_file(write(tmp_path, "1 0 0 abc\n", "d.txt"))
+
+
+def test_a_comment_that_only_looks_like_a_header_is_skipped(tmp_path):
+    """A comment is a header only when one of its tokens is a column name: `# run01 case02`
+    stays a comment (and `# F11 F12 sgma22` is a header with a typo, test_bad_mixed_files)."""
+    path = tmp_path / "f.txt"
+    path.write_text("# run01 case02\n1 0.001 0 1\n")
+    F = load_path(path)
+    assert isinstance(F, np.ndarray) and F.shape == (2, 2, 2)
+    assert F[1, 0, 1] == 0.001

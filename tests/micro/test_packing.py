@@ -189,3 +189,21 @@ def test_compression_with_friction_jams_looser_and_keeps_its_forces(seed):
 def test_generation_friction_is_checked(bad):
     with pytest.raises(ValueError, match="friction"):
         generate_packing(16, friction=bad)
+
+
+def test_frictionless_generation_is_unchanged():
+    """The frictionless protocol is pinned: these values are dd60541's (before friction was
+    added), to round-off; every committed result and example starts from such packings."""
+    _, rep = generate_packing(32, 0.5, 0.7, pressure=100.0, seed=1)
+    assert rep.packing_fraction == pytest.approx(0.844154041809814, rel=1e-12)
+    assert rep.pressure == pytest.approx(100.04668334159415, rel=1e-12)
+    assert rep.n_contacts == 63
+
+
+def test_an_abrupt_frictional_jam_is_refined():
+    """64 disks, seed 1, μ_g = 0.5 jam above the target at once in steps of Δφ = 0.02 (the
+    pressure jumps across it at φ = 0.78): the compression is repeated in smaller steps."""
+    _, dense = generate_packing(64, seed=1, pressure=100.0)
+    _, rep = generate_packing(64, seed=1, pressure=100.0, friction=0.5)
+    assert rep.pressure == pytest.approx(100.0, rel=0.02)
+    assert rep.packing_fraction < dense.packing_fraction - 0.02

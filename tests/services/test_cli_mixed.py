@@ -118,6 +118,11 @@ def test_constant_pressure_shear_on_a_d_frame(tmp_path):
         (["compress", "--pressure", "-1"], "--pressure must be > 0"),
         (["compress", "--pressure", "100", "--stress-tol", "0"], "--stress-tol must be > 0"),
         (["biaxial", "--strain", "1.5"], "--strain must be < 1"),
+        (["biaxial", "--generation-friction", "-0.5"], "--generation-friction must be >= 0"),
+        (
+            ["biaxial", "--packing", "p.csv", "--generation-friction", "0.5"],
+            "--generation-friction applies to generated packings",
+        ),
     ],
 )
 def test_bad_options(args, message):
