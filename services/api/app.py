@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 
 from macro_server.job.schema import shown_value
 from services.api.config import ApiSettings
+from services.api.docs_pages import add_docs
 from services.api.guard import HostOriginMiddleware, TokenLimiter
 from services.api.manager import JobManager, StoreError, utf8_safe
 from services.api.routes import open_router, router
@@ -159,7 +160,8 @@ def _internal_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
-    """The application: routes, token check, body limit, error format, lifespan.
+    """The application: routes, token check, body limit, error format, lifespan, and the
+    docs pages with their scripts served from the package (:mod:`~services.api.docs_pages`).
 
     Parameters
     ----------
@@ -188,6 +190,8 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
         "results. The body of POST /jobs is the TOML job file as JSON.",
         version="1",
         lifespan=lifespan,
+        docs_url=None,  # FastAPI's pages load their scripts from a CDN: add_docs serves them
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.manager = manager
@@ -206,4 +210,5 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     app.add_exception_handler(Exception, _internal_error)
     app.include_router(router)
     app.include_router(open_router)
+    add_docs(app)
     return app
