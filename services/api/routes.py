@@ -2,6 +2,7 @@
 
 =========================================  =================================================
 ``POST /jobs``                             queue a job (the job file's schema as JSON)
+``POST /jobs/toml``                        queue a job given as the TOML job file itself
 ``GET /jobs``                              every job with its state
 ``GET /jobs/{id}``                         state and latest progress
 ``GET /jobs/{id}/events``                  server-sent events: progress, state; ends with the job
@@ -22,13 +23,16 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import tomllib
 from collections.abc import AsyncIterable
 from pathlib import Path, PurePosixPath
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Response, status
+from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
+from pydantic import ValidationError
 
 from macro_server.job.schema import Job
 from services.api.deps import JobId, ManagerDep, SettingsDep, require_token
@@ -62,26 +66,82 @@ def rejection(loc: list, msg: str, kind: str) -> JSONResponse:
     )
 
 
+SUBMIT_RESPONSES = {
+    422: {
+        "model": ValidationProblem,
+        "description": "a wrong field, a Gmsh mesh, or a job above --max-job-size or "
+        "--max-job-memory-mb",
+    },
+    413: {"model": Problem, "description": "body above --max-body-bytes"},
+    503: {"model": Problem, "description": "the job store cannot be written"},
+    507: {"model": Problem, "description": "the job store is full"},
+}
+TOML_TYPES = ("application/toml", "text/toml")
+
+
 @router.post(
     "/jobs",
     status_code=status.HTTP_201_CREATED,
     response_model=JobSubmitted,
-    responses={
-        422: {
-            "model": ValidationProblem,
-            "description": "a wrong field, a Gmsh mesh, or a job above --max-job-size or "
-            "--max-job-memory-mb",
-        },
-        413: {"model": Problem, "description": "body above --max-body-bytes"},
-        503: {"model": Problem, "description": "the job store cannot be written"},
-        507: {"model": Problem, "description": "the job store is full"},
-    },
+    responses=SUBMIT_RESPONSES,
 )
 def submit_job(job: Job, manager: ManagerDep, settings: SettingsDep, response: Response):
     """Queue a job. The body is the TOML job file's content as JSON (``tomllib`` output).
 
     The job runs in the folder ``<store>/jobs/<id>/`` (its ``output.folder`` is ignored);
     jobs run one at a time, in submission order."""
+    return _queue(job, manager, settings, response)
+
+
+@router.post(
+    "/jobs/toml",
+    status_code=status.HTTP_201_CREATED,
+    response_model=JobSubmitted,
+    responses={
+        **SUBMIT_RESPONSES,
+        415: {"model": Problem, "description": "Content-Type is not application/toml"},
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/toml": {"schema": {"type": "string"}}},
+        }
+    },
+)
+async def submit_job_toml(
+    request: Request, manager: ManagerDep, settings: SettingsDep, response: Response
+):
+    """Queue a job given as the TOML job file itself (``Content-Type: application/toml``,
+    UTF-8), as the dashboard sends it: the same schema, limits and 422 answers as
+    ``POST /jobs`` (a TOML syntax error is a 422 at the top level naming its line and
+    column)."""
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind not in TOML_TYPES:
+        raise HTTPException(
+            status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+            f"Content-Type {kind or '(none)'!r}: this route takes the TOML job file as "
+            "application/toml (POST /jobs takes it as JSON)",
+        )
+    raw = await request.body()
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        return rejection(
+            [], f"the TOML file is not UTF-8 ({exc.reason} at byte {exc.start})", "toml"
+        )
+    except tomllib.TOMLDecodeError as exc:
+        return rejection([], f"not a TOML file: {exc}", "toml")
+    try:
+        job = Job.model_validate(data)
+    except ValidationError as exc:
+        # the 422 of POST /jobs (app._validation_problem), locations below "body"
+        errors = [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
+        raise RequestValidationError(errors) from None
+    return await asyncio.to_thread(_queue, job, manager, settings, response)
+
+
+def _queue(job: Job, manager, settings, response: Response):
+    """The checks of a valid job (rectangle mesh, size, memory) and its submission."""
     if job.mesh.type != "rectangle":
         return rejection(
             ["mesh", "type"],
