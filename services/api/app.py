@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 
 from macro_server.job.schema import shown_value
 from services.api.config import ApiSettings
+from services.api.dashboard import add_dashboard
 from services.api.docs_pages import add_docs
 from services.api.guard import HostOriginMiddleware, TokenLimiter
 from services.api.manager import JobManager, StoreError, utf8_safe
@@ -160,8 +161,9 @@ def _internal_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
-    """The application: routes, token check, body limit, error format, lifespan, and the
-    docs pages with their scripts served from the package (:mod:`~services.api.docs_pages`).
+    """The application: routes, token check, body limit, error format, lifespan, the
+    docs pages with their scripts served from the package (:mod:`~services.api.docs_pages`)
+    and the dashboard at ``/`` (:mod:`~services.api.dashboard`).
 
     Parameters
     ----------
@@ -187,7 +189,8 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     app = FastAPI(
         title="fe2dem job service",
         description="Queue two-scale FE×DEM jobs, follow their progress, fetch their "
-        "results. The body of POST /jobs is the TOML job file as JSON.",
+        "results. The body of POST /jobs is the TOML job file as JSON, that of "
+        "POST /jobs/toml the TOML file itself. The dashboard is at /.",
         version="1",
         lifespan=lifespan,
         docs_url=None,  # FastAPI's pages load their scripts from a CDN: add_docs serves them
@@ -211,4 +214,5 @@ def create_app(settings: ApiSettings, manager: JobManager) -> FastAPI:
     app.include_router(router)
     app.include_router(open_router)
     add_docs(app)
+    add_dashboard(app)
     return app

@@ -1,6 +1,7 @@
-"""The docs pages' vendored assets (issue 16): what is shipped, installed and served.
+"""The docs pages' and the dashboard's vendored assets (issue 16): what is shipped,
+installed and served.
 
-``services/api/static/vendor/`` holds Swagger UI and ReDoc as copied from npm
+``services/api/static/vendor/`` holds Swagger UI, ReDoc and uPlot as copied from npm
 (``versions.json``: versions, licences, checksums); a wheel built from the source ships
 them and ``importlib.resources`` finds them in the installed package; over real HTTP the
 pages name no other host, the static files are confined to their folder, typed, cached
@@ -29,6 +30,8 @@ ASSETS = (
     ("swagger-ui", "swagger-ui.css", "text/css"),
     ("swagger-ui", "favicon-32x32.png", "image/png"),
     ("redoc", "redoc.standalone.js", "javascript"),
+    ("uplot", "uPlot.iife.min.js", "javascript"),
+    ("uplot", "uPlot.min.css", "text/css"),
 )
 
 
@@ -38,11 +41,13 @@ def _sha256(path):
 
 def test_every_vendored_file_is_listed_with_its_checksum_and_licence():
     versions = json.loads((VENDOR / "versions.json").read_text())
-    assert set(versions) == {"swagger-ui", "redoc"}
+    assert set(versions) == {"swagger-ui", "redoc", "uplot"}
     assert versions["swagger-ui"]["package"] == "swagger-ui-dist"
     assert versions["swagger-ui"]["version"].startswith("5.")
     assert versions["redoc"]["package"] == "redoc"
     assert versions["redoc"]["version"].startswith("2.")
+    assert versions["uplot"]["package"] == "uplot"
+    assert versions["uplot"]["version"].startswith("1.")
     for name, entry in versions.items():
         on_disk = {p.name for p in (VENDOR / name).iterdir()}
         assert on_disk == set(entry["files"]), name
@@ -86,9 +91,12 @@ def test_an_installed_wheel_ships_the_assets(tmp_path):
         "from services.api.docs_pages import static_dir\n"
         "root = resources.files('services.api') / 'static' / 'vendor'\n"
         "out = {'dir': str(static_dir())}\n"
-        "for pkg in ('swagger-ui', 'redoc'):\n"
+        "for pkg in ('swagger-ui', 'redoc', 'uplot'):\n"
         "    for f in json.loads((root / 'versions.json').read_text())[pkg]['files']:\n"
         "        out[pkg + '/' + f] = hashlib.sha256((root / pkg / f).read_bytes()).hexdigest()\n"
+        "dash = resources.files('services.api') / 'static' / 'dashboard'\n"
+        "for f in ('index.html', 'app.js', 'app.css'):\n"
+        "    out['dashboard/' + f] = hashlib.sha256((dash / f).read_bytes()).hexdigest()\n"
         "print(json.dumps(out))\n"
     )
     found = subprocess.run(
@@ -106,6 +114,8 @@ def test_an_installed_wheel_ships_the_assets(tmp_path):
         for pkg, entry in vendored().items()
         for f, digest in entry["files"].items()
     }
+    for f in ("index.html", "app.js", "app.css"):
+        expected[f"dashboard/{f}"] = _sha256(VENDOR.parent / "dashboard" / f)
     assert found == expected
 
 
