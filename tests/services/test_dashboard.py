@@ -301,6 +301,9 @@ def test_cancel_turns_a_running_job_cancelled(browser, local_app):
 
 
 def test_with_a_token_only_the_login_form_until_the_token_is_given(browser, tmp_path):
+    """Only the login form (no job in the page) until the token is entered, a wrong one
+    refused; then the list, also after a reload; a finished job's file downloads (fetched
+    with the token and saved from a blob: a plain link could not send the header)."""
     with LocalApi(tmp_path / "store", token=TOKEN) as api:
         status, _, body = api.client.request(
             "POST",
@@ -332,6 +335,26 @@ def test_with_a_token_only_the_login_form_until_the_token_is_given(browser, tmp_
         browser.refresh()  # the token is kept in the tab
         _wait(browser, lambda: _row(browser, job_id) is not None, "the list after a reload")
         assert not _shown(browser, "login")
+        api.client.wait(job_id)
+        browser.execute_script(ROW + "r.click()", job_id)
+        link = _wait(
+            browser,
+            lambda: browser.find_elements(By.CSS_SELECTOR, "#files a[data-path='result.json']"),
+            "the file links",
+        )[0]
+        downloads = tmp_path / "downloads"
+        downloads.mkdir()
+        browser.execute_cdp_cmd(
+            "Browser.setDownloadBehavior", {"behavior": "allow", "downloadPath": str(downloads)}
+        )
+        link.click()
+        _wait(browser, lambda: (downloads / "result.json").is_file(), "the download")
+        status, _, expected = api.client.request("GET", f"/jobs/{job_id}/files/result.json")
+        assert status == 200
+        deadline = time.monotonic() + WAIT_S
+        while (downloads / "result.json").read_bytes() != expected:
+            assert time.monotonic() < deadline, "the downloaded file differs"
+            time.sleep(0.1)
         console, urls = drain(browser)
         assert console and all("status of 401" in e["message"] for e in console), console
         assert len(console) == 2, console  # the first look without a token, the wrong one
