@@ -39,11 +39,15 @@ def _version(name: str) -> str:
     return hashlib.sha256(data).hexdigest()[:12]
 
 
-def dashboard_html(root: str = "") -> str:
-    """``index.html`` with its asset URLs and the API's root (a proxy prefix) filled in."""
+def dashboard_html(root: str = "", token_required: bool = False) -> str:
+    """``index.html`` with its asset URLs, the API's root (a proxy prefix) and whether a
+    token is required filled in (so that the page shows its login form without first
+    asking ``GET /jobs`` for a 401, an error in the browser's console; a 401 says as much
+    to anyone)."""
     page = (static_dir() / "dashboard" / "index.html").read_text()
     values = {
         "root": root,
+        "token_required": "yes" if token_required else "no",
         "app_js": f"{root}{DASHBOARD_URL}/app.js?v={_version('app.js')}",
         "app_css": f"{root}{DASHBOARD_URL}/app.css?v={_version('app.css')}",
         "uplot_js": root + asset_url("uplot", "uPlot.iife.min.js"),
@@ -61,7 +65,8 @@ def add_dashboard(app: FastAPI) -> None:
 
     async def dashboard(request: Request) -> HTMLResponse:
         root = request.scope.get("root_path", "").rstrip("/")
-        response = HTMLResponse(dashboard_html(root))
+        token_required = request.app.state.settings.token is not None
+        response = HTMLResponse(dashboard_html(root, token_required))
         response.headers["Content-Security-Policy"] = CONTENT_SECURITY_POLICY
         response.headers["X-Content-Type-Options"] = "nosniff"
         response.headers["Cache-Control"] = "no-cache"

@@ -66,7 +66,9 @@ def test_the_page_is_served_with_its_assets_and_the_host_rules(tmp_path):
             status, _, body = anon.request("GET", "/", headers=extra)
             assert status == 403 and b"header" in body, extra
         assert anon.request("POST", "/")[0] == 405
+    assert '<meta name="fe2dem-token-required" content="yes">' in html
     page = dashboard_html("/fe2dem")
+    assert '<meta name="fe2dem-token-required" content="no">' in page
     urls = re.findall(r'(?:src|href|content)="([^"]*/[^"]*)"', page)
     assert urls and all(u.startswith("/fe2dem/") or u == "/fe2dem" for u in urls), urls
 
@@ -317,6 +319,9 @@ def test_with_a_token_only_the_login_form_until_the_token_is_given(browser, tmp_
         assert _shown(browser, "login") and not _shown(browser, "app")
         assert _row(browser, job_id) is None
         assert browser.find_elements(By.CSS_SELECTOR, "#jobs tbody tr") == []
+        console, urls = drain(browser)
+        assert console == [], console  # the login form without a 401 first
+        assert not any("/jobs" in url for url in urls), urls
         field = browser.find_element(By.ID, "token")
         field.send_keys("wrong-token")
         browser.find_element(By.CSS_SELECTOR, "#login-form button").click()
@@ -356,8 +361,7 @@ def test_with_a_token_only_the_login_form_until_the_token_is_given(browser, tmp_
             assert time.monotonic() < deadline, "the downloaded file differs"
             time.sleep(0.1)
         console, urls = drain(browser)
-        assert console and all("status of 401" in e["message"] for e in console), console
-        assert len(console) == 2, console  # the first look without a token, the wrong one
+        assert len(console) == 1 and "status of 401" in console[0]["message"], console
         only_the_service(urls, api.port)
         browser.find_element(By.ID, "logout").click()
         _wait(browser, lambda: _shown(browser, "login"), "the login form again")

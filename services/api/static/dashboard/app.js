@@ -4,6 +4,7 @@
 
 (function () {
   const ROOT = document.querySelector('meta[name="fe2dem-root"]').content || "";
+  const TOKEN_REQUIRED = document.querySelector('meta[name="fe2dem-token-required"]').content === "yes";
   const TOKEN_KEY = "fe2dem-token";
   const TERMINAL = new Set(["done", "failed", "cancelled"]);
   const LIST_PERIOD_MS = 1000;
@@ -526,6 +527,10 @@
 
   // ------------------------------------------------------------------ start
   async function boot() {
+    if (TOKEN_REQUIRED && !state.token) {
+      showLogin("");
+      return;
+    }
     let answer;
     try {
       answer = await api("GET", "/jobs");
