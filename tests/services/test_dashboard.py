@@ -200,6 +200,30 @@ def test_a_bad_job_shows_its_field_error_next_to_the_field_name(browser, local_a
     # next to it: the message on the name's line, right of it
     assert abs(name.location["y"] - msg.location["y"]) < 5
     assert msg.location["x"] > name.location["x"] + name.size["width"]
+    # and its line in the text: a click selects it
+    line = bad.splitlines().index('method = "newtn"') + 1
+    assert errors[0].get_attribute("data-line") == str(line)
+    button = errors[0].find_element(By.CSS_SELECTOR, ".field-line")
+    assert button.text == f"line {line}"
+    button.click()
+    selected = browser.execute_script(
+        "const t = document.getElementById('toml');"
+        "return t.value.slice(t.selectionStart, t.selectionEnd)"
+    )
+    assert selected == 'method = "newtn"'
+    # two wrong fields, one in the second [[bc.displacement]]: each on its own line
+    worse = bad.replace(
+        'set = "bottom_left"\ncomponent = "x"', 'set = "bottom_left"\ncomponent = "z"'
+    )
+    browser.execute_script("document.getElementById('toml').value = arguments[0]", worse)
+    assert _submit(browser) == "The job was refused"
+    errors = browser.find_elements(By.CSS_SELECTOR, "#field-errors .field-error")
+    lines = worse.splitlines()
+    assert [(e.get_attribute("data-field"), e.get_attribute("data-line")) for e in errors] == [
+        ("bc.displacement.1.component", str(lines.index('component = "z"') + 1)),
+        ("solver.method", str(lines.index('method = "newtn"') + 1)),
+    ]
+    assert "= 'z': Input should be 'x' or 'y'" in errors[0].text, errors[0].text
     assert Client(local_app).json("GET", "/jobs") == {"jobs": []}
     console, _ = drain(browser)
     _only_422s(console)

@@ -191,9 +191,62 @@
     if (file) $("toml").value = await file.text();
   });
 
+  // where a field is in the TOML text: "table.key" (and "table.0.key" for the first of an
+  // array of tables) → its line (1-based), every prefix → the first line under it. A plain
+  // scan of headers and keys, enough for a job file (not a TOML parser: the API is).
+  function tomlLines(text) {
+    const where = new Map();
+    const seen = new Map();
+    let table = [];
+    const mark = (path, line) => {
+      for (let k = 1; k <= path.length; k++) {
+        const key = path.slice(0, k).join(".");
+        if (!where.has(key)) where.set(key, line);
+      }
+    };
+    const names = (s) => s.split(".").map((n) => n.trim().replace(/^["']|["']$/g, ""));
+    text.split(/\r?\n/).forEach((raw, k) => {
+      const line = raw.trim();
+      let m;
+      if ((m = line.match(/^\[\[\s*([^\]]+?)\s*\]\]/))) {
+        const path = names(m[1]);
+        const n = (seen.get(path.join(".")) ?? -1) + 1;
+        seen.set(path.join("."), n);
+        table = [...path, String(n)];
+        mark(table, k + 1);
+      } else if ((m = line.match(/^\[\s*([^\]]+?)\s*\]/))) {
+        table = names(m[1]);
+        mark(table, k + 1);
+      } else if ((m = line.match(/^([A-Za-z0-9_\-."' ]+?)\s*=/))) {
+        mark([...table, ...names(m[1])], k + 1);
+      }
+    });
+    return where;
+  }
+
+  function lineOf(where, loc) {
+    for (let k = loc.length; k > 0; k--) {
+      const line = where.get(loc.slice(0, k).map(String).join("."));
+      if (line) return line;
+    }
+    return null;
+  }
+
+  function showLine(line) {
+    const area = $("toml");
+    const lines = area.value.split("\n");
+    const start = lines.slice(0, line - 1).reduce((n, l) => n + l.length + 1, 0);
+    area.focus();
+    area.setSelectionRange(start, start + lines[line - 1].length);
+    const height = area.scrollHeight / Math.max(1, lines.length);
+    area.scrollTop = Math.max(0, (line - 3) * height);
+  }
+
   // one line per wrong field: its dotted name, then the wrong value and the admissible
-  // ones as the 422's message gives them ("solver.method = 'x': Input should be ...")
-  function showFieldErrors(detail, message) {
+  // ones as the 422's message gives them ("solver.method = 'x': Input should be ..."),
+  // and the line of the TOML text it is on (a click selects it)
+  function showFieldErrors(detail, message, text) {
+    const places = tomlLines(text || "");
     const list = $("field-errors");
     list.replaceChildren();
     const lines = typeof message === "string" ? message.split("\n") : [];
@@ -210,6 +263,16 @@
       const line = lines.length === detail.length ? lines[k] : "";
       msg.textContent = line.startsWith(where) ? line.slice(where.length).replace(/^: /, "") : item.msg;
       li.append(name, msg);
+      const fieldLine = (item.loc || []).length ? lineOf(places, item.loc) : null;
+      if (fieldLine) {
+        li.dataset.line = String(fieldLine);
+        const at = document.createElement("button");
+        at.type = "button";
+        at.className = "field-line";
+        at.textContent = "line " + fieldLine;
+        at.addEventListener("click", () => showLine(fieldLine));
+        li.append(" ", at);
+      }
       list.appendChild(li);
     });
   }
@@ -220,8 +283,9 @@
     $("submit-message").textContent = "submitting…";
     $("submit-message").className = "";
     let answer;
+    const text = $("toml").value;
     try {
-      answer = await api("POST", "/jobs/toml", $("toml").value, "application/toml");
+      answer = await api("POST", "/jobs/toml", text, "application/toml");
     } catch (err) {
       answer = { status: 0, data: err.message };
     }
@@ -233,7 +297,7 @@
       $("submit-message").className = "problem";
       if (answer.status === 422 && Array.isArray(answer.data.detail)) {
         $("submit-message").textContent = "The job was refused:";
-        showFieldErrors(answer.data.detail, answer.data.message);
+        showFieldErrors(answer.data.detail, answer.data.message, text);
       } else {
         $("submit-message").textContent = "The job was refused: " + problem(answer);
       }
