@@ -35,11 +35,15 @@
       init.body = body;
       init.headers["Content-Type"] = contentType || "application/json";
     }
-    const response = await fetch(ROOT + path, init);
-    let data = null;
-    const type = response.headers.get("content-type") || "";
-    if (type.startsWith("application/json")) data = await response.json();
-    else data = await response.text();
+    let response, data;
+    try {
+      response = await fetch(ROOT + path, init);
+      const type = response.headers.get("content-type") || "";
+      data = type.startsWith("application/json") ? await response.json() : await response.text();
+    } catch (err) {
+      // the service is gone (stopped, restarting): status 0, never an unhandled rejection
+      return { status: 0, data: { detail: "the service does not answer (" + err.message + ")" } };
+    }
     if (response.status === 401) showLogin("The token was refused.");
     return { status: response.status, data: data, headers: response.headers };
   }
@@ -574,7 +578,13 @@
 
   // with a token a link cannot carry the header: fetch the file and save it from a blob
   async function download(url, path) {
-    const response = await fetch(url, { headers: headers(), cache: "no-store" });
+    let response;
+    try {
+      response = await fetch(url, { headers: headers(), cache: "no-store" });
+    } catch (err) {
+      $("jobs-message").textContent = path + ": the service does not answer (" + err.message + ")";
+      return;
+    }
     if (!response.ok) {
       $("jobs-message").textContent = path + ": HTTP " + response.status;
       return;
