@@ -47,7 +47,7 @@ import queue
 import threading
 import time
 import uuid
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -74,6 +74,9 @@ __all__ = [
 ]
 
 
+RATE_WINDOW_S = 10.0  # the window of WorkerInfo.solves_per_s
+
+
 @dataclass
 class WorkerInfo:
     """What the server knows of one worker."""
@@ -87,6 +90,29 @@ class WorkerInfo:
     quarantined_until: float = 0.0
     streak: int = 0  # failures in a row (an answer resets it)
     last_error: str | None = None  # the last failure: "<outcome>: <reason>"
+    solved: int = 0  # Gauss points (RVE solves) in its answered batches
+    last_seen: float = field(default_factory=time.time)  # wall clock: joined, left, answered
+    recent: deque = field(default_factory=deque, repr=False)  # (monotonic, points) answers
+
+    def answered(self, points: int, now: float | None = None) -> None:
+        """Count an answered batch of ``points`` Gauss points (the caller holds the lock)."""
+        now = time.monotonic() if now is None else now
+        self.served += 1
+        self.solved += points
+        self.last_seen = time.time()
+        self.recent.append((now, points))
+        self._trim(now)
+
+    def _trim(self, now: float) -> None:
+        while self.recent and self.recent[0][0] < now - RATE_WINDOW_S:
+            self.recent.popleft()
+
+    def solves_per_s(self, now: float | None = None) -> float:
+        """RVE solves per second over the last ``RATE_WINDOW_S`` seconds (answered points in
+        the window / the window)."""
+        now = time.monotonic() if now is None else now
+        self._trim(now)
+        return sum(n for _, n in self.recent) / RATE_WINDOW_S
 
     @property
     def usable(self) -> bool:
@@ -228,6 +254,7 @@ class Dispatcher:
         with self._changed:
             info = self.workers.setdefault(worker, WorkerInfo(worker))
             info.alive = sample.kind == zenoh.SampleKind.PUT
+            info.last_seen = time.time()
             if info.alive:  # (back, or a new process under the same name)
                 info.quarantined_until = 0.0
                 info.streak = 0
@@ -237,6 +264,30 @@ class Dispatcher:
     def alive(self) -> list[str]:
         with self._lock:
             return sorted(w for w, info in self.workers.items() if info.alive)
+
+    def report(self) -> dict:
+        """``workers``: each worker's record and its ``solves_per_s``, taken under the lock
+        (a consistent copy for a status page), sorted by name;  ``rate_window_s``: the
+        window of ``solves_per_s``."""
+        now = time.monotonic()
+        with self._lock:
+            workers = [
+                {
+                    "worker": i.worker,
+                    "alive": i.alive,
+                    "in_flight": i.in_flight,
+                    "served": i.served,
+                    "solved": i.solved,
+                    "solves_per_s": i.solves_per_s(now),
+                    "busy_s": i.busy_s,
+                    "failures": i.failures,
+                    "quarantined_s": i.quarantined_s,
+                    "last_error": i.last_error,
+                    "last_seen": i.last_seen,
+                }
+                for i in sorted(self.workers.values(), key=lambda i: i.worker)
+            ]
+        return {"rate_window_s": RATE_WINDOW_S, "workers": workers}
 
     def wait_for_workers(self, count: int, timeout: float) -> list[str]:
         deadline = time.monotonic() + timeout
@@ -613,7 +664,7 @@ class Dispatcher:
             with self._changed:
                 info.in_flight -= 1
                 if outcome == "ok":
-                    info.served += 1
+                    info.answered(_points_of(message))
                     info.busy_s += elapsed
                     info.streak = 0
                 else:
@@ -634,6 +685,14 @@ class Dispatcher:
                         self._failed(info, outcome, reason, stats)
                 self._changed.notify_all()
         done.put((request, outcome, message, elapsed))
+
+
+def _points_of(reply) -> int:
+    """The Gauss points a solve_reply answers (0 if it does not say)."""
+    try:
+        return len(reply.get("points", ()))
+    except TypeError:
+        return 0
 
 
 def _reply_problem(expect: tuple | None, request: str, reply: dict) -> str:

@@ -503,12 +503,12 @@ class JobManager:
             self._record(job_id)
         return self.jobs_dir / job_id
 
-    def workers(self) -> list:
-        """The dispatcher's :class:`~macro_server.distributed.dispatch.WorkerInfo` list (empty
-        without one)."""
+    def workers(self) -> dict:
+        """The dispatcher's :meth:`~macro_server.distributed.dispatch.Dispatcher.report`
+        (no workers without one)."""
         if self.dispatcher is None:
-            return []
-        return sorted(list(self.dispatcher.workers.values()), key=lambda w: w.worker)
+            return {"workers": []}
+        return self.dispatcher.report()
 
     def workers_alive(self) -> int:
         return len(self.dispatcher.alive()) if self.dispatcher is not None else 0

@@ -72,12 +72,27 @@ class JobResult(BaseModel):
 class WorkerModel(BaseModel):
     """A micro worker seen by the dispatcher (liveliness), with its counters."""
 
-    worker: str
-    alive: bool
-    in_flight: int
-    served: int
-    busy_s: float
-    failures: int
+    worker: str = Field(description="its name (from its liveliness token)")
+    alive: bool = Field(description="its liveliness token is declared (False: it left)")
+    in_flight: int = Field(description="batches sent to it and not yet answered or failed")
+    served: int = Field(description="batches it answered (since the service started)")
+    solved: int = Field(
+        0,
+        description="RVE solves it answered: the Gauss points of its answered batches "
+        "(since the service started)",
+    )
+    solves_per_s: float = Field(
+        0.0,
+        description="its RVE solves per second over the last rate_window_s seconds: the "
+        "Gauss points of the batches it answered in that window / the window",
+    )
+    last_seen: float | None = Field(
+        None,
+        description="when it was last heard of (Unix time, s): its token appeared or "
+        "went, or it answered a batch",
+    )
+    busy_s: float = Field(description="seconds its answered batches took, summed")
+    failures: int = Field(description="its failed sends (no reply, timed out, error)")
     quarantined_s: float = Field(
         0.0, description="seconds left of its quarantine (put aside after failing sends)"
     )
@@ -86,6 +101,14 @@ class WorkerModel(BaseModel):
 
 class WorkersReport(BaseModel):
     alive: int = Field(description="workers alive now")
+    in_flight: int = Field(0, description="batches in flight, over all workers")
+    solved: int = Field(0, description="RVE solves answered, over all workers")
+    solves_per_s: float = Field(
+        0.0,
+        description="RVE solves per second over all workers, over the last rate_window_s "
+        "seconds (0 when none was answered in it)",
+    )
+    rate_window_s: float = Field(10.0, description="the window of solves_per_s (s)")
     workers: list[WorkerModel]
 
 

@@ -327,20 +327,16 @@ def job_file(job_id: JobId, path: str, manager: ManagerDep):
 @router.get("/workers", response_model=WorkersReport)
 def workers(manager: ManagerDep):
     """The micro workers the dispatcher knows (found by their liveliness tokens)."""
-    infos = [
-        WorkerModel(
-            worker=w.worker,
-            alive=w.alive,
-            in_flight=w.in_flight,
-            served=w.served,
-            busy_s=w.busy_s,
-            failures=w.failures,
-            quarantined_s=w.quarantined_s,
-            last_error=w.last_error,
-        )
-        for w in manager.workers()
-    ]
-    return {"alive": sum(w.alive for w in infos), "workers": infos}
+    report = manager.workers()
+    infos = [WorkerModel(**w) for w in report["workers"]]
+    return {
+        "alive": sum(w.alive for w in infos),
+        "in_flight": sum(w.in_flight for w in infos),
+        "solved": sum(w.solved for w in infos),
+        "solves_per_s": sum(w.solves_per_s for w in infos),
+        **({"rate_window_s": report["rate_window_s"]} if "rate_window_s" in report else {}),
+        "workers": infos,
+    }
 
 
 @open_router.get("/health", response_model=Health)

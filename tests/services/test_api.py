@@ -767,10 +767,29 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
         while (w := c.json("GET", "/workers"))["alive"] < 1:
             assert proc.poll() is None and time.monotonic() < deadline, "no worker came up"
             time.sleep(0.1)
+        assert w["solved"] == 0 and w["in_flight"] == 0 and w["rate_window_s"] > 0
         job_id = c.json("POST", "/jobs", body, expect=201)["id"]
+        seen = []  # the worker counters while the job runs: they only grow
+        deadline = time.monotonic() + 300
+        while c.json("GET", f"/jobs/{job_id}")["state"] not in ("done", "failed"):
+            assert time.monotonic() < deadline
+            seen.append(c.json("GET", "/workers"))
+            time.sleep(0.2)
         assert c.wait(job_id, timeout=300)["state"] == "done"
         got = c.json("GET", f"/jobs/{job_id}/result")["result"]
-        served = c.json("GET", "/workers")["workers"][0]["served"]
+        after = c.json("GET", "/workers")
+        seen.append(after)
+        solved = [r["workers"][0]["solved"] for r in seen]
+        assert solved == sorted(solved) and solved[-1] > 0
+        for r in seen:  # the totals are the sums of the workers' counters
+            assert r["solved"] == sum(x["solved"] for x in r["workers"])
+            assert r["in_flight"] == sum(x["in_flight"] for x in r["workers"])
+            assert r["solves_per_s"] >= 0
+        one = after["workers"][0]
+        assert one["solved"] >= one["served"] > 0 and one["in_flight"] == 0
+        # answered within the last rate_window_s: the rate is still > 0 just after
+        assert after["solves_per_s"] > 0 and one["last_seen"] > time.time() - 300
+        served = one["served"]
         children = subprocess.run(
             ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
         ).stdout.split()
