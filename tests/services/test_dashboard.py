@@ -1,4 +1,4 @@
-"""The dashboard at ``/`` of ``fe2dem api`` (issue 16, its first part: the Jobs page).
+"""The dashboard at ``/`` of ``fe2dem api`` (issue 16: the Jobs page, the Workers panel).
 
 Over HTTP: the page and its scripts are served from the package with a
 Content-Security-Policy of this origin only, no absolute URL on it, the Host/Origin rules
@@ -11,8 +11,10 @@ error next to the field name (with the wrong value and the admissible ones, as t
 gives them) and is not queued; a good one uploaded as a file appears in the list, its
 progress bar and step advance and its load–displacement curve gets a point per accepted
 step while it runs, the files of the finished job are linked; cancel turns a running job
-"cancelled". With a token: only the login form until the token is entered, a wrong one
-refused, then the list (and after a reload still, from the tab's sessionStorage).
+"cancelled"; the Workers panel lists the one live worker and its RVE solves grow while a
+job runs. With a token (and no dispatcher: the Workers panel's "no workers"): only the
+login form until the token is entered, a wrong one refused, then the list (and after a
+reload still, from the tab's sessionStorage).
 
 ``FE2DEM_SCREENSHOT_DIR=docs/figures`` writes the picture of the page with a running job
 as ``dashboard_jobs.png``.
@@ -26,6 +28,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -326,6 +329,39 @@ def test_cancel_turns_a_running_job_cancelled(browser, local_app):
     assert console == [], console
 
 
+# the workers table is redrawn every second: read in one script (never stale)
+WORKERS = """return [...document.querySelectorAll('#workers tbody tr')].map(r => [
+  r.dataset.worker, r.dataset.state, Number(r.querySelector('.solved').textContent),
+  Number(r.querySelector('.in-flight').textContent)])"""
+
+
+def test_the_workers_panel_shows_the_live_worker_and_its_solves_grow(browser, local_app):
+    """One live worker listed; while an RVE job runs its RVE solves grow in the page."""
+    _open(browser, local_app)
+    rows = _wait(browser, lambda: browser.execute_script(WORKERS), "the workers table")
+    assert len(rows) == 1 and rows[0][1] == "alive", rows
+    assert not _shown(browser, "no-workers") and "1 alive" in _text(browser, "workers-summary")
+    before = rows[0][2]
+    client = Client(local_app)
+    body = tomllib.loads(job_toml(steps=16, name="w"))
+    job_id = client.json("POST", "/jobs", body, expect=201)["id"]
+    solved = [before]  # the worker's RVE solves shown, each new value, until the job ends
+    deadline = time.monotonic() + JOB_WAIT_S
+    while client.json("GET", f"/jobs/{job_id}")["state"] in ("queued", "running"):
+        assert time.monotonic() < deadline
+        if (now := browser.execute_script(WORKERS)[0][2]) != solved[-1]:
+            solved.append(now)
+        time.sleep(0.1)
+    assert client.json("GET", f"/jobs/{job_id}")["state"] == "done"
+    total = client.json("GET", "/workers")["workers"][0]["solved"]
+    _wait(browser, lambda: browser.execute_script(WORKERS)[0][2] == total, "the final count")
+    # it grew while the job ran: a count between the one before and the final one was shown
+    assert solved == sorted(solved) and any(before < x < total for x in solved), solved
+    console, urls = drain(browser)
+    assert console == [], console
+    only_the_service(urls, local_app)
+
+
 def test_with_a_token_only_the_login_form_until_the_token_is_given(browser, tmp_path):
     """Only the login form (no job in the page) until the token is entered, a wrong one
     refused; then the list, also after a reload; a finished job's file downloads (fetched
@@ -361,6 +397,9 @@ def test_with_a_token_only_the_login_form_until_the_token_is_given(browser, tmp_
         _wait(browser, lambda: _shown(browser, "app"), "the job list")
         _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
         assert not _shown(browser, "login")
+        # no dispatcher here: the workers panel's empty state
+        _wait(browser, lambda: _shown(browser, "no-workers"), "no workers")
+        assert not _shown(browser, "workers")
         browser.refresh()  # the token is kept in the tab
         _wait(browser, lambda: _row(browser, job_id) is not None, "the list after a reload")
         assert not _shown(browser, "login")

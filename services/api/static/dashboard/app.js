@@ -8,6 +8,7 @@
   const TOKEN_KEY = "fe2dem-token";
   const TERMINAL = new Set(["done", "failed", "cancelled"]);
   const LIST_PERIOD_MS = 1000;
+  const WORKERS_PERIOD_MS = 1000;
   const $ = (id) => document.getElementById(id);
 
   const state = {
@@ -20,6 +21,8 @@
     rows: [], // the load CSV's rows of the selected job
     chart: null,
     listTimer: null,
+    workersTimer: null,
+    workers: null, // the last GET /workers
   };
 
   // ------------------------------------------------------------------ HTTP
@@ -164,12 +167,70 @@
     if (shown && !state.stream) showStatus(shown);
   }
 
+  // ------------------------------------------------------------------ workers
+  function workerState(w) {
+    if (!w.alive) return "gone";
+    if (w.quarantined_s > 0) return "quarantined";
+    return "alive";
+  }
+
+  function renderWorkers() {
+    const report = state.workers;
+    const body = $("workers").tBodies[0];
+    body.replaceChildren();
+    $("no-workers").hidden = report.workers.length > 0;
+    $("workers").hidden = report.workers.length === 0;
+    $("workers-summary").textContent =
+      report.alive + " alive, " + report.in_flight + " batches in flight, " + report.solved +
+      " RVE solves, " + fmt(report.solves_per_s, 3) + " solves/s (last " + report.rate_window_s + " s)";
+    for (const w of report.workers) {
+      const row = body.insertRow();
+      row.dataset.worker = w.worker;
+      const st = workerState(w);
+      row.dataset.state = st;
+      row.insertCell().textContent = w.worker;
+      const cell = row.insertCell();
+      cell.className = "state worker-" + st;
+      cell.textContent = st + (st === "quarantined" ? " (" + Math.ceil(w.quarantined_s) + " s)" : "");
+      if (w.last_error) cell.title = w.last_error;
+      const numbers = [w.in_flight, w.served, w.solved, fmt(w.solves_per_s, 3)];
+      const names = ["in-flight", "served", "solved", "rate"];
+      numbers.forEach((x, i) => {
+        const c = row.insertCell();
+        c.className = "num " + names[i];
+        c.textContent = String(x);
+      });
+      const seen = row.insertCell();
+      seen.textContent = w.last_seen ? new Date(w.last_seen * 1000).toLocaleTimeString() : "–";
+    }
+  }
+
+  async function refreshWorkers() {
+    let answer;
+    try {
+      answer = await api("GET", "/workers");
+    } catch (err) {
+      $("workers-message").textContent = "The service does not answer (" + err.message + ").";
+      return;
+    }
+    if (answer.status !== 200) {
+      if (answer.status !== 401) $("workers-message").textContent = problem(answer);
+      return;
+    }
+    $("workers-message").textContent = "";
+    state.workers = answer.data;
+    renderWorkers();
+  }
+
   function start(jobs) {
     showApp();
     state.jobs = jobs;
     renderJobs();
     clearInterval(state.listTimer);
     state.listTimer = setInterval(refreshList, LIST_PERIOD_MS);
+    clearInterval(state.workersTimer);
+    refreshWorkers();
+    state.workersTimer = setInterval(refreshWorkers, WORKERS_PERIOD_MS);
     if (!state.selected) {
       const running = jobs.find((j) => j.state === "running");
       if (running) select(running.id);
@@ -179,6 +240,8 @@
   function stopAll() {
     clearInterval(state.listTimer);
     state.listTimer = null;
+    clearInterval(state.workersTimer);
+    state.workersTimer = null;
     if (state.stream) state.stream.abort();
     state.stream = null;
   }
