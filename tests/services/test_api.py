@@ -790,6 +790,8 @@ def test_api_with_its_own_workers_runs_an_rve_job_and_stops_cleanly(tmp_path):
         # answered within the last rate_window_s: the rate is still > 0 just after
         assert after["solves_per_s"] > 0 and one["last_seen"] > time.time() - 300
         served = one["served"]
+        # a fresh worker, this job only: its solves are the job's RVE solves, step by step
+        assert one["solved"] == sum(s["rve_solves"] for s in got["steps"])
         children = subprocess.run(
             ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
         ).stdout.split()
