@@ -181,7 +181,7 @@ def test_a_quarantined_worker_is_named_in_the_progress_and_on_get_workers():
         publisher = ProgressPublisher(session, keys, "j", disp)
         publisher(Progress(phase="solving"))
         assert wire.decode(sent[-1])["workers_quarantined"] == ["bad"]
-        manager = type("M", (), {"workers": lambda self: list(disp.workers.values())})()
+        manager = type("M", (), {"workers": lambda self: disp.report()})()
         report = {w.worker: w for w in workers(manager)["workers"]}
         assert report["bad"].quarantined_s > 0 and "steps.json" in report["bad"].last_error
         assert report["good"].quarantined_s == 0 and report["good"].last_error is None
