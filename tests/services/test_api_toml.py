@@ -10,8 +10,11 @@ from test_api_hardening import LocalApi
 
 TOML = "application/toml"
 
-GOOD = """
-name = "nh-toml"
+
+def neo_hooke_toml(name="nh-toml", steps=3):
+    """The neo-Hooke job of test_api._neo_hooke as TOML text (2 × 2 elements)."""
+    return f"""
+name = "{name}"
 [mesh]
 nx = 2
 ny = 2
@@ -30,10 +33,13 @@ set = "top"
 component = "x"
 value = 0.3
 [solver]
-steps = 3
+steps = {steps}
 [output]
 figures = false
 """
+
+
+GOOD = neo_hooke_toml()
 
 
 def _post(client, text, kind=TOML, headers=None, **kw):

@@ -37,6 +37,7 @@ from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import WebDriverWait
 from test_api import REPO, Client, _healthy, _ns, _stop
 from test_api_hardening import LocalApi
+from test_api_toml import neo_hooke_toml
 
 from services.api.dashboard import CONTENT_SECURITY_POLICY, dashboard_html
 
@@ -434,27 +435,4 @@ def test_with_a_token_only_the_login_form_until_the_token_is_given(browser, tmp_
 
 
 def _neo_hooke_toml():
-    return """
-name = "guarded"
-[mesh]
-nx = 2
-ny = 2
-[material]
-type = "neo_hooke"
-mu = 1.0
-lam = 2.0
-[[bc.displacement]]
-set = "bottom"
-component = "x"
-[[bc.displacement]]
-set = "bottom"
-component = "y"
-[[bc.displacement]]
-set = "top"
-component = "x"
-value = 0.3
-[solver]
-steps = 2
-[output]
-figures = false
-"""
+    return neo_hooke_toml("guarded", 2)
