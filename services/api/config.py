@@ -22,6 +22,7 @@ here, so that ``fe2dem api`` refuses a bad configuration with one clear message:
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -44,6 +45,9 @@ def default_max_job_memory_mb() -> int:
     return max(64, int(total // 2 >> 20))
 
 
+# what a proxy's prefix may be: plain path segments (no query, no '..', nothing to escape in
+# the page's URLs)
+ROOT_PATH = re.compile(r"(/(?!\.{1,2}(?:/|$))[A-Za-z0-9._~-]+)+")
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
 
 
@@ -84,6 +88,11 @@ class ApiSettings(BaseModel):
         loopback only the loopback names, beyond loopback any.
     allowed_origins : tuple of str
         Browser origins (``scheme://host[:port]``) allowed besides the service's own.
+    root_path : str
+        The path prefix under which a reverse proxy publishes the service, which the proxy
+        strips before forwarding (e.g. ``/fe2dem`` for ``https://host/fe2dem/`` →
+        ``http://127.0.0.1:8000/``): the dashboard, the docs pages and the OpenAPI schema
+        then link below it. "" (the default): served at the root.
     token_failures : int
         Failed bearer tokens from one client address answered 401; the next ones 429.
     token_backoff_s : float
@@ -117,6 +126,7 @@ class ApiSettings(BaseModel):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     allowed_hosts: tuple[str, ...] = ()
     allowed_origins: tuple[str, ...] = ()
+    root_path: str = ""
     token_failures: Annotated[int, Field(ge=1, le=1000)] = 5
     token_backoff_s: Annotated[float, Field(gt=0, le=3600)] = 1.0
     token_backoff_max_s: Annotated[float, Field(gt=0, le=86400)] = 300.0
@@ -158,6 +168,12 @@ class ApiSettings(BaseModel):
                     f"--allowed-origin {origin!r}: give scheme://host[:port] "
                     "(e.g. https://app.example.org), no path"
                 )
+        if self.root_path and not ROOT_PATH.fullmatch(self.root_path):
+            raise ValueError(
+                f"--root-path {self.root_path[:100]!r}: give a path of segments of letters, "
+                "digits and - _ . ~, starting with / and without a trailing / (e.g. /fe2dem "
+                "or /lab/fe2dem), or nothing for the root"
+            )
         return self
 
     @property
@@ -225,6 +241,7 @@ class ApiSettings(BaseModel):
             log_level=args.log_level,
             allowed_hosts=tuple(getattr(args, "allowed_host", None) or ()),
             allowed_origins=tuple(getattr(args, "allowed_origin", None) or ()),
+            root_path=getattr(args, "root_path", None) or "",
         )
         if args.max_body_bytes is not None:
             values["max_body_bytes"] = args.max_body_bytes

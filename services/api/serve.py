@@ -86,7 +86,9 @@ def uvicorn_config(app, settings: ApiSettings):
     """uvicorn's configuration of the service's ``app`` on ``settings``' address: the h11
     protocol with the request-read timeout and the connection limit of
     :func:`services.api.guard.guarded_h11`, the keep-alive timeout, and no
-    ``X-Forwarded-For`` trust (the token back-off counts the peer's address)."""
+    ``X-Forwarded-For`` trust (the token back-off counts the peer's address); the
+    ``root_path`` of a prefix-stripping proxy (uvicorn puts it before every request's path,
+    and the routes match below it)."""
     import uvicorn
 
     from services.api.guard import guarded_h11
@@ -98,6 +100,7 @@ def uvicorn_config(app, settings: ApiSettings):
         http=guarded_h11(settings.request_timeout_s, settings.max_connections),
         timeout_keep_alive=settings.keep_alive_s,
         proxy_headers=False,
+        root_path=settings.root_path,
         timeout_graceful_shutdown=5,
         log_level=settings.log_level.lower(),
     )

@@ -86,6 +86,13 @@ def add_parsers(sub) -> None:
         "(repeatable)",
     )
     api.add_argument(
+        "--root-path",
+        default="",
+        metavar="PREFIX",
+        help="the path prefix under which a reverse proxy publishes the service and which it "
+        "strips before forwarding (e.g. /fe2dem); default: served at the root",
+    )
+    api.add_argument(
         "--workers",
         type=int_at_least("--workers", 0),
         default=0,
