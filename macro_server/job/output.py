@@ -10,7 +10,9 @@ Field files (folder ``fields/``)::
     fields/mesh.h5            /nodes (n_nodes, 2), /elements (n_el, k), attrs kind
     fields/step_<k>.h5        attrs load, step;  u (n_nodes, 2), u3 (n_nodes, 3) (zero z, for
                               XDMF);  gauss/{x (n_gp, 2), F, P, sigma (n_gp, 2, 2), vol_strain,
-                              dev_strain (n_gp,), contacts, iterations, coordination (n_gp,)};
+                              dev_strain (n_gp,), contacts, iterations, coordination,
+                              status (n_gp,) (RVE materials; status: the category of
+                              RVE_STATUS_CATEGORIES)};
                               cell/{dev_strain, vol_strain, pressure, q (n_el,)} element averages
     fields.xdmf               the temporal collection of all steps (ParaView, meshio)
 
@@ -53,6 +55,39 @@ def hencky_strains(F: np.ndarray) -> HenckyStrains:
     vol = np.trace(H, axis1=1, axis2=2)
     dev = H - 0.5 * vol[:, None, None] * np.eye(2)
     return HenckyStrains(vol, np.sqrt(2.0) * np.linalg.norm(dev, axis=(1, 2)))
+
+
+def stress_invariants(sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p, q) of Cauchy stresses σ (n, 2, 2): the pressure p = −tr σ / 2 and the deviatoric
+    stress q = √(3/2) |σ + p I| (the fields' and the dashboard's measures)."""
+    sigma = np.asarray(sigma)
+    p = -0.5 * np.trace(sigma, axis1=1, axis2=2)
+    dev = sigma + p[:, None, None] * np.eye(2)
+    return p, np.sqrt(1.5) * np.linalg.norm(dev, axis=(1, 2))
+
+
+RVE_STATUS_CATEGORIES = {0: "relaxed", 1: "predicted", 2: "fallback", 3: "flagged"}
+"""The per-Gauss-point ``status`` field of an RVE job's step files: how each RVE's stress of
+the step came about — relaxed; its linearized predictor accepted without a relaxation
+iteration (``material.predictor``); by the relaxation's fallback method
+(``material.fallback_method``); any other outcome flag (:class:`micro_worker.status.Status`;
+a converged step normally has none: a flagged RVE fails the attempt)."""
+
+
+def rve_status_category(response) -> np.ndarray:
+    """The :data:`RVE_STATUS_CATEGORIES` code of every Gauss point of an RVE response (n_gp,)
+    int8: a flag wins over the fallback, the fallback over the predictor."""
+    n = len(np.asarray(response.P))
+
+    def flags(name):
+        value = getattr(response, name, None)
+        return np.zeros(n, bool) if value is None else np.asarray(value).astype(bool)
+
+    category = np.zeros(n, np.int8)
+    category[flags("predicted")] = 1
+    category[flags("fallbacks")] = 2
+    category[flags("status")] = 3
+    return category
 
 
 class FieldWriter:
@@ -125,9 +160,7 @@ class FieldWriter:
             cell.create_dataset(
                 "vol_strain", data=np.asarray(gauss["vol_strain"]).reshape(-1, k).mean(1)
             )
-            p = -0.5 * np.trace(sigma, axis1=1, axis2=2)
-            dev = sigma + p[:, None, None] * np.eye(2)
-            q = np.sqrt(1.5) * np.linalg.norm(dev, axis=(1, 2))
+            p, q = stress_invariants(sigma)
             cell.create_dataset("pressure", data=p.reshape(-1, k).mean(1))
             cell.create_dataset("q", data=q.reshape(-1, k).mean(1))
         self._loads[step] = float(load)
@@ -235,57 +268,97 @@ def plot_deformed_mesh(
     plt.close(fig)
 
 
+def rve_snapshot(state, contact, frame=None, constraint: str = "periodic") -> dict:
+    """What one RVE state shows: its particles, its contacts with their normal forces, its
+    cell and frame (the dashboard's RVE view and :func:`plot_rve` draw this).
+
+    Parameters
+    ----------
+    state : RVEState
+    contact : the contact law's parameters (``kn``: the normal stiffness)
+    frame : :class:`micro_worker.dem.frame.Frame` or None
+        The boundary frame of a D, P or S RVE (``state`` is then its framed aggregate).
+    constraint : "periodic", "D", "P" or "S"
+
+    Returns
+    -------
+    dict of plain lists (JSON-ready)
+        ``shape`` "disk" | "ellipse"; ``cell`` h = F H and ``F`` (2 × 2); ``particles``
+        {x, y, a, b, theta}; ``contacts`` {x0, y0, x1, y1, fn}, one entry per touching pair
+        of ``state.contact_pairs`` in its order: the segment from centre i to centre j's
+        minimum image, and the normal force fn = k_n δ ≥ 0 of the overlap δ (disks:
+        a_i + a_j − |d|; ellipses: along their common normal); ``frame`` None or
+        {constraint, particles: the constrained copies}.
+    """
+    from micro_worker.dem.contact.geometry import ellipse_contact
+
+    x = np.asarray(state.positions, float)
+    a = np.asarray(state.radii, float)
+    b = np.asarray(state.semi_minor if state.semi_minor is not None else state.radii, float)
+    theta = np.asarray(state.rotations, float)
+    cell = np.asarray(state.cell, float)
+    ends, forces = [], []
+    for (i, j), normal in zip(np.asarray(state.contact_pairs), np.asarray(state.contact_normal)):
+        d = x[j] - x[i]
+        d = d - cell @ np.round(np.linalg.solve(cell, d))  # minimum image
+        if np.isclose(a[i], b[i]) and np.isclose(a[j], b[j]):
+            delta = a[i] + a[j] - np.linalg.norm(d)
+        else:
+            delta = ellipse_contact(
+                0.0, 0.0, a[i], b[i], theta[i], d[0], d[1], a[j], b[j], theta[j],
+                float(np.arctan2(normal[1], normal[0])), True,
+            )[1]  # fmt: skip
+        forces.append(max(contact.kn * float(delta), 0.0))
+        ends.append((*x[i], *(x[i] + d)))
+    ends = np.asarray(ends, float).reshape(-1, 4)
+    return {
+        "shape": "disk" if np.allclose(a, b) else "ellipse",
+        "cell": cell.tolist(),
+        "F": np.asarray(state.F, float).tolist(),
+        "particles": {
+            "x": x[:, 0].tolist(),
+            "y": x[:, 1].tolist(),
+            "a": a.tolist(),
+            "b": b.tolist(),
+            "theta": theta.tolist(),
+        },
+        "contacts": {
+            "x0": ends[:, 0].tolist(),
+            "y0": ends[:, 1].tolist(),
+            "x1": ends[:, 2].tolist(),
+            "y1": ends[:, 3].tolist(),
+            "fn": forces,
+        },
+        "frame": None
+        if frame is None
+        else {"constraint": constraint, "particles": np.asarray(frame.frame, int).tolist()},
+    }
+
+
 def plot_rve(path: Path, state, contact, title: str = ""):
-    """Particles of an RVE state and its contact forces as lines (width ∝ normal force)."""
+    """Particles of an RVE state and its contact forces as lines (width ∝ normal force),
+    from :func:`rve_snapshot`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Ellipse
 
-    from micro_worker.dem.contact.geometry import ellipse_contact
-
-    x = np.asarray(state.positions)
-    a = np.asarray(state.radii)
-    b = np.asarray(state.semi_minor)
-    theta = np.asarray(state.rotations)
+    snap = rve_snapshot(state, contact)
+    parts, contacts = snap["particles"], snap["contacts"]
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
-    for i in range(len(x)):
+    for xi, yi, ai, bi, ti in zip(parts["x"], parts["y"], parts["a"], parts["b"], parts["theta"]):
         ax.add_patch(
-            Ellipse(
-                x[i], 2 * a[i], 2 * b[i], angle=np.degrees(theta[i]), fc="0.88", ec="0.5", lw=0.4
-            )
+            Ellipse((xi, yi), 2 * ai, 2 * bi, angle=np.degrees(ti), fc="0.88", ec="0.5", lw=0.4)
         )
-    cell = np.asarray(state.cell)
-    pairs = np.asarray(state.contact_pairs)
-    forces, segs = [], []
-    for (i, j), normal in zip(pairs, np.asarray(state.contact_normal)):
-        d = x[j] - x[i]
-        s = np.linalg.solve(cell, d)
-        d = d - cell @ np.round(s)  # minimum image
-        if np.isclose(a[i], b[i]) and np.isclose(a[j], b[j]):
-            delta = a[i] + a[j] - np.linalg.norm(d)
-        else:
-            status, delta = ellipse_contact(
-                0.0,
-                0.0,
-                a[i],
-                b[i],
-                theta[i],
-                d[0],
-                d[1],
-                a[j],
-                b[j],
-                theta[j],
-                float(np.arctan2(normal[1], normal[0])),
-                True,
-            )[:2]
-        forces.append(max(contact.kn * delta, 0.0))
-        segs.append((x[i], x[i] + d))
+    forces = contacts["fn"]
     if forces:
         fmax = max(forces) or 1.0
-        for (p, q), f in zip(segs, forces):
-            ax.plot([p[0], q[0]], [p[1], q[1]], color="firebrick", lw=0.2 + 3.0 * f / fmax)
+        for x0, y0, x1, y1, f in zip(
+            contacts["x0"], contacts["y0"], contacts["x1"], contacts["y1"], forces
+        ):
+            ax.plot([x0, x1], [y0, y1], color="firebrick", lw=0.2 + 3.0 * f / fmax)
+    cell = np.asarray(snap["cell"])
     corners = np.array([[0, 0], cell[:, 0], cell[:, 0] + cell[:, 1], cell[:, 1], [0, 0]])
     ax.plot(corners[:, 0], corners[:, 1], "k--", lw=0.6)
     ax.set_aspect("equal")

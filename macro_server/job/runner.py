@@ -105,6 +105,7 @@ from macro_server.job.output import (
     plot_deformed_mesh,
     plot_load_displacement,
     plot_rve,
+    rve_status_category,
     write_load_csv,
 )
 from macro_server.job.schema import Job
@@ -167,6 +168,7 @@ class Progress:
     points_done: int = 0
     points_total: int = 0
     phase: str = "setup"
+    message: str = ""  # the solver's latest word: a step accepted, rejected and cut back
 
 
 # ------------------------------------------------------------------ set-up
@@ -350,6 +352,7 @@ class _StepTally:
     predicted_before: int = 0
     path_springs_before: int = 0
     iterations_before: int = 0
+    rejected: list = field(default_factory=list)  # the step's rejected attempts (records)
     t0: float = field(default_factory=time.perf_counter)
 
 
@@ -679,7 +682,21 @@ class JobRun:
         tally.line_search_evaluations += record.result.line_search_evaluations
         if self.stateful:  # every material call relaxes every RVE
             tally.rve_solves += record.result.material_evaluations * self.n_points
+        step = len(self.steps)  # the number the step gets once accepted
         if not record.accepted:
+            reason = record.result.message
+            tally.rejected.append(
+                {
+                    "lam_from": float(record.lam_from),
+                    "lam_to": float(record.lam_to),
+                    "iterations": int(record.result.iterations),
+                    "message": reason,
+                }
+            )
+            self.tell(
+                message=f"step {step} rejected at λ {record.lam_from:.6g} → "
+                f"{record.lam_to:.6g}: {reason}; cut back to Δλ {record.next_step:.3g}"
+            )
             return
         u = record.result.u
         info = {
@@ -697,6 +714,8 @@ class JobRun:
             "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
             "displacements": _set_displacements(self.problem, u),
         }
+        if tally.rejected:  # only then: older records and the example results stay equal
+            info["rejected"] = tally.rejected
         at_target = bool(np.any(np.isclose(record.lam_to, self.targets, rtol=0, atol=1e-12)))
         self.commit(
             float(record.lam_to),
@@ -708,7 +727,13 @@ class JobRun:
         )
         self.tally = self._new_tally()
         self.new_steps += 1
-        self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
+        self.tell(
+            step=len(self.steps) - 1,
+            load=float(record.lam_to),
+            message=f"step {step} accepted at λ {record.lam_to:.6g} after "
+            f"{record.result.iterations} iteration(s)"
+            + (f" and {len(tally.rejected)} rejected attempt(s)" if tally.rejected else ""),
+        )
         if self.stop_after is not None and self.new_steps >= self.stop_after:
             raise _Stop
 
@@ -763,6 +788,7 @@ class JobRun:
             gauss["contacts"] = np.asarray(response.contacts)
             gauss["iterations"] = np.asarray(response.iterations)
             gauss["coordination"] = 2.0 * np.asarray(response.contacts) / response.n_particles
+            gauss["status"] = rve_status_category(response)
         self.fields.write_step(
             len(self.steps), lam, u, gauss, self.problem.kinematics.points_per_element
         )

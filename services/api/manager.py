@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import copy
 import dataclasses
 import errno
 import json
@@ -502,6 +503,11 @@ class JobManager:
         with self._lock:
             self._record(job_id)
         return self.jobs_dir / job_id
+
+    def job(self, job_id: str) -> dict:
+        """The job of ``job_id`` as submitted (UnknownJob if there is no such job)."""
+        with self._lock:
+            return copy.deepcopy(self._record(job_id).job)
 
     def workers(self) -> dict:
         """The dispatcher's :meth:`~macro_server.distributed.dispatch.Dispatcher.report`

@@ -24,6 +24,11 @@ class ProgressModel(BaseModel):
     points_done: int = 0
     points_total: int = 0
     phase: str = "setup"
+    message: str = Field(
+        "",
+        description="the solver's latest message: a step accepted, or rejected and cut "
+        'back (e.g. "step 7 rejected at λ 0.31 → 0.35: <reason>; cut back to Δλ 0.02")',
+    )
 
 
 class JobSubmitted(BaseModel):
@@ -110,6 +115,130 @@ class WorkersReport(BaseModel):
     )
     rate_window_s: float = Field(10.0, description="the window of solves_per_s (s)")
     workers: list[WorkerModel]
+
+
+# ------------------------------------------------------------------ the dashboard's views
+Number = float | None  # NaN and ±inf are sent as null (json_safe)
+
+
+class MeshModel(BaseModel):
+    """The reference mesh of a job (``fields/mesh.h5``)."""
+
+    kind: str = Field(description='the element kind ("quad4", "tri3")')
+    nodes: list[list[float]] = Field(description="reference node positions (n_nodes, 2)")
+    elements: list[list[int]] = Field(description="the nodes of every element")
+    outline: list[list[int]] = Field(
+        description="every element's corner nodes in boundary order (the polygon to draw)"
+    )
+    gauss_per_element: int = Field(
+        description="Gauss points per element: point g lies in element g // gauss_per_element"
+    )
+    gauss: list[list[float]] = Field(description="reference Gauss-point positions (n_gp, 2)")
+
+
+class StepEntry(BaseModel):
+    step: int = Field(description="k: fields/step_<k>.h5, the k-th converged step (0-based)")
+    load: float = Field(description="its load factor λ")
+    attempts: int = Field(description="the attempts it took (rejected ones included)")
+    rejected: int = Field(description="its rejected attempts")
+
+
+class FieldEntry(BaseModel):
+    name: str
+    label: str
+    kind: Literal["real", "category"]
+    categories: dict[str, str] | None = Field(
+        None, description='kind "category": the label of every code'
+    )
+
+
+class FieldsIndex(BaseModel):
+    """The converged steps of a job and the fields of ``/fields/{step}``."""
+
+    steps: list[StepEntry]
+    fields: list[FieldEntry]
+
+
+class StepFields(BaseModel):
+    """Every field of one converged step, per Gauss point and per element."""
+
+    step: int
+    load: float
+    u: list[list[Number]] = Field(description="nodal displacements (n_nodes, 2)")
+    gauss: dict[str, list[Number]] = Field(description="every field per Gauss point (n_gp,)")
+    element: dict[str, list[Number]] = Field(
+        description="every field per element: the mean of its Gauss points (status and "
+        "rve_iterations: the largest)"
+    )
+
+
+class GaussPath(BaseModel):
+    """One Gauss point over all converged steps."""
+
+    point: int
+    element: int
+    x: float
+    y: float
+    steps: list[int]
+    load: list[float]
+    sigma_xx: list[Number]
+    sigma_yy: list[Number]
+    sigma_xy: list[Number]
+    pressure: list[Number]
+    q: list[Number]
+    dev_strain: list[Number]
+    vol_strain: list[Number]
+    rve_iterations: list[int] | None = Field(None, description="RVE materials only")
+
+
+class RVEParticles(BaseModel):
+    x: list[float]
+    y: list[float]
+    a: list[float] = Field(description="semi-major axes (disks: radii)")
+    b: list[float] = Field(description="semi-minor axes (disks: radii)")
+    theta: list[float] = Field(description="rotations (rad)")
+
+
+class RVEContacts(BaseModel):
+    """One entry per touching pair: centre i → centre j (minimum image), its normal force."""
+
+    x0: list[float]
+    y0: list[float]
+    x1: list[float]
+    y1: list[float]
+    fn: list[float] = Field(description="normal force k_n δ ≥ 0")
+
+
+class RVEFrame(BaseModel):
+    constraint: Literal["D", "P", "S"]
+    particles: list[int] = Field(description="indices of the frame particles")
+
+
+class RVESnapshot(BaseModel):
+    """The RVE of one Gauss point after one converged step."""
+
+    point: int
+    step: int
+    load: float
+    source: Literal["store", "checkpoint"]
+    shape: Literal["disk", "ellipse"]
+    cell: list[list[float]] = Field(description="current cell h = F H (columns: cell vectors)")
+    F: list[list[float]]
+    particles: RVEParticles
+    contacts: RVEContacts
+    frame: RVEFrame | None
+    sigma: list[list[Number]] = Field(description="the Gauss point's Cauchy stress")
+
+
+class SolverMessage(BaseModel):
+    step: int = Field(description="the converged step it belongs to")
+    load: float
+    kind: Literal["accepted", "rejected", "fallback"]
+    text: str
+
+
+class SolverMessages(BaseModel):
+    messages: list[SolverMessage] = Field(description="from the step list, newest last")
 
 
 class Health(BaseModel):

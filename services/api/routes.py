@@ -8,6 +8,12 @@
 ``GET /jobs/{id}/events``                  server-sent events: progress, state; ends with the job
 ``GET /jobs/{id}/result``                  the run's ``result.json`` and links to its files
 ``GET /jobs/{id}/files/{path}``            one file of the job folder
+``GET /jobs/{id}/mesh``                    the reference mesh and Gauss points
+``GET /jobs/{id}/fields``                  the converged steps and the field names
+``GET /jobs/{id}/fields/{step}``           every field of one converged step
+``GET /jobs/{id}/gauss/{point}``           one Gauss point over the converged steps
+``GET /jobs/{id}/rve/{point}?step=k``      one RVE after a converged step
+``GET /jobs/{id}/messages``                the solver's messages (accepted, rejected steps)
 ``DELETE /jobs/{id}``                      cancel (committed steps are kept)
 ``GET /workers``                           the micro workers seen by the dispatcher
 ``GET /health``                            liveness (no token needed)
@@ -28,7 +34,7 @@ from collections.abc import AsyncIterable
 from pathlib import Path, PurePosixPath
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
@@ -36,14 +42,21 @@ from pydantic import ValidationError
 
 from macro_server.job.schema import Job
 from services.api.deps import JobId, ManagerDep, SettingsDep, require_token
+from services.api.fields import JobFileError, JobFiles
 from services.api.manager import TERMINAL, JobConflict, Subscription, job_size, json_safe
 from services.api.models import (
+    FieldsIndex,
+    GaussPath,
     Health,
     JobList,
     JobResult,
     JobStatus,
     JobSubmitted,
+    MeshModel,
     Problem,
+    RVESnapshot,
+    SolverMessages,
+    StepFields,
     ValidationProblem,
     WorkerModel,
     WorkersReport,
@@ -322,6 +335,85 @@ def job_file(job_id: JobId, path: str, manager: ManagerDep):
     ):
         raise missing
     return FileResponse(target, filename=target.name)
+
+
+# ------------------------------------------------------------------ the dashboard's views
+VIEW_RESPONSES = {
+    404: {"model": Problem, "description": "no such job, or not there (yet)"},
+    409: {"model": Problem, "description": "a file of the job is altered or unreadable"},
+}
+RANGE_RESPONSES = {
+    **VIEW_RESPONSES,
+    422: {"model": Problem, "description": "a step or point outside the job's range"},
+}
+
+
+def _view(job_id: str, manager, read):
+    """``read(JobFiles)`` of the job's folder, JSON-safe; its errors as answers naming the
+    parameter or the file (the service goes on)."""
+    files = JobFiles(manager.folder(job_id), job_id, manager.job(job_id))
+    try:
+        return json_safe(read(files))
+    except JobFileError as exc:
+        raise HTTPException(exc.status, exc.detail) from None
+
+
+@router.get("/jobs/{job_id}/mesh", response_model=MeshModel, responses=VIEW_RESPONSES)
+def job_mesh(job_id: JobId, manager: ManagerDep):
+    """The job's reference mesh (nodes, elements, their outlines) and its Gauss points
+    (from ``fields/mesh.h5``, written at the run's start)."""
+    return _view(job_id, manager, JobFiles.mesh)
+
+
+@router.get(
+    "/jobs/{job_id}/fields",
+    response_model=FieldsIndex,
+    response_model_exclude_none=True,
+    responses=VIEW_RESPONSES,
+)
+def job_fields(job_id: JobId, manager: ManagerDep):
+    """The converged steps so far (load, attempts, rejected attempts) and the fields of
+    ``/fields/{step}`` (the RVE ones for RVE materials; ``status`` is a category)."""
+    return _view(job_id, manager, JobFiles.fields)
+
+
+@router.get("/jobs/{job_id}/fields/{step}", response_model=StepFields, responses=RANGE_RESPONSES)
+def job_step_fields(job_id: JobId, step: int, manager: ManagerDep):
+    """Every field of converged step ``step`` (0: the unloaded state) per Gauss point and
+    per element, and the nodal displacements."""
+    return _view(job_id, manager, lambda files: files.step_fields(step))
+
+
+@router.get(
+    "/jobs/{job_id}/gauss/{point}",
+    response_model=GaussPath,
+    response_model_exclude_none=True,
+    responses=RANGE_RESPONSES,
+)
+def job_gauss_path(job_id: JobId, point: int, manager: ManagerDep):
+    """Gauss point ``point`` over all converged steps: stresses, p, q, strains (and the RVE
+    relaxation iterations)."""
+    return _view(job_id, manager, lambda files: files.gauss_path(point))
+
+
+@router.get("/jobs/{job_id}/rve/{point}", response_model=RVESnapshot, responses=RANGE_RESPONSES)
+def job_rve(
+    job_id: JobId,
+    point: int,
+    manager: ManagerDep,
+    step: Annotated[int | None, Query(description="a converged step (default: the latest)")] = None,
+):
+    """The RVE of Gauss point ``point`` after converged step ``step``: particles, contacts
+    with their normal forces, cell, frame and the point's stress (RVE jobs; from the job's
+    RVE store, or for an in-process run from its checkpoint: the latest step only)."""
+    return _view(job_id, manager, lambda files: files.rve(point, step))
+
+
+@router.get("/jobs/{job_id}/messages", response_model=SolverMessages, responses=VIEW_RESPONSES)
+def job_messages(job_id: JobId, manager: ManagerDep):
+    """The solver's messages of the converged steps (each accepted step, its rejected
+    attempts, its RVE fallbacks), from the step list, newest last."""
+    return _view(job_id, manager, JobFiles.messages)
 
 
 @router.get("/workers", response_model=WorkersReport)
