@@ -16,7 +16,9 @@ Output contract (``DIR/result.json``)::
                 "attempts": k, "rve_fallbacks": f, "rve_solves_avoided": a,
                 "rve_iterations": i, "rve_path_springs": s,
                 "reactions": {"<node set>": [Rx, Ry]},
-                "displacements": {"<node set>": [ux, uy]}}, ...],
+                "displacements": {"<node set>": [ux, uy]},
+                "rejected": [{"lam_from": a, "lam_to": b, "iterations": n,
+                              "message": str}, ...] (only when some were)}, ...],
      "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
                "dev_strain": [...], "vol_strain": [...]}}
 
@@ -36,6 +38,8 @@ bench/bench_predictor.py: a run does not relax twice to know them), ``wall_s`` t
 absent from the unloaded step and from steps written before the line search).
 The totals of the job over all steps are ``rve_solves_avoided``, ``rve_iterations`` and
 ``rve_path_springs`` of result.json.
+``rejected`` lists the attempts rejected (and cut back) since the previous accepted step:
+the load factors of the attempt, its iterations and the solver's reason.
 ``gauss`` is the last converged step; ``displacements`` the mean displacement of each
 Dirichlet node set.
 
