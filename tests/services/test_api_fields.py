@@ -79,6 +79,9 @@ def test_fields_gauss_path_and_messages_of_a_cut_back_job(tmp_path):
     with LocalApi(tmp_path / "store", token=TOKEN) as api:
         client = api.client
         job_id = client.json("POST", "/jobs", _cut_back_job(), expect=201)["id"]
+        events = client.events(f"/jobs/{job_id}/events")  # the SSE progress carries the message
+        said = [e["progress"]["message"] for _, e in events if e["progress"]["message"]]
+        assert said and all(m.startswith("step ") for m in said), said
         status = client.wait(job_id)
         assert status["state"] == "done", status
         result = client.json("GET", f"/jobs/{job_id}/result")["result"]
