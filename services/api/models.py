@@ -118,7 +118,7 @@ class WorkersReport(BaseModel):
 
 
 # ------------------------------------------------------------------ the dashboard's views
-Number = float | None  # NaN and ±inf are sent as null (json_safe)
+Number = int | float | None  # NaN and ±inf are sent as null (json_safe); integers stay integers
 
 
 class MeshModel(BaseModel):

@@ -143,6 +143,7 @@ def test_fields_gauss_path_and_messages_of_a_cut_back_job(tmp_path):
         assert expected.min() > 1e-3  # a real increment, smaller than the total strain
         np.testing.assert_allclose(g["dev_strain_increment"], expected, rtol=1e-9, atol=1e-12)
         assert np.all(np.array(g["dev_strain_increment"]) < np.array(g["dev_strain"]))
+        assert all(isinstance(v, float) for v in g["dev_strain"])
         zero = client.json("GET", f"/jobs/{job_id}/fields/0")
         assert zero["load"] == 0.0 and np.allclose(zero["gauss"]["dev_strain_increment"], 0.0)
         assert np.allclose(zero["u"], 0.0)
@@ -312,10 +313,18 @@ def test_rve_snapshot_from_the_store_of_a_served_job(api_with_a_worker, bc):
         _check_snapshot(snap, folder, step, 3, len(state.positions), params[3].contact.kn)
         if bc == "periodic":
             assert snap["frame"] is None and len(state.positions) == 64
+            if step > 0:  # the coordination of the step's fields counts its contacts
+                fields = client.json("GET", f"/jobs/{job_id}/fields/{step}")["gauss"]
+                assert fields["coordination"][3] * 64 / 2 == pytest.approx(
+                    len(snap["contacts"]["fn"])
+                )
         else:
             assert snap["frame"]["constraint"] == bc
             assert snap["frame"]["particles"] == frames[3].frame.tolist()
             assert 0 < len(snap["frame"]["particles"]) < len(state.positions)
+    view = client.json("GET", f"/jobs/{job_id}/fields/{n - 1}")
+    assert set(view["gauss"]["status"]) <= {0, 1, 2}  # codes, as JSON integers
+    assert all(type(c) is int for c in view["gauss"]["status"] + view["element"]["status"])
     latest = client.json("GET", f"/jobs/{job_id}/rve/3")
     assert latest["step"] == n - 1 and latest["sigma"] == result["gauss"]["sigma"][3]
     status_code, _, body = client.request("GET", f"/jobs/{job_id}/rve/3?step={n}")
