@@ -450,6 +450,7 @@ class JobRun:
         self.steps: list[dict] = []
         self.new_steps = 0
         self.tally = _StepTally()
+        self.dlam_min = 0.0  # the cut-back floor (solve)
 
     # -- set-up
     def tell(self, **changes) -> None:
@@ -523,7 +524,7 @@ class JobRun:
         self.fields = FieldWriter(self.out, self.mesh, fresh=not resume)
         steps_nominal = job.solver.steps
         self.targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
-        dlam_min = job.solver.min_step / steps_nominal
+        dlam_min = self.dlam_min = job.solver.min_step / steps_nominal
 
         start, next_step = self._resume() if resume else self._fresh_start()
         self.tell(phase="solving")
@@ -697,9 +698,15 @@ class JobRun:
                     "message": reason,
                 }
             )
+            size = abs(record.lam_to - record.lam_from)
+            then = (
+                "at the smallest step (solver.min_step): the run stops"
+                if size <= self.dlam_min * (1.0 + 1e-12)
+                else f"cut back to Δλ {record.next_step:.3g}"
+            )
             self.tell(
                 message=f"step {step} rejected at λ {record.lam_from:.6g} → "
-                f"{record.lam_to:.6g}: {reason}; cut back to Δλ {record.next_step:.3g}"
+                f"{record.lam_to:.6g}: {reason}; {then}"
             )
             return
         u = record.result.u

@@ -341,3 +341,20 @@ def test_rve_snapshot_from_the_store_of_a_served_job(api_with_a_worker, bc):
     status_code, _, body = client.request("GET", f"/jobs/{job_id}/rve/3")
     assert status_code == 409 and name in json.loads(body)["detail"], body
     assert client.json("GET", f"/jobs/{job_id}")["state"] == "done"
+
+
+def test_the_progress_message_says_when_the_floor_stops_the_run(tmp_path):
+    """A rejection at the cut-back floor is not followed by a smaller step: the message says
+    the run stops; the failed job's steps so far are still shown with their messages."""
+    job = _cut_back_job()
+    job["solver"] = {"steps": 1, "max_iter": 1, "min_step": 0.5}
+    said = []
+    result = run_job(parse_job(job), tmp_path / "job", on_progress=lambda p: said.append(p.message))
+    assert result["status"] == "failed" and "floor" in result["message"]
+    rejections = [m for m in dict.fromkeys(said) if "rejected" in m]
+    assert rejections[0].startswith("step 1 rejected at λ 0 → 1: ")
+    assert rejections[0].endswith("; cut back to Δλ 0.5")
+    assert rejections[-1].startswith("step 1 rejected at λ 0 → 0.5: ")
+    assert rejections[-1].endswith("at the smallest step (solver.min_step): the run stops")
+    messages = JobFiles(tmp_path / "job", "j", job).messages()["messages"]
+    assert [m["kind"] for m in messages] == ["accepted"]  # the unloaded step only
