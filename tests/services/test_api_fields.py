@@ -358,3 +358,35 @@ def test_the_progress_message_says_when_the_floor_stops_the_run(tmp_path):
     assert rejections[-1].endswith("at the smallest step (solver.min_step): the run stops")
     messages = JobFiles(tmp_path / "job", "j", job).messages()["messages"]
     assert [m["kind"] for m in messages] == ["accepted"]  # the unloaded step only
+
+
+def test_messages_name_fallbacks_and_rejections_from_the_step_list(tmp_path):
+    """/messages is the step list's: per step its rejected attempts, its RVE fallbacks,
+    its acceptance, in that order (a checkpoint written here, as a restart reads it)."""
+    from macro_server.job.checkpoint import Checkpoint
+
+    steps = [
+        {"load": 0.0, "iterations": 0, "attempts": 1},
+        {
+            "load": 0.25,
+            "iterations": 4,
+            "attempts": 2,
+            "rve_fallbacks": 3,
+            "rejected": [
+                {"lam_from": 0.0, "lam_to": 0.5, "iterations": 9, "message": "RVE 4 flagged"}
+            ],
+        },
+    ]
+    Checkpoint("d", 0.25, np.nan, np.zeros(4), steps=steps).write(tmp_path / "checkpoint.h5")
+    files = JobFiles(tmp_path, "j", {"material": {"type": "rve"}})
+    messages = files.messages()["messages"]
+    assert [(m["step"], m["kind"], m["load"]) for m in messages] == [
+        (0, "accepted", 0.0),
+        (1, "rejected", 0.5),
+        (1, "fallback", 0.25),
+        (1, "accepted", 0.25),
+    ]
+    assert messages[1]["text"] == (
+        "step 1 rejected at λ 0 → 0.5 after 9 iteration(s): RVE 4 flagged"
+    )
+    assert "3 RVE relaxation(s)" in messages[2]["text"]
