@@ -16,7 +16,9 @@ Output contract (``DIR/result.json``)::
                 "attempts": k, "rve_fallbacks": f, "rve_solves_avoided": a,
                 "rve_iterations": i, "rve_path_springs": s,
                 "reactions": {"<node set>": [Rx, Ry]},
-                "displacements": {"<node set>": [ux, uy]}}, ...],
+                "displacements": {"<node set>": [ux, uy]},
+                "rejected": [{"lam_from": a, "lam_to": b, "iterations": n,
+                              "message": str}, ...] (only when some were)}, ...],
      "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
                "dev_strain": [...], "vol_strain": [...]}}
 
@@ -36,6 +38,8 @@ bench/bench_predictor.py: a run does not relax twice to know them), ``wall_s`` t
 absent from the unloaded step and from steps written before the line search).
 The totals of the job over all steps are ``rve_solves_avoided``, ``rve_iterations`` and
 ``rve_path_springs`` of result.json.
+``rejected`` lists the attempts rejected (and cut back) since the previous accepted step:
+the load factors of the attempt, its iterations and the solver's reason.
 ``gauss`` is the last converged step; ``displacements`` the mean displacement of each
 Dirichlet node set.
 
@@ -105,6 +109,7 @@ from macro_server.job.output import (
     plot_deformed_mesh,
     plot_load_displacement,
     plot_rve,
+    rve_status_category,
     write_load_csv,
 )
 from macro_server.job.schema import Job
@@ -167,6 +172,7 @@ class Progress:
     points_done: int = 0
     points_total: int = 0
     phase: str = "setup"
+    message: str = ""  # the solver's latest word: a step accepted, rejected and cut back
 
 
 # ------------------------------------------------------------------ set-up
@@ -350,6 +356,7 @@ class _StepTally:
     predicted_before: int = 0
     path_springs_before: int = 0
     iterations_before: int = 0
+    rejected: list = field(default_factory=list)  # the step's rejected attempts (records)
     t0: float = field(default_factory=time.perf_counter)
 
 
@@ -443,6 +450,7 @@ class JobRun:
         self.steps: list[dict] = []
         self.new_steps = 0
         self.tally = _StepTally()
+        self.dlam_min = 0.0  # the cut-back floor (solve)
 
     # -- set-up
     def tell(self, **changes) -> None:
@@ -516,7 +524,7 @@ class JobRun:
         self.fields = FieldWriter(self.out, self.mesh, fresh=not resume)
         steps_nominal = job.solver.steps
         self.targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
-        dlam_min = job.solver.min_step / steps_nominal
+        dlam_min = self.dlam_min = job.solver.min_step / steps_nominal
 
         start, next_step = self._resume() if resume else self._fresh_start()
         self.tell(phase="solving")
@@ -679,7 +687,27 @@ class JobRun:
         tally.line_search_evaluations += record.result.line_search_evaluations
         if self.stateful:  # every material call relaxes every RVE
             tally.rve_solves += record.result.material_evaluations * self.n_points
+        step = len(self.steps)  # the number the step gets once accepted
         if not record.accepted:
+            reason = record.result.message
+            tally.rejected.append(
+                {
+                    "lam_from": float(record.lam_from),
+                    "lam_to": float(record.lam_to),
+                    "iterations": int(record.result.iterations),
+                    "message": reason,
+                }
+            )
+            size = abs(record.lam_to - record.lam_from)
+            then = (
+                "at the smallest step (solver.min_step): the run stops"
+                if size <= self.dlam_min * (1.0 + 1e-12)
+                else f"cut back to Δλ {record.next_step:.3g}"
+            )
+            self.tell(
+                message=f"step {step} rejected at λ {record.lam_from:.6g} → "
+                f"{record.lam_to:.6g}: {reason}; {then}"
+            )
             return
         u = record.result.u
         info = {
@@ -697,6 +725,8 @@ class JobRun:
             "reactions": {k: np.asarray(v).tolist() for k, v in record.reactions.items()},
             "displacements": _set_displacements(self.problem, u),
         }
+        if tally.rejected:  # only then: older records and the example results stay equal
+            info["rejected"] = tally.rejected
         at_target = bool(np.any(np.isclose(record.lam_to, self.targets, rtol=0, atol=1e-12)))
         self.commit(
             float(record.lam_to),
@@ -708,7 +738,13 @@ class JobRun:
         )
         self.tally = self._new_tally()
         self.new_steps += 1
-        self.tell(step=len(self.steps) - 1, load=float(record.lam_to))
+        self.tell(
+            step=len(self.steps) - 1,
+            load=float(record.lam_to),
+            message=f"step {step} accepted at λ {record.lam_to:.6g} after "
+            f"{record.result.iterations} iteration(s)"
+            + (f" and {len(tally.rejected)} rejected attempt(s)" if tally.rejected else ""),
+        )
         if self.stop_after is not None and self.new_steps >= self.stop_after:
             raise _Stop
 
@@ -763,6 +799,7 @@ class JobRun:
             gauss["contacts"] = np.asarray(response.contacts)
             gauss["iterations"] = np.asarray(response.iterations)
             gauss["coordination"] = 2.0 * np.asarray(response.contacts) / response.n_particles
+            gauss["status"] = rve_status_category(response)
         self.fields.write_step(
             len(self.steps), lam, u, gauss, self.problem.kinematics.points_per_element
         )
