@@ -275,7 +275,8 @@ def rve_snapshot(state, contact, frame=None, constraint: str = "periodic") -> di
     Parameters
     ----------
     state : RVEState
-    contact : the contact law's parameters (``kn``: the normal stiffness)
+    contact : the contact law (:mod:`micro_worker.dem.contact.laws`: its ``code`` and
+        parameter ``array()``)
     frame : :class:`micro_worker.dem.frame.Frame` or None
         The boundary frame of a D, P or S RVE (``state`` is then its framed aggregate).
     constraint : "periodic", "D", "P" or "S"
@@ -286,12 +287,15 @@ def rve_snapshot(state, contact, frame=None, constraint: str = "periodic") -> di
         ``shape`` "disk" | "ellipse"; ``cell`` h = F H and ``F`` (2 × 2); ``particles``
         {x, y, a, b, theta}; ``contacts`` {x0, y0, x1, y1, fn}, one entry per touching pair
         of ``state.contact_pairs`` in its order: the segment from centre i to centre j's
-        minimum image, and the normal force fn = k_n δ ≥ 0 of the overlap δ (disks:
-        a_i + a_j − |d|; ellipses: along their common normal); ``frame`` None or
+        minimum image, the normal force fn ≥ 0 of the law at the overlap δ (disks:
+        a_i + a_j − |d|; ellipses: along their common normal; linear law: k_n δ) and the
+        committed tangential force ft (the pair's spring); ``frame`` None or
         {constraint, particles: the constrained copies}.
     """
     from micro_worker.dem.contact.geometry import ellipse_contact
+    from micro_worker.dem.contact.laws import law_force
 
+    code, law_params = contact.code, contact.array()
     x = np.asarray(state.positions, float)
     a = np.asarray(state.radii, float)
     b = np.asarray(state.semi_minor if state.semi_minor is not None else state.radii, float)
@@ -308,7 +312,8 @@ def rve_snapshot(state, contact, frame=None, constraint: str = "periodic") -> di
                 0.0, 0.0, a[i], b[i], theta[i], d[0], d[1], a[j], b[j], theta[j],
                 float(np.arctan2(normal[1], normal[0])), True,
             )[1]  # fmt: skip
-        forces.append(max(contact.kn * float(delta), 0.0))
+        # the law's own normal force (one place per law), at the state's overlap
+        forces.append(max(float(law_force(code, law_params, float(delta), 0.0, 0.0)[0]), 0.0))
         ends.append((*x[i], *(x[i] + d)))
     ends = np.asarray(ends, float).reshape(-1, 4)
     return {
@@ -328,6 +333,8 @@ def rve_snapshot(state, contact, frame=None, constraint: str = "periodic") -> di
             "x1": ends[:, 2].tolist(),
             "y1": ends[:, 3].tolist(),
             "fn": forces,
+            # the committed tangential spring force of each pair (along t = ẑ × n)
+            "ft": np.asarray(state.contact_spring, float).tolist(),
         },
         "frame": None
         if frame is None

@@ -206,7 +206,10 @@ class RVEContacts(BaseModel):
     y0: list[float]
     x1: list[float]
     y1: list[float]
-    fn: list[float] = Field(description="normal force k_n δ ≥ 0")
+    fn: list[float] = Field(description="normal force of the contact law at the overlap (≥ 0)")
+    ft: list[float] = Field(
+        description="committed tangential force (the pair's spring, along ẑ × n)"
+    )
 
 
 class RVEFrame(BaseModel):

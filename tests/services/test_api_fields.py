@@ -202,7 +202,7 @@ def _rve_job(material="", steps=1, name="rve"):
     return tomllib.loads(job_toml(steps=steps, name=name, material=material))
 
 
-def _check_snapshot(snap, folder, step, point, n_particles, kn):
+def _check_snapshot(snap, folder, step, point, n_particles, kn, mu):
     """The snapshot against the field file and the state's geometry, independently."""
     F_field = _field_F(folder, step)[point]
     np.testing.assert_allclose(snap["F"], F_field, rtol=1e-12, atol=1e-15)
@@ -230,6 +230,11 @@ def _check_snapshot(snap, folder, step, point, n_particles, kn):
     assert np.all(overlap > -1e-9 * a.max())  # touching pairs: the segment ≤ a_i + a_j
     np.testing.assert_allclose(contacts["fn"], kn * np.maximum(overlap, 0.0), rtol=1e-9)
     assert min(contacts["fn"]) >= 0.0 and max(contacts["fn"]) > 0.0
+    # the committed tangential forces obey Coulomb's bound; once sheared some carry load
+    # (the frictionless generation leaves the unloaded step's springs at zero)
+    ft, fn = np.abs(contacts["ft"]), np.array(contacts["fn"])
+    assert len(ft) == len(fn) and np.all(ft <= mu * fn * (1 + 1e-9) + 1e-9 * fn.max())
+    assert (ft.max() > 1e-3 * fn.max()) == (step > 0), (step, ft.max(), fn.max())
 
 
 def test_rve_snapshot_of_an_in_process_job_from_its_checkpoint(tmp_path):
@@ -252,7 +257,8 @@ def test_rve_snapshot_of_an_in_process_job_from_its_checkpoint(tmp_path):
     assert snap["source"] == "checkpoint" and snap["step"] == last and snap["frame"] is None
     assert snap["sigma"] == result["gauss"]["sigma"][5]
     assert snap["load"] == 1.0
-    _check_snapshot(snap, folder, last, 5, 64, kn=parse_job(data).material.kn)
+    material = parse_job(data).material
+    _check_snapshot(snap, folder, last, 5, 64, kn=material.kn, mu=material.mu)
     with pytest.raises(NotFound, match=f"of its latest step {last} only"):
         files.rve(5, step=0)
     path = files.gauss_path(5)
@@ -310,7 +316,9 @@ def test_rve_snapshot_from_the_store_of_a_served_job(api_with_a_worker, bc):
         snap = client.json("GET", f"/jobs/{job_id}/rve/3?step={step}")
         assert snap["source"] == "store" and snap["step"] == step
         state = rve.read_committed(step, [3])[0]
-        _check_snapshot(snap, folder, step, 3, len(state.positions), params[3].contact.kn)
+        _check_snapshot(
+            snap, folder, step, 3, len(state.positions), params[3].contact.kn, params[3].contact.mu
+        )
         if bc == "periodic":
             assert snap["frame"] is None and len(state.positions) == 64
             if step > 0:  # the coordination of the step's fields counts its contacts
