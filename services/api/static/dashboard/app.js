@@ -379,6 +379,7 @@
     state.curveStep = -1;
     state.curveFinal = false;
     state.rows = [];
+    resetViews();
     drawCurve();
     $("files").replaceChildren();
     $("files-section").hidden = true;
@@ -422,6 +423,8 @@
     const started = p.phase === "solving" && (p.step >= 1 || p.iteration >= 1);
     if (job.state === "running" && started && p.step > state.curveStep) loadCurve(job);
     if (TERMINAL.has(job.state) && $("files-section").hidden) loadFiles(job);
+    $("solver-live").textContent = p.message ? "solver: " + p.message : "";
+    maybeRefreshViews(job);
   }
 
   $("cancel").addEventListener("click", () => {
@@ -579,8 +582,11 @@
     }
     // uPlot wants x ascending: order the points by displacement (a monotonic loading)
     const order = xs.map((_, k) => k).sort((a, b) => xs[a] - xs[b]);
-    const data = [order.map((k) => xs[k]), order.map((k) => ys[k])];
+    // the steps accepted after rejected attempts: a third series, points only
+    const marked = order.map((k) => (rejectedAt(rows[k].step) > 0 ? ys[k] : null));
+    const data = [order.map((k) => xs[k]), order.map((k) => ys[k]), marked];
     box.dataset.points = String(rows.length);
+    box.dataset.rejected = String(marked.filter((y) => y !== null).length);
     $("curve-axes").textContent = rows.length ? yLabel + " against " + xLabel + " (" + rows.length + " accepted steps)" : "no accepted step yet";
     if (!window.uPlot) return;
     const width = Math.max(300, Math.min(box.clientWidth || 700, 1000));
@@ -598,13 +604,701 @@
           { label: xLabel, values: ticks },
           { label: yLabel, values: ticks, size: 70 },
         ],
-        series: [{ label: xLabel }, { label: yLabel, stroke: "#1f5fbf", width: 2, points: { show: true, size: 6 } }],
+        series: [
+          { label: xLabel },
+          { label: yLabel, stroke: "#1f5fbf", width: 2, points: { show: true, size: 6 } },
+          {
+            label: "after rejected attempts",
+            stroke: "#b3261e",
+            paths: () => null,
+            points: { show: true, size: 12, width: 2, fill: "rgba(0,0,0,0)" },
+          },
+        ],
         legend: { show: true },
       },
       data,
       box
     );
     state.chart.fe2demAxes = xLabel + "|" + yLabel;
+  }
+
+  // ------------------------------------------------------------------ the views of a job
+  // (issue 16): the field map on the mesh, the solver messages, one Gauss point's RVE and
+  // stress path. Everything comes from GET /jobs/{id}/mesh, /fields, /fields/{step},
+  // /messages, /gauss/{point} and /rve/{point}; it is refreshed when a step is accepted.
+  const VIEWS_RETRY_MS = 1000; // a running job without a mesh file yet: ask again at most so often
+  const FIELD_CACHE = 400; // step answers kept (a 512-element job's is a few hundred kB)
+  // viridis at 10 stops (perceptually uniform, readable in grey and by colour-blind eyes)
+  const VIRIDIS = [
+    [68, 1, 84], [72, 40, 120], [62, 74, 137], [49, 104, 142], [38, 130, 142],
+    [31, 158, 137], [53, 183, 121], [109, 205, 89], [180, 222, 44], [253, 231, 37],
+  ];
+  const CATEGORY_COLOURS = ["#2c7fb8", "#f0a202", "#d7301f", "#7a0177", "#41ab5d", "#636363"];
+  const NO_VALUE = "#c8ccd4"; // a null (NaN) value
+  const MAP_BACKGROUND = "#ffffff";
+
+  function newViews() {
+    return {
+      mesh: null,
+      steps: [], // GET /fields' steps
+      fields: [], // GET /fields' fields
+      cache: new Map(), // step → GET /fields/{step}
+      want: -1, // the slider's step
+      drawn: -1, // the step on the canvas
+      follow: true, // the slider follows the newest step (until the user moves it)
+      known: -1, // the newest step the index was loaded for
+      final: false, // a finished job's views are loaded (nothing more to fetch)
+      loading: false,
+      again: false,
+      triedAt: 0,
+      stepLoading: false,
+      movedAt: 0, // performance.now() of the last slider move (the bench's draw time)
+      selectedAt: performance.now(),
+      first: true,
+      frame: null, // the map's world → canvas transform
+      point: null, // the selected Gauss point
+      path: null, // GET /gauss/{point}
+      pathChart: null,
+      rveKey: "",
+      rveLoading: false,
+    };
+  }
+  state.views = newViews();
+
+  function jobUrl(id, tail) {
+    return "/jobs/" + encodeURIComponent(id) + tail;
+  }
+
+  // called with every status of the selected job: the index, the messages and the path
+  // are fetched again when a new step is accepted (not on every iteration's event)
+  function maybeRefreshViews(job) {
+    const v = state.views;
+    if (v.final || job.state === "queued") return;
+    const terminal = TERMINAL.has(job.state);
+    const newer = job.progress.step > v.known || v.mesh === null;
+    if (!terminal && !newer) return;
+    if (!terminal && v.mesh === null && performance.now() - v.triedAt < VIEWS_RETRY_MS) return;
+    refreshViews(job);
+  }
+
+  async function refreshViews(job) {
+    const v = state.views;
+    if (v.loading) {
+      v.again = true;
+      return;
+    }
+    v.loading = true;
+    v.triedAt = performance.now();
+    try {
+      const step = job.progress.step;
+      if (!v.mesh) await loadMesh(job.id, v);
+      if (v !== state.views || !v.mesh) return;
+      await Promise.all([loadIndex(job.id, v), loadMessages(job.id)]);
+      if (v !== state.views) return;
+      v.known = Math.max(v.known, step);
+      if (TERMINAL.has(job.state)) v.final = true;
+      if (v.point !== null) loadPath(job.id, v);
+    } finally {
+      v.loading = false;
+      if (v.again && v === state.views) {
+        v.again = false;
+        const now = state.jobs.find((j) => j.id === state.selected);
+        if (now) maybeRefreshViews(now);
+      }
+    }
+  }
+
+  // ---- the mesh and the index of steps and fields
+  async function loadMesh(id, v) {
+    const answer = await api("GET", jobUrl(id, "/mesh"));
+    if (v !== state.views) return;
+    if (answer.status !== 200) {
+      $("map-message").textContent = problem(answer);
+      return;
+    }
+    v.mesh = prepareMesh(answer.data);
+  }
+
+  // per element its corners and, when it has one Gauss point per corner, which corner
+  // each point is next to: the map then colours the quarter of the element at that
+  // corner by that point (a 2 × 1 mesh still shows 8 values)
+  function prepareMesh(mesh) {
+    const per = mesh.gauss_per_element;
+    mesh.quarters = mesh.outline.map((corners, e) => {
+      if (corners.length !== per) return null;
+      const taken = new Set();
+      const order = [];
+      for (let j = 0; j < per; j++) {
+        const [gx, gy] = mesh.gauss[e * per + j];
+        let best = -1;
+        let dist = Infinity;
+        corners.forEach((n, i) => {
+          const d = (mesh.nodes[n][0] - gx) ** 2 + (mesh.nodes[n][1] - gy) ** 2;
+          if (d < dist) [best, dist] = [i, d];
+        });
+        taken.add(best);
+        order.push(best);
+      }
+      return taken.size === per ? order : null;
+    });
+    return mesh;
+  }
+
+  async function loadIndex(id, v) {
+    const answer = await api("GET", jobUrl(id, "/fields"));
+    if (v !== state.views || answer.status !== 200) return;
+    v.steps = answer.data.steps;
+    v.fields = answer.data.fields;
+    fillFieldSelect(v.fields);
+    drawCurve(); // its markers of rejected attempts
+    const slider = $("step-slider");
+    const last = v.steps.length - 1;
+    $("map-section").hidden = last < 0;
+    if (last < 0) return;
+    slider.max = String(last);
+    if (v.follow || v.want < 0) {
+      slider.value = String(last);
+      showStep(last);
+    } else stepLabel();
+  }
+
+  function fillFieldSelect(fields) {
+    const select = $("field-select");
+    const keep = select.value || "dev_strain";
+    const names = fields.map((f) => f.name);
+    if ([...select.options].map((o) => o.value).join() === names.join()) return;
+    select.replaceChildren();
+    for (const f of fields) {
+      const option = document.createElement("option");
+      option.value = f.name;
+      option.textContent = f.label || f.name;
+      select.appendChild(option);
+    }
+    select.value = names.includes(keep) ? keep : names[0] || "";
+  }
+
+  function fieldInfo(name) {
+    return state.views.fields.find((f) => f.name === name) || { name: name, kind: "real" };
+  }
+
+  function stepLabel() {
+    const v = state.views;
+    const s = v.steps[v.want];
+    $("step-label").textContent = s
+      ? "step " + s.step + " of " + (v.steps.length - 1) + ", λ = " + fmt(s.load, 4) +
+        (s.rejected ? " (" + s.rejected + " rejected)" : "")
+      : "";
+  }
+
+  // ---- one step's fields: cached; while one is fetched only the newest wish waits, so a
+  // dragged slider does not queue a request per position
+  function showStep(k) {
+    const v = state.views;
+    v.want = k;
+    stepLabel();
+    if (v.cache.has(k)) {
+      drawMap();
+      if (v.point !== null) loadRve();
+      return;
+    }
+    if (!v.stepLoading) fetchStep(k);
+  }
+
+  async function fetchStep(k) {
+    const v = state.views;
+    const id = state.selected;
+    v.stepLoading = true;
+    try {
+      const answer = await api("GET", jobUrl(id, "/fields/" + k));
+      if (v !== state.views) return;
+      if (answer.status === 200) {
+        v.cache.set(k, answer.data);
+        if (v.cache.size > FIELD_CACHE) v.cache.delete(v.cache.keys().next().value);
+      } else $("map-message").textContent = problem(answer);
+    } finally {
+      v.stepLoading = false;
+    }
+    if (v !== state.views) return;
+    if (v.cache.has(v.want)) {
+      drawMap();
+      if (v.point !== null) loadRve();
+    } else if (v.want !== k) fetchStep(v.want);
+  }
+
+  $("step-slider").addEventListener("input", () => {
+    const v = state.views;
+    const slider = $("step-slider");
+    v.follow = Number(slider.value) === Number(slider.max); // at the end: follow again
+    v.movedAt = performance.now();
+    showStep(Number(slider.value));
+  });
+  for (const id of ["field-select", "field-where", "disp-scale"]) {
+    $(id).addEventListener("input", () => drawMap());
+  }
+
+  // ---- the map
+  function colourOf(t) {
+    if (!Number.isFinite(t)) return NO_VALUE;
+    const x = Math.max(0, Math.min(1, t)) * (VIRIDIS.length - 1);
+    const i = Math.min(VIRIDIS.length - 2, Math.floor(x));
+    const f = x - i;
+    const c = VIRIDIS[i].map((a, j) => Math.round(a + f * (VIRIDIS[i + 1][j] - a)));
+    return "rgb(" + c.join(",") + ")";
+  }
+
+  function categoryColour(value) {
+    if (value === null || value === undefined) return NO_VALUE;
+    return CATEGORY_COLOURS[Math.abs(Math.round(value)) % CATEGORY_COLOURS.length];
+  }
+
+  function range(values) {
+    let lo = Infinity;
+    let hi = -Infinity;
+    for (const x of values) {
+      if (x === null || !Number.isFinite(x)) continue;
+      if (x < lo) lo = x;
+      if (x > hi) hi = x;
+    }
+    return lo <= hi ? [lo, hi] : [0, 0];
+  }
+
+  function deformed(mesh, u, scale) {
+    return mesh.nodes.map(([x, y], n) => [x + scale * u[n][0], y + scale * u[n][1]]);
+  }
+
+  // world → canvas: the deformed and the reference mesh fit, y up, equal scales
+  function mapFrame(canvas, mesh, xy) {
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    for (const p of mesh.nodes.concat(xy)) {
+      x0 = Math.min(x0, p[0]);
+      x1 = Math.max(x1, p[0]);
+      y0 = Math.min(y0, p[1]);
+      y1 = Math.max(y1, p[1]);
+    }
+    const pad = 16;
+    const s = Math.min((canvas.width - 2 * pad) / (x1 - x0 || 1), (canvas.height - 2 * pad) / (y1 - y0 || 1));
+    const ox = pad + (canvas.width - 2 * pad - s * (x1 - x0)) / 2 - s * x0;
+    const oy = canvas.height - pad - (canvas.height - 2 * pad - s * (y1 - y0)) / 2 + s * y0;
+    return { s: s, ox: ox, oy: oy };
+  }
+
+  function sizeMap(canvas, mesh) {
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    for (const p of mesh.nodes) {
+      x0 = Math.min(x0, p[0]);
+      x1 = Math.max(x1, p[0]);
+      y0 = Math.min(y0, p[1]);
+      y1 = Math.max(y1, p[1]);
+    }
+    const width = Math.max(320, Math.min(800, (canvas.parentElement.clientWidth || 900) - 180));
+    const aspect = (y1 - y0) / (x1 - x0 || 1);
+    const height = Math.round(Math.max(200, Math.min(520, width * aspect + 40)));
+    if (canvas.width !== width) canvas.width = width;
+    if (canvas.height !== height) canvas.height = height;
+  }
+
+  function polygon(ctx, frame, points) {
+    ctx.beginPath();
+    points.forEach(([x, y], i) => {
+      const px = frame.ox + frame.s * x;
+      const py = frame.oy - frame.s * y;
+      if (i === 0) ctx.moveTo(px, py);
+      else ctx.lineTo(px, py);
+    });
+    ctx.closePath();
+  }
+
+  // the quarter of polygon `p` at its corner i: corner, edge midpoints, centroid
+  function quarter(p, i) {
+    const m = p.length;
+    const c = p.reduce((a, q) => [a[0] + q[0] / m, a[1] + q[1] / m], [0, 0]);
+    const mid = (a, b) => [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2];
+    return [p[i], mid(p[i], p[(i + 1) % m]), c, mid(p[(i + m - 1) % m], p[i])];
+  }
+
+  function drawMap() {
+    const v = state.views;
+    const data = v.cache.get(v.want) || v.cache.get(v.drawn);
+    const mesh = v.mesh;
+    if (!mesh || !data) return;
+    const canvas = $("map");
+    sizeMap(canvas, mesh);
+    const name = $("field-select").value;
+    const info = fieldInfo(name);
+    const where = $("field-where").value;
+    const scale = Math.max(0, Number($("disp-scale").value) || 0);
+    const perGauss = where === "gauss" && data.gauss[name] !== undefined;
+    const values = (perGauss ? data.gauss : data.element)[name] || [];
+    const [lo, hi] = range(values);
+    const colour = info.kind === "category" ? categoryColour : (x) => (x === null ? NO_VALUE : colourOf(hi > lo ? (x - lo) / (hi - lo) : 0.5));
+    const xy = deformed(mesh, data.u, scale);
+    const frame = mapFrame(canvas, mesh, xy);
+    v.frame = frame;
+    v.xy = xy;
+    const ctx = canvas.getContext("2d");
+    ctx.fillStyle = MAP_BACKGROUND;
+    ctx.fillRect(0, 0, canvas.width, canvas.height);
+    const per = mesh.gauss_per_element;
+    ctx.lineWidth = 0.5;
+    mesh.outline.forEach((corners, e) => {
+      const p = corners.map((n) => xy[n]);
+      const order = mesh.quarters[e];
+      if (perGauss && order) {
+        order.forEach((corner, j) => {
+          polygon(ctx, frame, quarter(p, corner));
+          ctx.fillStyle = ctx.strokeStyle = colour(values[e * per + j]);
+          ctx.fill();
+          ctx.stroke(); // closes the hairline gaps between the quarters
+        });
+      } else {
+        // one colour per element: its points' mean (or its value per element)
+        const x = perGauss ? mean(values.slice(e * per, (e + 1) * per)) : values[e];
+        polygon(ctx, frame, p);
+        ctx.fillStyle = colour(x);
+        ctx.fill();
+      }
+    });
+    ctx.strokeStyle = "#39414f";
+    ctx.lineWidth = mesh.outline.length > 200 ? 0.4 : 1;
+    for (const corners of mesh.outline) {
+      polygon(ctx, frame, corners.map((n) => xy[n]));
+      ctx.stroke();
+    }
+    if (v.point !== null) markPoint(ctx, frame, mesh, data.u, scale);
+    drawLegend(info, lo, hi, values);
+    noteDrawn(canvas, data, name);
+  }
+
+  function mean(xs) {
+    const ok = xs.filter((x) => x !== null && Number.isFinite(x));
+    return ok.length ? ok.reduce((a, b) => a + b, 0) / ok.length : null;
+  }
+
+  // the data attributes and performance marks a test or bench/bench_dashboard.py reads
+  function noteDrawn(canvas, data, name) {
+    const v = state.views;
+    const now = performance.now();
+    v.drawn = data.step;
+    canvas.dataset.step = String(data.step);
+    canvas.dataset.field = name;
+    canvas.dataset.draws = String(Number(canvas.dataset.draws || 0) + 1);
+    if (v.movedAt) canvas.dataset.drawnMs = (now - v.movedAt).toFixed(1);
+    if (v.first) {
+      v.first = false;
+      canvas.dataset.firstMs = (now - v.selectedAt).toFixed(1);
+      performance.mark("fe2dem-map-first");
+    }
+    performance.mark("fe2dem-map-drawn");
+  }
+
+  function drawLegend(info, lo, hi, values) {
+    $("legend-label").textContent = info.label || info.name;
+    const category = info.kind === "category";
+    $("colorbar-box").hidden = category;
+    const list = $("categories");
+    list.replaceChildren();
+    if (category) {
+      const counts = new Map();
+      for (const x of values) counts.set(x, (counts.get(x) || 0) + 1);
+      for (const [code, name] of Object.entries(info.categories || {})) {
+        const li = document.createElement("li");
+        li.dataset.code = code;
+        const swatch = document.createElement("span");
+        swatch.className = "swatch";
+        swatch.style.backgroundColor = categoryColour(Number(code));
+        li.append(swatch, name + " (" + (counts.get(Number(code)) || 0) + ")");
+        list.appendChild(li);
+      }
+      return;
+    }
+    $("legend-min").textContent = fmt(lo, 3);
+    $("legend-max").textContent = fmt(hi, 3);
+    const bar = $("colorbar");
+    const ctx = bar.getContext("2d");
+    for (let y = 0; y < bar.height; y++) {
+      ctx.fillStyle = colourOf(1 - y / (bar.height - 1));
+      ctx.fillRect(0, y, bar.width, 1);
+    }
+  }
+
+  // a Gauss point's deformed position: its reference one moved by its element's corner
+  // displacements weighted by inverse squared distance (near enough to mark and to pick)
+  function gaussAt(mesh, g, u, scale) {
+    const e = Math.floor(g / mesh.gauss_per_element);
+    const [gx, gy] = mesh.gauss[g];
+    let [wx, wy, sum] = [0, 0, 0];
+    for (const n of mesh.outline[e]) {
+      const w = 1 / ((mesh.nodes[n][0] - gx) ** 2 + (mesh.nodes[n][1] - gy) ** 2 + 1e-30);
+      wx += w * u[n][0];
+      wy += w * u[n][1];
+      sum += w;
+    }
+    return [gx + (scale * wx) / sum, gy + (scale * wy) / sum];
+  }
+
+  function markPoint(ctx, frame, mesh, u, scale) {
+    const g = state.views.point;
+    const e = Math.floor(g / mesh.gauss_per_element);
+    const xy = state.views.xy;
+    polygon(ctx, frame, mesh.outline[e].map((n) => xy[n]));
+    ctx.strokeStyle = "#d7301f";
+    ctx.lineWidth = 2;
+    ctx.stroke();
+    const [x, y] = gaussAt(mesh, g, u, scale);
+    ctx.beginPath();
+    ctx.arc(frame.ox + frame.s * x, frame.oy - frame.s * y, 5, 0, 2 * Math.PI);
+    ctx.fillStyle = "#ffffff";
+    ctx.fill();
+    ctx.stroke();
+  }
+
+  function inside(point, poly) {
+    let hit = false;
+    for (let i = 0, j = poly.length - 1; i < poly.length; j = i++) {
+      const [xi, yi] = poly[i];
+      const [xj, yj] = poly[j];
+      if (yi > point[1] !== yj > point[1] && point[0] < ((xj - xi) * (point[1] - yi)) / (yj - yi) + xi) hit = !hit;
+    }
+    return hit;
+  }
+
+  // a click on the map: the element under it (as drawn), its Gauss point nearest to it
+  function pick(event) {
+    const v = state.views;
+    const data = v.cache.get(v.drawn);
+    if (!v.frame || !data) return null;
+    const canvas = $("map");
+    const box = canvas.getBoundingClientRect();
+    const px = ((event.clientX - box.left) * canvas.width) / box.width;
+    const py = ((event.clientY - box.top) * canvas.height) / box.height;
+    const at = [(px - v.frame.ox) / v.frame.s, (v.frame.oy - py) / v.frame.s];
+    const mesh = v.mesh;
+    const e = mesh.outline.findIndex((corners) => inside(at, corners.map((n) => v.xy[n])));
+    if (e < 0) return null;
+    const scale = Math.max(0, Number($("disp-scale").value) || 0);
+    let best = null;
+    let dist = Infinity;
+    for (let j = 0; j < mesh.gauss_per_element; j++) {
+      const g = e * mesh.gauss_per_element + j;
+      const [x, y] = gaussAt(mesh, g, data.u, scale);
+      const d = (x - at[0]) ** 2 + (y - at[1]) ** 2;
+      if (d < dist) [best, dist] = [g, d];
+    }
+    return best;
+  }
+
+  $("map").addEventListener("click", (event) => {
+    const g = pick(event);
+    if (g !== null) selectPoint(g);
+  });
+
+  // ---- one Gauss point
+  function selectPoint(g) {
+    const v = state.views;
+    v.point = g;
+    v.path = null;
+    v.rveKey = "";
+    const e = Math.floor(g / v.mesh.gauss_per_element);
+    $("point-section").hidden = false;
+    $("point-label").textContent = g + " (element " + e + ")";
+    $("point-section").dataset.point = String(g);
+    drawMap();
+    loadPath(state.selected, v);
+    loadRve();
+  }
+
+  async function loadPath(id, v) {
+    const g = v.point;
+    const answer = await api("GET", jobUrl(id, "/gauss/" + g));
+    if (v !== state.views || v.point !== g) return;
+    if (answer.status !== 200) {
+      $("path-axes").textContent = problem(answer);
+      return;
+    }
+    v.path = answer.data;
+    drawPath(answer.data);
+  }
+
+  const PATH_SERIES = [
+    ["sigma_xx", "σxx", "#1f5fbf"],
+    ["sigma_yy", "σyy", "#41ab5d"],
+    ["sigma_xy", "σxy", "#f0a202"],
+    ["pressure", "p", "#7a0177"],
+    ["q", "q", "#d7301f"],
+  ];
+
+  function drawPath(path) {
+    const box = $("path-chart");
+    box.dataset.points = String(path.steps.length);
+    $("path-axes").textContent =
+      "Cauchy stress and p, q against the step (" + path.steps.length + " steps; at X = " + fmt(path.x, 3) + ", Y = " + fmt(path.y, 3) + ")";
+    if (!window.uPlot) return;
+    const data = [path.steps, ...PATH_SERIES.map(([key]) => path[key] || path.steps.map(() => null))];
+    const v = state.views;
+    if (v.pathChart) {
+      v.pathChart.setData(data);
+      return;
+    }
+    v.pathChart = new window.uPlot(
+      {
+        width: 560,
+        height: 320,
+        scales: { x: { time: false } },
+        axes: [{ label: "step", values: ticks }, { label: "stress", values: ticks, size: 70 }],
+        series: [{ label: "step" }, ...PATH_SERIES.map(([, label, stroke]) => ({ label: label, stroke: stroke, width: 2 }))],
+      },
+      data,
+      box
+    );
+  }
+
+  // the RVE of the selected point at the map's step; one request at a time, the newest
+  // wish after it
+  async function loadRve() {
+    const v = state.views;
+    const key = v.point + "@" + v.want;
+    if (key === v.rveKey || v.rveLoading) return;
+    v.rveLoading = true;
+    v.rveKey = key;
+    const [g, k] = [v.point, v.want];
+    try {
+      const answer = await api("GET", jobUrl(state.selected, "/rve/" + g + "?step=" + k));
+      if (v !== state.views) return;
+      if (answer.status === 200) drawRve(answer.data);
+      else noRve(problem(answer), k);
+    } finally {
+      v.rveLoading = false;
+    }
+    if (v === state.views && v.point + "@" + v.want !== v.rveKey) loadRve();
+  }
+
+  function noRve(message, k) {
+    const canvas = $("rve");
+    canvas.hidden = true;
+    canvas.dataset.particles = "0";
+    canvas.dataset.step = String(k);
+    $("rve-note").textContent = message;
+  }
+
+  function rveFrame(canvas, snap) {
+    const h = snap.cell;
+    const corners = [[0, 0], [h[0][0], h[1][0]], [h[0][0] + h[0][1], h[1][0] + h[1][1]], [h[0][1], h[1][1]]];
+    const p = snap.particles;
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    const grow = (x, y, r) => {
+      x0 = Math.min(x0, x - r);
+      x1 = Math.max(x1, x + r);
+      y0 = Math.min(y0, y - r);
+      y1 = Math.max(y1, y + r);
+    };
+    corners.forEach(([x, y]) => grow(x, y, 0));
+    p.x.forEach((x, i) => grow(x, p.y[i], Math.max(p.a[i], p.b[i])));
+    const pad = 8;
+    const s = Math.min((canvas.width - 2 * pad) / (x1 - x0 || 1), (canvas.height - 2 * pad) / (y1 - y0 || 1));
+    const ox = canvas.width / 2 - (s * (x0 + x1)) / 2;
+    const oy = canvas.height / 2 + (s * (y0 + y1)) / 2;
+    return { s: s, ox: ox, oy: oy, corners: corners };
+  }
+
+  // particles (frame particles in amber), contact force chains (width ∝ normal force),
+  // the current cell dashed; drawn in world units through the canvas transform (y up)
+  function drawRve(snap) {
+    const canvas = $("rve");
+    canvas.hidden = false;
+    const ctx = canvas.getContext("2d");
+    const f = rveFrame(canvas, snap);
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.fillStyle = MAP_BACKGROUND;
+    ctx.fillRect(0, 0, canvas.width, canvas.height);
+    ctx.setTransform(f.s, 0, 0, -f.s, f.ox, f.oy);
+    const px = 1 / f.s; // one pixel in world units
+    const p = snap.particles;
+    const framed = new Set(snap.frame ? snap.frame.particles : []);
+    ctx.lineWidth = px;
+    ctx.strokeStyle = "#7d8696";
+    for (let i = 0; i < p.x.length; i++) {
+      ctx.beginPath();
+      ctx.ellipse(p.x[i], p.y[i], p.a[i], p.b[i], p.theta[i] || 0, 0, 2 * Math.PI);
+      ctx.fillStyle = framed.has(i) ? "#f2c14e" : "#dfe3ea";
+      ctx.fill();
+      ctx.stroke();
+    }
+    const c = snap.contacts;
+    const fmax = Math.max(0, ...c.fn.filter(Number.isFinite));
+    let chains = 0;
+    ctx.strokeStyle = "#b3261e";
+    ctx.lineCap = "round";
+    for (let i = 0; i < c.fn.length; i++) {
+      if (!(c.fn[i] > 0) || !(fmax > 0)) continue;
+      ctx.lineWidth = px * Math.max(0.5, (6 * c.fn[i]) / fmax);
+      ctx.beginPath();
+      ctx.moveTo(c.x0[i], c.y0[i]);
+      ctx.lineTo(c.x1[i], c.y1[i]);
+      ctx.stroke();
+      chains++;
+    }
+    ctx.setLineDash([6 * px, 4 * px]);
+    ctx.lineWidth = 1.5 * px;
+    ctx.strokeStyle = "#243049";
+    ctx.beginPath();
+    f.corners.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+    ctx.closePath();
+    ctx.stroke();
+    ctx.setLineDash([]);
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    canvas.dataset.particles = String(p.x.length);
+    canvas.dataset.contacts = String(chains);
+    canvas.dataset.step = String(snap.step);
+    const s = snap.sigma;
+    $("rve-note").textContent =
+      p.x.length + " " + (snap.shape === "ellipse" ? "ellipses" : "disks") + ", " + chains + " force chains (width ∝ normal force)" +
+      (snap.frame ? ", frame " + snap.frame.constraint + " (amber)" : "") + "; step " + snap.step + ", λ = " + fmt(snap.load, 4) +
+      "; σ = [" + fmt(s[0][0], 3) + ", " + fmt(s[0][1], 3) + "; " + fmt(s[1][0], 3) + ", " + fmt(s[1][1], 3) + "] (" + snap.source + ")";
+  }
+
+  // ---- the solver messages
+  async function loadMessages(id) {
+    const answer = await api("GET", jobUrl(id, "/messages"));
+    if (id !== state.selected || answer.status !== 200) return;
+    const list = $("messages");
+    const messages = answer.data.messages;
+    list.replaceChildren();
+    for (const m of messages) {
+      const li = document.createElement("li");
+      li.className = "msg-" + m.kind;
+      li.dataset.step = String(m.step);
+      li.dataset.kind = m.kind;
+      li.value = m.step;
+      li.textContent = m.kind + " at λ = " + fmt(m.load, 4) + (m.text ? ": " + m.text : "");
+      list.appendChild(li);
+    }
+    list.dataset.count = String(messages.length);
+    list.scrollTop = list.scrollHeight; // the newest in view
+  }
+
+  const MAP_HINT = "Click an element: its Gauss point nearest to the click is shown below.";
+
+  function resetViews() {
+    if (state.views.pathChart) state.views.pathChart.destroy();
+    state.views = newViews();
+    $("map-section").hidden = true;
+    $("point-section").hidden = true;
+    $("messages").replaceChildren();
+    $("messages").dataset.count = "0";
+    $("solver-live").textContent = "";
+    $("map-message").textContent = MAP_HINT;
+    $("step-slider").max = "0";
+    $("step-slider").value = "0";
+    $("map").dataset.step = "-1";
+    $("path-chart").replaceChildren();
+    $("rve").dataset.particles = "0";
+    $("rve").dataset.step = "-1";
+  }
+
+  // the markers of the curve: per load CSV row (its step) the rejected attempts before it
+  function rejectedAt(step) {
+    const s = state.views.steps[step];
+    return s ? s.rejected || 0 : 0;
   }
 
   // ------------------------------------------------------------------ files
