@@ -181,7 +181,7 @@ def test_the_page_loads_with_a_clean_console_and_nothing_off_the_service(browser
     _wait(browser, lambda: _shown(browser, "no-jobs"), "the empty job list")
     assert not _shown(browser, "login") and browser.title == "fe2dem jobs"
     assert _shown(browser, "submit-section") and not _shown(browser, "job-panel")
-    assert "field map" in _text(browser, "later")
+    assert not _shown(browser, "map-section") and not _shown(browser, "point-section")
     assert browser.execute_script("return typeof window.uPlot") == "function"
     console, urls = drain(browser)
     assert console == [], console

@@ -661,6 +661,7 @@
       pathChart: null,
       rveKey: "",
       rveLoading: false,
+      rveless: false, // a job without RVEs (neo-Hooke): no RVE is asked for
     };
   }
   state.views = newViews();
@@ -798,7 +799,7 @@
     stepLabel();
     if (v.cache.has(k)) {
       drawMap();
-      if (v.point !== null) loadRve();
+      if (v.point !== null && !v.rveless) loadRve();
       return;
     }
     if (!v.stepLoading) fetchStep(k);
@@ -821,7 +822,7 @@
     if (v !== state.views) return;
     if (v.cache.has(v.want)) {
       drawMap();
-      if (v.point !== null) loadRve();
+      if (v.point !== null && !v.rveless) loadRve();
     } else if (v.want !== k) fetchStep(v.want);
   }
 
@@ -1104,7 +1105,11 @@
     $("point-section").dataset.point = String(g);
     drawMap();
     loadPath(state.selected, v);
-    loadRve();
+    const job = state.jobs.find((j) => j.id === state.selected);
+    // a job without RVEs: its note, not a 404 in the console
+    v.rveless = Boolean(job && job.material && job.material !== "rve");
+    if (v.rveless) noRve("job " + job.id + " has no RVEs (material " + job.material + ")", v.want);
+    else loadRve();
   }
 
   async function loadPath(id, v) {

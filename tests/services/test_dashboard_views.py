@@ -1,0 +1,260 @@
+"""The dashboard's views of one job (issue 16): the field map, the solver messages and the
+markers of rejected steps, one Gauss point's RVE and stress path.
+
+In Debian's headless Chromium (``tests/browser.py``) on a real ``fe2dem api --workers 1``
+(the ``local_app`` fixture of ``test_dashboard.py``) running the RVE job of
+``helpers.job_toml`` (2 × 1 elements, 8 Gauss points): while it runs the map's step slider
+follows the newest step and the live solver message is shown; then the map is drawn (pixels:
+several colours inside the mesh, other ones for another field and another step; DOM: the
+slider's range, the step and λ, the colour bar's min/max, the category legend of ``status``),
+the messages panel lists the accepted steps, a click on an element shows its Gauss point
+nearest to the click: its RVE drawn (pixels, ``data-particles`` = the API's count, at the
+map's step) and its stress path chart. One job serves every check (the machine has 2
+cores). The console stays clean.
+
+``FE2DEM_SCREENSHOT_DIR=docs/figures`` writes the pictures of the map
+(``dashboard_fields.png``) and of the Gauss-point view (``dashboard_rve.png``).
+"""
+
+import base64
+import io
+import os
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from selenium.webdriver.common.action_chains import ActionChains
+from selenium.webdriver.common.by import By
+from test_api import Client
+from test_dashboard import JOB_WAIT_S, _open, _row, _row_state, _text, _wait, local_app
+
+from browser import drain, only_the_service
+from helpers import job_toml
+
+pytestmark = pytest.mark.zenoh  # `fe2dem api --workers 1`: its router and worker
+__all__ = ["local_app"]  # the fixture, imported for this module
+STEPS = 4
+
+# the outlines' grey of the map and the background: not colours of a field
+SKIP = {(255, 255, 255), (57, 65, 79)}
+
+
+def _data(driver, element_id, name):
+    return driver.find_element(By.ID, element_id).get_attribute(f"data-{name}")
+
+
+def _colours(driver, least=400, canvas="map"):
+    """The colours of ``canvas`` covering at least ``least`` pixels, SKIP left out: a few
+    large flat patches, not the anti-aliased edges. Read as PNG (``toDataURL``), not with
+    ``getImageData``, whose repeated readbacks Chromium warns about in the console."""
+    url = driver.execute_script(f"return document.getElementById('{canvas}').toDataURL()")
+    png = base64.b64decode(url.split(",", 1)[1])
+    pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).reshape(-1, 3)
+    colours, counts = np.unique(pixels, axis=0, return_counts=True)
+    return {tuple(int(x) for x in c) for c, n in zip(colours, counts) if n >= least} - SKIP
+
+
+def _slide(driver, step):
+    """The step slider moved to ``step`` as a user would (an input event)."""
+    driver.execute_script(
+        "const s = document.getElementById('step-slider'); s.value = arguments[0];"
+        "s.dispatchEvent(new Event('input'))",
+        step,
+    )
+
+
+def _choose(driver, select_id, value):
+    driver.execute_script(
+        "const s = document.getElementById(arguments[0]); s.value = arguments[1];"
+        "s.dispatchEvent(new Event('input'))",
+        select_id,
+        value,
+    )
+
+
+def _shot(driver, element_id, name):
+    if os.environ.get("FE2DEM_SCREENSHOT_DIR"):
+        driver.execute_script(f"document.getElementById('{element_id}').scrollIntoView()")
+        time.sleep(0.3)
+        Path(os.environ["FE2DEM_SCREENSHOT_DIR"], name).write_bytes(driver.get_screenshot_as_png())
+
+
+@pytest.fixture(scope="module")
+def shown_job(browser, local_app):
+    """The RVE job, submitted, followed in the page until done: its id and what the page
+    showed while it ran (map step drawn, slider max, live solver message)."""
+    client = Client(local_app)
+    body = tomllib.loads(job_toml(steps=STEPS, name="views"))
+    job_id = client.json("POST", "/jobs", body, expect=201)["id"]
+    _open(browser, local_app)
+    _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+    browser.execute_script(
+        f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+    )
+    seen = []
+    deadline = time.monotonic() + JOB_WAIT_S
+    while (state := _row_state(browser, job_id)) != "done":
+        assert state in ("queued", "running"), state
+        assert time.monotonic() < deadline, f"job still {state}: {seen[-3:]}"
+        sample = browser.execute_script(
+            "return [document.getElementById('map').dataset.step,"
+            "document.getElementById('step-slider').max,"
+            "document.getElementById('solver-live').textContent]"
+        )
+        if not seen or sample != seen[-1]:
+            seen.append(sample)
+        time.sleep(0.2)
+    return job_id, seen
+
+
+def test_the_map_follows_the_running_job_with_the_solver_message(browser, shown_job):
+    job_id, seen = shown_job
+    drawn = [int(s[0]) for s in seen if int(s[0]) >= 0]
+    # the slider followed the newest step: several steps drawn in turn while it ran
+    assert drawn == sorted(drawn) and len(set(drawn)) >= 2, seen
+    assert any(s[2].startswith("solver: step ") and "accepted" in s[2] for s in seen), seen
+    _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the last step")
+    slider = browser.find_element(By.ID, "step-slider")
+    assert (slider.get_attribute("min"), slider.get_attribute("max")) == ("0", str(STEPS))
+    assert slider.get_attribute("value") == str(STEPS)
+    assert _text(browser, "step-label").startswith(f"step {STEPS} of {STEPS}, λ = 1.000")
+
+
+def test_the_map_draws_the_field_with_its_colour_bar_and_changes_with_field_and_step(
+    browser, local_app, shown_job
+):
+    job_id, _ = shown_job
+    client = Client(local_app)
+    index = client.json("GET", f"/jobs/{job_id}/fields")
+    names = [f["name"] for f in index["fields"]]
+    options = browser.execute_script(
+        "return [...document.getElementById('field-select').options].map(o => o.value)"
+    )
+    assert options == names and "status" in names, options
+    assert browser.find_element(By.ID, "field-select").get_attribute("value") == "dev_strain"
+    last = _colours(browser)
+    assert len(last) >= 3, last  # 8 Gauss points, each its quarter of its element
+    values = client.json("GET", f"/jobs/{job_id}/fields/{STEPS}")["gauss"]["dev_strain"]
+    low, high = float(_text(browser, "legend-min")), float(_text(browser, "legend-max"))
+    assert low == pytest.approx(min(values), rel=2e-3) and high == pytest.approx(
+        max(values), rel=2e-3
+    )
+    assert _text(browser, "legend-label") == index["fields"][0]["label"]
+    _shot(browser, "map-section", "dashboard_fields.png")
+    # another field: other colours
+    draws = int(_data(browser, "map", "draws"))
+    _choose(browser, "field-select", "pressure")
+    _wait(browser, lambda: int(_data(browser, "map", "draws")) > draws, "the pressure map")
+    assert _data(browser, "map", "field") == "pressure"
+    pressure = _colours(browser)
+    assert len(pressure) >= 3 and pressure != last, (pressure, last)
+    # a category field: its legend, no colour bar
+    _choose(browser, "field-select", "status")
+    _wait(browser, lambda: _data(browser, "map", "field") == "status", "the status map")
+    legend = browser.find_elements(By.CSS_SELECTOR, "#categories li")
+    status = next(f for f in index["fields"] if f["name"] == "status")
+    assert [li.get_attribute("data-code") for li in legend] == list(status["categories"])
+    assert not browser.find_element(By.ID, "colorbar").is_displayed()
+    _choose(browser, "field-select", "dev_strain")
+    # another step: drawn when its fields come (step 1's strains are smaller)
+    _slide(browser, 1)
+    _wait(browser, lambda: _data(browser, "map", "step") == "1", "step 1 drawn")
+    assert _text(browser, "step-label").startswith(f"step 1 of {STEPS}, λ = ")
+    assert _colours(browser) != last
+    high1 = float(_text(browser, "legend-max"))
+    assert high1 < high, (high1, high)
+    _slide(browser, STEPS)
+    _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the last step again")
+    console, urls = drain(browser)
+    assert console == [], console
+    only_the_service(urls, local_app)
+
+
+def test_the_messages_list_the_accepted_steps_and_the_curve_marks_rejected_ones(
+    browser, local_app, shown_job
+):
+    job_id, _ = shown_job
+    client = Client(local_app)
+    messages = client.json("GET", f"/jobs/{job_id}/messages")["messages"]
+    _wait(
+        browser,
+        lambda: _data(browser, "messages", "count") == str(len(messages)),
+        "the messages",
+    )
+    items = browser.find_elements(By.CSS_SELECTOR, "#messages li")
+    shown = [(li.get_attribute("data-step"), li.get_attribute("data-kind")) for li in items]
+    assert shown == [(str(m["step"]), m["kind"]) for m in messages]
+    accepted = [int(s) for s, kind in shown if kind == "accepted"]
+    assert accepted == list(range(STEPS + 1)), shown
+    assert messages[-1]["text"] in items[-1].text
+    steps = client.json("GET", f"/jobs/{job_id}/fields")["steps"]
+    rejected = sum(1 for s in steps if s["rejected"])
+    assert _data(browser, "curve", "rejected") == str(rejected)
+
+
+def _click_point(driver, element, corner):
+    """Click the map at the middle of ``element``'s quarter at its ``corner``: the Gauss
+    point the page should pick is the one of that element nearest to the click (computed
+    here from the mesh, in the page's own world → canvas transform)."""
+    where = driver.execute_script(
+        """
+        const v = window.fe2demDashboard.state.views, f = v.frame;
+        const p = v.mesh.outline[arguments[0]].map(n => v.xy[n]);
+        const m = p.length, i = arguments[1];
+        const c = p.reduce((a, q) => [a[0] + q[0] / m, a[1] + q[1] / m], [0, 0]);
+        const x = (p[i][0] + c[0]) / 2, y = (p[i][1] + c[1]) / 2;
+        const canvas = document.getElementById('map');
+        return [x, y, f.ox + f.s * x - canvas.width / 2, f.oy - f.s * y - canvas.height / 2];
+        """,
+        element,
+        corner,
+    )
+    canvas = driver.find_element(By.ID, "map")
+    driver.execute_script("arguments[0].scrollIntoView()", canvas)
+    ActionChains(driver).move_to_element_with_offset(canvas, where[2], where[3]).click().perform()
+    return where[:2]
+
+
+def test_a_click_on_an_element_shows_its_gauss_points_rve_and_stress_path(
+    browser, local_app, shown_job
+):
+    job_id, _ = shown_job
+    client = Client(local_app)
+    mesh = client.json("GET", f"/jobs/{job_id}/mesh")
+    per = mesh["gauss_per_element"]
+    x, y = _click_point(browser, 1, 2)
+    gauss = mesh["gauss"][per : 2 * per]  # element 1's points (u is tiny: the reference ones)
+    point = per + min(range(per), key=lambda j: (gauss[j][0] - x) ** 2 + (gauss[j][1] - y) ** 2)
+    _wait(browser, lambda: _data(browser, "point-section", "point") == str(point), "the point")
+    assert _text(browser, "point-label") == f"{point} (element 1)"
+    rve = client.json("GET", f"/jobs/{job_id}/rve/{point}?step={STEPS}")
+    n = len(rve["particles"]["x"])
+    _wait(browser, lambda: _data(browser, "rve", "particles") == str(n), "the RVE drawn")
+    assert _data(browser, "rve", "step") == str(STEPS)
+    assert int(_data(browser, "rve", "contacts")) == sum(f > 0 for f in rve["contacts"]["fn"])
+    colours = _colours(browser, 30, "rve")
+    assert (223, 227, 234) in colours, colours  # the particles' fill
+    assert len(colours) >= 2, colours  # and the force chains
+    path = client.json("GET", f"/jobs/{job_id}/gauss/{point}")
+    _wait(
+        browser,
+        lambda: _data(browser, "path-chart", "points") == str(len(path["steps"])),
+        "the stress path",
+    )
+    assert len(path["steps"]) == STEPS + 1
+    chart = browser.execute_script(
+        "const c = window.fe2demDashboard.state.views.pathChart;"
+        "return [c.data[0], c.data[5], c.series.map(s => s.label)]"
+    )
+    assert chart[0] == path["steps"] and chart[1] == pytest.approx(path["q"])
+    assert chart[2] == ["step", "σxx", "σyy", "σxy", "p", "q"]
+    _shot(browser, "point-section", "dashboard_rve.png")
+    # the RVE follows the map's step
+    _slide(browser, 2)
+    _wait(browser, lambda: _data(browser, "rve", "step") == "2", "the RVE at step 2")
+    console, urls = drain(browser)
+    assert console == [], console
+    only_the_service(urls, local_app)
