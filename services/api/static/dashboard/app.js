@@ -662,6 +662,8 @@
       rveKey: "",
       rveLoading: false,
       rveless: false, // a job without RVEs (neo-Hooke): no RVE is asked for
+      drawQueued: false,
+      meshListed: false, // the finished job's result lists fields/mesh.h5
     };
   }
   state.views = newViews();
@@ -676,7 +678,14 @@
     const v = state.views;
     if (v.final || job.state === "queued") return;
     const terminal = TERMINAL.has(job.state);
-    const newer = job.progress.step > v.known || v.mesh === null;
+    // the mesh file is there before step 0's fields (when the load CSV is, showStatus):
+    // asked for earlier it is a 404, an error in the console; a finished job's is
+    // asked for when its result lists it (loadFiles)
+    const p = job.progress;
+    const iterated = p.step >= 1 || p.iteration >= 1;
+    if (!terminal && !(p.phase === "solving" && iterated)) return;
+    if (terminal && !v.mesh && !v.meshListed && !iterated) return;
+    const newer = p.step > v.known || v.mesh === null;
     if (!terminal && !newer) return;
     if (!terminal && v.mesh === null && performance.now() - v.triedAt < VIEWS_RETRY_MS) return;
     refreshViews(job);
@@ -692,9 +701,13 @@
     v.triedAt = performance.now();
     try {
       const step = job.progress.step;
-      if (!v.mesh) await loadMesh(job.id, v);
+      // all three at once (a round trip less before the first draw); the index is shown
+      // once the mesh is there
+      const mesh = v.mesh ? null : loadMesh(job.id, v);
+      const index = api("GET", jobUrl(job.id, "/fields"));
+      await Promise.all([mesh, loadMessages(job.id)]);
       if (v !== state.views || !v.mesh) return;
-      await Promise.all([loadIndex(job.id, v), loadMessages(job.id)]);
+      showIndex(await index, v);
       if (v !== state.views) return;
       v.known = Math.max(v.known, step);
       if (TERMINAL.has(job.state)) v.final = true;
@@ -745,8 +758,7 @@
     return mesh;
   }
 
-  async function loadIndex(id, v) {
-    const answer = await api("GET", jobUrl(id, "/fields"));
+  function showIndex(answer, v) {
     if (v !== state.views || answer.status !== 200) return;
     v.steps = answer.data.steps;
     v.fields = answer.data.fields;
@@ -798,11 +810,23 @@
     v.want = k;
     stepLabel();
     if (v.cache.has(k)) {
-      drawMap();
+      drawSoon();
       if (v.point !== null && !v.rveless) loadRve();
       return;
     }
     if (!v.stepLoading) fetchStep(k);
+  }
+
+  // at most one draw per frame: a slider dragged over fetched steps sends many input
+  // events a frame, each would otherwise draw the whole mesh
+  function drawSoon() {
+    const v = state.views;
+    if (v.drawQueued) return;
+    v.drawQueued = true;
+    requestAnimationFrame(() => {
+      v.drawQueued = false;
+      if (v === state.views) drawMap();
+    });
   }
 
   async function fetchStep(k) {
@@ -1321,6 +1345,10 @@
       return;
     }
     if (!state.curveFinal && answer.data.files.some((f) => f.path === "load_displacement.csv")) loadCurve(job);
+    if (id === state.selected && answer.data.files.some((f) => f.path === "fields/mesh.h5")) {
+      state.views.meshListed = true;
+      maybeRefreshViews(job);
+    }
     for (const file of answer.data.files) {
       const li = document.createElement("li");
       const a = document.createElement("a");
