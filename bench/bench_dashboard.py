@@ -11,9 +11,10 @@ top), waits for it, then opens the dashboard in Debian's headless Chromium
 * slider → map drawn, per step not yet fetched (``--scrub`` steps spread over the run,
   each one moved to and waited for: the page's ``data-drawn-ms``, from the input event to
   the end of the draw), and per step already fetched (a redraw from the cache);
-* a drag: every step from 0 to the last as fast as input events come (one script), the
-  time until the last is drawn and how many ``/fields/{step}`` requests it made (the page
-  asks for one step at a time, the newest wish next, so a drag does not queue one per step);
+* a drag: every step from 0 to the one before the last as fast as input events come (one
+  script, before anything else is fetched), the time until that step is drawn and how many
+  ``/fields/{step}`` requests it made (the page asks for one step at a time, the newest
+  wish next, so a drag does not queue one per step);
 * JS long tasks (``PerformanceObserver('longtask')``, > 50 ms) during the scrubbing;
 * the ``GET /jobs/{id}/fields/{step}`` response sizes and times (urllib, outside the page).
 
@@ -158,7 +159,7 @@ s.dispatchEvent(new Event('input'));
 """
 DRAG = """
 const s = document.getElementById('step-slider');
-for (let k = 0; k <= Number(s.max); k++) {
+for (let k = 0; k <= arguments[0]; k++) {
   s.value = k;
   s.dispatchEvent(new Event('input'));
 }
@@ -210,21 +211,24 @@ def in_browser(port: int, job_id: str, n_steps: int, scrub: int, profile: Path) 
         wait_for(driver, lambda: map_data(driver, "firstMs"), "the first draw")
         first = float(map_data(driver, "firstMs"))
         driver.execute_script("document.getElementById('map-section').scrollIntoView()")
+        # a drag first: every step from 0 to the one before the last (none fetched yet)
+        # in one script, faster than any hand; then the steps fetched, once all is quiet
         driver.execute_script("window.benchLong.length = 0")
-        # steps not fetched yet, spread over the run, the last (drawn first) left out
-        wanted = sorted({round(i * (n_steps - 2) / max(1, scrub - 1)) for i in range(scrub)})
+        last = n_steps - 2
+        before = driver.execute_script(FIELD_REQUESTS)  # the first draw's
+        t = time.perf_counter()
+        driver.execute_script(DRAG, last)
+        wait_for(driver, lambda: map_data(driver, "step") == str(last), "the drag's last step")
+        drag_s = time.perf_counter() - t
+        time.sleep(1.0)
+        requests = driver.execute_script(FIELD_REQUESTS) - before
+        long_drag = driver.execute_script("return window.benchLong.slice()")
+        # steps not fetched yet, spread over the run, one by one; then ten of them again
+        driver.execute_script("window.benchLong.length = 0")
+        wanted = sorted({1 + round(i * (n_steps - 4) / max(1, scrub - 1)) for i in range(scrub)})
         fresh = [slide_and_wait(driver, k) for k in wanted]
         cached = [slide_and_wait(driver, k) for k in wanted[:10]]
         long_scrub = driver.execute_script("return window.benchLong.slice()")
-        driver.execute_script("window.benchLong.length = 0")
-        before = driver.execute_script(FIELD_REQUESTS)
-        t = time.perf_counter()
-        driver.execute_script(DRAG)
-        last = n_steps - 1
-        wait_for(driver, lambda: map_data(driver, "step") == str(last), "the drag's last step")
-        drag_s = time.perf_counter() - t
-        requests = driver.execute_script(FIELD_REQUESTS) - before
-        long_drag = driver.execute_script("return window.benchLong.slice()")
         console = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
     finally:
         driver.quit()
@@ -244,7 +248,7 @@ def in_browser(port: int, job_id: str, n_steps: int, scrub: int, profile: Path) 
         "slider_fresh_step": {"steps": len(fresh), **stats(fresh)},
         "slider_cached_step": {"steps": len(cached), **stats(cached)},
         "drag_all_steps": {
-            "input_events": n_steps,
+            "input_events": n_steps - 1,
             "seconds_to_last_drawn": round(drag_s, 2),
             "fields_requests": requests,
         },

@@ -76,10 +76,12 @@ def _choose(driver, select_id, value):
 
 
 def _shot(driver, element_id, name):
+    """The picture of one part of the page (the element alone, not the window)."""
     if os.environ.get("FE2DEM_SCREENSHOT_DIR"):
-        driver.execute_script(f"document.getElementById('{element_id}').scrollIntoView()")
-        time.sleep(0.3)
-        Path(os.environ["FE2DEM_SCREENSHOT_DIR"], name).write_bytes(driver.get_screenshot_as_png())
+        element = driver.find_element(By.ID, element_id)
+        driver.execute_script("arguments[0].scrollIntoView()", element)
+        time.sleep(0.3)  # the chart's and the canvas's last frame
+        Path(os.environ["FE2DEM_SCREENSHOT_DIR"], name).write_bytes(element.screenshot_as_png)
 
 
 @pytest.fixture(scope="module")

@@ -1148,6 +1148,7 @@
     drawPath(answer.data);
   }
 
+  const STEP_INCRS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000];
   const PATH_SERIES = [
     ["sigma_xx", "σxx", "#1f5fbf"],
     ["sigma_yy", "σyy", "#41ab5d"],
@@ -1173,7 +1174,10 @@
         width: 560,
         height: 320,
         scales: { x: { time: false } },
-        axes: [{ label: "step", values: ticks }, { label: "stress", values: ticks, size: 70 }],
+        axes: [
+          { label: "step", values: ticks, incrs: STEP_INCRS }, // whole steps only
+          { label: "stress", values: ticks, size: 70 },
+        ],
         series: [{ label: "step" }, ...PATH_SERIES.map(([, label, stroke]) => ({ label: label, stroke: stroke, width: 2 }))],
       },
       data,
