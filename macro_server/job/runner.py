@@ -16,7 +16,9 @@ Output contract (``DIR/result.json``)::
                 "attempts": k, "rve_fallbacks": f, "rve_solves_avoided": a,
                 "rve_iterations": i, "rve_path_springs": s,
                 "reactions": {"<node set>": [Rx, Ry]},
-                "displacements": {"<node set>": [ux, uy]}}, ...],
+                "displacements": {"<node set>": [ux, uy]},
+                "rejected": [{"lam_from": a, "lam_to": b, "iterations": n,
+                              "message": str}, ...] (only when some were)}, ...],
      "gauss": {"x": [...], "y": [...], "F": [...], "P": [...], "sigma": [...],
                "dev_strain": [...], "vol_strain": [...]}}
 
@@ -36,6 +38,8 @@ bench/bench_predictor.py: a run does not relax twice to know them), ``wall_s`` t
 absent from the unloaded step and from steps written before the line search).
 The totals of the job over all steps are ``rve_solves_avoided``, ``rve_iterations`` and
 ``rve_path_springs`` of result.json.
+``rejected`` lists the attempts rejected (and cut back) since the previous accepted step:
+the load factors of the attempt, its iterations and the solver's reason.
 ``gauss`` is the last converged step; ``displacements`` the mean displacement of each
 Dirichlet node set.
 
@@ -446,6 +450,7 @@ class JobRun:
         self.steps: list[dict] = []
         self.new_steps = 0
         self.tally = _StepTally()
+        self.dlam_min = 0.0  # the cut-back floor (solve)
 
     # -- set-up
     def tell(self, **changes) -> None:
@@ -519,7 +524,7 @@ class JobRun:
         self.fields = FieldWriter(self.out, self.mesh, fresh=not resume)
         steps_nominal = job.solver.steps
         self.targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
-        dlam_min = job.solver.min_step / steps_nominal
+        dlam_min = self.dlam_min = job.solver.min_step / steps_nominal
 
         start, next_step = self._resume() if resume else self._fresh_start()
         self.tell(phase="solving")
@@ -693,9 +698,15 @@ class JobRun:
                     "message": reason,
                 }
             )
+            size = abs(record.lam_to - record.lam_from)
+            then = (
+                "at the smallest step (solver.min_step): the run stops"
+                if size <= self.dlam_min * (1.0 + 1e-12)
+                else f"cut back to Δλ {record.next_step:.3g}"
+            )
             self.tell(
                 message=f"step {step} rejected at λ {record.lam_from:.6g} → "
-                f"{record.lam_to:.6g}: {reason}; cut back to Δλ {record.next_step:.3g}"
+                f"{record.lam_to:.6g}: {reason}; {then}"
             )
             return
         u = record.result.u
