@@ -10,7 +10,9 @@ slider's range, the step and λ, the colour bar's min/max, the category legend o
 the messages panel lists the accepted steps, a click on an element shows its Gauss point
 nearest to the click: its RVE drawn (pixels, ``data-particles`` = the API's count, at the
 map's step) and its stress path chart. One job serves every check (the machine has 2
-cores). The console stays clean.
+cores). A neo-Hookean job cut back on most steps (in-process, ``LocalApi``): its rejected
+steps ringed on the curve and listed, the map at displacement × 0, a point's stress path and
+the note that it has no RVE (none asked for). The console stays clean.
 
 ``FE2DEM_SCREENSHOT_DIR=docs/figures`` writes the pictures of the map
 (``dashboard_fields.png``) and of the Gauss-point view (``dashboard_rve.png``).
@@ -18,6 +20,7 @@ cores). The console stays clean.
 
 import base64
 import io
+import json
 import os
 import time
 import tomllib
@@ -29,6 +32,8 @@ from PIL import Image
 from selenium.webdriver.common.action_chains import ActionChains
 from selenium.webdriver.common.by import By
 from test_api import Client
+from test_api_hardening import LocalApi
+from test_api_toml import neo_hooke_toml
 from test_dashboard import JOB_WAIT_S, _open, _row, _row_state, _text, _wait, local_app
 
 from browser import drain, only_the_service
@@ -260,3 +265,63 @@ def test_a_click_on_an_element_shows_its_gauss_points_rve_and_stress_path(
     console, urls = drain(browser)
     assert console == [], console
     only_the_service(urls, local_app)
+
+
+def test_a_job_with_rejected_steps_marks_them_and_has_no_rve_to_show(browser, tmp_path):
+    """A neo-Hookean job whose Newton (at most 3 iterations) is cut back on most steps: the
+    curve rings every step accepted after rejected attempts and the messages list the
+    rejections; its map scales the displacement; a click shows the point's stress path and,
+    without asking for an RVE, the note that the job has none."""
+    text = neo_hooke_toml("rejected", 2)
+    text = text.replace("steps = 2", "steps = 2\nmax_iter = 3").replace("0.3", "0.6")
+    with LocalApi(tmp_path / "store") as api:
+        status, _, body = api.client.request(
+            "POST", "/jobs/toml", raw=text.encode(), headers={"Content-Type": "application/toml"}
+        )
+        assert status == 201, body
+        job_id = json.loads(body)["id"]
+        api.client.wait(job_id)
+        steps = api.client.json("GET", f"/jobs/{job_id}/fields")["steps"]
+        marked = [s["step"] for s in steps if s["rejected"]]
+        messages = api.client.json("GET", f"/jobs/{job_id}/messages")["messages"]
+        rejections = [m for m in messages if m["kind"] == "rejected"]
+        assert len(marked) >= 2 and rejections, (steps, messages)
+        _open(browser, api.port)
+        _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+        browser.execute_script(
+            f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+        )
+        _wait(browser, lambda: _data(browser, "curve", "rejected") == str(len(marked)), "rings")
+        ringed = browser.execute_script(
+            "const c = window.fe2demDashboard.state.chart;"
+            "return c.data[2].filter(y => y !== null).length"
+        )
+        assert ringed == len(marked)
+        _wait(
+            browser,
+            lambda: _data(browser, "messages", "count") == str(len(messages)),
+            "the messages",
+        )
+        shown = browser.find_elements(By.CSS_SELECTOR, "#messages li[data-kind='rejected']")
+        assert [li.get_attribute("data-step") for li in shown] == [
+            str(m["step"]) for m in rejections
+        ]
+        _wait(browser, lambda: _data(browser, "map", "step") == str(len(steps) - 1), "the map")
+        # displacement × 0: the reference mesh
+        draws = int(_data(browser, "map", "draws"))
+        browser.execute_script(
+            "const s = document.getElementById('disp-scale'); s.value = '0';"
+            "s.dispatchEvent(new Event('input'))"
+        )
+        _wait(browser, lambda: int(_data(browser, "map", "draws")) > draws, "the redraw")
+        nodes = api.client.json("GET", f"/jobs/{job_id}/mesh")["nodes"]
+        assert browser.execute_script("return window.fe2demDashboard.state.views.xy") == nodes
+        _click_point(browser, 0, 0)
+        _wait(browser, lambda: _data(browser, "point-section", "point") == "0", "the point")
+        _wait(browser, lambda: _data(browser, "path-chart", "points") == str(len(steps)), "path")
+        assert _text(browser, "rve-note") == f"job {job_id} has no RVEs (material neo_hooke)"
+        assert not browser.find_element(By.ID, "rve").is_displayed()
+        console, urls = drain(browser)
+        assert console == [], console
+        assert not any("/rve/" in url for url in urls), urls
+        only_the_service(urls, api.port)
