@@ -656,6 +656,7 @@
       selectedAt: performance.now(),
       first: true,
       frame: null, // the map's world → canvas transform
+      xy: null, // the nodes as drawn (deformed × the scale)
       point: null, // the selected Gauss point
       path: null, // GET /gauss/{point}
       pathChart: null,
