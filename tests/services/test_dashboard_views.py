@@ -12,7 +12,8 @@ nearest to the click: its RVE drawn (pixels, ``data-particles`` = the API's coun
 map's step) and its stress path chart. One job serves every check (the machine has 2
 cores). A neo-Hookean job cut back on most steps (in-process, ``LocalApi``): its rejected
 steps ringed on the curve and listed, the map at displacement × 0, a point's stress path and
-the note that it has no RVE (none asked for). The console stays clean.
+the note that it has no RVE (none asked for). An RVE job of ellipses in a D frame: its
+frame particles highlighted. The console stays clean.
 
 ``FE2DEM_SCREENSHOT_DIR=docs/figures`` writes the pictures of the map
 (``dashboard_fields.png``) and of the Gauss-point view (``dashboard_rve.png``).
@@ -325,3 +326,37 @@ def test_a_job_with_rejected_steps_marks_them_and_has_no_rve_to_show(browser, tm
         assert console == [], console
         assert not any("/rve/" in url for url in urls), urls
         only_the_service(urls, api.port)
+
+
+def test_an_ellipse_rve_in_a_frame_shows_its_frame_particles(browser, local_app):
+    """An RVE job of ellipses in a D frame (one step): the RVE view draws ellipses and
+    highlights the frame's particles (their fill among the canvas's colours, their count
+    that of the API's frame)."""
+    client = Client(local_app)
+    material = 'shape = "ellipse"\nbc = "D"'
+    body = tomllib.loads(job_toml(steps=1, name="framed", material=material))
+    job_id = client.json("POST", "/jobs", body, expect=201)["id"]
+    deadline = time.monotonic() + JOB_WAIT_S
+    while client.json("GET", f"/jobs/{job_id}")["state"] in ("queued", "running"):
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    assert client.json("GET", f"/jobs/{job_id}")["state"] == "done"
+    _open(browser, local_app)
+    _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+    browser.execute_script(
+        f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+    )
+    _wait(browser, lambda: _data(browser, "map", "step") == "1", "the map")
+    _click_point(browser, 0, 1)
+    point = int(_wait(browser, lambda: _data(browser, "point-section", "point"), "the point"))
+    rve = client.json("GET", f"/jobs/{job_id}/rve/{point}?step=1")
+    assert rve["shape"] == "ellipse" and rve["frame"]["constraint"] == "D", rve["frame"]
+    n = len(rve["particles"]["x"])
+    _wait(browser, lambda: _data(browser, "rve", "particles") == str(n), "the RVE drawn")
+    assert _data(browser, "rve", "shape") == "ellipse"
+    assert _data(browser, "rve", "framed") == str(len(rve["frame"]["particles"]))
+    colours = _colours(browser, 30, "rve")
+    assert {(242, 193, 78), (223, 227, 234)} <= colours, colours  # frame and inner fills
+    assert "frame D" in _text(browser, "rve-note")
+    console, _ = drain(browser)
+    assert console == [], console

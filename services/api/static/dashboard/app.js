@@ -1282,6 +1282,8 @@
     ctx.setTransform(1, 0, 0, 1, 0, 0);
     canvas.dataset.particles = String(p.x.length);
     canvas.dataset.contacts = String(chains);
+    canvas.dataset.shape = snap.shape;
+    canvas.dataset.framed = String(framed.size);
     canvas.dataset.step = String(snap.step);
     const s = snap.sigma;
     $("rve-note").textContent =
