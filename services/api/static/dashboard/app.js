@@ -1160,31 +1160,68 @@
 
   function drawPath(path) {
     const box = $("path-chart");
+    const kind = $("path-kind").value;
     box.dataset.points = String(path.steps.length);
-    $("path-axes").textContent =
-      "Cauchy stress and p, q against the step (" + path.steps.length + " steps; at X = " + fmt(path.x, 3) + ", Y = " + fmt(path.y, 3) + ")";
+    box.dataset.kind = kind;
+    const where = " (" + path.steps.length + " steps; at X = " + fmt(path.x, 3) + ", Y = " + fmt(path.y, 3) + ")";
+    $("path-axes").textContent = (kind === "qp" ? "q against p" : "Cauchy stress and p, q against the step") + where;
     if (!window.uPlot) return;
-    const data = [path.steps, ...PATH_SERIES.map(([key]) => path[key] || path.steps.map(() => null))];
     const v = state.views;
-    if (v.pathChart) {
+    const data = kind === "qp" ? qpData(path) : [path.steps, ...PATH_SERIES.map(([key]) => path[key] || path.steps.map(() => null))];
+    if (v.pathChart && v.pathChart.fe2demKind === kind) {
       v.pathChart.setData(data);
       return;
     }
-    v.pathChart = new window.uPlot(
-      {
-        width: 560,
-        height: 320,
-        scales: { x: { time: false } },
-        axes: [
-          { label: "step", values: ticks, incrs: STEP_INCRS }, // whole steps only
-          { label: "stress", values: ticks, size: 70 },
-        ],
-        series: [{ label: "step" }, ...PATH_SERIES.map(([, label, stroke]) => ({ label: label, stroke: stroke, width: 2 }))],
-      },
-      data,
-      box
-    );
+    if (v.pathChart) v.pathChart.destroy();
+    v.pathChart = new window.uPlot(kind === "qp" ? qpOptions() : stepOptions(), data, box);
+    v.pathChart.fe2demKind = kind;
   }
+
+  function stepOptions() {
+    return {
+      width: 560,
+      height: 320,
+      scales: { x: { time: false } },
+      axes: [
+        { label: "step", values: ticks, incrs: STEP_INCRS }, // whole steps only
+        { label: "stress", values: ticks, size: 70 },
+      ],
+      series: [{ label: "step" }, ...PATH_SERIES.map(([, label, stroke]) => ({ label: label, stroke: stroke, width: 2 }))],
+    };
+  }
+
+  // q against p: the path in step order, not sorted by p (uPlot's mode 2, x and y per
+  // series); the steps with a null p or q left out
+  function qpData(path) {
+    const keep = path.steps.map((_, k) => k).filter((k) => Number.isFinite(path.pressure[k]) && Number.isFinite(path.q[k]));
+    return [null, [keep.map((k) => path.pressure[k]), keep.map((k) => path.q[k])]];
+  }
+
+  function qpOptions() {
+    return {
+      mode: 2,
+      width: 560,
+      height: 320,
+      scales: { x: { time: false } },
+      axes: [{ label: "p", values: ticks }, { label: "q", values: ticks, size: 70 }],
+      series: [
+        {},
+        {
+          label: "q–p",
+          stroke: "#d7301f",
+          width: 2,
+          paths: window.uPlot.paths.linear(),
+          facets: [{ scale: "x", auto: true }, { scale: "y", auto: true }],
+        },
+      ],
+      legend: { show: false },
+    };
+  }
+
+  $("path-kind").addEventListener("input", () => {
+    const v = state.views;
+    if (v.path) drawPath(v.path);
+  });
 
   // the RVE of the selected point at the map's step; one request at a time, the newest
   // wish after it
