@@ -20,6 +20,7 @@ frame particles highlighted. The console stays clean.
 """
 
 import base64
+import contextlib
 import io
 import json
 import os
@@ -37,7 +38,7 @@ from test_api_hardening import LocalApi
 from test_api_toml import neo_hooke_toml
 from test_dashboard import JOB_WAIT_S, _open, _row, _row_state, _text, _wait, local_app
 
-from browser import drain, only_the_service
+from browser import HEIGHT, WIDTH, drain, only_the_service
 from helpers import job_toml
 
 pytestmark = pytest.mark.zenoh  # `fe2dem api --workers 1`: its router and worker
@@ -217,7 +218,8 @@ def _click_point(driver, element, corner):
         const c = p.reduce((a, q) => [a[0] + q[0] / m, a[1] + q[1] / m], [0, 0]);
         const x = (p[i][0] + c[0]) / 2, y = (p[i][1] + c[1]) / 2;
         const canvas = document.getElementById('map');
-        return [x, y, f.ox + f.s * x - canvas.width / 2, f.oy - f.s * y - canvas.height / 2];
+        return [x, y, f.ox + f.s * x - canvas.clientWidth / 2,
+                f.oy - f.s * y - canvas.clientHeight / 2];
         """,
         element,
         corner,
@@ -280,14 +282,33 @@ def test_a_click_on_an_element_shows_its_gauss_points_rve_and_stress_path(
     only_the_service(urls, local_app)
 
 
+@contextlib.contextmanager
+def _device_pixels(driver, ratio):
+    """The browser's window at ``ratio`` device pixels per CSS pixel, then at 1 again."""
+
+    def metrics(r):
+        driver.execute_cdp_cmd(
+            "Emulation.setDeviceMetricsOverride",
+            {"width": WIDTH, "height": HEIGHT, "deviceScaleFactor": r, "mobile": False},
+        )
+
+    metrics(ratio)
+    try:
+        yield
+    finally:
+        metrics(1)
+
+
 def test_a_job_with_rejected_steps_marks_them_and_has_no_rve_to_show(browser, tmp_path):
     """A neo-Hookean job whose Newton (at most 3 iterations) is cut back on most steps: the
     curve rings every step accepted after rejected attempts and the messages list the
     rejections; its map scales the displacement; a click shows the point's stress path and,
-    without asking for an RVE, the note that the job has none."""
+    without asking for an RVE, the note that the job has none. On a screen of 2 device
+    pixels per CSS pixel: the map's canvas has twice the pixels, and the click still picks
+    the point under it."""
     text = neo_hooke_toml("rejected", 2)
     text = text.replace("steps = 2", "steps = 2\nmax_iter = 3").replace("0.3", "0.6")
-    with LocalApi(tmp_path / "store") as api:
+    with LocalApi(tmp_path / "store") as api, _device_pixels(browser, 2):
         status, _, body = api.client.request(
             "POST", "/jobs/toml", raw=text.encode(), headers={"Content-Type": "application/toml"}
         )
@@ -329,6 +350,11 @@ def test_a_job_with_rejected_steps_marks_them_and_has_no_rve_to_show(browser, tm
         _wait(browser, lambda: int(_data(browser, "map", "draws")) > draws, "the redraw")
         nodes = api.client.json("GET", f"/jobs/{job_id}/mesh")["nodes"]
         assert browser.execute_script("return window.fe2demDashboard.state.views.xy") == nodes
+        size = browser.execute_script(
+            "const c = document.getElementById('map');"
+            "return [c.width, c.height, c.clientWidth, c.clientHeight, devicePixelRatio]"
+        )
+        assert size[4] == 2 and size[:2] == [2 * size[2], 2 * size[3]], size
         _click_point(browser, 0, 0)
         _wait(browser, lambda: _data(browser, "point-section", "point") == "0", "the point")
         _wait(browser, lambda: _data(browser, "path-chart", "points") == str(len(steps)), "path")

@@ -636,6 +636,7 @@
   const CATEGORY_COLOURS = ["#2c7fb8", "#f0a202", "#d7301f", "#7a0177", "#41ab5d", "#636363"];
   const NO_VALUE = "#c8ccd4"; // a null (NaN) value
   const MAP_BACKGROUND = "#ffffff";
+  const RVE_SIZE = 380; // CSS pixels of the RVE's square canvas
 
   function newViews() {
     return {
@@ -892,6 +893,23 @@
     return mesh.nodes.map(([x, y], n) => [x + scale * u[n][0], y + scale * u[n][1]]);
   }
 
+  // a canvas of width × height CSS pixels backed by as many device pixels (sharp on a
+  // high-density screen); everything is drawn in CSS pixels through the context's transform
+  function fitCanvas(canvas, width, height) {
+    const dpr = window.devicePixelRatio || 1;
+    const [w, h] = [Math.round(width * dpr), Math.round(height * dpr)];
+    if (canvas.width !== w) canvas.width = w;
+    if (canvas.height !== h) canvas.height = h;
+    canvas.style.width = width + "px";
+    canvas.style.height = height + "px";
+    canvas.fe2demSize = [width, height];
+    return dpr;
+  }
+
+  function cssSize(canvas) {
+    return canvas.fe2demSize || [canvas.width, canvas.height];
+  }
+
   // world → canvas: the deformed and the reference mesh fit, y up, equal scales
   function mapFrame(canvas, mesh, xy) {
     let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
@@ -902,9 +920,10 @@
       y1 = Math.max(y1, p[1]);
     }
     const pad = 16;
-    const s = Math.min((canvas.width - 2 * pad) / (x1 - x0 || 1), (canvas.height - 2 * pad) / (y1 - y0 || 1));
-    const ox = pad + (canvas.width - 2 * pad - s * (x1 - x0)) / 2 - s * x0;
-    const oy = canvas.height - pad - (canvas.height - 2 * pad - s * (y1 - y0)) / 2 + s * y0;
+    const [W, H] = cssSize(canvas);
+    const s = Math.min((W - 2 * pad) / (x1 - x0 || 1), (H - 2 * pad) / (y1 - y0 || 1));
+    const ox = pad + (W - 2 * pad - s * (x1 - x0)) / 2 - s * x0;
+    const oy = H - pad - (H - 2 * pad - s * (y1 - y0)) / 2 + s * y0;
     return { s: s, ox: ox, oy: oy };
   }
 
@@ -919,8 +938,7 @@
     const width = Math.max(320, Math.min(800, (canvas.parentElement.clientWidth || 900) - 180));
     const aspect = (y1 - y0) / (x1 - x0 || 1);
     const height = Math.round(Math.max(200, Math.min(520, width * aspect + 40)));
-    if (canvas.width !== width) canvas.width = width;
-    if (canvas.height !== height) canvas.height = height;
+    return fitCanvas(canvas, width, height);
   }
 
   function polygon(ctx, frame, points) {
@@ -948,7 +966,7 @@
     const mesh = v.mesh;
     if (!mesh || !data) return;
     const canvas = $("map");
-    sizeMap(canvas, mesh);
+    const dpr = sizeMap(canvas, mesh);
     const name = $("field-select").value;
     const info = fieldInfo(name);
     const where = $("field-where").value;
@@ -962,8 +980,9 @@
     v.frame = frame;
     v.xy = xy;
     const ctx = canvas.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
     ctx.fillStyle = MAP_BACKGROUND;
-    ctx.fillRect(0, 0, canvas.width, canvas.height);
+    ctx.fillRect(0, 0, ...cssSize(canvas));
     const per = mesh.gauss_per_element;
     ctx.lineWidth = 0.5;
     mesh.outline.forEach((corners, e) => {
@@ -1095,8 +1114,10 @@
     if (!v.frame || !data) return null;
     const canvas = $("map");
     const box = canvas.getBoundingClientRect();
-    const px = ((event.clientX - box.left) * canvas.width) / box.width;
-    const py = ((event.clientY - box.top) * canvas.height) / box.height;
+    // CSS pixels of the drawing, from the content box's corner (inside the border)
+    const [W, H] = cssSize(canvas);
+    const px = ((event.clientX - box.left - canvas.clientLeft) * W) / canvas.clientWidth;
+    const py = ((event.clientY - box.top - canvas.clientTop) * H) / canvas.clientHeight;
     const at = [(px - v.frame.ox) / v.frame.s, (v.frame.oy - py) / v.frame.s];
     const mesh = v.mesh;
     const e = mesh.outline.findIndex((corners) => inside(at, corners.map((n) => v.xy[n])));
@@ -1265,9 +1286,10 @@
     corners.forEach(([x, y]) => grow(x, y, 0));
     p.x.forEach((x, i) => grow(x, p.y[i], Math.max(p.a[i], p.b[i])));
     const pad = 8;
-    const s = Math.min((canvas.width - 2 * pad) / (x1 - x0 || 1), (canvas.height - 2 * pad) / (y1 - y0 || 1));
-    const ox = canvas.width / 2 - (s * (x0 + x1)) / 2;
-    const oy = canvas.height / 2 + (s * (y0 + y1)) / 2;
+    const [W, H] = cssSize(canvas);
+    const s = Math.min((W - 2 * pad) / (x1 - x0 || 1), (H - 2 * pad) / (y1 - y0 || 1));
+    const ox = W / 2 - (s * (x0 + x1)) / 2;
+    const oy = H / 2 + (s * (y0 + y1)) / 2;
     return { s: s, ox: ox, oy: oy, corners: corners };
   }
 
@@ -1276,13 +1298,14 @@
   function drawRve(snap) {
     const canvas = $("rve");
     canvas.hidden = false;
+    const dpr = fitCanvas(canvas, RVE_SIZE, RVE_SIZE);
     const ctx = canvas.getContext("2d");
     const f = rveFrame(canvas, snap);
-    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
     ctx.fillStyle = MAP_BACKGROUND;
-    ctx.fillRect(0, 0, canvas.width, canvas.height);
-    ctx.setTransform(f.s, 0, 0, -f.s, f.ox, f.oy);
-    const px = 1 / f.s; // one pixel in world units
+    ctx.fillRect(0, 0, RVE_SIZE, RVE_SIZE);
+    ctx.setTransform(dpr * f.s, 0, 0, -dpr * f.s, dpr * f.ox, dpr * f.oy);
+    const px = 1 / f.s; // one CSS pixel in world units
     const p = snap.particles;
     const framed = new Set(snap.frame ? snap.frame.particles : []);
     ctx.lineWidth = px;
