@@ -177,6 +177,11 @@ def test_the_map_draws_the_field_with_its_colour_bar_and_changes_with_field_and_
     # strain field growing in proportion keeps its pattern; its range says the step)
     high1 = float(_text(browser, "legend-max"))
     assert high1 < high, (high1, high)
+    # over the newest step's range: step 4's max on the bar, step 1's strains darker
+    _choose(browser, "field-range", "newest")
+    _wait(browser, lambda: float(_text(browser, "legend-max")) == high, "the newest range")
+    assert _data(browser, "map", "step") == "1" and _colours(browser) != last
+    _choose(browser, "field-range", "step")
     _slide(browser, STEPS)
     _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the last step again")
     console, urls = drain(browser)

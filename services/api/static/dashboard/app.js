@@ -859,7 +859,7 @@
     v.movedAt = performance.now();
     showStep(Number(slider.value));
   });
-  for (const id of ["field-select", "field-where", "disp-scale"]) {
+  for (const id of ["field-select", "field-where", "field-range", "disp-scale"]) {
     $(id).addEventListener("input", () => drawMap());
   }
 
@@ -973,7 +973,7 @@
     const scale = Math.max(0, Number($("disp-scale").value) || 0);
     const perGauss = where === "gauss" && data.gauss[name] !== undefined;
     const values = (perGauss ? data.gauss : data.element)[name] || [];
-    const [lo, hi] = range(values);
+    const [lo, hi] = colourRange(data, name, perGauss, values);
     const colour = info.kind === "category" ? categoryColour : (x) => (x === null ? NO_VALUE : colourOf(hi > lo ? (x - lo) / (hi - lo) : 0.5));
     const xy = deformed(mesh, data.u, scale);
     const frame = mapFrame(canvas, mesh, xy);
@@ -1012,6 +1012,15 @@
     if (v.point !== null) markPoint(ctx, frame, mesh, data.u, scale);
     drawLegend(info, lo, hi, values);
     noteDrawn(canvas, data, name);
+  }
+
+  // the colours' range: the drawn step's, or the newest step's (fetched first: the slider
+  // starts there), so that scrubbing shows the field grow; values beyond it are clamped
+  function colourRange(data, name, perGauss, values) {
+    const v = state.views;
+    const newest = v.cache.get(v.steps.length - 1);
+    if ($("field-range").value !== "newest" || !newest) return range(values);
+    return range((perGauss ? newest.gauss : newest.element)[name] || values);
   }
 
   function mean(xs) {
