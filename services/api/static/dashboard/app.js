@@ -379,6 +379,7 @@
     state.curveStep = -1;
     state.curveFinal = false;
     state.rows = [];
+    resetViews();
     drawCurve();
     $("files").replaceChildren();
     $("files-section").hidden = true;
@@ -422,6 +423,8 @@
     const started = p.phase === "solving" && (p.step >= 1 || p.iteration >= 1);
     if (job.state === "running" && started && p.step > state.curveStep) loadCurve(job);
     if (TERMINAL.has(job.state) && $("files-section").hidden) loadFiles(job);
+    $("solver-live").textContent = p.message ? "solver: " + p.message : "";
+    maybeRefreshViews(job);
   }
 
   $("cancel").addEventListener("click", () => {
@@ -579,8 +582,11 @@
     }
     // uPlot wants x ascending: order the points by displacement (a monotonic loading)
     const order = xs.map((_, k) => k).sort((a, b) => xs[a] - xs[b]);
-    const data = [order.map((k) => xs[k]), order.map((k) => ys[k])];
+    // the steps accepted after rejected attempts: a third series, points only
+    const marked = order.map((k) => (rejectedAt(rows[k].step) > 0 ? ys[k] : null));
+    const data = [order.map((k) => xs[k]), order.map((k) => ys[k]), marked];
     box.dataset.points = String(rows.length);
+    box.dataset.rejected = String(marked.filter((y) => y !== null).length);
     $("curve-axes").textContent = rows.length ? yLabel + " against " + xLabel + " (" + rows.length + " accepted steps)" : "no accepted step yet";
     if (!window.uPlot) return;
     const width = Math.max(300, Math.min(box.clientWidth || 700, 1000));
@@ -598,13 +604,806 @@
           { label: xLabel, values: ticks },
           { label: yLabel, values: ticks, size: 70 },
         ],
-        series: [{ label: xLabel }, { label: yLabel, stroke: "#1f5fbf", width: 2, points: { show: true, size: 6 } }],
+        series: [
+          { label: xLabel },
+          { label: yLabel, stroke: "#1f5fbf", width: 2, points: { show: true, size: 6 } },
+          {
+            label: "after rejected attempts",
+            stroke: "#b3261e",
+            paths: () => null,
+            points: { show: true, size: 12, width: 2, fill: "rgba(0,0,0,0)" },
+          },
+        ],
         legend: { show: true },
       },
       data,
       box
     );
     state.chart.fe2demAxes = xLabel + "|" + yLabel;
+  }
+
+  // ------------------------------------------------------------------ the views of a job
+  // (issue 16): the field map on the mesh, the solver messages, one Gauss point's RVE and
+  // stress path. Everything comes from GET /jobs/{id}/mesh, /fields, /fields/{step},
+  // /messages, /gauss/{point} and /rve/{point}; it is refreshed when a step is accepted.
+  const VIEWS_RETRY_MS = 1000; // a running job without a mesh file yet: ask again at most so often
+  const FIELD_CACHE = 400; // step answers kept (a 512-element job's is a few hundred kB)
+  // viridis at 10 stops (perceptually uniform, readable in grey and by colour-blind eyes)
+  const VIRIDIS = [
+    [68, 1, 84], [72, 40, 120], [62, 74, 137], [49, 104, 142], [38, 130, 142],
+    [31, 158, 137], [53, 183, 121], [109, 205, 89], [180, 222, 44], [253, 231, 37],
+  ];
+  const CATEGORY_COLOURS = ["#2c7fb8", "#f0a202", "#d7301f", "#7a0177", "#41ab5d", "#636363"];
+  const NO_VALUE = "#c8ccd4"; // a null (NaN) value
+  const MAP_BACKGROUND = "#ffffff";
+  const RVE_SIZE = 380; // CSS pixels of the RVE's square canvas
+
+  function newViews() {
+    return {
+      mesh: null,
+      steps: [], // GET /fields' steps
+      fields: [], // GET /fields' fields
+      cache: new Map(), // step → GET /fields/{step}
+      want: -1, // the slider's step
+      drawn: -1, // the step on the canvas
+      follow: true, // the slider follows the newest step (until the user moves it)
+      known: -1, // the newest step the index was loaded for
+      final: false, // a finished job's views are loaded (nothing more to fetch)
+      loading: false,
+      again: false,
+      triedAt: 0,
+      stepLoading: false,
+      movedAt: 0, // performance.now() of the last slider move (the bench's draw time)
+      selectedAt: performance.now(),
+      first: true,
+      frame: null, // the map's world → canvas transform
+      xy: null, // the nodes as drawn (deformed × the scale)
+      point: null, // the selected Gauss point
+      path: null, // GET /gauss/{point}
+      pathChart: null,
+      rveKey: "",
+      rveLoading: false,
+      rveless: false, // a job without RVEs (neo-Hooke): no RVE is asked for
+      drawQueued: false,
+      meshListed: false, // the finished job's result lists fields/mesh.h5
+    };
+  }
+  state.views = newViews();
+
+  function jobUrl(id, tail) {
+    return "/jobs/" + encodeURIComponent(id) + tail;
+  }
+
+  // called with every status of the selected job: the index, the messages and the path
+  // are fetched again when a new step is accepted (not on every iteration's event)
+  function maybeRefreshViews(job) {
+    const v = state.views;
+    if (v.final || job.state === "queued") return;
+    const terminal = TERMINAL.has(job.state);
+    // the mesh file is there before step 0's fields (when the load CSV is, showStatus):
+    // asked for earlier it is a 404, an error in the console; a finished job's is
+    // asked for when its result lists it (loadFiles)
+    const p = job.progress;
+    const iterated = p.step >= 1 || p.iteration >= 1;
+    if (!terminal && !(p.phase === "solving" && iterated)) return;
+    if (terminal && !v.mesh && !v.meshListed && !iterated) return;
+    const newer = p.step > v.known || v.mesh === null;
+    if (!terminal && !newer) return;
+    if (!terminal && v.mesh === null && performance.now() - v.triedAt < VIEWS_RETRY_MS) return;
+    refreshViews(job);
+  }
+
+  async function refreshViews(job) {
+    const v = state.views;
+    if (v.loading) {
+      v.again = true;
+      return;
+    }
+    v.loading = true;
+    v.triedAt = performance.now();
+    try {
+      const step = job.progress.step;
+      // all three at once (a round trip less before the first draw); the index is shown
+      // once the mesh is there
+      const mesh = v.mesh ? null : loadMesh(job.id, v);
+      const index = api("GET", jobUrl(job.id, "/fields"));
+      await Promise.all([mesh, loadMessages(job.id)]);
+      if (v !== state.views || !v.mesh) return;
+      showIndex(await index, v);
+      if (v !== state.views) return;
+      v.known = Math.max(v.known, step);
+      if (TERMINAL.has(job.state)) v.final = true;
+      if (v.point !== null) loadPath(job.id, v);
+    } finally {
+      v.loading = false;
+      if (v.again && v === state.views) {
+        v.again = false;
+        const now = state.jobs.find((j) => j.id === state.selected);
+        if (now) maybeRefreshViews(now);
+      }
+    }
+  }
+
+  // ---- the mesh and the index of steps and fields
+  async function loadMesh(id, v) {
+    const answer = await api("GET", jobUrl(id, "/mesh"));
+    if (v !== state.views) return;
+    if (answer.status !== 200) {
+      $("map-message").textContent = problem(answer);
+      return;
+    }
+    v.mesh = prepareMesh(answer.data);
+  }
+
+  // per element its corners and, when it has one Gauss point per corner, which corner
+  // each point is next to: the map then colours the quarter of the element at that
+  // corner by that point (a 2 × 1 mesh still shows 8 values)
+  function prepareMesh(mesh) {
+    const per = mesh.gauss_per_element;
+    mesh.quarters = mesh.outline.map((corners, e) => {
+      if (corners.length !== per) return null;
+      const taken = new Set();
+      const order = [];
+      for (let j = 0; j < per; j++) {
+        const [gx, gy] = mesh.gauss[e * per + j];
+        let best = -1;
+        let dist = Infinity;
+        corners.forEach((n, i) => {
+          const d = (mesh.nodes[n][0] - gx) ** 2 + (mesh.nodes[n][1] - gy) ** 2;
+          if (d < dist) [best, dist] = [i, d];
+        });
+        taken.add(best);
+        order.push(best);
+      }
+      return taken.size === per ? order : null;
+    });
+    return mesh;
+  }
+
+  function showIndex(answer, v) {
+    if (v !== state.views || answer.status !== 200) return;
+    v.steps = answer.data.steps;
+    v.fields = answer.data.fields;
+    fillFieldSelect(v.fields);
+    drawCurve(); // its markers of rejected attempts
+    const slider = $("step-slider");
+    const last = v.steps.length - 1;
+    $("map-section").hidden = last < 0;
+    if (last < 0) return;
+    slider.max = String(last);
+    if (v.follow || v.want < 0) {
+      slider.value = String(last);
+      showStep(last);
+    } else stepLabel();
+  }
+
+  function fillFieldSelect(fields) {
+    const select = $("field-select");
+    const keep = select.value || "dev_strain";
+    const names = fields.map((f) => f.name);
+    if ([...select.options].map((o) => o.value).join() === names.join()) return;
+    select.replaceChildren();
+    for (const f of fields) {
+      const option = document.createElement("option");
+      option.value = f.name;
+      option.textContent = f.label || f.name;
+      select.appendChild(option);
+    }
+    select.value = names.includes(keep) ? keep : names[0] || "";
+  }
+
+  function fieldInfo(name) {
+    return state.views.fields.find((f) => f.name === name) || { name: name, kind: "real" };
+  }
+
+  function stepLabel() {
+    const v = state.views;
+    const s = v.steps[v.want];
+    $("step-label").textContent = s
+      ? "step " + s.step + " of " + (v.steps.length - 1) + ", λ = " + fmt(s.load, 4) +
+        (s.rejected ? " (" + s.rejected + " rejected)" : "")
+      : "";
+  }
+
+  // ---- one step's fields: cached; while one is fetched only the newest wish waits, so a
+  // dragged slider does not queue a request per position
+  function showStep(k) {
+    const v = state.views;
+    v.want = k;
+    stepLabel();
+    if (v.cache.has(k)) {
+      drawSoon();
+      if (v.point !== null && !v.rveless) loadRve();
+      return;
+    }
+    if (!v.stepLoading) fetchStep(k);
+  }
+
+  // at most one draw per frame: a slider dragged over fetched steps sends many input
+  // events a frame, each would otherwise draw the whole mesh
+  function drawSoon() {
+    const v = state.views;
+    if (v.drawQueued) return;
+    v.drawQueued = true;
+    requestAnimationFrame(() => {
+      v.drawQueued = false;
+      if (v === state.views) drawMap();
+    });
+  }
+
+  async function fetchStep(k) {
+    const v = state.views;
+    const id = state.selected;
+    v.stepLoading = true;
+    try {
+      const answer = await api("GET", jobUrl(id, "/fields/" + k));
+      if (v !== state.views) return;
+      if (answer.status === 200) {
+        v.cache.set(k, answer.data);
+        if (v.cache.size > FIELD_CACHE) v.cache.delete(v.cache.keys().next().value);
+      } else $("map-message").textContent = problem(answer);
+    } finally {
+      v.stepLoading = false;
+    }
+    if (v !== state.views) return;
+    if (v.cache.has(v.want)) {
+      drawMap();
+      if (v.point !== null && !v.rveless) loadRve();
+    } else if (v.want !== k) fetchStep(v.want);
+  }
+
+  $("step-slider").addEventListener("input", () => {
+    const v = state.views;
+    const slider = $("step-slider");
+    v.follow = Number(slider.value) === Number(slider.max); // at the end: follow again
+    v.movedAt = performance.now();
+    showStep(Number(slider.value));
+  });
+  for (const id of ["field-select", "field-where", "field-range", "disp-scale"]) {
+    $(id).addEventListener("input", () => drawMap());
+  }
+
+  // ---- the map
+  function colourOf(t) {
+    if (!Number.isFinite(t)) return NO_VALUE;
+    const x = Math.max(0, Math.min(1, t)) * (VIRIDIS.length - 1);
+    const i = Math.min(VIRIDIS.length - 2, Math.floor(x));
+    const f = x - i;
+    const c = VIRIDIS[i].map((a, j) => Math.round(a + f * (VIRIDIS[i + 1][j] - a)));
+    return "rgb(" + c.join(",") + ")";
+  }
+
+  function categoryColour(value) {
+    if (value === null || value === undefined) return NO_VALUE;
+    return CATEGORY_COLOURS[Math.abs(Math.round(value)) % CATEGORY_COLOURS.length];
+  }
+
+  function range(values) {
+    let lo = Infinity;
+    let hi = -Infinity;
+    for (const x of values) {
+      if (x === null || !Number.isFinite(x)) continue;
+      if (x < lo) lo = x;
+      if (x > hi) hi = x;
+    }
+    return lo <= hi ? [lo, hi] : [0, 0];
+  }
+
+  function deformed(mesh, u, scale) {
+    return mesh.nodes.map(([x, y], n) => [x + scale * u[n][0], y + scale * u[n][1]]);
+  }
+
+  // a canvas of width × height CSS pixels backed by as many device pixels (sharp on a
+  // high-density screen); everything is drawn in CSS pixels through the context's transform
+  function fitCanvas(canvas, width, height) {
+    const dpr = window.devicePixelRatio || 1;
+    const [w, h] = [Math.round(width * dpr), Math.round(height * dpr)];
+    if (canvas.width !== w) canvas.width = w;
+    if (canvas.height !== h) canvas.height = h;
+    canvas.style.width = width + "px";
+    canvas.style.height = height + "px";
+    canvas.fe2demSize = [width, height];
+    return dpr;
+  }
+
+  function cssSize(canvas) {
+    return canvas.fe2demSize || [canvas.width, canvas.height];
+  }
+
+  // world → canvas: the deformed and the reference mesh fit, y up, equal scales
+  function mapFrame(canvas, mesh, xy) {
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    for (const p of mesh.nodes.concat(xy)) {
+      x0 = Math.min(x0, p[0]);
+      x1 = Math.max(x1, p[0]);
+      y0 = Math.min(y0, p[1]);
+      y1 = Math.max(y1, p[1]);
+    }
+    const pad = 16;
+    const [W, H] = cssSize(canvas);
+    const s = Math.min((W - 2 * pad) / (x1 - x0 || 1), (H - 2 * pad) / (y1 - y0 || 1));
+    const ox = pad + (W - 2 * pad - s * (x1 - x0)) / 2 - s * x0;
+    const oy = H - pad - (H - 2 * pad - s * (y1 - y0)) / 2 + s * y0;
+    return { s: s, ox: ox, oy: oy };
+  }
+
+  function sizeMap(canvas, mesh) {
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    for (const p of mesh.nodes) {
+      x0 = Math.min(x0, p[0]);
+      x1 = Math.max(x1, p[0]);
+      y0 = Math.min(y0, p[1]);
+      y1 = Math.max(y1, p[1]);
+    }
+    const width = Math.max(320, Math.min(800, (canvas.parentElement.clientWidth || 900) - 180));
+    const aspect = (y1 - y0) / (x1 - x0 || 1);
+    const height = Math.round(Math.max(200, Math.min(520, width * aspect + 40)));
+    return fitCanvas(canvas, width, height);
+  }
+
+  function polygon(ctx, frame, points) {
+    ctx.beginPath();
+    points.forEach(([x, y], i) => {
+      const px = frame.ox + frame.s * x;
+      const py = frame.oy - frame.s * y;
+      if (i === 0) ctx.moveTo(px, py);
+      else ctx.lineTo(px, py);
+    });
+    ctx.closePath();
+  }
+
+  // the quarter of polygon `p` at its corner i: corner, edge midpoints, centroid
+  function quarter(p, i) {
+    const m = p.length;
+    const c = p.reduce((a, q) => [a[0] + q[0] / m, a[1] + q[1] / m], [0, 0]);
+    const mid = (a, b) => [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2];
+    return [p[i], mid(p[i], p[(i + 1) % m]), c, mid(p[(i + m - 1) % m], p[i])];
+  }
+
+  function drawMap() {
+    const v = state.views;
+    const data = v.cache.get(v.want) || v.cache.get(v.drawn);
+    const mesh = v.mesh;
+    if (!mesh || !data) return;
+    const canvas = $("map");
+    const dpr = sizeMap(canvas, mesh);
+    const name = $("field-select").value;
+    const info = fieldInfo(name);
+    const where = $("field-where").value;
+    const scale = Math.max(0, Number($("disp-scale").value) || 0);
+    const perGauss = where === "gauss" && data.gauss[name] !== undefined;
+    const values = (perGauss ? data.gauss : data.element)[name] || [];
+    const [lo, hi] = colourRange(data, name, perGauss, values);
+    const colour = info.kind === "category" ? categoryColour : (x) => (x === null ? NO_VALUE : colourOf(hi > lo ? (x - lo) / (hi - lo) : 0.5));
+    const xy = deformed(mesh, data.u, scale);
+    const frame = mapFrame(canvas, mesh, xy);
+    v.frame = frame;
+    v.xy = xy;
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.fillStyle = MAP_BACKGROUND;
+    ctx.fillRect(0, 0, ...cssSize(canvas));
+    const per = mesh.gauss_per_element;
+    ctx.lineWidth = 0.5;
+    mesh.outline.forEach((corners, e) => {
+      const p = corners.map((n) => xy[n]);
+      const order = mesh.quarters[e];
+      if (perGauss && order) {
+        order.forEach((corner, j) => {
+          polygon(ctx, frame, quarter(p, corner));
+          ctx.fillStyle = ctx.strokeStyle = colour(values[e * per + j]);
+          ctx.fill();
+          ctx.stroke(); // closes the hairline gaps between the quarters
+        });
+      } else {
+        // one colour per element: its points' mean (or its value per element)
+        const x = perGauss ? mean(values.slice(e * per, (e + 1) * per)) : values[e];
+        polygon(ctx, frame, p);
+        ctx.fillStyle = colour(x);
+        ctx.fill();
+      }
+    });
+    ctx.strokeStyle = "#39414f";
+    ctx.lineWidth = mesh.outline.length > 200 ? 0.4 : 1;
+    for (const corners of mesh.outline) {
+      polygon(ctx, frame, corners.map((n) => xy[n]));
+      ctx.stroke();
+    }
+    if (v.point !== null) markPoint(ctx, frame, mesh, data.u, scale);
+    drawLegend(info, lo, hi, values);
+    noteDrawn(canvas, data, name);
+  }
+
+  // the colours' range: the drawn step's, or the newest step's (fetched first: the slider
+  // starts there), so that scrubbing shows the field grow; values beyond it are clamped
+  function colourRange(data, name, perGauss, values) {
+    const v = state.views;
+    const newest = v.cache.get(v.steps.length - 1);
+    if ($("field-range").value !== "newest" || !newest) return range(values);
+    return range((perGauss ? newest.gauss : newest.element)[name] || values);
+  }
+
+  function mean(xs) {
+    const ok = xs.filter((x) => x !== null && Number.isFinite(x));
+    return ok.length ? ok.reduce((a, b) => a + b, 0) / ok.length : null;
+  }
+
+  // the data attributes and performance marks a test or bench/bench_dashboard.py reads
+  function noteDrawn(canvas, data, name) {
+    const v = state.views;
+    const now = performance.now();
+    v.drawn = data.step;
+    canvas.dataset.step = String(data.step);
+    canvas.dataset.field = name;
+    canvas.dataset.draws = String(Number(canvas.dataset.draws || 0) + 1);
+    if (v.movedAt) canvas.dataset.drawnMs = (now - v.movedAt).toFixed(1);
+    if (v.first) {
+      v.first = false;
+      canvas.dataset.firstMs = (now - v.selectedAt).toFixed(1);
+      performance.mark("fe2dem-map-first");
+    }
+    performance.mark("fe2dem-map-drawn");
+  }
+
+  function drawLegend(info, lo, hi, values) {
+    $("legend-label").textContent = info.label || info.name;
+    const category = info.kind === "category";
+    $("colorbar-box").hidden = category;
+    const list = $("categories");
+    list.replaceChildren();
+    if (category) {
+      const counts = new Map();
+      for (const x of values) counts.set(x, (counts.get(x) || 0) + 1);
+      for (const [code, name] of Object.entries(info.categories || {})) {
+        const li = document.createElement("li");
+        li.dataset.code = code;
+        const swatch = document.createElement("span");
+        swatch.className = "swatch";
+        swatch.style.backgroundColor = categoryColour(Number(code));
+        li.append(swatch, name + " (" + (counts.get(Number(code)) || 0) + ")");
+        list.appendChild(li);
+      }
+      return;
+    }
+    $("legend-min").textContent = fmt(lo, 3);
+    $("legend-max").textContent = fmt(hi, 3);
+    const bar = $("colorbar");
+    const ctx = bar.getContext("2d");
+    for (let y = 0; y < bar.height; y++) {
+      ctx.fillStyle = colourOf(1 - y / (bar.height - 1));
+      ctx.fillRect(0, y, bar.width, 1);
+    }
+  }
+
+  // a Gauss point's deformed position: its reference one moved by its element's corner
+  // displacements weighted by inverse squared distance (near enough to mark and to pick)
+  function gaussAt(mesh, g, u, scale) {
+    const e = Math.floor(g / mesh.gauss_per_element);
+    const [gx, gy] = mesh.gauss[g];
+    let [wx, wy, sum] = [0, 0, 0];
+    for (const n of mesh.outline[e]) {
+      const w = 1 / ((mesh.nodes[n][0] - gx) ** 2 + (mesh.nodes[n][1] - gy) ** 2 + 1e-30);
+      wx += w * u[n][0];
+      wy += w * u[n][1];
+      sum += w;
+    }
+    return [gx + (scale * wx) / sum, gy + (scale * wy) / sum];
+  }
+
+  function markPoint(ctx, frame, mesh, u, scale) {
+    const g = state.views.point;
+    const e = Math.floor(g / mesh.gauss_per_element);
+    const xy = state.views.xy;
+    polygon(ctx, frame, mesh.outline[e].map((n) => xy[n]));
+    ctx.strokeStyle = "#d7301f";
+    ctx.lineWidth = 2;
+    ctx.stroke();
+    const [x, y] = gaussAt(mesh, g, u, scale);
+    ctx.beginPath();
+    ctx.arc(frame.ox + frame.s * x, frame.oy - frame.s * y, 5, 0, 2 * Math.PI);
+    ctx.fillStyle = "#ffffff";
+    ctx.fill();
+    ctx.stroke();
+  }
+
+  function inside(point, poly) {
+    let hit = false;
+    for (let i = 0, j = poly.length - 1; i < poly.length; j = i++) {
+      const [xi, yi] = poly[i];
+      const [xj, yj] = poly[j];
+      if (yi > point[1] !== yj > point[1] && point[0] < ((xj - xi) * (point[1] - yi)) / (yj - yi) + xi) hit = !hit;
+    }
+    return hit;
+  }
+
+  // a click on the map: the element under it (as drawn), its Gauss point nearest to it
+  function pick(event) {
+    const v = state.views;
+    const data = v.cache.get(v.drawn);
+    if (!v.frame || !data) return null;
+    const canvas = $("map");
+    const box = canvas.getBoundingClientRect();
+    // CSS pixels of the drawing, from the content box's corner (inside the border)
+    const [W, H] = cssSize(canvas);
+    const px = ((event.clientX - box.left - canvas.clientLeft) * W) / canvas.clientWidth;
+    const py = ((event.clientY - box.top - canvas.clientTop) * H) / canvas.clientHeight;
+    const at = [(px - v.frame.ox) / v.frame.s, (v.frame.oy - py) / v.frame.s];
+    const mesh = v.mesh;
+    const e = mesh.outline.findIndex((corners) => inside(at, corners.map((n) => v.xy[n])));
+    if (e < 0) return null;
+    const scale = Math.max(0, Number($("disp-scale").value) || 0);
+    let best = null;
+    let dist = Infinity;
+    for (let j = 0; j < mesh.gauss_per_element; j++) {
+      const g = e * mesh.gauss_per_element + j;
+      const [x, y] = gaussAt(mesh, g, data.u, scale);
+      const d = (x - at[0]) ** 2 + (y - at[1]) ** 2;
+      if (d < dist) [best, dist] = [g, d];
+    }
+    return best;
+  }
+
+  $("map").addEventListener("click", (event) => {
+    const g = pick(event);
+    if (g !== null) selectPoint(g);
+  });
+
+  // ---- one Gauss point
+  function selectPoint(g) {
+    const v = state.views;
+    v.point = g;
+    v.path = null;
+    v.rveKey = "";
+    const e = Math.floor(g / v.mesh.gauss_per_element);
+    $("point-section").hidden = false;
+    $("point-label").textContent = g + " (element " + e + ")";
+    $("point-section").dataset.point = String(g);
+    drawMap();
+    loadPath(state.selected, v);
+    const job = state.jobs.find((j) => j.id === state.selected);
+    // a job without RVEs: its note, not a 404 in the console
+    v.rveless = Boolean(job && job.material && job.material !== "rve");
+    if (v.rveless) noRve("job " + job.id + " has no RVEs (material " + job.material + ")", v.want);
+    else loadRve();
+  }
+
+  async function loadPath(id, v) {
+    const g = v.point;
+    const answer = await api("GET", jobUrl(id, "/gauss/" + g));
+    if (v !== state.views || v.point !== g) return;
+    if (answer.status !== 200) {
+      $("path-axes").textContent = problem(answer);
+      return;
+    }
+    v.path = answer.data;
+    drawPath(answer.data);
+  }
+
+  const STEP_INCRS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000];
+  const PATH_SERIES = [
+    ["sigma_xx", "σxx", "#1f5fbf"],
+    ["sigma_yy", "σyy", "#41ab5d"],
+    ["sigma_xy", "σxy", "#f0a202"],
+    ["pressure", "p", "#7a0177"],
+    ["q", "q", "#d7301f"],
+  ];
+
+  function drawPath(path) {
+    const box = $("path-chart");
+    const kind = $("path-kind").value;
+    box.dataset.points = String(path.steps.length);
+    box.dataset.kind = kind;
+    const where = " (" + path.steps.length + " steps; at X = " + fmt(path.x, 3) + ", Y = " + fmt(path.y, 3) + ")";
+    $("path-axes").textContent = (kind === "qp" ? "q against p" : "Cauchy stress and p, q against the step") + where;
+    if (!window.uPlot) return;
+    const v = state.views;
+    const data = kind === "qp" ? qpData(path) : [path.steps, ...PATH_SERIES.map(([key]) => path[key] || path.steps.map(() => null))];
+    if (v.pathChart && v.pathChart.fe2demKind === kind) {
+      v.pathChart.setData(data);
+      return;
+    }
+    if (v.pathChart) v.pathChart.destroy();
+    v.pathChart = new window.uPlot(kind === "qp" ? qpOptions() : stepOptions(), data, box);
+    v.pathChart.fe2demKind = kind;
+  }
+
+  function stepOptions() {
+    return {
+      width: 560,
+      height: 320,
+      scales: { x: { time: false } },
+      axes: [
+        { label: "step", values: ticks, incrs: STEP_INCRS }, // whole steps only
+        { label: "stress", values: ticks, size: 70 },
+      ],
+      series: [{ label: "step" }, ...PATH_SERIES.map(([, label, stroke]) => ({ label: label, stroke: stroke, width: 2 }))],
+    };
+  }
+
+  // q against p: the path in step order, not sorted by p (uPlot's mode 2, x and y per
+  // series); the steps with a null p or q left out
+  function qpData(path) {
+    const keep = path.steps.map((_, k) => k).filter((k) => Number.isFinite(path.pressure[k]) && Number.isFinite(path.q[k]));
+    return [null, [keep.map((k) => path.pressure[k]), keep.map((k) => path.q[k])]];
+  }
+
+  function qpOptions() {
+    return {
+      mode: 2,
+      width: 560,
+      height: 320,
+      scales: { x: { time: false } },
+      axes: [{ label: "p", values: ticks }, { label: "q", values: ticks, size: 70 }],
+      series: [
+        {},
+        {
+          label: "q–p",
+          stroke: "#d7301f",
+          width: 2,
+          paths: window.uPlot.paths.linear(),
+          facets: [{ scale: "x", auto: true }, { scale: "y", auto: true }],
+        },
+      ],
+      legend: { show: false },
+    };
+  }
+
+  $("path-kind").addEventListener("input", () => {
+    const v = state.views;
+    if (v.path) drawPath(v.path);
+  });
+
+  // the RVE of the selected point at the map's step; one request at a time, the newest
+  // wish after it
+  async function loadRve() {
+    const v = state.views;
+    const key = v.point + "@" + v.want;
+    if (key === v.rveKey || v.rveLoading) return;
+    v.rveLoading = true;
+    v.rveKey = key;
+    const [g, k] = [v.point, v.want];
+    try {
+      const answer = await api("GET", jobUrl(state.selected, "/rve/" + g + "?step=" + k));
+      if (v !== state.views) return;
+      if (answer.status === 200) drawRve(answer.data);
+      else noRve(problem(answer), k);
+    } finally {
+      v.rveLoading = false;
+    }
+    if (v === state.views && v.point + "@" + v.want !== v.rveKey) loadRve();
+  }
+
+  function noRve(message, k) {
+    const canvas = $("rve");
+    canvas.hidden = true;
+    canvas.dataset.particles = "0";
+    canvas.dataset.step = String(k);
+    $("rve-note").textContent = message;
+  }
+
+  function rveFrame(canvas, snap) {
+    const h = snap.cell;
+    const corners = [[0, 0], [h[0][0], h[1][0]], [h[0][0] + h[0][1], h[1][0] + h[1][1]], [h[0][1], h[1][1]]];
+    const p = snap.particles;
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    const grow = (x, y, r) => {
+      x0 = Math.min(x0, x - r);
+      x1 = Math.max(x1, x + r);
+      y0 = Math.min(y0, y - r);
+      y1 = Math.max(y1, y + r);
+    };
+    corners.forEach(([x, y]) => grow(x, y, 0));
+    p.x.forEach((x, i) => grow(x, p.y[i], Math.max(p.a[i], p.b[i])));
+    const pad = 8;
+    const [W, H] = cssSize(canvas);
+    const s = Math.min((W - 2 * pad) / (x1 - x0 || 1), (H - 2 * pad) / (y1 - y0 || 1));
+    const ox = W / 2 - (s * (x0 + x1)) / 2;
+    const oy = H / 2 + (s * (y0 + y1)) / 2;
+    return { s: s, ox: ox, oy: oy, corners: corners };
+  }
+
+  // particles (frame particles in amber), contact force chains (width ∝ normal force),
+  // the current cell dashed; drawn in world units through the canvas transform (y up)
+  function drawRve(snap) {
+    const canvas = $("rve");
+    canvas.hidden = false;
+    const dpr = fitCanvas(canvas, RVE_SIZE, RVE_SIZE);
+    const ctx = canvas.getContext("2d");
+    const f = rveFrame(canvas, snap);
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.fillStyle = MAP_BACKGROUND;
+    ctx.fillRect(0, 0, RVE_SIZE, RVE_SIZE);
+    ctx.setTransform(dpr * f.s, 0, 0, -dpr * f.s, dpr * f.ox, dpr * f.oy);
+    const px = 1 / f.s; // one CSS pixel in world units
+    const p = snap.particles;
+    const framed = new Set(snap.frame ? snap.frame.particles : []);
+    ctx.lineWidth = px;
+    ctx.strokeStyle = "#7d8696";
+    for (let i = 0; i < p.x.length; i++) {
+      ctx.beginPath();
+      ctx.ellipse(p.x[i], p.y[i], p.a[i], p.b[i], p.theta[i] || 0, 0, 2 * Math.PI);
+      ctx.fillStyle = framed.has(i) ? "#f2c14e" : "#dfe3ea";
+      ctx.fill();
+      ctx.stroke();
+    }
+    const c = snap.contacts;
+    const fmax = Math.max(0, ...c.fn.filter(Number.isFinite));
+    let chains = 0;
+    ctx.strokeStyle = "#b3261e";
+    ctx.lineCap = "round";
+    for (let i = 0; i < c.fn.length; i++) {
+      if (!(c.fn[i] > 0) || !(fmax > 0)) continue;
+      ctx.lineWidth = px * Math.max(0.5, (6 * c.fn[i]) / fmax);
+      ctx.beginPath();
+      ctx.moveTo(c.x0[i], c.y0[i]);
+      ctx.lineTo(c.x1[i], c.y1[i]);
+      ctx.stroke();
+      chains++;
+    }
+    ctx.setLineDash([6 * px, 4 * px]);
+    ctx.lineWidth = 1.5 * px;
+    ctx.strokeStyle = "#243049";
+    ctx.beginPath();
+    f.corners.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+    ctx.closePath();
+    ctx.stroke();
+    ctx.setLineDash([]);
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    canvas.dataset.particles = String(p.x.length);
+    canvas.dataset.contacts = String(chains);
+    canvas.dataset.shape = snap.shape;
+    canvas.dataset.framed = String(framed.size);
+    canvas.dataset.step = String(snap.step);
+    const s = snap.sigma;
+    $("rve-note").textContent =
+      p.x.length + " " + (snap.shape === "ellipse" ? "ellipses" : "disks") + ", " + chains + " force chains (width ∝ normal force)" +
+      (snap.frame ? ", frame " + snap.frame.constraint + " (amber)" : "") + "; step " + snap.step + ", λ = " + fmt(snap.load, 4) +
+      "; σ = [" + fmt(s[0][0], 3) + ", " + fmt(s[0][1], 3) + "; " + fmt(s[1][0], 3) + ", " + fmt(s[1][1], 3) + "] (" + snap.source + ")";
+  }
+
+  // ---- the solver messages
+  async function loadMessages(id) {
+    const answer = await api("GET", jobUrl(id, "/messages"));
+    if (id !== state.selected || answer.status !== 200) return;
+    const list = $("messages");
+    const messages = answer.data.messages;
+    list.replaceChildren();
+    for (const m of messages) {
+      const li = document.createElement("li");
+      li.className = "msg-" + m.kind;
+      li.dataset.step = String(m.step);
+      li.dataset.kind = m.kind;
+      li.value = m.step;
+      li.textContent = m.kind + " at λ = " + fmt(m.load, 4) + (m.text ? ": " + m.text : "");
+      list.appendChild(li);
+    }
+    list.dataset.count = String(messages.length);
+    list.scrollTop = list.scrollHeight; // the newest in view
+  }
+
+  const MAP_HINT = "Click an element: its Gauss point nearest to the click is shown below.";
+
+  function resetViews() {
+    if (state.views.pathChart) state.views.pathChart.destroy();
+    state.views = newViews();
+    $("map-section").hidden = true;
+    $("point-section").hidden = true;
+    $("messages").replaceChildren();
+    $("messages").dataset.count = "0";
+    $("solver-live").textContent = "";
+    $("map-message").textContent = MAP_HINT;
+    $("step-slider").max = "0";
+    $("step-slider").value = "0";
+    $("map").dataset.step = "-1";
+    $("path-chart").replaceChildren();
+    $("rve").dataset.particles = "0";
+    $("rve").dataset.step = "-1";
+  }
+
+  // the markers of the curve: per load CSV row (its step) the rejected attempts before it
+  function rejectedAt(step) {
+    const s = state.views.steps[step];
+    return s ? s.rejected || 0 : 0;
   }
 
   // ------------------------------------------------------------------ files
@@ -622,6 +1421,10 @@
       return;
     }
     if (!state.curveFinal && answer.data.files.some((f) => f.path === "load_displacement.csv")) loadCurve(job);
+    if (id === state.selected && answer.data.files.some((f) => f.path === "fields/mesh.h5")) {
+      state.views.meshListed = true;
+      maybeRefreshViews(job);
+    }
     for (const file of answer.data.files) {
       const li = document.createElement("li");
       const a = document.createElement("a");
