@@ -195,7 +195,9 @@ def slide_and_wait(driver, step: int) -> float:
     return float(map_data(driver, "drawnMs"))
 
 
-def in_browser(port: int, job_id: str, n_steps: int, scrub: int, profile: Path) -> dict:
+def in_browser(
+    port: int, job_id: str, n_steps: int, scrub: int, profile: Path, screenshot: Path | None
+) -> dict:
     driver = start_browser(*ensure_chromium(), profile)
     try:
         driver.get(f"http://127.0.0.1:{port}/")
@@ -229,6 +231,10 @@ def in_browser(port: int, job_id: str, n_steps: int, scrub: int, profile: Path) 
         fresh = [slide_and_wait(driver, k) for k in wanted]
         cached = [slide_and_wait(driver, k) for k in wanted[:10]]
         long_scrub = driver.execute_script("return window.benchLong.slice()")
+        if screenshot is not None:  # the map of the last step, as the docs show it
+            slide_and_wait(driver, n_steps - 1)
+            picture = driver.find_element("id", "map-section").screenshot_as_png
+            (screenshot / "dashboard_fields_512.png").write_bytes(picture)
         console = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
     finally:
         driver.quit()
@@ -262,6 +268,13 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="4 × 8 elements, 10 steps")
     parser.add_argument("--scrub", type=int, default=30, help="steps scrubbed to")
+    parser.add_argument(
+        "--screenshot",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write the map of the last step as DIR/dashboard_fields_512.png",
+    )
     args = parser.parse_args(argv)
     nx, ny, steps = (4, 8, 10) if args.quick else (16, 32, 100)
     with tempfile.TemporaryDirectory(prefix="bench-dashboard-") as tmp:
@@ -272,7 +285,14 @@ def main(argv=None) -> None:
                 job_id, job_s = run_job(port, job_toml(nx, ny, steps))
                 n_steps = steps + 1  # step 0 is the unloaded state
                 sizes = field_sizes(port, job_id, n_steps)
-                page = in_browser(port, job_id, n_steps, min(args.scrub, n_steps - 1), tmp / "p")
+                page = in_browser(
+                    port,
+                    job_id,
+                    n_steps,
+                    min(args.scrub, n_steps - 1),
+                    tmp / "p",
+                    args.screenshot,
+                )
             finally:
                 proc.terminate()
                 try:
