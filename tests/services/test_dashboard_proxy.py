@@ -20,14 +20,14 @@ from urllib.parse import urlsplit
 
 import pytest
 from selenium.webdriver.common.by import By
-from selenium.webdriver.support.ui import WebDriverWait
 from test_api import Client
 from test_api_hardening import LocalApi
 from test_api_toml import neo_hooke_toml
+from test_dashboard import _row_state, _text, _wait
 
 from services.api.config import ApiSettings, SettingsError
 
-from browser import WAIT_S, drain
+from browser import drain
 
 PREFIX = "/fe2dem"
 
@@ -91,26 +91,6 @@ class PrefixProxy:
         self.server.shutdown()
         self.server.server_close()
         return False
-
-
-def _wait(driver, condition, what, timeout=WAIT_S):
-    try:
-        return WebDriverWait(driver, timeout, poll_frequency=0.1).until(lambda d: condition())
-    except Exception:
-        console, _ = drain(driver)
-        raise AssertionError(f"{what} not within {timeout} s; console {console}") from None
-
-
-def _text(driver, element_id):
-    return driver.find_element(By.ID, element_id).text
-
-
-def _row_state(driver, job_id):
-    return driver.execute_script(
-        "const r = document.querySelector(`#jobs tbody tr[data-id='${arguments[0]}']`);"
-        "return r && r.dataset.state",
-        job_id,
-    )
 
 
 def _job_toml(name, steps, n=2):
