@@ -268,6 +268,37 @@ def plot_deformed_mesh(
     plt.close(fig)
 
 
+# ------------------------------------------------------------------ the solver's messages
+def rejected_message(step: int, rejection: dict, then: str = "") -> str:
+    """The message of a rejected attempt of step ``step`` (its record in the step list's
+    ``rejected``: lam_from, lam_to, iterations, message) and what follows it (``then``: the
+    cut-back, or that the run stops). One wording for the progress message of the running
+    job and the dashboard's ``/messages`` of its step list."""
+    text = (
+        f"step {step} rejected at λ {rejection['lam_from']:.6g} → {rejection['lam_to']:.6g} "
+        f"after {rejection['iterations']} iteration(s): {rejection['message']}"
+    )
+    return f"{text}; {then}" if then else text
+
+
+def accepted_message(step: int, record: dict) -> str:
+    """The message of accepted step ``step`` (its record in the step list)."""
+    rejected = len(record.get("rejected", ()))
+    return (
+        f"step {step} accepted at λ {record['load']:.6g} after "
+        f"{record.get('iterations', 0)} iteration(s)"
+        + (f" and {rejected} rejected attempt(s)" if rejected else "")
+    )
+
+
+def fallback_message(step: int, record: dict) -> str:
+    """The message of the RVE fallbacks of step ``step`` ("" when there were none)."""
+    n = record.get("rve_fallbacks", 0)
+    if not n:
+        return ""
+    return f"step {step}: {n} RVE relaxation(s) took their stress from the fallback method"
+
+
 def rve_snapshot(state, contact, frame=None, constraint: str = "periodic") -> dict:
     """What one RVE state shows: its particles, its contacts with their normal forces, its
     cell and frame (the dashboard's RVE view and :func:`plot_rve` draw this).

@@ -105,10 +105,12 @@ from macro_server.job.checkpoint import (
 )
 from macro_server.job.output import (
     FieldWriter,
+    accepted_message,
     hencky_strains,
     plot_deformed_mesh,
     plot_load_displacement,
     plot_rve,
+    rejected_message,
     rve_status_category,
     write_load_csv,
 )
@@ -450,7 +452,6 @@ class JobRun:
         self.steps: list[dict] = []
         self.new_steps = 0
         self.tally = _StepTally()
-        self.dlam_min = 0.0  # the cut-back floor (solve)
 
     # -- set-up
     def tell(self, **changes) -> None:
@@ -524,7 +525,7 @@ class JobRun:
         self.fields = FieldWriter(self.out, self.mesh, fresh=not resume)
         steps_nominal = job.solver.steps
         self.targets = np.linspace(0.0, 1.0, steps_nominal + 1)[1:]
-        dlam_min = self.dlam_min = job.solver.min_step / steps_nominal
+        dlam_min = job.solver.min_step / steps_nominal
 
         start, next_step = self._resume() if resume else self._fresh_start()
         self.tell(phase="solving")
@@ -689,25 +690,19 @@ class JobRun:
             tally.rve_solves += record.result.material_evaluations * self.n_points
         step = len(self.steps)  # the number the step gets once accepted
         if not record.accepted:
-            reason = record.result.message
-            tally.rejected.append(
-                {
-                    "lam_from": float(record.lam_from),
-                    "lam_to": float(record.lam_to),
-                    "iterations": int(record.result.iterations),
-                    "message": reason,
-                }
-            )
-            size = abs(record.lam_to - record.lam_from)
+            rejection = {
+                "lam_from": float(record.lam_from),
+                "lam_to": float(record.lam_to),
+                "iterations": int(record.result.iterations),
+                "message": record.result.message,
+            }
+            tally.rejected.append(rejection)
             then = (
                 "at the smallest step (solver.min_step): the run stops"
-                if size <= self.dlam_min * (1.0 + 1e-12)
+                if record.final  # the solver's own floor test
                 else f"cut back to Δλ {record.next_step:.3g}"
             )
-            self.tell(
-                message=f"step {step} rejected at λ {record.lam_from:.6g} → "
-                f"{record.lam_to:.6g}: {reason}; {then}"
-            )
+            self.tell(message=rejected_message(step, rejection, then))
             return
         u = record.result.u
         info = {
@@ -741,9 +736,7 @@ class JobRun:
         self.tell(
             step=len(self.steps) - 1,
             load=float(record.lam_to),
-            message=f"step {step} accepted at λ {record.lam_to:.6g} after "
-            f"{record.result.iterations} iteration(s)"
-            + (f" and {len(tally.rejected)} rejected attempt(s)" if tally.rejected else ""),
+            message=accepted_message(step, info),
         )
         if self.stop_after is not None and self.new_steps >= self.stop_after:
             raise _Stop

@@ -360,9 +360,9 @@ def test_the_progress_message_says_when_the_floor_stops_the_run(tmp_path):
     result = run_job(parse_job(job), tmp_path / "job", on_progress=lambda p: said.append(p.message))
     assert result["status"] == "failed" and "floor" in result["message"]
     rejections = [m for m in dict.fromkeys(said) if "rejected" in m]
-    assert rejections[0].startswith("step 1 rejected at λ 0 → 1: ")
+    assert rejections[0].startswith("step 1 rejected at λ 0 → 1 after 1 iteration(s): ")
     assert rejections[0].endswith("; cut back to Δλ 0.5")
-    assert rejections[-1].startswith("step 1 rejected at λ 0 → 0.5: ")
+    assert rejections[-1].startswith("step 1 rejected at λ 0 → 0.5 after 1 iteration(s): ")
     assert rejections[-1].endswith("at the smallest step (solver.min_step): the run stops")
     messages = JobFiles(tmp_path / "job", "j", job).messages()["messages"]
     assert [m["kind"] for m in messages] == ["accepted"]  # the unloaded step only
