@@ -184,6 +184,13 @@ def seal_of(path: str | os.PathLike) -> str | None:
     return None
 
 
+def file_identity(st: os.stat_result) -> tuple:
+    """(device, inode, size, mtime in ns) of a stat: what tells one version of a file from
+    another cheaply (every writer here renames a new file into place, a new inode), a cache
+    key; not a check of the content."""
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
 def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
     """(the bytes of HDF5 file ``path``, whether they carried a checksum), verified.
 
@@ -193,8 +200,22 @@ def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
     checksums) is returned with a warning naming it; FileNotFoundError when it is missing
     (marked as a read: :func:`was_read`).  Every reader of a sealed file (setup.h5,
     checkpoint.h5, the field files) goes through here (:func:`open_h5`)."""
-    with reading():
-        data = Path(path).read_bytes()
+    data, sealed, _ = read_sealed_identified(path)
+    return data, sealed
+
+
+def read_sealed_identified(path: str | os.PathLike) -> tuple[bytes, bool, tuple]:
+    """:func:`read_sealed` and the :func:`file_identity` of the very file read (taken from
+    the open descriptor: a rename over ``path`` meanwhile cannot pair the bytes of one
+    version with the identity of another)."""
+    with reading(), open(path, "rb") as f:
+        identity = file_identity(os.fstat(f.fileno()))
+        data = f.read()
+    return data, _verified(path, data), identity
+
+
+def _verified(path, data: bytes) -> bool:
+    """Whether ``data`` (of ``path``) is sealed; ChecksumError as :func:`read_sealed` says."""
     head = data[: len(SEAL_MAGIC)]
     if head == SEAL_MAGIC:
         if len(data) < SEAL_SIZE or data[:SEAL_SIZE] != _seal(data):
@@ -202,7 +223,7 @@ def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
                 f"{path}: checksum mismatch: the file was altered or is corrupt "
                 f"(its bytes do not match the SHA-256 it was written with)"
             )
-        return data, True
+        return True
     if data.startswith(HDF5_SIGNATURE):
         if _marked(data):
             raise ChecksumError(
@@ -212,7 +233,7 @@ def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:
             )
         log.warning("%s: written without a checksum (before fe2dem checksummed it); not verified",
                     path)  # fmt: skip
-        return data, False
+        return False
     raise ChecksumError(
         f"{path}: the file was altered or is corrupt: neither a checksummed fe2dem file nor HDF5"
     )
@@ -238,6 +259,15 @@ def open_h5(path: str | os.PathLike):
 
     data, _ = read_sealed(path)
     return h5py.File(io.BytesIO(data), "r")
+
+
+def open_h5_identified(path: str | os.PathLike):
+    """(:func:`open_h5` of ``path``, the :func:`file_identity` of the file read): a cache
+    keyed on the identity holds what these verified bytes say."""
+    import h5py
+
+    data, _, identity = read_sealed_identified(path)
+    return h5py.File(io.BytesIO(data), "r"), identity
 
 
 def write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:

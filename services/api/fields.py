@@ -10,6 +10,14 @@ path comes from the request: a step and a point are integers checked against the
 ranges, and the file names are made here. A file that is missing, altered or unreadable is
 a :class:`JobFileError` naming it (the route answers it; the service goes on).
 
+What the files say is memoised (:class:`ViewCache`, bounded) keyed on the identity of the
+file read (device, inode, size, mtime: :func:`micro_worker.files.file_identity`): the
+checkpoint's step list and store step, the step files' per-point path quantities. Every
+writer renames a new file into place (a new inode), so a committed step is seen at once;
+a view then reads and verifies only the files that changed since it last did (the
+checkpoint of an in-process RVE run holds every RVE's state: ~130 MB for 512 elements of
+400 particles, which a request would otherwise hash in full).
+
 Steps are numbered as the field files are: step k is ``fields/step_<k>.h5``, the k-th
 converged step (0: the unloaded state), the k-th entry of the checkpoint's step list.
 """
@@ -17,20 +25,25 @@ converged step (0: the unloaded state), the k-th entry of the checkpoint's step 
 from __future__ import annotations
 
 import json
+import os
+import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
 from macro_server.fe.element_types import element_type
-from macro_server.job.checkpoint import read_point_state
 from macro_server.job.output import (
     RVE_STATUS_CATEGORIES,
+    accepted_message,
+    fallback_message,
     hencky_strains,
+    rejected_message,
     rve_snapshot,
     stress_invariants,
 )
-from micro_worker.dem.state import StateFormatError
-from micro_worker.files import ChecksumError, open_h5
+from micro_worker.dem.state import StateFormatError, load_state
+from micro_worker.files import ChecksumError, file_identity, open_h5_identified
 from micro_worker.service.store import RVEStore, StoreError
 
 FIELDS = (
@@ -38,7 +51,7 @@ FIELDS = (
     ("dev_strain_increment", "deviatoric strain increment Δε_d", "real"),
     ("vol_strain", "volumetric strain ε_v", "real"),
     ("pressure", "pressure p = −tr σ / 2", "real"),
-    ("q", "deviatoric stress q", "real"),
+    ("q", "deviatoric stress q = √(3/2) |dev σ|", "real"),
     ("sigma_xx", "Cauchy stress σ_xx", "real"),
     ("sigma_yy", "Cauchy stress σ_yy", "real"),
     ("sigma_xy", "Cauchy stress σ_xy", "real"),
@@ -53,6 +66,53 @@ RVE_FIELDS = {"rve_iterations": "iterations", "coordination": "coordination", "s
 
 LARGEST_PER_ELEMENT = ("status", "rve_iterations")
 """Fields whose element value is the largest of its Gauss points (the worst), not the mean."""
+
+PATH_FIELDS = ("sigma_xx", "sigma_yy", "sigma_xy", "pressure", "q", "dev_strain", "vol_strain")
+"""The quantities of ``/gauss/{point}`` (and ``rve_iterations`` for RVE jobs)."""
+
+
+class ViewCache:
+    """A small least-recently-used memo of what verified files said, bounded by the bytes of
+    its arrays (``max_bytes``); thread-safe (the routes run in a thread pool).
+
+    Keys name the file and its :func:`~micro_worker.files.file_identity`, so a new version
+    of a file is a new key (the old entry ages out)."""
+
+    def __init__(self, max_bytes: int = 64 << 20):
+        self.max_bytes = int(max_bytes)
+        self._entries: OrderedDict = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        """The value stored under ``key``, or None."""
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is None:
+                return None
+            self._entries.move_to_end(key)
+            return entry[0]
+
+    def put(self, key, value, nbytes: int = 0) -> None:
+        """Store ``value`` (about ``nbytes`` large) under ``key``; the least recently used
+        entries go while the total is over ``max_bytes`` (the newest always stays)."""
+        size = int(nbytes) + 256  # (the key and the containers)
+        with self._lock:
+            old = self._entries.pop(key, None)
+            if old is not None:
+                self._bytes -= old[1]
+            self._entries[key] = (value, size)
+            self._bytes += size
+            while self._bytes > self.max_bytes and len(self._entries) > 1:
+                _, (_, gone) = self._entries.popitem(last=False)
+                self._bytes -= gone
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
+VIEW_CACHE = ViewCache()
+"""The service's memo of the views (every JobFiles shares it unless given its own)."""
 
 
 class JobFileError(Exception):
@@ -84,10 +144,25 @@ class Unreadable(JobFileError):
     status = 409
 
 
+def _identity(path: Path) -> tuple | None:
+    """The :func:`~micro_worker.files.file_identity` of ``path`` now, None when missing or
+    unreadable (the read that follows a cache miss says why)."""
+    try:
+        return file_identity(os.stat(path))
+    except OSError:
+        return None
+
+
 def _read(path: Path, what: str):
     """``path`` opened on its verified bytes; Unreadable / NotFound naming it."""
+    return _read_identified(path, what)[0]
+
+
+def _read_identified(path: Path, what: str):
+    """(``path`` opened on its verified bytes, the identity of the file read); Unreadable /
+    NotFound naming it."""
     try:
-        return open_h5(path)
+        return open_h5_identified(path)
     except FileNotFoundError:
         raise NotFound(f"{path.name}: missing ({what})") from None
     except ChecksumError as exc:
@@ -98,12 +173,14 @@ def _read(path: Path, what: str):
 
 class JobFiles:
     """The output files of one job in ``folder``; ``job_id`` names it in the messages,
-    ``job`` is its job (the REST body, as its record keeps it)."""
+    ``job`` is its job (the REST body, as its record keeps it); ``cache`` the memo of what
+    the files said (default: the service's, :data:`VIEW_CACHE`)."""
 
-    def __init__(self, folder: Path, job_id: str, job: dict):
+    def __init__(self, folder: Path, job_id: str, job: dict, cache: ViewCache | None = None):
         self.folder = Path(folder)
         self.job_id = job_id
         self.job = job
+        self.cache = VIEW_CACHE if cache is None else cache
         material = job.get("material") if isinstance(job, dict) else None
         self.material = material.get("type") if isinstance(material, dict) else None
 
@@ -132,20 +209,43 @@ class JobFiles:
             "gauss": gauss.tolist(),
         }
 
-    def gauss_per_element(self) -> int:
-        return self.mesh()["gauss_per_element"]
-
     # -------------------------------------------------------------- steps
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.folder / "checkpoint.h5"
+
     def steps(self) -> list[dict]:
         """The converged steps' records (the checkpoint's step list; [] before step 0)."""
-        path = self.folder / "checkpoint.h5"
-        if not path.is_file():
-            return []
+        return self._checkpoint_index()[0]
+
+    def _checkpoint_index(self) -> tuple[list[dict], int | None]:
+        """(step list, store step or None) of ONE version of the checkpoint: both from the
+        same read (a step committed between two reads would pair the step list of one
+        version with the store step of the next); memoised on the file's identity."""
+        path = self.checkpoint_path
+        identity = _identity(path)
+        if identity is None and not path.exists():
+            return [], None
+        cached = self.cache.get(("checkpoint", str(path), identity))
+        if cached is not None:
+            return cached
         try:
-            with _read(path, "the run's checkpoint") as fh:
-                return json.loads(fh.attrs["steps"])
+            fh, identity = _read_identified(path, "the run's checkpoint")
+        except NotFound:  # removed meanwhile (a job deleted, or before its first step)
+            return [], None
+        with fh:
+            return self._index_of(path, fh, identity)
+
+    def _index_of(self, path: Path, fh, identity) -> tuple[list[dict], int | None]:
+        """The (step list, store step) of the open checkpoint ``fh``, memoised."""
+        try:
+            steps = json.loads(fh.attrs["steps"])
+            store_step = int(fh.attrs["store_step"]) if "store_step" in fh.attrs else None
         except (KeyError, ValueError) as exc:
             raise Unreadable(f"{path}: no step list ({exc})") from None
+        index = (steps, store_step)
+        self.cache.put(("checkpoint", str(path), identity), index, len(fh.attrs["steps"]))
+        return index
 
     def _checked_step(self, step: int | None, n: int) -> int:
         if n == 0:
@@ -162,19 +262,57 @@ class JobFiles:
     def _step_file(self, step: int) -> Path:
         return self.folder / "fields" / f"step_{int(step):05d}.h5"
 
-    def _gauss_arrays(self, step: int) -> tuple[float, np.ndarray, dict]:
-        """(load, u, {dataset: array}) of the field file of ``step``."""
+    def _gauss_arrays(self, step: int) -> tuple[float, np.ndarray, dict, int]:
+        """(load, u, {dataset: array}, Gauss points per element) of the field file of
+        ``step`` (the points per element: its Gauss points over its element means)."""
         path = self._step_file(step)
         try:
             with _read(path, f"the fields of step {step}") as fh:
                 g = fh["gauss"]
+                datasets = {name: np.array(g[name]) for name in g}
+                per_element = len(datasets["F"]) // max(len(fh["cell"]["dev_strain"]), 1)
                 return (
                     float(fh.attrs["load"]),
                     np.array(fh["u"], float),
-                    {name: np.array(g[name]) for name in g},
+                    datasets,
+                    per_element,
                 )
         except (KeyError, ValueError) as exc:
             raise Unreadable(f"{path}: not a field file ({exc})") from None
+
+    def _path_arrays(self, step: int) -> tuple[float, dict]:
+        """(load, {PATH_FIELDS (and rve_iterations): (n_gp,) array}) of step ``step``,
+        memoised on the step file's identity: a repeated ``/gauss/{point}`` (the page asks
+        after every accepted step) reads only the step files that are new."""
+        path = self._step_file(step)
+        key = ("path", str(path), _identity(path))
+        cached = self.cache.get(key)
+        if cached is not None:
+            return cached
+        try:
+            fh, identity = _read_identified(path, f"the fields of step {step}")
+            with fh:
+                g = fh["gauss"]
+                load = float(fh.attrs["load"])
+                sigma = np.array(g["sigma"], float)
+                p, q = stress_invariants(sigma)
+                values = {
+                    "sigma_xx": sigma[:, 0, 0].copy(),
+                    "sigma_yy": sigma[:, 1, 1].copy(),
+                    "sigma_xy": sigma[:, 0, 1].copy(),
+                    "pressure": p,
+                    "q": q,
+                    "dev_strain": np.array(g["dev_strain"], float),
+                    "vol_strain": np.array(g["vol_strain"], float),
+                }
+                if "iterations" in g:
+                    values["rve_iterations"] = np.array(g["iterations"])
+        except (KeyError, ValueError) as exc:
+            raise Unreadable(f"{path}: not a field file ({exc})") from None
+        entry = (load, values)
+        nbytes = sum(v.nbytes for v in values.values())
+        self.cache.put(("path", str(path), identity), entry, nbytes)
+        return entry
 
     def _field_names(self, datasets: dict) -> list[str]:
         """The fields of FIELDS a step file with ``datasets`` gives (RVE ones if present)."""
@@ -234,10 +372,9 @@ class JobFiles:
     def step_fields(self, step: int) -> dict:
         steps = self.steps()
         step = self._checked_step(step, len(steps))
-        load, u, datasets = self._gauss_arrays(step)
+        load, u, datasets, k = self._gauss_arrays(step)  # k: from the file, not the mesh
         previous = self._gauss_arrays(step - 1)[2]["F"] if step > 0 else None
         per_point = self._per_point(datasets, previous)
-        k = self.gauss_per_element()
         element = {
             name: (values.reshape(-1, k).max(1) if name in LARGEST_PER_ELEMENT
                    else values.reshape(-1, k).mean(1))
@@ -267,18 +404,15 @@ class JobFiles:
         steps = self.steps()
         if not steps:
             raise NotFound(f"job {self.job_id} has no converged step yet")
-        names = ("sigma_xx", "sigma_yy", "sigma_xy", "pressure", "q", "dev_strain", "vol_strain")
-        path = {name: [] for name in names}
+        path = {name: [] for name in PATH_FIELDS}
         loads = []
         for k in range(len(steps)):
-            load, _, datasets = self._gauss_arrays(k)
-            one = {key: value[g : g + 1] for key, value in datasets.items()}
-            values = self._per_point(one, None)
+            load, values = self._path_arrays(k)
             loads.append(load)
-            for name in names:
-                path[name].append(float(values[name][0]))
+            for name in PATH_FIELDS:
+                path[name].append(float(values[name][g]))
             if "rve_iterations" in values:
-                path.setdefault("rve_iterations", []).append(int(values["rve_iterations"][0]))
+                path.setdefault("rve_iterations", []).append(int(values["rve_iterations"][g]))
         x, y = mesh["gauss"][g]
         return {
             "point": g,
@@ -295,19 +429,21 @@ class JobFiles:
         if self.material != "rve":
             raise NotFound(f"job {self.job_id} has no RVEs (material {self.material})")
         _, g = self._checked_point(point)
-        steps = self.steps()
-        step = self._checked_step(step, len(steps))
         store = RVEStore(self.folder / "rve")
+        # the step list, the store step and (in-process) the state: of one checkpoint read,
+        # so that a step committed meanwhile cannot shift the state by a step
         try:
             if store.steps_file.is_file():
-                state, contact, frame, bc = self._store_state(store, g, step, len(steps))
+                steps, latest = self._checkpoint_index()
+                step = self._checked_step(step, len(steps))
+                state, contact, frame, bc = self._store_state(store, g, step, len(steps), latest)
                 source = "store"
             else:
-                state, contact, frame, bc = self._checkpoint_state(g, step, len(steps))
+                step, state, contact, frame, bc = self._checkpoint_state(g, step)
                 source = "checkpoint"
         except StoreError as exc:
             raise Unreadable(str(exc)) from None
-        load, _, datasets = self._gauss_arrays(step)
+        load, _, datasets, _ = self._gauss_arrays(step)
         return {
             "point": g,
             "step": step,
@@ -317,50 +453,64 @@ class JobFiles:
             "sigma": datasets["sigma"][g].tolist(),
         }
 
-    def _store_state(self, store: RVEStore, g: int, step: int, n_steps: int):
+    def _store_state(self, store: RVEStore, g: int, step: int, n_steps: int, latest: int | None):
         """The state of point ``g`` after converged ``step`` from the RVE store.
 
         The store step of a field step is found from the checkpoint, which records the
-        store step of the latest converged step (store step 0 holds the initial states,
-        which the unloaded step 0 keeps: the store steps then follow the converged steps
-        one to one)."""
-        path = self.folder / "checkpoint.h5"
-        try:
-            with _read(path, "the run's checkpoint") as fh:
-                latest = int(fh.attrs["store_step"])
-        except KeyError:
-            raise Unreadable(f"{path}: names no RVE store step") from None
+        store step ``latest`` of its latest converged step (of the same read as its
+        ``n_steps``; store step 0 holds the initial states, which the unloaded step 0 keeps:
+        the store steps then follow the converged steps one to one)."""
+        if latest is None:
+            raise Unreadable(f"{self.checkpoint_path}: names no RVE store step")
         offset = latest - (n_steps - 1)
-        kept = [s - offset for s in store.committed_steps() if 0 <= s - offset < n_steps]
-        if step not in kept:
-            raise NotFound(
+
+        def kept() -> list[int]:
+            return [s - offset for s in store.committed_steps() if 0 <= s - offset < n_steps]
+
+        def not_kept(steps: list[int]) -> NotFound:
+            return NotFound(
                 f"step {step}: the RVE store of job {self.job_id} keeps the states of steps "
-                f"{kept} only"
+                f"{steps} only"
             )
-        state = store.read_committed(step + offset, [g])[0]
+
+        if step not in (steps := kept()):
+            raise not_kept(steps)
+        try:
+            state = store.read_committed(step + offset, [g])[0]
+        except StoreError as exc:
+            if not exc.retry:  # altered or corrupt: the 409 naming the file
+                raise
+            # pruned meanwhile (keep_steps): not there, as a step the store never kept
+            raise not_kept(kept()) from None
         params, frames, _ = store.read_setup()
         frame = None if frames is None else frames[g]
         return state, params[g].contact, frame, params[g].boundary.bc
 
-    def _checkpoint_state(self, g: int, step: int, n_steps: int):
-        """The state of point ``g`` from ``checkpoint.h5`` (the latest step only). Its
-        contact law and constraint come from the job's recipe; an in-process run keeps no
-        frame in its files (frame: None)."""
-        if step != n_steps - 1:
-            raise NotFound(
-                f"step {step}: job {self.job_id} keeps its RVE states in checkpoint.h5, of "
-                f"its latest step {n_steps - 1} only"
-            )
-        path = self.folder / "checkpoint.h5"
-        try:
-            state = read_point_state(path, g)
-        except ChecksumError as exc:
-            raise Unreadable(f"{exc}; not shown") from None
-        except (KeyError, OSError, StateFormatError) as exc:
-            raise Unreadable(f"{path}: no RVE state of Gauss point {g} ({exc})") from None
-        if not hasattr(state, "positions"):  # a StoredState: its store is gone
-            raise NotFound(f"job {self.job_id}: its RVE store rve/ is missing")
-        return state, *self._recipe(g)
+    def _checkpoint_state(self, g: int, step: int | None):
+        """(step, state of point ``g``, contact law, frame, constraint) from
+        ``checkpoint.h5`` (the latest step only), the step list and the state from one read
+        of its verified bytes. The contact law and constraint come from the job's recipe; an
+        in-process run keeps no frame in its files (frame: None)."""
+        path = self.checkpoint_path
+        if not path.exists():
+            raise NotFound(f"job {self.job_id} has no converged step yet")
+        fh, identity = _read_identified(path, "the run's checkpoint")  # Unreadable: 409
+        with fh:
+            steps, store_step = self._index_of(path, fh, identity)
+            n_steps = len(steps)
+            step = self._checked_step(step, n_steps)
+            if step != n_steps - 1:
+                raise NotFound(
+                    f"step {step}: job {self.job_id} keeps its RVE states in checkpoint.h5, "
+                    f"of its latest step {n_steps - 1} only"
+                )
+            if store_step is not None:  # a remote run's: its store is gone
+                raise NotFound(f"job {self.job_id}: its RVE store rve/ is missing")
+            try:
+                state = load_state(fh["rve"][str(g)])
+            except (KeyError, OSError, StateFormatError) as exc:
+                raise Unreadable(f"{path}: no RVE state of Gauss point {g} ({exc})") from None
+        return step, state, *self._recipe(g)
 
     def _recipe(self, g: int):
         """(contact law, frame None, constraint) from the job's recipe: the normal stiffness
@@ -373,6 +523,8 @@ class JobFiles:
 
     # -------------------------------------------------------------- messages
     def messages(self) -> dict:
+        """The messages of the step list, worded as the running job's progress message
+        (:func:`~macro_server.job.output.rejected_message` and its kin)."""
         out = []
         for k, s in enumerate(self.steps()):
             for r in s.get("rejected", ()):
@@ -381,9 +533,7 @@ class JobFiles:
                         "step": k,
                         "load": float(r["lam_to"]),
                         "kind": "rejected",
-                        "text": f"step {k} rejected at λ {r['lam_from']:.6g} → "
-                        f"{r['lam_to']:.6g} after {r['iterations']} iteration(s): "
-                        f"{r['message']}",
+                        "text": rejected_message(k, r),
                     }
                 )
             if s.get("rve_fallbacks"):
@@ -392,8 +542,7 @@ class JobFiles:
                         "step": k,
                         "load": float(s["load"]),
                         "kind": "fallback",
-                        "text": f"step {k}: {s['rve_fallbacks']} RVE relaxation(s) took "
-                        "their stress from the fallback method",
+                        "text": fallback_message(k, s),
                     }
                 )
             out.append(
@@ -401,11 +550,19 @@ class JobFiles:
                     "step": k,
                     "load": float(s["load"]),
                     "kind": "accepted",
-                    "text": f"step {k} accepted at λ {s['load']:.6g} after "
-                    f"{s.get('iterations', 0)} iteration(s), {s.get('attempts', 1)} attempt(s)",
+                    "text": accepted_message(k, s),
                 }
             )
         return {"messages": out}
 
 
-__all__ = ["FIELDS", "JobFileError", "JobFiles", "NotFound", "OutOfRange", "Unreadable"]
+__all__ = [
+    "FIELDS",
+    "VIEW_CACHE",
+    "JobFileError",
+    "JobFiles",
+    "NotFound",
+    "OutOfRange",
+    "Unreadable",
+    "ViewCache",
+]

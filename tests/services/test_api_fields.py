@@ -17,9 +17,11 @@ the packing, every contact's segment |d| = a_i + a_j − δ and fn = k_n δ ≥ 
 independently, the frame particles of a P job listed.
 """
 
+import dataclasses
 import functools
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -35,7 +37,7 @@ from test_api_hardening import LocalApi
 from macro_server.job import run_job
 from macro_server.job.schema import parse_job
 from micro_worker.service.store import RVEStore
-from services.api.fields import JobFiles, NotFound
+from services.api.fields import JobFiles, NotFound, Unreadable, ViewCache
 
 from helpers import job_toml
 
@@ -398,3 +400,248 @@ def test_messages_name_fallbacks_and_rejections_from_the_step_list(tmp_path):
         "step 1 rejected at λ 0 → 0.5 after 9 iteration(s): RVE 4 flagged"
     )
     assert "3 RVE relaxation(s)" in messages[2]["text"]
+
+
+# ------------------------------------------------------------------ races, caches, errors
+@pytest.fixture(scope="module")
+def in_process_rve_job(tmp_path_factory):
+    """(folder, job) of an in-process RVE run of 2 nominal steps (the tests copy it)."""
+    data = _rve_job(steps=2, name="views")
+    folder = tmp_path_factory.mktemp("views") / "job"
+    result = run_job(parse_job(data), folder)
+    assert result["status"] == "done" and len(result["steps"]) >= 3, result["message"]
+    return folder, data
+
+
+@pytest.fixture
+def rve_job(in_process_rve_job, tmp_path):
+    source, data = in_process_rve_job
+    folder = tmp_path / "job"
+    shutil.copytree(source, folder)
+    return folder, data
+
+
+def _checkpoint(folder):
+    from macro_server.job.checkpoint import Checkpoint
+
+    path = folder / "checkpoint.h5"
+    with h5py.File(path, "r") as fh:
+        digest, n_points = str(fh.attrs["job_digest"]), len(fh["rve"]) if "rve" in fh else 0
+    return Checkpoint.read(path, digest, n_points, stateful=n_points > 0)
+
+
+def _count_reads(monkeypatch, after_read=None):
+    """Count the reads of verified files by name (micro_worker.files' one reader);
+    ``after_read(path, n)`` runs after the n-th read of ``path`` (to commit a step then)."""
+    from micro_worker import files
+
+    original = files.read_sealed_identified
+    reads = {}
+
+    def counted(path):
+        out = original(path)
+        name = os.path.basename(path)
+        reads[name] = reads.get(name, 0) + 1
+        if after_read is not None:
+            after_read(path, reads[name])
+        return out
+
+    monkeypatch.setattr(files, "read_sealed_identified", counted)
+    return reads
+
+
+def test_the_rve_view_of_a_running_job_takes_steps_and_state_from_one_checkpoint(
+    rve_job, monkeypatch
+):
+    """A step committed between the view's reads of the checkpoint (the runner's rename)
+    must not pair the older step's fields with the newer step's state: the step list and
+    the state come from one read (the state's F is the field file's F of the step shown)."""
+    folder, data = rve_job
+    before = _checkpoint(folder)
+    last = len(before.steps) - 1
+    sheared = [
+        dataclasses.replace(s, F=np.asarray(s.F) @ [[1.0, 0.01], [0.0, 1.0]])
+        for s in before.rve_states
+    ]
+    newer = dataclasses.replace(
+        before, steps=[*before.steps, dict(before.steps[-1])], rve_states=sheared
+    )
+
+    def commit_a_step(path, n):  # the runner's next checkpoint, just after the first read
+        if os.path.basename(path) == "checkpoint.h5" and n == 1:
+            newer.write(folder / "checkpoint.h5")
+
+    reads = _count_reads(monkeypatch, commit_a_step)
+    files = JobFiles(folder, "j", data, cache=ViewCache())
+    snap = files.rve(5)
+    assert snap["step"] == last and snap["source"] == "checkpoint"
+    np.testing.assert_allclose(snap["F"], _field_F(folder, last)[5], rtol=1e-12, atol=1e-15)
+    assert reads["checkpoint.h5"] == 1
+    assert snap["sigma"] == _gauss_sigma(folder, last)[5].tolist()
+    assert len(files.steps()) == last + 2  # the new version is seen at once (a new inode)
+
+
+def _gauss_sigma(folder, step):
+    with h5py.File(folder / "fields" / f"step_{step:05d}.h5", "r") as fh:
+        return np.array(fh["gauss"]["sigma"])
+
+
+def _fake_store(folder, monkeypatch, committed):
+    """``folder`` as a remote run's: its checkpoint names the store step of its latest
+    step (the store's steps ``committed``, one per converged step), no states of its own;
+    the store's reads are recorded (the state read raises LookupError: its step is what
+    is checked)."""
+    from macro_server.job.checkpoint import Checkpoint
+    from macro_server.rve.remote import StoredState
+
+    before = _checkpoint(folder)
+    n_points = len(before.rve_states)
+
+    def write(steps, store_step, committed):
+        Checkpoint(
+            before.job_digest,
+            before.lam,
+            before.next_step,
+            before.u,
+            steps=steps,
+            rve_states=[StoredState(store_step, k) for k in range(n_points)],
+        ).write(folder / "checkpoint.h5")
+        (folder / "rve").mkdir(exist_ok=True)
+        (folder / "rve" / "steps.json").write_text(
+            json.dumps({"format": 1, "committed": committed})
+        )
+
+    write(before.steps, committed[-1], committed)
+    asked = []
+
+    def read_committed(store, step, points, manifest=None):
+        asked.append(step)
+        raise LookupError(step)
+
+    monkeypatch.setattr(RVEStore, "read_committed", read_committed)
+    return before.steps, write, asked
+
+
+def test_the_store_step_of_a_view_is_of_the_same_checkpoint_as_its_step_list(rve_job, monkeypatch):
+    """The reviewer's race on a mocked store: steps 0..2 at store steps 0..2; a step is
+    committed (4 steps, store step 3) between the view's reads: field steps 2 and 0 are
+    still store steps 2 and 0 (not 3 and 1)."""
+    folder, data = rve_job
+    steps, write, asked = _fake_store(folder, monkeypatch, [0, 1, 2])
+    assert len(steps) == 3
+
+    def commit_a_step(path, n):
+        if os.path.basename(path) == "checkpoint.h5" and n % 2 == 1:
+            write([*steps, dict(steps[-1])], 3, [0, 1, 2, 3])
+        elif os.path.basename(path) == "checkpoint.h5":
+            write(steps, 2, [0, 1, 2])
+
+    _count_reads(monkeypatch, commit_a_step)
+    for step in (2, 0):
+        files = JobFiles(folder, "j", data, cache=ViewCache())
+        with pytest.raises(LookupError):
+            files.rve(3, step=step)
+        write(steps, 2, [0, 1, 2])
+    assert asked == [2, 0]
+
+
+def test_a_store_step_pruned_meanwhile_is_404_naming_the_kept_steps(rve_job, monkeypatch):
+    """keep_steps prunes a step between the store's step list and the state's read: 404
+    naming the kept steps (retryable: it is not there), not 409 "altered"; a corrupt
+    state file stays 409 naming it."""
+    from micro_worker.service.store import StoreError
+
+    folder, data = rve_job
+    steps, write, _ = _fake_store(folder, monkeypatch, [0, 1, 2])
+
+    def pruned(store, step, points, manifest=None):
+        (folder / "rve" / "steps.json").write_text(json.dumps({"format": 1, "committed": [2]}))
+        raise StoreError(f"{store.folder}/committed/step_{step}/manifest.json: missing", True)
+
+    monkeypatch.setattr(RVEStore, "read_committed", pruned)
+    files = JobFiles(folder, "j", data, cache=ViewCache())
+    with pytest.raises(NotFound, match=r"step 1: .* keeps the states of steps \[2\] only"):
+        files.rve(3, step=1)
+
+    def corrupt(store, step, points, manifest=None):
+        raise StoreError(f"{store.folder}/committed/step_{step}/s.h5: checksum mismatch")
+
+    monkeypatch.setattr(RVEStore, "read_committed", corrupt)
+    with pytest.raises(Unreadable, match="s.h5: checksum mismatch") as err:
+        files.rve(3, step=2)
+    assert err.value.status == 409
+
+
+def test_an_altered_checkpoint_is_409_naming_it_in_the_rve_view(rve_job, monkeypatch):
+    """A checkpoint altered after the step list was read: the "unreadable file" 409
+    naming checkpoint.h5 (it was an uncaught CheckpointError, a 500)."""
+    folder, data = rve_job
+    path = folder / "checkpoint.h5"
+
+    def alter(p, n):
+        if os.path.basename(p) == "checkpoint.h5" and n == 1:
+            raw = bytearray(path.read_bytes())
+            raw[len(raw) // 2] ^= 0xFF
+            path.write_bytes(bytes(raw))
+
+    _count_reads(monkeypatch, alter)
+    files = JobFiles(folder, "j", data, cache=ViewCache())
+    files.rve(5)  # read before the alteration: shown
+    with pytest.raises(Unreadable, match="checkpoint.h5: checksum mismatch") as err:
+        files.rve(5)
+    assert err.value.status == 409
+
+
+def test_views_read_the_checkpoint_once_until_a_step_is_committed(rve_job, monkeypatch):
+    """The step list is memoised on the checkpoint's identity: requests (each a new
+    JobFiles) read and hash it once; a committed step (a new file) is seen at once."""
+    folder, data = rve_job
+    before = _checkpoint(folder)
+    cache = ViewCache()
+    reads = _count_reads(monkeypatch)
+    index = JobFiles(folder, "j", data, cache=cache).fields()
+    q = next(f for f in index["fields"] if f["name"] == "q")
+    assert q["label"] == "deviatoric stress q = √(3/2) |dev σ|"
+    JobFiles(folder, "j", data, cache=cache).messages()
+    n = len(JobFiles(folder, "j", data, cache=cache).steps())
+    assert reads["checkpoint.h5"] == 1
+    dataclasses.replace(before, steps=[*before.steps, dict(before.steps[-1])]).write(
+        folder / "checkpoint.h5"
+    )
+    assert len(JobFiles(folder, "j", data, cache=cache).steps()) == n + 1
+    assert len(JobFiles(folder, "j", data, cache=cache).fields()["steps"]) == n + 1
+    assert reads["checkpoint.h5"] == 2
+
+
+def test_a_repeated_gauss_path_reads_no_step_file_again(rve_job, monkeypatch):
+    """/gauss/{point}'s per-step quantities are memoised on the step files' identities:
+    the second request (another point) reads no step file, with the same numbers as an
+    uncached view; /fields/{step} takes its points per element from the step file (it
+    does not read the mesh)."""
+    folder, data = rve_job
+    cache = ViewCache()
+    reads = _count_reads(monkeypatch)
+    first = JobFiles(folder, "j", data, cache=cache).gauss_path(5)
+    n = len(first["steps"])
+    step_reads = {k: v for k, v in reads.items() if k.startswith("step_")}
+    assert step_reads == {f"step_{k:05d}.h5": 1 for k in range(n)}
+    again = JobFiles(folder, "j", data, cache=cache).gauss_path(5)
+    other = JobFiles(folder, "j", data, cache=cache).gauss_path(2)
+    assert {k: v for k, v in reads.items() if k.startswith("step_")} == step_reads
+    assert again == first
+    assert other == JobFiles(folder, "j", data, cache=ViewCache()).gauss_path(2)
+    sigma = _gauss_sigma(folder, n - 1)
+    assert other["sigma_xy"][-1] == sigma[2, 0, 1] and len(other["rve_iterations"]) == n
+    mesh_reads = reads.get("mesh.h5", 0)
+    view = JobFiles(folder, "j", data, cache=cache).step_fields(n - 1)
+    assert reads.get("mesh.h5", 0) == mesh_reads  # not read for the points per element
+    assert view["element"]["q"] == np.reshape(view["gauss"]["q"], (-1, 4)).mean(1).tolist()
+
+
+def test_the_view_cache_is_bounded():
+    cache = ViewCache(max_bytes=3000)
+    for k in range(10):
+        cache.put(("step", k), k, nbytes=1000)
+    assert len(cache) == 2 and cache.get(("step", 9)) == 9 and cache.get(("step", 0)) is None
+    cache.put(("big",), "x", nbytes=10_000)  # the newest always stays
+    assert len(cache) == 1 and cache.get(("big",)) == "x"
