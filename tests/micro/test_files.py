@@ -134,6 +134,31 @@ def test_a_sealed_h5_file_reads_back_and_any_changed_byte_is_refused(tmp_path):
         files.open_h5(path)
 
 
+def test_an_identified_read_names_the_version_it_read(tmp_path):
+    """open_h5_identified's identity is of the file whose bytes it verified (a cache key):
+    the same until the file is replaced (a new inode, as every writer here does)."""
+    import numpy as np
+
+    path = tmp_path / "c.h5"
+    _sealed(path)
+    fh, first = files.open_h5_identified(path)
+    with fh:
+        assert np.array_equal(fh["u"], np.ones(16))
+    assert first == files.file_identity(os.stat(path))
+    assert files.read_sealed_identified(path)[2] == first
+    _sealed(path, value=2.0)  # the atomic rename: another file
+    fh, second = files.open_h5_identified(path)
+    with fh:
+        assert np.array_equal(fh["u"], np.full(16, 2.0))
+    assert second != first and second == files.file_identity(os.stat(path))
+    data = path.read_bytes()
+    bad = bytearray(data)
+    bad[len(data) // 2] ^= 0x04
+    path.write_bytes(bytes(bad))  # in place: still verified on every read
+    with pytest.raises(files.ChecksumError, match="altered or is corrupt"):
+        files.open_h5_identified(path)
+
+
 def test_an_unsealed_h5_file_of_the_previous_version_is_read_with_a_warning(tmp_path, caplog):
     import h5py
 
