@@ -312,6 +312,8 @@ class JobFiles:
                     values["rve_iterations"] = np.array(g["iterations"])
         except (KeyError, ValueError) as exc:
             raise Unreadable(f"{path}: not a field file ({exc})") from None
+        for array in values.values():  # shared by every request: read-only
+            array.setflags(write=False)
         entry = (load, values)
         nbytes = sum(v.nbytes for v in values.values())
         self.cache.put(("path", str(path), identity), entry, nbytes)

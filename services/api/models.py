@@ -184,8 +184,8 @@ class GaussPath(BaseModel):
     sigma_xx: list[Number]
     sigma_yy: list[Number]
     sigma_xy: list[Number]
-    pressure: list[Number]
-    q: list[Number]
+    pressure: list[Number] = Field(description="p = −tr σ / 2")
+    q: list[Number] = Field(description="deviatoric stress q = √(3/2) |dev σ| (2D deviator)")
     dev_strain: list[Number]
     vol_strain: list[Number]
     rve_iterations: list[int] | None = Field(None, description="RVE materials only")
