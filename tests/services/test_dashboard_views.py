@@ -64,6 +64,67 @@ def _colours(driver, least=400, canvas="map"):
     return {tuple(int(x) for x in c) for c, n in zip(colours, counts) if n >= least} - SKIP
 
 
+def _pixels(driver, canvas="map"):
+    """The canvas's device pixels, (height, width, 3)."""
+    url = driver.execute_script(f"return document.getElementById('{canvas}').toDataURL()")
+    png = base64.b64decode(url.split(",", 1)[1])
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def _viridis(table, t):
+    """The page's colour map at ``t`` in [0, 1], from its own table (``colourOf``'s linear
+    interpolation, rounded half up as ``Math.round``)."""
+    x = min(1.0, max(0.0, t)) * (len(table) - 1)
+    i = min(len(table) - 2, int(np.floor(x)))
+    f = x - i
+    return tuple(int(np.floor(a + f * (b - a) + 0.5)) for a, b in zip(table[i], table[i + 1]))
+
+
+def _quad4_at(mesh, u, g):
+    """Gauss point ``g``'s deformed position (displacement × 1), by quad4's own shape
+    functions at its Gauss point (±1/√3, the order of macro_server/fe/element_types.py)."""
+    per = mesh["gauss_per_element"]
+    e, j = divmod(g, per)
+    r = 1 / np.sqrt(3)
+    xi = [(-r, -r), (r, -r), (r, r), (-r, r)][j]
+    corners = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
+    N = [0.25 * (1 + a * xi[0]) * (1 + b * xi[1]) for a, b in corners]
+    nodes = mesh["elements"][e]
+    return [mesh["gauss"][g][c] + sum(N[k] * u[n][c] for k, n in enumerate(nodes)) for c in (0, 1)]
+
+
+def _centre(mesh, u, e):
+    nodes = mesh["elements"][e]
+    return [sum(mesh["nodes"][n][c] + u[n][c] for n in nodes) / len(nodes) for c in (0, 1)]
+
+
+def _pixel_at(driver, pixels, x, y):
+    """The colour of world point (x, y) on the map, through the page's world → canvas
+    transform (CSS pixels × the device pixel ratio)."""
+    f, dpr = driver.execute_script(
+        "return [window.fe2demDashboard.state.views.frame, devicePixelRatio]"
+    )
+    px, py = dpr * (f["ox"] + f["s"] * x), dpr * (f["oy"] - f["s"] * y)
+    return tuple(int(c) for c in pixels[int(round(py)), int(round(px))])
+
+
+def _assert_colours(driver, where, values, lo, hi):
+    """Each world point of ``where`` drawn in the colour the page's table gives its value
+    over [lo, hi] (within 2 per channel: a flat fill, no edge)."""
+    table = driver.execute_script("return window.fe2demDashboard.viridis")
+    pixels = _pixels(driver)
+    for (x, y), value in zip(where, values):
+        want = _viridis(table, (value - lo) / (hi - lo) if hi > lo else 0.5)
+        got = _pixel_at(driver, pixels, x, y)
+        assert max(abs(a - b) for a, b in zip(got, want)) <= 2, (x, y, value, got, want)
+
+
+def _redraw(driver, select_id, value):
+    draws = int(_data(driver, "map", "draws"))
+    _choose(driver, select_id, value)
+    _wait(driver, lambda: int(_data(driver, "map", "draws")) > draws, f"{select_id} {value}")
+
+
 def _slide(driver, step):
     """The step slider moved to ``step`` as a user would (an input event)."""
     driver.execute_script(
@@ -153,7 +214,32 @@ def test_the_map_draws_the_field_with_its_colour_bar_and_changes_with_field_and_
         max(values), rel=2e-3
     )
     assert _text(browser, "legend-label") == index["fields"][0]["label"]
+    assert _data(browser, "legend-range", "step") == str(STEPS)
     _shot(browser, "map-section", "dashboard_fields.png")
+    # the pixel at each Gauss point is its value's colour (its quarter, the point-to-quarter
+    # assignment and the element mapping right): 8 points, the lowest and highest among them
+    mesh = client.json("GET", f"/jobs/{job_id}/mesh")
+    step = client.json("GET", f"/jobs/{job_id}/fields/{STEPS}")
+    assert mesh["kind"] == "quad4" and len(set(values)) >= 2, values
+    points = [_quad4_at(mesh, step["u"], g) for g in range(len(values))]
+    _assert_colours(browser, points, values, min(values), max(values))
+    # per element: its centre in the colour of the API's element value
+    per_element = step["element"]["dev_strain"]
+    centres = [_centre(mesh, step["u"], e) for e in range(len(per_element))]
+    _redraw(browser, "field-where", "element")
+    _assert_colours(browser, centres, per_element, min(per_element), max(per_element))
+    # elements without quarters (as a kind with more points than corners would be): per
+    # Gauss point, each element in its API element value's colour over the points' range
+    browser.execute_script(
+        "const m = window.fe2demDashboard.state.views.mesh;"
+        "window.savedQuarters = m.quarters; m.quarters = m.quarters.map(() => null)"
+    )
+    _redraw(browser, "field-where", "gauss")
+    _assert_colours(browser, centres, per_element, min(values), max(values))
+    browser.execute_script(
+        "window.fe2demDashboard.state.views.mesh.quarters = window.savedQuarters"
+    )
+    _redraw(browser, "disp-scale", "1")
     # another field: other colours
     draws = int(_data(browser, "map", "draws"))
     _choose(browser, "field-select", "pressure")
@@ -181,12 +267,54 @@ def test_the_map_draws_the_field_with_its_colour_bar_and_changes_with_field_and_
     _choose(browser, "field-range", "newest")
     _wait(browser, lambda: float(_text(browser, "legend-max")) == high, "the newest range")
     assert _data(browser, "map", "step") == "1" and _colours(browser) != last
+    assert _data(browser, "legend-range", "step") == str(STEPS)
+    assert _text(browser, "legend-range") == f"the newest step's range (step {STEPS})"
     _choose(browser, "field-range", "step")
+    assert _data(browser, "legend-range", "step") == "1"
     _slide(browser, STEPS)
     _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the last step again")
     console, urls = drain(browser)
     assert console == [], console
     only_the_service(urls, local_app)
+
+
+def test_the_step_cache_is_bounded_by_its_values_and_keeps_the_newest_step(browser, shown_job):
+    """A bound of 2.5 steps' numbers: two steps kept, the oldest fetched evicted, never the
+    newest one; the newest step's range, when its fields are not there, is fetched (the
+    legend says this step's range meanwhile, then the newest's)."""
+    cache = "const v = window.fe2demDashboard.state.views;"
+    one = browser.execute_script(cache + "return v.cache.get(v.drawn).fe2demValues")
+    browser.execute_script(  # only the drawn (the newest) step kept
+        cache + "for (const k of [...v.cache.keys()]) if (k !== v.drawn) {"
+        "v.cacheValues -= v.cache.get(k).fe2demValues; v.cache.delete(k); }"
+    )
+    browser.execute_script("window.fe2demDashboard.limits.cacheValues = arguments[0]", 2.5 * one)
+    try:
+        for k in (1, 2, 0):
+            _slide(browser, k)
+            _wait(browser, lambda k=k: _data(browser, "map", "step") == str(k), f"step {k}")
+        kept = browser.execute_script(cache + "return [[...v.cache.keys()], v.cacheValues]")
+        assert sorted(kept[0]) == [0, STEPS] and kept[1] <= 2.5 * one, kept
+        # the newest step gone (as a running job's new step is not fetched yet)
+        browser.execute_script(
+            cache + "v.cacheValues -= v.cache.get(arguments[0]).fe2demValues;"
+            "v.cache.delete(arguments[0])",
+            STEPS,
+        )
+        _choose(browser, "field-range", "newest")
+        _wait(
+            browser,
+            lambda: _data(browser, "legend-range", "step") == str(STEPS),
+            "the newest step fetched for its range",
+        )
+        assert browser.execute_script(cache + "return v.cache.has(arguments[0])", STEPS)
+    finally:
+        browser.execute_script("window.fe2demDashboard.limits.cacheValues = 20e6")
+        _choose(browser, "field-range", "step")
+    _slide(browser, STEPS)
+    _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the last step again")
+    console, _ = drain(browser)
+    assert console == [], console
 
 
 def test_the_messages_list_the_accepted_steps_and_the_curve_marks_rejected_ones(
@@ -285,6 +413,86 @@ def test_a_click_on_an_element_shows_its_gauss_points_rve_and_stress_path(
     console, urls = drain(browser)
     assert console == [], console
     only_the_service(urls, local_app)
+
+
+# the page's fetch wrapped: the first request matching each rule (a regular expression
+# on the URL) answered with `status`, or delayed by `delay` ms and, with `truncate`, its
+# stress path cut to its first step
+SLOW = """
+const real = window.fetch.bind(window);
+window.fe2demRules = arguments[0];
+window.fetch = async (url, init) => {
+  const i = window.fe2demRules.findIndex((r) => new RegExp(r.match).test(String(url)));
+  if (i < 0) return real(url, init);
+  const rule = window.fe2demRules.splice(i, 1)[0];
+  const json = { "Content-Type": "application/json" };
+  if (rule.status) {
+    const body = JSON.stringify({ detail: "refused by the test" });
+    return new Response(body, { status: rule.status, headers: json });
+  }
+  const answer = await real(url, init);
+  await new Promise((done) => setTimeout(done, rule.delay || 0));
+  if (!rule.truncate) return answer;
+  const data = await answer.json();
+  const n = data.steps.length;
+  for (const key of Object.keys(data)) {
+    if (Array.isArray(data[key]) && data[key].length === n) data[key] = data[key].slice(0, 1);
+  }
+  return new Response(JSON.stringify(data), { status: 200, headers: json });
+};
+"""
+
+RVE_DRAWN = """
+window.rveDrawn = [];
+new MutationObserver(() => window.rveDrawn.push(document.getElementById('rve').dataset.point))
+  .observe(document.getElementById('rve'), { attributes: true, attributeFilter: ['data-point'] });
+"""
+
+
+def test_late_answers_of_a_point_left_or_of_an_older_request_are_not_drawn(
+    browser, local_app, shown_job
+):
+    """A stress path asked for twice, the first answer late (and cut to one step): the
+    second one's stays drawn. A point's RVE whose answer comes after another point was
+    clicked: never drawn, only the new point's."""
+    job_id, _ = shown_job
+    browser.execute_script(SLOW, [{"match": "/gauss/\\d+$", "delay": 1500, "truncate": True}])
+    _click_point(browser, 0, 0)
+    _wait(browser, lambda: _data(browser, "point-section", "point") == "0", "point 0")
+    _click_point(browser, 0, 0)  # again: a second request, answered first
+    _wait(browser, lambda: _data(browser, "path-chart", "points") == str(STEPS + 1), "path")
+    time.sleep(2.0)  # the first answer has come
+    assert _data(browser, "path-chart", "points") == str(STEPS + 1)
+    browser.execute_script(RVE_DRAWN)
+    browser.execute_script(SLOW, [{"match": "/rve/", "delay": 1500}])
+    _click_point(browser, 0, 2)
+    first = _data(browser, "point-section", "point")
+    _click_point(browser, 1, 0)
+    second = _data(browser, "point-section", "point")
+    assert first != second
+    _wait(browser, lambda: _data(browser, "rve", "point") == second, "the second RVE")
+    time.sleep(0.5)
+    assert browser.execute_script("return window.rveDrawn") == [second]
+    assert _text(browser, "point-label").startswith(second + " ")
+    console, _ = drain(browser)
+    assert console == [], console
+
+
+def test_a_finished_job_whose_index_was_refused_once_shows_its_map(browser, local_app, shown_job):
+    """GET /fields refused (a 409, as while the service restarts) the first two times: the
+    page asks again and the finished job's map is shown, its step the last."""
+    job_id, _ = shown_job
+    _open(browser, local_app)
+    _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+    browser.execute_script(SLOW, [{"match": "/fields$", "status": 409}] * 2)
+    browser.execute_script(
+        f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+    )
+    _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the map", 30)
+    assert browser.execute_script("return window.fe2demRules.length") == 0
+    assert browser.find_element(By.ID, "map-section").is_displayed()
+    console, _ = drain(browser)
+    assert console == [], console
 
 
 @contextlib.contextmanager

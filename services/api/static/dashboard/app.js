@@ -627,7 +627,10 @@
   // stress path. Everything comes from GET /jobs/{id}/mesh, /fields, /fields/{step},
   // /messages, /gauss/{point} and /rve/{point}; it is refreshed when a step is accepted.
   const VIEWS_RETRY_MS = 1000; // a running job without a mesh file yet: ask again at most so often
-  const FIELD_CACHE = 400; // step answers kept (a 512-element job's is a few hundred kB)
+  // the step answers kept, bounded by their numbers (u and every field; a 512-element
+  // job's step is about 60 000, ~0.5 MB of JSON): ~20 M numbers, a few hundred MB of heap
+  // at most; a test lowers it (window.fe2demDashboard.limits)
+  const LIMITS = { cacheValues: 20e6 };
   // viridis at 10 stops (perceptually uniform, readable in grey and by colour-blind eyes)
   const VIRIDIS = [
     [68, 1, 84], [72, 40, 120], [62, 74, 137], [49, 104, 142], [38, 130, 142],
@@ -643,7 +646,8 @@
       mesh: null,
       steps: [], // GET /fields' steps
       fields: [], // GET /fields' fields
-      cache: new Map(), // step → GET /fields/{step}
+      cache: new Map(), // step → GET /fields/{step}, in the order fetched
+      cacheValues: 0, // the numbers the cache holds (LIMITS.cacheValues at most)
       want: -1, // the slider's step
       drawn: -1, // the step on the canvas
       follow: true, // the slider follows the newest step (until the user moves it)
@@ -653,6 +657,7 @@
       again: false,
       triedAt: 0,
       stepLoading: false,
+      newestLoading: -1, // the newest step fetched for its range (colourRange)
       movedAt: 0, // performance.now() of the last slider move (the bench's draw time)
       selectedAt: performance.now(),
       first: true,
@@ -660,6 +665,7 @@
       xy: null, // the nodes as drawn (deformed × the scale)
       point: null, // the selected Gauss point
       path: null, // GET /gauss/{point}
+      pathAsked: 0, // the requests of a path made (the newest one's answer is drawn)
       pathChart: null,
       rveKey: "",
       rveLoading: false,
@@ -709,8 +715,10 @@
       const index = api("GET", jobUrl(job.id, "/fields"));
       await Promise.all([mesh, loadMessages(job.id)]);
       if (v !== state.views || !v.mesh) return;
-      showIndex(await index, v);
-      if (v !== state.views) return;
+      // an index not given (status 0 while the service restarts, a 409) is asked for
+      // again on the next status: the step is not known yet, the views not final
+      const shown = showIndex(await index, v);
+      if (v !== state.views || !shown) return;
       v.known = Math.max(v.known, step);
       if (TERMINAL.has(job.state)) v.final = true;
       if (v.point !== null) loadPath(job.id, v);
@@ -760,8 +768,14 @@
     return mesh;
   }
 
+  // true once the index is shown (the caller then knows its step)
   function showIndex(answer, v) {
-    if (v !== state.views || answer.status !== 200) return;
+    if (v !== state.views) return false;
+    if (answer.status !== 200) {
+      $("map-message").textContent = problem(answer);
+      return false;
+    }
+    $("map-message").textContent = MAP_HINT;
     v.steps = answer.data.steps;
     v.fields = answer.data.fields;
     fillFieldSelect(v.fields);
@@ -769,12 +783,13 @@
     const slider = $("step-slider");
     const last = v.steps.length - 1;
     $("map-section").hidden = last < 0;
-    if (last < 0) return;
+    if (last < 0) return true;
     slider.max = String(last);
     if (v.follow || v.want < 0) {
       slider.value = String(last);
       showStep(last);
     } else stepLabel();
+    return true;
   }
 
   function fillFieldSelect(fields) {
@@ -838,10 +853,8 @@
     try {
       const answer = await api("GET", jobUrl(id, "/fields/" + k));
       if (v !== state.views) return;
-      if (answer.status === 200) {
-        v.cache.set(k, answer.data);
-        if (v.cache.size > FIELD_CACHE) v.cache.delete(v.cache.keys().next().value);
-      } else $("map-message").textContent = problem(answer);
+      if (answer.status === 200) keep(v, k, answer.data);
+      else $("map-message").textContent = problem(answer);
     } finally {
       v.stepLoading = false;
     }
@@ -850,6 +863,29 @@
       drawMap();
       if (v.point !== null && !v.rveless) loadRve();
     } else if (v.want !== k) fetchStep(v.want);
+  }
+
+  // how many numbers a step answer holds (its heap is about proportional)
+  function countValues(data) {
+    let n = 2 * data.u.length;
+    for (const block of [data.gauss, data.element]) for (const xs of Object.values(block || {})) n += xs.length;
+    return n;
+  }
+
+  // a step answer into the cache; the oldest fetched out while over the bound, never the
+  // newest step (its range colours the others) nor the one just fetched (to be drawn)
+  function keep(v, k, data) {
+    if (v.cache.has(k)) v.cacheValues -= v.cache.get(k).fe2demValues;
+    data.fe2demValues = countValues(data);
+    v.cache.set(k, data);
+    v.cacheValues += data.fe2demValues;
+    const newest = v.steps.length - 1;
+    for (const old of v.cache.keys()) {
+      if (v.cacheValues <= LIMITS.cacheValues) break;
+      if (old === k || old === newest) continue;
+      v.cacheValues -= v.cache.get(old).fe2demValues;
+      v.cache.delete(old);
+    }
   }
 
   $("step-slider").addEventListener("input", () => {
@@ -996,8 +1032,9 @@
           ctx.stroke(); // closes the hairline gaps between the quarters
         });
       } else {
-        // one colour per element: its points' mean (or its value per element)
-        const x = perGauss ? mean(values.slice(e * per, (e + 1) * per)) : values[e];
+        // one colour per element: the server's value per element (the mean, the largest
+        // for status and RVE iterations), not a mean of category codes
+        const x = perGauss ? elementValue(data, name, info, values, e, per) : values[e];
         polygon(ctx, frame, p);
         ctx.fillStyle = colour(x);
         ctx.fill();
@@ -1014,18 +1051,54 @@
     noteDrawn(canvas, data, name);
   }
 
-  // the colours' range: the drawn step's, or the newest step's (fetched first: the slider
-  // starts there), so that scrubbing shows the field grow; values beyond it are clamped
+  // the colours' range: the drawn step's, or the newest step's, so that scrubbing shows
+  // the field grow; values beyond it are clamped. The newest step is fetched first (the
+  // slider starts there) and kept; one not fetched yet (a running job's new step) is
+  // asked for, this step's range used meanwhile: the legend says which range it is
   function colourRange(data, name, perGauss, values) {
     const v = state.views;
-    const newest = v.cache.get(v.steps.length - 1);
-    if ($("field-range").value !== "newest" || !newest) return range(values);
+    const k = v.steps.length - 1;
+    const newest = v.cache.get(k);
+    if ($("field-range").value !== "newest") {
+      rangeNote("step " + data.step + "'s range", data.step);
+      return range(values);
+    }
+    if (!newest) {
+      fetchNewest(v, k);
+      rangeNote("step " + data.step + "'s range (the newest step's is being fetched)", data.step);
+      return range(values);
+    }
+    rangeNote("the newest step's range (step " + k + ")", k);
     return range((perGauss ? newest.gauss : newest.element)[name] || values);
   }
 
-  function mean(xs) {
-    const ok = xs.filter((x) => x !== null && Number.isFinite(x));
-    return ok.length ? ok.reduce((a, b) => a + b, 0) / ok.length : null;
+  function rangeNote(text, step) {
+    $("legend-range").textContent = text;
+    $("legend-range").dataset.step = String(step);
+  }
+
+  // the newest step's fields for its range, beside the slider's requests; drawn again
+  async function fetchNewest(v, k) {
+    if (v.newestLoading === k) return;
+    v.newestLoading = k;
+    try {
+      const answer = await api("GET", jobUrl(state.selected, "/fields/" + k));
+      if (v !== state.views) return;
+      if (answer.status === 200) keep(v, k, answer.data);
+    } finally {
+      if (v.newestLoading === k) v.newestLoading = -1;
+    }
+    if (v === state.views && v.cache.has(k)) drawSoon();
+  }
+
+  // an element without quarters drawn per Gauss point: the API's element block; without
+  // it, its points' largest for a category (a code's mean is another category) or mean
+  function elementValue(data, name, info, values, e, per) {
+    const block = data.element && data.element[name];
+    if (block && e < block.length) return block[e];
+    const ok = values.slice(e * per, (e + 1) * per).filter((x) => x !== null && Number.isFinite(x));
+    if (!ok.length) return null;
+    return info.kind === "category" ? Math.max(...ok) : ok.reduce((a, b) => a + b, 0) / ok.length;
   }
 
   // the data attributes and performance marks a test or bench/bench_dashboard.py reads
@@ -1049,6 +1122,7 @@
     $("legend-label").textContent = info.label || info.name;
     const category = info.kind === "category";
     $("colorbar-box").hidden = category;
+    $("legend-range").hidden = category;
     const list = $("categories");
     list.replaceChildren();
     if (category) {
@@ -1075,11 +1149,35 @@
     }
   }
 
-  // a Gauss point's deformed position: its reference one moved by its element's corner
-  // displacements weighted by inverse squared distance (near enough to mark and to pick)
+  // the shape functions N_a at the Gauss points of the element kinds the server has
+  // (macro_server/fe/element_types.py: node and point order as there); per kind, per point
+  const QUAD4_G = 1 / Math.sqrt(3);
+  const QUAD4_XI = [[-1, -1], [1, -1], [1, 1], [-1, 1]];
+  const SHAPE_AT_GAUSS = {
+    quad4: [[-QUAD4_G, -QUAD4_G], [QUAD4_G, -QUAD4_G], [QUAD4_G, QUAD4_G], [-QUAD4_G, QUAD4_G]].map(([x, y]) =>
+      QUAD4_XI.map(([a, b]) => 0.25 * (1 + a * x) * (1 + b * y))
+    ),
+    tri3: [[1 / 3, 1 / 3, 1 / 3]],
+  };
+
+  // a Gauss point's deformed position: its reference one moved by its element's node
+  // displacements interpolated by the shape functions (exact: the element's own map);
+  // an unknown kind, by inverse squared distance (near enough to mark and to pick)
   function gaussAt(mesh, g, u, scale) {
-    const e = Math.floor(g / mesh.gauss_per_element);
+    const per = mesh.gauss_per_element;
+    const e = Math.floor(g / per);
     const [gx, gy] = mesh.gauss[g];
+    const table = SHAPE_AT_GAUSS[mesh.kind];
+    const nodes = mesh.outline[e];
+    if (table && table.length === per && table[g % per].length === nodes.length) {
+      const N = table[g % per];
+      let [ux, uy] = [0, 0];
+      nodes.forEach((n, a) => {
+        ux += N[a] * u[n][0];
+        uy += N[a] * u[n][1];
+      });
+      return [gx + scale * ux, gy + scale * uy];
+    }
     let [wx, wy, sum] = [0, 0, 0];
     for (const n of mesh.outline[e]) {
       const w = 1 / ((mesh.nodes[n][0] - gx) ** 2 + (mesh.nodes[n][1] - gy) ** 2 + 1e-30);
@@ -1167,10 +1265,13 @@
     else loadRve();
   }
 
+  // answers may come out of order (one per accepted step while the job runs): only the
+  // newest request's is drawn
   async function loadPath(id, v) {
     const g = v.point;
+    const asked = ++v.pathAsked;
     const answer = await api("GET", jobUrl(id, "/gauss/" + g));
-    if (v !== state.views || v.point !== g) return;
+    if (v !== state.views || v.point !== g || asked !== v.pathAsked) return;
     if (answer.status !== 200) {
       $("path-axes").textContent = problem(answer);
       return;
@@ -1265,8 +1366,12 @@
     try {
       const answer = await api("GET", jobUrl(state.selected, "/rve/" + g + "?step=" + k));
       if (v !== state.views) return;
-      if (answer.status === 200) drawRve(answer.data);
-      else noRve(problem(answer), k);
+      // the point or the step changed while it was fetched: not this answer, the newest
+      // wish's (asked for below)
+      if (v.point === g && v.want === k) {
+        if (answer.status === 200) drawRve(answer.data, g);
+        else noRve(problem(answer), k);
+      }
     } finally {
       v.rveLoading = false;
     }
@@ -1304,7 +1409,7 @@
 
   // particles (frame particles in amber), contact force chains (width ∝ normal force),
   // the current cell dashed; drawn in world units through the canvas transform (y up)
-  function drawRve(snap) {
+  function drawRve(snap, g) {
     const canvas = $("rve");
     canvas.hidden = false;
     const dpr = fitCanvas(canvas, RVE_SIZE, RVE_SIZE);
@@ -1327,7 +1432,7 @@
       ctx.stroke();
     }
     const c = snap.contacts;
-    const fmax = Math.max(0, ...c.fn.filter(Number.isFinite));
+    const fmax = largest(c.fn);
     let chains = 0;
     ctx.strokeStyle = "#b3261e";
     ctx.lineCap = "round";
@@ -1354,11 +1459,20 @@
     canvas.dataset.shape = snap.shape;
     canvas.dataset.framed = String(framed.size);
     canvas.dataset.step = String(snap.step);
+    canvas.dataset.point = String(g);
     const s = snap.sigma;
     $("rve-note").textContent =
       p.x.length + " " + (snap.shape === "ellipse" ? "ellipses" : "disks") + ", " + chains + " force chains (width ∝ normal force)" +
       (snap.frame ? ", frame " + snap.frame.constraint + " (amber)" : "") + "; step " + snap.step + ", λ = " + fmt(snap.load, 4) +
       "; σ = [" + fmt(s[0][0], 3) + ", " + fmt(s[0][1], 3) + "; " + fmt(s[1][0], 3) + ", " + fmt(s[1][1], 3) + "] (" + snap.source + ")";
+  }
+
+  // the largest finite value, 0 if none (a loop: spreading an RVE's hundred thousand
+  // contacts into Math.max's arguments overflows the stack, a RangeError)
+  function largest(xs) {
+    let most = 0;
+    for (const x of xs) if (Number.isFinite(x) && x > most) most = x;
+    return most;
   }
 
   // ---- the solver messages
@@ -1487,6 +1601,7 @@
     } else showLogin(problem(answer));
   }
 
-  window.fe2demDashboard = { state: state };
+  // for the tests and the bench: the state, the cache's bound, the colour maps
+  window.fe2demDashboard = { state: state, limits: LIMITS, viridis: VIRIDIS, colourOf: colourOf, categoryColour: categoryColour };
   boot();
 })();
