@@ -16,6 +16,9 @@ top), waits for it, then opens the dashboard in Debian's headless Chromium
   ``/fields/{step}`` requests it made (the page asks for one step at a time, the newest
   wish next, so a drag does not queue one per step);
 * JS long tasks (``PerformanceObserver('longtask')``, > 50 ms) during the scrubbing;
+* the JS heap after the scrubbing (after a garbage collection: CDP ``Runtime.getHeapUsage``,
+  and ``performance.memory``), with the steps the page's cache holds and their numbers
+  (bounded by count of numbers, ``LIMITS.cacheValues`` in app.js);
 * the ``GET /jobs/{id}/fields/{step}`` response sizes and times (urllib, outside the page).
 
 Prints one JSON object and writes docs/bench_dashboard.json::
@@ -195,6 +198,30 @@ def slide_and_wait(driver, step: int) -> float:
     return float(map_data(driver, "drawnMs"))
 
 
+HEAP = """
+const v = window.fe2demDashboard.state.views;
+const m = performance.memory || {};
+return [v.cache.size, v.cacheValues, window.fe2demDashboard.limits.cacheValues,
+        m.usedJSHeapSize || null];
+"""
+
+
+def js_heap(driver) -> dict:
+    """The page's JS heap once the scrubbed steps are cached (garbage collected first:
+    what the page holds, not what it has yet to free), and its step cache."""
+    driver.execute_cdp_cmd("HeapProfiler.collectGarbage", {})
+    usage = driver.execute_cdp_cmd("Runtime.getHeapUsage", {})
+    steps, values, bound, used = driver.execute_script(HEAP)
+    return {
+        "used_mb": round(usage["usedSize"] / 2**20, 1),
+        "total_mb": round(usage["totalSize"] / 2**20, 1),
+        "performance_memory_used_mb": None if used is None else round(used / 2**20, 1),
+        "cached_steps": steps,
+        "cached_values": values,
+        "cache_bound_values": bound,
+    }
+
+
 def in_browser(
     port: int, job_id: str, n_steps: int, scrub: int, profile: Path, screenshot: Path | None
 ) -> dict:
@@ -231,6 +258,7 @@ def in_browser(
         fresh = [slide_and_wait(driver, k) for k in wanted]
         cached = [slide_and_wait(driver, k) for k in wanted[:10]]
         long_scrub = driver.execute_script("return window.benchLong.slice()")
+        heap = js_heap(driver)
         if screenshot is not None:  # the map of the last step, as the docs show it
             slide_and_wait(driver, n_steps - 1)
             picture = driver.find_element("id", "map-section").screenshot_as_png
@@ -260,6 +288,7 @@ def in_browser(
         },
         "long_tasks_scrubbing": longs(long_scrub),
         "long_tasks_drag": longs(long_drag),
+        "js_heap_after_scrubbing": heap,
         "console_errors": len(console),
     }
 

@@ -627,9 +627,11 @@
   // stress path. Everything comes from GET /jobs/{id}/mesh, /fields, /fields/{step},
   // /messages, /gauss/{point} and /rve/{point}; it is refreshed when a step is accepted.
   const VIEWS_RETRY_MS = 1000; // a running job without a mesh file yet: ask again at most so often
-  // the step answers kept, bounded by their numbers (u and every field; a 512-element
-  // job's step is about 60 000, ~0.5 MB of JSON): ~20 M numbers, a few hundred MB of heap
-  // at most; a test lowers it (window.fe2demDashboard.limits)
+  // the step answers kept, bounded by their numbers (u, every field per point and per
+  // element): a count of steps would let a large mesh's fill the heap. A 512-element job's
+  // step is ~24 000 numbers (~0.46 MB of JSON), 20 M of them ~800 steps, ~8 bytes each as
+  // V8's double arrays (~160 MB); bench/bench_dashboard.py reports the heap. A test lowers
+  // it (window.fe2demDashboard.limits)
   const LIMITS = { cacheValues: 20e6 };
   // viridis at 10 stops (perceptually uniform, readable in grey and by colour-blind eyes)
   const VIRIDIS = [
