@@ -80,9 +80,9 @@ def _viridis(table, t):
     return tuple(int(np.floor(a + f * (b - a) + 0.5)) for a, b in zip(table[i], table[i + 1]))
 
 
-def _quad4_at(mesh, u, g):
-    """Gauss point ``g``'s deformed position (displacement × 1), by quad4's own shape
-    functions at its Gauss point (±1/√3, the order of macro_server/fe/element_types.py)."""
+def _quad4_at(mesh, u, g, scale=1.0):
+    """Gauss point ``g``'s deformed position (displacement × ``scale``), by quad4's own
+    shape functions at its Gauss point (±1/√3, the order of macro_server/fe/element_types.py)."""
     per = mesh["gauss_per_element"]
     e, j = divmod(g, per)
     r = 1 / np.sqrt(3)
@@ -90,7 +90,10 @@ def _quad4_at(mesh, u, g):
     corners = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
     N = [0.25 * (1 + a * xi[0]) * (1 + b * xi[1]) for a, b in corners]
     nodes = mesh["elements"][e]
-    return [mesh["gauss"][g][c] + sum(N[k] * u[n][c] for k, n in enumerate(nodes)) for c in (0, 1)]
+    return [
+        mesh["gauss"][g][c] + scale * sum(N[k] * u[n][c] for k, n in enumerate(nodes))
+        for c in (0, 1)
+    ]
 
 
 def _centre(mesh, u, e):
@@ -222,6 +225,15 @@ def test_the_map_draws_the_field_with_its_colour_bar_and_changes_with_field_and_
     step = client.json("GET", f"/jobs/{job_id}/fields/{STEPS}")
     assert mesh["kind"] == "quad4" and len(set(values)) >= 2, values
     points = [_quad4_at(mesh, step["u"], g) for g in range(len(values))]
+    # the page places a point by the same shape functions (displacement × 1000: the
+    # interpolation, not the tiny displacement, decides)
+    placed = browser.execute_script(
+        "const d = window.fe2demDashboard, v = d.state.views, u = v.cache.get(arguments[0]).u;"
+        "return v.mesh.gauss.map((_, g) => d.gaussAt(v.mesh, g, u, 1000))",
+        STEPS,
+    )
+    for g, xy in enumerate(placed):
+        assert xy == pytest.approx(_quad4_at(mesh, step["u"], g, 1000), abs=1e-12), g
     _assert_colours(browser, points, values, min(values), max(values))
     # per element: its centre in the colour of the API's element value
     per_element = step["element"]["dev_strain"]

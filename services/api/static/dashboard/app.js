@@ -1604,6 +1604,8 @@
   }
 
   // for the tests and the bench: the state, the cache's bound, the colour maps
-  window.fe2demDashboard = { state: state, limits: LIMITS, viridis: VIRIDIS, colourOf: colourOf, categoryColour: categoryColour };
+  window.fe2demDashboard = {
+    state: state, limits: LIMITS, viridis: VIRIDIS, colourOf: colourOf, categoryColour: categoryColour, gaussAt: gaussAt,
+  };
   boot();
 })();
