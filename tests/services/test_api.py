@@ -10,6 +10,7 @@ interrupted job resumes to the numbers of an uninterrupted run), and no URL reac
 outside the job folder.
 """
 
+import contextlib
 import functools
 import http.client
 import json
@@ -294,6 +295,37 @@ def _stop(proc):
 
 def _ns():
     return f"t{uuid.uuid4().hex[:10]}"
+
+
+@contextlib.contextmanager
+def api_with_local_workers(folder: Path, workers: int = 1):
+    """``fe2dem api --workers N`` (no token) with its store in ``folder/s``, its log in
+    ``folder/api.log``, until N workers are alive: (port, store); SIGTERM at the end."""
+    log = open(folder / "api.log", "w")  # noqa: SIM115 (closed at the end)
+    env = {k: v for k, v in os.environ.items() if k != "FE2DEM_API_TOKEN"}
+    argv = [sys.executable, "-m", "services.cli", "api", "--workers", str(workers), "--store"]
+    argv += [str(folder / "s"), "--namespace", _ns(), "--log-level", "WARNING"]
+    popen = functools.partial(
+        subprocess.Popen,
+        cwd=REPO,
+        env=dict(env, NUMBA_NUM_THREADS="1"),
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    proc = None
+    try:
+        port, proc = _healthy(lambda port: popen([*argv, "--port", str(port)]), 120)
+        deadline = time.monotonic() + 120
+        while Client(port).json("GET", "/workers")["alive"] < workers:
+            assert proc.poll() is None and time.monotonic() < deadline, "no worker came up"
+            time.sleep(0.2)
+        yield port, folder / "s"
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
+    finally:
+        if proc is not None:
+            _stop(proc)
+        log.close()
 
 
 def _numbers(result):

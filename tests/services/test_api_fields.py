@@ -18,20 +18,15 @@ independently, the frame particles of a P job listed.
 """
 
 import dataclasses
-import functools
 import json
 import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 import tomllib
 
 import h5py
 import numpy as np
 import pytest
-from test_api import REPO, Client, _healthy, _ns, _stop
+from test_api import Client, api_with_local_workers
 from test_api_hardening import LocalApi
 
 from macro_server.job import run_job
@@ -271,30 +266,8 @@ def test_rve_snapshot_of_an_in_process_job_from_its_checkpoint(tmp_path):
 @pytest.fixture(scope="module")
 def api_with_a_worker(tmp_path_factory):
     """``fe2dem api --workers 1`` (no token), a worker alive: (port, store)."""
-    store = tmp_path_factory.mktemp("fields-store")
-    log = open(store / "api.log", "w")  # noqa: SIM115 (closed at the end)
-    env = {k: v for k, v in os.environ.items() if k != "FE2DEM_API_TOKEN"}
-    argv = [sys.executable, "-m", "services.cli", "api", "--workers", "1", "--store"]
-    argv += [str(store / "s"), "--namespace", _ns(), "--log-level", "WARNING"]
-    popen = functools.partial(
-        subprocess.Popen,
-        cwd=REPO,
-        env=dict(env, NUMBA_NUM_THREADS="1"),
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    port, proc = _healthy(lambda port: popen([*argv, "--port", str(port)]), 120)
-    try:
-        deadline = time.monotonic() + 120
-        while Client(port).json("GET", "/workers")["alive"] < 1:
-            assert proc.poll() is None and time.monotonic() < deadline, "no worker came up"
-            time.sleep(0.2)
-        yield port, store / "s"
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(60)
-    finally:
-        _stop(proc)
-        log.close()
+    with api_with_local_workers(tmp_path_factory.mktemp("api_with_a_worker")) as (port, store):
+        yield port, store
 
 
 @pytest.mark.zenoh

@@ -20,13 +20,9 @@ reload still, from the tab's sessionStorage).
 as ``dashboard_jobs.png``.
 """
 
-import functools
 import json
 import os
 import re
-import signal
-import subprocess
-import sys
 import time
 import tomllib
 from pathlib import Path
@@ -35,7 +31,7 @@ from urllib.parse import urlsplit
 import pytest
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import WebDriverWait
-from test_api import REPO, Client, _healthy, _ns, _stop
+from test_api import Client, api_with_local_workers
 from test_api_hardening import LocalApi
 from test_api_toml import neo_hooke_toml
 
@@ -81,30 +77,8 @@ def test_the_page_is_served_with_its_assets_and_the_host_rules(tmp_path):
 @pytest.fixture(scope="module")
 def local_app(tmp_path_factory):
     """``fe2dem api --workers 1`` (no token), a worker alive: its port."""
-    store = tmp_path_factory.mktemp("dash-store")
-    log = open(store / "api.log", "w")  # noqa: SIM115 (closed at the end)
-    env = {k: v for k, v in os.environ.items() if k != "FE2DEM_API_TOKEN"}
-    argv = [sys.executable, "-m", "services.cli", "api", "--workers", "1", "--store"]
-    argv += [str(store / "s"), "--namespace", _ns(), "--log-level", "WARNING"]
-    popen = functools.partial(
-        subprocess.Popen,
-        cwd=REPO,
-        env=dict(env, NUMBA_NUM_THREADS="1"),
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    port, proc = _healthy(lambda port: popen([*argv, "--port", str(port)]), 120)
-    try:
-        deadline = time.monotonic() + 120
-        while Client(port).json("GET", "/workers")["alive"] < 1:
-            assert proc.poll() is None and time.monotonic() < deadline, "no worker came up"
-            time.sleep(0.2)
+    with api_with_local_workers(tmp_path_factory.mktemp("local_app")) as (port, store):
         yield port
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(60)
-    finally:
-        _stop(proc)
-        log.close()
 
 
 def _wait(driver, condition, what, timeout=WAIT_S):
