@@ -289,9 +289,11 @@ def _add_size_options(size):
     size.add_argument("--quiet", action="store_true")
 
 
-def _setup(args):
+def _setup(args, path=None):
     """Contact parameters, load path and the packing of an rve command (CliError on bad input;
-    RuntimeError when the packing generation cannot reach its target)."""
+    RuntimeError when the packing generation cannot reach its target); ``path``: what the
+    caller read of ``--path`` already (its deformation gradients, or a mixed path's
+    control), returned as the load path instead of reading the file again."""
     from micro_worker.dem.loading import PathFormatError, simple_shear_path
     from micro_worker.dem.mixed import load_path
     from micro_worker.dem.packing import (
@@ -326,7 +328,8 @@ def _setup(args):
                 f"{args.packing} (a file's packing is settled frictionlessly)"
             )
         path_file = getattr(args, "path", None)
-        path = load_path(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
+        if path is None:
+            path = load_path(path_file) if path_file else simple_shear_path(args.gamma, args.steps)
         if args.packing:
             # a file's packing has no contact list and is generally not in equilibrium under
             # fe2dem's contact law: settle it at F = I, as generated packings are left
@@ -365,10 +368,13 @@ def rve_shear(args) -> int:
             "--measure applies to --constant-pressure (a --path file names its stress: "
             "sigma or P columns)"
         )
+    from micro_worker.dem.mixed import MixedControl
+
+    loaded = None  # the --path file, read once: a mixed path, or one of F's
     if args.path and not args.constant_pressure:
-        control = _mixed_path(args.path)
-        if control is not None:
-            return _mixed_command(args, "path", control)
+        loaded = _read_path(args.path)
+        if isinstance(loaded, MixedControl):
+            return _mixed_command(args, "path", loaded)
     if args.constant_pressure:
         if args.path:
             raise CliError("--constant-pressure shears along F12: it takes no --path")
@@ -379,7 +385,7 @@ def rve_shear(args) -> int:
     from services.studies import run_constraint, summary
 
     try:
-        params, path, state, origin = _setup(args)
+        params, path, state, origin = _setup(args, loaded)
     except RuntimeError as exc:  # packing generation could not reach the target
         print(f"fe2dem: {exc}", file=sys.stderr)
         return 1
@@ -411,17 +417,17 @@ def rve_shear(args) -> int:
     return 0
 
 
-def _mixed_path(path):
-    """The :class:`~micro_worker.dem.mixed.MixedControl` of a path file whose header names a
-    stress column, None for a path of F's (CliError when the file cannot be read)."""
+def _read_path(path):
+    """A ``--path`` file: its :class:`~micro_worker.dem.mixed.MixedControl` when its header
+    names a stress column, else its deformation gradients (CliError when it cannot be
+    read)."""
     from micro_worker.dem.loading import PathFormatError
-    from micro_worker.dem.mixed import MixedControl, load_path
+    from micro_worker.dem.mixed import load_path
 
     try:
-        source = load_path(path)
+        return load_path(path)
     except (PathFormatError, ValueError) as exc:
         raise CliError(str(exc)) from None
-    return source if isinstance(source, MixedControl) else None
 
 
 def rve_compress(args) -> int:
@@ -452,8 +458,8 @@ def _mixed_command(args, kind: str, control=None) -> int:
     from services.plots import plot_mixed
     from services.studies import mixed_summary, run_mixed_control
 
-    try:
-        params, _, state, origin = _setup(args)
+    try:  # a mixed --path file is read already (control): not again for a path of F's
+        params, _, state, origin = _setup(args, control)
     except RuntimeError as exc:
         print(f"fe2dem: {exc}", file=sys.stderr)
         return 1

@@ -149,3 +149,22 @@ def test_refused_combinations(tmp_path, args, message):
     path.write_text("F11 F12 sigma22\n1 0.001 -100\n")
     proc = run("shear", *SMALL, "--path", str(path), *args)
     assert proc.returncode == 2 and message in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "text", ["# F11 F12 F22\n1 0.001 1\n1 0.002 1\n", "# F11 F12 sigma22\n1 0.001 -100\n"]
+)
+def test_a_path_file_is_read_once(tmp_path, monkeypatch, text):
+    """`rve shear --path`: the file is read once, whether it turns out a path of F's or a
+    mixed one (it used to be read for its header, then again for the path)."""
+    from micro_worker.dem import mixed
+    from services.cli import main
+
+    calls = []
+    real = mixed.load_path
+    monkeypatch.setattr(mixed, "load_path", lambda path: calls.append(path) or real(path))
+    path = tmp_path / "path.txt"
+    path.write_text(text)
+    args = ["rve", "shear", "--particles", "16", "--seed", "3", "--path", str(path), "--quiet"]
+    assert main([*args, "--json", str(tmp_path / "out.json")]) == 0
+    assert [str(p) for p in calls] == [str(path)], calls
