@@ -1087,7 +1087,7 @@ class StepRecord:
     committed_states : sequence or None
         For accepted steps, the material states committed (``result.trial_states``, or
         what the material's ``commit`` made of them).
-    final : bool
+    at_floor : bool
         A rejected attempt at the cut-back floor (Δλ = ``dlam_min``): the path stops after it
         (the solver's own test, so that a caller need not re-derive it).
     """
@@ -1100,7 +1100,7 @@ class StepRecord:
     reactions: dict | None
     next_step: float = math.nan
     committed_states: Sequence | None = None
-    final: bool = False
+    at_floor: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -1182,7 +1182,7 @@ def solve_path(
         result: StepResult,
         next_step: float,
         committed=None,
-        final: bool = False,
+        at_floor: bool = False,
     ):
         entry = StepRecord(
             len(records),
@@ -1193,7 +1193,7 @@ def solve_path(
             problem.reactions(result.residual) if accepted else None,
             next_step,
             committed,
-            final,
+            at_floor,
         )
         records.append(entry)
         if on_step is not None:
@@ -1224,7 +1224,7 @@ def solve_path(
                 continue
             floor_reached = size <= dlam_min * (1.0 + 1e-12)
             step = max(0.5 * size, dlam_min)
-            record(state.lam, lam_to, False, result, step, final=floor_reached)
+            record(state.lam, lam_to, False, result, step, at_floor=floor_reached)
             if floor_reached:
                 message = (
                     f"step from λ={state.lam:.6g} to λ={lam_to:.6g} failed at Δλ = floor "

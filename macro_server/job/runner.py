@@ -699,7 +699,7 @@ class JobRun:
             tally.rejected.append(rejection)
             then = (
                 "at the smallest step (solver.min_step): the run stops"
-                if record.final  # the solver's own floor test
+                if record.at_floor  # the solver's own floor test
                 else f"cut back to Δλ {record.next_step:.3g}"
             )
             self.tell(message=rejected_message(step, rejection, then))

@@ -364,7 +364,7 @@ def test_cut_back_reports_failure_at_the_floor_and_keeps_committed_states():
     ), path.message
     assert [r.lam_to for r in path.records] == [1.0, 0.5, 0.3]
     # the record says which attempt was the floor's (the runner's message takes it from here)
-    assert [r.final for r in path.records] == [False, False, True]
+    assert [r.at_floor for r in path.records] == [False, False, True]
     assert len(path.states) == 1 and np.all(path.final.material_states["commits"] == 0)
     assert np.allclose(path.final.material_states["F"], np.eye(2))
 
