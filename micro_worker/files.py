@@ -185,10 +185,17 @@ def seal_of(path: str | os.PathLike) -> str | None:
 
 
 def file_identity(st: os.stat_result) -> tuple:
-    """(device, inode, size, mtime in ns) of a stat: what tells one version of a file from
-    another cheaply (every writer here renames a new file into place, a new inode), a cache
-    key; not a check of the content."""
-    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    """(device, inode, size, mtime in ns, ctime in ns) of a stat: what tells one version of
+    a file from another cheaply, a cache key; not a check of the content.
+
+    The inode alone does not: every writer here renames a new file into place, but ext4
+    hands a freed inode out again at once (successive atomic writes alternate between two
+    inodes), step files are often of one size, and an mtime can be coarse or put back (``cp
+    -p``, ``rsync -t``, ``os.utime``). The ctime is what user space cannot set: a rename, a
+    write or a ``utime`` moves it to now. (Two versions within one tick of the kernel's
+    coarse clock, a few ms, can still collide in ctime: the inode, size and mtime then have
+    to as well.)"""
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
 def read_sealed(path: str | os.PathLike) -> tuple[bytes, bool]:

@@ -10,16 +10,16 @@ path comes from the request: a step and a point are integers checked against the
 ranges, and the file names are made here. A file that is missing, altered or unreadable is
 a :class:`JobFileError` naming it (the route answers it; the service goes on).
 
-What the files say is memoised (:class:`ViewCache`, bounded) keyed on the identity of the
-file read (device, inode, size, mtime: :func:`micro_worker.files.file_identity`): the
+What the files say is memoised (:class:`ViewCache`, bounded) on the identity of the file
+read (device, inode, size, mtime, ctime: :func:`micro_worker.files.file_identity`): the
 checkpoint's step list and store step, the step files' per-point path quantities. Every
-writer renames a new file into place (a new inode), so a committed step is seen at once;
-a view then reads and verifies only the files that changed since it last did (the
-checkpoint of an in-process RVE run holds every RVE's state: ~130 MB for 512 elements of
-400 particles, which a request would otherwise hash in full). What a view shows was
-verified when it was read; a file altered in place (a new mtime) is read and refused
-again, one altered with its size and mtime restored only once its entry is gone (the run's
-own reads, resume, never use the cache).
+writer renames a new file into place, which moves the ctime (the inode may be one the
+file system hands out again), so a committed step is seen at once; a view then reads and
+verifies only the files that changed since it last did (the checkpoint of an in-process
+RVE run holds every RVE's state: ~130 MB for 512 elements of 400 particles, which a
+request would otherwise hash in full). What a view shows was verified when it was read; a
+file altered in place, even with its size and mtime restored, has a new ctime and is read
+and refused again (the run's own reads, resume, never use the cache).
 
 Steps are numbered as the field files are: step k is ``fields/step_<k>.h5``, the k-th
 converged step (0: the unloaded state), the k-th entry of the checkpoint's step list.

@@ -136,7 +136,7 @@ def test_a_sealed_h5_file_reads_back_and_any_changed_byte_is_refused(tmp_path):
 
 def test_an_identified_read_names_the_version_it_read(tmp_path):
     """open_h5_identified's identity is of the file whose bytes it verified (a cache key):
-    the same until the file is replaced (a new inode, as every writer here does)."""
+    the same until the file is replaced (a rename, as every writer here does)."""
     import numpy as np
 
     path = tmp_path / "c.h5"
@@ -157,6 +157,30 @@ def test_an_identified_read_names_the_version_it_read(tmp_path):
     path.write_bytes(bytes(bad))  # in place: still verified on every read
     with pytest.raises(files.ChecksumError, match="altered or is corrupt"):
         files.open_h5_identified(path)
+
+
+def test_a_rewrite_of_the_same_size_with_its_mtime_put_back_is_a_new_version(tmp_path):
+    """Same inode, same size, the mtime restored (as ``cp -p`` / ``rsync -t`` or a reused
+    inode can make it): the ctime, which user space cannot set back, tells the versions
+    apart."""
+    import time
+
+    path = tmp_path / "c.h5"
+    _sealed(path)
+    before = os.stat(path)
+    first = files.file_identity(before)
+    time.sleep(0.05)  # past the kernel's coarse clock tick (ctime granularity)
+    _sealed(tmp_path / "other.h5", value=2.0)
+    with open(path, "r+b") as f:  # in place: the same inode
+        f.write((tmp_path / "other.h5").read_bytes())
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+    after = os.stat(path)
+    assert (after.st_ino, after.st_size, after.st_mtime_ns) == (
+        before.st_ino,
+        before.st_size,
+        before.st_mtime_ns,
+    )
+    assert files.file_identity(after) != first
 
 
 def test_an_unsealed_h5_file_of_the_previous_version_is_read_with_a_warning(tmp_path, caplog):
