@@ -485,8 +485,15 @@ class JobFiles:
         except StoreError as exc:
             if not exc.retry:  # altered or corrupt: the 409 naming the file
                 raise
-            # pruned meanwhile (keep_steps): not there, as a step the store never kept
-            raise not_kept(kept()) from None
+            # missing: pruned meanwhile (keep_steps) is a 404, as a step the store never
+            # kept; a step the store still lists as committed has lost a file (its manifest
+            # or a state file): the 409 naming it, not a 404 that contradicts the list
+            if step in (steps := kept()):
+                raise Unreadable(
+                    f"step {step}: {exc} (the RVE store of job {self.job_id} lists the "
+                    f"step as kept: the file was lost)"
+                ) from None
+            raise not_kept(steps) from None
         params, frames, _ = store.read_setup()
         frame = None if frames is None else frames[g]
         return state, params[g].contact, frame, params[g].boundary.bc

@@ -545,6 +545,27 @@ def test_a_store_step_pruned_meanwhile_is_404_naming_the_kept_steps(rve_job, mon
     assert err.value.status == 409
 
 
+@pytest.mark.parametrize("lost", ["manifest.json", "states"])
+def test_a_kept_step_whose_file_is_lost_is_409_naming_it(rve_job, monkeypatch, lost):
+    """A step the store still lists as committed whose manifest or state file is gone
+    (data loss): the 409 naming the missing file, not the 404 "keeps the states of steps
+    [.., 1, ..] only" that contradicts itself."""
+    folder, data = rve_job
+    read_committed = RVEStore.read_committed  # the real read (the fake store mocks it)
+    _fake_store(folder, monkeypatch, [0, 1, 2])
+    monkeypatch.setattr(RVEStore, "read_committed", read_committed)
+    store = RVEStore(folder / "rve")
+    step_folder = store.step_folder(1)
+    step_folder.mkdir(parents=True)
+    if lost == "states":  # a manifest naming a state file that is not there
+        monkeypatch.setattr(RVEStore, "committed_manifest", lambda s, k: {3: ("s.h5", "0" * 64)})
+    files = JobFiles(folder, "j", data, cache=ViewCache())
+    name = "manifest.json" if lost == "manifest.json" else "s.h5"
+    with pytest.raises(Unreadable, match=rf"step 1: .*{name}: missing .*kept") as err:
+        files.rve(3, step=1)
+    assert err.value.status == 409
+
+
 def test_an_altered_checkpoint_is_409_naming_it_in_the_rve_view(rve_job, monkeypatch):
     """A checkpoint altered after the step list was read: the "unreadable file" 409
     naming checkpoint.h5 (it was an uncaught CheckpointError, a 500)."""
