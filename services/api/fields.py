@@ -10,9 +10,10 @@ path comes from the request: a step and a point are integers checked against the
 ranges, and the file names are made here. A file that is missing, altered or unreadable is
 a :class:`JobFileError` naming it (the route answers it; the service goes on).
 
-What the files say is memoised (:class:`ViewCache`, bounded) on the identity of the file
-read (device, inode, size, mtime, ctime: :func:`micro_worker.files.file_identity`): the
-checkpoint's step list and store step, the step files' per-point path quantities. Every
+What the files say is memoised (:class:`ViewCache`, bounded, one entry per file) on the
+identity of the file read (device, inode, size, mtime, ctime:
+:func:`micro_worker.files.file_identity`): the checkpoint's step list and store step (a
+memo of their own), the step files' per-point path quantities. Every
 writer renames a new file into place, which moves the ctime (the inode may be one the
 file system hands out again), so a committed step is seen at once; a view then reads and
 verifies only the files that changed since it last did (the checkpoint of an in-process
@@ -32,6 +33,7 @@ import os
 import threading
 from collections import OrderedDict
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 
@@ -74,44 +76,103 @@ PATH_FIELDS = ("sigma_xx", "sigma_yy", "sigma_xy", "pressure", "q", "dev_strain"
 """The quantities of ``/gauss/{point}`` (and ``rve_iterations`` for RVE jobs)."""
 
 
-class ViewCache:
-    """A small least-recently-used memo of what verified files said, bounded by the bytes of
-    its arrays (``max_bytes``); thread-safe (the routes run in a thread pool).
+def _frozen(value):
+    """``value`` (parsed JSON) as a read-only view: dicts as MappingProxyType, lists as
+    tuples, all the way down (a memoised step list is shared by every request's thread:
+    no caller can change it for the others)."""
+    if isinstance(value, dict):
+        return MappingProxyType({k: _frozen(v) for k, v in value.items()})
+    if isinstance(value, list):
+        return tuple(_frozen(v) for v in value)
+    return value
 
-    Keys name the file and its :func:`~micro_worker.files.file_identity`, so a new version
-    of a file is a new key (the old entry ages out)."""
 
-    def __init__(self, max_bytes: int = 64 << 20):
+class _Memo:
+    """A least-recently-used memo of what verified files said, one entry per key (a file),
+    bounded by the bytes of its values (``max_bytes``); thread-safe (the routes run in a
+    thread pool).
+
+    Each entry keeps the :func:`~micro_worker.files.file_identity` of the version it was
+    read from; :meth:`get` returns it only for that identity, and the next version read
+    replaces it (so old versions do not pile up as entries of their own)."""
+
+    LOCK_STRIPES = 64  # locks of the loads in flight, shared by the keys of one hash stripe
+
+    def __init__(self, max_bytes: int):
         self.max_bytes = int(max_bytes)
-        self._entries: OrderedDict = OrderedDict()
+        self._entries: OrderedDict = OrderedDict()  # key: (identity, value, size)
         self._bytes = 0
         self._lock = threading.Lock()
+        self._loading = [threading.Lock() for _ in range(self.LOCK_STRIPES)]
 
-    def get(self, key):
-        """The value stored under ``key``, or None."""
+    def get(self, key, identity):
+        """The value stored under ``key`` if read from the version ``identity``, or None."""
+        if identity is None:
+            return None
         with self._lock:
             entry = self._entries.get(key)
-            if entry is None:
+            if entry is None or entry[0] != identity:
                 return None
             self._entries.move_to_end(key)
-            return entry[0]
+            return entry[1]
 
-    def put(self, key, value, nbytes: int = 0) -> None:
-        """Store ``value`` (about ``nbytes`` large) under ``key``; the least recently used
-        entries go while the total is over ``max_bytes`` (the newest always stays)."""
+    def put(self, key, identity, value, nbytes: int = 0) -> None:
+        """Store ``value`` (about ``nbytes`` large), read from version ``identity``, under
+        ``key``; the least recently used entries go while the total is over ``max_bytes``
+        (the newest always stays)."""
         size = int(nbytes) + 256  # (the key and the containers)
         with self._lock:
             old = self._entries.pop(key, None)
             if old is not None:
-                self._bytes -= old[1]
-            self._entries[key] = (value, size)
+                self._bytes -= old[2]
+            self._entries[key] = (identity, value, size)
             self._bytes += size
             while self._bytes > self.max_bytes and len(self._entries) > 1:
-                _, (_, gone) = self._entries.popitem(last=False)
+                _, (_, _, gone) = self._entries.popitem(last=False)
                 self._bytes -= gone
+
+    def load(self, key, identify, read):
+        """The value of ``key`` for the version ``identify()`` names, read by ``read()``
+        (which returns (value, identity of the version read, nbytes)) on a miss, one load
+        per key at a time: the page asks /fields, /messages and /gauss at once after every
+        accepted step, and each would otherwise read and hash the same new checkpoint."""
+        value = self.get(key, identify())
+        if value is not None:
+            return value
+        with self._loading[hash(key) % self.LOCK_STRIPES]:
+            value = self.get(key, identify())  # loaded by the request that held the lock?
+            if value is not None:
+                return value
+            value, identity, nbytes = read()
+            self.put(key, identity, value, nbytes)
+            return value
+
+    @property
+    def nbytes(self) -> int:
+        """The bytes the entries are counted as (their estimates and 256 each)."""
+        return self._bytes
 
     def __len__(self) -> int:
         return len(self._entries)
+
+
+class ViewCache:
+    """The memos of the views: ``checkpoints``, each job's checkpoint index (step list and
+    store step, one entry per checkpoint file, bounded by ``checkpoint_bytes``), apart from
+    ``arrays``, the step files' per-point path quantities (bounded by ``max_bytes``).
+
+    Apart, so that a /gauss request of a large job cannot evict the entry that saves
+    re-hashing a checkpoint of ~130 MB (an in-process RVE run's); and /gauss caches a
+    path's steps only when all of them fit in half of ``max_bytes`` (a path that does not
+    would evict itself step by step, and everything else with it, on every request)."""
+
+    def __init__(self, max_bytes: int = 64 << 20, checkpoint_bytes: int = 8 << 20):
+        self.arrays = _Memo(max_bytes)
+        self.checkpoints = _Memo(checkpoint_bytes)
+
+    @property
+    def max_bytes(self) -> int:
+        return self.arrays.max_bytes
 
 
 VIEW_CACHE = ViewCache()
@@ -217,37 +278,50 @@ class JobFiles:
     def checkpoint_path(self) -> Path:
         return self.folder / "checkpoint.h5"
 
-    def steps(self) -> list[dict]:
-        """The converged steps' records (the checkpoint's step list; [] before step 0)."""
+    def steps(self) -> tuple:
+        """The converged steps' records (the checkpoint's step list; () before step 0), as
+        read-only mappings (shared with the memo)."""
         return self._checkpoint_index()[0]
 
-    def _checkpoint_index(self) -> tuple[list[dict], int | None]:
+    def _checkpoint_index(self) -> tuple[tuple, int | None]:
         """(step list, store step or None) of ONE version of the checkpoint: both from the
         same read (a step committed between two reads would pair the step list of one
-        version with the store step of the next); memoised on the file's identity."""
+        version with the store step of the next); memoised on the file's identity, one
+        read at a time."""
         path = self.checkpoint_path
-        identity = _identity(path)
-        if identity is None and not path.exists():
-            return [], None
-        cached = self.cache.get(("checkpoint", str(path), identity))
-        if cached is not None:
-            return cached
-        try:
-            fh, identity = _read_identified(path, "the run's checkpoint")
-        except NotFound:  # removed meanwhile (a job deleted, or before its first step)
-            return [], None
-        with fh:
-            return self._index_of(path, fh, identity)
+        if _identity(path) is None and not path.exists():
+            return (), None
 
-    def _index_of(self, path: Path, fh, identity) -> tuple[list[dict], int | None]:
-        """The (step list, store step) of the open checkpoint ``fh``, memoised."""
+        def read():
+            fh, identity = _read_identified(path, "the run's checkpoint")
+            with fh:
+                index, nbytes = self._parsed_index(path, fh)
+            return index, identity, nbytes
+
         try:
-            steps = json.loads(fh.attrs["steps"])
+            return self.cache.checkpoints.load(str(path), lambda: _identity(path), read)
+        except NotFound:  # removed meanwhile (a job deleted, or before its first step)
+            return (), None
+
+    @staticmethod
+    def _parsed_index(path: Path, fh) -> tuple[tuple[tuple, int | None], int]:
+        """((step list, store step), its size estimate) of the open checkpoint ``fh``."""
+        try:
+            text = fh.attrs["steps"]
+            steps = _frozen(json.loads(text))
             store_step = int(fh.attrs["store_step"]) if "store_step" in fh.attrs else None
         except (KeyError, ValueError) as exc:
             raise Unreadable(f"{path}: no step list ({exc})") from None
-        index = (steps, store_step)
-        self.cache.put(("checkpoint", str(path), identity), index, len(fh.attrs["steps"]))
+        if not isinstance(steps, tuple):
+            raise Unreadable(f"{path}: its step list is not a list")
+        # parsed, the list takes ~3.3 times its JSON's length (dicts, floats, strings)
+        return (steps, store_step), 4 * len(text)
+
+    def _index_of(self, path: Path, fh, identity) -> tuple[tuple, int | None]:
+        """The (step list, store step) of the open checkpoint ``fh`` (version
+        ``identity``), memoised."""
+        index, nbytes = self._parsed_index(path, fh)
+        self.cache.checkpoints.put(str(path), identity, index, nbytes)
         return index
 
     def _checked_step(self, step: int | None, n: int) -> int:
@@ -283,13 +357,14 @@ class JobFiles:
         except (KeyError, ValueError) as exc:
             raise Unreadable(f"{path}: not a field file ({exc})") from None
 
-    def _path_arrays(self, step: int) -> tuple[float, dict]:
+    def _path_arrays(self, step: int, cache: bool = True) -> tuple[float, dict]:
         """(load, {PATH_FIELDS (and rve_iterations): (n_gp,) array}) of step ``step``,
-        memoised on the step file's identity: a repeated ``/gauss/{point}`` (the page asks
-        after every accepted step) reads only the step files that are new."""
+        memoised on the step file's identity (``cache``: whether a read is kept): a
+        repeated ``/gauss/{point}`` (the page asks after every accepted step) reads only
+        the step files that are new."""
         path = self._step_file(step)
-        key = ("path", str(path), _identity(path))
-        cached = self.cache.get(key)
+        key = ("path", str(path))
+        cached = self.cache.arrays.get(key, _identity(path))
         if cached is not None:
             return cached
         try:
@@ -315,8 +390,9 @@ class JobFiles:
         for array in values.values():  # shared by every request: read-only
             array.setflags(write=False)
         entry = (load, values)
-        nbytes = sum(v.nbytes for v in values.values())
-        self.cache.put(("path", str(path), identity), entry, nbytes)
+        if cache:
+            nbytes = sum(v.nbytes for v in values.values())
+            self.cache.arrays.put(key, identity, entry, nbytes)
         return entry
 
     def _field_names(self, datasets: dict) -> list[str]:
@@ -411,8 +487,12 @@ class JobFiles:
             raise NotFound(f"job {self.job_id} has no converged step yet")
         path = {name: [] for name in PATH_FIELDS}
         loads = []
+        # the path's entries: (PATH_FIELDS and rve_iterations) × n_gp × 8 bytes a step;
+        # kept only if all fit in half the bound (else each would evict the one before)
+        per_step = (len(PATH_FIELDS) + 1) * 8 * len(mesh["gauss"]) + 256
+        cache = len(steps) * per_step <= self.cache.max_bytes // 2
         for k in range(len(steps)):
-            load, values = self._path_arrays(k)
+            load, values = self._path_arrays(k, cache=cache)
             loads.append(load)
             for name in PATH_FIELDS:
                 path[name].append(float(values[name][g]))

@@ -451,7 +451,7 @@ def test_the_rve_view_of_a_running_job_takes_steps_and_state_from_one_checkpoint
     np.testing.assert_allclose(snap["F"], _field_F(folder, last)[5], rtol=1e-12, atol=1e-15)
     assert reads["checkpoint.h5"] == 1
     assert snap["sigma"] == _gauss_sigma(folder, last)[5].tolist()
-    assert len(files.steps()) == last + 2  # the new version is seen at once (a new inode)
+    assert len(files.steps()) == last + 2  # the new version is seen at once (a rename)
 
 
 def _gauss_sigma(folder, step):
@@ -633,9 +633,104 @@ def test_a_repeated_gauss_path_reads_no_step_file_again(rve_job, monkeypatch):
 
 
 def test_the_view_cache_is_bounded():
-    cache = ViewCache(max_bytes=3000)
+    memo = ViewCache(max_bytes=3000).arrays
     for k in range(10):
-        cache.put(("step", k), k, nbytes=1000)
-    assert len(cache) == 2 and cache.get(("step", 9)) == 9 and cache.get(("step", 0)) is None
-    cache.put(("big",), "x", nbytes=10_000)  # the newest always stays
-    assert len(cache) == 1 and cache.get(("big",)) == "x"
+        memo.put(("step", k), "v1", k, nbytes=1000)
+    assert len(memo) == 2 and memo.get(("step", 9), "v1") == 9
+    assert memo.get(("step", 0), "v1") is None
+    assert memo.get(("step", 9), "v2") is None  # another version of the file: a miss
+    memo.put(("big",), "v1", "x", nbytes=10_000)  # the newest always stays
+    assert len(memo) == 1 and memo.get(("big",), "v1") == "x"
+
+
+def _commit_steps(folder, n):
+    """Write ``n`` more versions of the checkpoint, one step longer each (the runner's)."""
+    before = _checkpoint(folder)
+    steps = list(before.steps)
+    for _ in range(n):
+        steps.append(dict(steps[-1]))
+        dataclasses.replace(before, steps=list(steps)).write(folder / "checkpoint.h5")
+        yield len(steps)
+
+
+def test_the_checkpoint_memo_keeps_one_entry_per_file_sized_as_parsed(rve_job):
+    """Every committed step is a new version of checkpoint.h5: it replaces the entry of
+    the one before (no dead entry per step), counted at 4 times its JSON's length (the
+    parsed list is ~3.3 times larger)."""
+    folder, data = rve_job
+    cache = ViewCache()
+    for n in _commit_steps(folder, 4):
+        assert len(JobFiles(folder, "j", data, cache=cache).steps()) == n
+    assert len(cache.checkpoints) == 1 and len(cache.arrays) == 0
+    with h5py.File(folder / "checkpoint.h5", "r") as fh:
+        text = fh.attrs["steps"]
+    assert cache.checkpoints.nbytes >= 4 * len(text)
+
+
+def test_a_gauss_path_that_cannot_fit_is_read_uncached_and_evicts_nothing(rve_job, monkeypatch):
+    """A job whose path (steps × n_gp) exceeds half the bound: /gauss reads its step files
+    without keeping them (kept, each would evict the one before and everything else), and
+    the checkpoint index, in its own memo, stays (the checkpoint is read once)."""
+    folder, data = rve_job
+    n_gp = len(JobFiles(folder, "j", data, cache=ViewCache()).mesh()["gauss"])
+    cache = ViewCache(max_bytes=3 * 8 * 8 * n_gp)  # ~1.5 steps of 8 arrays of n_gp
+    cache.arrays.put(("other", "job"), "v1", "kept", nbytes=0)
+    reads = _count_reads(monkeypatch)
+    first = JobFiles(folder, "j", data, cache=cache).gauss_path(5)
+    again = JobFiles(folder, "j", data, cache=cache).gauss_path(5)
+    n = len(first["steps"])
+    assert n >= 3 and again == first
+    assert reads["checkpoint.h5"] == 1 and reads["step_00000.h5"] == 2
+    assert len(cache.arrays) == 1 and cache.arrays.get(("other", "job"), "v1") == "kept"
+    assert len(cache.checkpoints) == 1
+    assert first == JobFiles(folder, "j", data, cache=ViewCache()).gauss_path(5)
+
+
+def test_requests_at_once_read_a_new_checkpoint_once(rve_job, monkeypatch):
+    """/fields, /messages and /gauss asked at once (the page does after every accepted
+    step) on a new checkpoint: one request reads and hashes it, the others wait for it."""
+    import threading
+    import time
+
+    folder, data = rve_job
+    cache = ViewCache()
+
+    def slow(path, n):  # a large checkpoint: the reads would overlap
+        if os.path.basename(path) == "checkpoint.h5":
+            time.sleep(0.2)
+
+    reads = _count_reads(monkeypatch, slow)
+    start = threading.Barrier(6)
+    out, errors = [], []
+
+    def ask():
+        start.wait()
+        try:
+            out.append(len(JobFiles(folder, "j", data, cache=cache).steps()))
+        except Exception as exc:  # noqa: BLE001 (reported below)
+            errors.append(exc)
+
+    threads = [threading.Thread(target=ask) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(set(out)) == 1 and len(out) == 6
+    assert reads["checkpoint.h5"] == 1
+
+
+def test_the_step_list_is_read_only(rve_job):
+    """The memoised step list is shared by every request's thread: no caller can change
+    it (a mapping per step, tuples for lists, all the way down)."""
+    folder, data = rve_job
+    cache = ViewCache()
+    steps = JobFiles(folder, "j", data, cache=cache).steps()
+    with pytest.raises(TypeError):
+        steps[0]["load"] = 99.0
+    with pytest.raises(AttributeError):
+        steps.append({})
+    rejected = [s["rejected"] for s in steps if "rejected" in s]
+    if rejected:
+        with pytest.raises(AttributeError):
+            rejected[0].append({})
+    assert JobFiles(folder, "j", data, cache=cache).steps() == steps
