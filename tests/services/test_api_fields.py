@@ -723,14 +723,19 @@ def test_the_step_list_is_read_only(rve_job):
     """The memoised step list is shared by every request's thread: no caller can change
     it (a mapping per step, tuples for lists, all the way down)."""
     folder, data = rve_job
+    before = _checkpoint(folder)
+    rejected = {"lam_from": 0.0, "lam_to": 0.5, "iterations": 3, "message": "diverged"}
+    last = {**before.steps[-1], "rejected": [rejected]}
+    dataclasses.replace(before, steps=[*before.steps[:-1], last]).write(folder / "checkpoint.h5")
     cache = ViewCache()
     steps = JobFiles(folder, "j", data, cache=cache).steps()
     with pytest.raises(TypeError):
         steps[0]["load"] = 99.0
     with pytest.raises(AttributeError):
         steps.append({})
-    rejected = [s["rejected"] for s in steps if "rejected" in s]
-    if rejected:
-        with pytest.raises(AttributeError):
-            rejected[0].append({})
-    assert JobFiles(folder, "j", data, cache=cache).steps() == steps
+    with pytest.raises(AttributeError):
+        steps[-1]["rejected"].append({})
+    with pytest.raises(TypeError):
+        steps[-1]["rejected"][0]["lam_to"] = 1.0
+    again = JobFiles(folder, "j", data, cache=cache)
+    assert again.steps() == steps and again.messages()["messages"][-2]["kind"] == "rejected"
