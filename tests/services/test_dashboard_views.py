@@ -13,7 +13,10 @@ map's step) and its stress path chart. One job serves every check (the machine h
 cores). A neo-Hookean job cut back on most steps (in-process, ``LocalApi``): its rejected
 steps ringed on the curve and listed, the map at displacement × 0, a point's stress path and
 the note that it has no RVE (none asked for). An RVE job of ellipses in a D frame: its
-frame particles highlighted. The console stays clean.
+frame particles highlighted. Failures and bounds: the step cache keeps the drawn step (least
+recently used out), a refused newest step is said so, a refused RVE is asked again, a
+refused index is asked at most once a second while a job runs; a tri3 job's Gauss points
+placed as the element registry's shape functions place them. The console stays clean.
 
 ``FE2DEM_SCREENSHOT_DIR=docs/figures`` writes the pictures of the map
 (``dashboard_fields.png``) and of the Gauss-point view (``dashboard_rve.png``).
@@ -37,6 +40,8 @@ from test_api import Client
 from test_api_hardening import LocalApi
 from test_api_toml import neo_hooke_toml
 from test_dashboard import JOB_WAIT_S, _open, _row, _row_state, _text, _wait, local_app
+
+from macro_server.fe.element_types import ELEMENT_TYPES
 
 from browser import HEIGHT, WIDTH, drain, only_the_service
 from helpers import job_toml
@@ -80,15 +85,14 @@ def _viridis(table, t):
     return tuple(int(np.floor(a + f * (b - a) + 0.5)) for a, b in zip(table[i], table[i + 1]))
 
 
-def _quad4_at(mesh, u, g, scale=1.0):
-    """Gauss point ``g``'s deformed position (displacement × ``scale``), by quad4's own
-    shape functions at its Gauss point (±1/√3, the order of macro_server/fe/element_types.py)."""
+def _gauss_at(mesh, u, g, scale=1.0):
+    """Gauss point ``g``'s deformed position (displacement × ``scale``), by the element
+    registry's own shape functions at its Gauss points (macro_server/fe/element_types.py),
+    not a table copied from it."""
+    kind = ELEMENT_TYPES[mesh["kind"]]
     per = mesh["gauss_per_element"]
     e, j = divmod(g, per)
-    r = 1 / np.sqrt(3)
-    xi = [(-r, -r), (r, -r), (r, r), (-r, r)][j]
-    corners = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
-    N = [0.25 * (1 + a * xi[0]) * (1 + b * xi[1]) for a, b in corners]
+    N = kind.shape_functions(kind.gauss_points)[j]
     nodes = mesh["elements"][e]
     return [
         mesh["gauss"][g][c] + scale * sum(N[k] * u[n][c] for k, n in enumerate(nodes))
@@ -224,7 +228,7 @@ def test_the_map_draws_the_field_with_its_colour_bar_and_changes_with_field_and_
     mesh = client.json("GET", f"/jobs/{job_id}/mesh")
     step = client.json("GET", f"/jobs/{job_id}/fields/{STEPS}")
     assert mesh["kind"] == "quad4" and len(set(values)) >= 2, values
-    points = [_quad4_at(mesh, step["u"], g) for g in range(len(values))]
+    points = [_gauss_at(mesh, step["u"], g) for g in range(len(values))]
     # the page places a point by the same shape functions (displacement × 1000: the
     # interpolation, not the tiny displacement, decides)
     placed = browser.execute_script(
@@ -233,7 +237,7 @@ def test_the_map_draws_the_field_with_its_colour_bar_and_changes_with_field_and_
         STEPS,
     )
     for g, xy in enumerate(placed):
-        assert xy == pytest.approx(_quad4_at(mesh, step["u"], g, 1000), abs=1e-12), g
+        assert xy == pytest.approx(_gauss_at(mesh, step["u"], g, 1000), abs=1e-12), g
     _assert_colours(browser, points, values, min(values), max(values))
     # per element: its centre in the colour of the API's element value
     per_element = step["element"]["dev_strain"]
@@ -320,6 +324,56 @@ def test_the_step_cache_is_bounded_by_its_values_and_keeps_the_newest_step(brows
             "the newest step fetched for its range",
         )
         assert browser.execute_script(cache + "return v.cache.has(arguments[0])", STEPS)
+    finally:
+        browser.execute_script("window.fe2demDashboard.limits.cacheValues = 20e6")
+        _choose(browser, "field-range", "step")
+    _slide(browser, STEPS)
+    _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the last step again")
+    console, _ = drain(browser)
+    assert console == [], console
+
+
+def test_the_step_cache_never_evicts_the_drawn_step_and_evicts_the_least_used(browser, shown_job):
+    """A bound of 2.5 steps' numbers, the newest step gone (as a running job's new step
+    not fetched yet): steps 1, 2, 3 then 2 again (a hit: last in the eviction order); the
+    newest step's range refused once (the legend says so, not that it is being fetched),
+    then fetched: step 3 evicted, not the drawn step 2, so a click still picks a point and
+    the field select still redraws."""
+    cache = "const v = window.fe2demDashboard.state.views;"
+    one = browser.execute_script(cache + "return v.cache.get(v.drawn).fe2demValues")
+    browser.execute_script("window.fe2demDashboard.limits.cacheValues = arguments[0]", 2.5 * one)
+    try:
+        for k in (1, 2):
+            _slide(browser, k)
+            _wait(browser, lambda k=k: _data(browser, "map", "step") == str(k), f"step {k}")
+        browser.execute_script(
+            cache + "for (const k of [...v.cache.keys()]) if (k !== v.drawn) {"
+            "v.cacheValues -= v.cache.get(k).fe2demValues; v.cache.delete(k); }"
+        )
+        for k in (3, 2):
+            _slide(browser, k)
+            _wait(browser, lambda k=k: _data(browser, "map", "step") == str(k), f"step {k}")
+        assert browser.execute_script(cache + "return [...v.cache.keys()]") == [3, 2]
+        browser.execute_script(SLOW, [{"match": f"/fields/{STEPS}$", "status": 409}])
+        _choose(browser, "field-range", "newest")
+        _wait(
+            browser,
+            lambda: "was not given: refused by the test" in _text(browser, "legend-range"),
+            "the newest step's refusal in the legend",
+        )
+        assert _data(browser, "legend-range", "step") == "2"
+        _redraw(browser, "field-select", "pressure")  # asks for the newest step again
+        _wait(
+            browser,
+            lambda: _data(browser, "legend-range", "step") == str(STEPS),
+            "the newest step fetched for its range",
+        )
+        kept = browser.execute_script(cache + "return [[...v.cache.keys()], v.cacheValues]")
+        assert kept[0] == [2, STEPS] and kept[1] <= 2.5 * one, kept
+        assert _data(browser, "map", "step") == "2"
+        _redraw(browser, "field-select", "dev_strain")
+        _click_point(browser, 0, 0)
+        _wait(browser, lambda: _data(browser, "point-section", "point") == "0", "the point")
     finally:
         browser.execute_script("window.fe2demDashboard.limits.cacheValues = 20e6")
         _choose(browser, "field-range", "step")
@@ -428,15 +482,18 @@ def test_a_click_on_an_element_shows_its_gauss_points_rve_and_stress_path(
 
 
 # the page's fetch wrapped: the first request matching each rule (a regular expression
-# on the URL) answered with `status`, or delayed by `delay` ms and, with `truncate`, its
-# stress path cut to its first step
+# on the URL; with `always`, every one, their performance.now() in the rule's `times`)
+# answered with `status`, or delayed by `delay` ms and, with `truncate`, its stress path
+# cut to its first step
 SLOW = """
 const real = window.fetch.bind(window);
 window.fe2demRules = arguments[0];
 window.fetch = async (url, init) => {
   const i = window.fe2demRules.findIndex((r) => new RegExp(r.match).test(String(url)));
   if (i < 0) return real(url, init);
-  const rule = window.fe2demRules.splice(i, 1)[0];
+  const rules = window.fe2demRules;
+  const rule = rules[i].always ? rules[i] : rules.splice(i, 1)[0];
+  (rule.times = rule.times || []).push(performance.now());
   const json = { "Content-Type": "application/json" };
   if (rule.status) {
     const body = JSON.stringify({ detail: "refused by the test" });
@@ -503,6 +560,32 @@ def test_a_finished_job_whose_index_was_refused_once_shows_its_map(browser, loca
     _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the map", 30)
     assert browser.execute_script("return window.fe2demRules.length") == 0
     assert browser.find_element(By.ID, "map-section").is_displayed()
+    console, _ = drain(browser)
+    assert console == [], console
+
+
+def test_an_rve_refused_once_is_asked_again_for_the_same_point_and_step(
+    browser, local_app, shown_job
+):
+    """The first GET /rve refused (a 409, as while the service restarts): the page asks
+    again, the RVE is drawn without another point or step chosen."""
+    job_id, _ = shown_job
+    client = Client(local_app)
+    _open(browser, local_app)
+    _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+    browser.execute_script(
+        f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+    )
+    _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the map")
+    browser.execute_script(SLOW, [{"match": "/rve/", "status": 409}])
+    _click_point(browser, 1, 0)
+    point = _wait(browser, lambda: _data(browser, "point-section", "point"), "the point")
+    rve = client.json("GET", f"/jobs/{job_id}/rve/{point}?step={STEPS}")
+    n = len(rve["particles"]["x"])
+    _wait(browser, lambda: _data(browser, "rve", "particles") == str(n), "the RVE drawn")
+    assert browser.execute_script("return window.fe2demRules.length") == 0
+    assert _data(browser, "point-section", "point") == point
+    assert _data(browser, "rve", "step") == str(STEPS)
     console, _ = drain(browser)
     assert console == [], console
 
@@ -623,3 +706,72 @@ def test_an_ellipse_rve_in_a_frame_shows_its_frame_particles(browser, local_app)
     assert "frame D" in _text(browser, "rve-note")
     console, _ = drain(browser)
     assert console == [], console
+
+
+def test_a_running_job_whose_index_is_refused_asks_again_at_most_once_a_second(browser, local_app):
+    """GET /fields refused on every request while an RVE job runs (one status event per
+    solver iteration): the page asks for it again at most once per VIEWS_RETRY_MS (1 s),
+    not on every event."""
+    client = Client(local_app)
+    _open(browser, local_app)
+    browser.execute_script(SLOW, [{"match": "/fields$", "status": 409, "always": True}])
+    body = tomllib.loads(job_toml(steps=STEPS, name="index-refused"))
+    job_id = client.json("POST", "/jobs", body, expect=201)["id"]
+    _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+    browser.execute_script(
+        f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+    )
+    running = (
+        "const jobs = window.fe2demDashboard.state.jobs;"
+        "return [performance.now(), jobs.find((j) => j.id === arguments[0]).state]"
+    )
+    last_running = None
+    deadline = time.monotonic() + JOB_WAIT_S
+    while True:
+        now, state = browser.execute_script(running, job_id)
+        if state not in ("queued", "running"):
+            break
+        if state == "running":
+            last_running = now
+        assert time.monotonic() < deadline, state
+        time.sleep(0.2)
+    times = browser.execute_script("return window.fe2demRules[0].times || []")
+    browser.execute_script("window.fe2demRules = []")
+    asked = [t for t in times if t <= last_running]
+    assert asked, times
+    elapsed = last_running - asked[0]
+    assert len(asked) <= elapsed / 1000 + 1, (len(asked), elapsed, asked)
+    console, _ = drain(browser)
+    assert console == [], console
+
+
+def test_a_tri3_jobs_gauss_points_are_placed_by_its_shape_functions(browser, tmp_path):
+    """A neo-Hookean job of triangles (one step, in-process): the page places each Gauss
+    point by tri3's shape functions at its Gauss point, as the element registry has them."""
+    text = neo_hooke_toml("tri3", 1).replace("ny = 2", 'ny = 2\nelement = "tri3"')
+    with LocalApi(tmp_path / "store") as api:
+        status, _, body = api.client.request(
+            "POST", "/jobs/toml", raw=text.encode(), headers={"Content-Type": "application/toml"}
+        )
+        assert status == 201, body
+        job_id = json.loads(body)["id"]
+        api.client.wait(job_id)
+        mesh = api.client.json("GET", f"/jobs/{job_id}/mesh")
+        step = api.client.json("GET", f"/jobs/{job_id}/fields/1")
+        assert mesh["kind"] == "tri3" and mesh["gauss_per_element"] == 1, mesh["kind"]
+        _open(browser, api.port)
+        _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+        browser.execute_script(
+            f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+        )
+        _wait(browser, lambda: _data(browser, "map", "step") == "1", "the map")
+        placed = browser.execute_script(
+            "const d = window.fe2demDashboard, v = d.state.views, u = v.cache.get(1).u;"
+            "return v.mesh.gauss.map((_, g) => d.gaussAt(v.mesh, g, u, 1000))"
+        )
+        assert len(placed) == len(mesh["gauss"])
+        for g, xy in enumerate(placed):
+            assert xy == pytest.approx(_gauss_at(mesh, step["u"], g, 1000), abs=1e-12), g
+        console, urls = drain(browser)
+        assert console == [], console
+        only_the_service(urls, api.port)

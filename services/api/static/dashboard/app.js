@@ -626,7 +626,9 @@
   // (issue 16): the field map on the mesh, the solver messages, one Gauss point's RVE and
   // stress path. Everything comes from GET /jobs/{id}/mesh, /fields, /fields/{step},
   // /messages, /gauss/{point} and /rve/{point}; it is refreshed when a step is accepted.
-  const VIEWS_RETRY_MS = 1000; // a running job without a mesh file yet: ask again at most so often
+  // a running job without a mesh file yet, or whose index was not given: ask again at most
+  // so often (not on every iteration's event)
+  const VIEWS_RETRY_MS = 1000;
   // the step answers kept, bounded by their numbers (u, every field per point and per
   // element): a count of steps would let a large mesh's fill the heap. A 512-element job's
   // step is ~24 000 numbers (~0.46 MB of JSON), 20 M of them ~800 steps, ~8 bytes each as
@@ -648,7 +650,8 @@
       mesh: null,
       steps: [], // GET /fields' steps
       fields: [], // GET /fields' fields
-      cache: new Map(), // step → GET /fields/{step}, in the order fetched
+      cache: new Map(), // step → GET /fields/{step}, the least recently used first
+      asking: new Map(), // step → its GET /fields/{step} in flight (shared by who wants it)
       cacheValues: 0, // the numbers the cache holds (LIMITS.cacheValues at most)
       want: -1, // the slider's step
       drawn: -1, // the step on the canvas
@@ -657,7 +660,8 @@
       final: false, // a finished job's views are loaded (nothing more to fetch)
       loading: false,
       again: false,
-      triedAt: 0,
+      triedAt: 0, // performance.now() of the last refreshViews
+      indexFailed: false, // the last GET /fields was not answered (asked again after VIEWS_RETRY_MS)
       stepLoading: false,
       newestLoading: -1, // the newest step fetched for its range (colourRange)
       movedAt: 0, // performance.now() of the last slider move (the bench's draw time)
@@ -697,7 +701,10 @@
     if (terminal && !v.mesh && !v.meshListed && !iterated) return;
     const newer = p.step > v.known || v.mesh === null;
     if (!terminal && !newer) return;
-    if (!terminal && v.mesh === null && performance.now() - v.triedAt < VIEWS_RETRY_MS) return;
+    // a failed index leaves the step unknown: without the wait every progress event (one
+    // per solver iteration) would send /fields and /messages again, a flood while it fails
+    const waiting = v.mesh === null || v.indexFailed;
+    if (!terminal && waiting && performance.now() - v.triedAt < VIEWS_RETRY_MS) return;
     refreshViews(job);
   }
 
@@ -720,10 +727,13 @@
       // an index not given (status 0 while the service restarts, a 409) is asked for
       // again on the next status: the step is not known yet, the views not final
       const shown = showIndex(await index, v);
-      if (v !== state.views || !shown) return;
+      if (v !== state.views) return;
+      v.indexFailed = !shown;
+      if (!shown) return;
       v.known = Math.max(v.known, step);
       if (TERMINAL.has(job.state)) v.final = true;
       if (v.point !== null) loadPath(job.id, v);
+      if (v.point !== null && !v.rveless) loadRve(); // one not given before is asked again
     } finally {
       v.loading = false;
       if (v.again && v === state.views) {
@@ -829,11 +839,30 @@
     v.want = k;
     stepLabel();
     if (v.cache.has(k)) {
+      touch(v, k);
       drawSoon();
       if (v.point !== null && !v.rveless) loadRve();
       return;
     }
     if (!v.stepLoading) fetchStep(k);
+  }
+
+  // a cache hit moves its step to the end of the eviction order (least recently used first)
+  function touch(v, k) {
+    const data = v.cache.get(k);
+    v.cache.delete(k);
+    v.cache.set(k, data);
+  }
+
+  // GET /fields/{k}, one request per step at a time: the slider's fetch and the newest
+  // step's (its range) share it when they want the same step
+  function askStep(v, k) {
+    if (!v.asking.has(k)) {
+      const asked = api("GET", jobUrl(state.selected, "/fields/" + k));
+      v.asking.set(k, asked);
+      asked.then(() => v.asking.delete(k));
+    }
+    return v.asking.get(k);
   }
 
   // at most one draw per frame: a slider dragged over fetched steps sends many input
@@ -850,10 +879,9 @@
 
   async function fetchStep(k) {
     const v = state.views;
-    const id = state.selected;
     v.stepLoading = true;
     try {
-      const answer = await api("GET", jobUrl(id, "/fields/" + k));
+      const answer = await askStep(v, k);
       if (v !== state.views) return;
       if (answer.status === 200) keep(v, k, answer.data);
       else $("map-message").textContent = problem(answer);
@@ -874,17 +902,27 @@
     return n;
   }
 
-  // a step answer into the cache; the oldest fetched out while over the bound, never the
-  // newest step (its range colours the others) nor the one just fetched (to be drawn)
+  // a step answer into the cache; the least recently used out while over the bound, never
+  // the newest step (its range colours the others), the slider's (to be drawn) nor the one
+  // on the canvas: drawMap, pick and the controls need it, and nothing would fetch it again
   function keep(v, k, data) {
-    if (v.cache.has(k)) v.cacheValues -= v.cache.get(k).fe2demValues;
+    if (v.cache.has(k)) {
+      v.cacheValues -= v.cache.get(k).fe2demValues;
+      v.cache.delete(k); // set again at the end of the order
+    }
     data.fe2demValues = countValues(data);
     v.cache.set(k, data);
     v.cacheValues += data.fe2demValues;
-    const newest = v.steps.length - 1;
-    for (const old of v.cache.keys()) {
+    trim(v);
+  }
+
+  // the bound kept but for the three steps needed; the canvas's old step is let go once
+  // the new one is drawn (noteDrawn), so the cache is over it for one draw at most
+  function trim(v) {
+    const kept = new Set([v.steps.length - 1, v.want, v.drawn]);
+    for (const old of [...v.cache.keys()]) {
       if (v.cacheValues <= LIMITS.cacheValues) break;
-      if (old === k || old === newest) continue;
+      if (kept.has(old)) continue;
       v.cacheValues -= v.cache.get(old).fe2demValues;
       v.cache.delete(old);
     }
@@ -1084,13 +1122,20 @@
     if (v.newestLoading === k) return;
     v.newestLoading = k;
     try {
-      const answer = await api("GET", jobUrl(state.selected, "/fields/" + k));
+      const answer = await askStep(v, k);
       if (v !== state.views) return;
       if (answer.status === 200) keep(v, k, answer.data);
+      else newestFailed(v, k, answer);
     } finally {
       if (v.newestLoading === k) v.newestLoading = -1;
     }
     if (v === state.views && v.cache.has(k)) drawSoon();
+  }
+
+  // the legend no longer says the newest step is being fetched (the next draw asks again)
+  function newestFailed(v, k, answer) {
+    if ($("field-range").value !== "newest" || v.cache.has(k) || v.drawn < 0) return;
+    rangeNote("step " + v.drawn + "'s range (the newest step's was not given: " + problem(answer) + ")", v.drawn);
   }
 
   // an element without quarters drawn per Gauss point: the API's element block; without
@@ -1107,7 +1152,9 @@
   function noteDrawn(canvas, data, name) {
     const v = state.views;
     const now = performance.now();
+    const moved = v.drawn !== data.step;
     v.drawn = data.step;
+    if (moved) trim(v);
     canvas.dataset.step = String(data.step);
     canvas.dataset.field = name;
     canvas.dataset.draws = String(Number(canvas.dataset.draws || 0) + 1);
@@ -1357,7 +1404,9 @@
   });
 
   // the RVE of the selected point at the map's step; one request at a time, the newest
-  // wish after it
+  // wish after it. One not given is asked again: at once on the next refresh or step, and
+  // after VIEWS_RETRY_MS when the service may come back (status 0 while it restarts, a 409
+  // or a 5xx), not in a loop
   async function loadRve() {
     const v = state.views;
     const key = v.point + "@" + v.want;
@@ -1365,9 +1414,11 @@
     v.rveLoading = true;
     v.rveKey = key;
     const [g, k] = [v.point, v.want];
+    let status = 200;
     try {
       const answer = await api("GET", jobUrl(state.selected, "/rve/" + g + "?step=" + k));
       if (v !== state.views) return;
+      status = answer.status;
       // the point or the step changed while it was fetched: not this answer, the newest
       // wish's (asked for below)
       if (v.point === g && v.want === k) {
@@ -1377,7 +1428,16 @@
     } finally {
       v.rveLoading = false;
     }
-    if (v === state.views && v.point + "@" + v.want !== v.rveKey) loadRve();
+    if (v !== state.views) return;
+    if (v.point + "@" + v.want !== v.rveKey) loadRve(); // the newest wish
+    else if (status !== 200) {
+      v.rveKey = ""; // this point and step not shown: the key lets them be asked again
+      if (status === 0 || status === 409 || status >= 500) setTimeout(() => retryRve(v, key), VIEWS_RETRY_MS);
+    }
+  }
+
+  function retryRve(v, key) {
+    if (v === state.views && v.rveKey === "" && v.point + "@" + v.want === key) loadRve();
   }
 
   function noRve(message, k) {
