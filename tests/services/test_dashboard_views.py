@@ -354,6 +354,10 @@ def test_the_step_cache_never_evicts_the_drawn_step_and_evicts_the_least_used(br
             _slide(browser, k)
             _wait(browser, lambda k=k: _data(browser, "map", "step") == str(k), f"step {k}")
         assert browser.execute_script(cache + "return [...v.cache.keys()]") == [3, 2]
+        # the drawn step first out by the order (as one shown long ago): kept all the same
+        browser.execute_script(
+            cache + "const d = v.cache.get(3); v.cache.delete(3); v.cache.set(3, d)"
+        )
         browser.execute_script(SLOW, [{"match": f"/fields/{STEPS}$", "status": 409}])
         _choose(browser, "field-range", "newest")
         _wait(
@@ -379,6 +383,39 @@ def test_the_step_cache_never_evicts_the_drawn_step_and_evicts_the_least_used(br
         _choose(browser, "field-range", "step")
     _slide(browser, STEPS)
     _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the last step again")
+    console, _ = drain(browser)
+    assert console == [], console
+
+
+def test_the_newest_steps_range_and_the_slider_share_one_request(browser, local_app, shown_job):
+    """The newest step not in the cache, its range asked for (its answer 1 s late), then
+    the slider moved to it: one GET /fields/{newest}, both drawn from it."""
+    job_id, _ = shown_job
+    cache = "const v = window.fe2demDashboard.state.views;"
+    _open(browser, local_app)  # one fetch wrapper: its `always` rule counts each request once
+    _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
+    browser.execute_script(
+        f"document.querySelector(\"#jobs tbody tr[data-id='{job_id}']\").click()"
+    )
+    _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the map")
+    _slide(browser, 1)
+    _wait(browser, lambda: _data(browser, "map", "step") == "1", "step 1")
+    browser.execute_script(
+        cache + "v.cacheValues -= v.cache.get(arguments[0]).fe2demValues;"
+        "v.cache.delete(arguments[0])",
+        STEPS,
+    )
+    rule = {"match": f"/fields/{STEPS}$", "delay": 1000, "always": True}
+    browser.execute_script(SLOW, [rule])
+    try:
+        _choose(browser, "field-range", "newest")  # asks for the newest step (late)
+        _slide(browser, STEPS)  # while that is on its way
+        _wait(browser, lambda: _data(browser, "map", "step") == str(STEPS), "the newest step")
+        assert _data(browser, "legend-range", "step") == str(STEPS)
+        assert len(browser.execute_script("return window.fe2demRules[0].times")) == 1
+    finally:
+        browser.execute_script("window.fe2demRules = []")
+        _choose(browser, "field-range", "step")
     console, _ = drain(browser)
     assert console == [], console
 
