@@ -752,7 +752,9 @@ def test_a_running_job_whose_index_is_refused_asks_again_at_most_once_a_second(b
     client = Client(local_app)
     _open(browser, local_app)
     browser.execute_script(SLOW, [{"match": "/fields$", "status": 409, "always": True}])
-    body = tomllib.loads(job_toml(steps=STEPS, name="index-refused"))
+    # long enough to be seen running for several seconds (4 steps ran for ~0.6 s, and a
+    # poll could miss the running state altogether)
+    body = tomllib.loads(job_toml(steps=40, name="index-refused"))
     job_id = client.json("POST", "/jobs", body, expect=201)["id"]
     _wait(browser, lambda: _row(browser, job_id) is not None, "the job in the list")
     browser.execute_script(
@@ -771,7 +773,8 @@ def test_a_running_job_whose_index_is_refused_asks_again_at_most_once_a_second(b
         if state == "running":
             last_running = now
         assert time.monotonic() < deadline, state
-        time.sleep(0.2)
+        time.sleep(0.05)
+    assert last_running is not None, f"job {job_id} was never seen running"
     times = browser.execute_script("return window.fe2demRules[0].times || []")
     browser.execute_script("window.fe2demRules = []")
     asked = [t for t in times if t <= last_running]
