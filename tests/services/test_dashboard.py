@@ -225,6 +225,7 @@ def test_a_good_job_runs_with_its_progress_and_curve_live(browser, local_app, tm
     assert _text(browser, "job-id") == job_id  # the panel follows the new job
     seen = []  # (points on the curve, step shown, progress bar, λ shown) while it runs
     shot = None
+    eta_read = False
     deadline = time.monotonic() + JOB_WAIT_S
     while (state := _row_state(browser, job_id)) != "done":
         assert state in ("queued", "running"), state
@@ -238,12 +239,21 @@ def test_a_good_job_runs_with_its_progress_and_curve_live(browser, local_app, tm
             )
             if not seen or sample != seen[-1]:
                 seen.append(sample)
+            if not eta_read and sample[0] >= 2:
+                # the panel's own state and its ETA read at once: the list's row can still
+                # say "running" when the panel has just shown the job done (ETA "–")
+                panel, eta = browser.execute_script(
+                    "return ['job-state', 'live-eta'].map((i) => "
+                    "document.getElementById(i).textContent)"
+                )
+                if panel == "running":
+                    assert re.fullmatch(r"\d+(\.\d)? (s|min|h)", eta), eta
+                    assert _text(browser, "live-residual") != ""
+                    eta_read = True
             if shot is None and sample[0] >= 3:
                 shot = picture(browser, HEIGHT)[0]
-                eta = _text(browser, "live-eta")
-                assert re.fullmatch(r"\d+(\.\d)? (s|min|h)", eta), eta
-                assert _text(browser, "live-residual") != ""
         time.sleep(0.1)
+    assert eta_read, f"the ETA was never read while the panel showed the job running: {seen}"
     running = seen
     points = [s[0] for s in running]
     bars = [s[2] for s in running]
