@@ -76,6 +76,20 @@ PATH_FIELDS = ("sigma_xx", "sigma_yy", "sigma_xy", "pressure", "q", "dev_strain"
 """The quantities of ``/gauss/{point}`` (and ``rve_iterations`` for RVE jobs)."""
 
 
+def _stress_fields(sigma: np.ndarray) -> dict:
+    """The stress fields of Cauchy stresses σ (n, 2, 2), each (n,): σxx, σyy, σxy, p, q
+    (:func:`~macro_server.job.output.stress_invariants`), for the step's fields and the
+    Gauss-point path alike."""
+    p, q = stress_invariants(sigma)
+    return {
+        "sigma_xx": sigma[:, 0, 0].copy(),
+        "sigma_yy": sigma[:, 1, 1].copy(),
+        "sigma_xy": sigma[:, 0, 1].copy(),
+        "pressure": p,
+        "q": q,
+    }
+
+
 def _frozen(value):
     """``value`` (parsed JSON) as a read-only view: dicts as MappingProxyType, lists as
     tuples, all the way down (a memoised step list is shared by every request's thread:
@@ -372,19 +386,13 @@ class JobFiles:
             with fh:
                 g = fh["gauss"]
                 load = float(fh.attrs["load"])
-                sigma = np.array(g["sigma"], float)
-                p, q = stress_invariants(sigma)
                 values = {
-                    "sigma_xx": sigma[:, 0, 0].copy(),
-                    "sigma_yy": sigma[:, 1, 1].copy(),
-                    "sigma_xy": sigma[:, 0, 1].copy(),
-                    "pressure": p,
-                    "q": q,
+                    **_stress_fields(np.array(g["sigma"], float)),
                     "dev_strain": np.array(g["dev_strain"], float),
                     "vol_strain": np.array(g["vol_strain"], float),
                 }
-                if "iterations" in g:
-                    values["rve_iterations"] = np.array(g["iterations"])
+                if RVE_FIELDS["rve_iterations"] in g:
+                    values["rve_iterations"] = np.array(g[RVE_FIELDS["rve_iterations"]])
         except (KeyError, ValueError) as exc:
             raise Unreadable(f"{path}: not a field file ({exc})") from None
         for array in values.values():  # shared by every request: read-only
@@ -429,21 +437,16 @@ class JobFiles:
         """Every field of a step per Gauss point (n_gp,) from its datasets; the increment
         against the previous step's F (None at step 0: of F itself)."""
         F = datasets["F"]
-        sigma = datasets["sigma"]
+        sigma = np.asarray(datasets["sigma"], float)
         if previous_F is None:
             increment = F
         else:  # ΔF = F_k F_{k-1}⁻¹: the deformation of the step, from the step before
             increment = np.einsum("nij,njk->nik", F, np.linalg.inv(previous_F))
-        p, q = stress_invariants(sigma)
         out = {
             "dev_strain": datasets["dev_strain"],
             "dev_strain_increment": hencky_strains(increment).deviatoric,
             "vol_strain": datasets["vol_strain"],
-            "pressure": p,
-            "q": q,
-            "sigma_xx": sigma[:, 0, 0],
-            "sigma_yy": sigma[:, 1, 1],
-            "sigma_xy": sigma[:, 0, 1],
+            **_stress_fields(sigma),
         }
         for name, dataset in RVE_FIELDS.items():
             if dataset in datasets:
