@@ -987,30 +987,33 @@
   }
 
   // world → canvas: the deformed and the reference mesh fit, y up, equal scales
-  function mapFrame(canvas, mesh, xy) {
+  // [x0, x1, y0, y1] of points [[x, y], ...] (each widened by radius(i) when given)
+  function boundsOf(points, radius) {
     let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
-    for (const p of mesh.nodes.concat(xy)) {
-      x0 = Math.min(x0, p[0]);
-      x1 = Math.max(x1, p[0]);
-      y0 = Math.min(y0, p[1]);
-      y1 = Math.max(y1, p[1]);
-    }
-    const pad = 16;
+    points.forEach(([x, y], i) => {
+      const r = radius ? radius(i) : 0;
+      x0 = Math.min(x0, x - r);
+      x1 = Math.max(x1, x + r);
+      y0 = Math.min(y0, y - r);
+      y1 = Math.max(y1, y + r);
+    });
+    return [x0, x1, y0, y1];
+  }
+
+  // the scale and origin that fit the box [x0, x1, y0, y1] into the canvas, centred, with a
+  // margin of pad pixels (y up): pixel = (ox + s x, oy − s y)
+  function fitBox(canvas, [x0, x1, y0, y1], pad) {
     const [W, H] = cssSize(canvas);
     const s = Math.min((W - 2 * pad) / (x1 - x0 || 1), (H - 2 * pad) / (y1 - y0 || 1));
-    const ox = pad + (W - 2 * pad - s * (x1 - x0)) / 2 - s * x0;
-    const oy = H - pad - (H - 2 * pad - s * (y1 - y0)) / 2 + s * y0;
-    return { s: s, ox: ox, oy: oy };
+    return { s: s, ox: W / 2 - (s * (x0 + x1)) / 2, oy: H / 2 + (s * (y0 + y1)) / 2 };
+  }
+
+  function mapFrame(canvas, mesh, xy) {
+    return fitBox(canvas, boundsOf(mesh.nodes.concat(xy)), 16);
   }
 
   function sizeMap(canvas, mesh) {
-    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
-    for (const p of mesh.nodes) {
-      x0 = Math.min(x0, p[0]);
-      x1 = Math.max(x1, p[0]);
-      y0 = Math.min(y0, p[1]);
-      y1 = Math.max(y1, p[1]);
-    }
+    const [x0, x1, y0, y1] = boundsOf(mesh.nodes);
     const width = Math.max(320, Math.min(800, (canvas.parentElement.clientWidth || 900) - 180));
     const aspect = (y1 - y0) / (x1 - x0 || 1);
     const height = Math.round(Math.max(200, Math.min(520, width * aspect + 40)));
@@ -1452,21 +1455,10 @@
     const h = snap.cell;
     const corners = [[0, 0], [h[0][0], h[1][0]], [h[0][0] + h[0][1], h[1][0] + h[1][1]], [h[0][1], h[1][1]]];
     const p = snap.particles;
-    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
-    const grow = (x, y, r) => {
-      x0 = Math.min(x0, x - r);
-      x1 = Math.max(x1, x + r);
-      y0 = Math.min(y0, y - r);
-      y1 = Math.max(y1, y + r);
-    };
-    corners.forEach(([x, y]) => grow(x, y, 0));
-    p.x.forEach((x, i) => grow(x, p.y[i], Math.max(p.a[i], p.b[i])));
-    const pad = 8;
-    const [W, H] = cssSize(canvas);
-    const s = Math.min((W - 2 * pad) / (x1 - x0 || 1), (H - 2 * pad) / (y1 - y0 || 1));
-    const ox = W / 2 - (s * (x0 + x1)) / 2;
-    const oy = H / 2 + (s * (y0 + y1)) / 2;
-    return { s: s, ox: ox, oy: oy, corners: corners };
+    const n = corners.length; // the cell's corners, then the particles with their extent
+    const points = corners.concat(p.x.map((x, i) => [x, p.y[i]]));
+    const box = boundsOf(points, (i) => (i < n ? 0 : Math.max(p.a[i - n], p.b[i - n])));
+    return Object.assign(fitBox(canvas, box, 8), { corners: corners });
   }
 
   // particles (frame particles in amber), contact force chains (width ∝ normal force),
