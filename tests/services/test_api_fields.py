@@ -26,7 +26,7 @@ import tomllib
 import h5py
 import numpy as np
 import pytest
-from test_api import Client, api_with_local_workers
+from test_api import Client, _neo_hooke, api_with_local_workers
 from test_api_hardening import LocalApi
 
 from macro_server.job import run_job
@@ -42,20 +42,10 @@ TOKEN = "fields-t0ken"
 def _cut_back_job(name="cut"):
     """Neo-Hooke shear of 2 × 2 elements in one nominal step with 3 Newton iterations at
     most: the first attempts are rejected and the step cut back (8 steps, 9 rejected)."""
-    return {
-        "name": name,
-        "mesh": {"nx": 2, "ny": 2},
-        "material": {"type": "neo_hooke", "mu": 1.0, "lam": 2.0},
-        "bc": {
-            "displacement": [
-                {"set": "bottom", "component": "x"},
-                {"set": "bottom", "component": "y"},
-                {"set": "top", "component": "x", "value": 0.6},
-            ]
-        },
-        "solver": {"steps": 1, "max_iter": 3},
-        "output": {"figures": False},
-    }
+    job = _neo_hooke(steps=1, name=name)  # 2 × 2 elements, the top sheared
+    job["bc"]["displacement"][2]["value"] = 0.6
+    job["solver"]["max_iter"] = 3
+    return job
 
 
 def _deviatoric_hencky(F):
