@@ -16,6 +16,9 @@ from micro_worker.dem.relax.methods import METHOD_PARAMS, METHODS, other_methods
 SPRING_UPDATES = ("path", "increment")
 """RelaxParams.spring_update: per relaxation iteration, or per increment (backward Euler)."""
 
+PRECONDITIONERS = ("penalty", "stiffness")
+"""RelaxParams.preconditioner: the fictitious mass the methods step with."""
+
 
 @dataclass(frozen=True)
 class BoundaryParams:
@@ -100,6 +103,8 @@ class RelaxParams:
     fallback: str | None = None
     spring_update: str = "path"
     stall_window: int | None = None
+    preconditioner: str = "penalty"
+    precon_shift: float = 3e-2
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
     boundary: BoundaryParams = field(default_factory=BoundaryParams)
@@ -116,6 +121,11 @@ class RelaxParams:
             raise ValueError(
                 f"spring_update: {self.spring_update!r} is not one of {list(SPRING_UPDATES)}"
             )
+        if self.preconditioner not in PRECONDITIONERS:
+            raise ValueError(
+                f"preconditioner: {self.preconditioner!r} is not one of {list(PRECONDITIONERS)}"
+            )
+        check_range("precon_shift", self.precon_shift, 1e-6, 10.0)
         if self.stall_window is not None:
             check_range("stall_window", self.stall_window, 0, 10**9)
         check_range("tol", self.tol, 0.0, 1.0, low_open=True)
@@ -144,8 +154,8 @@ class RelaxParams:
         """Plain data (JSON-able): every field, the contact law by its registry's dict."""
         data = dataclasses.asdict(self)
         data["contact"] = self.contact.to_dict()
-        for name, default in (("spring_update", "path"), ("stall_window", None)):
-            if data[name] == default:
+        for name in ("spring_update", "stall_window", "preconditioner", "precon_shift"):
+            if data[name] == self.__dataclass_fields__[name].default:
                 # defaults are left out: stores written before these fields stay identical
                 del data[name]
         return data
