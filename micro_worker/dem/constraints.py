@@ -19,6 +19,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from micro_worker.dem.sparse import SparseFactor, factor_norm2, factor_solve
+
 BC_PERIODIC = 0
 BC_D = 1
 BC_P = 2
@@ -93,9 +95,11 @@ def periodic_constraint(n: int) -> Constraint:
 
 
 class Mass(NamedTuple):
-    """The preconditioning mass M = I + K_pen / c of :func:`mass_setup` (see there).
+    """The preconditioning mass M = I + K_pen / c of :func:`mass_setup` (see there), or the
+    factored stiffness of :mod:`micro_worker.dem.relax.precondition` when ``sparse.enabled``.
 
-    enabled : False → M = I; c : the contact stiffness bound it is scaled with.
+    enabled : False → M = I; c : the contact stiffness bound it is scaled with; sparse : the
+    :class:`~micro_worker.dem.sparse.SparseFactor` of M (then the other arrays are unused).
     """
 
     enabled: bool
@@ -109,6 +113,7 @@ class Mass(NamedTuple):
     s_rows: np.ndarray
     s_z: np.ndarray
     s_inv: np.ndarray
+    sparse: SparseFactor
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -309,8 +314,11 @@ def pair_weights(pi, pj, copy_of, offset, copy_start, copy_members, weight):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def mass_setup(cons, n, radii, c, enabled):
+def mass_setup(cons, n, radii, c, enabled, factor):
     """M = I + K_pen/c (translation) and its rotational analogue for :class:`Constraint` cons.
+
+    ``factor``: a :class:`~micro_worker.dem.sparse.SparseFactor`; when enabled it is M
+    (the stiffness preconditioner), and the penalty mass below is not built.
 
     The :class:`Mass` holds diag, diag_r (n,): diagonal of M outside groups (D, pin, unit
     elsewhere);
@@ -335,10 +343,15 @@ def mass_setup(cons, n, radii, c, enabled):
     s_rows = np.zeros(0, np.int64)
     s_z = np.zeros((n, 2))
     s_inv = np.zeros((2, 2))
+    if factor.enabled:
+        return Mass(
+            True, c, diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv, factor
+        )
     if not enabled or bc == BC_PERIODIC:
         return Mass(
-            enabled, c, diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv
-        )
+            enabled, c, diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv,
+            factor,
+        )  # fmt: skip
     beta = eps_f / c
     if bc == BC_D:
         for m in range(frame_idx.shape[0]):
@@ -437,7 +450,9 @@ def mass_setup(cons, n, radii, c, enabled):
         core[0, 0] += 1.0 / beta
         core[1, 1] += 1.0 / beta
         s_inv = np.ascontiguousarray(np.linalg.inv(core))
-    return Mass(enabled, c, diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv)
+    return Mass(
+        enabled, c, diag, diag_r, g_start, g_members, g_inv, g_inv_r, s_rows, s_z, s_inv, factor
+    )
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -471,6 +486,18 @@ def _apply_groups(force, gen, diag, diag_r, g_start, g_members, g_inv, g_inv_r, 
 @njit(cache=True, nogil=True, error_model="numpy")
 def apply_inverse_mass(c, mass, force, gen, acc, acc_r):
     """acc = M⁻¹ force (translations), acc_r = M_r⁻¹ gen (scaled rotations)."""
+    f = mass.sparse
+    if f.enabled:  # degrees of freedom 3p + (0, 1, 2) for (x, y, ψ)
+        for p in range(force.shape[0]):
+            f.rhs[3 * p] = force[p, 0]
+            f.rhs[3 * p + 1] = force[p, 1]
+            f.rhs[3 * p + 2] = gen[p]
+        factor_solve(f, f.rhs, f.sol)
+        for p in range(force.shape[0]):
+            acc[p, 0] = f.sol[3 * p]
+            acc[p, 1] = f.sol[3 * p + 1]
+            acc_r[p] = f.sol[3 * p + 2]
+        return
     _apply_groups(
         force, gen, mass.diag, mass.diag_r, mass.g_start, mass.g_members, mass.g_inv,
         mass.g_inv_r, acc, acc_r,
@@ -491,6 +518,13 @@ def apply_inverse_mass(c, mass, force, gen, acc, acc_r):
 @njit(cache=True, nogil=True, error_model="numpy")
 def mass_norm2(cons, mass, v, w, radii):
     """vᵀ M v + wᵀ M_r w for the :class:`Mass` of :func:`mass_setup`."""
+    f = mass.sparse
+    if f.enabled:
+        for p in range(v.shape[0]):
+            f.rhs[3 * p] = v[p, 0]
+            f.rhs[3 * p + 1] = v[p, 1]
+            f.rhs[3 * p + 2] = w[p]
+        return factor_norm2(f, f.rhs)
     diag, diag_r, c = mass.diag, mass.diag_r, mass.c
     bc, ties, eps_f, eps_c = cons.bc, cons.ties, cons.eps_f, cons.eps_c
     total = 0.0

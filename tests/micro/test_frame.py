@@ -21,6 +21,7 @@ from micro_worker.dem.relax import (
     RelaxParams,
     relax,
 )
+from micro_worker.dem.sparse import no_factor
 
 from helpers import KN, KT, shear, triangular_lattice
 
@@ -238,7 +239,7 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
         K[:, b] = -(fp - fm) / (2 * h)
     c = 3.7e5
     M = np.eye(3 * n) + K / c
-    mass = mass_setup(cons, n, radii, c, True)
+    mass = mass_setup(cons, n, radii, c, True, no_factor())
     rng = np.random.default_rng(0)
     f = rng.normal(size=(n, 3))
     acc = np.zeros((n, 2))

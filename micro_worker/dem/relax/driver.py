@@ -47,7 +47,9 @@ from micro_worker.dem.frame import frame_constraint
 from micro_worker.dem.relax.loop import OK, Control, History, relax_loop
 from micro_worker.dem.relax.methods import METHODS, controls
 from micro_worker.dem.relax.params import RelaxParams
+from micro_worker.dem.relax.precondition import stiffness_preconditioner
 from micro_worker.dem.relax.predictor import contacts_changed, predicted_start, slip_onsets
+from micro_worker.dem.sparse import no_factor
 from micro_worker.dem.state import RVEState
 from micro_worker.dem.tangent import COMPONENTS, Condensation, condensed_tangent
 from micro_worker.limits import MAX_STRETCH, overstretched
@@ -280,11 +282,20 @@ def _relax_once(
         np.ascontiguousarray(state.contact_normal),
         np.asarray(state.contact_offset),
     )
+    radii = np.asarray(state.radii)
+    semi_minor = np.asarray(state.semi_minor)
+    control = loop_control(params, r_min, min_iter)
+    if params.preconditioner == "stiffness":
+        factor = stiffness_preconditioner(
+            x, theta, radii, semi_minor, h, control.skin, constraint, params.contact.code,
+            params.contact.array(), state.reference_volume, params.precon_shift,
+        )  # fmt: skip
+    else:
+        factor = no_factor()
     out = relax_loop(
-        x, theta, theta_ref, np.asarray(state.radii), np.asarray(state.semi_minor), h, history,
-        params.contact.code, params.contact.array(), METHODS[params.method],
-        loop_control(params, r_min, min_iter), controls(params, r_min), constraint, F_new,
-        state.reference_volume,
+        x, theta, theta_ref, radii, semi_minor, h, history, params.contact.code,
+        params.contact.array(), METHODS[params.method], control, controls(params, r_min),
+        constraint, F_new, state.reference_volume, factor,
     )  # fmt: skip
     status = out.status
     pi, pj, touching = out.pair_i, out.pair_j, out.touching

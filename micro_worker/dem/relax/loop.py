@@ -136,7 +136,7 @@ def build(x, radii, h, skin, cons):
 @njit(cache=True, nogil=True, error_model="numpy")
 def relax_loop(
     x, theta, theta_ref, radii, semi_minor, h, history, law, law_params, method, ctl,
-    method_ctl, cons, F, volume,
+    method_ctl, cons, F, volume, factor,
 ):  # fmt: skip
     """Relax x, theta (in place) to static equilibrium; returns an :class:`Outcome`.
 
@@ -144,7 +144,9 @@ def relax_loop(
     (:class:`~micro_worker.dem.relax.methods.MethodControls`), ``method`` picks one;
     theta_ref : rotations at which the history springs were last updated; h : the
     periodic cell, or for a framed aggregate a cell large enough to have no images;
-    cons : the :class:`~micro_worker.dem.constraints.Constraint` (periodic: bc = 0).
+    cons : the :class:`~micro_worker.dem.constraints.Constraint` (periodic: bc = 0);
+    factor : the stiffness preconditioner (:mod:`micro_worker.dem.relax.precondition`), the
+    methods' mass when enabled (built at these x, theta with the same contact bound c).
     """
     n = x.shape[0]
     status = 0
@@ -196,7 +198,8 @@ def relax_loop(
     half_skin2 = (0.5 * skin) ** 2
 
     # fictitious masses: unit for the contacts; with penalties the preconditioning mass
-    # M = I + K_pen / c keeps the stable step at that of the contacts (constraints.py)
+    # M = I + K_pen / c keeps the stable step at that of the contacts (constraints.py); the
+    # stiffness preconditioner M = (K_net + K_pen) / c + δ I keeps it too (precondition.py)
     rows = stiffness_rows(x, radii, pi, pj, sh, law, law_params)
     pen = penalty_rows(cons, n, radii)
     contact_max = 0.0
@@ -204,8 +207,8 @@ def relax_loop(
         for d in range(3):
             contact_max = max(contact_max, rows[i, d])
     contact_max = max(contact_max, 1e-300)
-    use_mass = ctl.mass_scaling and bc != BC_PERIODIC
-    mass = mass_setup(cons, n, radii, contact_max, use_mass)
+    use_mass = (ctl.mass_scaling and bc != BC_PERIODIC) or factor.enabled
+    mass = mass_setup(cons, n, radii, contact_max, use_mass, factor)
     ones = np.ones(n)
     if use_mass:
         dt_limit = 2.0 / math.sqrt(contact_max)

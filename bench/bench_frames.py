@@ -1,0 +1,179 @@
+"""Time per increment on the boundary frames: the stiffness preconditioner against the penalty mass.
+
+Packings: 256 disks (generate_packing seed 3) and 256 ellipses of aspect 1.5 (seed 11), both at
+p = 100 with radii 0.5/0.7, k_n = 1e5, k_t = k_n/2, μ = 0.5. Each runs 20 simple-shear
+increments Δγ = 2e-4 (to γ = 0.004) at tol 1e-4, with the springs updated per iteration ("path",
+the default).
+
+Every combination below is timed side by side in this one run:
+- the constraints D, P, S at ε_f = 10, 100, 1000 k_n;
+- RelaxParams.preconditioner "penalty" (the mass M = I + K_pen/c) and "stiffness" (the factored
+  contact-network stiffness, micro_worker/dem/relax/precondition.py);
+- the periodic cell with unit masses (the default) and with "stiffness".
+
+Each combination runs its own chain of increments from the same relaxed start, and a chain
+stops at its first failure, whose flags are recorded. Per chain it reports:
+- the mean wall time and iterations per increment;
+- the ratio of the time to the periodic cell's;
+- σ12 along the path, and the largest deviation of the "stiffness" curve from the "penalty"
+  curve of the same constraint, relative to that curve's largest |σ12|.
+
+Prints one JSON object and writes docs/figures/bench_frames.png.
+
+    python bench/bench_frames.py               # ~10 min
+    python bench/bench_frames.py --quick       # 5 increments, ε_f = 100 only
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import _common as C
+
+C.single_thread()
+
+import numpy as np  # noqa: E402
+
+from micro_worker.dem.packing import generate_packing  # noqa: E402
+from micro_worker.dem.relax import relax  # noqa: E402
+from services.studies import frame_for  # noqa: E402
+
+SHAPES = {"disks": (3, 1.0), "ellipses": (11, 1.5)}
+PRECONDITIONERS = ("penalty", "stiffness")
+
+
+def chain(state, frame, params, increments):
+    """Relax increments 1..increments from ``state``; stop at the first failure."""
+    times, iterations, sigma12 = [], [], []
+    failed = None
+    current = state
+    for k in range(1, increments + 1):
+        t = time.perf_counter()
+        res = relax(current, C.shear_F(k), params, frame=frame)
+        elapsed = time.perf_counter() - t
+        if not res.converged:
+            failed = {"increment": k, "flags": res.flags, "iterations": res.iterations}
+            break
+        times.append(elapsed)
+        iterations.append(res.iterations)
+        sigma12.append(float(res.sigma[0, 1]))
+        current = res.state
+    return {
+        "increments": len(times),
+        "mean_ms": 1e3 * float(np.mean(times)) if times else None,
+        "mean_iterations": float(np.mean(iterations)) if iterations else None,
+        "max_iterations": int(max(iterations)) if iterations else None,
+        "sigma12": sigma12,
+        "failed": failed,
+    }
+
+
+def curve_deviation(test, reference):
+    """max_k |σ12_k − σ12_k^ref| / max_k |σ12_k^ref| over the increments both converged."""
+    k = min(len(test), len(reference))
+    if k == 0:
+        return None
+    a, b = np.array(test[:k]), np.array(reference[:k])
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+def run_shape(shape, increments, eps_values, log):
+    seed, aspect = SHAPES[shape]
+    t = time.perf_counter()
+    pack = generate_packing(256, 0.5, 0.7, pressure=100.0, seed=seed, kn=C.KN, aspect=aspect)[0]
+    log(f"# {shape}: packing seed {seed} aspect {aspect} in {time.perf_counter() - t:.0f} s")
+    base = C.params()
+    out = {"seed": seed, "aspect": aspect, "chains": {}}
+    cases = [("periodic", None)] + [(bc, eps) for bc in ("D", "P", "S") for eps in eps_values]
+    for bc, eps in cases:
+        state, frame, params, _ = frame_for(pack, base, bc, 100.0 if eps is None else eps)
+        start = relax(state, np.eye(2), params, frame=frame)
+        if not start.converged:
+            out["chains"][f"{bc}/{eps}"] = {"start_failed": start.flags}
+            continue
+        for name in PRECONDITIONERS:
+            p = params.with_(preconditioner=name)
+            relax(start.state, C.shear_F(1), p, frame=frame)  # compiled before it is timed
+            result = chain(start.state, frame, p, increments)
+            key = f"{bc}/{eps}/{name}"
+            out["chains"][key] = result
+            log(
+                f"{shape:8s} {key:20s} {result['mean_ms'] or float('nan'):8.1f} ms "
+                f"{result['mean_iterations'] or float('nan'):7.0f} it "
+                f"{result['increments']:3d} inc"
+                + (f" FAILED {result['failed']}" if result["failed"] else "")
+            )
+    reference = out["chains"]["periodic/None/penalty"]["mean_ms"]
+    for key, result in out["chains"].items():
+        if result.get("mean_ms") is not None:
+            result["ratio_to_periodic"] = result["mean_ms"] / reference
+        bc, eps, name = key.split("/")
+        if name == "stiffness":
+            result["deviation_from_penalty"] = curve_deviation(
+                result["sigma12"], out["chains"][f"{bc}/{eps}/penalty"]["sigma12"]
+            )
+    return out
+
+
+def figure(results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(6.5 * len(results), 4.2), squeeze=False)
+    for ax, (shape, res) in zip(axes[0], results.items(), strict=True):
+        keys = sorted({k.rsplit("/", 1)[0] for k in res["chains"] if k.count("/") == 2})
+        keys.sort(key=lambda k: (k != "periodic/None", k))
+        pos = np.arange(len(keys))
+        for offset, name, colour in ((-0.2, "penalty", "tab:grey"), (0.2, "stiffness", "tab:blue")):
+            values = [res["chains"].get(f"{k}/{name}", {}).get("ratio_to_periodic") for k in keys]
+            heights = [v if v is not None else 0.0 for v in values]
+            ax.bar(pos + offset, heights, 0.4, color=colour, label=f"preconditioner = {name}")
+            for p_, v in zip(pos, values, strict=True):
+                if v is None:
+                    ax.text(p_ + offset, 1.0, "failed", rotation=90, ha="center", fontsize=7)
+        ax.axhline(3.0, color="tab:red", lw=0.8, ls="--", label="3 × periodic")
+        ax.set_xticks(
+            pos, [k.replace("/None", "").replace("/", "\nε_f=") for k in keys], fontsize=7
+        )
+        ax.set_yscale("log")
+        ax.set_ylabel("time per increment / periodic cell (penalty)")
+        ax.set_title(f"256 {shape}, seed {res['seed']}: 20 increments Δγ = 2e-4, tol 1e-4")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="5 increments, ε_f = 100 only")
+    ap.add_argument("--shapes", nargs="+", choices=list(SHAPES), default=list(SHAPES))
+    args = ap.parse_args()
+    increments = 5 if args.quick else 20
+    eps_values = (100.0,) if args.quick else (10.0, 100.0, 1000.0)
+    t0 = time.perf_counter()
+    results = {
+        shape: run_shape(
+            shape, increments, eps_values, lambda s: print(s, flush=True, file=C.sys.stderr)
+        )
+        for shape in args.shapes
+    }
+    C.FIGURES.mkdir(parents=True, exist_ok=True)
+    figure(results, C.FIGURES / "bench_frames.png")
+    C.emit(
+        {
+            "benchmark": "bench_frames",
+            "increments": increments,
+            "dgamma": C.DGAMMA,
+            "tol": C.params().tol,
+            "results": results,
+            "wall_s": time.perf_counter() - t0,
+            "machine": C.machine(),
+        }
+    )
+
+
+if __name__ == "__main__":
+    main()
