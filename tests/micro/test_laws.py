@@ -63,7 +63,7 @@ def test_dict_of_the_default_law_is_that_of_store_format_1():
         old = dataclasses.asdict(params)
         old["contact"].pop("code")
         # fields added since (left out at their defaults, so earlier files stay identical)
-        for added in ("spring_update", "stall_window"):
+        for added in ("spring_update", "stall_window", "preconditioner", "precon_shift"):
             old.pop(added)
         new = params_to_dict(params)
         assert json.dumps(new) == json.dumps(old)
