@@ -15,6 +15,10 @@ BATCH_TIMEOUT_RANGE = (0.1, 86_400.0)
 """Admissible seconds a worker may take to answer one batch (``[dispatch] batch_timeout``,
 ``fe2dem run --batch-timeout``)."""
 
+PRECON_SHIFT_RANGE = (1e-6, 10.0)
+"""Admissible shift δ of the stiffness preconditioner (``RelaxParams.precon_shift``, checked
+there; job ``material.precon_shift``, ``fe2dem rve … --precon-shift``)."""
+
 
 def overstretched(F) -> np.ndarray:
     """Mask (n,) of the finite deformation gradients (n, 2, 2) with det F > 0 whose principal

@@ -36,8 +36,13 @@ from micro_worker.dem.constraints import BC_NAMES
 from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
-from micro_worker.dem.relax.params import SPRING_UPDATES, BoundaryParams, RelaxParams
-from micro_worker.limits import BATCH_TIMEOUT_RANGE
+from micro_worker.dem.relax.params import (
+    PRECONDITIONERS,
+    SPRING_UPDATES,
+    BoundaryParams,
+    RelaxParams,
+)
+from micro_worker.limits import BATCH_TIMEOUT_RANGE, PRECON_SHIFT_RANGE
 from micro_worker.service.batch import TANGENT_KINDS, TangentSettings
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -190,6 +195,14 @@ class RVEMaterialSpec(_Model):
     # increment ("increment": the backward-Euler return map, whose derivative is the condensed
     # tangent: macro Newton converges at its rate; docs/micro-model.md, "Spring update")
     spring_update: Literal[SPRING_UPDATES] = RelaxParams.spring_update
+    # the fictitious mass FIRE / damped dynamics step with: "penalty" (unit mass plus the
+    # boundary penalties) or "stiffness" (the factored stiffness of the contact network, the
+    # penalties as fictitious mass), shifted by precon_shift δ (RelaxParams)
+    preconditioner: Literal[PRECONDITIONERS] = RelaxParams.preconditioner
+    precon_shift: Annotated[
+        float,
+        Field(ge=PRECON_SHIFT_RANGE[0], le=PRECON_SHIFT_RANGE[1], allow_inf_nan=False),
+    ] = RelaxParams.precon_shift
     # the RVE tangent: static condensation of the relaxed state ("condensed": about one sparse
     # factorization per point) or central differences of four pairs of extra relaxations
     tangent: Literal[TANGENT_KINDS] = "condensed"

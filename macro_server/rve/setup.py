@@ -37,6 +37,8 @@ def relax_params(spec: RVEMaterialSpec, mu: float | None = None) -> RelaxParams:
         max_iter=spec.max_iter,
         fallback=fallback,
         spring_update=spec.spring_update,
+        preconditioner=spec.preconditioner,
+        precon_shift=spec.precon_shift,
         boundary=BoundaryParams(bc=spec.bc, eps_f_factor=spec.eps_f),
     )
 

@@ -82,6 +82,26 @@ steps = 4
             "'path' or 'increment'",
         ),
         (
+            {"material": {"type": "rve", "preconditioner": "jacobi"}},
+            "material.rve.preconditioner = 'jacobi'",
+            "'penalty' or 'stiffness'",
+        ),
+        (
+            {"material": {"type": "rve", "precon_shift": 0.0}},
+            "material.rve.precon_shift = 0.0",
+            "greater than or equal to 0.000001",
+        ),
+        (
+            {"material": {"type": "rve", "precon_shift": 20}},
+            "material.rve.precon_shift = 20",
+            "less than or equal to 10",
+        ),
+        (
+            {"material": {"type": "rve", "precon_shift": float("nan")}},
+            "material.rve.precon_shift",
+            "finite",
+        ),
+        (
             {"mesh": {"type": "rectangle", "element": "tri3", "fbar": True}},
             "mesh.rectangle",
             "fbar = true applies to element = 'quad4'",
@@ -92,6 +112,60 @@ def test_wrong_fields_are_named(data, field, words):
     with pytest.raises(JobError) as err:
         parse_job(data, "job.toml")
     assert field in str(err.value) and words in str(err.value)
+
+
+# the digests of the example job files as computed before the preconditioner fields
+# (8ea4947): their checkpoints must stay valid
+EXAMPLE_DIGESTS = {
+    "biaxial_512.toml": "978e80e334fa9d79",
+    "biaxial_512_400.toml": "3d2886907fce4f1d",
+    "biaxial_small.toml": "0726fb2d6c8347bc",
+    "one_element_shear.toml": "bbfc52c859006957",
+}
+
+
+def test_preconditioner_reaches_relax_params_and_leaves_old_digests_unchanged():
+    """``material.preconditioner`` and ``precon_shift`` default to RelaxParams' and reach the
+    relaxation settings of the job; a job that does not set them (or states the defaults)
+    keeps the digest it had before the fields, so its checkpoint stays valid."""
+    from macro_server.job.runner import job_digest
+    from macro_server.rve.setup import relax_params
+    from micro_worker.dem.relax import RelaxParams
+    from micro_worker.limits import PRECON_SHIFT_RANGE
+    from micro_worker.service.store import params_from_dict, params_to_dict
+
+    default = parse_job(SUPPORTED)
+    assert default.material.preconditioner == RelaxParams.preconditioner == "penalty"
+    assert default.material.precon_shift == RelaxParams.precon_shift
+    params = relax_params(default.material)
+    assert (params.preconditioner, params.precon_shift) == ("penalty", RelaxParams.precon_shift)
+
+    stiff = parse_job(
+        {**SUPPORTED, "material": {"preconditioner": "stiffness", "precon_shift": 0.5}}
+    )
+    params = relax_params(stiff.material)
+    assert (params.preconditioner, params.precon_shift) == ("stiffness", 0.5)
+    # the set-up file's form (setup.h5) keeps them
+    assert params_from_dict(params_to_dict(params)) == params
+    assert params_to_dict(params)["preconditioner"] == "stiffness"
+    # the ends of the admissible range are those of RelaxParams
+    low, high = PRECON_SHIFT_RANGE
+    for shift in (low, high):
+        job = parse_job({**SUPPORTED, "material": {"precon_shift": shift}})
+        assert relax_params(job.material).precon_shift == shift
+    for shift in (low * 0.99, high * 1.01):
+        with pytest.raises(ValueError, match="precon_shift"):
+            RelaxParams(precon_shift=shift)
+
+    examples = Path(__file__).resolve().parents[2] / "examples"
+    for name, digest in EXAMPLE_DIGESTS.items():
+        assert job_digest(load_job(examples / name)) == digest, name
+    base = job_digest(default)
+    stated = {"preconditioner": "penalty", "precon_shift": RelaxParams.precon_shift}
+    assert job_digest(parse_job({**SUPPORTED, "material": stated})) == base
+    assert job_digest(stiff) != base
+    shifted = parse_job({**SUPPORTED, "material": {"precon_shift": 0.5}})
+    assert job_digest(shifted) not in (base, job_digest(stiff))
 
 
 def test_unreadable_and_malformed_files(tmp_path):

@@ -160,6 +160,29 @@ def test_params_serialize_exactly(frictional):
     assert params_from_dict(json.loads(json.dumps(params_to_dict(p)))) == p
 
 
+def test_preconditioner_round_trips_through_the_set_up_file(tmp_path, packing64, frictional):
+    """RelaxParams.preconditioner and precon_shift survive setup.h5 (to_dict / from_dict);
+    at their defaults they are not written (set-up files of earlier stores stay identical);
+    a resume whose job changed them is refused naming the relaxation settings."""
+    stiff = frictional.with_(preconditioner="stiffness", precon_shift=0.5)
+    data = params_to_dict(stiff)
+    assert (data["preconditioner"], data["precon_shift"]) == ("stiffness", 0.5)
+    assert params_from_dict(json.loads(json.dumps(data))) == stiff
+    assert not {"preconditioner", "precon_shift"} & set(params_to_dict(frictional))
+    assert params_from_dict(params_to_dict(frictional)).preconditioner == "penalty"
+    store = RVEStore(tmp_path / "job" / "rve")
+    store.create([stiff, frictional], None, TangentSettings(), [packing64] * 2)
+    read, _, _ = store.read_setup()
+    assert read == [stiff, frictional]
+    assert (read[0].preconditioner, read[0].precon_shift) == ("stiffness", 0.5)
+    with pytest.raises(StoreError, match="the relaxation settings of Gauss point 0"):
+        store.check_setup([frictional] * 2, None, TangentSettings(), [packing64] * 2)
+    with pytest.raises(ValueError, match=r"preconditioner: 'jacobi' is not one of"):
+        RelaxParams.from_dict({**data, "preconditioner": "jacobi"})
+    with pytest.raises(ValueError, match=r"precon_shift = 0.0 is outside .*\[1e-06, 10.0\]"):
+        RelaxParams.from_dict({**data, "precon_shift": 0.0})
+
+
 def test_store_commit_cycle(tmp_path, packing64, frictional, relaxed_pair):
     store = RVEStore(tmp_path / "job" / "rve")
     params = [frictional] * 3

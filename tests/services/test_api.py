@@ -441,6 +441,16 @@ def test_bad_jobs_are_422_naming_the_field_and_oversized_bodies_413(router, tmp_
                 "material.neo_hooke.mu",
                 "greater than 0",
             ),
+            (
+                {**_neo_hooke(), "material": {"type": "rve", "preconditioner": "jacobi"}},
+                "material.rve.preconditioner",
+                "'penalty' or 'stiffness'",
+            ),
+            (
+                {**_neo_hooke(), "material": {"type": "rve", "precon_shift": 11}},
+                "material.rve.precon_shift",
+                "less than or equal to 10",
+            ),
         ):
             status, _, content = c.request("POST", "/jobs", job)
             assert status == 422, content
