@@ -303,10 +303,13 @@ def size_study(
     tol: float = 1e-4,
     cutbacks: int = 4,
     max_iter: int = 300_000,
+    preconditioner: str = "penalty",
+    precon_shift: float = 3e-2,
     log=None,
 ):
     """Simple shear to ``gamma`` of ``seeds`` generated packings per particle count in
-    ``sizes``, under each constraint of ``bcs``.
+    ``sizes``, under each constraint of ``bcs`` (``preconditioner``, ``precon_shift``: those
+    of :class:`RelaxParams`).
 
     Returns (rows, summary): one row per packing and constraint (``n``, ``seed``, ``bc``,
     ``status``, ``cpu_s``, ``message`` and, when done, the secant ``shear_modulus``
@@ -324,6 +327,8 @@ def size_study(
         contact=LinearCoulomb.from_spec(kn=kn, mu=mu),
         tol=tol,
         max_iter=max_iter,
+        preconditioner=preconditioner,
+        precon_shift=precon_shift,
     )
     path = simple_shear_path(gamma, steps)
     rows = []

@@ -27,8 +27,14 @@ from micro_worker.dem.contact.laws import LinearCoulomb
 from micro_worker.dem.mixed import MEASURES
 from micro_worker.dem.packing import DISTRIBUTIONS, SHAPES
 from micro_worker.dem.relax.methods import METHODS
-from micro_worker.dem.relax.params import SPRING_UPDATES, BoundaryParams, RelaxParams
-from services.cli.options import CliError, int_at_least, nonneg_float, positive_float
+from micro_worker.dem.relax.params import (
+    PRECONDITIONERS,
+    SPRING_UPDATES,
+    BoundaryParams,
+    RelaxParams,
+)
+from micro_worker.limits import PRECON_SHIFT_RANGE
+from services.cli.options import CliError, float_in, int_at_least, nonneg_float, positive_float
 
 
 def _stderr(line: str) -> None:
@@ -224,6 +230,7 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
         help="tangential springs follow the relaxation's path (default) or each increment "
         "(backward Euler)",
     )
+    _add_precon_options(g)
     g.add_argument(
         "--tol",
         type=positive_float("--tol"),
@@ -253,6 +260,23 @@ def _add_rve_options(cmd, shear: bool, compress: bool = False, biaxial: bool = F
             "--out", type=Path, required=True, help="folder for bounds.json and bounds.png"
         )
     g.add_argument("--quiet", action="store_true")
+
+
+def _add_precon_options(g) -> None:
+    """``--preconditioner`` and ``--precon-shift`` (RelaxParams.preconditioner, precon_shift)."""
+    g.add_argument(
+        "--preconditioner",
+        choices=list(PRECONDITIONERS),
+        default=RelaxParams.preconditioner,
+        help="fictitious mass the relaxation steps with: the penalty mass or the "
+        "factored stiffness of the contact network, penalties as fictitious mass",
+    )
+    g.add_argument(
+        "--precon-shift",
+        type=float_in("--precon-shift", *PRECON_SHIFT_RANGE),
+        default=RelaxParams.precon_shift,
+        help="shift δ of the stiffness preconditioner, in [{:g}, {:g}]".format(*PRECON_SHIFT_RANGE),
+    )
 
 
 def _add_size_options(size):
@@ -285,6 +309,7 @@ def _add_size_options(size):
         default=300_000,
         help="relaxation iterations allowed per increment",
     )
+    _add_precon_options(size)
     size.add_argument("--out", type=Path, required=True, help="folder for size.json and size.png")
     size.add_argument("--quiet", action="store_true")
 
@@ -321,6 +346,8 @@ def _setup(args, path=None):
             tol=args.tol,
             max_iter=args.max_iter,
             spring_update=args.spring_update,
+            preconditioner=args.preconditioner,
+            precon_shift=args.precon_shift,
         )
         if args.packing and args.generation_friction > 0:
             raise CliError(
@@ -593,6 +620,8 @@ def rve_size_study(args) -> int:
         tol=args.tol,
         cutbacks=args.cutbacks,
         max_iter=args.max_iter,
+        preconditioner=args.preconditioner,
+        precon_shift=args.precon_shift,
         log=None if args.quiet else _stderr,
     )
     args.out.mkdir(parents=True, exist_ok=True)

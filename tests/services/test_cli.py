@@ -99,6 +99,94 @@ def test_bad_options(args, message):
     assert "Traceback" not in proc.stderr
 
 
+class _Stop(Exception):
+    """Raised by the stand-in packing generator: the command stops before any relaxation."""
+
+
+def _relax_params_of(monkeypatch, argv):
+    """The RelaxParams ``fe2dem *argv`` builds, the command stopped before its packing is
+    generated (nothing is relaxed)."""
+    import micro_worker.dem.packing
+    import micro_worker.dem.relax
+    from services.cli import main
+
+    built = []
+    real = micro_worker.dem.relax.RelaxParams
+
+    def spy(*args, **kwargs):
+        built.append(real(*args, **kwargs))
+        return built[-1]
+
+    def no_packing(*args, **kwargs):
+        raise _Stop
+
+    monkeypatch.setattr(micro_worker.dem.relax, "RelaxParams", spy)
+    monkeypatch.setattr(micro_worker.dem.packing, "generate_packing", no_packing)
+    with pytest.raises(_Stop):
+        main(argv)
+    assert len(built) == 1, built
+    return built[0]
+
+
+RVE_COMMANDS = {
+    "shear": ["rve", "shear"],
+    "compress": ["rve", "compress", "--pressure", "200"],
+    "biaxial": ["rve", "biaxial"],
+    "bounds": ["rve", "bounds", "--out", "{out}"],
+    "size-study": ["rve", "size-study", "--sizes", "32", "--out", "{out}"],
+}
+
+
+@pytest.mark.parametrize("command", RVE_COMMANDS)
+def test_preconditioner_options_reach_relax_params(command, monkeypatch, tmp_path):
+    """Every ``rve`` command that builds RelaxParams takes ``--preconditioner`` and
+    ``--precon-shift`` (defaults: RelaxParams'); only the settings are checked here, no
+    relaxation runs (the stiffness kernel is not part of this)."""
+    from micro_worker.dem.relax import RelaxParams
+
+    argv = [a.format(out=tmp_path) for a in RVE_COMMANDS[command]]
+    params = _relax_params_of(monkeypatch, argv)
+    assert (params.preconditioner, params.precon_shift) == (
+        RelaxParams.preconditioner,
+        RelaxParams.precon_shift,
+    )
+    given = [*argv, "--preconditioner", "stiffness", "--precon-shift", "0.5"]
+    params = _relax_params_of(monkeypatch, given)
+    assert (params.preconditioner, params.precon_shift) == ("stiffness", 0.5)
+
+
+@pytest.mark.parametrize("command", RVE_COMMANDS)
+@pytest.mark.parametrize(
+    "option, words",
+    [
+        (
+            ["--preconditioner", "jacobi"],
+            ["argument --preconditioner: invalid choice: 'jacobi'", "penalty", "stiffness"],
+        ),
+        (
+            ["--precon-shift", "0"],
+            ["--precon-shift = 0 is outside the admissible range [1e-06, 10]"],
+        ),
+        (
+            ["--precon-shift", "20"],
+            ["--precon-shift = 20 is outside the admissible range [1e-06, 10]"],
+        ),
+        (["--precon-shift", "nan"], ["--precon-shift = nan is outside the admissible range"]),
+        (["--precon-shift", "x"], ["--precon-shift must be a number, got 'x'"]),
+    ],
+    ids=["jacobi", "shift-0", "shift-20", "shift-nan", "shift-x"],
+)
+def test_bad_preconditioner_options_are_named_with_their_values(command, option, words, capsys):
+    from services.cli import main
+
+    argv = [a.format(out="unused") for a in RVE_COMMANDS[command]]
+    with pytest.raises(SystemExit) as exit_:
+        main([*argv, *option])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words), err
+
+
 def test_bad_path_file(tmp_path):
     path = tmp_path / "bad.txt"
     path.write_text("1 0 0\n")
