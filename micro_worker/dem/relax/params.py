@@ -12,6 +12,7 @@ from micro_worker.dem.contact.laws import LinearCoulomb, law_from_dict
 from micro_worker.dem.relax.damped import DampedParams
 from micro_worker.dem.relax.fire import FireParams
 from micro_worker.dem.relax.methods import METHOD_PARAMS, METHODS, other_methods, time_step
+from micro_worker.limits import PRECON_SHIFT_RANGE
 
 SPRING_UPDATES = ("path", "increment")
 """RelaxParams.spring_update: per relaxation iteration, or per increment (backward Euler)."""
@@ -125,7 +126,7 @@ class RelaxParams:
             raise ValueError(
                 f"preconditioner: {self.preconditioner!r} is not one of {list(PRECONDITIONERS)}"
             )
-        check_range("precon_shift", self.precon_shift, 1e-6, 10.0)
+        check_range("precon_shift", self.precon_shift, *PRECON_SHIFT_RANGE)
         if self.stall_window is not None:
             check_range("stall_window", self.stall_window, 0, 10**9)
         check_range("tol", self.tol, 0.0, 1.0, low_open=True)
