@@ -41,7 +41,8 @@ ADDRESSES = {"router": 1, "server": 2, "w0": 3, "w1": 4, "rogue": 5}
 PORT = 7447
 CREDENTIALS = ("fe2dem-mh", "veth-" + uuid.uuid4().hex[:12])
 LEASE_S = DEFAULT_LEASE_MS / 1000
-CUT_S = LEASE_S + 1.5  # the cut link stays down longer than the lease
+CUT_S = LEASE_S + 1.5  # the cut link stays down at least this long, and until the lease expired
+HOLD_MAX_S = 30.0  # ... but comes back after this long even if the lease never expired
 NETEM = "delay 20ms 5ms loss 2%"
 JOB_STEPS = 8
 RUN_TIMEOUT_S = 90
@@ -316,7 +317,8 @@ class Deployment:
         """(time, worker, "put" | "delete") of the workers' liveliness tokens, as the server's
         host saw them (time.time())."""
         events = []
-        for line in self.outputs["watch"].text.splitlines():
+        text = self.outputs["watch"].text
+        for line in text[: text.rfind("\n") + 1].splitlines():  # whole lines: read while written
             at, wid, kind = json.loads(line)
             if at >= since:
                 events.append((at, wid, "put" if "PUT" in kind.upper() else "delete"))
@@ -505,9 +507,17 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
     deployment, reference, undisturbed, record_property, capsys
 ):
     """w0's link goes down (the switch end, in the router's namespace) in the middle of a
-    step's iteration, stays down for the lease + 1.5 s, and comes back; where the kernel has
-    netem, w1's link also delays and drops packets. The result is the in-process one, w0
-    rejoins by itself, and the time lost against the undisturbed run is reported."""
+    step's iteration, while the run is running, and stays down until its lease has expired —
+    the router withdrew w0's token, as the server's host sees it — and at least the lease +
+    1.5 s; then it comes back, while the run still runs or, when the run ended first, after
+    it. Where the kernel has netem, w1's link also delays and drops packets. The run must
+    have lived through the lease's expiry (w0 had batches out, or trial states to persist,
+    which only the expiry gives back), and its result is the in-process one, bit for bit; w0
+    rejoins by itself, and the time lost against the undisturbed run is reported.
+
+    The link's return waits on the lease's expiry it observes, never on the run lasting a
+    given time: a run that ends while the link is down (a cut in a late step) is not a
+    failure, a run that ends before the lease expired is (nothing was tested)."""
     lab = deployment.lab
     netem_missing = lab.netem("w1", NETEM)
     record_property("netem", f"unavailable: {netem_missing}" if netem_missing else NETEM)
@@ -518,32 +528,56 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
         )
     events = {}
 
+    def lease_expired():
+        """w0's token withdrawn since the cut (the watcher's events, on the server's host)."""
+        return any(w == "w0" and k == "delete" for _, w, k in deployment.tokens(events["down"]))
+
+    def link_up(running):
+        lab.set_link("w0", up=True)
+        events["up"], events["running_at_up"] = time.time(), running
+
     def during(output, proc):
         if "down" not in events:
             p = output.progress
-            # mid-step: an iteration of the first load step with some of its points back
+            # mid-step: an iteration of a load step after the first with some of its points back
             if p and p[0] == "solving" and p[1] >= 1 and 0 < p[3] < p[4]:
                 lab.set_link("w0", up=False)
                 events["down"], events["at"] = time.time(), p
-        elif "up" not in events and time.time() - events["down"] >= CUT_S:
-            lab.set_link("w0", up=True)
-            events["up"] = time.time()
-            events["running_at_up"] = proc.poll() is None
+                events["running_at_down"] = proc.poll() is None
+        elif "up" not in events:
+            held = time.time() - events["down"]
+            if (held >= CUT_S and lease_expired()) or held >= HOLD_MAX_S:
+                link_up(running=proc.poll() is None)
 
     try:
         result, wall, text = deployment.run(deployment.job_file, "disturbed", during)
         end = time.time()
+        if "down" in events and "up" not in events:  # the run ended while the link was down
+            while time.time() - events["down"] < CUT_S or (
+                not lease_expired() and time.time() - events["down"] < HOLD_MAX_S
+            ):
+                time.sleep(0.05)
+            link_up(running=False)
     finally:
         lab.set_link("w0", up=True)
     assert "down" in events, f"the run never reached a load step's iteration: {text}"
-    assert "up" in events and events["up"] - events["down"] >= LEASE_S
+    assert events["running_at_down"], f"the run had ended when w0's link went down: {text}"
+    assert events["up"] - events["down"] >= CUT_S
     assert result["status"] == "done", result["message"]
     assert _numbers(result) == _numbers(reference)
-    # w0 came back by itself: its token went (lease) and came back after the link did
-    assert deployment.alive(wait=30.0) == {"w0", "w1"}
+    # w0's lease expired while its link was down and the run was running: its token went
+    # (the router's lease), after the cut, before the link came back and before the run ended
     w0 = [(at, kind) for at, wid, kind in deployment.tokens(events["down"]) if wid == "w0"]
     gone = next((at for at, kind in w0 if kind == "delete"), None)
-    assert gone is not None, f"w0's token never went: {w0}"
+    assert gone is not None, f"w0's token never went in {HOLD_MAX_S} s of the link down: {w0}"
+    assert gone < events["up"], f"w0's token went only after its link came back: {w0}, {events}"
+    assert gone < end, (
+        f"w0's lease expired {gone - end:.2f} s after the run ended: the run never depended "
+        f"on it (cut at {events['at']}), nothing was tested: {w0}, {events}"
+    )
+    # w0 came back by itself: its token came back after the link did
+    assert deployment.alive(wait=30.0) == {"w0", "w1"}
+    w0 = [(at, kind) for at, wid, kind in deployment.tokens(events["down"]) if wid == "w0"]
     back = next((at for at, kind in w0 if kind == "put" and at > gone), None)
     assert back is not None, f"w0's token never came back: {w0}"
     writers = _committed_writers(deployment.root, "disturbed")
@@ -559,6 +593,8 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
         "cut_step_lost_s": excess[cut_step],
         "lost_from_the_cut_on_s": sum(excess[cut_step:]),
         "w0_token_gone_after_cut_s": gone - events["down"],
+        "w0_link_down_s": events["up"] - events["down"],
+        "w0_link_up_while_running": events["running_at_up"],
         "w0_token_back_after_link_up_s": back - events["up"],
         "w0_back_before_run_ended_s": end - back,
     }
@@ -568,8 +604,13 @@ def test_a_worker_link_cut_mid_step_longer_than_the_lease_changes_nothing(
     record_property("writers_per_step", json.dumps({k: sorted(v) for k, v in writers.items()}))
     with capsys.disabled():
         print(
-            "\nw0's link down {:.1f} s from phase {}, step {}, iteration {}, points {}/{}; "
-            "netem on w1: {}".format(CUT_S, *events["at"], netem_missing or NETEM)
+            "\nw0's link down {:.1f} s ({}) from phase {}, step {}, iteration {}, points "
+            "{}/{}; netem on w1: {}".format(
+                events["up"] - events["down"],
+                "back while the run ran" if events["running_at_up"] else "back after the run",
+                *events["at"],
+                netem_missing or NETEM,
+            )
         )
         print(
             f"undisturbed {base_wall:.2f} s, disturbed {wall:.2f} s: "
