@@ -18,6 +18,9 @@ stops at its first failure, whose flags are recorded. Per chain it reports:
 - σ12 along the path, and the largest deviation of the "stiffness" curve from the "penalty"
   curve of the same constraint, relative to that curve's largest |σ12|.
 
+Two more studies on the disks: the shift δ (``precon_shift``) on P at ε_f = 100 k_n, and the
+periodic cell with "stiffness" at tol 1e-6 against the default at tol 1e-4.
+
 Prints one JSON object and writes docs/figures/bench_frames.png.
 
     python bench/bench_frames.py               # ~10 min
@@ -64,6 +67,7 @@ def chain(state, frame, params, increments):
         "mean_ms": 1e3 * float(np.mean(times)) if times else None,
         "mean_iterations": float(np.mean(iterations)) if iterations else None,
         "max_iterations": int(max(iterations)) if iterations else None,
+        "iterations": iterations,
         "sigma12": sigma12,
         "failed": failed,
     }
@@ -78,7 +82,7 @@ def curve_deviation(test, reference):
     return float(np.abs(a - b).max() / np.abs(b).max())
 
 
-def run_shape(shape, increments, eps_values, log):
+def run_shape(shape, increments, eps_values, shifts, log):
     seed, aspect = SHAPES[shape]
     t = time.perf_counter()
     pack = generate_packing(256, 0.5, 0.7, pressure=100.0, seed=seed, kn=C.KN, aspect=aspect)[0]
@@ -104,12 +108,28 @@ def run_shape(shape, increments, eps_values, log):
                 f"{result['increments']:3d} inc"
                 + (f" FAILED {result['failed']}" if result["failed"] else "")
             )
+    if shape == "disks" and shifts:
+        state, frame, params, _ = frame_for(pack, base, "P", 100.0)
+        start = relax(state, np.eye(2), params, frame=frame)
+        for shift in shifts:
+            p = params.with_(preconditioner="stiffness", precon_shift=shift)
+            result = chain(start.state, frame, p, increments)
+            out["chains"][f"P/100.0/stiffness_shift_{shift:g}"] = result
+            log(f"{shape:8s} P/100 shift {shift:g}: {result['mean_iterations']} it")
+        tight = base.with_(tol=1e-6, stress_tol=1e-6)
+        start = relax(pack, np.eye(2), tight)
+        for name in PRECONDITIONERS:
+            p = tight.with_(preconditioner=name)
+            relax(start.state, C.shear_F(1), p)
+            result = chain(start.state, None, p, increments)
+            out["chains"][f"periodic/tol1e-6/{name}"] = result
+            log(f"{shape:8s} periodic tol 1e-6 {name}: {result['mean_ms']:.1f} ms")
     reference = out["chains"]["periodic/None/penalty"]["mean_ms"]
     for key, result in out["chains"].items():
         if result.get("mean_ms") is not None:
             result["ratio_to_periodic"] = result["mean_ms"] / reference
         bc, eps, name = key.split("/")
-        if name == "stiffness":
+        if name == "stiffness" and f"{bc}/{eps}/penalty" in out["chains"]:
             result["deviation_from_penalty"] = curve_deviation(
                 result["sigma12"], out["chains"][f"{bc}/{eps}/penalty"]["sigma12"]
             )
@@ -150,14 +170,22 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="5 increments, ε_f = 100 only")
     ap.add_argument("--shapes", nargs="+", choices=list(SHAPES), default=list(SHAPES))
+    ap.add_argument(
+        "--shifts", type=float, nargs="*", default=[1e-3, 1e-2, 3e-2, 1e-1],
+        help="the δ study on the disks' P frame (none: skip it and the tol-1e-6 study)",
+    )  # fmt: skip
     args = ap.parse_args()
     increments = 5 if args.quick else 20
     eps_values = (100.0,) if args.quick else (10.0, 100.0, 1000.0)
     t0 = time.perf_counter()
     results = {
         shape: run_shape(
-            shape, increments, eps_values, lambda s: print(s, flush=True, file=C.sys.stderr)
-        )
+            shape,
+            increments,
+            eps_values,
+            args.shifts,
+            lambda s: print(s, flush=True, file=C.sys.stderr),
+        )  # fmt: skip
         for shape in args.shapes
     }
     C.FIGURES.mkdir(parents=True, exist_ok=True)

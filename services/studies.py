@@ -303,8 +303,8 @@ def size_study(
     tol: float = 1e-4,
     cutbacks: int = 4,
     max_iter: int = 300_000,
-    preconditioner: str = "penalty",
-    precon_shift: float = 3e-2,
+    preconditioner: str = "auto",
+    precon_shift: float = 1e-2,
     log=None,
 ):
     """Simple shear to ``gamma`` of ``seeds`` generated packings per particle count in

@@ -106,8 +106,9 @@ def _net(x, theta, radii, semi):
     cols = np.empty_like(rows)
     vals = np.zeros(ENTRIES_PER_PAIR)
     used = precondition.network_triplets(
-        x, theta, radii, semi, pi, pj, sh, np.ones(1), law.code, law.array(), rows, cols, vals
-    )
+        x, theta, radii, semi, pi, pj, sh, np.ones(1), np.zeros((1, 2)), np.zeros(1, bool),
+        law.code, law.array(), rows, cols, vals,
+    )  # fmt: skip
     return sp.csc_matrix((vals[:used], (rows[:used], cols[:used])), shape=(6, 6)).toarray(), used
 
 
@@ -181,16 +182,19 @@ def test_preconditioner_equals_the_dense_matrix(lattice, bc):
     law = params.contact
     volume = body.reference_volume
     f = precondition.stiffness_preconditioner(
-        x, theta, radii, semi, h, skin, cons, law.code, law.array(), volume, SHIFT
-    )
+        x, theta, radii, semi, h, skin, cons, _history(body), law.code, law.array(), volume,
+        SHIFT,
+    )  # fmt: skip
     # the dense M, independently: K_net from the triplets, K_pen from the support forces
     pi, pj, sh, ok, weight = relax_loop_module.build(x, radii, h, skin, cons)
     rows = np.empty(ENTRIES_PER_PAIR * len(pi), np.int64)
     cols = np.empty_like(rows)
     vals = np.zeros(len(rows))
+    m = len(pi)
     used = precondition.network_triplets(
-        x, theta, radii, semi, pi, pj, sh, weight, law.code, law.array(), rows, cols, vals
-    )
+        x, theta, radii, semi, pi, pj, sh, weight, np.zeros((m, 2)), np.zeros(m, bool),
+        law.code, law.array(), rows, cols, vals,
+    )  # fmt: skip
     K = sp.csc_matrix((vals[:used], (rows[:used], cols[:used])), shape=(3 * n, 3 * n)).toarray()
     if bc != "periodic":
         K += _penalty_by_differences(cons, x, theta, radii, volume)
@@ -209,6 +213,15 @@ def test_preconditioner_equals_the_dense_matrix(lattice, bc):
     v = rng.normal(size=(n, 3))
     vmv = mass_norm2(cons, mass, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), radii)
     assert vmv == pytest.approx(v.ravel() @ M @ v.ravel(), rel=1e-10)
+
+
+def _history(state):
+    pairs = np.asarray(state.contact_pairs)
+    return relax_loop_module.History(
+        np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]),
+        np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
+        np.asarray(state.contact_offset),
+    )  # fmt: skip
 
 
 def _penalty_by_differences(cons, x0, theta0, radii, volume):

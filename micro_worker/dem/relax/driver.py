@@ -55,6 +55,16 @@ from micro_worker.dem.tangent import COMPONENTS, Condensation, condensed_tangent
 from micro_worker.limits import MAX_STRETCH, overstretched
 from micro_worker.status import RETRYABLE, describe_status
 
+REFRESH_WINDOW = 50
+"""Iterations without the residual halving after which the stiffness preconditioner is factored
+again at the iterate. 256 disks, 20 increments, iterations per increment (docs/micro-model.md,
+"The stiffness preconditioner"): P 60 and S 124 against 152 and 201 with no refresh, 67 and 144
+with a window of 100; 20 refreshed too often (P 550), since a refresh restarts the springs from
+the committed history."""
+MAX_REFRESHES = 50
+"""Refreshes per relaxation, after which the last factor is kept (and the stall window of
+``RelaxParams.stall_window`` can act)."""
+
 
 @dataclass(frozen=True, eq=False)
 class RelaxResult:
@@ -129,6 +139,18 @@ def wrap_positions(x: np.ndarray, h: np.ndarray) -> np.ndarray:
     s = np.linalg.solve(h, x.T).T
     s -= np.floor(s)
     return s @ h.T
+
+
+def within_reach(history: History, x, radii, h, gap: float, periodic: bool) -> History:
+    """The pairs of ``history`` whose bounding circles are within ``gap`` of each other at x
+    (through the minimum image of the cell h when ``periodic``)."""
+    i, j = history.i, history.j
+    d = x[j] - x[i]
+    if periodic:
+        s = np.linalg.solve(h, d.T).T
+        d = (s - np.round(s)) @ h.T
+    keep = np.hypot(d[:, 0], d[:, 1]) < radii[i] + radii[j] + gap
+    return History(*(np.ascontiguousarray(field[keep]) for field in history))
 
 
 def loop_control(params: RelaxParams, r_min: float, min_iter: int = 0) -> Control:
@@ -285,18 +307,37 @@ def _relax_once(
     radii = np.asarray(state.radii)
     semi_minor = np.asarray(state.semi_minor)
     control = loop_control(params, r_min, min_iter)
-    if params.preconditioner == "stiffness":
-        factor = stiffness_preconditioner(
-            x, theta, radii, semi_minor, h, control.skin, constraint, params.contact.code,
-            params.contact.array(), state.reference_volume, params.precon_shift,
-        )  # fmt: skip
-    else:
+    stiffness = params.effective_preconditioner() == "stiffness"
+    done = 0
+    rebuilds = 0
+    refreshes = 0
+    while True:
+        # the stiffness preconditioner is factored at the iterate it starts from, and again
+        # where the residual stops halving (loop.Control.refresh_window), a bounded number of
+        # times: a fresh factor then fits the contacts that opened, closed or slid since
+        segment = control
         factor = no_factor()
-    out = relax_loop(
-        x, theta, theta_ref, radii, semi_minor, h, history, params.contact.code,
-        params.contact.array(), METHODS[params.method], control, controls(params, r_min),
-        constraint, F_new, state.reference_volume, factor,
-    )  # fmt: skip
+        if stiffness:
+            factor = stiffness_preconditioner(
+                x, theta, radii, semi_minor, h, control.skin, constraint, history,
+                params.contact.code, params.contact.array(), state.reference_volume,
+                params.precon_shift,
+            )  # fmt: skip
+            window = REFRESH_WINDOW if refreshes < MAX_REFRESHES else 0
+            segment = control._replace(max_iter=control.max_iter - done, refresh_window=window)
+        out = relax_loop(
+            x, theta, theta_ref, radii, semi_minor, h, history, params.contact.code,
+            params.contact.array(), METHODS[params.method], segment, controls(params, r_min),
+            constraint, F_new, state.reference_volume, factor,
+        )  # fmt: skip
+        done += out.iterations
+        rebuilds += out.rebuilds
+        if not out.stale:
+            break
+        refreshes += 1
+        # a committed contact that has opened by more than half the skin since is out of the
+        # pair list the next segment starts with: its history no longer applies
+        history = within_reach(history, x, radii, h, 0.5 * control.skin, frame is None)
     status = out.status
     pi, pj, touching = out.pair_i, out.pair_j, out.touching
     volume = J * state.reference_volume
@@ -338,7 +379,7 @@ def _relax_once(
         sigma=sigma,
         P=P,
         status=int(status),
-        iterations=int(out.iterations),
+        iterations=int(done),
         unbalanced=float(out.unbalanced),
         n_contacts=int(out.n_contacts),
         max_overlap=float(out.max_overlap),
@@ -349,8 +390,8 @@ def _relax_once(
         constraint_violation=float(out.violation),
         wall_s=time.perf_counter() - t0,
         A=A,
-        rebuilds=int(out.rebuilds),
-        path_from=int(out.path_from),
+        rebuilds=int(rebuilds),
+        path_from=int(out.path_from + done - out.iterations if out.path_from >= 0 else -1),
         method=params.method,
     )
 

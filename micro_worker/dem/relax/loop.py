@@ -63,6 +63,9 @@ class Control(NamedTuple):
     iterations (0: never) — a relaxation caught in a stick–slip cycle: per increment, continue
     from where it is with the springs updated per iteration (slip then dissipates; the window
     is then closed); per iteration, stop with ``NO_PROGRESS``.
+    refresh_window : with the stiffness preconditioner, stop (``Outcome.stale``) when the
+    smallest residual has not halved within this many iterations, so that the driver factors
+    the preconditioner again at the iterate reached (0: never).
     """
 
     tol: float
@@ -77,6 +80,7 @@ class Control(NamedTuple):
     min_iter: int = 0
     increment: bool = False
     stall_window: int = 0
+    refresh_window: int = 0
 
 
 class History(NamedTuple):
@@ -109,6 +113,7 @@ class Outcome(NamedTuple):
     violation: float
     rebuilds: int
     path_from: int  # the iteration from which the springs followed the path (-1: never)
+    stale: bool  # stopped by ``refresh_window``: continue with a new preconditioner
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -174,6 +179,7 @@ def relax_loop(
         return Outcome(
             CELL_TOO_SMALL, 0, math.inf, 0, 0.0, stress, pi, pj, np.zeros(0),
             np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.bool_), 0.0, support, violation, 0, -1,
+            False,
         )  # fmt: skip
     m = pi.shape[0]
     spring = np.zeros(m)
@@ -221,7 +227,7 @@ def relax_loop(
             # the penalty alone is unstable at this step: refuse instead of diverging
             return Outcome(
                 PENALTY_UNSTABLE, 0, math.inf, 0, 0.0, stress, pi, pj, spring, normal,
-                tan_offset, touching, dt_limit, support, violation, 0, -1,
+                tan_offset, touching, dt_limit, support, violation, 0, -1, False,
             )  # fmt: skip
 
     unbalanced = math.inf
@@ -235,6 +241,7 @@ def relax_loop(
     it = 0
     failed_streak = 0
     rebuilds = 0
+    stale = False
     while True:
         if increment:
             spring[:] = c_spring
@@ -315,6 +322,9 @@ def relax_loop(
                         sn += stress[a, b] ** 2
                 if ds <= (ctl.stress_tol * ctl.stress_tol) * sn:
                     break
+        if ctl.refresh_window > 0 and it - best_it > ctl.refresh_window:
+            stale = True  # the preconditioner no longer fits the iterate: refactor it here
+            break
         if it % ctl.check_interval == 0:
             stress_ref[:, :] = stress
         if it >= ctl.max_iter:
@@ -375,5 +385,5 @@ def relax_loop(
             integ = method_cap(method, integ, method_ctl, dt_limit)
     return Outcome(
         status, it, unbalanced, n_contacts, max_overlap, stress, pi, pj, spring, normal,
-        tan_offset, touching, dt_limit, support, violation, rebuilds, path_from,
+        tan_offset, touching, dt_limit, support, violation, rebuilds, path_from, stale,
     )  # fmt: skip

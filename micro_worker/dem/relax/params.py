@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass, field
 
@@ -17,8 +18,9 @@ from micro_worker.limits import PRECON_SHIFT_RANGE
 SPRING_UPDATES = ("path", "increment")
 """RelaxParams.spring_update: per relaxation iteration, or per increment (backward Euler)."""
 
-PRECONDITIONERS = ("penalty", "stiffness")
-"""RelaxParams.preconditioner: the fictitious mass the methods step with."""
+PRECONDITIONERS = ("auto", "penalty", "stiffness")
+"""RelaxParams.preconditioner: the fictitious mass the methods step with ("auto": "stiffness"
+on a boundary frame, "penalty" in the periodic cell)."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,7 @@ class BoundaryParams:
         check_range("boundary.s_support_contacts", self.s_support_contacts, 2, 100)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RelaxParams:
     """Settings of one relaxation.
 
@@ -88,6 +90,16 @@ class RelaxParams:
         states; ``RelaxResult.path_from`` says when; the window then closes), one under
         "path" ends with ``no_progress`` (retried by ``fallback``).  None: 2000 per
         increment, off per iteration; 0: off.
+    preconditioner : the fictitious mass M the method steps with (M a = f) — "auto" (the
+        default): "stiffness" on a boundary frame, "penalty" in the periodic cell, where unit
+        masses cost less (docs/micro-model.md, "The stiffness preconditioner"); "penalty":
+        M = I + K_pen / c on a frame (``boundary.mass_scaling``), unit masses in the periodic
+        cell; "stiffness": M = (K_net + K_pen) / c + δ I, the factored stiffness of the contact
+        network at the start (normal and sticking tangential springs) and of the penalties, so
+        that M⁻¹K ≈ I on every mode the contacts carry and the frames' soft modes relax as
+        fast as the stiff ones (:mod:`micro_worker.dem.relax.precondition`).
+    precon_shift : δ of the "stiffness" preconditioner: the floor of M, relative to its
+        contact part, that keeps it positive definite on rattlers and rigid modes.
     """
 
     contact: LinearCoulomb = field(default_factory=LinearCoulomb)
@@ -104,8 +116,8 @@ class RelaxParams:
     fallback: str | None = None
     spring_update: str = "path"
     stall_window: int | None = None
-    preconditioner: str = "penalty"
-    precon_shift: float = 3e-2
+    preconditioner: str = "auto"
+    precon_shift: float = 1e-2
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
     boundary: BoundaryParams = field(default_factory=BoundaryParams)
@@ -151,12 +163,38 @@ class RelaxParams:
         """The method's largest (FIRE) or fixed (damped) step in units of the unit mass."""
         return time_step(self)
 
+    def __eq__(self, other):
+        """Settings are equal when they relax alike: field by field, with the preconditioner
+        in force ("auto" on a frame equals "stiffness"; a store's settings read back then
+        equal the job's)."""
+        if not isinstance(other, RelaxParams):
+            return NotImplemented
+        return self.to_dict() == other.to_dict()
+
+    def __hash__(self):
+        return hash(json.dumps(self.to_dict(), sort_keys=True))
+
+    def effective_preconditioner(self) -> str:
+        """The preconditioner in force: "auto" resolved by ``boundary.bc``."""
+        if self.preconditioner != "auto":
+            return self.preconditioner
+        return "penalty" if self.boundary.bc == "periodic" else "stiffness"
+
     def to_dict(self) -> dict:
-        """Plain data (JSON-able): every field, the contact law by its registry's dict."""
+        """Plain data (JSON-able): every field, the contact law by its registry's dict.
+
+        The preconditioner is written as the one in force (:meth:`effective_preconditioner`),
+        so that a store says what its relaxations did; "penalty", what a store written before
+        the field meant, is left out with the other fields' defaults.
+        """
         data = dataclasses.asdict(self)
         data["contact"] = self.contact.to_dict()
-        for name in ("spring_update", "stall_window", "preconditioner", "precon_shift"):
-            if data[name] == self.__dataclass_fields__[name].default:
+        data["preconditioner"] = self.effective_preconditioner()
+        for name, default in (
+            ("spring_update", "path"), ("stall_window", None), ("preconditioner", "penalty"),
+            ("precon_shift", self.__dataclass_fields__["precon_shift"].default),
+        ):  # fmt: skip
+            if data[name] == default:
                 # defaults are left out: stores written before these fields stay identical
                 del data[name]
         return data
@@ -165,6 +203,7 @@ class RelaxParams:
     def from_dict(cls, data: dict) -> RelaxParams:
         """The inverse of :meth:`to_dict` (errors name the field)."""
         data = dict(data)
+        data.setdefault("preconditioner", "penalty")  # a store written before the field
         nested = {name: kind(**data.pop(name)) for name, kind in METHOD_PARAMS.items()}
         return cls(
             contact=law_from_dict(data.pop("contact")),

@@ -43,15 +43,21 @@ from micro_worker.dem.contact.geometry import CONTACT, orientations, pair_geomet
 from micro_worker.dem.contact.kernel import stiffness_rows
 from micro_worker.dem.contact.laws import BRANCH_STICK, law_tangent
 from micro_worker.dem.contact.stiffness import ENTRIES_PER_PAIR
+from micro_worker.dem.neighbors import transfer_history
 from micro_worker.dem.relax.loop import build
 from micro_worker.dem.sparse import SparseFactor, factor_matrix
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def network_triplets(
-    x, theta, radii, semi_minor, pi, pj, sh, weight, law, law_params, rows, cols, vals
+    x, theta, radii, semi_minor, pi, pj, sh, weight, normal, touching, law, law_params, rows,
+    cols, vals,
 ):  # fmt: skip
     """K_net = Σ_c w_c Bᵀ diag(k_n, k_t) B_c as COO triplets (36 per touching pair).
+
+    normal, touching (m,) : the committed normals on the pair list, which warm-start an
+    ellipse pair's common normal. Sliding contacts keep k_t: softening them (0.1 k_t) did
+    not lower the iterations (docs/micro-model.md, "The stiffness preconditioner").
 
     B maps the pair's degrees of freedom (x, y, ψ = a θ of i and j; 3p + 0, 1, 2) to the
     normal and tangential relative displacement of the contact point p, g = (n, t) · Δ with
@@ -73,12 +79,13 @@ def network_triplets(
         dy = x[j, 1] - x[i, 1] + sh[k, 1]
         g = pair_geometry(
             x[i, 0], x[i, 1], radii[i], semi_minor[i], cos_t[i], sin_t[i], radii[j],
-            semi_minor[j], cos_t[j], sin_t[j], dx, dy, 0.0, 0.0, False,
+            semi_minor[j], cos_t[j], sin_t[j], dx, dy, normal[k, 0], normal[k, 1], touching[k],
         )  # fmt: skip
         if g.status != CONTACT:
             continue
         dfn, _, _, dft_du, _ = law_tangent(law, law_params, g.delta, 0.0, 0.0, 0.0, BRANCH_STICK)
-        spring = (dfn * weight[k], -dft_du * weight[k])
+        k_n = dfn * weight[k]
+        k_t = -dft_du * weight[k]
         nx, ny = g.nx, g.ny
         tx, ty = -ny, nx
         # row 0: g_n, row 1: g_t; n·(ẑ × r) = r × n, t·(ẑ × r) = r·n
@@ -94,19 +101,20 @@ def network_triplets(
                 dv = 3 * (i if v < 3 else j) + v % 3
                 rows[count] = du
                 cols[count] = dv
-                vals[count] = spring[0] * b[0, u] * b[0, v] + spring[1] * b[1, u] * b[1, v]
+                vals[count] = k_n * b[0, u] * b[0, v] + k_t * b[1, u] * b[1, v]
                 count += 1
     return count
 
 
 def stiffness_preconditioner(
-    x, theta, radii, semi_minor, h, skin, cons, law, law_params, volume, shift
+    x, theta, radii, semi_minor, h, skin, cons, history, law, law_params, volume, shift
 ) -> SparseFactor:
     """The factored M = (K_net + K_pen)/c + δ I at (x, theta) (see the module).
 
     h, skin, cons : the relaxation loop's search cell, skin and constraint (its pair list
-    and its contact bound c are the loop's own at the start); volume : the reference volume
-    |V| of S; shift : δ. Raises ``np.linalg.LinAlgError`` when the factorization fails.
+    and its contact bound c are the loop's own at the start); history : the committed
+    contact history (:class:`~micro_worker.dem.relax.loop.History`); volume : the reference
+    volume |V| of S; shift : δ. Raises ``np.linalg.LinAlgError`` when the factorization fails.
     """
     n = x.shape[0]
     size = 3 * n
@@ -122,9 +130,16 @@ def stiffness_preconditioner(
     rows = np.empty(ENTRIES_PER_PAIR * pi.shape[0] + extra, np.int64)
     cols = np.empty_like(rows)
     vals = np.zeros(rows.shape[0])
+    m = pi.shape[0]
+    spring, normal, offset, touching = np.zeros(m), np.zeros((m, 2)), np.zeros(m), np.zeros(m, bool)
+    transfer_history(
+        n, history.i, history.j, history.spring, history.normal, history.offset,
+        np.ones(history.i.shape[0], np.bool_), pi, pj, spring, normal, offset, touching,
+    )  # fmt: skip
     used = network_triplets(
-        x, theta, radii, semi_minor, pi, pj, sh, weight, law, law_params, rows, cols, vals
-    )
+        x, theta, radii, semi_minor, pi, pj, sh, weight, normal, touching, law, law_params,
+        rows, cols, vals,
+    )  # fmt: skip
     if cons.bc != BC_PERIODIC:
         used += penalty_stiffness(
             sparse_cons, radii, volume, rows[used:], cols[used:], vals[used:], np.zeros((size, 4))
