@@ -303,7 +303,7 @@ def size_study(
     tol: float = 1e-4,
     cutbacks: int = 4,
     max_iter: int = 300_000,
-    preconditioner: str = "auto",
+    preconditioner: str = "penalty",
     precon_shift: float = 1e-2,
     log=None,
 ):

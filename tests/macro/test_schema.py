@@ -135,15 +135,19 @@ def test_preconditioner_reaches_relax_params_and_leaves_old_digests_unchanged():
     from micro_worker.service.store import params_from_dict, params_to_dict
 
     default = parse_job(SUPPORTED)
-    assert default.material.preconditioner == RelaxParams.preconditioner == "auto"
+    assert default.material.preconditioner == RelaxParams.preconditioner == "penalty"
     assert default.material.precon_shift == RelaxParams.precon_shift
     params = relax_params(default.material)
-    assert (params.preconditioner, params.precon_shift) == ("auto", RelaxParams.precon_shift)
+    assert (params.preconditioner, params.precon_shift) == ("penalty", RelaxParams.precon_shift)
     # "auto" is the penalty mass in the periodic cell: the set-up file is that of before the
     # field; on a frame it is the stiffness, and the set-up file says so (a store written
     # before the field, by the penalty mass, then differs from the job: no silent change)
-    assert "preconditioner" not in params_to_dict(params)
-    framed = relax_params(parse_job({**SUPPORTED, "material": {"bc": "P"}}).material)
+    auto = {"preconditioner": "auto"}
+    periodic = relax_params(parse_job({**SUPPORTED, "material": auto}).material)
+    assert "preconditioner" not in params_to_dict(periodic)
+    framed = relax_params(
+        parse_job({**SUPPORTED, "material": {"bc": "P", "preconditioner": "auto"}}).material
+    )
     assert params_to_dict(framed)["preconditioner"] == "stiffness"
     assert params_from_dict(params_to_dict(framed)) == framed
 
@@ -168,7 +172,7 @@ def test_preconditioner_reaches_relax_params_and_leaves_old_digests_unchanged():
     for name, digest in EXAMPLE_DIGESTS.items():
         assert job_digest(load_job(examples / name)) == digest, name
     base = job_digest(default)
-    stated = {"preconditioner": "auto", "precon_shift": RelaxParams.precon_shift}
+    stated = {"preconditioner": "penalty", "precon_shift": RelaxParams.precon_shift}
     assert job_digest(parse_job({**SUPPORTED, "material": stated})) == base
     assert job_digest(stiff) != base
     shifted = parse_job({**SUPPORTED, "material": {"precon_shift": 0.5}})

@@ -68,11 +68,11 @@ def test_dict_of_the_default_law_is_that_of_store_format_1():
         new = params_to_dict(params)
         assert json.dumps(new) == json.dumps(old)
         assert json.dumps(new, sort_keys=True) == json.dumps(old, sort_keys=True)
-        # read back, a file of format 1 relaxes as before: the penalty mass in the periodic
-        # cell ("auto" there), and it writes itself out unchanged
+        # read back, a file of format 1 relaxes as before (the penalty mass) and writes itself
+        # out unchanged; "auto" in the periodic cell is that mass too
         read = params_from_dict(json.loads(json.dumps(old)))
-        assert read == params.with_(preconditioner="penalty")
-        assert read.effective_preconditioner() == params.effective_preconditioner() == "penalty"
+        assert read == params == params.with_(preconditioner="auto")
+        assert read.effective_preconditioner() == "penalty"
         assert params_to_dict(read) == new
     # an integer stays an integer (json.dumps of the dict is unchanged)
     assert json.dumps(law_from_dict({"kn": 100000, "kt": 50000, "mu": 0}).to_dict()) == (

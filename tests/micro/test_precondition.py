@@ -24,7 +24,7 @@ from micro_worker.dem.contact.laws import BRANCH_STICK, LinearCoulomb
 from micro_worker.dem.contact.stiffness import ENTRIES_PER_PAIR, pair_stiffness
 from micro_worker.dem.frame import build_frame, frame_constraint
 from micro_worker.dem.packing import generate_packing
-from micro_worker.dem.relax import BoundaryParams, RelaxParams, precondition, relax
+from micro_worker.dem.relax import BoundaryParams, RelaxParams, driver, precondition, relax
 from micro_worker.dem.relax import loop as relax_loop_module
 from micro_worker.dem.sparse import factor_matrix, factor_norm2, factor_solve
 
@@ -314,3 +314,47 @@ def test_same_equilibrium_as_the_penalty_mass_in_fewer_iterations(jammed_frames,
     assert np.linalg.norm(stresses["stiffness"] - stresses["penalty"]) < 1e-4 * scale
     if bc != "periodic":
         assert counts["stiffness"] * 3 <= counts["penalty"], counts
+
+
+def test_refreshed_factors_reach_the_same_equilibrium(jammed_frames, monkeypatch):
+    """A relaxation that refactors its preconditioner every few stalled iterations (a window
+    of 5 instead of 50) ends where one without refreshes does, under the per-increment map
+    (its restarts from the committed history are then exact); and it did refresh."""
+    packing, framed, frame = jammed_frames
+    params = RelaxParams(
+        contact=LinearCoulomb(kn=KN, kt=KT, mu=0.5), spring_update="increment", tol=1e-7,
+        stress_tol=1e-7, boundary=BoundaryParams(bc="S"), preconditioner="stiffness",
+    )  # fmt: skip
+    start = relax(framed, np.eye(2), params, frame=frame)
+    assert start.converged, start.flags
+    F = shear(4e-4)
+    once = relax(start.state, F, params.with_(precon_shift=1e-3), frame=frame)
+    factored = []
+    original = driver.stiffness_preconditioner
+
+    def counting(*args):
+        factored.append(1)
+        return original(*args)
+
+    monkeypatch.setattr(driver, "stiffness_preconditioner", counting)
+    monkeypatch.setattr(driver, "REFRESH_WINDOW", 5)
+    again = relax(start.state, F, params.with_(precon_shift=1e-3), frame=frame)
+    assert once.converged and again.converged, (once.flags, again.flags)
+    assert len(factored) > 1
+    scale = np.linalg.norm(once.P)
+    assert np.linalg.norm(again.P - once.P) < 1e-4 * scale
+
+
+def test_within_reach_drops_only_pairs_beyond_the_gap():
+    """Through the periodic image: a pair across the cell's edge is near, one in the middle of
+    the cell is far."""
+    h = np.diag([10.0, 10.0])
+    x = np.array([[0.2, 5.0], [9.9, 5.0], [5.0, 5.0]])
+    radii = np.full(3, 0.1)
+    history = relax_loop_module.History(
+        np.array([0, 0]), np.array([1, 2]), np.array([1.0, 2.0]), np.zeros((2, 2)), np.zeros(2)
+    )
+    kept = driver.within_reach(history, x, radii, h, 0.2, True)
+    np.testing.assert_array_equal(kept.j, [1])
+    np.testing.assert_array_equal(kept.spring, [1.0])
+    assert len(driver.within_reach(history, x, radii, h, 0.2, False).i) == 0

@@ -90,14 +90,16 @@ class RelaxParams:
         states; ``RelaxResult.path_from`` says when; the window then closes), one under
         "path" ends with ``no_progress`` (retried by ``fallback``).  None: 2000 per
         increment, off per iteration; 0: off.
-    preconditioner : the fictitious mass M the method steps with (M a = f) — "auto" (the
-        default): "stiffness" on a boundary frame, "penalty" in the periodic cell, where unit
-        masses cost less (docs/micro-model.md, "The stiffness preconditioner"); "penalty":
-        M = I + K_pen / c on a frame (``boundary.mass_scaling``), unit masses in the periodic
-        cell; "stiffness": M = (K_net + K_pen) / c + δ I, the factored stiffness of the contact
-        network at the start (normal and sticking tangential springs) and of the penalties, so
-        that M⁻¹K ≈ I on every mode the contacts carry and the frames' soft modes relax as
-        fast as the stiff ones (:mod:`micro_worker.dem.relax.precondition`).
+    preconditioner : the fictitious mass M the method steps with (M a = f) — "penalty" (the
+        default): M = I + K_pen / c on a frame (``boundary.mass_scaling``), unit masses in the
+        periodic cell; "auto": "stiffness" on a boundary frame, "penalty" in the periodic cell,
+        where unit masses cost less; "stiffness": M = (K_net + K_pen) / c + δ I, the factored
+        stiffness of the contact network at the start (normal and sticking tangential springs)
+        and of the penalties, so that M⁻¹K ≈ I on every mode the contacts carry and the frames'
+        soft modes relax as fast as the stiff ones (:mod:`micro_worker.dem.relax.precondition`). Where friction
+        makes the equilibrium depend on the relaxation's path (springs per iteration, large
+        slip), its path, and so its answer, differs from the penalty mass's (docs/micro-model.md,
+        "The stiffness preconditioner").
     precon_shift : δ of the "stiffness" preconditioner: the floor of M, relative to its
         contact part, that keeps it positive definite on rattlers and rigid modes.
     """
@@ -116,7 +118,7 @@ class RelaxParams:
     fallback: str | None = None
     spring_update: str = "path"
     stall_window: int | None = None
-    preconditioner: str = "auto"
+    preconditioner: str = "penalty"
     precon_shift: float = 1e-2
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
@@ -175,10 +177,13 @@ class RelaxParams:
         return hash(json.dumps(self.to_dict(), sort_keys=True))
 
     def effective_preconditioner(self) -> str:
-        """The preconditioner in force: "auto" resolved by ``boundary.bc``."""
+        """The preconditioner in force: "auto" resolved by ``boundary.bc`` (and
+        ``boundary.mass_scaling`` off: no mass, the penalty form's identity)."""
         if self.preconditioner != "auto":
             return self.preconditioner
-        return "penalty" if self.boundary.bc == "periodic" else "stiffness"
+        if self.boundary.bc == "periodic" or not self.boundary.mass_scaling:
+            return "penalty"
+        return "stiffness"
 
     def to_dict(self) -> dict:
         """Plain data (JSON-able): every field, the contact law by its registry's dict.
