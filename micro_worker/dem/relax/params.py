@@ -96,10 +96,10 @@ class RelaxParams:
         where unit masses cost less; "stiffness": M = (K_net + K_pen) / c + δ I, the factored
         stiffness of the contact network at the start (normal and sticking tangential springs)
         and of the penalties, so that M⁻¹K ≈ I on every mode the contacts carry and the frames'
-        soft modes relax as fast as the stiff ones (:mod:`micro_worker.dem.relax.precondition`). Where friction
-        makes the equilibrium depend on the relaxation's path (springs per iteration, large
-        slip), its path, and so its answer, differs from the penalty mass's (docs/micro-model.md,
-        "The stiffness preconditioner").
+        soft modes relax as fast as the stiff ones (:mod:`micro_worker.dem.relax.precondition`).
+        Where friction makes the equilibrium depend on the relaxation's path (springs per
+        iteration, large slip), its path, and so its answer, differs from the penalty mass's
+        (docs/micro-model.md, "The stiffness preconditioner").
     precon_shift : δ of the "stiffness" preconditioner: the floor of M, relative to its
         contact part, that keeps it positive definite on rattlers and rigid modes.
     """
