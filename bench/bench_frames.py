@@ -3,7 +3,7 @@
 Packings: 256 disks (generate_packing seed 3) and 256 ellipses of aspect 1.5 (seed 11), both at
 p = 100 with radii 0.5/0.7, k_n = 1e5, k_t = k_n/2, μ = 0.5. Each runs 20 simple-shear
 increments Δγ = 2e-4 (to γ = 0.004) at tol 1e-4, with the springs updated per iteration ("path",
-the default).
+the default) or per increment (``--spring-update increment``, the backward-Euler map).
 
 Every combination below is timed side by side in this one run:
 - the constraints D, P, S at ε_f = 10, 100, 1000 k_n;
@@ -21,9 +21,12 @@ stops at its first failure, whose flags are recorded. Per chain it reports:
 Two more studies on the disks: the shift δ (``precon_shift``) on P at ε_f = 100 k_n, and the
 periodic cell with "stiffness" at tol 1e-6 against the default at tol 1e-4.
 
-Prints one JSON object and writes docs/figures/bench_frames.png.
+Prints one JSON object and writes docs/figures/bench_frames.png (``--out-figure``).
 
-    python bench/bench_frames.py               # ~10 min
+    python bench/bench_frames.py > docs/bench_frames.json                  # ~15 min
+    # the backward-Euler map, without the δ and tol studies (--shifts with no value):
+    python bench/bench_frames.py --spring-update increment --shifts
+        --out-figure bench_frames_increment.png > docs/bench_frames_increment.json
     python bench/bench_frames.py --quick       # 5 increments, ε_f = 100 only
 """
 
@@ -82,12 +85,12 @@ def curve_deviation(test, reference):
     return float(np.abs(a - b).max() / np.abs(b).max())
 
 
-def run_shape(shape, increments, eps_values, shifts, log):
+def run_shape(shape, increments, eps_values, shifts, spring_update, log):
     seed, aspect = SHAPES[shape]
     t = time.perf_counter()
     pack = generate_packing(256, 0.5, 0.7, pressure=100.0, seed=seed, kn=C.KN, aspect=aspect)[0]
     log(f"# {shape}: packing seed {seed} aspect {aspect} in {time.perf_counter() - t:.0f} s")
-    base = C.params()
+    base = C.params(spring_update=spring_update)
     out = {"seed": seed, "aspect": aspect, "chains": {}}
     cases = [("periodic", None)] + [(bc, eps) for bc in ("D", "P", "S") for eps in eps_values]
     for bc, eps in cases:
@@ -170,6 +173,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="5 increments, ε_f = 100 only")
     ap.add_argument("--shapes", nargs="+", choices=list(SHAPES), default=list(SHAPES))
+    ap.add_argument("--spring-update", choices=["path", "increment"], default="path")
+    ap.add_argument("--out-figure", default="bench_frames.png", help="file name under docs/figures")
     ap.add_argument(
         "--shifts", type=float, nargs="*", default=[1e-3, 1e-2, 3e-2, 1e-1],
         help="the δ study on the disks' P frame (none: skip it and the tol-1e-6 study)",
@@ -184,18 +189,20 @@ def main():
             increments,
             eps_values,
             args.shifts,
+            args.spring_update,
             lambda s: print(s, flush=True, file=C.sys.stderr),
         )  # fmt: skip
         for shape in args.shapes
     }
     C.FIGURES.mkdir(parents=True, exist_ok=True)
-    figure(results, C.FIGURES / "bench_frames.png")
+    figure(results, C.FIGURES / args.out_figure)
     C.emit(
         {
             "benchmark": "bench_frames",
             "increments": increments,
             "dgamma": C.DGAMMA,
             "tol": C.params().tol,
+            "spring_update": args.spring_update,
             "results": results,
             "wall_s": time.perf_counter() - t0,
             "machine": C.machine(),

@@ -57,10 +57,10 @@ from micro_worker.status import RETRYABLE, describe_status
 
 REFRESH_WINDOW = 50
 """Iterations without the residual halving after which the stiffness preconditioner is factored
-again at the iterate. 256 disks, 20 increments, iterations per increment (docs/micro-model.md,
-"The stiffness preconditioner"): P 60 and S 124 against 152 and 201 with no refresh, 67 and 144
-with a window of 100; 20 refreshed too often (P 550), since a refresh restarts the springs from
-the committed history."""
+again at the iterate (springs per increment only). 256 disks, seed 3, ε_f = 100 k_n, 20
+increments of Δγ = 2e-4, iterations per increment: P 232 and S 154 against 412 and 265 with no
+refresh (docs/probes/precon-2026-12-21/refresh.py; docs/micro-model.md, "The stiffness
+preconditioner")."""
 MAX_REFRESHES = 50
 """Refreshes per relaxation, after which the last factor is kept (and the stall window of
 ``RelaxParams.stall_window`` can act)."""
@@ -312,9 +312,13 @@ def _relax_once(
     rebuilds = 0
     refreshes = 0
     while True:
-        # the stiffness preconditioner is factored at the iterate it starts from, and again
-        # where the residual stops halving (loop.Control.refresh_window), a bounded number of
-        # times: a fresh factor then fits the contacts that opened, closed or slid since
+        # the stiffness preconditioner is factored at the iterate it starts from and, under the
+        # per-increment map, again where the residual stops halving (loop.Control
+        # .refresh_window), a bounded number of times: a fresh factor then fits the contacts
+        # that opened, closed or slid since. A refresh restarts the springs from the committed
+        # history, exact for that map; with springs per iteration it would replace the slip
+        # kept along the path by one return map (P on 256 disks: σ12 2.6 % off the penalty
+        # mass's curve with refreshes, 0.7 % without: docs/micro-model.md)
         segment = control
         factor = no_factor()
         if stiffness:
@@ -323,7 +327,8 @@ def _relax_once(
                 params.contact.code, params.contact.array(), state.reference_volume,
                 params.precon_shift,
             )  # fmt: skip
-            window = REFRESH_WINDOW if refreshes < MAX_REFRESHES else 0
+            refresh = control.increment and refreshes < MAX_REFRESHES
+            window = REFRESH_WINDOW if refresh else 0
             segment = control._replace(max_iter=control.max_iter - done, refresh_window=window)
         out = relax_loop(
             x, theta, theta_ref, radii, semi_minor, h, history, params.contact.code,

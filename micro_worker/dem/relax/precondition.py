@@ -56,8 +56,8 @@ def network_triplets(
     """K_net = Σ_c w_c Bᵀ diag(k_n, k_t) B_c as COO triplets (36 per touching pair).
 
     normal, touching (m,) : the committed normals on the pair list, which warm-start an
-    ellipse pair's common normal. Sliding contacts keep k_t: softening them (0.1 k_t) did
-    not lower the iterations (docs/micro-model.md, "The stiffness preconditioner").
+    ellipse pair's common normal. Sliding contacts keep k_t (docs/micro-model.md, "The
+    stiffness preconditioner": softening them did not lower the iterations).
 
     B maps the pair's degrees of freedom (x, y, ψ = a θ of i and j; 3p + 0, 1, 2) to the
     normal and tangential relative displacement of the contact point p, g = (n, t) · Δ with
