@@ -1,5 +1,5 @@
 import sys, json
-sys.path.insert(0, "/work/h-seeds/bench"); sys.path.insert(0, "/work/h-seeds")
+sys.path.insert(0, "bench"); sys.path.insert(0, ".")  # run from the repository root
 import _common as C
 C.single_thread()
 from bench_bounds_seeds import cli_args
