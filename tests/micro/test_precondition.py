@@ -354,7 +354,10 @@ def test_within_reach_drops_only_pairs_beyond_the_gap():
     history = relax_loop_module.History(
         np.array([0, 0]), np.array([1, 2]), np.array([1.0, 2.0]), np.zeros((2, 2)), np.zeros(2)
     )
+    history.spring.setflags(write=False)  # a committed state's arrays are read-only
     kept = driver.within_reach(history, x, radii, h, 0.2, True)
     np.testing.assert_array_equal(kept.j, [1])
     np.testing.assert_array_equal(kept.spring, [1.0])
+    # each field keeps its kind: numba would compile the loop again for a writable one
+    assert not kept.spring.flags.writeable and kept.i.flags.writeable
     assert len(driver.within_reach(history, x, radii, h, 0.2, False).i) == 0

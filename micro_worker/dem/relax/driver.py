@@ -57,9 +57,9 @@ from micro_worker.status import RETRYABLE, describe_status
 
 REFRESH_WINDOW = 50
 """Iterations without the residual halving after which the stiffness preconditioner is factored
-again at the iterate (springs per increment only). 256 disks, seed 3, ε_f = 100 k_n, 20
-increments of Δγ = 2e-4, iterations per increment: P 232 and S 154 against 412 and 265 with no
-refresh (docs/probes/precon-2026-12-21/refresh.py; docs/micro-model.md, "The stiffness
+again at the iterate (springs per increment only). 256 disks, seed 3, ε_f = 100 k_n, δ = 0.01,
+20 increments of Δγ = 2e-4, iterations per increment: P 232 and S 154 against 412 and 265 with
+no refresh (docs/probes/precon-2026-12-21/refresh.py; docs/micro-model.md, "The stiffness
 preconditioner")."""
 MAX_REFRESHES = 50
 """Refreshes per relaxation, after which the last factor is kept (and the stall window of
@@ -150,7 +150,14 @@ def within_reach(history: History, x, radii, h, gap: float, periodic: bool) -> H
         s = np.linalg.solve(h, d.T).T
         d = (s - np.round(s)) @ h.T
     keep = np.hypot(d[:, 0], d[:, 1]) < radii[i] + radii[j] + gap
-    return History(*(np.ascontiguousarray(field[keep]) for field in history))
+    fields = []
+    for field in history:
+        kept = np.ascontiguousarray(field[keep])
+        # numba types a read-only array apart from a writable one: keep each field's kind, or
+        # the loop would be compiled a second time for the refreshed history
+        kept.setflags(write=field.flags.writeable)
+        fields.append(kept)
+    return History(*fields)
 
 
 def loop_control(params: RelaxParams, r_min: float, min_iter: int = 0) -> Control:

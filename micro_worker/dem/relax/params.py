@@ -119,7 +119,7 @@ class RelaxParams:
     spring_update: str = "path"
     stall_window: int | None = None
     preconditioner: str = "penalty"
-    precon_shift: float = 1e-2
+    precon_shift: float = 3e-2
     fire: FireParams = field(default_factory=FireParams)
     damped: DampedParams = field(default_factory=DampedParams)
     boundary: BoundaryParams = field(default_factory=BoundaryParams)
