@@ -33,7 +33,9 @@ Prints one JSON object and writes docs/figures/bench_frames.png (``--out-figure`
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import _common as C
 
@@ -139,31 +141,50 @@ def run_shape(shape, increments, eps_values, shifts, spring_update, log):
     return out
 
 
-def figure(results, path):
+def _label(key):
+    """A bar's tick: 'P/100.0' → 'P' over '100', 'periodic/tol1e-6' → 'periodic' over 'tol 1e-6'."""
+    bc, rest = key.split("/")
+    if rest == "None":
+        return bc
+    if rest.startswith("tol"):
+        return f"{bc}\ntol {rest[3:]}"
+    return f"{bc}\n{float(rest):g}"
+
+
+def figure(results, path, title):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(results), figsize=(6.5 * len(results), 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(results), figsize=(7.5 * len(results), 4.4), squeeze=False)
     for ax, (shape, res) in zip(axes[0], results.items(), strict=True):
-        keys = sorted({k.rsplit("/", 1)[0] for k in res["chains"] if k.count("/") == 2})
+        keys = sorted({k.rsplit("/", 1)[0] for k in res["chains"] if k.endswith("/penalty")})
         keys.sort(key=lambda k: (k != "periodic/None", k))
         pos = np.arange(len(keys))
         for offset, name, colour in ((-0.2, "penalty", "tab:grey"), (0.2, "stiffness", "tab:blue")):
-            values = [res["chains"].get(f"{k}/{name}", {}).get("ratio_to_periodic") for k in keys]
+            chains = [res["chains"].get(f"{k}/{name}", {}) for k in keys]
+            values = [c.get("ratio_to_periodic") for c in chains]
             heights = [v if v is not None else 0.0 for v in values]
-            ax.bar(pos + offset, heights, 0.4, color=colour, label=f"preconditioner = {name}")
-            for p_, v in zip(pos, values, strict=True):
-                if v is None:
-                    ax.text(p_ + offset, 1.0, "failed", rotation=90, ha="center", fontsize=7)
+            failed = [bool(c.get("failed")) for c in chains]
+            bars = ax.bar(
+                pos + offset, heights, 0.4, color=colour, label=f"preconditioner = {name}"
+            )
+            for bar, c, bad in zip(bars, chains, failed, strict=True):
+                if bad:  # the mean of the increments before the failure
+                    bar.set_hatch("//")
+                    bar.set_edgecolor("tab:red")
+                    ax.text(
+                        bar.get_x() + bar.get_width() / 2, max(bar.get_height(), 1.0),
+                        f"failed at {c['failed']['increment']}", rotation=90, ha="center",
+                        va="bottom", fontsize=6, color="tab:red",
+                    )  # fmt: skip
         ax.axhline(3.0, color="tab:red", lw=0.8, ls="--", label="3 × periodic")
-        ax.set_xticks(
-            pos, [k.replace("/None", "").replace("/", "\nε_f=") for k in keys], fontsize=7
-        )
+        ax.set_xticks(pos, [_label(k) for k in keys], fontsize=7)
+        ax.set_xlabel("constraint and ε_f / k_n", fontsize=8)
         ax.set_yscale("log")
         ax.set_ylabel("time per increment / periodic cell (penalty)")
-        ax.set_title(f"256 {shape}, seed {res['seed']}: 20 increments Δγ = 2e-4, tol 1e-4")
+        ax.set_title(f"256 {shape}, seed {res['seed']}: {title}", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -179,7 +200,15 @@ def main():
         "--shifts", type=float, nargs="*", default=[1e-3, 1e-2, 3e-2, 1e-1],
         help="the δ study on the disks' P frame (none: skip it and the tol-1e-6 study)",
     )  # fmt: skip
+    ap.add_argument("--plot", metavar="JSON", help="only draw the figure of a saved run")
     args = ap.parse_args()
+    if args.plot:
+        saved = json.loads(Path(args.plot).read_text())
+        springs = saved.get("spring_update", "path")
+        springs = "springs per iteration" if springs == "path" else "springs per increment"
+        title = f"{saved['increments']} increments Δγ = 2e-4, tol 1e-4, {springs}"
+        figure(saved["results"], C.FIGURES / args.out_figure, title)
+        return
     increments = 5 if args.quick else 20
     eps_values = (100.0,) if args.quick else (10.0, 100.0, 1000.0)
     t0 = time.perf_counter()
@@ -195,7 +224,9 @@ def main():
         for shape in args.shapes
     }
     C.FIGURES.mkdir(parents=True, exist_ok=True)
-    figure(results, C.FIGURES / args.out_figure)
+    springs = "springs per iteration" if args.spring_update == "path" else "springs per increment"
+    title = f"{increments} increments Δγ = 2e-4, tol 1e-4, {springs}"
+    figure(results, C.FIGURES / args.out_figure, title)
     C.emit(
         {
             "benchmark": "bench_frames",

@@ -324,8 +324,8 @@ def _relax_once(
         # .refresh_window), a bounded number of times: a fresh factor then fits the contacts
         # that opened, closed or slid since. A refresh restarts the springs from the committed
         # history, exact for that map; with springs per iteration it would replace the slip
-        # kept along the path by one return map (P on 256 disks: σ12 2.6 % off the penalty
-        # mass's curve with refreshes, 0.7 % without: docs/micro-model.md)
+        # kept along the path by one return map (docs/micro-model.md, "The stiffness
+        # preconditioner")
         segment = control
         factor = no_factor()
         if stiffness:
