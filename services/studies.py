@@ -304,7 +304,7 @@ def size_study(
     cutbacks: int = 4,
     max_iter: int = 300_000,
     preconditioner: str = "penalty",
-    precon_shift: float = 1e-2,
+    precon_shift: float = 3e-2,
     log=None,
 ):
     """Simple shear to ``gamma`` of ``seeds`` generated packings per particle count in
