@@ -44,6 +44,34 @@ def triangular_lattice(nx, ny, radius, spacing, offset=(0.1, 0.1)):
     return disk_state(np.array(pos) + np.array(offset), np.full(nx * ny, radius), H)
 
 
+LATTICE_R = 1.0
+LATTICE_SPACING = 2 * LATTICE_R - 1e-3
+LATTICE_P0 = np.sqrt(3) * KN * (2 * LATTICE_R - LATTICE_SPACING) / LATTICE_SPACING
+LATTICE_G = np.sqrt(3) / 4 * (KN + KT) - 0.75 * LATTICE_P0
+"""The frame tests' triangular lattice: disks of radius 1 at the spacing 2 − 1e-3, its pressure
+p₀ = √3 k_n δ / a and its exact shear modulus G = √3/4 (k_n + k_t) − 3/4 p₀ (periodic)."""
+
+
+def sticking_params():
+    """Linear springs that never slide (μ = 1e9), relaxed to 1e-8: the lattice's settings."""
+    from micro_worker.dem.relax import LinearCoulomb, RelaxParams
+
+    return RelaxParams(
+        contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-8, stress_tol=1e-8, max_iter=300_000
+    )
+
+
+def framed_lattice(params):
+    """The 8 × 8 lattice relaxed at F = I under ``params`` and its frame: (state, framed, frame)."""
+    from micro_worker.dem.frame import build_frame
+    from micro_worker.dem.relax import relax
+
+    lattice = triangular_lattice(8, 8, LATTICE_R, LATTICE_SPACING, offset=(0.3, 0.2))
+    state = relax(lattice, np.eye(2), params).state
+    framed, frame = build_frame(state)
+    return state, framed, frame
+
+
 def write_csv(path, header, rows, cell):
     """A packing file as another program writes it: the cell comment line ``cell``, the
     ``header`` and one line of ``rows`` per particle (plain text, not fe2dem's writer)."""

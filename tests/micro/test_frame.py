@@ -23,22 +23,15 @@ from micro_worker.dem.relax import (
 )
 from micro_worker.dem.sparse import no_factor
 
-from helpers import KN, KT, shear, triangular_lattice
+from helpers import KN, KT, LATTICE_G, framed_lattice, shear, sticking_params
 
-R = 1.0
-SPACING = 2 * R - 1e-3
-P0 = np.sqrt(3) * KN * 1e-3 / SPACING
-G_AFFINE = np.sqrt(3) / 4 * (KN + KT) - 0.75 * P0  # lattice shear modulus (periodic, exact)
-STICK = RelaxParams(
-    contact=LinearCoulomb(kn=KN, kt=KT, mu=1e9), tol=1e-8, stress_tol=1e-8, max_iter=300_000
-)
+G_AFFINE = LATTICE_G
+STICK = sticking_params()
 
 
 @pytest.fixture(scope="module")
 def lattice():
-    state = relax(triangular_lattice(8, 8, R, SPACING, offset=(0.3, 0.2)), np.eye(2), STICK).state
-    framed, frame = build_frame(state)
-    return state, framed, frame
+    return framed_lattice(STICK)
 
 
 @pytest.fixture(scope="module")
