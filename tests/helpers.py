@@ -72,6 +72,58 @@ def framed_lattice(params):
     return state, framed, frame
 
 
+def penalty_by_differences(cons, x0, theta0, radii, volume):
+    """K_pen = −∂r/∂q of the support forces of the constraint ``cons`` at (x0, θ0), F = I, by
+    central differences (the forces are linear in q: exact but for round-off), the S preload
+    left out; q = (x, y, ψ = r θ) per particle."""
+    from micro_worker.dem.constraints import support_forces
+
+    n = x0.shape[0]
+    quiet = cons._replace(preload_force=np.zeros((n, 2)), preload_couple=np.zeros(n))
+
+    def support(q):
+        q = q.reshape(n, 3)
+        force = np.zeros((n, 2))
+        torque = np.zeros(n)
+        support_forces(
+            quiet, x0 + q[:, :2], theta0 + q[:, 2] / radii, np.eye(2), volume, force, torque,
+            np.zeros((n, 2)),
+        )  # fmt: skip
+        return np.column_stack([force, torque / radii]).ravel()
+
+    step = 1e-2
+    K = np.empty((3 * n, 3 * n))
+    e = np.zeros(3 * n)
+    for b in range(3 * n):
+        e[b] = step
+        plus = support(e)
+        e[b] = -step
+        minus = support(e)
+        e[b] = 0.0
+        K[:, b] = -(plus - minus) / (2 * step)
+    return K
+
+
+def assert_mass_is(M, cons, mass, radii, seed, norm_rel):
+    """The kernels' ``apply_inverse_mass`` and ``mass_norm2`` of ``mass`` are those of the dense
+    M: M (M⁻¹ f) = f to 1e-8 of |f|, and vᵀ M v to ``norm_rel``, for random f and v."""
+    import pytest
+
+    from micro_worker.dem.constraints import apply_inverse_mass, mass_norm2
+
+    n = radii.shape[0]
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(n, 3))
+    acc = np.zeros((n, 2))
+    acc_r = np.zeros(n)
+    apply_inverse_mass(cons, mass, np.ascontiguousarray(f[:, :2]), f[:, 2].copy(), acc, acc_r)
+    got = np.column_stack([acc, acc_r]).ravel()
+    np.testing.assert_allclose(M @ got, f.ravel(), atol=1e-8 * np.abs(f).max())
+    v = rng.normal(size=(n, 3))
+    vmv = mass_norm2(cons, mass, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), radii)
+    assert vmv == pytest.approx(v.ravel() @ M @ v.ravel(), rel=norm_rel)
+
+
 def write_csv(path, header, rows, cell):
     """A packing file as another program writes it: the cell comment line ``cell``, the
     ``header`` and one line of ``rows`` per particle (plain text, not fe2dem's writer)."""

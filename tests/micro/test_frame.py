@@ -7,10 +7,7 @@ from micro_worker.dem.constraints import (
     BC_D,
     BC_P,
     BC_S,
-    apply_inverse_mass,
-    mass_norm2,
     mass_setup,
-    support_forces,
 )
 from micro_worker.dem.frame import build_frame, frame_constraint
 from micro_worker.dem.homogenize import love_weber_stress
@@ -23,7 +20,16 @@ from micro_worker.dem.relax import (
 )
 from micro_worker.dem.sparse import no_factor
 
-from helpers import KN, KT, LATTICE_G, framed_lattice, shear, sticking_params
+from helpers import (
+    KN,
+    KT,
+    LATTICE_G,
+    assert_mass_is,
+    framed_lattice,
+    penalty_by_differences,
+    shear,
+    sticking_params,
+)
 
 G_AFFINE = LATTICE_G
 STICK = sticking_params()
@@ -202,47 +208,11 @@ def test_inverse_mass_against_dense_matrix(lattice, bc, support_contacts):
     x0 = np.ascontiguousarray(framed.positions)
     theta0 = np.array(framed.rotations)
     radii = np.asarray(framed.radii)
-
-    def generalized_support(q):
-        q = q.reshape(n, 3)
-        force = np.zeros((n, 2))
-        torque = np.zeros(n)
-        support = np.zeros((n, 2))
-        support_forces(
-            cons._replace(preload_force=np.zeros((n, 2)), preload_couple=np.zeros(n)),
-            x0 + q[:, :2],
-            theta0 + q[:, 2] / radii,
-            np.eye(2),
-            frame.volume,
-            force,
-            torque,
-            support,
-        )
-        return np.column_stack([force, torque / radii]).ravel()
-
-    h = 1e-2  # the support forces are linear in q: any step is exact but for round-off
-    K = np.empty((3 * n, 3 * n))
-    e = np.zeros(3 * n)
-    for b in range(3 * n):
-        e[b] = h
-        fp = generalized_support(e)
-        e[b] = -h
-        fm = generalized_support(e)
-        e[b] = 0.0
-        K[:, b] = -(fp - fm) / (2 * h)
+    K = penalty_by_differences(cons, x0, theta0, radii, frame.volume)
     c = 3.7e5
     M = np.eye(3 * n) + K / c
     mass = mass_setup(cons, n, radii, c, True, no_factor())
-    rng = np.random.default_rng(0)
-    f = rng.normal(size=(n, 3))
-    acc = np.zeros((n, 2))
-    acc_r = np.zeros(n)
-    apply_inverse_mass(cons, mass, np.ascontiguousarray(f[:, :2]), f[:, 2].copy(), acc, acc_r)
-    got = np.column_stack([acc, acc_r]).ravel()
-    np.testing.assert_allclose(M @ got, f.ravel(), atol=1e-8 * np.abs(f).max())
-    v = rng.normal(size=(n, 3))
-    vmv = mass_norm2(cons, mass, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), radii)
-    assert vmv == pytest.approx(v.ravel() @ M @ v.ravel(), rel=1e-8)
+    assert_mass_is(M, cons, mass, radii, seed=0, norm_rel=1e-8)
 
 
 @pytest.mark.parametrize("bc", ["D", "P", "S"])

@@ -14,10 +14,7 @@ import pytest
 import scipy.sparse as sp
 
 from micro_worker.dem.constraints import (
-    apply_inverse_mass,
-    mass_norm2,
     mass_setup,
-    support_forces,
 )
 from micro_worker.dem.contact.geometry import CONTACT, pair_geometry
 from micro_worker.dem.contact.laws import BRANCH_STICK, LinearCoulomb
@@ -28,7 +25,16 @@ from micro_worker.dem.relax import BoundaryParams, RelaxParams, driver, precondi
 from micro_worker.dem.relax import loop as relax_loop_module
 from micro_worker.dem.sparse import factor_matrix, factor_norm2, factor_solve
 
-from helpers import KN, KT, LATTICE_G, framed_lattice, shear, sticking_params
+from helpers import (
+    KN,
+    KT,
+    LATTICE_G,
+    assert_mass_is,
+    framed_lattice,
+    penalty_by_differences,
+    shear,
+    sticking_params,
+)
 
 G_AFFINE = LATTICE_G
 STICK = sticking_params()
@@ -190,22 +196,12 @@ def test_preconditioner_equals_the_dense_matrix(lattice, bc):
     )  # fmt: skip
     K = sp.csc_matrix((vals[:used], (rows[:used], cols[:used])), shape=(3 * n, 3 * n)).toarray()
     if bc != "periodic":
-        K += _penalty_by_differences(cons, x, theta, radii, volume)
+        K += penalty_by_differences(cons, x, theta, radii, volume)
     c = relax_loop_module.stiffness_rows(x, radii, pi, pj, sh, law.code, law.array()).max()
     M = K / c + SHIFT * np.eye(3 * n)
     if bc == "S":
         assert f.low_u.shape[1] == 4
-    rng = np.random.default_rng(1)
-    b = rng.normal(size=(n, 3))
-    mass = mass_setup(cons, n, radii, c, True, f)
-    acc = np.zeros((n, 2))
-    acc_r = np.zeros(n)
-    apply_inverse_mass(cons, mass, np.ascontiguousarray(b[:, :2]), b[:, 2].copy(), acc, acc_r)
-    got = np.column_stack([acc, acc_r]).ravel()
-    np.testing.assert_allclose(M @ got, b.ravel(), atol=1e-8 * np.abs(b).max())
-    v = rng.normal(size=(n, 3))
-    vmv = mass_norm2(cons, mass, np.ascontiguousarray(v[:, :2]), v[:, 2].copy(), radii)
-    assert vmv == pytest.approx(v.ravel() @ M @ v.ravel(), rel=1e-10)
+    assert_mass_is(M, cons, mass_setup(cons, n, radii, c, True, f), radii, seed=1, norm_rel=1e-10)
 
 
 def _history(state):
@@ -215,33 +211,6 @@ def _history(state):
         np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
         np.asarray(state.contact_offset),
     )  # fmt: skip
-
-
-def _penalty_by_differences(cons, x0, theta0, radii, volume):
-    n = x0.shape[0]
-    quiet = cons._replace(preload_force=np.zeros((n, 2)), preload_couple=np.zeros(n))
-
-    def support(q):
-        q = q.reshape(n, 3)
-        force = np.zeros((n, 2))
-        torque = np.zeros(n)
-        support_forces(
-            quiet, x0 + q[:, :2], theta0 + q[:, 2] / radii, np.eye(2), volume, force, torque,
-            np.zeros((n, 2)),
-        )  # fmt: skip
-        return np.column_stack([force, torque / radii]).ravel()
-
-    step = 1e-2  # the support forces are linear in q
-    K = np.empty((3 * n, 3 * n))
-    e = np.zeros(3 * n)
-    for b in range(3 * n):
-        e[b] = step
-        plus = support(e)
-        e[b] = -step
-        minus = support(e)
-        e[b] = 0.0
-        K[:, b] = -(plus - minus) / (2 * step)
-    return K
 
 
 # ---------------------------------------------------------------- what it does
