@@ -181,7 +181,8 @@ def test_preconditioner_equals_the_dense_matrix(lattice, bc):
     law = params.contact
     volume = body.reference_volume
     f = precondition.stiffness_preconditioner(
-        x, theta, radii, semi, h, skin, cons, _history(body), law.code, law.array(), volume,
+        x, theta, radii, semi, h, skin, cons, driver.committed_history(body), law.code,
+        law.array(), volume,
         SHIFT,
     )  # fmt: skip
     # the dense M, independently: K_net from the triplets, K_pen from the support forces
@@ -204,16 +205,6 @@ def test_preconditioner_equals_the_dense_matrix(lattice, bc):
     assert_mass_is(M, cons, mass_setup(cons, n, radii, c, True, f), radii, seed=1, norm_rel=1e-10)
 
 
-def _history(state):
-    pairs = np.asarray(state.contact_pairs)
-    return relax_loop_module.History(
-        np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]),
-        np.asarray(state.contact_spring), np.ascontiguousarray(state.contact_normal),
-        np.asarray(state.contact_offset),
-    )  # fmt: skip
-
-
-# ---------------------------------------------------------------- what it does
 def _moduli(framed, frame, params, gamma=1e-4):
     moduli = {}
     for bc in ("D", "P", "S"):

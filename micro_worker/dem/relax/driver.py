@@ -141,6 +141,17 @@ def wrap_positions(x: np.ndarray, h: np.ndarray) -> np.ndarray:
     return s @ h.T
 
 
+def committed_history(state: RVEState) -> History:
+    """The committed contact history of ``state`` as the loop takes it."""
+    return History(
+        np.ascontiguousarray(state.contact_pairs[:, 0]),
+        np.ascontiguousarray(state.contact_pairs[:, 1]),
+        np.asarray(state.contact_spring),
+        np.ascontiguousarray(state.contact_normal),
+        np.asarray(state.contact_offset),
+    )
+
+
 def within_reach(history: History, x, radii, h, gap: float, periodic: bool) -> History:
     """The pairs of ``history`` whose bounding circles are within ``gap`` of each other at x
     (through the minimum image of the cell h when ``periodic``)."""
@@ -304,13 +315,7 @@ def _relax_once(
     if frame is not None:
         h = 3.0 * h  # no periodic images: a search cell three times the RVE
     r_min = float(state.radii.min())
-    history = History(
-        np.ascontiguousarray(state.contact_pairs[:, 0]),
-        np.ascontiguousarray(state.contact_pairs[:, 1]),
-        np.asarray(state.contact_spring),
-        np.ascontiguousarray(state.contact_normal),
-        np.asarray(state.contact_offset),
-    )
+    history = committed_history(state)
     radii = np.asarray(state.radii)
     semi_minor = np.asarray(state.semi_minor)
     control = loop_control(params, r_min, min_iter)

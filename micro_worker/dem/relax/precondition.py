@@ -15,9 +15,10 @@ positive semi-definite —, K_pen the penalties' stiffness
 (:func:`micro_worker.dem.constraints.penalty_stiffness`; S's uniform-traction coupling of every
 frame copy kept as a rank-4 update, never a dense block), c the contact bound of the loop
 (so that the stable step stays 2/√c) and δ ``RelaxParams.precon_shift`` the floor that keeps M
-positive definite on rattlers and rigid modes. M is factored once per relaxation
-(:func:`micro_worker.dem.sparse.factor_matrix`); contacts that open, close or slide later make
-it inexact, never unstable for FIRE, whose power test and step clipping hold.
+positive definite on rattlers and rigid modes. M is factored at the start of a relaxation
+(:func:`micro_worker.dem.sparse.factor_matrix`), and under the per-increment spring map again
+where the residual stops halving (the driver's refresh); contacts that open, close or slide in
+between make it inexact, and FIRE's power test and step clipping then guard the steps.
 
 This is the preconditioned FIRE of ASE (``ase.optimize.precon``; Packwood et al., J. Chem.
 Phys. 144 (2016) 164109) with the contact stiffness for the preconditioner: a quasi-Newton
@@ -55,16 +56,14 @@ def network_triplets(
 ):  # fmt: skip
     """K_net = Σ_c w_c Bᵀ diag(k_n, k_t) B_c as COO triplets (36 per touching pair).
 
-    normal, touching (m,) : the committed normals on the pair list, which warm-start an
-    ellipse pair's common normal. Sliding contacts keep k_t (docs/micro-model.md, "The
-    stiffness preconditioner": softening them did not lower the iterations).
-
     B maps the pair's degrees of freedom (x, y, ψ = a θ of i and j; 3p + 0, 1, 2) to the
     normal and tangential relative displacement of the contact point p, g = (n, t) · Δ with
     Δ = (u_j + θ_j ẑ × r_j) − (u_i + θ_i ẑ × r_i) and r = p − x the lever vectors of
     :func:`~micro_worker.dem.contact.geometry.pair_geometry`: for disks the tangential row
-    is that of the kernel's δΔu = t·δd − (l_i/a_i) δψ_i − (l_j/a_j) δψ_j. Returns the number
-    of triplets written.
+    is that of the kernel's δΔu = t·δd − (l_i/a_i) δψ_i − (l_j/a_j) δψ_j. Sliding contacts
+    keep k_t (softening them did not lower the iterations: docs/micro-model.md, "The stiffness
+    preconditioner"). normal, touching (m,) : the committed normals on the pair list, which
+    warm-start an ellipse pair's common normal. Returns the number of triplets written.
     """
     n = x.shape[0]
     cos_t = np.empty(n)
